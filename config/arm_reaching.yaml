@@ -1,0 +1,25 @@
+# The paper's Fig. 3 reaching task: 20 cm forward in 600 ms.
+model: arm6
+model_parameters: arm6.yaml    # relative to this file
+task:
+  T: 0.6                 # s
+  N: 60                  # intervals (u piecewise constant)
+  start_hand: [0.0, 0.2] # m, shoulder frame; zero initial velocity
+  target_hand: [0.0, 0.4]  # m; zero final velocity, final mean fixed, final covariance free
+  P0: 0.0                # initial covariance: scalar (times identity) or 4x4 matrix
+  q_var: 1.0e4           # variance weight of eq. 37: Qbar = q_var diag(1, 1, 1e-3, 1e-3)
+  q_var_diag: [1.0, 1.0, 1.0e-3, 1.0e-3]
+  alpha: 1.0             # weight of the hand-acceleration cost
+  sigma: [0.5, 0.5]      # noise magnitude (overrides arm6.yaml noise.sigma)
+  noise_level: acceleration
+  u_min: 0.0
+  u_max: 1.0
+propagation: taylor1
+solver:
+  transcription: multiple_shooting
+  substeps: 1
+  ipopt: {}
+montecarlo:
+  samples: 100
+  dt: 0.001
+  hit_radius: 0.01       # m: an end point within this distance of the target is a hit

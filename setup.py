@@ -1,0 +1,46 @@
+"""ament_python package sooc_ros; also a plain pip package (see README).
+
+Node executables are small launcher scripts installed into lib/sooc_ros as data files, because
+`pip install .` ignores setup.cfg's install_scripts and `ros2 run` only looks in lib/<pkg>/.
+"""
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = "sooc_ros"
+
+setup(
+    name=package_name,
+    version="0.1.0",
+    packages=find_packages(exclude=["test", "test.*"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
+        ("share/" + package_name, ["package.xml"]),
+        ("share/" + package_name + "/config", sorted(glob("config/*.yaml"))),
+        ("share/" + package_name + "/launch", sorted(glob("launch/*.py"))),
+        ("lib/" + package_name, sorted(glob("launchers/*"))),
+    ],
+    package_data={package_name: ["config/*.yaml"]},
+    install_requires=[
+        "setuptools",
+        "numpy>=1.24,<3",
+        "casadi>=3.6,<4",
+        "pyyaml>=6,<7",
+        "matplotlib>=3.7,<4",
+        "tqdm>=4.60,<5",
+        "mcap>=1.1,<2",
+        "zstandard>=0.21",
+    ],
+    extras_require={
+        "ros": ["ros-jazzy-rclpy[fastrtps]>=7,<8", "ros-jazzy-common-interfaces>=5,<6",
+                "mcap-ros2-support>=0.5,<1"],
+        "test": ["pytest>=7", "hypothesis>=6", "rosbags>=0.10,<1"],
+    },
+    python_requires=">=3.10",
+    zip_safe=True,
+    maintainer="sooc_ros developers",
+    maintainer_email="sooc_ros@example.com",
+    description="Stochastic optimal open-loop control planning for ROS 2",
+    license="Apache-2.0",
+    entry_points={"console_scripts": ["sooc = sooc_ros.cli:main"]},
+)

@@ -1,0 +1,17 @@
+"""ROS-free SOOC engine: system, moment propagation, problem, transcription + solver, Monte Carlo.
+
+Imports casadi and numpy only.
+"""
+from .covariance import n_vech, unvech, vech
+from .montecarlo import MonteCarloResult, monte_carlo, simulate
+from .moments import PROPAGATIONS, moment_rhs
+from .plan import Plan
+from .problem import PathConstraint, Problem, TerminalConstraint, expected_quadratic
+from .system import StochasticSystem
+from .transcription import Solver, solve
+
+__all__ = [
+    "StochasticSystem", "Problem", "TerminalConstraint", "PathConstraint", "expected_quadratic",
+    "Solver", "solve", "Plan", "monte_carlo", "simulate", "MonteCarloResult", "moment_rhs",
+    "PROPAGATIONS", "vech", "unvech", "n_vech",
+]

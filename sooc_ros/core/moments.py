@@ -1,0 +1,69 @@
+"""Mean and covariance propagation: the right-hand side of the deterministic (m, P) system.
+
+The augmented state is z = (m, vech(P)), n + n(n+1)/2 entries.
+"""
+from __future__ import annotations
+
+import casadi as ca
+
+from .covariance import n_vech, unvech, vech
+from .system import StochasticSystem
+
+PROPAGATIONS = ("linear", "taylor1", "taylor2", "gaussian")
+
+
+def moment_rhs(system: StochasticSystem, propagation: str = "taylor1") -> ca.Function:
+    """Function (z, u, t) -> dz/dt for the chosen propagation.
+
+    - ``linear``: eq. 5, exact for linear SDEs (refuses systems that are not);
+    - ``taylor1``: eq. 17;
+    - ``taylor2``: eq. 49, mean corrected by 1/2 d2f/dx2 . P;
+    - ``gaussian``: eq. 11 with the model's closed-form expectations (b~, A~, H~H~^T).
+    """
+    if propagation not in PROPAGATIONS:
+        raise ValueError(f"propagation must be one of {PROPAGATIONS}, got {propagation!r}")
+    n = system.n
+    z = ca.SX.sym("z", n + n_vech(n))
+    u = ca.SX.sym("u", system.m)
+    t = ca.SX.sym("t")
+    m = z[:n]
+    P = unvech(z[n:], n)
+    if propagation == "gaussian":
+        if system.gaussian_moments is None:
+            raise ValueError(
+                f"propagation 'gaussian' needs the system '{system.name}' to supply gaussian_moments")
+        b, A, HH = system.gaussian_moments(m, P, u, t)
+        b = ca.reshape(ca.SX(b) if not isinstance(b, ca.SX) else b, n, 1)
+        A = ca.SX(A) if not isinstance(A, ca.SX) else A
+        HH = ca.SX(HH) if not isinstance(HH, ca.SX) else HH
+        if A.shape != (n, n) or HH.shape != (n, n):
+            raise ValueError(f"gaussian_moments must return b ({n},), A ({n},{n}), HH ({n},{n})")
+    else:
+        if propagation == "linear" and not system.is_affine_in_x():
+            raise ValueError(
+                "propagation 'linear' needs f affine in x and G independent of x "
+                f"(system '{system.name}' is not); use 'taylor1' or 'taylor2'")
+        b = system.f(m, u, t)
+        A = system.jacobian_x()(m, u, t)
+        G = system.G(m, u, t)
+        HH = G @ G.T
+        if propagation == "taylor2":  # eq. 48: b~ = f + 1/2 d2f/dx2 . P
+            corr = ca.vertcat(*[ca.trace(H(m, u, t) @ P) for H in system.hessians_x()])
+            b = b + 0.5 * corr
+    dP = A @ P + P @ A.T + HH  # eq. 9 / 11 / 17
+    return ca.Function("moment_rhs", [z, u, t], [ca.vertcat(b, vech(dP))], ["z", "u", "t"], ["dz"])
+
+
+def pack(m, P):
+    """z = (m, vech(P))."""
+    import numpy as np
+
+    return np.concatenate([np.asarray(m, float).reshape(-1), vech(np.asarray(P, float))])
+
+
+def unpack(z, n: int):
+    """(m, P) from z; works on a single z (len nz) or a stack (..., nz)."""
+    import numpy as np
+
+    z = np.asarray(z, float)
+    return z[..., :n], unvech(z[..., n:], n)

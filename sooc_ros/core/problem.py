@@ -1,0 +1,155 @@
+"""The SOOC problem stated on the mean and covariance (eq. 2-3 with Remark 1)."""
+from __future__ import annotations
+
+import inspect
+from dataclasses import dataclass, field
+from typing import Callable, Mapping, Optional, Sequence, Union
+
+import casadi as ca
+import numpy as np
+
+from . import validation as V
+from .moments import PROPAGATIONS
+from .system import StochasticSystem
+
+RunningCost = Callable[..., object]  # (m, P, u, t[, p]) -> scalar
+TerminalCost = Callable[..., object]  # (m, P[, p]) -> scalar
+
+
+def expected_quadratic(Q, m, P, c=None):
+    """E[x^T Q x + c^T x] under N(m, P) = m^T Q m + tr(Q P) + c^T m (eq. 3)."""
+    Q = ca.DM(Q) if isinstance(Q, (np.ndarray, list)) else Q
+    out = ca.mtimes([m.T, Q, m]) + ca.trace(ca.mtimes(Q, P))
+    if c is not None:
+        out = out + ca.dot(ca.DM(c), m)
+    return out
+
+
+@dataclass
+class TerminalConstraint:
+    """lb <= g(m(T), P(T)[, p]) <= ub, g a vector."""
+
+    fn: Callable[..., object]
+    lb: Sequence[float]
+    ub: Sequence[float]
+    name: str = "terminal"
+
+
+@dataclass
+class PathConstraint:
+    """lb <= h(m(t_k), u_k, t_k[, p]) <= ub at every grid node k = 0..N-1 (u held on the interval)."""
+
+    fn: Callable[..., object]
+    lb: Sequence[float]
+    ub: Sequence[float]
+    name: str = "path"
+
+
+def call_with_params(fn: Callable, args: tuple, p: Mapping[str, object]):
+    """Call fn(*args) or fn(*args, p) depending on whether fn takes the parameter dict."""
+    try:
+        sig = inspect.signature(fn)
+        params = list(sig.parameters.values())
+        takes_p = "p" in sig.parameters or any(x.kind == x.VAR_POSITIONAL for x in params) or \
+            len([x for x in params if x.kind in (x.POSITIONAL_ONLY, x.POSITIONAL_OR_KEYWORD)]) > len(args)
+    except (TypeError, ValueError):
+        takes_p = False
+    return fn(*args, p) if takes_p else fn(*args)
+
+
+@dataclass
+class Problem:
+    """Horizon T (s) split into N intervals, initial state N(m0, P0), costs and constraints.
+
+    Costs may be one callable or a dict {term name: callable}; ``Plan.cost_terms`` reports each.
+    ``terminal_mean`` fixes entries of m(T) (NaN = free). ``terminal_cov_trace`` is a list of
+    (W, c) meaning tr(W P(T)) <= c; ``terminal_cov_bounds`` a list of (i, j, lb, ub) on P(T)[i, j].
+    ``parameters`` declares named values (name -> default array) that callables receive as a dict
+    ``p`` of symbols in their last argument; a built solver re-solves for new values without a rebuild.
+    """
+
+    system: StochasticSystem
+    T: float
+    N: int
+    m0: Sequence[float]
+    P0: Sequence[Sequence[float]]
+    running_cost: Union[RunningCost, Mapping[str, RunningCost], None] = None
+    terminal_cost: Union[TerminalCost, Mapping[str, TerminalCost], None] = None
+    propagation: str = "taylor1"
+    u_min: Union[float, Sequence[float], None] = None
+    u_max: Union[float, Sequence[float], None] = None
+    u_guess: Union[float, Sequence[float], np.ndarray, None] = None
+    terminal_mean: Optional[Sequence[float]] = None
+    terminal_mean_lb: Optional[Sequence[float]] = None
+    terminal_mean_ub: Optional[Sequence[float]] = None
+    terminal_constraints: list = field(default_factory=list)
+    terminal_cov_trace: list = field(default_factory=list)
+    terminal_cov_bounds: list = field(default_factory=list)
+    path_constraints: list = field(default_factory=list)
+    parameters: Mapping[str, object] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        s = self.system
+        if not isinstance(s, StochasticSystem):
+            raise ValueError("system must be a StochasticSystem")
+        self.T = V.positive(self.T, "T")
+        self.N = V.positive_int(self.N, "N")
+        self.m0 = V.as_vector(self.m0, s.n, "m0")
+        self.P0 = V.as_covariance(self.P0, s.n, "P0")
+        if self.propagation not in PROPAGATIONS:
+            raise ValueError(f"propagation must be one of {PROPAGATIONS}, got {self.propagation!r}")
+        self.u_min = V.as_bounds(self.u_min, s.m, "u_min", -np.inf)
+        self.u_max = V.as_bounds(self.u_max, s.m, "u_max", np.inf)
+        bad = np.flatnonzero(self.u_min > self.u_max)
+        if bad.size:
+            i = int(bad[0])
+            raise ValueError(f"u_min[{i}] = {self.u_min[i]} exceeds u_max[{i}] = {self.u_max[i]}")
+        if self.u_guess is not None:
+            g = np.asarray(self.u_guess, float)
+            if g.ndim <= 1:
+                g = np.broadcast_to(V.as_bounds(g, s.m, "u_guess", 0.0), (self.N, s.m))
+            if g.shape != (self.N, s.m) or not np.all(np.isfinite(g)):
+                raise ValueError(f"u_guess must be finite with shape ({s.m},) or ({self.N}, {s.m})")
+            self.u_guess = np.array(g)
+        for name in ("terminal_mean", "terminal_mean_lb", "terminal_mean_ub"):
+            v = getattr(self, name)
+            if v is not None:
+                arr = np.asarray(v, float).reshape(-1)
+                if arr.shape != (s.n,):
+                    raise ValueError(f"{name} must have shape ({s.n},), got {arr.shape}")
+                if name != "terminal_mean" and np.any(np.isnan(arr)):
+                    raise ValueError(f"{name} contains NaN (use +-inf for a free entry)")
+                setattr(self, name, arr)
+        for W, c in self.terminal_cov_trace:
+            if np.asarray(W).shape != (s.n, s.n):
+                raise ValueError(f"terminal_cov_trace W must have shape ({s.n}, {s.n})")
+            if not np.isfinite(float(c)):
+                raise ValueError("terminal_cov_trace bound c must be finite")
+        for entry in self.terminal_cov_bounds:
+            i, j = int(entry[0]), int(entry[1])
+            if not (0 <= i < s.n and 0 <= j < s.n):
+                raise ValueError(f"terminal_cov_bounds index ({i}, {j}) outside a {s.n}x{s.n} covariance")
+        params = {}
+        for name, value in dict(self.parameters).items():
+            arr = np.atleast_1d(np.asarray(value, float)).reshape(-1)
+            if not np.all(np.isfinite(arr)):
+                raise ValueError(f"parameter {name!r} contains NaN or inf")
+            params[name] = arr
+        self.parameters = params
+
+    @property
+    def dt(self) -> float:
+        return self.T / self.N
+
+    @property
+    def t(self) -> np.ndarray:
+        """Time grid t_0..t_N (s), shape (N+1,)."""
+        return np.linspace(0.0, self.T, self.N + 1)
+
+    def cost_terms(self, kind: str) -> dict:
+        c = self.running_cost if kind == "running" else self.terminal_cost
+        if c is None:
+            return {}
+        if callable(c):
+            return {kind: c}
+        return dict(c)

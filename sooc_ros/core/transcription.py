@@ -1,0 +1,304 @@
+"""Direct transcription of the (m, P) optimal control problem and its solution with Ipopt.
+
+A :class:`Solver` builds the NLP once for a problem structure; :meth:`Solver.solve` re-solves it
+for new initial conditions (m0, P0) and parameter values, optionally warm-started from a Plan.
+"""
+from __future__ import annotations
+
+import time
+from typing import Mapping, Optional
+
+import casadi as ca
+import numpy as np
+
+from . import validation as V
+from .covariance import n_vech, unvech
+from .moments import moment_rhs, pack
+from .plan import Plan
+from .problem import Problem, call_with_params
+
+TRANSCRIPTIONS = ("multiple_shooting", "collocation")
+
+DEFAULT_IPOPT = {
+    "print_level": 0,
+    "sb": "yes",
+    "tol": 1e-8,
+    "hessian_approximation": "exact",
+}
+
+
+def _param_layout(problem: Problem):
+    """Offsets of each named parameter in the flat parameter vector (after m0 and vech(P0))."""
+    layout, off = {}, 0
+    for name, default in problem.parameters.items():
+        layout[name] = (off, default.size)
+        off += default.size
+    return layout, off
+
+
+def _split(pvec, layout) -> dict:
+    return {name: pvec[o:o + s] for name, (o, s) in layout.items()}
+
+
+class Solver:
+    """The NLP of a :class:`Problem`, built once and re-solved many times.
+
+    transcription: ``multiple_shooting`` (RK4 with ``substeps`` per interval) or ``collocation``
+    (Legendre, ``degree``). ipopt: options merged over :data:`DEFAULT_IPOPT`. expand: evaluate the
+    NLP as SX (faster per iteration for these small dense systems).
+    """
+
+    def __init__(self, problem: Problem, transcription: str = "multiple_shooting", substeps: int = 1,
+                 degree: int = 3, ipopt: Optional[Mapping] = None, expand: bool = True,
+                 max_solve_time: Optional[float] = None) -> None:
+        if transcription not in TRANSCRIPTIONS:
+            raise ValueError(f"transcription must be one of {TRANSCRIPTIONS}, got {transcription!r}")
+        self.problem = problem
+        self.transcription = transcription
+        self.substeps = V.positive_int(substeps, "substeps")
+        self.degree = V.positive_int(degree, "degree")
+        s = problem.system
+        self.n, self.m = s.n, s.m
+        self.nz = s.n + n_vech(s.n)
+        self.layout, self.np_user = _param_layout(problem)
+        self.rhs = moment_rhs(s, problem.propagation)
+        self._running = problem.cost_terms("running")
+        self._terminal = problem.cost_terms("terminal")
+        opts = dict(DEFAULT_IPOPT)
+        opts.update(dict(ipopt or {}))
+        if max_solve_time is not None:
+            opts["max_wall_time"] = V.positive(max_solve_time, "max_solve_time")
+        t0 = time.perf_counter()
+        self._build(opts, expand)
+        self.build_time = time.perf_counter() - t0
+
+    # ---------------------------------------------------------------- building blocks
+    def _running_fn(self) -> ca.Function:
+        """(z, u, t, p) -> vector of running-cost integrands, one per term."""
+        n = self.n
+        z = ca.SX.sym("z", self.nz)
+        u = ca.SX.sym("u", self.m)
+        t = ca.SX.sym("t")
+        p = ca.SX.sym("p", self.np_user)
+        m, P = z[:n], unvech(z[n:], n)
+        pd = _split(p, self.layout)
+        terms = [ca.SX(call_with_params(fn, (m, P, u, t), pd)) for fn in self._running.values()]
+        return ca.Function("L", [z, u, t, p], [ca.vertcat(*terms) if terms else ca.SX(0, 1)])
+
+    def _interval_rk4(self, L: ca.Function) -> ca.Function:
+        """One interval of RK4 on (z, running-cost quadrature): (z, u, t0, p) -> (z_next, l)."""
+        h = self.problem.dt / self.substeps
+        z = ca.SX.sym("z", self.nz)
+        u = ca.SX.sym("u", self.m)
+        t0 = ca.SX.sym("t0")
+        p = ca.SX.sym("p", self.np_user)
+        nl = L.size1_out(0)
+
+        def ode(zz, tt):
+            return ca.vertcat(self.rhs(zz, u, tt), L(zz, u, tt, p))
+
+        y = ca.vertcat(z, ca.SX.zeros(nl))
+        for i in range(self.substeps):
+            tt = t0 + i * h
+            zz = y[:self.nz]
+            k1 = ode(zz, tt)
+            k2 = ode(zz + h / 2 * k1[:self.nz], tt + h / 2)
+            k3 = ode(zz + h / 2 * k2[:self.nz], tt + h / 2)
+            k4 = ode(zz + h * k3[:self.nz], tt + h)
+            y = y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        return ca.Function("F", [z, u, t0, p], [y[:self.nz], y[self.nz:]])
+
+    def _interval_collocation(self, L: ca.Function) -> ca.Function:
+        """(z_k, Zc, u, t0, p) -> (defects, z_end, l) for Legendre collocation of given degree."""
+        d, h, nz = self.degree, self.problem.dt, self.nz
+        tau = [0.0] + ca.collocation_points(d, "legendre")
+        C = np.zeros((d + 1, d + 1))
+        D = np.zeros(d + 1)
+        B = np.zeros(d + 1)
+        for j in range(d + 1):
+            coeff = np.poly1d([1.0])
+            for r in range(d + 1):
+                if r != j:
+                    coeff *= np.poly1d([1.0, -tau[r]]) / (tau[j] - tau[r])
+            D[j] = coeff(1.0)
+            dcoeff = np.polyder(coeff)
+            for r in range(d + 1):
+                C[j, r] = dcoeff(tau[r])
+            B[j] = np.polyint(coeff)(1.0)
+        zk = ca.SX.sym("zk", nz)
+        Zc = ca.SX.sym("Zc", nz, d)
+        u = ca.SX.sym("u", self.m)
+        t0 = ca.SX.sym("t0")
+        p = ca.SX.sym("p", self.np_user)
+        Zall = [zk] + [Zc[:, j] for j in range(d)]
+        defects, l = [], ca.SX.zeros(L.size1_out(0))
+        z_end = D[0] * zk
+        for j in range(1, d + 1):
+            zp = sum(C[r, j] * Zall[r] for r in range(d + 1))
+            tj = t0 + tau[j] * h
+            defects.append(h * self.rhs(Zall[j], u, tj) - zp)
+            z_end = z_end + D[j] * Zall[j]
+            l = l + B[j] * h * L(Zall[j], u, tj, p)
+        return ca.Function("Fc", [zk, Zc, u, t0, p], [ca.vertcat(*defects), z_end, l])
+
+    # ---------------------------------------------------------------- NLP
+    def _build(self, opts: dict, expand: bool) -> None:
+        pb, n, nz, N, m = self.problem, self.n, self.nz, self.problem.N, self.m
+        npar = nz + self.np_user
+        P_ = ca.MX.sym("p", npar)
+        z0, pu = P_[:nz], P_[nz:]
+        pd = _split(pu, self.layout)
+        Z = ca.MX.sym("Z", nz, N + 1)
+        U = ca.MX.sym("U", m, N)
+        tk = ca.DM(pb.t[:-1]).T
+        L = self._running_fn()
+        nterms = L.size1_out(0)
+        blocks = [ca.vec(Z), ca.vec(U)]
+        g, lbg, ubg, gnames = [], [], [], []
+
+        def add(expr, lb, ub, name):
+            expr = ca.vec(expr)
+            g.append(expr)
+            lbg.append(np.broadcast_to(np.asarray(lb, float), (expr.shape[0],)).copy())
+            ubg.append(np.broadcast_to(np.asarray(ub, float), (expr.shape[0],)).copy())
+            gnames.extend([name] * expr.shape[0])
+
+        add(Z[:, 0] - z0, 0.0, 0.0, "initial")
+        if self.transcription == "multiple_shooting":
+            F = self._interval_rk4(L).map(N)
+            Znext, l = F(Z[:, :-1], U, tk, pu)
+        else:
+            Fc = self._interval_collocation(L).map(N)
+            Zc = ca.MX.sym("Zc", nz, self.degree * N)
+            blocks.append(ca.vec(Zc))
+            defects, Znext, l = Fc(Z[:, :-1], Zc, U, tk, pu)
+            add(defects, 0.0, 0.0, "collocation")
+        add(Z[:, 1:] - Znext, 0.0, 0.0, "continuity")
+        running = ca.sum2(l) if nterms else ca.MX(0, 1)
+
+        mT = Z[:n, -1]
+        PT = unvech(Z[n:, -1], n)
+        if pb.terminal_mean is not None:
+            idx = [i for i in range(n) if not np.isnan(pb.terminal_mean[i])]
+            if idx:
+                add(ca.vertcat(*[mT[i] for i in idx]), pb.terminal_mean[idx], pb.terminal_mean[idx],
+                    "terminal_mean")
+        if pb.terminal_mean_lb is not None or pb.terminal_mean_ub is not None:
+            lb = pb.terminal_mean_lb if pb.terminal_mean_lb is not None else np.full(n, -np.inf)
+            ub = pb.terminal_mean_ub if pb.terminal_mean_ub is not None else np.full(n, np.inf)
+            add(mT, lb, ub, "terminal_mean_bounds")
+        for c in pb.terminal_constraints:
+            add(call_with_params(c.fn, (mT, PT), pd), c.lb, c.ub, c.name)
+        for W, c in pb.terminal_cov_trace:
+            add(ca.trace(ca.mtimes(ca.DM(np.asarray(W, float)), PT)), -np.inf, float(c),
+                "terminal_cov_trace")
+        for i, j, lb, ub in pb.terminal_cov_bounds:
+            add(PT[int(i), int(j)], lb, ub, f"terminal_cov[{int(i)},{int(j)}]")
+        for c in pb.path_constraints:
+            zs, us, ts = ca.MX.sym("z", nz), ca.MX.sym("u", m), ca.MX.sym("t")
+            ps = ca.MX.sym("p", self.np_user)
+            h = ca.vec(call_with_params(c.fn, (zs[:n], us, ts), _split(ps, self.layout)))
+            H = ca.Function("h", [zs, us, ts, ps], [h]).map(N)
+            add(H(Z[:, :-1], U, tk, pu), c.lb, c.ub, c.name)
+
+        terminal = [call_with_params(fn, (mT, PT), pd) for fn in self._terminal.values()]
+        terms = ca.vertcat(running, *terminal) if (nterms or terminal) else ca.MX(0)
+        J = ca.sum1(terms)
+
+        w = ca.vertcat(*blocks)
+        self._nw = w.shape[0]
+        self._nZ, self._nU = nz * (N + 1), m * N
+        self.gnames = gnames
+        self.lbg, self.ubg = np.concatenate(lbg), np.concatenate(ubg)
+        lbw = np.full(self._nw, -np.inf)
+        ubw = np.full(self._nw, np.inf)
+        lbw[self._nZ:self._nZ + self._nU] = np.tile(pb.u_min, N)
+        ubw[self._nZ:self._nZ + self._nU] = np.tile(pb.u_max, N)
+        self.lbw, self.ubw = lbw, ubw
+        nlp = {"x": w, "p": P_, "f": J, "g": ca.vertcat(*g)}
+        self.nlp_solver = ca.nlpsol("sooc", "ipopt", nlp,
+                                    {"ipopt": opts, "print_time": False, "expand": expand,
+                                     "error_on_fail": False})
+        self._terms_fn = ca.Function("terms", [w, P_], [terms])
+        self.term_names = list(self._running) + list(self._terminal)
+        self._rollout_step = self._interval_rk4(L)  # default initial guess by forward rollout
+
+    # ---------------------------------------------------------------- solve
+    def parameter_vector(self, m0=None, P0=None, params: Optional[Mapping] = None) -> np.ndarray:
+        pb = self.problem
+        m0 = pb.m0 if m0 is None else V.as_vector(m0, self.n, "m0")
+        P0 = pb.P0 if P0 is None else V.as_covariance(P0, self.n, "P0")
+        values = dict(pb.parameters)
+        for name, value in dict(params or {}).items():
+            if name not in self.layout:
+                raise ValueError(f"unknown parameter {name!r}; declared: {sorted(self.layout)}")
+            arr = np.atleast_1d(np.asarray(value, float)).reshape(-1)
+            if arr.size != self.layout[name][1] or not np.all(np.isfinite(arr)):
+                raise ValueError(f"parameter {name!r} must be {self.layout[name][1]} finite numbers")
+            values[name] = arr
+        user = [values[k] for k in self.layout]
+        return np.concatenate([pack(m0, P0)] + user)
+
+    def initial_guess(self, pvec: np.ndarray) -> np.ndarray:
+        """Forward rollout of the moment dynamics under u_guess (default: 0 clipped to bounds)."""
+        pb, N = self.problem, self.problem.N
+        if pb.u_guess is not None:
+            Ug = np.asarray(pb.u_guess, float)
+        else:
+            Ug = np.tile(np.clip(0.0, pb.u_min, pb.u_max), (N, 1))
+        z = pvec[:self.nz]
+        Zs = [z]
+        pu = pvec[self.nz:]
+        for k in range(N):
+            z, _ = self._rollout_step(z, Ug[k], pb.t[k], pu)
+            z = np.asarray(z).reshape(-1)
+            if not np.all(np.isfinite(z)) or np.max(np.abs(z)) > 1e6:
+                Zs = [pvec[:self.nz]] * (N + 1)
+                break
+            Zs.append(z)
+        Z = np.stack(Zs, axis=1)
+        w0 = np.concatenate([Z.reshape(-1, order="F"), Ug.T.reshape(-1, order="F")])
+        if self.transcription == "collocation":
+            Zc = np.repeat(Z[:, :-1], self.degree, axis=1)
+            w0 = np.concatenate([w0, Zc.reshape(-1, order="F")])
+        return w0
+
+    def solve(self, m0=None, P0=None, params: Optional[Mapping] = None,
+              warm_start: Optional[Plan] = None) -> Plan:
+        """Solve for the given initial mean/covariance and parameters; returns a :class:`Plan`."""
+        pvec = self.parameter_vector(m0, P0, params)
+        args = dict(p=pvec, lbx=self.lbw, ubx=self.ubw, lbg=self.lbg, ubg=self.ubg)
+        if warm_start is not None and warm_start.w is not None and warm_start.w.shape == (self._nw,):
+            args["x0"] = warm_start.w
+            if warm_start.lam_x is not None and warm_start.lam_g is not None \
+                    and warm_start.lam_g.shape == self.lbg.shape:
+                args["lam_x0"] = warm_start.lam_x
+                args["lam_g0"] = warm_start.lam_g
+        else:
+            args["x0"] = self.initial_guess(pvec)
+        t0 = time.perf_counter()
+        sol = self.nlp_solver(**args)
+        wall = time.perf_counter() - t0
+        stats = self.nlp_solver.stats()
+        return self._plan(sol, stats, pvec, wall)
+
+    def _plan(self, sol, stats, pvec, wall) -> Plan:
+        pb, n, N = self.problem, self.n, self.problem.N
+        w = np.asarray(sol["x"]).reshape(-1)
+        Z = w[:self._nZ].reshape((self.nz, N + 1), order="F").T
+        U = w[self._nZ:self._nZ + self._nU].reshape((self.m, N), order="F").T
+        terms = np.asarray(self._terms_fn(w, pvec)).reshape(-1)
+        status = str(stats.get("return_status", "unknown"))
+        ok = bool(stats.get("success", False)) and np.all(np.isfinite(w))
+        return Plan(
+            t=pb.t, u=U, mean=Z[:, :n], cov=unvech(Z[:, n:], n), cost=float(np.sum(terms)),
+            cost_terms={k: float(v) for k, v in zip(self.term_names, terms)},
+            success=bool(ok), status=status, iterations=int(stats.get("iter_count", -1)),
+            solve_time=float(wall), propagation=pb.propagation,
+            state_names=tuple(pb.system.state_names), control_names=tuple(pb.system.control_names),
+            w=w, lam_x=np.asarray(sol["lam_x"]).reshape(-1), lam_g=np.asarray(sol["lam_g"]).reshape(-1))
+
+
+def solve(problem: Problem, warm_start: Optional[Plan] = None, **solver_options) -> Plan:
+    """Build the NLP of ``problem`` and solve it once (see :class:`Solver` for options)."""
+    return Solver(problem, **solver_options).solve(warm_start=warm_start)

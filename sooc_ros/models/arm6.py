@@ -1,0 +1,271 @@
+"""Two-link, six-muscle planar arm of Section 4 (Katayama & Kawato 1993), eq. 29-37.
+
+State x = (q1, q2, q1_dot, q2_dot) (rad, rad/s), control u = six muscle activations. Every number
+comes from config/arm6.yaml. The same CasADi expressions feed the optimiser and the simulator.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional, Sequence
+
+import casadi as ca
+import numpy as np
+
+from ..core import Problem, StochasticSystem, TerminalConstraint
+
+JOINTS = ("shoulder", "elbow")
+MUSCLES = ("shoulder_flexor", "shoulder_extensor", "elbow_flexor", "elbow_extensor",
+           "biarticular_flexor", "biarticular_extensor")
+ANTAGONIST_PAIRS = ((0, 1), (2, 3), (4, 5))
+NOISE_LEVELS = ("acceleration", "torque")
+
+
+@dataclass
+class Arm6Params:
+    """Segment and muscle parameters (SI). A is the 2 x 6 moment-arm matrix."""
+
+    I1: float
+    I2: float
+    M1: float
+    M2: float
+    L1: float
+    L2: float
+    Lg1: float
+    Lg2: float
+    A: np.ndarray
+    r: np.ndarray
+    lm_minus_l0: np.ndarray
+    k0: float
+    k: float
+    b0: float
+    b: float
+    sigma: np.ndarray
+    noise_level: str = "acceleration"
+    joint_names: tuple = JOINTS
+    muscle_names: tuple = MUSCLES
+
+    @classmethod
+    def from_dict(cls, cfg: dict, sigma: Optional[Sequence[float]] = None,
+                  noise_level: Optional[str] = None) -> "Arm6Params":
+        try:
+            seg, mus, noise = cfg["segments"], cfg["muscles"], cfg.get("noise", {})
+            p = cls(
+                **{k: float(seg[k]) for k in ("I1", "I2", "M1", "M2", "L1", "L2", "Lg1", "Lg2")},
+                A=np.asarray(mus["moment_arms"], float), r=np.asarray(mus["r"], float),
+                lm_minus_l0=np.asarray(mus["lm_minus_l0"], float),
+                k0=float(mus["k0"]), k=float(mus["k"]), b0=float(mus["b0"]), b=float(mus["b"]),
+                sigma=np.asarray(sigma if sigma is not None else noise.get("sigma", [0.5, 0.5]), float),
+                noise_level=str(noise_level or noise.get("level", "acceleration")),
+                joint_names=tuple(cfg.get("joints", JOINTS)),
+                muscle_names=tuple(mus.get("names", MUSCLES)),
+            )
+        except KeyError as exc:
+            raise ValueError(f"arm6 parameters: missing key {exc}") from None
+        p.validate()
+        return p
+
+    def validate(self) -> None:
+        if self.A.shape != (2, 6):
+            raise ValueError(f"arm6 muscles.moment_arms must be 2x6, got {self.A.shape}")
+        for name in ("r", "lm_minus_l0"):
+            if getattr(self, name).shape != (6,):
+                raise ValueError(f"arm6 muscles.{name} must have 6 entries")
+        if self.sigma.shape != (2,) or np.any(self.sigma < 0) or not np.all(np.isfinite(self.sigma)):
+            raise ValueError(f"arm6 noise sigma must be 2 finite values >= 0, got {self.sigma}")
+        if self.noise_level not in NOISE_LEVELS:
+            raise ValueError(f"arm6 noise level must be one of {NOISE_LEVELS}, got {self.noise_level!r}")
+        for name in ("I1", "I2", "M2", "L1", "L2", "Lg2"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"arm6 segments.{name} must be > 0, got {getattr(self, name)}")
+        if len(self.joint_names) != 2 or len(self.muscle_names) != 6:
+            raise ValueError("arm6 needs 2 joint names and 6 muscle names")
+
+
+class Arm6:
+    """Dynamics, kinematics and impedance of the arm; all functions accept CasADi or numpy input."""
+
+    def __init__(self, params: Arm6Params) -> None:
+        self.p = params
+        q, dq, u = ca.SX.sym("q", 2), ca.SX.sym("dq", 2), ca.SX.sym("u", 6)
+        self._sym = (q, dq, u)
+        tau = self._torque(q, dq, u)
+        qdd = ca.solve(self._inertia(q), tau - self._coriolis(q, dq) @ dq)  # eq. 29
+        self.forward_dynamics = ca.Function("qdd", [q, dq, u], [qdd])
+        self.torque = ca.Function("tau", [q, dq, u], [tau])
+        hand = self._hand(q)
+        J = ca.jacobian(hand, q)
+        v = J @ dq
+        a = ca.jacobian(v, q) @ dq + J @ qdd  # hand acceleration of the arm driven by u
+        self.hand = ca.Function("hand", [q], [hand])
+        self.jacobian = ca.Function("J", [q], [J])
+        self.hand_velocity = ca.Function("hand_v", [q, dq], [v])
+        self.hand_acceleration = ca.Function("hand_a", [q, dq, u], [a])
+        self.joint_stiffness = ca.Function("Kq", [q, dq, u], [-ca.jacobian(tau, q)])
+        self.joint_damping = ca.Function("Bq", [q, dq, u], [-ca.jacobian(tau, dq)])
+        self.inertia = ca.Function("M", [q], [self._inertia(q)])
+
+    # eq. 30
+    def _inertia(self, q):
+        p = self.p
+        c2 = ca.cos(q[1])
+        m11 = p.I1 + p.I2 + p.M2 * p.L1 ** 2 + 2 * p.M2 * p.L1 * p.Lg2 * c2
+        m12 = p.I2 + p.M2 * p.L1 * p.Lg2 * c2
+        return ca.vertcat(ca.horzcat(m11, m12), ca.horzcat(m12, p.I2))
+
+    # eq. 31
+    def _coriolis(self, q, dq):
+        h = self.p.M2 * self.p.L1 * self.p.Lg2 * ca.sin(q[1])
+        return ca.vertcat(ca.horzcat(-2 * h * dq[1], -h * dq[1]), ca.horzcat(h * dq[0], 0))
+
+    # eq. 32-33 with the sign convention of arm_model.md: tau = -A T
+    def _torque(self, q, dq, u):
+        p = self.p
+        A = ca.DM(p.A)
+        lr_minus_l = -ca.DM(p.lm_minus_l0) + A.T @ q + ca.DM(p.r) * u
+        ldot = -A.T @ dq
+        T = (p.k0 + p.k * u) * lr_minus_l - (p.b0 + p.b * u) * ldot
+        return -A @ T
+
+    def _hand(self, q):
+        p = self.p
+        return ca.vertcat(p.L1 * ca.cos(q[0]) + p.L2 * ca.cos(q[0] + q[1]),
+                          p.L1 * ca.sin(q[0]) + p.L2 * ca.sin(q[0] + q[1]))
+
+    # ---------------------------------------------------------------- kinematics
+    def inverse_kinematics(self, hand_xy: Sequence[float]) -> np.ndarray:
+        """Joint angles (rad) of the elbow-flexed (q2 > 0) solution; ValueError if out of reach."""
+        x, y = (float(v) for v in hand_xy)
+        L1, L2 = self.p.L1, self.p.L2
+        r = float(np.hypot(x, y))
+        lo, hi = abs(L1 - L2), L1 + L2
+        if not (lo < r < hi):
+            raise ValueError(f"hand target ({x:.3f}, {y:.3f}) m is outside the arm's reach: "
+                             f"distance {r:.3f} m not in ({lo:.3f}, {hi:.3f}) m")
+        c2 = (r ** 2 - L1 ** 2 - L2 ** 2) / (2 * L1 * L2)
+        q2 = float(np.arccos(np.clip(c2, -1.0, 1.0)))
+        q1 = float(np.arctan2(y, x) - np.arctan2(L2 * np.sin(q2), L1 + L2 * np.cos(q2)))
+        return np.array([q1, q2])
+
+    def reach_limits(self) -> tuple[float, float]:
+        return abs(self.p.L1 - self.p.L2), self.p.L1 + self.p.L2
+
+    def hand_np(self, q: np.ndarray) -> np.ndarray:
+        """Hand positions for joint angles (..., 2) -> (..., 2), vectorised numpy."""
+        q = np.asarray(q, float)
+        p = self.p
+        return np.stack([p.L1 * np.cos(q[..., 0]) + p.L2 * np.cos(q[..., 0] + q[..., 1]),
+                         p.L1 * np.sin(q[..., 0]) + p.L2 * np.sin(q[..., 0] + q[..., 1])], axis=-1)
+
+    def hand_velocity_np(self, x: np.ndarray) -> np.ndarray:
+        """Hand velocity (..., 2) for states (..., 4)."""
+        x = np.asarray(x, float)
+        p = self.p
+        q1, q12 = x[..., 0], x[..., 0] + x[..., 1]
+        d1, d12 = x[..., 2], x[..., 2] + x[..., 3]
+        return np.stack([-p.L1 * np.sin(q1) * d1 - p.L2 * np.sin(q12) * d12,
+                         p.L1 * np.cos(q1) * d1 + p.L2 * np.cos(q12) * d12], axis=-1)
+
+    def hand_covariance(self, q: np.ndarray, Pq: np.ndarray) -> np.ndarray:
+        """First-order hand-position covariance J Pq J^T (2 x 2) at joint angles q."""
+        J = np.asarray(self.jacobian(q))
+        return J @ Pq @ J.T
+
+    def hand_stiffness(self, q: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Hand stiffness K_x = J^-T K_q J^-1 (N/m), static (zero-velocity) part."""
+        J = np.asarray(self.jacobian(q))
+        Kq = np.asarray(self.joint_stiffness(q, np.zeros(2), u))
+        Jinv = np.linalg.inv(J)
+        return Jinv.T @ Kq @ Jinv
+
+    def stiffness_ellipse(self, q: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(semi-axes (2,) in N/m, axis directions as columns (2, 2)) of the hand stiffness."""
+        K = self.hand_stiffness(q, u)
+        w, V = np.linalg.eigh(0.5 * (K + K.T))
+        return w, V
+
+    # ---------------------------------------------------------------- SDE (eq. 34-36)
+    def system(self) -> StochasticSystem:
+        p = self.p
+
+        def drift(x, u, t):
+            return ca.vertcat(x[2:4], self.forward_dynamics(x[:2], x[2:4], u))
+
+        def dispersion(x, u, t):
+            S = ca.diag(ca.DM(p.sigma))
+            if p.noise_level == "torque":
+                S = ca.solve(self._inertia(x[:2]), S)
+            return ca.vertcat(ca.SX.zeros(2, 2), S)
+
+        names = tuple(p.joint_names) + tuple(f"{j}_velocity" for j in p.joint_names)
+        return StochasticSystem(n=4, m=6, k=2, drift=drift, dispersion=dispersion,
+                                state_names=names, control_names=tuple(p.muscle_names), name="arm6")
+
+
+def cocontraction_index(u: np.ndarray) -> float:
+    """Time average of sum over the three antagonist pairs of min(u_flexor, u_extensor)."""
+    u = np.asarray(u, float)
+    return float(np.mean(sum(np.minimum(u[:, a], u[:, b]) for a, b in ANTAGONIST_PAIRS)))
+
+
+def effort(u: np.ndarray, dt: float) -> float:
+    """Integral of u^T u over the plan (piecewise constant u), in activation^2 s."""
+    return float(np.sum(np.asarray(u) ** 2) * dt)
+
+
+@dataclass
+class ReachingTask:
+    """The Fig. 3 task (SI units); see config/arm_reaching.yaml for the meaning of each field."""
+
+    T: float = 0.6
+    N: int = 60
+    start_hand: tuple = (0.0, 0.2)
+    target_hand: tuple = (0.0, 0.4)
+    P0: object = 0.0
+    q_var: float = 1e4
+    q_var_diag: tuple = (1.0, 1.0, 1e-3, 1e-3)
+    alpha: float = 1.0
+    sigma: Optional[tuple] = (0.5, 0.5)
+    noise_level: Optional[str] = "acceleration"
+    u_min: float = 0.0
+    u_max: float = 1.0
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ReachingTask":
+        known = set(cls.__dataclass_fields__)
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"arm reaching task: unknown field(s) {sorted(unknown)}; known: {sorted(known)}")
+        return cls(**d)
+
+
+def reaching_problem(arm: Arm6, task: ReachingTask, propagation: str = "taylor1",
+                     start_state: Optional[np.ndarray] = None) -> Problem:
+    """The SOOC problem of eq. 37: effort + alpha |hand acc|^2, tr(Qbar P(T)), fixed final mean.
+
+    The hand target is the problem parameter ``target`` (2,), so a built solver re-plans for a new
+    target without a rebuild; the start is m0 (joint state from IK of start_hand unless given).
+    """
+    if task.q_var < 0 or task.alpha < 0:
+        raise ValueError(f"q_var and alpha must be >= 0, got {task.q_var}, {task.alpha}")
+    system = arm.system()
+    m0 = np.asarray(start_state, float) if start_state is not None else \
+        np.concatenate([arm.inverse_kinematics(task.start_hand), [0.0, 0.0]])
+    arm.inverse_kinematics(task.target_hand)  # reach check
+    P0 = np.asarray(task.P0, float)
+    P0 = P0 * np.eye(4) if P0.ndim == 0 else P0
+    Qbar = task.q_var * np.diag(np.asarray(task.q_var_diag, float))
+    alpha = float(task.alpha)
+
+    def acc2(m, P, u, t):
+        a = arm.hand_acceleration(m[:2], m[2:4], u)
+        return alpha * ca.sumsqr(a)
+
+    running = {"effort": lambda m, P, u, t: ca.sumsqr(u), "smoothness": acc2}
+    terminal = {"variance": lambda m, P: ca.trace(ca.DM(Qbar) @ P)}
+    target = TerminalConstraint(
+        fn=lambda m, P, p: ca.vertcat(arm.hand(m[:2]) - p["target"], m[2:4]),
+        lb=np.zeros(4), ub=np.zeros(4), name="target")
+    return Problem(system, T=task.T, N=task.N, m0=m0, P0=P0, running_cost=running,
+                   terminal_cost=terminal, propagation=propagation, u_min=task.u_min,
+                   u_max=task.u_max, terminal_constraints=[target],
+                   parameters={"target": np.asarray(task.target_hand, float)})
