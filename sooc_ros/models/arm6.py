@@ -11,6 +11,7 @@ from typing import Optional, Sequence
 import casadi as ca
 import numpy as np
 
+from .fields import from_mapping
 from ..core import Problem, StochasticSystem, TerminalConstraint
 
 JOINTS = ("shoulder", "elbow")
@@ -231,11 +232,7 @@ class ReachingTask:
 
     @classmethod
     def from_dict(cls, d: dict) -> "ReachingTask":
-        known = set(cls.__dataclass_fields__)
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"arm reaching task: unknown field(s) {sorted(unknown)}; known: {sorted(known)}")
-        return cls(**d)
+        return from_mapping(cls, d, "arm reaching task")
 
 
 def reaching_problem(arm: Arm6, task: ReachingTask, propagation: str = "taylor1",

@@ -1,0 +1,38 @@
+# make demo: set up .venv (all dependencies from PyPI) and run the main job.
+# make test: set up .venv and run the test suite.
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.deps-stamp
+# ros2run-style lookups (ament_index_python) need the venv prefix on AMENT_PREFIX_PATH.
+export AMENT_PREFIX_PATH := $(abspath $(VENV))
+export MPLBACKEND := Agg
+
+.PHONY: setup install demo test bench reproduce clean
+
+$(STAMP): setup.py package.xml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet ".[ros,test]"
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+# Always reinstall the package itself (not its dependencies) so the venv runs the current tree.
+install: setup
+	$(PY) -m pip install --quiet --no-deps --force-reinstall .
+
+demo: install
+	$(VENV)/bin/sooc demo
+
+test: install
+	cd test && ../$(PY) -m pytest -q -p no:cacheprovider .
+
+bench: install
+	$(VENV)/bin/sooc bench
+
+reproduce: install
+	$(VENV)/bin/sooc reproduce all --out out/reproduce
+
+clean:
+	rm -rf $(VENV) build *.egg-info out

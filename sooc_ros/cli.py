@@ -1,0 +1,100 @@
+"""`sooc` command line: one entry point, one subcommand per job."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def _plan(args: argparse.Namespace) -> int:
+    from .core import Solver, monte_carlo
+    from .models import arm6
+    from .models.tasks import load_task
+
+    overrides = {}
+    if args.qvar is not None:
+        overrides["q_var"] = args.qvar
+    if args.N is not None:
+        overrides["N"] = args.N
+    spec = load_task(args.task, overrides)
+    results = {}
+    for label, problem in spec.problems.items():
+        solver = Solver(problem, **spec.solver)
+        plan = solver.solve()
+        summary = {"label": label, "build_s": round(solver.build_time, 3), **plan.summary()}
+        if spec.arm is not None:
+            q = plan.mean[-1, :2]
+            hand_cov = spec.arm.hand_covariance(q, plan.cov[-1][:2, :2])
+            summary["endpoint_hand_m"] = spec.arm.hand_np(q).tolist()
+            summary["endpoint_std_pred_m"] = np.sqrt(np.diag(hand_cov)).tolist()
+            summary["cocontraction_index"] = arm6.cocontraction_index(plan.u)
+        if args.samples:
+            mc = monte_carlo(problem.system, plan, samples=args.samples,
+                             dt=float(spec.montecarlo.get("dt", 1e-3)), seed=args.seed)
+            summary["mc_mean_error"] = mc.mean_error
+            summary["mc_final_cov_rel_error"] = mc.final_cov_rel_error
+            if spec.arm is not None:
+                ends = spec.arm.hand_np(mc.paths[:, -1, :2])
+                summary["endpoint_std_mc_m"] = ends.std(axis=0, ddof=1).tolist()
+        results[label] = summary
+        if args.out:
+            out = Path(args.out)
+            out.parent.mkdir(parents=True, exist_ok=True)
+            name = out if len(spec.problems) == 1 else out.with_name(f"{out.stem}_{label}{out.suffix}")
+            saved = plan.save(name)
+            summary["plan_file"] = str(saved)
+    if spec.model == "spider":
+        results["chosen"] = min(spec.problems, key=lambda k: results[k]["cost"])
+    if args.json:
+        print(json.dumps(results, indent=2, default=float))
+    else:
+        for label, s in results.items():
+            if not isinstance(s, dict):
+                print(f"{label}: {s}")
+                continue
+            print(f"[{spec.model}/{label}] {s['status']} in {s['iterations']} iterations, "
+                  f"solve {s['solve_time_s']:.3f} s (build {s['build_s']:.2f} s), cost {s['cost']:.4f}")
+            print("  cost terms: " + ", ".join(f"{k} {v:.4f}" for k, v in s["cost_terms"].items()))
+            for key in ("endpoint_hand_m", "endpoint_std_pred_m", "endpoint_std_mc_m",
+                        "cocontraction_index", "mc_mean_error", "mc_final_cov_rel_error", "plan_file"):
+                if key in s:
+                    v = s[key]
+                    v = [round(x, 5) for x in v] if isinstance(v, list) else v
+                    print(f"  {key}: {v}")
+    ok = all(s["success"] for s in results.values() if isinstance(s, dict))
+    return 0 if ok else 1
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="sooc", description="Stochastic optimal open-loop control")
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("plan", help="solve a task file and print a summary / write the plan")
+    p.add_argument("task", help="task YAML (a path, or a name in the package's config/)")
+    p.add_argument("--out", help="write the plan (.npz)")
+    p.add_argument("--qvar", type=float, help="override the task's q_var (arm6)")
+    p.add_argument("--N", type=int, help="override the number of intervals")
+    p.add_argument("--samples", type=int, default=0, help="also run this many Monte Carlo trials")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.set_defaults(func=_plan)
+    from . import cli_extra
+
+    cli_extra.register(sub)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except ValueError as exc:
+        print(f"sooc {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,33 @@
+"""Task dataclasses from YAML mappings: unknown keys refused, numbers coerced, errors named."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+
+def from_mapping(cls, d: dict, what: str):
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = set(d) - set(fields)
+    if unknown:
+        raise ValueError(f"{what}: unknown field(s) {sorted(unknown)}; known: {sorted(fields)}")
+    out = {}
+    for name, value in d.items():
+        default = fields[name].default
+        try:
+            if isinstance(default, bool):
+                value = bool(value)
+            elif isinstance(default, int) and not isinstance(value, bool):
+                if float(value) != int(float(value)):
+                    raise ValueError
+                value = int(float(value))
+            elif isinstance(default, float) and not isinstance(value, (list, tuple)):
+                value = float(value)
+            elif isinstance(default, tuple) and value is not None:
+                value = tuple(float(v) for v in np.asarray(value, float).reshape(-1))
+        except (TypeError, ValueError):
+            raise ValueError(f"{what}: field {name!r} must be like {default!r}, got {value!r}") from None
+        if isinstance(value, float) and not np.isfinite(value) and name not in ("u_max", "u_min"):
+            raise ValueError(f"{what}: field {name!r} must be finite, got {value}")
+        out[name] = value
+    return cls(**out)
