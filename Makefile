@@ -7,6 +7,8 @@ STAMP := $(VENV)/.deps-stamp
 # ros2run-style lookups (ament_index_python) need the venv prefix on AMENT_PREFIX_PATH.
 export AMENT_PREFIX_PATH := $(abspath $(VENV))
 export MPLBACKEND := Agg
+# DDS discovery stays on this machine (override for a real multi-host setup).
+export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 
 .PHONY: setup install demo test bench reproduce clean
 

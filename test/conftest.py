@@ -14,3 +14,13 @@ REPO = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="session")
 def repo_root() -> Path:
     return REPO
+
+# DDS traffic stays on this machine and away from other runs.
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+os.environ.setdefault("ROS_DOMAIN_ID", str(20 + os.getpid() % 80))
+EXECUTABLES = ("planner_node",)
+
+
+@pytest.fixture(scope="session")
+def executables():
+    return EXECUTABLES

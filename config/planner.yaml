@@ -1,0 +1,27 @@
+# ros2 run sooc_ros planner_node --ros-args --params-file config/planner.yaml
+# Every parameter is declared with a description and range (ros2 param describe /sooc_planner ...).
+sooc_planner:
+  ros__parameters:
+    model: arm6
+    model_parameters: arm6.yaml      # path, or a file in the package's config/
+    task:
+      T: 0.6                         # s
+      N: 60                          # control intervals
+      q_var: 10000.0                 # variance weight (eq. 37)
+      alpha: 1.0                     # hand-acceleration weight
+      sigma: [0.5, 0.5]              # noise magnitude per joint
+      noise_level: acceleration      # acceleration | torque
+      u_min: 0.0
+      u_max: 1.0
+      target_hand: [0.0, 0.4]        # m, default target until a target message arrives
+    default_covariance: [0.0, 0.0, 0.0, 0.0,
+                         0.0, 0.0, 0.0, 0.0,
+                         0.0, 0.0, 0.0, 0.0,
+                         0.0, 0.0, 0.0, 0.0]
+    propagation: taylor1             # linear | taylor1 | taylor2
+    solver:
+      transcription: multiple_shooting   # multiple_shooting | collocation
+      max_iter: 500
+      tol: 1.0e-8
+    max_solve_time: 10.0             # s; a longer solve ends with a TIMEOUT status
+    warm_start: true

@@ -1,0 +1,1 @@
+"""Thin rclpy adapters: parameters, subscriptions, conversions, threading. No maths here."""

@@ -1,0 +1,153 @@
+"""Message <-> numpy conversions shared by the nodes (and the bag analysis)."""
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+from builtin_interfaces.msg import Duration, Time
+from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+STAMP_LABEL_PREFIX = "stamp:"
+LEVELS = {"OK": DiagnosticStatus.OK, "WARN": DiagnosticStatus.WARN, "ERROR": DiagnosticStatus.ERROR}
+
+
+def stamp_tuple(stamp: Time) -> tuple[int, int]:
+    return int(stamp.sec), int(stamp.nanosec)
+
+
+def stamp_str(stamp: tuple[int, int]) -> str:
+    return f"{stamp[0]}.{stamp[1]:09d}"
+
+
+def to_time(stamp: tuple[int, int]) -> Time:
+    return Time(sec=int(stamp[0]), nanosec=int(stamp[1]))
+
+
+def seconds_to_duration(t: float) -> Duration:
+    ns = int(round(t * 1e9))
+    return Duration(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+
+
+def duration_to_seconds(d: Duration) -> float:
+    return d.sec + d.nanosec * 1e-9
+
+
+def stamp_to_seconds(stamp: tuple[int, int]) -> float:
+    return stamp[0] + stamp[1] * 1e-9
+
+
+def add_seconds(stamp: tuple[int, int], t: float) -> tuple[int, int]:
+    ns = stamp[0] * 1_000_000_000 + stamp[1] + int(round(t * 1e9))
+    return ns // 1_000_000_000, ns % 1_000_000_000
+
+
+def trajectory(names: Sequence[str], t: np.ndarray, positions: np.ndarray, stamp: tuple[int, int],
+               velocities: np.ndarray | None = None, frame_id: str = "") -> JointTrajectory:
+    """JointTrajectory with one point per row of positions (K, len(names)) at times t (K,)."""
+    msg = JointTrajectory()
+    msg.header.stamp = to_time(stamp)
+    msg.header.frame_id = frame_id
+    msg.joint_names = list(names)
+    points = []
+    for k in range(positions.shape[0]):
+        pt = JointTrajectoryPoint()
+        pt.positions = positions[k].astype(float).tolist()
+        if velocities is not None:
+            pt.velocities = velocities[k].astype(float).tolist()
+        pt.time_from_start = seconds_to_duration(float(t[k]))
+        points.append(pt)
+    msg.points = points
+    return msg
+
+
+def trajectory_arrays(msg: JointTrajectory) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(t (K,), positions (K, J), velocities (K, J) or empty) of a JointTrajectory."""
+    t = np.array([duration_to_seconds(p.time_from_start) for p in msg.points], float)
+    J = len(msg.joint_names)
+    pos = np.array([list(p.positions) for p in msg.points], dtype=object)
+    try:
+        pos = np.array([np.asarray(p.positions, float) for p in msg.points], float).reshape(len(msg.points), -1)
+    except ValueError:
+        raise ValueError("trajectory points have different numbers of positions") from None
+    if pos.size and pos.shape[1] != J:
+        raise ValueError(f"trajectory points have {pos.shape[1]} positions for {J} joint names")
+    vel = np.zeros((0, J))
+    if msg.points and all(len(p.velocities) == J for p in msg.points):
+        vel = np.array([np.asarray(p.velocities, float) for p in msg.points], float)
+    return t, pos, vel
+
+
+def covariance_series(cov: np.ndarray, stamp: tuple[int, int]) -> Float64MultiArray:
+    """(K, n, n) -> Float64MultiArray, dims time, rows, cols (+ a size-1 dim carrying the stamp)."""
+    K, n, _ = cov.shape
+    msg = Float64MultiArray()
+    msg.layout.dim = [
+        MultiArrayDimension(label="time", size=K, stride=K * n * n),
+        MultiArrayDimension(label="rows", size=n, stride=n * n),
+        MultiArrayDimension(label="cols", size=n, stride=n),
+        MultiArrayDimension(label=STAMP_LABEL_PREFIX + stamp_str(stamp), size=1, stride=1),
+    ]
+    msg.data = cov.astype(float).reshape(-1).tolist()
+    return msg
+
+
+def covariance_series_arrays(msg: Float64MultiArray) -> tuple[np.ndarray, tuple[int, int] | None]:
+    dims = {d.label: d.size for d in msg.layout.dim}
+    if not {"time", "rows", "cols"} <= set(dims):
+        raise ValueError("predicted_covariance layout needs dims labelled time, rows, cols")
+    K, n, c = dims["time"], dims["rows"], dims["cols"]
+    data = np.asarray(msg.data, float)
+    if n != c or data.size != K * n * n:
+        raise ValueError(f"predicted_covariance has {data.size} values for dims {K}x{n}x{c}")
+    stamp = None
+    for d in msg.layout.dim:
+        if d.label.startswith(STAMP_LABEL_PREFIX):
+            sec, _, nsec = d.label[len(STAMP_LABEL_PREFIX):].partition(".")
+            stamp = (int(sec), int(nsec))
+    return data.reshape(K, n, n), stamp
+
+
+def square_matrix(msg: Float64MultiArray, n: int, field: str = "initial_covariance") -> np.ndarray:
+    """An n x n row-major matrix; layout dims rows/cols if given must say n x n."""
+    data = np.asarray(msg.data, float)
+    if msg.layout.dim:
+        dims = {d.label: d.size for d in msg.layout.dim}
+        if dims.get("rows", n) != n or dims.get("cols", n) != n:
+            raise ValueError(f"{field} layout must be rows={n}, cols={n}, got "
+                             f"{[(d.label, d.size) for d in msg.layout.dim]}")
+    if data.size != n * n:
+        raise ValueError(f"{field} must have {n * n} values ({n}x{n} row-major), got {data.size}")
+    return data.reshape(n, n)
+
+
+def matrix_msg(P: np.ndarray) -> Float64MultiArray:
+    n = P.shape[0]
+    msg = Float64MultiArray()
+    msg.layout.dim = [MultiArrayDimension(label="rows", size=n, stride=n * n),
+                      MultiArrayDimension(label="cols", size=n, stride=n)]
+    msg.data = P.astype(float).reshape(-1).tolist()
+    return msg
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_fmt(x) for x in v) + "]"
+    return str(v)
+
+
+def diagnostic(name: str, level: str, message: str, values: dict, hardware_id: str = "") -> DiagnosticStatus:
+    st = DiagnosticStatus()
+    st.level = LEVELS[level]
+    st.name = name
+    st.message = message
+    st.hardware_id = hardware_id
+    st.values = [KeyValue(key=str(k), value=_fmt(v)) for k, v in values.items()]
+    return st
+
+
+def diagnostic_values(st: DiagnosticStatus) -> dict:
+    return {kv.key: kv.value for kv in st.values}

@@ -1,0 +1,251 @@
+"""planner_node (node name sooc_planner): plan requests in, open-loop commands and moments out.
+
+Request policy: latest wins. One solve runs at a time on a worker thread; a request arriving while
+one is pending (not yet started) replaces it, and the replaced one gets a WARN "superseded" status.
+"""
+from __future__ import annotations
+
+import threading
+from typing import Optional
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import PointStamped
+from rcl_interfaces.msg import ParameterType as PT
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+from trajectory_msgs.msg import JointTrajectory
+
+from ..core import PROPAGATIONS
+from ..core.transcription import TRANSCRIPTIONS
+from ..models.arm6 import NOISE_LEVELS, ReachingTask
+from ..planning import ArmPlanningService, PlannerConfig, PlanOutcome, PlanRequest
+from . import conversions as C
+from .common import descriptor, parse_cli, spin_node
+
+NODE_NAME = "sooc_planner"
+
+
+def qos_latched(depth: int = 1) -> QoSProfile:
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def qos_reliable(depth: int = 10) -> QoSProfile:
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                      reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+
+
+_T = ReachingTask()
+# name: (default, type, description, lo, hi)
+PARAMETERS = {
+    "model": ("arm6", PT.PARAMETER_STRING, "model name (only arm6 is served by this node)", None, None),
+    "model_parameters": ("arm6.yaml", PT.PARAMETER_STRING,
+                         "model parameter YAML: a path or a file in the package's config/", None, None),
+    "task.T": (_T.T, PT.PARAMETER_DOUBLE, "movement duration (s)", 0.05, 10.0),
+    "task.N": (_T.N, PT.PARAMETER_INTEGER, "number of control intervals", 4, 400),
+    "task.q_var": (_T.q_var, PT.PARAMETER_DOUBLE, "variance weight of eq. 37", 0.0, 1e8),
+    "task.alpha": (_T.alpha, PT.PARAMETER_DOUBLE, "hand-acceleration cost weight", 0.0, 1e6),
+    "task.sigma": (list(_T.sigma), PT.PARAMETER_DOUBLE_ARRAY,
+                   "noise magnitude per joint (rad/s^2/sqrt(Hz) at acceleration level)", 0.0, 100.0),
+    "task.noise_level": (_T.noise_level, PT.PARAMETER_STRING, "acceleration or torque", None, None),
+    "task.u_min": (_T.u_min, PT.PARAMETER_DOUBLE, "lower activation bound", 0.0, 100.0),
+    "task.u_max": (_T.u_max, PT.PARAMETER_DOUBLE, "upper activation bound (inf = none)", 0.0, float("inf")),
+    "task.target_hand": (list(_T.target_hand), PT.PARAMETER_DOUBLE_ARRAY,
+                         "hand target (m) used until a target message arrives", -1.0, 1.0),
+    "default_covariance": ([0.0] * 16, PT.PARAMETER_DOUBLE_ARRAY,
+                           "4x4 row-major initial covariance used until initial_covariance arrives",
+                           -10.0, 10.0),
+    "propagation": ("taylor1", PT.PARAMETER_STRING, f"one of {PROPAGATIONS[:3]}", None, None),
+    "solver.transcription": ("multiple_shooting", PT.PARAMETER_STRING, f"one of {TRANSCRIPTIONS}", None, None),
+    "solver.max_iter": (500, PT.PARAMETER_INTEGER, "Ipopt iteration limit", 1, 100000),
+    "solver.tol": (1e-8, PT.PARAMETER_DOUBLE, "Ipopt tolerance", 1e-14, 1.0),
+    "max_solve_time": (10.0, PT.PARAMETER_DOUBLE, "wall-time limit of one solve (s)", 0.001, 3600.0),
+    "warm_start": (True, PT.PARAMETER_BOOL, "warm-start each plan from the previous one", None, None),
+}
+CHOICES = {"model": ("arm6",), "task.noise_level": NOISE_LEVELS,
+           "propagation": ("linear", "taylor1", "taylor2"), "solver.transcription": TRANSCRIPTIONS}
+
+
+def check_parameter(name: str, value) -> Optional[str]:
+    """None if value is acceptable for name, else the reason (field and bound)."""
+    if name not in PARAMETERS:
+        return None
+    default, kind, _, lo, hi = PARAMETERS[name]
+    if name in CHOICES and value not in CHOICES[name]:
+        return f"{name} must be one of {list(CHOICES[name])}, got {value!r}"
+    values = list(value) if kind == PT.PARAMETER_DOUBLE_ARRAY else [value]
+    if kind == PT.PARAMETER_DOUBLE_ARRAY and len(values) != len(default):
+        return f"{name} must have {len(default)} entries, got {len(values)}"
+    if lo is not None:
+        for v in values:
+            if not (lo <= v <= hi) or (v != v):
+                return f"{name} must lie in [{lo}, {hi}], got {v}"
+    return None
+
+
+class PlannerNode(Node):
+    def __init__(self) -> None:
+        super().__init__(NODE_NAME)
+        for name, (default, kind, desc, lo, hi) in PARAMETERS.items():
+            self.declare_parameter(name, default, descriptor(desc, kind, lo, hi,
+                                                             read_only=(name == "model")))
+        for name in PARAMETERS:  # values from --params-file go through the same checks
+            reason = check_parameter(name, self.get_parameter(name).value)
+            if reason:
+                raise ValueError(f"parameter {reason}")
+        self.service = ArmPlanningService(self._config_from_parameters())
+        self.service.ensure_arm()
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+        self._cov: Optional[np.ndarray] = None
+        self._target: Optional[np.ndarray] = None
+        self._cv = threading.Condition()
+        self._pending: Optional[PlanRequest] = None
+        self._running = True
+
+        self.pub_u = self.create_publisher(JointTrajectory, "muscle_commands", qos_latched(1))
+        self.pub_mean = self.create_publisher(JointTrajectory, "predicted_mean", qos_latched(1))
+        self.pub_cov = self.create_publisher(Float64MultiArray, "predicted_covariance", qos_latched(1))
+        self.pub_status = self.create_publisher(DiagnosticStatus, "plan_status", qos_latched(10))
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", qos_reliable(10))
+        self.create_subscription(JointState, "initial_state", self._on_state, qos_reliable(10))
+        self.create_subscription(Float64MultiArray, "initial_covariance", self._on_cov, qos_latched(1))
+        self.create_subscription(PointStamped, "target", self._on_target, qos_latched(1))
+        self._worker = threading.Thread(target=self._work, name="sooc_planner_solver", daemon=True)
+        self._worker.start()
+        self.get_logger().info("sooc_planner ready (latest-wins request policy)")
+
+    # ---------------------------------------------------------------- parameters
+    def _config_from_parameters(self, overrides: Optional[dict] = None) -> PlannerConfig:
+        v = {n: self.get_parameter(n).value for n in PARAMETERS}
+        v.update(overrides or {})
+        task = ReachingTask.from_dict({
+            "T": v["task.T"], "N": v["task.N"], "q_var": v["task.q_var"], "alpha": v["task.alpha"],
+            "sigma": list(v["task.sigma"]), "noise_level": v["task.noise_level"],
+            "u_min": v["task.u_min"], "u_max": v["task.u_max"],
+            "target_hand": list(v["task.target_hand"])})
+        if task.u_min > task.u_max:
+            raise ValueError(f"task.u_min ({task.u_min}) exceeds task.u_max ({task.u_max})")
+        P = np.asarray(v["default_covariance"], float).reshape(4, 4)
+        from ..core import validation as V
+
+        P = V.as_covariance(P, 4, "default_covariance")
+        return PlannerConfig(model_parameters=v["model_parameters"], task=task,
+                             propagation=v["propagation"], transcription=v["solver.transcription"],
+                             max_iter=int(v["solver.max_iter"]), tol=float(v["solver.tol"]),
+                             max_solve_time=float(v["max_solve_time"]), warm_start=bool(v["warm_start"]),
+                             default_covariance=P)
+
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        changes = {}
+        for p in params:
+            reason = check_parameter(p.name, p.value)
+            if reason:
+                return SetParametersResult(successful=False, reason=reason)
+            changes[p.name] = p.value
+        try:
+            cfg = self._config_from_parameters(changes)
+            self.service.configure(cfg)
+        except ValueError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        return SetParametersResult(successful=True)
+
+    # ---------------------------------------------------------------- inputs
+    def _on_cov(self, msg: Float64MultiArray) -> None:
+        try:
+            from ..core import validation as V
+
+            self._cov = V.as_covariance(C.square_matrix(msg, 4), 4, "initial_covariance")
+        except ValueError as exc:
+            self._publish_status("ERROR", f"initial_covariance rejected: {exc}",
+                                 {"category": "INVALID_REQUEST"}, stamp=(0, 0))
+
+    def _on_target(self, msg: PointStamped) -> None:
+        try:
+            target = np.array([msg.point.x, msg.point.y], float)
+            from ..core import validation as V
+
+            V.as_vector(target, 2, "target")
+            self.service.arm.inverse_kinematics(target)
+            self._target = target
+        except ValueError as exc:
+            self._publish_status("ERROR", f"target rejected: {exc}", {"category": "INVALID_REQUEST"},
+                                 stamp=C.stamp_tuple(msg.header.stamp))
+
+    def _on_state(self, msg: JointState) -> None:
+        req = PlanRequest(names=list(msg.name), position=list(msg.position),
+                          velocity=list(msg.velocity), covariance=self._cov, target=self._target,
+                          stamp=C.stamp_tuple(msg.header.stamp))
+        try:
+            self.service.validate(req)
+        except ValueError as exc:
+            self._publish_status("ERROR", str(exc), {"category": "INVALID_REQUEST"}, stamp=req.stamp)
+            return
+        with self._cv:
+            dropped, self._pending = self._pending, req
+            self._cv.notify()
+        if dropped is not None:
+            self._publish_status("WARN", "superseded", {"category": "SUPERSEDED"}, stamp=dropped.stamp)
+
+    # ---------------------------------------------------------------- solving
+    def _work(self) -> None:
+        try:
+            self.service.ensure_built()
+        except Exception as exc:  # noqa: BLE001 - reported, node stays up
+            self.get_logger().error(f"building the NLP failed: {exc}")
+        while True:
+            with self._cv:
+                while self._running and self._pending is None:
+                    self._cv.wait()
+                if not self._running:
+                    return
+                req, self._pending = self._pending, None
+            try:
+                outcome = self.service.plan(req)
+            except Exception as exc:  # noqa: BLE001 - a solver crash must not kill the node
+                outcome = PlanOutcome(req, None, "ERROR", "SOLVER_FAILURE", f"SOLVER_FAILURE: {exc}")
+            if not self._running:
+                return
+            self._publish(outcome)
+
+    def _publish(self, out: PlanOutcome) -> None:
+        stamp = out.request.stamp
+        if out.plan is not None:
+            plan = out.plan
+            # N+1 points: u_k on [t_k, t_k+1); the last point marks T and repeats u_{N-1}
+            u = np.vstack([plan.u, plan.u[-1:]])
+            self.pub_cov.publish(C.covariance_series(plan.cov, stamp))
+            self.pub_mean.publish(C.trajectory(self.service.joint_names, plan.t, plan.mean[:, :2], stamp,
+                                               velocities=plan.mean[:, 2:4], frame_id="shoulder"))
+            self.pub_u.publish(C.trajectory(self.service.muscle_names, plan.t, u, stamp))
+        self._publish_status(out.level, out.message, {"category": out.category, **out.values}, stamp)
+
+    def _publish_status(self, level: str, message: str, values: dict, stamp) -> None:
+        values = {"request_stamp": C.stamp_str(stamp), **values}
+        st = C.diagnostic(f"{self.get_name()}: plan", level, message, values, hardware_id="arm6")
+        self.pub_status.publish(st)
+        arr = DiagnosticArray()
+        arr.header.stamp = self.get_clock().now().to_msg()
+        arr.status = [st]
+        self.pub_diag.publish(arr)
+
+    def close(self) -> None:
+        with self._cv:
+            self._running = False
+            self._cv.notify_all()
+
+
+def main(argv=None) -> int:
+    argv = parse_cli("planner_node", "SOOC planner: initial_state requests -> open-loop muscle "
+                     "commands with predicted mean and covariance.", argv)
+    return spin_node(PlannerNode, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,185 @@
+"""ROS-free planning service behind the planner node: request validation, one built solver, re-plans.
+
+The node converts messages to the numpy values used here and back; every number the node reports
+(status, cost terms, end-point std) is computed here.
+"""
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+from typing import Optional, Sequence
+
+import numpy as np
+
+from .core import Plan, Solver
+from .core import validation as V
+from .models import arm6
+from .models.tasks import load_arm
+
+SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+
+
+def classify_status(ipopt_status: str) -> str:
+    """Ipopt's return status -> OK, TIMEOUT, ITERATION_LIMIT, INFEASIBLE or SOLVER_FAILURE."""
+    if ipopt_status in SUCCESS_STATUSES:
+        return "OK"
+    if "Time" in ipopt_status:
+        return "TIMEOUT"
+    if ipopt_status == "Maximum_Iterations_Exceeded":
+        return "ITERATION_LIMIT"
+    if "Infeasible" in ipopt_status or ipopt_status == "Restoration_Failed":
+        return "INFEASIBLE"
+    return "SOLVER_FAILURE"
+
+
+@dataclass
+class PlannerConfig:
+    """Everything the planner's NLP depends on (see config/planner.yaml for meanings and units)."""
+
+    model_parameters: str = "arm6.yaml"
+    task: arm6.ReachingTask = field(default_factory=arm6.ReachingTask)
+    propagation: str = "taylor1"
+    transcription: str = "multiple_shooting"
+    max_iter: int = 500
+    tol: float = 1e-8
+    max_solve_time: float = 10.0
+    warm_start: bool = True
+    default_covariance: np.ndarray = field(default_factory=lambda: np.zeros((4, 4)))
+
+    def structure_key(self) -> tuple:
+        t = self.task
+        return (self.model_parameters, t.T, t.N, t.q_var, t.q_var_diag, t.alpha, t.sigma,
+                t.noise_level, t.u_min, t.u_max, self.propagation, self.transcription,
+                self.max_iter, self.tol, self.max_solve_time)
+
+
+@dataclass
+class PlanRequest:
+    """One request: joint names, q (rad), q_dot (rad/s), P0 (4x4), hand target (m), stamp."""
+
+    names: Sequence[str]
+    position: Sequence[float]
+    velocity: Sequence[float]
+    covariance: Optional[np.ndarray]
+    target: Optional[Sequence[float]]
+    stamp: tuple = (0, 0)
+
+
+@dataclass
+class PlanOutcome:
+    request: PlanRequest
+    plan: Optional[Plan]
+    level: str  # OK / WARN / ERROR
+    category: str  # OK, INVALID_REQUEST, TIMEOUT, INFEASIBLE, ...
+    message: str
+    values: dict = field(default_factory=dict)
+
+
+class ArmPlanningService:
+    """Builds the arm reaching NLP once per structure and solves requests on it (thread-safe)."""
+
+    def __init__(self, config: PlannerConfig) -> None:
+        self._lock = threading.Lock()
+        self.config = config
+        self._solver: Optional[Solver] = None
+        self._key = None
+        self.arm: Optional[arm6.Arm6] = None
+        self.last_good: Optional[Plan] = None
+
+    def configure(self, config: PlannerConfig) -> None:
+        """Take a new configuration (arm loaded now, so bad model files fail here); NLP rebuilt lazily."""
+        arm = load_arm(config.model_parameters, sigma=config.task.sigma,
+                       noise_level=config.task.noise_level)
+        arm.inverse_kinematics(config.task.target_hand)
+        with self._lock:
+            self.config, self.arm = config, arm
+
+    def ensure_arm(self) -> arm6.Arm6:
+        if self.arm is None:
+            self.configure(self.config)
+        return self.arm
+
+    def ensure_built(self) -> Solver:
+        self.ensure_arm()
+        with self._lock:
+            cfg, arm = self.config, self.arm
+            if self._solver is None or self._key != cfg.structure_key():
+                problem = arm6.reaching_problem(arm, cfg.task, cfg.propagation)
+                self._solver = Solver(problem, transcription=cfg.transcription,
+                                      ipopt={"max_iter": int(cfg.max_iter), "tol": float(cfg.tol)},
+                                      max_solve_time=cfg.max_solve_time)
+                self._key, self.last_good = cfg.structure_key(), None
+            return self._solver
+
+    @property
+    def joint_names(self) -> tuple:
+        return tuple(self.arm.p.joint_names) if self.arm else arm6.JOINTS
+
+    @property
+    def muscle_names(self) -> tuple:
+        return tuple(self.arm.p.muscle_names) if self.arm else arm6.MUSCLES
+
+    # ---------------------------------------------------------------- validation
+    def validate(self, req: PlanRequest) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(m0 (4,), P0 (4,4), target (2,)) or ValueError naming the field and the bound."""
+        joints = self.joint_names
+        names = list(req.names)
+        if len(names) != len(set(names)):
+            raise ValueError(f"initial_state.name has duplicates: {names}")
+        if sorted(names) != sorted(joints):
+            raise ValueError(f"initial_state.name must be {list(joints)} (any order), got {names}")
+        if len(req.position) != len(names):
+            raise ValueError(f"initial_state.position has {len(req.position)} entries, expected {len(names)}")
+        if len(req.velocity) not in (0, len(names)):
+            raise ValueError(f"initial_state.velocity has {len(req.velocity)} entries, expected "
+                             f"{len(names)} (or 0 for rest)")
+        order = [names.index(j) for j in joints]
+        q = V.as_vector(np.asarray(req.position, float)[order], 2, "initial_state.position")
+        dq = np.zeros(2) if len(req.velocity) == 0 else \
+            V.as_vector(np.asarray(req.velocity, float)[order], 2, "initial_state.velocity")
+        if np.any(np.abs(q) > 2 * np.pi):
+            raise ValueError(f"initial_state.position must lie in [-2pi, 2pi] rad, got {q.tolist()}")
+        if np.any(np.abs(dq) > 50.0):
+            raise ValueError(f"initial_state.velocity must lie in [-50, 50] rad/s, got {dq.tolist()}")
+        P = self.config.default_covariance if req.covariance is None else req.covariance
+        P0 = V.as_covariance(P, 4, "initial_covariance")
+        if np.max(np.abs(P0)) > 10.0:
+            raise ValueError(f"initial_covariance entries must be <= 10 in magnitude, got {np.max(np.abs(P0)):.3g}")
+        target = self.config.task.target_hand if req.target is None else req.target
+        target = V.as_vector(target, 2, "target")
+        self.arm.inverse_kinematics(target)  # raises "outside the arm's reach"
+        return np.concatenate([q, dq]), P0, target
+
+    # ---------------------------------------------------------------- solve
+    def plan(self, req: PlanRequest) -> PlanOutcome:
+        solver = self.ensure_built()
+        try:
+            m0, P0, target = self.validate(req)
+        except ValueError as exc:
+            return PlanOutcome(req, None, "ERROR", "INVALID_REQUEST", str(exc))
+        warm = self.last_good if self.config.warm_start else None
+        plan = solver.solve(m0=m0, P0=P0, params={"target": target}, warm_start=warm)
+        if not plan.success and warm is not None:  # a bad warm start must not cost a solvable plan
+            plan = solver.solve(m0=m0, P0=P0, params={"target": target})
+        category = classify_status(plan.status)
+        values = self.report(plan, target)
+        if category != "OK" or not plan.success:
+            category = "SOLVER_FAILURE" if category == "OK" else category
+            return PlanOutcome(req, None, "ERROR", category,
+                               f"{category}: solver status {plan.status} after {plan.iterations} "
+                               f"iterations in {plan.solve_time:.3f} s", values)
+        plan.meta.update(stamp=list(req.stamp), target=target.tolist())
+        self.last_good = plan
+        return PlanOutcome(req, plan, "OK", "OK", f"solved in {plan.solve_time:.3f} s", values)
+
+    def report(self, plan: Plan, target: np.ndarray) -> dict:
+        q = plan.mean[-1, :2]
+        hand_cov = self.arm.hand_covariance(q, plan.cov[-1][:2, :2])
+        return {
+            "success": plan.success, "solver_status": plan.status, "iterations": plan.iterations,
+            "solve_time_s": plan.solve_time, "cost": plan.cost,
+            **{f"cost.{k}": v for k, v in plan.cost_terms.items()},
+            "endpoint_std_pred_m": np.sqrt(np.clip(np.diag(hand_cov), 0, None)).tolist(),
+            "endpoint_mean_m": self.arm.hand_np(q).tolist(), "target_m": list(map(float, target)),
+            "cocontraction_index": arm6.cocontraction_index(plan.u),
+        }
