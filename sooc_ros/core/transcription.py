@@ -285,7 +285,8 @@ class Solver:
     def _plan(self, sol, stats, pvec, wall) -> Plan:
         pb, n, N = self.problem, self.n, self.problem.N
         w = np.asarray(sol["x"]).reshape(-1)
-        Z = w[:self._nZ].reshape((self.nz, N + 1), order="F").T
+        Z = w[:self._nZ].reshape((self.nz, N + 1), order="F").T.copy()
+        Z[0] = pvec[:self.nz]  # z(0) = (m0, vech P0) is an equality constraint; report it exactly
         U = w[self._nZ:self._nZ + self._nU].reshape((self.m, N), order="F").T
         terms = np.asarray(self._terms_fn(w, pvec)).reshape(-1)
         status = str(stats.get("return_status", "unknown"))

@@ -1,0 +1,86 @@
+"""Helpers for tests that talk to real nodes over DDS."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+
+
+def installed_executable(name: str) -> Path:
+    from ament_index_python.packages import get_package_prefix
+
+    return Path(get_package_prefix("sooc_ros")) / "lib" / "sooc_ros" / name
+
+
+def start_executable(name: str, params_file: Path | None = None, extra=(), ros_args=()):
+    """Start an installed node as `ros2 run sooc_ros <name>` would; returns the Popen."""
+    cmd = [str(installed_executable(name))]
+    rargs = list(ros_args)
+    if params_file is not None:
+        rargs += ["--params-file", str(params_file)]
+    cmd += list(extra)
+    if rargs:
+        cmd += ["--ros-args"] + rargs
+    env = dict(os.environ, AMENT_PREFIX_PATH=sys.prefix, PYTHONUNBUFFERED="1")
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+
+
+def stop(proc: subprocess.Popen, timeout: float = 5.0) -> str:
+    if proc.poll() is None:
+        proc.send_signal(2)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    return proc.stdout.read() if proc.stdout else ""
+
+
+class Client:
+    """An rclpy test node spinning in a background thread; collects messages per topic."""
+
+    def __init__(self, name: str = "sooc_test_client") -> None:
+        if not rclpy.ok():
+            rclpy.init()
+        self.node = Node(name)
+        self.inbox: dict[str, list] = {}
+        self._lock = threading.Lock()
+        self.executor = SingleThreadedExecutor()
+        self.executor.add_node(self.node)
+        self._thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self._thread.start()
+
+    def subscribe(self, msg_type, topic: str, qos):
+        self.inbox.setdefault(topic, [])
+
+        def cb(msg, topic=topic):
+            with self._lock:
+                self.inbox[topic].append(msg)
+
+        return self.node.create_subscription(msg_type, topic, cb, qos)
+
+    def messages(self, topic: str) -> list:
+        with self._lock:
+            return list(self.inbox.get(topic, []))
+
+    def wait_for(self, pred, timeout: float = 60.0, poll: float = 0.02) -> bool:
+        end = time.time() + timeout
+        while time.time() < end:
+            if pred():
+                return True
+            time.sleep(poll)
+        return pred()
+
+    def wait_for_subscriber(self, pub, timeout: float = 30.0) -> bool:
+        return self.wait_for(lambda: pub.get_subscription_count() > 0, timeout)
+
+    def close(self) -> None:
+        self.executor.shutdown(timeout_sec=1.0)
+        self.node.destroy_node()

@@ -1,0 +1,251 @@
+"""planner_node over real DDS: the installed executable in a subprocess, a test node in-process."""
+import time
+
+import numpy as np
+import pytest
+import yaml
+from diagnostic_msgs.msg import DiagnosticStatus
+from geometry_msgs.msg import PointStamped
+from rclpy.parameter import Parameter
+from rosutil import Client, start_executable, stop
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+from trajectory_msgs.msg import JointTrajectory
+
+from sooc_ros.core import Solver
+from sooc_ros.models import arm6
+from sooc_ros.models.tasks import load_arm
+from sooc_ros.nodes import conversions as C
+from sooc_ros.nodes.planner import qos_latched, qos_reliable
+
+N = 20  # small grid: the node behaviour does not depend on N
+
+
+@pytest.fixture(scope="module")
+def params_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp("planner") / "planner.yaml"
+    path.write_text(yaml.safe_dump({"sooc_planner": {"ros__parameters": {
+        "task": {"N": N, "q_var": 1e4}, "max_solve_time": 20.0}}}))
+    return path
+
+
+@pytest.fixture(scope="module")
+def planner(params_file):
+    proc = start_executable("planner_node", params_file)
+    client = Client("planner_test_client")
+    for topic, typ in (("muscle_commands", JointTrajectory), ("predicted_mean", JointTrajectory),
+                       ("predicted_covariance", Float64MultiArray)):
+        client.subscribe(typ, topic, qos_latched(1))
+    client.subscribe(DiagnosticStatus, "plan_status", qos_latched(10))
+    client.pub_state = client.node.create_publisher(JointState, "initial_state", qos_reliable(10))
+    client.pub_cov = client.node.create_publisher(Float64MultiArray, "initial_covariance", qos_latched(1))
+    client.pub_target = client.node.create_publisher(PointStamped, "target", qos_latched(1))
+    assert client.wait_for_subscriber(client.pub_state), stop(proc)
+    yield client, proc
+    client.close()
+    out = stop(proc)
+    assert "Traceback" not in out, out
+
+
+ARM = load_arm("arm6.yaml")
+Q0 = ARM.inverse_kinematics([0.0, 0.2])
+_stamp = [100]
+
+
+def request(client, q=Q0, dq=(0.0, 0.0), names=("shoulder", "elbow"), stamp=None):
+    _stamp[0] += 1
+    msg = JointState(name=list(names), position=[float(v) for v in q], velocity=[float(v) for v in dq])
+    msg.header.stamp.sec = stamp if stamp is not None else _stamp[0]
+    client.pub_state.publish(msg)
+    return (msg.header.stamp.sec, 0)
+
+
+def status_for(client, stamp, timeout=60.0):
+    key = C.stamp_str(stamp)
+
+    def find():
+        return [s for s in client.messages("plan_status")
+                if C.diagnostic_values(s).get("request_stamp") == key]
+
+    assert client.wait_for(lambda: bool(find()), timeout), f"no status for {key}"
+    return find()[-1]
+
+
+def latest(client, topic, stamp, timeout=10.0):
+    def find():
+        for m in reversed(client.messages(topic)):
+            if topic == "predicted_covariance":
+                if C.covariance_series_arrays(m)[1] == stamp:
+                    return m
+            elif C.stamp_tuple(m.header.stamp) == stamp:
+                return m
+        return None
+
+    assert client.wait_for(lambda: find() is not None, timeout), topic
+    return find()
+
+
+def test_plan_messages_match_stamp_shapes_and_direct_solve(planner):
+    client, _ = planner
+    stamp = request(client)
+    st = status_for(client, stamp)
+    assert st.level == DiagnosticStatus.OK, st.message
+    vals = C.diagnostic_values(st)
+    for key in ("success", "solver_status", "iterations", "solve_time_s", "cost.effort",
+                "cost.smoothness", "cost.variance", "endpoint_std_pred_m"):
+        assert key in vals
+    u_msg = latest(client, "muscle_commands", stamp)
+    m_msg = latest(client, "predicted_mean", stamp)
+    c_msg = latest(client, "predicted_covariance", stamp)
+    assert list(u_msg.joint_names) == list(arm6.MUSCLES)
+    assert list(m_msg.joint_names) == ["shoulder", "elbow"]
+    t, U, _ = C.trajectory_arrays(u_msg)
+    tm, q, dq = C.trajectory_arrays(m_msg)
+    cov, cstamp = C.covariance_series_arrays(c_msg)
+    assert U.shape == (N + 1, 6) and q.shape == (N + 1, 2) and dq.shape == (N + 1, 2)
+    assert cov.shape == (N + 1, 4, 4) and cstamp == stamp
+    assert [d.label for d in c_msg.layout.dim][:3] == ["time", "rows", "cols"]
+    np.testing.assert_allclose(t, np.linspace(0, 0.6, N + 1), atol=1e-9)
+    np.testing.assert_allclose(cov[0], np.zeros((4, 4)))  # the configured default
+    np.testing.assert_allclose(cov, np.swapaxes(cov, 1, 2))
+    # the same request solved directly on the engine
+    pb = arm6.reaching_problem(ARM, arm6.ReachingTask(N=N, q_var=1e4))
+    direct = Solver(pb).solve()
+    np.testing.assert_allclose(U[:-1], direct.u, atol=2e-4)
+    np.testing.assert_allclose(q, direct.mean[:, :2], atol=1e-5)
+    np.testing.assert_allclose(cov, direct.cov, atol=1e-7)
+    assert float(vals["cost"]) == pytest.approx(direct.cost, rel=1e-5)
+
+
+def test_covariance_override_is_used(planner):
+    client, _ = planner
+    P = np.diag([1e-4, 2e-4, 1e-3, 1e-3])
+    P[0, 1] = P[1, 0] = 5e-5
+    client.pub_cov.publish(C.matrix_msg(P))
+    time.sleep(0.5)
+    stamp = request(client)
+    assert status_for(client, stamp).level == DiagnosticStatus.OK
+    cov, _ = C.covariance_series_arrays(latest(client, "predicted_covariance", stamp))
+    np.testing.assert_allclose(cov[0], P, atol=1e-12)
+    client.pub_cov.publish(C.matrix_msg(np.zeros((4, 4))))
+    time.sleep(0.5)
+
+
+def test_target_override_moves_the_end_point(planner):
+    client, _ = planner
+    target = PointStamped()
+    target.point.x, target.point.y = 0.05, 0.38
+    client.pub_target.publish(target)
+    time.sleep(0.5)
+    stamp = request(client)
+    assert status_for(client, stamp).level == DiagnosticStatus.OK
+    _, q, _ = C.trajectory_arrays(latest(client, "predicted_mean", stamp))
+    np.testing.assert_allclose(ARM.hand_np(q[-1]), [0.05, 0.38], atol=1e-6)
+    target.point.x, target.point.y = 0.0, 0.4
+    client.pub_target.publish(target)
+    time.sleep(0.5)
+
+
+def test_burst_latest_wins(planner):
+    client, _ = planner
+    stamps = [request(client, q=Q0 + np.deg2rad([i * 0.5, -i * 0.5])) for i in range(6)]
+    statuses = [status_for(client, s, timeout=120) for s in stamps]
+    levels = [s.level for s in statuses]
+    assert levels[-1] == DiagnosticStatus.OK
+    assert all(lv in (DiagnosticStatus.OK, DiagnosticStatus.WARN) for lv in levels)
+    superseded = [s for s in statuses if s.level == DiagnosticStatus.WARN]
+    assert superseded and all(s.message == "superseded" for s in superseded)
+    latest(client, "muscle_commands", stamps[-1])
+
+
+BAD_REQUESTS = [
+    (dict(names=("shoulder",), q=[0.1]), "initial_state.name"),
+    (dict(names=("shoulder", "wrist")), "initial_state.name"),
+    (dict(names=("shoulder", "shoulder")), "duplicates"),
+    (dict(q=[float("nan"), 1.0]), "initial_state.position"),
+    (dict(q=[0.1, float("inf")]), "initial_state.position"),
+    (dict(dq=[0.0, float("nan")]), "initial_state.velocity"),
+    (dict(dq=[0.0]), "initial_state.velocity"),
+]
+
+
+@pytest.mark.parametrize("kw,field", BAD_REQUESTS)
+def test_bad_request_gets_error_and_no_plan(planner, kw, field):
+    client, _ = planner
+    n_before = len(client.messages("muscle_commands"))
+    stamp = request(client, **kw)
+    st = status_for(client, stamp, timeout=10)
+    assert st.level == DiagnosticStatus.ERROR and field in st.message
+    time.sleep(0.2)
+    assert len(client.messages("muscle_commands")) == n_before
+
+
+@pytest.mark.parametrize("P,field", [
+    (np.array([[1e-3, 1e-4, 0, 0], [0, 1e-3, 0, 0], [0, 0, 1e-3, 0], [0, 0, 0, 1e-3]]), "not symmetric"),
+    (np.diag([1e-3, -1e-2, 0, 0]), "not positive semi-definite"),
+    (np.full((3, 3), 0.0), "initial_covariance"),
+])
+def test_bad_covariance_is_refused_and_default_kept(planner, P, field):
+    client, _ = planner
+    n = len(client.messages("plan_status"))
+    client.pub_cov.publish(C.matrix_msg(P))
+    assert client.wait_for(lambda: any(field in s.message for s in client.messages("plan_status")[n:]), 10)
+    stamp = request(client)
+    assert status_for(client, stamp).level == DiagnosticStatus.OK
+    cov, _ = C.covariance_series_arrays(latest(client, "predicted_covariance", stamp))
+    np.testing.assert_allclose(cov[0], np.zeros((4, 4)))
+
+
+def test_target_outside_reach_is_refused(planner):
+    client, _ = planner
+    n = len(client.messages("plan_status"))
+    target = PointStamped()
+    target.point.x, target.point.y = 0.0, 0.9
+    client.pub_target.publish(target)
+    assert client.wait_for(lambda: any("outside the arm's reach" in s.message
+                                       for s in client.messages("plan_status")[n:]), 10)
+    stamp = request(client)
+    assert status_for(client, stamp).level == DiagnosticStatus.OK
+
+
+def _set(client, **values):
+    from rclpy.parameter_client import AsyncParameterClient
+
+    pc = AsyncParameterClient(client.node, "sooc_planner")
+    assert pc.wait_for_services(10.0)
+    fut = pc.set_parameters([Parameter(k.replace("__", "."), value=v) for k, v in values.items()])
+    assert client.wait_for(fut.done, 10)
+    return fut.result().results
+
+
+def test_invalid_parameter_is_refused_with_reason(planner):
+    client, _ = planner
+    res = _set(client, task__N=-5)
+    assert not res[0].successful and "task.N" in res[0].reason
+    res = _set(client, propagation="magic")
+    assert not res[0].successful and "propagation" in res[0].reason
+    res = _set(client, task__u_min=2.0)
+    assert not res[0].successful and "u_min" in res[0].reason
+
+
+@pytest.mark.parametrize("param,category", [("solver__max_iter", "ITERATION_LIMIT"),
+                                            ("max_solve_time", "TIMEOUT")])
+def test_solver_fault_keeps_last_good_plan(planner, param, category):
+    client, _ = planner
+    good = request(client)
+    assert status_for(client, good).level == DiagnosticStatus.OK
+    assert _set(client, **{param: 2 if param == "solver__max_iter" else 0.002})[0].successful
+    n_u = len(client.messages("muscle_commands"))
+    bad = request(client, q=Q0 + np.deg2rad([3.0, -3.0]))
+    st = status_for(client, bad, timeout=120)
+    assert st.level == DiagnosticStatus.ERROR and category in st.message, st.message
+    assert len(client.messages("muscle_commands")) == n_u
+    assert _set(client, **{param: 500 if param == "solver__max_iter" else 20.0})[0].successful
+    # a late joiner still gets the last good plan (transient local)
+    late = Client("late_joiner")
+    late.subscribe(JointTrajectory, "muscle_commands", qos_latched(1))
+    assert late.wait_for(lambda: bool(late.messages("muscle_commands")), 10)
+    assert C.stamp_tuple(late.messages("muscle_commands")[-1].header.stamp) == good
+    late.close()
+    again = request(client)
+    assert status_for(client, again, timeout=120).level == DiagnosticStatus.OK
