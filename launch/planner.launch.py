@@ -1,0 +1,19 @@
+"""Start the SOOC planner with the package's parameter file (real ROS 2 installs only)."""
+import os
+
+from ament_index_python.packages import get_package_share_directory
+from launch import LaunchDescription
+from launch.actions import DeclareLaunchArgument
+from launch.substitutions import LaunchConfiguration
+from launch_ros.actions import Node
+
+
+def generate_launch_description():
+    params = os.path.join(get_package_share_directory("sooc_ros"), "config", "planner.yaml")
+    return LaunchDescription([
+        DeclareLaunchArgument("namespace", default_value=""),
+        DeclareLaunchArgument("params_file", default_value=params),
+        Node(package="sooc_ros", executable="planner_node", name="sooc_planner",
+             namespace=LaunchConfiguration("namespace"),
+             parameters=[LaunchConfiguration("params_file")], output="screen"),
+    ])
