@@ -1,6 +1,6 @@
 # ros2 run sooc_ros planner_node --ros-args --params-file config/planner.yaml
 # Every parameter is declared with a description and range (ros2 param describe /sooc_planner ...).
-sooc_planner:
+/**/sooc_planner:   # any namespace
   ros__parameters:
     model: arm6
     model_parameters: arm6.yaml      # path, or a file in the package's config/

@@ -24,7 +24,7 @@ N = 20  # small grid: the node behaviour does not depend on N
 @pytest.fixture(scope="module")
 def params_file(tmp_path_factory):
     path = tmp_path_factory.mktemp("planner") / "planner.yaml"
-    path.write_text(yaml.safe_dump({"sooc_planner": {"ros__parameters": {
+    path.write_text(yaml.safe_dump({"/**/sooc_planner": {"ros__parameters": {
         "task": {"N": N, "q_var": 1e4}, "max_solve_time": 20.0}}}))
     return path
 

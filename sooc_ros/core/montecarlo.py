@@ -30,6 +30,8 @@ class MonteCarloResult:
     samples: int
     dt: float
     seed: Optional[int]
+    fine_t: Optional[np.ndarray] = None
+    fine_paths: Optional[np.ndarray] = None
 
 
 class EulerMaruyama:
@@ -54,11 +56,12 @@ class EulerMaruyama:
 def simulate(system: StochasticSystem, t_grid: np.ndarray, u: np.ndarray, x0: np.ndarray,
              dt: float = 1e-3, rng: Optional[np.random.Generator] = None,
              progress: Optional[Callable[[int, int], None]] = None,
-             stepper: Optional[EulerMaruyama] = None) -> np.ndarray:
+             stepper: Optional[EulerMaruyama] = None, fine: bool = False):
     """Integrate S samples from x0 (S, n) with piecewise-constant u (N, m) held on each interval.
 
     Each interval [t_k, t_k+1) is split into ceil(h/dt) equal EM steps, so dt is an upper bound
-    and the grid nodes are hit exactly. Returns states on t_grid, shape (S, N+1, n).
+    and the grid nodes are hit exactly. Returns states on t_grid, shape (S, N+1, n); with
+    ``fine`` also (t_fine (K,), states at every EM step (S, K, n)).
     """
     rng = rng if rng is not None else np.random.default_rng()
     S, n = x0.shape
@@ -67,6 +70,7 @@ def simulate(system: StochasticSystem, t_grid: np.ndarray, u: np.ndarray, x0: np
     X = np.array(x0.T, dtype=float)
     out = np.empty((S, N + 1, n))
     out[:, 0] = x0
+    fine_t, fine_x = [float(t_grid[0])], [X.T.copy()] if fine else None
     for kk in range(N):
         h = t_grid[kk + 1] - t_grid[kk]
         steps = max(1, int(np.ceil(h / dt - 1e-9)))
@@ -74,9 +78,15 @@ def simulate(system: StochasticSystem, t_grid: np.ndarray, u: np.ndarray, x0: np
         for j in range(steps):
             Xi = rng.standard_normal((system.k, S))
             X = stepper.step(X, u[kk], t_grid[kk] + j * d, d, Xi)
+            if fine:
+                fine_t.append(float(t_grid[kk] + (j + 1) * d))
+                fine_x.append(X.T.copy())
         out[:, kk + 1] = X.T
         if progress is not None:
             progress(kk + 1, N)
+    if fine:
+        fine_t[-1] = float(t_grid[-1])
+        return out, np.asarray(fine_t), np.stack(fine_x, axis=1)
     return out
 
 
@@ -101,8 +111,11 @@ def compare(plan_mean: np.ndarray, plan_cov: np.ndarray, mean: np.ndarray, cov: 
 
 def monte_carlo(system: StochasticSystem, plan: Plan, samples: int = 1000, dt: float = 1e-3,
                 seed: Optional[int] = None, x0: Optional[np.ndarray] = None,
-                progress: Optional[Callable[[int, int], None]] = None) -> MonteCarloResult:
-    """Run the SDE under plan.u from x0 ~ N(plan.mean[0], plan.cov[0]) (or the given x0 (S, n))."""
+                progress: Optional[Callable[[int, int], None]] = None,
+                fine: bool = False) -> MonteCarloResult:
+    """Run the SDE under plan.u from x0 ~ N(plan.mean[0], plan.cov[0]) (or the given x0 (S, n)).
+
+    ``fine`` keeps the states at every Euler-Maruyama step too (fine_t, fine_paths)."""
     if samples < 2:
         raise ValueError(f"samples must be >= 2, got {samples}")
     if not (dt > 0 and np.isfinite(dt)):
@@ -110,12 +123,16 @@ def monte_carlo(system: StochasticSystem, plan: Plan, samples: int = 1000, dt: f
     rng = np.random.default_rng(seed)
     if x0 is None:
         x0 = draw_initial_states(plan.mean[0], plan.cov[0], samples, rng)
-    paths = simulate(system, plan.t, plan.u, x0, dt, rng, progress)
+    fine_t = fine_paths = None
+    if fine:
+        paths, fine_t, fine_paths = simulate(system, plan.t, plan.u, x0, dt, rng, progress, fine=True)
+    else:
+        paths = simulate(system, plan.t, plan.u, x0, dt, rng, progress)
     mean, cov = sample_statistics(paths)
     me, rel, final = compare(plan.mean, plan.cov, mean, cov)
     return MonteCarloResult(t=plan.t, paths=paths, mean=mean, cov=cov, mean_error=me,
                             cov_rel_error=rel, final_cov_rel_error=final, samples=samples,
-                            dt=dt, seed=seed)
+                            dt=dt, seed=seed, fine_t=fine_t, fine_paths=fine_paths)
 
 
 def draw_initial_states(m0: np.ndarray, P0: np.ndarray, samples: int,

@@ -66,12 +66,12 @@ def trajectory_arrays(msg: JointTrajectory) -> tuple[np.ndarray, np.ndarray, np.
     """(t (K,), positions (K, J), velocities (K, J) or empty) of a JointTrajectory."""
     t = np.array([duration_to_seconds(p.time_from_start) for p in msg.points], float)
     J = len(msg.joint_names)
-    pos = np.array([list(p.positions) for p in msg.points], dtype=object)
-    try:
-        pos = np.array([np.asarray(p.positions, float) for p in msg.points], float).reshape(len(msg.points), -1)
-    except ValueError:
-        raise ValueError("trajectory points have different numbers of positions") from None
-    if pos.size and pos.shape[1] != J:
+    if not msg.points:
+        return t, np.zeros((0, J)), np.zeros((0, J))
+    if len({len(p.positions) for p in msg.points}) != 1:
+        raise ValueError("trajectory points have different numbers of positions")
+    pos = np.array([np.asarray(p.positions, float) for p in msg.points], float).reshape(len(msg.points), -1)
+    if pos.shape[1] != J:
         raise ValueError(f"trajectory points have {pos.shape[1]} positions for {J} joint names")
     vel = np.zeros((0, J))
     if msg.points and all(len(p.velocities) == J for p in msg.points):

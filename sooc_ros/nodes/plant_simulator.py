@@ -1,0 +1,247 @@
+"""plant_simulator_node (node name sooc_plant_simulator): runs published plans on the noisy plant.
+
+Batches: one plan = one batch of `trials` trials, run on a worker thread. A plan that arrives
+mid-batch waits until the batch has finished (batches never mix plans); if several arrive, the
+newest wins and each dropped one gets a WARN summary "superseded".
+"""
+from __future__ import annotations
+
+import threading
+import time
+from typing import Optional
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticStatus
+from geometry_msgs.msg import PointStamped
+from rcl_interfaces.msg import ParameterType as PT
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+from trajectory_msgs.msg import JointTrajectory
+
+from ..models.arm6 import NOISE_LEVELS
+from ..simulation import PlanMessageSet, PlantSimulator, SimulatorConfig
+from . import conversions as C
+from .common import descriptor, parse_cli, spin_node
+from .planner import qos_latched, qos_reliable
+
+NODE_NAME = "sooc_plant_simulator"
+_D = SimulatorConfig()
+PARAMETERS = {
+    "model_parameters": (_D.model_parameters, PT.PARAMETER_STRING, "model parameter YAML", None, None),
+    "sigma": (list(_D.sigma), PT.PARAMETER_DOUBLE_ARRAY, "plant noise per joint", 0.0, 100.0),
+    "noise_level": (_D.noise_level, PT.PARAMETER_STRING, "acceleration or torque", None, None),
+    "dt": (_D.dt, PT.PARAMETER_DOUBLE, "Euler-Maruyama step upper bound (s)", 1e-6, 0.1),
+    "trials": (_D.trials, PT.PARAMETER_INTEGER, "trials per plan", 2, 100000),
+    "seed": (_D.seed, PT.PARAMETER_INTEGER, "noise seed of every batch (< 0: random)", -1, 2**31 - 1),
+    "real_time_factor": (0.0, PT.PARAMETER_DOUBLE, "1 paces the stream to wall-clock, 0 = as fast "
+                         "as possible", 0.0, 1000.0),
+    "publish_stream": (False, PT.PARAMETER_BOOL, "publish simulated/joint_states and hand at every "
+                       "step", None, None),
+    "u_min": (_D.u_min, PT.PARAMETER_DOUBLE, "lowest accepted activation", -1e6, 1e6),
+    "u_max": (_D.u_max, PT.PARAMETER_DOUBLE, "highest accepted activation", -1e6, float("inf")),
+    "use_plan_initial_state": (True, PT.PARAMETER_BOOL, "draw x0 from the plan's N(m0, P0) (else "
+                               "from initial_state / initial_covariance)", None, None),
+    "initial_state": (list(_D.initial_state), PT.PARAMETER_DOUBLE_ARRAY, "q1, q2, dq1, dq2", -50.0, 50.0),
+    "initial_covariance": (list(_D.initial_covariance), PT.PARAMETER_DOUBLE_ARRAY, "4x4 row-major",
+                           -10.0, 10.0),
+    "hit_radius": (_D.hit_radius, PT.PARAMETER_DOUBLE, "end-point hit radius (m)", 1e-6, 1.0),
+}
+
+
+def _check(name: str, value) -> Optional[str]:
+    default, kind, _, lo, hi = PARAMETERS[name]
+    if name == "noise_level" and value not in NOISE_LEVELS:
+        return f"noise_level must be one of {list(NOISE_LEVELS)}, got {value!r}"
+    values = list(value) if kind == PT.PARAMETER_DOUBLE_ARRAY else [value]
+    if kind == PT.PARAMETER_DOUBLE_ARRAY and len(values) != len(default):
+        return f"{name} must have {len(default)} entries, got {len(values)}"
+    if lo is not None and any(not (lo <= v <= hi) for v in values):
+        return f"{name} must lie in [{lo}, {hi}], got {value}"
+    return None
+
+
+class PlantSimulatorNode(Node):
+    def __init__(self) -> None:
+        super().__init__(NODE_NAME)
+        for name, (default, kind, desc, lo, hi) in PARAMETERS.items():
+            self.declare_parameter(name, default, descriptor(desc, kind, lo, hi))
+            reason = _check(name, self.get_parameter(name).value)
+            if reason:
+                raise ValueError(f"parameter {reason}")
+        self.sim = PlantSimulator(self._config())
+        self.add_on_set_parameters_callback(self._on_set)
+        self._sets: dict[tuple, PlanMessageSet] = {}
+        self._done: set = set()
+        self._cv = threading.Condition()
+        self._pending: Optional[tuple] = None  # (stamp, Plan)
+        self._running = True
+        self.pub_js = self.create_publisher(JointState, "simulated/joint_states", qos_reliable(1000))
+        self.pub_hand = self.create_publisher(PointStamped, "simulated/hand", qos_reliable(1000))
+        self.pub_trial = self.create_publisher(JointTrajectory, "simulated/trial", qos_reliable(1000))
+        self.pub_summary = self.create_publisher(DiagnosticStatus, "simulated/summary", qos_latched(10))
+        self.create_subscription(JointTrajectory, "muscle_commands", self._on_commands, qos_latched(1))
+        self.create_subscription(JointTrajectory, "predicted_mean", self._on_mean, qos_latched(1))
+        self.create_subscription(Float64MultiArray, "predicted_covariance", self._on_cov, qos_latched(1))
+        self._worker = threading.Thread(target=self._work, name="sooc_simulator", daemon=True)
+        self._worker.start()
+        self.get_logger().info("sooc_plant_simulator ready")
+
+    def _config(self, overrides: Optional[dict] = None) -> SimulatorConfig:
+        v = {n: self.get_parameter(n).value for n in PARAMETERS}
+        v.update(overrides or {})
+        return SimulatorConfig(
+            model_parameters=v["model_parameters"], sigma=tuple(v["sigma"]), noise_level=v["noise_level"],
+            dt=float(v["dt"]), trials=int(v["trials"]), seed=int(v["seed"]), u_min=float(v["u_min"]),
+            u_max=float(v["u_max"]), use_plan_initial_state=bool(v["use_plan_initial_state"]),
+            initial_state=tuple(v["initial_state"]), initial_covariance=tuple(v["initial_covariance"]),
+            hit_radius=float(v["hit_radius"]))
+
+    def _on_set(self, params) -> SetParametersResult:
+        changes = {}
+        for p in params:
+            if p.name in PARAMETERS:
+                reason = _check(p.name, p.value)
+                if reason:
+                    return SetParametersResult(successful=False, reason=reason)
+                changes[p.name] = p.value
+        try:
+            sim = PlantSimulator(self._config(changes))
+        except ValueError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        self.sim = sim
+        return SetParametersResult(successful=True)
+
+    # ---------------------------------------------------------------- inputs
+    def _slot(self, stamp: tuple) -> PlanMessageSet:
+        if stamp not in self._sets:
+            self._sets[stamp] = PlanMessageSet(stamp)
+            while len(self._sets) > 16:  # plans whose partners never came
+                self._sets.pop(next(iter(self._sets)))
+        return self._sets[stamp]
+
+    def _on_commands(self, msg: JointTrajectory) -> None:
+        stamp = C.stamp_tuple(msg.header.stamp)
+        try:
+            t, U, _ = C.trajectory_arrays(msg)
+            pm = PlanMessageSet(stamp, muscle_names=list(msg.joint_names), t_u=t, u=U)
+            self.sim.check_commands(pm)
+        except ValueError as exc:
+            self._error(stamp, str(exc))
+            return
+        slot = self._slot(stamp)
+        slot.muscle_names, slot.t_u, slot.u = pm.muscle_names, t, U
+        self._maybe_queue(stamp)
+
+    def _on_mean(self, msg: JointTrajectory) -> None:
+        stamp = C.stamp_tuple(msg.header.stamp)
+        try:
+            t, q, dq = C.trajectory_arrays(msg)
+        except ValueError as exc:
+            self._error(stamp, f"predicted_mean: {exc}")
+            return
+        slot = self._slot(stamp)
+        slot.joint_names, slot.t_m, slot.q, slot.dq = list(msg.joint_names), t, q, dq
+        self._maybe_queue(stamp)
+
+    def _on_cov(self, msg: Float64MultiArray) -> None:
+        try:
+            cov, stamp = C.covariance_series_arrays(msg)
+        except ValueError as exc:
+            self._error((0, 0), str(exc))
+            return
+        if stamp is None:
+            self._error((0, 0), "predicted_covariance carries no stamp dimension")
+            return
+        self._slot(stamp).cov = cov
+        self._maybe_queue(stamp)
+
+    def _maybe_queue(self, stamp: tuple) -> None:
+        slot = self._sets.get(stamp)
+        if slot is None or stamp in self._done or not slot.complete(self.sim.config.use_plan_initial_state):
+            return
+        self._sets.pop(stamp)
+        self._done.add(stamp)
+        try:
+            plan = self.sim.plan_from_messages(slot)
+        except ValueError as exc:
+            self._error(stamp, str(exc))
+            return
+        with self._cv:
+            dropped, self._pending = self._pending, (stamp, plan, self.sim)
+            self._cv.notify()
+        if dropped is not None:
+            self._summary(dropped[0], "WARN", "superseded", {})
+
+    # ---------------------------------------------------------------- batches
+    def _work(self) -> None:
+        while True:
+            with self._cv:
+                while self._running and self._pending is None:
+                    self._cv.wait()
+                if not self._running:
+                    return
+                (stamp, plan, sim), self._pending = self._pending, None
+            try:
+                stream = bool(self.get_parameter("publish_stream").value)
+                result = sim.run(stamp, plan, fine=stream)
+                self._publish_batch(result, sim, stream)
+            except Exception as exc:  # noqa: BLE001 - a failed batch is reported, node stays up
+                self._error(stamp, f"simulation failed: {exc}")
+
+    def _publish_batch(self, result, sim: PlantSimulator, stream: bool) -> None:
+        stamp, plan, mc = result.stamp, result.plan, result.mc
+        joints = list(sim.arm.p.joint_names)
+        rtf = float(self.get_parameter("real_time_factor").value)
+        period = plan.T + sim.config.dt  # trial i runs in simulated time [i*period, i*period + T]
+        for i in range(mc.samples):
+            if not self._running:
+                return
+            if stream:
+                self._stream_trial(i, stamp, i * period, mc.fine_t, mc.fine_paths[i], joints, sim, rtf)
+            path = mc.paths[i]
+            msg = C.trajectory(joints, plan.t, path[:, :2], stamp, velocities=path[:, 2:4],
+                               frame_id=f"trial_{i}")
+            self.pub_trial.publish(msg)
+        self._summary(stamp, "OK", f"{mc.samples} trials", result.summary)
+
+    def _stream_trial(self, i, stamp, t0, t, X, joints, sim, rtf) -> None:
+        hand = sim.arm.hand_np(X[:, :2])
+        wall0 = time.monotonic()
+        for j in range(t.shape[0]):
+            if rtf > 0:
+                delay = (t[j] / rtf) - (time.monotonic() - wall0)
+                if delay > 0:
+                    time.sleep(delay)
+            st = C.to_time(C.add_seconds(stamp, t0 + float(t[j])))
+            js = JointState(name=joints, position=X[j, :2].tolist(), velocity=X[j, 2:4].tolist())
+            js.header.stamp, js.header.frame_id = st, f"trial_{i}"
+            self.pub_js.publish(js)
+            pt = PointStamped()
+            pt.header.stamp, pt.header.frame_id = st, "shoulder"
+            pt.point.x, pt.point.y = float(hand[j, 0]), float(hand[j, 1])
+            self.pub_hand.publish(pt)
+
+    def _error(self, stamp: tuple, message: str) -> None:
+        self._summary(stamp, "ERROR", message, {"trials": 0})
+
+    def _summary(self, stamp: tuple, level: str, message: str, values: dict) -> None:
+        self.pub_summary.publish(C.diagnostic(f"{self.get_name()}: batch", level, message,
+                                              {"plan_stamp": C.stamp_str(stamp), **values},
+                                              hardware_id="arm6"))
+
+    def close(self) -> None:
+        with self._cv:
+            self._running = False
+            self._cv.notify_all()
+
+
+def main(argv=None) -> int:
+    argv = parse_cli("plant_simulator_node", "Runs published SOOC plans on the stochastic arm "
+                     "and reports Monte Carlo statistics against the prediction.", argv)
+    return spin_node(PlantSimulatorNode, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

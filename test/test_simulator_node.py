@@ -1,0 +1,168 @@
+"""plant_simulator_node over real DDS."""
+import numpy as np
+import pytest
+import yaml
+from diagnostic_msgs.msg import DiagnosticStatus
+from rosutil import Client, start_executable, stop
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+from trajectory_msgs.msg import JointTrajectory
+
+from sooc_ros.core import Plan, Solver, monte_carlo
+from sooc_ros.models import arm6
+from sooc_ros.models.tasks import load_arm
+from sooc_ros.nodes import conversions as C
+from sooc_ros.nodes.planner import qos_latched, qos_reliable
+
+N = 20
+TRIALS = 60
+SEED = 11
+ARM = load_arm("arm6.yaml")
+
+
+@pytest.fixture(scope="module")
+def plan():
+    return Solver(arm6.reaching_problem(ARM, arm6.ReachingTask(N=N, q_var=1e4))).solve()
+
+
+def _client(ns, name):
+    c = Client(name)
+    c.subscribe(JointTrajectory, f"{ns}/simulated/trial", qos_reliable(1000))
+    c.subscribe(DiagnosticStatus, f"{ns}/simulated/summary", qos_latched(10))
+    return c
+
+
+@pytest.fixture(scope="module")
+def simulator(tmp_path_factory):
+    path = tmp_path_factory.mktemp("sim") / "sim.yaml"
+    path.write_text(yaml.safe_dump({"/**/sooc_plant_simulator": {"ros__parameters": {
+        "trials": TRIALS, "seed": SEED, "dt": 1e-3}}}))
+    proc = start_executable("plant_simulator_node", path, ros_args=["-r", "__ns:=/simtest"])
+    c = _client("/simtest", "sim_test_client")
+    c.pub_u = c.node.create_publisher(JointTrajectory, "/simtest/muscle_commands", qos_latched(1))
+    c.pub_m = c.node.create_publisher(JointTrajectory, "/simtest/predicted_mean", qos_latched(1))
+    c.pub_c = c.node.create_publisher(Float64MultiArray, "/simtest/predicted_covariance", qos_latched(1))
+    assert c.wait_for_subscriber(c.pub_u), stop(proc)
+    yield c, proc
+    c.close()
+    out = stop(proc)
+    assert "Traceback" not in out, out
+
+
+_stamp = [500]
+
+
+def publish_plan(c, plan, u=None, t=None, names=None):
+    _stamp[0] += 1
+    stamp = (_stamp[0], 0)
+    u = np.vstack([plan.u, plan.u[-1:]]) if u is None else u
+    t = plan.t if t is None else t
+    c.pub_c.publish(C.covariance_series(plan.cov, stamp))
+    c.pub_m.publish(C.trajectory(["shoulder", "elbow"], plan.t, plan.mean[:, :2], stamp,
+                                 velocities=plan.mean[:, 2:4]))
+    msg = C.trajectory(names or list(arm6.MUSCLES), t, u, stamp)
+    c.pub_u.publish(msg)
+    return stamp, msg
+
+
+def summary_for(c, ns, stamp, timeout=120):
+    key = C.stamp_str(stamp)
+    topic = f"{ns}/simulated/summary"
+    find = lambda: [s for s in c.messages(topic) if C.diagnostic_values(s).get("plan_stamp") == key]
+    assert c.wait_for(lambda: bool(find()), timeout), f"no summary for {key}"
+    return find()[-1]
+
+
+def trials_for(c, ns, stamp):
+    return [m for m in c.messages(f"{ns}/simulated/trial") if C.stamp_tuple(m.header.stamp) == stamp]
+
+
+def test_batch_equals_core_monte_carlo_for_same_seed(simulator, plan):
+    c, _ = simulator
+    stamp, msg = publish_plan(c, plan)
+    st = summary_for(c, "/simtest", stamp)
+    assert st.level == DiagnosticStatus.OK, st.message
+    vals = C.diagnostic_values(st)
+    assert c.wait_for(lambda: len(trials_for(c, "/simtest", stamp)) == TRIALS, 10), len(trials_for(c, "/simtest", stamp))
+    # reference: the core engine on the same plan (times as they travel in the message)
+    t, U, _ = C.trajectory_arrays(msg)
+    ref_plan = Plan(t=t, u=U[:-1], mean=plan.mean, cov=plan.cov, cost=0, cost_terms={}, success=True,
+                    status="", iterations=0, solve_time=0)
+    mc = monte_carlo(ARM.system(), ref_plan, samples=TRIALS, dt=1e-3, seed=SEED)
+    ends = ARM.hand_np(mc.paths[:, -1, :2])
+    np.testing.assert_allclose(yaml.safe_load(vals["endpoint_std_mc_m"]), ends.std(0, ddof=1), rtol=1e-9)
+    np.testing.assert_allclose(yaml.safe_load(vals["endpoint_mean_m"]), ends.mean(0), rtol=1e-9)
+    trial = sorted(trials_for(c, "/simtest", stamp), key=lambda m: int(m.header.frame_id.split("_")[1]))
+    _, q0, dq0 = C.trajectory_arrays(trial[0])
+    np.testing.assert_allclose(q0, mc.paths[0, :, :2], atol=1e-12)
+    np.testing.assert_allclose(dq0, mc.paths[0, :, 2:], atol=1e-12)
+
+
+def _malformed(plan):
+    u = np.vstack([plan.u, plan.u[-1:]])
+    nan = u.copy()
+    nan[3, 2] = np.nan
+    big = u.copy()
+    big[5, 0] = 1.5
+    neg = u.copy()
+    neg[1, 4] = -0.2
+    t_rev = plan.t.copy()
+    t_rev[4] = t_rev[3]
+    t_neg = plan.t - 0.01
+    names = list(arm6.MUSCLES)
+    return [
+        (dict(names=names[:5] + ["triceps"]), "unknown: ['triceps']"),
+        (dict(u=u[:0], t=plan.t[:0]), "at least 2 points"),
+        (dict(u=nan), "NaN"),
+        (dict(t=t_neg), "time_from_start"),
+        (dict(t=t_rev), "must increase"),
+        (dict(u=big), "outside the model's bounds"),
+        (dict(u=neg), "outside the model's bounds"),
+    ]
+
+
+@pytest.mark.parametrize("case", range(7))
+def test_malformed_commands_error_and_no_trials(simulator, plan, case):
+    c, _ = simulator
+    kw, text = _malformed(plan)[case]
+    stamp, _ = publish_plan(c, plan, **kw)
+    st = summary_for(c, "/simtest", stamp, timeout=20)
+    assert st.level == DiagnosticStatus.ERROR and text in st.message, st.message
+    assert C.diagnostic_values(st)["trials"] == "0"
+    assert trials_for(c, "/simtest", stamp) == []
+    good, _ = publish_plan(c, plan)  # still alive and working
+    assert summary_for(c, "/simtest", good).level == DiagnosticStatus.OK
+
+
+def test_with_planner_trials_and_std_agree_with_prediction(tmp_path):
+    trials = 200
+    pp = tmp_path / "p.yaml"
+    pp.write_text(yaml.safe_dump({"/**/sooc_planner": {"ros__parameters": {"task": {"N": N}}}}))
+    sp = tmp_path / "s.yaml"
+    sp.write_text(yaml.safe_dump({"/**/sooc_plant_simulator": {"ros__parameters": {"trials": trials,
+                                                                                "seed": 5}}}))
+    ns = "/loop"
+    planner = start_executable("planner_node", pp, ros_args=["-r", f"__ns:={ns}"])
+    sim = start_executable("plant_simulator_node", sp, ros_args=["-r", f"__ns:={ns}"])
+    c = _client(ns, "loop_client")
+    c.subscribe(DiagnosticStatus, f"{ns}/plan_status", qos_latched(10))
+    pub = c.node.create_publisher(JointState, f"{ns}/initial_state", qos_reliable(10))
+    try:
+        assert c.wait_for_subscriber(pub)
+        msg = JointState(name=["shoulder", "elbow"], position=ARM.inverse_kinematics([0, 0.2]).tolist(),
+                         velocity=[0.0, 0.0])
+        msg.header.stamp.sec = 77
+        pub.publish(msg)
+        st = summary_for(c, ns, (77, 0), timeout=180)
+        assert st.level == DiagnosticStatus.OK, st.message
+        assert c.wait_for(lambda: len(trials_for(c, ns, (77, 0))) == trials, 20)
+        vals = C.diagnostic_values(st)
+        mc_std = np.array(yaml.safe_load(vals["endpoint_std_mc_m"]))
+        pred = np.array(yaml.safe_load(vals["endpoint_std_pred_m"]))
+        # 200 trials: the sample std has ~5% standard error; the first-order prediction itself was
+        # within ~15% of a 2000-sample Monte Carlo on this task, so 25% is the honest bound here
+        np.testing.assert_allclose(mc_std, pred, rtol=0.25)
+    finally:
+        c.close()
+        assert "Traceback" not in stop(planner)
+        assert "Traceback" not in stop(sim)
