@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 
 
 def _demo(args: argparse.Namespace) -> int:
@@ -10,11 +11,90 @@ def _demo(args: argparse.Namespace) -> int:
     return run_demo(args)
 
 
+def _record(args: argparse.Namespace) -> int:
+    from rclpy.parameter import Parameter
+
+    from .nodes.common import spin_node
+    from .nodes.recorder import RecorderNode
+
+    overrides = [Parameter("output", value=args.output),
+                 Parameter("chunk_size", value=int(args.chunk_size)),
+                 Parameter("flush_interval", value=float(args.flush_interval))]
+    if args.topics:
+        overrides.append(Parameter("topics", value=list(args.topics)))
+    return spin_node(lambda: RecorderNode(parameter_overrides=overrides), ["sooc"])
+
+
+def _replay(args: argparse.Namespace) -> int:
+    from .nodes.replay import run
+
+    return run(args.bag, args.rate, args.topics, args.loop, args.start_paused)
+
+
+def _analyze(args: argparse.Namespace) -> int:
+    from .analysis.report import analyze
+
+    report = analyze(args.bag, args.out, args.model_parameters, args.hit_radius)
+    for r in report["plans"]:
+        print(json.dumps({k: r.get(k) for k in ("stamp", "solve_time_s", "trials", "endpoint_std_pred_m",
+                                                  "endpoint_std_mc_m", "hit_rate")}))
+    print(f"report: {args.out}/report.json, {args.out}/report.md")
+    return 0
+
+
+def _repair(args: argparse.Namespace) -> int:
+    from .bag.repair import repair
+
+    res = repair(args.input, args.output)
+    print(json.dumps(res))
+    return 0
+
+
+def _info(args: argparse.Namespace) -> int:
+    from .bag.info import info
+
+    print(info(args.bag))
+    return 0
+
+
 def register(sub) -> None:
-    p = sub.add_parser("demo", help="the main job: plan the paper's reaching task and check it")
+    p = sub.add_parser("demo", help="the main job: planner, simulator and recorder over DDS, then analysis")
     p.add_argument("--qvar", type=float, default=1e4, help="variance weight q_var (default 1e4)")
-    p.add_argument("--trials", type=int, default=100, help="Monte Carlo trials (default 100)")
+    p.add_argument("--trials", type=int, default=100, help="simulated trials (default 100)")
     p.add_argument("--N", type=int, default=60, help="control intervals (default 60)")
     p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--timeout", type=float, default=240.0, help="give up after this many seconds")
     p.set_defaults(func=_demo)
+
+    p = sub.add_parser("record", help="record topics into one .mcap (rosbag2 layout)")
+    p.add_argument("output", help="OUT.mcap")
+    p.add_argument("--topics", nargs="+", help="topics (default: every planner, simulator, status topic)")
+    p.add_argument("--chunk-size", type=int, default=262144)
+    p.add_argument("--flush-interval", type=float, default=0.5)
+    p.set_defaults(func=_record)
+
+    p = sub.add_parser("replay", help="publish a recorded .mcap like `ros2 bag play`")
+    p.add_argument("bag")
+    p.add_argument("--rate", type=float, default=1.0)
+    p.add_argument("--topics", nargs="+")
+    p.add_argument("--loop", action="store_true")
+    p.add_argument("--start-paused", action="store_true")
+    p.set_defaults(func=_replay)
+
+    p = sub.add_parser("analyze", help="pair plans with trials in a bag; report and figures")
+    p.add_argument("bag")
+    p.add_argument("--out", required=True)
+    p.add_argument("--model-parameters", default="arm6.yaml")
+    p.add_argument("--hit-radius", type=float, help="m (default: the simulator's, else 0.01)")
+    p.set_defaults(func=_analyze)
+
+    p = sub.add_parser("bag", help="bag tools")
+    bsub = p.add_subparsers(dest="bag_command", required=True)
+    r = bsub.add_parser("repair", help="rebuild the summary of a truncated .mcap")
+    r.add_argument("input")
+    r.add_argument("output")
+    r.set_defaults(func=_repair)
+    i = bsub.add_parser("info", help="topics, types, counts and duration")
+    i.add_argument("bag")
+    i.set_defaults(func=_info)

@@ -1,40 +1,164 @@
-"""`sooc demo`: plan the paper's reaching task and check the prediction by Monte Carlo."""
+"""`sooc demo`: planner, simulator and recorder as real nodes over DDS; one plan; analysis."""
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import subprocess
+import sys
+import threading
+import time
 from pathlib import Path
 
-import numpy as np
+import yaml
+
+
+def _executable(name: str) -> list:
+    try:
+        from ament_index_python.packages import get_package_prefix
+
+        path = Path(get_package_prefix("sooc_ros")) / "lib" / "sooc_ros" / name
+        if path.is_file():
+            return [str(path)]
+    except Exception:  # noqa: BLE001 - not installed with data files: run the module
+        pass
+    module = {"planner_node": "planner", "plant_simulator_node": "plant_simulator",
+              "recorder_node": "recorder"}[name]
+    return [sys.executable, "-m", f"sooc_ros.nodes.{module}"]
+
+
+class _Proc:
+    """A node subprocess whose output lines are kept (and searched) as they arrive."""
+
+    def __init__(self, name: str, params: Path, log: Path) -> None:
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        env.setdefault("AMENT_PREFIX_PATH", sys.prefix)
+        self.name, self.lines, self._log = name, [], open(log, "w")  # noqa: SIM115
+        self.p = subprocess.Popen(_executable(name) + ["--ros-args", "--params-file", str(params)],
+                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        for line in self.p.stdout:
+            self.lines.append(line)
+            self._log.write(line)
+            self._log.flush()
+
+    def stop(self, timeout: float = 10.0) -> int:
+        if self.p.poll() is None:
+            self.p.send_signal(2)
+            try:
+                self.p.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.p.kill()
+                self.p.wait()
+        return self.p.returncode
+
+
+def _wait(pred, timeout: float, what: str, procs=()) -> None:
+    end = time.time() + timeout
+    while time.time() < end:
+        if pred():
+            return
+        for pr in procs:
+            if pr.p.poll() is not None:
+                raise RuntimeError(f"{pr.name} exited ({pr.p.returncode}) while waiting for {what}:\n"
+                                   + "".join(pr.lines[-20:]))
+        time.sleep(0.05)
+    raise RuntimeError(f"timed out after {timeout:.0f} s waiting for {what}")
 
 
 def run_demo(args: argparse.Namespace) -> int:
-    from .core import Solver, monte_carlo
-    from .models import arm6
-    from .models.tasks import load_task
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticStatus
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from sensor_msgs.msg import JointState
+    from tqdm import tqdm
+    from trajectory_msgs.msg import JointTrajectory
 
-    spec = load_task("arm_reaching.yaml", {"q_var": args.qvar, "N": args.N})
-    print(f"[1/3] building the NLP (N={args.N}, q_var={args.qvar:g}) ...", flush=True)
-    solver = Solver(spec.problem, **spec.solver)
-    print(f"[2/3] solving (build took {solver.build_time:.2f} s) ...", flush=True)
-    plan = solver.solve()
-    print(f"[3/3] {args.trials} Monte Carlo trials ...", flush=True)
-    mc = monte_carlo(spec.problem.system, plan, samples=args.trials, seed=args.seed)
-    arm, target = spec.arm, np.asarray(spec.task.target_hand)
-    ends = arm.hand_np(mc.paths[:, -1, :2])
-    pred_std = np.sqrt(np.diag(arm.hand_covariance(plan.mean[-1, :2], plan.cov[-1][:2, :2])))
-    radius = float(spec.montecarlo.get("hit_radius", 0.01))
-    report = {
-        "solve_time_s": plan.solve_time, "status": plan.status, "cost": plan.cost,
-        "endpoint_std_pred_m": pred_std.tolist(), "endpoint_std_mc_m": ends.std(0, ddof=1).tolist(),
-        "hit_rate": float(np.mean(np.linalg.norm(ends - target, axis=1) <= radius)),
-        "hit_radius_m": radius, "trials": args.trials,
-        "cocontraction_index": arm6.cocontraction_index(plan.u),
-    }
+    from .analysis.report import analyze
+    from .models.tasks import load_arm
+    from .nodes import conversions as C
+    from .nodes.planner import qos_latched, qos_reliable
+
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    plan.save(out / "plan.npz")
-    (out / "report.json").write_text(json.dumps(report, indent=2))
-    print(json.dumps(report, indent=2))
-    print(f"plan: {out / 'plan.npz'}  report: {out / 'report.json'}")
-    return 0 if plan.success else 1
+    bag = out / "run.mcap"
+    params = out / "params.yaml"
+    params.write_text(yaml.safe_dump({
+        "/**/sooc_planner": {"ros__parameters": {"task": {"q_var": float(args.qvar), "N": int(args.N)}}},
+        "/**/sooc_plant_simulator": {"ros__parameters": {"trials": int(args.trials), "seed": int(args.seed)}},
+        "/**/sooc_recorder": {"ros__parameters": {"output": str(bag)}},
+    }))
+    t_start = time.time()
+    print(f"[demo] q_var={args.qvar:g}, N={args.N}, {args.trials} trials; logs in {out}/", flush=True)
+    procs = []
+    rclpy.init()
+    node = Node("sooc_demo")
+    trials, statuses, summaries = [], [], []
+    node.create_subscription(JointTrajectory, "simulated/trial", trials.append, qos_reliable(1000))
+    node.create_subscription(DiagnosticStatus, "plan_status", statuses.append, qos_latched(10))
+    node.create_subscription(DiagnosticStatus, "simulated/summary", summaries.append, qos_latched(10))
+    pub = node.create_publisher(JointState, "initial_state", qos_reliable(10))
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    threading.Thread(target=ex.spin, daemon=True).start()
+    try:
+        planner = _Proc("planner_node", params, out / "planner.log")
+        sim = _Proc("plant_simulator_node", params, out / "simulator.log")
+        procs = [planner, sim]
+        print("[demo] starting planner and simulator ...", flush=True)
+        _wait(lambda: pub.get_subscription_count() >= 1 and node.count_publishers("simulated/summary") >= 1,
+              60, "planner and simulator", procs)
+        recorder = _Proc("recorder_node", params, out / "recorder.log")
+        procs.append(recorder)
+        needed = ["/initial_state", "/muscle_commands", "/predicted_mean", "/predicted_covariance",
+                  "/plan_status", "/simulated/trial", "/simulated/summary"]
+        _wait(lambda: all(any(f"recording {t} " in ln for ln in recorder.lines) for t in needed), 60,
+              "the recorder to subscribe", procs)
+        _wait(lambda: pub.get_subscription_count() >= 2, 30, "the recorder on initial_state", procs)
+        arm = load_arm("arm6.yaml")
+        q0 = arm.inverse_kinematics([0.0, 0.2])
+        msg = JointState(name=["shoulder", "elbow"], position=q0.tolist(), velocity=[0.0, 0.0])
+        msg.header.stamp = node.get_clock().now().to_msg()
+        stamp = C.stamp_tuple(msg.header.stamp)
+        key = C.stamp_str(stamp)
+        print(f"[demo] requesting the reaching plan (stamp {key}); first request builds the NLP ...",
+              flush=True)
+        pub.publish(msg)
+        mine = lambda xs, k: [s for s in xs if C.diagnostic_values(s).get(k) == key]  # noqa: E731
+        _wait(lambda: bool(mine(statuses, "request_stamp")), args.timeout, "the plan", procs)
+        st = mine(statuses, "request_stamp")[-1]
+        print(f"[demo] plan: {st.message}", flush=True)
+        if st.level != DiagnosticStatus.OK:
+            raise RuntimeError(f"planning failed: {st.message}")
+        with tqdm(total=args.trials, desc="[demo] trials", unit="trial") as bar:
+            def count():
+                n = sum(1 for m in trials if C.stamp_tuple(m.header.stamp) == stamp)
+                bar.update(n - bar.n)
+                return n >= args.trials and bool(mine(summaries, "plan_stamp"))
+            _wait(count, args.timeout, "the simulated trials", procs)
+        time.sleep(1.0)  # > flush_interval: the recorder has everything
+        recorder.stop()
+        print(f"[demo] bag closed: {bag}", flush=True)
+    finally:
+        for pr in reversed(procs):
+            pr.stop()
+        ex.shutdown(timeout_sec=1.0)
+        node.destroy_node()
+        rclpy.try_shutdown()
+    print("[demo] analysing the bag ...", flush=True)
+    report = analyze(bag, out)
+    r = next(p for p in report["plans"] if p["stamp"] == key)
+    (out / "summary.txt").write_text(json.dumps(r, indent=2))
+    mm = lambda v: "/".join(f"{x * 1e3:.1f}" for x in v)  # noqa: E731
+    print(f"[demo] done in {time.time() - t_start:.1f} s\n"
+          f"  solve time            {r['solve_time_s']:.3f} s\n"
+          f"  end-point std (x/y)   predicted {mm(r['endpoint_std_pred_m'])} mm, "
+          f"Monte Carlo {mm(r['endpoint_std_mc_m'])} mm ({r['trials']} trials)\n"
+          f"  hit rate              {r['hit_rate']:.2f} within {r['hit_radius_m'] * 1e3:.0f} mm\n"
+          f"  co-contraction index  {r['cocontraction_index']:.3f}\n"
+          f"  bag     {bag}\n  report  {out / 'report.json'}, {out / 'report.md'}\n"
+          f"  figure  {r.get('figure')}")
+    return 0

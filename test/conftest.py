@@ -18,7 +18,7 @@ def repo_root() -> Path:
 # DDS traffic stays on this machine and away from other runs.
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 os.environ.setdefault("ROS_DOMAIN_ID", str(20 + os.getpid() % 80))
-EXECUTABLES = ("planner_node", "plant_simulator_node")
+EXECUTABLES = ("planner_node", "plant_simulator_node", "recorder_node")
 
 
 @pytest.fixture(scope="session")

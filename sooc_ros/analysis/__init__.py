@@ -1,0 +1,1 @@
+"""Offline analysis of recorded bags (no rclpy needed)."""

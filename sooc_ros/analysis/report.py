@@ -1,0 +1,162 @@
+"""`sooc analyze BAG --out DIR`: each plan against its simulated trials: numbers, figures, report."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from ..core.montecarlo import compare, sample_statistics
+from ..models import arm6
+from ..models.tasks import load_arm
+from .bagdata import RecordedPlan, read_bag
+
+REPORT_KEYS = ("stamp", "solve_time_s", "trials", "endpoint_std_pred_m", "endpoint_std_mc_m",
+               "endpoint_mean_error_m", "hit_rate", "hit_radius_m", "cocontraction_index")
+
+
+def plan_metrics(arm: arm6.Arm6, p: RecordedPlan, hit_radius: float) -> dict:
+    """Monte Carlo vs prediction for one recorded plan (end point in hand space, m)."""
+    out = {"stamp": f"{p.stamp[0]}.{p.stamp[1]:09d}",
+           "solve_time_s": p.status.get("solve_time_s"), "cost": p.status.get("cost"),
+           "iterations": p.status.get("iterations"), "trials": len(p.trials),
+           "N": int(p.u.shape[0]), "T_s": float(p.t[-1]),
+           "cocontraction_index": arm6.cocontraction_index(p.u),
+           "effort": arm6.effort(p.u, float(p.t[1] - p.t[0])), "hit_radius_m": hit_radius}
+    if p.mean is not None and p.cov is not None:
+        pred = arm.hand_covariance(p.mean[-1, :2], p.cov[-1][:2, :2])
+        out["endpoint_std_pred_m"] = np.sqrt(np.clip(np.diag(pred), 0, None)).tolist()
+        target = np.asarray(p.status.get("target_m") or arm.hand_np(p.mean[-1, :2]), float)
+        out["target_m"] = target.tolist()
+    if len(p.trials) >= 2 and p.mean is not None and p.cov is not None:
+        paths = p.paths
+        mean, cov = sample_statistics(paths)
+        me, rel, final = compare(p.mean, p.cov, mean, cov)
+        ends = arm.hand_np(paths[:, -1, :2])
+        out.update({
+            "endpoint_std_mc_m": ends.std(0, ddof=1).tolist(),
+            "endpoint_mean_m": ends.mean(0).tolist(),
+            "endpoint_mean_error_m": float(np.linalg.norm(ends.mean(0) - target)),
+            "hit_rate": float(np.mean(np.linalg.norm(ends - target, axis=1) <= hit_radius)),
+            "mean_error": me, "cov_rel_error_max": rel, "cov_rel_error_final": final,
+        })
+    return out
+
+
+def _ellipse(ax, center, cov, color, nsig=2.0):
+    w, V = np.linalg.eigh(0.5 * (cov + cov.T))
+    w = np.sqrt(np.clip(w, 0, None)) * nsig
+    th = np.linspace(0, 2 * np.pi, 60)
+    pts = center[:, None] + V @ (w[:, None] * np.vstack([np.cos(th), np.sin(th)]))
+    ax.plot(pts[0], pts[1], color=color, lw=0.8)
+
+
+def plan_figure(arm: arm6.Arm6, p: RecordedPlan, metrics: dict, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 2, figsize=(11, 8.5))
+    ax_path, ax_speed, ax_u, ax_var = axes.ravel()
+    t = p.t
+    if p.trials:
+        paths = p.paths
+        for x in paths:
+            h = arm.hand_np(x[:, :2])
+            ax_path.plot(h[:, 0], h[:, 1], color="0.6", lw=0.4, alpha=0.5)
+            ax_speed.plot(t, np.linalg.norm(arm.hand_velocity_np(x), axis=1), color="0.6", lw=0.4, alpha=0.5)
+        mc_mean, mc_cov = sample_statistics(paths)
+        hm = arm.hand_np(mc_mean[:, :2])
+        ax_path.plot(hm[:, 0], hm[:, 1], "k", lw=2, label="Monte Carlo mean")
+        ax_speed.plot(t, np.mean([np.linalg.norm(arm.hand_velocity_np(x), axis=1) for x in paths], 0),
+                      "k", lw=2, label="Monte Carlo mean")
+        for i, name in enumerate(("shoulder", "elbow")):
+            ax_var.plot(t, mc_cov[:, i, i], "k" if i == 0 else "k--", label=f"MC var {name}")
+    if p.mean is not None:
+        hp = arm.hand_np(p.mean[:, :2])
+        ax_path.plot(hp[:, 0], hp[:, 1], "r", lw=1.5, label="predicted mean")
+        ax_speed.plot(t, np.linalg.norm(arm.hand_velocity_np(p.mean), axis=1), "r", lw=1.5,
+                      label="predicted")
+        if p.cov is not None:
+            for k in range(0, len(t), max(1, len(t) // 10)):
+                _ellipse(ax_path, hp[k], arm.hand_covariance(p.mean[k, :2], p.cov[k][:2, :2]), "r")
+            _ellipse(ax_path, hp[-1], arm.hand_covariance(p.mean[-1, :2], p.cov[-1][:2, :2]), "r")
+            for i, name in enumerate(("shoulder", "elbow")):
+                ax_var.plot(t, p.cov[:, i, i], "r" if i == 0 else "r--", label=f"predicted var {name}")
+    if "target_m" in metrics:
+        tg = metrics["target_m"]
+        r = metrics["hit_radius_m"]
+        th = np.linspace(0, 2 * np.pi, 60)
+        ax_path.plot(tg[0] + r * np.cos(th), tg[1] + r * np.sin(th), "b", lw=1.5, label=f"target ({r * 1000:.0f} mm)")
+    ax_path.set(xlabel="x (m)", ylabel="y (m)", title="hand paths (2-sigma ellipses)")
+    ax_path.axis("equal")
+    ax_path.legend(fontsize=7, loc="best")
+    ax_speed.set(xlabel="t (s)", ylabel="hand speed (m/s)", title="speed profiles")
+    ax_speed.legend(fontsize=7)
+    for j, name in enumerate(p.muscle_names):
+        ax_u.step(t, np.append(p.u[:, j], p.u[-1, j]), where="post", label=name)
+    ax_u.set(xlabel="t (s)", ylabel="activation", title="open-loop controls")
+    ax_u.legend(fontsize=7)
+    ax_var.set(xlabel="t (s)", ylabel="joint-angle variance (rad^2)", title="predicted vs Monte Carlo variance")
+    ax_var.legend(fontsize=7)
+    std = metrics.get("endpoint_std_mc_m")
+    fig.suptitle(f"plan {metrics['stamp']}: {metrics['trials']} trials"
+                 + (f", hit rate {metrics['hit_rate']:.2f}, end std MC {np.round(np.array(std) * 1e3, 1)} mm, "
+                    f"pred {np.round(np.array(metrics['endpoint_std_pred_m']) * 1e3, 1)} mm" if std else ""))
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def analyze(bag: str | Path, out: str | Path, model_parameters: str = "arm6.yaml",
+            hit_radius: Optional[float] = None, figures: bool = True) -> dict:
+    bag, out = Path(bag), Path(out)
+    if not bag.is_file():
+        raise ValueError(f"bag {str(bag)!r} not found")
+    out.mkdir(parents=True, exist_ok=True)
+    arm = load_arm(model_parameters)
+    plans = read_bag(bag)
+    rows = []
+    for p in plans:
+        r = hit_radius if hit_radius is not None else float(p.summary.get("hit_radius_m", 0.01))
+        m = plan_metrics(arm, p, r)
+        if figures:
+            m["figure"] = str(plan_figure(arm, p, m, out / f"plan_{p.stamp[0]}_{p.stamp[1]:09d}.png"))
+        rows.append(m)
+    report = {"bag": str(bag), "plans": rows,
+              "definitions": {
+                  "hit_rate": "fraction of trial end points (hand at T) within hit_radius_m of the target",
+                  "cocontraction_index": "time average of sum over antagonist pairs of min(u_flexor, u_extensor)",
+                  "endpoint_std_pred_m": "sqrt(diag(J P_q(T) J^T)) of the plan",
+                  "endpoint_std_mc_m": "sample std of the trial end points",
+                  "cov_rel_error_max": "max over t of ||P_mc - P||_F / ||P||_F"}}
+    (out / "report.json").write_text(json.dumps(report, indent=2))
+    (out / "report.md").write_text(markdown(report))
+    return report
+
+
+def _fmt(v, scale=1.0, nd=2):
+    if v is None:
+        return "-"
+    if isinstance(v, (list, tuple)):
+        return " / ".join(f"{x * scale:.{nd}f}" for x in v)
+    return f"{v * scale:.{nd}f}" if isinstance(v, (int, float)) else str(v)
+
+
+def markdown(report: dict) -> str:
+    lines = [f"# SOOC analysis of `{report['bag']}`", "",
+             "| plan stamp | solve (s) | trials | end std pred (mm, x/y) | end std MC (mm, x/y) | "
+             "end mean error (mm) | hit rate | co-contraction |", "|---|---|---|---|---|---|---|---|"]
+    for r in report["plans"]:
+        lines.append(f"| {r['stamp']} | {_fmt(r.get('solve_time_s'), nd=3)} | {r['trials']} | "
+                     f"{_fmt(r.get('endpoint_std_pred_m'), 1e3, 1)} | {_fmt(r.get('endpoint_std_mc_m'), 1e3, 1)} | "
+                     f"{_fmt(r.get('endpoint_mean_error_m'), 1e3, 1)} | {_fmt(r.get('hit_rate'))} | "
+                     f"{_fmt(r.get('cocontraction_index'), nd=3)} |")
+    lines += ["", "Definitions:"] + [f"- **{k}**: {v}" for k, v in report["definitions"].items()]
+    for r in report["plans"]:
+        if r.get("figure"):
+            lines.append(f"\n![plan {r['stamp']}]({Path(r['figure']).name})")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,46 @@
+"""Rebuild an mcap whose end is missing (a recorder killed mid-write): keep every readable record."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from mcap.exceptions import McapError
+from mcap.records import Channel, Message, Schema
+from mcap.stream_reader import StreamReader
+
+from .writer import BagWriter
+
+
+def repair(src: str | Path, dst: str | Path, chunk_size: int = 1024 * 1024) -> dict:
+    """Copy every schema, channel and message that can be read from src into a complete dst.
+
+    Returns {"messages": n, "channels": c, "truncated": bool, "error": str}.
+    """
+    src, dst = Path(src), Path(dst)
+    if src.resolve() == dst.resolve():
+        raise ValueError("repair: output must differ from input")
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    out = BagWriter(dst, chunk_size=chunk_size)
+    count, truncated, error = 0, False, ""
+    with open(src, "rb") as f:
+        reader = StreamReader(f, validate_crcs=True)
+        try:
+            for rec in reader.records:
+                if isinstance(rec, Schema):
+                    schemas[rec.id] = rec
+                elif isinstance(rec, Channel):
+                    channels[rec.id] = rec
+                elif isinstance(rec, Message):
+                    ch = channels.get(rec.channel_id)
+                    if ch is None:
+                        continue
+                    if not out.has_topic(ch.topic):
+                        sc = schemas[ch.schema_id]
+                        out.add_topic(ch.topic, sc.name, ch.metadata.get("offered_qos_profiles", ""),
+                                      definition=sc.data.decode())
+                    out.write(ch.topic, rec.data, rec.log_time, rec.publish_time)
+                    count += 1
+        except (McapError, EOFError, ValueError, Exception) as exc:  # noqa: BLE001 - the tail is damaged
+            truncated, error = True, f"{type(exc).__name__}: {exc}"
+    out.close()
+    return {"messages": count, "channels": len(out._channels), "truncated": truncated, "error": error}

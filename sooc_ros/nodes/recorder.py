@@ -1,0 +1,153 @@
+"""recorder_node (node name sooc_recorder): records topics into one rosbag2-compatible .mcap.
+
+Topics are subscribed as their publishers appear (type and QoS taken from the graph, as rosbag2
+does), with raw=True so the CDR bytes are stored untouched. Guarantee: every received message is
+written; after SIGKILL everything up to the last completed chunk is on disk (a chunk completes when
+it reaches chunk_size bytes or flush_interval seconds have passed), and `sooc bag repair` rebuilds
+the summary. SIGINT / SIGTERM close the file cleanly.
+"""
+from __future__ import annotations
+
+import time
+from typing import Optional
+
+from diagnostic_msgs.msg import DiagnosticStatus
+from rcl_interfaces.msg import ParameterType as PT
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from ..bag.qos import offered_qos_yaml
+from ..bag.schema import has_header_first
+from ..bag.writer import BagWriter, cdr_header_stamp_ns
+from . import conversions as C
+from .common import descriptor, parse_cli, spin_node
+from .planner import qos_latched
+
+NODE_NAME = "sooc_recorder"
+DEFAULT_TOPICS = [
+    "initial_state", "initial_covariance", "target", "muscle_commands", "predicted_mean",
+    "predicted_covariance", "plan_status", "/diagnostics", "simulated/joint_states",
+    "simulated/hand", "simulated/trial", "simulated/summary",
+]
+PARAMETERS = {
+    "output": ("out/run.mcap", PT.PARAMETER_STRING, "the .mcap to write (overwritten)", None, None),
+    "topics": (DEFAULT_TOPICS, PT.PARAMETER_STRING_ARRAY, "topics to record (relative names resolve "
+               "in the node's namespace)", None, None),
+    "chunk_size": (262144, PT.PARAMETER_INTEGER, "chunk size (bytes) before compression", 1024, 1 << 30),
+    "flush_interval": (0.5, PT.PARAMETER_DOUBLE, "complete the open chunk at least this often (s)", 0.01, 3600.0),
+    "compression": ("zstd", PT.PARAMETER_STRING, "zstd, lz4 or none", None, None),
+    "discovery_period": (0.1, PT.PARAMETER_DOUBLE, "how often to look for new publishers (s)", 0.01, 10.0),
+}
+
+
+def get_message(type_name: str):
+    """The rclpy message class of 'pkg/msg/Type'."""
+    import importlib
+
+    pkg, sub, name = type_name.split("/")
+    return getattr(importlib.import_module(f"{pkg}.{sub}"), name)
+
+
+def subscription_qos(publishers) -> QoSProfile:
+    """Compatible with every publisher: transient local only if all offer it, reliable likewise."""
+    durable = bool(publishers) and all(p.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
+                                       for p in publishers)
+    reliable = all(p.qos_profile.reliability == ReliabilityPolicy.RELIABLE for p in publishers)
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
+                      reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL if durable else DurabilityPolicy.VOLATILE)
+
+
+class RecorderNode(Node):
+    def __init__(self, **kwargs) -> None:
+        super().__init__(NODE_NAME, **kwargs)
+        for name, (default, kind, desc, lo, hi) in PARAMETERS.items():
+            self.declare_parameter(name, default, descriptor(desc, kind, lo, hi))
+        self.pub_status = self.create_publisher(DiagnosticStatus, "recorder/status", qos_latched(10))
+        self.writer: Optional[BagWriter] = None
+        self.failed: Optional[str] = None
+        self._subs = {}
+        self._wanted = [self.resolve_topic_name(t) for t in self.get_parameter("topics").value]
+        try:
+            self.writer = BagWriter(self.get_parameter("output").value,
+                                    chunk_size=int(self.get_parameter("chunk_size").value),
+                                    compression=self.get_parameter("compression").value)
+        except (OSError, ValueError) as exc:
+            self._fail(f"cannot open {self.get_parameter('output').value!r} for writing: {exc}")
+        self.create_timer(float(self.get_parameter("discovery_period").value), self._discover)
+        self.create_timer(float(self.get_parameter("flush_interval").value), self._flush)
+        self._discover()
+        self._status("OK" if self.failed is None else "ERROR", self.failed or "recording")
+
+    def _status(self, level: str, message: str) -> None:
+        values = {"output": self.get_parameter("output").value,
+                  "messages": self.writer.count if self.writer else 0,
+                  "topics": len(self._subs)}
+        self.pub_status.publish(C.diagnostic(f"{self.get_name()}: bag", level, message, values))
+
+    def _fail(self, message: str) -> None:
+        self.failed = message
+        self.get_logger().error(message)
+        self._status("ERROR", message)
+
+    def _discover(self) -> None:
+        if self.writer is None or self.failed:
+            return
+        types = dict(self.get_topic_names_and_types())
+        for topic in self._wanted:
+            if topic in self._subs or topic not in types:
+                continue
+            pubs = self.get_publishers_info_by_topic(topic)
+            if not pubs:
+                continue
+            type_name = types[topic][0]
+            try:
+                msg_class = get_message(type_name)
+                self.writer.add_topic(topic, type_name, offered_qos_yaml([p.qos_profile for p in pubs]))
+            except (ValueError, AttributeError, ImportError) as exc:
+                self.get_logger().warning(f"cannot record {topic} ({type_name}): {exc}")
+                self._subs[topic] = None
+                continue
+            stamped = has_header_first(type_name)
+            self._subs[topic] = self.create_subscription(
+                msg_class, topic, lambda data, t=topic, s=stamped: self._on_message(t, data, s),
+                subscription_qos(pubs), raw=True)
+            self.get_logger().info(f"recording {topic} [{type_name}]")
+
+    def _on_message(self, topic: str, data: bytes, stamped: bool) -> None:
+        if self.writer is None or self.failed:
+            return
+        now = time.time_ns()
+        try:
+            self.writer.write(topic, data, now, cdr_header_stamp_ns(data) if stamped else None)
+        except OSError as exc:  # e.g. ENOSPC: stop writing, keep the node up and say why
+            self._fail(f"writing {self.writer.path} failed: {exc}")
+
+    def _flush(self) -> None:
+        if self.writer is not None and not self.failed:
+            try:
+                self.writer.flush()
+            except OSError as exc:
+                self._fail(f"writing {self.writer.path} failed: {exc}")
+
+    @property
+    def subscribed_topics(self) -> list:
+        return [t for t, s in self._subs.items() if s is not None]
+
+    def close(self) -> None:
+        if self.writer is not None and not self.writer.closed:
+            try:
+                self.writer.close()
+                self.get_logger().info(f"closed {self.writer.path} ({self.writer.count} messages)")
+            except OSError as exc:
+                self.get_logger().error(f"closing {self.writer.path} failed: {exc}")
+
+
+def main(argv=None) -> int:
+    argv = parse_cli("recorder_node", "Records SOOC planner / simulator topics into one .mcap "
+                     "(rosbag2 layout).", argv)
+    return spin_node(RecorderNode, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,113 @@
+"""`sooc replay`: publish a recorded .mcap on its topics with the recorded QoS and timing."""
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from typing import Optional, Sequence
+
+from rclpy.node import Node
+
+from ..bag.qos import replay_profile
+from .recorder import get_message
+
+NODE_NAME = "sooc_replay"
+
+
+class ReplayNode(Node):
+    """Publishes every message of the bag (optionally only some topics) at `rate` x real time."""
+
+    def __init__(self, path: str, rate: float = 1.0, topics: Optional[Sequence[str]] = None,
+                 loop: bool = False, start_paused: bool = False) -> None:
+        super().__init__(NODE_NAME)
+        if not rate > 0:
+            raise ValueError(f"--rate must be > 0, got {rate}")
+        from mcap.reader import make_reader
+
+        self.path, self.rate, self.loop = path, float(rate), loop
+        self.topics = set(topics) if topics else None
+        self._resume = threading.Event()
+        if not start_paused:
+            self._resume.set()
+        with open(path, "rb") as f:
+            summary = make_reader(f).get_summary()
+        if summary is None:
+            raise ValueError(f"{path} has no summary (truncated?): run `sooc bag repair` first")
+        self.publishers_by_channel = {}
+        for cid, ch in summary.channels.items():
+            if self.topics is not None and ch.topic not in self.topics:
+                continue
+            schema = summary.schemas[ch.schema_id]
+            msg_class = get_message(schema.name)
+            qos = replay_profile(ch.metadata.get("offered_qos_profiles", ""))
+            self.publishers_by_channel[cid] = self.create_publisher(msg_class, ch.topic, qos)
+        if self.topics is not None:
+            missing = self.topics - {p.topic_name for p in self.publishers_by_channel.values()}
+            if missing:
+                raise ValueError(f"topics not in {path}: {sorted(missing)}")
+        from std_srvs.srv import Trigger
+
+        self.create_service(Trigger, "~/resume", self._on_resume)
+        self.published = 0
+        self.done = threading.Event()
+
+    def _on_resume(self, request, response):
+        self._resume.set()
+        response.success, response.message = True, "playing"
+        return response
+
+    def resume(self) -> None:
+        self._resume.set()
+
+    def play(self, delay: float = 0.5) -> int:
+        """Blocking: wait for resume, then publish with the recorded relative timing."""
+        from mcap.reader import make_reader
+
+        time.sleep(delay)  # let subscribers match the new publishers
+        self._resume.wait()
+        while True:
+            with open(self.path, "rb") as f:
+                first, wall0 = None, time.monotonic()
+                for _, channel, message in make_reader(f).iter_messages(log_time_order=True):
+                    pub = self.publishers_by_channel.get(channel.id)
+                    if pub is None:
+                        continue
+                    if first is None:
+                        first = message.log_time
+                    due = wall0 + (message.log_time - first) * 1e-9 / self.rate
+                    wait = due - time.monotonic()
+                    if wait > 0:
+                        time.sleep(wait)
+                    pub.publish(message.data)
+                    self.published += 1
+            if not self.loop:
+                break
+        self.done.set()
+        return self.published
+
+
+def run(path: str, rate: float, topics, loop: bool, start_paused: bool) -> int:
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    rclpy.init()
+    node = ReplayNode(path, rate, topics, loop, start_paused)
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    spin = threading.Thread(target=ex.spin, daemon=True)
+    spin.start()
+    try:
+        if start_paused:
+            print("paused: press Enter (or call the ~/resume service) to play", file=sys.stderr)
+            if sys.stdin and sys.stdin.isatty():
+                threading.Thread(target=lambda: (sys.stdin.readline(), node.resume()), daemon=True).start()
+        n = node.play()
+        print(f"published {n} messages from {path}")
+        time.sleep(0.5)  # let the last messages leave before the publishers go away
+    except KeyboardInterrupt:
+        pass
+    finally:
+        ex.shutdown(timeout_sec=1.0)
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
