@@ -103,7 +103,8 @@ def run_demo(args: argparse.Namespace) -> int:
     pub = node.create_publisher(JointState, "initial_state", qos_reliable(10))
     ex = SingleThreadedExecutor()
     ex.add_node(node)
-    threading.Thread(target=ex.spin, daemon=True).start()
+    spin = threading.Thread(target=ex.spin, daemon=True)
+    spin.start()
     try:
         planner = _Proc("planner_node", params, out / "planner.log")
         sim = _Proc("plant_simulator_node", params, out / "simulator.log")
@@ -146,6 +147,7 @@ def run_demo(args: argparse.Namespace) -> int:
         for pr in reversed(procs):
             pr.stop()
         ex.shutdown(timeout_sec=1.0)
+        spin.join(timeout=2.0)
         node.destroy_node()
         rclpy.try_shutdown()
     print("[demo] analysing the bag ...", flush=True)

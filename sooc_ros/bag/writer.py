@@ -108,6 +108,12 @@ class BagWriter:
         self.bytes += len(data)
         self._dirty = True
 
+    def write_message(self, topic: str, msg, log_time_ns: int, publish_time_ns: Optional[int] = None) -> None:
+        """Serialize an rclpy message (serialize_message, trimmed to its exact CDR length) and write it."""
+        from .cdr import serialize
+
+        self.write(topic, serialize(msg), log_time_ns, publish_time_ns)
+
     def flush(self) -> None:
         """Complete the chunk in progress so it is on disk."""
         if self._dirty and not self.closed:

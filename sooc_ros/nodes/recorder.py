@@ -1,13 +1,16 @@
 """recorder_node (node name sooc_recorder): records topics into one rosbag2-compatible .mcap.
 
 Topics are subscribed as their publishers appear (type and QoS taken from the graph, as rosbag2
-does), with raw=True so the CDR bytes are stored untouched. Guarantee: every received message is
+does), with raw=True so the CDR bytes are stored untouched. The subscriptions live on an internal
+node `<name>_io` that no executor spins: one thread takes messages straight from them (the
+executor's per-callback overhead would cap the rate at a few thousand messages per second). Guarantee: every received message is
 written; after SIGKILL everything up to the last completed chunk is on disk (a chunk completes when
 it reaches chunk_size bytes or flush_interval seconds have passed), and `sooc bag repair` rebuilds
 the summary. SIGINT / SIGTERM close the file cleanly.
 """
 from __future__ import annotations
 
+import threading
 import time
 from typing import Optional
 
@@ -49,11 +52,14 @@ def get_message(type_name: str):
 
 
 def subscription_qos(publishers) -> QoSProfile:
-    """Compatible with every publisher: transient local only if all offer it, reliable likewise."""
+    """Compatible with every publisher: transient local only if all offer it, reliable likewise.
+
+    KEEP_ALL: a reliable reader acknowledges only what it has stored, so a fast burst is held
+    back by flow control instead of being overwritten in a bounded reader history."""
     durable = bool(publishers) and all(p.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
                                        for p in publishers)
     reliable = all(p.qos_profile.reliability == ReliabilityPolicy.RELIABLE for p in publishers)
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
+    return QoSProfile(history=HistoryPolicy.KEEP_ALL, depth=1000,
                       reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL if durable else DurabilityPolicy.VOLATILE)
 
@@ -67,6 +73,9 @@ class RecorderNode(Node):
         self.writer: Optional[BagWriter] = None
         self.failed: Optional[str] = None
         self._subs = {}
+        self._lock = threading.Lock()
+        self._io = Node(f"{self.get_name()}_io", namespace=self.get_namespace(), context=self.context,
+                        start_parameter_services=False)
         self._wanted = [self.resolve_topic_name(t) for t in self.get_parameter("topics").value]
         try:
             self.writer = BagWriter(self.get_parameter("output").value,
@@ -78,6 +87,9 @@ class RecorderNode(Node):
         self.create_timer(float(self.get_parameter("flush_interval").value), self._flush)
         self._discover()
         self._status("OK" if self.failed is None else "ERROR", self.failed or "recording")
+        self._stop = threading.Event()
+        self._taker = threading.Thread(target=self._take_loop, name="sooc_recorder_io", daemon=True)
+        self._taker.start()
 
     def _status(self, level: str, message: str) -> None:
         values = {"output": self.get_parameter("output").value,
@@ -108,33 +120,65 @@ class RecorderNode(Node):
                 self.get_logger().warning(f"cannot record {topic} ({type_name}): {exc}")
                 self._subs[topic] = None
                 continue
-            stamped = has_header_first(type_name)
-            self._subs[topic] = self.create_subscription(
-                msg_class, topic, lambda data, t=topic, s=stamped: self._on_message(t, data, s),
-                subscription_qos(pubs), raw=True)
+            sub = self._io.create_subscription(msg_class, topic, lambda _: None,
+                                               subscription_qos(pubs), raw=True)
+            with self._lock:
+                self._subs[topic] = (sub, has_header_first(type_name))
             self.get_logger().info(f"recording {topic} [{type_name}]")
 
-    def _on_message(self, topic: str, data: bytes, stamped: bool) -> None:
-        if self.writer is None or self.failed:
-            return
-        now = time.time_ns()
-        try:
-            self.writer.write(topic, data, now, cdr_header_stamp_ns(data) if stamped else None)
-        except OSError as exc:  # e.g. ENOSPC: stop writing, keep the node up and say why
-            self._fail(f"writing {self.writer.path} failed: {exc}")
+    def _drain(self) -> int:
+        """Take and write every message waiting in the subscriptions; returns how many."""
+        n = 0
+        with self._lock:
+            subs = [(t, s) for t, s in self._subs.items() if s is not None]
+        for topic, (sub, stamped) in subs:
+            while True:
+                with sub.handle:
+                    got = sub.handle.take_message(sub.msg_type, True)
+                if got is None:
+                    break
+                data = got[0]
+                n += 1
+                if self.writer is None or self.failed:
+                    continue
+                with self._lock:
+                    try:
+                        self.writer.write(topic, data, time.time_ns(),
+                                          cdr_header_stamp_ns(data) if stamped else None)
+                    except OSError as exc:  # e.g. ENOSPC: stop writing, keep the node up, say why
+                        self._fail(f"writing {self.writer.path} failed: {exc}")
+        return n
+
+    def _take_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                if self._drain() == 0:
+                    time.sleep(0.0005)
+            except Exception as exc:  # noqa: BLE001 - e.g. shutdown racing a take
+                if not self._stop.is_set():
+                    self.get_logger().error(f"recording loop: {exc}")
+                    time.sleep(0.01)
 
     def _flush(self) -> None:
         if self.writer is not None and not self.failed:
-            try:
-                self.writer.flush()
-            except OSError as exc:
-                self._fail(f"writing {self.writer.path} failed: {exc}")
+            with self._lock:
+                try:
+                    self.writer.flush()
+                except OSError as exc:
+                    self._fail(f"writing {self.writer.path} failed: {exc}")
 
     @property
     def subscribed_topics(self) -> list:
         return [t for t, s in self._subs.items() if s is not None]
 
     def close(self) -> None:
+        self._stop.set()
+        self._taker.join(timeout=2.0)
+        try:
+            self._drain()  # what DDS already delivered is "received": write it too
+        except Exception:  # noqa: BLE001
+            pass
+        self._io.destroy_node()
         if self.writer is not None and not self.writer.closed:
             try:
                 self.writer.close()

@@ -108,6 +108,7 @@ def run(path: str, rate: float, topics, loop: bool, start_paused: bool) -> int:
         pass
     finally:
         ex.shutdown(timeout_sec=1.0)
+        spin.join(timeout=2.0)  # a thread still waiting at shutdown aborts the process
         node.destroy_node()
         rclpy.try_shutdown()
     return 0

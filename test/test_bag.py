@@ -1,0 +1,282 @@
+"""Recording, repair, replay and analysis: checked with independent readers (rosbags, mcap_ros2)."""
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PointStamped
+from rclpy.serialization import deserialize_message, serialize_message
+from rosutil import Client, start_executable, stop
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+from trajectory_msgs.msg import JointTrajectory
+
+from sooc_ros.bag.qos import offered_qos_yaml
+from sooc_ros.bag.repair import repair
+from sooc_ros.bag.writer import BagWriter
+from sooc_ros.nodes import conversions as C
+from sooc_ros.nodes.planner import qos_latched, qos_reliable
+
+
+def sample_messages():
+    """One message of every type the package records, with distinctive values."""
+    js = JointState(name=["shoulder", "elbow"], position=[0.1, 2.5], velocity=[0.3, -0.4])
+    js.header.stamp = Time(sec=11, nanosec=22)
+    cov = C.covariance_series(np.arange(2 * 16, dtype=float).reshape(2, 4, 4) * 0.5, (11, 22))
+    pt = PointStamped()
+    pt.header.stamp, pt.header.frame_id = Time(sec=3, nanosec=4), "shoulder"
+    pt.point.x, pt.point.y = 0.01, 0.4
+    traj = C.trajectory(["a", "b"], np.array([0.0, 0.1]), np.array([[1.0, 2.0], [3.0, 4.0]]), (5, 6),
+                        velocities=np.array([[0.5, 0.6], [0.7, 0.8]]), frame_id="trial_3")
+    st = C.diagnostic("sooc_planner: plan", "WARN", "superseded", {"request_stamp": "5.000000006", "x": 1.5})
+    arr = DiagnosticArray(status=[st])
+    arr.header.stamp = Time(sec=9, nanosec=1)
+    return {"/initial_state": js, "/predicted_covariance": cov, "/target": pt,
+            "/muscle_commands": traj, "/plan_status": st, "/diagnostics": arr}
+
+
+def _type(msg) -> str:
+    return f"{type(msg).__module__.split('.')[0]}/msg/{type(msg).__name__}"
+
+
+def _qos():
+    return offered_qos_yaml([qos_latched(1)])
+
+
+@pytest.fixture
+def bag_with_every_type(tmp_path):
+    path = tmp_path / "all.mcap"
+    w = BagWriter(path)
+    msgs = sample_messages()
+    for i, (topic, msg) in enumerate(msgs.items()):
+        w.add_topic(topic, _type(msg), _qos())
+        w.write_message(topic, msg, 1_000_000_000 + i)
+    w.close()
+    return path, msgs
+
+
+def _equal(ours, theirs, path=""):
+    """Field-by-field comparison of an rclpy message with a decoded one (rosbags / mcap_ros2)."""
+    if hasattr(ours, "get_fields_and_field_types"):
+        for f in ours.get_fields_and_field_types():
+            _equal(getattr(ours, f), getattr(theirs, f), f"{path}.{f}")
+    elif isinstance(ours, (list, tuple)) or hasattr(ours, "tolist"):
+        ours = list(ours)
+        theirs = list(theirs)
+        assert len(ours) == len(theirs), path
+        for i, (a, b) in enumerate(zip(ours, theirs)):
+            _equal(a, b, f"{path}[{i}]")
+    elif isinstance(ours, bytes):
+        assert bytes(ours) == bytes(theirs) if not isinstance(theirs, int) else ours[0] == theirs, path
+    else:
+        assert ours == theirs, f"{path}: {ours!r} != {theirs!r}"
+
+
+def test_trimmed_serialization_is_the_same_message():
+    from sooc_ros.bag.cdr import serialize
+
+    for msg in sample_messages().values():
+        data = serialize(msg)
+        assert len(data) <= len(serialize_message(msg))
+        assert deserialize_message(data, type(msg)) == msg
+        with pytest.raises(ValueError, match="truncated"):
+            from sooc_ros.bag.cdr import cdr_length
+
+            cdr_length(data[:-4], _type(msg))
+
+
+def test_every_type_round_trips_with_rosbags(bag_with_every_type):
+    from rosbags.highlevel import AnyReader
+
+    path, msgs = bag_with_every_type
+    with AnyReader([path]) as reader:
+        seen = {}
+        for conn, _, raw in reader.messages(connections=reader.connections):
+            seen[conn.topic] = reader.deserialize(raw, conn.msgtype)
+    assert set(seen) == set(msgs)
+    for topic, msg in msgs.items():
+        _equal(msg, seen[topic], topic)
+
+
+def test_every_type_round_trips_with_mcap_ros2(bag_with_every_type):
+    from mcap_ros2.reader import read_ros2_messages
+
+    path, msgs = bag_with_every_type
+    seen = {m.channel.topic: m for m in read_ros2_messages(str(path))}
+    assert set(seen) == set(msgs)
+    for topic, msg in msgs.items():
+        _equal(msg, seen[topic].ros_msg, topic)
+        assert seen[topic].channel.message_encoding == "cdr"
+        assert seen[topic].schema.encoding == "ros2msg"
+        q = yaml.safe_load(seen[topic].channel.metadata["offered_qos_profiles"])
+        assert q[0]["durability"] == "transient_local" and q[0]["reliability"] == "reliable"
+
+
+def test_file_layout_is_rosbag2s(bag_with_every_type):
+    from mcap.reader import make_reader
+
+    path, _ = bag_with_every_type
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        assert reader.get_header().profile == "ros2"
+        summary = reader.get_summary()
+    assert summary.statistics.message_count == 6
+    assert summary.chunk_indexes and all(c.compression == "zstd" for c in summary.chunk_indexes)
+    assert all(c.message_index_offsets for c in summary.chunk_indexes)
+    schema = next(s for s in summary.schemas.values() if s.name == "trajectory_msgs/msg/JointTrajectory")
+    text = schema.data.decode()
+    assert "=" * 80 + "\nMSG: trajectory_msgs/JointTrajectoryPoint\n" in text
+    assert "MSG: std_msgs/Header" in text and "MSG: builtin_interfaces/Duration" in text
+
+
+def test_recorder_node_records_everything_and_closes_on_sigterm(tmp_path):
+    bag = tmp_path / "rec.mcap"
+    params = tmp_path / "r.yaml"
+    params.write_text(yaml.safe_dump({"/**/sooc_recorder": {"ros__parameters": {
+        "output": str(bag), "topics": ["initial_state", "plan_status"]}}}))
+    client = Client("rec_test")
+    pub = client.node.create_publisher(JointState, "/recns/initial_state", qos_reliable(1000))
+    pub_st = client.node.create_publisher(DiagnosticStatus, "/recns/plan_status", qos_latched(10))
+    pub_st.publish(C.diagnostic("x", "OK", "latched before the recorder started", {}))
+    proc = start_executable("recorder_node", params, ros_args=["-r", "__ns:=/recns"])
+    try:
+        assert client.wait_for(lambda: pub.get_subscription_count() >= 1, 30)
+        n = 2000
+        for i in range(n):
+            m = JointState(name=["shoulder"], position=[float(i)])
+            m.header.stamp = Time(sec=100 + i, nanosec=7)
+            pub.publish(m)
+            if i % 200 == 0:
+                time.sleep(0.01)
+        time.sleep(1.5)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        out = proc.communicate(timeout=10)[0]
+        client.close()
+    assert proc.returncode == 0 and "Traceback" not in out, out
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([bag]) as reader:
+        got = {}
+        for conn, t, raw in reader.messages(connections=reader.connections):
+            got.setdefault(conn.topic, []).append(reader.deserialize(raw, conn.msgtype))
+    positions = [m.position[0] for m in got["/recns/initial_state"]]
+    assert positions == [float(i) for i in range(n)]  # nothing lost, in order
+    assert got["/recns/plan_status"][0].message == "latched before the recorder started"
+    from mcap.reader import make_reader
+
+    with open(bag, "rb") as f:
+        msgs = list(make_reader(f).iter_messages(topics=["/recns/initial_state"]))
+    assert msgs[5][2].publish_time == (105 * 10**9 + 7)  # header stamp
+
+
+def test_sigkill_then_repair_recovers_completed_chunks(tmp_path):
+    bag = tmp_path / "killed.mcap"
+    params = tmp_path / "r.yaml"
+    params.write_text(yaml.safe_dump({"/**/sooc_recorder": {"ros__parameters": {
+        "output": str(bag), "topics": ["initial_state"], "chunk_size": 4096, "flush_interval": 0.2}}}))
+    client = Client("kill_test")
+    pub = client.node.create_publisher(JointState, "/killns/initial_state", qos_reliable(1000))
+    proc = start_executable("recorder_node", params, ros_args=["-r", "__ns:=/killns"])
+    n = 1500
+    try:
+        assert client.wait_for(lambda: pub.get_subscription_count() >= 1, 30)
+        for i in range(n):
+            pub.publish(JointState(name=["q"], position=[float(i)]))
+            if i % 100 == 0:
+                time.sleep(0.01)
+        time.sleep(1.0)  # > flush_interval: every message is in a completed chunk
+        for i in range(n, n + 30):  # these may still sit in the open chunk
+            pub.publish(JointState(name=["q"], position=[float(i)]))
+        time.sleep(0.05)
+    finally:
+        proc.kill()
+        proc.wait()
+        client.close()
+    fixed = tmp_path / "fixed.mcap"
+    res = repair(bag, fixed)
+    assert res["truncated"]
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([fixed]) as reader:
+        pos = [reader.deserialize(raw, c.msgtype).position[0]
+               for c, _, raw in reader.messages(connections=reader.connections)]
+    assert pos[:n] == [float(i) for i in range(n)]
+    assert res["messages"] == len(pos) >= n
+    # the CLI does the same
+    r = subprocess.run([str(Path(sys.prefix) / "bin" / "sooc"), "bag", "repair", str(bag),
+                        str(tmp_path / "fixed2.mcap")], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and '"messages"' in r.stdout
+
+
+def test_recorder_unwritable_path_is_a_clear_error_node_alive(tmp_path):
+    params = tmp_path / "r.yaml"
+    params.write_text(yaml.safe_dump({"/**/sooc_recorder": {"ros__parameters": {
+        "output": "/proc/nonexistent/dir/x.mcap"}}}))
+    client = Client("unwritable_test")
+    client.subscribe(DiagnosticStatus, "/badrec/recorder/status", qos_latched(10))
+    proc = start_executable("recorder_node", params, ros_args=["-r", "__ns:=/badrec"])
+    try:
+        assert client.wait_for(lambda: bool(client.messages("/badrec/recorder/status")), 30)
+        st = client.messages("/badrec/recorder/status")[-1]
+        assert st.level == DiagnosticStatus.ERROR and "cannot open" in st.message
+        assert proc.poll() is None  # still alive
+    finally:
+        out = stop(proc)
+        client.close()
+    assert "Traceback" not in out
+
+
+def _timed_bag(path, n=6, gap_ns=200_000_000):
+    w = BagWriter(path)
+    w.add_topic("/replay_ns/initial_state", "sensor_msgs/msg/JointState", offered_qos_yaml([qos_reliable(10)]))
+    w.add_topic("/replay_ns/plan_status", "diagnostic_msgs/msg/DiagnosticStatus", offered_qos_yaml([qos_latched(10)]))
+    w.write_message("/replay_ns/plan_status", C.diagnostic("x", "OK", "latched", {}), 10**9)
+    for i in range(n):
+        m = JointState(name=["q"], position=[float(i)])
+        w.write_message("/replay_ns/initial_state", m, 10**9 + (i + 1) * gap_ns)
+    w.close()
+
+
+def test_replay_timing_and_qos(tmp_path):
+    bag = tmp_path / "timed.mcap"
+    _timed_bag(bag)
+    client = Client("replay_test")
+    arrivals = []
+    client.node.create_subscription(JointState, "/replay_ns/initial_state",
+                                    lambda m: arrivals.append((time.monotonic(), m.position[0])), qos_reliable(10))
+    proc = subprocess.Popen([str(Path(sys.prefix) / "bin" / "sooc"), "replay", str(bag), "--rate", "2"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        out = proc.communicate(timeout=60)[0]
+        assert proc.returncode == 0, out
+        assert [p for _, p in arrivals] == [float(i) for i in range(6)]
+        gaps = np.diff([t for t, _ in arrivals])
+        np.testing.assert_allclose(gaps, 0.1, atol=0.04)  # 200 ms recorded, rate 2
+    finally:
+        client.close()
+
+
+def test_replay_keeps_transient_local(tmp_path):
+    bag = tmp_path / "timed.mcap"
+    _timed_bag(bag, n=1)
+    proc = subprocess.Popen([str(Path(sys.prefix) / "bin" / "sooc"), "replay", str(bag), "--loop",
+                             "--topics", "/replay_ns/plan_status"], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    client = Client("late_replay")
+    try:
+        time.sleep(2.0)  # join after it was published
+        client.subscribe(DiagnosticStatus, "/replay_ns/plan_status", qos_latched(10))
+        assert client.wait_for(lambda: bool(client.messages("/replay_ns/plan_status")), 10)
+        assert client.messages("/replay_ns/plan_status")[0].message == "latched"
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.communicate(timeout=10)
+        client.close()

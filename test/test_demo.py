@@ -1,0 +1,69 @@
+"""The demo end to end at a small size, and the analysis against the core Monte Carlo."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sooc_ros.analysis.bagdata import read_bag
+from sooc_ros.core import Plan, monte_carlo
+from sooc_ros.models.tasks import load_arm
+
+TRIALS = 30
+
+
+@pytest.fixture(scope="module")
+def demo_out(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo")
+    r = subprocess.run([str(Path(sys.prefix) / "bin" / "sooc"), "demo", "--N", "20", "--trials",
+                        str(TRIALS), "--seed", "4", "--out", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    return out, r.stdout
+
+
+def test_demo_writes_bag_report_and_figure(demo_out):
+    out, stdout = demo_out
+    assert "hit rate" in stdout and "end-point std" in stdout
+    report = json.loads((out / "report.json").read_text())
+    assert len(report["plans"]) == 1
+    plan = report["plans"][0]
+    for key in ("stamp", "solve_time_s", "trials", "endpoint_std_pred_m", "endpoint_std_mc_m", "hit_rate"):
+        assert key in plan, key
+    assert plan["trials"] == TRIALS and 0.0 <= plan["hit_rate"] <= 1.0
+    assert Path(plan["figure"]).is_file() and (out / "report.md").is_file()
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([out / "run.mcap"]) as reader:
+        topics = {c.topic for c in reader.connections}
+        n = sum(1 for _ in reader.messages(connections=reader.connections))
+    assert {"/initial_state", "/muscle_commands", "/predicted_mean", "/predicted_covariance",
+            "/plan_status", "/simulated/trial", "/simulated/summary"} <= topics
+    assert n >= TRIALS + 5
+
+
+def test_analysis_equals_core_monte_carlo_for_same_seed(demo_out):
+    out, _ = demo_out
+    report = json.loads((out / "report.json").read_text())["plans"][0]
+    (rec,) = read_bag(out / "run.mcap")
+    arm = load_arm("arm6.yaml")
+    plan = Plan(t=rec.t, u=rec.u, mean=rec.mean, cov=rec.cov, cost=0.0, cost_terms={}, success=True,
+                status="", iterations=0, solve_time=0.0)
+    mc = monte_carlo(arm.system(), plan, samples=TRIALS, dt=1e-3, seed=4)
+    ends = arm.hand_np(mc.paths[:, -1, :2])
+    np.testing.assert_allclose(report["endpoint_std_mc_m"], ends.std(0, ddof=1), rtol=1e-9)
+    target = np.array(report["target_m"])
+    hit = np.mean(np.linalg.norm(ends - target, axis=1) <= report["hit_radius_m"])
+    assert report["hit_rate"] == pytest.approx(hit)
+    pred = np.sqrt(np.diag(arm.hand_covariance(rec.mean[-1, :2], rec.cov[-1][:2, :2])))
+    np.testing.assert_allclose(report["endpoint_std_pred_m"], pred, rtol=1e-12)
+
+
+def test_sooc_analyze_cli_on_the_demo_bag(demo_out, tmp_path):
+    out, _ = demo_out
+    r = subprocess.run([str(Path(sys.prefix) / "bin" / "sooc"), "analyze", str(out / "run.mcap"),
+                        "--out", str(tmp_path)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert json.loads((tmp_path / "report.json").read_text())["plans"][0]["trials"] == TRIALS
