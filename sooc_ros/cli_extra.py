@@ -57,7 +57,32 @@ def _info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _reproduce(args: argparse.Namespace) -> int:
+    from .analysis.reproduce import reproduce
+
+    kw = {"samples": args.samples, "seed": args.seed}
+    if args.g:
+        kw["gs"] = args.g
+    if args.qvar:
+        kw["qvars"] = args.qvar
+    s = reproduce(args.figure, args.out, **kw)
+    for key in ("fig1", "fig2", "fig3"):
+        if key in s:
+            print(f"{key}: {s[key]['figure']}")
+    print(f"summary: {args.out}/summary.json")
+    return 0
+
+
 def register(sub) -> None:
+    p = sub.add_parser("reproduce", help="reproduce the paper's Figs. 1-3 (PNG + summary.json)")
+    p.add_argument("figure", choices=["fig1", "fig2", "fig3", "all"])
+    p.add_argument("--out", required=True)
+    p.add_argument("--g", type=float, nargs="+", help="fig1 noise levels (default 0 0.25 0.5 0.75 1)")
+    p.add_argument("--qvar", type=float, nargs="+", help="fig3 variance weights (default 0 1e4)")
+    p.add_argument("--samples", type=int, default=100, help="Monte Carlo size (default 100)")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=_reproduce)
+
     p = sub.add_parser("demo", help="the main job: planner, simulator and recorder over DDS, then analysis")
     p.add_argument("--qvar", type=float, default=1e4, help="variance weight q_var (default 1e4)")
     p.add_argument("--trials", type=int, default=100, help="simulated trials (default 100)")

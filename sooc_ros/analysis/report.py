@@ -10,6 +10,7 @@ import numpy as np
 from ..core.montecarlo import compare, sample_statistics
 from ..models import arm6
 from ..models.tasks import load_arm
+from . import figures as F
 from .bagdata import RecordedPlan, read_bag
 
 REPORT_KEYS = ("stamp", "solve_time_s", "trials", "endpoint_std_pred_m", "endpoint_std_mc_m",
@@ -44,63 +45,14 @@ def plan_metrics(arm: arm6.Arm6, p: RecordedPlan, hit_radius: float) -> dict:
     return out
 
 
-def _ellipse(ax, center, cov, color, nsig=2.0):
-    w, V = np.linalg.eigh(0.5 * (cov + cov.T))
-    w = np.sqrt(np.clip(w, 0, None)) * nsig
-    th = np.linspace(0, 2 * np.pi, 60)
-    pts = center[:, None] + V @ (w[:, None] * np.vstack([np.cos(th), np.sin(th)]))
-    ax.plot(pts[0], pts[1], color=color, lw=0.8)
-
-
 def plan_figure(arm: arm6.Arm6, p: RecordedPlan, metrics: dict, path: Path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = F.pyplot()
     fig, axes = plt.subplots(2, 2, figsize=(11, 8.5))
-    ax_path, ax_speed, ax_u, ax_var = axes.ravel()
-    t = p.t
-    if p.trials:
-        paths = p.paths
-        for x in paths:
-            h = arm.hand_np(x[:, :2])
-            ax_path.plot(h[:, 0], h[:, 1], color="0.6", lw=0.4, alpha=0.5)
-            ax_speed.plot(t, np.linalg.norm(arm.hand_velocity_np(x), axis=1), color="0.6", lw=0.4, alpha=0.5)
-        mc_mean, mc_cov = sample_statistics(paths)
-        hm = arm.hand_np(mc_mean[:, :2])
-        ax_path.plot(hm[:, 0], hm[:, 1], "k", lw=2, label="Monte Carlo mean")
-        ax_speed.plot(t, np.mean([np.linalg.norm(arm.hand_velocity_np(x), axis=1) for x in paths], 0),
-                      "k", lw=2, label="Monte Carlo mean")
-        for i, name in enumerate(("shoulder", "elbow")):
-            ax_var.plot(t, mc_cov[:, i, i], "k" if i == 0 else "k--", label=f"MC var {name}")
-    if p.mean is not None:
-        hp = arm.hand_np(p.mean[:, :2])
-        ax_path.plot(hp[:, 0], hp[:, 1], "r", lw=1.5, label="predicted mean")
-        ax_speed.plot(t, np.linalg.norm(arm.hand_velocity_np(p.mean), axis=1), "r", lw=1.5,
-                      label="predicted")
-        if p.cov is not None:
-            for k in range(0, len(t), max(1, len(t) // 10)):
-                _ellipse(ax_path, hp[k], arm.hand_covariance(p.mean[k, :2], p.cov[k][:2, :2]), "r")
-            _ellipse(ax_path, hp[-1], arm.hand_covariance(p.mean[-1, :2], p.cov[-1][:2, :2]), "r")
-            for i, name in enumerate(("shoulder", "elbow")):
-                ax_var.plot(t, p.cov[:, i, i], "r" if i == 0 else "r--", label=f"predicted var {name}")
-    if "target_m" in metrics:
-        tg = metrics["target_m"]
-        r = metrics["hit_radius_m"]
-        th = np.linspace(0, 2 * np.pi, 60)
-        ax_path.plot(tg[0] + r * np.cos(th), tg[1] + r * np.sin(th), "b", lw=1.5, label=f"target ({r * 1000:.0f} mm)")
-    ax_path.set(xlabel="x (m)", ylabel="y (m)", title="hand paths (2-sigma ellipses)")
-    ax_path.axis("equal")
-    ax_path.legend(fontsize=7, loc="best")
-    ax_speed.set(xlabel="t (s)", ylabel="hand speed (m/s)", title="speed profiles")
-    ax_speed.legend(fontsize=7)
-    for j, name in enumerate(p.muscle_names):
-        ax_u.step(t, np.append(p.u[:, j], p.u[-1, j]), where="post", label=name)
-    ax_u.set(xlabel="t (s)", ylabel="activation", title="open-loop controls")
-    ax_u.legend(fontsize=7)
-    ax_var.set(xlabel="t (s)", ylabel="joint-angle variance (rad^2)", title="predicted vs Monte Carlo variance")
-    ax_var.legend(fontsize=7)
+    paths = p.paths if p.trials else None
+    F.hand_paths(axes[0, 0], arm, p.mean, p.cov, paths, metrics.get("target_m"), metrics["hit_radius_m"])
+    F.speed_profiles(axes[0, 1], arm, p.t, p.mean, paths)
+    F.controls(axes[1, 0], p.t, p.u, p.muscle_names)
+    F.variances(axes[1, 1], p.t, p.cov, paths)
     std = metrics.get("endpoint_std_mc_m")
     fig.suptitle(f"plan {metrics['stamp']}: {metrics['trials']} trials"
                  + (f", hit rate {metrics['hit_rate']:.2f}, end std MC {np.round(np.array(std) * 1e3, 1)} mm, "

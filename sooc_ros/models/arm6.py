@@ -89,7 +89,9 @@ class Arm6:
         self.p = params
         q, dq, u = ca.SX.sym("q", 2), ca.SX.sym("dq", 2), ca.SX.sym("u", 6)
         self._sym = (q, dq, u)
-        tau = self._torque(q, dq, u)
+        T = self._tension(q, dq, u)
+        tau = -ca.DM(self.p.A) @ T  # arm_model.md: tau = -A T
+        self.tension = ca.Function("T", [q, dq, u], [T])
         qdd = ca.solve(self._inertia(q), tau - self._coriolis(q, dq) @ dq)  # eq. 29
         self.forward_dynamics = ca.Function("qdd", [q, dq, u], [qdd])
         self.torque = ca.Function("tau", [q, dq, u], [tau])
@@ -118,14 +120,13 @@ class Arm6:
         h = self.p.M2 * self.p.L1 * self.p.Lg2 * ca.sin(q[1])
         return ca.vertcat(ca.horzcat(-2 * h * dq[1], -h * dq[1]), ca.horzcat(h * dq[0], 0))
 
-    # eq. 32-33 with the sign convention of arm_model.md: tau = -A T
-    def _torque(self, q, dq, u):
+    # eq. 33 with l - l_r(u) = (l_m - l_0) - A^T q - r u and l_dot = -A^T q_dot (arm_model.md)
+    def _tension(self, q, dq, u):
         p = self.p
         A = ca.DM(p.A)
         lr_minus_l = -ca.DM(p.lm_minus_l0) + A.T @ q + ca.DM(p.r) * u
         ldot = -A.T @ dq
-        T = (p.k0 + p.k * u) * lr_minus_l - (p.b0 + p.b * u) * ldot
-        return -A @ T
+        return (p.k0 + p.k * u) * lr_minus_l - (p.b0 + p.b * u) * ldot
 
     def _hand(self, q):
         p = self.p

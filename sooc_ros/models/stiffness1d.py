@@ -25,11 +25,38 @@ def system(g: float) -> StochasticSystem:
 
 
 def lqg_gain(t, q: float, q_f: float, T: float) -> np.ndarray:
-    """k(t) solving k' = q - k^2, k(T) = -q_f (eq. 22), closed form for 0 <= q_f < sqrt(q)."""
+    """k(t) solving k' = q - k^2, k(T) = -q_f (eq. 22), in closed form (q > 0, q_f >= 0).
+
+    q_f < sqrt(q): -sqrt(q) tanh(sqrt(q)(T - t) + atanh(q_f/sqrt(q))) (the paper's case);
+    q_f = sqrt(q): -sqrt(q); q_f > sqrt(q): -sqrt(q) coth(sqrt(q)(T - t) + acoth(q_f/sqrt(q))).
+    """
+    if not (q > 0 and q_f >= 0):
+        raise ValueError(f"lqg_gain needs q > 0 and q_f >= 0, got q={q}, q_f={q_f}")
     sq = np.sqrt(q)
-    if not (0 <= q_f < sq):
-        raise ValueError(f"closed form needs 0 <= q_f < sqrt(q), got q_f={q_f}, sqrt(q)={sq}")
-    return -sq * np.tanh(sq * (T - np.asarray(t, float)) + np.arctanh(q_f / sq))
+    s = sq * (T - np.asarray(t, float))
+    r = q_f / sq
+    if np.isclose(r, 1.0):
+        return np.full_like(s, -sq)
+    if r < 1:
+        return -sq * np.tanh(s + np.arctanh(r))
+    return -sq / np.tanh(s + np.arctanh(1.0 / r))
+
+
+def closed_loop_variance(t, k, g: float, P0: float = 0.0) -> np.ndarray:
+    """P(t) of dx = k(t) x dt + g dW (LQG closed loop) by RK4 on P' = 2kP + g^2; k on the grid t."""
+    t, k = np.asarray(t, float), np.asarray(k, float)
+    P = np.empty_like(t)
+    P[0] = P0
+    for i in range(len(t) - 1):
+        h, ka, kb = t[i + 1] - t[i], k[i], k[i + 1]
+        km = 0.5 * (ka + kb)
+        f = lambda p, kk: 2 * kk * p + g ** 2  # noqa: E731
+        k1 = f(P[i], ka)
+        k2 = f(P[i] + h / 2 * k1, km)
+        k3 = f(P[i] + h / 2 * k2, km)
+        k4 = f(P[i] + h * k3, kb)
+        P[i + 1] = P[i] + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return P
 
 
 @dataclass

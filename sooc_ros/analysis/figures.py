@@ -1,0 +1,82 @@
+"""Drawing helpers shared by `sooc analyze` and `sooc reproduce` (matplotlib, Agg)."""
+from __future__ import annotations
+
+from typing import Optional
+
+import numpy as np
+
+from ..core.montecarlo import sample_statistics
+from ..models import arm6
+
+
+def pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def ellipse(ax, center, cov, color, nsig: float = 2.0, lw: float = 0.8) -> None:
+    w, V = np.linalg.eigh(0.5 * (cov + cov.T))
+    w = np.sqrt(np.clip(w, 0, None)) * nsig
+    th = np.linspace(0, 2 * np.pi, 60)
+    pts = np.asarray(center)[:, None] + V @ (w[:, None] * np.vstack([np.cos(th), np.sin(th)]))
+    ax.plot(pts[0], pts[1], color=color, lw=lw)
+
+
+def hand_paths(ax, arm: arm6.Arm6, mean: Optional[np.ndarray], cov: Optional[np.ndarray],
+               paths: Optional[np.ndarray], target=None, radius: float = 0.01, title: str = "") -> None:
+    """Trials (grey), their mean (black), predicted mean (red) with 2-sigma ellipses, target (blue)."""
+    if paths is not None and len(paths):
+        for x in paths:
+            h = arm.hand_np(x[:, :2])
+            ax.plot(h[:, 0], h[:, 1], color="0.6", lw=0.4, alpha=0.5)
+        hm = arm.hand_np(sample_statistics(paths)[0][:, :2])
+        ax.plot(hm[:, 0], hm[:, 1], "k", lw=2, label="Monte Carlo mean")
+    if mean is not None:
+        hp = arm.hand_np(mean[:, :2])
+        ax.plot(hp[:, 0], hp[:, 1], "r", lw=1.5, label="predicted mean")
+        if cov is not None:
+            K = len(mean)
+            for k in sorted(set(range(0, K, max(1, K // 10))) | {K - 1}):
+                ellipse(ax, hp[k], arm.hand_covariance(mean[k, :2], cov[k][:2, :2]), "r")
+    if target is not None:
+        th = np.linspace(0, 2 * np.pi, 60)
+        ax.plot(target[0] + radius * np.cos(th), target[1] + radius * np.sin(th), "b", lw=1.5,
+                label=f"target ({radius * 1e3:.0f} mm)")
+    ax.set(xlabel="x (m)", ylabel="y (m)", title=title or "hand paths (2-sigma ellipses)")
+    ax.axis("equal")
+    ax.legend(fontsize=7, loc="lower right")
+
+
+def speed_profiles(ax, arm: arm6.Arm6, t: np.ndarray, mean: Optional[np.ndarray],
+                   paths: Optional[np.ndarray]) -> None:
+    if paths is not None and len(paths):
+        speeds = np.array([np.linalg.norm(arm.hand_velocity_np(x), axis=1) for x in paths])
+        for s in speeds:
+            ax.plot(t, s, color="0.6", lw=0.4, alpha=0.5)
+        ax.plot(t, speeds.mean(0), "k", lw=2, label="Monte Carlo mean")
+    if mean is not None:
+        ax.plot(t, np.linalg.norm(arm.hand_velocity_np(mean), axis=1), "r", lw=1.5, label="predicted")
+    ax.set(xlabel="t (s)", ylabel="hand speed (m/s)", title="speed profiles")
+    ax.legend(fontsize=7)
+
+
+def controls(ax, t: np.ndarray, u: np.ndarray, names) -> None:
+    for j, name in enumerate(names):
+        ax.step(t, np.append(u[:, j], u[-1, j]), where="post", label=name)
+    ax.set(xlabel="t (s)", ylabel="activation", title="open-loop controls")
+    ax.legend(fontsize=6)
+
+
+def variances(ax, t: np.ndarray, cov: Optional[np.ndarray], paths: Optional[np.ndarray]) -> None:
+    for i, name in enumerate(("shoulder", "elbow")):
+        style = "-" if i == 0 else "--"
+        if paths is not None and len(paths) > 1:
+            ax.plot(t, sample_statistics(paths)[1][:, i, i], "k" + style, label=f"MC var {name}")
+        if cov is not None:
+            ax.plot(t, cov[:, i, i], "r" + style, label=f"predicted var {name}")
+    ax.set(xlabel="t (s)", ylabel="joint-angle variance (rad^2)", title="predicted vs Monte Carlo variance")
+    ax.legend(fontsize=7)

@@ -1,0 +1,204 @@
+"""`sooc reproduce {fig1,fig2,fig3,all} --out DIR`: the paper's three examples, figures + summary.json."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+from tqdm import tqdm
+
+from ..core import Solver, monte_carlo, solve
+from ..models import arm6, spider, stiffness1d
+from ..models.tasks import load_task
+from . import figures as F
+
+FIG2_Q_SOOC = (10.0, 20.0, 40.0, 80.0)
+FIG2_Q_LQG = (1.0, 2.0, 4.0, 8.0)
+FIG2_G2 = (0.1, 0.2, 0.3, 0.4)
+FIG2_G2_FOR_Q_SWEEP = 0.2  # the caption does not give g for panel A
+FIG2_Q_FOR_G_SWEEP = 10.0  # nor q for panel B (LQG: 1)
+
+
+def fig1(out: Path, gs: Sequence[float], samples: int, seed: int, bar) -> dict:
+    """Drunken spider: optimal paths to both targets and cost per target against g."""
+    costs = {"right": [], "left": []}
+    plans = {}
+    for g in gs:
+        task = spider.SpiderTask(g=float(g))
+        for side in ("right", "left"):
+            p = solve(spider.problem(task, side))
+            if not p.success:
+                raise RuntimeError(f"spider g={g} {side}: {p.status}")
+            costs[side].append(p.cost)
+            plans[(g, side)] = (task, p)
+            bar.update(1)
+    chosen = ["right" if r < l else "left" for r, l in zip(costs["right"], costs["left"])]
+    plt = F.pyplot()
+    shown = [gs[0], gs[-1]]
+    fig, axes = plt.subplots(2, 3, figsize=(14, 8))
+    for row, g in enumerate(shown):
+        for col, side in enumerate(("left", "right")):
+            task, p = plans[(g, side)]
+            ax = axes[row, col]
+            X, Y = np.meshgrid(np.linspace(-2.3, 1.3, 300), np.linspace(-0.6, 0.6, 200))
+            phi = np.where(X <= 0, task.c, np.exp(-Y ** 2 / (2 * task.sigma ** 2)) / (task.sigma * np.sqrt(2 * np.pi)))
+            ax.pcolormesh(X, Y, np.minimum(phi, 3 * task.c), cmap="Blues", shading="auto")
+            mc = monte_carlo(spider.system(task, side), p, samples=samples, seed=seed)
+            for x in mc.paths[:3]:
+                ax.plot(x[:, 0], x[:, 1], color="0.4", lw=0.6)
+            ax.plot(mc.mean[:, 0], mc.mean[:, 1], "k", lw=1.2, ls="--", label="Monte Carlo mean")
+            ax.plot(p.mean[:, 0], p.mean[:, 1], "k", lw=2.2, label="predicted mean")
+            tgt = spider.TARGETS[side]
+            ax.plot(*tgt, "r*", ms=12)
+            bold = "  (chosen)" if chosen[list(gs).index(g)] == side else ""
+            ax.set(title=f"g = {g:g}, target {side} {tgt}: cost {p.cost:.3f}{bold}", xlabel="x", ylabel="y",
+                   xlim=(-2.3, 1.3), ylim=(-0.6, 0.6))
+            ax.legend(fontsize=7, loc="upper left")
+            bar.update(1)
+    ax = axes[0, 2]
+    ax.plot(gs, costs["right"], "o-", label="right (close, over the bridge)")
+    ax.plot(gs, costs["left"], "s-", label="left (far, around)")
+    ax.set(xlabel="noise g", ylabel="optimal cost", title="cost per target", yscale="log")
+    ax.legend(fontsize=8)
+    ax = axes[1, 2]
+    side = chosen[-1]
+    _, p = plans[(gs[-1], side)]
+    ax.step(p.t[:-1], p.u[:, 0], where="post", color="k", label="u")
+    ax.step(p.t[:-1], p.u[:, 1], where="post", color="0.6", label="v")
+    ax.set(xlabel="t", ylabel="control", title=f"controls, g = {gs[-1]:g} ({side})")
+    ax.legend(fontsize=8)
+    fig.suptitle("Fig. 1: drunken spider (c = 4, sigma = 0.01, T = 1)")
+    fig.tight_layout()
+    fig.savefig(out / "fig1.png", dpi=100)
+    plt.close(fig)
+    return {"g": [float(g) for g in gs], "cost_right": costs["right"], "cost_left": costs["left"],
+            "chosen": chosen, "figure": str(out / "fig1.png")}
+
+
+def _stiff(cost, q, g2, N=200, T=20.0):
+    task = stiffness1d.StiffnessTask(cost=cost, q=q, q_f=q, g=float(np.sqrt(g2)), T=T, N=N, m0=0.0, P0=0.0)
+    p = solve(stiffness1d.problem(task))
+    if not p.success:
+        raise RuntimeError(f"stiffness1d {cost} q={q} g2={g2}: {p.status}")
+    return p
+
+
+def fig2(out: Path, bar) -> dict:
+    """Open-loop stiffness (cost 27) against the LQG gain, for the q = q_f and g^2 sweeps."""
+    # cost (24) check against eq. (22)
+    t24 = stiffness1d.StiffnessTask()
+    p24 = solve(stiffness1d.problem(t24))
+    tm = p24.t[:-1] + 0.5 * (p24.t[1] - p24.t[0])
+    lqg_err = float(np.max(np.abs(p24.u[:, 0] - stiffness1d.lqg_gain(tm, t24.q, t24.q_f, t24.T))))
+    bar.update(1)
+    plt = F.pyplot()
+    fig, axes = plt.subplots(2, 4, figsize=(16, 7))
+    colors = ("k", "r", "g", "b")
+    runs = []
+    sweeps = [("q", [(q, FIG2_G2_FOR_Q_SWEEP) for q in FIG2_Q_SOOC], [(q, FIG2_G2_FOR_Q_SWEEP) for q in FIG2_Q_LQG]),
+              ("g2", [(FIG2_Q_FOR_G_SWEEP, g2) for g2 in FIG2_G2], [(1.0, g2) for g2 in FIG2_G2])]
+    for s, (label, sooc_cases, lqg_cases) in enumerate(sweeps):
+        ax_u, ax_x, ax_k, ax_lx = axes[0, 2 * s], axes[1, 2 * s], axes[0, 2 * s + 1], axes[1, 2 * s + 1]
+        for c, (q, g2) in zip(colors, sooc_cases):
+            p = _stiff("cost27", q, g2)
+            runs.append({"q": q, "q_f": q, "g2": g2, "u_mean_abs": float(np.mean(np.abs(p.u))),
+                         "cost": p.cost, "sweep": label})
+            sd = np.sqrt(np.clip(p.cov[:, 0, 0], 0, None))
+            ax_u.step(p.t[:-1], p.u[:, 0], where="post", color=c, label=f"q=q_f={q:g}, g²={g2:g}")
+            ax_x.plot(p.t, p.mean[:, 0], color=c)
+            ax_x.fill_between(p.t, p.mean[:, 0] - sd, p.mean[:, 0] + sd, color=c, alpha=0.15)
+            bar.update(1)
+        for c, (q, g2) in zip(colors, lqg_cases):
+            t = np.linspace(0, 20.0, 401)
+            k = stiffness1d.lqg_gain(t, q, q, 20.0)
+            sd = np.sqrt(stiffness1d.closed_loop_variance(t, k, np.sqrt(g2)))
+            ax_k.plot(t, k, color=c, label=f"q=q_f={q:g}, g²={g2:g}")
+            ax_lx.plot(t, 0 * t, color=c)
+            ax_lx.fill_between(t, -sd, sd, color=c, alpha=0.15)
+        ax_u.set(title=f"SOOC open-loop u ({label} sweep)", xlabel="t (s)", ylabel="u")
+        ax_k.set(title=f"LQG gain k ({label} sweep)", xlabel="t (s)", ylabel="k")
+        ax_x.set(title="SOOC displacement ± std", xlabel="t (s)", ylabel="x")
+        ax_lx.set(title="LQG displacement ± std", xlabel="t (s)", ylabel="x")
+        ax_u.legend(fontsize=7)
+        ax_k.legend(fontsize=7)
+    fig.suptitle("Fig. 2: SOOC (cost 27) vs LQG, P(0) = 0, m(0) = 0, T = 20 s")
+    fig.tight_layout()
+    fig.savefig(out / "fig2.png", dpi=100)
+    plt.close(fig)
+    return {"lqg_max_abs_error": lqg_err, "lqg_check": {"q": t24.q, "q_f": t24.q_f, "g": t24.g,
+                                                         "T": t24.T, "N": t24.N},
+            "cost27": runs, "figure": str(out / "fig2.png"),
+            "notes": f"panel A uses g^2 = {FIG2_G2_FOR_Q_SWEEP}, panel B q = q_f = {FIG2_Q_FOR_G_SWEEP} "
+                     "(SOOC) and 1 (LQG); the caption does not give them"}
+
+
+def fig3(out: Path, qvars: Sequence[float], samples: int, seed: int, bar) -> dict:
+    """Arm reaching for each q_var: paths with Monte Carlo, speeds, controls."""
+    runs, cols = [], []
+    for qv in qvars:
+        spec = load_task("arm_reaching.yaml", {"q_var": float(qv)})
+        plan = Solver(spec.problem, **spec.solver).solve()
+        bar.update(1)
+        if not plan.success:
+            raise RuntimeError(f"arm q_var={qv}: {plan.status}")
+        mc = monte_carlo(spec.problem.system, plan, samples=samples, dt=float(spec.montecarlo.get("dt", 1e-3)),
+                         seed=seed)
+        bar.update(1)
+        arm, target = spec.arm, np.asarray(spec.task.target_hand, float)
+        radius = float(spec.montecarlo.get("hit_radius", 0.01))
+        ends = arm.hand_np(mc.paths[:, -1, :2])
+        pred = np.sqrt(np.diag(arm.hand_covariance(plan.mean[-1, :2], plan.cov[-1][:2, :2])))
+        runs.append({
+            "q_var": float(qv), "cost": plan.cost, "cost_terms": plan.cost_terms,
+            "effort": arm6.effort(plan.u, spec.problem.dt),
+            "cocontraction_index": arm6.cocontraction_index(plan.u),
+            "endpoint_std_pred_m": pred.tolist(), "endpoint_std_mc_m": ends.std(0, ddof=1).tolist(),
+            "endpoint_mean_error_m": float(np.linalg.norm(ends.mean(0) - target)),
+            "hit_rate": float(np.mean(np.linalg.norm(ends - target, axis=1) <= radius)),
+            "hit_radius_m": radius, "samples": samples, "solve_time_s": plan.solve_time,
+        })
+        cols.append((spec, plan, mc, target, radius))
+    plt = F.pyplot()
+    fig, axes = plt.subplots(3, len(cols), figsize=(6 * len(cols), 13), squeeze=False)
+    for j, (spec, plan, mc, target, radius) in enumerate(cols):
+        r = runs[j]
+        F.hand_paths(axes[0, j], spec.arm, plan.mean, plan.cov, mc.paths, target, radius,
+                     title=f"q_var = {r['q_var']:g}: hit rate {r['hit_rate']:.2f}")
+        F.speed_profiles(axes[1, j], spec.arm, plan.t, plan.mean, mc.paths)
+        F.controls(axes[2, j], plan.t, plan.u, spec.problem.system.control_names)
+        axes[2, j].set_title(f"controls: effort {r['effort']:.2f}, co-contraction {r['cocontraction_index']:.2f}")
+    fig.suptitle(f"Fig. 3: arm reaching, {samples} open-loop Monte Carlo trials per plan")
+    fig.tight_layout()
+    fig.savefig(out / "fig3.png", dpi=90)
+    plt.close(fig)
+    return {"runs": runs, "figure": str(out / "fig3.png")}
+
+
+def reproduce(which: str, out: str | Path, gs=(0.0, 0.25, 0.5, 0.75, 1.0), qvars=(0.0, 1e4),
+              samples: int = 100, seed: int = 0) -> dict:
+    if which not in ("fig1", "fig2", "fig3", "all"):
+        raise ValueError(f"figure must be fig1, fig2, fig3 or all, got {which!r}")
+    if samples < 2:
+        raise ValueError(f"--samples must be >= 2, got {samples}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    todo = ["fig1", "fig2", "fig3"] if which == "all" else [which]
+    steps = {"fig1": 2 * len(gs) + 4, "fig2": 9, "fig3": 2 * len(qvars)}
+    path = out / "summary.json"
+    summary = json.loads(path.read_text()) if path.is_file() else {}
+    summary["definitions"] = {
+        "cocontraction_index": "time average of sum over the three antagonist pairs of min(u_flexor, u_extensor)",
+        "hit_rate": "fraction of Monte Carlo end points (hand at T) within hit_radius_m of the target",
+        "effort": "integral of u^T u dt", "endpoint_std": "per-axis std of the hand position at T (m)"}
+    with tqdm(total=sum(steps[f] for f in todo), desc="reproduce", unit="step") as bar:
+        for f in todo:
+            bar.set_postfix_str(f)
+            if f == "fig1":
+                summary["fig1"] = fig1(out, list(gs), samples, seed, bar)
+            elif f == "fig2":
+                summary["fig2"] = fig2(out, bar)
+            else:
+                summary["fig3"] = fig3(out, list(qvars), samples, seed, bar)
+    path.write_text(json.dumps(summary, indent=2))
+    return summary

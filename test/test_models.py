@@ -1,0 +1,153 @@
+"""The paper's three examples as models (Section 3, 4; arm_model.md)."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sooc_ros.core import Solver, monte_carlo, solve
+from sooc_ros.models import arm6, spider, stiffness1d
+from sooc_ros.models.tasks import load_arm, load_task
+
+ARM = load_arm("arm6.yaml")
+Q_EQ = np.deg2rad([45.0, 70.0])
+
+
+@pytest.mark.parametrize("level", [0.0, 0.3, 1.0])
+def test_arm_static_equilibrium_sign_check(level):
+    qdd = np.asarray(ARM.forward_dynamics(Q_EQ, [0, 0], np.full(6, level))).ravel()
+    assert np.all(np.abs(qdd) < 0.01), qdd
+
+
+def test_arm_resting_tensions_pull():
+    T = np.asarray(ARM.tension(Q_EQ, [0, 0], np.zeros(6))).ravel()
+    np.testing.assert_allclose(-T[[0, 2, 4]], [48.1, 21.2, 63.4], atol=0.5)  # pulling: negative here
+    np.testing.assert_allclose(T[[0, 2, 4]], T[[1, 3, 5]], rtol=2e-3)  # antagonists balance
+
+
+def test_arm_kinematics_and_impedance():
+    q = ARM.inverse_kinematics([0.05, 0.35])
+    np.testing.assert_allclose(ARM.hand_np(q), [0.05, 0.35], atol=1e-12)
+    assert q[1] > 0  # elbow flexed
+    with pytest.raises(ValueError, match="outside the arm's reach"):
+        ARM.inverse_kinematics([0.0, 0.7])
+    u_lo, u_hi = np.full(6, 0.1), np.full(6, 0.9)
+    Kq_lo = np.asarray(ARM.joint_stiffness(q, [0, 0], u_lo))
+    Kq_hi = np.asarray(ARM.joint_stiffness(q, [0, 0], u_hi))
+    # -dtau/dq = A diag(k0 + k u) A^T (independent derivation)
+    A = ARM.p.A
+    np.testing.assert_allclose(Kq_hi, A @ np.diag(ARM.p.k0 + ARM.p.k * u_hi) @ A.T, rtol=1e-10)
+    assert np.all(np.linalg.eigvalsh(Kq_hi - Kq_lo) > 0)  # co-contraction stiffens
+    Bq = np.asarray(ARM.joint_damping(q, [0, 0], u_hi))
+    np.testing.assert_allclose(Bq, A @ np.diag(ARM.p.b0 + ARM.p.b * u_hi) @ A.T, rtol=1e-10)
+    w_lo, _ = ARM.stiffness_ellipse(q, u_lo)
+    w_hi, _ = ARM.stiffness_ellipse(q, u_hi)
+    assert np.all(w_hi > w_lo) and np.all(w_lo > 0)
+
+
+def test_arm_torque_level_noise_uses_inverse_inertia():
+    params = arm6.Arm6Params.from_dict(
+        __import__("yaml").safe_load(open(Path(sys.prefix) / "share/sooc_ros/config/arm6.yaml")),
+        noise_level="torque")
+    arm = arm6.Arm6(params)
+    x = np.array([0.3, 1.2, 0.0, 0.0])
+    G = np.asarray(arm.system().G(x, np.zeros(6), 0.0))
+    Minv = np.linalg.inv(np.asarray(arm.inertia(x[:2])))
+    np.testing.assert_allclose(G[2:], Minv @ np.diag(params.sigma), rtol=1e-12)
+    np.testing.assert_allclose(G[:2], 0.0)
+
+
+@pytest.fixture(scope="module")
+def arm_plans():
+    out = {}
+    for qv in (0.0, 1e4):
+        spec = load_task("arm_reaching.yaml", {"q_var": qv})
+        out[qv] = (spec, Solver(spec.problem).solve())
+    return out
+
+
+@pytest.mark.parametrize("qv,cost", [(0.0, 2.3698), (1e4, 10.911)])
+def test_arm_plans_match_cross_check_costs(arm_plans, qv, cost):
+    _, plan = arm_plans[qv]
+    assert plan.success
+    assert plan.cost == pytest.approx(cost, rel=0.01)
+
+
+def test_arm_variance_cost_cocontracts_and_shrinks_endpoint_std(arm_plans):
+    (s0, p0), (s1, p1) = arm_plans[0.0], arm_plans[1e4]
+    ci0, ci1 = arm6.cocontraction_index(p0.u), arm6.cocontraction_index(p1.u)
+    assert ci1 > 0.3 and ci1 > 10 * ci0 + 0.1
+    std = lambda s, p: np.sqrt(np.diag(s.arm.hand_covariance(p.mean[-1, :2], p.cov[-1][:2, :2])))  # noqa: E731
+    assert np.all(std(s1, p1) < 0.8 * std(s0, p0))
+
+
+@pytest.mark.parametrize("qv", [0.0, 1e4])
+def test_arm_monte_carlo_confirms_predicted_endpoint_std(arm_plans, qv):
+    spec, plan = arm_plans[qv]
+    mc = monte_carlo(spec.problem.system, plan, samples=600, dt=1e-3, seed=21)
+    ends = spec.arm.hand_np(mc.paths[:, -1, :2])
+    pred = np.sqrt(np.diag(spec.arm.hand_covariance(plan.mean[-1, :2], plan.cov[-1][:2, :2])))
+    np.testing.assert_allclose(ends.std(0, ddof=1), pred, rtol=0.15)
+    np.testing.assert_allclose(ends.mean(0), [0.0, 0.4], atol=0.004)
+
+
+def test_stiffness_cost27_u_grows_with_noise_and_weight():
+    def mean_abs_u(q, g2):
+        task = stiffness1d.StiffnessTask(cost="cost27", q=q, q_f=q, g=np.sqrt(g2), T=20.0, N=200,
+                                         m0=0.0, P0=0.0)
+        p = solve(stiffness1d.problem(task))
+        assert p.success
+        return float(np.mean(np.abs(p.u)))
+
+    by_g = [mean_abs_u(10.0, g2) for g2 in (0.1, 0.2, 0.3, 0.4)]
+    by_q = [mean_abs_u(q, 0.2) for q in (10.0, 20.0, 40.0, 80.0)]
+    assert all(b > a for a, b in zip(by_g, by_g[1:])), by_g
+    assert all(b > a for a, b in zip(by_q, by_q[1:])), by_q
+
+
+def test_lqg_gain_all_cases_solve_the_riccati_ode():
+    t = np.linspace(0, 3, 3001)
+    for q, qf in [(4.0, 1.0), (4.0, 2.0), (4.0, 6.0)]:
+        k = stiffness1d.lqg_gain(t, q, qf, 3.0)
+        assert k[-1] == pytest.approx(-qf)
+        dk = np.gradient(k, t)
+        np.testing.assert_allclose(dk[10:-10], q - k[10:-10] ** 2, atol=1e-3)
+
+
+@pytest.mark.parametrize("g,chosen", [(0.0, "right"), (1.0, "left")])
+def test_spider_chooses_target_by_noise(g, chosen):
+    task = spider.SpiderTask(g=g)
+    costs = {}
+    for side in spider.TARGETS:
+        p = solve(spider.problem(task, side))
+        assert p.success
+        np.testing.assert_allclose(p.mean[-1], spider.TARGETS[side], atol=1e-6)
+        costs[side] = p.cost
+    assert min(costs, key=costs.get) == chosen
+
+
+def test_spider_taylor_misses_the_noise():
+    # with taylor1 the bridge looks as wide at g = 1 as at g = 0: the right target stays cheap
+    task = spider.SpiderTask(g=1.0)
+    p = solve(spider.problem(task, "right", propagation="taylor1"))
+    assert p.cost < 0.25
+
+
+def test_reproduce_cli_small(tmp_path):
+    r = subprocess.run([str(Path(sys.prefix) / "bin" / "sooc"), "reproduce", "all", "--out", str(tmp_path),
+                        "--g", "0", "1", "--qvar", "0", "--samples", "10"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["fig1"]["chosen"] == ["right", "left"] and len(s["fig1"]["cost_right"]) == 2
+    assert s["fig2"]["lqg_max_abs_error"] < 1e-3 and len(s["fig2"]["cost27"]) == 8
+    run = s["fig3"]["runs"][0]
+    for key in ("q_var", "cost", "effort", "cocontraction_index", "endpoint_std_pred_m", "endpoint_std_mc_m",
+                "endpoint_mean_error_m", "hit_rate", "samples"):
+        assert key in run
+    assert run["samples"] == 10
+    for f in ("fig1.png", "fig2.png", "fig3.png"):
+        assert (tmp_path / f).stat().st_size > 10_000
+    assert "hit_rate" in s["definitions"] and "cocontraction_index" in s["definitions"]
