@@ -1,6 +1,7 @@
 """Monte Carlo of the original SDE under a plan's open-loop controls (Euler-Maruyama)."""
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from typing import Callable, Optional
 
@@ -35,22 +36,71 @@ class MonteCarloResult:
 
 
 class EulerMaruyama:
-    """Vectorised EM stepper built once per system: x + f dt + G sqrt(dt) xi, for S samples."""
+    """Vectorised Euler-Maruyama over S samples, built once per system and sample count.
 
-    def __init__(self, system: StochasticSystem, samples: int) -> None:
+    One call integrates a whole plan interval (``steps`` steps of size d with u held):
+    x_{j+1} = x_j + f(x_j, u, t_j) d + G(x_j, u, t_j) sqrt(d) xi_j. The step function comes from the
+    system's own CasADi expressions, mapped over samples and compiled to C when a compiler is there
+    (called through ctypes on numpy memory), else evaluated by CasADi's virtual machine.
+    """
+
+    def __init__(self, system: StochasticSystem, samples: int, compiled: Optional[bool] = None) -> None:
         self.system = system
-        self.samples = samples
-        x = ca.SX.sym("x", system.n)
-        u = ca.SX.sym("u", system.m)
-        t = ca.SX.sym("t")
-        dt = ca.SX.sym("dt")
-        xi = ca.SX.sym("xi", system.k)
-        step = x + system.f(x, u, t) * dt + system.G(x, u, t) @ xi * ca.sqrt(dt)
-        self._step = ca.Function("em", [x, u, t, dt, xi], [step]).map(samples, "serial")
+        self.samples = int(samples)
+        if compiled is None:
+            from .codegen import compiler
 
-    def step(self, X: np.ndarray, u: np.ndarray, t: float, dt: float, Xi: np.ndarray) -> np.ndarray:
-        """X (n, S) -> (n, S); u (m,) broadcast over samples; Xi (k, S) standard normals."""
-        return np.asarray(self._step(X, u, t, dt, Xi))
+            compiled = compiler() is not None and os.environ.get("SOOC_NO_CODEGEN", "") == ""
+        self.compiled = compiled
+        self._fns: dict = {}
+
+    def _function(self, steps: int):
+        if steps in self._fns:
+            return self._fns[steps]
+        sysm = self.system
+        x0 = ca.SX.sym("x", sysm.n)
+        u = ca.SX.sym("u", sysm.m)
+        t0 = ca.SX.sym("t0")
+        d = ca.SX.sym("d")
+        xi = ca.SX.sym("xi", sysm.k * steps)
+        x, xs = x0, []
+        for j in range(steps):
+            t = t0 + j * d
+            x = x + sysm.f(x, u, t) * d + sysm.G(x, u, t) @ xi[j * sysm.k:(j + 1) * sysm.k] * ca.sqrt(d)
+            xs.append(x)
+        one = ca.Function(f"em_{sysm.name}_{steps}", [x0, u, t0, d, xi], [x, ca.vertcat(*xs)])
+        mapped = one.map(f"em_{sysm.name}_{steps}_x{self.samples}", "serial", self.samples, [1, 2, 3], [])
+        fn = None
+        if self.compiled:
+            try:
+                from .fastcall import CompiledFunction
+
+                fn = CompiledFunction(mapped)
+            except (RuntimeError, OSError) as exc:  # no working compiler: the VM still works
+                import warnings
+
+                warnings.warn(f"Monte Carlo without compiled code: {exc}")
+        self._fns[steps] = (fn, mapped)
+        return self._fns[steps]
+
+    def interval(self, X: np.ndarray, u: np.ndarray, t0: float, d: float, Xi: np.ndarray,
+                 fine: bool = False):
+        """X (S, n) at t0 -> (X at t0 + steps*d (S, n), states after each step (S, steps, n) or None).
+
+        Xi (S, steps, k): standard normals."""
+        S, steps = Xi.shape[0], Xi.shape[1]
+        fn, mapped = self._function(steps)
+        n = self.system.n
+        if fn is not None:
+            # C-order (S, n) memory is the column-major (n, S) the mapped function reads
+            out = np.empty((S, n))
+            out_all = np.empty((S, steps, n))
+            fn([np.ascontiguousarray(X, dtype=float), np.ascontiguousarray(u, dtype=float),
+                np.array([t0], float), np.array([d], float), np.ascontiguousarray(Xi, dtype=float)],
+               [out, out_all])
+            return out, out_all
+        end, allx = mapped(X.T, u, t0, d, Xi.reshape(S, -1).T)
+        return np.asarray(end).T, (np.asarray(allx).T.reshape(S, steps, n) if fine else None)
 
 
 def simulate(system: StochasticSystem, t_grid: np.ndarray, u: np.ndarray, x0: np.ndarray,
@@ -67,26 +117,26 @@ def simulate(system: StochasticSystem, t_grid: np.ndarray, u: np.ndarray, x0: np
     S, n = x0.shape
     N = u.shape[0]
     stepper = stepper if stepper is not None and stepper.samples == S else EulerMaruyama(system, S)
-    X = np.array(x0.T, dtype=float)
+    X = np.array(x0, dtype=float)
     out = np.empty((S, N + 1, n))
     out[:, 0] = x0
-    fine_t, fine_x = [float(t_grid[0])], [X.T.copy()] if fine else None
+    fine_t, fine_x = [np.array([float(t_grid[0])])], [X[:, None, :].copy()]
     for kk in range(N):
         h = t_grid[kk + 1] - t_grid[kk]
         steps = max(1, int(np.ceil(h / dt - 1e-9)))
         d = h / steps
-        for j in range(steps):
-            Xi = rng.standard_normal((system.k, S))
-            X = stepper.step(X, u[kk], t_grid[kk] + j * d, d, Xi)
-            if fine:
-                fine_t.append(float(t_grid[kk] + (j + 1) * d))
-                fine_x.append(X.T.copy())
-        out[:, kk + 1] = X.T
+        Xi = rng.standard_normal((S, steps, system.k))
+        X, X_all = stepper.interval(X, u[kk], float(t_grid[kk]), d, Xi, fine)
+        if fine:
+            fine_t.append(t_grid[kk] + d * np.arange(1, steps + 1))
+            fine_x.append(X_all)
+        out[:, kk + 1] = X
         if progress is not None:
             progress(kk + 1, N)
     if fine:
-        fine_t[-1] = float(t_grid[-1])
-        return out, np.asarray(fine_t), np.stack(fine_x, axis=1)
+        ft = np.concatenate(fine_t)
+        ft[-1] = float(t_grid[-1])
+        return out, ft, np.concatenate(fine_x, axis=1)
     return out
 
 

@@ -19,6 +19,15 @@ from .problem import Problem, call_with_params
 
 TRANSCRIPTIONS = ("multiple_shooting", "collocation")
 
+DEFAULT_WARM_IPOPT = {
+    "warm_start_init_point": "yes",
+    "warm_start_bound_push": 1e-6,
+    "warm_start_slack_bound_push": 1e-6,
+    "warm_start_mult_bound_push": 1e-6,
+    "mu_init": 1e-6,
+    "mu_strategy": "adaptive",  # measured: 6 iterations for a +-2 deg re-plan of the arm, 21 without
+}
+
 DEFAULT_IPOPT = {
     "print_level": 0,
     "sb": "yes",
@@ -45,12 +54,16 @@ class Solver:
 
     transcription: ``multiple_shooting`` (RK4 with ``substeps`` per interval) or ``collocation``
     (Legendre, ``degree``). ipopt: options merged over :data:`DEFAULT_IPOPT`. expand: evaluate the
-    NLP as SX (faster per iteration for these small dense systems).
+    NLP as SX (faster per iteration for these small dense systems). codegen: generate C for the
+    NLP (kept as a map over intervals) and compile it once, cached on disk (see core.codegen);
+    about 5x faster solves after a one-time compile of ~20 s. warm_ipopt: extra Ipopt options used
+    when a warm start with multipliers is given (default: warm_start_init_point and small pushes).
     """
 
     def __init__(self, problem: Problem, transcription: str = "multiple_shooting", substeps: int = 1,
                  degree: int = 3, ipopt: Optional[Mapping] = None, expand: bool = True,
-                 max_solve_time: Optional[float] = None) -> None:
+                 max_solve_time: Optional[float] = None, codegen: bool = False,
+                 warm_ipopt: Optional[Mapping] = None) -> None:
         if transcription not in TRANSCRIPTIONS:
             raise ValueError(f"transcription must be one of {TRANSCRIPTIONS}, got {transcription!r}")
         self.problem = problem
@@ -68,6 +81,9 @@ class Solver:
         opts.update(dict(ipopt or {}))
         if max_solve_time is not None:
             opts["max_wall_time"] = V.positive(max_solve_time, "max_solve_time")
+        self.codegen = bool(codegen)
+        self.compile_time, self.compiled_now = 0.0, False
+        self.warm_opts = {**opts, **DEFAULT_WARM_IPOPT, **dict(warm_ipopt or {})}
         t0 = time.perf_counter()
         self._build(opts, expand)
         self.build_time = time.perf_counter() - t0
@@ -216,9 +232,20 @@ class Solver:
         ubw[self._nZ:self._nZ + self._nU] = np.tile(pb.u_max, N)
         self.lbw, self.ubw = lbw, ubw
         nlp = {"x": w, "p": P_, "f": J, "g": ca.vertcat(*g)}
-        self.nlp_solver = ca.nlpsol("sooc", "ipopt", nlp,
-                                    {"ipopt": opts, "print_time": False, "expand": expand,
-                                     "error_on_fail": False})
+        common = {"print_time": False, "error_on_fail": False}
+        if self.codegen:
+            from .codegen import generate_and_compile
+
+            plain = ca.nlpsol("sooc_nlp", "ipopt", nlp, {**common, "expand": False})
+            lib, self.compiled_now, self.compile_time = generate_and_compile(
+                plain.generate_dependencies, "sooc_nlp")
+            source = str(lib)
+            make = lambda o: ca.nlpsol("sooc", "ipopt", source, {**common, "ipopt": o})  # noqa: E731
+        else:
+            make = lambda o: ca.nlpsol("sooc", "ipopt", nlp, {**common, "expand": expand, "ipopt": o})  # noqa: E731
+        self.nlp_solver = make(opts)
+        self._make_warm = lambda: make(self.warm_opts)
+        self._warm_solver = None
         self._terms_fn = ca.Function("terms", [w, P_], [terms])
         self.term_names = list(self._running) + list(self._terminal)
         self._rollout_step = self._interval_rk4(L)  # default initial guess by forward rollout
@@ -268,18 +295,22 @@ class Solver:
         """Solve for the given initial mean/covariance and parameters; returns a :class:`Plan`."""
         pvec = self.parameter_vector(m0, P0, params)
         args = dict(p=pvec, lbx=self.lbw, ubx=self.ubw, lbg=self.lbg, ubg=self.ubg)
+        solver = self.nlp_solver
         if warm_start is not None and warm_start.w is not None and warm_start.w.shape == (self._nw,):
             args["x0"] = warm_start.w
             if warm_start.lam_x is not None and warm_start.lam_g is not None \
                     and warm_start.lam_g.shape == self.lbg.shape:
                 args["lam_x0"] = warm_start.lam_x
                 args["lam_g0"] = warm_start.lam_g
+                if self._warm_solver is None:  # Ipopt options are per instance: a second one
+                    self._warm_solver = self._make_warm()
+                solver = self._warm_solver
         else:
             args["x0"] = self.initial_guess(pvec)
         t0 = time.perf_counter()
-        sol = self.nlp_solver(**args)
+        sol = solver(**args)
         wall = time.perf_counter() - t0
-        stats = self.nlp_solver.stats()
+        stats = solver.stats()
         return self._plan(sol, stats, pvec, wall)
 
     def _plan(self, sol, stats, pvec, wall) -> Plan:
