@@ -23,5 +23,6 @@
       transcription: multiple_shooting   # multiple_shooting | collocation
       max_iter: 500
       tol: 1.0e-8
+      codegen: true                  # compile the NLP to C once, cached in ~/.cache/sooc_ros
     max_solve_time: 10.0             # s; a longer solve ends with a TIMEOUT status
     warm_start: true

@@ -73,7 +73,19 @@ def _reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench(args: argparse.Namespace) -> int:
+    from .bench import run
+
+    return run(args)
+
+
 def register(sub) -> None:
+    from .bench import add_arguments
+
+    p = sub.add_parser("bench", help="benchmark planning, Monte Carlo, node, recorder, analysis")
+    add_arguments(p)
+    p.set_defaults(func=_bench)
+
     p = sub.add_parser("reproduce", help="reproduce the paper's Figs. 1-3 (PNG + summary.json)")
     p.add_argument("figure", choices=["fig1", "fig2", "fig3", "all"])
     p.add_argument("--out", required=True)

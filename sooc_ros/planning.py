@@ -44,13 +44,14 @@ class PlannerConfig:
     tol: float = 1e-8
     max_solve_time: float = 10.0
     warm_start: bool = True
+    codegen: bool = True
     default_covariance: np.ndarray = field(default_factory=lambda: np.zeros((4, 4)))
 
     def structure_key(self) -> tuple:
         t = self.task
         return (self.model_parameters, t.T, t.N, t.q_var, t.q_var_diag, t.alpha, t.sigma,
                 t.noise_level, t.u_min, t.u_max, self.propagation, self.transcription,
-                self.max_iter, self.tol, self.max_solve_time)
+                self.max_iter, self.tol, self.max_solve_time, self.codegen)
 
 
 @dataclass
@@ -85,6 +86,7 @@ class ArmPlanningService:
         self._key = None
         self.arm: Optional[arm6.Arm6] = None
         self.last_good: Optional[Plan] = None
+        self.build_warning: Optional[str] = None
 
     def configure(self, config: PlannerConfig) -> None:
         """Take a new configuration (arm loaded now, so bad model files fail here); NLP rebuilt lazily."""
@@ -105,9 +107,15 @@ class ArmPlanningService:
             cfg, arm = self.config, self.arm
             if self._solver is None or self._key != cfg.structure_key():
                 problem = arm6.reaching_problem(arm, cfg.task, cfg.propagation)
-                self._solver = Solver(problem, transcription=cfg.transcription,
-                                      ipopt={"max_iter": int(cfg.max_iter), "tol": float(cfg.tol)},
-                                      max_solve_time=cfg.max_solve_time)
+                kw = dict(transcription=cfg.transcription, max_solve_time=cfg.max_solve_time,
+                          ipopt={"max_iter": int(cfg.max_iter), "tol": float(cfg.tol)})
+                try:
+                    self._solver = Solver(problem, codegen=cfg.codegen, **kw)
+                except RuntimeError as exc:  # no compiler / compile failed: same NLP, interpreted
+                    self.build_warning = f"code generation failed, solving without it: {exc}"
+                    self._solver = Solver(problem, codegen=False, **kw)
+                if cfg.warm_start:
+                    self._solver.warm_solver()  # now, not on the first re-plan
                 self._key, self.last_good = cfg.structure_key(), None
             return self._solver
 

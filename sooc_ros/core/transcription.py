@@ -250,6 +250,12 @@ class Solver:
         self.term_names = list(self._running) + list(self._terminal)
         self._rollout_step = self._interval_rk4(L)  # default initial guess by forward rollout
 
+    def warm_solver(self) -> ca.Function:
+        """The Ipopt instance with warm-start options (Ipopt options are per instance), made once."""
+        if self._warm_solver is None:
+            self._warm_solver = self._make_warm()
+        return self._warm_solver
+
     # ---------------------------------------------------------------- solve
     def parameter_vector(self, m0=None, P0=None, params: Optional[Mapping] = None) -> np.ndarray:
         pb = self.problem
@@ -302,9 +308,7 @@ class Solver:
                     and warm_start.lam_g.shape == self.lbg.shape:
                 args["lam_x0"] = warm_start.lam_x
                 args["lam_g0"] = warm_start.lam_g
-                if self._warm_solver is None:  # Ipopt options are per instance: a second one
-                    self._warm_solver = self._make_warm()
-                solver = self._warm_solver
+                solver = self.warm_solver()
         else:
             args["x0"] = self.initial_guess(pvec)
         t0 = time.perf_counter()

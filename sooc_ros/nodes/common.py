@@ -41,11 +41,11 @@ def descriptor(description: str, kind: int, lo=None, hi=None, read_only: bool = 
 def spin_node(make_node: Callable, argv: list) -> int:
     """Init, spin until SIGINT/SIGTERM, then destroy the node and shut down cleanly."""
     import rclpy
-    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
     rclpy.init(args=argv, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
     node = None
-    executor = MultiThreadedExecutor(num_threads=2)
+    executor = SingleThreadedExecutor()  # nodes solve on their own worker threads
 
     def stop(signum, frame):  # noqa: ARG001
         executor.shutdown(timeout_sec=0.0)  # returns spin(); cleanup happens below

@@ -65,6 +65,8 @@ PARAMETERS = {
     "solver.transcription": ("multiple_shooting", PT.PARAMETER_STRING, f"one of {TRANSCRIPTIONS}", None, None),
     "solver.max_iter": (500, PT.PARAMETER_INTEGER, "Ipopt iteration limit", 1, 100000),
     "solver.tol": (1e-8, PT.PARAMETER_DOUBLE, "Ipopt tolerance", 1e-14, 1.0),
+    "solver.codegen": (True, PT.PARAMETER_BOOL, "compile the NLP to C once (cached on disk; first "
+                       "build ~20 s, solves ~5x faster)", None, None),
     "max_solve_time": (10.0, PT.PARAMETER_DOUBLE, "wall-time limit of one solve (s)", 0.001, 3600.0),
     "warm_start": (True, PT.PARAMETER_BOOL, "warm-start each plan from the previous one", None, None),
 }
@@ -90,8 +92,8 @@ def check_parameter(name: str, value) -> Optional[str]:
 
 
 class PlannerNode(Node):
-    def __init__(self) -> None:
-        super().__init__(NODE_NAME)
+    def __init__(self, **kwargs) -> None:
+        super().__init__(NODE_NAME, **kwargs)
         for name, (default, kind, desc, lo, hi) in PARAMETERS.items():
             self.declare_parameter(name, default, descriptor(desc, kind, lo, hi,
                                                              read_only=(name == "model")))
@@ -140,6 +142,7 @@ class PlannerNode(Node):
                              propagation=v["propagation"], transcription=v["solver.transcription"],
                              max_iter=int(v["solver.max_iter"]), tol=float(v["solver.tol"]),
                              max_solve_time=float(v["max_solve_time"]), warm_start=bool(v["warm_start"]),
+                             codegen=bool(v["solver.codegen"]),
                              default_covariance=P)
 
     def _on_set_parameters(self, params) -> SetParametersResult:
@@ -196,7 +199,11 @@ class PlannerNode(Node):
     # ---------------------------------------------------------------- solving
     def _work(self) -> None:
         try:
-            self.service.ensure_built()
+            solver = self.service.ensure_built()
+            if self.service.build_warning:
+                self.get_logger().warning(self.service.build_warning)
+            self.get_logger().info(f"NLP built in {solver.build_time:.2f} s"
+                                   + (f" (compiled in {solver.compile_time:.1f} s)" if solver.compiled_now else ""))
         except Exception as exc:  # noqa: BLE001 - reported, node stays up
             self.get_logger().error(f"building the NLP failed: {exc}")
         while True:

@@ -63,8 +63,8 @@ def _check(name: str, value) -> Optional[str]:
 
 
 class PlantSimulatorNode(Node):
-    def __init__(self) -> None:
-        super().__init__(NODE_NAME)
+    def __init__(self, **kwargs) -> None:
+        super().__init__(NODE_NAME, **kwargs)
         for name, (default, kind, desc, lo, hi) in PARAMETERS.items():
             self.declare_parameter(name, default, descriptor(desc, kind, lo, hi))
             reason = _check(name, self.get_parameter(name).value)

@@ -1,0 +1,405 @@
+"""`sooc bench` / `make bench`: planning, Monte Carlo, node, recorder and analysis speed.
+
+Each section runs in its own subprocess (so its peak memory is its own) and every figure is a
+median over repeated runs with min and max. Results: a table on stdout and bench/results.json.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def stat(values) -> dict:
+    v = np.asarray(values, float)
+    return {"median": float(np.median(v)), "min": float(v.min()), "max": float(v.max()), "runs": int(v.size)}
+
+
+def peak_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def naive_opti_solve(spec) -> tuple[float, float, int, float]:
+    """The baseline: CasADi Opti, RK4 multiple shooting on (m, full n x n P), expanded SX, exact
+    Hessian. Same dynamics, costs and constraints as the arm task. Returns (build s, solve s, it, cost)."""
+    import casadi as ca
+
+    pb, arm = spec.problem, spec.arm
+    s, n, N, h = pb.system, pb.system.n, pb.N, pb.dt
+    t0 = time.perf_counter()
+    opti = ca.Opti()
+    M = opti.variable(n, N + 1)
+    Ps = [opti.variable(n, n) for _ in range(N + 1)]
+    U = opti.variable(s.m, N)
+    target = opti.parameter(2)
+    m, u, t = ca.MX.sym("m", n), ca.MX.sym("u", s.m), ca.MX.sym("t")
+    P = ca.MX.sym("P", n, n)
+    A = ca.jacobian(s.f(m, u, t), m)
+    G = s.G(m, u, t)
+    rhs = ca.Function("rhs", [m, P, u, t], [s.f(m, u, t), A @ P + P @ A.T + G @ G.T,
+                                            ca.sumsqr(u) + spec.task.alpha * ca.sumsqr(arm.hand_acceleration(m[:2], m[2:], u))])
+    J = 0
+    for k in range(N):
+        tk = k * h
+        k1 = rhs(M[:, k], Ps[k], U[:, k], tk)
+        k2 = rhs(M[:, k] + h / 2 * k1[0], Ps[k] + h / 2 * k1[1], U[:, k], tk + h / 2)
+        k3 = rhs(M[:, k] + h / 2 * k2[0], Ps[k] + h / 2 * k2[1], U[:, k], tk + h / 2)
+        k4 = rhs(M[:, k] + h * k3[0], Ps[k] + h * k3[1], U[:, k], tk + h)
+        opti.subject_to(M[:, k + 1] == M[:, k] + h / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0]))
+        opti.subject_to(Ps[k + 1] == Ps[k] + h / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1]))
+        J += h / 6 * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2])
+        opti.subject_to(opti.bounded(pb.u_min, U[:, k], pb.u_max))
+    Qbar = spec.task.q_var * np.diag(spec.task.q_var_diag)
+    J += ca.trace(ca.DM(Qbar) @ Ps[N])
+    opti.subject_to(M[:, 0] == pb.m0)
+    opti.subject_to(Ps[0] == pb.P0)
+    opti.subject_to(arm.hand(M[:2, N]) == target)
+    opti.subject_to(M[2:, N] == 0)
+    opti.set_value(target, spec.task.target_hand)
+    opti.minimize(J)
+    opti.set_initial(M, np.tile(pb.m0[:, None], (1, N + 1)))
+    opti.solver("ipopt", {"expand": True, "print_time": False},
+                {"print_level": 0, "sb": "yes", "tol": 1e-8, "hessian_approximation": "exact"})
+    build = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    sol = opti.solve_limited()
+    solve = time.perf_counter() - t1
+    return build, solve, int(sol.stats()["iter_count"]), float(sol.value(J))
+
+
+def section_plan(args) -> dict:
+    from .core import Solver
+    from .models.tasks import load_task
+
+    spec = load_task("arm_reaching.yaml", {"N": args.N, "q_var": 1e4})
+    out = {"N": args.N, "codegen": not args.no_codegen}
+    cache = tempfile.mkdtemp(prefix="sooc_bench_cache_")
+    old = os.environ.get("SOOC_CACHE_DIR")
+    os.environ["SOOC_CACHE_DIR"] = cache  # first build pays the compile
+    t0 = time.perf_counter()
+    solver = Solver(spec.problem, codegen=not args.no_codegen)
+    first = time.perf_counter() - t0
+    builds = [first]
+    for _ in range(args.repeats - 1):  # later processes: the compiled library is cached
+        t0 = time.perf_counter()
+        Solver(spec.problem, codegen=not args.no_codegen)
+        builds.append(time.perf_counter() - t0)
+    if old is None:
+        os.environ.pop("SOOC_CACHE_DIR")
+    else:
+        os.environ["SOOC_CACHE_DIR"] = old
+    out["build_s"] = stat([first])
+    out["build_cached_s"] = stat(builds[1:] or builds)
+    out["compile_s"] = solver.compile_time
+    cold, iters, plan = [], [], None
+    for _ in range(args.repeats):
+        plan = solver.solve()
+        cold.append(plan.solve_time)
+        iters.append(plan.iterations)
+    out["cold_solve_s"] = stat(cold)
+    out["iterations_cold"] = stat(iters)
+    out["cost"] = plan.cost
+    warm, witers, prev = [], [], plan
+    d = np.deg2rad(2.0)
+    for i in range(2 * args.repeats):
+        sgn = 1 if i % 2 == 0 else -1
+        m0 = plan.mean[0] + sgn * np.array([d, -d, 0, 0])
+        w = solver.solve(m0=m0, warm_start=prev)
+        if not w.success:
+            raise RuntimeError(f"warm re-plan failed: {w.status}")
+        warm.append(w.solve_time)
+        witers.append(w.iterations)
+        prev = w
+    out["warm_solve_s"] = stat(warm)
+    out["iterations_warm"] = stat(witers)
+    if not args.no_baseline:
+        bb, bs, bi, bc = [], [], [], []
+        for _ in range(args.baseline_repeats):
+            b, s_, it, c = naive_opti_solve(spec)
+            bb.append(b), bs.append(s_), bi.append(it), bc.append(c)
+        out["baseline_build_s"] = stat(bb)
+        out["baseline_cold_solve_s"] = stat(bs)
+        out["baseline_iterations"] = stat(bi)
+        out["baseline_cost"] = float(np.median(bc))
+        out["speedup_cold_vs_baseline"] = out["baseline_cold_solve_s"]["median"] / out["cold_solve_s"]["median"]
+        out["speedup_warm_vs_baseline"] = out["baseline_cold_solve_s"]["median"] / out["warm_solve_s"]["median"]
+    out["peak_mb"] = peak_mb()
+    return out
+
+
+def section_montecarlo(args) -> dict:
+    from .core import Solver, monte_carlo
+    from .models.tasks import load_task
+
+    spec = load_task("arm_reaching.yaml", {"N": 60})
+    plan = Solver(spec.problem).solve()
+    S = args.samples
+    monte_carlo(spec.problem.system, plan, samples=S, dt=1e-3, seed=0)  # compile / warm up
+    rates, times = [], []
+    for r in range(args.repeats):
+        t0 = time.perf_counter()
+        monte_carlo(spec.problem.system, plan, samples=S, dt=1e-3, seed=r)
+        dt = time.perf_counter() - t0
+        times.append(dt)
+        rates.append(S * 600 / dt)
+    return {"samples": S, "steps": 600, "sample_steps_per_s": stat(rates), "seconds": stat(times),
+            "peak_mb": peak_mb()}
+
+
+def section_node(args) -> dict:
+    import threading
+
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticStatus
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray
+    from trajectory_msgs.msg import JointTrajectory
+
+    from .nodes import conversions as C
+    from .nodes.planner import PlannerNode, qos_latched, qos_reliable
+
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    rclpy.init()
+    planner = PlannerNode(parameter_overrides=[Parameter("task.N", value=args.N),
+                                               Parameter("solver.codegen", value=not args.no_codegen)])
+    client = Node("sooc_bench_client")
+    got = {"u": {}, "m": {}, "c": {}, "s": {}}
+    arrival = {}
+
+    def mark(kind, stamp):
+        got[kind][stamp] = time.perf_counter()
+
+    client.create_subscription(JointTrajectory, "muscle_commands", lambda m: mark("u", C.stamp_tuple(m.header.stamp)), qos_latched(1))
+    client.create_subscription(JointTrajectory, "predicted_mean", lambda m: mark("m", C.stamp_tuple(m.header.stamp)), qos_latched(1))
+    client.create_subscription(Float64MultiArray, "predicted_covariance",
+                               lambda m: mark("c", C.covariance_series_arrays(m)[1]), qos_latched(1))
+    solve_times = {}
+
+    def on_status(st):
+        v = C.diagnostic_values(st)
+        if st.level == DiagnosticStatus.OK:
+            sec, _, ns = v["request_stamp"].partition(".")
+            solve_times[(int(sec), int(ns))] = float(v["solve_time_s"])
+    client.create_subscription(DiagnosticStatus, "plan_status", on_status, qos_latched(10))
+    pub = client.create_publisher(JointState, "initial_state", qos_reliable(10))
+    # one single-threaded executor per node, as in two processes (rclpy's MultiThreadedExecutor
+    # added up to a second of latency here)
+    executors = [SingleThreadedExecutor(), SingleThreadedExecutor()]
+    executors[0].add_node(planner)
+    executors[1].add_node(client)
+    spins = [threading.Thread(target=e.spin, daemon=True) for e in executors]
+    for t in spins:
+        t.start()
+    q0 = planner.service.arm.inverse_kinematics([0.0, 0.2])
+    overheads = []
+    try:
+        while pub.get_subscription_count() == 0:
+            time.sleep(0.01)
+        planner.service.ensure_built()
+        for i in range(args.repeats + 1):
+            stamp = (1000 + i, 0)
+            msg = JointState(name=["shoulder", "elbow"], position=(q0 + np.deg2rad([0.5 * i, 0])).tolist(),
+                             velocity=[0.0, 0.0])
+            msg.header.stamp = C.to_time(stamp)
+            arrival[stamp] = time.perf_counter()
+            pub.publish(msg)
+            end = time.time() + 120
+            while time.time() < end and not all(stamp in got[k] for k in ("u", "m", "c")) or stamp not in solve_times:
+                time.sleep(0.0005)
+            last = max(got[k][stamp] for k in ("u", "m", "c"))
+            if os.environ.get("SOOC_BENCH_DEBUG"):
+                print({k: round(got[k][stamp] - arrival[stamp], 4) for k in ("u", "m", "c")},
+                      solve_times[stamp], file=sys.stderr)
+            if i > 0:  # the first request includes the one-time NLP build
+                overheads.append(last - arrival[stamp] - solve_times[stamp])
+    finally:
+        planner.close()
+        for e, t in zip(executors, spins):
+            e.shutdown(timeout_sec=1.0)
+            t.join(timeout=2.0)
+        rclpy.try_shutdown()
+    return {"overhead_s": stat(overheads), "N": args.N, "peak_mb": peak_mb()}
+
+
+def section_recorder(args) -> dict:
+    import threading
+
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+
+    from .nodes.recorder import RecorderNode
+
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    rclpy.init()
+    rates, brates = [], []
+    tmp = Path(tempfile.mkdtemp(prefix="sooc_bench_rec_"))
+    n = args.messages
+    for r in range(args.repeats):
+        pubn = Node(f"bench_pub_{r}")
+        pub = pubn.create_publisher(JointState, f"/bench{r}/joint_states",
+                                    QoSProfile(history=HistoryPolicy.KEEP_ALL, depth=1000,
+                                               reliability=ReliabilityPolicy.RELIABLE))
+        rec = RecorderNode(parameter_overrides=[Parameter("output", value=str(tmp / f"r{r}.mcap")),
+                                                Parameter("topics", value=[f"/bench{r}/joint_states"])])
+        ex = SingleThreadedExecutor()
+        ex.add_node(rec)
+        spin = threading.Thread(target=ex.spin, daemon=True)
+        spin.start()
+        while not rec.subscribed_topics:
+            time.sleep(0.01)
+        while pub.get_subscription_count() == 0:
+            time.sleep(0.01)
+        msgs = [JointState(name=["shoulder", "elbow"], position=[float(i), 1.0], velocity=[0.0, 0.0]) for i in range(n)]
+        t0 = time.perf_counter()
+        for m in msgs:
+            pub.publish(m)
+        while rec.writer.count < n and time.perf_counter() - t0 < 60:
+            time.sleep(0.001)
+        dt = time.perf_counter() - t0
+        rates.append(rec.writer.count / dt)
+        brates.append(rec.writer.bytes / dt)
+        rec.close()
+        ex.shutdown(timeout_sec=1.0)
+        spin.join(timeout=2.0)
+        rec.destroy_node()
+        pubn.destroy_node()
+    rclpy.try_shutdown()
+    return {"messages": n, "messages_per_s": stat(rates), "bytes_per_s": stat(brates),
+            "note": "publisher and recorder in one process; the rate includes publishing",
+            "peak_mb": peak_mb()}
+
+
+def section_analysis(args) -> dict:
+    from .analysis.report import analyze
+    from .bag.writer import BagWriter
+    from .core import Solver, monte_carlo
+    from .models.tasks import load_task
+    from .nodes import conversions as C
+
+    spec = load_task("arm_reaching.yaml", {"N": 60})
+    plan = Solver(spec.problem).solve()
+    mc = monte_carlo(spec.problem.system, plan, samples=100, seed=0)
+    tmp = Path(tempfile.mkdtemp(prefix="sooc_bench_an_"))
+    bag = tmp / "b.mcap"
+    w = BagWriter(bag)
+    stamp = (5, 0)
+    u = np.vstack([plan.u, plan.u[-1:]])
+    topics = {"/muscle_commands": ("trajectory_msgs/msg/JointTrajectory", C.trajectory(plan.control_names, plan.t, u, stamp)),
+              "/predicted_mean": ("trajectory_msgs/msg/JointTrajectory",
+                                  C.trajectory(["shoulder", "elbow"], plan.t, plan.mean[:, :2], stamp, plan.mean[:, 2:])),
+              "/predicted_covariance": ("std_msgs/msg/Float64MultiArray", C.covariance_series(plan.cov, stamp))}
+    for i, (topic, (typ, msg)) in enumerate(topics.items()):
+        w.add_topic(topic, typ)
+        w.write_message(topic, msg, 10**9 + i)
+    w.add_topic("/simulated/trial", "trajectory_msgs/msg/JointTrajectory")
+    for i, x in enumerate(mc.paths):
+        w.write_message("/simulated/trial", C.trajectory(["shoulder", "elbow"], plan.t, x[:, :2], stamp, x[:, 2:],
+                                                         frame_id=f"trial_{i}"), 2 * 10**9 + i)
+    w.close()
+    times = []
+    for r in range(args.repeats):
+        t0 = time.perf_counter()
+        analyze(bag, tmp / f"out{r}")
+        times.append(time.perf_counter() - t0)
+    return {"trials": 100, "seconds": stat(times), "bag_bytes": bag.stat().st_size, "peak_mb": peak_mb()}
+
+
+SECTIONS = {"arm_plan": section_plan, "montecarlo": section_montecarlo, "node": section_node,
+            "recorder": section_recorder, "analysis": section_analysis}
+
+
+def machine() -> dict:
+    cpu = platform.processor()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
+            "system": platform.platform()}
+
+
+def _fmt(v) -> str:
+    if isinstance(v, dict) and "median" in v:
+        return f"{v['median']:.4g} [{v['min']:.4g}, {v['max']:.4g}] x{v['runs']}"
+    return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.tiny:
+        args.N, args.repeats, args.baseline_repeats = 8, 2, 1
+        args.samples, args.messages, args.no_codegen = 200, 500, True
+    results = {"machine": machine(), "date": datetime.datetime.now().isoformat(timespec="seconds"),
+               "settings": {k: getattr(args, k) for k in ("N", "repeats", "baseline_repeats", "samples",
+                                                           "messages", "no_codegen", "no_baseline", "tiny")}}
+    names = args.sections or list(SECTIONS)
+    for name in names:
+        print(f"[bench] {name} ...", flush=True)
+        cmd = [sys.executable, "-m", "sooc_ros.bench", "--section", name, "--N", str(args.N),
+               "--repeats", str(args.repeats), "--baseline-repeats", str(args.baseline_repeats),
+               "--samples", str(args.samples), "--messages", str(args.messages)]
+        cmd += ["--no-codegen"] if args.no_codegen else []
+        cmd += ["--no-baseline"] if args.no_baseline else []
+        r = subprocess.run(cmd, capture_output=True, text=True)
+        if r.returncode != 0:
+            print(r.stdout[-2000:], r.stderr[-4000:], file=sys.stderr)
+            raise RuntimeError(f"benchmark section {name} failed")
+        results[name] = json.loads(r.stdout.strip().splitlines()[-1])
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(results, indent=2))
+    print(f"\nmachine: {results['machine']['cpu']} ({results['machine']['cores']} cores), {results['date']}")
+    for name in names:
+        print(f"{name}:")
+        for k, v in results[name].items():
+            print(f"  {k:28s} {_fmt(v)}")
+    print(f"\nwritten: {out}")
+    return 0
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", default="bench/results.json")
+    p.add_argument("--N", type=int, default=60)
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--baseline-repeats", type=int, default=2)
+    p.add_argument("--samples", type=int, default=10000)
+    p.add_argument("--messages", type=int, default=20000)
+    p.add_argument("--no-codegen", action="store_true", help="interpreted NLP (no C compiler needed)")
+    p.add_argument("--no-baseline", action="store_true")
+    p.add_argument("--tiny", action="store_true", help="smoke-test sizes (format check, not timings)")
+    p.add_argument("--sections", nargs="+", choices=list(SECTIONS))
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(prog="python -m sooc_ros.bench")
+    add_arguments(p)
+    p.add_argument("--section", choices=list(SECTIONS))
+    args = p.parse_args()
+    if args.section:
+        res = SECTIONS[args.section](args)
+        print(json.dumps(res))
+        return 0
+    return run(args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
