@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 from typing import Callable, Optional
 
@@ -39,19 +38,17 @@ def descriptor(description: str, kind: int, lo=None, hi=None, read_only: bool = 
 
 
 def spin_node(make_node: Callable, argv: list) -> int:
-    """Init, spin until SIGINT/SIGTERM, then destroy the node and shut down cleanly."""
+    """Init, spin until SIGINT/SIGTERM, then close and destroy the node and shut down cleanly.
+
+    rclpy's own signal handlers (SIGINT and SIGTERM) wake the executor from its wait; a Python
+    handler would only run once the blocking wait returned, which for a node without timers is never.
+    """
     import rclpy
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
-    rclpy.init(args=argv, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    rclpy.init(args=argv)
     node = None
     executor = SingleThreadedExecutor()  # nodes solve on their own worker threads
-
-    def stop(signum, frame):  # noqa: ARG001
-        executor.shutdown(timeout_sec=0.0)  # returns spin(); cleanup happens below
-
-    signal.signal(signal.SIGINT, stop)
-    signal.signal(signal.SIGTERM, stop)
     try:
         node = make_node()
         executor.add_node(node)
@@ -63,6 +60,10 @@ def spin_node(make_node: Callable, argv: list) -> int:
             close = getattr(node, "close", None)
             if close:
                 close()
-            node.destroy_node()
+            try:
+                node.destroy_node()
+            except Exception:  # noqa: BLE001 - the context may already be shut down
+                pass
+        executor.shutdown(timeout_sec=0.5)
         rclpy.try_shutdown()
     return 0

@@ -85,6 +85,7 @@ class RecorderNode(Node):
             self._fail(f"cannot open {self.get_parameter('output').value!r} for writing: {exc}")
         self.create_timer(float(self.get_parameter("discovery_period").value), self._discover)
         self.create_timer(float(self.get_parameter("flush_interval").value), self._flush)
+        self.create_timer(1.0, self._report)
         self._discover()
         self._status("OK" if self.failed is None else "ERROR", self.failed or "recording")
         self._stop = threading.Event()
@@ -94,8 +95,13 @@ class RecorderNode(Node):
     def _status(self, level: str, message: str) -> None:
         values = {"output": self.get_parameter("output").value,
                   "messages": self.writer.count if self.writer else 0,
-                  "topics": len(self._subs)}
+                  "bytes": self.writer.bytes if self.writer else 0,
+                  "topics": len(self.subscribed_topics)}
         self.pub_status.publish(C.diagnostic(f"{self.get_name()}: bag", level, message, values))
+
+    def _report(self) -> None:
+        if self.failed is None:
+            self._status("OK", "recording")
 
     def _fail(self, message: str) -> None:
         self.failed = message
