@@ -157,81 +157,79 @@ def section_montecarlo(args) -> dict:
 
 
 def section_node(args) -> dict:
+    """Planner node in its own process (as `ros2 run` starts it), requests from this process."""
     import threading
 
     import rclpy
     from diagnostic_msgs.msg import DiagnosticStatus
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
-    from rclpy.parameter import Parameter
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray
     from trajectory_msgs.msg import JointTrajectory
 
+    from .demo import _executable
     from .nodes import conversions as C
-    from .nodes.planner import PlannerNode, qos_latched, qos_reliable
+    from .nodes.planner import qos_latched, qos_reliable
 
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    ns = f"/bench_{os.getpid()}"
+    proc = subprocess.Popen(_executable("planner_node") + [
+        "--ros-args", "-r", f"__ns:={ns}", "-p", f"task.N:={args.N}",
+        "-p", f"solver.codegen:={'false' if args.no_codegen else 'true'}"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     rclpy.init()
-    planner = PlannerNode(parameter_overrides=[Parameter("task.N", value=args.N),
-                                               Parameter("solver.codegen", value=not args.no_codegen)])
     client = Node("sooc_bench_client")
-    got = {"u": {}, "m": {}, "c": {}, "s": {}}
-    arrival = {}
+    got = {"u": {}, "m": {}, "c": {}}
+    solve_times = {}
 
     def mark(kind, stamp):
         got[kind][stamp] = time.perf_counter()
 
-    client.create_subscription(JointTrajectory, "muscle_commands", lambda m: mark("u", C.stamp_tuple(m.header.stamp)), qos_latched(1))
-    client.create_subscription(JointTrajectory, "predicted_mean", lambda m: mark("m", C.stamp_tuple(m.header.stamp)), qos_latched(1))
-    client.create_subscription(Float64MultiArray, "predicted_covariance",
-                               lambda m: mark("c", C.covariance_series_arrays(m)[1]), qos_latched(1))
-    solve_times = {}
-
     def on_status(st):
         v = C.diagnostic_values(st)
         if st.level == DiagnosticStatus.OK:
-            sec, _, ns = v["request_stamp"].partition(".")
-            solve_times[(int(sec), int(ns))] = float(v["solve_time_s"])
-    client.create_subscription(DiagnosticStatus, "plan_status", on_status, qos_latched(10))
-    pub = client.create_publisher(JointState, "initial_state", qos_reliable(10))
-    # one single-threaded executor per node, as in two processes (rclpy's MultiThreadedExecutor
-    # added up to a second of latency here)
-    executors = [SingleThreadedExecutor(), SingleThreadedExecutor()]
-    executors[0].add_node(planner)
-    executors[1].add_node(client)
-    spins = [threading.Thread(target=e.spin, daemon=True) for e in executors]
-    for t in spins:
-        t.start()
-    q0 = planner.service.arm.inverse_kinematics([0.0, 0.2])
+            sec, _, nsec = v["request_stamp"].partition(".")
+            solve_times[(int(sec), int(nsec))] = float(v["solve_time_s"])
+
+    client.create_subscription(JointTrajectory, f"{ns}/muscle_commands",
+                               lambda m: mark("u", C.stamp_tuple(m.header.stamp)), qos_latched(1))
+    client.create_subscription(JointTrajectory, f"{ns}/predicted_mean",
+                               lambda m: mark("m", C.stamp_tuple(m.header.stamp)), qos_latched(1))
+    client.create_subscription(Float64MultiArray, f"{ns}/predicted_covariance",
+                               lambda m: mark("c", C.covariance_series_arrays(m)[1]), qos_latched(1))
+    client.create_subscription(DiagnosticStatus, f"{ns}/plan_status", on_status, qos_latched(10))
+    pub = client.create_publisher(JointState, f"{ns}/initial_state", qos_reliable(10))
+    ex = SingleThreadedExecutor()
+    ex.add_node(client)
+    spin = threading.Thread(target=ex.spin, daemon=True)
+    spin.start()
+    q0 = np.array([0.06254, 2.53471])
     overheads = []
     try:
-        while pub.get_subscription_count() == 0:
+        end = time.time() + 60
+        while pub.get_subscription_count() == 0 and time.time() < end:
             time.sleep(0.01)
-        planner.service.ensure_built()
         for i in range(args.repeats + 1):
             stamp = (1000 + i, 0)
             msg = JointState(name=["shoulder", "elbow"], position=(q0 + np.deg2rad([0.5 * i, 0])).tolist(),
                              velocity=[0.0, 0.0])
             msg.header.stamp = C.to_time(stamp)
-            arrival[stamp] = time.perf_counter()
+            sent = time.perf_counter()
             pub.publish(msg)
-            end = time.time() + 120
-            while time.time() < end and not all(stamp in got[k] for k in ("u", "m", "c")) or stamp not in solve_times:
-                time.sleep(0.0005)
-            last = max(got[k][stamp] for k in ("u", "m", "c"))
-            if os.environ.get("SOOC_BENCH_DEBUG"):
-                print({k: round(got[k][stamp] - arrival[stamp], 4) for k in ("u", "m", "c")},
-                      solve_times[stamp], file=sys.stderr)
+            end = time.time() + 180
+            while time.time() < end and not (all(stamp in got[k] for k in got) and stamp in solve_times):
+                time.sleep(0.0002)
             if i > 0:  # the first request includes the one-time NLP build
-                overheads.append(last - arrival[stamp] - solve_times[stamp])
+                overheads.append(max(got[k][stamp] for k in got) - sent - solve_times[stamp])
     finally:
-        planner.close()
-        for e, t in zip(executors, spins):
-            e.shutdown(timeout_sec=1.0)
-            t.join(timeout=2.0)
+        ex.shutdown(timeout_sec=1.0)
+        spin.join(timeout=2.0)
         rclpy.try_shutdown()
-    return {"overhead_s": stat(overheads), "N": args.N, "peak_mb": peak_mb()}
+        proc.send_signal(2)
+        proc.wait(timeout=10)
+    return {"overhead_s": stat(overheads), "N": args.N,
+            "note": "planner in its own process; peak_mb is the requesting process", "peak_mb": peak_mb()}
 
 
 def section_recorder(args) -> dict:
