@@ -78,6 +78,9 @@ def planner_node():
     node.destroy_node()
 
 
+VALID_STAMPS: set = set()  # stamps of the fuzzed requests that were valid (plans may only carry these)
+
+
 def _valid_state(m: JointState) -> bool:
     n = list(m.name)
     if sorted(n) != ["elbow", "shoulder"] or len(m.position) != 2 or len(m.velocity) not in (0, 2):
@@ -94,7 +97,7 @@ def test_fuzz_planner_initial_state(planner_node, name, position, velocity, stam
     node, spies = planner_node
     msg = JointState(name=name, position=position, velocity=velocity)
     msg.header.stamp = stamp
-    n_status, n_u = len(spies["pub_status"].msgs), len(spies["pub_u"].msgs)
+    n_status = len(spies["pub_status"].msgs)
     node._on_state(msg)  # must not raise
     new = spies["pub_status"].msgs[n_status:]
     if not _valid_state(msg):
@@ -102,8 +105,8 @@ def test_fuzz_planner_initial_state(planner_node, name, position, velocity, stam
         assert C.diagnostic_values(new[-1])["request_stamp"] == C.stamp_str((stamp.sec, stamp.nanosec))
     else:
         assert all(s.level != DiagnosticStatus.ERROR or "superseded" in s.message for s in new)
-    if not _valid_state(msg):
-        assert len(spies["pub_u"].msgs) == n_u or node._pending is not None or True  # a queued good one may finish
+    if _valid_state(msg):
+        VALID_STAMPS.add((stamp.sec, stamp.nanosec))
 
 
 def _sym_psd(P):
@@ -166,7 +169,10 @@ def test_planner_still_plans_after_fuzz(planner_node):
     while time.time() < end and not any(C.stamp_tuple(m.header.stamp) == (424242, 0) for m in spies["pub_u"].msgs[n_u:]):
         time.sleep(0.05)
     assert any(C.stamp_tuple(m.header.stamp) == (424242, 0) for m in spies["pub_u"].msgs[n_u:])
-    assert node._worker.is_alive()
+    assert node._jobs.thread.is_alive()
+    # every plan published during the fuzzing answers a valid request
+    VALID_STAMPS.add((424242, 0))
+    assert {C.stamp_tuple(m.header.stamp) for m in spies["pub_u"].msgs} <= VALID_STAMPS
 
 
 @pytest.fixture(scope="module")

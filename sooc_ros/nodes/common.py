@@ -67,3 +67,72 @@ def spin_node(make_node: Callable, argv: list) -> int:
         executor.shutdown(timeout_sec=0.5)
         rclpy.try_shutdown()
     return 0
+
+
+def check_parameter(table: dict, name: str, value, choices: Optional[dict] = None) -> Optional[str]:
+    """None if value suits table[name] = (default, type, description, lo, hi), else the reason."""
+    if name not in table:
+        return None
+    default, kind, _, lo, hi = table[name]
+    if choices and name in choices and value not in choices[name]:
+        return f"{name} must be one of {list(choices[name])}, got {value!r}"
+    values = list(value) if kind == ParameterType.PARAMETER_DOUBLE_ARRAY else [value]
+    if kind == ParameterType.PARAMETER_DOUBLE_ARRAY and len(values) != len(default):
+        return f"{name} must have {len(default)} entries, got {len(values)}"
+    if lo is not None:
+        for v in values:
+            if v != v or not (lo <= v <= hi):
+                return f"{name} must lie in [{lo}, {hi}], got {v}"
+    return None
+
+
+def declare_parameters(node, table: dict, choices: Optional[dict] = None, read_only=()) -> None:
+    """Declare every parameter of the table with its descriptor; refuse bad values from a params file."""
+    for name, (default, kind, desc, lo, hi) in table.items():
+        node.declare_parameter(name, default, descriptor(desc, kind, lo, hi, read_only=name in read_only))
+        reason = check_parameter(table, name, node.get_parameter(name).value, choices)
+        if reason:
+            raise ValueError(f"parameter {reason}")
+
+
+class LatestWins:
+    """Runs one job at a time on a worker thread; a job submitted while another waits replaces it
+    and the replaced one is handed to on_dropped (the nodes' "superseded" policy)."""
+
+    def __init__(self, name: str, run: Callable, on_dropped: Callable, setup: Optional[Callable] = None) -> None:
+        import threading
+
+        self._run, self._on_dropped, self._setup = run, on_dropped, setup
+        self._cv = threading.Condition()
+        self._pending = None
+        self.running = True
+        self.thread = threading.Thread(target=self._loop, name=name, daemon=True)
+        self.thread.start()
+
+    def submit(self, job) -> None:
+        with self._cv:
+            dropped, self._pending = self._pending, job
+            self._cv.notify()
+        if dropped is not None:
+            self._on_dropped(dropped)
+
+    @property
+    def pending(self):
+        return self._pending
+
+    def _loop(self) -> None:
+        if self._setup is not None:
+            self._setup()
+        while True:
+            with self._cv:
+                while self.running and self._pending is None:
+                    self._cv.wait()
+                if not self.running:
+                    return
+                job, self._pending = self._pending, None
+            self._run(job)
+
+    def close(self) -> None:
+        with self._cv:
+            self.running = False
+            self._cv.notify_all()

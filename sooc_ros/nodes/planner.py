@@ -5,7 +5,6 @@ one is pending (not yet started) replaces it, and the replaced one gets a WARN "
 """
 from __future__ import annotations
 
-import threading
 from typing import Optional
 
 import numpy as np
@@ -25,7 +24,8 @@ from ..core.transcription import TRANSCRIPTIONS
 from ..models.arm6 import NOISE_LEVELS, ReachingTask
 from ..planning import ArmPlanningService, PlannerConfig, PlanOutcome, PlanRequest
 from . import conversions as C
-from .common import descriptor, parse_cli, spin_node
+from .common import LatestWins, declare_parameters, parse_cli, spin_node
+from .common import check_parameter as check_table
 
 NODE_NAME = "sooc_planner"
 
@@ -76,40 +76,19 @@ CHOICES = {"model": ("arm6",), "task.noise_level": NOISE_LEVELS,
 
 def check_parameter(name: str, value) -> Optional[str]:
     """None if value is acceptable for name, else the reason (field and bound)."""
-    if name not in PARAMETERS:
-        return None
-    default, kind, _, lo, hi = PARAMETERS[name]
-    if name in CHOICES and value not in CHOICES[name]:
-        return f"{name} must be one of {list(CHOICES[name])}, got {value!r}"
-    values = list(value) if kind == PT.PARAMETER_DOUBLE_ARRAY else [value]
-    if kind == PT.PARAMETER_DOUBLE_ARRAY and len(values) != len(default):
-        return f"{name} must have {len(default)} entries, got {len(values)}"
-    if lo is not None:
-        for v in values:
-            if not (lo <= v <= hi) or (v != v):
-                return f"{name} must lie in [{lo}, {hi}], got {v}"
-    return None
+    return check_table(PARAMETERS, name, value, CHOICES)
 
 
 class PlannerNode(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        for name, (default, kind, desc, lo, hi) in PARAMETERS.items():
-            self.declare_parameter(name, default, descriptor(desc, kind, lo, hi,
-                                                             read_only=(name == "model")))
-        for name in PARAMETERS:  # values from --params-file go through the same checks
-            reason = check_parameter(name, self.get_parameter(name).value)
-            if reason:
-                raise ValueError(f"parameter {reason}")
+        declare_parameters(self, PARAMETERS, CHOICES, read_only=("model",))
         self.service = ArmPlanningService(self._config_from_parameters())
         self.service.ensure_arm()
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self._cov: Optional[np.ndarray] = None
         self._target: Optional[np.ndarray] = None
-        self._cv = threading.Condition()
-        self._pending: Optional[PlanRequest] = None
-        self._running = True
 
         self.pub_u = self.create_publisher(JointTrajectory, "muscle_commands", qos_latched(1))
         self.pub_mean = self.create_publisher(JointTrajectory, "predicted_mean", qos_latched(1))
@@ -119,8 +98,7 @@ class PlannerNode(Node):
         self.create_subscription(JointState, "initial_state", self._on_state, qos_reliable(10))
         self.create_subscription(Float64MultiArray, "initial_covariance", self._on_cov, qos_latched(1))
         self.create_subscription(PointStamped, "target", self._on_target, qos_latched(1))
-        self._worker = threading.Thread(target=self._work, name="sooc_planner_solver", daemon=True)
-        self._worker.start()
+        self._jobs = LatestWins("sooc_planner_solver", self._solve, self._superseded, setup=self._build)
         self.get_logger().info("sooc_planner ready (latest-wins request policy)")
 
     # ---------------------------------------------------------------- parameters
@@ -190,14 +168,13 @@ class PlannerNode(Node):
         except ValueError as exc:
             self._publish_status("ERROR", str(exc), {"category": "INVALID_REQUEST"}, stamp=req.stamp)
             return
-        with self._cv:
-            dropped, self._pending = self._pending, req
-            self._cv.notify()
-        if dropped is not None:
-            self._publish_status("WARN", "superseded", {"category": "SUPERSEDED"}, stamp=dropped.stamp)
+        self._jobs.submit(req)
+
+    def _superseded(self, req: PlanRequest) -> None:
+        self._publish_status("WARN", "superseded", {"category": "SUPERSEDED"}, stamp=req.stamp)
 
     # ---------------------------------------------------------------- solving
-    def _work(self) -> None:
+    def _build(self) -> None:
         try:
             solver = self.service.ensure_built()
             if self.service.build_warning:
@@ -206,19 +183,13 @@ class PlannerNode(Node):
                                    + (f" (compiled in {solver.compile_time:.1f} s)" if solver.compiled_now else ""))
         except Exception as exc:  # noqa: BLE001 - reported, node stays up
             self.get_logger().error(f"building the NLP failed: {exc}")
-        while True:
-            with self._cv:
-                while self._running and self._pending is None:
-                    self._cv.wait()
-                if not self._running:
-                    return
-                req, self._pending = self._pending, None
-            try:
-                outcome = self.service.plan(req)
-            except Exception as exc:  # noqa: BLE001 - a solver crash must not kill the node
-                outcome = PlanOutcome(req, None, "ERROR", "SOLVER_FAILURE", f"SOLVER_FAILURE: {exc}")
-            if not self._running:
-                return
+
+    def _solve(self, req: PlanRequest) -> None:
+        try:
+            outcome = self.service.plan(req)
+        except Exception as exc:  # noqa: BLE001 - a solver crash must not kill the node
+            outcome = PlanOutcome(req, None, "ERROR", "SOLVER_FAILURE", f"SOLVER_FAILURE: {exc}")
+        if self._jobs.running:
             self._publish(outcome)
 
     def _publish(self, out: PlanOutcome) -> None:
@@ -243,9 +214,7 @@ class PlannerNode(Node):
         self.pub_diag.publish(arr)
 
     def close(self) -> None:
-        with self._cv:
-            self._running = False
-            self._cv.notify_all()
+        self._jobs.close()
 
 
 def main(argv=None) -> int:

@@ -6,7 +6,6 @@ newest wins and each dropped one gets a WARN summary "superseded".
 """
 from __future__ import annotations
 
-import threading
 import time
 from typing import Optional
 
@@ -23,7 +22,7 @@ from trajectory_msgs.msg import JointTrajectory
 from ..models.arm6 import NOISE_LEVELS
 from ..simulation import PlanMessageSet, PlantSimulator, SimulatorConfig
 from . import conversions as C
-from .common import descriptor, parse_cli, spin_node
+from .common import LatestWins, check_parameter, declare_parameters, parse_cli, spin_node
 from .planner import qos_latched, qos_reliable
 
 NODE_NAME = "sooc_plant_simulator"
@@ -50,33 +49,17 @@ PARAMETERS = {
 }
 
 
-def _check(name: str, value) -> Optional[str]:
-    default, kind, _, lo, hi = PARAMETERS[name]
-    if name == "noise_level" and value not in NOISE_LEVELS:
-        return f"noise_level must be one of {list(NOISE_LEVELS)}, got {value!r}"
-    values = list(value) if kind == PT.PARAMETER_DOUBLE_ARRAY else [value]
-    if kind == PT.PARAMETER_DOUBLE_ARRAY and len(values) != len(default):
-        return f"{name} must have {len(default)} entries, got {len(values)}"
-    if lo is not None and any(not (lo <= v <= hi) for v in values):
-        return f"{name} must lie in [{lo}, {hi}], got {value}"
-    return None
+CHOICES = {"noise_level": NOISE_LEVELS}
 
 
 class PlantSimulatorNode(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        for name, (default, kind, desc, lo, hi) in PARAMETERS.items():
-            self.declare_parameter(name, default, descriptor(desc, kind, lo, hi))
-            reason = _check(name, self.get_parameter(name).value)
-            if reason:
-                raise ValueError(f"parameter {reason}")
+        declare_parameters(self, PARAMETERS, CHOICES)
         self.sim = PlantSimulator(self._config())
         self.add_on_set_parameters_callback(self._on_set)
         self._sets: dict[tuple, PlanMessageSet] = {}
         self._done: set = set()
-        self._cv = threading.Condition()
-        self._pending: Optional[tuple] = None  # (stamp, Plan)
-        self._running = True
         self.pub_js = self.create_publisher(JointState, "simulated/joint_states", qos_reliable(1000))
         self.pub_hand = self.create_publisher(PointStamped, "simulated/hand", qos_reliable(1000))
         self.pub_trial = self.create_publisher(JointTrajectory, "simulated/trial", qos_reliable(1000))
@@ -84,8 +67,8 @@ class PlantSimulatorNode(Node):
         self.create_subscription(JointTrajectory, "muscle_commands", self._on_commands, qos_latched(1))
         self.create_subscription(JointTrajectory, "predicted_mean", self._on_mean, qos_latched(1))
         self.create_subscription(Float64MultiArray, "predicted_covariance", self._on_cov, qos_latched(1))
-        self._worker = threading.Thread(target=self._work, name="sooc_simulator", daemon=True)
-        self._worker.start()
+        self._jobs = LatestWins("sooc_simulator", self._batch,
+                                lambda job: self._summary(job[0], "WARN", "superseded", {}))
         self.get_logger().info("sooc_plant_simulator ready")
 
     def _config(self, overrides: Optional[dict] = None) -> SimulatorConfig:
@@ -102,7 +85,7 @@ class PlantSimulatorNode(Node):
         changes = {}
         for p in params:
             if p.name in PARAMETERS:
-                reason = _check(p.name, p.value)
+                reason = check_parameter(PARAMETERS, p.name, p.value, CHOICES)
                 if reason:
                     return SetParametersResult(successful=False, reason=reason)
                 changes[p.name] = p.value
@@ -168,27 +151,17 @@ class PlantSimulatorNode(Node):
         except ValueError as exc:
             self._error(stamp, str(exc))
             return
-        with self._cv:
-            dropped, self._pending = self._pending, (stamp, plan, self.sim)
-            self._cv.notify()
-        if dropped is not None:
-            self._summary(dropped[0], "WARN", "superseded", {})
+        self._jobs.submit((stamp, plan, self.sim))
 
     # ---------------------------------------------------------------- batches
-    def _work(self) -> None:
-        while True:
-            with self._cv:
-                while self._running and self._pending is None:
-                    self._cv.wait()
-                if not self._running:
-                    return
-                (stamp, plan, sim), self._pending = self._pending, None
-            try:
-                stream = bool(self.get_parameter("publish_stream").value)
-                result = sim.run(stamp, plan, fine=stream)
-                self._publish_batch(result, sim, stream)
-            except Exception as exc:  # noqa: BLE001 - a failed batch is reported, node stays up
-                self._error(stamp, f"simulation failed: {exc}")
+    def _batch(self, job) -> None:
+        stamp, plan, sim = job
+        try:
+            stream = bool(self.get_parameter("publish_stream").value)
+            result = sim.run(stamp, plan, fine=stream)
+            self._publish_batch(result, sim, stream)
+        except Exception as exc:  # noqa: BLE001 - a failed batch is reported, node stays up
+            self._error(stamp, f"simulation failed: {exc}")
 
     def _publish_batch(self, result, sim: PlantSimulator, stream: bool) -> None:
         stamp, plan, mc = result.stamp, result.plan, result.mc
@@ -196,7 +169,7 @@ class PlantSimulatorNode(Node):
         rtf = float(self.get_parameter("real_time_factor").value)
         period = plan.T + sim.config.dt  # trial i runs in simulated time [i*period, i*period + T]
         for i in range(mc.samples):
-            if not self._running:
+            if not self._jobs.running:
                 return
             if stream:
                 self._stream_trial(i, stamp, i * period, mc.fine_t, mc.fine_paths[i], joints, sim, rtf)
@@ -232,9 +205,7 @@ class PlantSimulatorNode(Node):
                                               hardware_id="arm6"))
 
     def close(self) -> None:
-        with self._cv:
-            self._running = False
-            self._cv.notify_all()
+        self._jobs.close()
 
 
 def main(argv=None) -> int:
