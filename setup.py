@@ -20,7 +20,6 @@ setup(
         ("share/" + package_name + "/launch", sorted(glob("launch/*.py"))),
         ("lib/" + package_name, sorted(glob("launchers/*"))),
     ],
-    package_data={package_name: ["config/*.yaml"]},
     install_requires=[
         "setuptools",
         "numpy>=1.24,<3",

@@ -280,3 +280,28 @@ def test_replay_keeps_transient_local(tmp_path):
         proc.send_signal(signal.SIGINT)
         proc.communicate(timeout=10)
         client.close()
+
+
+def test_replay_start_paused_waits_for_resume(tmp_path):
+    from std_srvs.srv import Trigger
+
+    bag = tmp_path / "timed.mcap"
+    _timed_bag(bag, n=3, gap_ns=50_000_000)
+    client = Client("paused_test")
+    got = []
+    client.node.create_subscription(JointState, "/replay_ns/initial_state", got.append, qos_reliable(10))
+    proc = subprocess.Popen([str(Path(sys.prefix) / "bin" / "sooc"), "replay", str(bag), "--start-paused"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True)
+    try:
+        cli = client.node.create_client(Trigger, "/sooc_replay/resume")
+        assert cli.wait_for_service(timeout_sec=30)
+        time.sleep(1.5)
+        assert got == []  # paused: nothing published yet
+        fut = cli.call_async(Trigger.Request())
+        assert client.wait_for(fut.done, 10) and fut.result().success
+        assert client.wait_for(lambda: len(got) == 3, 10)
+        assert proc.wait(timeout=20) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        client.close()

@@ -1,4 +1,6 @@
 """plant_simulator_node over real DDS."""
+import time
+
 import numpy as np
 import pytest
 import yaml
@@ -166,3 +168,43 @@ def test_with_planner_trials_and_std_agree_with_prediction(tmp_path):
         c.close()
         assert "Traceback" not in stop(planner)
         assert "Traceback" not in stop(sim)
+
+
+@pytest.mark.parametrize("rtf", [0.0, 1.0])
+def test_stream_counts_stamps_and_real_time_pacing(tmp_path, plan, rtf):
+    from geometry_msgs.msg import PointStamped
+
+    trials = 2
+    sp = tmp_path / "s.yaml"
+    sp.write_text(yaml.safe_dump({"/**/sooc_plant_simulator": {"ros__parameters": {
+        "trials": trials, "seed": 1, "dt": 0.002, "publish_stream": True, "real_time_factor": rtf}}}))
+    ns = f"/stream{int(rtf)}"
+    proc = start_executable("plant_simulator_node", sp, ros_args=["-r", f"__ns:={ns}"])
+    c = _client(ns, f"stream_client_{int(rtf)}")
+    js, hand = [], []
+    c.node.create_subscription(JointState, f"{ns}/simulated/joint_states",
+                               lambda m: js.append((time.monotonic(), m)), qos_reliable(1000))
+    c.node.create_subscription(PointStamped, f"{ns}/simulated/hand", hand.append, qos_reliable(1000))
+    c.pub_u = c.node.create_publisher(JointTrajectory, f"{ns}/muscle_commands", qos_latched(1))
+    c.pub_m = c.node.create_publisher(JointTrajectory, f"{ns}/predicted_mean", qos_latched(1))
+    c.pub_c = c.node.create_publisher(Float64MultiArray, f"{ns}/predicted_covariance", qos_latched(1))
+    try:
+        assert c.wait_for_subscriber(c.pub_u)
+        assert c.wait_for(lambda: c.node.count_publishers(f"{ns}/simulated/joint_states") >= 1, 10)
+        time.sleep(0.5)
+        stamp, _ = publish_plan(c, plan)
+        assert summary_for(c, ns, stamp, timeout=60).level == DiagnosticStatus.OK
+        steps = int(round(plan.T / 0.002)) + 1  # per trial, t = 0 included
+        assert c.wait_for(lambda: len(js) == trials * steps and len(hand) == trials * steps, 10), (len(js), len(hand))
+        t_sim = np.array([C.stamp_to_seconds(C.stamp_tuple(m.header.stamp)) for _, m in js]) - stamp[0]
+        assert np.all(np.diff(t_sim) > 0)  # simulated time, trial after trial
+        assert js[0][1].header.frame_id == "trial_0" and js[-1][1].header.frame_id == f"trial_{trials - 1}"
+        np.testing.assert_allclose(t_sim[steps], plan.T + 0.002, atol=1e-6)  # trial 1 starts at T + dt
+        wall = js[-1][0] - js[0][0]
+        if rtf == 1.0:
+            assert wall == pytest.approx(trials * plan.T, rel=0.15)
+        else:
+            assert wall < 0.5 * trials * plan.T
+    finally:
+        c.close()
+        assert "Traceback" not in stop(proc)
