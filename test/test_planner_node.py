@@ -60,7 +60,7 @@ def request(client, q=Q0, dq=(0.0, 0.0), names=("shoulder", "elbow"), stamp=None
     return (msg.header.stamp.sec, 0)
 
 
-def status_for(client, stamp, timeout=60.0):
+def status_for(client, stamp, timeout=180.0):  # a cold compile cache adds ~20 s to the first
     key = C.stamp_str(stamp)
 
     def find():

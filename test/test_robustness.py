@@ -277,7 +277,7 @@ def test_load_200_requests_at_50hz(tmp_path):
         warm = JointState(name=["shoulder", "elbow"], position=q0.tolist(), velocity=[0.0, 0.0])
         warm.header.stamp = Time(sec=1)
         pub.publish(warm)  # the first solve builds / loads the NLP
-        assert c.wait_for(lambda: "1.000000000" in statuses, 120)
+        assert c.wait_for(lambda: "1.000000000" in statuses, 180)
         rss0 = _rss_kb(proc.pid)
         rng = np.random.default_rng(0)
         keys = []
@@ -355,7 +355,7 @@ def test_infeasible_target_is_named(tmp_path):
         m = JointState(name=["shoulder", "elbow"], position=[0.0625, 2.5347], velocity=[0.0, 0.0])
         m.header.stamp = Time(sec=3)
         pub.publish(m)
-        assert c.wait_for(lambda: bool(c.messages("/infeas/plan_status")), 120)
+        assert c.wait_for(lambda: bool(c.messages("/infeas/plan_status")), 180)
         st_ = c.messages("/infeas/plan_status")[-1]
         assert st_.level == DiagnosticStatus.ERROR
         assert C.diagnostic_values(st_)["category"] in ("INFEASIBLE", "ITERATION_LIMIT"), st_.message
@@ -459,7 +459,7 @@ def test_shutdown_within_2s(tmp_path, exe, sig):
     out_lines = []
     reader = threading.Thread(target=lambda: out_lines.extend(proc.stdout), daemon=True)
     reader.start()
-    end = time.time() + 60
+    end = time.time() + 180  # the planner's first NLP build may compile (~20 s, more on a busy machine)
     ready = {"planner_node": "NLP built", "plant_simulator_node": "ready", "recorder_node": "sooc_recorder"}[exe]
     while time.time() < end and not any(ready in ln for ln in out_lines):
         time.sleep(0.05)

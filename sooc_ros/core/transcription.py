@@ -246,7 +246,8 @@ class Solver:
         self.nlp_solver = make(opts)
         self._make_warm = lambda: make(self.warm_opts)
         self._warm_solver = None
-        self._terms_fn = ca.Function("terms", [w, P_], [terms])
+        # SX: ~10x cheaper to evaluate per plan than the MX graph (it runs after every solve)
+        self._terms_fn = ca.Function("terms", [w, P_], [terms]).expand()
         self.term_names = list(self._running) + list(self._terminal)
         self._rollout_step = self._interval_rk4(L)  # default initial guess by forward rollout
 
