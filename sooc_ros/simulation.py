@@ -137,24 +137,40 @@ class PlantSimulator:
                     state_names=tuple(self.system.state_names),
                     control_names=tuple(self.system.control_names))
 
-    def _prediction(self, pm: PlanMessageSet, t: np.ndarray, N: int):
+    def check_mean(self, joint_names, q, dq) -> np.ndarray:
+        """predicted_mean as (K, 4) in the model's joint order, or ValueError naming the problem."""
         joints = list(self.arm.p.joint_names)
-        if pm.joint_names is None or sorted(pm.joint_names) != sorted(joints):
-            raise ValueError(f"predicted_mean.joint_names must be {joints}, got {pm.joint_names}")
-        order = [list(pm.joint_names).index(j) for j in joints]
-        q, dq, cov = np.asarray(pm.q, float), np.asarray(pm.dq, float), np.asarray(pm.cov, float)
-        if q.shape != (N + 1, 2) or dq.shape != (N + 1, 2):
-            raise ValueError(f"predicted_mean must have {N + 1} points with 2 positions and 2 "
-                             f"velocities, got {q.shape} / {dq.shape}")
-        if cov.shape != (N + 1, 4, 4):
-            raise ValueError(f"predicted_covariance must be {N + 1}x4x4, got {cov.shape}")
+        names = list(joint_names or [])
+        if sorted(names) != sorted(joints) or len(set(names)) != len(names):
+            raise ValueError(f"predicted_mean.joint_names must be {joints}, got {names}")
+        q, dq = np.asarray(q, float), np.asarray(dq, float)
+        if q.ndim != 2 or q.shape[0] < 2 or q.shape[1:] != (2,) or dq.shape != q.shape:
+            raise ValueError(f"predicted_mean needs >= 2 points with 2 positions and 2 velocities, "
+                             f"got {q.shape} / {dq.shape}")
+        order = [names.index(j) for j in joints]
+        mean = np.hstack([q[:, order], dq[:, order]])
+        if not np.all(np.isfinite(mean)):
+            raise ValueError("predicted_mean contains NaN or inf")
+        return mean
+
+    def check_cov(self, cov) -> np.ndarray:
+        """predicted_covariance (K, 4, 4): finite, a valid covariance at t = 0."""
+        cov = np.asarray(cov, float)
+        if cov.ndim != 3 or cov.shape[0] < 2 or cov.shape[1:] != (4, 4):
+            raise ValueError(f"predicted_covariance must be Kx4x4 with K >= 2, got {cov.shape}")
+        if not np.all(np.isfinite(cov)):
+            raise ValueError("predicted_covariance contains NaN or inf")
+        V.as_covariance(cov[0], 4, "predicted_covariance[t=0]")
+        return cov.copy()
+
+    def _prediction(self, pm: PlanMessageSet, t: np.ndarray, N: int):
+        mean, cov = self.check_mean(pm.joint_names, pm.q, pm.dq), self.check_cov(pm.cov)
+        if mean.shape[0] != N + 1 or cov.shape[0] != N + 1:
+            raise ValueError(f"predicted_mean / predicted_covariance have {mean.shape[0]} / {cov.shape[0]} "
+                             f"points, muscle_commands {N + 1}")
         if pm.t_m is not None and (len(pm.t_m) != len(t) or not np.allclose(pm.t_m, t, atol=1e-6)):
             raise ValueError("predicted_mean times differ from muscle_commands times")
-        mean = np.hstack([q[:, order], dq[:, order]])
-        if not np.all(np.isfinite(mean)) or not np.all(np.isfinite(cov)):
-            raise ValueError("predicted_mean / predicted_covariance contain NaN or inf")
-        V.as_covariance(cov[0], 4, "predicted_covariance[t=0]")
-        return mean, cov.copy()
+        return mean, cov
 
     def run(self, stamp: tuple, plan: Plan, fine: bool = False, progress=None) -> BatchResult:
         cfg = self.config

@@ -218,29 +218,60 @@ def test_fuzz_simulator_muscle_commands(simulator_node, jn, pts, stamp):
     assert len(spies["pub_trial"].msgs) == n_trial  # never trials without a complete, valid plan
 
 
+def _cov_valid(data, dims) -> bool:
+    d = {lb: sz for lb, sz in dims}
+    stamps = [lb for lb, _ in dims if lb.startswith("stamp:")]
+    if not {"time", "rows", "cols"} <= set(d) or d["rows"] != 4 or d["cols"] != 4 or d["time"] < 2:
+        return False
+    if len(data) != d["time"] * 16 or not stamps or stamps[-1] != "stamp:1.000000000":
+        return False
+    P = np.asarray(data, float).reshape(-1, 4, 4)
+    return bool(np.all(np.isfinite(P))) and _psd_any_scale(P[0])
+
+
+def _psd_any_scale(P):
+    scale = max(1.0, float(np.max(np.abs(P))))
+    return bool(np.max(np.abs(P - P.T)) <= 1e-9 * scale and np.min(np.linalg.eigvalsh(0.5 * (P + P.T))) >= -1e-9 * scale)
+
+
 @FUZZ
-@given(data=st.lists(floats, max_size=40),
-       dims=st.lists(st.tuples(st.sampled_from(["time", "rows", "cols", "stamp:1.000000000", "stamp:x"]),
-                               st.integers(0, 5)), max_size=4))
+@given(data=st.one_of(st.lists(floats, max_size=40),
+                      st.builds(lambda k, a: np.tile(np.outer(a, a).ravel(), k).tolist(), st.integers(0, 3),
+                                st.lists(st.floats(-1, 1), min_size=4, max_size=4))),
+       dims=st.one_of(st.just([("time", 2), ("rows", 4), ("cols", 4), ("stamp:1.000000000", 1)]),
+                      st.lists(st.tuples(st.sampled_from(["time", "rows", "cols", "stamp:1.000000000", "stamp:x"]),
+                                         st.integers(0, 5)), max_size=4)))
 def test_fuzz_simulator_predicted_covariance(simulator_node, data, dims):
     node, spies = simulator_node
     msg = Float64MultiArray(data=data)
     msg.layout.dim = [MultiArrayDimension(label=lb, size=sz, stride=sz) for lb, sz in dims]
-    n_trial = len(spies["pub_trial"].msgs)
-    node._on_cov(msg)  # must not raise: a bad layout is an ERROR summary
+    n_sum, n_trial = len(spies["pub_summary"].msgs), len(spies["pub_trial"].msgs)
+    node._on_cov(msg)  # must not raise
+    new = spies["pub_summary"].msgs[n_sum:]
+    if _cov_valid(data, dims):
+        assert not [m for m in new if m.level == DiagnosticStatus.ERROR]
+    else:
+        assert new and new[-1].level == DiagnosticStatus.ERROR and "predicted_covariance" in new[-1].message
     assert len(spies["pub_trial"].msgs) == n_trial
 
 
 @FUZZ
-@given(jn=st.lists(names, max_size=3),
-       pts=st.lists(st.tuples(st.lists(floats, max_size=3), st.lists(floats, max_size=3)), max_size=4),
+@given(jn=st.one_of(st.just(["shoulder", "elbow"]), st.lists(names, max_size=3)),
+       pts=st.lists(st.tuples(st.lists(floats, min_size=0, max_size=3), st.lists(floats, max_size=3)), max_size=4),
        stamp=stamps)
 def test_fuzz_simulator_predicted_mean(simulator_node, jn, pts, stamp):
     node, spies = simulator_node
     msg = JointTrajectory(joint_names=jn, points=[JointTrajectoryPoint(positions=p, velocities=v) for p, v in pts])
     msg.header.stamp = stamp
-    n_trial = len(spies["pub_trial"].msgs)
+    n_sum, n_trial = len(spies["pub_summary"].msgs), len(spies["pub_trial"].msgs)
     node._on_mean(msg)
+    valid = (sorted(jn) == ["elbow", "shoulder"] and len(pts) >= 2
+             and all(len(p) == 2 and len(v) == 2 and np.all(np.isfinite(p + v)) for p, v in pts))
+    new = spies["pub_summary"].msgs[n_sum:]
+    if valid:
+        assert not [m for m in new if m.level == DiagnosticStatus.ERROR]
+    else:
+        assert new and new[-1].level == DiagnosticStatus.ERROR and "predicted_mean" in new[-1].message
     assert len(spies["pub_trial"].msgs) == n_trial
 
 

@@ -107,7 +107,10 @@ def covariance_series_arrays(msg: Float64MultiArray) -> tuple[np.ndarray, tuple[
     for d in msg.layout.dim:
         if d.label.startswith(STAMP_LABEL_PREFIX):
             sec, _, nsec = d.label[len(STAMP_LABEL_PREFIX):].partition(".")
-            stamp = (int(sec), int(nsec))
+            try:
+                stamp = (int(sec), int(nsec))
+            except ValueError:
+                raise ValueError(f"predicted_covariance stamp label {d.label!r} is not stamp:<sec>.<nanosec>") from None
     return data.reshape(K, n, n), stamp
 
 

@@ -121,6 +121,7 @@ class PlantSimulatorNode(Node):
         stamp = C.stamp_tuple(msg.header.stamp)
         try:
             t, q, dq = C.trajectory_arrays(msg)
+            self.sim.check_mean(msg.joint_names, q, dq)
         except ValueError as exc:
             self._error(stamp, f"predicted_mean: {exc}")
             return
@@ -136,6 +137,11 @@ class PlantSimulatorNode(Node):
             return
         if stamp is None:
             self._error((0, 0), "predicted_covariance carries no stamp dimension")
+            return
+        try:
+            self.sim.check_cov(cov)
+        except ValueError as exc:
+            self._error(stamp, str(exc))
             return
         self._slot(stamp).cov = cov
         self._maybe_queue(stamp)
