@@ -96,9 +96,3 @@ def has_header_first(type_name: str) -> bool:
         if line:
             return line.split()[0] in ("std_msgs/Header", "Header")
     return False
-
-
-def ros_type_name(msg_class) -> str:
-    """'pkg/msg/Type' of an rclpy message class."""
-    module = msg_class.__module__.split(".")
-    return f"{module[0]}/msg/{msg_class.__name__}"

@@ -62,9 +62,3 @@ def generate_and_compile(generate: Callable[[str], None], name: str, flags=DEFAU
         finally:
             os.chdir(cwd)
         return compile_c(Path(tmp) / f"{name}.c", flags, tag=name)
-
-
-def compiled_function(fn: ca.Function, flags=("-O2", "-fPIC", "-shared")) -> ca.Function:
-    """fn as a compiled external (same name, inputs and outputs)."""
-    lib, _, _ = generate_and_compile(lambda c: fn.generate(c), fn.name(), flags)
-    return ca.external(fn.name(), str(lib))

@@ -44,11 +44,6 @@ class Plan:
     def T(self) -> float:
         return float(self.t[-1])
 
-    def u_at(self, time: np.ndarray | float) -> np.ndarray:
-        """Piecewise-constant control at the given times (s), shape (..., m)."""
-        idx = np.clip(np.searchsorted(self.t, time, side="right") - 1, 0, self.N - 1)
-        return self.u[idx]
-
     def summary(self) -> dict:
         std_T = np.sqrt(np.clip(np.diag(self.cov[-1]), 0, None))
         return {

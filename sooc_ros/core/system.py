@@ -80,6 +80,3 @@ class StochasticSystem:
         """True when f is affine in x and G does not depend on x (the linear SDE of eq. 4)."""
         J = ca.jacobian(self._fx, self._x)
         return not ca.depends_on(J, self._x) and not ca.depends_on(self._Gx, self._x)
-
-    def dispersion_depends_on_state(self) -> bool:
-        return bool(ca.depends_on(self._Gx, self._x))
