@@ -167,10 +167,14 @@ class ArmPlanningService:
             return PlanOutcome(req, None, "ERROR", "INVALID_REQUEST", str(exc))
         warm = self.last_good if self.config.warm_start else None
         plan = solver.solve(m0=m0, P0=P0, params={"target": target}, warm_start=warm)
+        retried = False
         if not plan.success and warm is not None:  # a bad warm start must not cost a solvable plan
+            first = plan
             plan = solver.solve(m0=m0, P0=P0, params={"target": target})
+            plan.solve_time += first.solve_time  # the request's solve time includes the failed try
+            retried = True
         category = classify_status(plan.status)
-        values = self.report(plan, target)
+        values = {**self.report(plan, target), "warm_started": warm is not None and not retried}
         if category != "OK" or not plan.success:
             category = "SOLVER_FAILURE" if category == "OK" else category
             return PlanOutcome(req, None, "ERROR", category,
