@@ -7,6 +7,7 @@ newest wins and each dropped one gets a WARN summary "superseded".
 from __future__ import annotations
 
 import time
+from collections import OrderedDict
 from typing import Optional
 
 import numpy as np
@@ -59,7 +60,7 @@ class PlantSimulatorNode(Node):
         self.sim = PlantSimulator(self._config())
         self.add_on_set_parameters_callback(self._on_set)
         self._sets: dict[tuple, PlanMessageSet] = {}
-        self._done: set = set()
+        self._done: OrderedDict = OrderedDict()  # stamps already queued (bounded: a long run must not grow)
         self.pub_js = self.create_publisher(JointState, "simulated/joint_states", qos_reliable(1000))
         self.pub_hand = self.create_publisher(PointStamped, "simulated/hand", qos_reliable(1000))
         self.pub_trial = self.create_publisher(JointTrajectory, "simulated/trial", qos_reliable(1000))
@@ -151,7 +152,9 @@ class PlantSimulatorNode(Node):
         if slot is None or stamp in self._done or not slot.complete(self.sim.config.use_plan_initial_state):
             return
         self._sets.pop(stamp)
-        self._done.add(stamp)
+        self._done[stamp] = None
+        while len(self._done) > 1024:
+            self._done.popitem(last=False)
         try:
             plan = self.sim.plan_from_messages(slot)
         except ValueError as exc:
