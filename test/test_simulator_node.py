@@ -80,7 +80,12 @@ def trials_for(c, ns, stamp):
 
 
 def test_batch_equals_core_monte_carlo_for_same_seed(simulator, plan):
+    from geometry_msgs.msg import PointStamped
+
     c, _ = simulator
+    hands = []
+    c.node.create_subscription(PointStamped, "/simtest/simulated/hand", hands.append, qos_reliable(1000))
+    time.sleep(0.5)
     stamp, msg = publish_plan(c, plan)
     st = summary_for(c, "/simtest", stamp)
     assert st.level == DiagnosticStatus.OK, st.message
@@ -94,6 +99,10 @@ def test_batch_equals_core_monte_carlo_for_same_seed(simulator, plan):
     ends = ARM.hand_np(mc.paths[:, -1, :2])
     np.testing.assert_allclose(yaml.safe_load(vals["endpoint_std_mc_m"]), ends.std(0, ddof=1), rtol=1e-9)
     np.testing.assert_allclose(yaml.safe_load(vals["endpoint_mean_m"]), ends.mean(0), rtol=1e-9)
+    # without the stream, simulated/hand has each trial's end point, stamped at its T
+    assert c.wait_for(lambda: len(hands) >= TRIALS, 10)
+    np.testing.assert_allclose([[h.point.x, h.point.y] for h in hands[:TRIALS]], ends, atol=1e-12)
+    np.testing.assert_allclose(C.stamp_to_seconds(C.stamp_tuple(hands[0].header.stamp)) - stamp[0], plan.T, atol=1e-6)
     trial = sorted(trials_for(c, "/simtest", stamp), key=lambda m: int(m.header.frame_id.split("_")[1]))
     _, q0, dq0 = C.trajectory_arrays(trial[0])
     np.testing.assert_allclose(q0, mc.paths[0, :, :2], atol=1e-12)

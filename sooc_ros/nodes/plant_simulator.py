@@ -180,9 +180,11 @@ class PlantSimulatorNode(Node):
         for i in range(mc.samples):
             if not self._jobs.running:
                 return
+            path = mc.paths[i]
             if stream:
                 self._stream_trial(i, stamp, i * period, mc.fine_t, mc.fine_paths[i], joints, sim, rtf)
-            path = mc.paths[i]
+            else:  # without the stream, simulated/hand carries each trial's end point (at its T)
+                self._publish_hand(C.add_seconds(stamp, i * period + plan.T), sim.arm.hand_np(path[-1, :2]))
             msg = C.trajectory(joints, plan.t, path[:, :2], stamp, velocities=path[:, 2:4],
                                frame_id=f"trial_{i}")
             self.pub_trial.publish(msg)
@@ -200,10 +202,14 @@ class PlantSimulatorNode(Node):
             js = JointState(name=joints, position=X[j, :2].tolist(), velocity=X[j, 2:4].tolist())
             js.header.stamp, js.header.frame_id = st, f"trial_{i}"
             self.pub_js.publish(js)
-            pt = PointStamped()
-            pt.header.stamp, pt.header.frame_id = st, "shoulder"
-            pt.point.x, pt.point.y = float(hand[j, 0]), float(hand[j, 1])
-            self.pub_hand.publish(pt)
+            self._publish_hand(st, hand[j])
+
+    def _publish_hand(self, stamp, xy) -> None:
+        pt = PointStamped()
+        pt.header.stamp = stamp if not isinstance(stamp, tuple) else C.to_time(stamp)
+        pt.header.frame_id = "shoulder"
+        pt.point.x, pt.point.y = float(xy[0]), float(xy[1])
+        self.pub_hand.publish(pt)
 
     def _error(self, stamp: tuple, message: str) -> None:
         self._summary(stamp, "ERROR", message, {"trials": 0})
