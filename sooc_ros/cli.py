@@ -91,7 +91,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except ValueError as exc:
+    except (ValueError, OSError) as exc:  # bad input or a missing / unwritable file: say which
         print(f"sooc {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

@@ -68,3 +68,12 @@ def test_sooc_cli_reports_bad_task_file(tmp_path):
     sooc = Path(sys.prefix) / "bin" / "sooc"
     r = subprocess.run([str(sooc), "plan", str(bad)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "N" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_cli_missing_files_are_clear_errors(tmp_path):
+    sooc = str(Path(sys.prefix) / "bin" / "sooc")
+    for args in (["replay", str(tmp_path / "none.mcap")], ["analyze", str(tmp_path / "none.mcap"), "--out", str(tmp_path)],
+                 ["bag", "info", str(tmp_path / "none.mcap")], ["bag", "repair", str(tmp_path / "none.mcap"), str(tmp_path / "o.mcap")]):
+        r = subprocess.run([sooc, *args], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2 and "none.mcap" in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
+    assert not (tmp_path / "o.mcap").exists()

@@ -16,6 +16,8 @@ def repair(src: str | Path, dst: str | Path, chunk_size: int = 1024 * 1024) -> d
     Returns {"messages": n, "channels": c, "truncated": bool, "error": str}.
     """
     src, dst = Path(src), Path(dst)
+    if not src.is_file():
+        raise ValueError(f"repair: input {str(src)!r} not found")
     if src.resolve() == dst.resolve():
         raise ValueError("repair: output must differ from input")
     schemas: dict[int, Schema] = {}

@@ -87,11 +87,19 @@ class ReplayNode(Node):
 
 
 def run(path: str, rate: float, topics, loop: bool, start_paused: bool) -> int:
+    import os
+
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
 
+    if not os.path.isfile(path):
+        raise ValueError(f"bag {path!r} not found")
     rclpy.init()
-    node = ReplayNode(path, rate, topics, loop, start_paused)
+    try:
+        node = ReplayNode(path, rate, topics, loop, start_paused)
+    except Exception:
+        rclpy.try_shutdown()
+        raise
     ex = SingleThreadedExecutor()
     ex.add_node(node)
     spin = threading.Thread(target=ex.spin, daemon=True)
