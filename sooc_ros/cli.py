@@ -6,7 +6,6 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
 
 
 def _plan(args: argparse.Namespace) -> int:
@@ -26,10 +25,8 @@ def _plan(args: argparse.Namespace) -> int:
         plan = solver.solve()
         summary = {"label": label, "build_s": round(solver.build_time, 3), **plan.summary()}
         if spec.arm is not None:
-            q = plan.mean[-1, :2]
-            hand_cov = spec.arm.hand_covariance(q, plan.cov[-1][:2, :2])
-            summary["endpoint_hand_m"] = spec.arm.hand_np(q).tolist()
-            summary["endpoint_std_pred_m"] = np.sqrt(np.diag(hand_cov)).tolist()
+            summary["endpoint_hand_m"] = spec.arm.hand_np(plan.mean[-1, :2]).tolist()
+            summary["endpoint_std_pred_m"] = arm6.endpoint_std_pred(spec.arm, plan.mean[-1], plan.cov[-1]).tolist()
             summary["cocontraction_index"] = arm6.cocontraction_index(plan.u)
         if args.samples:
             mc = monte_carlo(problem.system, plan, samples=args.samples,
@@ -37,8 +34,8 @@ def _plan(args: argparse.Namespace) -> int:
             summary["mc_mean_error"] = mc.mean_error
             summary["mc_final_cov_rel_error"] = mc.final_cov_rel_error
             if spec.arm is not None:
-                ends = spec.arm.hand_np(mc.paths[:, -1, :2])
-                summary["endpoint_std_mc_m"] = ends.std(axis=0, ddof=1).tolist()
+                summary.update(arm6.endpoint_stats(spec.arm, mc.paths[:, -1], spec.task.target_hand,
+                                                   float(spec.montecarlo.get("hit_radius", 0.01))))
         results[label] = summary
         if args.out:
             out = Path(args.out)

@@ -149,14 +149,23 @@ class ArmPlanningService:
             raise ValueError(f"initial_state.position must lie in [-2pi, 2pi] rad, got {q.tolist()}")
         if np.any(np.abs(dq) > 50.0):
             raise ValueError(f"initial_state.velocity must lie in [-50, 50] rad/s, got {dq.tolist()}")
-        P = self.config.default_covariance if req.covariance is None else req.covariance
+        P0 = self.check_covariance(self.config.default_covariance if req.covariance is None else req.covariance)
+        target = self.check_target(self.config.task.target_hand if req.target is None else req.target)
+        return np.concatenate([q, dq]), P0, target
+
+    @staticmethod
+    def check_covariance(P) -> np.ndarray:
+        """A 4x4 initial covariance: symmetric, PSD, entries <= 10 in magnitude (else ValueError)."""
         P0 = V.as_covariance(P, 4, "initial_covariance")
         if np.max(np.abs(P0)) > 10.0:
             raise ValueError(f"initial_covariance entries must be <= 10 in magnitude, got {np.max(np.abs(P0)):.3g}")
-        target = self.config.task.target_hand if req.target is None else req.target
-        target = V.as_vector(target, 2, "target")
-        self.arm.inverse_kinematics(target)  # raises "outside the arm's reach"
-        return np.concatenate([q, dq]), P0, target
+        return P0
+
+    def check_target(self, xy) -> np.ndarray:
+        """A finite hand target (m) inside the arm's reach (else ValueError)."""
+        target = V.as_vector(xy, 2, "target")
+        self.ensure_arm().inverse_kinematics(target)  # raises "outside the arm's reach"
+        return target
 
     # ---------------------------------------------------------------- solve
     def plan(self, req: PlanRequest) -> PlanOutcome:
@@ -185,13 +194,12 @@ class ArmPlanningService:
         return PlanOutcome(req, plan, "OK", "OK", f"solved in {plan.solve_time:.3f} s", values)
 
     def report(self, plan: Plan, target: np.ndarray) -> dict:
-        q = plan.mean[-1, :2]
-        hand_cov = self.arm.hand_covariance(q, plan.cov[-1][:2, :2])
         return {
             "success": plan.success, "solver_status": plan.status, "iterations": plan.iterations,
             "solve_time_s": plan.solve_time, "cost": plan.cost,
             **{f"cost.{k}": v for k, v in plan.cost_terms.items()},
-            "endpoint_std_pred_m": np.sqrt(np.clip(np.diag(hand_cov), 0, None)).tolist(),
-            "endpoint_mean_m": self.arm.hand_np(q).tolist(), "target_m": list(map(float, target)),
+            "endpoint_std_pred_m": arm6.endpoint_std_pred(self.arm, plan.mean[-1], plan.cov[-1]).tolist(),
+            "endpoint_mean_m": self.arm.hand_np(plan.mean[-1, :2]).tolist(),
+            "target_m": list(map(float, target)),
             "cocontraction_index": arm6.cocontraction_index(plan.u),
         }

@@ -180,19 +180,12 @@ class PlantSimulator:
         return BatchResult(stamp, plan, mc, self.summarize(plan, mc, seed))
 
     def summarize(self, plan: Plan, mc: MonteCarloResult, seed) -> dict:
-        ends = self.arm.hand_np(mc.paths[:, -1, :2])
         target = self.arm.hand_np(plan.mean[-1, :2])
-        pred = self.arm.hand_covariance(plan.mean[-1, :2], plan.cov[-1][:2, :2])
-        radius = self.config.hit_radius
         return {
             "trials": mc.samples, "dt": mc.dt, "seed": -1 if seed is None else seed,
-            "endpoint_mean_m": ends.mean(0).tolist(),
-            "endpoint_std_mc_m": ends.std(0, ddof=1).tolist(),
-            "endpoint_std_pred_m": np.sqrt(np.clip(np.diag(pred), 0, None)).tolist(),
-            "endpoint_mean_error_m": float(np.linalg.norm(ends.mean(0) - target)),
+            **arm6.endpoint_stats(self.arm, mc.paths[:, -1], target, self.config.hit_radius),
+            "endpoint_std_pred_m": arm6.endpoint_std_pred(self.arm, plan.mean[-1], plan.cov[-1]).tolist(),
             "cov_rel_error_final": mc.final_cov_rel_error, "cov_rel_error_max": mc.cov_rel_error,
             "mean_error": mc.mean_error,
-            "hit_rate": float(np.mean(np.linalg.norm(ends - target, axis=1) <= radius)),
-            "hit_radius_m": radius,
             "cocontraction_index": arm6.cocontraction_index(plan.u),
         }

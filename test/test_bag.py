@@ -1,5 +1,4 @@
 """Recording, repair, replay and analysis: checked with independent readers (rosbags, mcap_ros2)."""
-import os
 import signal
 import subprocess
 import sys
@@ -10,13 +9,11 @@ import numpy as np
 import pytest
 import yaml
 from builtin_interfaces.msg import Time
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PointStamped
 from rclpy.serialization import deserialize_message, serialize_message
 from rosutil import Client, start_executable, stop
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray
-from trajectory_msgs.msg import JointTrajectory
 
 from sooc_ros.bag.qos import offered_qos_yaml
 from sooc_ros.bag.repair import repair

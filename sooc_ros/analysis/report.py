@@ -26,22 +26,15 @@ def plan_metrics(arm: arm6.Arm6, p: RecordedPlan, hit_radius: float) -> dict:
            "cocontraction_index": arm6.cocontraction_index(p.u),
            "effort": arm6.effort(p.u, float(p.t[1] - p.t[0])), "hit_radius_m": hit_radius}
     if p.mean is not None and p.cov is not None:
-        pred = arm.hand_covariance(p.mean[-1, :2], p.cov[-1][:2, :2])
-        out["endpoint_std_pred_m"] = np.sqrt(np.clip(np.diag(pred), 0, None)).tolist()
+        out["endpoint_std_pred_m"] = arm6.endpoint_std_pred(arm, p.mean[-1], p.cov[-1]).tolist()
         target = np.asarray(p.status.get("target_m") or arm.hand_np(p.mean[-1, :2]), float)
         out["target_m"] = target.tolist()
     if len(p.trials) >= 2 and p.mean is not None and p.cov is not None:
         paths = p.paths
         mean, cov = sample_statistics(paths)
         me, rel, final = compare(p.mean, p.cov, mean, cov)
-        ends = arm.hand_np(paths[:, -1, :2])
-        out.update({
-            "endpoint_std_mc_m": ends.std(0, ddof=1).tolist(),
-            "endpoint_mean_m": ends.mean(0).tolist(),
-            "endpoint_mean_error_m": float(np.linalg.norm(ends.mean(0) - target)),
-            "hit_rate": float(np.mean(np.linalg.norm(ends - target, axis=1) <= hit_radius)),
-            "mean_error": me, "cov_rel_error_max": rel, "cov_rel_error_final": final,
-        })
+        out.update({**arm6.endpoint_stats(arm, paths[:, -1], target, hit_radius),
+                    "mean_error": me, "cov_rel_error_max": rel, "cov_rel_error_final": final})
     return out
 
 
@@ -79,12 +72,8 @@ def analyze(bag: str | Path, out: str | Path, model_parameters: str = "arm6.yaml
             m["figure"] = str(plan_figure(arm, p, m, out / f"plan_{p.stamp[0]}_{p.stamp[1]:09d}.png"))
         rows.append(m)
     report = {"bag": str(bag), "plans": rows,
-              "definitions": {
-                  "hit_rate": "fraction of trial end points (hand at T) within hit_radius_m of the target",
-                  "cocontraction_index": "time average of sum over antagonist pairs of min(u_flexor, u_extensor)",
-                  "endpoint_std_pred_m": "sqrt(diag(J P_q(T) J^T)) of the plan",
-                  "endpoint_std_mc_m": "sample std of the trial end points",
-                  "cov_rel_error_max": "max over t of ||P_mc - P||_F / ||P||_F"}}
+              "definitions": {**arm6.DEFINITIONS,
+                              "cov_rel_error_max": "max over t of ||P_mc - P||_F / ||P||_F"}}
     (out / "report.json").write_text(json.dumps(report, indent=2))
     (out / "report.md").write_text(markdown(report))
     return report

@@ -147,16 +147,13 @@ def fig3(out: Path, qvars: Sequence[float], samples: int, seed: int, bar) -> dic
         bar.update(1)
         arm, target = spec.arm, np.asarray(spec.task.target_hand, float)
         radius = float(spec.montecarlo.get("hit_radius", 0.01))
-        ends = arm.hand_np(mc.paths[:, -1, :2])
-        pred = np.sqrt(np.diag(arm.hand_covariance(plan.mean[-1, :2], plan.cov[-1][:2, :2])))
         runs.append({
             "q_var": float(qv), "cost": plan.cost, "cost_terms": plan.cost_terms,
             "effort": arm6.effort(plan.u, spec.problem.dt),
             "cocontraction_index": arm6.cocontraction_index(plan.u),
-            "endpoint_std_pred_m": pred.tolist(), "endpoint_std_mc_m": ends.std(0, ddof=1).tolist(),
-            "endpoint_mean_error_m": float(np.linalg.norm(ends.mean(0) - target)),
-            "hit_rate": float(np.mean(np.linalg.norm(ends - target, axis=1) <= radius)),
-            "hit_radius_m": radius, "samples": samples, "solve_time_s": plan.solve_time,
+            "endpoint_std_pred_m": arm6.endpoint_std_pred(arm, plan.mean[-1], plan.cov[-1]).tolist(),
+            **arm6.endpoint_stats(arm, mc.paths[:, -1], target, radius),
+            "samples": samples, "solve_time_s": plan.solve_time,
         })
         cols.append((spec, plan, mc, target, radius))
     plt = F.pyplot()
@@ -187,10 +184,7 @@ def reproduce(which: str, out: str | Path, gs=(0.0, 0.25, 0.5, 0.75, 1.0), qvars
     steps = {"fig1": 2 * len(gs) + 4, "fig2": 9, "fig3": 2 * len(qvars)}
     path = out / "summary.json"
     summary = json.loads(path.read_text()) if path.is_file() else {}
-    summary["definitions"] = {
-        "cocontraction_index": "time average of sum over the three antagonist pairs of min(u_flexor, u_extensor)",
-        "hit_rate": "fraction of Monte Carlo end points (hand at T) within hit_radius_m of the target",
-        "effort": "integral of u^T u dt", "endpoint_std": "per-axis std of the hand position at T (m)"}
+    summary["definitions"] = dict(arm6.DEFINITIONS)
     with tqdm(total=sum(steps[f] for f in todo), desc="reproduce", unit="step") as bar:
         for f in todo:
             bar.set_postfix_str(f)

@@ -203,6 +203,33 @@ class Arm6:
                                 state_names=names, control_names=tuple(p.muscle_names), name="arm6")
 
 
+DEFINITIONS = {
+    "cocontraction_index": "time average of sum over the three antagonist pairs of min(u_flexor, u_extensor)",
+    "hit_rate": "fraction of end points (hand at T) within hit_radius_m of the target",
+    "endpoint_std_pred_m": "sqrt(diag(J P_q(T) J^T)) of the plan (m)",
+    "endpoint_std_mc_m": "per-axis sample std of the simulated end points (m)",
+    "effort": "integral of u^T u dt",
+}
+
+
+def endpoint_std_pred(arm: "Arm6", mean_T: np.ndarray, cov_T: np.ndarray) -> np.ndarray:
+    """Predicted per-axis std (m) of the hand at T from the plan's final mean (n,) and covariance."""
+    return np.sqrt(np.clip(np.diag(arm.hand_covariance(mean_T[:2], cov_T[:2, :2])), 0, None))
+
+
+def endpoint_stats(arm: "Arm6", x_T: np.ndarray, target, radius: float) -> dict:
+    """Statistics of simulated final states x_T (S, n) against the hand target (m)."""
+    ends = arm.hand_np(np.asarray(x_T)[:, :2])
+    target = np.asarray(target, float)
+    return {
+        "endpoint_mean_m": ends.mean(0).tolist(),
+        "endpoint_std_mc_m": ends.std(0, ddof=1).tolist(),
+        "endpoint_mean_error_m": float(np.linalg.norm(ends.mean(0) - target)),
+        "hit_rate": float(np.mean(np.linalg.norm(ends - target, axis=1) <= radius)),
+        "hit_radius_m": float(radius),
+    }
+
+
 def cocontraction_index(u: np.ndarray) -> float:
     """Time average of sum over the three antagonist pairs of min(u_flexor, u_extensor)."""
     u = np.asarray(u, float)

@@ -8,7 +8,6 @@ from __future__ import annotations
 from typing import Optional
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PointStamped
 from rcl_interfaces.msg import ParameterType as PT
@@ -112,10 +111,7 @@ class PlannerNode(Node):
             "target_hand": list(v["task.target_hand"])})
         if task.u_min > task.u_max:
             raise ValueError(f"task.u_min ({task.u_min}) exceeds task.u_max ({task.u_max})")
-        P = np.asarray(v["default_covariance"], float).reshape(4, 4)
-        from ..core import validation as V
-
-        P = V.as_covariance(P, 4, "default_covariance")
+        P = ArmPlanningService.check_covariance(np.reshape(v["default_covariance"], (4, 4)))
         return PlannerConfig(model_parameters=v["model_parameters"], task=task,
                              propagation=v["propagation"], transcription=v["solver.transcription"],
                              max_iter=int(v["solver.max_iter"]), tol=float(v["solver.tol"]),
@@ -140,21 +136,14 @@ class PlannerNode(Node):
     # ---------------------------------------------------------------- inputs
     def _on_cov(self, msg: Float64MultiArray) -> None:
         try:
-            from ..core import validation as V
-
-            self._cov = V.as_covariance(C.square_matrix(msg, 4), 4, "initial_covariance")
+            self._cov = self.service.check_covariance(C.square_matrix(msg, 4))
         except ValueError as exc:
             self._publish_status("ERROR", f"initial_covariance rejected: {exc}",
                                  {"category": "INVALID_REQUEST"}, stamp=(0, 0))
 
     def _on_target(self, msg: PointStamped) -> None:
         try:
-            target = np.array([msg.point.x, msg.point.y], float)
-            from ..core import validation as V
-
-            V.as_vector(target, 2, "target")
-            self.service.arm.inverse_kinematics(target)
-            self._target = target
+            self._target = self.service.check_target([msg.point.x, msg.point.y])
         except ValueError as exc:
             self._publish_status("ERROR", f"target rejected: {exc}", {"category": "INVALID_REQUEST"},
                                  stamp=C.stamp_tuple(msg.header.stamp))

@@ -10,7 +10,6 @@ import time
 from collections import OrderedDict
 from typing import Optional
 
-import numpy as np
 from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import PointStamped
 from rcl_interfaces.msg import ParameterType as PT
