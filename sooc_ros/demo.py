@@ -110,7 +110,8 @@ def run_demo(args: argparse.Namespace) -> int:
         sim = _Proc("plant_simulator_node", params, out / "simulator.log")
         procs = [planner, sim]
         print("[demo] starting planner and simulator ...", flush=True)
-        _wait(lambda: pub.get_subscription_count() >= 1 and node.count_publishers("simulated/summary") >= 1,
+        _wait(lambda: pub.get_subscription_count() >= 1 and node.count_publishers("simulated/summary") >= 1
+              and node.count_publishers("simulated/trial") >= 1,  # trials are volatile: match first
               60, "planner and simulator", procs)
         recorder = _Proc("recorder_node", params, out / "recorder.log")
         procs.append(recorder)

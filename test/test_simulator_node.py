@@ -45,6 +45,8 @@ def simulator(tmp_path_factory):
     c.pub_m = c.node.create_publisher(JointTrajectory, "/simtest/predicted_mean", qos_latched(1))
     c.pub_c = c.node.create_publisher(Float64MultiArray, "/simtest/predicted_covariance", qos_latched(1))
     assert c.wait_for_subscriber(c.pub_u), stop(proc)
+    # trials are volatile: our subscription must be matched before any plan goes out
+    assert c.wait_for(lambda: c.node.count_publishers("/simtest/simulated/trial") >= 1, 30)
     yield c, proc
     c.close()
     out = stop(proc)
@@ -160,6 +162,7 @@ def test_with_planner_trials_and_std_agree_with_prediction(tmp_path):
     pub = c.node.create_publisher(JointState, f"{ns}/initial_state", qos_reliable(10))
     try:
         assert c.wait_for_subscriber(pub)
+        assert c.wait_for(lambda: c.node.count_publishers(f"{ns}/simulated/trial") >= 1, 30)
         msg = JointState(name=["shoulder", "elbow"], position=ARM.inverse_kinematics([0, 0.2]).tolist(),
                          velocity=[0.0, 0.0])
         msg.header.stamp.sec = 77
