@@ -13,7 +13,7 @@ import subprocess
 import tempfile
 import time
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Callable, Optional, Sequence
 
 import casadi as ca
 
@@ -30,26 +30,67 @@ def compiler() -> Optional[str]:
     return os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
 
 
-def compile_c(source: Path, flags=DEFAULT_FLAGS, tag: str = "lib") -> tuple[Path, bool, float]:
-    """(library path, compiled now?, seconds spent compiling) for a C file, using the cache."""
-    cc = compiler()
-    if cc is None:
-        raise RuntimeError("code generation needs a C compiler (gcc) on PATH or in $CC")
+def _cached_name(source: Path, flags, tag: str) -> Path:
     h = hashlib.sha256()
     h.update(source.read_bytes())
     h.update(" ".join(flags).encode())
     h.update(ca.__version__.encode())
-    lib = cache_dir() / f"{tag}_{h.hexdigest()[:20]}.so"
-    if lib.is_file():
-        return lib, False, 0.0
+    return cache_dir() / f"{tag}_{h.hexdigest()[:20]}.so"
+
+
+def compile_many(sources: Sequence[tuple[Path, str]], flags=DEFAULT_FLAGS) -> tuple[list, bool, float]:
+    """Compile C files concurrently (one gcc per file), each cached by a hash of its source.
+
+    Returns (library paths, compiled any now?, wall seconds spent compiling)."""
+    libs = [_cached_name(src, flags, tag) for src, tag in sources]
+    todo = [(src, lib) for (src, _), lib in zip(sources, libs) if not lib.is_file()]
+    if not todo:
+        return libs, False, 0.0
+    cc = compiler()
+    if cc is None:
+        raise RuntimeError("code generation needs a C compiler (gcc) on PATH or in $CC")
     t0 = time.perf_counter()
-    tmp = lib.with_suffix(f".{os.getpid()}.tmp")
-    r = subprocess.run([cc, *flags, str(source), "-o", str(tmp), "-lm"], capture_output=True, text=True)
-    if r.returncode != 0:
-        tmp.unlink(missing_ok=True)
-        raise RuntimeError(f"compiling {source.name} failed:\n{r.stderr[-2000:]}")
-    os.replace(tmp, lib)  # atomic: concurrent processes never load a half-written library
-    return lib, True, time.perf_counter() - t0
+    procs = []
+    for src, lib in todo:
+        tmp = lib.with_suffix(f".{os.getpid()}.tmp")
+        procs.append((src, lib, tmp, subprocess.Popen(
+            [cc, *flags, str(src), "-o", str(tmp), "-lm"], stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE, text=True)))
+    errors = []
+    for src, lib, tmp, proc in procs:
+        _, err = proc.communicate()
+        if proc.returncode != 0:
+            tmp.unlink(missing_ok=True)
+            errors.append(f"compiling {src.name} failed:\n{err[-2000:]}")
+        else:
+            os.replace(tmp, lib)  # atomic: concurrent processes never load a half-written library
+    if errors:
+        raise RuntimeError("\n".join(errors))
+    return libs, True, time.perf_counter() - t0
+
+
+def compile_c(source: Path, flags=DEFAULT_FLAGS, tag: str = "lib") -> tuple[Path, bool, float]:
+    """(library path, compiled now?, seconds spent compiling) for a C file, using the cache."""
+    libs, now, dt = compile_many([(source, tag)], flags)
+    return libs[0], now, dt
+
+
+def compile_functions(functions: Sequence[ca.Function], tag: str, flags=DEFAULT_FLAGS
+                      ) -> tuple[list, bool, float]:
+    """Generate one C file per CasADi function, compile them concurrently (cached) and load them.
+
+    Returns (external functions in the same order, compiled now?, compile seconds)."""
+    with tempfile.TemporaryDirectory(prefix="sooc_cg_") as tmp:
+        cwd = os.getcwd()
+        os.chdir(tmp)
+        try:
+            for f in functions:
+                f.generate(f"{tag}_{f.name()}.c")
+        finally:
+            os.chdir(cwd)
+        srcs = [(Path(tmp) / f"{tag}_{f.name()}.c", f"{tag}_{f.name()}") for f in functions]
+        libs, now, dt = compile_many(srcs, flags)
+    return [ca.external(f.name(), str(lib)) for f, lib in zip(functions, libs)], now, dt
 
 
 def generate_and_compile(generate: Callable[[str], None], name: str, flags=DEFAULT_FLAGS) -> tuple[Path, bool, float]:

@@ -58,12 +58,15 @@ class Solver:
     NLP (kept as a map over intervals) and compile it once, cached on disk (see core.codegen);
     about 5x faster solves after a one-time compile of ~20 s. warm_ipopt: extra Ipopt options used
     when a warm start with multipliers is given (default: warm_start_init_point and small pushes).
+    structured: (multiple shooting) exact Jacobian and Hessian from per-interval derivatives
+    scattered into the NLP's sparsity (core.structured) instead of CasADi's whole-NLP colouring;
+    same values, 3.5x (Jacobian) and 1.7x (Hessian) cheaper compiled.
     """
 
     def __init__(self, problem: Problem, transcription: str = "multiple_shooting", substeps: int = 1,
                  degree: int = 3, ipopt: Optional[Mapping] = None, expand: bool = True,
                  max_solve_time: Optional[float] = None, codegen: bool = False,
-                 warm_ipopt: Optional[Mapping] = None) -> None:
+                 warm_ipopt: Optional[Mapping] = None, structured: bool = True) -> None:
         if transcription not in TRANSCRIPTIONS:
             raise ValueError(f"transcription must be one of {TRANSCRIPTIONS}, got {transcription!r}")
         self.problem = problem
@@ -82,6 +85,7 @@ class Solver:
         if max_solve_time is not None:
             opts["max_wall_time"] = V.positive(max_solve_time, "max_solve_time")
         self.codegen = bool(codegen)
+        self.structured = bool(structured)
         self.compile_time, self.compiled_now = 0.0, False
         self.warm_opts = {**opts, **DEFAULT_WARM_IPOPT, **dict(warm_ipopt or {})}
         t0 = time.perf_counter()
@@ -157,6 +161,54 @@ class Solver:
             l = l + B[j] * h * L(Zall[j], u, tj, p)
         return ca.Function("Fc", [zk, Zc, u, t0, p], [ca.vertcat(*defects), z_end, l])
 
+    def _terminal_constraints(self, zN, pd) -> list:
+        """[(expr, lb, ub, name)] of the terminal constraints on z_N = (m_T, vech P_T), in g order."""
+        pb, n = self.problem, self.n
+        mT, PT = zN[:n], unvech(zN[n:], n)
+        out = []
+        if pb.terminal_mean is not None:
+            idx = [i for i in range(n) if not np.isnan(pb.terminal_mean[i])]
+            if idx:
+                out.append((ca.vertcat(*[mT[i] for i in idx]), pb.terminal_mean[idx],
+                            pb.terminal_mean[idx], "terminal_mean"))
+        if pb.terminal_mean_lb is not None or pb.terminal_mean_ub is not None:
+            lb = pb.terminal_mean_lb if pb.terminal_mean_lb is not None else np.full(n, -np.inf)
+            ub = pb.terminal_mean_ub if pb.terminal_mean_ub is not None else np.full(n, np.inf)
+            out.append((mT, lb, ub, "terminal_mean_bounds"))
+        for c in pb.terminal_constraints:
+            out.append((call_with_params(c.fn, (mT, PT), pd), c.lb, c.ub, c.name))
+        for W, c in pb.terminal_cov_trace:
+            out.append((ca.trace(ca.mtimes(ca.DM(np.asarray(W, float)), PT)), -np.inf, float(c),
+                        "terminal_cov_trace"))
+        for i, j, lb, ub in pb.terminal_cov_bounds:
+            out.append((PT[int(i), int(j)], lb, ub, f"terminal_cov[{int(i)},{int(j)}]"))
+        return out
+
+    def _terminal_costs(self, zN, pd) -> list:
+        n = self.n
+        mT, PT = zN[:n], unvech(zN[n:], n)
+        return [call_with_params(fn, (mT, PT), pd) for fn in self._terminal.values()]
+
+    def _stage_model(self, F: ca.Function):
+        """SX stage/terminal functions for :class:`~sooc_ros.core.structured.StructuredNLP`."""
+        from .structured import StageModel
+
+        n, nz, m = self.n, self.nz, self.m
+        z, u, t = ca.SX.sym("z", nz), ca.SX.sym("u", m), ca.SX.sym("t")
+        p = ca.SX.sym("p", self.np_user)
+        pd = _split(p, self.layout)
+        znext, l = F(z, u, t, p)
+        h = [ca.vec(ca.SX(call_with_params(c.fn, (z[:n], u, t), pd)))
+             for c in self.problem.path_constraints]
+        stage = ca.Function("stage", [z, u, t, p], [znext, ca.sum1(l) if l.numel() else ca.SX(0),
+                                                     ca.vertcat(*h) if h else ca.SX(0, 1)])
+        zN = ca.SX.sym("zN", nz)
+        costs = [ca.SX(c) for c in self._terminal_costs(zN, pd)]
+        cons = [ca.vec(ca.SX(e)) for e, *_ in self._terminal_constraints(zN, pd)]
+        terminal = ca.Function("terminal", [zN, p], [ca.sum1(ca.vertcat(*costs)) if costs else ca.SX(0),
+                                                    ca.vertcat(*cons) if cons else ca.SX(0, 1)])
+        return StageModel(stage=stage, terminal=terminal, nz=nz, m=m, N=self.problem.N)
+
     # ---------------------------------------------------------------- NLP
     def _build(self, opts: dict, expand: bool) -> None:
         pb, n, nz, N, m = self.problem, self.n, self.nz, self.problem.N, self.m
@@ -192,32 +244,19 @@ class Solver:
         add(Z[:, 1:] - Znext, 0.0, 0.0, "continuity")
         running = ca.sum2(l) if nterms else ca.MX(0, 1)
 
-        mT = Z[:n, -1]
-        PT = unvech(Z[n:, -1], n)
-        if pb.terminal_mean is not None:
-            idx = [i for i in range(n) if not np.isnan(pb.terminal_mean[i])]
-            if idx:
-                add(ca.vertcat(*[mT[i] for i in idx]), pb.terminal_mean[idx], pb.terminal_mean[idx],
-                    "terminal_mean")
-        if pb.terminal_mean_lb is not None or pb.terminal_mean_ub is not None:
-            lb = pb.terminal_mean_lb if pb.terminal_mean_lb is not None else np.full(n, -np.inf)
-            ub = pb.terminal_mean_ub if pb.terminal_mean_ub is not None else np.full(n, np.inf)
-            add(mT, lb, ub, "terminal_mean_bounds")
-        for c in pb.terminal_constraints:
-            add(call_with_params(c.fn, (mT, PT), pd), c.lb, c.ub, c.name)
-        for W, c in pb.terminal_cov_trace:
-            add(ca.trace(ca.mtimes(ca.DM(np.asarray(W, float)), PT)), -np.inf, float(c),
-                "terminal_cov_trace")
-        for i, j, lb, ub in pb.terminal_cov_bounds:
-            add(PT[int(i), int(j)], lb, ub, f"terminal_cov[{int(i)},{int(j)}]")
+        for expr, lb, ub, name in self._terminal_constraints(Z[:, -1], pd):
+            add(expr, lb, ub, name)
         for c in pb.path_constraints:
             zs, us, ts = ca.MX.sym("z", nz), ca.MX.sym("u", m), ca.MX.sym("t")
             ps = ca.MX.sym("p", self.np_user)
             h = ca.vec(call_with_params(c.fn, (zs[:n], us, ts), _split(ps, self.layout)))
             H = ca.Function("h", [zs, us, ts, ps], [h]).map(N)
-            add(H(Z[:, :-1], U, tk, pu), c.lb, c.ub, c.name)
+            nh = h.shape[0]
+            per_node = [np.tile(np.broadcast_to(np.asarray(b, float).reshape(-1), (nh,)), N)
+                        for b in (c.lb, c.ub)]  # bounds given per node, repeated over k
+            add(H(Z[:, :-1], U, tk, pu), *per_node, c.name)
 
-        terminal = [call_with_params(fn, (mT, PT), pd) for fn in self._terminal.values()]
+        terminal = self._terminal_costs(Z[:, -1], pd)
         terms = ca.vertcat(running, *terminal) if (nterms or terminal) else ca.MX(0)
         J = ca.sum1(terms)
 
@@ -233,7 +272,9 @@ class Solver:
         self.lbw, self.ubw = lbw, ubw
         nlp = {"x": w, "p": P_, "f": J, "g": ca.vertcat(*g)}
         common = {"print_time": False, "error_on_fail": False}
-        if self.codegen:
+        if self.transcription == "multiple_shooting" and self.structured:
+            make = self._structured_maker(w, P_, z0, pu, tk, L, common)
+        elif self.codegen:
             from .codegen import generate_and_compile
 
             plain = ca.nlpsol("sooc_nlp", "ipopt", nlp, {**common, "expand": False})
@@ -250,6 +291,26 @@ class Solver:
         self._terms_fn = ca.Function("terms", [w, P_], [terms]).expand()
         self.term_names = list(self._running) + list(self._terminal)
         self._rollout_step = self._interval_rk4(L)  # default initial guess by forward rollout
+
+    def _structured_maker(self, w, P_, z0, pu, tk, L, common):
+        """nlpsol factory whose Jacobian/Hessian come from per-interval derivatives (core.structured)."""
+        from .structured import StructuredNLP
+
+        st = StructuredNLP(self._stage_model(self._interval_rk4(L)), w, P_, z0, pu, tk)
+        if st.ng != self.lbg.size:
+            raise RuntimeError(f"structured NLP has {st.ng} constraints, expected {self.lbg.size}")
+        names = ("nlp", "grad_f", "jac_g", "hess_lag")
+        fns = st.functions()
+        if self.codegen:
+            from .codegen import compile_functions
+
+            exts, self.compiled_now, self.compile_time = compile_functions(
+                [fns[k] for k in names], "sooc")
+            fns = dict(zip(names, exts))
+        nlp = fns.pop("nlp")
+        # lam_p would need derivatives of the compiled nlp itself; parameter multipliers are unused
+        extra = {"calc_lam_p": False, "no_nlp_grad": True}
+        return lambda o: ca.nlpsol("sooc", "ipopt", nlp, {**common, **fns, **extra, "ipopt": o})
 
     def warm_solver(self) -> ca.Function:
         """The Ipopt instance with warm-start options (Ipopt options are per instance), made once."""

@@ -1,0 +1,74 @@
+"""Stage-wise derivatives (core.structured) against CasADi's own AD of the whole NLP, and codegen."""
+import casadi as ca
+import numpy as np
+import pytest
+
+from sooc_ros.core import PathConstraint, Problem, Solver, StochasticSystem, TerminalConstraint
+from sooc_ros.models import stiffness1d
+
+
+def _rich_problem(propagation="taylor2", N=8):
+    """Nonlinear 2-state system using every kind of cost, constraint and a parameter."""
+    system = StochasticSystem(
+        n=2, m=2, k=2,
+        drift=lambda x, u, t: ca.vertcat(x[1], -ca.sin(x[0]) - 0.3 * x[1] + u[0] * x[0] + u[1]),
+        dispersion=lambda x, u, t: ca.vertcat(ca.horzcat(0.1, 0), ca.horzcat(0.05 * x[0], 0.2 + 0.1 * u[0])))
+    return Problem(
+        system, T=1.0, N=N, m0=[0.3, 0.0], P0=np.diag([0.01, 0.02]), propagation=propagation,
+        running_cost={"effort": lambda m, P, u, t: ca.sumsqr(u) + (1 + t) * m[0] ** 2 * P[1, 1],
+                      "p": lambda m, P, u, t, p: p["w"][0] * ca.sumsqr(m)},
+        terminal_cost={"var": lambda m, P: P[0, 0] * 10 + m[1] ** 4},
+        u_min=[-2, -1], u_max=[2, 1],
+        terminal_mean=[np.nan, 0.0],
+        terminal_mean_lb=[-1.0, -np.inf], terminal_mean_ub=[1.0, np.inf],
+        terminal_constraints=[TerminalConstraint(fn=lambda m, P, p: ca.sin(m[0]) * P[0, 1] - p["c"][0],
+                                                 lb=[-1.0], ub=[1.0], name="nl")],
+        terminal_cov_trace=[(np.eye(2), 1.0)], terminal_cov_bounds=[(0, 1, -0.5, 0.5)],
+        path_constraints=[PathConstraint(fn=lambda m, u, t: ca.vertcat(m[0] * u[0], u[1] ** 2 + m[1]),
+                                         lb=[-3, -3], ub=[3, 3], name="box")],
+        parameters={"w": [0.5], "c": [0.1]})
+
+
+@pytest.mark.parametrize("propagation,terminal", [("taylor1", True), ("taylor2", True), ("taylor1", False)])
+def test_structured_derivatives_equal_casadi_ad(propagation, terminal):
+    pb = _rich_problem(propagation)
+    if not terminal:  # no terminal cost: its gradient is structurally zero
+        pb.terminal_cost = None
+    auto = Solver(pb, structured=False)
+    mine = Solver(pb, structured=True)
+    rng = np.random.default_rng(3)
+    p = auto.parameter_vector(params={"w": [0.7], "c": [0.2]})
+    x = auto.initial_guess(p) + 0.1 * rng.standard_normal(auto._nw)
+    lam_g = rng.standard_normal(auto.lbg.size)
+    fa, fm = auto.nlp_solver, mine.nlp_solver
+    for name, args in (("nlp_jac_g", (x, p)), ("nlp_grad_f", (x, p)), ("nlp_hess_l", (x, p, 0.8, lam_g))):
+        ra, rm = fa.get_function(name)(*args), mine.nlp_solver.get_function(name)(*args)
+        ra, rm = (ra if isinstance(ra, tuple) else (ra,)), (rm if isinstance(rm, tuple) else (rm,))
+        if name == "nlp_grad_f":  # Ipopt reads the gradient's non-zeros as a dense vector
+            assert rm[1].is_dense()
+        for a, b in zip(ra, rm):
+            a, b = np.array(ca.densify(a)), np.array(ca.densify(b))
+            assert np.allclose(a, b, rtol=1e-10, atol=1e-10 * (1 + np.abs(a).max())), name
+    pa, pm = auto.solve(), mine.solve()
+    assert pa.success and pm.success
+    assert pm.iterations == pa.iterations
+    assert np.allclose(pm.u, pa.u, atol=1e-8) and abs(pm.cost - pa.cost) < 1e-9
+
+
+def test_structured_codegen_matches_and_is_cached(tmp_path, monkeypatch):
+    monkeypatch.setenv("SOOC_CACHE_DIR", str(tmp_path))
+    pb = stiffness1d.problem(stiffness1d.StiffnessTask(N=30, m0=1.0, P0=0.05))
+    ref = Solver(pb).solve()
+    first = Solver(pb, codegen=True)
+    assert first.compiled_now and first.compile_time > 0
+    libs = sorted(tmp_path.glob("*.so"))
+    assert len(libs) == 4  # nlp, grad_f, jac_g, hess_lag
+    again = Solver(pb, codegen=True)
+    assert not again.compiled_now and sorted(tmp_path.glob("*.so")) == libs
+    for s in (first, again):
+        plan = s.solve()
+        assert plan.success and plan.iterations == ref.iterations
+        assert np.allclose(plan.u, ref.u, atol=1e-9)
+    # a change of task structure (N) is a new library, not a stale one
+    other = Solver(stiffness1d.problem(stiffness1d.StiffnessTask(N=31, m0=1.0, P0=0.05)), codegen=True)
+    assert other.compiled_now and len(list(tmp_path.glob("*.so"))) > 4
