@@ -180,11 +180,27 @@ def section_node(args) -> dict:
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     rclpy.init()
     client = Node("sooc_bench_client")
-    got = {"u": {}, "m": {}, "c": {}}
+    # Raw (serialized) subscriptions: the arrival time is taken before any Python decoding, which
+    # is the client's cost, not the node's; it is measured separately (client_decode_s).
+    from rclpy.serialization import deserialize_message
+
+    types = {"u": JointTrajectory, "m": JointTrajectory, "c": Float64MultiArray}
+    arrivals = {k: [] for k in types}
+    got = {k: {} for k in types}
+    decode = []
     solve_times = {}
 
-    def mark(kind, stamp):
-        got[kind][stamp] = time.perf_counter()
+    def stamp_of(kind, msg):
+        return C.covariance_series_arrays(msg)[1] if kind == "c" else C.stamp_tuple(msg.header.stamp)
+
+    def collect():
+        for kind, items in arrivals.items():
+            while items:
+                t, data = items.pop(0)
+                t0 = time.perf_counter()
+                msg = deserialize_message(data, types[kind])
+                decode.append((kind, time.perf_counter() - t0))
+                got[kind][stamp_of(kind, msg)] = t
 
     def on_status(st):
         v = C.diagnostic_values(st)
@@ -192,12 +208,11 @@ def section_node(args) -> dict:
             sec, _, nsec = v["request_stamp"].partition(".")
             solve_times[(int(sec), int(nsec))] = float(v["solve_time_s"])
 
-    client.create_subscription(JointTrajectory, f"{ns}/muscle_commands",
-                               lambda m: mark("u", C.stamp_tuple(m.header.stamp)), qos_latched(1))
-    client.create_subscription(JointTrajectory, f"{ns}/predicted_mean",
-                               lambda m: mark("m", C.stamp_tuple(m.header.stamp)), qos_latched(1))
-    client.create_subscription(Float64MultiArray, f"{ns}/predicted_covariance",
-                               lambda m: mark("c", C.covariance_series_arrays(m)[1]), qos_latched(1))
+    topics = {"u": "muscle_commands", "m": "predicted_mean", "c": "predicted_covariance"}
+    for kind, topic in topics.items():
+        client.create_subscription(types[kind], f"{ns}/{topic}",
+                                   lambda data, k=kind: arrivals[k].append((time.perf_counter(), data)),
+                                   qos_latched(1), raw=True)
     client.create_subscription(DiagnosticStatus, f"{ns}/plan_status", on_status, qos_latched(10))
     pub = client.create_publisher(JointState, f"{ns}/initial_state", qos_reliable(10))
     ex = SingleThreadedExecutor()
@@ -220,6 +235,7 @@ def section_node(args) -> dict:
             end = time.time() + 180
             while time.time() < end and not (all(stamp in got[k] for k in got) and stamp in solve_times):
                 time.sleep(0.0002)
+                collect()
             if i > 0:  # the first request includes the one-time NLP build
                 overheads.append(max(got[k][stamp] for k in got) - sent - solve_times[stamp])
     finally:
@@ -228,8 +244,14 @@ def section_node(args) -> dict:
         rclpy.try_shutdown()
         proc.send_signal(2)
         proc.wait(timeout=10)
-    return {"overhead_s": stat(overheads), "N": args.N,
-            "note": "planner in its own process; peak_mb is the requesting process", "peak_mb": peak_mb()}
+    per_request = {}
+    for kind, dt in decode:
+        per_request.setdefault(kind, []).append(dt)
+    client_decode = [sum(v[i] for v in per_request.values()) for i in range(min(map(len, per_request.values())))]
+    return {"overhead_s": stat(overheads), "client_decode_s": stat(client_decode), "N": args.N,
+            "note": "planner in its own process; arrival = serialized message taken by the client "
+                    "(rclpy raw subscription), client_decode_s = rclpy decoding of the three "
+                    "messages in Python; peak_mb is the requesting process", "peak_mb": peak_mb()}
 
 
 def section_recorder(args) -> dict:

@@ -302,3 +302,21 @@ def test_replay_start_paused_waits_for_resume(tmp_path):
         if proc.poll() is None:
             proc.kill()
         client.close()
+
+
+def test_trajectory_builder_reuses_points_and_equals_a_fresh_message():
+    from sooc_ros.nodes.conversions import TrajectoryBuilder, trajectory, trajectory_arrays
+
+    rng = np.random.default_rng(5)
+    t = np.linspace(0, 0.6, 61)
+    b = TrajectoryBuilder()
+    first = b.build(["a", "b"], t, rng.random((61, 2)), (1, 2), velocities=rng.random((61, 2)))
+    points = first.points
+    pos, vel = rng.random((61, 2)), rng.random((61, 2))
+    again = b.build(["a", "b"], t, pos, (3, 4), velocities=vel)
+    assert again is first and again.points[0] is points[0]  # reused, not rebuilt
+    assert again == trajectory(["a", "b"], t, pos, (3, 4), velocities=vel)
+    tt, p2, v2 = trajectory_arrays(again)
+    assert np.array_equal(p2, pos) and np.array_equal(v2, vel) and np.allclose(tt, t)
+    other = b.build(["a", "b"], t[:31], pos[:31], (5, 6))  # new grid and no velocities: rebuilt
+    assert other is not first and other == trajectory(["a", "b"], t[:31], pos[:31], (5, 6))

@@ -62,7 +62,7 @@ def test_structured_codegen_matches_and_is_cached(tmp_path, monkeypatch):
     first = Solver(pb, codegen=True)
     assert first.compiled_now and first.compile_time > 0
     libs = sorted(tmp_path.glob("*.so"))
-    assert len(libs) == 4  # nlp, grad_f, jac_g, hess_lag
+    assert len(libs) == 5  # nlp, grad_f, jac_g, hess_lag, cost terms
     again = Solver(pb, codegen=True)
     assert not again.compiled_now and sorted(tmp_path.glob("*.so")) == libs
     for s in (first, again):
@@ -71,4 +71,4 @@ def test_structured_codegen_matches_and_is_cached(tmp_path, monkeypatch):
         assert np.allclose(plan.u, ref.u, atol=1e-9)
     # a change of task structure (N) is a new library, not a stale one
     other = Solver(stiffness1d.problem(stiffness1d.StiffnessTask(N=31, m0=1.0, P0=0.05)), codegen=True)
-    assert other.compiled_now and len(list(tmp_path.glob("*.so"))) > 4
+    assert other.compiled_now and len(list(tmp_path.glob("*.so"))) > 5

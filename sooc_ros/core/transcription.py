@@ -91,6 +91,7 @@ class Solver:
         t0 = time.perf_counter()
         self._build(opts, expand)
         self.build_time = time.perf_counter() - t0
+        self._bounds_dm = None
 
     # ---------------------------------------------------------------- building blocks
     def _running_fn(self) -> ca.Function:
@@ -272,8 +273,11 @@ class Solver:
         self.lbw, self.ubw = lbw, ubw
         nlp = {"x": w, "p": P_, "f": J, "g": ca.vertcat(*g)}
         common = {"print_time": False, "error_on_fail": False}
+        terms_fn = ca.Function("terms", [w, P_], [terms])
+        # SX: ~10x cheaper to evaluate per plan than the MX graph (it runs after every solve)
+        self._terms_fn = terms_fn.expand()
         if self.transcription == "multiple_shooting" and self.structured:
-            make = self._structured_maker(w, P_, z0, pu, tk, L, common)
+            make = self._structured_maker(w, P_, z0, pu, tk, L, common, terms_fn)
         elif self.codegen:
             from .codegen import generate_and_compile
 
@@ -287,12 +291,10 @@ class Solver:
         self.nlp_solver = make(opts)
         self._make_warm = lambda: make(self.warm_opts)
         self._warm_solver = None
-        # SX: ~10x cheaper to evaluate per plan than the MX graph (it runs after every solve)
-        self._terms_fn = ca.Function("terms", [w, P_], [terms]).expand()
         self.term_names = list(self._running) + list(self._terminal)
         self._rollout_step = self._interval_rk4(L)  # default initial guess by forward rollout
 
-    def _structured_maker(self, w, P_, z0, pu, tk, L, common):
+    def _structured_maker(self, w, P_, z0, pu, tk, L, common, terms_fn):
         """nlpsol factory whose Jacobian/Hessian come from per-interval derivatives (core.structured)."""
         from .structured import StructuredNLP
 
@@ -305,8 +307,9 @@ class Solver:
             from .codegen import compile_functions
 
             exts, self.compiled_now, self.compile_time = compile_functions(
-                [fns[k] for k in names], "sooc")
+                [fns[k] for k in names] + [terms_fn], "sooc")
             fns = dict(zip(names, exts))
+            self._terms_fn = exts[-1]  # the cost terms of every plan: 0.03 ms instead of 0.4
         nlp = fns.pop("nlp")
         # lam_p would need derivatives of the compiled nlp itself; parameter multipliers are unused
         extra = {"calc_lam_p": False, "no_nlp_grad": True}
@@ -362,39 +365,52 @@ class Solver:
               warm_start: Optional[Plan] = None) -> Plan:
         """Solve for the given initial mean/covariance and parameters; returns a :class:`Plan`."""
         pvec = self.parameter_vector(m0, P0, params)
-        args = dict(p=pvec, lbx=self.lbw, ubx=self.ubw, lbg=self.lbg, ubg=self.ubg)
+        # numpy -> DM costs ~120 ns per element, a list half, a DM nothing: on a warm re-plan of
+        # the arm the conversions of seven 1,000-vectors were 1 ms, a tenth of the solve
+        if self._bounds_dm is None:
+            self._bounds_dm = {k: ca.DM(v.tolist()) for k, v in
+                               (("lbx", self.lbw), ("ubx", self.ubw), ("lbg", self.lbg), ("ubg", self.ubg))}
+        p_dm = ca.DM(pvec.tolist())
+        args = dict(p=p_dm, **self._bounds_dm)
         solver = self.nlp_solver
         if warm_start is not None and warm_start.w is not None and warm_start.w.shape == (self._nw,):
-            args["x0"] = warm_start.w
+            cached = getattr(warm_start, "_dm", None)
+            if cached and not (cached[3] is warm_start.w and cached[4] is warm_start.lam_x
+                               and cached[5] is warm_start.lam_g):
+                cached = None  # the plan's arrays were replaced since the solve
+            args["x0"] = cached[0] if cached else ca.DM(warm_start.w.tolist())
             if warm_start.lam_x is not None and warm_start.lam_g is not None \
                     and warm_start.lam_g.shape == self.lbg.shape:
-                args["lam_x0"] = warm_start.lam_x
-                args["lam_g0"] = warm_start.lam_g
+                args["lam_x0"] = cached[1] if cached else ca.DM(warm_start.lam_x.tolist())
+                args["lam_g0"] = cached[2] if cached else ca.DM(warm_start.lam_g.tolist())
                 solver = self.warm_solver()
         else:
-            args["x0"] = self.initial_guess(pvec)
+            args["x0"] = ca.DM(self.initial_guess(pvec).tolist())
         t0 = time.perf_counter()
         sol = solver(**args)
         wall = time.perf_counter() - t0
         stats = solver.stats()
-        return self._plan(sol, stats, pvec, wall)
+        return self._plan(sol, stats, pvec, wall, p_dm)
 
-    def _plan(self, sol, stats, pvec, wall) -> Plan:
+    def _plan(self, sol, stats, pvec, wall, p_dm=None) -> Plan:
         pb, n, N = self.problem, self.n, self.problem.N
-        w = np.asarray(sol["x"]).reshape(-1)
+        w = sol["x"].full().reshape(-1)
         Z = w[:self._nZ].reshape((self.nz, N + 1), order="F").T.copy()
         Z[0] = pvec[:self.nz]  # z(0) = (m0, vech P0) is an equality constraint; report it exactly
         U = w[self._nZ:self._nZ + self._nU].reshape((self.m, N), order="F").T
-        terms = np.asarray(self._terms_fn(w, pvec)).reshape(-1)
+        terms = self._terms_fn(sol["x"], p_dm if p_dm is not None else pvec).full().reshape(-1)
         status = str(stats.get("return_status", "unknown"))
         ok = bool(stats.get("success", False)) and np.all(np.isfinite(w))
-        return Plan(
+        plan = Plan(
             t=pb.t, u=U, mean=Z[:, :n], cov=unvech(Z[:, n:], n), cost=float(np.sum(terms)),
             cost_terms={k: float(v) for k, v in zip(self.term_names, terms)},
             success=bool(ok), status=status, iterations=int(stats.get("iter_count", -1)),
             solve_time=float(wall), propagation=pb.propagation,
             state_names=tuple(pb.system.state_names), control_names=tuple(pb.system.control_names),
-            w=w, lam_x=np.asarray(sol["lam_x"]).reshape(-1), lam_g=np.asarray(sol["lam_g"]).reshape(-1))
+            w=w, lam_x=sol["lam_x"].full().reshape(-1), lam_g=sol["lam_g"].full().reshape(-1))
+        # warm starts from this plan reuse the solver's own DMs while its arrays are the same objects
+        plan._dm = (sol["x"], sol["lam_x"], sol["lam_g"], plan.w, plan.lam_x, plan.lam_g)
+        return plan
 
 
 def solve(problem: Problem, warm_start: Optional[Plan] = None, **solver_options) -> Plan:

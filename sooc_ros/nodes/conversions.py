@@ -64,6 +64,38 @@ def trajectory(names: Sequence[str], t: np.ndarray, positions: np.ndarray, stamp
     return msg
 
 
+class TrajectoryBuilder:
+    """:func:`trajectory` for a publisher that sends the same time grid again and again.
+
+    Creating a JointTrajectoryPoint costs ~5 us in rclpy, 0.3 ms for the 61 points of a plan;
+    the builder keeps the last message and only replaces its stamp and rows when the grid, the
+    names and the field set are unchanged (publish() serialises at once, so reuse is safe).
+    The returned message is overwritten by the next build: publish it before building again.
+    """
+
+    def __init__(self) -> None:
+        self._msg: JointTrajectory | None = None
+        self._key = None
+
+    def build(self, names: Sequence[str], t: np.ndarray, positions: np.ndarray, stamp: tuple[int, int],
+              velocities: np.ndarray | None = None, frame_id: str = "") -> JointTrajectory:
+        t = np.asarray(t, float)
+        key = (tuple(names), t.tobytes(), velocities is not None, frame_id)
+        if self._msg is None or key != self._key or len(self._msg.points) != positions.shape[0]:
+            self._msg = trajectory(names, t, positions, stamp, velocities, frame_id)
+            self._key = key
+            return self._msg
+        msg = self._msg
+        msg.header.stamp = to_time(stamp)
+        rows = np.ascontiguousarray(positions, dtype=float)
+        vel = np.ascontiguousarray(velocities, dtype=float) if velocities is not None else None
+        for k, pt in enumerate(msg.points):
+            pt.positions = array("d", rows[k].tobytes())
+            if vel is not None:
+                pt.velocities = array("d", vel[k].tobytes())
+        return msg
+
+
 def trajectory_arrays(msg: JointTrajectory) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(t (K,), positions (K, J), velocities (K, J) or empty) of a JointTrajectory."""
     t = np.array([duration_to_seconds(p.time_from_start) for p in msg.points], float)

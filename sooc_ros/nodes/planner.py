@@ -97,6 +97,7 @@ class PlannerNode(Node):
         self.create_subscription(JointState, "initial_state", self._on_state, qos_reliable(10))
         self.create_subscription(Float64MultiArray, "initial_covariance", self._on_cov, qos_latched(1))
         self.create_subscription(PointStamped, "target", self._on_target, qos_latched(1))
+        self._mean_msg, self._u_msg = C.TrajectoryBuilder(), C.TrajectoryBuilder()  # worker thread only
         self._jobs = LatestWins("sooc_planner_solver", self._solve, self._superseded, setup=self._build)
         self.get_logger().info("sooc_planner ready (latest-wins request policy)")
 
@@ -188,9 +189,10 @@ class PlannerNode(Node):
             # N+1 points: u_k on [t_k, t_k+1); the last point marks T and repeats u_{N-1}
             u = np.vstack([plan.u, plan.u[-1:]])
             self.pub_cov.publish(C.covariance_series(plan.cov, stamp))
-            self.pub_mean.publish(C.trajectory(self.service.joint_names, plan.t, plan.mean[:, :2], stamp,
-                                               velocities=plan.mean[:, 2:4], frame_id="shoulder"))
-            self.pub_u.publish(C.trajectory(self.service.muscle_names, plan.t, u, stamp))
+            self.pub_mean.publish(self._mean_msg.build(self.service.joint_names, plan.t, plan.mean[:, :2],
+                                                       stamp, velocities=plan.mean[:, 2:4],
+                                                       frame_id="shoulder"))
+            self.pub_u.publish(self._u_msg.build(self.service.muscle_names, plan.t, u, stamp))
         self._publish_status(out.level, out.message, {"category": out.category, **out.values}, stamp)
 
     def _publish_status(self, level: str, message: str, values: dict, stamp) -> None:
