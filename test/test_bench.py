@@ -1,0 +1,30 @@
+"""`sooc bench --tiny`: every section runs and bench/results.json has the documented format.
+
+Timings are not asserted (noisy machines); only that each is a positive {median, min, max, runs}.
+"""
+import json
+import subprocess
+import sys
+
+TIMINGS = ["arm_plan.build_s", "arm_plan.cold_solve_s", "arm_plan.warm_solve_s",
+           "arm_plan.iterations_cold", "arm_plan.baseline_cold_solve_s",
+           "montecarlo.sample_steps_per_s", "node.overhead_s", "recorder.messages_per_s"]
+
+
+def test_bench_tiny_writes_the_documented_keys(tmp_path):
+    out = tmp_path / "results.json"
+    r = subprocess.run([sys.executable, "-m", "sooc_ros.cli", "bench", "--tiny", "--out", str(out)],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads(out.read_text())
+    assert res["machine"]["cores"] >= 1 and res["machine"]["cpu"]
+    assert res["date"][:2] == "20"
+    for key in TIMINGS:
+        section, name = key.split(".")
+        v = res[section][name]
+        assert set(v) >= {"median", "min", "max", "runs"}, key
+        assert 0 < v["min"] <= v["median"] <= v["max"] and v["runs"] >= 1, (key, v)
+    for section in ("arm_plan", "montecarlo", "node", "recorder", "analysis"):
+        assert res[section]["peak_mb"] > 0
+    assert res["arm_plan"]["speedup_cold_vs_baseline"] > 0
+    assert "arm_plan:" in r.stdout and "written:" in r.stdout  # the table
