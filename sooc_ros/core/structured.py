@@ -88,16 +88,17 @@ class StructuredNLP:
         gl = ca.gradient(l_s, zu)                        # (nz+m,)
         lag = sig_s * l_s - ca.dot(lam_s, zn_s) + (ca.dot(mu_s, h_s) if nh else 0)
         Hs = ca.triu(ca.hessian(lag, zu)[0])             # z_k precedes u_k in w: triu stays triu
-        dS = ca.Function("stage_jac", [zs, us, ts, ps], [Jz, Jh]).map(N)
-        gS = ca.Function("stage_grad", [zs, us, ts, ps], [gl]).map(N)
-        hS = ca.Function("stage_hess", [zs, us, ts, ps, lam_s, mu_s, sig_s], [Hs]).map(N)
+        cse = {"cse": True}  # common subexpressions: the arm's stage Hessian 71k -> 59k operations
+        dS = ca.Function("stage_jac", [zs, us, ts, ps], [Jz, Jh], cse).map(N)
+        gS = ca.Function("stage_grad", [zs, us, ts, ps], [gl], cse).map(N)
+        hS = ca.Function("stage_hess", [zs, us, ts, ps, lam_s, mu_s, sig_s], [Hs], cse).map(N)
         zT = ca.SX.sym("zT", nz)
         pT = ca.SX.sym("p", T.size1_in(1))
         phi_s, cT_s = T(zT, pT)
         lamT, sigT = ca.SX.sym("lamT", nT), ca.SX.sym("sigma")
-        dT = ca.Function("term_jac", [zT, pT], [ca.gradient(phi_s, zT), ca.jacobian(cT_s, zT)])
+        dT = ca.Function("term_jac", [zT, pT], [ca.gradient(phi_s, zT), ca.jacobian(cT_s, zT)], cse)
         HT = ca.triu(ca.hessian(sigT * phi_s + (ca.dot(lamT, cT_s) if nT else 0), zT)[0])
-        hT = ca.Function("term_hess", [zT, pT, lamT, sigT], [HT])
+        hT = ca.Function("term_hess", [zT, pT, lamT, sigT], [HT], cse)
 
         def zcol(k):  # w index of z_k entries
             return k * nz + np.arange(nz)
