@@ -24,5 +24,6 @@
       max_iter: 500
       tol: 1.0e-8
       codegen: true                  # compile the NLP to C once, cached in ~/.cache/sooc_ros
+      threads: 1                     # threads for the per-interval derivatives (2: ~15 % faster on 2 free cores)
     max_solve_time: 10.0             # s; a longer solve ends with a TIMEOUT status
     warm_start: true

@@ -77,6 +77,28 @@ def naive_opti_solve(spec) -> tuple[float, float, int, float]:
     return build, solve, int(sol.stats()["iter_count"]), float(sol.value(J))
 
 
+def _cold_and_warm(solver, repeats: int):
+    """Cold solves from the default guess, then re-plans warm-started from the previous plan
+    after the initial joint angles move by +-2 deg (alternating)."""
+    cold, iters, plan = [], [], None
+    for _ in range(repeats):
+        plan = solver.solve()
+        cold.append(plan.solve_time)
+        iters.append(plan.iterations)
+    warm, witers, prev = [], [], plan
+    d = np.deg2rad(2.0)
+    for i in range(2 * repeats):
+        sgn = 1 if i % 2 == 0 else -1
+        m0 = plan.mean[0] + sgn * np.array([d, -d, 0, 0])
+        w = solver.solve(m0=m0, warm_start=prev)
+        if not w.success:
+            raise RuntimeError(f"warm re-plan failed: {w.status}")
+        warm.append(w.solve_time)
+        witers.append(w.iterations)
+        prev = w
+    return cold, iters, warm, witers, plan
+
+
 def section_plan(args) -> dict:
     from .core import Solver
     from .models.tasks import load_task
@@ -101,27 +123,20 @@ def section_plan(args) -> dict:
     out["build_s"] = stat([first])
     out["build_cached_s"] = stat(builds[1:] or builds)
     out["compile_s"] = solver.compile_time
-    cold, iters, plan = [], [], None
-    for _ in range(args.repeats):
-        plan = solver.solve()
-        cold.append(plan.solve_time)
-        iters.append(plan.iterations)
+    cold, iters, warm, witers, plan = _cold_and_warm(solver, args.repeats)
     out["cold_solve_s"] = stat(cold)
     out["iterations_cold"] = stat(iters)
     out["cost"] = plan.cost
-    warm, witers, prev = [], [], plan
-    d = np.deg2rad(2.0)
-    for i in range(2 * args.repeats):
-        sgn = 1 if i % 2 == 0 else -1
-        m0 = plan.mean[0] + sgn * np.array([d, -d, 0, 0])
-        w = solver.solve(m0=m0, warm_start=prev)
-        if not w.success:
-            raise RuntimeError(f"warm re-plan failed: {w.status}")
-        warm.append(w.solve_time)
-        witers.append(w.iterations)
-        prev = w
     out["warm_solve_s"] = stat(warm)
     out["iterations_warm"] = stat(witers)
+    # the same NLP with its per-interval derivatives on 2 threads (solver.threads = 2)
+    t0 = time.perf_counter()
+    solver2 = Solver(spec.problem, codegen=not args.no_codegen, threads=2)
+    out["build_threads2_s"] = time.perf_counter() - t0
+    cold2, _, warm2, _, plan2 = _cold_and_warm(solver2, args.repeats)
+    out["cold_solve_threads2_s"] = stat(cold2)
+    out["warm_solve_threads2_s"] = stat(warm2)
+    out["cost_threads2"] = plan2.cost
     if not args.no_baseline:
         bb, bs, bi, bc = [], [], [], []
         for _ in range(args.baseline_repeats):

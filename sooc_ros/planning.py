@@ -45,13 +45,14 @@ class PlannerConfig:
     max_solve_time: float = 10.0
     warm_start: bool = True
     codegen: bool = True
+    threads: int = 1
     default_covariance: np.ndarray = field(default_factory=lambda: np.zeros((4, 4)))
 
     def structure_key(self) -> tuple:
         t = self.task
         return (self.model_parameters, t.T, t.N, t.q_var, t.q_var_diag, t.alpha, t.sigma,
                 t.noise_level, t.u_min, t.u_max, self.propagation, self.transcription,
-                self.max_iter, self.tol, self.max_solve_time, self.codegen)
+                self.max_iter, self.tol, self.max_solve_time, self.codegen, self.threads)
 
 
 @dataclass
@@ -110,10 +111,10 @@ class ArmPlanningService:
                 kw = dict(transcription=cfg.transcription, max_solve_time=cfg.max_solve_time,
                           ipopt={"max_iter": int(cfg.max_iter), "tol": float(cfg.tol)})
                 try:
-                    self._solver = Solver(problem, codegen=cfg.codegen, **kw)
+                    self._solver = Solver(problem, codegen=cfg.codegen, threads=cfg.threads, **kw)
                 except RuntimeError as exc:  # no compiler / compile failed: same NLP, interpreted
                     self.build_warning = f"code generation failed, solving without it: {exc}"
-                    self._solver = Solver(problem, codegen=False, **kw)
+                    self._solver = Solver(problem, codegen=False, threads=cfg.threads, **kw)
                 if cfg.warm_start:
                     self._solver.warm_solver()  # now, not on the first re-plan
                 self._key, self.last_good = cfg.structure_key(), None

@@ -72,3 +72,15 @@ def test_structured_codegen_matches_and_is_cached(tmp_path, monkeypatch):
     # a change of task structure (N) is a new library, not a stale one
     other = Solver(stiffness1d.problem(stiffness1d.StiffnessTask(N=31, m0=1.0, P0=0.05)), codegen=True)
     assert other.compiled_now and len(list(tmp_path.glob("*.so"))) > 5
+
+
+@pytest.mark.parametrize("codegen", [False, True])
+def test_threaded_derivatives_give_the_same_plan(codegen, tmp_path, monkeypatch):
+    monkeypatch.setenv("SOOC_CACHE_DIR", str(tmp_path))
+    pb = _rich_problem("taylor1", N=12)
+    one = Solver(pb, codegen=codegen).solve()
+    two = Solver(pb, codegen=codegen, threads=2).solve()
+    assert one.success and two.success and two.iterations == one.iterations
+    assert np.allclose(two.u, one.u, atol=1e-10) and np.allclose(two.cov, one.cov, atol=1e-12)
+    with pytest.raises(ValueError, match="threads"):
+        Solver(pb, threads=0)

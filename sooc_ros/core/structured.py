@@ -56,8 +56,16 @@ class StructuredNLP:
     options; :meth:`functions` returns them together with the plain (x, p) -> (f, g) function.
     """
 
-    def __init__(self, model: StageModel, w: ca.MX, p: ca.MX, z0: ca.MX, pu: ca.MX, tk) -> None:
+    def __init__(self, model: StageModel, w: ca.MX, p: ca.MX, z0: ca.MX, pu: ca.MX, tk,
+                 parallel: tuple = ("serial", 1)) -> None:
+        """parallel: (CasADi map parallelization, threads) for the per-interval derivatives, e.g.
+        ("openmp", 2) in generated C (compile with -fopenmp) or ("thread", 2) interpreted."""
         nz, m, N = model.nz, model.m, model.N
+        mode, threads = parallel
+
+        def pmap(fn: ca.Function) -> ca.Function:
+            return fn.map(N) if mode == "serial" or threads <= 1 else fn.map(N, mode, int(threads))
+
         self.nz, self.m, self.N = nz, m, N
         nZ, nU = nz * (N + 1), m * N
         nw = nZ + nU
@@ -89,9 +97,9 @@ class StructuredNLP:
         lag = sig_s * l_s - ca.dot(lam_s, zn_s) + (ca.dot(mu_s, h_s) if nh else 0)
         Hs = ca.triu(ca.hessian(lag, zu)[0])             # z_k precedes u_k in w: triu stays triu
         cse = {"cse": True}  # common subexpressions: the arm's stage Hessian 71k -> 59k operations
-        dS = ca.Function("stage_jac", [zs, us, ts, ps], [Jz, Jh], cse).map(N)
+        dS = pmap(ca.Function("stage_jac", [zs, us, ts, ps], [Jz, Jh], cse))
         gS = ca.Function("stage_grad", [zs, us, ts, ps], [gl], cse).map(N)
-        hS = ca.Function("stage_hess", [zs, us, ts, ps, lam_s, mu_s, sig_s], [Hs], cse).map(N)
+        hS = pmap(ca.Function("stage_hess", [zs, us, ts, ps, lam_s, mu_s, sig_s], [Hs], cse))
         zT = ca.SX.sym("zT", nz)
         pT = ca.SX.sym("p", T.size1_in(1))
         phi_s, cT_s = T(zT, pT)

@@ -61,12 +61,16 @@ class Solver:
     structured: (multiple shooting) exact Jacobian and Hessian from per-interval derivatives
     scattered into the NLP's sparsity (core.structured) instead of CasADi's whole-NLP colouring;
     same values, 3.5x (Jacobian) and 1.7x (Hessian) cheaper compiled.
+    threads: (structured) evaluate the per-interval Jacobian and Hessian on this many threads
+    (OpenMP in the generated C, CasADi threads interpreted); on the 2-core arm benchmark 2 threads
+    halve the Hessian time and cut a cold solve by ~15 %. 1 (default) leaves cores to other nodes.
     """
 
     def __init__(self, problem: Problem, transcription: str = "multiple_shooting", substeps: int = 1,
                  degree: int = 3, ipopt: Optional[Mapping] = None, expand: bool = True,
                  max_solve_time: Optional[float] = None, codegen: bool = False,
-                 warm_ipopt: Optional[Mapping] = None, structured: bool = True) -> None:
+                 warm_ipopt: Optional[Mapping] = None, structured: bool = True,
+                 threads: int = 1) -> None:
         if transcription not in TRANSCRIPTIONS:
             raise ValueError(f"transcription must be one of {TRANSCRIPTIONS}, got {transcription!r}")
         self.problem = problem
@@ -86,6 +90,7 @@ class Solver:
             opts["max_wall_time"] = V.positive(max_solve_time, "max_solve_time")
         self.codegen = bool(codegen)
         self.structured = bool(structured)
+        self.threads = V.positive_int(threads, "threads")
         self.compile_time, self.compiled_now = 0.0, False
         self.warm_opts = {**opts, **DEFAULT_WARM_IPOPT, **dict(warm_ipopt or {})}
         t0 = time.perf_counter()
@@ -298,7 +303,9 @@ class Solver:
         """nlpsol factory whose Jacobian/Hessian come from per-interval derivatives (core.structured)."""
         from .structured import StructuredNLP
 
-        st = StructuredNLP(self._stage_model(self._interval_rk4(L)), w, P_, z0, pu, tk)
+        mode = "serial" if self.threads == 1 else ("openmp" if self.codegen else "thread")
+        st = StructuredNLP(self._stage_model(self._interval_rk4(L)), w, P_, z0, pu, tk,
+                           parallel=(mode, self.threads))
         if st.ng != self.lbg.size:
             raise RuntimeError(f"structured NLP has {st.ng} constraints, expected {self.lbg.size}")
         names = ("nlp", "grad_f", "jac_g", "hess_lag")
@@ -306,8 +313,11 @@ class Solver:
         if self.codegen:
             from .codegen import compile_functions
 
+            from .codegen import DEFAULT_FLAGS
+
+            flags = DEFAULT_FLAGS + (("-fopenmp",) if mode == "openmp" else ())
             exts, self.compiled_now, self.compile_time = compile_functions(
-                [fns[k] for k in names] + [terms_fn], "sooc")
+                [fns[k] for k in names] + [terms_fn], "sooc", flags)
             fns = dict(zip(names, exts))
             self._terms_fn = exts[-1]  # the cost terms of every plan: 0.03 ms instead of 0.4
         nlp = fns.pop("nlp")
