@@ -16,7 +16,7 @@ from .core import validation as V
 from .models import arm6
 from .models.tasks import load_arm
 
-SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level", "Newton_Converged")
 
 
 def classify_status(ipopt_status: str) -> str:

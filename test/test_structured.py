@@ -62,7 +62,8 @@ def test_structured_codegen_matches_and_is_cached(tmp_path, monkeypatch):
     first = Solver(pb, codegen=True)
     assert first.compiled_now and first.compile_time > 0
     libs = sorted(tmp_path.glob("*.so"))
-    assert len(libs) == 5  # nlp, grad_f, jac_g, hess_lag, cost terms
+    # nlp, grad_f, jac_g, hess_lag, cost terms (+ Newton step and KKT residual when it qualifies)
+    assert len(libs) == 5 + (2 if first.newton is not None else 0)
     again = Solver(pb, codegen=True)
     assert not again.compiled_now and sorted(tmp_path.glob("*.so")) == libs
     for s in (first, again):
@@ -71,7 +72,7 @@ def test_structured_codegen_matches_and_is_cached(tmp_path, monkeypatch):
         assert np.allclose(plan.u, ref.u, atol=1e-9)
     # a change of task structure (N) is a new library, not a stale one
     other = Solver(stiffness1d.problem(stiffness1d.StiffnessTask(N=31, m0=1.0, P0=0.05)), codegen=True)
-    assert other.compiled_now and len(list(tmp_path.glob("*.so"))) > 5
+    assert other.compiled_now and len(list(tmp_path.glob("*.so"))) > len(libs)
 
 
 @pytest.mark.parametrize("codegen", [False, True])

@@ -40,13 +40,16 @@ def _triplets(sp: ca.Sparsity):
     return np.asarray(r, int), np.asarray(c, int)
 
 
-def _assemble(shape, rows, cols, values: ca.MX) -> ca.MX:
-    """Sparse MX of ``shape`` whose entry (rows[i], cols[i]) is values[i] (no duplicates)."""
+def _assemble(shape, rows, cols, values: ca.MX) -> tuple[ca.MX, np.ndarray]:
+    """Sparse MX of ``shape`` whose entry (rows[i], cols[i]) is values[i] (no duplicates), and
+    for each value i the index of its non-zero in the result."""
     rows, cols = np.concatenate(rows), np.concatenate(cols)
     sp, order = ca.Sparsity.triplet(int(shape[0]), int(shape[1]), rows.tolist(), cols.tolist(), False)
     if sp.nnz() != rows.size:
         raise RuntimeError("structured derivative assembly: duplicate entries")
-    return ca.MX(sp, values[list(order)])
+    where = np.empty(rows.size, int)
+    where[np.asarray(order, int)] = np.arange(rows.size)
+    return ca.MX(sp, values[list(order)]), where
 
 
 class StructuredNLP:
@@ -143,7 +146,13 @@ class StructuredNLP:
         for k in range(N):
             rows.append(rH0 + k * nh + rh), cols.append(idx(k)[ch])
             vals.append(Jhn[k * nnzH:(k + 1) * nnzH])
-        jac = _assemble((ng, nw), rows, cols, ca.vertcat(*vals))
+        jac, jac_where = _assemble((ng, nw), rows, cols, ca.vertcat(*vals))
+        # non-zeros of jac holding -dF_k/d(z_k, u_k), stage-major (value layout above)
+        stride = nz + nnzJ
+        self.jac_stage_nz = np.concatenate([jac_where[nz + k * stride + nz + np.arange(nnzJ)]
+                                            for k in range(N)])
+        self.jac_terminal_nz = jac_where[nz + N * stride + np.arange(rT.size)]
+        self.Jz_sparsity, self.JcT_sparsity = Jz.sparsity(), JcT.sparsity()
 
         # ---- Hessian of the Lagrangian (upper triangle)
         lam_f = ca.MX.sym("lam_f")
@@ -162,7 +171,11 @@ class StructuredNLP:
             ik = idx(k)
             hrows.append(ik[rs]), hcols.append(ik[cs]), hvals.append(HSn[k * nnzS:(k + 1) * nnzS])
         hrows.append(zcol(N)[rt]), hcols.append(zcol(N)[ct]), hvals.append(HTv.nz[:])
-        hess = _assemble((nw, nw), hrows, hcols, ca.vertcat(*hvals))
+        hess, hess_where = _assemble((nw, nw), hrows, hcols, ca.vertcat(*hvals))
+        self.hess_stage_nz = hess_where[:N * nnzS]
+        self.hess_terminal_nz = hess_where[N * nnzS:]
+        self.Hs_sparsity, self.HT_sparsity = Hs.sparsity(), HT.sparsity()
+        self.jac_sparsity, self.hess_sparsity = jac.sparsity(), hess.sparsity()
 
         self.f, self.g = f, g
         self._fns = {

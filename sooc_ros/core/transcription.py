@@ -61,6 +61,9 @@ class Solver:
     structured: (multiple shooting) exact Jacobian and Hessian from per-interval derivatives
     scattered into the NLP's sparsity (core.structured) instead of CasADi's whole-NLP colouring;
     same values, 3.5x (Jacobian) and 1.7x (Hessian) cheaper compiled.
+    newton: (structured, no path constraints, equality terminal constraints) re-plan from a
+    warm start by Newton's method on the KKT conditions with a Riccati recursion (core.newton),
+    falling back to the warm Ipopt instance when it does not converge; 3-6 iterations instead of 7.
     threads: (structured) evaluate the per-interval Jacobian and Hessian on this many threads
     (OpenMP in the generated C, CasADi threads interpreted); on the 2-core arm benchmark 2 threads
     halve the Hessian time and cut a cold solve by ~15 %. 1 (default) leaves cores to other nodes.
@@ -70,7 +73,7 @@ class Solver:
                  degree: int = 3, ipopt: Optional[Mapping] = None, expand: bool = True,
                  max_solve_time: Optional[float] = None, codegen: bool = False,
                  warm_ipopt: Optional[Mapping] = None, structured: bool = True,
-                 threads: int = 1) -> None:
+                 threads: int = 1, newton: bool = True) -> None:
         if transcription not in TRANSCRIPTIONS:
             raise ValueError(f"transcription must be one of {TRANSCRIPTIONS}, got {transcription!r}")
         self.problem = problem
@@ -91,6 +94,10 @@ class Solver:
         self.codegen = bool(codegen)
         self.structured = bool(structured)
         self.threads = V.positive_int(threads, "threads")
+        self.newton = None  # core.newton.NewtonReplanner when the problem qualifies
+        self._want_newton = bool(newton)
+        self._max_iter = int(opts.get("max_iter", 3000))
+        self._max_wall = float(opts.get("max_wall_time", float("inf")))
         self.compile_time, self.compiled_now = 0.0, False
         self.warm_opts = {**opts, **DEFAULT_WARM_IPOPT, **dict(warm_ipopt or {})}
         t0 = time.perf_counter()
@@ -310,6 +317,16 @@ class Solver:
             raise RuntimeError(f"structured NLP has {st.ng} constraints, expected {self.lbg.size}")
         names = ("nlp", "grad_f", "jac_g", "hess_lag")
         fns = st.functions()
+        pb = self.problem
+        newton_ok = (self._want_newton and not pb.path_constraints and np.all(self.lbg == self.ubg)
+                     and not np.any(np.isfinite(self.lbw[:self._nZ]))
+                     and not np.any(np.isfinite(self.ubw[:self._nZ])))
+        if newton_ok:
+            from .newton import residual_function, step_function
+
+            fns["step"] = step_function(st, self.lbg.size)
+            fns["residual"] = residual_function(st, self.lbg.size)
+            names = names + ("step", "residual")
         if self.codegen:
             from .codegen import compile_functions
 
@@ -320,6 +337,14 @@ class Solver:
                 [fns[k] for k in names] + [terms_fn], "sooc", flags)
             fns = dict(zip(names, exts))
             self._terms_fn = exts[-1]  # the cost terms of every plan: 0.03 ms instead of 0.4
+        if newton_ok:
+            from .newton import NewtonReplanner
+
+            self.newton = NewtonReplanner(
+                {k: fns[k] for k in ("jac_g", "grad_f", "hess_lag", "step", "residual")}, self.lbw, self.ubw,
+                self.lbg, self.ubg, self._nZ, self.m, pb.N, max_total_iter=min(20, self._max_iter),
+                max_wall_time=self._max_wall)
+        fns.pop("step", None), fns.pop("residual", None)
         nlp = fns.pop("nlp")
         # lam_p would need derivatives of the compiled nlp itself; parameter multipliers are unused
         extra = {"calc_lam_p": False, "no_nlp_grad": True}
@@ -382,7 +407,7 @@ class Solver:
                                (("lbx", self.lbw), ("ubx", self.ubw), ("lbg", self.lbg), ("ubg", self.ubg))}
         p_dm = ca.DM(pvec.tolist())
         args = dict(p=p_dm, **self._bounds_dm)
-        solver = self.nlp_solver
+        solver, newton_wall = self.nlp_solver, 0.0
         if warm_start is not None and warm_start.w is not None and warm_start.w.shape == (self._nw,):
             cached = getattr(warm_start, "_dm", None)
             if cached and not (cached[3] is warm_start.w and cached[4] is warm_start.lam_x
@@ -391,6 +416,21 @@ class Solver:
             args["x0"] = cached[0] if cached else ca.DM(warm_start.w.tolist())
             if warm_start.lam_x is not None and warm_start.lam_g is not None \
                     and warm_start.lam_g.shape == self.lbg.shape:
+                if self.newton is not None:
+                    t0 = time.perf_counter()
+                    res = self.newton.solve(warm_start.w, p_dm, warm_start.lam_g, warm_start.lam_x)
+                    if res is not None:
+                        wall = time.perf_counter() - t0
+                        sol = {"x": ca.DM(res.x.tolist()), "lam_x": ca.DM(res.lam_x.tolist()),
+                               "lam_g": ca.DM(res.lam_g.tolist())}
+                        stats = {"success": True, "return_status": "Newton_Converged",
+                                 "iter_count": res.iterations}
+                        plan = self._plan(sol, stats, pvec, wall, p_dm)
+                        plan.meta["replan"] = {"method": "newton", "primal_inf": res.primal_inf,
+                                               "dual_inf": res.dual_inf,
+                                               "active_set_changes": res.active_set_changes}
+                        return plan
+                    newton_wall = time.perf_counter() - t0
                 args["lam_x0"] = cached[1] if cached else ca.DM(warm_start.lam_x.tolist())
                 args["lam_g0"] = cached[2] if cached else ca.DM(warm_start.lam_g.tolist())
                 solver = self.warm_solver()
@@ -398,7 +438,7 @@ class Solver:
             args["x0"] = ca.DM(self.initial_guess(pvec).tolist())
         t0 = time.perf_counter()
         sol = solver(**args)
-        wall = time.perf_counter() - t0
+        wall = time.perf_counter() - t0 + newton_wall  # a failed Newton try counts
         stats = solver.stats()
         return self._plan(sol, stats, pvec, wall, p_dm)
 

@@ -1,0 +1,258 @@
+"""Newton re-planning: the KKT system of the multiple-shooting NLP solved by a Riccati recursion.
+
+A re-plan after a small change of (m0, P0, target) starts next to the previous optimum, where an
+interior-point method still needs ~7 iterations (its barrier is re-centred from mu = 1e-6). Newton's
+method on the KKT conditions with the previous plan's active set of control bounds converges
+quadratically instead: 2-3 iterations. Each step is the equality-constrained LQ problem
+
+    min  sum_k 1/2 [dz;du]' H_k [dz;du] + g_k'[dz;du] + 1/2 dz_N' H_N dz_N + g_N' dz_N
+    s.t. dz_0 = z0 - z_0,  dz_{k+1} = A_k dz_k + B_k du_k + f_k,  C dz_N + c = 0,
+         du_k[i] = 0 for the controls held at a bound,
+
+with H the exact Hessian of the Lagrangian and A, B, C, g from the compiled NLP derivatives
+(structured.py). It is solved by a backward Riccati recursion carrying the terminal multiplier
+nu affinely (p_k = p0_k + Gamma_k nu), a forward pass, and a (nT x nT) solve for nu; the new
+multipliers are the LQ costates. A step whose result violates a bound, or leaves a bound multiplier
+with the wrong sign, changes the active set (primal-dual active set) and is repeated; if that does
+not settle, the caller falls back to Ipopt. Only problems without path constraints whose terminal
+constraints are all equalities qualify (the arm reaching task does).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Optional
+
+import casadi as ca
+import numpy as np
+
+from .structured import StructuredNLP
+
+
+def _full(triu: ca.SX) -> ca.SX:
+    return triu + triu.T - ca.diag(ca.diag(triu))
+
+
+def _stage_sx(st: StructuredNLP):
+    """Backward and forward per-stage SX functions of the Riccati recursion."""
+    nz, m, nT = st.nz, st.m, st.nT
+    P, pv, G = ca.SX.sym("P", nz, nz), ca.SX.sym("p", nz), ca.SX.sym("G", nz, nT)
+    J = ca.SX.sym("J", st.Jz_sparsity)           # dF/d(z, u)
+    H = ca.SX.sym("H", st.Hs_sparsity)           # triu Hessian of the stage Lagrangian
+    g, f, d = ca.SX.sym("g", nz + m), ca.SX.sym("f", nz), ca.SX.sym("d", m)
+    A, B = ca.densify(J[:, :nz]), ca.densify(J[:, nz:])
+    Hf = ca.densify(_full(H))
+    Hzz, Hzu, Huu = Hf[:nz, :nz], Hf[:nz, nz:], Hf[nz:, nz:]
+    PA, PB = P @ A, P @ B
+    s = P @ f + pv
+    Qzz = Hzz + A.T @ PA
+    Quz = Hzu.T + B.T @ PA
+    Quu = Huu + B.T @ PB
+    qz, qu = g[:nz] + A.T @ s, g[nz:] + B.T @ s
+    Gz, Gu = A.T @ G, B.T @ G
+    D = ca.diag(d)                              # 1 = free control, 0 = held at its bound
+    Quu_m = D @ Quu @ D + ca.diag(1 - d)
+    rhs = ca.horzcat(D @ Quz, d * qu, D @ Gu)
+    X = ca.solve(Quu_m, rhs)
+    K, kv, E = -X[:, :nz], -X[:, nz], -X[:, nz + 1:]
+    Quz_m = D @ Quz
+    Pn = Qzz + Quz_m.T @ K
+    bwd = ca.Function("riccati_bwd", [P, pv, G, J, H, g, f, d],
+                      [0.5 * (Pn + Pn.T), qz + Quz_m.T @ kv, Gz + Quz_m.T @ E, K, kv, E],
+                      {"cse": True})
+    dz, M = ca.SX.sym("dz", nz), ca.SX.sym("M", nz, nT)
+    Ks, ks, Es = ca.SX.sym("K", m, nz), ca.SX.sym("k", m), ca.SX.sym("E", m, nT)
+    du, duM = Ks @ dz + ks, Ks @ M + Es
+    fwd = ca.Function("riccati_fwd", [dz, M, Ks, ks, Es, J, f],
+                      [A @ dz + B @ du + f, A @ M + B @ duM, du, duM], {"cse": True})
+    return bwd, fwd
+
+
+def step_function(st: StructuredNLP, ng: int) -> ca.Function:
+    """The Newton step. Inputs: jac_g (its sparsity), hess_lag (triu, at the current multipliers),
+    grad_f, g (constraint values, whose initial rows carry the new z0), free-control mask (m, N).
+    Outputs: dx (nw), lam_g (ng), lam_x (nw) of the LQ problem."""
+    nz, m, N, nT = st.nz, st.m, st.N, st.nT
+    nZ, nw = nz * (N + 1), st.nw
+    jac_in = ca.MX.sym("jac", st.jac_sparsity)
+    hess_in = ca.MX.sym("hess", st.hess_sparsity)
+    jac_nz, hess_nz = jac_in.nz, hess_in.nz
+    grad, gval = ca.MX.sym("grad", nw), ca.MX.sym("g", ng)
+    free = ca.MX.sym("free", m, N)
+    bwd, fwd = _stage_sx(st)
+    Jst = -ca.MX(ca.repmat(st.Jz_sparsity, 1, N), jac_nz[st.jac_stage_nz.tolist()])
+    Hst = ca.MX(ca.repmat(st.Hs_sparsity, 1, N), hess_nz[st.hess_stage_nz.tolist()])
+    C = ca.densify(ca.MX(st.JcT_sparsity, jac_nz[st.jac_terminal_nz.tolist()]))
+    HN = ca.densify(ca.MX(st.HT_sparsity, hess_nz[st.hess_terminal_nz.tolist()]))
+    HN = HN + HN.T - ca.diag(ca.diag(HN))
+    GZ = ca.reshape(grad[:nZ], nz, N + 1)
+    GU = ca.reshape(grad[nZ:], m, N)
+    Gst = ca.vertcat(GZ[:, :N], GU)
+    r0 = -gval[:nz]                               # dz_0 = z0 - z_0
+    fst = -ca.reshape(gval[nz:nz + nz * N], nz, N)  # F_k - z_{k+1}
+    cT = gval[nz + nz * N:nz + nz * N + nT]
+    nzu = nz + m
+
+    def cols(Mx, width, ks):
+        return ca.horzcat(*[Mx[:, k * width:(k + 1) * width] for k in ks])
+
+    rev = list(range(N - 1, -1, -1))
+    back = bwd.mapaccum("riccati_back", N, 3)
+    Ps, ps, Gs, Ks, kvs, Es = back(ca.densify(HN), GZ[:, N], C.T, cols(Jst, nzu, rev),
+                                   cols(Hst, nzu, rev), cols(Gst, 1, rev), cols(fst, 1, rev),
+                                   cols(free, 1, rev))
+    # back outputs run k = N-1 .. 0; put them in forward order (value function V_k after stage k)
+    Pk = [Ps[:, (N - 1 - k) * nz:(N - k) * nz] for k in range(N)] + [ca.densify(HN)]
+    pk = [ps[:, N - 1 - k] for k in range(N)] + [GZ[:, N]]
+    Gk = [Gs[:, (N - 1 - k) * nT:(N - k) * nT] for k in range(N)] + [C.T]
+    Kf, kf, Ef = cols(Ks, nz, rev), cols(kvs, 1, rev), cols(Es, nT, rev)
+    forward = fwd.mapaccum("riccati_forward", N, 2)
+    dzs, Ms, du0, duM = forward(r0, ca.MX(nz, nT), Kf, kf, Ef, Jst, fst)
+    a = ca.horzcat(r0, dzs)                       # dz_k = a_k + M_k nu, k = 0..N
+    Mk = [ca.MX(nz, nT)] + [Ms[:, k * nT:(k + 1) * nT] for k in range(N)]
+    S = C @ Mk[N]
+    nu = ca.solve(S, -cT - C @ a[:, N], "qr") if nT else ca.MX(0, 1)
+    dZ = ca.horzcat(*[a[:, k] + Mk[k] @ nu for k in range(N + 1)])
+    dU = ca.horzcat(*[du0[:, k] + duM[:, k * nT:(k + 1) * nT] @ nu for k in range(N)])
+    lam_cost = [-(Pk[k] @ dZ[:, k] + pk[k] + Gk[k] @ nu) for k in range(N + 1)]
+    lam_init = lam_cost[0]
+    lam_cont = ca.horzcat(*lam_cost[1:])          # multiplier of z_{k+1} - F_k
+    # bound multipliers of held controls: stationarity of the LQ Lagrangian in du_k
+    lam_u = []
+    for k in range(N):
+        Jk = Jst[:, k * nzu:(k + 1) * nzu]
+        Hk = ca.densify(Hst[:, k * nzu:(k + 1) * nzu])
+        Hk = Hk + Hk.T - ca.diag(ca.diag(Hk))
+        B = Jk[:, nz:]
+        r = Hk[nz:, :nz] @ dZ[:, k] + Hk[nz:, nz:] @ dU[:, k] + Gst[nz:, k] - B.T @ lam_cont[:, k]
+        lam_u.append(-(1 - free[:, k]) * r)
+    dx = ca.vertcat(ca.vec(dZ), ca.vec(dU))
+    lam_g = ca.vertcat(lam_init, ca.vec(lam_cont), nu)
+    lam_x = ca.vertcat(ca.MX(nZ, 1), ca.vec(ca.horzcat(*lam_u)))
+    return ca.Function("newton_step", [jac_in, hess_in, grad, gval, free],
+                       [ca.densify(dx), ca.densify(lam_g), ca.densify(lam_x)],
+                       ["jac", "hess", "grad", "g", "free"], ["dx", "lam_g", "lam_x"])
+
+
+def residual_function(st: StructuredNLP, ng: int) -> ca.Function:
+    """(jac_g, grad_f, g, lam_g, lam_x, lbg, ubg) -> (max constraint violation, max |grad L|)."""
+    J = ca.MX.sym("jac", st.jac_sparsity)
+    grad, g, lam_g = ca.MX.sym("grad", st.nw), ca.MX.sym("g", ng), ca.MX.sym("lam_g", ng)
+    lam_x, lbg, ubg = ca.MX.sym("lam_x", st.nw), ca.MX.sym("lbg", ng), ca.MX.sym("ubg", ng)
+    primal = ca.mmax(ca.fmax(ca.fmax(lbg - g, g - ubg), 0))
+    dual = ca.mmax(ca.fabs(grad + ca.mtimes(J.T, lam_g) + lam_x))
+    return ca.Function("kkt_residual", [J, grad, g, lam_g, lam_x, lbg, ubg], [primal, dual])
+
+
+@dataclass
+class NewtonResult:
+    x: np.ndarray
+    lam_g: np.ndarray
+    lam_x: np.ndarray
+    iterations: int
+    primal_inf: float
+    dual_inf: float
+    active_set_changes: int
+
+
+class NewtonReplanner:
+    """Newton iterations from a previous solution (x, lam_g, lam_x) for new parameters p.
+
+    fns: the NLP's compiled ``jac_g``, ``grad_f`` and ``hess_lag`` (nlpsol signatures) and the
+    ``step`` function of :func:`step_function`. Returns None when it does not converge to a KKT
+    point with the previous (or a corrected) active set within max_iter; the caller then solves
+    with Ipopt.
+    """
+
+    def __init__(self, fns: dict, lbx: np.ndarray, ubx: np.ndarray, lbg: np.ndarray, ubg: np.ndarray,
+                 nZ: int, m: int, N: int, tol_primal: float = 1e-9, tol_dual: float = 1e-8,
+                 max_iter: int = 6, max_active_set_changes: int = 3,
+                 max_total_iter: int = 20, max_wall_time: float = float("inf")) -> None:
+        self.fns = fns
+        self.lbx, self.ubx, self.lbg, self.ubg = lbx, ubx, lbg, ubg
+        self.nZ, self.m, self.N = nZ, m, N
+        self.tol_primal, self.tol_dual = tol_primal, tol_dual
+        self.max_iter, self.max_changes = max_iter, max_active_set_changes
+        self.max_total_iter, self.max_wall_time = max_total_iter, max_wall_time
+        self._lbu, self._ubu = lbx[nZ:], ubx[nZ:]
+        self._lbg_dm, self._ubg_dm = ca.DM(lbg.tolist()), ca.DM(ubg.tolist())
+        self.debug = False
+
+    def _residuals(self, g, J, grad, lam_g, lam_x) -> tuple[float, float]:
+        primal, dual = self.fns["residual"](J, grad, g, lam_g, lam_x, self._lbg_dm, self._ubg_dm)
+        return float(primal), float(dual)
+
+    def solve(self, x0: np.ndarray, p: ca.DM, lam_g: np.ndarray, lam_x: np.ndarray
+              ) -> Optional[NewtonResult]:
+        """Tolerances as Ipopt's with its default gradient-based scaling: the dual tolerance is
+        tol_dual * max(1, max|grad f(x0)| / 100) (Ipopt scales f so its gradient is <= 100)."""
+        nZ, m, N = self.nZ, self.m, self.N
+        x = np.array(x0, float)
+        u = x[nZ:]
+        lu = np.asarray(lam_x, float)[nZ:]
+        # Ipopt's optimum is interior: u - lb ~ mu / |lam|. A bound is active where its multiplier
+        # exceeds the distance to it (a distance threshold misclassifies the degenerate controls
+        # at 1e-5..1e-3 whose multipliers are smaller still)
+        at_lb = (lu < 0) & (u - self._lbu < -lu)
+        at_ub = (lu > 0) & (self._ubu - u < lu) & ~at_lb
+        lam_g = ca.DM(np.asarray(lam_g, float).tolist())
+        lam_x = ca.DM(np.asarray(lam_x, float).tolist())
+        scale = None
+        total = 0
+        t_end = time.perf_counter() + self.max_wall_time
+        changes, H, last_step = 0, None, np.inf
+        while True:
+            held = at_lb | at_ub
+            u = x[nZ:]
+            u[at_lb] = self._lbu[at_lb]
+            u[at_ub] = self._ubu[at_ub]
+            xd = ca.DM(x.tolist())
+            g, J = self.fns["jac_g"](xd, p)
+            _, grad = self.fns["grad_f"](xd, p)
+            if scale is None:
+                scale = max(1.0, float(ca.mmax(ca.fabs(grad))) / 100.0)
+            tol_d = self.tol_dual * scale
+            if total > 0:
+                primal, dual = self._residuals(g, J, grad, lam_g, lam_x)
+                if self.debug:
+                    print(f"newton it {total}: primal {primal:.2e} dual {dual:.2e} held {int(held.sum())}")
+                # primal-dual active set, checked once the iterate is close (so that early
+                # multipliers do not flip controls back and forth): a free control past its
+                # bound is held there, a held one whose multiplier pushes it inside is freed
+                if dual <= max(1e3 * tol_d, 1e-4) and primal <= 1e-4:
+                    lu = lam_x.full().ravel()[nZ:]
+                    tol_b = self.tol_primal * np.maximum(1.0, np.abs(u))
+                    low = ~held & (u < self._lbu - tol_b)
+                    high = ~held & (u > self._ubu + tol_b)
+                    release = (at_lb & (lu > tol_d)) | (at_ub & (lu < -tol_d))
+                    if low.any() or high.any() or release.any():
+                        changes += 1
+                        if self.debug:
+                            print(f"  active set change: +{int(low.sum() + high.sum())} held, "
+                                  f"-{int(release.sum())} released")
+                        if changes > self.max_changes:
+                            return None
+                        at_lb, at_ub = (at_lb | low) & ~release, (at_ub | high) & ~release
+                        continue  # re-evaluate at the clamped point
+                    if primal <= self.tol_primal and dual <= tol_d:
+                        return NewtonResult(x, lam_g.full().ravel(), lam_x.full().ravel(), total,
+                                            primal, dual, changes)
+            if total >= self.max_total_iter or time.perf_counter() > t_end:
+                return None
+            # near the solution the Hessian barely changes: reuse it (the step stays exact to
+            # first order, the error still shrinks by orders of magnitude per step)
+            if H is None or last_step > 1e-4:
+                H = self.fns["hess_lag"](xd, p, 1.0, lam_g)
+            free = (~held).astype(float).reshape(N, m).T
+            dx, lam_g, lam_x = self.fns["step"](J, H, grad, g, ca.DM(free))
+            dx = dx.full().ravel()
+            if not np.all(np.isfinite(dx)):
+                return None
+            x = x + dx
+            last_step = float(np.max(np.abs(dx)))
+            total += 1
+            # a free control clearly past its bound is held at once (holding only grows the set)
+            u = x[nZ:]
+            past_lb = ~held & (u < self._lbu - 1e-6)
+            past_ub = ~held & (u > self._ubu + 1e-6)
+            at_lb, at_ub = at_lb | past_lb, at_ub | past_ub
