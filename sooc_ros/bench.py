@@ -87,6 +87,7 @@ def _cold_and_warm(solver, repeats: int):
         iters.append(plan.iterations)
     warm, witers, prev = [], [], plan
     d = np.deg2rad(2.0)
+    methods = []
     for i in range(2 * repeats):
         sgn = 1 if i % 2 == 0 else -1
         m0 = plan.mean[0] + sgn * np.array([d, -d, 0, 0])
@@ -95,7 +96,9 @@ def _cold_and_warm(solver, repeats: int):
             raise RuntimeError(f"warm re-plan failed: {w.status}")
         warm.append(w.solve_time)
         witers.append(w.iterations)
+        methods.append(w.meta.get("replan", {}).get("method", "ipopt"))
         prev = w
+    _cold_and_warm.methods = methods
     return cold, iters, warm, witers, plan
 
 
@@ -129,6 +132,12 @@ def section_plan(args) -> dict:
     out["cost"] = plan.cost
     out["warm_solve_s"] = stat(warm)
     out["iterations_warm"] = stat(witers)
+    out["warm_method"] = {m: _cold_and_warm.methods.count(m) for m in set(_cold_and_warm.methods)}
+    # the same re-plans by warm-started Ipopt alone (Solver(newton=False)), for comparison
+    ipopt_only = Solver(spec.problem, codegen=not args.no_codegen, newton=False)
+    _, _, warm_ip, witers_ip, _ = _cold_and_warm(ipopt_only, args.repeats)
+    out["warm_solve_ipopt_s"] = stat(warm_ip)
+    out["iterations_warm_ipopt"] = stat(witers_ip)
     # the same NLP with its per-interval derivatives on 2 threads (solver.threads = 2)
     t0 = time.perf_counter()
     solver2 = Solver(spec.problem, codegen=not args.no_codegen, threads=2)

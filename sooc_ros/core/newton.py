@@ -68,6 +68,25 @@ def _stage_sx(st: StructuredNLP):
     return bwd, fwd
 
 
+def _post_sx(st: StructuredNLP) -> dict:
+    """Per-node and per-stage recovery of the step and multipliers once nu is known."""
+    nz, m, nT = st.nz, st.m, st.nT
+    a, M, nu = ca.SX.sym("a", nz), ca.SX.sym("M", nz, nT), ca.SX.sym("nu", nT)
+    P, pv, G = ca.SX.sym("P", nz, nz), ca.SX.sym("p", nz), ca.SX.sym("G", nz, nT)
+    dz = a + M @ nu
+    node = ca.Function("newton_node", [a, M, P, pv, G, nu], [dz, -(P @ dz + pv + G @ nu)])
+    du0, duM = ca.SX.sym("du0", m), ca.SX.sym("duM", m, nT)
+    dzk, lam = ca.SX.sym("dz", nz), ca.SX.sym("lam", nz)
+    J, H = ca.SX.sym("J", st.Jz_sparsity), ca.SX.sym("H", st.Hs_sparsity)
+    g, d = ca.SX.sym("g", nz + m), ca.SX.sym("d", m)
+    du = du0 + duM @ nu
+    Hf = ca.densify(_full(H))
+    # bound multipliers of held controls: stationarity of the LQ Lagrangian in du_k
+    r = Hf[nz:, :nz] @ dzk + Hf[nz:, nz:] @ du + g[nz:] - ca.densify(J[:, nz:]).T @ lam
+    stage = ca.Function("newton_stage", [du0, duM, nu, dzk, lam, J, H, g, d], [du, -(1 - d) * r])
+    return {"node": node, "stage": stage}
+
+
 def step_function(st: StructuredNLP, ng: int) -> ca.Function:
     """The Newton step. Inputs: jac_g (its sparsity), hess_lag (triu, at the current multipliers),
     grad_f, g (constraint values, whose initial rows carry the new z0), free-control mask (m, N).
@@ -102,33 +121,23 @@ def step_function(st: StructuredNLP, ng: int) -> ca.Function:
                                    cols(Hst, nzu, rev), cols(Gst, 1, rev), cols(fst, 1, rev),
                                    cols(free, 1, rev))
     # back outputs run k = N-1 .. 0; put them in forward order (value function V_k after stage k)
-    Pk = [Ps[:, (N - 1 - k) * nz:(N - k) * nz] for k in range(N)] + [ca.densify(HN)]
-    pk = [ps[:, N - 1 - k] for k in range(N)] + [GZ[:, N]]
-    Gk = [Gs[:, (N - 1 - k) * nT:(N - k) * nT] for k in range(N)] + [C.T]
+    Pf = ca.horzcat(cols(Ps, nz, rev), ca.densify(HN))
+    pf = ca.horzcat(cols(ps, 1, rev), GZ[:, N])
+    Gf = ca.horzcat(cols(Gs, nT, rev), C.T)
     Kf, kf, Ef = cols(Ks, nz, rev), cols(kvs, 1, rev), cols(Es, nT, rev)
     forward = fwd.mapaccum("riccati_forward", N, 2)
     dzs, Ms, du0, duM = forward(r0, ca.MX(nz, nT), Kf, kf, Ef, Jst, fst)
-    a = ca.horzcat(r0, dzs)                       # dz_k = a_k + M_k nu, k = 0..N
-    Mk = [ca.MX(nz, nT)] + [Ms[:, k * nT:(k + 1) * nT] for k in range(N)]
-    S = C @ Mk[N]
-    nu = ca.solve(S, -cT - C @ a[:, N], "qr") if nT else ca.MX(0, 1)
-    dZ = ca.horzcat(*[a[:, k] + Mk[k] @ nu for k in range(N + 1)])
-    dU = ca.horzcat(*[du0[:, k] + duM[:, k * nT:(k + 1) * nT] @ nu for k in range(N)])
-    lam_cost = [-(Pk[k] @ dZ[:, k] + pk[k] + Gk[k] @ nu) for k in range(N + 1)]
-    lam_init = lam_cost[0]
-    lam_cont = ca.horzcat(*lam_cost[1:])          # multiplier of z_{k+1} - F_k
-    # bound multipliers of held controls: stationarity of the LQ Lagrangian in du_k
-    lam_u = []
-    for k in range(N):
-        Jk = Jst[:, k * nzu:(k + 1) * nzu]
-        Hk = ca.densify(Hst[:, k * nzu:(k + 1) * nzu])
-        Hk = Hk + Hk.T - ca.diag(ca.diag(Hk))
-        B = Jk[:, nz:]
-        r = Hk[nz:, :nz] @ dZ[:, k] + Hk[nz:, nz:] @ dU[:, k] + Gst[nz:, k] - B.T @ lam_cont[:, k]
-        lam_u.append(-(1 - free[:, k]) * r)
+    S = C @ Ms[:, (N - 1) * nT:]
+    nu = ca.solve(S, -cT - C @ dzs[:, N - 1], "qr") if nT else ca.MX(0, 1)
+    post = _post_sx(st)
+    dZ, lam_cost = post["node"].map(N + 1)(ca.horzcat(r0, dzs), ca.horzcat(ca.MX(nz, nT), Ms),
+                                           Pf, pf, Gf, nu)
+    lam_init = lam_cost[:, 0]
+    lam_cont = lam_cost[:, 1:]                    # multiplier of z_{k+1} - F_k
+    dU, lam_U = post["stage"].map(N)(du0, duM, nu, dZ[:, :N], lam_cont, Jst, Hst, Gst, free)
     dx = ca.vertcat(ca.vec(dZ), ca.vec(dU))
     lam_g = ca.vertcat(lam_init, ca.vec(lam_cont), nu)
-    lam_x = ca.vertcat(ca.MX(nZ, 1), ca.vec(ca.horzcat(*lam_u)))
+    lam_x = ca.vertcat(ca.MX(nZ, 1), ca.vec(lam_U))
     return ca.Function("newton_step", [jac_in, hess_in, grad, gval, free],
                        [ca.densify(dx), ca.densify(lam_g), ca.densify(lam_x)],
                        ["jac", "hess", "grad", "g", "free"], ["dx", "lam_g", "lam_x"])
@@ -177,6 +186,9 @@ class NewtonReplanner:
         self._lbu, self._ubu = lbx[nZ:], ubx[nZ:]
         self._lbg_dm, self._ubg_dm = ca.DM(lbg.tolist()), ca.DM(ubg.tolist())
         self.debug = False
+        # tuned on the arm re-plans (bench): active-set checks once the dual residual is below
+        # check_dual * scale; the Hessian is re-used after steps smaller than reuse_hessian_below
+        self.check_dual, self.check_primal, self.reuse_hessian_below = 1e-4, 1e-4, 1e-4
 
     def _residuals(self, g, J, grad, lam_g, lam_x) -> tuple[float, float]:
         primal, dual = self.fns["residual"](J, grad, g, lam_g, lam_x, self._lbg_dm, self._ubg_dm)
@@ -219,7 +231,7 @@ class NewtonReplanner:
                 # primal-dual active set, checked once the iterate is close (so that early
                 # multipliers do not flip controls back and forth): a free control past its
                 # bound is held there, a held one whose multiplier pushes it inside is freed
-                if dual <= max(1e3 * tol_d, 1e-4) and primal <= 1e-4:
+                if dual <= self.check_dual * scale and primal <= self.check_primal:
                     lu = lam_x.full().ravel()[nZ:]
                     tol_b = self.tol_primal * np.maximum(1.0, np.abs(u))
                     low = ~held & (u < self._lbu - tol_b)
@@ -241,7 +253,7 @@ class NewtonReplanner:
                 return None
             # near the solution the Hessian barely changes: reuse it (the step stays exact to
             # first order, the error still shrinks by orders of magnitude per step)
-            if H is None or last_step > 1e-4:
+            if H is None or last_step > self.reuse_hessian_below:
                 H = self.fns["hess_lag"](xd, p, 1.0, lam_g)
             free = (~held).astype(float).reshape(N, m).T
             dx, lam_g, lam_x = self.fns["step"](J, H, grad, g, ca.DM(free))
