@@ -85,3 +85,16 @@ def test_threaded_derivatives_give_the_same_plan(codegen, tmp_path, monkeypatch)
     assert np.allclose(two.u, one.u, atol=1e-10) and np.allclose(two.cov, one.cov, atol=1e-12)
     with pytest.raises(ValueError, match="threads"):
         Solver(pb, threads=0)
+
+
+def test_compile_errors_name_the_file(tmp_path, monkeypatch):
+    from sooc_ros.core.codegen import compile_many
+
+    monkeypatch.setenv("SOOC_CACHE_DIR", str(tmp_path / "cache"))
+    good, bad = tmp_path / "good.c", tmp_path / "bad.c"
+    good.write_text("double f(double x) { return 2 * x; }\n")
+    bad.write_text("double g(double x) { return x +; }\n")
+    with pytest.raises(RuntimeError, match="compiling bad.c failed"):
+        compile_many([(good, "good"), (bad, "bad")])
+    libs, now, _ = compile_many([(good, "good")])  # the good one was compiled and cached
+    assert not now and libs[0].is_file()

@@ -50,20 +50,39 @@ def compile_many(sources: Sequence[tuple[Path, str]], flags=DEFAULT_FLAGS) -> tu
     if cc is None:
         raise RuntimeError("code generation needs a C compiler (gcc) on PATH or in $CC")
     t0 = time.perf_counter()
-    procs = []
-    for src, lib in todo:
-        tmp = lib.with_suffix(f".{os.getpid()}.tmp")
-        procs.append((src, lib, tmp, subprocess.Popen(
-            [cc, *flags, str(src), "-o", str(tmp), "-lm"], stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE, text=True)))
-    errors = []
-    for src, lib, tmp, proc in procs:
-        _, err = proc.communicate()
+    # largest first, at most one gcc per core: the big Hessian file sets the wall time and the
+    # small ones fit beside it instead of slowing it down
+    todo.sort(key=lambda item: item[0].stat().st_size, reverse=True)
+    slots = max(1, os.cpu_count() or 1)
+    running, errors = [], []
+
+    def finish(entry) -> None:
+        src, lib, tmp, proc, log = entry
+        proc.wait()
+        log.seek(0)
+        err = log.read().decode(errors="replace")
+        log.close()
         if proc.returncode != 0:
             tmp.unlink(missing_ok=True)
             errors.append(f"compiling {src.name} failed:\n{err[-2000:]}")
         else:
             os.replace(tmp, lib)  # atomic: concurrent processes never load a half-written library
+
+    for src, lib in todo:
+        while len(running) >= slots:
+            done = next((e for e in running if e[3].poll() is not None), None)
+            if done is None:
+                time.sleep(0.02)
+                continue
+            running.remove(done)
+            finish(done)
+        tmp = lib.with_suffix(f".{os.getpid()}.tmp")
+        log = tempfile.TemporaryFile()  # not a pipe: a chatty compiler must not block on it
+        running.append((src, lib, tmp, subprocess.Popen(
+            [cc, *flags, str(src), "-o", str(tmp), "-lm"], stdout=subprocess.DEVNULL,
+            stderr=log), log))
+    for entry in running:
+        finish(entry)
     if errors:
         raise RuntimeError("\n".join(errors))
     return libs, True, time.perf_counter() - t0
