@@ -245,7 +245,9 @@ class NewtonReplanner:
                         if changes > self.max_changes:
                             return None
                         at_lb, at_ub = (at_lb | low) & ~release, (at_ub | high) & ~release
-                        continue  # re-evaluate at the clamped point
+                        if low.any() or high.any():
+                            continue  # x moves onto the new bounds: evaluate there
+                        held = at_lb | at_ub  # releases only: x is unchanged, step from here
                     if primal <= self.tol_primal and dual <= tol_d:
                         return NewtonResult(x, lam_g.full().ravel(), lam_x.full().ravel(), total,
                                             primal, dual, changes)
