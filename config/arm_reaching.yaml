@@ -18,7 +18,9 @@ propagation: taylor1
 solver:
   transcription: multiple_shooting
   substeps: 1
-  ipopt: {}
+  # The arm's NLP is well scaled already; Ipopt's gradient-based scaling would multiply f by 0.01,
+  # loosening the dual tolerance 100x and costing 4 more iterations (28 instead of 32 cold).
+  ipopt: {nlp_scaling_method: none}
 montecarlo:
   samples: 100
   dt: 0.001

@@ -69,7 +69,8 @@ def naive_opti_solve(spec) -> tuple[float, float, int, float]:
     opti.minimize(J)
     opti.set_initial(M, np.tile(pb.m0[:, None], (1, N + 1)))
     opti.solver("ipopt", {"expand": True, "print_time": False},
-                {"print_level": 0, "sb": "yes", "tol": 1e-8, "hessian_approximation": "exact"})
+                {"print_level": 0, "sb": "yes", "tol": 1e-8, "hessian_approximation": "exact",
+                 **dict(spec.solver.get("ipopt", {}))})  # the same Ipopt options as ours
     build = time.perf_counter() - t0
     t1 = time.perf_counter()
     sol = opti.solve_limited()
@@ -107,17 +108,18 @@ def section_plan(args) -> dict:
     from .models.tasks import load_task
 
     spec = load_task("arm_reaching.yaml", {"N": args.N, "q_var": 1e4})
-    out = {"N": args.N, "codegen": not args.no_codegen}
+    out = {"N": args.N, "codegen": not args.no_codegen, "solver_options": spec.solver}
+    opts = {**spec.solver, "codegen": not args.no_codegen}  # the task file's solver settings
     cache = tempfile.mkdtemp(prefix="sooc_bench_cache_")
     old = os.environ.get("SOOC_CACHE_DIR")
     os.environ["SOOC_CACHE_DIR"] = cache  # first build pays the compile
     t0 = time.perf_counter()
-    solver = Solver(spec.problem, codegen=not args.no_codegen)
+    solver = Solver(spec.problem, **opts)
     first = time.perf_counter() - t0
     builds = [first]
     for _ in range(args.repeats - 1):  # later processes: the compiled library is cached
         t0 = time.perf_counter()
-        Solver(spec.problem, codegen=not args.no_codegen)
+        Solver(spec.problem, **opts)
         builds.append(time.perf_counter() - t0)
     if old is None:
         os.environ.pop("SOOC_CACHE_DIR")
@@ -134,13 +136,13 @@ def section_plan(args) -> dict:
     out["iterations_warm"] = stat(witers)
     out["warm_method"] = {m: _cold_and_warm.methods.count(m) for m in set(_cold_and_warm.methods)}
     # the same re-plans by warm-started Ipopt alone (Solver(newton=False)), for comparison
-    ipopt_only = Solver(spec.problem, codegen=not args.no_codegen, newton=False)
+    ipopt_only = Solver(spec.problem, **opts, newton=False)
     _, _, warm_ip, witers_ip, _ = _cold_and_warm(ipopt_only, args.repeats)
     out["warm_solve_ipopt_s"] = stat(warm_ip)
     out["iterations_warm_ipopt"] = stat(witers_ip)
     # the same NLP with its per-interval derivatives on 2 threads (solver.threads = 2)
     t0 = time.perf_counter()
-    solver2 = Solver(spec.problem, codegen=not args.no_codegen, threads=2)
+    solver2 = Solver(spec.problem, **opts, threads=2)
     out["build_threads2_s"] = time.perf_counter() - t0
     cold2, _, warm2, _, plan2 = _cold_and_warm(solver2, args.repeats)
     out["cold_solve_threads2_s"] = stat(cold2)

@@ -46,13 +46,15 @@ class PlannerConfig:
     warm_start: bool = True
     codegen: bool = True
     threads: int = 1
+    nlp_scaling: str = "none"
     default_covariance: np.ndarray = field(default_factory=lambda: np.zeros((4, 4)))
 
     def structure_key(self) -> tuple:
         t = self.task
         return (self.model_parameters, t.T, t.N, t.q_var, t.q_var_diag, t.alpha, t.sigma,
                 t.noise_level, t.u_min, t.u_max, self.propagation, self.transcription,
-                self.max_iter, self.tol, self.max_solve_time, self.codegen, self.threads)
+                self.max_iter, self.tol, self.max_solve_time, self.codegen, self.threads,
+                self.nlp_scaling)
 
 
 @dataclass
@@ -109,7 +111,8 @@ class ArmPlanningService:
             if self._solver is None or self._key != cfg.structure_key():
                 problem = arm6.reaching_problem(arm, cfg.task, cfg.propagation)
                 kw = dict(transcription=cfg.transcription, max_solve_time=cfg.max_solve_time,
-                          ipopt={"max_iter": int(cfg.max_iter), "tol": float(cfg.tol)})
+                          ipopt={"max_iter": int(cfg.max_iter), "tol": float(cfg.tol),
+                                 "nlp_scaling_method": cfg.nlp_scaling})
                 try:
                     self._solver = Solver(problem, codegen=cfg.codegen, threads=cfg.threads, **kw)
                 except RuntimeError as exc:  # no compiler / compile failed: same NLP, interpreted

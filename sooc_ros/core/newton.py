@@ -176,13 +176,15 @@ class NewtonReplanner:
     def __init__(self, fns: dict, lbx: np.ndarray, ubx: np.ndarray, lbg: np.ndarray, ubg: np.ndarray,
                  nZ: int, m: int, N: int, tol_primal: float = 1e-9, tol_dual: float = 1e-8,
                  max_iter: int = 6, max_active_set_changes: int = 3,
-                 max_total_iter: int = 20, max_wall_time: float = float("inf")) -> None:
+                 max_total_iter: int = 20, max_wall_time: float = float("inf"),
+                 gradient_scaling: bool = True) -> None:
         self.fns = fns
         self.lbx, self.ubx, self.lbg, self.ubg = lbx, ubx, lbg, ubg
         self.nZ, self.m, self.N = nZ, m, N
         self.tol_primal, self.tol_dual = tol_primal, tol_dual
         self.max_iter, self.max_changes = max_iter, max_active_set_changes
         self.max_total_iter, self.max_wall_time = max_total_iter, max_wall_time
+        self.gradient_scaling = gradient_scaling  # as Ipopt's nlp_scaling_method
         self._lbu, self._ubu = lbx[nZ:], ubx[nZ:]
         self._lbg_dm, self._ubg_dm = ca.DM(lbg.tolist()), ca.DM(ubg.tolist())
         self.debug = False
@@ -196,8 +198,9 @@ class NewtonReplanner:
 
     def solve(self, x0: np.ndarray, p: ca.DM, lam_g: np.ndarray, lam_x: np.ndarray
               ) -> Optional[NewtonResult]:
-        """Tolerances as Ipopt's with its default gradient-based scaling: the dual tolerance is
-        tol_dual * max(1, max|grad f(x0)| / 100) (Ipopt scales f so its gradient is <= 100)."""
+        """Tolerances as Ipopt's: with its gradient-based scaling (default) the dual tolerance is
+        tol_dual * max(1, max|grad f(x0)| / 100) (Ipopt scales f so its gradient is <= 100),
+        without it (nlp_scaling_method none) tol_dual itself."""
         nZ, m, N = self.nZ, self.m, self.N
         x = np.array(x0, float)
         u = x[nZ:]
@@ -222,7 +225,8 @@ class NewtonReplanner:
             g, J = self.fns["jac_g"](xd, p)
             _, grad = self.fns["grad_f"](xd, p)
             if scale is None:
-                scale = max(1.0, float(ca.mmax(ca.fabs(grad))) / 100.0)
+                gscale = max(1.0, float(ca.mmax(ca.fabs(grad))) / 100.0)
+                scale = gscale if self.gradient_scaling else 1.0
             tol_d = self.tol_dual * scale
             if total > 0:
                 primal, dual = self._residuals(g, J, grad, lam_g, lam_x)
@@ -231,7 +235,7 @@ class NewtonReplanner:
                 # primal-dual active set, checked once the iterate is close (so that early
                 # multipliers do not flip controls back and forth): a free control past its
                 # bound is held there, a held one whose multiplier pushes it inside is freed
-                if dual <= self.check_dual * scale and primal <= self.check_primal:
+                if dual <= self.check_dual * gscale and primal <= self.check_primal:
                     lu = lam_x.full().ravel()[nZ:]
                     tol_b = self.tol_primal * np.maximum(1.0, np.abs(u))
                     low = ~held & (u < self._lbu - tol_b)

@@ -98,6 +98,8 @@ class Solver:
         self._want_newton = bool(newton)
         self._max_iter = int(opts.get("max_iter", 3000))
         self._max_wall = float(opts.get("max_wall_time", float("inf")))
+        self._tol = float(opts.get("tol", 1e-8))
+        self._nlp_scaling = str(opts.get("nlp_scaling_method", "gradient-based"))
         self.compile_time, self.compiled_now = 0.0, False
         self.warm_opts = {**opts, **DEFAULT_WARM_IPOPT, **dict(warm_ipopt or {})}
         t0 = time.perf_counter()
@@ -343,7 +345,8 @@ class Solver:
             self.newton = NewtonReplanner(
                 {k: fns[k] for k in ("jac_g", "grad_f", "hess_lag", "step", "residual")}, self.lbw, self.ubw,
                 self.lbg, self.ubg, self._nZ, self.m, pb.N, max_total_iter=min(20, self._max_iter),
-                max_wall_time=self._max_wall)
+                max_wall_time=self._max_wall, tol_dual=self._tol,
+                gradient_scaling=self._nlp_scaling != "none")
         fns.pop("step", None), fns.pop("residual", None)
         nlp = fns.pop("nlp")
         # lam_p would need derivatives of the compiled nlp itself; parameter multipliers are unused
@@ -445,6 +448,11 @@ class Solver:
     def _plan(self, sol, stats, pvec, wall, p_dm=None) -> Plan:
         pb, n, N = self.problem, self.n, self.problem.N
         w = sol["x"].full().reshape(-1)
+        # controls onto their bounds: Ipopt relaxes bounds by 1e-8 (bound_relax_factor), Newton
+        # keeps them to 1e-9; a consumer checking u_min <= u <= u_max exactly must not see 1+1e-9
+        w[self._nZ:self._nZ + self._nU] = np.clip(w[self._nZ:self._nZ + self._nU],
+                                                  self.lbw[self._nZ:self._nZ + self._nU],
+                                                  self.ubw[self._nZ:self._nZ + self._nU])
         Z = w[:self._nZ].reshape((self.nz, N + 1), order="F").T.copy()
         Z[0] = pvec[:self.nz]  # z(0) = (m0, vech P0) is an equality constraint; report it exactly
         U = w[self._nZ:self._nZ + self._nU].reshape((self.m, N), order="F").T

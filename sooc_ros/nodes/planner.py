@@ -68,11 +68,14 @@ PARAMETERS = {
                        "build ~25 s, solves ~8x faster)", None, None),
     "solver.threads": (1, PT.PARAMETER_INTEGER, "threads evaluating the per-interval derivatives "
                        "(2 on a free 2-core machine: ~15 % faster solves)", 1, 64),
+    "solver.nlp_scaling": ("none", PT.PARAMETER_STRING, "Ipopt nlp_scaling_method: none (the arm NLP "
+                           "is well scaled; tol then applies unscaled) or gradient-based", None, None),
     "max_solve_time": (10.0, PT.PARAMETER_DOUBLE, "wall-time limit of one solve (s)", 0.001, 3600.0),
     "warm_start": (True, PT.PARAMETER_BOOL, "warm-start each plan from the previous one", None, None),
 }
 CHOICES = {"model": ("arm6",), "task.noise_level": NOISE_LEVELS,
-           "propagation": ("linear", "taylor1", "taylor2"), "solver.transcription": TRANSCRIPTIONS}
+           "propagation": ("linear", "taylor1", "taylor2"), "solver.transcription": TRANSCRIPTIONS,
+           "solver.nlp_scaling": ("none", "gradient-based")}
 
 
 def check_parameter(name: str, value) -> Optional[str]:
@@ -120,6 +123,7 @@ class PlannerNode(Node):
                              max_iter=int(v["solver.max_iter"]), tol=float(v["solver.tol"]),
                              max_solve_time=float(v["max_solve_time"]), warm_start=bool(v["warm_start"]),
                              codegen=bool(v["solver.codegen"]), threads=int(v["solver.threads"]),
+                             nlp_scaling=str(v["solver.nlp_scaling"]),
                              default_covariance=P)
 
     def _on_set_parameters(self, params) -> SetParametersResult:
