@@ -77,3 +77,15 @@ def test_newton_needs_equality_constraints_only(arm):
         PathConstraint(fn=lambda m, u, t: m[2], lb=-20.0, ub=20.0, name="speed")]})
     assert Solver(pb2).newton is None
     assert Solver(pb, newton=False).newton is None
+
+
+def test_newton_replans_a_moved_target_and_a_new_initial_covariance(arm):
+    spec, solver, base = arm
+    target = np.array([0.01, 0.395])
+    P0 = np.diag([1e-4, 1e-4, 1e-3, 1e-3])
+    plan = solver.solve(P0=P0, params={"target": target}, warm_start=base)
+    assert plan.status == "Newton_Converged"
+    ref = Solver(spec.problem, newton=False).solve(P0=P0, params={"target": target})
+    assert plan.cost <= ref.cost + 1e-9 and ref.cost - plan.cost < 1e-5 * ref.cost
+    assert np.allclose(spec.arm.hand_np(plan.mean[-1, :2]), target, atol=1e-9)
+    assert np.allclose(plan.cov[0], P0)

@@ -421,7 +421,10 @@ class Solver:
                     and warm_start.lam_g.shape == self.lbg.shape:
                 if self.newton is not None:
                     t0 = time.perf_counter()
-                    res = self.newton.solve(warm_start.w, p_dm, warm_start.lam_g, warm_start.lam_x)
+                    try:
+                        res = self.newton.solve(warm_start.w, p_dm, warm_start.lam_g, warm_start.lam_x)
+                    except RuntimeError:  # an evaluation error (e.g. NaN) is Ipopt's to handle
+                        res = None
                     if res is not None:
                         wall = time.perf_counter() - t0
                         sol = {"x": ca.DM(res.x.tolist()), "lam_x": ca.DM(res.lam_x.tolist()),
