@@ -200,6 +200,7 @@ class ArmPlanningService:
     def report(self, plan: Plan, target: np.ndarray) -> dict:
         return {
             "success": plan.success, "solver_status": plan.status, "iterations": plan.iterations,
+            "method": plan.meta.get("replan", {}).get("method", "ipopt"),
             "solve_time_s": plan.solve_time, "cost": plan.cost,
             **{f"cost.{k}": v for k, v in plan.cost_terms.items()},
             "endpoint_std_pred_m": arm6.endpoint_std_pred(self.arm, plan.mean[-1], plan.cov[-1]).tolist(),

@@ -91,7 +91,7 @@ def test_plan_messages_match_stamp_shapes_and_direct_solve(planner):
     st = status_for(client, stamp)
     assert st.level == DiagnosticStatus.OK, st.message
     vals = C.diagnostic_values(st)
-    for key in ("success", "solver_status", "iterations", "solve_time_s", "cost.effort",
+    for key in ("success", "solver_status", "method", "iterations", "solve_time_s", "cost.effort",
                 "cost.smoothness", "cost.variance", "endpoint_std_pred_m"):
         assert key in vals
     u_msg = latest(client, "muscle_commands", stamp)
@@ -115,6 +115,16 @@ def test_plan_messages_match_stamp_shapes_and_direct_solve(planner):
     np.testing.assert_allclose(q, direct.mean[:, :2], atol=1e-5)
     np.testing.assert_allclose(cov, direct.cov, atol=1e-7)
     assert float(vals["cost"]) == pytest.approx(direct.cost, rel=1e-5)
+
+
+def test_replan_is_warm_started_by_newton(planner):
+    client, _ = planner
+    status_for(client, request(client))  # a previous good plan to start from
+    st = status_for(client, request(client, q=Q0 + np.deg2rad([2.0, -2.0])))
+    assert st.level == DiagnosticStatus.OK, st.message
+    vals = C.diagnostic_values(st)
+    assert vals["method"] == "newton" and vals["solver_status"] == "Newton_Converged"
+    assert vals["warm_started"] == "True" and int(vals["iterations"]) <= 12
 
 
 def test_covariance_override_is_used(planner):
