@@ -3,7 +3,8 @@
 A re-plan after a small change of (m0, P0, target) starts next to the previous optimum, where an
 interior-point method still needs ~7 iterations (its barrier is re-centred from mu = 1e-6). Newton's
 method on the KKT conditions with the previous plan's active set of control bounds converges
-quadratically instead: 2-3 iterations. Each step is the equality-constrained LQ problem
+quadratically instead: 4-5 steps on the arm's +-2 deg re-plans, one active-set correction
+included (14 ms against Ipopt's 34-60 ms). Each step is the equality-constrained LQ problem
 
     min  sum_k 1/2 [dz;du]' H_k [dz;du] + g_k'[dz;du] + 1/2 dz_N' H_N dz_N + g_N' dz_N
     s.t. dz_0 = z0 - z_0,  dz_{k+1} = A_k dz_k + B_k du_k + f_k,  C dz_N + c = 0,
@@ -155,6 +156,9 @@ def residual_function(st: StructuredNLP, ng: int) -> ca.Function:
 
 @dataclass
 class NewtonResult:
+    """A KKT point: x (nw), multipliers as CasADi's nlpsol reports them, steps taken, the final
+    residuals (max constraint violation, max |grad of the Lagrangian|), active-set corrections."""
+
     x: np.ndarray
     lam_g: np.ndarray
     lam_x: np.ndarray
@@ -167,22 +171,23 @@ class NewtonResult:
 class NewtonReplanner:
     """Newton iterations from a previous solution (x, lam_g, lam_x) for new parameters p.
 
-    fns: the NLP's compiled ``jac_g``, ``grad_f`` and ``hess_lag`` (nlpsol signatures) and the
-    ``step`` function of :func:`step_function`. Returns None when it does not converge to a KKT
-    point with the previous (or a corrected) active set within max_iter; the caller then solves
-    with Ipopt.
+    fns: the NLP's compiled ``jac_g``, ``grad_f`` and ``hess_lag`` (nlpsol signatures), the
+    ``step`` function of :func:`step_function` and the ``residual`` one of
+    :func:`residual_function`. :meth:`solve` returns None when it does not reach a KKT point within
+    max_total_iter steps, max_active_set_changes corrections or max_wall_time seconds; the caller
+    then solves with Ipopt.
     """
 
     def __init__(self, fns: dict, lbx: np.ndarray, ubx: np.ndarray, lbg: np.ndarray, ubg: np.ndarray,
                  nZ: int, m: int, N: int, tol_primal: float = 1e-9, tol_dual: float = 1e-8,
-                 max_iter: int = 6, max_active_set_changes: int = 3,
+                 max_active_set_changes: int = 3,
                  max_total_iter: int = 20, max_wall_time: float = float("inf"),
                  gradient_scaling: bool = True) -> None:
         self.fns = fns
         self.lbx, self.ubx, self.lbg, self.ubg = lbx, ubx, lbg, ubg
         self.nZ, self.m, self.N = nZ, m, N
         self.tol_primal, self.tol_dual = tol_primal, tol_dual
-        self.max_iter, self.max_changes = max_iter, max_active_set_changes
+        self.max_changes = max_active_set_changes
         self.max_total_iter, self.max_wall_time = max_total_iter, max_wall_time
         self.gradient_scaling = gradient_scaling  # as Ipopt's nlp_scaling_method
         self._lbu, self._ubu = lbx[nZ:], ubx[nZ:]
