@@ -89,3 +89,14 @@ def test_newton_replans_a_moved_target_and_a_new_initial_covariance(arm):
     assert plan.cost <= ref.cost + 1e-9 and ref.cost - plan.cost < 1e-5 * ref.cost
     assert np.allclose(spec.arm.hand_np(plan.mean[-1, :2]), target, atol=1e-9)
     assert np.allclose(plan.cov[0], P0)
+
+
+def test_newton_without_bounds_or_terminal_constraints_is_quadratic():
+    from sooc_ros.models import stiffness1d
+
+    pb = stiffness1d.problem(stiffness1d.StiffnessTask(N=40, m0=1.0, P0=0.05))
+    solver = Solver(pb)
+    plan = solver.solve(m0=[1.1], warm_start=solver.solve())
+    ref = Solver(pb, newton=False).solve(m0=[1.1])
+    assert plan.status == "Newton_Converged" and plan.iterations <= 3
+    assert abs(plan.cost - ref.cost) < 1e-7 and np.max(np.abs(plan.u - ref.u)) < 1e-6

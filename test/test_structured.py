@@ -42,7 +42,7 @@ def test_structured_derivatives_equal_casadi_ad(propagation, terminal):
     lam_g = rng.standard_normal(auto.lbg.size)
     fa, fm = auto.nlp_solver, mine.nlp_solver
     for name, args in (("nlp_jac_g", (x, p)), ("nlp_grad_f", (x, p)), ("nlp_hess_l", (x, p, 0.8, lam_g))):
-        ra, rm = fa.get_function(name)(*args), mine.nlp_solver.get_function(name)(*args)
+        ra, rm = fa.get_function(name)(*args), fm.get_function(name)(*args)
         ra, rm = (ra if isinstance(ra, tuple) else (ra,)), (rm if isinstance(rm, tuple) else (rm,))
         if name == "nlp_grad_f":  # Ipopt reads the gradient's non-zeros as a dense vector
             assert rm[1].is_dense()
