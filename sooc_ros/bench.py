@@ -80,7 +80,8 @@ def naive_opti_solve(spec) -> tuple[float, float, int, float]:
 
 def _cold_and_warm(solver, repeats: int):
     """Cold solves from the default guess, then re-plans warm-started from the previous plan
-    after the initial joint angles move by +-2 deg (alternating)."""
+    after the initial joint angles move by +-2 deg (alternating); the last list names each
+    re-plan's method (newton / ipopt)."""
     cold, iters, plan = [], [], None
     for _ in range(repeats):
         plan = solver.solve()
@@ -99,8 +100,7 @@ def _cold_and_warm(solver, repeats: int):
         witers.append(w.iterations)
         methods.append(w.meta.get("replan", {}).get("method", "ipopt"))
         prev = w
-    _cold_and_warm.methods = methods
-    return cold, iters, warm, witers, plan
+    return cold, iters, warm, witers, plan, methods
 
 
 def section_plan(args) -> dict:
@@ -128,23 +128,23 @@ def section_plan(args) -> dict:
     out["build_s"] = stat([first])
     out["build_cached_s"] = stat(builds[1:] or builds)
     out["compile_s"] = solver.compile_time
-    cold, iters, warm, witers, plan = _cold_and_warm(solver, args.repeats)
+    cold, iters, warm, witers, plan, methods = _cold_and_warm(solver, args.repeats)
     out["cold_solve_s"] = stat(cold)
     out["iterations_cold"] = stat(iters)
     out["cost"] = plan.cost
     out["warm_solve_s"] = stat(warm)
     out["iterations_warm"] = stat(witers)
-    out["warm_method"] = {m: _cold_and_warm.methods.count(m) for m in set(_cold_and_warm.methods)}
+    out["warm_method"] = {m: methods.count(m) for m in set(methods)}
     # the same re-plans by warm-started Ipopt alone (Solver(newton=False)), for comparison
     ipopt_only = Solver(spec.problem, **opts, newton=False)
-    _, _, warm_ip, witers_ip, _ = _cold_and_warm(ipopt_only, args.repeats)
+    _, _, warm_ip, witers_ip, _, _ = _cold_and_warm(ipopt_only, args.repeats)
     out["warm_solve_ipopt_s"] = stat(warm_ip)
     out["iterations_warm_ipopt"] = stat(witers_ip)
     # the same NLP with its per-interval derivatives on 2 threads (solver.threads = 2)
     t0 = time.perf_counter()
     solver2 = Solver(spec.problem, **opts, threads=2)
     out["build_threads2_s"] = time.perf_counter() - t0
-    cold2, _, warm2, _, plan2 = _cold_and_warm(solver2, args.repeats)
+    cold2, _, warm2, _, plan2, _ = _cold_and_warm(solver2, args.repeats)
     out["cold_solve_threads2_s"] = stat(cold2)
     out["warm_solve_threads2_s"] = stat(warm2)
     out["cost_threads2"] = plan2.cost

@@ -184,7 +184,6 @@ class NewtonReplanner:
                  max_total_iter: int = 20, max_wall_time: float = float("inf"),
                  gradient_scaling: bool = True) -> None:
         self.fns = fns
-        self.lbx, self.ubx, self.lbg, self.ubg = lbx, ubx, lbg, ubg
         self.nZ, self.m, self.N = nZ, m, N
         self.tol_primal, self.tol_dual = tol_primal, tol_dual
         self.max_changes = max_active_set_changes
@@ -192,7 +191,6 @@ class NewtonReplanner:
         self.gradient_scaling = gradient_scaling  # as Ipopt's nlp_scaling_method
         self._lbu, self._ubu = lbx[nZ:], ubx[nZ:]
         self._lbg_dm, self._ubg_dm = ca.DM(lbg.tolist()), ca.DM(ubg.tolist())
-        self.debug = False
         # tuned on the arm re-plans (bench): active-set checks once the dual residual is below
         # check_dual * scale; the Hessian is re-used after steps smaller than reuse_hessian_below
         self.check_dual, self.check_primal, self.reuse_hessian_below = 1e-4, 1e-4, 1e-4
@@ -235,8 +233,6 @@ class NewtonReplanner:
             tol_d = self.tol_dual * scale
             if total > 0:
                 primal, dual = self._residuals(g, J, grad, lam_g, lam_x)
-                if self.debug:
-                    print(f"newton it {total}: primal {primal:.2e} dual {dual:.2e} held {int(held.sum())}")
                 # primal-dual active set, checked once the iterate is close (so that early
                 # multipliers do not flip controls back and forth): a free control past its
                 # bound is held there, a held one whose multiplier pushes it inside is freed
@@ -248,9 +244,6 @@ class NewtonReplanner:
                     release = (at_lb & (lu > tol_d)) | (at_ub & (lu < -tol_d))
                     if low.any() or high.any() or release.any():
                         changes += 1
-                        if self.debug:
-                            print(f"  active set change: +{int(low.sum() + high.sum())} held, "
-                                  f"-{int(release.sum())} released")
                         if changes > self.max_changes:
                             return None
                         at_lb, at_ub = (at_lb | low) & ~release, (at_ub | high) & ~release

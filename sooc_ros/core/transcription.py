@@ -247,9 +247,9 @@ class Solver:
             gnames.extend([name] * expr.shape[0])
 
         add(Z[:, 0] - z0, 0.0, 0.0, "initial")
+        F1 = self._interval_rk4(L)  # one interval: NLP, structured derivatives and rollout guess
         if self.transcription == "multiple_shooting":
-            F = self._interval_rk4(L).map(N)
-            Znext, l = F(Z[:, :-1], U, tk, pu)
+            Znext, l = F1.map(N)(Z[:, :-1], U, tk, pu)
         else:
             Fc = self._interval_collocation(L).map(N)
             Zc = ca.MX.sym("Zc", nz, self.degree * N)
@@ -288,10 +288,9 @@ class Solver:
         nlp = {"x": w, "p": P_, "f": J, "g": ca.vertcat(*g)}
         common = {"print_time": False, "error_on_fail": False}
         terms_fn = ca.Function("terms", [w, P_], [terms])
-        # SX: ~10x cheaper to evaluate per plan than the MX graph (it runs after every solve)
-        self._terms_fn = terms_fn.expand()
+        self._terms_fn = None
         if self.transcription == "multiple_shooting" and self.structured:
-            make = self._structured_maker(w, P_, z0, pu, tk, L, common, terms_fn)
+            make = self._structured_maker(w, P_, z0, pu, tk, F1, common, terms_fn)
         elif self.codegen:
             from .codegen import generate_and_compile
 
@@ -305,15 +304,18 @@ class Solver:
         self.nlp_solver = make(opts)
         self._make_warm = lambda: make(self.warm_opts)
         self._warm_solver = None
+        if self._terms_fn is None:  # not compiled with the NLP
+            # SX: ~10x cheaper to evaluate per plan than the MX graph (it runs after every solve)
+            self._terms_fn = terms_fn.expand()
         self.term_names = list(self._running) + list(self._terminal)
-        self._rollout_step = self._interval_rk4(L)  # default initial guess by forward rollout
+        self._rollout_step = F1  # default initial guess by forward rollout
 
-    def _structured_maker(self, w, P_, z0, pu, tk, L, common, terms_fn):
+    def _structured_maker(self, w, P_, z0, pu, tk, F1, common, terms_fn):
         """nlpsol factory whose Jacobian/Hessian come from per-interval derivatives (core.structured)."""
         from .structured import StructuredNLP
 
         mode = "serial" if self.threads == 1 else ("openmp" if self.codegen else "thread")
-        st = StructuredNLP(self._stage_model(self._interval_rk4(L)), w, P_, z0, pu, tk,
+        st = StructuredNLP(self._stage_model(F1), w, P_, z0, pu, tk,
                            parallel=(mode, self.threads))
         if st.ng != self.lbg.size:
             raise RuntimeError(f"structured NLP has {st.ng} constraints, expected {self.lbg.size}")
