@@ -85,3 +85,28 @@ class Client:
         self.executor.shutdown(timeout_sec=1.0)
         self._thread.join(timeout=2.0)
         self.node.destroy_node()
+
+
+def recorder_fails_cleanly(tmp_path: Path, output: str, ns: str, expect: str) -> None:
+    """Start the recorder writing to `output`; its status must be an ERROR containing `expect`,
+    the node must stay alive, and it must stop without a traceback."""
+    import yaml
+    from diagnostic_msgs.msg import DiagnosticStatus
+    from sooc_ros.nodes.planner import qos_latched
+
+    params = tmp_path / "r.yaml"
+    params.write_text(yaml.safe_dump({"/**/sooc_recorder": {"ros__parameters": {"output": output}}}))
+    client = Client(f"{ns.strip('/')}_client")
+    topic = f"{ns}/recorder/status"
+    client.subscribe(DiagnosticStatus, topic, qos_latched(10))
+    proc = start_executable("recorder_node", params, ros_args=["-r", f"__ns:={ns}"])
+    try:
+        assert client.wait_for(lambda: bool(client.messages(topic)), 30)
+        st = client.messages(topic)[-1]
+        assert st.level == DiagnosticStatus.ERROR and expect in st.message, st.message
+        time.sleep(0.5)
+        assert proc.poll() is None  # still alive
+    finally:
+        client.close()
+        out = stop(proc)
+    assert "Traceback" not in out

@@ -12,7 +12,7 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PointStamped
 from rclpy.serialization import deserialize_message, serialize_message
-from rosutil import Client, start_executable, stop
+from rosutil import Client, recorder_fails_cleanly, start_executable
 from sensor_msgs.msg import JointState
 
 from sooc_ros.bag.qos import offered_qos_yaml
@@ -214,21 +214,7 @@ def test_sigkill_then_repair_recovers_completed_chunks(tmp_path):
 
 
 def test_recorder_unwritable_path_is_a_clear_error_node_alive(tmp_path):
-    params = tmp_path / "r.yaml"
-    params.write_text(yaml.safe_dump({"/**/sooc_recorder": {"ros__parameters": {
-        "output": "/proc/nonexistent/dir/x.mcap"}}}))
-    client = Client("unwritable_test")
-    client.subscribe(DiagnosticStatus, "/badrec/recorder/status", qos_latched(10))
-    proc = start_executable("recorder_node", params, ros_args=["-r", "__ns:=/badrec"])
-    try:
-        assert client.wait_for(lambda: bool(client.messages("/badrec/recorder/status")), 30)
-        st = client.messages("/badrec/recorder/status")[-1]
-        assert st.level == DiagnosticStatus.ERROR and "cannot open" in st.message
-        assert proc.poll() is None  # still alive
-    finally:
-        out = stop(proc)
-        client.close()
-    assert "Traceback" not in out
+    recorder_fails_cleanly(tmp_path, "/proc/nonexistent/dir/x.mcap", "/badrec", "cannot open")
 
 
 def _timed_bag(path, n=6, gap_ns=200_000_000):

@@ -22,7 +22,7 @@ from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import PointStamped
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from rosutil import Client, start_executable, stop
+from rosutil import Client, recorder_fails_cleanly, start_executable, stop
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
@@ -462,21 +462,7 @@ def test_recorder_kill9_twenty_times_then_repair(tmp_path):
 
 
 def test_recorder_full_disk_is_clear_error(tmp_path):
-    params = tmp_path / "r.yaml"
-    params.write_text(yaml.safe_dump({"/**/sooc_recorder": {"ros__parameters": {"output": "/dev/full"}}}))
-    c = Client("full_client")
-    c.subscribe(DiagnosticStatus, "/fulldisk/recorder/status", qos_latched(10))
-    proc = start_executable("recorder_node", params, ros_args=["-r", "__ns:=/fulldisk"])
-    try:
-        assert c.wait_for(lambda: bool(c.messages("/fulldisk/recorder/status")), 30)
-        s = c.messages("/fulldisk/recorder/status")[-1]
-        assert s.level == DiagnosticStatus.ERROR and "No space left" in s.message, s.message
-        time.sleep(0.5)
-        assert proc.poll() is None
-    finally:
-        c.close()
-        out = stop(proc)
-    assert "Traceback" not in out
+    recorder_fails_cleanly(tmp_path, "/dev/full", "/fulldisk", "No space left")
 
 
 @pytest.mark.parametrize("exe", ["planner_node", "plant_simulator_node", "recorder_node"])
