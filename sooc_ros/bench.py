@@ -98,7 +98,7 @@ def _cold_and_warm(solver, repeats: int):
             raise RuntimeError(f"warm re-plan failed: {w.status}")
         warm.append(w.solve_time)
         witers.append(w.iterations)
-        methods.append(w.meta.get("replan", {}).get("method", "ipopt"))
+        methods.append(w.meta.get("method", "ipopt"))
         prev = w
     return cold, iters, warm, witers, plan, methods
 

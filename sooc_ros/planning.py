@@ -16,7 +16,7 @@ from .core import validation as V
 from .models import arm6
 from .models.tasks import load_arm
 
-SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level", "Newton_Converged")
+SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level", "Newton_Converged", "IPM_Converged")
 
 
 def classify_status(ipopt_status: str) -> str:
@@ -200,7 +200,7 @@ class ArmPlanningService:
     def report(self, plan: Plan, target: np.ndarray) -> dict:
         return {
             "success": plan.success, "solver_status": plan.status, "iterations": plan.iterations,
-            "method": plan.meta.get("replan", {}).get("method", "ipopt"),
+            "method": plan.meta.get("method", "ipopt"),
             "solve_time_s": plan.solve_time, "cost": plan.cost,
             **{f"cost.{k}": v for k, v in plan.cost_terms.items()},
             "endpoint_std_pred_m": arm6.endpoint_std_pred(self.arm, plan.mean[-1], plan.cov[-1]).tolist(),

@@ -62,8 +62,10 @@ def test_structured_codegen_matches_and_is_cached(tmp_path, monkeypatch):
     first = Solver(pb, codegen=True)
     assert first.compiled_now and first.compile_time > 0
     libs = sorted(tmp_path.glob("*.so"))
-    # nlp, grad_f, jac_g, hess_lag, cost terms (+ Newton step and KKT residual when it qualifies)
-    assert len(libs) == 5 + (2 if first.newton is not None else 0)
+    # nlp, grad_f, jac_g, hess_lag, cost terms, rollout (+ the Riccati step for Newton or the
+    # IPM, Newton's KKT residual, the interior-point method's five vector kernels)
+    newton, ipm = first.newton is not None, first.ipm is not None
+    assert len(libs) == 6 + (newton or ipm) + newton + 5 * ipm
     again = Solver(pb, codegen=True)
     assert not again.compiled_now and sorted(tmp_path.glob("*.so")) == libs
     for s in (first, again):

@@ -98,7 +98,9 @@ def compile_functions(functions: Sequence[ca.Function], tag: str, flags=DEFAULT_
                       ) -> tuple[list, bool, float]:
     """Generate one C file per CasADi function, compile them concurrently (cached) and load them.
 
-    Returns (external functions in the same order, compiled now?, compile seconds)."""
+    Returns (external functions in the same order, compiled now?, compile seconds); each
+    external's library path is in :data:`LIBRARY_OF` under the external's id (for raw calls
+    through core.fastcall)."""
     with tempfile.TemporaryDirectory(prefix="sooc_cg_") as tmp:
         cwd = os.getcwd()
         os.chdir(tmp)
@@ -109,7 +111,14 @@ def compile_functions(functions: Sequence[ca.Function], tag: str, flags=DEFAULT_
             os.chdir(cwd)
         srcs = [(Path(tmp) / f"{tag}_{f.name()}.c", f"{tag}_{f.name()}") for f in functions]
         libs, now, dt = compile_many(srcs, flags)
-    return [ca.external(f.name(), str(lib)) for f, lib in zip(functions, libs)], now, dt
+    exts = [ca.external(f.name(), str(lib)) for f, lib in zip(functions, libs)]
+    for e, lib in zip(exts, libs):
+        LIBRARY_OF[id(e)] = (e, Path(lib))
+    return exts, now, dt
+
+
+# id(external) -> (external, library path); the external is kept so that the id stays unique
+LIBRARY_OF: dict = {}
 
 
 def generate_and_compile(generate: Callable[[str], None], name: str, flags=DEFAULT_FLAGS) -> tuple[Path, bool, float]:

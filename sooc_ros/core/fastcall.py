@@ -1,11 +1,15 @@
 """Call a compiled CasADi function on numpy arrays without copies (ctypes on the generated C API).
 
 CasADi's Python conversions cost ~90 ns per element, more than the arithmetic of a Monte Carlo
-step; the generated C entry point `name(arg, res, iw, w, mem)` takes raw pointers instead.
+step, and a call through ``casadi.Function`` allocates every output and copies every input
+(~20-100 us for the NLP's vectors); the generated C entry point `name(arg, res, iw, w, mem)`
+takes raw pointers instead. A :class:`CompiledFunction` owns one work area: not thread-safe.
 """
 from __future__ import annotations
 
 import ctypes
+from pathlib import Path
+from typing import Callable, Optional, Sequence
 
 import casadi as ca
 import numpy as np
@@ -17,14 +21,17 @@ _int = ctypes.c_longlong  # casadi_int
 
 
 class CompiledFunction:
-    """fn compiled to C; __call__(inputs, outputs) on contiguous float64 numpy arrays whose memory
-    holds each argument's nonzeros in CasADi's column-major order (a C-order (S, n) array is the
-    column-major (n, S) matrix)."""
+    """fn compiled to C (or loaded from ``lib``, a library generated from fn); __call__(inputs,
+    outputs) on contiguous float64 numpy arrays whose memory holds each argument's non-zeros in
+    CasADi's column-major order (a C-order (S, n) array is the column-major (n, S) matrix).
+    Sparse arguments are passed as their non-zeros (``nnz_in(i)`` / ``nnz_out(i)`` numbers)."""
 
-    def __init__(self, fn: ca.Function, flags=("-O2", "-fPIC", "-shared")) -> None:
+    def __init__(self, fn: ca.Function, flags=("-O2", "-fPIC", "-shared"), lib: Optional[Path] = None,
+                 allow_sparse: bool = False) -> None:
         self.fn = fn
         self.name = fn.name()
-        lib, _, _ = generate_and_compile(lambda c: fn.generate(c), self.name, flags)
+        if lib is None:
+            lib, _, _ = generate_and_compile(lambda c: fn.generate(c), self.name, flags)
         self._lib = ctypes.CDLL(str(lib))
         work = getattr(self._lib, f"{self.name}_work")
         sz = [_int(0) for _ in range(4)]
@@ -45,18 +52,44 @@ class CompiledFunction:
                 g()
         self.sizes_in = [fn.nnz_in(i) for i in range(fn.n_in())]
         self.sizes_out = [fn.nnz_out(i) for i in range(fn.n_out())]
-        for i in range(fn.n_in()):
-            if not fn.sparsity_in(i).is_dense():
-                raise ValueError(f"{self.name}: input {i} must be dense")
+        if not allow_sparse:
+            for i in range(fn.n_in()):
+                if not fn.sparsity_in(i).is_dense():
+                    raise ValueError(f"{self.name}: input {i} must be dense")
+
+    def _check(self, arrays, sizes, what):
+        for i, a in enumerate(arrays):
+            if a.dtype != np.float64 or a.size != sizes[i] or not a.flags.c_contiguous:
+                raise ValueError(f"{self.name}: {what} {i} must be {sizes[i]} contiguous float64")
 
     def __call__(self, inputs, outputs) -> None:
+        self._check(inputs, self.sizes_in, "input")
+        self._check(outputs, self.sizes_out, "output")
         for i, a in enumerate(inputs):
-            if a.dtype != np.float64 or a.size != self.sizes_in[i] or not a.flags.c_contiguous:
-                raise ValueError(f"{self.name}: input {i} must be {self.sizes_in[i]} contiguous float64")
             self._arg[i] = a.ctypes.data_as(_real_p)
         for i, a in enumerate(outputs):
-            if a.dtype != np.float64 or a.size != self.sizes_out[i] or not a.flags.c_contiguous:
-                raise ValueError(f"{self.name}: output {i} must be {self.sizes_out[i]} float64")
             self._res[i] = a.ctypes.data_as(_real_p)
         if self._f(self._arg, self._res, self._iw, self._w, 0) != 0:
             raise RuntimeError(f"{self.name} failed")
+
+    def bind(self, inputs: Sequence[np.ndarray], outputs: Sequence[Optional[np.ndarray]]) -> Callable[[], None]:
+        """A call of fn on these arrays, checked once: the returned function takes no arguments
+        (~1 us per call). The arrays must stay alive and in place (update them with out=).
+        An output given as None is not computed."""
+        self._check(inputs, self.sizes_in, "input")
+        self._check([o for o in outputs if o is not None],
+                    [s for s, o in zip(self.sizes_out, outputs) if o is not None], "output")
+        arg = (_real_p * len(self._arg))()
+        res = (_real_p * len(self._res))()
+        for i, a in enumerate(inputs):
+            arg[i] = a.ctypes.data_as(_real_p)
+        for i, a in enumerate(outputs):
+            res[i] = a.ctypes.data_as(_real_p) if a is not None else None
+        f, iw, w, name = self._f, self._iw, self._w, self.name
+        keep = (list(inputs), list(outputs))  # noqa: F841 -- keeps the buffers alive with the call
+
+        def call() -> None:
+            if f(arg, res, iw, w, 0) != 0:
+                raise RuntimeError(f"{name} failed")
+        call.buffers = keep
+        return call

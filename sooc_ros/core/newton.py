@@ -34,16 +34,50 @@ def _full(triu: ca.SX) -> ca.SX:
     return triu + triu.T - ca.diag(ca.diag(triu))
 
 
+def _ldl_solve(Q: ca.SX, R: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
+    """Q^-1 R for a small symmetric SX matrix by an unrolled LDL' factorisation (no pivoting),
+    the smallest pivot, the number of negative pivots and the smallest |pivot|: by Sylvester's
+    law of inertia the pivots' signs are those of Q's eigenvalues, which is what an
+    interior-point method's inertia test needs."""
+    n = Q.shape[0]
+    L = [[None] * n for _ in range(n)]
+    D = []
+    for j in range(n):
+        D.append(Q[j, j] - sum((L[j][k] ** 2 * D[k] for k in range(j)), ca.SX(0)))
+        for i in range(j + 1, n):
+            L[i][j] = (Q[i, j] - sum((L[i][k] * L[j][k] * D[k] for k in range(j)), ca.SX(0))) / D[j]
+    Y = []
+    for i in range(n):
+        row = R[i, :]
+        for k in range(i):
+            row = row - L[i][k] * Y[k]
+        Y.append(row)
+    X = [None] * n
+    for i in range(n - 1, -1, -1):
+        row = Y[i] / D[i]
+        for k in range(i + 1, n):
+            row = row - L[k][i] * X[k]
+        X[i] = row
+    Dv = ca.vertcat(*D)
+    return ca.vertcat(*X), ca.mmin(Dv), ca.sum1(Dv < 0), ca.mmin(ca.fabs(Dv))
+
+
 def _stage_sx(st: StructuredNLP):
-    """Backward and forward per-stage SX functions of the Riccati recursion."""
+    """Backward and forward per-stage SX functions of the Riccati recursion. sig (m) is added to
+    the diagonal of H_uu (an interior-point method's barrier Hessian) and delta to the whole
+    diagonal of H (inertia correction); the backward pass also returns the smallest LDL' pivot of
+    its reduced H_uu."""
     nz, m, nT = st.nz, st.m, st.nT
     P, pv, G = ca.SX.sym("P", nz, nz), ca.SX.sym("p", nz), ca.SX.sym("G", nz, nT)
     J = ca.SX.sym("J", st.Jz_sparsity)           # dF/d(z, u)
     H = ca.SX.sym("H", st.Hs_sparsity)           # triu Hessian of the stage Lagrangian
     g, f, d = ca.SX.sym("g", nz + m), ca.SX.sym("f", nz), ca.SX.sym("d", m)
+    sig, delta = ca.SX.sym("sig", m), ca.SX.sym("delta")
     A, B = ca.densify(J[:, :nz]), ca.densify(J[:, nz:])
     Hf = ca.densify(_full(H))
     Hzz, Hzu, Huu = Hf[:nz, :nz], Hf[:nz, nz:], Hf[nz:, nz:]
+    Hzz = Hzz + delta * ca.SX.eye(nz)
+    Huu = Huu + ca.diag(sig) + delta * ca.SX.eye(m)
     PA, PB = P @ A, P @ B
     s = P @ f + pv
     Qzz = Hzz + A.T @ PA
@@ -54,12 +88,13 @@ def _stage_sx(st: StructuredNLP):
     D = ca.diag(d)                              # 1 = free control, 0 = held at its bound
     Quu_m = D @ Quu @ D + ca.diag(1 - d)
     rhs = ca.horzcat(D @ Quz, d * qu, D @ Gu)
-    X = ca.solve(Quu_m, rhs)
+    X, pivot, nneg, minabs = _ldl_solve(Quu_m, rhs)
     K, kv, E = -X[:, :nz], -X[:, nz], -X[:, nz + 1:]
     Quz_m = D @ Quz
     Pn = Qzz + Quz_m.T @ K
-    bwd = ca.Function("riccati_bwd", [P, pv, G, J, H, g, f, d],
-                      [0.5 * (Pn + Pn.T), qz + Quz_m.T @ kv, Gz + Quz_m.T @ E, K, kv, E],
+    bwd = ca.Function("riccati_bwd", [P, pv, G, J, H, g, f, d, sig, delta],
+                      [0.5 * (Pn + Pn.T), qz + Quz_m.T @ kv, Gz + Quz_m.T @ E, K, kv, E, pivot,
+                       nneg, minabs],
                       {"cse": True})
     dz, M = ca.SX.sym("dz", nz), ca.SX.sym("M", nz, nT)
     Ks, ks, Es = ca.SX.sym("K", m, nz), ca.SX.sym("k", m), ca.SX.sym("E", m, nT)
@@ -90,8 +125,14 @@ def _post_sx(st: StructuredNLP) -> dict:
 
 def step_function(st: StructuredNLP, ng: int) -> ca.Function:
     """The Newton step. Inputs: jac_g (its sparsity), hess_lag (triu, at the current multipliers),
-    grad_f, g (constraint values, whose initial rows carry the new z0), free-control mask (m, N).
-    Outputs: dx (nw), lam_g (ng), lam_x (nw) of the LQ problem."""
+    grad_f, g (constraint values, whose initial rows carry the new z0), free-control mask (m, N),
+    sigma (m, N: added to the diagonal of each H_uu, an interior-point barrier Hessian), delta
+    (added to the whole diagonal of H). Outputs: dx (nw), lam_g (ng), lam_x (nw) of the LQ
+    problem; the smallest LDL' pivot of the reduced H_uu over the stages (> 0: every stage's
+    reduced Hessian is positive definite), the number of negative pivots, the smallest |pivot|
+    and S (nT x nT), the terminal constraints' Schur complement (C dz_N / d nu): the KKT matrix
+    has the inertia of a strictly convex LQ problem restricted to the constraints when S has
+    exactly that many positive eigenvalues and no zero ones (Haynsworth inertia additivity)."""
     nz, m, N, nT = st.nz, st.m, st.N, st.nT
     nZ, nw = nz * (N + 1), st.nw
     jac_in = ca.MX.sym("jac", st.jac_sparsity)
@@ -99,6 +140,7 @@ def step_function(st: StructuredNLP, ng: int) -> ca.Function:
     jac_nz, hess_nz = jac_in.nz, hess_in.nz
     grad, gval = ca.MX.sym("grad", nw), ca.MX.sym("g", ng)
     free = ca.MX.sym("free", m, N)
+    sigma, delta = ca.MX.sym("sigma", m, N), ca.MX.sym("delta")
     bwd, fwd = _stage_sx(st)
     Jst = -ca.MX(ca.repmat(st.Jz_sparsity, 1, N), jac_nz[st.jac_stage_nz.tolist()])
     Hst = ca.MX(ca.repmat(st.Hs_sparsity, 1, N), hess_nz[st.hess_stage_nz.tolist()])
@@ -118,9 +160,11 @@ def step_function(st: StructuredNLP, ng: int) -> ca.Function:
 
     rev = list(range(N - 1, -1, -1))
     back = bwd.mapaccum("riccati_back", N, 3)
-    Ps, ps, Gs, Ks, kvs, Es = back(ca.densify(HN), GZ[:, N], C.T, cols(Jst, nzu, rev),
-                                   cols(Hst, nzu, rev), cols(Gst, 1, rev), cols(fst, 1, rev),
-                                   cols(free, 1, rev))
+    HN = HN + delta * ca.MX.eye(nz)
+    Ps, ps, Gs, Ks, kvs, Es, pivots, nnegs, minabs = back(ca.densify(HN), GZ[:, N], C.T, cols(Jst, nzu, rev),
+                                           cols(Hst, nzu, rev), cols(Gst, 1, rev),
+                                           cols(fst, 1, rev), cols(free, 1, rev),
+                                           cols(sigma, 1, rev), ca.repmat(delta, 1, N))
     # back outputs run k = N-1 .. 0; put them in forward order (value function V_k after stage k)
     Pf = ca.horzcat(cols(Ps, nz, rev), ca.densify(HN))
     pf = ca.horzcat(cols(ps, 1, rev), GZ[:, N])
@@ -139,9 +183,11 @@ def step_function(st: StructuredNLP, ng: int) -> ca.Function:
     dx = ca.vertcat(ca.vec(dZ), ca.vec(dU))
     lam_g = ca.vertcat(lam_init, ca.vec(lam_cont), nu)
     lam_x = ca.vertcat(ca.MX(nZ, 1), ca.vec(lam_U))
-    return ca.Function("newton_step", [jac_in, hess_in, grad, gval, free],
-                       [ca.densify(dx), ca.densify(lam_g), ca.densify(lam_x)],
-                       ["jac", "hess", "grad", "g", "free"], ["dx", "lam_g", "lam_x"])
+    return ca.Function("newton_step", [jac_in, hess_in, grad, gval, free, sigma, delta],
+                       [ca.densify(dx), ca.densify(lam_g), ca.densify(lam_x), ca.mmin(pivots),
+                        ca.sum2(nnegs), ca.mmin(minabs), ca.densify(S if nT else ca.MX(0, 0))],
+                       ["jac", "hess", "grad", "g", "free", "sigma", "delta"],
+                       ["dx", "lam_g", "lam_x", "min_pivot", "neg_pivots", "min_abs_pivot", "S"])
 
 
 def residual_function(st: StructuredNLP, ng: int) -> ca.Function:
@@ -191,6 +237,7 @@ class NewtonReplanner:
         self.gradient_scaling = gradient_scaling  # as Ipopt's nlp_scaling_method
         self._lbu, self._ubu = lbx[nZ:], ubx[nZ:]
         self._lbg_dm, self._ubg_dm = ca.DM(lbg.tolist()), ca.DM(ubg.tolist())
+        self._zero_sigma = ca.DM.zeros(m, N)
         # tuned on the arm re-plans (bench): active-set checks once the dual residual is below
         # check_dual * scale; the Hessian is re-used after steps smaller than reuse_hessian_below
         self.check_dual, self.check_primal, self.reuse_hessian_below = 1e-4, 1e-4, 1e-4
@@ -260,7 +307,8 @@ class NewtonReplanner:
             if H is None or last_step > self.reuse_hessian_below:
                 H = self.fns["hess_lag"](xd, p, 1.0, lam_g)
             free = (~held).astype(float).reshape(N, m).T
-            dx, lam_g, lam_x = self.fns["step"](J, H, grad, g, ca.DM(free))
+            dx, lam_g, lam_x, *_ = self.fns["step"](J, H, grad, g - self._lbg_dm, ca.DM(free),
+                                                self._zero_sigma, 0.0)
             dx = dx.full().ravel()
             if not np.all(np.isfinite(dx)):
                 return None

@@ -18,6 +18,10 @@ from .plan import Plan
 from .problem import Problem, call_with_params
 
 TRANSCRIPTIONS = ("multiple_shooting", "collocation")
+IPM_HELPERS = ("ipm_kkt", "ipm_rhs", "ipm_dirs", "ipm_merit", "ipm_accept")
+# Ipopt options the Riccati IPM follows (the other ones it takes are tol, max_iter, max_wall_time)
+IPM_IPOPT_OPTIONS = ("mu_init", "barrier_tol_factor", "mu_linear_decrease_factor",
+                     "mu_superlinear_decrease_power")
 
 DEFAULT_WARM_IPOPT = {
     "warm_start_init_point": "yes",
@@ -73,7 +77,7 @@ class Solver:
                  degree: int = 3, ipopt: Optional[Mapping] = None, expand: bool = True,
                  max_solve_time: Optional[float] = None, codegen: bool = False,
                  warm_ipopt: Optional[Mapping] = None, structured: bool = True,
-                 threads: int = 1, newton: bool = True) -> None:
+                 threads: int = 1, newton: bool = True, ipm: bool = True) -> None:
         if transcription not in TRANSCRIPTIONS:
             raise ValueError(f"transcription must be one of {TRANSCRIPTIONS}, got {transcription!r}")
         self.problem = problem
@@ -95,11 +99,14 @@ class Solver:
         self.structured = bool(structured)
         self.threads = V.positive_int(threads, "threads")
         self.newton = None  # core.newton.NewtonReplanner when the problem qualifies
+        self.ipm = None  # core.ipm.RiccatiIPM for cold solves, when the problem qualifies
         self._want_newton = bool(newton)
+        self._want_ipm = bool(ipm)
         self._max_iter = int(opts.get("max_iter", 3000))
         self._max_wall = float(opts.get("max_wall_time", float("inf")))
         self._tol = float(opts.get("tol", 1e-8))
         self._nlp_scaling = str(opts.get("nlp_scaling_method", "gradient-based"))
+        self._ipopt_opts = dict(opts)
         self.compile_time, self.compiled_now = 0.0, False
         self.warm_opts = {**opts, **DEFAULT_WARM_IPOPT, **dict(warm_ipopt or {})}
         t0 = time.perf_counter()
@@ -248,6 +255,10 @@ class Solver:
 
         add(Z[:, 0] - z0, 0.0, 0.0, "initial")
         F1 = self._interval_rk4(L)  # one interval: NLP, structured derivatives and rollout guess
+        # default initial guess: forward rollout of the moment dynamics, one call for all N steps
+        zr, Ur, pr = ca.MX.sym("z0", nz), ca.MX.sym("U", m, N), ca.MX.sym("p", self.np_user)
+        Zr, _ = F1.mapaccum(N)(zr, Ur, tk, ca.repmat(pr, 1, N))
+        self._rollout = ca.Function("rollout", [zr, Ur, pr], [Zr])  # compiled with the NLP if codegen
         if self.transcription == "multiple_shooting":
             Znext, l = F1.map(N)(Z[:, :-1], U, tk, pu)
         else:
@@ -308,7 +319,7 @@ class Solver:
             # SX: ~10x cheaper to evaluate per plan than the MX graph (it runs after every solve)
             self._terms_fn = terms_fn.expand()
         self.term_names = list(self._running) + list(self._terminal)
-        self._rollout_step = F1  # default initial guess by forward rollout
+
 
     def _structured_maker(self, w, P_, z0, pu, tk, F1, common, terms_fn):
         """nlpsol factory whose Jacobian/Hessian come from per-interval derivatives (core.structured)."""
@@ -317,20 +328,36 @@ class Solver:
         mode = "serial" if self.threads == 1 else ("openmp" if self.codegen else "thread")
         st = StructuredNLP(self._stage_model(F1), w, P_, z0, pu, tk,
                            parallel=(mode, self.threads))
+        self._st = st
         if st.ng != self.lbg.size:
             raise RuntimeError(f"structured NLP has {st.ng} constraints, expected {self.lbg.size}")
         names = ("nlp", "grad_f", "jac_g", "hess_lag")
         fns = st.functions()
         pb = self.problem
-        newton_ok = (self._want_newton and not pb.path_constraints and np.all(self.lbg == self.ubg)
-                     and not np.any(np.isfinite(self.lbw[:self._nZ]))
-                     and not np.any(np.isfinite(self.ubw[:self._nZ])))
-        if newton_ok:
-            from .newton import residual_function, step_function
+        # Riccati steps need: no path constraints, equality g, bounds on the controls only
+        riccati = (not pb.path_constraints and np.all(self.lbg == self.ubg)
+                   and not np.any(np.isfinite(self.lbw[:self._nZ]))
+                   and not np.any(np.isfinite(self.ubw[:self._nZ])))
+        newton_ok = self._want_newton and riccati
+        # the IPM is Ipopt's algorithm on the unscaled NLP: it stands in for Ipopt only without
+        # Ipopt's gradient-based scaling
+        ipm_ok = self._want_ipm and riccati and self._nlp_scaling == "none"
+        if newton_ok or ipm_ok:
+            from .newton import step_function
 
             fns["step"] = step_function(st, self.lbg.size)
+            names = names + ("step",)
+        if newton_ok:
+            from .newton import residual_function
+
             fns["residual"] = residual_function(st, self.lbg.size)
-            names = names + ("step", "residual")
+            names = names + ("residual",)
+        if ipm_ok:
+            from .ipm import helper_functions
+
+            fns.update(helper_functions(self.lbw, self.ubw, self.lbg, self._nZ, self.m, pb.N,
+                                        st.jac_sparsity))
+            names = names + IPM_HELPERS
         if self.codegen:
             from .codegen import compile_functions
 
@@ -338,9 +365,18 @@ class Solver:
 
             flags = DEFAULT_FLAGS + (("-fopenmp",) if mode == "openmp" else ())
             exts, self.compiled_now, self.compile_time = compile_functions(
-                [fns[k] for k in names] + [terms_fn], "sooc", flags)
+                [fns[k] for k in names] + [terms_fn, self._rollout], "sooc", flags)
             fns = dict(zip(names, exts))
-            self._terms_fn = exts[-1]  # the cost terms of every plan: 0.03 ms instead of 0.4
+            self._terms_fn = exts[-2]  # the cost terms of every plan: 0.03 ms instead of 0.4
+            self._rollout = exts[-1]
+        if ipm_ok:
+            from .ipm import RiccatiIPM
+
+            self.ipm = RiccatiIPM(
+                {k: fns[k] for k in ("nlp", "jac_g", "grad_f", "hess_lag", "step") + IPM_HELPERS},
+                self.lbw, self.ubw, self._nZ, self.m, pb.N, tol=self._tol,
+                max_iter=min(200, self._max_iter), max_wall_time=self._max_wall,
+                **{k: float(v) for k, v in self._ipopt_opts.items() if k in IPM_IPOPT_OPTIONS})
         if newton_ok:
             from .newton import NewtonReplanner
 
@@ -349,7 +385,8 @@ class Solver:
                 self.lbg, self.ubg, self._nZ, self.m, pb.N, max_total_iter=min(20, self._max_iter),
                 max_wall_time=self._max_wall, tol_dual=self._tol,
                 gradient_scaling=self._nlp_scaling != "none")
-        fns.pop("step", None), fns.pop("residual", None)
+        for k in ("step", "residual") + IPM_HELPERS:
+            fns.pop(k, None)
         nlp = fns.pop("nlp")
         # lam_p would need derivatives of the compiled nlp itself; parameter multipliers are unused
         extra = {"calc_lam_p": False, "no_nlp_grad": True}
@@ -384,17 +421,12 @@ class Solver:
             Ug = np.asarray(pb.u_guess, float)
         else:
             Ug = np.tile(np.clip(0.0, pb.u_min, pb.u_max), (N, 1))
-        z = pvec[:self.nz]
-        Zs = [z]
-        pu = pvec[self.nz:]
-        for k in range(N):
-            z, _ = self._rollout_step(z, Ug[k], pb.t[k], pu)
-            z = np.asarray(z).reshape(-1)
-            if not np.all(np.isfinite(z)) or np.max(np.abs(z)) > 1e6:
-                Zs = [pvec[:self.nz]] * (N + 1)
-                break
-            Zs.append(z)
-        Z = np.stack(Zs, axis=1)
+        z0 = pvec[:self.nz]
+        Z = np.asarray(self._rollout(z0, Ug.T, pvec[self.nz:]))
+        if np.all(np.isfinite(Z)) and np.max(np.abs(Z)) <= 1e6:
+            Z = np.column_stack([z0, Z])
+        else:  # the uncontrolled moments diverge: start from z0 everywhere
+            Z = np.tile(z0[:, None], (1, N + 1))
         w0 = np.concatenate([Z.reshape(-1, order="F"), Ug.T.reshape(-1, order="F")])
         if self.transcription == "collocation":
             Zc = np.repeat(Z[:, :-1], self.degree, axis=1)
@@ -434,6 +466,7 @@ class Solver:
                         stats = {"success": True, "return_status": "Newton_Converged",
                                  "iter_count": res.iterations}
                         plan = self._plan(sol, stats, pvec, wall, p_dm)
+                        plan.meta["method"] = "newton"
                         plan.meta["replan"] = {"method": "newton", "primal_inf": res.primal_inf,
                                                "dual_inf": res.dual_inf,
                                                "active_set_changes": res.active_set_changes}
@@ -443,12 +476,44 @@ class Solver:
                 args["lam_g0"] = cached[2] if cached else ca.DM(warm_start.lam_g.tolist())
                 solver = self.warm_solver()
         else:
-            args["x0"] = ca.DM(self.initial_guess(pvec).tolist())
+            t0 = time.perf_counter()
+            guess = self.initial_guess(pvec)
+            newton_wall = time.perf_counter() - t0  # the default guess is part of a cold solve
+            if self.ipm is not None:
+                plan, newton_wall = self._solve_ipm(guess, p_dm, pvec, newton_wall)  # a failed try counts
+                if plan is not None:
+                    return plan
+            args["x0"] = ca.DM(guess.tolist())
         t0 = time.perf_counter()
         sol = solver(**args)
-        wall = time.perf_counter() - t0 + newton_wall  # a failed Newton try counts
+        wall = time.perf_counter() - t0 + newton_wall  # a failed Newton/IPM try and the guess count
         stats = solver.stats()
-        return self._plan(sol, stats, pvec, wall, p_dm)
+        plan = self._plan(sol, stats, pvec, wall, p_dm)
+        plan.meta["method"] = "ipopt"
+        return plan
+
+    def _solve_ipm(self, guess: np.ndarray, p_dm: ca.DM, pvec: np.ndarray, spent: float = 0.0
+                   ) -> tuple[Optional[Plan], float]:
+        """Cold solve by the Riccati interior-point method: (plan or None where Ipopt has to take
+        over, seconds spent including ``spent`` before)."""
+        t0 = time.perf_counter() - spent
+        try:
+            res = self.ipm.solve(guess, pvec)
+        except RuntimeError:  # an evaluation error (e.g. NaN): Ipopt has the means to recover
+            res = None
+        wall = time.perf_counter() - t0
+        if res is None:
+            return None, wall
+        sol = {"x": ca.DM(res.x.tolist()), "lam_x": ca.DM(res.lam_x.tolist()),
+               "lam_g": ca.DM(res.lam_g.tolist())}
+        converged = res.status == "converged"
+        stats = {"success": converged, "iter_count": res.iterations,
+                 "return_status": "IPM_Converged" if converged else "Maximum_WallTime_Exceeded"}
+        plan = self._plan(sol, stats, pvec, wall, p_dm)
+        plan.meta["method"] = "riccati_ipm"
+        plan.meta["ipm"] = {"primal_inf": res.primal_inf, "dual_inf": res.dual_inf,
+                            "compl_inf": res.compl_inf, "regularisations": res.regularisations}
+        return plan, wall
 
     def _plan(self, sol, stats, pvec, wall, p_dm=None) -> Plan:
         pb, n, N = self.problem, self.n, self.problem.N

@@ -1,0 +1,355 @@
+"""A primal-dual interior-point method whose Newton steps are Riccati recursions.
+
+Ipopt solves the arm's cold plan in 28 iterations of ~4 ms, of which its own work (a sparse LDL'
+of the 2,072-row KKT matrix by MUMPS and the bookkeeping around it) is ~2.4 ms plus ~10 ms per
+solve. The KKT matrix of a multiple-shooting NLP whose only inequalities are bounds on the
+controls is that of an LQ problem once the bound multipliers are eliminated: the barrier adds
+Sigma_k = z_L/(u - lb) + z_U/(ub - u) to the diagonal of each H_uu (Wachter & Biegler 2006,
+eq. 13), so the step is the Riccati recursion of core.newton (0.7 ms, compiled) with sigma as an
+input. The algorithm is Ipopt's: the barrier problem
+
+    min f(x) - mu sum log(u - lb) - mu sum log(ub - u)   s.t.  c(x) = 0
+
+for a decreasing sequence mu_j (monotone Fiacco-McCormick: mu <- max(tol/10, min(0.2 mu,
+mu^1.5)) once the barrier error is below 10 mu), fraction-to-the-boundary step rules, the filter
+line search on (theta = ||c||_1, phi = barrier objective) with Ipopt's constants, and inertia
+correction by delta I when a stage's reduced H_uu is not positive definite (detected by the LDL'
+pivots of the recursion). Left out: the restoration phase and second-order corrections; where
+Ipopt would need them this returns None and the caller runs Ipopt itself.
+Only problems qualify whose inequalities are all control bounds (as for Newton re-planning).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Optional
+
+import casadi as ca
+import numpy as np
+
+# Ipopt's defaults (Wachter & Biegler 2006, Section 3; Ipopt options of the same names)
+KAPPA_EPS, KAPPA_MU, THETA_MU, TAU_MIN = 10.0, 0.2, 1.5, 0.99
+KAPPA_SIGMA, S_MAX = 1e10, 100.0
+GAMMA_THETA, GAMMA_PHI, DELTA, S_THETA, S_PHI, ETA_PHI = 1e-5, 1e-8, 1.0, 1.1, 2.3, 1e-8
+GAMMA_ALPHA = 0.05
+DELTA_W0, DELTA_W_MIN, DELTA_W_MAX = 1e-4, 1e-20, 1e40
+BOUND_PUSH, BOUND_FRAC, CONSTR_MULT_INIT_MAX = 1e-2, 1e-2, 1e3
+
+
+
+def helper_functions(lbx: np.ndarray, ubx: np.ndarray, lbg: np.ndarray, nZ: int, m: int, N: int,
+                     jac_sparsity: ca.Sparsity) -> dict:
+    """The vector algebra of one interior-point iteration as SX functions (compiled with the NLP),
+    so that the Python loop only moves CasADi matrices and scalars between compiled calls
+    (numpy <-> DM conversions of the 1,200-vectors cost ~0.1 ms each, a tenth of an iteration).
+    Bounds are constants; an infinite bound has mask 0 and slack 1 (no barrier term)."""
+    nw, ng = lbx.size, lbg.size
+    nU = nw - nZ
+    lb, ub = np.asarray(lbx[nZ:], float), np.asarray(ubx[nZ:], float)
+    mLn, mUn = np.isfinite(lb).astype(float), np.isfinite(ub).astype(float)
+    mL, mU = ca.DM(mLn), ca.DM(mUn)
+    lbf, ubf = ca.DM(np.where(mLn > 0, lb, 0.0)), ca.DM(np.where(mUn > 0, ub, 0.0))
+    lbg_c = ca.DM(np.asarray(lbg, float))
+    inf = ca.inf
+    x, dx, grad = ca.SX.sym("x", nw), ca.SX.sym("dx", nw), ca.SX.sym("grad", nw)
+    g, lam = ca.SX.sym("g", ng), ca.SX.sym("lam", ng)
+    J = ca.SX.sym("J", jac_sparsity)
+    zL, zU, dzL, dzU = (ca.SX.sym(k, nU) for k in ("zL", "zU", "dzL", "dzU"))
+    f, mu, tau, a_z = (ca.SX.sym(k) for k in ("f", "mu", "tau", "a_z"))
+
+    def slacks(xx):
+        u = xx[nZ:]
+        return mL * (u - lbf) + (1 - mL), mU * (ubf - u) + (1 - mU)
+
+    def barrier(ff, sL, sU, mu_):
+        return ff - mu_ * (ca.sum1(mL * ca.log(sL)) + ca.sum1(mU * ca.log(sU)))
+
+    def fmin(v, mask):
+        return ca.mmin(ca.vertcat(inf, ca.if_else(mask, v, inf)))
+
+    def fmax(v, mask):
+        return ca.mmax(ca.vertcat(-inf, ca.if_else(mask, v, -inf)))
+
+    def frac(s_, ds, mask):
+        """Largest step in (0, 1] keeping s + a ds >= (1 - tau) s where mask (fraction to boundary)."""
+        return ca.mmin(ca.vertcat(1, ca.if_else(mask * (ds < 0), -tau * s_ / ds, 1)))
+
+    sL, sU = slacks(x)
+    c = g - lbg_c
+    lam_x = ca.densify(ca.vertcat(ca.SX(nZ, 1), zU - zL))  # nlpsol's sign: + on an active upper bound
+    dual = grad + ca.mtimes(J.T, lam) + lam_x
+    cL, cU = mL * sL * zL, mU * sU * zU
+    comp = ca.vertcat(cL, cU)
+    mask2 = ca.vertcat(mL, mU)
+    kkt = ca.Function("ipm_kkt", [x, grad, J, g, lam, zL, zU], [
+        ca.mmax(ca.fabs(c)), ca.mmax(ca.fabs(dual)), ca.sum1(ca.fabs(c)), fmin(comp, mask2),
+        fmax(comp, mask2), ca.sum1(ca.fabs(lam)), ca.sum1(zL) + ca.sum1(zU), ca.sum1(comp), c,
+        lam_x], ["x", "grad", "J", "g", "lam", "zL", "zU"],
+        ["primal_inf", "dual_inf", "theta", "comp_min", "comp_max", "sum_lam", "sum_z", "comp_sum",
+         "c", "lam_x"])
+    gb = grad + ca.vertcat(ca.SX(nZ, 1), -mL * mu / sL + mU * mu / sU)  # barrier gradient
+    sigma = ca.reshape(mL * zL / sL + mU * zU / sU, m, N)               # eq. 13: z / s
+    rhs = ca.Function("ipm_rhs", [x, f, grad, zL, zU, mu], [gb, sigma, barrier(f, sL, sU, mu)],
+                      ["x", "f", "grad", "zL", "zU", "mu"], ["gb", "sigma", "phi"])
+    du = dx[nZ:]
+    dzL_e = mL * (mu / sL - zL - zL / sL * du)
+    dzU_e = mU * (mu / sU - zU + zU / sU * du)
+    dirs = ca.Function("ipm_dirs", [x, dx, zL, zU, mu, tau, grad], [
+        dzL_e, dzU_e, ca.fmin(frac(sL, du, mL), frac(sU, -du, mU)),
+        ca.fmin(frac(zL, dzL_e, mL), frac(zU, dzU_e, mU)), ca.dot(gb, dx),
+        ca.mmax(ca.fabs(dx) / (1 + ca.fabs(x)))],
+        ["x", "dx", "zL", "zU", "mu", "tau", "grad"], ["dzL", "dzU", "a_max", "a_z", "dphi", "rel_step"])
+    merit = ca.Function("ipm_merit", [x, f, g, mu], [
+        ca.sum1(ca.fabs(c)), barrier(f, sL, sU, mu), ca.fmin(fmin(sL, mL), fmin(sU, mU))],
+        ["x", "f", "g", "mu"], ["theta", "phi", "min_slack"])
+    # accepted step: multipliers updated and kept within kappa_sigma of mu / s (eq. 16)
+    zLn, zUn = zL + a_z * dzL, zU + a_z * dzU
+    zLn = mL * ca.fmin(ca.fmax(zLn, mu / (KAPPA_SIGMA * sL)), KAPPA_SIGMA * mu / sL)
+    zUn = mU * ca.fmin(ca.fmax(zUn, mu / (KAPPA_SIGMA * sU)), KAPPA_SIGMA * mu / sU)
+    accept = ca.Function("ipm_accept", [x, zL, zU, dzL, dzU, a_z, mu], [zLn, zUn],
+                         ["x", "zL", "zU", "dzL", "dzU", "a_z", "mu"], ["zL_next", "zU_next"])
+    return {"ipm_kkt": kkt, "ipm_rhs": rhs, "ipm_dirs": dirs, "ipm_merit": merit,
+            "ipm_accept": accept}
+
+
+@dataclass
+class IPMResult:
+    """x (nw), multipliers as CasADi's nlpsol reports them (lam_x = z_U - z_L), iterations, the
+    final unscaled residuals, the final barrier parameter, status ('converged' or 'timeout') and
+    how many times the Hessian was regularised."""
+
+    x: np.ndarray
+    lam_g: np.ndarray
+    lam_x: np.ndarray
+    iterations: int
+    primal_inf: float
+    dual_inf: float
+    compl_inf: float
+    mu: float
+    status: str
+    regularisations: int
+
+
+def bind(fn: ca.Function, inputs, outputs):
+    """fn on fixed numpy buffers (non-zeros, column-major), as a function of no arguments: a raw
+    C call when fn is a compiled external (core.codegen), else a CasADi call copying in and out."""
+    from .codegen import LIBRARY_OF
+    from .fastcall import CompiledFunction
+
+    entry = LIBRARY_OF.get(id(fn))
+    if entry is not None and entry[0] is fn:
+        return CompiledFunction(fn, lib=entry[1], allow_sparse=True).bind(inputs, outputs)
+    sp_in = [fn.sparsity_in(i) for i in range(fn.n_in())]
+
+    def call() -> None:
+        res = fn.call([ca.DM(sp, a.tolist()) for sp, a in zip(sp_in, inputs)])
+        for o, r in zip(outputs, res):
+            if o is not None:
+                o[:] = r.nonzeros()
+    return call
+
+
+class RiccatiIPM:
+    """Cold solves of a structured multiple-shooting NLP (only control bounds, equality g).
+
+    fns: the compiled ``nlp`` ((x, p) -> (f, g)), ``grad_f``, ``jac_g``, ``hess_lag`` (nlpsol
+    signatures), the ``step`` function of :func:`core.newton.step_function` and those of
+    :func:`helper_functions`. :meth:`solve` returns None where Ipopt's restoration phase would
+    take over (line search failure), when the iteration limit is hit or the Hessian cannot be
+    made positive definite on the controls; the caller then runs Ipopt. Every array lives in a
+    buffer bound to the compiled calls once (one solve at a time: not thread-safe).
+    """
+
+    def __init__(self, fns: dict, lbx: np.ndarray, ubx: np.ndarray, nZ: int, m: int, N: int,
+                 tol: float = 1e-8, max_iter: int = 200, max_wall_time: float = float("inf"),
+                 mu_init: float = 0.1, barrier_tol_factor: float = KAPPA_EPS,
+                 mu_linear_decrease_factor: float = KAPPA_MU,
+                 mu_superlinear_decrease_power: float = THETA_MU) -> None:
+        """The barrier options are Ipopt's of the same names (and defaults)."""
+        self.nZ, self.m, self.N = nZ, m, N
+        self.tol, self.max_iter, self.max_wall_time, self.mu_init = tol, max_iter, max_wall_time, mu_init
+        self.kappa_eps, self.kappa_mu = barrier_tol_factor, mu_linear_decrease_factor
+        self.theta_mu = mu_superlinear_decrease_power
+        self.lb, self.ub = np.asarray(lbx[nZ:], float), np.asarray(ubx[nZ:], float)
+        self.fl, self.fu = np.isfinite(self.lb), np.isfinite(self.ub)
+        self.ncomp = int(self.fl.sum() + self.fu.sum())
+        nlp = fns["nlp"]
+        nw, ng, npar = nlp.nnz_in(0), nlp.nnz_out(1), nlp.nnz_in(1)
+        nU = nw - nZ
+        self.ng = ng
+        z = np.zeros
+        b = self.buf = {k: z(n) for k, n in dict(
+            x=nw, xt=nw, p=npar, f=1, g=ng, ft=1, gt=ng, J=fns["jac_g"].nnz_out(1), grad=nw,
+            H=fns["hess_lag"].nnz_out(0), one=1, lam=ng, zL=nU, zU=nU, zL2=nU, zU2=nU, lam_x=nw,
+            c=ng, mu=1, gb=nw, sigma=nU, phi=1, ones=nU, delta=1, dx=nw, lam_new=ng, piv=1,
+            tau=1, dzL=nU, dzU=nU, a_max=1, a_z=1, dphi=1, rel=1, theta_t=1, phi_t=1, smin=1,
+            a_z_in=1, nneg=1, minabs=1, S=fns["step"].nnz_out(6), H0=fns["hess_lag"].nnz_out(0), c0=ng, sigma0=nU, one_d=1, gls=nw).items()}
+        b["one_d"][0] = 1.0
+        b["one"][0] = 1.0
+        b["ones"][:] = 1.0
+        self._kkt_out = [z(1) for _ in range(8)]
+        B = lambda k, ins, outs: bind(fns[k], [b[i] for i in ins], [b[o] if o else None for o in outs])  # noqa: E731
+        self._nlp_x = B("nlp", ["x", "p"], ["f", "g"])
+        self._nlp_t = B("nlp", ["xt", "p"], ["ft", "gt"])
+        self._jac = B("jac_g", ["x", "p"], ["g", "J"])
+        self._grad = B("grad_f", ["x", "p"], ["f", "grad"])
+        self._hess = B("hess_lag", ["x", "p", "one", "lam"], ["H"])
+        self._kkt = bind(fns["ipm_kkt"], [b[k] for k in ("x", "grad", "J", "g", "lam", "zL", "zU")],
+                         self._kkt_out + [b["c"], b["lam_x"]])
+        self._rhs = B("ipm_rhs", ["x", "f", "grad", "zL", "zU", "mu"], ["gb", "sigma", "phi"])
+        self._step = B("step", ["J", "H", "gb", "c", "ones", "sigma", "delta"],
+                       ["dx", "lam_new", None, "piv", "nneg", "minabs", "S"])
+        self.nT = fns["step"].size1_out(6)
+        self._dirs = B("ipm_dirs", ["x", "dx", "zL", "zU", "mu", "tau", "grad"],
+                       ["dzL", "dzU", "a_max", "a_z", "dphi", "rel"])
+        self._merit_x = B("ipm_merit", ["x", "f", "g", "mu"], ["theta_t", "phi_t", "smin"])
+        self._merit_t = B("ipm_merit", ["xt", "ft", "gt", "mu"], ["theta_t", "phi_t", "smin"])
+        # least-squares multipliers: the LQ step of min 1/2 |dx|^2 + (grad f - z)' dx, J dx = 0
+        self._ls = B("step", ["J", "H0", "gls", "c0", "ones", "sigma0", "one_d"],
+                     [None, "lam_new", None, None, None, None, None])
+        self._accept = B("ipm_accept", ["x", "zL", "zU", "dzL", "dzU", "a_z_in", "mu"], ["zL2", "zU2"])
+        self.trace: Optional[list] = None  # per-iteration tuples when set to a list
+
+    def _inertia_ok(self) -> bool:
+        """Whether the step's KKT matrix has Ipopt's wanted inertia (n positive, m negative
+        eigenvalues): the Riccati recursion is a block LDL' of the reduced Hessian R in the
+        controls, the terminal constraints add their Schur complement S = -C R^-1 C' (Haynsworth),
+        so S must have as many positive eigenvalues as R has negative pivots, and none zero."""
+        b = self.buf
+        nneg, minabs = b["nneg"][0], b["minabs"][0]
+        if not (np.isfinite(minabs) and minabs > 1e-14 and np.all(np.isfinite(b["dx"]))):
+            return False
+        if self.nT == 0:
+            return nneg == 0
+        S = b["S"].reshape(self.nT, self.nT)
+        ev = np.linalg.eigvalsh(0.5 * (S + S.T))
+        if np.min(np.abs(ev)) <= 1e-12 * max(1.0, np.max(np.abs(ev))):
+            return False
+        return int(np.sum(ev > 0)) == int(round(nneg))
+
+    def _push(self, u: np.ndarray) -> np.ndarray:
+        """Ipopt's initial point: strictly inside the bounds (bound_push, bound_frac)."""
+        lb, ub = np.where(self.fl, self.lb, -np.inf), np.where(self.fu, self.ub, np.inf)
+        width = np.where(self.fl & self.fu, ub - lb, np.inf)
+        pl = np.minimum(BOUND_PUSH * np.maximum(1.0, np.abs(np.where(self.fl, lb, 0))), BOUND_FRAC * width)
+        pu = np.minimum(BOUND_PUSH * np.maximum(1.0, np.abs(np.where(self.fu, ub, 0))), BOUND_FRAC * width)
+        u = np.where(self.fl, np.maximum(u, lb + pl), u)
+        return np.where(self.fu, np.minimum(u, ub - pu), u)
+
+    def solve(self, x0: np.ndarray, p: np.ndarray) -> Optional[IPMResult]:
+        """Solve from the primal guess x0 (nw) for the parameter vector p."""
+        b = self.buf
+        nZ, ncomp, ng = self.nZ, self.ncomp, self.ng
+        t_end = time.perf_counter() + self.max_wall_time
+        x, xt, lam, zL, zU, dx, lam_new = b["x"], b["xt"], b["lam"], b["zL"], b["zU"], b["dx"], b["lam_new"]
+        x[:] = x0
+        x[nZ:] = self._push(x[nZ:])
+        b["p"][:] = p
+        zL[:] = self.fl  # bound_mult_init_val = 1
+        zU[:] = self.fu
+        lam[:] = 0.0
+        mu = self.mu_init
+        b["mu"][0] = mu
+        self._nlp_x()
+        self._merit_x()
+        theta0 = float(b["theta_t"][0])
+        theta_max, theta_min = 1e4 * max(1.0, theta0), 1e-4 * max(1.0, theta0)
+        filt: list[tuple[float, float]] = []
+        delta_last, n_reg, it = 0.0, 0, 0
+        ko = self._kkt_out
+        while True:
+            self._jac()
+            self._grad()
+            if it == 0:  # Ipopt's initial multipliers (constr_mult_init_max = 1000)
+                gls = b["gls"]
+                gls[:] = b["grad"]
+                gls[nZ:] += zU - zL
+                self._ls()
+                if np.all(np.isfinite(lam_new)) and np.max(np.abs(lam_new), initial=0.0) <= CONSTR_MULT_INIT_MAX:
+                    lam[:] = lam_new
+            self._kkt()
+            primal_inf, dual_inf, theta, cmin, cmax, sum_lam, sum_z, _ = (float(v[0]) for v in ko)
+            # Ipopt's scaled optimality error (Wachter & Biegler 2006, eq. 5)
+            s_d = max(S_MAX, (sum_lam + sum_z) / (ng + ncomp)) / S_MAX
+            s_c = max(S_MAX, sum_z / max(ncomp, 1)) / S_MAX
+
+            def err(mu_):
+                comp = max(cmax - mu_, mu_ - cmin, 0.0)
+                return max(dual_inf / s_d, primal_inf, comp / s_c), comp
+
+            e0, compl_inf = err(0.0)
+            if e0 <= self.tol or it >= self.max_iter or time.perf_counter() > t_end:
+                if e0 > self.tol and it >= self.max_iter:
+                    return None
+                return IPMResult(x.copy(), lam.copy(), b["lam_x"].copy(), it, primal_inf, dual_inf,
+                                 compl_inf, mu, "converged" if e0 <= self.tol else "timeout", n_reg)
+            # monotone barrier update (eq. 7): possibly several times at one iterate
+            mu_changed = False
+            while err(mu)[0] <= self.kappa_eps * mu and mu > self.tol / 10:
+                mu = max(self.tol / 10, min(self.kappa_mu * mu, mu ** self.theta_mu))
+                mu_changed = True
+            if mu_changed:
+                filt = []  # the barrier objective changed
+            b["mu"][0] = mu
+            tau = max(TAU_MIN, 1.0 - mu)
+            b["tau"][0] = tau
+            self._hess()
+            self._rhs()
+            phi = float(b["phi"][0])
+            # inertia correction (Ipopt's delta_w schedule) until every reduced H_uu is PD
+            delta = 0.0
+            while True:
+                b["delta"][0] = delta
+                self._step()
+                if self._inertia_ok():
+                    break
+                n_reg += 1
+                if delta == 0.0:
+                    delta = DELTA_W0 if delta_last == 0.0 else max(DELTA_W_MIN, delta_last / 3)
+                else:
+                    delta *= 100.0 if delta_last == 0.0 else 8.0
+                if delta > DELTA_W_MAX:
+                    return None
+            if delta > 0:
+                delta_last = delta
+            self._dirs()
+            a_max, a_z, dphi, rel = (float(b[k][0]) for k in ("a_max", "a_z", "dphi", "rel"))
+            if not (np.isfinite(dphi) and np.isfinite(rel)):
+                return None
+            # filter line search (Wachter & Biegler 2006, Section 2.3), no second-order correction
+            a_min = GAMMA_ALPHA * min(GAMMA_THETA, -GAMMA_PHI * theta / dphi if dphi < 0 else np.inf,
+                                      DELTA * theta ** S_THETA / (-dphi) ** S_PHI if dphi < 0 else np.inf)
+            tiny = rel < 10 * np.finfo(float).eps
+            alpha = a_max
+            while True:
+                np.multiply(dx, alpha, out=xt)
+                xt += x
+                self._nlp_t()
+                self._merit_t()
+                theta_t, phi_t, smin = float(b["theta_t"][0]), float(b["phi_t"][0]), float(b["smin"][0])
+                ok = smin > 0 and np.isfinite(phi_t) and np.isfinite(theta_t)
+                switching = dphi < 0 and alpha * (-dphi) ** S_PHI > DELTA * theta ** S_THETA
+                f_type = switching and theta <= theta_min
+                if ok and tiny:
+                    accepted = True
+                elif not ok or theta_t > theta_max or any(theta_t >= th and phi_t >= ph for th, ph in filt):
+                    accepted = False
+                elif f_type:
+                    accepted = phi_t <= phi + ETA_PHI * alpha * dphi
+                else:
+                    accepted = theta_t <= (1 - GAMMA_THETA) * theta or phi_t <= phi - GAMMA_PHI * theta
+                if accepted:
+                    break
+                alpha *= 0.5
+                if alpha < a_min:
+                    return None  # Ipopt would enter its restoration phase
+            if not f_type:
+                filt.append(((1 - GAMMA_THETA) * theta, phi - GAMMA_PHI * theta))
+            if self.trace is not None:
+                self.trace.append((it, mu, theta, phi, dual_inf, alpha, a_max, a_z, delta, f_type))
+            x[:] = xt
+            lam += alpha * (lam_new - lam)
+            b["a_z_in"][0] = a_z
+            self._accept()
+            zL[:], zU[:] = b["zL2"], b["zU2"]
+            it += 1

@@ -1,0 +1,97 @@
+"""The Riccati interior-point method (core.ipm) against Ipopt and the KKT conditions of an
+independently built (CasADi AD) NLP."""
+import casadi as ca
+import numpy as np
+import pytest
+
+from sooc_ros.core import Solver
+from sooc_ros.models import stiffness1d
+from sooc_ros.models.tasks import load_task
+
+UNSCALED = {"nlp_scaling_method": "none"}
+
+
+@pytest.fixture(scope="module")
+def arm():
+    spec = load_task("arm_reaching.yaml", {"N": 24, "q_var": 1e4})
+    assert spec.solver["ipopt"] == UNSCALED  # the task file's setting, which lets the IPM stand in
+    solver = Solver(spec.problem, **spec.solver)
+    return spec, solver, solver.solve()
+
+
+def _kkt_interior(spec, plan):
+    """(max |c|, max |grad L|, max complementarity |lam_i| * distance to its bound, wrong-sign
+    multiplier mass, min distance to a bound) from CasADi's own AD of the same NLP."""
+    ref = Solver(spec.problem, structured=False, newton=False, ipm=False)
+    p = ref.parameter_vector()
+    g, J = ref.nlp_solver.get_function("nlp_jac_g")(plan.w, p)
+    _, grad = ref.nlp_solver.get_function("nlp_grad_f")(plan.w, p)
+    g = np.asarray(g).ravel()
+    dual = np.asarray(grad + ca.mtimes(J.T, plan.lam_g)).ravel() + plan.lam_x
+    primal = np.max(np.abs(g - ref.lbg))
+    nZ = ref._nZ
+    u, lu = plan.w[nZ:], plan.lam_x[nZ:]
+    lb, ub = ref.lbw[nZ:], ref.ubw[nZ:]
+    comp = np.max(np.where(lu < 0, -lu * (u - lb), lu * (ub - u)))
+    # a lower-bound multiplier (< 0) far from the lower bound, or an upper one far from the upper
+    wrong = np.max(np.r_[np.where((lu < 0) & (u - lb > 0.5), -lu, 0), np.where((lu > 0) & (ub - u > 0.5), lu, 0)])
+    return primal, np.max(np.abs(dual)), comp, wrong, min(np.min(u - lb), np.min(ub - u))
+
+
+def test_ipm_cold_plan_is_a_kkt_point_and_matches_ipopt(arm):
+    spec, solver, plan = arm
+    assert solver.ipm is not None
+    assert plan.success and plan.status == "IPM_Converged" and plan.meta["method"] == "riccati_ipm"
+    primal, dual, comp, wrong, dist = _kkt_interior(spec, plan)
+    assert primal < 1e-9 and dual < 1e-7       # tol = 1e-8 on the unscaled problem
+    assert comp < 1e-7 and wrong < 1e-8        # complementarity (mu -> 1e-9) and multiplier signs
+    assert dist >= 0.0                         # an interior point: bounds hold
+    ipopt = Solver(spec.problem, **spec.solver, ipm=False).solve()
+    assert ipopt.status == "Solve_Succeeded" and ipopt.meta["method"] == "ipopt"
+    # the same algorithm (Ipopt's monotone barrier and filter): the same optimum, similar work
+    assert abs(plan.cost - ipopt.cost) < 1e-7 * ipopt.cost
+    assert np.max(np.abs(plan.u - ipopt.u)) < 1e-4
+    assert plan.iterations <= ipopt.iterations + 5
+
+
+def test_a_replan_from_an_ipm_plan_is_newtons(arm):
+    spec, solver, plan = arm
+    m0 = plan.mean[0] + np.deg2rad([2.0, -2.0, 0, 0])
+    w = solver.solve(m0=m0, warm_start=plan)
+    assert w.success and w.status == "Newton_Converged" and w.meta["method"] == "newton"
+
+
+def test_ipm_without_bounds_matches_ipopt():
+    """stiffness1d: no control bounds (no barrier at all), a pure equality-constrained NLP."""
+    pb = stiffness1d.problem(stiffness1d.StiffnessTask(N=40, m0=1.0, P0=0.05))
+    plan = Solver(pb, ipopt=UNSCALED).solve()
+    ref = Solver(pb, ipopt=UNSCALED, ipm=False).solve()
+    assert plan.status == "IPM_Converged" and ref.status == "Solve_Succeeded"
+    assert abs(plan.cost - ref.cost) < 1e-9 and np.max(np.abs(plan.u - ref.u)) < 1e-6
+
+
+def test_ipm_compiled_and_interpreted_take_the_same_steps(tmp_path, monkeypatch):
+    """The compiled kernels run through raw C calls on numpy buffers (core.fastcall), the
+    interpreted ones through CasADi: same iterates."""
+    monkeypatch.setenv("SOOC_CACHE_DIR", str(tmp_path))
+    spec = load_task("arm_reaching.yaml", {"N": 12, "q_var": 1e4})
+    a = Solver(spec.problem, **spec.solver, codegen=True).solve()
+    b = Solver(spec.problem, **spec.solver, codegen=False).solve()
+    assert a.status == b.status == "IPM_Converged" and a.iterations == b.iterations
+    assert np.max(np.abs(a.u - b.u)) < 1e-9 and abs(a.cost - b.cost) < 1e-12 * b.cost
+
+
+def test_ipm_that_cannot_finish_gives_way_to_ipopt():
+    spec = load_task("arm_reaching.yaml", {"N": 12, "q_var": 1e4})
+    s = Solver(spec.problem, ipopt={**UNSCALED, "max_iter": 5})
+    plan = s.solve()
+    # the IPM stops at its iteration limit without an answer; Ipopt then reports its own status
+    assert s.ipm is not None and plan.meta["method"] == "ipopt"
+    assert not plan.success and plan.status == "Maximum_Iterations_Exceeded"
+
+
+def test_ipm_time_limit_is_a_timeout():
+    spec = load_task("arm_reaching.yaml", {"N": 12, "q_var": 1e4})
+    plan = Solver(spec.problem, **spec.solver, max_solve_time=1e-4).solve()
+    assert plan.meta["method"] == "riccati_ipm"
+    assert not plan.success and plan.status == "Maximum_WallTime_Exceeded"
