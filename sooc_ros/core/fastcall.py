@@ -93,3 +93,21 @@ class CompiledFunction:
                 raise RuntimeError(f"{name} failed")
         call.buffers = keep
         return call
+
+
+def bind(fn: ca.Function, inputs, outputs):
+    """fn on fixed numpy buffers (non-zeros, column-major), as a function of no arguments: a raw
+    C call when fn is a compiled external (core.codegen), else a CasADi call copying in and out."""
+    from .codegen import LIBRARY_OF
+
+    entry = LIBRARY_OF.get(id(fn))
+    if entry is not None and entry[0] is fn:
+        return CompiledFunction(fn, lib=entry[1], allow_sparse=True).bind(inputs, outputs)
+    sp_in = [fn.sparsity_in(i) for i in range(fn.n_in())]
+
+    def call() -> None:
+        res = fn.call([ca.DM(sp, a.tolist()) for sp, a in zip(sp_in, inputs)])
+        for o, r in zip(outputs, res):
+            if o is not None:
+                o[:] = r.nonzeros()
+    return call

@@ -27,6 +27,8 @@ from typing import Optional
 import casadi as ca
 import numpy as np
 
+from .fastcall import bind
+
 # Ipopt's defaults (Wachter & Biegler 2006, Section 3; Ipopt options of the same names)
 KAPPA_EPS, KAPPA_MU, THETA_MU, TAU_MIN = 10.0, 0.2, 1.5, 0.99
 KAPPA_SIGMA, S_MAX = 1e10, 100.0
@@ -128,25 +130,6 @@ class IPMResult:
     mu: float
     status: str
     regularisations: int
-
-
-def bind(fn: ca.Function, inputs, outputs):
-    """fn on fixed numpy buffers (non-zeros, column-major), as a function of no arguments: a raw
-    C call when fn is a compiled external (core.codegen), else a CasADi call copying in and out."""
-    from .codegen import LIBRARY_OF
-    from .fastcall import CompiledFunction
-
-    entry = LIBRARY_OF.get(id(fn))
-    if entry is not None and entry[0] is fn:
-        return CompiledFunction(fn, lib=entry[1], allow_sparse=True).bind(inputs, outputs)
-    sp_in = [fn.sparsity_in(i) for i in range(fn.n_in())]
-
-    def call() -> None:
-        res = fn.call([ca.DM(sp, a.tolist()) for sp, a in zip(sp_in, inputs)])
-        for o, r in zip(outputs, res):
-            if o is not None:
-                o[:] = r.nonzeros()
-    return call
 
 
 class RiccatiIPM:
@@ -346,7 +329,8 @@ class RiccatiIPM:
             if not f_type:
                 filt.append(((1 - GAMMA_THETA) * theta, phi - GAMMA_PHI * theta))
             if self.trace is not None:
-                self.trace.append((it, mu, theta, phi, dual_inf, alpha, a_max, a_z, delta, f_type))
+                self.trace.append((it, mu, theta, phi, dual_inf, alpha, a_max, a_z, delta, f_type,
+                                   float(np.max(np.abs(dx))) * alpha))
             x[:] = xt
             lam += alpha * (lam_new - lam)
             b["a_z_in"][0] = a_z

@@ -27,6 +27,7 @@ from typing import Optional
 import casadi as ca
 import numpy as np
 
+from .fastcall import bind
 from .structured import StructuredNLP
 
 
@@ -236,55 +237,76 @@ class NewtonReplanner:
         self.max_total_iter, self.max_wall_time = max_total_iter, max_wall_time
         self.gradient_scaling = gradient_scaling  # as Ipopt's nlp_scaling_method
         self._lbu, self._ubu = lbx[nZ:], ubx[nZ:]
-        self._lbg_dm, self._ubg_dm = ca.DM(lbg.tolist()), ca.DM(ubg.tolist())
-        self._zero_sigma = ca.DM.zeros(m, N)
         # tuned on the arm re-plans (bench): active-set checks once the dual residual is below
         # check_dual * scale; the Hessian is re-used after steps smaller than reuse_hessian_below
         self.check_dual, self.check_primal, self.reuse_hessian_below = 1e-4, 1e-4, 1e-4
+        # every array in a buffer bound once to the compiled calls (core.fastcall): a CasADi call
+        # with DM conversions costs 30-100 us more per call, 2 ms per re-plan
+        jac = fns["jac_g"]
+        nw, npar, ng = jac.nnz_in(0), jac.nnz_in(1), jac.nnz_out(0)
+        z = np.zeros
+        b = self.buf = {k: z(n) for k, n in dict(
+            x=nw, p=npar, g=ng, J=jac.nnz_out(1), f=1, grad=nw, H=fns["hess_lag"].nnz_out(0),
+            one=1, lam=ng, lam_x=nw, dx=nw, gc=ng, free=m * N, sigma0=m * N, delta0=1,
+            primal=1, dual=1, lbg=ng, ubg=ng).items()}
+        b["one"][0] = 1.0
+        b["lbg"][:], b["ubg"][:] = lbg, ubg
+        self._lbg = np.asarray(lbg, float)
 
-    def _residuals(self, g, J, grad, lam_g, lam_x) -> tuple[float, float]:
-        primal, dual = self.fns["residual"](J, grad, g, lam_g, lam_x, self._lbg_dm, self._ubg_dm)
-        return float(primal), float(dual)
+        def B(k, ins, outs):
+            return bind(fns[k], [b[i] for i in ins], [b[o] if o else None for o in outs])
+        self._jac = B("jac_g", ["x", "p"], ["g", "J"])
+        self._grad = B("grad_f", ["x", "p"], ["f", "grad"])
+        self._hess = B("hess_lag", ["x", "p", "one", "lam"], ["H"])
+        # the step's multipliers overwrite lam and lam_x in place
+        self._step = B("step", ["J", "H", "grad", "gc", "free", "sigma0", "delta0"],
+                       ["dx", "lam", "lam_x", None, None, None, None])
+        self._residual = B("residual", ["J", "grad", "g", "lam", "lam_x", "lbg", "ubg"], ["primal", "dual"])
 
-    def solve(self, x0: np.ndarray, p: ca.DM, lam_g: np.ndarray, lam_x: np.ndarray
+    def solve(self, x0: np.ndarray, p: np.ndarray, lam_g: np.ndarray, lam_x: np.ndarray
               ) -> Optional[NewtonResult]:
         """Tolerances as Ipopt's: with its gradient-based scaling (default) the dual tolerance is
         tol_dual * max(1, max|grad f(x0)| / 100) (Ipopt scales f so its gradient is <= 100),
-        without it (nlp_scaling_method none) tol_dual itself."""
+        without it (nlp_scaling_method none) tol_dual itself. p: the parameter vector."""
         nZ, m, N = self.nZ, self.m, self.N
-        x = np.array(x0, float)
+        b = self.buf
+        x, lam, lamx, dx, grad = b["x"], b["lam"], b["lam_x"], b["dx"], b["grad"]
+        x[:] = x0
+        b["p"][:] = np.asarray(p, float).ravel()
+        lam[:] = lam_g
+        lamx[:] = lam_x
         u = x[nZ:]
-        lu = np.asarray(lam_x, float)[nZ:]
+        lu = lamx[nZ:]
         # Ipopt's optimum is interior: u - lb ~ mu / |lam|. A bound is active where its multiplier
         # exceeds the distance to it (a distance threshold misclassifies the degenerate controls
         # at 1e-5..1e-3 whose multipliers are smaller still)
         at_lb = (lu < 0) & (u - self._lbu < -lu)
         at_ub = (lu > 0) & (self._ubu - u < lu) & ~at_lb
-        lam_g = ca.DM(np.asarray(lam_g, float).tolist())
-        lam_x = ca.DM(np.asarray(lam_x, float).tolist())
         scale = None
         total = 0
         t_end = time.perf_counter() + self.max_wall_time
-        changes, H, last_step = 0, None, np.inf
+        changes, have_H, last_step = 0, False, np.inf
         while True:
             held = at_lb | at_ub
             u = x[nZ:]
             u[at_lb] = self._lbu[at_lb]
             u[at_ub] = self._ubu[at_ub]
-            xd = ca.DM(x.tolist())
-            g, J = self.fns["jac_g"](xd, p)
-            _, grad = self.fns["grad_f"](xd, p)
+            self._jac()
+            self._grad()
             if scale is None:
-                gscale = max(1.0, float(ca.mmax(ca.fabs(grad))) / 100.0)
+                gscale = max(1.0, float(np.max(np.abs(grad))) / 100.0)
                 scale = gscale if self.gradient_scaling else 1.0
             tol_d = self.tol_dual * scale
             if total > 0:
-                primal, dual = self._residuals(g, J, grad, lam_g, lam_x)
+                self._residual()
+                primal, dual = float(b["primal"][0]), float(b["dual"][0])
+                if not (np.isfinite(primal) and np.isfinite(dual)):
+                    return None
                 # primal-dual active set, checked once the iterate is close (so that early
                 # multipliers do not flip controls back and forth): a free control past its
                 # bound is held there, a held one whose multiplier pushes it inside is freed
                 if dual <= self.check_dual * gscale and primal <= self.check_primal:
-                    lu = lam_x.full().ravel()[nZ:]
+                    lu = lamx[nZ:]
                     tol_b = self.tol_primal * np.maximum(1.0, np.abs(u))
                     low = ~held & (u < self._lbu - tol_b)
                     high = ~held & (u > self._ubu + tol_b)
@@ -298,21 +320,20 @@ class NewtonReplanner:
                             continue  # x moves onto the new bounds: evaluate there
                         held = at_lb | at_ub  # releases only: x is unchanged, step from here
                     if primal <= self.tol_primal and dual <= tol_d:
-                        return NewtonResult(x, lam_g.full().ravel(), lam_x.full().ravel(), total,
-                                            primal, dual, changes)
+                        return NewtonResult(x.copy(), lam.copy(), lamx.copy(), total, primal, dual, changes)
             if total >= self.max_total_iter or time.perf_counter() > t_end:
                 return None
             # near the solution the Hessian barely changes: reuse it (the step stays exact to
             # first order, the error still shrinks by orders of magnitude per step)
-            if H is None or last_step > self.reuse_hessian_below:
-                H = self.fns["hess_lag"](xd, p, 1.0, lam_g)
-            free = (~held).astype(float).reshape(N, m).T
-            dx, lam_g, lam_x, *_ = self.fns["step"](J, H, grad, g - self._lbg_dm, ca.DM(free),
-                                                self._zero_sigma, 0.0)
-            dx = dx.full().ravel()
+            if not have_H or last_step > self.reuse_hessian_below:
+                self._hess()
+                have_H = True
+            np.subtract(b["g"], self._lbg, out=b["gc"])
+            b["free"][:] = ~held  # (m, N) column-major = u's order in x
+            self._step()
             if not np.all(np.isfinite(dx)):
                 return None
-            x = x + dx
+            x += dx
             last_step = float(np.max(np.abs(dx)))
             total += 1
             # a free control clearly past its bound is held at once (holding only grows the set)

@@ -456,13 +456,12 @@ class Solver:
                 if self.newton is not None:
                     t0 = time.perf_counter()
                     try:
-                        res = self.newton.solve(warm_start.w, p_dm, warm_start.lam_g, warm_start.lam_x)
+                        res = self.newton.solve(warm_start.w, pvec, warm_start.lam_g, warm_start.lam_x)
                     except RuntimeError:  # an evaluation error (e.g. NaN) is Ipopt's to handle
                         res = None
                     if res is not None:
                         wall = time.perf_counter() - t0
-                        sol = {"x": ca.DM(res.x.tolist()), "lam_x": ca.DM(res.lam_x.tolist()),
-                               "lam_g": ca.DM(res.lam_g.tolist())}
+                        sol = {"x": res.x, "lam_x": res.lam_x, "lam_g": res.lam_g}
                         stats = {"success": True, "return_status": "Newton_Converged",
                                  "iter_count": res.iterations}
                         plan = self._plan(sol, stats, pvec, wall, p_dm)
@@ -504,8 +503,7 @@ class Solver:
         wall = time.perf_counter() - t0
         if res is None:
             return None, wall
-        sol = {"x": ca.DM(res.x.tolist()), "lam_x": ca.DM(res.lam_x.tolist()),
-               "lam_g": ca.DM(res.lam_g.tolist())}
+        sol = {"x": res.x, "lam_x": res.lam_x, "lam_g": res.lam_g}
         converged = res.status == "converged"
         stats = {"success": converged, "iter_count": res.iterations,
                  "return_status": "IPM_Converged" if converged else "Maximum_WallTime_Exceeded"}
@@ -517,7 +515,9 @@ class Solver:
 
     def _plan(self, sol, stats, pvec, wall, p_dm=None) -> Plan:
         pb, n, N = self.problem, self.n, self.problem.N
-        w = sol["x"].full().reshape(-1)
+        dms = all(isinstance(v, ca.DM) for v in sol.values())
+        w, lam_x, lam_g = (np.array(v.full() if isinstance(v, ca.DM) else v, float).reshape(-1)
+                           for v in (sol["x"], sol["lam_x"], sol["lam_g"]))
         # controls onto their bounds: Ipopt relaxes bounds by 1e-8 (bound_relax_factor), Newton
         # keeps them to 1e-9; a consumer checking u_min <= u <= u_max exactly must not see 1+1e-9
         w[self._nZ:self._nZ + self._nU] = np.clip(w[self._nZ:self._nZ + self._nU],
@@ -535,9 +535,9 @@ class Solver:
             success=bool(ok), status=status, iterations=int(stats.get("iter_count", -1)),
             solve_time=float(wall), propagation=pb.propagation,
             state_names=tuple(pb.system.state_names), control_names=tuple(pb.system.control_names),
-            w=w, lam_x=sol["lam_x"].full().reshape(-1), lam_g=sol["lam_g"].full().reshape(-1))
-        # warm starts from this plan reuse the solver's own DMs while its arrays are the same objects
-        plan._dm = (sol["x"], sol["lam_x"], sol["lam_g"], plan.w, plan.lam_x, plan.lam_g)
+            w=w, lam_x=lam_x, lam_g=lam_g)
+        if dms:  # warm starts from this plan reuse the solver's DMs while its arrays are the same
+            plan._dm = (sol["x"], sol["lam_x"], sol["lam_g"], plan.w, plan.lam_x, plan.lam_g)
         return plan
 
 
