@@ -21,6 +21,9 @@ solver:
   # The arm's NLP is well scaled already; Ipopt's gradient-based scaling would multiply f by 0.01,
   # loosening the dual tolerance 100x and costing 4 more iterations (28 instead of 32 cold).
   ipopt: {nlp_scaling_method: none}
+  # per-interval Jacobian/Hessian on 2 OpenMP threads (waits are passive: with the other core busy
+  # a solve is still no slower than on 1 thread; bench: cold 75 -> 54 ms, re-plan 11 -> 8 ms)
+  threads: 2
 montecarlo:
   samples: 100
   dt: 0.001

@@ -24,7 +24,7 @@
       max_iter: 500
       tol: 1.0e-8
       codegen: true                  # compile the NLP to C once, cached in ~/.cache/sooc_ros
-      threads: 1                     # threads for the per-interval derivatives (2: ~15 % faster on 2 free cores)
+      threads: 2                     # threads for the per-interval derivatives (OpenMP, passive waits)
       nlp_scaling: none              # Ipopt nlp_scaling_method: none | gradient-based
     max_solve_time: 10.0             # s; a longer solve ends with a TIMEOUT status
     warm_start: true

@@ -140,14 +140,30 @@ def section_plan(args) -> dict:
     _, _, warm_ip, witers_ip, _, _ = _cold_and_warm(ipopt_only, args.repeats)
     out["warm_solve_ipopt_s"] = stat(warm_ip)
     out["iterations_warm_ipopt"] = stat(witers_ip)
-    # the same NLP with its per-interval derivatives on 2 threads (solver.threads = 2)
+    # the task file's solver while another process keeps one core busy (a simulator, a recorder)
+    hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        time.sleep(0.2)
+        coldb, _, warmb, _, _, _ = _cold_and_warm(solver, args.repeats)
+    finally:
+        hog.kill()
+        hog.wait()
+    out["cold_solve_busy_core_s"] = stat(coldb)
+    out["warm_solve_busy_core_s"] = stat(warmb)
+    # the same NLP evaluated serially (solver.threads = 1)
     t0 = time.perf_counter()
-    solver2 = Solver(spec.problem, **opts, threads=2)
-    out["build_threads2_s"] = time.perf_counter() - t0
-    cold2, _, warm2, _, plan2, _ = _cold_and_warm(solver2, args.repeats)
-    out["cold_solve_threads2_s"] = stat(cold2)
-    out["warm_solve_threads2_s"] = stat(warm2)
-    out["cost_threads2"] = plan2.cost
+    solver1 = Solver(spec.problem, **{**opts, "threads": 1})
+    out["build_threads1_s"] = time.perf_counter() - t0
+    cold1, _, warm1, _, plan1, _ = _cold_and_warm(solver1, args.repeats)
+    out["cold_solve_threads1_s"] = stat(cold1)
+    out["warm_solve_threads1_s"] = stat(warm1)
+    out["cost_threads1"] = plan1.cost
+    # the cold solve by Ipopt itself (Solver(ipm=False)): what the Riccati IPM replaces
+    ipopt_cold = Solver(spec.problem, **opts, ipm=False)
+    coldi, itersi, _, _, _, _ = _cold_and_warm(ipopt_cold, args.repeats)
+    out["cold_solve_ipopt_s"] = stat(coldi)
+    out["iterations_cold_ipopt"] = stat(itersi)
+    out["cold_method"] = plan.meta.get("method", "ipopt")
     if not args.no_baseline:
         bb, bs, bi, bc = [], [], [], []
         for _ in range(args.baseline_repeats):

@@ -45,7 +45,7 @@ class PlannerConfig:
     max_solve_time: float = 10.0
     warm_start: bool = True
     codegen: bool = True
-    threads: int = 1
+    threads: int = 2
     nlp_scaling: str = "none"
     default_covariance: np.ndarray = field(default_factory=lambda: np.zeros((4, 4)))
 

@@ -41,9 +41,10 @@ BOUND_PUSH, BOUND_FRAC, CONSTR_MULT_INIT_MAX = 1e-2, 1e-2, 1e3
 
 def helper_functions(lbx: np.ndarray, ubx: np.ndarray, lbg: np.ndarray, nZ: int, m: int, N: int,
                      jac_sparsity: ca.Sparsity) -> dict:
-    """The vector algebra of one interior-point iteration as SX functions (compiled with the NLP),
-    so that the Python loop only moves CasADi matrices and scalars between compiled calls
-    (numpy <-> DM conversions of the 1,200-vectors cost ~0.1 ms each, a tenth of an iteration).
+    """The vector algebra of one interior-point iteration as compiled functions, so that the
+    Python loop only passes buffers and scalars between compiled calls (numpy <-> DM conversions
+    of the 1,200-vectors cost ~0.1 ms each, a tenth of an iteration). MX, not SX: MX vector
+    operations become loops in C, SX ones straight-line code that took gcc 60 s to compile.
     Bounds are constants; an infinite bound has mask 0 and slack 1 (no barrier term)."""
     nw, ng = lbx.size, lbg.size
     nU = nw - nZ
@@ -53,11 +54,11 @@ def helper_functions(lbx: np.ndarray, ubx: np.ndarray, lbg: np.ndarray, nZ: int,
     lbf, ubf = ca.DM(np.where(mLn > 0, lb, 0.0)), ca.DM(np.where(mUn > 0, ub, 0.0))
     lbg_c = ca.DM(np.asarray(lbg, float))
     inf = ca.inf
-    x, dx, grad = ca.SX.sym("x", nw), ca.SX.sym("dx", nw), ca.SX.sym("grad", nw)
-    g, lam = ca.SX.sym("g", ng), ca.SX.sym("lam", ng)
-    J = ca.SX.sym("J", jac_sparsity)
-    zL, zU, dzL, dzU = (ca.SX.sym(k, nU) for k in ("zL", "zU", "dzL", "dzU"))
-    f, mu, tau, a_z = (ca.SX.sym(k) for k in ("f", "mu", "tau", "a_z"))
+    x, dx, grad = ca.MX.sym("x", nw), ca.MX.sym("dx", nw), ca.MX.sym("grad", nw)
+    g, lam = ca.MX.sym("g", ng), ca.MX.sym("lam", ng)
+    J = ca.MX.sym("J", jac_sparsity)
+    zL, zU, dzL, dzU = (ca.MX.sym(k, nU) for k in ("zL", "zU", "dzL", "dzU"))
+    f, mu, tau, a_z = (ca.MX.sym(k) for k in ("f", "mu", "tau", "a_z"))
 
     def slacks(xx):
         u = xx[nZ:]
@@ -78,7 +79,7 @@ def helper_functions(lbx: np.ndarray, ubx: np.ndarray, lbg: np.ndarray, nZ: int,
 
     sL, sU = slacks(x)
     c = g - lbg_c
-    lam_x = ca.densify(ca.vertcat(ca.SX(nZ, 1), zU - zL))  # nlpsol's sign: + on an active upper bound
+    lam_x = ca.densify(ca.vertcat(ca.MX(nZ, 1), zU - zL))  # nlpsol's sign: + on an active upper bound
     dual = grad + ca.mtimes(J.T, lam) + lam_x
     cL, cU = mL * sL * zL, mU * sU * zU
     comp = ca.vertcat(cL, cU)
@@ -89,7 +90,7 @@ def helper_functions(lbx: np.ndarray, ubx: np.ndarray, lbg: np.ndarray, nZ: int,
         lam_x], ["x", "grad", "J", "g", "lam", "zL", "zU"],
         ["primal_inf", "dual_inf", "theta", "comp_min", "comp_max", "sum_lam", "sum_z", "comp_sum",
          "c", "lam_x"])
-    gb = grad + ca.vertcat(ca.SX(nZ, 1), -mL * mu / sL + mU * mu / sU)  # barrier gradient
+    gb = grad + ca.vertcat(ca.MX(nZ, 1), -mL * mu / sL + mU * mu / sU)  # barrier gradient
     sigma = ca.reshape(mL * zL / sL + mU * zU / sU, m, N)               # eq. 13: z / s
     rhs = ca.Function("ipm_rhs", [x, f, grad, zL, zU, mu], [gb, sigma, barrier(f, sL, sU, mu)],
                       ["x", "f", "grad", "zL", "zU", "mu"], ["gb", "sigma", "phi"])

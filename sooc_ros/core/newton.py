@@ -74,15 +74,16 @@ def _stage_sx(st: StructuredNLP):
     H = ca.SX.sym("H", st.Hs_sparsity)           # triu Hessian of the stage Lagrangian
     g, f, d = ca.SX.sym("g", nz + m), ca.SX.sym("f", nz), ca.SX.sym("d", m)
     sig, delta = ca.SX.sym("sig", m), ca.SX.sym("delta")
-    A, B = ca.densify(J[:, :nz]), ca.densify(J[:, nz:])
-    Hf = ca.densify(_full(H))
-    Hzz, Hzu, Huu = Hf[:nz, :nz], Hf[:nz, nz:], Hf[nz:, nz:]
-    Hzz = Hzz + delta * ca.SX.eye(nz)
+    # structural zeros kept (the mean does not depend on P under taylor1: 40 of A's 196 entries,
+    # the Hessian's PP block), symmetric products formed once: 22.7k -> 17k operations per stage
+    A, B = J[:, :nz], J[:, nz:]
+    Hf = _full(H)
+    Hzz, Hzu, Huu = Hf[:nz, :nz], Hf[:nz, nz:], ca.densify(Hf[nz:, nz:])
     Huu = Huu + ca.diag(sig) + delta * ca.SX.eye(m)
     PA, PB = P @ A, P @ B
     s = P @ f + pv
-    Qzz = Hzz + A.T @ PA
-    Quz = Hzu.T + B.T @ PA
+    Qzz_u = ca.triu(Hzz + A.T @ PA) + delta * ca.SX.eye(nz)  # upper triangle only
+    Quz = ca.densify(Hzu.T + B.T @ PA)
     Quu = Huu + B.T @ PB
     qz, qu = g[:nz] + A.T @ s, g[nz:] + B.T @ s
     Gz, Gu = A.T @ G, B.T @ G
@@ -92,9 +93,9 @@ def _stage_sx(st: StructuredNLP):
     X, pivot, nneg, minabs = _ldl_solve(Quu_m, rhs)
     K, kv, E = -X[:, :nz], -X[:, nz], -X[:, nz + 1:]
     Quz_m = D @ Quz
-    Pn = Qzz + Quz_m.T @ K
+    Pn = ca.densify(_full(Qzz_u + ca.triu(Quz_m.T @ K)))  # symmetric by construction
     bwd = ca.Function("riccati_bwd", [P, pv, G, J, H, g, f, d, sig, delta],
-                      [0.5 * (Pn + Pn.T), qz + Quz_m.T @ kv, Gz + Quz_m.T @ E, K, kv, E, pivot,
+                      [Pn, qz + Quz_m.T @ kv, Gz + Quz_m.T @ E, K, kv, E, pivot,
                        nneg, minabs],
                       {"cse": True})
     dz, M = ca.SX.sym("dz", nz), ca.SX.sym("M", nz, nT)

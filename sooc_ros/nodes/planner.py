@@ -66,8 +66,8 @@ PARAMETERS = {
     "solver.tol": (1e-8, PT.PARAMETER_DOUBLE, "Ipopt tolerance", 1e-14, 1.0),
     "solver.codegen": (True, PT.PARAMETER_BOOL, "compile the NLP to C once (cached on disk; first "
                        "build ~25 s, solves ~8x faster)", None, None),
-    "solver.threads": (1, PT.PARAMETER_INTEGER, "threads evaluating the per-interval derivatives "
-                       "(2 on a free 2-core machine: ~15 % faster solves)", 1, 64),
+    "solver.threads": (2, PT.PARAMETER_INTEGER, "threads evaluating the per-interval derivatives "
+                       "(OpenMP, passive waits; 1: strictly serial)", 1, 64),
     "solver.nlp_scaling": ("none", PT.PARAMETER_STRING, "Ipopt nlp_scaling_method: none (the arm NLP "
                            "is well scaled; tol then applies unscaled) or gradient-based", None, None),
     "max_solve_time": (10.0, PT.PARAMETER_DOUBLE, "wall-time limit of one solve (s)", 0.001, 3600.0),
