@@ -20,7 +20,10 @@ solver:
   substeps: 1
   # The arm's NLP is well scaled already; Ipopt's gradient-based scaling would multiply f by 0.01,
   # loosening the dual tolerance 100x and costing 4 more iterations (28 instead of 32 cold).
-  ipopt: {nlp_scaling_method: none}
+  # barrier_tol_factor 100 (Ipopt's default 10): a barrier sub-problem counts as solved at 100 mu
+  # instead of 10 mu; 25 cold iterations instead of 28 here, 241 instead of 270 over N = 12..80 x
+  # q_var = 1e2, 1e4, the same optima (the final tolerance is still tol)
+  ipopt: {nlp_scaling_method: none, barrier_tol_factor: 100}
   # per-interval Jacobian/Hessian on 2 OpenMP threads (waits are passive: with the other core busy
   # a solve is still no slower than on 1 thread; bench: cold 75 -> 54 ms, re-plan 11 -> 8 ms)
   threads: 2

@@ -47,6 +47,7 @@ class PlannerConfig:
     codegen: bool = True
     threads: int = 2
     nlp_scaling: str = "none"
+    barrier_tol_factor: float = 100.0
     default_covariance: np.ndarray = field(default_factory=lambda: np.zeros((4, 4)))
 
     def structure_key(self) -> tuple:
@@ -54,7 +55,7 @@ class PlannerConfig:
         return (self.model_parameters, t.T, t.N, t.q_var, t.q_var_diag, t.alpha, t.sigma,
                 t.noise_level, t.u_min, t.u_max, self.propagation, self.transcription,
                 self.max_iter, self.tol, self.max_solve_time, self.codegen, self.threads,
-                self.nlp_scaling)
+                self.nlp_scaling, self.barrier_tol_factor)
 
 
 @dataclass
@@ -112,7 +113,8 @@ class ArmPlanningService:
                 problem = arm6.reaching_problem(arm, cfg.task, cfg.propagation)
                 kw = dict(transcription=cfg.transcription, max_solve_time=cfg.max_solve_time,
                           ipopt={"max_iter": int(cfg.max_iter), "tol": float(cfg.tol),
-                                 "nlp_scaling_method": cfg.nlp_scaling})
+                                 "nlp_scaling_method": cfg.nlp_scaling,
+                                 "barrier_tol_factor": float(cfg.barrier_tol_factor)})
                 try:
                     self._solver = Solver(problem, codegen=cfg.codegen, threads=cfg.threads, **kw)
                 except RuntimeError as exc:  # no compiler / compile failed: same NLP, interpreted

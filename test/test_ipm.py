@@ -14,7 +14,7 @@ UNSCALED = {"nlp_scaling_method": "none"}
 @pytest.fixture(scope="module")
 def arm():
     spec = load_task("arm_reaching.yaml", {"N": 24, "q_var": 1e4})
-    assert spec.solver["ipopt"] == UNSCALED  # the task file's setting, which lets the IPM stand in
+    assert spec.solver["ipopt"]["nlp_scaling_method"] == "none"  # which lets the IPM stand in
     solver = Solver(spec.problem, **spec.solver)
     return spec, solver, solver.solve()
 

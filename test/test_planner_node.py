@@ -110,7 +110,7 @@ def test_plan_messages_match_stamp_shapes_and_direct_solve(planner):
     np.testing.assert_allclose(cov, np.swapaxes(cov, 1, 2))
     # the same request solved directly on the engine
     pb = arm6.reaching_problem(ARM, arm6.ReachingTask(N=N, q_var=1e4))
-    direct = Solver(pb, ipopt={"nlp_scaling_method": "none"}).solve()  # the node's default
+    direct = Solver(pb, ipopt={"nlp_scaling_method": "none", "barrier_tol_factor": 100.0}).solve()  # the node's default
     np.testing.assert_allclose(U[:-1], direct.u, atol=2e-4)
     np.testing.assert_allclose(q, direct.mean[:, :2], atol=1e-5)
     np.testing.assert_allclose(cov, direct.cov, atol=1e-7)

@@ -70,6 +70,8 @@ PARAMETERS = {
                        "(OpenMP, passive waits; 1: strictly serial)", 1, 64),
     "solver.nlp_scaling": ("none", PT.PARAMETER_STRING, "Ipopt nlp_scaling_method: none (the arm NLP "
                            "is well scaled; tol then applies unscaled) or gradient-based", None, None),
+    "solver.barrier_tol_factor": (100.0, PT.PARAMETER_DOUBLE, "Ipopt barrier_tol_factor (a barrier "
+                                  "sub-problem is solved at this times mu; Ipopt's default 10)", 1.0, 1e6),
     "max_solve_time": (10.0, PT.PARAMETER_DOUBLE, "wall-time limit of one solve (s)", 0.001, 3600.0),
     "warm_start": (True, PT.PARAMETER_BOOL, "warm-start each plan from the previous one", None, None),
 }
@@ -124,6 +126,7 @@ class PlannerNode(Node):
                              max_solve_time=float(v["max_solve_time"]), warm_start=bool(v["warm_start"]),
                              codegen=bool(v["solver.codegen"]), threads=int(v["solver.threads"]),
                              nlp_scaling=str(v["solver.nlp_scaling"]),
+                             barrier_tol_factor=float(v["solver.barrier_tol_factor"]),
                              default_covariance=P)
 
     def _on_set_parameters(self, params) -> SetParametersResult:
