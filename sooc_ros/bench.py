@@ -267,7 +267,9 @@ def section_node(args) -> dict:
         end = time.time() + 60
         while pub.get_subscription_count() == 0 and time.time() < end:
             time.sleep(0.01)
-        for i in range(args.repeats + 1):
+        # 4x the repeats: a re-plan takes ~10 ms, and DDS delivery on a 2-core machine is noisy
+        # (medians of 5 ranged 3.7..5.4 ms between runs)
+        for i in range(4 * args.repeats + 1):
             stamp = (1000 + i, 0)
             msg = JointState(name=["shoulder", "elbow"], position=(q0 + np.deg2rad([0.5 * i, 0])).tolist(),
                              velocity=[0.0, 0.0])
