@@ -206,6 +206,12 @@ class RiccatiIPM:
         if self.nT == 0:
             return nneg == 0
         S = b["S"].reshape(self.nT, self.nT)
+        if nneg == 0:  # the usual case: S must be negative definite (a Cholesky test, ~5 us)
+            try:
+                np.linalg.cholesky(-0.5 * (S + S.T))
+                return True
+            except np.linalg.LinAlgError:
+                return False
         ev = np.linalg.eigvalsh(0.5 * (S + S.T))
         if np.min(np.abs(ev)) <= 1e-12 * max(1.0, np.max(np.abs(ev))):
             return False
