@@ -428,8 +428,15 @@ def run(args: argparse.Namespace) -> int:
             print(r.stdout[-2000:], r.stderr[-4000:], file=sys.stderr)
             raise RuntimeError(f"benchmark section {name} failed")
         results[name] = json.loads(r.stdout.strip().splitlines()[-1])
+        results[name]["date"] = datetime.datetime.now().isoformat(timespec="seconds")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    if args.sections and out.exists():  # a partial run updates its sections, keeps the others
+        try:
+            previous = json.loads(out.read_text())
+        except (OSError, ValueError):
+            previous = {}
+        results = {**previous, **results}
     out.write_text(json.dumps(results, indent=2))
     print(f"\nmachine: {results['machine']['cpu']} ({results['machine']['cores']} cores), {results['date']}")
     for name in names:
