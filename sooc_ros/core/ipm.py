@@ -28,6 +28,7 @@ import casadi as ca
 import numpy as np
 
 from .fastcall import bind
+from .newton import KKTPoint
 
 # Ipopt's defaults (Wachter & Biegler 2006, Section 3; Ipopt options of the same names)
 KAPPA_EPS, KAPPA_MU, THETA_MU, TAU_MIN = 10.0, 0.2, 1.5, 0.99
@@ -116,17 +117,11 @@ def helper_functions(lbx: np.ndarray, ubx: np.ndarray, lbg: np.ndarray, nZ: int,
 
 
 @dataclass
-class IPMResult:
-    """x (nw), multipliers as CasADi's nlpsol reports them (lam_x = z_U - z_L), iterations, the
-    final unscaled residuals, the final barrier parameter, status ('converged' or 'timeout') and
-    how many times the Hessian was regularised."""
+class IPMResult(KKTPoint):
+    """The interior-point result (lam_x = z_U - z_L, unscaled residuals), with the final
+    complementarity and barrier parameter, status ('converged' or 'timeout') and how many times
+    the Hessian was regularised."""
 
-    x: np.ndarray
-    lam_g: np.ndarray
-    lam_x: np.ndarray
-    iterations: int
-    primal_inf: float
-    dual_inf: float
     compl_inf: float
     mu: float
     status: str

@@ -203,9 +203,9 @@ def residual_function(st: StructuredNLP, ng: int) -> ca.Function:
 
 
 @dataclass
-class NewtonResult:
-    """A KKT point: x (nw), multipliers as CasADi's nlpsol reports them, steps taken, the final
-    residuals (max constraint violation, max |grad of the Lagrangian|), active-set corrections."""
+class KKTPoint:
+    """x (nw), multipliers as CasADi's nlpsol reports them (lam_x > 0 at an active upper bound),
+    iterations taken, the final residuals (max constraint violation, max |grad of the Lagrangian|)."""
 
     x: np.ndarray
     lam_g: np.ndarray
@@ -213,6 +213,12 @@ class NewtonResult:
     iterations: int
     primal_inf: float
     dual_inf: float
+
+
+@dataclass
+class NewtonResult(KKTPoint):
+    """A KKT point reached by Newton steps, with the number of active-set corrections."""
+
     active_set_changes: int
 
 
