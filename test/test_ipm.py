@@ -95,3 +95,33 @@ def test_ipm_time_limit_is_a_timeout():
     plan = Solver(spec.problem, **spec.solver, max_solve_time=1e-4).solve()
     assert plan.meta["method"] == "riccati_ipm"
     assert not plan.success and plan.status == "Maximum_WallTime_Exceeded"
+
+
+@pytest.mark.parametrize("N,q_var", [(12, 1e2), (24, 1e4), (40, 1e4)])
+def test_ipm_takes_ipopts_iterations_to_the_same_optimum(N, q_var):
+    """The same algorithm as Ipopt (only the linear algebra differs): the same number of
+    iterations give or take one, the same optimum (measured on N = 12..80, q_var = 1e2, 1e4)."""
+    spec = load_task("arm_reaching.yaml", {"N": N, "q_var": q_var})
+    plan = Solver(spec.problem, **spec.solver).solve()
+    ref = Solver(spec.problem, **spec.solver, ipm=False).solve()
+    assert plan.status == "IPM_Converged" and ref.status == "Solve_Succeeded"
+    assert abs(plan.iterations - ref.iterations) <= 1
+    assert abs(plan.cost - ref.cost) < 1e-7 * ref.cost
+
+
+def test_concurrent_solves_are_serialised(arm):
+    """The IPM and Newton keep their vectors in fixed buffers; two threads must not interleave."""
+    import threading
+
+    spec, solver, plan = arm
+    out = [None, None]
+
+    def run(i):
+        out[i] = solver.solve(m0=plan.mean[0] + np.deg2rad([1.0 + i, 0, 0, 0]))
+
+    ts = [threading.Thread(target=run, args=(i,)) for i in range(2)]
+    [t.start() for t in ts]
+    [t.join() for t in ts]
+    for i in range(2):
+        ref = solver.solve(m0=plan.mean[0] + np.deg2rad([1.0 + i, 0, 0, 0]))
+        assert out[i].success and np.array_equal(out[i].u, ref.u)

@@ -5,6 +5,7 @@ for new initial conditions (m0, P0) and parameter values, optionally warm-starte
 """
 from __future__ import annotations
 
+import threading
 import time
 from typing import Mapping, Optional
 
@@ -113,6 +114,7 @@ class Solver:
         self._build(opts, expand)
         self.build_time = time.perf_counter() - t0
         self._bounds_dm = None
+        self._lock = threading.Lock()
 
     # ---------------------------------------------------------------- building blocks
     def _running_fn(self) -> ca.Function:
@@ -435,8 +437,13 @@ class Solver:
 
     def solve(self, m0=None, P0=None, params: Optional[Mapping] = None,
               warm_start: Optional[Plan] = None) -> Plan:
-        """Solve for the given initial mean/covariance and parameters; returns a :class:`Plan`."""
+        """Solve for the given initial mean/covariance and parameters; returns a :class:`Plan`.
+        Calls from several threads are serialised (the IPM and Newton work in fixed buffers)."""
         pvec = self.parameter_vector(m0, P0, params)
+        with self._lock:
+            return self._solve(pvec, warm_start)
+
+    def _solve(self, pvec: np.ndarray, warm_start: Optional[Plan]) -> Plan:
         # numpy -> DM costs ~120 ns per element, a list half, a DM nothing: on a warm re-plan of
         # the arm the conversions of seven 1,000-vectors were 1 ms, a tenth of the solve
         if self._bounds_dm is None:
