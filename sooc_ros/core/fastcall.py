@@ -91,7 +91,7 @@ class CompiledFunction:
         def call() -> None:
             if f(arg, res, iw, w, 0) != 0:
                 raise RuntimeError(f"{name} failed")
-        call.buffers = keep
+        call.buffers, call.owner = keep, self  # the buffers and the library stay with the call
         return call
 
 

@@ -187,7 +187,9 @@ class RiccatiIPM:
         self._ls = B("step", ["J", "H0", "gls", "c0", "ones", "sigma0", "one_d"],
                      [None, "lam_new", None, None, None, None, None])
         self._accept = B("ipm_accept", ["x", "zL", "zU", "dzL", "dzU", "a_z_in", "mu"], ["zL2", "zU2"])
-        self.trace: Optional[list] = None  # per-iteration tuples when set to a list
+        # set to a list to record per iteration (it, mu, theta, phi, dual_inf, alpha, alpha_max,
+        # alpha_z, delta_w, f-type step, max |alpha dx|)
+        self.trace: Optional[list] = None
 
     def _inertia_ok(self) -> bool:
         """Whether the step's KKT matrix has Ipopt's wanted inertia (n positive, m negative

@@ -275,7 +275,7 @@ class NewtonReplanner:
         """Tolerances as Ipopt's: with its gradient-based scaling (default) the dual tolerance is
         tol_dual * max(1, max|grad f(x0)| / 100) (Ipopt scales f so its gradient is <= 100),
         without it (nlp_scaling_method none) tol_dual itself. p: the parameter vector."""
-        nZ, m, N = self.nZ, self.m, self.N
+        nZ = self.nZ
         b = self.buf
         x, lam, lamx, dx, grad = b["x"], b["lam"], b["lam_x"], b["dx"], b["grad"]
         x[:] = x0

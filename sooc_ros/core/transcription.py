@@ -69,6 +69,9 @@ class Solver:
     newton: (structured, no path constraints, equality terminal constraints) re-plan from a
     warm start by Newton's method on the KKT conditions with a Riccati recursion (core.newton),
     falling back to the warm Ipopt instance when it does not converge; 3-6 iterations instead of 7.
+    ipm: (structured, the same problems as newton, nlp_scaling_method none) solve cold starts by
+    Ipopt's interior-point algorithm with Riccati-recursion steps (core.ipm): Ipopt's iterates and
+    iteration counts at a third of the time; Ipopt solves where it gives up.
     threads: (structured) evaluate the per-interval Jacobian and Hessian on this many threads
     (OpenMP in the generated C, CasADi threads interpreted); on the 2-core arm benchmark 2 threads
     halve the Hessian time and cut a cold solve by ~15 %. 1 (default) leaves cores to other nodes.
@@ -322,7 +325,6 @@ class Solver:
             self._terms_fn = terms_fn.expand()
         self.term_names = list(self._running) + list(self._terminal)
 
-
     def _structured_maker(self, w, P_, z0, pu, tk, F1, common, terms_fn):
         """nlpsol factory whose Jacobian/Hessian come from per-interval derivatives (core.structured)."""
         from .structured import StructuredNLP
@@ -330,7 +332,6 @@ class Solver:
         mode = "serial" if self.threads == 1 else ("openmp" if self.codegen else "thread")
         st = StructuredNLP(self._stage_model(F1), w, P_, z0, pu, tk,
                            parallel=(mode, self.threads))
-        self._st = st
         if st.ng != self.lbg.size:
             raise RuntimeError(f"structured NLP has {st.ng} constraints, expected {self.lbg.size}")
         names = ("nlp", "grad_f", "jac_g", "hess_lag")
