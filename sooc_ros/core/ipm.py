@@ -5,18 +5,22 @@ of the 2,072-row KKT matrix by MUMPS and the bookkeeping around it) is ~2.4 ms p
 solve. The KKT matrix of a multiple-shooting NLP whose only inequalities are bounds on the
 controls is that of an LQ problem once the bound multipliers are eliminated: the barrier adds
 Sigma_k = z_L/(u - lb) + z_U/(ub - u) to the diagonal of each H_uu (Wachter & Biegler 2006,
-eq. 13), so the step is the Riccati recursion of core.newton (0.7 ms, compiled) with sigma as an
-input. The algorithm is Ipopt's: the barrier problem
+eq. 13), so the step is the Riccati recursion of core.newton (0.55 ms, compiled) with sigma as
+an input. The algorithm is Ipopt's: the barrier problem
 
     min f(x) - mu sum log(u - lb) - mu sum log(ub - u)   s.t.  c(x) = 0
 
 for a decreasing sequence mu_j (monotone Fiacco-McCormick: mu <- max(tol/10, min(0.2 mu,
 mu^1.5)) once the barrier error is below 10 mu), fraction-to-the-boundary step rules, the filter
-line search on (theta = ||c||_1, phi = barrier objective) with Ipopt's constants, and inertia
-correction by delta I when a stage's reduced H_uu is not positive definite (detected by the LDL'
-pivots of the recursion). Left out: the restoration phase and second-order corrections; where
-Ipopt would need them this returns None and the caller runs Ipopt itself.
-Only problems qualify whose inequalities are all control bounds (as for Newton re-planning).
+line search on (theta = ||c||_1, phi = barrier objective) with Ipopt's constants, least-squares
+initial multipliers, and inertia correction by delta_w I (Ipopt's schedule) when the KKT matrix
+has the wrong inertia, read off the recursion: its negative LDL' pivots against the positive
+eigenvalues of the terminal constraints' Schur complement. (Requiring every stage's reduced H_uu
+to be positive definite instead regularised 16 times where Ipopt needed 7 and cost 6 more
+iterations.) On the arm it takes Ipopt's iteration count within 1 to the same optimum (N = 12..80,
+q_var = 1e2, 1e4). Left out: the restoration phase and second-order corrections; where Ipopt
+would need them this returns None and the caller runs Ipopt itself. Only problems qualify whose
+inequalities are all control bounds (as for Newton re-planning).
 """
 from __future__ import annotations
 

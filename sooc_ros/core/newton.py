@@ -4,7 +4,8 @@ A re-plan after a small change of (m0, P0, target) starts next to the previous o
 interior-point method still needs ~7 iterations (its barrier is re-centred from mu = 1e-6). Newton's
 method on the KKT conditions with the previous plan's active set of control bounds converges
 quadratically instead: 4-5 steps on the arm's +-2 deg re-plans, one active-set correction
-included (14 ms against Ipopt's 34-60 ms). Each step is the equality-constrained LQ problem
+included (7.6 ms on 2 threads, 10.8 ms on 1, against Ipopt's 38-79 ms). Each step is the
+equality-constrained LQ problem
 
     min  sum_k 1/2 [dz;du]' H_k [dz;du] + g_k'[dz;du] + 1/2 dz_N' H_N dz_N + g_N' dz_N
     s.t. dz_0 = z0 - z_0,  dz_{k+1} = A_k dz_k + B_k du_k + f_k,  C dz_N + c = 0,
@@ -16,7 +17,9 @@ nu affinely (p_k = p0_k + Gamma_k nu), a forward pass, and a (nT x nT) solve for
 multipliers are the LQ costates. A step whose result violates a bound, or leaves a bound multiplier
 with the wrong sign, changes the active set (primal-dual active set) and is repeated; if that does
 not settle, the caller falls back to Ipopt. Only problems without path constraints whose terminal
-constraints are all equalities qualify (the arm reaching task does).
+constraints are all equalities qualify (the arm reaching task does). The same step, with a
+barrier Hessian added to H_uu, is the Newton step of the cold-start interior-point method
+(core.ipm).
 """
 from __future__ import annotations
 
@@ -67,7 +70,7 @@ def _stage_sx(st: StructuredNLP):
     """Backward and forward per-stage SX functions of the Riccati recursion. sig (m) is added to
     the diagonal of H_uu (an interior-point method's barrier Hessian) and delta to the whole
     diagonal of H (inertia correction); the backward pass also returns the smallest LDL' pivot of
-    its reduced H_uu."""
+    its reduced H_uu, the number of negative pivots and the smallest |pivot|."""
     nz, m, nT = st.nz, st.m, st.nT
     P, pv, G = ca.SX.sym("P", nz, nz), ca.SX.sym("p", nz), ca.SX.sym("G", nz, nT)
     J = ca.SX.sym("J", st.Jz_sparsity)           # dF/d(z, u)
@@ -75,7 +78,7 @@ def _stage_sx(st: StructuredNLP):
     g, f, d = ca.SX.sym("g", nz + m), ca.SX.sym("f", nz), ca.SX.sym("d", m)
     sig, delta = ca.SX.sym("sig", m), ca.SX.sym("delta")
     # structural zeros kept (the mean does not depend on P under taylor1: 40 of A's 196 entries,
-    # the Hessian's PP block), symmetric products formed once: 22.7k -> 17k operations per stage
+    # the Hessian's PP block), symmetric products formed once: 22.7k -> 19.4k operations per stage
     A, B = J[:, :nz], J[:, nz:]
     Hf = _full(H)
     Hzz, Hzu, Huu = Hf[:nz, :nz], Hf[:nz, nz:], ca.densify(Hf[nz:, nz:])
@@ -133,8 +136,9 @@ def step_function(st: StructuredNLP, ng: int) -> ca.Function:
     problem; the smallest LDL' pivot of the reduced H_uu over the stages (> 0: every stage's
     reduced Hessian is positive definite), the number of negative pivots, the smallest |pivot|
     and S (nT x nT), the terminal constraints' Schur complement (C dz_N / d nu): the KKT matrix
-    has the inertia of a strictly convex LQ problem restricted to the constraints when S has
-    exactly that many positive eigenvalues and no zero ones (Haynsworth inertia additivity)."""
+    has the inertia of an LQ problem that is strictly convex on its constraints exactly when S
+    has as many positive eigenvalues as there are negative pivots, and none zero (Haynsworth
+    inertia additivity; S is negative definite when every reduced H_uu is positive definite)."""
     nz, m, N, nT = st.nz, st.m, st.N, st.nT
     nZ, nw = nz * (N + 1), st.nw
     jac_in = ca.MX.sym("jac", st.jac_sparsity)
