@@ -16,8 +16,8 @@ line search on (theta = ||c||_1, phi = barrier objective) with Ipopt's constants
 initial multipliers, and inertia correction by delta_w I (Ipopt's schedule) when the KKT matrix
 has the wrong inertia, read off the recursion: its negative LDL' pivots against the positive
 eigenvalues of the terminal constraints' Schur complement. (Requiring every stage's reduced H_uu
-to be positive definite instead regularised 16 times where Ipopt needed 7 and cost 6 more
-iterations.) On the arm it takes Ipopt's iteration count within 1 to the same optimum (N = 12..80,
+to be positive definite instead, on N = 24: 16 regularisations instead of 7, 37 iterations
+against Ipopt's 31.) On the arm it takes Ipopt's iteration count within 1 to the same optimum (N = 12..80,
 q_var = 1e2, 1e4). Left out: the restoration phase and second-order corrections; where Ipopt
 would need them this returns None and the caller runs Ipopt itself. Only problems qualify whose
 inequalities are all control bounds (as for Newton re-planning).
