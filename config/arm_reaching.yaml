@@ -25,7 +25,7 @@ solver:
   # q_var = 1e2, 1e4, the same optima (the final tolerance is still tol)
   ipopt: {nlp_scaling_method: none, barrier_tol_factor: 100}
   # per-interval Jacobian/Hessian on 2 OpenMP threads (waits are passive: with the other core busy
-  # a solve is still no slower than on 1 thread; bench: cold 75 -> 54 ms, re-plan 11 -> 8 ms)
+  # a solve takes about the 1-thread time; bench: cold 61 -> 47 ms, re-plan 10 -> 8 ms)
   threads: 2
 montecarlo:
   samples: 100

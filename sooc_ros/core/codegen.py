@@ -20,7 +20,7 @@ import casadi as ca
 DEFAULT_FLAGS = ("-O1", "-fPIC", "-shared")
 # OpenMP threads of the compiled derivatives sleep between parallel regions instead of spinning:
 # spinning threads on a 2-core machine whose other core is busy made a solve 1.4x slower than
-# serial, passive ones are faster than serial in both cases (bench). Read by libgomp when the
+# serial, passive ones take about the serial time then and 0.78x of it on an idle machine. Read by libgomp when the
 # first compiled library is loaded; a user's own setting wins.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
