@@ -37,8 +37,9 @@ def descriptor(description: str, kind: int, lo=None, hi=None, read_only: bool = 
     return d
 
 
-def spin_node(make_node: Callable, argv: list) -> int:
+def spin_node(make_node: Callable, argv: list, poll: Optional[float] = None) -> int:
     """Init, spin until SIGINT/SIGTERM, then close and destroy the node and shut down cleanly.
+    poll (s): wake at least this often to check for shutdown (see the planner).
 
     rclpy's own signal handlers (SIGINT and SIGTERM) wake the executor from its wait; a Python
     handler would only run once the blocking wait returned, which for a node without timers is never.
@@ -52,7 +53,11 @@ def spin_node(make_node: Callable, argv: list) -> int:
     try:
         node = make_node()
         executor.add_node(node)
-        executor.spin()
+        if poll is None:
+            executor.spin()
+        else:
+            while rclpy.ok():
+                executor.spin_once(timeout_sec=poll)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
