@@ -164,7 +164,7 @@ class RiccatiIPM:
         b = self.buf = {k: z(n) for k, n in dict(
             x=nw, xt=nw, p=npar, f=1, g=ng, ft=1, gt=ng, J=fns["jac_g"].nnz_out(1), grad=nw,
             H=fns["hess_lag"].nnz_out(0), one=1, lam=ng, zL=nU, zU=nU, zL2=nU, zU2=nU, lam_x=nw,
-            c=ng, mu=1, gb=nw, sigma=nU, phi=1, ones=nU, delta=1, dx=nw, lam_new=ng, piv=1,
+            c=ng, mu=1, gb=nw, sigma=nU, phi=1, ones=nU, delta=1, dx=nw, lam_new=ng,
             tau=1, dzL=nU, dzU=nU, a_max=1, a_z=1, dphi=1, rel=1, theta_t=1, phi_t=1, smin=1,
             a_z_in=1, nneg=1, minabs=1, S=fns["step"].nnz_out(6), H0=fns["hess_lag"].nnz_out(0), c0=ng, sigma0=nU, one_d=1, gls=nw).items()}
         b["one_d"][0] = 1.0
@@ -181,7 +181,7 @@ class RiccatiIPM:
                          self._kkt_out + [b["c"], b["lam_x"]])
         self._rhs = B("ipm_rhs", ["x", "f", "grad", "zL", "zU", "mu"], ["gb", "sigma", "phi"])
         self._step = B("step", ["J", "H", "gb", "c", "ones", "sigma", "delta"],
-                       ["dx", "lam_new", None, "piv", "nneg", "minabs", "S"])
+                       ["dx", "lam_new", None, None, "nneg", "minabs", "S"])
         self.nT = fns["step"].size1_out(6)
         self._dirs = B("ipm_dirs", ["x", "dx", "zL", "zU", "mu", "tau", "grad"],
                        ["dzL", "dzU", "a_max", "a_z", "dphi", "rel"])
