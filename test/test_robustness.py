@@ -476,9 +476,10 @@ def test_shutdown_within_2s(tmp_path, exe, sig):
     reader = threading.Thread(target=lambda: out_lines.extend(proc.stdout), daemon=True)
     reader.start()
     end = time.time() + 180  # the planner's first NLP build may compile (~20 s, more on a busy machine)
-    ready = {"planner_node": "NLP built", "plant_simulator_node": "ready", "recorder_node": "sooc_recorder"}[exe]
+    ready = {"planner_node": "NLP built", "plant_simulator_node": "ready", "recorder_node": "writing "}[exe]
     while time.time() < end and not any(ready in ln for ln in out_lines):
         time.sleep(0.05)
+    assert any(ready in ln for ln in out_lines), f"{exe} never printed {ready!r}: {''.join(out_lines)}"
     t0 = time.time()
     proc.send_signal(sig)
     try:

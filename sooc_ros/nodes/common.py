@@ -37,27 +37,33 @@ def descriptor(description: str, kind: int, lo=None, hi=None, read_only: bool = 
     return d
 
 
-def spin_node(make_node: Callable, argv: list, poll: Optional[float] = None) -> int:
+def spin_node(make_node: Callable, argv: list, poll: float = 0.1) -> int:
     """Init, spin until SIGINT/SIGTERM, then close and destroy the node and shut down cleanly.
-    poll (s): wake at least this often to check for shutdown (see the planner).
+    poll (s): how often the main thread leaves the executor's wait to look for a signal.
 
-    rclpy's own signal handlers (SIGINT and SIGTERM) wake the executor from its wait; a Python
-    handler would only run once the blocking wait returned, which for a node without timers is never.
+    The signals are ours, not rclpy's: rclpy's handler shuts the context down and triggers a guard
+    condition from its own thread, and that wake-up is sometimes lost (a node under CPU load then
+    waited forever after SIGTERM: 3 of 80 runs, each stuck in rcl_wait with the context shut down).
+    A Python handler only runs in the main thread between bytecodes, so the executor waits at most
+    `poll` seconds at a time; shutdown is then a flag check, whatever the middleware does.
     """
+    import signal
+    import threading
+
     import rclpy
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
 
-    rclpy.init(args=argv)
+    stop = threading.Event()
+    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     node = None
     executor = SingleThreadedExecutor()  # nodes solve on their own worker threads
     try:
         node = make_node()
         executor.add_node(node)
-        if poll is None:
-            executor.spin()
-        else:
-            while rclpy.ok():
-                executor.spin_once(timeout_sec=poll)
+        while not stop.is_set() and rclpy.ok():
+            executor.spin_once(timeout_sec=poll)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
@@ -71,6 +77,8 @@ def spin_node(make_node: Callable, argv: list, poll: Optional[float] = None) -> 
                 pass
         executor.shutdown(timeout_sec=0.5)
         rclpy.try_shutdown()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     return 0
 
 

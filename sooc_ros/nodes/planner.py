@@ -220,11 +220,7 @@ class PlannerNode(Node):
 def main(argv=None) -> int:
     argv = parse_cli("planner_node", "SOOC planner: initial_state requests -> open-loop muscle "
                      "commands with predicted mean and covariance.", argv)
-    # poll: a shutdown whose wake-up the executor's wait missed (e.g. a SIGTERM before it first
-    # waited, while the worker thread held the GIL building the NLP) is still seen within 0.1 s;
-    # with a plain spin() the planner twice in four fresh-clone CI runs did not stop within 2 s of
-    # SIGTERM (never after SIGINT, which raises in the main thread)
-    return spin_node(PlannerNode, argv, poll=0.1)
+    return spin_node(PlannerNode, argv)
 
 
 if __name__ == "__main__":

@@ -91,6 +91,9 @@ class RecorderNode(Node):
         self._stop = threading.Event()
         self._taker = threading.Thread(target=self._take_loop, name="sooc_recorder_io", daemon=True)
         self._taker.start()
+        if self.failed is None:  # a start-up line: users (and the shutdown test) see it is up
+            self.get_logger().info(f"writing {self.writer.path}; recording {len(self._wanted)} topics "
+                                   "as their publishers appear")
 
     def _status(self, level: str, message: str) -> None:
         values = {"output": self.get_parameter("output").value,
