@@ -497,3 +497,35 @@ def test_shutdown_within_2s(tmp_path, exe, sig):
 
         with open(tmp_path / "sd.mcap", "rb") as f:
             assert make_reader(f).get_summary() is not None  # closed with its summary
+
+
+
+def test_planner_stops_mid_build():
+    """SIGTERM while the solver thread is still building the NLP (~1.3 s with the compile cache
+    warm), at offsets across the build: exit 0 within 2 s each time, no abort from C++ state torn
+    down under the build (before the fix 3 of 9 offsets aborted with "terminate called")."""
+    mid = 0
+    for k, offset in enumerate([0.0, 0.2, 0.4, 0.6, 0.8, 1.0]):
+        proc = start_executable("planner_node", ros_args=["-r", f"__ns:=/midbuild_{k}"])
+        out_lines = []
+        reader = threading.Thread(target=lambda: out_lines.extend(proc.stdout), daemon=True)
+        reader.start()
+        end = time.time() + 60
+        while time.time() < end and not any("sooc_planner ready" in ln for ln in out_lines):
+            time.sleep(0.005)
+        time.sleep(offset)
+        proc.send_signal(signal.SIGTERM)
+        mid += not any("NLP built" in ln for ln in out_lines)
+        t0 = time.time()
+        try:
+            proc.wait(timeout=2.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            pytest.fail(f"planner did not stop within 2 s of SIGTERM {offset} s into its build")
+        elapsed = time.time() - t0
+        reader.join(timeout=2)
+        out = "".join(out_lines)
+        assert proc.returncode == 0 and "Traceback" not in out and "terminate called" not in out, \
+            (offset, proc.returncode, out)
+        assert elapsed < 2.0, (offset, elapsed)
+    assert mid >= 3, f"only {mid} of the signals came before the build ended: the test needs them during it"

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from typing import Callable, Optional
 
@@ -42,8 +43,9 @@ def spin_node(make_node: Callable, argv: list, poll: float = 0.1) -> int:
     poll (s): how often the main thread leaves the executor's wait to look for a signal.
 
     The signals are ours, not rclpy's: rclpy's handler shuts the context down and triggers a guard
-    condition from its own thread, and that wake-up is sometimes lost (a node under CPU load then
-    waited forever after SIGTERM: 3 of 80 runs, each stuck in rcl_wait with the context shut down).
+    condition from its own thread, and that wake-up is sometimes lost (under CPU load the simulator
+    waited forever after SIGTERM in 3 of 140 runs: main thread in rcl_wait, rclpy's signal thread
+    already back at its semaphore).
     A Python handler only runs in the main thread between bytecodes, so the executor waits at most
     `poll` seconds at a time; shutdown is then a flag check, whatever the middleware does.
     """
@@ -64,13 +66,14 @@ def spin_node(make_node: Callable, argv: list, poll: float = 0.1) -> int:
         executor.add_node(node)
         while not stop.is_set() and rclpy.ok():
             executor.spin_once(timeout_sec=poll)
-    except (KeyboardInterrupt, ExternalShutdownException):
+    except ExternalShutdownException:  # the context was shut down by other code
         pass
     finally:
+        ended = True
         if node is not None:
             close = getattr(node, "close", None)
             if close:
-                close()
+                ended = close() is not False
             try:
                 node.destroy_node()
             except Exception:  # noqa: BLE001 - the context may already be shut down
@@ -79,6 +82,13 @@ def spin_node(make_node: Callable, argv: list, poll: float = 0.1) -> int:
         rclpy.try_shutdown()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+        if not ended:
+            # a worker still inside a build or a batch: interpreter teardown would destroy the C++
+            # state it uses under it (the planner aborted with "terminate called" when stopped
+            # mid-build); node, files and middleware are closed, so end here
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(0)
     return 0
 
 
@@ -145,7 +155,10 @@ class LatestWins:
                 job, self._pending = self._pending, None
             self._run(job)
 
-    def close(self) -> None:
+    def close(self, timeout: float = 0.5) -> bool:
+        """Stop taking jobs; give the one running up to timeout (s) to end. True if the worker ended."""
         with self._cv:
             self.running = False
             self._cv.notify_all()
+        self.thread.join(timeout)
+        return not self.thread.is_alive()

@@ -213,8 +213,9 @@ class PlannerNode(Node):
         arr.status = [st]
         self.pub_diag.publish(arr)
 
-    def close(self) -> None:
-        self._jobs.close()
+    def close(self) -> bool:
+        """False if the worker is still busy (see spin_node)."""
+        return self._jobs.close()
 
 
 def main(argv=None) -> int:

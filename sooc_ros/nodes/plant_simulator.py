@@ -218,8 +218,9 @@ class PlantSimulatorNode(Node):
                                               {"plan_stamp": C.stamp_str(stamp), **values},
                                               hardware_id="arm6"))
 
-    def close(self) -> None:
-        self._jobs.close()
+    def close(self) -> bool:
+        """False if the worker is still busy (see spin_node)."""
+        return self._jobs.close()
 
 
 def main(argv=None) -> int:
