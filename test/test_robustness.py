@@ -529,3 +529,46 @@ def test_planner_stops_mid_build():
             (offset, proc.returncode, out)
         assert elapsed < 2.0, (offset, elapsed)
     assert mid >= 3, f"only {mid} of the signals came before the build ended: the test needs them during it"
+
+
+def _compilers_of(cache: Path) -> list:
+    """Processes whose command line names the cache folder (gcc writing into it, its cc1 / as)."""
+    found = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if str(cache).encode() in (d / "cmdline").read_bytes():
+                    found.append(int(d.name))
+            except OSError:
+                pass
+    return found
+
+
+def test_planner_stopped_mid_compile_leaves_no_compiler_or_files(tmp_path, monkeypatch):
+    """SIGTERM during the first (cold-cache) compile: exit 0 within 2 s; no compiler runs on,
+    no partial library or generated source is left behind."""
+    cache, tmp = tmp_path / "cache", tmp_path / "tmp"
+    tmp.mkdir()
+    monkeypatch.setenv("SOOC_CACHE_DIR", str(cache))
+    monkeypatch.setenv("TMPDIR", str(tmp))
+    proc = start_executable("planner_node", ros_args=["-r", "__ns:=/midcompile"])
+    end = time.time() + 120
+    while time.time() < end and not _compilers_of(cache) and proc.poll() is None:
+        time.sleep(0.05)
+    assert _compilers_of(cache), "no compiler started"
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGTERM)
+    t0 = time.time()
+    try:
+        proc.wait(timeout=2.0)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        pytest.fail("planner did not stop within 2 s of SIGTERM during its compile")
+    elapsed = time.time() - t0
+    out = proc.stdout.read()
+    assert proc.returncode == 0 and "Traceback" not in out and "terminate called" not in out, out
+    assert elapsed < 2.0
+    time.sleep(0.2)
+    assert _compilers_of(cache) == [], "compilers outlived the planner"
+    assert [p.name for p in cache.glob("*.tmp")] == []
+    assert [p.name for p in tmp.iterdir()] == []  # the generated C sources are gone

@@ -1,4 +1,7 @@
 """Stage-wise derivatives (core.structured) against CasADi's own AD of the whole NLP, and codegen."""
+import os
+from pathlib import Path
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -100,3 +103,45 @@ def test_compile_errors_name_the_file(tmp_path, monkeypatch):
         compile_many([(good, "good"), (bad, "bad")])
     libs, now, _ = compile_many([(good, "good")])  # the good one was compiled and cached
     assert not now and libs[0].is_file()
+
+
+def _processes_naming(text: str) -> list:
+    found = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if text.encode() in (d / "cmdline").read_bytes():
+                    found.append(int(d.name))
+            except OSError:
+                pass
+    return found
+
+
+def test_ctrl_c_during_a_compile_stops_the_compiler(tmp_path):
+    """The compilers run in their own process group (so that a shutdown can stop cc1 and as with
+    them), which keeps a terminal's Ctrl-C from them: compile_many must stop them itself."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    slow = tmp_path / "slow.c"  # ~5 s at -O1
+    slow.write_text("double f(double x){\n" + "".join(f"  x = x*1.0001 + {i}.0/(x+{i % 7 + 1}.0);\n"
+                                                        for i in range(10000)) + "  return x;}\n")
+    cache, tmp = tmp_path / "cache", tmp_path / "tmp"
+    tmp.mkdir()
+    env = dict(os.environ, SOOC_CACHE_DIR=str(cache), TMPDIR=str(tmp))
+    proc = subprocess.Popen([sys.executable, "-c", "import sys; from sooc_ros.core.codegen import compile_c; "
+                             "compile_c(__import__('pathlib').Path(sys.argv[1]))", str(slow)],
+                            env=env, stderr=subprocess.PIPE, text=True)
+    end = time.time() + 60
+    while time.time() < end and not _processes_naming(str(cache)):
+        time.sleep(0.05)
+    assert _processes_naming(str(cache)), "no compiler started"
+    time.sleep(0.3)
+    proc.send_signal(signal.SIGINT)
+    err = proc.communicate(timeout=10)[1]
+    assert "KeyboardInterrupt" in err
+    time.sleep(0.2)
+    assert _processes_naming(str(cache)) == []
+    assert list(cache.glob("*")) == [] and list(tmp.iterdir()) == []

@@ -6,9 +6,11 @@ reuses the old one without compiling. Cache folder: $SOOC_CACHE_DIR, else ~/.cac
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import shutil
+import signal
 import subprocess
 import tempfile
 import time
@@ -23,6 +25,45 @@ DEFAULT_FLAGS = ("-O1", "-fPIC", "-shared")
 # serial, passive ones take about the serial time then and 0.78x of it on an idle machine. Read by libgomp when the
 # first compiled library is loaded; a user's own setting wins.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
+# compilers running and temporary source folders in use, for abort_compiles()
+_RUNNING: set = set()
+_TEMP_DIRS: set = set()
+_ABORTED = False
+
+
+def abort_compiles() -> int:
+    """Stop every compiler this process started and remove their partial outputs and sources.
+
+    For a process that is ending while a worker thread compiles: the compilers would otherwise run
+    on for tens of seconds as orphans and leave temporary files behind. Compiles requested after
+    this fail. Returns how many compilers were stopped."""
+    global _ABORTED
+    _ABORTED = True
+    n = sum(_stop(proc, tmp) for proc, tmp in list(_RUNNING))
+    for d in list(_TEMP_DIRS):
+        shutil.rmtree(d, ignore_errors=True)
+    return n
+
+
+def _stop(proc: subprocess.Popen, tmp: Path) -> bool:
+    """Kill a compiler's process group (gcc's own children, cc1 and as, too); drop its output."""
+    killed = False
+    if proc.poll() is None:
+        try:
+            os.killpg(proc.pid, signal.SIGTERM)  # gcc then deletes its own temporary files
+            killed = True
+            try:
+                proc.wait(0.5)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        proc.wait()
+    tmp.unlink(missing_ok=True)
+    _RUNNING.discard((proc, tmp))
+    return killed
 
 
 def cache_dir() -> Path:
@@ -51,6 +92,8 @@ def compile_many(sources: Sequence[tuple[Path, str]], flags=DEFAULT_FLAGS) -> tu
     todo = [(src, lib) for (src, _), lib in zip(sources, libs) if not lib.is_file()]
     if not todo:
         return libs, False, 0.0
+    if _ABORTED:
+        raise RuntimeError("compiling stopped: the process is shutting down")
     cc = compiler()
     if cc is None:
         raise RuntimeError("code generation needs a C compiler (gcc) on PATH or in $CC")
@@ -64,30 +107,43 @@ def compile_many(sources: Sequence[tuple[Path, str]], flags=DEFAULT_FLAGS) -> tu
     def finish(entry) -> None:
         src, lib, tmp, proc, log = entry
         proc.wait()
+        _RUNNING.discard((proc, tmp))
         log.seek(0)
         err = log.read().decode(errors="replace")
         log.close()
-        if proc.returncode != 0:
+        if _ABORTED:
+            errors.append(f"compiling {src.name} stopped: the process is shutting down")
+        elif proc.returncode != 0:
             tmp.unlink(missing_ok=True)
             errors.append(f"compiling {src.name} failed:\n{err[-2000:]}")
         else:
             os.replace(tmp, lib)  # atomic: concurrent processes never load a half-written library
 
-    for src, lib in todo:
-        while len(running) >= slots:
-            done = next((e for e in running if e[3].poll() is not None), None)
-            if done is None:
-                time.sleep(0.02)
-                continue
-            running.remove(done)
-            finish(done)
-        tmp = lib.with_suffix(f".{os.getpid()}.tmp")
-        log = tempfile.TemporaryFile()  # not a pipe: a chatty compiler must not block on it
-        running.append((src, lib, tmp, subprocess.Popen(
-            [cc, *flags, str(src), "-o", str(tmp), "-lm"], stdout=subprocess.DEVNULL,
-            stderr=log), log))
-    for entry in running:
-        finish(entry)
+    try:
+        for src, lib in todo:
+            while len(running) >= slots:
+                done = next((e for e in running if e[3].poll() is not None), None)
+                if done is None:
+                    time.sleep(0.02)
+                    continue
+                finish(done)
+                running.remove(done)
+            tmp = lib.with_suffix(f".{os.getpid()}.tmp")
+            log = tempfile.TemporaryFile()  # not a pipe: a chatty compiler must not block on it
+            # its own process group, so that _stop reaches cc1 and as; that also keeps a terminal's
+            # Ctrl-C from it, hence the except below
+            proc = subprocess.Popen([cc, *flags, str(src), "-o", str(tmp), "-lm"],
+                                    stdout=subprocess.DEVNULL, stderr=log, start_new_session=True)
+            _RUNNING.add((proc, tmp))
+            running.append((src, lib, tmp, proc, log))
+        while running:
+            finish(running[0])  # still listed while it waits: an interrupt there must stop it
+            running.pop(0)
+    except BaseException:  # KeyboardInterrupt included: no compiler outlives the call
+        for _, _, tmp, proc, log in running:
+            _stop(proc, tmp)
+            log.close()
+        raise
     if errors:
         raise RuntimeError("\n".join(errors))
     return libs, True, time.perf_counter() - t0
@@ -106,7 +162,7 @@ def compile_functions(functions: Sequence[ca.Function], tag: str, flags=DEFAULT_
     Returns (external functions in the same order, compiled now?, compile seconds); each
     external's library path is in :data:`LIBRARY_OF` under the external's id (for raw calls
     through core.fastcall)."""
-    with tempfile.TemporaryDirectory(prefix="sooc_cg_") as tmp:
+    with _source_dir() as tmp:
         cwd = os.getcwd()
         os.chdir(tmp)
         try:
@@ -122,13 +178,24 @@ def compile_functions(functions: Sequence[ca.Function], tag: str, flags=DEFAULT_
     return exts, now, dt
 
 
+@contextlib.contextmanager
+def _source_dir():
+    """A temporary folder for generated C files, known to abort_compiles while in use."""
+    with tempfile.TemporaryDirectory(prefix="sooc_cg_", ignore_cleanup_errors=True) as tmp:
+        _TEMP_DIRS.add(tmp)
+        try:
+            yield tmp
+        finally:
+            _TEMP_DIRS.discard(tmp)
+
+
 # id(external) -> (external, library path); the external is kept so that the id stays unique
 LIBRARY_OF: dict = {}
 
 
 def generate_and_compile(generate: Callable[[str], None], name: str, flags=DEFAULT_FLAGS) -> tuple[Path, bool, float]:
     """Run generate(c_file_name) in a temporary folder (CasADi writes into the working directory)."""
-    with tempfile.TemporaryDirectory(prefix="sooc_cg_") as tmp:
+    with _source_dir() as tmp:
         cwd = os.getcwd()
         os.chdir(tmp)
         try:

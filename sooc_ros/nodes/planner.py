@@ -19,6 +19,7 @@ from std_msgs.msg import Float64MultiArray
 from trajectory_msgs.msg import JointTrajectory
 
 from ..core import PROPAGATIONS
+from ..core.codegen import abort_compiles
 from ..core.transcription import TRANSCRIPTIONS
 from ..models.arm6 import NOISE_LEVELS, ReachingTask
 from ..planning import ArmPlanningService, PlannerConfig, PlanOutcome, PlanRequest
@@ -214,8 +215,11 @@ class PlannerNode(Node):
         self.pub_diag.publish(arr)
 
     def close(self) -> bool:
-        """False if the worker is still busy (see spin_node)."""
-        return self._jobs.close()
+        """False if the worker is still busy (see spin_node); a compile it runs is stopped."""
+        ended = self._jobs.close()
+        if not ended:
+            abort_compiles()
+        return ended
 
 
 def main(argv=None) -> int:
