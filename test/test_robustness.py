@@ -9,7 +9,6 @@ import math
 import os
 import random
 import signal
-import subprocess
 import threading
 import time
 from pathlib import Path
@@ -22,6 +21,7 @@ from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import PointStamped
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from procutil import Output, processes_naming, stop_within
 from rosutil import Client, recorder_fails_cleanly, start_executable, stop
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
@@ -465,6 +465,10 @@ def test_recorder_full_disk_is_clear_error(tmp_path):
     recorder_fails_cleanly(tmp_path, "/dev/full", "/fulldisk", "No space left")
 
 
+def _ended_cleanly(proc, out: str) -> bool:
+    return proc.returncode == 0 and "Traceback" not in out and "terminate called" not in out
+
+
 @pytest.mark.parametrize("exe", ["planner_node", "plant_simulator_node", "recorder_node"])
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_shutdown_within_2s(tmp_path, exe, sig):
@@ -472,32 +476,18 @@ def test_shutdown_within_2s(tmp_path, exe, sig):
     if exe == "planner_node":
         ros_args += ["-p", "task.N:=20"]
     proc = start_executable(exe, ros_args=ros_args + ["-r", f"__ns:=/sd_{exe}_{int(sig)}"])
-    out_lines = []
-    reader = threading.Thread(target=lambda: out_lines.extend(proc.stdout), daemon=True)
-    reader.start()
-    end = time.time() + 180  # the planner's first NLP build may compile (~20 s, more on a busy machine)
+    out = Output(proc)
     ready = {"planner_node": "NLP built", "plant_simulator_node": "ready", "recorder_node": "writing "}[exe]
-    while time.time() < end and not any(ready in ln for ln in out_lines):
-        time.sleep(0.05)
-    assert any(ready in ln for ln in out_lines), f"{exe} never printed {ready!r}: {''.join(out_lines)}"
-    t0 = time.time()
-    proc.send_signal(sig)
-    try:
-        proc.wait(timeout=2.0)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        pytest.fail(f"{exe} did not stop within 2 s of signal {sig}")
-    elapsed = time.time() - t0
-    reader.join(timeout=2)
-    out = "".join(out_lines)
-    assert proc.returncode == 0 and "Traceback" not in out and "terminate called" not in out, out
-    assert elapsed < 2.0
+    # the planner's first NLP build may compile (~20 s, more on a busy machine)
+    assert out.wait_for(ready, 180), f"{exe} never printed {ready!r}: {out.text()}"
+    elapsed = stop_within(proc, sig, 2.0)
+    assert elapsed is not None, f"{exe} did not stop within 2 s of signal {sig}"
+    assert _ended_cleanly(proc, out.text()), out.text()
     if exe == "recorder_node":
         from mcap.reader import make_reader
 
         with open(tmp_path / "sd.mcap", "rb") as f:
             assert make_reader(f).get_summary() is not None  # closed with its summary
-
 
 
 def test_planner_stops_mid_build():
@@ -507,41 +497,14 @@ def test_planner_stops_mid_build():
     mid = 0
     for k, offset in enumerate([0.0, 0.2, 0.4, 0.6, 0.8, 1.0]):
         proc = start_executable("planner_node", ros_args=["-r", f"__ns:=/midbuild_{k}"])
-        out_lines = []
-        reader = threading.Thread(target=lambda: out_lines.extend(proc.stdout), daemon=True)
-        reader.start()
-        end = time.time() + 60
-        while time.time() < end and not any("sooc_planner ready" in ln for ln in out_lines):
-            time.sleep(0.005)
+        out = Output(proc)
+        assert out.wait_for("sooc_planner ready", 60, poll=0.005), out.text()
         time.sleep(offset)
-        proc.send_signal(signal.SIGTERM)
-        mid += not any("NLP built" in ln for ln in out_lines)
-        t0 = time.time()
-        try:
-            proc.wait(timeout=2.0)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            pytest.fail(f"planner did not stop within 2 s of SIGTERM {offset} s into its build")
-        elapsed = time.time() - t0
-        reader.join(timeout=2)
-        out = "".join(out_lines)
-        assert proc.returncode == 0 and "Traceback" not in out and "terminate called" not in out, \
-            (offset, proc.returncode, out)
-        assert elapsed < 2.0, (offset, elapsed)
+        mid += not out.has("NLP built")
+        elapsed = stop_within(proc, signal.SIGTERM, 2.0)
+        assert elapsed is not None, f"planner did not stop within 2 s of SIGTERM {offset} s into its build"
+        assert _ended_cleanly(proc, out.text()), (offset, proc.returncode, out.text())
     assert mid >= 3, f"only {mid} of the signals came before the build ended: the test needs them during it"
-
-
-def _compilers_of(cache: Path) -> list:
-    """Processes whose command line names the cache folder (gcc writing into it, its cc1 / as)."""
-    found = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                if str(cache).encode() in (d / "cmdline").read_bytes():
-                    found.append(int(d.name))
-            except OSError:
-                pass
-    return found
 
 
 def test_planner_stopped_mid_compile_leaves_no_compiler_or_files(tmp_path, monkeypatch):
@@ -552,23 +515,16 @@ def test_planner_stopped_mid_compile_leaves_no_compiler_or_files(tmp_path, monke
     monkeypatch.setenv("SOOC_CACHE_DIR", str(cache))
     monkeypatch.setenv("TMPDIR", str(tmp))
     proc = start_executable("planner_node", ros_args=["-r", "__ns:=/midcompile"])
+    out = Output(proc)
     end = time.time() + 120
-    while time.time() < end and not _compilers_of(cache) and proc.poll() is None:
+    while time.time() < end and not processes_naming(str(cache)) and proc.poll() is None:
         time.sleep(0.05)
-    assert _compilers_of(cache), "no compiler started"
+    assert processes_naming(str(cache)), f"no compiler started: {out.text()}"
     time.sleep(0.5)
-    proc.send_signal(signal.SIGTERM)
-    t0 = time.time()
-    try:
-        proc.wait(timeout=2.0)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        pytest.fail("planner did not stop within 2 s of SIGTERM during its compile")
-    elapsed = time.time() - t0
-    out = proc.stdout.read()
-    assert proc.returncode == 0 and "Traceback" not in out and "terminate called" not in out, out
-    assert elapsed < 2.0
+    elapsed = stop_within(proc, signal.SIGTERM, 2.0)
+    assert elapsed is not None, "planner did not stop within 2 s of SIGTERM during its compile"
+    assert _ended_cleanly(proc, out.text()), out.text()
     time.sleep(0.2)
-    assert _compilers_of(cache) == [], "compilers outlived the planner"
+    assert processes_naming(str(cache)) == [], "compilers outlived the planner"
     assert [p.name for p in cache.glob("*.tmp")] == []
     assert [p.name for p in tmp.iterdir()] == []  # the generated C sources are gone

@@ -1,11 +1,11 @@
 """Stage-wise derivatives (core.structured) against CasADi's own AD of the whole NLP, and codegen."""
 import os
-from pathlib import Path
 
 import casadi as ca
 import numpy as np
 import pytest
 
+from procutil import processes_naming
 from sooc_ros.core import PathConstraint, Problem, Solver, StochasticSystem, TerminalConstraint
 from sooc_ros.models import stiffness1d
 
@@ -105,18 +105,6 @@ def test_compile_errors_name_the_file(tmp_path, monkeypatch):
     assert not now and libs[0].is_file()
 
 
-def _processes_naming(text: str) -> list:
-    found = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                if text.encode() in (d / "cmdline").read_bytes():
-                    found.append(int(d.name))
-            except OSError:
-                pass
-    return found
-
-
 def test_ctrl_c_during_a_compile_stops_the_compiler(tmp_path):
     """The compilers run in their own process group (so that a shutdown can stop cc1 and as with
     them), which keeps a terminal's Ctrl-C from them: compile_many must stop them itself."""
@@ -135,13 +123,13 @@ def test_ctrl_c_during_a_compile_stops_the_compiler(tmp_path):
                              "compile_c(__import__('pathlib').Path(sys.argv[1]))", str(slow)],
                             env=env, stderr=subprocess.PIPE, text=True)
     end = time.time() + 60
-    while time.time() < end and not _processes_naming(str(cache)):
+    while time.time() < end and not processes_naming(str(cache)):
         time.sleep(0.05)
-    assert _processes_naming(str(cache)), "no compiler started"
+    assert processes_naming(str(cache)), "no compiler started"
     time.sleep(0.3)
     proc.send_signal(signal.SIGINT)
     err = proc.communicate(timeout=10)[1]
     assert "KeyboardInterrupt" in err
     time.sleep(0.2)
-    assert _processes_naming(str(cache)) == []
+    assert processes_naming(str(cache)) == []
     assert list(cache.glob("*")) == [] and list(tmp.iterdir()) == []

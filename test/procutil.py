@@ -1,0 +1,55 @@
+"""Process helpers for tests (no ROS): who is running, stopping one within a time limit."""
+from __future__ import annotations
+
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+
+def processes_naming(text: str) -> list:
+    """PIDs of the processes whose command line contains text."""
+    found = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if text.encode() in (d / "cmdline").read_bytes():
+                    found.append(int(d.name))
+            except OSError:
+                pass
+    return found
+
+
+class Output:
+    """A process's output lines, collected on a thread as they come."""
+
+    def __init__(self, proc: subprocess.Popen) -> None:
+        self.lines: list = []
+        self._thread = threading.Thread(target=lambda: self.lines.extend(proc.stdout), daemon=True)
+        self._thread.start()
+
+    def has(self, text: str) -> bool:
+        return any(text in ln for ln in self.lines)
+
+    def wait_for(self, text: str, timeout: float, poll: float = 0.01) -> bool:
+        end = time.time() + timeout
+        while time.time() < end and not self.has(text):
+            time.sleep(poll)
+        return self.has(text)
+
+    def text(self) -> str:
+        self._thread.join(timeout=2)
+        return "".join(self.lines)
+
+
+def stop_within(proc: subprocess.Popen, sig: int, limit: float) -> float | None:
+    """Send sig; seconds until the process ended, or None (and killed) if it outlived limit."""
+    proc.send_signal(sig)
+    t0 = time.time()
+    try:
+        proc.wait(timeout=limit)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+        return None
+    return time.time() - t0
