@@ -111,11 +111,10 @@ def compile_many(sources: Sequence[tuple[Path, str]], flags=DEFAULT_FLAGS) -> tu
         log.seek(0)
         err = log.read().decode(errors="replace")
         log.close()
-        if _ABORTED:
-            errors.append(f"compiling {src.name} stopped: the process is shutting down")
-        elif proc.returncode != 0:
-            tmp.unlink(missing_ok=True)
-            errors.append(f"compiling {src.name} failed:\n{err[-2000:]}")
+        if _ABORTED or proc.returncode != 0:
+            tmp.unlink(missing_ok=True)  # also a library completed just as abort_compiles ran
+            errors.append(f"compiling {src.name} stopped: the process is shutting down" if _ABORTED
+                          else f"compiling {src.name} failed:\n{err[-2000:]}")
         else:
             os.replace(tmp, lib)  # atomic: concurrent processes never load a half-written library
 
