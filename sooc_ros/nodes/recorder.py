@@ -124,7 +124,8 @@ class RecorderNode(Node):
             type_name = types[topic][0]
             try:
                 msg_class = get_message(type_name)
-                self.writer.add_topic(topic, type_name, offered_qos_yaml([p.qos_profile for p in pubs]))
+                with self._lock:  # the taking thread writes into the same chunk under this lock
+                    self.writer.add_topic(topic, type_name, offered_qos_yaml([p.qos_profile for p in pubs]))
             except (ValueError, AttributeError, ImportError) as exc:
                 self.get_logger().warning(f"cannot record {topic} ({type_name}): {exc}")
                 self._subs[topic] = None

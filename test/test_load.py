@@ -1,0 +1,82 @@
+"""Issue 19: no silent corruption, loss or stall under load (concurrency tests over real DDS).
+
+Each test here failed before its fix; they run long enough to hit the races they guard against.
+"""
+import threading
+import time
+
+import yaml
+from builtin_interfaces.msg import Time
+from rosutil import Client, start_executable
+from sensor_msgs.msg import JointState
+
+from sooc_ros.nodes.planner import qos_latched, qos_reliable
+
+
+def _read_with_rosbags(bag):
+    """{topic: [deserialised messages]} read by rosbags (an independent reader: it refuses a file
+    with messages on undefined channels or records inside payloads)."""
+    from rosbags.highlevel import AnyReader
+
+    got = {}
+    with AnyReader([bag]) as reader:
+        for conn, _, raw in reader.messages(connections=reader.connections):
+            got.setdefault(conn.topic, []).append(reader.deserialize(raw, conn.msgtype))
+    return got
+
+
+def test_recorder_topic_churn_under_a_full_rate_writer(tmp_path):
+    """Topics appear while another is written at full rate: the file stays valid and complete.
+
+    Before the fix 2 of 2 runs gave a file rosbags refused (channel records written by the
+    discovery timer into the chunk the taking thread was writing)."""
+    ns, churn = "/churn", 300
+    bag = tmp_path / "churn.mcap"
+    topics = ["fast"] + [f"t{i}" for i in range(churn)]
+    params = tmp_path / "r.yaml"
+    params.write_text(yaml.safe_dump({"/**/sooc_recorder": {"ros__parameters": {
+        "output": str(bag), "topics": topics, "discovery_period": 0.01, "chunk_size": 1024}}}))
+    client = Client("churn_client")
+    fast = client.node.create_publisher(JointState, f"{ns}/fast", qos_reliable(1000))
+    proc = start_executable("recorder_node", params, ros_args=["-r", f"__ns:={ns}"])
+    sent = [0]
+    stop = threading.Event()
+
+    def writer():
+        m = JointState(name=["q"], position=[0.0])
+        while not stop.is_set():
+            m.position = [float(sent[0])]
+            m.header.stamp = Time(sec=1 + sent[0] // 1000, nanosec=sent[0] % 1000)
+            fast.publish(m)
+            sent[0] += 1
+            if sent[0] % 50 == 0:
+                time.sleep(0.005)  # ~5-8k msg/s: within what the recorder takes (bench: 25k/s)
+
+    try:
+        assert client.wait_for(lambda: fast.get_subscription_count() >= 1, 30)
+        th = threading.Thread(target=writer, daemon=True)
+        th.start()
+        pubs = []
+        for i in range(churn):  # each new topic appears while "fast" is written
+            p = client.node.create_publisher(JointState, f"{ns}/t{i}", qos_latched(1))
+            p.publish(JointState(name=[f"t{i}"], position=[float(i)]))
+            pubs.append(p)
+            time.sleep(0.01)
+            if i % 3 == 2:  # ... and some disappear again
+                client.node.destroy_publisher(pubs.pop(0))
+        stop.set()
+        th.join()
+        time.sleep(1.5)
+    finally:
+        stop.set()
+        proc.send_signal(2)
+        out = proc.communicate(timeout=15)[0]
+        client.close()
+    assert proc.returncode == 0 and "Traceback" not in out, out
+    got = _read_with_rosbags(bag)
+    positions = [m.position[0] for m in got[f"{ns}/fast"]]
+    assert positions == [float(i) for i in range(sent[0])], (len(positions), sent[0])
+    recorded = sorted(t for t in got if t.startswith(f"{ns}/t"))
+    assert len(recorded) == churn, f"churn topics recorded: {len(recorded)} of {churn}"
+    for i in range(churn):
+        assert [m.position[0] for m in got[f"{ns}/t{i}"]] == [float(i)]
