@@ -306,3 +306,21 @@ def test_trajectory_builder_reuses_points_and_equals_a_fresh_message():
     assert np.array_equal(p2, pos) and np.array_equal(v2, vel) and np.allclose(tt, t)
     other = b.build(["a", "b"], t[:31], pos[:31], (5, 6))  # new grid and no velocities: rebuilt
     assert other is not first and other == trajectory(["a", "b"], t[:31], pos[:31], (5, 6))
+
+
+def test_repair_refuses_an_output_that_is_the_input(tmp_path, bag_with_every_type):
+    """Same path, ./.. spellings, a symlink and a hard link (same device and inode) are refused
+    with exit 2 and the input is untouched (before: a hard link made the input 298 bytes, exit 0)."""
+    import os
+
+    src, _ = bag_with_every_type
+    before = src.read_bytes()
+    os.link(src, tmp_path / "hard.mcap")
+    (tmp_path / "soft.mcap").symlink_to(src)
+    sooc = str(Path(sys.prefix) / "bin" / "sooc")
+    for out in (src, tmp_path / "." / src.name, tmp_path / "hard.mcap", tmp_path / "soft.mcap"):
+        r = subprocess.run([sooc, "bag", "repair", str(src), str(out)], capture_output=True, text=True,
+                           timeout=60)
+        assert r.returncode == 2 and "is the input file itself" in r.stderr, (out, r.stdout, r.stderr)
+        assert "Traceback" not in r.stderr
+        assert src.read_bytes() == before

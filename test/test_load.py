@@ -80,3 +80,62 @@ def test_recorder_topic_churn_under_a_full_rate_writer(tmp_path):
     assert len(recorded) == churn, f"churn topics recorded: {len(recorded)} of {churn}"
     for i in range(churn):
         assert [m.position[0] for m in got[f"{ns}/t{i}"]] == [float(i)]
+
+
+def test_recorder_adapts_to_later_publishers_qos(tmp_path):
+    """A best-effort publisher after a reliable one and a volatile one after a transient-local one
+    are recorded (before: 0 of 50 each, nothing logged); each change is a WARN; nothing twice."""
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from procutil import Output
+
+    ns = "/qosns"
+    bag = tmp_path / "qos.mcap"
+    params = tmp_path / "r.yaml"
+    params.write_text(yaml.safe_dump({"/**/sooc_recorder": {"ros__parameters": {
+        "output": str(bag), "topics": ["a", "b"]}}}))
+    client = Client("qos_client")
+    proc = start_executable("recorder_node", params, ros_args=["-r", f"__ns:={ns}"])
+    out = Output(proc)
+
+    def profile(rel, dur):
+        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=rel, durability=dur)
+
+    R, BE = ReliabilityPolicy.RELIABLE, ReliabilityPolicy.BEST_EFFORT
+    TL, VO = DurabilityPolicy.TRANSIENT_LOCAL, DurabilityPolicy.VOLATILE
+    plan = {"a": [profile(R, VO), profile(BE, VO)], "b": [profile(R, TL), profile(R, VO)]}
+    try:
+        assert out.wait_for("writing", 30)
+        first = {t: client.node.create_publisher(JointState, f"{ns}/{t}", qs[0]) for t, qs in plan.items()}
+        assert client.wait_for(lambda: all(p.get_subscription_count() >= 1 for p in first.values()), 30)
+        for t, p in first.items():
+            for i in range(50):
+                p.publish(JointState(name=[t], position=[float(i)]))
+                time.sleep(0.002)
+        later = {t: client.node.create_publisher(JointState, f"{ns}/{t}", qs[1]) for t, qs in plan.items()}
+        assert client.wait_for(lambda: all(p.get_subscription_count() >= 1 for p in later.values()), 30)
+        assert out.wait_for(f"{ns}/a: recording from now on as best effort", 10), out.text()
+        assert out.wait_for(f"{ns}/b: recording from now on as volatile", 10), out.text()
+        time.sleep(0.5)
+        for t, p in later.items():
+            for i in range(50, 100):
+                p.publish(JointState(name=[t], position=[float(i)]))
+                time.sleep(0.002)
+        for t, p in first.items():  # the first publishers are still recorded, once
+            for i in range(100, 150):
+                p.publish(JointState(name=[t], position=[float(i)]))
+                time.sleep(0.002)
+        time.sleep(3.0)  # past the replaced subscriptions' retirement
+        for t, p in first.items():
+            for i in range(150, 160):
+                p.publish(JointState(name=[t], position=[float(i)]))
+                time.sleep(0.002)
+        time.sleep(1.0)
+    finally:
+        proc.send_signal(2)
+        proc.wait(timeout=15)
+        client.close()
+    assert proc.returncode == 0 and "Traceback" not in out.text()
+    got = _read_with_rosbags(bag)
+    for t in plan:
+        positions = [m.position[0] for m in got[f"{ns}/{t}"]]
+        assert positions == [float(i) for i in range(160)], (t, positions)

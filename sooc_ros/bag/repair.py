@@ -1,6 +1,7 @@
 """Rebuild an mcap whose end is missing (a recorder killed mid-write): keep every readable record."""
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 from mcap.exceptions import McapError
@@ -18,8 +19,9 @@ def repair(src: str | Path, dst: str | Path, chunk_size: int = 1024 * 1024) -> d
     src, dst = Path(src), Path(dst)
     if not src.is_file():
         raise ValueError(f"repair: input {str(src)!r} not found")
-    if src.resolve() == dst.resolve():
-        raise ValueError("repair: output must differ from input")
+    if src.resolve() == dst.resolve() or (dst.exists() and os.path.samefile(src, dst)):
+        # samefile: the same device and inode, so hard links to the input are refused too
+        raise ValueError(f"repair: output {str(dst)!r} is the input file itself")
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
     out = BagWriter(dst, chunk_size=chunk_size)

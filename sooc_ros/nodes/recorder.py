@@ -1,17 +1,24 @@
 """recorder_node (node name sooc_recorder): records topics into one rosbag2-compatible .mcap.
 
 Topics are subscribed as their publishers appear (type and QoS taken from the graph, as rosbag2
-does), with raw=True so the CDR bytes are stored untouched. The subscriptions live on an internal
-node `<name>_io` that no executor spins: one thread takes messages straight from them (the
-executor's per-callback overhead would cap the rate at a few thousand messages per second). Guarantee: every received message is
-written; after SIGKILL everything up to the last completed chunk is on disk (a chunk completes when
-it reaches chunk_size bytes or flush_interval seconds have passed), and `sooc bag repair` rebuilds
-the summary. SIGINT / SIGTERM close the file cleanly.
+does: reliable and transient local only if every publisher offers it). A publisher that appears
+later and that subscription cannot receive (best effort after reliable, volatile after transient
+local) makes the recorder re-subscribe with the weaker profile, with a WARN log and status; the
+channel's offered_qos_profiles metadata stays the one written when the topic was first seen.
+
+Messages are taken raw (the CDR bytes are stored untouched) from subscriptions on an internal node
+`<name>_io` that no executor spins: one thread takes them straight from the subscriptions (the
+executor's per-callback overhead would cap the rate at a few thousand messages per second).
+Guarantee: every received message is written once; after SIGKILL everything up to the last
+completed chunk is on disk (a chunk completes when it reaches chunk_size bytes or flush_interval
+seconds have passed), and `sooc bag repair` rebuilds the summary. SIGINT / SIGTERM close the file
+cleanly.
 """
 from __future__ import annotations
 
 import threading
 import time
+from collections import deque
 from typing import Optional
 
 from diagnostic_msgs.msg import DiagnosticStatus
@@ -62,6 +69,37 @@ def subscription_qos(publishers) -> QoSProfile:
     return QoSProfile(history=HistoryPolicy.KEEP_ALL, depth=1000,
                       reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL if durable else DurabilityPolicy.VOLATILE)
+
+
+RETIRE_AFTER = 2.0  # s a replaced subscription keeps taking (the new one matches meanwhile)
+
+
+class _Recording:
+    """One recorded topic: its subscriptions (more than one only while one is being replaced)
+    and the keys of the last messages written, so a message two of them deliver is written once."""
+
+    KEEP = 4096
+
+    def __init__(self, msg_class, stamped: bool, qos: QoSProfile) -> None:
+        self.msg_class, self.stamped, self.qos = msg_class, stamped, qos
+        self.subs: list = []
+        self.retire_at: Optional[float] = None
+        self._keys: set = set()
+        self._order: deque = deque()
+
+    def seen(self, info: dict, size: int) -> bool:
+        """True if this message was written already; otherwise remember it."""
+        seq = info.get("publication_sequence_number")
+        if seq is None:  # the middleware gives no sequence numbers: no duplicates to recognise
+            return False
+        key = (info.get("source_timestamp"), seq, size)
+        if key in self._keys:
+            return True
+        self._keys.add(key)
+        self._order.append(key)
+        if len(self._order) > self.KEEP:
+            self._keys.discard(self._order.popleft())
+        return False
 
 
 class RecorderNode(Node):
@@ -116,10 +154,14 @@ class RecorderNode(Node):
             return
         types = dict(self.get_topic_names_and_types())
         for topic in self._wanted:
-            if topic in self._subs or topic not in types:
+            if topic not in types or self._subs.get(topic, 0) is None:
                 continue
             pubs = self.get_publishers_info_by_topic(topic)
             if not pubs:
+                continue
+            rec = self._subs.get(topic)
+            if rec is not None:
+                self._adapt(topic, rec, pubs)
                 continue
             type_name = types[topic][0]
             try:
@@ -130,33 +172,77 @@ class RecorderNode(Node):
                 self.get_logger().warning(f"cannot record {topic} ({type_name}): {exc}")
                 self._subs[topic] = None
                 continue
-            sub = self._io.create_subscription(msg_class, topic, lambda _: None,
-                                               subscription_qos(pubs), raw=True)
+            qos = subscription_qos(pubs)
+            rec = _Recording(msg_class, has_header_first(type_name), qos)
+            rec.subs.append(self._io.create_subscription(msg_class, topic, lambda _: None, qos, raw=True))
             with self._lock:
-                self._subs[topic] = (sub, has_header_first(type_name))
+                self._subs[topic] = rec
             self.get_logger().info(f"recording {topic} [{type_name}]")
+
+    def _adapt(self, topic: str, rec: "_Recording", pubs) -> None:
+        """Re-subscribe with a more permissive profile when a publisher appears that the current
+        subscription cannot receive (best effort after reliable, volatile after transient local).
+        The old subscription is kept for RETIRE_AFTER s so nothing in flight is lost; messages both
+        deliver are written once (same source timestamp and sequence number)."""
+        now = time.monotonic()
+        need = subscription_qos(pubs)
+        weaker_r = rec.qos.reliability == ReliabilityPolicy.RELIABLE and need.reliability != ReliabilityPolicy.RELIABLE
+        weaker_d = (rec.qos.durability == DurabilityPolicy.TRANSIENT_LOCAL
+                    and need.durability != DurabilityPolicy.TRANSIENT_LOCAL)
+        if not (weaker_r or weaker_d):
+            return
+        qos = QoSProfile(history=HistoryPolicy.KEEP_ALL, depth=rec.qos.depth,
+                         reliability=ReliabilityPolicy.BEST_EFFORT if weaker_r else rec.qos.reliability,
+                         durability=DurabilityPolicy.VOLATILE if weaker_d else rec.qos.durability)
+        sub = self._io.create_subscription(rec.msg_class, topic, lambda _: None, qos, raw=True)
+        with self._lock:
+            rec.subs.append(sub)
+            rec.qos, rec.retire_at = qos, now + RETIRE_AFTER
+        what = []
+        if weaker_r:
+            what.append("best effort (a publisher offers only best effort; messages lost on the "
+                        "network are not resent)")
+        if weaker_d:
+            what.append("volatile (a publisher is volatile; later publishers' messages sent before "
+                        "the recorder saw them are not replayed)")
+        msg = f"{topic}: recording from now on as " + " and ".join(what)
+        self.get_logger().warning(msg)
+        self._status("WARN", msg)
+
+    def _drain_one(self, topic: str, rec: "_Recording", sub) -> int:
+        n = 0
+        while True:
+            with sub.handle:
+                got = sub.handle.take_message(sub.msg_type, True)
+            if got is None:
+                return n
+            data, info = got
+            n += 1
+            if self.writer is None or self.failed:
+                continue
+            if rec.seen(info, len(data)):
+                continue  # the same message through the subscription being replaced
+            with self._lock:
+                try:
+                    self.writer.write(topic, data, time.time_ns(),
+                                      cdr_header_stamp_ns(data) if rec.stamped else None)
+                except OSError as exc:  # e.g. ENOSPC: stop writing, keep the node up, say why
+                    self._fail(f"writing {self.writer.path} failed: {exc}")
 
     def _drain(self) -> int:
         """Take and write every message waiting in the subscriptions; returns how many."""
         n = 0
         with self._lock:
-            subs = [(t, s) for t, s in self._subs.items() if s is not None]
-        for topic, (sub, stamped) in subs:
-            while True:
-                with sub.handle:
-                    got = sub.handle.take_message(sub.msg_type, True)
-                if got is None:
-                    break
-                data = got[0]
-                n += 1
-                if self.writer is None or self.failed:
-                    continue
+            subs = [(t, r, s) for t, r in self._subs.items() if r is not None for s in r.subs]
+        for topic, rec, sub in subs:
+            n += self._drain_one(topic, rec, sub)
+        for topic, rec, _ in subs:  # replaced subscriptions end here, on the thread that takes
+            if rec.retire_at is not None and time.monotonic() >= rec.retire_at:
                 with self._lock:
-                    try:
-                        self.writer.write(topic, data, time.time_ns(),
-                                          cdr_header_stamp_ns(data) if stamped else None)
-                    except OSError as exc:  # e.g. ENOSPC: stop writing, keep the node up, say why
-                        self._fail(f"writing {self.writer.path} failed: {exc}")
+                    old, rec.subs, rec.retire_at = rec.subs[:-1], rec.subs[-1:], None
+                for sub in old:
+                    n += self._drain_one(topic, rec, sub)
+                    self._io.destroy_subscription(sub)
         return n
 
     def _take_loop(self) -> None:
@@ -179,7 +265,7 @@ class RecorderNode(Node):
 
     @property
     def subscribed_topics(self) -> list:
-        return [t for t, s in self._subs.items() if s is not None]
+        return [t for t, r in self._subs.items() if r is not None]
 
     def close(self) -> None:
         self._stop.set()
