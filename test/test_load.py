@@ -139,3 +139,34 @@ def test_recorder_adapts_to_later_publishers_qos(tmp_path):
     for t in plan:
         positions = [m.position[0] for m in got[f"{ns}/{t}"]]
         assert positions == [float(i) for i in range(160)], (t, positions)
+
+
+def test_replay_at_rate_1000_delivers_every_message(tmp_path):
+    """5,000 messages 1 ms apart replayed at --rate 1000 into a depth-10 subscriber: all arrive,
+    in order (before: 4,542-4,738 arrived and replay still said it published them, exit 0)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from sooc_ros.bag.qos import offered_qos_yaml
+    from sooc_ros.bag.writer import BagWriter
+
+    n, topic = 5000, "/fastreplay/initial_state"
+    bag = tmp_path / "dense.mcap"
+    w = BagWriter(bag)
+    w.add_topic(topic, "sensor_msgs/msg/JointState", offered_qos_yaml([qos_reliable(10)]))
+    for i in range(n):
+        w.write_message(topic, JointState(name=["q"], position=[float(i)]), 10**9 + i * 1_000_000)
+    w.close()
+    client = Client("fast_replay")
+    got = []
+    client.node.create_subscription(JointState, topic, lambda m: got.append(m.position[0]), qos_reliable(10))
+    try:
+        r = subprocess.run([str(Path(sys.prefix) / "bin" / "sooc"), "replay", str(bag), "--rate", "1000"],
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stdout + r.stderr
+        assert f"published {n} messages" in r.stdout
+        assert client.wait_for(lambda: len(got) >= n, 10)
+    finally:
+        client.close()
+    assert got == [float(i) for i in range(n)]

@@ -1,4 +1,9 @@
-"""`sooc replay`: publish a recorded .mcap on its topics with the recorded QoS and timing."""
+"""`sooc replay`: publish a recorded .mcap on its topics with the recorded QoS and timing.
+
+Pacing: at any --rate, a publisher sends at most its depth of messages before every reliable
+subscriber has acknowledged them, so a subscriber that keeps up within its history depth loses
+nothing (at --rate 1000 a depth-10 subscriber got 4,542-4,738 of 5,000 before); what is not
+acknowledged within 5 s is reported and the exit status is 1."""
 from __future__ import annotations
 
 import sys
@@ -49,6 +54,9 @@ class ReplayNode(Node):
 
         self.create_service(Trigger, "~/resume", self._on_resume)
         self.published = 0
+        self.undelivered = 0  # messages some reliable subscriber did not acknowledge in time
+        self.ack_timeout = 5.0
+        self._unacked: dict = {}
         self.done = threading.Event()
 
     def _on_resume(self, request, response):
@@ -80,10 +88,27 @@ class ReplayNode(Node):
                         time.sleep(wait)
                     pub.publish(message.data)
                     self.published += 1
+                    self._pace(pub)
             if not self.loop:
                 break
+        for pub in self.publishers_by_channel.values():
+            self._pace(pub, final=True)
         self.done.set()
         return self.published
+
+    def _pace(self, pub, final: bool = False) -> None:
+        """After `depth` messages on a publisher, wait until every reliable subscriber has them
+        (a keep-last writer overwrites what is not yet acknowledged, and a reader gets at most
+        its depth at once). What is not acknowledged within ack_timeout is counted undelivered."""
+        from rclpy.duration import Duration
+
+        n = self._unacked.get(pub, 0) + (0 if final else 1)
+        if n < pub.qos_profile.depth and not (final and n):
+            self._unacked[pub] = n
+            return
+        self._unacked[pub] = 0
+        if not pub.wait_for_all_acked(Duration(seconds=self.ack_timeout)):
+            self.undelivered += n
 
 
 def run(path: str, rate: float, topics, loop: bool, start_paused: bool) -> int:
@@ -104,6 +129,7 @@ def run(path: str, rate: float, topics, loop: bool, start_paused: bool) -> int:
     ex.add_node(node)
     spin = threading.Thread(target=ex.spin, daemon=True)
     spin.start()
+    status = 0
     try:
         if start_paused:
             print("paused: press Enter (or call the ~/resume service) to play", file=sys.stderr)
@@ -111,6 +137,10 @@ def run(path: str, rate: float, topics, loop: bool, start_paused: bool) -> int:
                 threading.Thread(target=lambda: (sys.stdin.readline(), node.resume()), daemon=True).start()
         n = node.play()
         print(f"published {n} messages from {path}")
+        if node.undelivered:
+            print(f"sooc replay: {node.undelivered} of {n} messages were not acknowledged by every "
+                  f"reliable subscriber within {node.ack_timeout:g} s", file=sys.stderr)
+            status = 1
         time.sleep(0.5)  # let the last messages leave before the publishers go away
     except KeyboardInterrupt:
         pass
@@ -119,4 +149,4 @@ def run(path: str, rate: float, topics, loop: bool, start_paused: bool) -> int:
         spin.join(timeout=2.0)  # a thread still waiting at shutdown aborts the process
         node.destroy_node()
         rclpy.try_shutdown()
-    return 0
+    return status
