@@ -12,9 +12,12 @@ import numpy as np
 
 from .core import Plan, monte_carlo
 from .core import validation as V
-from .core.montecarlo import MonteCarloResult
+from .core.montecarlo import EulerMaruyama, MonteCarloResult
 from .models import arm6
 from .models.tasks import load_arm
+
+
+FINE_LIMIT = 2 * 2**30  # bytes of every-step states a streamed batch may hold
 
 
 @dataclass
@@ -85,6 +88,7 @@ class PlantSimulator:
         self.arm = load_arm(config.model_parameters, sigma=config.sigma,
                             noise_level=config.noise_level)
         self.system = self.arm.system()
+        self.stepper = EulerMaruyama(self.system)  # its compiled kernels serve every batch
 
     def check_commands(self, pm: PlanMessageSet) -> tuple[np.ndarray, np.ndarray]:
         """(t (K,), U (K, 6) in the model's muscle order) or ValueError naming the problem."""
@@ -172,11 +176,24 @@ class PlantSimulator:
             raise ValueError("predicted_mean times differ from muscle_commands times")
         return mean, cov
 
-    def run(self, stamp: tuple, plan: Plan, fine: bool = False, progress=None) -> BatchResult:
+    def check_stream_size(self, plan: Plan) -> None:
+        """ValueError if the every-step stream of this plan would not fit in memory (FINE_LIMIT)."""
+        steps = sum(max(1, int(np.ceil(h / self.config.dt - 1e-9))) for h in np.diff(plan.t))
+        size = self.config.trials * (steps + 1) * self.system.n * 8
+        if size > FINE_LIMIT:
+            raise ValueError(f"publish_stream: {self.config.trials} trials x {steps} steps (dt = "
+                             f"{self.config.dt:g} s) would hold {size / 2**30:.1f} GiB of states, "
+                             f"more than {FINE_LIMIT / 2**30:.0f} GiB; raise dt or lower trials")
+
+    def run(self, stamp: tuple, plan: Plan, fine: bool = False, progress=None,
+            cancelled=None) -> BatchResult:
+        """One batch; ``cancelled()`` is asked as it goes (core.montecarlo.Cancelled is raised)."""
         cfg = self.config
         seed = None if cfg.seed < 0 else int(cfg.seed)
+        if fine:
+            self.check_stream_size(plan)
         mc = monte_carlo(self.system, plan, samples=cfg.trials, dt=cfg.dt, seed=seed,
-                         fine=fine, progress=progress)
+                         fine=fine, progress=progress, stepper=self.stepper, cancelled=cancelled)
         return BatchResult(stamp, plan, mc, self.summarize(plan, mc, seed))
 
     def summarize(self, plan: Plan, mc: MonteCarloResult, seed) -> dict:

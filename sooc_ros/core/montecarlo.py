@@ -35,88 +35,137 @@ class MonteCarloResult:
     fine_paths: Optional[np.ndarray] = None
 
 
-class EulerMaruyama:
-    """Vectorised Euler-Maruyama over S samples, built once per system and sample count.
+class Cancelled(Exception):
+    """Raised by simulate / monte_carlo when their ``cancelled()`` callable returns True."""
 
-    One call integrates a whole plan interval (``steps`` steps of size d with u held):
-    x_{j+1} = x_j + f(x_j, u, t_j) d + G(x_j, u, t_j) sqrt(d) xi_j. The step function comes from the
-    system's own CasADi expressions, mapped over samples and compiled to C when a compiler is there
-    (called through ctypes on numpy memory), else evaluated by CasADi's virtual machine.
+
+class EulerMaruyama:
+    """Vectorised Euler-Maruyama, compiled once per system whatever the step count or samples.
+
+    x_{j+1} = x_j + f(x_j, u, t_j) d + G(x_j, u, t_j) sqrt(d) xi_j, u held. The kernels are the
+    system's own CasADi expressions for STEP_BLOCKS consecutive steps (8, and 1 for the rest),
+    mapped over SAMPLE_BLOCKS samples (256, and 16 for the rest, padded); an interval of any
+    length is a loop of kernel calls, so the compiled code does not grow with h / dt (before, one
+    interval was unrolled: 1,000 steps took a 27.9 s compile and 1.25 GB of compiler memory).
+    Kernels are compiled to C when a compiler is there (cached on disk, called through ctypes on
+    numpy memory), else evaluated by CasADi's virtual machine.
     """
 
-    def __init__(self, system: StochasticSystem, samples: int, compiled: Optional[bool] = None) -> None:
+    STEP_BLOCKS = (8, 1)
+    SAMPLE_BLOCKS = (256, 16)
+
+    def __init__(self, system: StochasticSystem, compiled: Optional[bool] = None) -> None:
         self.system = system
-        self.samples = int(samples)
         if compiled is None:
             from .codegen import compiler
 
             compiled = compiler() is not None and os.environ.get("SOOC_NO_CODEGEN", "") == ""
         self.compiled = compiled
-        self._fns: dict = {}
+        self._kernels: dict = {}
 
-    def _function(self, steps: int):
-        if steps in self._fns:
-            return self._fns[steps]
+    def prepare(self) -> None:
+        """Build (compile, or load from the cache) every kernel now: no later batch compiles."""
+        for K in self.STEP_BLOCKS:
+            for B in self.SAMPLE_BLOCKS:
+                self._kernel(K, B)
+
+    def _kernel(self, K: int, B: int):
+        """(call, buffers) of K steps on B samples; buffers: x, u, t0, d, xi in and x_end, x_all out."""
+        if (K, B) in self._kernels:
+            return self._kernels[(K, B)]
         sysm = self.system
-        x0 = ca.SX.sym("x", sysm.n)
-        u = ca.SX.sym("u", sysm.m)
-        t0 = ca.SX.sym("t0")
-        d = ca.SX.sym("d")
-        xi = ca.SX.sym("xi", sysm.k * steps)
+        x0, u = ca.SX.sym("x", sysm.n), ca.SX.sym("u", sysm.m)
+        t0, d = ca.SX.sym("t0"), ca.SX.sym("d")
+        xi = ca.SX.sym("xi", sysm.k * K)
         x, xs = x0, []
-        for j in range(steps):
+        for j in range(K):
             t = t0 + j * d
             x = x + sysm.f(x, u, t) * d + sysm.G(x, u, t) @ xi[j * sysm.k:(j + 1) * sysm.k] * ca.sqrt(d)
             xs.append(x)
-        one = ca.Function(f"em_{sysm.name}_{steps}", [x0, u, t0, d, xi], [x, ca.vertcat(*xs)])
-        mapped = one.map(f"em_{sysm.name}_{steps}_x{self.samples}", "serial", self.samples, [1, 2, 3], [])
-        fn = None
+        one = ca.Function(f"em_{sysm.name}_k{K}", [x0, u, t0, d, xi], [x, ca.vertcat(*xs)])
+        mapped = one.map(f"em_{sysm.name}_k{K}_b{B}", "serial", B, [1, 2, 3], [])
+        n, k = sysm.n, sysm.k
+        buf = {"x": np.zeros((B, n)), "u": np.zeros(sysm.m), "t0": np.zeros(1), "d": np.zeros(1),
+               "xi": np.zeros((B, K, k)), "end": np.zeros((B, n)), "all": np.zeros((B, K, n))}
+        ins, outs = [buf[a] for a in ("x", "u", "t0", "d", "xi")], [buf["end"], buf["all"]]
+        call = None
         if self.compiled:
             try:
                 from .fastcall import CompiledFunction
 
-                fn = CompiledFunction(mapped)
+                call = CompiledFunction(mapped).bind(ins, outs)
             except (RuntimeError, OSError) as exc:  # no working compiler: the VM still works
                 import warnings
 
                 warnings.warn(f"Monte Carlo without compiled code: {exc}")
-        self._fns[steps] = (fn, mapped)
-        return self._fns[steps]
+        if call is None:
+            def call() -> None:  # C-order (B, n) memory is the column-major (n, B) CasADi reads
+                end, allx = mapped(buf["x"].T, buf["u"], buf["t0"][0], buf["d"][0],
+                                   buf["xi"].reshape(B, -1).T)
+                buf["end"][:] = np.asarray(end).T
+                buf["all"][:] = np.asarray(allx).T.reshape(B, K, n)
+        self._kernels[(K, B)] = (call, buf)
+        return self._kernels[(K, B)]
 
     def interval(self, X: np.ndarray, u: np.ndarray, t0: float, d: float, Xi: np.ndarray,
-                 fine: bool = False):
-        """X (S, n) at t0 -> (X at t0 + steps*d (S, n), states after each step (S, steps, n) or None).
-
-        Xi (S, steps, k): standard normals."""
+                 fine: bool = False, cancelled: Optional[Callable[[], bool]] = None):
+        """X (S, n) at t0 -> (X after Xi.shape[1] steps of size d (S, n), states after each step
+        (S, steps, n) or None). Xi (S, steps, k): standard normals. ``cancelled()`` is asked
+        before each block of samples (Cancelled is raised)."""
         S, steps = Xi.shape[0], Xi.shape[1]
-        fn, mapped = self._function(steps)
         n = self.system.n
-        if fn is not None:
-            # C-order (S, n) memory is the column-major (n, S) the mapped function reads
-            out = np.empty((S, n))
-            out_all = np.empty((S, steps, n))
-            fn([np.ascontiguousarray(X, dtype=float), np.ascontiguousarray(u, dtype=float),
-                np.array([t0], float), np.array([d], float), np.ascontiguousarray(Xi, dtype=float)],
-               [out, out_all])
-            return out, out_all
-        end, allx = mapped(X.T, u, t0, d, Xi.reshape(S, -1).T)
-        return np.asarray(end).T, (np.asarray(allx).T.reshape(S, steps, n) if fine else None)
+        if not self._kernels:
+            self.prepare()  # all at once: a later batch of another size or step count compiles nothing
+        out = np.empty((S, n))
+        out_all = np.empty((S, steps, n)) if fine else None
+        s = 0
+        while s < S:
+            if cancelled is not None and cancelled():
+                raise Cancelled("simulation cancelled")
+            B = next((b for b in self.SAMPLE_BLOCKS if S - s >= b), self.SAMPLE_BLOCKS[-1])
+            b = min(B, S - s)
+            x = np.empty((B, n))
+            x[:b] = X[s:s + b]
+            x[b:] = X[s]  # padding: finite values, results dropped
+            j = 0
+            while j < steps:
+                K = next(kk for kk in self.STEP_BLOCKS if steps - j >= kk)
+                call, buf = self._kernel(K, B)
+                buf["x"][:] = x
+                buf["u"][:] = u
+                buf["t0"][0], buf["d"][0] = t0 + j * d, d
+                buf["xi"][:b] = Xi[s:s + b, j:j + K]
+                buf["xi"][b:] = 0.0
+                call()
+                x[:] = buf["end"]
+                if fine:
+                    out_all[s:s + b, j:j + K] = buf["all"][:b]
+                j += K
+            out[s:s + b] = x[:b]
+            s += b
+        return out, out_all
+
+
+NOISE_CHUNK = 1024  # steps of noise drawn at once: memory stays bounded for any h / dt
 
 
 def simulate(system: StochasticSystem, t_grid: np.ndarray, u: np.ndarray, x0: np.ndarray,
              dt: float = 1e-3, rng: Optional[np.random.Generator] = None,
              progress: Optional[Callable[[int, int], None]] = None,
-             stepper: Optional[EulerMaruyama] = None, fine: bool = False):
+             stepper: Optional[EulerMaruyama] = None, fine: bool = False,
+             cancelled: Optional[Callable[[], bool]] = None):
     """Integrate S samples from x0 (S, n) with piecewise-constant u (N, m) held on each interval.
 
     Each interval [t_k, t_k+1) is split into ceil(h/dt) equal EM steps, so dt is an upper bound
-    and the grid nodes are hit exactly. Returns states on t_grid, shape (S, N+1, n); with
-    ``fine`` also (t_fine (K,), states at every EM step (S, K, n)).
+    and the grid nodes are hit exactly; the noise of an interval is drawn NOISE_CHUNK steps at a
+    time (S, chunk, k). Returns states on t_grid, shape (S, N+1, n); with ``fine`` also (t_fine
+    (K,), states at every EM step (S, K, n)). ``cancelled()`` is asked before every block of
+    samples of every chunk; when it returns True, Cancelled is raised.
     """
     rng = rng if rng is not None else np.random.default_rng()
     S, n = x0.shape
     N = u.shape[0]
-    stepper = stepper if stepper is not None and stepper.samples == S else EulerMaruyama(system, S)
+    stepper = stepper if stepper is not None and stepper.system is system else EulerMaruyama(system)
     X = np.array(x0, dtype=float)
     out = np.empty((S, N + 1, n))
     out[:, 0] = x0
@@ -125,11 +174,14 @@ def simulate(system: StochasticSystem, t_grid: np.ndarray, u: np.ndarray, x0: np
         h = t_grid[kk + 1] - t_grid[kk]
         steps = max(1, int(np.ceil(h / dt - 1e-9)))
         d = h / steps
-        Xi = rng.standard_normal((S, steps, system.k))
-        X, X_all = stepper.interval(X, u[kk], float(t_grid[kk]), d, Xi, fine)
+        for j0 in range(0, steps, NOISE_CHUNK):
+            c = min(NOISE_CHUNK, steps - j0)
+            Xi = rng.standard_normal((S, c, system.k))
+            X, X_all = stepper.interval(X, u[kk], float(t_grid[kk]) + j0 * d, d, Xi, fine, cancelled)
+            if fine:
+                fine_x.append(X_all)
         if fine:
             fine_t.append(t_grid[kk] + d * np.arange(1, steps + 1))
-            fine_x.append(X_all)
         out[:, kk + 1] = X
         if progress is not None:
             progress(kk + 1, N)
@@ -162,10 +214,13 @@ def compare(plan_mean: np.ndarray, plan_cov: np.ndarray, mean: np.ndarray, cov: 
 def monte_carlo(system: StochasticSystem, plan: Plan, samples: int = 1000, dt: float = 1e-3,
                 seed: Optional[int] = None, x0: Optional[np.ndarray] = None,
                 progress: Optional[Callable[[int, int], None]] = None,
-                fine: bool = False) -> MonteCarloResult:
+                fine: bool = False, stepper: Optional[EulerMaruyama] = None,
+                cancelled: Optional[Callable[[], bool]] = None) -> MonteCarloResult:
     """Run the SDE under plan.u from x0 ~ N(plan.mean[0], plan.cov[0]) (or the given x0 (S, n)).
 
-    ``fine`` keeps the states at every Euler-Maruyama step too (fine_t, fine_paths)."""
+    ``fine`` keeps the states at every Euler-Maruyama step too (fine_t, fine_paths); a
+    ``stepper`` built for the system is reused (its compiled kernels); see simulate for
+    ``cancelled``."""
     if samples < 2:
         raise ValueError(f"samples must be >= 2, got {samples}")
     if not (dt > 0 and np.isfinite(dt)):
@@ -174,10 +229,11 @@ def monte_carlo(system: StochasticSystem, plan: Plan, samples: int = 1000, dt: f
     if x0 is None:
         x0 = draw_initial_states(plan.mean[0], plan.cov[0], samples, rng)
     fine_t = fine_paths = None
+    kw = dict(stepper=stepper, cancelled=cancelled)
     if fine:
-        paths, fine_t, fine_paths = simulate(system, plan.t, plan.u, x0, dt, rng, progress, fine=True)
+        paths, fine_t, fine_paths = simulate(system, plan.t, plan.u, x0, dt, rng, progress, fine=True, **kw)
     else:
-        paths = simulate(system, plan.t, plan.u, x0, dt, rng, progress)
+        paths = simulate(system, plan.t, plan.u, x0, dt, rng, progress, **kw)
     mean, cov = sample_statistics(paths)
     me, rel, final = compare(plan.mean, plan.cov, mean, cov)
     return MonteCarloResult(t=plan.t, paths=paths, mean=mean, cov=cov, mean_error=me,

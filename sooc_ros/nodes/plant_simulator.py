@@ -19,6 +19,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from trajectory_msgs.msg import JointTrajectory
 
+from ..core.codegen import abort_compiles
+from ..core.montecarlo import Cancelled
 from ..models.arm6 import NOISE_LEVELS
 from ..simulation import PlanMessageSet, PlantSimulator, SimulatorConfig
 from . import conversions as C
@@ -166,8 +168,12 @@ class PlantSimulatorNode(Node):
         stamp, plan, sim = job
         try:
             stream = bool(self.get_parameter("publish_stream").value)
-            result = sim.run(stamp, plan, fine=stream)
+            result = sim.run(stamp, plan, fine=stream, cancelled=lambda: not self._jobs.running)
             self._publish_batch(result, sim, stream)
+        except Cancelled:  # the node is stopping
+            pass
+        except ValueError as exc:  # e.g. a stream too large for memory
+            self._error(stamp, str(exc))
         except Exception as exc:  # noqa: BLE001 - a failed batch is reported, node stays up
             self._error(stamp, f"simulation failed: {exc}")
 
@@ -219,8 +225,11 @@ class PlantSimulatorNode(Node):
                                               hardware_id="arm6"))
 
     def close(self) -> bool:
-        """False if the worker is still busy (see spin_node)."""
-        return self._jobs.close()
+        """False if the worker is still busy (see spin_node); a compile it runs is stopped."""
+        ended = self._jobs.close()
+        if not ended:
+            abort_compiles()
+        return ended
 
 
 def main(argv=None) -> int:

@@ -1,0 +1,103 @@
+"""ROS-free simulation service (issue 19): compiled code independent of T, N, dt and trials."""
+import time
+
+import numpy as np
+import pytest
+
+from sooc_ros.core import Plan
+from sooc_ros.core.montecarlo import Cancelled, EulerMaruyama, monte_carlo, simulate
+from sooc_ros.simulation import PlantSimulator, SimulatorConfig
+
+
+def constant_plan(T: float, N: int, u: float = 0.2) -> Plan:
+    m0 = np.array([0.0625, 2.5347, 0.0, 0.0])
+    return Plan(t=np.linspace(0.0, T, N + 1), u=np.full((N, 6), u), mean=np.tile(m0, (N + 1, 1)),
+                cov=np.zeros((N + 1, 4, 4)), cost=float("nan"), cost_terms={}, success=True,
+                status="test", iterations=0, solve_time=0.0)
+
+
+def test_any_T_N_dt_and_trials_run_without_a_compile(tmp_path, monkeypatch):
+    """After one batch has compiled the kernels, T = 10 with N = 4 (2,500 steps an interval),
+    dt = 1e-6 and other trial counts start at once and compile nothing (before: the interval was
+    unrolled in C, T = 10 / N = 4 gave no summary after 80 s and cc1 grew to 4.8 GB)."""
+    monkeypatch.setenv("SOOC_CACHE_DIR", str(tmp_path / "cache"))
+    sim = PlantSimulator(SimulatorConfig(trials=20))
+    sim.run((1, 0), constant_plan(0.6, 60))
+    cached = sorted(p.name for p in (tmp_path / "cache").iterdir())
+    assert cached, "the first batch compiles its kernels into the cache"
+    for T, N, dt, trials in [(10.0, 4, 1e-3, 20), (0.6, 60, 1e-6, 3), (0.6, 60, 2e-4, 300), (1.0, 7, 0.1, 2)]:
+        sim = PlantSimulator(SimulatorConfig(trials=trials, dt=dt))
+        started = []
+        t0 = time.perf_counter()
+
+        def progress(k, n):
+            started.append(time.perf_counter() - t0)
+            if k == 1 and N > 10:
+                raise Cancelled  # the first interval shows it simulates; the rest is the same loop
+
+        try:
+            sim.run((2, 0), constant_plan(T, N), progress=progress)
+        except Cancelled:
+            pass
+        assert started and started[0] < 5.0, (T, N, dt, started)
+        assert sorted(p.name for p in (tmp_path / "cache").iterdir()) == cached, (T, N, dt, trials)
+
+
+def test_block_loop_equals_one_step_at_a_time():
+    """The blocked kernels (8 and 1 steps; 256 and 16 samples, padded) give the same paths as
+    plain Euler-Maruyama written out in numpy for a linear SDE, for odd step and sample counts."""
+    from sooc_ros.models.stiffness1d import system as stiffness_system
+
+    sysm = stiffness_system(0.5)
+    S, steps, d = 37, 13, 0.01
+    rng = np.random.default_rng(3)
+    X0 = rng.normal(size=(S, sysm.n))
+    u = np.full(sysm.m, 0.3)
+    Xi = rng.standard_normal((S, steps, sysm.k))
+    end, allx = EulerMaruyama(sysm).interval(X0, u, 0.0, d, Xi, fine=True)
+    import casadi as ca
+
+    xs, us, ts = ca.SX.sym("x", sysm.n), ca.SX.sym("u", sysm.m), ca.SX.sym("t")
+    fG = ca.Function("fG", [xs, us, ts], [sysm.f(xs, us, ts), sysm.G(xs, us, ts)])
+    X = X0.copy()
+    for j in range(steps):
+        for s in range(S):
+            f, G = (np.asarray(v) for v in fG(X[s], u, j * d))
+            X[s] = X[s] + f.ravel() * d + (G @ Xi[s, j]) * np.sqrt(d)
+        np.testing.assert_allclose(allx[:, j], X, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(end, X, rtol=1e-12, atol=1e-12)
+
+
+def test_linear_sde_moments_with_many_steps_per_interval():
+    """dx = -a x dt + g dW over one interval of 3,000 steps (three noise chunks): the Monte Carlo
+    mean and variance match the closed form within 4 standard errors."""
+    import casadi as ca
+
+    from sooc_ros.core import StochasticSystem
+
+    a, g, T, x0, S = 2.0, 0.5, 3.0, 1.0, 4000
+    sysm = StochasticSystem(n=1, m=1, k=1, drift=lambda x, u, t: -a * x + 0 * u,
+                            dispersion=lambda x, u, t: ca.DM([[g]]))
+    plan = Plan(t=np.array([0.0, T]), u=np.zeros((1, 1)), mean=np.array([[x0], [x0 * np.exp(-a * T)]]),
+                cov=np.zeros((2, 1, 1)), cost=0.0, cost_terms={}, success=True, status="t", iterations=0,
+                solve_time=0.0)
+    mc = monte_carlo(sysm, plan, samples=S, dt=1e-3, seed=11)
+    var = g**2 / (2 * a) * (1 - np.exp(-2 * a * T))
+    end = mc.paths[:, -1, 0]
+    assert abs(end.mean() - x0 * np.exp(-a * T)) < 4 * np.sqrt(var / S)
+    assert abs(end.var(ddof=1) - var) < 4 * var * np.sqrt(2 / (S - 1))
+
+
+def test_cancelled_stops_within_a_block():
+    sim = PlantSimulator(SimulatorConfig(trials=16, dt=1e-5))
+    calls = [0]
+
+    def cancelled():
+        calls[0] += 1
+        return calls[0] > 3
+
+    t0 = time.perf_counter()
+    with pytest.raises(Cancelled):
+        simulate(sim.system, np.array([0.0, 5.0]), np.full((1, 6), 0.2), np.zeros((16, 4)) + 0.5,
+                 dt=1e-5, stepper=sim.stepper, cancelled=cancelled)
+    assert time.perf_counter() - t0 < 5.0  # 500,000 steps were asked for
