@@ -84,7 +84,8 @@ class ArmPlanningService:
     """Builds the arm reaching NLP once per structure and solves requests on it (thread-safe)."""
 
     def __init__(self, config: PlannerConfig) -> None:
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # config and arm: held for an assignment, never for a build
+        self._build_lock = threading.Lock()  # one build at a time
         self.config = config
         self._solver: Optional[Solver] = None
         self._key = None
@@ -106,9 +107,12 @@ class ArmPlanningService:
         return self.arm
 
     def ensure_built(self) -> Solver:
+        """The solver for the current configuration, built now if it changed. A configure() during
+        the build is not blocked (the executor thread calls it); the next call builds for it."""
         self.ensure_arm()
-        with self._lock:
-            cfg, arm = self.config, self.arm
+        with self._build_lock:
+            with self._lock:
+                cfg, arm = self.config, self.arm
             if self._solver is None or self._key != cfg.structure_key():
                 problem = arm6.reaching_problem(arm, cfg.task, cfg.propagation)
                 kw = dict(transcription=cfg.transcription, max_solve_time=cfg.max_solve_time,

@@ -170,3 +170,41 @@ def test_replay_at_rate_1000_delivers_every_message(tmp_path):
     finally:
         client.close()
     assert got == [float(i) for i in range(n)]
+
+
+def test_parameter_set_and_bad_request_answered_during_an_nlp_build(tmp_path):
+    """The executor answers while the worker builds the NLP: a parameter set and a malformed
+    request's ERROR both come before the build ends (before: both waited for the build, 22-43 s
+    with a cold compile cache; here the build is ~1.3 s with a warm one, 25 s with a cold one)."""
+    from diagnostic_msgs.msg import DiagnosticStatus
+    from procutil import Output
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+
+    pp = tmp_path / "p.yaml"
+    pp.write_text(yaml.safe_dump({"/**/sooc_planner": {"ros__parameters": {"task": {"N": 60}}}}))
+    proc = start_executable("planner_node", pp, ros_args=["-r", "__ns:=/pset"])
+    out = Output(proc)
+    c = Client("pset_client")
+    c.subscribe(DiagnosticStatus, "/pset/plan_status", qos_latched(10))
+    pub = c.node.create_publisher(JointState, "/pset/initial_state", qos_reliable(10))
+    params = AsyncParameterClient(c.node, "/pset/sooc_planner")
+    try:
+        assert params.wait_for_services(60)
+        assert c.wait_for(lambda: pub.get_subscription_count() >= 1, 60)
+        assert out.wait_for("ready", 60)  # printed as the worker starts the build
+        fut = params.set_parameters([Parameter("warm_start", value=True)])
+        bad = JointState(name=["wrist"], position=[0.0])
+        bad.header.stamp = Time(sec=77)
+        pub.publish(bad)
+        assert c.wait_for(fut.done, 120) and fut.result().results[0].successful
+        answered_during_build = not out.has("NLP built")
+        assert c.wait_for(lambda: any(m.level == DiagnosticStatus.ERROR for m in c.messages("/pset/plan_status")), 120)
+        error_during_build = not out.has("NLP built")
+        assert out.wait_for("NLP built", 180), out.text()
+        assert answered_during_build and error_during_build, out.text()
+    finally:
+        c.close()
+        proc.send_signal(2)
+        proc.wait(timeout=15)
+    assert "Traceback" not in out.text()
