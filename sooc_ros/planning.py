@@ -143,9 +143,9 @@ class ArmPlanningService:
         joints = self.joint_names
         names = list(req.names)
         if len(names) != len(set(names)):
-            raise ValueError(f"initial_state.name has duplicates: {names}")
+            raise ValueError(f"initial_state.name has duplicates: {V.summary(names)}")
         if sorted(names) != sorted(joints):
-            raise ValueError(f"initial_state.name must be {list(joints)} (any order), got {names}")
+            raise ValueError(f"initial_state.name must be {list(joints)} (any order), got {V.summary(names)}")
         if len(req.position) != len(names):
             raise ValueError(f"initial_state.position has {len(req.position)} entries, expected {len(names)}")
         if len(req.velocity) not in (0, len(names)):

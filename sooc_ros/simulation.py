@@ -97,7 +97,7 @@ class PlantSimulator:
         if sorted(names) != sorted(muscles) or len(set(names)) != len(names):
             unknown = sorted(set(names) - set(muscles))
             raise ValueError(f"muscle_commands.joint_names must be the model's muscles {muscles}"
-                             + (f"; unknown: {unknown}" if unknown else f", got {names}"))
+                             + (f"; unknown: {V.summary(unknown)}" if unknown else f", got {V.summary(names)}"))
         t, U = np.asarray(pm.t_u, float), np.asarray(pm.u, float)
         if U.ndim != 2 or U.shape[0] < 2:
             raise ValueError(f"muscle_commands needs at least 2 points (got {U.shape[0] if U.ndim else 0})")
@@ -146,7 +146,7 @@ class PlantSimulator:
         joints = list(self.arm.p.joint_names)
         names = list(joint_names or [])
         if sorted(names) != sorted(joints) or len(set(names)) != len(names):
-            raise ValueError(f"predicted_mean.joint_names must be {joints}, got {names}")
+            raise ValueError(f"predicted_mean.joint_names must be {joints}, got {V.summary(names)}")
         q, dq = np.asarray(q, float), np.asarray(dq, float)
         if q.ndim != 2 or q.shape[0] < 2 or q.shape[1:] != (2,) or dq.shape != q.shape:
             raise ValueError(f"predicted_mean needs >= 2 points with 2 positions and 2 velocities, "

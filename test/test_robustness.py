@@ -174,6 +174,44 @@ def test_planner_still_plans_after_fuzz(planner_node):
     assert {C.stamp_tuple(m.header.stamp) for m in spies["pub_u"].msgs} <= VALID_STAMPS
 
 
+def _serialized_size(msg) -> int:
+    from rclpy.serialization import serialize_message
+
+    return len(serialize_message(msg))
+
+
+def test_huge_inputs_give_bounded_statuses(planner_node, simulator_node):
+    """A request with 1e6 names, long strings and a huge trajectory get ERROR statuses of a few kB
+    that name the field and summarise the value (before: a 10.9 MB status, kept for late joiners)."""
+    node, spies = planner_node
+    n = len(spies["pub_status"].msgs)
+    msg = JointState(name=["shoulder"] * 10**6, position=[0.0, 1.0])
+    msg.header.stamp = Time(sec=5151)
+    node._on_state(msg)
+    msg = JointState(name=["x" * 10**6, "elbow"], position=[0.0, 1.0])
+    node._on_state(msg)
+    new = spies["pub_status"].msgs[n:]
+    assert len(new) == 2 and all(st.level == DiagnosticStatus.ERROR for st in new)
+    assert "initial_state.name" in new[0].message and "1000000 entries" in new[0].message, new[0].message
+    assert "initial_state.name" in new[1].message and "characters" in new[1].message, new[1].message
+    assert max(_serialized_size(st) for st in new) < 4096
+    sim, sspies = simulator_node
+    n = len(sspies["pub_summary"].msgs)
+    cmd = JointTrajectory(joint_names=[f"m{i}" for i in range(10**5)],
+                          points=[_point([0.1] * 6, 0, 0), _point([0.1] * 6, 1, 0)])
+    sim._on_commands(cmd)
+    st = sspies["pub_summary"].msgs[n]
+    assert st.level == DiagnosticStatus.ERROR and "muscle_commands" in st.message
+    assert _serialized_size(st) < 4096
+
+
+def test_diagnostic_is_bounded_whatever_it_is_given():
+    st = C.diagnostic("n" * 10**5, "ERROR", "m" * 10**6, {f"k{i}": "v" * 10**4 for i in range(1000)}, "h" * 10**5)
+    assert _serialized_size(st) < 64 * 1024
+    assert C.diagnostic_values(st)["values_left_out"] == str(1000 - C.VALUES_LIMIT)
+    assert st.message.endswith("(1000000 characters)")
+
+
 @pytest.fixture(scope="module")
 def simulator_node():
     import rclpy

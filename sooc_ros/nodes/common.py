@@ -98,7 +98,9 @@ def check_parameter(table: dict, name: str, value, choices: Optional[dict] = Non
         return None
     default, kind, _, lo, hi = table[name]
     if choices and name in choices and value not in choices[name]:
-        return f"{name} must be one of {list(choices[name])}, got {value!r}"
+        from ..core.validation import bounded
+
+        return f"{name} must be one of {list(choices[name])}, got {bounded(repr(value), 200)}"
     values = list(value) if kind == ParameterType.PARAMETER_DOUBLE_ARRAY else [value]
     if kind == ParameterType.PARAMETER_DOUBLE_ARRAY and len(values) != len(default):
         return f"{name} must have {len(default)} entries, got {len(values)}"

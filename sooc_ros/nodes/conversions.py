@@ -176,13 +176,24 @@ def _fmt(v) -> str:
     return str(v)
 
 
+MESSAGE_LIMIT, VALUE_LIMIT, VALUES_LIMIT = 1024, 512, 64  # characters, characters, key-values
+
+
 def diagnostic(name: str, level: str, message: str, values: dict, hardware_id: str = "") -> DiagnosticStatus:
+    """A status whose size is bounded whatever the input it reports on (a few kB at most): the
+    message, each value and the number of values are cut to the limits above, saying so."""
+    from ..core.validation import bounded
+
     st = DiagnosticStatus()
     st.level = LEVELS[level]
-    st.name = name
-    st.message = message
-    st.hardware_id = hardware_id
-    st.values = [KeyValue(key=str(k), value=_fmt(v)) for k, v in values.items()]
+    st.name = bounded(name, 256)
+    st.message = bounded(message, MESSAGE_LIMIT)
+    st.hardware_id = bounded(hardware_id, 256)
+    items = list(values.items())
+    kept = items[:VALUES_LIMIT]
+    st.values = [KeyValue(key=bounded(k, 128), value=bounded(_fmt(v), VALUE_LIMIT)) for k, v in kept]
+    if len(items) > len(kept):
+        st.values.append(KeyValue(key="values_left_out", value=str(len(items) - len(kept))))
     return st
 
 

@@ -109,7 +109,10 @@ class PlantSimulatorNode(Node):
     def _on_commands(self, msg: JointTrajectory) -> None:
         stamp = C.stamp_tuple(msg.header.stamp)
         try:
-            t, U, _ = C.trajectory_arrays(msg)
+            try:
+                t, U, _ = C.trajectory_arrays(msg)
+            except ValueError as exc:
+                raise ValueError(f"muscle_commands: {exc}") from None
             pm = PlanMessageSet(stamp, muscle_names=list(msg.joint_names), t_u=t, u=U)
             self.sim.check_commands(pm)
         except ValueError as exc:
