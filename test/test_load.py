@@ -208,3 +208,57 @@ def test_parameter_set_and_bad_request_answered_during_an_nlp_build(tmp_path):
         proc.send_signal(2)
         proc.wait(timeout=15)
     assert "Traceback" not in out.text()
+
+
+def test_every_request_gets_exactly_one_status_at_1khz(tmp_path):
+    """1,000 requests at 1 kHz: each gets one status (solved, or WARN superseded with the count
+    shed so far), none vanishes (before: about half got no status at all at 1 kHz, dropped by the
+    depth-10 reader before the callback)."""
+    from diagnostic_msgs.msg import DiagnosticStatus
+
+    from sooc_ros.nodes import conversions as C
+
+    pp = tmp_path / "p.yaml"
+    pp.write_text(yaml.safe_dump({"/**/sooc_planner": {"ros__parameters": {"task": {"N": 60}}}}))
+    proc = start_executable("planner_node", pp, ros_args=["-r", "__ns:=/khz"])
+    c = Client("khz_client")
+    statuses = {}
+    lock = threading.Lock()
+
+    def on_status(m):
+        with lock:
+            statuses.setdefault(C.diagnostic_values(m)["request_stamp"], []).append(m)
+
+    c.node.create_subscription(DiagnosticStatus, "/khz/plan_status", on_status, qos_reliable(100000))
+    pub = c.node.create_publisher(JointState, "/khz/initial_state", qos_reliable(1000))
+    q0 = [0.0625, 2.5347]
+    try:
+        assert c.wait_for(lambda: pub.get_subscription_count() >= 1, 60)
+        first = JointState(name=["shoulder", "elbow"], position=q0, velocity=[0.0, 0.0])
+        first.header.stamp = Time(sec=1)
+        pub.publish(first)
+        assert c.wait_for(lambda: "1.000000000" in statuses, 180)
+        keys = []
+        t0 = time.perf_counter()
+        for i in range(1000):
+            m = JointState(name=["shoulder", "elbow"], position=[q0[0] + 1e-4 * (i % 7), q0[1]])
+            m.header.stamp = Time(sec=10, nanosec=i)
+            keys.append(C.stamp_str((10, i)))
+            pub.publish(m)
+            while time.perf_counter() < t0 + (i + 1) * 1e-3:
+                pass
+        assert c.wait_for(lambda: all(k in statuses for k in keys), 60), \
+            f"{sum(k not in statuses for k in keys)} of 1000 requests without a status"
+        time.sleep(1.0)
+        with lock:
+            counts = {k: len(statuses[k]) for k in keys}
+            final = {k: statuses[k][-1] for k in keys}
+        assert set(counts.values()) == {1}, {k: v for k, v in counts.items() if v != 1}
+        shed = [int(C.diagnostic_values(s)["superseded_total"]) for s in final.values()
+                if s.message == "superseded"]
+        assert shed == sorted(shed) and len(set(shed)) == len(shed)  # a running count, one each
+        assert final[keys[-1]].level == DiagnosticStatus.OK
+    finally:
+        c.close()
+        proc.send_signal(2)
+        proc.wait(timeout=15)

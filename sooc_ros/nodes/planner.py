@@ -28,6 +28,7 @@ from .common import LatestWins, declare_parameters, parse_cli, spin_node
 from .common import check_parameter as check_table
 
 NODE_NAME = "sooc_planner"
+REQUEST_QUEUE = 1000  # initial_state reader depth (requests waiting for the executor)
 
 
 def qos_latched(depth: int = 1) -> QoSProfile:
@@ -94,6 +95,7 @@ class PlannerNode(Node):
         self.service.ensure_arm()
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
+        self._shed = 0  # requests superseded so far (each got its WARN status)
         self._cov: Optional[np.ndarray] = None
         self._target: Optional[np.ndarray] = None
 
@@ -102,7 +104,9 @@ class PlannerNode(Node):
         self.pub_cov = self.create_publisher(Float64MultiArray, "predicted_covariance", qos_latched(1))
         self.pub_status = self.create_publisher(DiagnosticStatus, "plan_status", qos_latched(10))
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", qos_reliable(10))
-        self.create_subscription(JointState, "initial_state", self._on_state, qos_reliable(10))
+        # a deep reader queue: a burst waits here for the executor instead of being overwritten
+        # unseen (at 1 kHz a depth-10 reader lost about half the requests, with no status)
+        self.create_subscription(JointState, "initial_state", self._on_state, qos_reliable(REQUEST_QUEUE))
         self.create_subscription(Float64MultiArray, "initial_covariance", self._on_cov, qos_latched(1))
         self.create_subscription(PointStamped, "target", self._on_target, qos_latched(1))
         self._mean_msg, self._u_msg = C.TrajectoryBuilder(), C.TrajectoryBuilder()  # worker thread only
@@ -171,7 +175,9 @@ class PlannerNode(Node):
         self._jobs.submit(req)
 
     def _superseded(self, req: PlanRequest) -> None:
-        self._publish_status("WARN", "superseded", {"category": "SUPERSEDED"}, stamp=req.stamp)
+        self._shed += 1
+        self._publish_status("WARN", "superseded", {"category": "SUPERSEDED", "superseded_total": self._shed},
+                             stamp=req.stamp)
 
     # ---------------------------------------------------------------- solving
     def _build(self) -> None:
