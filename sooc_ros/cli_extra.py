@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 
 def _demo(args: argparse.Namespace) -> int:
@@ -34,10 +35,17 @@ def _replay(args: argparse.Namespace) -> int:
 def _analyze(args: argparse.Namespace) -> int:
     from .analysis.report import analyze
 
-    report = analyze(args.bag, args.out, args.model_parameters, args.hit_radius)
+    report = analyze(args.bag, args.out, args.model_parameters, args.hit_radius,
+                     figures=not args.no_figures, max_figures=args.max_figures, progress=True)
     for r in report["plans"]:
-        print(json.dumps({k: r.get(k) for k in ("stamp", "solve_time_s", "trials", "endpoint_std_pred_m",
-                                                  "endpoint_std_mc_m", "hit_rate")}))
+        print(json.dumps({k: r.get(k) for k in ("plan", "solve_time_s", "trials", "endpoint_std_pred_m",
+                                                  "endpoint_std_mc_m", "hit_rate", "error") if k in r}))
+    for u in report["reused_stamps"]:
+        print(f"WARN: stamp {u['stamp']} in {u['namespace']} is used by {u['plans']} plans "
+              "(reported as separate plans #1, #2, ...)", file=sys.stderr)
+    if report["skipped_messages"]:
+        print(f"WARN: {report['skipped_messages']} messages could not be read and were left out "
+              "(see report.json 'skipped')", file=sys.stderr)
     print(f"report: {args.out}/report.json, {args.out}/report.md")
     return 0
 
@@ -124,6 +132,8 @@ def register(sub) -> None:
     p.add_argument("--out", required=True)
     p.add_argument("--model-parameters", default="arm6.yaml")
     p.add_argument("--hit-radius", type=float, help="m (default: the simulator's, else 0.01)")
+    p.add_argument("--no-figures", action="store_true", help="numbers only (report.json / report.md)")
+    p.add_argument("--max-figures", type=int, help="draw at most this many plan figures")
     p.set_defaults(func=_analyze)
 
     p = sub.add_parser("bag", help="bag tools")

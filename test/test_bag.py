@@ -324,3 +324,115 @@ def test_repair_refuses_an_output_that_is_the_input(tmp_path, bag_with_every_typ
         assert r.returncode == 2 and "is the input file itself" in r.stderr, (out, r.stdout, r.stderr)
         assert "Traceback" not in r.stderr
         assert src.read_bytes() == before
+
+
+def _plan_bag(path, plans, extra=()):
+    """A bag with plans [(namespace, stamp, n_trials)] as the planner and simulator publish them;
+    extra: (topic, type, raw CDR bytes) written as they are."""
+    from sooc_ros.nodes.conversions import covariance_series, diagnostic, trajectory
+
+    w = BagWriter(path)
+    types = {"muscle_commands": "trajectory_msgs/msg/JointTrajectory",
+             "predicted_mean": "trajectory_msgs/msg/JointTrajectory",
+             "predicted_covariance": "std_msgs/msg/Float64MultiArray",
+             "plan_status": "diagnostic_msgs/msg/DiagnosticStatus",
+             "simulated/summary": "diagnostic_msgs/msg/DiagnosticStatus",
+             "simulated/trial": "trajectory_msgs/msg/JointTrajectory"}
+    t_ns = [10**9]
+
+    def put(topic, msg=None, type_name=None, raw=None):
+        if not w.has_topic(topic):
+            w.add_topic(topic, type_name, _qos())
+        t_ns[0] += 1000
+        w.write(topic, raw, t_ns[0]) if raw is not None else w.write_message(topic, msg, t_ns[0])
+
+    N, t = 4, np.linspace(0, 0.6, 5)
+    rng = np.random.default_rng(0)
+    for ns, stamp, n_trials in plans:
+        mean = np.tile([0.06, 2.53, 0.0, 0.0], (N + 1, 1))
+        cov = np.tile(np.eye(4) * 1e-4, (N + 1, 1, 1))
+        put(f"{ns}/muscle_commands", trajectory(list(arm6_muscles()), t, np.full((N + 1, 6), 0.1), stamp),
+            types["muscle_commands"])
+        put(f"{ns}/predicted_mean", trajectory(["shoulder", "elbow"], t, mean[:, :2], stamp,
+                                                velocities=mean[:, 2:]), types["predicted_mean"])
+        put(f"{ns}/predicted_covariance", covariance_series(cov, stamp), types["predicted_covariance"])
+        put(f"{ns}/plan_status", diagnostic("p", "OK", "solved", {"request_stamp": C.stamp_str(stamp),
+                                                                  "solve_time_s": 0.05}), types["plan_status"])
+        for i in range(n_trials):
+            path = mean + rng.normal(0, 1e-2, mean.shape)
+            put(f"{ns}/simulated/trial", trajectory(["shoulder", "elbow"], t, path[:, :2], stamp,
+                                                     velocities=path[:, 2:], frame_id=f"trial_{i}"),
+                types["simulated/trial"])
+        if n_trials:
+            put(f"{ns}/simulated/summary", diagnostic("s", "OK", f"{n_trials} trials",
+                                                      {"plan_stamp": C.stamp_str(stamp), "trials": n_trials}),
+                types["simulated/summary"])
+    for topic, type_name, raw in extra:
+        put(topic, type_name=type_name, raw=raw)
+    w.close()
+
+
+def arm6_muscles():
+    from sooc_ros.models import arm6
+
+    return arm6.MUSCLES
+
+
+def test_analyze_keys_plans_by_namespace_and_stamp_and_skips_what_it_cannot_read(tmp_path):
+    """Two arms sharing stamps stay two plans; a re-used stamp is two plans and a warning; a
+    status with non-UTF-8 text and a trial whose frame_id is not trial_<i> are left out and
+    listed (before: one plan lost, or exit 2 with no report at all)."""
+    import json
+
+    from rclpy.serialization import serialize_message
+
+    st = C.diagnostic("p", "ERROR", "MARKERMARKER", {"request_stamp": "9.000000000"})
+    raw = serialize_message(st).replace(b"MARKERMARKER", b"\xff\xfe\xfd" * 4)
+    odd = C.trajectory(["shoulder", "elbow"], np.array([0.0, 0.1]), np.zeros((2, 2)), (1, 0), frame_id="camera")
+    bag = tmp_path / "mixed.mcap"
+    _plan_bag(bag, [("/arm1", (1, 0), 5), ("/arm2", (1, 0), 6), ("/arm1", (2, 0), 3), ("/arm1", (2, 0), 4)],
+              extra=[("/arm1/plan_status", "diagnostic_msgs/msg/DiagnosticStatus", raw),
+                     ("/arm1/simulated/trial", "trajectory_msgs/msg/JointTrajectory", serialize_message(odd))])
+    out = tmp_path / "rep"
+    r = subprocess.run([str(Path(sys.prefix) / "bin" / "sooc"), "analyze", str(bag), "--out", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    report = json.loads((out / "report.json").read_text())
+    got = {(p["namespace"], p["plan"]): p["trials"] for p in report["plans"]}
+    assert got == {("/arm1", "arm1:1.000000000"): 5, ("/arm2", "arm2:1.000000000"): 6,
+                   ("/arm1", "arm1:2.000000000"): 3, ("/arm1", "arm1:2.000000000#2"): 4}, got
+    assert report["reused_stamps"] == [{"namespace": "/arm1", "stamp": "2.000000000", "plans": 2}]
+    assert "re-used" not in r.stdout and "stamp 2.000000000 in /arm1 is used by 2 plans" in r.stderr
+    assert report["skipped_messages"] == 2
+    reasons = " ".join(s["reason"] for s in report["skipped"])
+    assert "UnicodeDecodeError" in reasons and "not trial_<i>" in reasons, reasons
+    assert all(Path(p["figure"]).is_file() for p in report["plans"])
+    assert len({p["figure"] for p in report["plans"]}) == 4
+
+
+def test_analyze_writes_the_report_before_figures_and_can_skip_them(tmp_path):
+    import json
+
+    bag = tmp_path / "many.mcap"
+    _plan_bag(bag, [("", (100 + i, 0), 0) for i in range(300)])
+    out = tmp_path / "nofig"
+    r = subprocess.run([str(Path(sys.prefix) / "bin" / "sooc"), "analyze", str(bag), "--out", str(out),
+                        "--no-figures"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    report = json.loads((out / "report.json").read_text())
+    assert len(report["plans"]) == 300 and not list(out.glob("*.png"))
+    out2 = tmp_path / "two"
+    r = subprocess.run([str(Path(sys.prefix) / "bin" / "sooc"), "analyze", str(bag), "--out", str(out2),
+                        "--max-figures", "2"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert len(list(out2.glob("*.png"))) == 2 and "figures" in r.stderr  # the progress bar
+    from sooc_ros.analysis import report as R
+
+    seen = []
+    real = R.plan_figure
+    R.plan_figure = lambda *a: (seen.append((tmp_path / "three" / "report.json").is_file()), real(*a))[1]
+    try:
+        R.analyze(bag, tmp_path / "three", max_figures=1)
+    finally:
+        R.plan_figure = real
+    assert seen == [True]  # report.json was there before the first figure

@@ -53,64 +53,147 @@ class RecordedPlan:
     status: dict = field(default_factory=dict)
     summary: dict = field(default_factory=dict)
     trials: dict = field(default_factory=dict)  # trial index -> (N+1, 4)
+    namespace: str = ""  # the topics' namespace ("" = the root)
+    occurrence: int = 0  # > 0: a later plan with the same stamp in the same namespace
+
+    @property
+    def label(self) -> str:
+        """namespace, stamp (and #occurrence for a re-used stamp): unique within a bag."""
+        s = f"{self.stamp[0]}.{self.stamp[1]:09d}"
+        return (f"{self.namespace.strip('/')}:" if self.namespace else "") + s + \
+            (f"#{self.occurrence + 1}" if self.occurrence else "")
 
     @property
     def paths(self) -> np.ndarray:
         return np.stack([self.trials[i] for i in sorted(self.trials)]) if self.trials else np.zeros((0,))
 
 
-def _suffix(topic: str, name: str) -> bool:
-    return topic == name or topic.endswith("/" + name)
+PLAN_TOPICS = ("muscle_commands", "predicted_mean", "predicted_covariance", "plan_status",
+               "simulated/summary", "simulated/trial")
+
+
+def _split(topic: str):
+    """(namespace, plan topic) for a plan topic in any namespace, else None."""
+    for name in PLAN_TOPICS:
+        if topic == name or topic.endswith("/" + name):
+            return topic[:len(topic) - len(name)].rstrip("/"), name
+    return None
+
+
+def _parse_stamp(text: str) -> tuple:
+    sec, _, ns = text.partition(".")
+    return int(sec), int(ns)
+
+
+@dataclass
+class BagContents:
+    """The plans of a bag and what could not be read (one entry per message left out)."""
+
+    plans: list
+    skipped: list = field(default_factory=list)  # {"topic", "log_time_ns", "reason"}, first SKIP_KEEP
+    skipped_count: int = 0
+    reused_stamps: list = field(default_factory=list)  # {"namespace", "stamp", "plans"}
+
+    SKIP_KEEP = 100
+
+
+class _Decoders:
+    """One mcap_ros2 decoder per schema; a message that does not decode is reported, not fatal."""
+
+    def __init__(self) -> None:
+        from mcap_ros2.decoder import DecoderFactory
+
+        self._factory, self._by_schema = DecoderFactory(), {}
+
+    def decode(self, schema, channel, message):
+        if schema.id not in self._by_schema:
+            self._by_schema[schema.id] = self._factory.decoder_for(channel.message_encoding, schema)
+        return self._by_schema[schema.id](message.data)
 
 
 def read_bag(path: str | Path) -> list[RecordedPlan]:
-    """Plans of a bag (planner + simulator topics, any namespace), in stamp order."""
-    from mcap_ros2.reader import read_ros2_messages
+    """Plans of a bag (planner + simulator topics, any namespace), in (namespace, stamp) order."""
+    return read_bag_contents(path).plans
 
-    commands, means, covs = {}, {}, {}
-    statuses, summaries = {}, {}
-    trials = defaultdict(dict)
-    for m in read_ros2_messages(str(path)):
-        topic, msg = m.channel.topic, m.ros_msg
-        if _suffix(topic, "muscle_commands"):
-            commands[_stamp(msg.header)] = msg
-        elif _suffix(topic, "predicted_mean"):
-            means[_stamp(msg.header)] = msg
-        elif _suffix(topic, "predicted_covariance"):
-            stamp = None
-            for d in msg.layout.dim:
-                if d.label.startswith(STAMP_PREFIX):
-                    sec, _, ns = d.label[len(STAMP_PREFIX):].partition(".")
-                    stamp = (int(sec), int(ns))
-            dims = {d.label: d.size for d in msg.layout.dim}
-            if stamp is not None and {"time", "rows", "cols"} <= set(dims):
-                covs[stamp] = np.asarray(msg.data, float).reshape(dims["time"], dims["rows"], dims["cols"])
-        elif _suffix(topic, "plan_status"):
-            v = _values(msg)
-            if msg.level == 0 and "request_stamp" in v:
-                sec, _, ns = v["request_stamp"].partition(".")
-                statuses[(int(sec), int(ns))] = v
-        elif _suffix(topic, "simulated/summary"):
-            v = _values(msg)
-            if msg.level == 0 and "plan_stamp" in v:
-                sec, _, ns = v["plan_stamp"].partition(".")
-                summaries[(int(sec), int(ns))] = v
-        elif _suffix(topic, "simulated/trial"):
-            fid = msg.header.frame_id
-            if fid.startswith("trial_"):
-                _, q, dq = _traj(msg)
-                trials[_stamp(msg.header)][int(fid[6:])] = np.hstack([q, dq])
-    plans = []
-    for stamp in sorted(commands):
-        cm = commands[stamp]
-        t, U, _ = _traj(cm)
-        p = RecordedPlan(stamp, list(cm.joint_names), t, U[:-1],
-                         status={k: _num(v) for k, v in statuses.get(stamp, {}).items()},
-                         summary={k: _num(v) for k, v in summaries.get(stamp, {}).items()},
-                         trials=dict(trials.get(stamp, {})))
-        if stamp in means:
-            _, q, dq = _traj(means[stamp])
-            p.mean = np.hstack([q, dq])
-        p.cov = covs.get(stamp)
-        plans.append(p)
-    return plans
+
+def read_bag_contents(path: str | Path) -> BagContents:
+    """Plans of a bag, keyed by namespace and stamp together: two arms that share stamps stay two
+    plans, and a stamp re-used within one namespace gives one plan per muscle_commands message
+    (listed in reused_stamps). Messages that do not decode, or do not fit (a trial whose frame_id
+    is not trial_<i>, a covariance without a stamp), are left out and listed in skipped."""
+    from mcap.reader import make_reader
+
+    commands, means, covs = defaultdict(list), defaultdict(list), defaultdict(list)
+    statuses, summaries = defaultdict(list), defaultdict(list)
+    trials = defaultdict(lambda: defaultdict(dict))  # key -> batch index -> trial -> (N+1, 4)
+    out = BagContents(plans=[])
+    decoders = _Decoders()
+
+    def skip(topic, log_time, reason) -> None:
+        out.skipped_count += 1
+        if len(out.skipped) < BagContents.SKIP_KEEP:
+            out.skipped.append({"topic": topic, "log_time_ns": int(log_time), "reason": reason[:300]})
+
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        for schema, channel, message in reader.iter_messages(log_time_order=True):
+            where = _split(channel.topic)
+            if where is None or schema is None:
+                continue
+            ns, name = where
+            try:
+                msg = decoders.decode(schema, channel, message)
+                if name == "muscle_commands":
+                    commands[(ns, _stamp(msg.header))].append(msg)
+                elif name == "predicted_mean":
+                    means[(ns, _stamp(msg.header))].append(msg)
+                elif name == "predicted_covariance":
+                    stamp = None
+                    for d in msg.layout.dim:
+                        if d.label.startswith(STAMP_PREFIX):
+                            stamp = _parse_stamp(d.label[len(STAMP_PREFIX):])
+                    dims = {d.label: d.size for d in msg.layout.dim}
+                    if stamp is None or not {"time", "rows", "cols"} <= set(dims):
+                        raise ValueError("predicted_covariance without a stamp or time/rows/cols dims")
+                    covs[(ns, stamp)].append(np.asarray(msg.data, float).reshape(
+                        dims["time"], dims["rows"], dims["cols"]))
+                elif name == "plan_status":
+                    v = _values(msg)
+                    if msg.level == 0 and "request_stamp" in v:
+                        statuses[(ns, _parse_stamp(v["request_stamp"]))].append(v)
+                elif name == "simulated/summary":
+                    v = _values(msg)
+                    if "plan_stamp" in v and (msg.level == 0 or v.get("trials", "0") != "0"):
+                        key = (ns, _parse_stamp(v["plan_stamp"]))
+                        summaries[key].append(v)  # the next trials of this key are the next batch
+                elif name == "simulated/trial":
+                    fid = msg.header.frame_id
+                    if not (fid.startswith("trial_") and fid[6:].isdigit()):
+                        raise ValueError(f"trial frame_id {fid[:40]!r} is not trial_<i>")
+                    _, q, dq = _traj(msg)
+                    key = (ns, _stamp(msg.header))
+                    trials[key][len(summaries[key])][int(fid[6:])] = np.hstack([q, dq])
+            except Exception as exc:  # noqa: BLE001 - one odd message must not cost the report
+                skip(channel.topic, message.log_time, f"{type(exc).__name__}: {exc}")
+    for key in sorted(commands):
+        ns, stamp = key
+        if len(commands[key]) > 1:
+            out.reused_stamps.append({"namespace": ns or "/", "stamp": f"{stamp[0]}.{stamp[1]:09d}",
+                                      "plans": len(commands[key])})
+        for j, cm in enumerate(commands[key]):
+            try:
+                t, U, _ = _traj(cm)
+                pick = lambda seq: seq[j] if j < len(seq) else None  # noqa: E731 - j-th of a re-used stamp
+                p = RecordedPlan(stamp, list(cm.joint_names), t, U[:-1], namespace=ns,
+                                 status={k: _num(v) for k, v in (pick(statuses[key]) or {}).items()},
+                                 summary={k: _num(v) for k, v in (pick(summaries[key]) or {}).items()},
+                                 trials=dict(trials[key].get(j, {})), occurrence=j)
+                mean = pick(means[key])
+                if mean is not None:
+                    _, q, dq = _traj(mean)
+                    p.mean = np.hstack([q, dq])
+                p.cov = pick(covs[key])
+                out.plans.append(p)
+            except Exception as exc:  # noqa: BLE001
+                skip(f"{ns}/muscle_commands", 0, f"plan {stamp}: {type(exc).__name__}: {exc}")
+    return out

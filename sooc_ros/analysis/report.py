@@ -11,7 +11,7 @@ from ..core.montecarlo import compare, sample_statistics
 from ..models import arm6
 from ..models.tasks import load_arm
 from . import figures as F
-from .bagdata import RecordedPlan, read_bag
+from .bagdata import RecordedPlan, read_bag_contents
 
 REPORT_KEYS = ("stamp", "solve_time_s", "trials", "endpoint_std_pred_m", "endpoint_std_mc_m",
                "endpoint_mean_error_m", "hit_rate", "hit_radius_m", "cocontraction_index")
@@ -57,26 +57,61 @@ def plan_figure(arm: arm6.Arm6, p: RecordedPlan, metrics: dict, path: Path) -> P
 
 
 def analyze(bag: str | Path, out: str | Path, model_parameters: str = "arm6.yaml",
-            hit_radius: Optional[float] = None, figures: bool = True) -> dict:
+            hit_radius: Optional[float] = None, figures: bool = True,
+            max_figures: Optional[int] = None, progress: bool = False) -> dict:
+    """Metrics of every plan into report.json and report.md first, then one figure per plan (at
+    most max_figures) with a progress bar, then the report again with the figures' paths.
+    A plan whose metrics or figure fail is reported with its error; the rest goes on."""
     bag, out = Path(bag), Path(out)
     if not bag.is_file():
         raise ValueError(f"bag {str(bag)!r} not found")
+    if max_figures is not None and max_figures < 0:
+        raise ValueError(f"--max-figures must be >= 0, got {max_figures}")
     out.mkdir(parents=True, exist_ok=True)
     arm = load_arm(model_parameters)
-    plans = read_bag(bag)
+    contents = read_bag_contents(bag)
     rows = []
-    for p in plans:
-        r = hit_radius if hit_radius is not None else float(p.summary.get("hit_radius_m", 0.01))
-        m = plan_metrics(arm, p, r)
-        if figures:
-            m["figure"] = str(plan_figure(arm, p, m, out / f"plan_{p.stamp[0]}_{p.stamp[1]:09d}.png"))
+    for p in contents.plans:
+        r = hit_radius if hit_radius is not None else float(p.summary.get("hit_radius_m", 0.01) or 0.01)
+        try:
+            m = plan_metrics(arm, p, r)
+        except Exception as exc:  # noqa: BLE001 - one odd plan must not cost the report
+            m = {"stamp": f"{p.stamp[0]}.{p.stamp[1]:09d}", "trials": len(p.trials),
+                 "error": f"{type(exc).__name__}: {exc}"[:300]}
+        m.update(namespace=p.namespace or "/", plan=p.label)
         rows.append(m)
-    report = {"bag": str(bag), "plans": rows,
+    report = {"bag": str(bag), "plans": rows, "reused_stamps": contents.reused_stamps,
+              "skipped_messages": contents.skipped_count, "skipped": contents.skipped,
               "definitions": {**arm6.DEFINITIONS,
                               "cov_rel_error_max": "max over t of ||P_mc - P||_F / ||P||_F"}}
-    (out / "report.json").write_text(json.dumps(report, indent=2))
-    (out / "report.md").write_text(markdown(report))
+    _write(out, report)  # the numbers are there before any figure is drawn
+    todo = [] if not figures else list(zip(contents.plans, rows))[:max_figures]
+    if todo:
+        bar = _progress(len(todo), progress)
+        for p, m in todo:
+            if "error" not in m:
+                name = "plan_" + p.label.replace(":", "_").replace("#", "_").replace(".", "_") + ".png"
+                try:
+                    m["figure"] = str(plan_figure(arm, p, m, out / name))
+                except Exception as exc:  # noqa: BLE001
+                    m["figure_error"] = f"{type(exc).__name__}: {exc}"[:300]
+            bar.update(1)
+        bar.close()
+        _write(out, report)
     return report
+
+
+def _progress(total: int, show: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc="figures", unit="plan", disable=not show)
+
+
+def _write(out: Path, report: dict) -> None:
+    for name, text in (("report.json", json.dumps(report, indent=2)), ("report.md", markdown(report))):
+        tmp = out / f".{name}.tmp"
+        tmp.write_text(text)
+        tmp.replace(out / name)  # a reader never sees half a report
 
 
 def _fmt(v, scale=1.0, nd=2):
@@ -92,10 +127,19 @@ def markdown(report: dict) -> str:
              "| plan stamp | solve (s) | trials | end std pred (mm, x/y) | end std MC (mm, x/y) | "
              "end mean error (mm) | hit rate | co-contraction |", "|---|---|---|---|---|---|---|---|"]
     for r in report["plans"]:
-        lines.append(f"| {r['stamp']} | {_fmt(r.get('solve_time_s'), nd=3)} | {r['trials']} | "
+        lines.append(f"| {r.get('plan', r['stamp'])} | {_fmt(r.get('solve_time_s'), nd=3)} | {r['trials']} | "
                      f"{_fmt(r.get('endpoint_std_pred_m'), 1e3, 1)} | {_fmt(r.get('endpoint_std_mc_m'), 1e3, 1)} | "
                      f"{_fmt(r.get('endpoint_mean_error_m'), 1e3, 1)} | {_fmt(r.get('hit_rate'))} | "
                      f"{_fmt(r.get('cocontraction_index'), nd=3)} |")
+    for r in report["plans"]:
+        if r.get("error"):
+            lines.append(f"\nPlan {r.get('plan', r['stamp'])} could not be analysed: {r['error']}")
+    if report.get("reused_stamps"):
+        lines.append("\nRe-used stamps (each occurrence is its own plan, numbered #k): "
+                     + ", ".join(f"{u['namespace']} {u['stamp']} x{u['plans']}" for u in report["reused_stamps"]))
+    if report.get("skipped_messages"):
+        lines.append(f"\n{report['skipped_messages']} messages could not be read and were left out "
+                     "(report.json `skipped` lists the first of them).")
     lines += ["", "Definitions:"] + [f"- **{k}**: {v}" for k, v in report["definitions"].items()]
     for r in report["plans"]:
         if r.get("figure"):
