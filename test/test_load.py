@@ -5,6 +5,8 @@ Each test here failed before its fix; they run long enough to hit the races they
 import threading
 import time
 
+import numpy as np
+import pytest
 import yaml
 from builtin_interfaces.msg import Time
 from rosutil import Client, start_executable
@@ -262,3 +264,108 @@ def test_every_request_gets_exactly_one_status_at_1khz(tmp_path):
         c.close()
         proc.send_signal(2)
         proc.wait(timeout=15)
+
+
+@pytest.fixture(scope="module")
+def arm_plan():
+    from sooc_ros.core import Solver
+    from sooc_ros.models import arm6
+    from sooc_ros.models.tasks import load_arm
+
+    arm = load_arm("arm6.yaml")
+    return Solver(arm6.reaching_problem(arm, arm6.ReachingTask(N=20))).solve()
+
+
+class _SimulatorRig:
+    """A plant simulator process and a client publishing plans to it, collecting summaries."""
+
+    def __init__(self, tmp_path, ns: str, trials: int) -> None:
+        from diagnostic_msgs.msg import DiagnosticStatus
+        from std_msgs.msg import Float64MultiArray
+        from trajectory_msgs.msg import JointTrajectory
+
+        from sooc_ros.nodes import conversions as C
+
+        sp = tmp_path / "s.yaml"
+        sp.write_text(yaml.safe_dump({"/**/sooc_plant_simulator": {"ros__parameters": {"trials": trials}}}))
+        self.proc = start_executable("plant_simulator_node", sp, ros_args=["-r", f"__ns:={ns}"])
+        self.c = Client(f"{ns.strip('/')}_client")
+        self.summaries, self._lock = {}, threading.Lock()
+
+        def on_summary(m):
+            with self._lock:
+                self.summaries.setdefault(C.diagnostic_values(m)["plan_stamp"], []).append(m)
+
+        self.c.node.create_subscription(DiagnosticStatus, f"{ns}/simulated/summary", on_summary, qos_reliable(10000))
+        self.pu = self.c.node.create_publisher(JointTrajectory, f"{ns}/muscle_commands", qos_latched(1))
+        self.pm = self.c.node.create_publisher(JointTrajectory, f"{ns}/predicted_mean", qos_latched(1))
+        self.pc = self.c.node.create_publisher(Float64MultiArray, f"{ns}/predicted_covariance", qos_latched(1))
+        assert self.c.wait_for(lambda: all(p.get_subscription_count() >= 1 for p in (self.pu, self.pm, self.pc)), 30)
+
+    def publish(self, plan, stamp, scale: float = 1.0) -> str:
+        from sooc_ros.models import arm6
+        from sooc_ros.nodes import conversions as C
+
+        u = np.vstack([plan.u, plan.u[-1:]]) * scale
+        self.pc.publish(C.covariance_series(plan.cov, stamp))
+        self.pm.publish(C.trajectory(["shoulder", "elbow"], plan.t, plan.mean[:, :2], stamp, plan.mean[:, 2:]))
+        self.pu.publish(C.trajectory(list(arm6.MUSCLES), plan.t, u, stamp))
+        return C.stamp_str(stamp)
+
+    def got(self, key) -> list:
+        with self._lock:
+            return list(self.summaries.get(key, []))
+
+    def close(self) -> str:
+        self.c.close()
+        from rosutil import stop as stop_proc
+
+        return stop_proc(self.proc)
+
+
+def test_simulator_every_plan_every_20ms_gets_one_summary(tmp_path, arm_plan):
+    """250 plans 20 ms apart: each gets exactly one summary (OK or superseded) (before: 3 of 250
+    got none, overwritten in the depth-1 readers before the callback)."""
+    from diagnostic_msgs.msg import DiagnosticStatus
+
+    rig = _SimulatorRig(tmp_path, "/sim20", trials=20)
+    try:
+        keys = []
+        t0 = time.perf_counter()
+        for i in range(250):
+            keys.append(rig.publish(arm_plan, (100 + i, 0)))
+            while time.perf_counter() < t0 + (i + 1) * 0.02:
+                time.sleep(0.001)
+        assert rig.c.wait_for(lambda: all(rig.got(k) for k in keys), 60), \
+            f"{sum(not rig.got(k) for k in keys)} of 250 plans without a summary"
+        time.sleep(1.0)
+        counts = [len(rig.got(k)) for k in keys]
+        assert set(counts) == {1}, counts
+        final = [rig.got(k)[0] for k in keys]
+        assert all(s.level == DiagnosticStatus.OK or s.message == "superseded" for s in final)
+        assert final[-1].level == DiagnosticStatus.OK
+    finally:
+        out = rig.close()
+    assert "Traceback" not in out
+
+
+def test_simulator_reused_stamp_is_simulated_with_a_warning(tmp_path, arm_plan):
+    """Two different plans stamped alike (the README's `sec: 1`): both are simulated; the second
+    summary is a WARN naming the re-use (before: the second was dropped without a word)."""
+    from diagnostic_msgs.msg import DiagnosticStatus
+
+    from sooc_ros.nodes import conversions as C
+
+    rig = _SimulatorRig(tmp_path, "/simreuse", trials=10)
+    try:
+        key = rig.publish(arm_plan, (1, 0))
+        assert rig.c.wait_for(lambda: len(rig.got(key)) >= 1, 60)
+        rig.publish(arm_plan, (1, 0), scale=0.5)
+        assert rig.c.wait_for(lambda: len(rig.got(key)) >= 2, 60)
+        first, second = rig.got(key)[:2]
+        assert first.level == DiagnosticStatus.OK
+        assert second.level == DiagnosticStatus.WARN and "re-used" in second.message
+        assert C.diagnostic_values(second)["trials"] == "10"
+    finally:
+        out = rig.close()
+    assert "Traceback" not in out and "re-used" in out

@@ -28,6 +28,8 @@ from .common import LatestWins, check_parameter, declare_parameters, parse_cli, 
 from .planner import qos_latched, qos_reliable
 
 NODE_NAME = "sooc_plant_simulator"
+PLAN_QUEUE = 100  # reader depth of the three plan topics
+PENDING_SETS = 16  # incomplete plan sets kept while their partner messages are awaited
 _D = SimulatorConfig()
 PARAMETERS = {
     "model_parameters": (_D.model_parameters, PT.PARAMETER_STRING, "model parameter YAML", None, None),
@@ -66,11 +68,14 @@ class PlantSimulatorNode(Node):
         self.pub_hand = self.create_publisher(PointStamped, "simulated/hand", qos_reliable(1000))
         self.pub_trial = self.create_publisher(JointTrajectory, "simulated/trial", qos_reliable(1000))
         self.pub_summary = self.create_publisher(DiagnosticStatus, "simulated/summary", qos_latched(10))
-        self.create_subscription(JointTrajectory, "muscle_commands", self._on_commands, qos_latched(1))
-        self.create_subscription(JointTrajectory, "predicted_mean", self._on_mean, qos_latched(1))
-        self.create_subscription(Float64MultiArray, "predicted_covariance", self._on_cov, qos_latched(1))
+        # deeper reader queues than the planner's depth-1 writers: plans every few ms wait here
+        # for the executor instead of overwriting each other unseen (3 of 250 plans at 20 ms got
+        # no summary); a late joiner still gets only the latched last plan
+        self.create_subscription(JointTrajectory, "muscle_commands", self._on_commands, qos_latched(PLAN_QUEUE))
+        self.create_subscription(JointTrajectory, "predicted_mean", self._on_mean, qos_latched(PLAN_QUEUE))
+        self.create_subscription(Float64MultiArray, "predicted_covariance", self._on_cov, qos_latched(PLAN_QUEUE))
         self._jobs = LatestWins("sooc_simulator", self._batch,
-                                lambda job: self._summary(job[0], "WARN", "superseded", {}))
+                                lambda job: self._summary(job[0], "WARN", "superseded", {"category": "SUPERSEDED"}))
         self.get_logger().info("sooc_plant_simulator ready")
 
     def _config(self, overrides: Optional[dict] = None) -> SimulatorConfig:
@@ -102,8 +107,12 @@ class PlantSimulatorNode(Node):
     def _slot(self, stamp: tuple) -> PlanMessageSet:
         if stamp not in self._sets:
             self._sets[stamp] = PlanMessageSet(stamp)
-            while len(self._sets) > 16:  # plans whose partners never came
-                self._sets.pop(next(iter(self._sets)))
+            while len(self._sets) > PENDING_SETS:  # plans whose partners never came: said, not dropped
+                old = self._sets.pop(next(iter(self._sets)))
+                missing = [n for n, v in (("muscle_commands", old.u), ("predicted_mean", old.q),
+                                          ("predicted_covariance", old.cov)) if v is None]
+                self._summary(old.stamp, "WARN", f"incomplete plan: {', '.join(missing)} never came "
+                              f"({PENDING_SETS} newer plans are waiting)", {"trials": 0})
         return self._sets[stamp]
 
     def _on_commands(self, msg: JointTrajectory) -> None:
@@ -153,10 +162,12 @@ class PlantSimulatorNode(Node):
 
     def _maybe_queue(self, stamp: tuple) -> None:
         slot = self._sets.get(stamp)
-        if slot is None or stamp in self._done or not slot.complete(self.sim.config.use_plan_initial_state):
+        if slot is None or not slot.complete(self.sim.config.use_plan_initial_state):
             return
         self._sets.pop(stamp)
+        reused = stamp in self._done  # a second plan with this stamp: simulated too, with a WARN
         self._done[stamp] = None
+        self._done.move_to_end(stamp)
         while len(self._done) > 1024:
             self._done.popitem(last=False)
         try:
@@ -164,15 +175,18 @@ class PlantSimulatorNode(Node):
         except ValueError as exc:
             self._error(stamp, str(exc))
             return
-        self._jobs.submit((stamp, plan, self.sim))
+        if reused:
+            self.get_logger().warning(f"plan stamp {C.stamp_str(stamp)} re-used: a second plan with it "
+                                      "is simulated too (its summary is a WARN)")
+        self._jobs.submit((stamp, plan, self.sim, reused))
 
     # ---------------------------------------------------------------- batches
     def _batch(self, job) -> None:
-        stamp, plan, sim = job
+        stamp, plan, sim, reused = job
         try:
             stream = bool(self.get_parameter("publish_stream").value)
             result = sim.run(stamp, plan, fine=stream, cancelled=lambda: not self._jobs.running)
-            self._publish_batch(result, sim, stream)
+            self._publish_batch(result, sim, stream, reused)
         except Cancelled:  # the node is stopping
             pass
         except ValueError as exc:  # e.g. a stream too large for memory
@@ -180,7 +194,7 @@ class PlantSimulatorNode(Node):
         except Exception as exc:  # noqa: BLE001 - a failed batch is reported, node stays up
             self._error(stamp, f"simulation failed: {exc}")
 
-    def _publish_batch(self, result, sim: PlantSimulator, stream: bool) -> None:
+    def _publish_batch(self, result, sim: PlantSimulator, stream: bool, reused: bool = False) -> None:
         stamp, plan, mc = result.stamp, result.plan, result.mc
         joints = list(sim.arm.p.joint_names)
         rtf = float(self.get_parameter("real_time_factor").value)
@@ -196,7 +210,11 @@ class PlantSimulatorNode(Node):
             msg = C.trajectory(joints, plan.t, path[:, :2], stamp, velocities=path[:, 2:4],
                                frame_id=f"trial_{i}")
             self.pub_trial.publish(msg)
-        self._summary(stamp, "OK", f"{mc.samples} trials", result.summary)
+        if reused:
+            self._summary(stamp, "WARN", f"{mc.samples} trials; plan stamp re-used: an earlier plan "
+                          "with this stamp was simulated too", {**result.summary, "reused_stamp": True})
+        else:
+            self._summary(stamp, "OK", f"{mc.samples} trials", result.summary)
 
     def _stream_trial(self, i, stamp, t0, t, X, joints, sim, rtf) -> None:
         hand = sim.arm.hand_np(X[:, :2])
