@@ -53,3 +53,22 @@ def stop_within(proc: subprocess.Popen, sig: int, limit: float) -> float | None:
         proc.wait()
         return None
     return time.time() - t0
+
+
+class cpu_load:
+    """Context manager: `n` processes spinning on the CPU while the block runs (a busy machine,
+    where races between DDS delivery and a node's executor show up)."""
+
+    def __init__(self, n: int = 2) -> None:
+        self.n, self.procs = n, []
+
+    def __enter__(self) -> "cpu_load":
+        import sys
+
+        self.procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(self.n)]
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for p in self.procs:
+            p.kill()
+            p.wait()

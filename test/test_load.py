@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import yaml
 from builtin_interfaces.msg import Time
+from procutil import cpu_load
 from rosutil import Client, start_executable
 from sensor_msgs.msg import JointState
 
@@ -144,8 +145,9 @@ def test_recorder_adapts_to_later_publishers_qos(tmp_path):
 
 
 def test_replay_at_rate_1000_delivers_every_message(tmp_path):
-    """5,000 messages 1 ms apart replayed at --rate 1000 into a depth-10 subscriber: all arrive,
-    in order (before: 4,542-4,738 arrived and replay still said it published them, exit 0)."""
+    """5,000 messages 1 ms apart replayed at --rate 1000 into a depth-10 subscriber on a busy
+    machine: all arrive, in order (before: 4,542-4,738 arrived on an idle one and replay still
+    said it published them, exit 0)."""
     import subprocess
     import sys
     from pathlib import Path
@@ -163,13 +165,26 @@ def test_replay_at_rate_1000_delivers_every_message(tmp_path):
     client = Client("fast_replay")
     got = []
     client.node.create_subscription(JointState, topic, lambda m: got.append(m.position[0]), qos_reliable(10))
+    from std_srvs.srv import Trigger
+
+    proc = subprocess.Popen([str(Path(sys.prefix) / "bin" / "sooc"), "replay", str(bag), "--rate", "1000",
+                             "--start-paused"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            stdin=subprocess.DEVNULL, text=True)
     try:
-        r = subprocess.run([str(Path(sys.prefix) / "bin" / "sooc"), "replay", str(bag), "--rate", "1000"],
-                           capture_output=True, text=True, timeout=120)
-        assert r.returncode == 0, r.stdout + r.stderr
-        assert f"published {n} messages" in r.stdout
-        assert client.wait_for(lambda: len(got) >= n, 10)
+        resume = client.node.create_client(Trigger, "/sooc_replay/resume")
+        assert resume.wait_for_service(timeout_sec=30)
+        assert client.wait_for(lambda: client.node.count_publishers(topic) >= 1, 30)
+        time.sleep(1.0)  # both sides matched before the load starts
+        with cpu_load(2):  # a busy machine: the subscriber does not always take at once
+            fut = resume.call_async(Trigger.Request())
+            assert client.wait_for(fut.done, 30)
+            stdout, stderr = proc.communicate(timeout=120)
+        assert proc.returncode == 0, stdout + stderr
+        assert f"published {n} messages" in stdout
+        assert client.wait_for(lambda: len(got) >= n, 10), f"{len(got)} of {n} arrived"
     finally:
+        if proc.poll() is None:
+            proc.kill()
         client.close()
     assert got == [float(i) for i in range(n)]
 
@@ -324,25 +339,35 @@ class _SimulatorRig:
 
 
 def test_simulator_every_plan_every_20ms_gets_one_summary(tmp_path, arm_plan):
-    """250 plans 20 ms apart: each gets exactly one summary (OK or superseded) (before: 3 of 250
-    got none, overwritten in the depth-1 readers before the callback)."""
+    """250 plans 20 ms apart: each gets exactly one summary (OK, superseded, or incomplete naming
+    the missing message) (before: 3 of 250 got none: overwritten in the depth-1 readers before the
+    callback, or left waiting for a partner that never came)."""
     from diagnostic_msgs.msg import DiagnosticStatus
 
     rig = _SimulatorRig(tmp_path, "/sim20", trials=20)
     try:
+        warm = rig.publish(arm_plan, (99, 0))  # both sides matched: nothing below is sent unseen
+        assert rig.c.wait_for(lambda: rig.got(warm), 60)
         keys = []
-        t0 = time.perf_counter()
-        for i in range(250):
-            keys.append(rig.publish(arm_plan, (100 + i, 0)))
-            while time.perf_counter() < t0 + (i + 1) * 0.02:
-                time.sleep(0.001)
-        assert rig.c.wait_for(lambda: all(rig.got(k) for k in keys), 60), \
+        with cpu_load(3):  # without load the race shows rarely; with it, 1-17 of 250 were lost
+            t0 = time.perf_counter()
+            for i in range(250):
+                keys.append(rig.publish(arm_plan, (100 + i, 0)))
+                while time.perf_counter() < t0 + (i + 1) * 0.02:
+                    time.sleep(0.001)
+            rig.c.wait_for(lambda: all(rig.got(k) for k in keys), 30)
+        assert rig.c.wait_for(lambda: all(rig.got(k) for k in keys), 30), \
             f"{sum(not rig.got(k) for k in keys)} of 250 plans without a summary"
         time.sleep(1.0)
         counts = [len(rig.got(k)) for k in keys]
         assert set(counts) == {1}, counts
         final = [rig.got(k)[0] for k in keys]
-        assert all(s.level == DiagnosticStatus.OK or s.message == "superseded" for s in final)
+        # incomplete: a depth-1 test writer may overwrite a message not yet acknowledged under
+        # load; the simulator then says which message never came
+        assert all(s.level == DiagnosticStatus.OK or s.message == "superseded"
+                   or s.message.startswith("incomplete plan:") for s in final), \
+            [s.message for s in final if s.level != DiagnosticStatus.OK]
+        assert sum(s.message.startswith("incomplete") for s in final) <= 25
         assert final[-1].level == DiagnosticStatus.OK
     finally:
         out = rig.close()

@@ -75,7 +75,7 @@ def positive_int(value, field: str) -> int:
 
 def summary(values, first: int = 4, width: int = 40) -> str:
     """A bounded description of a user-given sequence for an error message: the count and the
-    first entries, each cut to `width` characters ("3 entries: ['wrist', 'elbow', 'x']";
+    first entries, each cut to `width` characters ("['wrist', 'elbow', 'x']";
     "1000000 entries, first 4: ['a', 'a', 'a', 'a']"). Never echoes a large input whole."""
     try:
         items = list(values[:first + 1]) if hasattr(values, "__getitem__") else list(values)[:first + 1]
@@ -83,9 +83,10 @@ def summary(values, first: int = 4, width: int = 40) -> str:
     except TypeError:
         return bounded(repr(values), 2 * width)
     shown = [bounded(repr(v), width) for v in items[:first]]
+    if count <= first:
+        return f"[{', '.join(shown)}]"
     head = f"{count} entr{'y' if count == 1 else 'ies'}"
-    if count > first:
-        head += f", first {first}"
+    head += f", first {first}"
     return f"{head}: [{', '.join(shown)}]"
 
 

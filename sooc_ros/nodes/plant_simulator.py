@@ -108,12 +108,15 @@ class PlantSimulatorNode(Node):
         if stamp not in self._sets:
             self._sets[stamp] = PlanMessageSet(stamp)
             while len(self._sets) > PENDING_SETS:  # plans whose partners never came: said, not dropped
-                old = self._sets.pop(next(iter(self._sets)))
-                missing = [n for n, v in (("muscle_commands", old.u), ("predicted_mean", old.q),
-                                          ("predicted_covariance", old.cov)) if v is None]
-                self._summary(old.stamp, "WARN", f"incomplete plan: {', '.join(missing)} never came "
-                              f"({PENDING_SETS} newer plans are waiting)", {"trials": 0})
+                self._incomplete(next(iter(self._sets)), f"{PENDING_SETS} newer plans are waiting")
         return self._sets[stamp]
+
+    def _incomplete(self, stamp: tuple, why: str) -> None:
+        old = self._sets.pop(stamp)
+        missing = [n for n, v in (("muscle_commands", old.u), ("predicted_mean", old.q),
+                                  ("predicted_covariance", old.cov)) if v is None]
+        self._summary(old.stamp, "WARN", f"incomplete plan: {', '.join(missing)} never came ({why})",
+                      {"trials": 0, "category": "INCOMPLETE"})
 
     def _on_commands(self, msg: JointTrajectory) -> None:
         stamp = C.stamp_tuple(msg.header.stamp)
@@ -164,6 +167,10 @@ class PlantSimulatorNode(Node):
         slot = self._sets.get(stamp)
         if slot is None or not slot.complete(self.sim.config.use_plan_initial_state):
             return
+        for older in list(self._sets):  # begun before this one, complete after it: never (each
+            if older == stamp:             # topic arrives in order; a depth-1 writer may drop one)
+                break
+            self._incomplete(older, f"the newer plan {C.stamp_str(stamp)} is complete")
         self._sets.pop(stamp)
         reused = stamp in self._done  # a second plan with this stamp: simulated too, with a WARN
         self._done[stamp] = None

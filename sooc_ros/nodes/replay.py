@@ -1,9 +1,13 @@
 """`sooc replay`: publish a recorded .mcap on its topics with the recorded QoS and timing.
 
 Pacing: at any --rate, a publisher sends at most its depth of messages before every reliable
-subscriber has acknowledged them, so a subscriber that keeps up within its history depth loses
-nothing (at --rate 1000 a depth-10 subscriber got 4,542-4,738 of 5,000 before); what is not
-acknowledged within 5 s is reported and the exit status is 1."""
+subscriber has acknowledged them (a reader acknowledges what it has stored). Volatile topics are
+republished with depth PACE_WINDOW = 5, so a subscriber of depth 10 (rclpy's usual) always has room
+for the next window while it takes the last one: at --rate 1000 a depth-10 subscriber got 5,000 of
+5,000, also with two CPU-bound processes beside it (before: 4,542-4,738; with windows of 10, 4,990
+under that load). Transient-local topics keep their recorded depth (what late joiners get). Each
+window costs one acknowledgement round trip (~5-6 ms with Fast DDS), so one topic replays at most
+about 800 messages/s. What is not acknowledged within 5 s is reported and the exit status is 1."""
 from __future__ import annotations
 
 import sys
@@ -12,11 +16,13 @@ import time
 from typing import Optional, Sequence
 
 from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy
 
 from ..bag.qos import replay_profile
 from .recorder import get_message
 
 NODE_NAME = "sooc_replay"
+PACE_WINDOW = 5  # messages a volatile topic's publisher may have unacknowledged
 
 
 class ReplayNode(Node):
@@ -45,6 +51,8 @@ class ReplayNode(Node):
             schema = summary.schemas[ch.schema_id]
             msg_class = get_message(schema.name)
             qos = replay_profile(ch.metadata.get("offered_qos_profiles", ""))
+            if qos.durability == DurabilityPolicy.VOLATILE:
+                qos.depth = PACE_WINDOW  # the pacing window: see the module docstring
             self.publishers_by_channel[cid] = self.create_publisher(msg_class, ch.topic, qos)
         if self.topics is not None:
             missing = self.topics - {p.topic_name for p in self.publishers_by_channel.values()}
