@@ -87,7 +87,8 @@ def test_recorder_topic_churn_under_a_full_rate_writer(tmp_path):
 
 def test_recorder_adapts_to_later_publishers_qos(tmp_path):
     """A best-effort publisher after a reliable one and a volatile one after a transient-local one
-    are recorded (before: 0 of 50 each, nothing logged); each change is a WARN; nothing twice."""
+    are recorded (before: 0 of 50 each, nothing logged); each change is a WARN; nothing twice; a
+    publisher of another type on a recorded topic is a WARN too."""
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
     from procutil import Output
 
@@ -127,6 +128,18 @@ def test_recorder_adapts_to_later_publishers_qos(tmp_path):
             for i in range(100, 150):
                 p.publish(JointState(name=[t], position=[float(i)]))
                 time.sleep(0.002)
+        import subprocess
+        import sys
+
+        other = subprocess.Popen([sys.executable, "-c", (  # another type on the topic, from elsewhere
+            "import rclpy, time; from std_msgs.msg import String; rclpy.init(); "
+            f"n = rclpy.create_node('other'); p = n.create_publisher(String, '{ns}/a', 10); "
+            "[(p.publish(String(data='x')), time.sleep(0.1)) for _ in range(100)]")])
+        try:
+            assert out.wait_for(f"{ns}/a has publishers of several types", 20), out.text()
+        finally:
+            other.kill()
+            other.wait()
         time.sleep(3.0)  # past the replaced subscriptions' retirement
         for t, p in first.items():
             for i in range(150, 160):
@@ -256,14 +269,15 @@ def test_every_request_gets_exactly_one_status_at_1khz(tmp_path):
         pub.publish(first)
         assert c.wait_for(lambda: "1.000000000" in statuses, 180)
         keys = []
-        t0 = time.perf_counter()
-        for i in range(1000):
-            m = JointState(name=["shoulder", "elbow"], position=[q0[0] + 1e-4 * (i % 7), q0[1]])
-            m.header.stamp = Time(sec=10, nanosec=i)
-            keys.append(C.stamp_str((10, i)))
-            pub.publish(m)
-            while time.perf_counter() < t0 + (i + 1) * 1e-3:
-                pass
+        with cpu_load(2):
+            t0 = time.perf_counter()
+            for i in range(1000):
+                m = JointState(name=["shoulder", "elbow"], position=[q0[0] + 1e-4 * (i % 7), q0[1]])
+                m.header.stamp = Time(sec=10, nanosec=i)
+                keys.append(C.stamp_str((10, i)))
+                pub.publish(m)
+                while time.perf_counter() < t0 + (i + 1) * 1e-3:
+                    pass
         assert c.wait_for(lambda: all(k in statuses for k in keys), 60), \
             f"{sum(k not in statuses for k in keys)} of 1000 requests without a status"
         time.sleep(1.0)

@@ -80,8 +80,8 @@ class _Recording:
 
     KEEP = 4096
 
-    def __init__(self, msg_class, stamped: bool, qos: QoSProfile) -> None:
-        self.msg_class, self.stamped, self.qos = msg_class, stamped, qos
+    def __init__(self, type_name: str, msg_class, stamped: bool, qos: QoSProfile) -> None:
+        self.type_name, self.msg_class, self.stamped, self.qos = type_name, msg_class, stamped, qos
         self.subs: list = []
         self.retire_at: Optional[float] = None
         self._keys: set = set()
@@ -111,6 +111,7 @@ class RecorderNode(Node):
         self.writer: Optional[BagWriter] = None
         self.failed: Optional[str] = None
         self._subs = {}
+        self._type_warned: set = set()
         self._lock = threading.Lock()
         self._io = Node(f"{self.get_name()}_io", namespace=self.get_namespace(), context=self.context,
                         start_parameter_services=False)
@@ -161,9 +162,18 @@ class RecorderNode(Node):
                 continue
             rec = self._subs.get(topic)
             if rec is not None:
-                self._adapt(topic, rec, pubs)
+                if len(types[topic]) > 1 and topic not in self._type_warned:
+                    self._type_warned.add(topic)
+                    msg = (f"{topic} has publishers of several types {types[topic]}: recording only "
+                           f"{rec.type_name}; the others' messages are not recorded")
+                    self.get_logger().warning(msg)
+                    self._status("WARN", msg)
+                same = [p for p in pubs if p.topic_type == rec.type_name]
+                if same:
+                    self._adapt(topic, rec, same)
                 continue
             type_name = types[topic][0]
+            pubs = [p for p in pubs if p.topic_type == type_name] or pubs
             try:
                 msg_class = get_message(type_name)
                 with self._lock:  # the taking thread writes into the same chunk under this lock
@@ -173,7 +183,7 @@ class RecorderNode(Node):
                 self._subs[topic] = None
                 continue
             qos = subscription_qos(pubs)
-            rec = _Recording(msg_class, has_header_first(type_name), qos)
+            rec = _Recording(type_name, msg_class, has_header_first(type_name), qos)
             rec.subs.append(self._io.create_subscription(msg_class, topic, lambda _: None, qos, raw=True))
             with self._lock:
                 self._subs[topic] = rec
