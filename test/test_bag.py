@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 import yaml
 from builtin_interfaces.msg import Time
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PointStamped
 from rclpy.serialization import deserialize_message, serialize_message
@@ -436,3 +438,79 @@ def test_analyze_writes_the_report_before_figures_and_can_skip_them(tmp_path):
     finally:
         R.plan_figure = real
     assert seen == [True]  # report.json was there before the first figure
+
+
+def _small_bag(path):
+    w = BagWriter(path, chunk_size=2048)
+    w.add_topic("/fz/initial_state", "sensor_msgs/msg/JointState", offered_qos_yaml([qos_reliable(10)]))
+    for i in range(300):
+        w.write_message("/fz/initial_state", JointState(name=["q"], position=[float(i)]), 10**9 + i * 10**6)
+    w.close()
+    return path.read_bytes()
+
+
+@pytest.mark.parametrize("kind", ["empty", "truncated", "random", "bit-flipped", "text", "missing"])
+def test_offline_tools_on_a_bad_file_exit_2_with_one_line(tmp_path, kind):
+    """sooc bag info / analyze / replay / bag repair on a bad file: exit 2, one line naming the
+    file and the problem, no traceback, no output written (before: tracebacks such as
+    RecordLengthLimitExceeded, InvalidMagic, EndOfFile)."""
+    data = _small_bag(tmp_path / "good.mcap")
+    bad = tmp_path / f"{kind}.mcap"
+    if kind == "empty":
+        bad.write_bytes(b"")
+    elif kind == "truncated":
+        bad.write_bytes(data[:len(data) // 2])
+    elif kind == "random":
+        bad.write_bytes(np.random.default_rng(0).bytes(4000))
+    elif kind == "bit-flipped":  # inside the first chunk's compressed records
+        b = bytearray(data)
+        for k in range(200, 260):
+            b[k] ^= 0x5A
+        bad.write_bytes(bytes(b))
+    elif kind == "text":
+        bad.write_text("not a bag\n" * 50)
+    sooc = str(Path(sys.prefix) / "bin" / "sooc")
+    for args in (["bag", "info", str(bad)], ["analyze", str(bad), "--out", str(tmp_path / "rep")],
+                 ["replay", str(bad)], ["bag", "repair", str(bad), str(tmp_path / "fixed.mcap")]):
+        r = subprocess.run([sooc, *args], capture_output=True, text=True, timeout=60)
+        if kind in ("truncated", "bit-flipped") and args[:2] == ["bag", "repair"]:
+            assert r.returncode == 0 and '"truncated": true' in r.stdout, r.stderr  # repair is for these
+            continue
+        if kind == "bit-flipped" and args[:2] == ["bag", "info"]:
+            assert r.returncode == 0  # info reads only the summary, which is intact
+            continue
+        assert r.returncode == 2, (args, r.stdout, r.stderr)
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and str(bad) in lines[0] and "Traceback" not in r.stderr, (args, r.stderr)
+        if kind == "truncated":
+            assert "sooc bag repair" in lines[0]
+    assert not (tmp_path / "rep" / "report.json").exists()
+
+
+@settings(max_examples=int(__import__("os").environ.get("SOOC_FUZZ_EXAMPLES", "150")), deadline=None,
+          derandomize=True, suppress_health_check=list(HealthCheck))
+@given(cut=st.integers(0, 10**6), flips=st.lists(st.tuples(st.integers(0, 10**6), st.integers(1, 255)),
+                                                 max_size=8))
+def test_fuzz_bag_readers_raise_only_bag_errors(tmp_path_factory, cut, flips):
+    """Truncated and bit-flipped bags: the readers succeed or raise one BagError / ValueError."""
+    from sooc_ros.analysis.bagdata import read_bag_contents
+    from sooc_ros.bag.errors import read_summary
+    from sooc_ros.bag.info import info
+
+    d = tmp_path_factory.mktemp("fz")
+    data = bytearray(_FUZZ_BAG.get("data") or _FUZZ_BAG.setdefault("data", _small_bag(d / "g.mcap")))
+    data = data[:cut % (len(data) + 1)]
+    for k, x in flips:
+        if data:
+            data[k % len(data)] ^= x
+    path = d / "b.mcap"
+    path.write_bytes(bytes(data))
+    for read in (read_summary, info, read_bag_contents,
+                 lambda p: repair(p, d / f"r{len(list(d.iterdir()))}.mcap")):
+        try:
+            read(path)
+        except ValueError:
+            pass
+
+
+_FUZZ_BAG: dict = {}

@@ -134,8 +134,11 @@ def read_bag_contents(path: str | Path) -> BagContents:
         if len(out.skipped) < BagContents.SKIP_KEEP:
             out.skipped.append({"topic": topic, "log_time_ns": int(log_time), "reason": reason[:300]})
 
-    with open(path, "rb") as f:
-        reader = make_reader(f)
+    from ..bag.errors import read_summary, reading
+
+    read_summary(path)
+    with reading(path, "reading messages"), open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
         for schema, channel, message in reader.iter_messages(log_time_order=True):
             where = _split(channel.topic)
             if where is None or schema is None:

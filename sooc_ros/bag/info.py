@@ -5,17 +5,16 @@ from pathlib import Path
 
 
 def info(path: str | Path) -> str:
-    from mcap.reader import make_reader
+    from .errors import read_summary, reading
 
-    with open(path, "rb") as f:
-        summary = make_reader(f).get_summary()
-    if summary is None or summary.statistics is None:
-        raise ValueError(f"{path} has no summary (truncated?): run `sooc bag repair IN OUT`")
+    summary = read_summary(path)
     st = summary.statistics
     dur = (st.message_end_time - st.message_start_time) * 1e-9
     lines = [f"file: {path}", f"messages: {st.message_count}", f"chunks: {st.chunk_count}",
              f"duration: {dur:.3f} s", "topics:"]
-    for cid, ch in sorted(summary.channels.items(), key=lambda kv: kv[1].topic):
-        sc = summary.schemas[ch.schema_id]
-        lines.append(f"  {ch.topic}  {sc.name}  {st.channel_message_counts.get(cid, 0)} msgs  {ch.message_encoding}")
+    with reading(path, "reading the channels"):  # a damaged summary may name a missing schema
+        for cid, ch in sorted(summary.channels.items(), key=lambda kv: kv[1].topic):
+            sc = summary.schemas[ch.schema_id]
+            lines.append(f"  {ch.topic}  {sc.name}  {st.channel_message_counts.get(cid, 0)} msgs  "
+                         f"{ch.message_encoding}")
     return "\n".join(lines)

@@ -16,15 +16,29 @@ def repair(src: str | Path, dst: str | Path, chunk_size: int = 1024 * 1024) -> d
 
     Returns {"messages": n, "channels": c, "truncated": bool, "error": str}.
     """
-    src, dst = Path(src), Path(dst)
-    if not src.is_file():
-        raise ValueError(f"repair: input {str(src)!r} not found")
+    from .errors import check_file
+
+    src, dst = check_file(src), Path(dst)
     if src.resolve() == dst.resolve() or (dst.exists() and os.path.samefile(src, dst)):
         # samefile: the same device and inode, so hard links to the input are refused too
         raise ValueError(f"repair: output {str(dst)!r} is the input file itself")
+    if dst.exists():
+        raise ValueError(f"repair: output {str(dst)!r} exists; remove it or choose another name")
+    partial = dst.with_name(f".{dst.name}.partial")
+    try:
+        out = BagWriter(partial, chunk_size=chunk_size)
+        result = _copy(src, out)
+        out.close()
+        os.replace(partial, dst)  # the output appears complete, or not at all
+    finally:
+        partial.unlink(missing_ok=True)
+    return result
+
+
+def _copy(src: Path, out: BagWriter) -> dict:
+    """Every readable message of src into out, up to the first damaged record."""
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
-    out = BagWriter(dst, chunk_size=chunk_size)
     count, truncated, error = 0, False, ""
     with open(src, "rb") as f:
         reader = StreamReader(f, validate_crcs=True)
@@ -44,7 +58,8 @@ def repair(src: str | Path, dst: str | Path, chunk_size: int = 1024 * 1024) -> d
                                       definition=sc.data.decode())
                     out.write(ch.topic, rec.data, rec.log_time, rec.publish_time)
                     count += 1
+        except OSError:  # writing the output failed (e.g. a full disk): not a damaged input
+            raise
         except (McapError, EOFError, ValueError, Exception) as exc:  # noqa: BLE001 - the tail is damaged
             truncated, error = True, f"{type(exc).__name__}: {exc}"
-    out.close()
     return {"messages": count, "channels": len(out._channels), "truncated": truncated, "error": error}

@@ -33,17 +33,14 @@ class ReplayNode(Node):
         super().__init__(NODE_NAME)
         if not rate > 0:
             raise ValueError(f"--rate must be > 0, got {rate}")
-        from mcap.reader import make_reader
+        from ..bag.errors import read_summary
 
         self.path, self.rate, self.loop = path, float(rate), loop
         self.topics = set(topics) if topics else None
         self._resume = threading.Event()
         if not start_paused:
             self._resume.set()
-        with open(path, "rb") as f:
-            summary = make_reader(f).get_summary()
-        if summary is None:
-            raise ValueError(f"{path} has no summary (truncated?): run `sooc bag repair` first")
+        summary = read_summary(path)
         self.publishers_by_channel = {}
         for cid, ch in summary.channels.items():
             if self.topics is not None and ch.topic not in self.topics:
@@ -81,10 +78,13 @@ class ReplayNode(Node):
 
         time.sleep(delay)  # let subscribers match the new publishers
         self._resume.wait()
+        from ..bag.errors import reading
+
         while True:
-            with open(self.path, "rb") as f:
+            with reading(self.path, "reading messages"), open(self.path, "rb") as f:
                 first, wall0 = None, time.monotonic()
-                for _, channel, message in make_reader(f).iter_messages(log_time_order=True):
+                messages = make_reader(f, validate_crcs=True).iter_messages(log_time_order=True)
+                for _, channel, message in messages:
                     pub = self.publishers_by_channel.get(channel.id)
                     if pub is None:
                         continue
@@ -120,13 +120,12 @@ class ReplayNode(Node):
 
 
 def run(path: str, rate: float, topics, loop: bool, start_paused: bool) -> int:
-    import os
-
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
 
-    if not os.path.isfile(path):
-        raise ValueError(f"bag {path!r} not found")
+    from ..bag.errors import read_summary
+
+    read_summary(path)  # a bad file is one line before any ROS set-up
     rclpy.init()
     try:
         node = ReplayNode(path, rate, topics, loop, start_paused)
