@@ -145,6 +145,7 @@ def test_recorder_node_records_everything_and_closes_on_sigterm(tmp_path):
     pub_st = client.node.create_publisher(DiagnosticStatus, "/recns/plan_status", qos_latched(10))
     pub_st.publish(C.diagnostic("x", "OK", "latched before the recorder started", {}))
     proc = start_executable("recorder_node", params, ros_args=["-r", "__ns:=/recns"])
+    t_start = time.time_ns()
     try:
         assert client.wait_for(lambda: pub.get_subscription_count() >= 1, 30)
         n = 2000
@@ -173,7 +174,9 @@ def test_recorder_node_records_everything_and_closes_on_sigterm(tmp_path):
 
     with open(bag, "rb") as f:
         msgs = list(make_reader(f).iter_messages(topics=["/recns/initial_state"]))
-    assert msgs[5][2].publish_time == (105 * 10**9 + 7)  # header stamp
+    # as rosbag2: publish_time = the sender's timestamp (not the header stamp), at most log_time
+    for _, _, m in msgs:
+        assert t_start <= m.publish_time <= m.log_time < m.publish_time + 5 * 10**9, (m.publish_time, m.log_time)
 
 
 def test_sigkill_then_repair_recovers_completed_chunks(tmp_path):
@@ -514,3 +517,41 @@ def test_fuzz_bag_readers_raise_only_bag_errors(tmp_path_factory, cut, flips):
 
 
 _FUZZ_BAG: dict = {}
+
+
+def test_recorded_bag_passes_mcap_doctor(tmp_path):
+    """`pymcap-cli doctor` (an independent checker of the mcap specification) finds no error and no
+    warning in a recorded bag (before: 2 errors on every bag, SUMMARY_OFFSET_WITHOUT_GROUP for the
+    empty attachment and metadata index groups, and a warning on every message whose header stamp,
+    used as publish_time, was after log_time); the rosbag2 metadata record is there."""
+    import json
+
+    bag = tmp_path / "doc.mcap"
+    params = tmp_path / "r.yaml"
+    params.write_text(yaml.safe_dump({"/**/sooc_recorder": {"ros__parameters": {
+        "output": str(bag), "topics": ["simulated/hand"]}}}))
+    client = Client("doctor_test")
+    pub = client.node.create_publisher(PointStamped, "/docns/simulated/hand", qos_reliable(100))
+    proc = start_executable("recorder_node", params, ros_args=["-r", "__ns:=/docns"])
+    try:
+        assert client.wait_for(lambda: pub.get_subscription_count() >= 1, 30)
+        for i in range(50):
+            pt = PointStamped()
+            pt.header.stamp = Time(sec=int(time.time()) + 36)  # simulated time, ahead of the clock
+            pub.publish(pt)
+            time.sleep(0.005)
+        time.sleep(1.0)
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.communicate(timeout=15)
+        client.close()
+    r = subprocess.run([str(Path(sys.prefix) / "bin" / "pymcap-cli"), "doctor", str(bag), "--format", "jsonl"],
+                       capture_output=True, text=True, timeout=120)
+    findings = [json.loads(line) for line in r.stdout.splitlines() if line.strip().startswith("{")]
+    bad = [f for f in findings if f.get("severity") in ("error", "warning")]
+    assert findings and not bad, r.stdout[-3000:]
+    from mcap.reader import make_reader
+
+    with open(bag, "rb") as f:
+        meta = list(make_reader(f).iter_metadata())
+    assert [(m.name, m.metadata) for m in meta] == [("rosbag2", {"ROS_DISTRO": "jazzy"})]

@@ -67,3 +67,14 @@ def test_sooc_analyze_cli_on_the_demo_bag(demo_out, tmp_path):
                         "--out", str(tmp_path)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert json.loads((tmp_path / "report.json").read_text())["plans"][0]["trials"] == TRIALS
+
+
+def test_demo_bag_passes_mcap_doctor(demo_out):
+    """The demo bag has no error and no warning under `pymcap-cli doctor` (issue 15)."""
+    out, _ = demo_out
+    r = subprocess.run([str(Path(sys.prefix) / "bin" / "pymcap-cli"), "doctor", str(out / "run.mcap"),
+                        "--format", "jsonl"], capture_output=True, text=True, timeout=120)
+    findings = [json.loads(line) for line in r.stdout.splitlines() if line.strip().startswith("{")]
+    assert findings, r.stdout + r.stderr
+    bad = [f for f in findings if f.get("severity") in ("error", "warning")]
+    assert not bad, bad

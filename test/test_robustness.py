@@ -312,15 +312,6 @@ def test_fuzz_simulator_predicted_mean(simulator_node, jn, pts, stamp):
     assert len(spies["pub_trial"].msgs) == n_trial
 
 
-@FUZZ
-@given(data=st.binary(max_size=64))
-def test_fuzz_recorder_header_stamp_parser(data):
-    from sooc_ros.bag.writer import cdr_header_stamp_ns
-
-    v = cdr_header_stamp_ns(data)
-    assert v is None or (isinstance(v, int) and v >= 0)
-
-
 def _rss_kb(pid: int) -> int:
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmRSS:"):

@@ -87,12 +87,3 @@ def message_definition(type_name: str) -> str:
     for t in order:
         parts.append(f"{SEPARATOR}\nMSG: {t}\n{msg_file(t).read_text().rstrip(chr(10))}")
     return "\n".join(parts) + "\n"
-
-
-def has_header_first(type_name: str) -> bool:
-    """True when the type's first field is a std_msgs/Header (its CDR starts with the stamp)."""
-    for line in msg_file(type_name).read_text().splitlines():
-        line = line.split("#", 1)[0].strip()
-        if line:
-            return line.split()[0] in ("std_msgs/Header", "Header")
-    return False

@@ -54,6 +54,7 @@ class _Stream:
         self.write, self.tell, self.flush, self.close = raw.write, raw.tell, raw.flush, raw.close
 
 
+ROS_DISTRO = "jazzy"
 COMPRESSIONS = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 
 
@@ -69,9 +70,13 @@ class BagWriter:
         if self.path.parent and not self.path.parent.exists():
             self.path.parent.mkdir(parents=True, exist_ok=True)
         self._raw = _Unbuffered(self.path)
+        # no attachment index: with none written, its summary offset would point at an empty
+        # group (`mcap doctor`: SUMMARY_OFFSET_WITHOUT_GROUP)
         self._writer = Writer(_Stream(self._raw), chunk_size=chunk_size,
-                              compression=COMPRESSIONS[compression], index_types=IndexType.ALL)
+                              compression=COMPRESSIONS[compression],
+                              index_types=IndexType.CHUNK | IndexType.MESSAGE | IndexType.METADATA)
         self._writer.start(profile="ros2", library="sooc_ros")
+        self._writer.add_metadata("rosbag2", {"ROS_DISTRO": ROS_DISTRO})  # as rosbag2's mcap storage
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._seq: dict[int, int] = {}
@@ -126,15 +131,3 @@ class BagWriter:
         self._writer.finish()
         self._raw.close()
         self.closed = True
-
-
-def cdr_header_stamp_ns(data: bytes) -> Optional[int]:
-    """The std_msgs/Header stamp of a CDR message whose first field is a header, in ns."""
-    if len(data) < 12 or data[1] not in (0, 1):
-        return None
-    order = "little" if data[1] == 1 else "big"
-    sec = int.from_bytes(data[4:8], order, signed=True)
-    nsec = int.from_bytes(data[8:12], order, signed=False)
-    if sec < 0 or nsec >= 1_000_000_000:
-        return None
-    return sec * 1_000_000_000 + nsec

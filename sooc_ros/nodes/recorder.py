@@ -27,8 +27,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from ..bag.qos import offered_qos_yaml
-from ..bag.schema import has_header_first
-from ..bag.writer import BagWriter, cdr_header_stamp_ns
+from ..bag.writer import BagWriter
 from . import conversions as C
 from .common import descriptor, parse_cli, spin_node
 from .planner import qos_latched
@@ -80,8 +79,8 @@ class _Recording:
 
     KEEP = 4096
 
-    def __init__(self, type_name: str, msg_class, stamped: bool, qos: QoSProfile) -> None:
-        self.type_name, self.msg_class, self.stamped, self.qos = type_name, msg_class, stamped, qos
+    def __init__(self, type_name: str, msg_class, qos: QoSProfile) -> None:
+        self.type_name, self.msg_class, self.qos = type_name, msg_class, qos
         self.subs: list = []
         self.retire_at: Optional[float] = None
         self._keys: set = set()
@@ -183,7 +182,7 @@ class RecorderNode(Node):
                 self._subs[topic] = None
                 continue
             qos = subscription_qos(pubs)
-            rec = _Recording(type_name, msg_class, has_header_first(type_name), qos)
+            rec = _Recording(type_name, msg_class, qos)
             rec.subs.append(self._io.create_subscription(msg_class, topic, lambda _: None, qos, raw=True))
             with self._lock:
                 self._subs[topic] = rec
@@ -234,8 +233,8 @@ class RecorderNode(Node):
                 continue  # the same message through the subscription being replaced
             with self._lock:
                 try:
-                    self.writer.write(topic, data, time.time_ns(),
-                                      cdr_header_stamp_ns(data) if rec.stamped else None)
+                    # as rosbag2: log_time = receive time, publish_time = the sender's timestamp
+                    self.writer.write(topic, data, time.time_ns(), info.get("source_timestamp"))
                 except OSError as exc:  # e.g. ENOSPC: stop writing, keep the node up, say why
                     self._fail(f"writing {self.writer.path} failed: {exc}")
 
