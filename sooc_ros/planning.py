@@ -164,11 +164,12 @@ class ArmPlanningService:
         return np.concatenate([q, dq]), P0, target
 
     @staticmethod
-    def check_covariance(P) -> np.ndarray:
-        """A 4x4 initial covariance: symmetric, PSD, entries <= 10 in magnitude (else ValueError)."""
-        P0 = V.as_covariance(P, 4, "initial_covariance")
+    def check_covariance(P, field: str = "initial_covariance") -> np.ndarray:
+        """A 4x4 initial covariance: symmetric, PSD, entries <= 10 in magnitude (else ValueError
+        naming field)."""
+        P0 = V.as_covariance(P, 4, field)
         if np.max(np.abs(P0)) > 10.0:
-            raise ValueError(f"initial_covariance entries must be <= 10 in magnitude, got {np.max(np.abs(P0)):.3g}")
+            raise ValueError(f"{field} entries must be <= 10 in magnitude, got {np.max(np.abs(P0)):.3g}")
         return P0
 
     def check_target(self, xy) -> np.ndarray:

@@ -77,3 +77,38 @@ def test_cli_missing_files_are_clear_errors(tmp_path):
         r = subprocess.run([sooc, *args], capture_output=True, text=True, timeout=60)
         assert r.returncode == 2 and "none.mcap" in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
     assert not (tmp_path / "o.mcap").exists()
+
+
+def test_nodes_start_errors_are_one_line_and_params_files_resolve(tmp_path):
+    """A missing or malformed parameter file and a bad value end the node with one line and exit 2
+    (before: tracebacks); `--params-file config/planner.yaml` works from any folder (issue 15)."""
+    import subprocess as sp
+
+    from procutil import Output
+    from rosutil import installed_executable
+
+    env = dict(os.environ, AMENT_PREFIX_PATH=sys.prefix)
+    bad_value = tmp_path / "bad.yaml"
+    bad_value.write_text("/**/sooc_planner:\n  ros__parameters:\n    task:\n      N: 2\n")
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("/**/sooc_planner: [unclosed\n")
+    for exe in ("planner_node", "plant_simulator_node", "recorder_node"):
+        for args, expect in ((["--params-file", str(tmp_path / "none.yaml")], "not found"),
+                             (["--params-file", str(broken)], "error"),
+                             (["--params-file", str(bad_value)], "task.N") if exe == "planner_node" else
+                             (["-p", "trials:=1"] if exe == "plant_simulator_node" else ["-p", "chunk_size:=5"],
+                              "trials" if exe == "plant_simulator_node" else "chunk_size")):
+            r = sp.run([str(installed_executable(exe)), "--ros-args", *args], capture_output=True, text=True,
+                       timeout=60, cwd=tmp_path, env=env)
+            # one line of ours (rcl may log its own "[ERROR] [rcl]: Failed to parse" before it)
+            err = [ln for ln in r.stderr.splitlines() if ln.startswith(f"{exe}: error:")]
+            assert r.returncode == 2 and len(err) == 1 and expect in err[0], (exe, args, r.stderr)
+            assert "Traceback" not in r.stderr + r.stdout
+    proc = sp.Popen([str(installed_executable("planner_node")), "--ros-args", "--params-file", "config/planner.yaml",
+                     "-r", "__ns:=/cwdtest"], stdout=sp.PIPE, stderr=sp.STDOUT, text=True, cwd=tmp_path, env=env)
+    out = Output(proc)
+    try:
+        assert out.wait_for("ready", 60), out.text()
+    finally:
+        proc.send_signal(2)
+        proc.wait(timeout=15)

@@ -25,7 +25,7 @@ N = 20  # small grid: the node behaviour does not depend on N
 def params_file(tmp_path_factory):
     path = tmp_path_factory.mktemp("planner") / "planner.yaml"
     path.write_text(yaml.safe_dump({"/**/sooc_planner": {"ros__parameters": {
-        "task": {"N": N, "q_var": 1e4}, "max_solve_time": 20.0}}}))
+        "task": {"N": N, "q_var": 10000}, "max_solve_time": 20}}}))  # integers for doubles, as users write them
     return path
 
 
@@ -236,6 +236,16 @@ def test_invalid_parameter_is_refused_with_reason(planner):
     assert not res[0].successful and "propagation" in res[0].reason
     res = _set(client, task__u_min=2.0)
     assert not res[0].successful and "u_min" in res[0].reason
+    from sooc_ros.nodes.planner import CORES
+
+    res = _set(client, solver__threads=CORES + 1)  # more threads than cores
+    assert not res[0].successful and "solver.threads" in res[0].reason and f"Max: {CORES}" in res[0].reason
+    res = _set(client, default_covariance=[-1.0] + [0.0] * 15)  # not positive semi-definite
+    assert not res[0].successful and "default_covariance" in res[0].reason, res[0].reason
+    assert "initial_covariance" not in res[0].reason
+    assert _set(client, max_solve_time=30)[0].successful  # an integer for a double: 30.0
+    assert _set(client, task__sigma=[1, 1])[0].successful and _set(client, task__sigma=[0.5, 0.5])[0].successful
+    assert _set(client, max_solve_time=20.0)[0].successful
 
 
 @pytest.mark.parametrize("param,category", [("solver__max_iter", "ITERATION_LIMIT"),

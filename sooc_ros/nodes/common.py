@@ -24,7 +24,42 @@ def parse_cli(prog: str, description: str, argv: Optional[list] = None) -> list:
         epilog="ROS arguments go after --ros-args, e.g. --ros-args --params-file "
                "config/planner.yaml -r __ns:=/arm1")
     parser.parse_known_args(plain)
-    return argv
+    return [prog] + resolve_params_files(argv, prog)[1:]
+
+
+def resolve_params_files(argv: list, prog: str) -> list:
+    """A `--params-file F` that is not found is looked for in the package's share/config (so
+    `--params-file config/planner.yaml` works from any folder); one that is nowhere ends the
+    program with one line and exit status 2."""
+    out = list(argv)
+    for i, a in enumerate(out[:-1]):
+        if a != "--params-file":
+            continue
+        path = out[i + 1]
+        if os.path.isfile(path):
+            continue
+        found = _share_config(path)
+        if found is None:
+            print(f"{prog}: error: parameter file {path!r} not found (nor in the package's config/)",
+                  file=sys.stderr)
+            raise SystemExit(2)
+        out[i + 1] = found
+    return out
+
+
+def _share_config(path: str) -> Optional[str]:
+    try:
+        from ament_index_python.packages import get_package_share_directory
+
+        share = get_package_share_directory("sooc_ros")
+    except Exception:  # noqa: BLE001 - not installed as a ROS package
+        from pathlib import Path
+
+        share = str(Path(__file__).resolve().parents[2] / "share" / "sooc_ros")
+    for cand in (os.path.join(share, path), os.path.join(share, "config", os.path.basename(path))):
+        if os.path.isfile(cand):
+            return cand
+    return None
 
 
 def descriptor(description: str, kind: int, lo=None, hi=None, read_only: bool = False,
@@ -56,13 +91,28 @@ def spin_node(make_node: Callable, argv: list, poll: float = 0.1) -> int:
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
 
+    from rclpy.exceptions import ParameterException
+
+    try:
+        from rclpy._rclpy_pybind11 import RCLError
+    except ImportError:  # pragma: no cover - other rclpy builds
+        RCLError = RuntimeError
+    prog = os.path.basename(argv[0]) if argv else "node"
     stop = threading.Event()
-    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    except RCLError as exc:  # e.g. a params file that does not parse
+        print(f"{prog}: error: {str(exc).splitlines()[0]}", file=sys.stderr)
+        return 2
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     node = None
     executor = SingleThreadedExecutor()  # nodes solve on their own worker threads
     try:
-        node = make_node()
+        try:
+            node = make_node()
+        except (ValueError, ParameterException) as exc:  # a bad parameter: one line, exit 2
+            print(f"{prog}: error: {exc}", file=sys.stderr)
+            return 2
         executor.add_node(node)
         while not stop.is_set() and rclpy.ok():
             executor.spin_once(timeout_sec=poll)
@@ -111,8 +161,27 @@ def check_parameter(table: dict, name: str, value, choices: Optional[dict] = Non
     return None
 
 
+def _as_double(p, kind: int):
+    """p with integer values made floats when the parameter is a double (array): `task.T: 1` in a
+    params file or `ros2 param set ... task.T 1` means 1.0 (rclpy would refuse the type)."""
+    from rclpy.parameter import Parameter
+
+    if kind == ParameterType.PARAMETER_DOUBLE and p.type_ == Parameter.Type.INTEGER:
+        return Parameter(p.name, Parameter.Type.DOUBLE, float(p.value))
+    if kind == ParameterType.PARAMETER_DOUBLE_ARRAY and p.type_ == Parameter.Type.INTEGER_ARRAY:
+        return Parameter(p.name, Parameter.Type.DOUBLE_ARRAY, [float(v) for v in p.value])
+    return p
+
+
 def declare_parameters(node, table: dict, choices: Optional[dict] = None, read_only=()) -> None:
-    """Declare every parameter of the table with its descriptor; refuse bad values from a params file."""
+    """Declare every parameter of the table with its descriptor; refuse bad values from a params
+    file. Integers given for double parameters are taken as doubles, at start and when set."""
+    overrides = getattr(node, "_parameter_overrides", {})  # rclpy keeps the params-file values here
+    for name, (_, kind, _, _, _) in table.items():
+        if name in overrides:
+            overrides[name] = _as_double(overrides[name], kind)
+    node.add_pre_set_parameters_callback(
+        lambda params: [_as_double(p, table[p.name][1]) if p.name in table else p for p in params])
     for name, (default, kind, desc, lo, hi) in table.items():
         node.declare_parameter(name, default, descriptor(desc, kind, lo, hi, read_only=name in read_only))
         reason = check_parameter(table, name, node.get_parameter(name).value, choices)

@@ -5,6 +5,7 @@ one is pending (not yet started) replaces it, and the replaced one gets a WARN "
 """
 from __future__ import annotations
 
+import os
 from typing import Optional
 
 import numpy as np
@@ -28,6 +29,7 @@ from .common import LatestWins, declare_parameters, parse_cli, spin_node
 from .common import check_parameter as check_table
 
 NODE_NAME = "sooc_planner"
+CORES = max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
 REQUEST_QUEUE = 1000  # initial_state reader depth (requests waiting for the executor)
 
 
@@ -68,8 +70,9 @@ PARAMETERS = {
     "solver.tol": (1e-8, PT.PARAMETER_DOUBLE, "Ipopt tolerance", 1e-14, 1.0),
     "solver.codegen": (True, PT.PARAMETER_BOOL, "compile the NLP to C once (cached on disk; first "
                        "build ~25 s, solves ~8x faster)", None, None),
-    "solver.threads": (2, PT.PARAMETER_INTEGER, "threads evaluating the per-interval derivatives "
-                       "(OpenMP, passive waits; 1: strictly serial)", 1, 64),
+    "solver.threads": (min(2, CORES), PT.PARAMETER_INTEGER, "threads evaluating the per-interval "
+                       "derivatives (OpenMP, passive waits; 1: strictly serial; at most the core count)",
+                       1, CORES),
     "solver.nlp_scaling": ("none", PT.PARAMETER_STRING, "Ipopt nlp_scaling_method: none (the arm NLP "
                            "is well scaled; tol then applies unscaled) or gradient-based", None, None),
     "solver.barrier_tol_factor": (100.0, PT.PARAMETER_DOUBLE, "Ipopt barrier_tol_factor (a barrier "
@@ -124,7 +127,7 @@ class PlannerNode(Node):
             "target_hand": list(v["task.target_hand"])})
         if task.u_min > task.u_max:
             raise ValueError(f"task.u_min ({task.u_min}) exceeds task.u_max ({task.u_max})")
-        P = ArmPlanningService.check_covariance(np.reshape(v["default_covariance"], (4, 4)))
+        P = ArmPlanningService.check_covariance(np.reshape(v["default_covariance"], (4, 4)), "default_covariance")
         return PlannerConfig(model_parameters=v["model_parameters"], task=task,
                              propagation=v["propagation"], transcription=v["solver.transcription"],
                              max_iter=int(v["solver.max_iter"]), tol=float(v["solver.tol"]),

@@ -29,7 +29,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from ..bag.qos import offered_qos_yaml
 from ..bag.writer import BagWriter
 from . import conversions as C
-from .common import descriptor, parse_cli, spin_node
+from .common import declare_parameters, parse_cli, spin_node
 from .planner import qos_latched
 
 NODE_NAME = "sooc_recorder"
@@ -104,8 +104,7 @@ class _Recording:
 class RecorderNode(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        for name, (default, kind, desc, lo, hi) in PARAMETERS.items():
-            self.declare_parameter(name, default, descriptor(desc, kind, lo, hi))
+        declare_parameters(self, PARAMETERS, {"compression": ("zstd", "lz4", "none")})
         self.pub_status = self.create_publisher(DiagnosticStatus, "recorder/status", qos_latched(10))
         self.writer: Optional[BagWriter] = None
         self.failed: Optional[str] = None
