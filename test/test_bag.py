@@ -37,8 +37,15 @@ def sample_messages():
     st = C.diagnostic("sooc_planner: plan", "WARN", "superseded", {"request_stamp": "5.000000006", "x": 1.5})
     arr = DiagnosticArray(status=[st])
     arr.header.stamp = Time(sec=9, nanosec=1)
+    from sooc_ros.models.tasks import load_arm
+    from sooc_ros.nodes.markers import plan_markers
+    from sooc_ros.scene import plan_scene
+
+    mean = np.tile([0.06, 2.53, 0.0, 0.0], (3, 1))
+    markers = plan_markers(plan_scene(load_arm("arm6.yaml"), mean, np.tile(np.eye(4) * 1e-4, (3, 1, 1)),
+                                      [0.0, 0.4]), (7, 8))
     return {"/initial_state": js, "/predicted_covariance": cov, "/target": pt,
-            "/muscle_commands": traj, "/plan_status": st, "/diagnostics": arr}
+            "/muscle_commands": traj, "/plan_status": st, "/diagnostics": arr, "/plan_markers": markers}
 
 
 def _type(msg) -> str:
@@ -121,12 +128,12 @@ def test_every_type_round_trips_with_mcap_ros2(bag_with_every_type):
 def test_file_layout_is_rosbag2s(bag_with_every_type):
     from mcap.reader import make_reader
 
-    path, _ = bag_with_every_type
+    path, msgs = bag_with_every_type
     with open(path, "rb") as f:
         reader = make_reader(f)
         assert reader.get_header().profile == "ros2"
         summary = reader.get_summary()
-    assert summary.statistics.message_count == 6
+    assert summary.statistics.message_count == len(msgs)
     assert summary.chunk_indexes and all(c.compression == "zstd" for c in summary.chunk_indexes)
     assert all(c.message_index_offsets for c in summary.chunk_indexes)
     schema = next(s for s in summary.schemas.values() if s.name == "trajectory_msgs/msg/JointTrajectory")

@@ -37,6 +37,9 @@ def planner(params_file):
                        ("predicted_covariance", Float64MultiArray)):
         client.subscribe(typ, topic, qos_latched(1))
     client.subscribe(DiagnosticStatus, "plan_status", qos_latched(10))
+    from visualization_msgs.msg import MarkerArray
+
+    client.subscribe(MarkerArray, "plan_markers", qos_latched(1))
     client.pub_state = client.node.create_publisher(JointState, "initial_state", qos_reliable(10))
     client.pub_cov = client.node.create_publisher(Float64MultiArray, "initial_covariance", qos_latched(1))
     client.pub_target = client.node.create_publisher(PointStamped, "target", qos_latched(1))
@@ -115,6 +118,15 @@ def test_plan_messages_match_stamp_shapes_and_direct_solve(planner):
     np.testing.assert_allclose(q, direct.mean[:, :2], atol=1e-5)
     np.testing.assert_allclose(cov, direct.cov, atol=1e-7)
     assert float(vals["cost"]) == pytest.approx(direct.cost, rel=1e-5)
+    # plan_markers (RViz / Foxglove): the predicted hand path of this plan, in the shoulder frame
+    assert client.wait_for(lambda: any(C.stamp_tuple(m.markers[-1].header.stamp) == stamp
+                                       for m in client.messages("plan_markers")), 10)
+    arr = [m for m in client.messages("plan_markers") if C.stamp_tuple(m.markers[-1].header.stamp) == stamp][-1]
+    assert arr.markers[0].action == arr.markers[0].DELETEALL
+    path = next(m for m in arr.markers if m.ns == "plan/path")
+    assert path.header.frame_id == "shoulder"
+    np.testing.assert_allclose([[p.x, p.y] for p in path.points], ARM.hand_np(q), atol=1e-9)
+    assert {m.ns for m in arr.markers} >= {"plan/path", "plan/ellipses", "plan/target", "plan/arm_start", "plan/arm_end"}
 
 
 def test_replan_is_warm_started_by_newton(planner):

@@ -101,3 +101,31 @@ def test_cancelled_stops_within_a_block():
         simulate(sim.system, np.array([0.0, 5.0]), np.full((1, 6), 0.2), np.zeros((16, 4)) + 0.5,
                  dt=1e-5, stepper=sim.stepper, cancelled=cancelled)
     assert time.perf_counter() - t0 < 5.0  # 500,000 steps were asked for
+
+
+def test_plan_scene_geometry_is_the_arm_and_its_2_sigma_ellipses():
+    """The marker geometry, checked independently: links of lengths L1 and L2 ending at the hand;
+    every ellipse point at Mahalanobis distance 2 from the predicted hand mean; the target circle
+    at the hit radius."""
+    from sooc_ros.models.tasks import load_arm
+    from sooc_ros.scene import batch_scene, plan_scene
+
+    arm = load_arm("arm6.yaml")
+    rng = np.random.default_rng(2)
+    mean = np.column_stack([np.linspace(0.06, 0.5, 11), np.linspace(2.5, 1.8, 11), np.zeros((11, 2))])
+    A = rng.normal(size=(11, 4, 4)) * 0.01
+    cov = A @ np.transpose(A, (0, 2, 1))
+    sc = plan_scene(arm, mean, cov, target=[0.0, 0.4], hit_radius=0.01, ellipses=4)
+    for q, pts in ((mean[0, :2], sc.arm_start), (mean[-1, :2], sc.arm_end)):
+        assert np.allclose(pts[0], 0) and np.isclose(np.linalg.norm(pts[1] - pts[0]), arm.p.L1)
+        assert np.isclose(np.linalg.norm(pts[2] - pts[1]), arm.p.L2) and np.allclose(pts[2], arm.hand_np(q))
+    assert len(sc.ellipses) == 4
+    for k, e in zip([0, 3, 7, 10], sc.ellipses):
+        c = arm.hand_np(mean[k, :2])
+        S = arm.hand_covariance(mean[k, :2], cov[k][:2, :2])
+        d = np.einsum("ni,ij,nj->n", e - c, np.linalg.inv(S), e - c)
+        np.testing.assert_allclose(d, 4.0, rtol=1e-9)
+    np.testing.assert_allclose(np.linalg.norm(sc.target - [0.0, 0.4], axis=1), 0.01)
+    paths = np.tile(mean, (30, 1, 1))
+    bs = batch_scene(arm, paths, max_paths=5)
+    assert bs.endpoints.shape == (30, 2) and len(bs.paths) == 5

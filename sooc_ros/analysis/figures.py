@@ -19,11 +19,10 @@ def pyplot():
 
 
 def ellipse(ax, center, cov, color, nsig: float = 2.0, lw: float = 0.8) -> None:
-    w, V = np.linalg.eigh(0.5 * (cov + cov.T))
-    w = np.sqrt(np.clip(w, 0, None)) * nsig
-    th = np.linspace(0, 2 * np.pi, 60)
-    pts = np.asarray(center)[:, None] + V @ (w[:, None] * np.vstack([np.cos(th), np.sin(th)]))
-    ax.plot(pts[0], pts[1], color=color, lw=lw)
+    from ..scene import ellipse_points
+
+    pts = ellipse_points(center, cov, nsig, 60)
+    ax.plot(pts[:, 0], pts[:, 1], color=color, lw=lw)
 
 
 def hand_paths(ax, arm: arm6.Arm6, mean: Optional[np.ndarray], cov: Optional[np.ndarray],

@@ -18,13 +18,16 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from trajectory_msgs.msg import JointTrajectory
+from visualization_msgs.msg import MarkerArray
 
 from ..core import PROPAGATIONS
 from ..core.codegen import abort_compiles
 from ..core.transcription import TRANSCRIPTIONS
 from ..models.arm6 import NOISE_LEVELS, ReachingTask
 from ..planning import ArmPlanningService, PlannerConfig, PlanOutcome, PlanRequest
+from ..scene import plan_scene
 from . import conversions as C
+from . import markers as M
 from .common import LatestWins, declare_parameters, parse_cli, spin_node
 from .common import check_parameter as check_table
 
@@ -105,6 +108,7 @@ class PlannerNode(Node):
         self.pub_u = self.create_publisher(JointTrajectory, "muscle_commands", qos_latched(1))
         self.pub_mean = self.create_publisher(JointTrajectory, "predicted_mean", qos_latched(1))
         self.pub_cov = self.create_publisher(Float64MultiArray, "predicted_covariance", qos_latched(1))
+        self.pub_markers = self.create_publisher(MarkerArray, "plan_markers", qos_latched(1))
         self.pub_status = self.create_publisher(DiagnosticStatus, "plan_status", qos_latched(10))
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", qos_reliable(10))
         # a deep reader queue: a burst waits here for the executor instead of being overwritten
@@ -212,6 +216,8 @@ class PlannerNode(Node):
                                                        stamp, velocities=plan.mean[:, 2:4],
                                                        frame_id="shoulder"))
             self.pub_u.publish(self._u_msg.build(self.service.muscle_names, plan.t, u, stamp))
+            scene = plan_scene(self.service.arm, plan.mean, plan.cov, plan.meta.get("target"))
+            self.pub_markers.publish(M.plan_markers(scene, stamp))
         self._publish_status(out.level, out.message, {"category": out.category, **out.values}, stamp)
 
     def _publish_status(self, level: str, message: str, values: dict, stamp) -> None:

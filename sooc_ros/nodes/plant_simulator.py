@@ -18,12 +18,15 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from trajectory_msgs.msg import JointTrajectory
+from visualization_msgs.msg import MarkerArray
 
 from ..core.codegen import abort_compiles
 from ..core.montecarlo import Cancelled
 from ..models.arm6 import NOISE_LEVELS
 from ..simulation import PlanMessageSet, PlantSimulator, SimulatorConfig
+from ..scene import batch_scene
 from . import conversions as C
+from . import markers as M
 from .common import LatestWins, check_parameter, declare_parameters, parse_cli, spin_node
 from .planner import qos_latched, qos_reliable
 
@@ -68,6 +71,7 @@ class PlantSimulatorNode(Node):
         self.pub_hand = self.create_publisher(PointStamped, "simulated/hand", qos_reliable(1000))
         self.pub_trial = self.create_publisher(JointTrajectory, "simulated/trial", qos_reliable(1000))
         self.pub_summary = self.create_publisher(DiagnosticStatus, "simulated/summary", qos_latched(10))
+        self.pub_markers = self.create_publisher(MarkerArray, "simulated/markers", qos_latched(1))
         # deeper reader queues than the planner's depth-1 writers: plans every few ms wait here
         # for the executor instead of overwriting each other unseen (3 of 250 plans at 20 ms got
         # no summary); a late joiner still gets only the latched last plan
@@ -217,6 +221,7 @@ class PlantSimulatorNode(Node):
             msg = C.trajectory(joints, plan.t, path[:, :2], stamp, velocities=path[:, 2:4],
                                frame_id=f"trial_{i}")
             self.pub_trial.publish(msg)
+        self.pub_markers.publish(M.batch_markers(batch_scene(sim.arm, mc.paths), stamp))
         if reused:
             self._summary(stamp, "WARN", f"{mc.samples} trials; plan stamp re-used: an earlier plan "
                           "with this stamp was simulated too", {**result.summary, "reused_stamp": True})

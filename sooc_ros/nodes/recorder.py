@@ -36,7 +36,7 @@ NODE_NAME = "sooc_recorder"
 DEFAULT_TOPICS = [
     "initial_state", "initial_covariance", "target", "muscle_commands", "predicted_mean",
     "predicted_covariance", "plan_status", "/diagnostics", "simulated/joint_states",
-    "simulated/hand", "simulated/trial", "simulated/summary",
+    "simulated/hand", "simulated/trial", "simulated/summary", "plan_markers", "simulated/markers",
 ]
 PARAMETERS = {
     "output": ("out/run.mcap", PT.PARAMETER_STRING, "the .mcap to write (overwritten)", None, None),

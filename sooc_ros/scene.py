@@ -1,0 +1,73 @@
+"""ROS-free geometry of what a plan and a batch look like in the shoulder frame (m): the polylines
+and points behind the `plan_markers` / `simulated/markers` topics and the rendered figure.
+
+One definition for the live markers and the picture drawn from a bag, so they cannot disagree.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional
+
+import numpy as np
+
+from .models import arm6
+
+
+def ellipse_points(center, cov, nsig: float = 2.0, n: int = 48) -> np.ndarray:
+    """(n+1, 2) closed polyline of the nsig-sigma ellipse of a 2x2 covariance around center."""
+    w, V = np.linalg.eigh(0.5 * (np.asarray(cov, float) + np.asarray(cov, float).T))
+    w = np.sqrt(np.clip(w, 0, None)) * nsig
+    th = np.linspace(0, 2 * np.pi, n + 1)
+    return (np.asarray(center, float)[:, None] + V @ (w[:, None] * np.vstack([np.cos(th), np.sin(th)]))).T
+
+
+def circle_points(center, radius: float, n: int = 48) -> np.ndarray:
+    th = np.linspace(0, 2 * np.pi, n + 1)
+    return np.asarray(center, float) + radius * np.stack([np.cos(th), np.sin(th)], axis=1)
+
+
+def arm_points(arm: arm6.Arm6, q) -> np.ndarray:
+    """(3, 2): shoulder, elbow, hand for joint angles q (rad)."""
+    q = np.asarray(q, float)
+    elbow = arm.p.L1 * np.array([np.cos(q[0]), np.sin(q[0])])
+    return np.vstack([[0.0, 0.0], elbow, arm.hand_np(q[:2])])
+
+
+@dataclass
+class PlanScene:
+    """Predicted hand path, 2-sigma ellipses at a few nodes, target circle, arm at start and end."""
+
+    path: np.ndarray  # (K, 2)
+    ellipses: list  # of (n+1, 2)
+    target: Optional[np.ndarray]  # (n+1, 2) circle of the hit radius, or None
+    arm_start: np.ndarray  # (3, 2)
+    arm_end: np.ndarray  # (3, 2)
+
+
+@dataclass
+class BatchScene:
+    """Monte Carlo end points of a batch and the hand paths of its first trials."""
+
+    endpoints: np.ndarray  # (S, 2)
+    paths: list = field(default_factory=list)  # of (K, 2)
+
+
+def plan_scene(arm: arm6.Arm6, mean: np.ndarray, cov: Optional[np.ndarray], target=None,
+               hit_radius: float = 0.01, ellipses: int = 6) -> PlanScene:
+    """mean (K, 4), cov (K, 4, 4) or None, target (2,) m or None."""
+    mean = np.asarray(mean, float)
+    K = mean.shape[0]
+    nodes = sorted(set(np.linspace(0, K - 1, max(2, ellipses)).round().astype(int).tolist()))
+    ells = [] if cov is None else [ellipse_points(arm.hand_np(mean[k, :2]),
+                                                  arm.hand_covariance(mean[k, :2], np.asarray(cov[k])[:2, :2]))
+                                   for k in nodes]
+    return PlanScene(path=arm.hand_np(mean[:, :2]), ellipses=ells,
+                     target=None if target is None else circle_points(target, hit_radius),
+                     arm_start=arm_points(arm, mean[0, :2]), arm_end=arm_points(arm, mean[-1, :2]))
+
+
+def batch_scene(arm: arm6.Arm6, paths: np.ndarray, max_paths: int = 20) -> BatchScene:
+    """paths (S, K, 4) joint-space trials."""
+    paths = np.asarray(paths, float)
+    return BatchScene(endpoints=arm.hand_np(paths[:, -1, :2]),
+                      paths=[arm.hand_np(p[:, :2]) for p in paths[:max_paths]])
