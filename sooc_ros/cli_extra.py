@@ -58,6 +58,13 @@ def _repair(args: argparse.Namespace) -> int:
     return 0
 
 
+def _markers(args: argparse.Namespace) -> int:
+    from .analysis.markers_figure import draw
+
+    print(f"markers: {draw(args.bag, args.out)}")
+    return 0
+
+
 def _info(args: argparse.Namespace) -> int:
     from .bag.info import info
 
@@ -138,6 +145,10 @@ def register(sub) -> None:
 
     p = sub.add_parser("bag", help="bag tools")
     bsub = p.add_subparsers(dest="bag_command", required=True)
+    mk = bsub.add_parser("markers", help="draw a bag's last plan_markers / simulated/markers (PNG)")
+    mk.add_argument("bag")
+    mk.add_argument("out")
+    mk.set_defaults(func=_markers)
     r = bsub.add_parser("repair", help="rebuild the summary of a truncated .mcap")
     r.add_argument("input")
     r.add_argument("output")

@@ -78,3 +78,17 @@ def test_demo_bag_passes_mcap_doctor(demo_out):
     assert findings, r.stdout + r.stderr
     bad = [f for f in findings if f.get("severity") in ("error", "warning")]
     assert not bad, bad
+
+
+def test_markers_drawn_from_the_demo_bag(demo_out, tmp_path):
+    """plan_markers and simulated/markers are in the demo bag and `sooc bag markers` draws them."""
+    from sooc_ros.analysis.markers_figure import last_marker_arrays
+
+    out, _ = demo_out
+    arrays = last_marker_arrays(out / "run.mcap")
+    assert set(arrays) == {"/plan_markers", "/simulated/markers"}
+    ends = next(m for m in arrays["/simulated/markers"].markers if m.ns == "batch/endpoints")
+    assert len(ends.points) == TRIALS
+    r = subprocess.run([str(Path(sys.prefix) / "bin" / "sooc"), "bag", "markers", str(out / "run.mcap"),
+                        str(tmp_path / "m.png")], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and (tmp_path / "m.png").stat().st_size > 10000, r.stderr

@@ -159,6 +159,9 @@ def test_with_planner_trials_and_std_agree_with_prediction(tmp_path):
     sim = start_executable("plant_simulator_node", sp, ros_args=["-r", f"__ns:={ns}"])
     c = _client(ns, "loop_client")
     c.subscribe(DiagnosticStatus, f"{ns}/plan_status", qos_latched(10))
+    from visualization_msgs.msg import MarkerArray
+
+    c.subscribe(MarkerArray, f"{ns}/simulated/markers", qos_latched(1))
     pub = c.node.create_publisher(JointState, f"{ns}/initial_state", qos_reliable(10))
     try:
         assert c.wait_for_subscriber(pub)
@@ -176,6 +179,13 @@ def test_with_planner_trials_and_std_agree_with_prediction(tmp_path):
         # 200 trials: the sample std has ~5% standard error; the first-order prediction itself was
         # within ~15% of a 2000-sample Monte Carlo on this task, so 25% is the honest bound here
         np.testing.assert_allclose(mc_std, pred, rtol=0.25)
+        # simulated/markers: the batch's end points are the trials' final hand positions
+        ends = ARM.hand_np(np.array([C.trajectory_arrays(m)[1][-1] for m in trials_for(c, ns, (77, 0))]))
+        assert c.wait_for(lambda: bool(c.messages(f"{ns}/simulated/markers")), 10)
+        arr = c.messages(f"{ns}/simulated/markers")[-1]
+        pts = next(m for m in arr.markers if m.ns == "batch/endpoints").points
+        got = np.array([[p.x, p.y] for p in pts])
+        np.testing.assert_allclose(np.sort(got, axis=0), np.sort(ends, axis=0), atol=1e-9)
     finally:
         c.close()
         assert "Traceback" not in stop(planner)
