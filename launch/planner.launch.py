@@ -11,8 +11,8 @@ from launch_ros.actions import Node
 def generate_launch_description():
     params = os.path.join(get_package_share_directory("sooc_ros"), "config", "planner.yaml")
     return LaunchDescription([
-        DeclareLaunchArgument("namespace", default_value=""),
-        DeclareLaunchArgument("params_file", default_value=params),
+        DeclareLaunchArgument("namespace", default_value="", description="namespace of the planner and its topics"),
+        DeclareLaunchArgument("params_file", default_value=params, description="planner parameter file"),
         Node(package="sooc_ros", executable="planner_node", name="sooc_planner",
              namespace=LaunchConfiguration("namespace"),
              parameters=[LaunchConfiguration("params_file")], output="screen"),

@@ -58,9 +58,11 @@ def plan_scene(arm: arm6.Arm6, mean: np.ndarray, cov: Optional[np.ndarray], targ
     mean = np.asarray(mean, float)
     K = mean.shape[0]
     nodes = sorted(set(np.linspace(0, K - 1, max(2, ellipses)).round().astype(int).tolist()))
-    ells = [] if cov is None else [ellipse_points(arm.hand_np(mean[k, :2]),
-                                                  arm.hand_covariance(mean[k, :2], np.asarray(cov[k])[:2, :2]))
-                                   for k in nodes]
+    ells = []
+    for k in nodes if cov is not None else ():
+        S = arm.hand_covariance(mean[k, :2], np.asarray(cov[k])[:2, :2])
+        if np.trace(S) > 1e-14:  # a known position (P = 0 at the start) has no ellipse to draw
+            ells.append(ellipse_points(arm.hand_np(mean[k, :2]), S))
     return PlanScene(path=arm.hand_np(mean[:, :2]), ellipses=ells,
                      target=None if target is None else circle_points(target, hit_radius),
                      arm_start=arm_points(arm, mean[0, :2]), arm_end=arm_points(arm, mean[-1, :2]))

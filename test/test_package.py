@@ -112,3 +112,35 @@ def test_nodes_start_errors_are_one_line_and_params_files_resolve(tmp_path):
     finally:
         proc.send_signal(2)
         proc.wait(timeout=15)
+
+
+def test_launch_files_declare_described_arguments_and_real_executables(repo_root):
+    """`launch` is not on PyPI, so the launch files are read, not run, here (the README's
+    `ros2 launch` lines were run with a real Jazzy launch): every argument has a default and a
+    description, every Node names an installed executable, closed_loop starts all three nodes."""
+    import ast
+
+    executables = {p.name for p in (repo_root / "launchers").iterdir()}
+    for path in sorted((repo_root / "launch").glob("*.launch.py")):
+        tree = ast.parse(path.read_text())
+        calls = [n for n in ast.walk(tree) if isinstance(n, ast.Call) and isinstance(n.func, ast.Name)]
+        declared = [c for c in calls if c.func.id == "DeclareLaunchArgument"]
+        assert declared, path
+        for c in declared:
+            assert {"default_value", "description"} <= {k.arg for k in c.keywords}, (path, ast.dump(c)[:200])
+        nodes = [c for c in calls if c.func.id == "Node"]
+        exes = {k.value.value for c in nodes for k in c.keywords if k.arg == "executable"}
+        assert exes and exes <= executables, (path, exes)
+        if path.name == "closed_loop.launch.py":
+            assert exes == {"planner_node", "plant_simulator_node", "recorder_node"}
+            table = next(n.value for n in tree.body if isinstance(n, ast.Assign)
+                         and getattr(n.targets[0], "id", "") == "ARGUMENTS")
+            names = []
+            for entry in table.elts:
+                assert len(entry.elts) == 3
+                desc = entry.elts[2]
+                text = desc.value if isinstance(desc, ast.Constant) else "".join(
+                    v.value for v in ast.walk(desc) if isinstance(v, ast.Constant) and isinstance(v.value, str))
+                assert len(text) > 10, ast.dump(entry)[:200]
+                names.append(entry.elts[0].value)
+            assert {"namespace", "record", "bag", "replay_bag"} <= set(names)
