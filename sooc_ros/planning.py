@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import threading
 from dataclasses import dataclass, field
-from typing import Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 import numpy as np
 
@@ -50,12 +50,26 @@ class PlannerConfig:
     barrier_tol_factor: float = 100.0
     default_covariance: np.ndarray = field(default_factory=lambda: np.zeros((4, 4)))
 
+    STRUCTURE = ("model_parameters", "task.T", "task.N", "task.q_var", "task.q_var_diag", "task.alpha",
+                 "task.sigma", "task.noise_level", "task.u_min", "task.u_max", "propagation",
+                 "solver.transcription", "solver.max_iter", "solver.tol", "max_solve_time",
+                 "solver.codegen", "solver.threads", "solver.nlp_scaling", "solver.barrier_tol_factor")
+
     def structure_key(self) -> tuple:
+        """What the built NLP depends on, in the order of STRUCTURE (parameter names)."""
         t = self.task
         return (self.model_parameters, t.T, t.N, t.q_var, t.q_var_diag, t.alpha, t.sigma,
                 t.noise_level, t.u_min, t.u_max, self.propagation, self.transcription,
                 self.max_iter, self.tol, self.max_solve_time, self.codegen, self.threads,
                 self.nlp_scaling, self.barrier_tol_factor)
+
+    def changes_from(self, other: Optional["PlannerConfig"]) -> str:
+        """Why an NLP built for `other` does not serve this configuration ("first build" if none)."""
+        if other is None:
+            return "first build"
+        diff = [f"{n} {a!r} -> {b!r}" for n, a, b in zip(self.STRUCTURE, other.structure_key(),
+                                                           self.structure_key()) if a != b]
+        return ", ".join(diff) or "unchanged"
 
 
 @dataclass
@@ -68,6 +82,7 @@ class PlanRequest:
     covariance: Optional[np.ndarray]
     target: Optional[Sequence[float]]
     stamp: tuple = (0, 0)
+    received: Optional[float] = None  # time.monotonic() when the request arrived (for wait_s)
 
 
 @dataclass
@@ -89,6 +104,8 @@ class ArmPlanningService:
         self.config = config
         self._solver: Optional[Solver] = None
         self._key = None
+        self._built_for: Optional[PlannerConfig] = None
+        self.on_build: Optional[Callable[[str], None]] = None  # told why, before each build
         self.arm: Optional[arm6.Arm6] = None
         self.last_good: Optional[Plan] = None
         self.build_warning: Optional[str] = None
@@ -114,6 +131,8 @@ class ArmPlanningService:
             with self._lock:
                 cfg, arm = self.config, self.arm
             if self._solver is None or self._key != cfg.structure_key():
+                if self.on_build is not None:
+                    self.on_build(cfg.changes_from(self._built_for))
                 problem = arm6.reaching_problem(arm, cfg.task, cfg.propagation)
                 kw = dict(transcription=cfg.transcription, max_solve_time=cfg.max_solve_time,
                           ipopt={"max_iter": int(cfg.max_iter), "tol": float(cfg.tol),
@@ -126,7 +145,7 @@ class ArmPlanningService:
                     self._solver = Solver(problem, codegen=False, threads=cfg.threads, **kw)
                 if cfg.warm_start:
                     self._solver.warm_solver()  # now, not on the first re-plan
-                self._key, self.last_good = cfg.structure_key(), None
+                self._key, self.last_good, self._built_for = cfg.structure_key(), None, cfg
             return self._solver
 
     @property

@@ -48,6 +48,9 @@ def planner(params_file):
     client.close()
     out = stop(proc)
     assert "Traceback" not in out, out
+    # each build is logged with its reason (the solver-fault test changes solver.max_iter)
+    assert "building the arm6 NLP (first build" in out, out
+    assert "building the arm6 NLP (solver.max_iter 500 -> 2)" in out, out
 
 
 ARM = load_arm("arm6.yaml")
@@ -95,8 +98,9 @@ def test_plan_messages_match_stamp_shapes_and_direct_solve(planner):
     assert st.level == DiagnosticStatus.OK, st.message
     vals = C.diagnostic_values(st)
     for key in ("success", "solver_status", "method", "iterations", "solve_time_s", "cost.effort",
-                "cost.smoothness", "cost.variance", "endpoint_std_pred_m"):
+                "cost.smoothness", "cost.variance", "endpoint_std_pred_m", "wait_s"):
         assert key in vals
+    assert float(vals["wait_s"]) >= float(vals["solve_time_s"])  # received -> published, solve included
     u_msg = latest(client, "muscle_commands", stamp)
     m_msg = latest(client, "predicted_mean", stamp)
     c_msg = latest(client, "predicted_covariance", stamp)

@@ -6,6 +6,7 @@ one is pending (not yet started) replaces it, and the replaced one gets a WARN "
 from __future__ import annotations
 
 import os
+import time
 from typing import Optional
 
 import numpy as np
@@ -98,6 +99,7 @@ class PlannerNode(Node):
         super().__init__(NODE_NAME, **kwargs)
         declare_parameters(self, PARAMETERS, CHOICES, read_only=("model",))
         self.service = ArmPlanningService(self._config_from_parameters())
+        self.service.on_build = self._on_build
         self.service.ensure_arm()
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
@@ -173,7 +175,7 @@ class PlannerNode(Node):
     def _on_state(self, msg: JointState) -> None:
         req = PlanRequest(names=list(msg.name), position=list(msg.position),
                           velocity=list(msg.velocity), covariance=self._cov, target=self._target,
-                          stamp=C.stamp_tuple(msg.header.stamp))
+                          stamp=C.stamp_tuple(msg.header.stamp), received=time.monotonic())
         try:
             self.service.validate(req)
         except ValueError as exc:
@@ -187,6 +189,12 @@ class PlannerNode(Node):
                              stamp=req.stamp)
 
     # ---------------------------------------------------------------- solving
+    def _on_build(self, reason: str) -> None:
+        codegen = self.service.config.codegen
+        self.get_logger().info(f"building the {self.get_parameter('model').value} NLP ({reason})"
+                               + ("; a structure not yet in the compile cache compiles first "
+                                  "(about 25 s on 2 cores)" if codegen else ""))
+
     def _build(self) -> None:
         try:
             solver = self.service.ensure_built()
@@ -218,7 +226,10 @@ class PlannerNode(Node):
             self.pub_u.publish(self._u_msg.build(self.service.muscle_names, plan.t, u, stamp))
             scene = plan_scene(self.service.arm, plan.mean, plan.cov, plan.meta.get("target"))
             self.pub_markers.publish(M.plan_markers(scene, stamp))
-        self._publish_status(out.level, out.message, {"category": out.category, **out.values}, stamp)
+        values = {"category": out.category, **out.values}
+        if out.request.received is not None:  # request received -> plan published, builds included
+            values["wait_s"] = time.monotonic() - out.request.received
+        self._publish_status(out.level, out.message, values, stamp)
 
     def _publish_status(self, level: str, message: str, values: dict, stamp) -> None:
         values = {"request_stamp": C.stamp_str(stamp), **values}
