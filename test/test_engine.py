@@ -183,3 +183,29 @@ def test_wrong_drift_shape_is_named():
     with pytest.raises(ValueError, match="drift"):
         StochasticSystem(n=2, m=1, k=1, drift=lambda x, u, t: x[0],
                          dispersion=lambda x, u, t: ca.DM.zeros(2, 1))
+
+
+def test_callables_get_the_parameter_dict_only_when_they_ask():
+    """The closure idiom `lambda m, P, u, t, q=q: ...` is called without the dict (before: it was
+    handed the dict as q and failed); a parameter named p, or one more required positional
+    argument, gets it (issue 13, item 4)."""
+    from sooc_ros.core.problem import call_with_params, takes_params
+
+    q = 3.0
+    assert not takes_params(lambda m, P, u, t, q=q: m * q, 4)
+    assert not takes_params(lambda m, P, u, t, *rest: m, 4)
+    assert takes_params(lambda m, P, u, t, p: m, 4)
+    assert takes_params(lambda m, P, u, t, p=None: m, 4)
+    assert takes_params(lambda m, P, u, t, params: m, 4)
+    assert call_with_params(lambda a, b, q=q: a * b * q, (2.0, 5.0), {"x": 1}) == 30.0
+    assert call_with_params(lambda a, b, p: a + p["x"], (2.0, 5.0), {"x": 1}) == 3.0
+    import casadi as ca
+
+    from sooc_ros.core import Problem, StochasticSystem, solve
+
+    system = StochasticSystem(n=1, m=1, k=1, drift=lambda x, u, t: u * x,
+                              dispersion=lambda x, u, t: ca.DM([[0.5]]))
+    kw = dict(T=1.0, N=20, m0=[1.0], P0=[[0.1]], terminal_cost=lambda m, P: m[0] ** 2 + P[0, 0])
+    closure = solve(Problem(system, running_cost=lambda m, P, u, t, w=4.0: (m[0] ** 2 + P[0, 0]) * (u[0] ** 2 + w), **kw))
+    plain = solve(Problem(system, running_cost=lambda m, P, u, t: (m[0] ** 2 + P[0, 0]) * (u[0] ** 2 + 4.0), **kw))
+    assert closure.success and abs(closure.cost - plain.cost) < 1e-10

@@ -133,3 +133,60 @@ def test_ctrl_c_during_a_compile_stops_the_compiler(tmp_path):
     time.sleep(0.2)
     assert processes_naming(str(cache)) == []
     assert list(cache.glob("*")) == [] and list(tmp.iterdir()) == []
+
+
+def test_code_generation_never_changes_the_working_directory(tmp_path, monkeypatch):
+    """Generation and compilation work without os.chdir (the planner and simulator build on worker
+    threads while the executor resolves relative paths): with chdir made to fail, the structured
+    NLP, the whole-NLP (collocation) codegen, a raw-call kernel and the Monte Carlo kernels still
+    build and solve as before (issue 13, item 3)."""
+    import sooc_ros.core.codegen as cg
+    from sooc_ros.core.fastcall import CompiledFunction
+    from sooc_ros.core.montecarlo import EulerMaruyama
+
+    monkeypatch.setenv("SOOC_CACHE_DIR", str(tmp_path))
+    pb = stiffness1d.problem(stiffness1d.StiffnessTask(N=12, m0=1.0, P0=0.05))
+    ref = Solver(pb).solve()
+
+    def no_chdir(*_):
+        raise AssertionError("os.chdir called")
+
+    monkeypatch.setattr(os, "chdir", no_chdir)
+    for kw in ({}, {"transcription": "collocation"}):
+        plan = Solver(pb, codegen=True, **kw).solve()
+        assert plan.success
+        if not kw:
+            assert np.allclose(plan.u, ref.u, atol=1e-9)
+    x = ca.SX.sym("x", 3)
+    f = CompiledFunction(ca.Function("sq_no_chdir", [x], [x * x]))
+    out = np.zeros(3)
+    f([np.array([1.0, 2.0, 3.0])], [out])
+    assert out.tolist() == [1.0, 4.0, 9.0]
+    EulerMaruyama(pb.system).prepare()
+    assert any(p.name.startswith("sooc_nlp") for p in tmp_path.iterdir())  # collocation's whole NLP
+
+
+def test_no_environment_change_at_import_and_libraries_tracked_weakly():
+    """Importing the engine sets no environment variable (OMP_WAIT_POLICY is set just before a
+    compiled library is loaded); the external -> library map holds its keys weakly, not by id()."""
+    import subprocess
+    import sys
+
+    code = ("import os; os.environ.pop('OMP_WAIT_POLICY', None); before = dict(os.environ); "
+            "import sooc_ros.core, sooc_ros.core.codegen, sooc_ros.core.fastcall, sooc_ros.planning; "
+            "print(sorted(set(os.environ.items()) ^ set(before.items())))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and r.stdout.strip() == "[]", r.stdout + r.stderr
+    import gc
+    import weakref
+
+    from sooc_ros.core.codegen import LIBRARY_OF
+
+    assert isinstance(LIBRARY_OF, weakref.WeakKeyDictionary)
+    x = ca.SX.sym("x")
+    f = ca.Function("weak_probe", [x], [x])
+    LIBRARY_OF[f] = "probe.so"
+    assert LIBRARY_OF.get(f) == "probe.so"
+    del f
+    gc.collect()
+    assert "probe.so" not in list(LIBRARY_OF.values())

@@ -14,17 +14,22 @@ import signal
 import subprocess
 import tempfile
 import time
+import weakref
 from pathlib import Path
-from typing import Callable, Optional, Sequence
+from typing import Optional, Sequence
 
 import casadi as ca
 
 DEFAULT_FLAGS = ("-O1", "-fPIC", "-shared")
-# OpenMP threads of the compiled derivatives sleep between parallel regions instead of spinning:
-# spinning threads on a 2-core machine whose other core is busy made a solve 1.4x slower than
-# serial, passive ones take about the serial time then and 0.78x of it on an idle machine. Read by libgomp when the
-# first compiled library is loaded; a user's own setting wins.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
+def passive_omp_waits() -> None:
+    """OpenMP threads of the compiled derivatives sleep between parallel regions instead of
+    spinning: spinning threads on a 2-core machine whose other core is busy made a solve 1.4x
+    slower than serial, passive ones take about the serial time then and 0.78x of it on an idle
+    machine. libgomp reads OMP_WAIT_POLICY when the first compiled library is loaded, so this runs
+    just before a library is loaded (not at import); a user's own setting wins."""
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
 # compilers running and temporary source folders in use, for abort_compiles()
@@ -159,22 +164,24 @@ def compile_functions(functions: Sequence[ca.Function], tag: str, flags=DEFAULT_
     """Generate one C file per CasADi function, compile them concurrently (cached) and load them.
 
     Returns (external functions in the same order, compiled now?, compile seconds); each
-    external's library path is in :data:`LIBRARY_OF` under the external's id (for raw calls
-    through core.fastcall)."""
+    external's library path is in :data:`LIBRARY_OF` (for raw calls through core.fastcall)."""
     with _source_dir() as tmp:
-        cwd = os.getcwd()
-        os.chdir(tmp)
-        try:
-            for f in functions:
-                f.generate(f"{tag}_{f.name()}.c")
-        finally:
-            os.chdir(cwd)
-        srcs = [(Path(tmp) / f"{tag}_{f.name()}.c", f"{tag}_{f.name()}") for f in functions]
+        srcs = [(_generate(tmp, f"{tag}_{f.name()}", [f]), f"{tag}_{f.name()}") for f in functions]
         libs, now, dt = compile_many(srcs, flags)
+    passive_omp_waits()
     exts = [ca.external(f.name(), str(lib)) for f, lib in zip(functions, libs)]
     for e, lib in zip(exts, libs):
-        LIBRARY_OF[id(e)] = (e, Path(lib))
+        LIBRARY_OF[e] = Path(lib)
     return exts, now, dt
+
+
+def _generate(folder: str, name: str, functions: Sequence[ca.Function]) -> Path:
+    """Write folder/name.c with the functions, without changing the working directory (CasADi's
+    Function.generate writes into it: a chdir would move every other thread's relative paths)."""
+    gen = ca.CodeGenerator(f"{name}.c", {})
+    for f in functions:
+        gen.add(f)
+    return Path(gen.generate(str(folder) + os.sep))
 
 
 @contextlib.contextmanager
@@ -188,17 +195,20 @@ def _source_dir():
             _TEMP_DIRS.discard(tmp)
 
 
-# id(external) -> (external, library path); the external is kept so that the id stays unique
-LIBRARY_OF: dict = {}
+# external -> its library path (for raw calls through core.fastcall); weak keys: an external that
+# is gone takes its entry with it, and no id() can be reused for another function
+LIBRARY_OF: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 
-def generate_and_compile(generate: Callable[[str], None], name: str, flags=DEFAULT_FLAGS) -> tuple[Path, bool, float]:
-    """Run generate(c_file_name) in a temporary folder (CasADi writes into the working directory)."""
+def generate_and_compile(functions: Sequence[ca.Function], name: str, flags=DEFAULT_FLAGS) -> tuple[Path, bool, float]:
+    """One C file name.c with the functions, compiled (cached); (library, compiled now?, seconds)."""
     with _source_dir() as tmp:
-        cwd = os.getcwd()
-        os.chdir(tmp)
-        try:
-            generate(f"{name}.c")
-        finally:
-            os.chdir(cwd)
-        return compile_c(Path(tmp) / f"{name}.c", flags, tag=name)
+        lib = compile_c(_generate(tmp, name, functions), flags, tag=name)
+    passive_omp_waits()
+    return lib
+
+
+def nlp_dependencies(solver: ca.Function) -> list:
+    """What `solver.generate_dependencies` writes: the NLP oracle and the solver's functions
+    (nlp_f, nlp_g, nlp_grad_f, nlp_jac_g, nlp_hess_l, ...), for generate_and_compile."""
+    return [solver.oracle()] + [solver.get_function(n) for n in solver.get_function()]

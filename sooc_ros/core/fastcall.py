@@ -14,7 +14,7 @@ from typing import Callable, Optional, Sequence
 import casadi as ca
 import numpy as np
 
-from .codegen import generate_and_compile
+from .codegen import generate_and_compile, passive_omp_waits
 
 _real_p = ctypes.POINTER(ctypes.c_double)
 _int = ctypes.c_longlong  # casadi_int
@@ -31,7 +31,8 @@ class CompiledFunction:
         self.fn = fn
         self.name = fn.name()
         if lib is None:
-            lib, _, _ = generate_and_compile(lambda c: fn.generate(c), self.name, flags)
+            lib, _, _ = generate_and_compile([fn], self.name, flags)
+        passive_omp_waits()
         self._lib = ctypes.CDLL(str(lib))
         work = getattr(self._lib, f"{self.name}_work")
         sz = [_int(0) for _ in range(4)]
@@ -100,9 +101,9 @@ def bind(fn: ca.Function, inputs, outputs):
     C call when fn is a compiled external (core.codegen), else a CasADi call copying in and out."""
     from .codegen import LIBRARY_OF
 
-    entry = LIBRARY_OF.get(id(fn))
-    if entry is not None and entry[0] is fn:
-        return CompiledFunction(fn, lib=entry[1], allow_sparse=True).bind(inputs, outputs)
+    lib = LIBRARY_OF.get(fn)
+    if lib is not None:
+        return CompiledFunction(fn, lib=lib, allow_sparse=True).bind(inputs, outputs)
     sp_in = [fn.sparsity_in(i) for i in range(fn.n_in())]
 
     def call() -> None:

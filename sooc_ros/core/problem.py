@@ -45,16 +45,24 @@ class PathConstraint:
     name: str = "path"
 
 
-def call_with_params(fn: Callable, args: tuple, p: Mapping[str, object]):
-    """Call fn(*args) or fn(*args, p) depending on whether fn takes the parameter dict."""
+def takes_params(fn: Callable, n_args: int) -> bool:
+    """Whether fn asks for the parameter dict: a parameter named `p`, or one more required
+    positional parameter than the n_args it is always given. Extra parameters with defaults (the
+    closure idiom `lambda m, P, u, t, q=q: ...`) and *args do not ask for it."""
     try:
         sig = inspect.signature(fn)
-        params = list(sig.parameters.values())
-        takes_p = "p" in sig.parameters or any(x.kind == x.VAR_POSITIONAL for x in params) or \
-            len([x for x in params if x.kind in (x.POSITIONAL_ONLY, x.POSITIONAL_OR_KEYWORD)]) > len(args)
-    except (TypeError, ValueError):
-        takes_p = False
-    return fn(*args, p) if takes_p else fn(*args)
+    except (TypeError, ValueError):  # a builtin or C callable: called with args only
+        return False
+    if "p" in sig.parameters:
+        return True
+    required = [x for x in sig.parameters.values()
+                if x.kind in (x.POSITIONAL_ONLY, x.POSITIONAL_OR_KEYWORD) and x.default is x.empty]
+    return len(required) > n_args
+
+
+def call_with_params(fn: Callable, args: tuple, p: Mapping[str, object]):
+    """Call fn(*args), or fn(*args, p) when fn asks for the parameter dict (see takes_params)."""
+    return fn(*args, p) if takes_params(fn, len(args)) else fn(*args)
 
 
 @dataclass

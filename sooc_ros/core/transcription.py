@@ -308,11 +308,11 @@ class Solver:
         if self.transcription == "multiple_shooting" and self.structured:
             make = self._structured_maker(w, P_, z0, pu, tk, F1, common, terms_fn)
         elif self.codegen:
-            from .codegen import generate_and_compile
+            from .codegen import generate_and_compile, nlp_dependencies
 
             plain = ca.nlpsol("sooc_nlp", "ipopt", nlp, {**common, "expand": False})
             lib, self.compiled_now, self.compile_time = generate_and_compile(
-                plain.generate_dependencies, "sooc_nlp")
+                nlp_dependencies(plain), "sooc_nlp")
             source = str(lib)
             make = lambda o: ca.nlpsol("sooc", "ipopt", source, {**common, "ipopt": o})  # noqa: E731
         else:
