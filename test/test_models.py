@@ -151,3 +151,37 @@ def test_reproduce_cli_small(tmp_path):
     for f in ("fig1.png", "fig2.png", "fig3.png"):
         assert (tmp_path / f).stat().st_size > 10_000
     assert "hit_rate" in s["definitions"] and "cocontraction_index" in s["definitions"]
+
+
+def test_arm_impedance_is_symmetric_positive_definite_and_the_torque_derivative():
+    """Joint stiffness R = -dtau/dq and damping B = -dtau/dq_dot along a plan: symmetric, positive
+    definite at every node, equal to central finite differences of the model's joint torques to
+    1e-6 relative; hand stiffness = J^-T R J^-1 (issue 16, item 1)."""
+    from sooc_ros.models import arm6
+    from sooc_ros.models.tasks import load_arm
+
+    arm = load_arm("arm6.yaml")
+    rng = np.random.default_rng(4)
+    N = 12
+    mean = np.column_stack([np.linspace(0.06, 0.6, N + 1), np.linspace(2.5, 1.7, N + 1),
+                            rng.normal(0, 0.5, (N + 1, 2))])
+    u = rng.uniform(0, 1, (N, 6))
+    imp = arm6.impedance(arm, mean, u)
+    U = np.vstack([u, u[-1:]])
+    h = 1e-6
+    for k in range(N + 1):
+        q, dq, uk = mean[k, :2], mean[k, 2:], U[k]
+        for M in (imp.joint_stiffness[k], imp.joint_damping[k], imp.hand_stiffness[k]):
+            assert np.allclose(M, M.T, rtol=1e-9, atol=1e-9)
+            assert np.linalg.eigvalsh(0.5 * (M + M.T)).min() > 0
+        for which, M in ((0, imp.joint_stiffness[k]), (1, imp.joint_damping[k])):
+            fd = np.zeros((2, 2))
+            for j in range(2):
+                e = np.zeros(2)
+                e[j] = h
+                args_p = (q + e, dq, uk) if which == 0 else (q, dq + e, uk)
+                args_m = (q - e, dq, uk) if which == 0 else (q, dq - e, uk)
+                fd[:, j] = -(np.asarray(arm.torque(*args_p)).ravel() - np.asarray(arm.torque(*args_m)).ravel()) / (2 * h)
+            np.testing.assert_allclose(M, fd, rtol=1e-6, atol=1e-6 * np.abs(M).max())
+        J = np.asarray(arm.jacobian(q))
+        np.testing.assert_allclose(J.T @ imp.hand_stiffness[k] @ J, imp.joint_stiffness[k], rtol=1e-9)

@@ -31,10 +31,14 @@ def params_file(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def planner(params_file):
+    from procutil import Output
+
     proc = start_executable("planner_node", params_file)
     client = Client("planner_test_client")
+    client.out = Output(proc)
     for topic, typ in (("muscle_commands", JointTrajectory), ("predicted_mean", JointTrajectory),
-                       ("predicted_covariance", Float64MultiArray)):
+                       ("predicted_covariance", Float64MultiArray), ("predicted_stiffness", Float64MultiArray),
+                       ("predicted_hand_stiffness", Float64MultiArray)):
         client.subscribe(typ, topic, qos_latched(1))
     client.subscribe(DiagnosticStatus, "plan_status", qos_latched(10))
     from visualization_msgs.msg import MarkerArray
@@ -46,11 +50,11 @@ def planner(params_file):
     assert client.wait_for_subscriber(client.pub_state), stop(proc)
     yield client, proc
     client.close()
-    out = stop(proc)
+    proc.send_signal(2)
+    proc.wait(timeout=15)
+    out = client.out.text()
     assert "Traceback" not in out, out
-    # each build is logged with its reason (the solver-fault test changes solver.max_iter)
-    assert "building the arm6 NLP (first build" in out, out
-    assert "building the arm6 NLP (solver.max_iter 500 -> 2)" in out, out
+    assert "building the arm6 NLP (first build" in out, out  # each build is logged with its reason
 
 
 ARM = load_arm("arm6.yaml")
@@ -80,7 +84,7 @@ def status_for(client, stamp, timeout=180.0):  # a cold compile cache adds ~20 s
 def latest(client, topic, stamp, timeout=10.0):
     def find():
         for m in reversed(client.messages(topic)):
-            if topic == "predicted_covariance":
+            if topic.startswith("predicted_") and topic != "predicted_mean":  # Float64MultiArray: stamp dim
                 if C.covariance_series_arrays(m)[1] == stamp:
                     return m
             elif C.stamp_tuple(m.header.stamp) == stamp:
@@ -122,6 +126,13 @@ def test_plan_messages_match_stamp_shapes_and_direct_solve(planner):
     np.testing.assert_allclose(q, direct.mean[:, :2], atol=1e-5)
     np.testing.assert_allclose(cov, direct.cov, atol=1e-7)
     assert float(vals["cost"]) == pytest.approx(direct.cost, rel=1e-5)
+    # predicted_stiffness: R = -dtau/dq at the predicted mean and the planned activations
+    s_msg = latest(client, "predicted_stiffness", stamp)
+    R, sstamp = C.covariance_series_arrays(s_msg)
+    assert sstamp == stamp and R.shape == (N + 1, 2, 2)
+    np.testing.assert_allclose(R, arm6.impedance(ARM, direct.mean, direct.u).joint_stiffness, rtol=1e-3)
+    K, _ = C.covariance_series_arrays(latest(client, "predicted_hand_stiffness", stamp))
+    assert K.shape == (N + 1, 2, 2) and np.all(np.linalg.eigvalsh(K) > 0)
     # plan_markers (RViz / Foxglove): the predicted hand path of this plan, in the shoulder frame
     assert client.wait_for(lambda: any(C.stamp_tuple(m.markers[-1].header.stamp) == stamp
                                        for m in client.messages("plan_markers")), 10)
@@ -271,10 +282,15 @@ def test_solver_fault_keeps_last_good_plan(planner, param, category):
     good = request(client)
     assert status_for(client, good).level == DiagnosticStatus.OK
     assert _set(client, **{param: 2 if param == "solver__max_iter" else 0.002})[0].successful
+    old = {"solver__max_iter": "500", "max_solve_time": "20.0"}[param]
+    new = {"solver__max_iter": "2", "max_solve_time": "0.002"}[param]
     n_u = len(client.messages("muscle_commands"))
     bad = request(client, q=Q0 + np.deg2rad([3.0, -3.0]))
     st = status_for(client, bad, timeout=120)
     assert st.level == DiagnosticStatus.ERROR and category in st.message, st.message
+    # the rebuild this change caused is logged with its reason
+    assert client.out.wait_for(f"building the arm6 NLP ({param.replace('__', '.')} {old} -> {new})", 10), \
+        client.out.text()[-2000:]
     assert len(client.messages("muscle_commands")) == n_u
     assert _set(client, **{param: 500 if param == "solver__max_iter" else 20.0})[0].successful
     # a late joiner still gets the last good plan (transient local)

@@ -79,3 +79,43 @@ def variances(ax, t: np.ndarray, cov: Optional[np.ndarray], paths: Optional[np.n
             ax.plot(t, cov[:, i, i], "r" + style, label=f"predicted var {name}")
     ax.set(xlabel="t (s)", ylabel="joint-angle variance (rad^2)", title="predicted vs Monte Carlo variance")
     ax.legend(fontsize=7)
+
+
+def stiffness_ellipses(ax, arm: arm6.Arm6, mean: np.ndarray, u: np.ndarray, color="tab:purple",
+                       nodes: int = 7, scale: Optional[float] = None, label: str = "") -> None:
+    """Hand-stiffness ellipses along the predicted path (Mussa-Ivaldi): at each of `nodes` nodes
+    the ellipse {K_x e : |e| = 1} scaled by `scale` m per N/m (default: the stiffest axis drawn
+    3 cm long), centred on the hand."""
+    from ..scene import ellipse_points
+
+    imp = arm6.impedance(arm, mean, u)
+    hand = arm.hand_np(mean[:, :2])
+    if scale is None:
+        scale = 0.03 / max(1e-9, float(np.abs(np.linalg.eigvalsh(
+            0.5 * (imp.hand_stiffness + np.swapaxes(imp.hand_stiffness, 1, 2)))).max()))
+    ax.plot(hand[:, 0], hand[:, 1], color="0.4", lw=1)
+    K = len(mean)
+    for i, k in enumerate(sorted(set(np.linspace(0, K - 1, nodes).round().astype(int).tolist()))):
+        S = 0.5 * (imp.hand_stiffness[k] + imp.hand_stiffness[k].T)
+        pts = ellipse_points(hand[k], (S * scale) @ (S * scale), nsig=1.0)  # axes = eigenvalues * scale
+        ax.plot(pts[:, 0], pts[:, 1], color=color, lw=1.2, label=label if i == 0 else None)
+    ax.set(xlabel="x (m)", ylabel="y (m)",
+           title=f"hand stiffness ellipses (1 mm per {1e-3 / scale:.0f} N/m)")
+    ax.axis("equal")
+
+
+def stiffness_over_time(ax, arm: arm6.Arm6, t: np.ndarray, mean: np.ndarray, u: np.ndarray) -> None:
+    """Eigenvalues of the hand stiffness (N/m) and of the joint stiffness (N m/rad) over time."""
+    imp = arm6.impedance(arm, mean, u)
+    sym = lambda M: 0.5 * (M + np.swapaxes(M, 1, 2))  # noqa: E731
+    wh, wj = np.linalg.eigvalsh(sym(imp.hand_stiffness)), np.linalg.eigvalsh(sym(imp.joint_stiffness))
+    ax.plot(t, wh[:, 0], "tab:purple", ls="--", label="hand, min (N/m)")
+    ax.plot(t, wh[:, 1], "tab:purple", label="hand, max (N/m)")
+    ax2 = ax.twinx()
+    ax2.plot(t, wj[:, 0], "tab:green", ls="--", label="joint, min (N m/rad)")
+    ax2.plot(t, wj[:, 1], "tab:green", label="joint, max (N m/rad)")
+    ax.set(xlabel="t (s)", ylabel="hand stiffness eigenvalue (N/m)", title="stiffness over the movement")
+    ax2.set_ylabel("joint stiffness eigenvalue (N m/rad)")
+    lines = ax.get_legend_handles_labels()
+    lines2 = ax2.get_legend_handles_labels()
+    ax.legend(lines[0] + lines2[0], lines[1] + lines2[1], fontsize=7)

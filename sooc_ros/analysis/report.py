@@ -25,6 +25,8 @@ def plan_metrics(arm: arm6.Arm6, p: RecordedPlan, hit_radius: float) -> dict:
            "N": int(p.u.shape[0]), "T_s": float(p.t[-1]),
            "cocontraction_index": arm6.cocontraction_index(p.u),
            "effort": arm6.effort(p.u, float(p.t[1] - p.t[0])), "hit_radius_m": hit_radius}
+    if p.mean is not None:
+        out["hand_stiffness_mean_N_per_m"] = arm6.mean_hand_stiffness(arm6.impedance(arm, p.mean, p.u))
     if p.mean is not None and p.cov is not None:
         out["endpoint_std_pred_m"] = arm6.endpoint_std_pred(arm, p.mean[-1], p.cov[-1]).tolist()
         target = np.asarray(p.status.get("target_m") or arm.hand_np(p.mean[-1, :2]), float)
@@ -40,12 +42,18 @@ def plan_metrics(arm: arm6.Arm6, p: RecordedPlan, hit_radius: float) -> dict:
 
 def plan_figure(arm: arm6.Arm6, p: RecordedPlan, metrics: dict, path: Path) -> Path:
     plt = F.pyplot()
-    fig, axes = plt.subplots(2, 2, figsize=(11, 8.5))
+    fig, axes = plt.subplots(2, 3, figsize=(16, 8.5))
     paths = p.paths if p.trials else None
     F.hand_paths(axes[0, 0], arm, p.mean, p.cov, paths, metrics.get("target_m"), metrics["hit_radius_m"])
     F.speed_profiles(axes[0, 1], arm, p.t, p.mean, paths)
     F.controls(axes[1, 0], p.t, p.u, p.muscle_names)
     F.variances(axes[1, 1], p.t, p.cov, paths)
+    if p.mean is not None:
+        F.stiffness_ellipses(axes[0, 2], arm, p.mean, p.u)
+        F.stiffness_over_time(axes[1, 2], arm, p.t, p.mean, p.u)
+    else:
+        axes[0, 2].axis("off")
+        axes[1, 2].axis("off")
     std = metrics.get("endpoint_std_mc_m")
     fig.suptitle(f"plan {metrics['stamp']}: {metrics['trials']} trials"
                  + (f", hit rate {metrics['hit_rate']:.2f}, end std MC {np.round(np.array(std) * 1e3, 1)} mm, "

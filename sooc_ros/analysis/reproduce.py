@@ -134,7 +134,7 @@ def fig2(out: Path, bar) -> dict:
 
 
 def fig3(out: Path, qvars: Sequence[float], samples: int, seed: int, bar) -> dict:
-    """Arm reaching for each q_var: paths with Monte Carlo, speeds, controls."""
+    """Arm reaching for each q_var: paths with Monte Carlo, speeds, controls, hand stiffness."""
     runs, cols = [], []
     for qv in qvars:
         spec = load_task("arm_reaching.yaml", {"q_var": float(qv)})
@@ -154,10 +154,11 @@ def fig3(out: Path, qvars: Sequence[float], samples: int, seed: int, bar) -> dic
             "endpoint_std_pred_m": arm6.endpoint_std_pred(arm, plan.mean[-1], plan.cov[-1]).tolist(),
             **arm6.endpoint_stats(arm, mc.paths[:, -1], target, radius),
             "samples": samples, "solve_time_s": plan.solve_time,
+            "hand_stiffness_mean_N_per_m": arm6.mean_hand_stiffness(arm6.impedance(arm, plan.mean, plan.u)),
         })
         cols.append((spec, plan, mc, target, radius))
     plt = F.pyplot()
-    fig, axes = plt.subplots(3, len(cols), figsize=(6 * len(cols), 13), squeeze=False)
+    fig, axes = plt.subplots(4, len(cols), figsize=(6 * len(cols), 17), squeeze=False)
     for j, (spec, plan, mc, target, radius) in enumerate(cols):
         r = runs[j]
         F.hand_paths(axes[0, j], spec.arm, plan.mean, plan.cov, mc.paths, target, radius,
@@ -165,6 +166,9 @@ def fig3(out: Path, qvars: Sequence[float], samples: int, seed: int, bar) -> dic
         F.speed_profiles(axes[1, j], spec.arm, plan.t, plan.mean, mc.paths)
         F.controls(axes[2, j], plan.t, plan.u, spec.problem.system.control_names)
         axes[2, j].set_title(f"controls: effort {r['effort']:.2f}, co-contraction {r['cocontraction_index']:.2f}")
+        F.stiffness_ellipses(axes[3, j], spec.arm, plan.mean, plan.u)
+        k_lo, k_hi = r["hand_stiffness_mean_N_per_m"]
+        axes[3, j].set_title(f"hand stiffness (mean eigenvalues {k_lo:.0f} / {k_hi:.0f} N/m)")
     fig.suptitle(f"Fig. 3: arm reaching, {samples} open-loop Monte Carlo trials per plan")
     fig.tight_layout()
     fig.savefig(out / "fig3.png", dpi=90)

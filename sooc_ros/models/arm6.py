@@ -203,12 +203,41 @@ class Arm6:
                                 state_names=names, control_names=tuple(p.muscle_names), name="arm6")
 
 
+@dataclass
+class Impedance:
+    """The impedance a plan creates at each node k = 0..N (u_k held; the last node uses u_{N-1}):
+    joint stiffness R = -d tau/dq (N m/rad) and damping B = -d tau/dq_dot (N m s/rad) at the
+    predicted mean, hand stiffness J^-T R J^-1 (N/m, no external load)."""
+
+    joint_stiffness: np.ndarray  # (N+1, 2, 2)
+    joint_damping: np.ndarray  # (N+1, 2, 2)
+    hand_stiffness: np.ndarray  # (N+1, 2, 2)
+
+
+def mean_hand_stiffness(imp: Impedance) -> list:
+    """Time average of the hand stiffness's eigenvalues [min, max] (N/m)."""
+    w = np.linalg.eigvalsh(0.5 * (imp.hand_stiffness + np.swapaxes(imp.hand_stiffness, 1, 2)))
+    return w.mean(axis=0).tolist()
+
+
+def impedance(arm: "Arm6", mean: np.ndarray, u: np.ndarray) -> Impedance:
+    """The plan's impedance along its predicted mean (N+1, 4) under its controls u (N, 6)."""
+    mean, u = np.asarray(mean, float), np.asarray(u, float)
+    U = np.vstack([u, u[-1:]])
+    R = np.array([np.asarray(arm.joint_stiffness(x[:2], x[2:4], uk)) for x, uk in zip(mean, U)])
+    B = np.array([np.asarray(arm.joint_damping(x[:2], x[2:4], uk)) for x, uk in zip(mean, U)])
+    K = np.array([arm.hand_stiffness(x[:2], uk) for x, uk in zip(mean, U)])
+    return Impedance(R, B, K)
+
+
 DEFINITIONS = {
     "cocontraction_index": "time average of sum over the three antagonist pairs of min(u_flexor, u_extensor)",
     "hit_rate": "fraction of end points (hand at T) within hit_radius_m of the target",
     "endpoint_std_pred_m": "sqrt(diag(J P_q(T) J^T)) of the plan (m)",
     "endpoint_std_mc_m": "per-axis sample std of the simulated end points (m)",
     "effort": "integral of u^T u dt",
+    "hand_stiffness_mean_N_per_m": "time average of the eigenvalues (min, max) of the hand stiffness "
+                                   "J^-T R J^-1 at the predicted mean, R = -dtau/dq (N/m)",
 }
 
 

@@ -24,7 +24,7 @@ from visualization_msgs.msg import MarkerArray
 from ..core import PROPAGATIONS
 from ..core.codegen import abort_compiles
 from ..core.transcription import TRANSCRIPTIONS
-from ..models.arm6 import NOISE_LEVELS, ReachingTask
+from ..models.arm6 import NOISE_LEVELS, ReachingTask, impedance
 from ..planning import ArmPlanningService, PlannerConfig, PlanOutcome, PlanRequest
 from ..scene import plan_scene
 from . import conversions as C
@@ -111,6 +111,9 @@ class PlannerNode(Node):
         self.pub_mean = self.create_publisher(JointTrajectory, "predicted_mean", qos_latched(1))
         self.pub_cov = self.create_publisher(Float64MultiArray, "predicted_covariance", qos_latched(1))
         self.pub_markers = self.create_publisher(MarkerArray, "plan_markers", qos_latched(1))
+        self.pub_stiffness = self.create_publisher(Float64MultiArray, "predicted_stiffness", qos_latched(1))
+        self.pub_hand_stiffness = self.create_publisher(Float64MultiArray, "predicted_hand_stiffness",
+                                                        qos_latched(1))
         self.pub_status = self.create_publisher(DiagnosticStatus, "plan_status", qos_latched(10))
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", qos_reliable(10))
         # a deep reader queue: a burst waits here for the executor instead of being overwritten
@@ -224,6 +227,9 @@ class PlannerNode(Node):
                                                        stamp, velocities=plan.mean[:, 2:4],
                                                        frame_id="shoulder"))
             self.pub_u.publish(self._u_msg.build(self.service.muscle_names, plan.t, u, stamp))
+            imp = impedance(self.service.arm, plan.mean, plan.u)
+            self.pub_stiffness.publish(C.covariance_series(imp.joint_stiffness, stamp))
+            self.pub_hand_stiffness.publish(C.covariance_series(imp.hand_stiffness, stamp))
             scene = plan_scene(self.service.arm, plan.mean, plan.cov, plan.meta.get("target"))
             self.pub_markers.publish(M.plan_markers(scene, stamp))
         values = {"category": out.category, **out.values}

@@ -37,6 +37,7 @@ DEFAULT_TOPICS = [
     "initial_state", "initial_covariance", "target", "muscle_commands", "predicted_mean",
     "predicted_covariance", "plan_status", "/diagnostics", "simulated/joint_states",
     "simulated/hand", "simulated/trial", "simulated/summary", "plan_markers", "simulated/markers",
+    "predicted_stiffness", "predicted_hand_stiffness",
 ]
 PARAMETERS = {
     "output": ("out/run.mcap", PT.PARAMETER_STRING, "the .mcap to write (overwritten)", None, None),
