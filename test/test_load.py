@@ -57,6 +57,7 @@ def test_recorder_topic_churn_under_a_full_rate_writer(tmp_path):
 
     try:
         assert client.wait_for(lambda: fast.get_subscription_count() >= 1, 30)
+        time.sleep(1.0)  # the recorder's side of the match too: nothing is sent before it listens
         th = threading.Thread(target=writer, daemon=True)
         th.start()
         pubs = []

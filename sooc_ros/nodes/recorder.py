@@ -72,6 +72,9 @@ def subscription_qos(publishers) -> QoSProfile:
 
 
 RETIRE_AFTER = 2.0  # s a replaced subscription keeps taking (the new one matches meanwhile)
+# s between QoS checks of topics already recorded: a graph query per topic per discovery period
+# (0.01 s, 300 topics) took enough of the GIL that the taking thread fell 1,000 messages behind
+ADAPT_PERIOD = 0.5
 
 
 class _Recording:
@@ -111,6 +114,7 @@ class RecorderNode(Node):
         self.failed: Optional[str] = None
         self._subs = {}
         self._type_warned: set = set()
+        self._next_adapt = 0.0
         self._lock = threading.Lock()
         self._io = Node(f"{self.get_name()}_io", namespace=self.get_namespace(), context=self.context,
                         start_parameter_services=False)
@@ -153,13 +157,19 @@ class RecorderNode(Node):
         if self.writer is None or self.failed:
             return
         types = dict(self.get_topic_names_and_types())
+        now = time.monotonic()
+        adapt = now >= self._next_adapt  # QoS checks of recorded topics: at most every ADAPT_PERIOD
+        if adapt:
+            self._next_adapt = now + ADAPT_PERIOD
         for topic in self._wanted:
             if topic not in types or self._subs.get(topic, 0) is None:
+                continue
+            rec = self._subs.get(topic)
+            if rec is not None and not adapt:
                 continue
             pubs = self.get_publishers_info_by_topic(topic)
             if not pubs:
                 continue
-            rec = self._subs.get(topic)
             if rec is not None:
                 if len(types[topic]) > 1 and topic not in self._type_warned:
                     self._type_warned.add(topic)
