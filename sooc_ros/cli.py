@@ -18,6 +18,8 @@ def _plan(args: argparse.Namespace) -> int:
         overrides["q_var"] = args.qvar
     if args.N is not None:
         overrides["N"] = args.N
+    if args.T is not None:
+        overrides["T"] = args.T
     spec = load_task(args.task, overrides)
     results = {}
     for label, problem in spec.problems.items():
@@ -73,6 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="write the plan (.npz)")
     p.add_argument("--qvar", type=float, help="override the task's q_var (arm6)")
     p.add_argument("--N", type=int, help="override the number of intervals")
+    p.add_argument("--T", type=float, help="override the movement duration (s)")
     p.add_argument("--samples", type=int, default=0, help="also run this many Monte Carlo trials")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print the summary as JSON")

@@ -144,3 +144,24 @@ def test_launch_files_declare_described_arguments_and_real_executables(repo_root
                 assert len(text) > 10, ast.dump(entry)[:200]
                 names.append(entry.elts[0].value)
             assert {"namespace", "record", "bag", "replay_bag"} <= set(names)
+
+
+def test_sooc_plan_T_overrides_the_duration():
+    """`sooc plan TASK --T 1.0` plans the task with T = 1 s: the same cost as the engine on the
+    task loaded with T = 1 (issue 13, item 5's `--T`); a bad T is one line, exit 2."""
+    import json
+
+    from sooc_ros.core import Solver
+    from sooc_ros.models.tasks import load_task
+
+    sooc = str(Path(sys.prefix) / "bin" / "sooc")
+    r = subprocess.run([sooc, "plan", "stiffness1d.yaml", "--T", "1.0", "--N", "20", "--json"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    got = json.loads(r.stdout)
+    spec = load_task("stiffness1d.yaml", {"T": 1.0, "N": 20})
+    (label, pb), = spec.problems.items()
+    assert pb.T == 1.0
+    assert abs(got[label]["cost"] - Solver(pb, **spec.solver).solve().cost) < 1e-8
+    r = subprocess.run([sooc, "plan", "stiffness1d.yaml", "--T", "-1"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "T must be" in r.stderr
