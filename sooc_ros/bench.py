@@ -214,7 +214,7 @@ def section_node(args) -> dict:
 
     from .demo import _executable
     from .nodes import conversions as C
-    from .nodes.planner import qos_latched, qos_reliable
+    from .nodes.qos import qos_latched, qos_reliable
 
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     ns = f"/bench_{os.getpid()}"

@@ -80,7 +80,7 @@ def run_demo(args: argparse.Namespace) -> int:
     from .analysis.report import analyze
     from .models.tasks import load_arm
     from .nodes import conversions as C
-    from .nodes.planner import qos_latched, qos_reliable
+    from .nodes.qos import qos_latched, qos_reliable
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

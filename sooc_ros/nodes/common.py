@@ -148,7 +148,7 @@ def check_parameter(table: dict, name: str, value, choices: Optional[dict] = Non
         return None
     default, kind, _, lo, hi = table[name]
     if choices and name in choices and value not in choices[name]:
-        from ..core.validation import bounded
+        from ..text import bounded
 
         return f"{name} must be one of {list(choices[name])}, got {bounded(repr(value), 200)}"
     values = list(value) if kind == ParameterType.PARAMETER_DOUBLE_ARRAY else [value]

@@ -179,11 +179,12 @@ def _fmt(v) -> str:
 MESSAGE_LIMIT, VALUE_LIMIT, VALUES_LIMIT = 1024, 512, 64  # characters, characters, key-values
 
 
+from ..text import bounded  # noqa: E402 - next to its one user
+
+
 def diagnostic(name: str, level: str, message: str, values: dict, hardware_id: str = "") -> DiagnosticStatus:
     """A status whose size is bounded whatever the input it reports on (a few kB at most): the
     message, each value and the number of values are cut to the limits above, saying so."""
-    from ..core.validation import bounded
-
     st = DiagnosticStatus()
     st.level = LEVELS[level]
     st.name = bounded(name, 256)

@@ -15,7 +15,6 @@ from geometry_msgs.msg import PointStamped
 from rcl_interfaces.msg import ParameterType as PT
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from trajectory_msgs.msg import JointTrajectory
@@ -30,22 +29,12 @@ from ..scene import plan_scene
 from . import conversions as C
 from . import markers as M
 from .common import LatestWins, declare_parameters, parse_cli, spin_node
+from .qos import qos_latched, qos_reliable  # noqa: F401 - part of this module's interface too
 from .common import check_parameter as check_table
 
 NODE_NAME = "sooc_planner"
 CORES = max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
 REQUEST_QUEUE = 1000  # initial_state reader depth (requests waiting for the executor)
-
-
-def qos_latched(depth: int = 1) -> QoSProfile:
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
-                      reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
-
-
-def qos_reliable(depth: int = 10) -> QoSProfile:
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
-                      reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
 
 
 _T = ReachingTask()

@@ -28,7 +28,7 @@ from ..scene import batch_scene
 from . import conversions as C
 from . import markers as M
 from .common import LatestWins, check_parameter, declare_parameters, parse_cli, spin_node
-from .planner import qos_latched, qos_reliable
+from .qos import qos_latched, qos_reliable
 
 NODE_NAME = "sooc_plant_simulator"
 PLAN_QUEUE = 100  # reader depth of the three plan topics

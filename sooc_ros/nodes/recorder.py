@@ -30,7 +30,7 @@ from ..bag.qos import offered_qos_yaml
 from ..bag.writer import BagWriter
 from . import conversions as C
 from .common import declare_parameters, parse_cli, spin_node
-from .planner import qos_latched
+from .qos import qos_latched
 
 NODE_NAME = "sooc_recorder"
 DEFAULT_TOPICS = [
