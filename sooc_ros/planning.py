@@ -15,6 +15,7 @@ from .core import Plan, Solver
 from .core import validation as V
 from .models import arm6
 from .models.tasks import load_arm
+from .scene import PlanScene, plan_scene
 
 SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level", "Newton_Converged", "IPM_Converged")
 
@@ -93,6 +94,8 @@ class PlanOutcome:
     category: str  # OK, INVALID_REQUEST, TIMEOUT, INFEASIBLE, ...
     message: str
     values: dict = field(default_factory=dict)
+    impedance: Optional[arm6.Impedance] = None  # with a plan: its stiffness along the mean
+    scene: Optional[PlanScene] = None  # with a plan: what plan_markers draw
 
 
 class ArmPlanningService:
@@ -221,7 +224,9 @@ class ArmPlanningService:
                                f"iterations in {plan.solve_time:.3f} s", values)
         plan.meta.update(stamp=list(req.stamp), target=target.tolist())
         self.last_good = plan
-        return PlanOutcome(req, plan, "OK", "OK", f"solved in {plan.solve_time:.3f} s", values)
+        return PlanOutcome(req, plan, "OK", "OK", f"solved in {plan.solve_time:.3f} s", values,
+                           impedance=arm6.impedance(self.arm, plan.mean, plan.u),
+                           scene=plan_scene(self.arm, plan.mean, plan.cov, target))
 
     def report(self, plan: Plan, target: np.ndarray) -> dict:
         return {

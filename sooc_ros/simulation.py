@@ -12,9 +12,10 @@ import numpy as np
 
 from .core import Plan, monte_carlo
 from .core import validation as V
-from .core.montecarlo import EulerMaruyama, MonteCarloResult
+from .core.montecarlo import EulerMaruyama, MonteCarloResult, steps_per_interval
 from .models import arm6
 from .models.tasks import load_arm
+from .scene import BatchScene, batch_scene
 
 
 FINE_LIMIT = 2 * 2**30  # bytes of every-step states a streamed batch may hold
@@ -77,6 +78,7 @@ class BatchResult:
     plan: Plan
     mc: MonteCarloResult
     summary: dict = field(default_factory=dict)
+    scene: Optional[BatchScene] = None  # end points and first paths, for simulated/markers
 
 
 class PlantSimulator:
@@ -178,7 +180,7 @@ class PlantSimulator:
 
     def check_stream_size(self, plan: Plan) -> None:
         """ValueError if the every-step stream of this plan would not fit in memory (FINE_LIMIT)."""
-        steps = sum(max(1, int(np.ceil(h / self.config.dt - 1e-9))) for h in np.diff(plan.t))
+        steps = sum(steps_per_interval(h, self.config.dt) for h in np.diff(plan.t))
         size = self.config.trials * (steps + 1) * self.system.n * 8
         if size > FINE_LIMIT:
             raise ValueError(f"publish_stream: {self.config.trials} trials x {steps} steps (dt = "
@@ -194,7 +196,7 @@ class PlantSimulator:
             self.check_stream_size(plan)
         mc = monte_carlo(self.system, plan, samples=cfg.trials, dt=cfg.dt, seed=seed,
                          fine=fine, progress=progress, stepper=self.stepper, cancelled=cancelled)
-        return BatchResult(stamp, plan, mc, self.summarize(plan, mc, seed))
+        return BatchResult(stamp, plan, mc, self.summarize(plan, mc, seed), batch_scene(self.arm, mc.paths))
 
     def summarize(self, plan: Plan, mc: MonteCarloResult, seed) -> dict:
         target = self.arm.hand_np(plan.mean[-1, :2])

@@ -97,7 +97,7 @@ class BagContents:
     SKIP_KEEP = 100
 
 
-class _Decoders:
+class Decoders:
     """One mcap_ros2 decoder per schema; a message that does not decode is reported, not fatal."""
 
     def __init__(self) -> None:
@@ -127,7 +127,7 @@ def read_bag_contents(path: str | Path) -> BagContents:
     statuses, summaries = defaultdict(list), defaultdict(list)
     trials = defaultdict(lambda: defaultdict(dict))  # key -> batch index -> trial -> (N+1, 4)
     out = BagContents(plans=[])
-    decoders = _Decoders()
+    decoders = Decoders()
 
     def skip(topic, log_time, reason) -> None:
         out.skipped_count += 1

@@ -14,18 +14,20 @@ LINE_STRIP, LINE_LIST, POINTS = 4, 5, 8  # visualization_msgs/Marker types drawn
 def last_marker_arrays(bag: str | Path) -> dict:
     """{topic: the last MarkerArray recorded on it} for the *plan_markers / *simulated/markers topics."""
     from mcap.reader import make_reader
-    from mcap_ros2.decoder import DecoderFactory
 
     from ..bag.errors import read_summary, reading
+    from .bagdata import Decoders
 
-    read_summary(bag)
-    found = {}
+    summary = read_summary(bag)
+    topics = [ch.topic for ch in summary.channels.values()
+              if ch.topic.endswith("plan_markers") or ch.topic.endswith("simulated/markers")]
+    last = {}
     with reading(bag, "reading markers"), open(bag, "rb") as f:
-        reader = make_reader(f, decoder_factories=[DecoderFactory()], validate_crcs=True)
-        for _, channel, _, msg in reader.iter_decoded_messages(log_time_order=True):
-            if channel.topic.endswith("plan_markers") or channel.topic.endswith("simulated/markers"):
-                found[channel.topic] = msg
-    return found
+        reader = make_reader(f, validate_crcs=True)
+        for schema, channel, message in reader.iter_messages(topics=topics, log_time_order=True):
+            last[channel.topic] = (schema, channel, message)
+    decoders = Decoders()  # only the last array of each topic is decoded
+    return {t: decoders.decode(*rec) for t, rec in last.items()}
 
 
 def draw(bag: str | Path, out: str | Path) -> Path:

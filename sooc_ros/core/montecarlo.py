@@ -149,6 +149,11 @@ class EulerMaruyama:
 NOISE_CHUNK = 1024  # steps of noise drawn at once: memory stays bounded for any h / dt
 
 
+def steps_per_interval(h: float, dt: float) -> int:
+    """Euler-Maruyama steps on an interval of length h with step bound dt: ceil(h / dt), >= 1."""
+    return max(1, int(np.ceil(h / dt - 1e-9)))
+
+
 def simulate(system: StochasticSystem, t_grid: np.ndarray, u: np.ndarray, x0: np.ndarray,
              dt: float = 1e-3, rng: Optional[np.random.Generator] = None,
              progress: Optional[Callable[[int, int], None]] = None,
@@ -172,7 +177,7 @@ def simulate(system: StochasticSystem, t_grid: np.ndarray, u: np.ndarray, x0: np
     fine_t, fine_x = [np.array([float(t_grid[0])])], [X[:, None, :].copy()]
     for kk in range(N):
         h = t_grid[kk + 1] - t_grid[kk]
-        steps = max(1, int(np.ceil(h / dt - 1e-9)))
+        steps = steps_per_interval(h, dt)
         d = h / steps
         for j0 in range(0, steps, NOISE_CHUNK):
             c = min(NOISE_CHUNK, steps - j0)

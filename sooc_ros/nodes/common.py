@@ -88,10 +88,9 @@ def spin_node(make_node: Callable, argv: list, poll: float = 0.1) -> int:
     import threading
 
     import rclpy
+    from rclpy.exceptions import ParameterException
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
-
-    from rclpy.exceptions import ParameterException
 
     try:
         from rclpy._rclpy_pybind11 import RCLError

@@ -23,9 +23,8 @@ from visualization_msgs.msg import MarkerArray
 from ..core import PROPAGATIONS
 from ..core.codegen import abort_compiles
 from ..core.transcription import TRANSCRIPTIONS
-from ..models.arm6 import NOISE_LEVELS, ReachingTask, impedance
+from ..models.arm6 import NOISE_LEVELS, ReachingTask
 from ..planning import ArmPlanningService, PlannerConfig, PlanOutcome, PlanRequest
-from ..scene import plan_scene
 from . import conversions as C
 from . import markers as M
 from .common import LatestWins, declare_parameters, parse_cli, spin_node
@@ -216,11 +215,9 @@ class PlannerNode(Node):
                                                        stamp, velocities=plan.mean[:, 2:4],
                                                        frame_id="shoulder"))
             self.pub_u.publish(self._u_msg.build(self.service.muscle_names, plan.t, u, stamp))
-            imp = impedance(self.service.arm, plan.mean, plan.u)
-            self.pub_stiffness.publish(C.covariance_series(imp.joint_stiffness, stamp))
-            self.pub_hand_stiffness.publish(C.covariance_series(imp.hand_stiffness, stamp))
-            scene = plan_scene(self.service.arm, plan.mean, plan.cov, plan.meta.get("target"))
-            self.pub_markers.publish(M.plan_markers(scene, stamp))
+            self.pub_stiffness.publish(C.covariance_series(out.impedance.joint_stiffness, stamp))
+            self.pub_hand_stiffness.publish(C.covariance_series(out.impedance.hand_stiffness, stamp))
+            self.pub_markers.publish(M.plan_markers(out.scene, stamp))
         values = {"category": out.category, **out.values}
         if out.request.received is not None:  # request received -> plan published, builds included
             values["wait_s"] = time.monotonic() - out.request.received

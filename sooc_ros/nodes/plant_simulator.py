@@ -24,7 +24,6 @@ from ..core.codegen import abort_compiles
 from ..core.montecarlo import Cancelled
 from ..models.arm6 import NOISE_LEVELS
 from ..simulation import PlanMessageSet, PlantSimulator, SimulatorConfig
-from ..scene import batch_scene
 from . import conversions as C
 from . import markers as M
 from .common import LatestWins, check_parameter, declare_parameters, parse_cli, spin_node
@@ -221,7 +220,7 @@ class PlantSimulatorNode(Node):
             msg = C.trajectory(joints, plan.t, path[:, :2], stamp, velocities=path[:, 2:4],
                                frame_id=f"trial_{i}")
             self.pub_trial.publish(msg)
-        self.pub_markers.publish(M.batch_markers(batch_scene(sim.arm, mc.paths), stamp))
+        self.pub_markers.publish(M.batch_markers(result.scene, stamp))
         if reused:
             self._summary(stamp, "WARN", f"{mc.samples} trials; plan stamp re-used: an earlier plan "
                           "with this stamp was simulated too", {**result.summary, "reused_stamp": True})
