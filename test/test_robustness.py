@@ -485,8 +485,12 @@ def test_recorder_kill9_twenty_times_then_repair(tmp_path):
         assert got, (trial, res)
         assert got == list(range(got[0], got[0] + len(got))), f"trial {trial}: gap or reorder"
         assert got[0] <= receiving_from
-        # every message sent more than flush_interval (+0.15 s for delivery) before the kill survived
-        last_required = max(k for k, s_ in enumerate(sent) if s_ < killed_at - 0.25)
+        # every message sent more than flush_interval (+0.3 s for delivery and scheduling) before
+        # the kill survived. The guarantee is about messages *received* flush_interval before;
+        # the test can only see send times. A 0.15 s margin was overrun by 42 ms once in seven
+        # fresh-clone CI runs (2 cores, the recorder's flush path unchanged), and 60 of 60 trials
+        # passed alone: scheduling, not the recorder.
+        last_required = max(k for k, s_ in enumerate(sent) if s_ < killed_at - 0.4)
         assert got[-1] >= last_required, (trial, got[-1], last_required, res)
 
 
