@@ -103,6 +103,61 @@ def _cold_and_warm(solver, repeats: int):
     return cold, iters, warm, witers, plan, methods
 
 
+RUNTIME_CHANGES = ({"N": 20}, {"N": 40}, {"N": 80}, {"N": 120}, {"N": 240}, {"T": 0.5},
+                   {"T": 0.8}, {"q_var": 3e3}, {"q_var": 0.0}, {"alpha": 0.5},
+                   {"sigma": (0.3, 0.3)}, {"u_max": 0.8})
+
+
+def _runtime_changes(spec, solver, opts, cache: str) -> dict:
+    """Time from a changed number of the task (N, T, weights, noise, bound) to the finished plan,
+    around the kernels already built (what the planner node does on `ros2 param set`), and how
+    many files the compile cache gained meanwhile (0: no compiler ran)."""
+    from .core import Solver
+    from .models import arm6
+    from .models.tasks import load_arm
+
+    files = len(list(Path(cache).glob("*.so")))
+    times, ok = [], 0
+    for change in RUNTIME_CHANGES:
+        t0 = time.perf_counter()
+        task = arm6.ReachingTask(**{**spec.task.__dict__, **change})
+        arm = load_arm("arm6.yaml", sigma=task.sigma, noise_level=task.noise_level)
+        pb = arm6.reaching_problem(arm, task, spec.problem.propagation)
+        plan = Solver(pb, **{k: v for k, v in opts.items() if k != "codegen"},
+                      kernels=solver.kernels).solve()
+        times.append(time.perf_counter() - t0)
+        ok += bool(plan.success)
+    return {"runtime_change_s": stat(times), "runtime_change_solved": ok,
+            "runtime_change_count": len(RUNTIME_CHANGES),
+            "runtime_change_new_cache_files": len(list(Path(cache).glob("*.so"))) - files}
+
+
+def section_scaling(args) -> dict:
+    """Cold solves at N = 30, 60, 120, 240 from the default guess, around one set of kernels:
+    the cost of an iteration is linear in N, t(240)/t(60) near 4 when iteration counts match."""
+    from .core import Solver
+    from .core.kernels import build_kernels
+    from .models.tasks import load_task
+
+    spec = load_task("arm_reaching.yaml", {"N": 60, "q_var": 1e4})
+    opts = {k: v for k, v in spec.solver.items() if k != "codegen"}
+    kernels = build_kernels(spec.problem, codegen=not args.no_codegen)
+    out = {}
+    for N in (30, 60, 120, 240):
+        pb = load_task("arm_reaching.yaml", {"N": N, "q_var": 1e4}).problem
+        solver = Solver(pb, **opts, kernels=kernels)
+        times, iters = [], []
+        for _ in range(args.repeats):
+            plan = solver.solve()
+            times.append(plan.solve_time)
+            iters.append(plan.iterations)
+        out[f"cold_N{N}_s"] = stat(times)
+        out[f"iterations_N{N}"] = stat(iters)
+    out["t240_over_t60"] = out["cold_N240_s"]["median"] / out["cold_N60_s"]["median"]
+    out["peak_mb"] = peak_mb()
+    return out
+
+
 def section_plan(args) -> dict:
     from .core import Solver
     from .models.tasks import load_task
@@ -121,13 +176,15 @@ def section_plan(args) -> dict:
         t0 = time.perf_counter()
         Solver(spec.problem, **opts)
         builds.append(time.perf_counter() - t0)
+    out["build_s"] = stat([first])
+    out["build_cold_cache_s"] = first  # the first plan's build from an empty compile cache
+    out["build_cached_s"] = stat(builds[1:] or builds)
+    out["compile_s"] = solver.compile_time
+    out.update(_runtime_changes(spec, solver, opts, cache))
     if old is None:
         os.environ.pop("SOOC_CACHE_DIR")
     else:
         os.environ["SOOC_CACHE_DIR"] = old
-    out["build_s"] = stat([first])
-    out["build_cached_s"] = stat(builds[1:] or builds)
-    out["compile_s"] = solver.compile_time
     cold, iters, warm, witers, plan, methods = _cold_and_warm(solver, args.repeats)
     out["cold_solve_s"] = stat(cold)
     out["iterations_cold"] = stat(iters)
@@ -387,7 +444,7 @@ def section_analysis(args) -> dict:
     return {"trials": 100, "seconds": stat(times), "bag_bytes": bag.stat().st_size, "peak_mb": peak_mb()}
 
 
-SECTIONS = {"arm_plan": section_plan, "montecarlo": section_montecarlo, "node": section_node,
+SECTIONS = {"arm_plan": section_plan, "arm_plan_scaling": section_scaling, "montecarlo": section_montecarlo, "node": section_node,
             "recorder": section_recorder, "analysis": section_analysis}
 
 

@@ -12,6 +12,7 @@ from typing import Callable, Optional, Sequence
 import numpy as np
 
 from .core import Plan, Solver
+from .core.kernels import StageKernels, build_kernels
 from .core import validation as V
 from .models import arm6
 from .models.tasks import load_arm
@@ -51,25 +52,38 @@ class PlannerConfig:
     barrier_tol_factor: float = 100.0
     default_covariance: np.ndarray = field(default_factory=lambda: np.zeros((4, 4)))
 
-    STRUCTURE = ("model_parameters", "task.T", "task.N", "task.q_var", "task.q_var_diag", "task.alpha",
-                 "task.sigma", "task.noise_level", "task.u_min", "task.u_max", "propagation",
-                 "solver.transcription", "solver.max_iter", "solver.tol", "max_solve_time",
-                 "solver.codegen", "solver.threads", "solver.nlp_scaling", "solver.barrier_tol_factor")
+    # what the compiled kernels depend on (the model's structure): a change compiles, once per
+    # structure (the code-generation cache keeps every structure met)
+    STRUCTURE = ("model_parameters", "task.noise_level", "propagation", "solver.transcription",
+                 "solver.codegen")
+    # numbers the kernels take at run time: a change rebuilds the NLP around the same kernels
+    # (milliseconds, no compiler)
+    RUNTIME = ("task.T", "task.N", "task.q_var", "task.q_var_diag", "task.alpha", "task.sigma",
+               "task.u_min", "task.u_max", "solver.max_iter", "solver.tol", "max_solve_time",
+               "solver.threads", "solver.nlp_scaling", "solver.barrier_tol_factor")
 
     def structure_key(self) -> tuple:
-        """What the built NLP depends on, in the order of STRUCTURE (parameter names)."""
-        t = self.task
-        return (self.model_parameters, t.T, t.N, t.q_var, t.q_var_diag, t.alpha, t.sigma,
-                t.noise_level, t.u_min, t.u_max, self.propagation, self.transcription,
-                self.max_iter, self.tol, self.max_solve_time, self.codegen, self.threads,
-                self.nlp_scaling, self.barrier_tol_factor)
+        """What the compiled kernels depend on, in the order of STRUCTURE (parameter names)."""
+        return tuple(self._value(n) for n in self.STRUCTURE)
+
+    def runtime_key(self) -> tuple:
+        """The run-time numbers the built NLP was made for, in the order of RUNTIME."""
+        return tuple(self._value(n) for n in self.RUNTIME)
+
+    def _value(self, name: str):
+        obj, attr = (self.task, name[5:]) if name.startswith("task.") else \
+            (self, name[7:] if name.startswith("solver.") else name)
+        v = getattr(obj, attr)
+        return tuple(np.asarray(v, float).reshape(-1).tolist()) if isinstance(v, (list, np.ndarray)) else v
 
     def changes_from(self, other: Optional["PlannerConfig"]) -> str:
         """Why an NLP built for `other` does not serve this configuration ("first build" if none)."""
         if other is None:
             return "first build"
-        diff = [f"{n} {a!r} -> {b!r}" for n, a, b in zip(self.STRUCTURE, other.structure_key(),
-                                                           self.structure_key()) if a != b]
+        names = self.STRUCTURE + self.RUNTIME
+        diff = [f"{n} {a!r} -> {b!r}" for n, a, b in zip(
+            names, other.structure_key() + other.runtime_key(),
+            self.structure_key() + self.runtime_key()) if a != b]
         return ", ".join(diff) or "unchanged"
 
 
@@ -106,9 +120,12 @@ class ArmPlanningService:
         self._build_lock = threading.Lock()  # one build at a time
         self.config = config
         self._solver: Optional[Solver] = None
+        self._kernels: Optional[StageKernels] = None  # compiled once per structure_key()
+        self._kernels_for = None
         self._key = None
         self._built_for: Optional[PlannerConfig] = None
-        self.on_build: Optional[Callable[[str], None]] = None  # told why, before each build
+        # told why and whether new kernels are built, before each build
+        self.on_build: Optional[Callable[[str, bool], None]] = None
         self.arm: Optional[arm6.Arm6] = None
         self.last_good: Optional[Plan] = None
         self.build_warning: Optional[str] = None
@@ -127,29 +144,50 @@ class ArmPlanningService:
         return self.arm
 
     def ensure_built(self) -> Solver:
-        """The solver for the current configuration, built now if it changed. A configure() during
-        the build is not blocked (the executor thread calls it); the next call builds for it."""
+        """The solver for the current configuration, built now if it changed. A changed run-time
+        number (RUNTIME) re-assembles the NLP around the compiled kernels in milliseconds; only a
+        changed structure (STRUCTURE) builds new kernels, which compile unless the cache has them.
+        A configure() during the build is not blocked (the executor thread calls it); the next call
+        builds for it."""
         self.ensure_arm()
         with self._build_lock:
             with self._lock:
                 cfg, arm = self.config, self.arm
-            if self._solver is None or self._key != cfg.structure_key():
+            key = (cfg.structure_key(), cfg.runtime_key())
+            if self._solver is None or self._key != key:
                 if self.on_build is not None:
-                    self.on_build(cfg.changes_from(self._built_for))
+                    self.on_build(cfg.changes_from(self._built_for), self.needs_kernels(cfg))
                 problem = arm6.reaching_problem(arm, cfg.task, cfg.propagation)
                 kw = dict(transcription=cfg.transcription, max_solve_time=cfg.max_solve_time,
+                          threads=cfg.threads,
                           ipopt={"max_iter": int(cfg.max_iter), "tol": float(cfg.tol),
                                  "nlp_scaling_method": cfg.nlp_scaling,
                                  "barrier_tol_factor": float(cfg.barrier_tol_factor)})
-                try:
-                    self._solver = Solver(problem, codegen=cfg.codegen, threads=cfg.threads, **kw)
-                except RuntimeError as exc:  # no compiler / compile failed: same NLP, interpreted
-                    self.build_warning = f"code generation failed, solving without it: {exc}"
-                    self._solver = Solver(problem, codegen=False, threads=cfg.threads, **kw)
+                if cfg.transcription == "multiple_shooting":
+                    if self.needs_kernels(cfg):
+                        self._kernels = None
+                        try:
+                            self._kernels = build_kernels(problem, codegen=cfg.codegen)
+                        except RuntimeError as exc:  # no compiler / compile failed: interpreted
+                            self.build_warning = f"code generation failed, solving without it: {exc}"
+                            self._kernels = build_kernels(problem, codegen=False)
+                        self._kernels_for = cfg.structure_key()
+                    self._solver = Solver(problem, kernels=self._kernels, **kw)
+                else:  # collocation: the whole NLP, compiled per N when codegen is on
+                    try:
+                        self._solver = Solver(problem, codegen=cfg.codegen, **kw)
+                    except RuntimeError as exc:
+                        self.build_warning = f"code generation failed, solving without it: {exc}"
+                        self._solver = Solver(problem, codegen=False, **kw)
                 if cfg.warm_start:
                     self._solver.warm_solver()  # now, not on the first re-plan
-                self._key, self.last_good, self._built_for = cfg.structure_key(), None, cfg
+                self._key, self.last_good, self._built_for = key, None, cfg
             return self._solver
+
+    def needs_kernels(self, cfg: PlannerConfig) -> bool:
+        """Whether building for cfg builds (and maybe compiles) new kernels."""
+        return cfg.transcription == "multiple_shooting" and (
+            self._kernels is None or self._kernels_for != cfg.structure_key())
 
     @property
     def joint_names(self) -> tuple:

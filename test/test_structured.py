@@ -59,25 +59,38 @@ def test_structured_derivatives_equal_casadi_ad(propagation, terminal):
 
 
 def test_structured_codegen_matches_and_is_cached(tmp_path, monkeypatch):
+    from sooc_ros.core import codegen
+    from sooc_ros.core.kernels import KERNELS
+
     monkeypatch.setenv("SOOC_CACHE_DIR", str(tmp_path))
-    pb = stiffness1d.problem(stiffness1d.StiffnessTask(N=30, m0=1.0, P0=0.05))
+    task = stiffness1d.StiffnessTask(N=30, m0=1.0, P0=0.05)
+    pb = stiffness1d.problem(task)
     ref = Solver(pb).solve()
     first = Solver(pb, codegen=True)
     assert first.compiled_now and first.compile_time > 0
     libs = sorted(tmp_path.glob("*.so"))
-    # nlp, grad_f, jac_g, hess_lag, cost terms, rollout (+ the Riccati step for Newton or the
-    # IPM, Newton's KKT residual, the interior-point method's five vector kernels)
-    newton, ipm = first.newton is not None, first.ipm is not None
-    assert len(libs) == 6 + (newton or ipm) + newton + 5 * ipm
+    assert len(libs) == len(KERNELS)  # one library per kernel, none per N or per number
     again = Solver(pb, codegen=True)
     assert not again.compiled_now and sorted(tmp_path.glob("*.so")) == libs
     for s in (first, again):
         plan = s.solve()
         assert plan.success and plan.iterations == ref.iterations
         assert np.allclose(plan.u, ref.u, atol=1e-9)
-    # a change of task structure (N) is a new library, not a stale one
-    other = Solver(stiffness1d.problem(stiffness1d.StiffnessTask(N=31, m0=1.0, P0=0.05)), codegen=True)
-    assert other.compiled_now and len(list(tmp_path.glob("*.so"))) > len(libs)
+
+    # every number a user sets is a run-time input: a new N, T, weight or bound starts no compiler
+    # and adds no file to the cache, and gives the plan the interpreted NLP gives
+    def no_compiler(*args, **kwargs):
+        raise AssertionError(f"a compiler was started: {args[0] if args else kwargs}")
+
+    monkeypatch.setattr(codegen.subprocess, "Popen", no_compiler)
+    for change in (dict(N=31), dict(N=80, T=2.5), dict(q=5.0, q_f=2.0), dict(g=0.8, m0=0.5)):
+        fields = {**task.__dict__, **change}
+        pb2 = stiffness1d.problem(stiffness1d.StiffnessTask(**fields))
+        other = Solver(pb2, codegen=True)
+        assert not other.compiled_now and sorted(tmp_path.glob("*.so")) == libs, change
+        plan, interp = other.solve(), Solver(pb2).solve()
+        assert plan.success and interp.success, change
+        assert abs(plan.cost - interp.cost) <= 1e-8 * abs(interp.cost), change
 
 
 @pytest.mark.parametrize("codegen", [False, True])

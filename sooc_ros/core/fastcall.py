@@ -98,17 +98,28 @@ class CompiledFunction:
 
 def bind(fn: ca.Function, inputs, outputs):
     """fn on fixed numpy buffers (non-zeros, column-major), as a function of no arguments: a raw
-    C call when fn is a compiled external (core.codegen), else a CasADi call copying in and out."""
+    C call when fn is a compiled external (core.codegen), else CasADi's own zero-copy evaluation
+    (``Function.buffer``: no DM conversion, ~0.3 us per call plus the evaluation). An output given
+    as None is not wanted (written to a scratch array where CasADi needs one)."""
     from .codegen import LIBRARY_OF
 
     lib = LIBRARY_OF.get(fn)
     if lib is not None:
         return CompiledFunction(fn, lib=lib, allow_sparse=True).bind(inputs, outputs)
-    sp_in = [fn.sparsity_in(i) for i in range(fn.n_in())]
+    for i, a in enumerate(inputs):
+        if a.dtype != np.float64 or a.size != fn.nnz_in(i) or not a.flags.c_contiguous:
+            raise ValueError(f"{fn.name()}: input {i} must be {fn.nnz_in(i)} contiguous float64")
+    outs = [np.zeros(fn.nnz_out(i)) if o is None else o for i, o in enumerate(outputs)]
+    for i, a in enumerate(outs):
+        if a.dtype != np.float64 or a.size != fn.nnz_out(i) or not a.flags.c_contiguous:
+            raise ValueError(f"{fn.name()}: output {i} must be {fn.nnz_out(i)} contiguous float64")
+    buf, trigger = fn.buffer()
+    for i, a in enumerate(inputs):
+        buf.set_arg(i, memoryview(a))
+    for i, a in enumerate(outs):
+        buf.set_res(i, memoryview(a))
 
     def call() -> None:
-        res = fn.call([ca.DM(sp, a.tolist()) for sp, a in zip(sp_in, inputs)])
-        for o, r in zip(outputs, res):
-            if o is not None:
-                o[:] = r.nonzeros()
+        trigger()
+    call.buffers, call.owner = (list(inputs), outs, buf), fn  # kept alive with the call
     return call

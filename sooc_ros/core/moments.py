@@ -13,7 +13,8 @@ PROPAGATIONS = ("linear", "taylor1", "taylor2", "gaussian")
 
 
 def moment_rhs(system: StochasticSystem, propagation: str = "taylor1") -> ca.Function:
-    """Function (z, u, t) -> dz/dt for the chosen propagation.
+    """Function (z, u, t, p) -> dz/dt for the chosen propagation, p the system's parameter vector
+    (``system.parameter_layout``; empty for a system without parameters).
 
     - ``linear``: eq. 5, exact for linear SDEs (refuses systems that are not);
     - ``taylor1``: eq. 17;
@@ -26,13 +27,16 @@ def moment_rhs(system: StochasticSystem, propagation: str = "taylor1") -> ca.Fun
     z = ca.SX.sym("z", n + n_vech(n))
     u = ca.SX.sym("u", system.m)
     t = ca.SX.sym("t")
+    ps = ca.SX.sym("p", int(system.default_parameter_vector().size))
     m = z[:n]
     P = unvech(z[n:], n)
     if propagation == "gaussian":
         if system.gaussian_moments is None:
             raise ValueError(
                 f"propagation 'gaussian' needs the system '{system.name}' to supply gaussian_moments")
-        b, A, HH = system.gaussian_moments(m, P, u, t)
+        from .params import split
+
+        b, A, HH = system.gaussian_moments_p(m, P, u, t, split(ps, system.parameter_layout))
         b = ca.reshape(ca.SX(b) if not isinstance(b, ca.SX) else b, n, 1)
         A = ca.SX(A) if not isinstance(A, ca.SX) else A
         HH = ca.SX(HH) if not isinstance(HH, ca.SX) else HH
@@ -43,15 +47,16 @@ def moment_rhs(system: StochasticSystem, propagation: str = "taylor1") -> ca.Fun
             raise ValueError(
                 "propagation 'linear' needs f affine in x and G independent of x "
                 f"(system '{system.name}' is not); use 'taylor1' or 'taylor2'")
-        b = system.f(m, u, t)
-        A = system.jacobian_x()(m, u, t)
-        G = system.G(m, u, t)
+        b = system.f_p(m, u, t, ps)
+        A = system.jacobian_x()(m, u, t, ps)
+        G = system.G_p(m, u, t, ps)
         HH = G @ G.T
         if propagation == "taylor2":  # eq. 48: b~ = f + 1/2 d2f/dx2 . P
-            corr = ca.vertcat(*[ca.trace(H(m, u, t) @ P) for H in system.hessians_x()])
+            corr = ca.vertcat(*[ca.trace(H(m, u, t, ps) @ P) for H in system.hessians_x()])
             b = b + 0.5 * corr
     dP = A @ P + P @ A.T + HH  # eq. 9 / 11 / 17
-    return ca.Function("moment_rhs", [z, u, t], [ca.vertcat(b, vech(dP))], ["z", "u", "t"], ["dz"])
+    return ca.Function("moment_rhs", [z, u, t, ps], [ca.vertcat(b, vech(dP))],
+                       ["z", "u", "t", "p"], ["dz"])
 
 
 def pack(m, P):

@@ -1,7 +1,6 @@
 """The SOOC problem stated on the mean and covariance (eq. 2-3 with Remark 1)."""
 from __future__ import annotations
 
-import inspect
 from dataclasses import dataclass, field
 from typing import Callable, Mapping, Optional, Sequence, Union
 
@@ -10,6 +9,7 @@ import numpy as np
 
 from . import validation as V
 from .moments import PROPAGATIONS
+from .params import as_parameters, call_with_params, takes_params  # noqa: F401 (re-exported)
 from .system import StochasticSystem
 
 RunningCost = Callable[..., object]  # (m, P, u, t[, p]) -> scalar
@@ -45,26 +45,6 @@ class PathConstraint:
     name: str = "path"
 
 
-def takes_params(fn: Callable, n_args: int) -> bool:
-    """Whether fn asks for the parameter dict: a parameter named `p`, or one more required
-    positional parameter than the n_args it is always given. Extra parameters with defaults (the
-    closure idiom `lambda m, P, u, t, q=q: ...`) and *args do not ask for it."""
-    try:
-        sig = inspect.signature(fn)
-    except (TypeError, ValueError):  # a builtin or C callable: called with args only
-        return False
-    if "p" in sig.parameters:
-        return True
-    required = [x for x in sig.parameters.values()
-                if x.kind in (x.POSITIONAL_ONLY, x.POSITIONAL_OR_KEYWORD) and x.default is x.empty]
-    return len(required) > n_args
-
-
-def call_with_params(fn: Callable, args: tuple, p: Mapping[str, object]):
-    """Call fn(*args), or fn(*args, p) when fn asks for the parameter dict (see takes_params)."""
-    return fn(*args, p) if takes_params(fn, len(args)) else fn(*args)
-
-
 @dataclass
 class Problem:
     """Horizon T (s) split into N intervals, initial state N(m0, P0), costs and constraints.
@@ -73,7 +53,9 @@ class Problem:
     ``terminal_mean`` fixes entries of m(T) (NaN = free). ``terminal_cov_trace`` is a list of
     (W, c) meaning tr(W P(T)) <= c; ``terminal_cov_bounds`` a list of (i, j, lb, ub) on P(T)[i, j].
     ``parameters`` declares named values (name -> default array) that callables receive as a dict
-    ``p`` of symbols in their last argument; a built solver re-solves for new values without a rebuild.
+    ``p`` of symbols in their last argument (when they ask for it, see core.params); a built solver
+    re-solves for new values without a rebuild. The system's own parameters (``system.parameters``)
+    are run-time values too and reach the callables in the same dict.
     """
 
     system: StochasticSystem
@@ -137,13 +119,16 @@ class Problem:
             i, j = int(entry[0]), int(entry[1])
             if not (0 <= i < s.n and 0 <= j < s.n):
                 raise ValueError(f"terminal_cov_bounds index ({i}, {j}) outside a {s.n}x{s.n} covariance")
-        params = {}
-        for name, value in dict(self.parameters).items():
-            arr = np.atleast_1d(np.asarray(value, float)).reshape(-1)
-            if not np.all(np.isfinite(arr)):
-                raise ValueError(f"parameter {name!r} contains NaN or inf")
-            params[name] = arr
-        self.parameters = params
+        self.parameters = as_parameters(self.parameters, "parameter")
+        clash = sorted(set(self.parameters) & set(s.parameters))
+        if clash:
+            raise ValueError(f"parameter {clash[0]!r} is declared by the problem and by the system "
+                             f"{s.name!r}; rename one")
+
+    @property
+    def all_parameters(self) -> dict:
+        """The problem's parameters followed by the system's (e.g. noise magnitudes), with defaults."""
+        return {**self.parameters, **self.system.parameters}
 
     @property
     def dt(self) -> float:

@@ -14,25 +14,8 @@ vec(h(z_k, u_k)) (nh N)]``.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import casadi as ca
 import numpy as np
-
-
-@dataclass
-class StageModel:
-    """SX building blocks of one interval and of the terminal node.
-
-    stage: (z, u, t, p) -> (z_next (nz), l (scalar running cost of the interval), h (nh))
-    terminal: (z_N, p) -> (phi (scalar terminal cost), c_T (nT))
-    """
-
-    stage: ca.Function
-    terminal: ca.Function
-    nz: int
-    m: int
-    N: int
 
 
 def _triplets(sp: ca.Sparsity):
@@ -59,57 +42,46 @@ class StructuredNLP:
     options; :meth:`functions` returns them together with the plain (x, p) -> (f, g) function.
     """
 
-    def __init__(self, model: StageModel, w: ca.MX, p: ca.MX, z0: ca.MX, pu: ca.MX, tk,
+    def __init__(self, kernels, N: int, w: ca.MX, p: ca.MX, z0: ca.MX, h: ca.MX, pu: ca.MX,
                  parallel: tuple = ("serial", 1)) -> None:
-        """parallel: (CasADi map parallelization, threads) for the per-interval derivatives, e.g.
-        ("openmp", 2) in generated C (compile with -fopenmp) or ("thread", 2) interpreted."""
-        nz, m, N = model.nz, model.m, model.N
+        """kernels: core.kernels.StageKernels; w, p: the NLP's decision and parameter symbols, z0,
+        h, pu the parts of p (initial node, interval length, parameter vector). parallel: (CasADi
+        map parallelization, threads) for the per-interval derivatives, e.g. ("thread", 2)."""
+        nz, m = kernels.nz, kernels.m
         mode, threads = parallel
 
         def pmap(fn: ca.Function) -> ca.Function:
             return fn.map(N) if mode == "serial" or threads <= 1 else fn.map(N, mode, int(threads))
 
+        self.kernels = kernels
         self.nz, self.m, self.N = nz, m, N
         nZ, nU = nz * (N + 1), m * N
         nw = nZ + nU
         self.nw = nw
-        S, T = model.stage, model.terminal
-        nh = S.size1_out(2)
-        nT = T.size1_out(1)
+        K = kernels
+        nh, nT = K.nh, K.nT
         self.nh, self.nT = nh, nT
         ng = nz + nz * N + nT + nh * N
         self.ng = ng
+        tk = h * ca.DM(np.arange(N, dtype=float)).T  # interval start times
 
         Z = ca.reshape(w[:nZ], nz, N + 1)
         U = ca.reshape(w[nZ:], m, N)
-        Sm = S.map(N)
-        Znext, l, h = Sm(Z[:, :-1], U, tk, pu)
-        phi, cT = T(Z[:, -1], pu)
+        Znext, l, hp = K["stage"].map(N)(Z[:, :-1], U, tk, h, pu)
+        phi, cT = K["terminal"](Z[:, -1], pu)
         f = ca.sum2(l) + phi
-        g = ca.vertcat(Z[:, 0] - z0, ca.vec(Z[:, 1:] - Znext), cT, ca.vec(h))
+        g = ca.vertcat(Z[:, 0] - z0, ca.vec(Z[:, 1:] - Znext), cT, ca.vec(hp))
+        self.terms = ca.vertcat(ca.sum2(K["stage_terms"].map(N)(Z[:, :-1], U, tk, h, pu)),
+                                K["terminal_terms"](Z[:, -1], pu))
+        self.rollout_parts = (K["stage"], tk)
 
-        # ---- per-interval derivatives (SX, differentiated once)
-        zs, us = ca.SX.sym("z", nz), ca.SX.sym("u", m)
-        ts, ps = ca.SX.sym("t"), ca.SX.sym("p", S.size1_in(3))
-        zu = ca.vertcat(zs, us)
-        zn_s, l_s, h_s = S(zs, us, ts, ps)
-        lam_s, mu_s, sig_s = ca.SX.sym("lam", nz), ca.SX.sym("mu", nh), ca.SX.sym("sigma")
-        Jz = ca.jacobian(zn_s, zu)                       # (nz, nz+m)
-        Jh = ca.jacobian(h_s, zu)                        # (nh, nz+m)
-        gl = ca.gradient(l_s, zu)                        # (nz+m,)
-        lag = sig_s * l_s - ca.dot(lam_s, zn_s) + (ca.dot(mu_s, h_s) if nh else 0)
-        Hs = ca.triu(ca.hessian(lag, zu)[0])             # z_k precedes u_k in w: triu stays triu
-        cse = {"cse": True}  # common subexpressions: the arm's stage Hessian 71k -> 59k operations
-        dS = pmap(ca.Function("stage_jac", [zs, us, ts, ps], [Jz, Jh], cse))
-        gS = ca.Function("stage_grad", [zs, us, ts, ps], [gl], cse).map(N)
-        hS = pmap(ca.Function("stage_hess", [zs, us, ts, ps, lam_s, mu_s, sig_s], [Hs], cse))
-        zT = ca.SX.sym("zT", nz)
-        pT = ca.SX.sym("p", T.size1_in(1))
-        phi_s, cT_s = T(zT, pT)
-        lamT, sigT = ca.SX.sym("lamT", nT), ca.SX.sym("sigma")
-        dT = ca.Function("term_jac", [zT, pT], [ca.gradient(phi_s, zT), ca.jacobian(cT_s, zT)], cse)
-        HT = ca.triu(ca.hessian(sigT * phi_s + (ca.dot(lamT, cT_s) if nT else 0), zT)[0])
-        hT = ca.Function("term_hess", [zT, pT, lamT, sigT], [HT], cse)
+        # ---- per-interval derivatives (compiled once per structure, core.kernels)
+        Jz, Jh, Hs = K.sparsity["Jz"], K.sparsity["Jh"], K.sparsity["Hs"]
+        dS = pmap(K["stage_jac"])
+        gS = K["stage_grad"].map(N)
+        hS = pmap(K["stage_hess"])
+        dT, hT = K["term_jac"], K["term_hess"]
+        HT_sp, JcT_sp = K.sparsity["HT"], K.sparsity["JcT"]
 
         def zcol(k):  # w index of z_k entries
             return k * nz + np.arange(nz)
@@ -118,16 +90,16 @@ class StructuredNLP:
             return nZ + k * m + np.arange(m)
 
         # ---- gradient of f (dense)
-        GL = gS(Z[:, :-1], U, tk, pu)                    # (nz+m, N)
+        GL = gS(Z[:, :-1], U, tk, h, pu)                  # (nz+m, N)
         gphi, JcT = dT(Z[:, -1], pu)
         # dense: Ipopt's interface copies the non-zeros of grad_f as a dense vector
         grad = ca.densify(ca.vertcat(ca.vec(ca.horzcat(GL[:nz, :], gphi)), ca.vec(GL[nz:, :])))
 
         # ---- Jacobian of g
-        JZm, JHm = dS(Z[:, :-1], U, tk, pu)
-        rz, cz = _triplets(Jz.sparsity())
-        rh, ch = _triplets(Jh.sparsity())
-        rT, cTc = _triplets(JcT.sparsity())
+        JZm, JHm = dS(Z[:, :-1], U, tk, h, pu)
+        rz, cz = _triplets(Jz)
+        rh, ch = _triplets(Jh)
+        rT, cTc = _triplets(JcT_sp)
         eye = np.arange(nz)
         ones = ca.MX(ca.DM.ones(nz))
         idx = lambda k: np.concatenate([zcol(k), ucol(k)])  # noqa: E731
@@ -152,7 +124,7 @@ class StructuredNLP:
         self.jac_stage_nz = np.concatenate([jac_where[nz + k * stride + nz + np.arange(nnzJ)]
                                             for k in range(N)])
         self.jac_terminal_nz = jac_where[nz + N * stride + np.arange(rT.size)]
-        self.Jz_sparsity, self.JcT_sparsity = Jz.sparsity(), JcT.sparsity()
+        self.Jz_sparsity, self.JcT_sparsity = Jz, JcT_sp
 
         # ---- Hessian of the Lagrangian (upper triangle)
         lam_f = ca.MX.sym("lam_f")
@@ -160,10 +132,10 @@ class StructuredNLP:
         lam_cont = ca.reshape(lam_g[nz:nz + nz * N], nz, N)
         lam_T = lam_g[rT0:rT0 + nT]
         mu = ca.reshape(lam_g[rH0:rH0 + nh * N], nh, N) if nh else ca.MX(0, N)
-        HSm = hS(Z[:, :-1], U, tk, pu, lam_cont, mu, lam_f)
+        HSm = hS(Z[:, :-1], U, tk, h, pu, lam_cont, mu, lam_f)
         HTv = hT(Z[:, -1], pu, lam_T, lam_f)
-        rs, cs = _triplets(Hs.sparsity())
-        rt, ct = _triplets(HT.sparsity())
+        rs, cs = _triplets(Hs)
+        rt, ct = _triplets(HT_sp)
         hrows, hcols, hvals = [], [], []
         nnzS = rs.size
         HSn = HSm.nz[:]
@@ -174,7 +146,7 @@ class StructuredNLP:
         hess, hess_where = _assemble((nw, nw), hrows, hcols, ca.vertcat(*hvals))
         self.hess_stage_nz = hess_where[:N * nnzS]
         self.hess_terminal_nz = hess_where[N * nnzS:]
-        self.Hs_sparsity, self.HT_sparsity = Hs.sparsity(), HT.sparsity()
+        self.Hs_sparsity, self.HT_sparsity = Hs, HT_sp
         self.jac_sparsity, self.hess_sparsity = jac.sparsity(), hess.sparsity()
 
         self.f, self.g = f, g

@@ -2,9 +2,12 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable, Optional, Sequence
+from typing import Callable, Mapping, Optional, Sequence
 
 import casadi as ca
+import numpy as np
+
+from .params import as_parameters, call_with_params, layout, split
 
 Expr = ca.SX
 DriftFn = Callable[[Expr, Expr, Expr], object]
@@ -28,6 +31,12 @@ class StochasticSystem:
     once with CasADi SX symbols. ``gaussian_moments(m, P, u, t) -> (b, A, HH)`` optionally gives the
     Gaussian expectations of eq. 11-12 in closed form: b = E[f] (n,), A = E[df/dx] (n, n),
     HH = E[G G^T] (n, n), all under N(m, P); it is needed by the ``gaussian`` propagation.
+
+    ``parameters`` declares run-time numbers of the system (name -> default), typically noise
+    magnitudes: drift, dispersion and gaussian_moments that ask for it (a last argument ``p``, see
+    core.params) get a dict of them, and the planner's compiled code takes them as inputs, so a new
+    value needs no compile. ``f`` and ``G`` are evaluated at the defaults; ``f_p`` and ``G_p`` take
+    the parameter vector (``parameter_layout`` order) as a fourth input.
     """
 
     n: int
@@ -39,6 +48,7 @@ class StochasticSystem:
     state_names: Sequence[str] = ()
     control_names: Sequence[str] = ()
     name: str = "system"
+    parameters: Mapping[str, object] = field(default_factory=dict)
     f: ca.Function = field(init=False, repr=False)
     G: ca.Function = field(init=False, repr=False)
 
@@ -47,14 +57,24 @@ class StochasticSystem:
             v = getattr(self, attr)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"StochasticSystem.{attr} must be an integer >= 1, got {v!r}")
+        self.parameters = as_parameters(self.parameters, f"system {self.name!r} parameter")
+        self.parameter_layout = layout(self.parameters)
+        npar = sum(s for _, s in self.parameter_layout.values())
         x = ca.SX.sym("x", self.n)
         u = ca.SX.sym("u", self.m)
         t = ca.SX.sym("t")
-        f = _column(self.drift(x, u, t), self.n, 1, "drift(x, u, t)")
-        G = _column(self.dispersion(x, u, t), self.n, self.k, "dispersion(x, u, t)")
-        self.f = ca.Function("f", [x, u, t], [f], ["x", "u", "t"], ["f"])
-        self.G = ca.Function("G", [x, u, t], [G], ["x", "u", "t"], ["G"])
-        self._x, self._u, self._t, self._fx, self._Gx = x, u, t, f, G
+        ps = ca.SX.sym("p", npar)
+        pd = split(ps, self.parameter_layout)
+        f = _column(call_with_params(self.drift, (x, u, t), pd), self.n, 1, "drift(x, u, t)")
+        G = _column(call_with_params(self.dispersion, (x, u, t), pd), self.n, self.k,
+                    "dispersion(x, u, t)")
+        self.f_p = ca.Function("f_p", [x, u, t, ps], [f], ["x", "u", "t", "p"], ["f"])
+        self.G_p = ca.Function("G_p", [x, u, t, ps], [G], ["x", "u", "t", "p"], ["G"])
+        p0 = ca.DM(self.default_parameter_vector().tolist())
+        self.f = ca.Function("f", [x, u, t], [self.f_p(x, u, t, p0)], ["x", "u", "t"], ["f"])
+        self.G = ca.Function("G", [x, u, t], [self.G_p(x, u, t, p0)], ["x", "u", "t"], ["G"])
+        self._x, self._u, self._t, self._p = x, u, t, ps
+        self._fx, self._Gx = f, G
         if not self.state_names:
             self.state_names = tuple(f"x{i}" for i in range(self.n))
         if not self.control_names:
@@ -62,18 +82,26 @@ class StochasticSystem:
         if len(self.state_names) != self.n or len(self.control_names) != self.m:
             raise ValueError("state_names / control_names lengths must equal n / m")
 
-    # Symbolic pieces used by moment propagation; evaluated at (x, u, t) symbols of the caller.
+    def default_parameter_vector(self) -> np.ndarray:
+        vals = [self.parameters[k] for k in self.parameter_layout]
+        return np.concatenate(vals) if vals else np.zeros(0)
+
+    def gaussian_moments_p(self, m, P, u, t, p: Mapping):
+        """gaussian_moments(m, P, u, t[, p]) with the system's parameter dict p."""
+        return call_with_params(self.gaussian_moments, (m, P, u, t), p)
+
+    # Symbolic pieces used by moment propagation; evaluated at (x, u, t, p) symbols of the caller.
     def jacobian_x(self) -> ca.Function:
-        """df/dx as a Function of (x, u, t), shape (n, n)."""
+        """df/dx as a Function of (x, u, t, p), shape (n, n)."""
         J = ca.jacobian(self._fx, self._x)
-        return ca.Function("dfdx", [self._x, self._u, self._t], [J])
+        return ca.Function("dfdx", [self._x, self._u, self._t, self._p], [J])
 
     def hessians_x(self) -> list[ca.Function]:
-        """[d^2 f_i / dx^2 for each i], each a Function of (x, u, t), shape (n, n)."""
+        """[d^2 f_i / dx^2 for each i], each a Function of (x, u, t, p), shape (n, n)."""
         out = []
         for i in range(self.n):
             H, _ = ca.hessian(self._fx[i], self._x)
-            out.append(ca.Function(f"d2f{i}dx2", [self._x, self._u, self._t], [H]))
+            out.append(ca.Function(f"d2f{i}dx2", [self._x, self._u, self._t, self._p], [H]))
         return out
 
     def is_affine_in_x(self) -> bool:

@@ -14,9 +14,11 @@ import numpy as np
 
 from . import validation as V
 from .covariance import n_vech, unvech
+from .kernels import StageKernels, build_kernels, terminal_constraints
 from .moments import moment_rhs, pack
+from .params import call_with_params, layout, split
 from .plan import Plan
-from .problem import Problem, call_with_params
+from .problem import Problem
 
 TRANSCRIPTIONS = ("multiple_shooting", "collocation")
 IPM_HELPERS = ("ipm_kkt", "ipm_rhs", "ipm_dirs", "ipm_merit", "ipm_accept")
@@ -39,19 +41,6 @@ DEFAULT_IPOPT = {
     "tol": 1e-8,
     "hessian_approximation": "exact",
 }
-
-
-def _param_layout(problem: Problem):
-    """Offsets of each named parameter in the flat parameter vector (after m0 and vech(P0))."""
-    layout, off = {}, 0
-    for name, default in problem.parameters.items():
-        layout[name] = (off, default.size)
-        off += default.size
-    return layout, off
-
-
-def _split(pvec, layout) -> dict:
-    return {name: pvec[o:o + s] for name, (o, s) in layout.items()}
 
 
 class Solver:
@@ -81,7 +70,8 @@ class Solver:
                  degree: int = 3, ipopt: Optional[Mapping] = None, expand: bool = True,
                  max_solve_time: Optional[float] = None, codegen: bool = False,
                  warm_ipopt: Optional[Mapping] = None, structured: bool = True,
-                 threads: int = 1, newton: bool = True, ipm: bool = True) -> None:
+                 threads: int = 1, newton: bool = True, ipm: bool = True,
+                 kernels: Optional[StageKernels] = None) -> None:
         if transcription not in TRANSCRIPTIONS:
             raise ValueError(f"transcription must be one of {TRANSCRIPTIONS}, got {transcription!r}")
         self.problem = problem
@@ -91,7 +81,16 @@ class Solver:
         s = problem.system
         self.n, self.m = s.n, s.m
         self.nz = s.n + n_vech(s.n)
-        self.layout, self.np_user = _param_layout(problem)
+        self.layout = layout(problem.all_parameters)
+        self.np_user = sum(sz for _, sz in self.layout.values())
+        self._n_problem_params = sum(v.size for v in problem.parameters.values())
+        self.kernels = kernels
+        if kernels is not None:
+            if transcription != "multiple_shooting" or not structured:
+                raise ValueError("kernels serve the structured multiple-shooting transcription only")
+            why = kernels.serves(problem, self.substeps)
+            if why:
+                raise ValueError(why)
         self.rhs = moment_rhs(s, problem.propagation)
         self._running = problem.cost_terms("running")
         self._terminal = problem.cost_terms("terminal")
@@ -111,7 +110,7 @@ class Solver:
         self._tol = float(opts.get("tol", 1e-8))
         self._nlp_scaling = str(opts.get("nlp_scaling_method", "gradient-based"))
         self._ipopt_opts = dict(opts)
-        self.compile_time, self.compiled_now = 0.0, False
+        self.compile_time, self.compiled_now = 0.0, False  # by this Solver (its kernels or NLP)
         self.warm_opts = {**opts, **DEFAULT_WARM_IPOPT, **dict(warm_ipopt or {})}
         t0 = time.perf_counter()
         self._build(opts, expand)
@@ -120,6 +119,10 @@ class Solver:
         self._lock = threading.Lock()
 
     # ---------------------------------------------------------------- building blocks
+    def _sys_params(self, p):
+        """The system's part of the parameter vector (it comes after the problem's)."""
+        return p[self._n_problem_params:]
+
     def _running_fn(self) -> ca.Function:
         """(z, u, t, p) -> vector of running-cost integrands, one per term."""
         n = self.n
@@ -128,21 +131,22 @@ class Solver:
         t = ca.SX.sym("t")
         p = ca.SX.sym("p", self.np_user)
         m, P = z[:n], unvech(z[n:], n)
-        pd = _split(p, self.layout)
+        pd = split(p, self.layout)
         terms = [ca.SX(call_with_params(fn, (m, P, u, t), pd)) for fn in self._running.values()]
         return ca.Function("L", [z, u, t, p], [ca.vertcat(*terms) if terms else ca.SX(0, 1)])
 
     def _interval_rk4(self, L: ca.Function) -> ca.Function:
-        """One interval of RK4 on (z, running-cost quadrature): (z, u, t0, p) -> (z_next, l)."""
-        h = self.problem.dt / self.substeps
+        """One interval of RK4 on (z, running-cost quadrature): (z, u, t0, h, p) -> (z_next, l)."""
         z = ca.SX.sym("z", self.nz)
         u = ca.SX.sym("u", self.m)
-        t0 = ca.SX.sym("t0")
+        t0, hi = ca.SX.sym("t0"), ca.SX.sym("h")
         p = ca.SX.sym("p", self.np_user)
+        h = hi / self.substeps
         nl = L.size1_out(0)
+        ps = self._sys_params(p)
 
         def ode(zz, tt):
-            return ca.vertcat(self.rhs(zz, u, tt), L(zz, u, tt, p))
+            return ca.vertcat(self.rhs(zz, u, tt, ps), L(zz, u, tt, p))
 
         y = ca.vertcat(z, ca.SX.zeros(nl))
         for i in range(self.substeps):
@@ -153,11 +157,11 @@ class Solver:
             k3 = ode(zz + h / 2 * k2[:self.nz], tt + h / 2)
             k4 = ode(zz + h * k3[:self.nz], tt + h)
             y = y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        return ca.Function("F", [z, u, t0, p], [y[:self.nz], y[self.nz:]])
+        return ca.Function("F", [z, u, t0, hi, p], [y[:self.nz], y[self.nz:]])
 
     def _interval_collocation(self, L: ca.Function) -> ca.Function:
-        """(z_k, Zc, u, t0, p) -> (defects, z_end, l) for Legendre collocation of given degree."""
-        d, h, nz = self.degree, self.problem.dt, self.nz
+        """(z_k, Zc, u, t0, h, p) -> (defects, z_end, l) for Legendre collocation of given degree."""
+        d, nz = self.degree, self.nz
         tau = [0.0] + ca.collocation_points(d, "legendre")
         C = np.zeros((d + 1, d + 1))
         D = np.zeros(d + 1)
@@ -175,79 +179,35 @@ class Solver:
         zk = ca.SX.sym("zk", nz)
         Zc = ca.SX.sym("Zc", nz, d)
         u = ca.SX.sym("u", self.m)
-        t0 = ca.SX.sym("t0")
+        t0, h = ca.SX.sym("t0"), ca.SX.sym("h")
         p = ca.SX.sym("p", self.np_user)
+        ps = self._sys_params(p)
         Zall = [zk] + [Zc[:, j] for j in range(d)]
         defects, l = [], ca.SX.zeros(L.size1_out(0))
         z_end = D[0] * zk
         for j in range(1, d + 1):
             zp = sum(C[r, j] * Zall[r] for r in range(d + 1))
             tj = t0 + tau[j] * h
-            defects.append(h * self.rhs(Zall[j], u, tj) - zp)
+            defects.append(h * self.rhs(Zall[j], u, tj, ps) - zp)
             z_end = z_end + D[j] * Zall[j]
             l = l + B[j] * h * L(Zall[j], u, tj, p)
-        return ca.Function("Fc", [zk, Zc, u, t0, p], [ca.vertcat(*defects), z_end, l])
-
-    def _terminal_constraints(self, zN, pd) -> list:
-        """[(expr, lb, ub, name)] of the terminal constraints on z_N = (m_T, vech P_T), in g order."""
-        pb, n = self.problem, self.n
-        mT, PT = zN[:n], unvech(zN[n:], n)
-        out = []
-        if pb.terminal_mean is not None:
-            idx = [i for i in range(n) if not np.isnan(pb.terminal_mean[i])]
-            if idx:
-                out.append((ca.vertcat(*[mT[i] for i in idx]), pb.terminal_mean[idx],
-                            pb.terminal_mean[idx], "terminal_mean"))
-        if pb.terminal_mean_lb is not None or pb.terminal_mean_ub is not None:
-            lb = pb.terminal_mean_lb if pb.terminal_mean_lb is not None else np.full(n, -np.inf)
-            ub = pb.terminal_mean_ub if pb.terminal_mean_ub is not None else np.full(n, np.inf)
-            out.append((mT, lb, ub, "terminal_mean_bounds"))
-        for c in pb.terminal_constraints:
-            out.append((call_with_params(c.fn, (mT, PT), pd), c.lb, c.ub, c.name))
-        for W, c in pb.terminal_cov_trace:
-            out.append((ca.trace(ca.mtimes(ca.DM(np.asarray(W, float)), PT)), -np.inf, float(c),
-                        "terminal_cov_trace"))
-        for i, j, lb, ub in pb.terminal_cov_bounds:
-            out.append((PT[int(i), int(j)], lb, ub, f"terminal_cov[{int(i)},{int(j)}]"))
-        return out
+        return ca.Function("Fc", [zk, Zc, u, t0, h, p], [ca.vertcat(*defects), z_end, l])
 
     def _terminal_costs(self, zN, pd) -> list:
         n = self.n
         mT, PT = zN[:n], unvech(zN[n:], n)
         return [call_with_params(fn, (mT, PT), pd) for fn in self._terminal.values()]
 
-    def _stage_model(self, F: ca.Function):
-        """SX stage/terminal functions for :class:`~sooc_ros.core.structured.StructuredNLP`."""
-        from .structured import StageModel
-
-        n, nz, m = self.n, self.nz, self.m
-        z, u, t = ca.SX.sym("z", nz), ca.SX.sym("u", m), ca.SX.sym("t")
-        p = ca.SX.sym("p", self.np_user)
-        pd = _split(p, self.layout)
-        znext, l = F(z, u, t, p)
-        h = [ca.vec(ca.SX(call_with_params(c.fn, (z[:n], u, t), pd)))
-             for c in self.problem.path_constraints]
-        stage = ca.Function("stage", [z, u, t, p], [znext, ca.sum1(l) if l.numel() else ca.SX(0),
-                                                     ca.vertcat(*h) if h else ca.SX(0, 1)])
-        zN = ca.SX.sym("zN", nz)
-        costs = [ca.SX(c) for c in self._terminal_costs(zN, pd)]
-        cons = [ca.vec(ca.SX(e)) for e, *_ in self._terminal_constraints(zN, pd)]
-        terminal = ca.Function("terminal", [zN, p], [ca.sum1(ca.vertcat(*costs)) if costs else ca.SX(0),
-                                                    ca.vertcat(*cons) if cons else ca.SX(0, 1)])
-        return StageModel(stage=stage, terminal=terminal, nz=nz, m=m, N=self.problem.N)
-
     # ---------------------------------------------------------------- NLP
     def _build(self, opts: dict, expand: bool) -> None:
         pb, n, nz, N, m = self.problem, self.n, self.nz, self.problem.N, self.m
-        npar = nz + self.np_user
-        P_ = ca.MX.sym("p", npar)
-        z0, pu = P_[:nz], P_[nz:]
-        pd = _split(pu, self.layout)
+        npar = nz + 1 + self.np_user
+        P_ = ca.MX.sym("p", npar)  # (z0, h, parameters): every number a user may change
+        z0, hsym, pu = P_[:nz], P_[nz], P_[nz + 1:]
+        pd = split(pu, self.layout)
         Z = ca.MX.sym("Z", nz, N + 1)
         U = ca.MX.sym("U", m, N)
-        tk = ca.DM(pb.t[:-1]).T
-        L = self._running_fn()
-        nterms = L.size1_out(0)
+        tk = hsym * ca.DM(np.arange(N, dtype=float)).T
         blocks = [ca.vec(Z), ca.vec(U)]
         g, lbg, ubg, gnames = [], [], [], []
 
@@ -258,38 +218,56 @@ class Solver:
             ubg.append(np.broadcast_to(np.asarray(ub, float), (expr.shape[0],)).copy())
             gnames.extend([name] * expr.shape[0])
 
-        add(Z[:, 0] - z0, 0.0, 0.0, "initial")
-        F1 = self._interval_rk4(L)  # one interval: NLP, structured derivatives and rollout guess
+        structured = self.transcription == "multiple_shooting" and self.structured
+        if structured and self.kernels is None:  # else the caller's kernels: nothing compiles
+            self.kernels = build_kernels(pb, self.substeps, codegen=self.codegen)
+            self.compiled_now, self.compile_time = self.kernels.compiled_now, self.kernels.compile_time
+        if structured:
+            F1 = self.kernels["stage"]  # (z, u, t, h, p) -> (z_next, l, h_path)
+            L = None
+        else:
+            L = self._running_fn()
+            F1 = self._interval_rk4(L)
+        nterms = len(self._running)
         # default initial guess: forward rollout of the moment dynamics, one call for all N steps
-        zr, Ur, pr = ca.MX.sym("z0", nz), ca.MX.sym("U", m, N), ca.MX.sym("p", self.np_user)
-        Zr, _ = F1.mapaccum(N)(zr, Ur, tk, ca.repmat(pr, 1, N))
-        self._rollout = ca.Function("rollout", [zr, Ur, pr], [Zr])  # compiled with the NLP if codegen
-        if self.transcription == "multiple_shooting":
-            Znext, l = F1.map(N)(Z[:, :-1], U, tk, pu)
+        zr, Ur, pr = ca.MX.sym("z0", nz), ca.MX.sym("U", m, N), ca.MX.sym("p", 1 + self.np_user)
+        tr = pr[0] * ca.DM(np.arange(N, dtype=float)).T
+        Zr = F1.mapaccum(N)(zr, Ur, tr, pr[0], ca.repmat(pr[1:], 1, N))[0]
+        self._rollout = ca.Function("rollout", [zr, Ur, pr], [Zr])
+
+        add(Z[:, 0] - z0, 0.0, 0.0, "initial")
+        if structured:
+            Znext = ca.MX.sym("unused", nz, N)  # g comes from core.structured; bounds only here
+        elif self.transcription == "multiple_shooting":
+            Znext, l = F1.map(N)(Z[:, :-1], U, tk, hsym, pu)
         else:
             Fc = self._interval_collocation(L).map(N)
             Zc = ca.MX.sym("Zc", nz, self.degree * N)
             blocks.append(ca.vec(Zc))
-            defects, Znext, l = Fc(Z[:, :-1], Zc, U, tk, pu)
+            defects, Znext, l = Fc(Z[:, :-1], Zc, U, tk, hsym, pu)
             add(defects, 0.0, 0.0, "collocation")
         add(Z[:, 1:] - Znext, 0.0, 0.0, "continuity")
-        running = ca.sum2(l) if nterms else ca.MX(0, 1)
-
-        for expr, lb, ub, name in self._terminal_constraints(Z[:, -1], pd):
+        for expr, lb, ub, name in terminal_constraints(pb, Z[:, -1], pd):
             add(expr, lb, ub, name)
+        path = []
         for c in pb.path_constraints:
             zs, us, ts = ca.MX.sym("z", nz), ca.MX.sym("u", m), ca.MX.sym("t")
             ps = ca.MX.sym("p", self.np_user)
-            h = ca.vec(call_with_params(c.fn, (zs[:n], us, ts), _split(ps, self.layout)))
-            H = ca.Function("h", [zs, us, ts, ps], [h]).map(N)
-            nh = h.shape[0]
+            hc = ca.vec(call_with_params(c.fn, (zs[:n], us, ts), split(ps, self.layout)))
+            H = ca.Function("h", [zs, us, ts, ps], [hc]).map(N)
+            nh = hc.shape[0]
             per_node = [np.tile(np.broadcast_to(np.asarray(b, float).reshape(-1), (nh,)), N)
                         for b in (c.lb, c.ub)]  # bounds given per node, repeated over k
-            add(H(Z[:, :-1], U, tk, pu), *per_node, c.name)
-
-        terminal = self._terminal_costs(Z[:, -1], pd)
-        terms = ca.vertcat(running, *terminal) if (nterms or terminal) else ca.MX(0)
-        J = ca.sum1(terms)
+            path.append((H, per_node, c.name))
+        if structured and path:
+            # core.structured orders path constraints node-major: h(z_k, u_k) of every constraint
+            nhs = [pn[0].size // N for _, pn, _ in path]
+            for k in range(N):
+                for (H, (lb, ub), name), nh in zip(path, nhs):
+                    add(ca.MX.zeros(nh), lb[k * nh:(k + 1) * nh], ub[k * nh:(k + 1) * nh], name)
+        else:
+            for H, per_node, name in path:
+                add(H(Z[:, :-1], U, tk, pu), *per_node, name)
 
         w = ca.vertcat(*blocks)
         self._nw = w.shape[0]
@@ -301,40 +279,41 @@ class Solver:
         lbw[self._nZ:self._nZ + self._nU] = np.tile(pb.u_min, N)
         ubw[self._nZ:self._nZ + self._nU] = np.tile(pb.u_max, N)
         self.lbw, self.ubw = lbw, ubw
-        nlp = {"x": w, "p": P_, "f": J, "g": ca.vertcat(*g)}
         common = {"print_time": False, "error_on_fail": False}
-        terms_fn = ca.Function("terms", [w, P_], [terms])
-        self._terms_fn = None
-        if self.transcription == "multiple_shooting" and self.structured:
-            make = self._structured_maker(w, P_, z0, pu, tk, F1, common, terms_fn)
-        elif self.codegen:
-            from .codegen import generate_and_compile, nlp_dependencies
-
-            plain = ca.nlpsol("sooc_nlp", "ipopt", nlp, {**common, "expand": False})
-            lib, self.compiled_now, self.compile_time = generate_and_compile(
-                nlp_dependencies(plain), "sooc_nlp")
-            source = str(lib)
-            make = lambda o: ca.nlpsol("sooc", "ipopt", source, {**common, "ipopt": o})  # noqa: E731
+        self.term_names = list(self._running) + list(self._terminal)
+        if structured:
+            make = self._structured_maker(w, P_, z0, hsym, pu, common)
         else:
-            make = lambda o: ca.nlpsol("sooc", "ipopt", nlp, {**common, "expand": expand, "ipopt": o})  # noqa: E731
+            running = ca.sum2(l) if nterms else ca.MX(0, 1)
+            terminal = self._terminal_costs(Z[:, -1], pd)
+            terms = ca.vertcat(running, *terminal) if (nterms or terminal) else ca.MX(0)
+            nlp = {"x": w, "p": P_, "f": ca.sum1(terms), "g": ca.vertcat(*g)}
+            # SX: ~10x cheaper to evaluate per plan than the MX graph (it runs after every solve)
+            self._terms_fn = ca.Function("terms", [w, P_], [terms]).expand()
+            if self.codegen:  # the whole NLP in C: compiled per N (the structured path is not)
+                from .codegen import generate_and_compile, nlp_dependencies
+
+                plain = ca.nlpsol("sooc_nlp", "ipopt", nlp, {**common, "expand": False})
+                lib, self.compiled_now, self.compile_time = generate_and_compile(
+                    nlp_dependencies(plain), "sooc_nlp")
+                source = str(lib)
+                make = lambda o: ca.nlpsol("sooc", "ipopt", source, {**common, "ipopt": o})  # noqa: E731
+            else:
+                make = lambda o: ca.nlpsol("sooc", "ipopt", nlp, {**common, "expand": expand, "ipopt": o})  # noqa: E731
         self.nlp_solver = make(opts)
         self._make_warm = lambda: make(self.warm_opts)
         self._warm_solver = None
-        if self._terms_fn is None:  # not compiled with the NLP
-            # SX: ~10x cheaper to evaluate per plan than the MX graph (it runs after every solve)
-            self._terms_fn = terms_fn.expand()
-        self.term_names = list(self._running) + list(self._terminal)
 
-    def _structured_maker(self, w, P_, z0, pu, tk, F1, common, terms_fn):
+    def _structured_maker(self, w, P_, z0, h, pu, common):
         """nlpsol factory whose Jacobian/Hessian come from per-interval derivatives (core.structured)."""
         from .structured import StructuredNLP
 
-        mode = "serial" if self.threads == 1 else ("openmp" if self.codegen else "thread")
-        st = StructuredNLP(self._stage_model(F1), w, P_, z0, pu, tk,
+        mode = "serial" if self.threads == 1 else "thread"
+        st = StructuredNLP(self.kernels, self.problem.N, w, P_, z0, h, pu,
                            parallel=(mode, self.threads))
         if st.ng != self.lbg.size:
             raise RuntimeError(f"structured NLP has {st.ng} constraints, expected {self.lbg.size}")
-        names = ("nlp", "grad_f", "jac_g", "hess_lag")
+        self._terms_fn = ca.Function("terms", [w, P_], [st.terms])
         fns = st.functions()
         pb = self.problem
         # Riccati steps need: no path constraints, equality g, bounds on the controls only
@@ -346,32 +325,18 @@ class Solver:
         # Ipopt's gradient-based scaling
         ipm_ok = self._want_ipm and riccati and self._nlp_scaling == "none"
         if newton_ok or ipm_ok:
-            from .newton import step_function
+            from .riccati import step_function
 
             fns["step"] = step_function(st, self.lbg.size)
-            names = names + ("step",)
         if newton_ok:
-            from .newton import residual_function
+            from .riccati import residual_function
 
             fns["residual"] = residual_function(st, self.lbg.size)
-            names = names + ("residual",)
         if ipm_ok:
             from .ipm import helper_functions
 
             fns.update(helper_functions(self.lbw, self.ubw, self.lbg, self._nZ, self.m, pb.N,
                                         st.jac_sparsity))
-            names = names + IPM_HELPERS
-        if self.codegen:
-            from .codegen import compile_functions
-
-            from .codegen import DEFAULT_FLAGS
-
-            flags = DEFAULT_FLAGS + (("-fopenmp",) if mode == "openmp" else ())
-            exts, self.compiled_now, self.compile_time = compile_functions(
-                [fns[k] for k in names] + [terms_fn, self._rollout], "sooc", flags)
-            fns = dict(zip(names, exts))
-            self._terms_fn = exts[-2]  # the cost terms of every plan: 0.03 ms instead of 0.4
-            self._rollout = exts[-1]
         if ipm_ok:
             from .ipm import RiccatiIPM
 
@@ -391,7 +356,7 @@ class Solver:
         for k in ("step", "residual") + IPM_HELPERS:
             fns.pop(k, None)
         nlp = fns.pop("nlp")
-        # lam_p would need derivatives of the compiled nlp itself; parameter multipliers are unused
+        # lam_p would need derivatives of the nlp itself; parameter multipliers are unused
         extra = {"calc_lam_p": False, "no_nlp_grad": True}
         return lambda o: ca.nlpsol("sooc", "ipopt", nlp, {**common, **fns, **extra, "ipopt": o})
 
@@ -406,7 +371,7 @@ class Solver:
         pb = self.problem
         m0 = pb.m0 if m0 is None else V.as_vector(m0, self.n, "m0")
         P0 = pb.P0 if P0 is None else V.as_covariance(P0, self.n, "P0")
-        values = dict(pb.parameters)
+        values = dict(pb.all_parameters)
         for name, value in dict(params or {}).items():
             if name not in self.layout:
                 raise ValueError(f"unknown parameter {name!r}; declared: {sorted(self.layout)}")
@@ -415,7 +380,7 @@ class Solver:
                 raise ValueError(f"parameter {name!r} must be {self.layout[name][1]} finite numbers")
             values[name] = arr
         user = [values[k] for k in self.layout]
-        return np.concatenate([pack(m0, P0)] + user)
+        return np.concatenate([pack(m0, P0), [pb.dt]] + user)
 
     def initial_guess(self, pvec: np.ndarray) -> np.ndarray:
         """Forward rollout of the moment dynamics under u_guess (default: 0 clipped to bounds)."""
@@ -425,7 +390,7 @@ class Solver:
         else:
             Ug = np.tile(np.clip(0.0, pb.u_min, pb.u_max), (N, 1))
         z0 = pvec[:self.nz]
-        Z = np.asarray(self._rollout(z0, Ug.T, pvec[self.nz:]))
+        Z = np.asarray(self._rollout(z0, Ug.T, pvec[self.nz:]))  # (h, parameters)
         if np.all(np.isfinite(Z)) and np.max(np.abs(Z)) <= 1e6:
             Z = np.column_stack([z0, Z])
         else:  # the uncontrolled moments diverge: start from z0 everywhere

@@ -192,15 +192,16 @@ class Arm6:
         def drift(x, u, t):
             return ca.vertcat(x[2:4], self.forward_dynamics(x[:2], x[2:4], u))
 
-        def dispersion(x, u, t):
-            S = ca.diag(ca.DM(p.sigma))
+        def dispersion(x, u, t, par):  # the noise magnitudes are a run-time parameter
+            S = ca.diag(par["sigma"])
             if p.noise_level == "torque":
                 S = ca.solve(self._inertia(x[:2]), S)
             return ca.vertcat(ca.SX.zeros(2, 2), S)
 
         names = tuple(p.joint_names) + tuple(f"{j}_velocity" for j in p.joint_names)
         return StochasticSystem(n=4, m=6, k=2, drift=drift, dispersion=dispersion,
-                                state_names=names, control_names=tuple(p.muscle_names), name="arm6")
+                                state_names=names, control_names=tuple(p.muscle_names), name="arm6",
+                                parameters={"sigma": np.asarray(p.sigma, float)})
 
 
 @dataclass
@@ -307,19 +308,26 @@ def reaching_problem(arm: Arm6, task: ReachingTask, propagation: str = "taylor1"
     arm.inverse_kinematics(task.target_hand)  # reach check
     P0 = np.asarray(task.P0, float)
     P0 = P0 * np.eye(4) if P0.ndim == 0 else P0
-    Qbar = task.q_var * np.diag(np.asarray(task.q_var_diag, float))
-    alpha = float(task.alpha)
+    q_diag = np.asarray(task.q_var_diag, float)
+    if q_diag.shape != (4,) or np.any(q_diag < 0):
+        raise ValueError(f"q_var_diag must be 4 values >= 0, got {task.q_var_diag}")
 
-    def acc2(m, P, u, t):
+    # weights and target are parameters: a built solver takes new values without a compile
+    def acc2(m, P, u, t, p):
         a = arm.hand_acceleration(m[:2], m[2:4], u)
-        return alpha * ca.sumsqr(a)
+        return p["alpha"] * ca.sumsqr(a)
+
+    def variance(m, P, p):  # tr(Qbar P), Qbar = q_var diag(q_var_diag)
+        return p["q_var"] * ca.dot(p["q_var_diag"], ca.diag(P))
 
     running = {"effort": lambda m, P, u, t: ca.sumsqr(u), "smoothness": acc2}
-    terminal = {"variance": lambda m, P: ca.trace(ca.DM(Qbar) @ P)}
+    terminal = {"variance": variance}
     target = TerminalConstraint(
         fn=lambda m, P, p: ca.vertcat(arm.hand(m[:2]) - p["target"], m[2:4]),
         lb=np.zeros(4), ub=np.zeros(4), name="target")
     return Problem(system, T=task.T, N=task.N, m0=m0, P0=P0, running_cost=running,
                    terminal_cost=terminal, propagation=propagation, u_min=task.u_min,
                    u_max=task.u_max, terminal_constraints=[target],
-                   parameters={"target": np.asarray(task.target_hand, float)})
+                   parameters={"target": np.asarray(task.target_hand, float),
+                               "q_var": float(task.q_var), "q_var_diag": q_diag,
+                               "alpha": float(task.alpha)})

@@ -44,26 +44,28 @@ def system(task: SpiderTask, side: str) -> StochasticSystem:
     if not (s > 0 and np.isfinite(g) and g >= 0):
         raise ValueError(f"spider needs sigma > 0 and g >= 0, got sigma={s}, g={g}")
 
-    def drift(x, u, t):
-        phi = ca.if_else(x[0] <= 0, c, bridge(x[1], s))
+    # c, the bridge width s and the noise g are run-time parameters of the system
+    def drift(x, u, t, p):
+        phi = ca.if_else(x[0] <= 0, p["c"], bridge(x[1], p["s"]))
         return ca.vertcat(phi * u[0], u[1])
 
-    def gaussian_moments(m, P, u, t):
+    def gaussian_moments(m, P, u, t, p):
         if side == "left":
-            Ephi, Edphi = c, 0.0
+            Ephi, Edphi = p["c"], 0.0
         else:
-            var = s ** 2 + P[1, 1]
+            var = p["s"] ** 2 + P[1, 1]
             Ephi = ca.exp(-m[1] ** 2 / (2 * var)) / ca.sqrt(2 * np.pi * var)
             Edphi = -m[1] / var * Ephi
         b = ca.vertcat(Ephi * u[0], u[1])
         A = ca.vertcat(ca.horzcat(0, Edphi * u[0]), ca.horzcat(0, 0))
-        HH = ca.diag(ca.vertcat(0, g ** 2))
+        HH = ca.diag(ca.vertcat(0, p["g"] ** 2))
         return b, A, HH
 
     return StochasticSystem(n=2, m=2, k=1, drift=drift,
-                            dispersion=lambda x, u, t: ca.DM([[0.0], [g]]),
+                            dispersion=lambda x, u, t, p: ca.vertcat(0, p["g"]),
                             gaussian_moments=gaussian_moments, state_names=("x", "y"),
-                            control_names=("u", "v"), name=f"spider_{side}")
+                            control_names=("u", "v"), name=f"spider_{side}",
+                            parameters={"c": c, "s": s, "g": g})
 
 
 def problem(task: SpiderTask, side: str, propagation: str = "gaussian") -> Problem:

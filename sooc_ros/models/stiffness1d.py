@@ -19,9 +19,10 @@ COSTS = ("cost24", "cost27")
 def system(g: float) -> StochasticSystem:
     if not (np.isfinite(g) and g >= 0):
         raise ValueError(f"g must be finite and >= 0, got {g}")
+    # the noise magnitude g is a run-time parameter of the system
     return StochasticSystem(n=1, m=1, k=1, drift=lambda x, u, t: u * x,
-                            dispersion=lambda x, u, t: ca.DM([[g]]), state_names=("x",),
-                            control_names=("u",), name="stiffness1d")
+                            dispersion=lambda x, u, t, p: p["g"], state_names=("x",),
+                            control_names=("u",), name="stiffness1d", parameters={"g": float(g)})
 
 
 def lqg_gain(t, q: float, q_f: float, T: float) -> np.ndarray:
@@ -79,14 +80,16 @@ def problem(task: StiffnessTask, propagation: str = "taylor1") -> Problem:
     """Cost (24) (eq. 26 on the moments) or cost (27) on the moments of eq. 25."""
     if task.cost not in COSTS:
         raise ValueError(f"cost must be one of {COSTS}, got {task.cost!r}")
-    q, qf = float(task.q), float(task.q_f)
+    # the weights q and q_f are parameters: a built solver takes new values without a compile
     if task.cost == "cost24":
-        running = lambda m, P, u, t: (m[0] ** 2 + P[0, 0]) * (u[0] ** 2 + q)  # eq. 26
+        running = lambda m, P, u, t, p: (m[0] ** 2 + P[0, 0]) * (u[0] ** 2 + p["q"])  # eq. 26
     else:
-        running = lambda m, P, u, t: u[0] ** 2 + q * (m[0] ** 2 + P[0, 0])
+        running = lambda m, P, u, t, p: u[0] ** 2 + p["q"] * (m[0] ** 2 + P[0, 0])
     return Problem(system(task.g), T=task.T, N=task.N, m0=[task.m0], P0=[[task.P0]],
-                   running_cost=running, terminal_cost=lambda m, P: qf * (m[0] ** 2 + P[0, 0]),
+                   running_cost=running,
+                   terminal_cost=lambda m, P, p: p["q_f"] * (m[0] ** 2 + P[0, 0]),
                    propagation=propagation,
+                   parameters={"q": float(task.q), "q_f": float(task.q_f)},
                    # a stabilising guess: from u = 0 Ipopt's first steps reach gains where RK4 on
                    # dP/dt = 2uP + g^2 is unstable (|2 u h| > 2.78) and it never recovers
                    u_guess=-1.0)

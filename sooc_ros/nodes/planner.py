@@ -180,11 +180,12 @@ class PlannerNode(Node):
                              stamp=req.stamp)
 
     # ---------------------------------------------------------------- solving
-    def _on_build(self, reason: str) -> None:
+    def _on_build(self, reason: str, kernels: bool) -> None:
         codegen = self.service.config.codegen
         self.get_logger().info(f"building the {self.get_parameter('model').value} NLP ({reason})"
-                               + ("; a structure not yet in the compile cache compiles first "
-                                  "(about 25 s on 2 cores)" if codegen else ""))
+                               + ("; its kernels compile first unless the compile cache has this "
+                                  "structure (about 12 s on 2 cores)" if codegen and kernels else
+                                  "; the compiled kernels serve it (no compile)" if not kernels else ""))
 
     def _build(self) -> None:
         try:

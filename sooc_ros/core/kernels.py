@@ -1,0 +1,237 @@
+"""The compiled code of a problem structure: one interval, the terminal node, their derivatives and
+the Riccati stage step, as functions of every number a user may change.
+
+Every kernel takes the interval's start time t, its length h and the parameter vector p (the
+problem's parameters, then the system's: weights, noise magnitudes, targets) as inputs, so the
+generated C depends on the model's structure only: the dynamics, the dispersion, the propagation,
+the functional form of the costs and constraints, and the RK4 substeps. N, T, weights, noise,
+bounds, m0 and P0 are run-time values; core.structured assembles the NLP over N intervals from
+these kernels in milliseconds, without a compiler. The code-generation cache is keyed by a hash of
+the generated source, hence by the structure: a second structure compiles its own kernels once.
+
+Kernel signatures (nz = n + n(n+1)/2, nh path constraints per node, nT terminal constraints):
+
+- stage (z, u, t, h, p) -> (z_next, l, h_path): RK4 of the moment ODE with the running-cost
+  quadrature; l the interval's running cost (scalar);
+- stage_terms (z, u, t, h, p) -> each running-cost term's integral over the interval;
+- stage_jac -> (d z_next / d(z, u), d h_path / d(z, u)); stage_grad -> dl/d(z, u);
+  stage_hess (.., lam, mu, sigma) -> upper triangle of the stage Lagrangian's Hessian
+  sigma l - lam' z_next + mu' h_path in (z, u);
+- terminal (z_N, p) -> (phi, c_T), terminal_terms, term_jac, term_hess likewise;
+- riccati_bwd, riccati_fwd, newton_node, newton_stage: the per-stage pieces of the Newton step
+  (core.riccati).
+"""
+from __future__ import annotations
+
+import hashlib
+import time
+from dataclasses import dataclass, field
+from typing import Optional
+
+import casadi as ca
+import numpy as np
+
+from . import validation as V
+from .covariance import n_vech, unvech
+from .moments import moment_rhs
+from .params import call_with_params, layout, split
+from .problem import Problem
+
+KERNELS = ("stage", "stage_terms", "stage_jac", "stage_grad", "stage_hess", "terminal",
+           "terminal_terms", "term_jac", "term_hess", "riccati_bwd", "riccati_fwd",
+           "newton_node", "newton_stage")
+
+
+def terminal_constraints(problem: Problem, zN, pd) -> list:
+    """[(expr, lb, ub, name)] of the terminal constraints on z_N = (m_T, vech P_T), in g order.
+    The expressions are structure, the bounds run-time numbers."""
+    pb, n = problem, problem.system.n
+    mT, PT = zN[:n], unvech(zN[n:], n)
+    out = []
+    if pb.terminal_mean is not None:
+        idx = [i for i in range(n) if not np.isnan(pb.terminal_mean[i])]
+        if idx:
+            out.append((ca.vertcat(*[mT[i] for i in idx]), pb.terminal_mean[idx],
+                        pb.terminal_mean[idx], "terminal_mean"))
+    if pb.terminal_mean_lb is not None or pb.terminal_mean_ub is not None:
+        lb = pb.terminal_mean_lb if pb.terminal_mean_lb is not None else np.full(n, -np.inf)
+        ub = pb.terminal_mean_ub if pb.terminal_mean_ub is not None else np.full(n, np.inf)
+        out.append((mT, lb, ub, "terminal_mean_bounds"))
+    for c in pb.terminal_constraints:
+        out.append((call_with_params(c.fn, (mT, PT), pd), c.lb, c.ub, c.name))
+    for W, c in pb.terminal_cov_trace:
+        out.append((ca.trace(ca.mtimes(ca.DM(np.asarray(W, float)), PT)), -np.inf, float(c),
+                    "terminal_cov_trace"))
+    for i, j, lb, ub in pb.terminal_cov_bounds:
+        out.append((PT[int(i), int(j)], lb, ub, f"terminal_cov[{int(i)},{int(j)}]"))
+    return out
+
+
+def fingerprint(problem: Problem) -> str:
+    """A hash of the model's expressions with every parameter symbolic: the moment ODE, each cost
+    term and each constraint. Two problems with the same fingerprint compile to the same kernels
+    (about 10 ms for the arm)."""
+    pb, s = problem, problem.system
+    n, nz = s.n, s.n + n_vech(s.n)
+    lay = layout(pb.all_parameters)
+    z, u, t = ca.SX.sym("z", nz), ca.SX.sym("u", s.m), ca.SX.sym("t")
+    p = ca.SX.sym("p", sum(sz for _, sz in lay.values()))
+    pd = split(p, lay)
+    m, P = z[:n], unvech(z[n:], n)
+    n_user = sum(v.size for v in pb.parameters.values())
+    out = [moment_rhs(s, pb.propagation)(z, u, t, p[n_user:])]
+    out += [ca.SX(call_with_params(fn, (m, P, u, t), pd)) for fn in pb.cost_terms("running").values()]
+    out += [ca.SX(call_with_params(fn, (m, P), pd)) for fn in pb.cost_terms("terminal").values()]
+    out += [ca.vec(ca.SX(e)) for e, *_ in terminal_constraints(pb, z, pd)]
+    out += [ca.vec(ca.SX(call_with_params(c.fn, (m, u, t), pd))) for c in pb.path_constraints]
+    f = ca.Function("fingerprint", [z, u, t, p], out)
+    return hashlib.sha256(f.serialize().encode()).hexdigest()[:20]
+
+
+def structure_signature(problem: Problem, substeps: int) -> tuple:
+    """What kernels built for ``problem`` must share with another problem to serve it: sizes,
+    parameter layout, term and constraint names, and the expressions' fingerprint."""
+    pb, s = problem, problem.system
+    fixed = None if pb.terminal_mean is None else tuple(np.isnan(pb.terminal_mean).tolist())
+    return (fingerprint(pb), s.name, s.n, s.m, s.k, pb.propagation, int(substeps),
+            tuple((k, v.size) for k, v in pb.all_parameters.items()),
+            tuple(pb.cost_terms("running")), tuple(pb.cost_terms("terminal")), fixed,
+            pb.terminal_mean_lb is not None or pb.terminal_mean_ub is not None,
+            tuple(c.name for c in pb.terminal_constraints), len(pb.terminal_cov_trace),
+            tuple((int(e[0]), int(e[1])) for e in pb.terminal_cov_bounds),
+            tuple(c.name for c in pb.path_constraints))
+
+
+@dataclass
+class StageKernels:
+    """The kernels of one problem structure (see the module docstring), compiled or as CasADi SX."""
+
+    functions: dict
+    nz: int
+    m: int
+    nh: int
+    nT: int
+    npar: int
+    param_layout: dict
+    running_terms: tuple
+    terminal_terms: tuple
+    signature: tuple
+    sparsity: dict  # Jz, Jh, Hs, JcT, HT
+    compiled: bool = False
+    compiled_now: bool = False
+    compile_time: float = 0.0
+    build_time: float = 0.0
+    libraries: list = field(default_factory=list)
+
+    def __getitem__(self, name: str) -> ca.Function:
+        return self.functions[name]
+
+    def serves(self, problem: Problem, substeps: int) -> Optional[str]:
+        """None when these kernels serve ``problem``, else why not."""
+        sig = structure_signature(problem, substeps)
+        if sig == self.signature:
+            return None
+        names = ("model expressions", "system", "n", "m", "k", "propagation", "substeps", "parameters", "running terms",
+                 "terminal terms", "fixed terminal mean", "terminal mean bounds",
+                 "terminal constraints", "terminal covariance traces", "terminal covariance bounds",
+                 "path constraints")
+        diff = [f"{n} {a!r} -> {b!r}" for n, a, b in zip(names, self.signature, sig) if a != b]
+        return "kernels built for another structure: " + ", ".join(diff)
+
+
+def build_kernels(problem: Problem, substeps: int = 1, codegen: bool = False,
+                  tag: Optional[str] = None) -> StageKernels:
+    """The kernels of ``problem``'s structure; codegen: compiled to C (cached on disk by source)."""
+    from .riccati import stage_kernels
+
+    t_start = time.perf_counter()
+    substeps = V.positive_int(substeps, "substeps")
+    pb, s = problem, problem.system
+    n, m = s.n, s.m
+    nz = n + n_vech(n)
+    params = pb.all_parameters
+    lay = layout(params)
+    npar = sum(sz for _, sz in lay.values())
+    n_user = sum(v.size for v in pb.parameters.values())
+    rhs = moment_rhs(s, pb.propagation)
+    running, terminal = pb.cost_terms("running"), pb.cost_terms("terminal")
+
+    z, u, t, h = ca.SX.sym("z", nz), ca.SX.sym("u", m), ca.SX.sym("t"), ca.SX.sym("h")
+    p = ca.SX.sym("p", npar)
+    pd = split(p, lay)
+    ps = p[n_user:]  # the system's parameters come last
+
+    def integrands(zz, tt):
+        mm, PP = zz[:n], unvech(zz[n:], n)
+        terms = [ca.SX(call_with_params(fn, (mm, PP, u, tt), pd)) for fn in running.values()]
+        return ca.vertcat(*terms) if terms else ca.SX(0, 1)
+
+    def ode(zz, tt):
+        return ca.vertcat(rhs(zz, u, tt, ps), integrands(zz, tt))
+
+    nl = len(running)
+    hh = h / substeps
+    y = ca.vertcat(z, ca.SX.zeros(nl))
+    for i in range(substeps):  # RK4 on (z, running-cost quadrature)
+        tt = t + i * hh
+        zz = y[:nz]
+        k1 = ode(zz, tt)
+        k2 = ode(zz + hh / 2 * k1[:nz], tt + hh / 2)
+        k3 = ode(zz + hh / 2 * k2[:nz], tt + hh / 2)
+        k4 = ode(zz + hh * k3[:nz], tt + hh)
+        y = y + hh / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    zn, lterms = y[:nz], y[nz:]
+    l_s = ca.sum1(lterms) if nl else ca.SX(0)
+    hp = [ca.vec(ca.SX(call_with_params(c.fn, (z[:n], u, t), pd))) for c in pb.path_constraints]
+    h_s = ca.vertcat(*hp) if hp else ca.SX(0, 1)
+    nh = h_s.shape[0]
+    ins = [z, u, t, h, p]
+    names = ["z", "u", "t", "h", "p"]
+    F = {}
+    cse = {"cse": True}  # common subexpressions: the arm's stage Hessian 71k -> 59k operations
+    F["stage"] = ca.Function("stage", ins, [zn, l_s, h_s], names, ["z_next", "l", "h_path"], cse)
+    F["stage_terms"] = ca.Function("stage_terms", ins, [lterms if nl else ca.SX(0, 1)], cse)
+    # differentiate the common-subexpression-eliminated stage: on the arm the Hessian shrinks from
+    # 59k to 43k operations and gcc -O1 compiles it in half the time (10 s instead of 21 s)
+    zn, l_s, h_s = F["stage"](*ins)
+    zu = ca.vertcat(z, u)
+    Jz, Jh = ca.jacobian(zn, zu), ca.jacobian(h_s, zu)
+    F["stage_jac"] = ca.Function("stage_jac", ins, [Jz, Jh], cse)
+    F["stage_grad"] = ca.Function("stage_grad", ins, [ca.gradient(l_s, zu)], cse)
+    lam, mu, sig = ca.SX.sym("lam", nz), ca.SX.sym("mu", nh), ca.SX.sym("sigma")
+    lag = sig * l_s - ca.dot(lam, zn) + (ca.dot(mu, h_s) if nh else 0)
+    Hs = ca.triu(ca.hessian(lag, zu)[0])  # z_k precedes u_k in w: triu stays triu
+    F["stage_hess"] = ca.Function("stage_hess", ins + [lam, mu, sig], [Hs], cse)
+
+    zN = ca.SX.sym("zN", nz)
+    pdN = pd
+    mT, PT = zN[:n], unvech(zN[n:], n)
+    tterms = [ca.SX(call_with_params(fn, (mT, PT), pdN)) for fn in terminal.values()]
+    phi = ca.sum1(ca.vertcat(*tterms)) if tterms else ca.SX(0)
+    cons = [ca.vec(ca.SX(e)) for e, *_ in terminal_constraints(pb, zN, pdN)]
+    cT = ca.vertcat(*cons) if cons else ca.SX(0, 1)
+    nT = cT.shape[0]
+    F["terminal"] = ca.Function("terminal", [zN, p], [phi, cT], ["zN", "p"], ["phi", "c_T"], cse)
+    phi, cT = F["terminal"](zN, p)
+    F["terminal_terms"] = ca.Function("terminal_terms", [zN, p],
+                                      [ca.vertcat(*tterms) if tterms else ca.SX(0, 1)], cse)
+    JcT = ca.jacobian(cT, zN)
+    F["term_jac"] = ca.Function("term_jac", [zN, p], [ca.gradient(phi, zN), JcT], cse)
+    lamT, sigT = ca.SX.sym("lamT", nT), ca.SX.sym("sigma")
+    HT = ca.triu(ca.hessian(sigT * phi + (ca.dot(lamT, cT) if nT else 0), zN)[0])
+    F["term_hess"] = ca.Function("term_hess", [zN, p, lamT, sigT], [HT], cse)
+    sp = {"Jz": Jz.sparsity(), "Jh": Jh.sparsity(), "Hs": Hs.sparsity(), "JcT": JcT.sparsity(),
+          "HT": HT.sparsity()}
+    F.update(stage_kernels(nz, m, nT, sp["Jz"], sp["Hs"]))
+    k = StageKernels(functions=F, nz=nz, m=m, nh=nh, nT=nT, npar=npar, param_layout=lay,
+                     running_terms=tuple(running), terminal_terms=tuple(terminal),
+                     signature=structure_signature(pb, substeps), sparsity=sp)
+    if codegen:
+        from .codegen import compile_functions
+
+        tag = tag or f"sooc_{s.name}"
+        exts, k.compiled_now, k.compile_time = compile_functions([F[n] for n in KERNELS], tag)
+        k.functions = dict(zip(KERNELS, exts))
+        k.compiled = True
+    k.build_time = time.perf_counter() - t_start
+    return k

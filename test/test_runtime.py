@@ -1,0 +1,89 @@
+"""Compile once per model: every number a user sets is a run-time input of the compiled kernels.
+
+References: test/data/solver_reference.json holds the costs and iteration counts of the solver
+before the change (commit 945dde0, whose NLP was compiled, or interpreted, per N, T and weights),
+for the arm at several (N, T, q_var, alpha, sigma), with Ipopt's default scaling (Ipopt) and with
+the planner's options (the Riccati IPM).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sooc_ros.core import Solver
+from sooc_ros.core import codegen
+from sooc_ros.core.kernels import build_kernels
+from sooc_ros.models import arm6
+from sooc_ros.models.tasks import load_arm
+from sooc_ros.planning import ArmPlanningService, PlanRequest, PlannerConfig
+
+REFERENCE = json.loads((Path(__file__).parent / "data" / "solver_reference.json").read_text())
+
+
+def _problem(task_fields: dict) -> arm6.ReachingTask:
+    task = arm6.ReachingTask(**task_fields)
+    arm = load_arm("arm6.yaml", sigma=task.sigma)
+    return arm6.reaching_problem(arm, task)
+
+
+@pytest.mark.parametrize("case", REFERENCE, ids=lambda c: f"{c['task']}-{c['method']}")
+def test_costs_equal_the_solver_before_the_change(case):
+    plan = Solver(_problem(case["task"]), **case["solver"]).solve()
+    assert plan.success and plan.meta["method"] == case["method"]
+    assert plan.iterations == case["iterations"]
+    assert abs(plan.cost - case["cost"]) <= 1e-8 * abs(case["cost"])
+    for name, value in case["terms"].items():
+        assert abs(plan.cost_terms[name] - value) <= 1e-8 * max(abs(case["cost"]), 1.0), name
+
+
+def test_kernels_refuse_another_structure():
+    arm = load_arm("arm6.yaml")
+    kernels = build_kernels(arm6.reaching_problem(arm, arm6.ReachingTask(N=10)))
+    torque = load_arm("arm6.yaml", noise_level="torque")
+    with pytest.raises(ValueError, match="model expressions"):
+        Solver(arm6.reaching_problem(torque, arm6.ReachingTask(N=10)), kernels=kernels)
+    # the same structure with other numbers is served
+    other = arm6.reaching_problem(load_arm("arm6.yaml", sigma=(0.2, 0.9)),
+                                  arm6.ReachingTask(N=14, T=0.5, q_var=10.0, u_max=0.9))
+    assert Solver(other, kernels=kernels).solve().success
+
+
+@pytest.fixture()
+def no_compiler(monkeypatch):
+    def refuse(*args, **kwargs):
+        raise AssertionError(f"a compiler was started: {args[0] if args else kwargs}")
+
+    return lambda: monkeypatch.setattr(codegen.subprocess, "Popen", refuse)
+
+
+def test_planner_applies_every_number_without_a_compile(no_compiler):
+    """The planner service with compiled kernels: N (20..240), T, q_var, alpha, sigma and a bound
+    change the next plan without a compiler process or a new file in the cache, and each plan is
+    the interpreted solver's for the same numbers."""
+    cfg = PlannerConfig(task=arm6.ReachingTask(N=30))
+    service = ArmPlanningService(cfg)
+    builds = []
+    service.on_build = lambda reason, kernels: builds.append((reason, kernels))
+    req = PlanRequest(names=arm6.JOINTS, position=service.ensure_arm().inverse_kinematics((0.0, 0.2)),
+                      velocity=[0.0, 0.0], covariance=None, target=(0.0, 0.4))
+    first = service.plan(req)
+    assert first.category == "OK" and builds[-1][1]  # the first build makes the kernels
+    cache = sorted(codegen.cache_dir().glob("*.so"))
+    no_compiler()
+    for change in ({"N": 20}, {"N": 240}, {"T": 0.5}, {"q_var": 3e3}, {"alpha": 0.5},
+                   {"sigma": (0.3, 0.6)}, {"u_max": 0.8}):
+        task = dataclasses.replace(cfg.task, **change)
+        service.configure(dataclasses.replace(cfg, task=task))
+        out = service.plan(req)
+        assert out.category == "OK", (change, out.message)
+        assert builds[-1][1] is False, change  # the compiled kernels served it
+        ref = Solver(_problem(dataclasses.asdict(task)),
+                     ipopt={"nlp_scaling_method": "none", "barrier_tol_factor": 100.0}).solve(
+            m0=np.concatenate([req.position, [0.0, 0.0]]))
+        assert abs(out.plan.cost - ref.cost) <= 1e-8 * abs(ref.cost), change
+        assert out.plan.u.shape == (task.N, 6) and np.isclose(out.plan.t[-1], task.T)
+    assert sorted(codegen.cache_dir().glob("*.so")) == cache
