@@ -24,7 +24,7 @@
       max_iter: 500
       tol: 1.0e-8
       codegen: true                  # compile the NLP to C once, cached in ~/.cache/sooc_ros
-      threads: 2                     # threads for the per-interval derivatives (OpenMP, passive waits)
+      threads: 0                     # per-interval derivative threads; 0: the faster of 1 and 2, measured at each build
       nlp_scaling: none              # Ipopt nlp_scaling_method: none | gradient-based
       barrier_tol_factor: 100.0      # Ipopt's (default 10): 25 instead of 28 cold iterations on the arm
     max_solve_time: 10.0             # s; a longer solve ends with a TIMEOUT status

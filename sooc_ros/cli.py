@@ -9,7 +9,10 @@ from pathlib import Path
 
 
 def _plan(args: argparse.Namespace) -> int:
-    from .core import Solver, monte_carlo
+    import time
+
+    from .core import monte_carlo
+    from .core.kernels import KernelCache
     from .models import arm6
     from .models.tasks import load_task
 
@@ -22,10 +25,16 @@ def _plan(args: argparse.Namespace) -> int:
         overrides["T"] = args.T
     spec = load_task(args.task, overrides)
     results = {}
+    cache = KernelCache(codegen=not args.no_codegen)  # the node's compiled kernels and cache
     for label, problem in spec.problems.items():
-        solver = Solver(problem, **spec.solver)
+        t0 = time.perf_counter()
+        solver = cache.solver(problem, **spec.solver)
+        build = time.perf_counter() - t0
+        for warning in cache.warnings:
+            print(f"warning: {warning.splitlines()[0]}", file=sys.stderr)
+        cache.warnings.clear()
         plan = solver.solve()
-        summary = {"label": label, "build_s": round(solver.build_time, 3), **plan.summary()}
+        summary = {"label": label, "build_s": round(build, 3), **plan.summary()}
         if spec.arm is not None:
             summary["endpoint_hand_m"] = spec.arm.hand_np(plan.mean[-1, :2]).tolist()
             summary["endpoint_std_pred_m"] = arm6.endpoint_std_pred(spec.arm, plan.mean[-1], plan.cov[-1]).tolist()
@@ -79,6 +88,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--samples", type=int, default=0, help="also run this many Monte Carlo trials")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--no-codegen", action="store_true",
+                   help="interpreted kernels (no C compiler; slower solves)")
     p.set_defaults(func=_plan)
     from . import cli_extra
 

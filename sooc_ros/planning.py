@@ -5,6 +5,7 @@ The node converts messages to the numpy values used here and back; every number 
 """
 from __future__ import annotations
 
+import os
 import threading
 from dataclasses import dataclass, field
 from typing import Callable, Optional, Sequence
@@ -12,12 +13,14 @@ from typing import Callable, Optional, Sequence
 import numpy as np
 
 from .core import Plan, Solver
+from .core.transcription import fastest_threads
 from .core.kernels import StageKernels, build_kernels
 from .core import validation as V
 from .models import arm6
 from .models.tasks import load_arm
 from .scene import PlanScene, plan_scene
 
+CORES = max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
 SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level", "Newton_Converged", "IPM_Converged")
 
 
@@ -47,7 +50,7 @@ class PlannerConfig:
     max_solve_time: float = 10.0
     warm_start: bool = True
     codegen: bool = True
-    threads: int = 2
+    threads: int = 0  # 0: the fastest of 1..min(2, cores), measured at each build
     nlp_scaling: str = "none"
     barrier_tol_factor: float = 100.0
     default_covariance: np.ndarray = field(default_factory=lambda: np.zeros((4, 4)))
@@ -129,6 +132,7 @@ class ArmPlanningService:
         self.arm: Optional[arm6.Arm6] = None
         self.last_good: Optional[Plan] = None
         self.build_warning: Optional[str] = None
+        self.thread_timings: dict = {}  # threads: 0 -> {threads: s per derivative evaluation}
 
     def configure(self, config: PlannerConfig) -> None:
         """Take a new configuration (arm loaded now, so bad model files fail here); NLP rebuilt lazily."""
@@ -172,8 +176,14 @@ class ArmPlanningService:
                             self.build_warning = f"code generation failed, solving without it: {exc}"
                             self._kernels = build_kernels(problem, codegen=False)
                         self._kernels_for = cfg.structure_key()
-                    self._solver = Solver(problem, kernels=self._kernels, **kw)
+                    if cfg.threads == 0:  # the fastest count on this machine, measured now
+                        kw.pop("threads")
+                        self._solver, self.thread_timings = fastest_threads(
+                            problem, self._kernels, tuple(range(1, min(2, CORES) + 1)), **kw)
+                    else:
+                        self._solver = Solver(problem, kernels=self._kernels, **kw)
                 else:  # collocation: the whole NLP, compiled per N when codegen is on
+                    kw["threads"] = max(1, kw["threads"])
                     try:
                         self._solver = Solver(problem, codegen=cfg.codegen, **kw)
                     except RuntimeError as exc:

@@ -8,7 +8,8 @@ from typing import Sequence
 import numpy as np
 from tqdm import tqdm
 
-from ..core import Solver, monte_carlo, solve
+from ..core import monte_carlo, solve
+from ..core.kernels import KernelCache
 from ..models import arm6, spider, stiffness1d
 from ..models.tasks import load_task
 from . import figures as F
@@ -136,9 +137,10 @@ def fig2(out: Path, bar) -> dict:
 def fig3(out: Path, qvars: Sequence[float], samples: int, seed: int, bar) -> dict:
     """Arm reaching for each q_var: paths with Monte Carlo, speeds, controls, hand stiffness."""
     runs, cols = [], []
+    cache = KernelCache()  # one compiled structure for every q_var (a run-time parameter)
     for qv in qvars:
         spec = load_task("arm_reaching.yaml", {"q_var": float(qv)})
-        plan = Solver(spec.problem, **spec.solver).solve()
+        plan = cache.solver(spec.problem, **spec.solver).solve()
         bar.update(1)
         if not plan.success:
             raise RuntimeError(f"arm q_var={qv}: {plan.status}")

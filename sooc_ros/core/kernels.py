@@ -235,3 +235,41 @@ def build_kernels(problem: Problem, substeps: int = 1, codegen: bool = False,
         k.compiled = True
     k.build_time = time.perf_counter() - t_start
     return k
+
+
+class KernelCache:
+    """Kernels by structure (:func:`structure_signature`), so that a Solver for any problem whose
+    structure was met before is assembled in milliseconds, and a structure compiles once (on disk
+    too: core.codegen's cache). Used by ``sooc plan``, ``sooc reproduce`` and the bench; a problem
+    the kernels cannot serve (collocation, the unstructured NLP) gets a Solver of its own.
+
+    codegen: compile the kernels to C; without a compiler (or when a compile fails) the kernels
+    are interpreted CasADi and the reason is appended to ``warnings``."""
+
+    def __init__(self, codegen: bool = True) -> None:
+        self.codegen = bool(codegen)
+        self.warnings: list = []
+        self._kernels: dict = {}
+
+    def kernels(self, problem: Problem, substeps: int = 1, codegen: Optional[bool] = None) -> StageKernels:
+        codegen = self.codegen if codegen is None else bool(codegen)
+        key = (structure_signature(problem, substeps), codegen)
+        if key not in self._kernels:
+            try:
+                self._kernels[key] = build_kernels(problem, substeps, codegen=codegen)
+            except RuntimeError as exc:  # no compiler / compile failed: the same kernels interpreted
+                self.warnings.append(f"code generation failed, solving without it: {exc}")
+                self._kernels[key] = build_kernels(problem, substeps, codegen=False)
+        return self._kernels[key]
+
+    def solver(self, problem: Problem, **options):
+        """A Solver of problem with these Solver options (``codegen`` among them overrides the
+        cache's default for this problem)."""
+        from .transcription import Solver
+
+        codegen = options.pop("codegen", None)
+        if options.get("transcription", "multiple_shooting") != "multiple_shooting" \
+                or not options.get("structured", True):
+            return Solver(problem, codegen=self.codegen if codegen is None else bool(codegen), **options)
+        return Solver(problem, kernels=self.kernels(problem, options.get("substeps", 1), codegen),
+                      **options)

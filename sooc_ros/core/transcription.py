@@ -353,6 +353,7 @@ class Solver:
                 self.lbg, self.ubg, self._nZ, self.m, pb.N, max_total_iter=min(20, self._max_iter),
                 max_wall_time=self._max_wall, tol_dual=self._tol,
                 gradient_scaling=self._nlp_scaling != "none")
+        self.functions = dict(fns)  # the assembled NLP functions (for measurements and tests)
         for k in ("step", "residual") + IPM_HELPERS:
             fns.pop(k, None)
         nlp = fns.pop("nlp")
@@ -512,6 +513,37 @@ class Solver:
         if dms:  # warm starts from this plan reuse the solver's DMs while its arrays are the same
             plan._dm = (sol["x"], sol["lam_x"], sol["lam_g"], plan.w, plan.lam_x, plan.lam_g)
         return plan
+
+
+def fastest_threads(problem: Problem, kernels: StageKernels, candidates=(1, 2), repeats: int = 15,
+                    **options) -> tuple["Solver", dict]:
+    """Build the NLP with each thread count and time one iteration's derivative evaluations
+    (constraint Jacobian, gradient, Lagrangian Hessian) at the default initial guess, here and now:
+    which count is fastest depends on the CPU and on what else runs (one 2-core Xeon was faster
+    with 1 thread, an EPYC with 2). Returns (the fastest Solver, {threads: median seconds})."""
+    from .fastcall import bind
+
+    timings, solvers = {}, {}
+    for c in candidates:
+        s = Solver(problem, kernels=kernels, threads=int(c), **options)
+        fns = s.functions
+        p = s.parameter_vector()
+        x = s.initial_guess(p)
+        one, lam = np.ones(1), np.full(s.lbg.size, 0.1)
+        out = lambda f, i: np.zeros(fns[f].nnz_out(i))  # noqa: E731
+        calls = [bind(fns["jac_g"], [x, p], [out("jac_g", 0), out("jac_g", 1)]),
+                 bind(fns["grad_f"], [x, p], [out("grad_f", 0), out("grad_f", 1)]),
+                 bind(fns["hess_lag"], [x, p, one, lam], [out("hess_lag", 0)])]
+        times = []
+        for i in range(repeats + 3):  # 3 warm-up rounds
+            t0 = time.perf_counter()
+            for call in calls:
+                call()
+            if i >= 3:
+                times.append(time.perf_counter() - t0)
+        timings[int(c)], solvers[int(c)] = float(np.median(times)), s
+    best = min(timings, key=timings.get)
+    return solvers[best], timings
 
 
 def solve(problem: Problem, warm_start: Optional[Plan] = None, **solver_options) -> Plan:

@@ -5,7 +5,6 @@ one is pending (not yet started) replaces it, and the replaced one gets a WARN "
 """
 from __future__ import annotations
 
-import os
 import time
 from typing import Optional
 
@@ -32,7 +31,7 @@ from .qos import qos_latched, qos_reliable  # noqa: F401 - part of this module's
 from .common import check_parameter as check_table
 
 NODE_NAME = "sooc_planner"
-CORES = max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
+from ..planning import CORES  # noqa: E402 (re-exported)
 REQUEST_QUEUE = 1000  # initial_state reader depth (requests waiting for the executor)
 
 
@@ -62,9 +61,9 @@ PARAMETERS = {
     "solver.tol": (1e-8, PT.PARAMETER_DOUBLE, "Ipopt tolerance", 1e-14, 1.0),
     "solver.codegen": (True, PT.PARAMETER_BOOL, "compile the NLP to C once (cached on disk; first "
                        "build ~25 s, solves ~8x faster)", None, None),
-    "solver.threads": (min(2, CORES), PT.PARAMETER_INTEGER, "threads evaluating the per-interval "
-                       "derivatives (OpenMP, passive waits; 1: strictly serial; at most the core count)",
-                       1, CORES),
+    "solver.threads": (0, PT.PARAMETER_INTEGER, "threads evaluating the per-interval derivatives "
+                       "(0: the faster of 1 and 2, measured at each build; 1: strictly serial; at "
+                       "most the core count)", 0, CORES),
     "solver.nlp_scaling": ("none", PT.PARAMETER_STRING, "Ipopt nlp_scaling_method: none (the arm NLP "
                            "is well scaled; tol then applies unscaled) or gradient-based", None, None),
     "solver.barrier_tol_factor": (100.0, PT.PARAMETER_DOUBLE, "Ipopt barrier_tol_factor (a barrier "
@@ -192,8 +191,12 @@ class PlannerNode(Node):
             solver = self.service.ensure_built()
             if self.service.build_warning:
                 self.get_logger().warning(self.service.build_warning)
+            timings = self.service.thread_timings
             self.get_logger().info(f"NLP built in {solver.build_time:.2f} s"
-                                   + (f" (compiled in {solver.compile_time:.1f} s)" if solver.compiled_now else ""))
+                                   + (f" (compiled in {solver.compile_time:.1f} s)" if solver.compiled_now else "")
+                                   + (f"; {solver.threads} thread(s), measured: " + ", ".join(
+                                       f"{k}: {v * 1e3:.2f} ms" for k, v in timings.items())
+                                      if self.service.config.threads == 0 and timings else ""))
         except Exception as exc:  # noqa: BLE001 - reported, node stays up
             self.get_logger().error(f"building the NLP failed: {exc}")
 
