@@ -87,3 +87,33 @@ def test_planner_applies_every_number_without_a_compile(no_compiler):
         assert abs(out.plan.cost - ref.cost) <= 1e-8 * abs(ref.cost), change
         assert out.plan.u.shape == (task.N, 6) and np.isclose(out.plan.t[-1], task.T)
     assert sorted(codegen.cache_dir().glob("*.so")) == cache
+
+
+def test_methods_named_by_the_caller():
+    """Callers choose the methods and their order; one the NLP cannot take is an error naming why
+    (it used to be skipped in silence, e.g. the IPM under Ipopt's gradient scaling)."""
+    from sooc_ros.core import PathConstraint
+    from sooc_ros.models import stiffness1d
+
+    pb = stiffness1d.problem(stiffness1d.StiffnessTask(N=20))
+    with pytest.raises(ValueError, match="nlp_scaling_method is 'gradient-based'"):
+        Solver(pb, methods=["riccati_ipm", "ipopt"])
+    with pytest.raises(ValueError, match="unknown method 'sqp'"):
+        Solver(pb, methods=["sqp"])
+    unscaled = {"ipopt": {"nlp_scaling_method": "none"}}
+    ipopt_only = Solver(pb, methods=["ipopt"], **unscaled)
+    ipm_first = Solver(pb, methods=["riccati_ipm", "ipopt"], **unscaled)
+    a, b = ipopt_only.solve(), ipm_first.solve()
+    assert a.meta["method"] == "ipopt" and b.meta["method"] == "riccati_ipm"
+    assert abs(a.cost - b.cost) <= 1e-8 * abs(a.cost) and a.iterations == b.iterations
+    # a warm start goes to the first method that takes one: Newton, else Ipopt from the plan
+    assert ipm_first.solve(m0=[1.05], warm_start=b).meta["method"] == "ipopt"
+    newton = Solver(pb, methods=["newton", "ipopt"], **unscaled)
+    assert newton.solve(m0=[1.05], warm_start=b).meta["method"] == "newton"
+    assert newton.solve().meta["method"] == "ipopt"  # Newton takes warm starts only
+    # the Riccati methods need the multiple-shooting structure without path constraints
+    bounded = dataclasses.replace(pb, path_constraints=[
+        PathConstraint(fn=lambda m, u, t: m[0], lb=[-5.0], ub=[5.0], name="x_bound")])
+    with pytest.raises(ValueError, match="path constraints"):
+        Solver(bounded, methods=["newton", "ipopt"])
+    assert Solver(bounded).solve().meta["method"] == "ipopt"  # by default: what can take it

@@ -1,0 +1,237 @@
+"""Solution methods of a built NLP (core.nlp), tried in order by core.transcription.Solver.
+
+A method is made for one NLP (``Method(nlp, options)``); :meth:`Method.refusal` says before that
+why it can never solve a given NLP (None: it can). :meth:`accepts` says whether it takes a given
+start (cold from the default guess, or warm from a plan with or without multipliers), and
+:meth:`solve` returns a Plan or None when it gives up (the next method then runs; its time counts
+in the plan's solve time). Ipopt never gives up: its failures are plans with success False.
+
+- ``newton``: Newton re-planning on the KKT conditions with Riccati steps (core.newton), from a
+  warm start with multipliers; 3-6 iterations where warm Ipopt needs 7 or more.
+- ``riccati_ipm``: Ipopt's interior-point algorithm with Riccati steps (core.ipm), cold starts;
+  Ipopt's iteration counts at a fraction of the time. It is Ipopt's algorithm on the unscaled NLP,
+  so it stands in for Ipopt only with ``nlp_scaling_method: none``.
+- ``ipopt_warm``: Ipopt with warm-start options from a plan's primal and dual values.
+- ``ipopt``: Ipopt from the default guess (or a plan's primal values without multipliers).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Mapping, Optional
+
+import casadi as ca
+import numpy as np
+
+from .nlp import NLP
+from .plan import Plan
+
+IPM_HELPERS = ("ipm_kkt", "ipm_rhs", "ipm_dirs", "ipm_merit", "ipm_accept")
+# Ipopt options the Riccati IPM follows (the other ones it takes are tol, max_iter, max_wall_time)
+IPM_IPOPT_OPTIONS = ("mu_init", "barrier_tol_factor", "mu_linear_decrease_factor",
+                     "mu_superlinear_decrease_power")
+
+DEFAULT_WARM_IPOPT = {
+    "warm_start_init_point": "yes",
+    "warm_start_bound_push": 1e-6,
+    "warm_start_slack_bound_push": 1e-6,
+    "warm_start_mult_bound_push": 1e-6,
+    "mu_init": 1e-6,
+    "mu_strategy": "adaptive",  # measured: 6 iterations for a +-2 deg re-plan of the arm, 21 without
+}
+
+
+@dataclass
+class Start:
+    """Where a solve starts: the parameter vector, and the warm plan's values when given
+    (w with the NLP's size; lam_g and lam_x when the plan has multipliers)."""
+
+    pvec: np.ndarray
+    p_dm: ca.DM
+    plan: Optional[Plan] = None
+    ng: int = -1  # the NLP's constraint count (multipliers of another size are not used)
+
+    @property
+    def warm(self) -> bool:
+        return self.plan is not None
+
+    @property
+    def has_multipliers(self) -> bool:
+        p = self.plan
+        return p is not None and p.lam_x is not None and p.lam_g is not None \
+            and p.lam_g.shape == (self.ng,)
+
+    def dm(self, i: int, value: np.ndarray) -> ca.DM:
+        """The plan's x (0), lam_x (1) or lam_g (2) as DM, reusing the solver's own while the
+        plan's arrays are the ones it returned (a conversion of the arm's 1,200-vectors is 0.1 ms)."""
+        cached = getattr(self.plan, "_dm", None)
+        if cached and cached[3] is self.plan.w and cached[4] is self.plan.lam_x \
+                and cached[5] is self.plan.lam_g:
+            return cached[i]
+        return ca.DM(value.tolist())
+
+
+class Method:
+    """See the module docstring. options: the Solver's Ipopt options (tol, max_iter, max_wall_time
+    and the barrier options apply to every method)."""
+
+    name = "method"
+
+    @staticmethod
+    def refusal(nlp: NLP, options: Mapping) -> Optional[str]:
+        return None
+
+    def __init__(self, nlp: NLP, options: Mapping) -> None:
+        self.nlp = nlp
+        self.options = dict(options)
+
+    def accepts(self, start: Start) -> bool:
+        raise NotImplementedError
+
+    def solve(self, start: Start) -> Optional[Plan]:
+        raise NotImplementedError
+
+
+class NewtonMethod(Method):
+    name = "newton"
+
+    @staticmethod
+    def refusal(nlp: NLP, options: Mapping) -> Optional[str]:
+        return nlp.riccati_refusal and f"Newton re-planning needs Riccati steps, and {nlp.riccati_refusal}"
+
+    def __init__(self, nlp: NLP, options: Mapping) -> None:
+        super().__init__(nlp, options)
+        from .newton import NewtonReplanner
+
+        fns = {**nlp.functions, **nlp.riccati_functions()}
+        L = nlp.layout
+        self.replanner = NewtonReplanner(
+            {k: fns[k] for k in ("jac_g", "grad_f", "hess_lag", "step", "residual")},
+            nlp.lbw, nlp.ubw, nlp.lbg, nlp.ubg, L.nZ, L.m, L.N,
+            max_total_iter=min(20, int(options.get("max_iter", 3000))),
+            max_wall_time=float(options.get("max_wall_time", float("inf"))),
+            tol_dual=float(options.get("tol", 1e-8)),
+            gradient_scaling=str(options.get("nlp_scaling_method", "gradient-based")) != "none")
+
+    def accepts(self, start: Start) -> bool:
+        return start.has_multipliers
+
+    def solve(self, start: Start) -> Optional[Plan]:
+        t0 = time.perf_counter()
+        p = start.plan
+        try:
+            res = self.replanner.solve(p.w, start.pvec, p.lam_g, p.lam_x)
+        except RuntimeError:  # an evaluation error (e.g. NaN) is the next method's to handle
+            res = None
+        if res is None:
+            return None
+        sol = {"x": res.x, "lam_x": res.lam_x, "lam_g": res.lam_g}
+        stats = {"success": True, "return_status": "Newton_Converged", "iter_count": res.iterations}
+        plan = self.nlp.plan(sol, stats, start.pvec, time.perf_counter() - t0, self.name, start.p_dm)
+        plan.meta["replan"] = {"method": "newton", "primal_inf": res.primal_inf,
+                               "dual_inf": res.dual_inf, "active_set_changes": res.active_set_changes}
+        return plan
+
+
+class RiccatiIPMMethod(Method):
+    name = "riccati_ipm"
+
+    @staticmethod
+    def refusal(nlp: NLP, options: Mapping) -> Optional[str]:
+        if nlp.riccati_refusal:
+            return f"the Riccati IPM needs Riccati steps, and {nlp.riccati_refusal}"
+        scaling = str(options.get("nlp_scaling_method", "gradient-based"))
+        if scaling != "none":
+            return (f"the Riccati IPM is Ipopt's algorithm on the unscaled NLP, and Ipopt's "
+                    f"nlp_scaling_method is {scaling!r} (set it to 'none')")
+        return None
+
+    def __init__(self, nlp: NLP, options: Mapping) -> None:
+        super().__init__(nlp, options)
+        from .ipm import RiccatiIPM, helper_functions
+
+        L = nlp.layout
+        fns = {**nlp.functions, **nlp.riccati_functions(),
+               **helper_functions(nlp.lbw, nlp.ubw, nlp.lbg, L.nZ, L.m, L.N,
+                                  nlp.functions["jac_g"].sparsity_out(1))}
+        self.ipm = RiccatiIPM(
+            {k: fns[k] for k in ("nlp", "jac_g", "grad_f", "hess_lag", "step") + IPM_HELPERS},
+            nlp.lbw, nlp.ubw, L.nZ, L.m, L.N, tol=float(options.get("tol", 1e-8)),
+            max_iter=min(200, int(options.get("max_iter", 3000))),
+            max_wall_time=float(options.get("max_wall_time", float("inf"))),
+            **{k: float(v) for k, v in options.items() if k in IPM_IPOPT_OPTIONS})
+
+    def accepts(self, start: Start) -> bool:
+        return not start.warm
+
+    def solve(self, start: Start) -> Optional[Plan]:
+        t0 = time.perf_counter()
+        guess = self.nlp.initial_guess(start.pvec)
+        try:
+            res = self.ipm.solve(guess, start.pvec)
+        except RuntimeError:  # an evaluation error (e.g. NaN): Ipopt has the means to recover
+            res = None
+        if res is None:
+            return None
+        sol = {"x": res.x, "lam_x": res.lam_x, "lam_g": res.lam_g}
+        converged = res.status == "converged"
+        stats = {"success": converged, "iter_count": res.iterations,
+                 "return_status": "IPM_Converged" if converged else "Maximum_WallTime_Exceeded"}
+        plan = self.nlp.plan(sol, stats, start.pvec, time.perf_counter() - t0, self.name, start.p_dm)
+        plan.meta["ipm"] = {"primal_inf": res.primal_inf, "dual_inf": res.dual_inf,
+                            "compl_inf": res.compl_inf, "regularisations": res.regularisations}
+        return plan
+
+
+class IpoptMethod(Method):
+    """Ipopt from the default guess, or from a plan's primal values."""
+
+    name = "ipopt"
+
+    def __init__(self, nlp: NLP, options: Mapping) -> None:
+        super().__init__(nlp, options)
+        self._instance = None
+        # numpy -> DM costs ~120 ns per element, a list half, a DM nothing
+        self._bounds = {k: ca.DM(v.tolist()) for k, v in
+                        (("lbx", nlp.lbw), ("ubx", nlp.ubw), ("lbg", nlp.lbg), ("ubg", nlp.ubg))}
+
+    def instance(self) -> ca.Function:
+        """The nlpsol instance (Ipopt options are per instance), made on first use."""
+        if self._instance is None:
+            self._instance = self.nlp.make_ipopt(self.options)
+        return self._instance
+
+    def accepts(self, start: Start) -> bool:
+        return True
+
+    def _args(self, start: Start) -> dict:
+        if start.warm:
+            return {"x0": start.dm(0, start.plan.w)}
+        return {"x0": ca.DM(self.nlp.initial_guess(start.pvec).tolist())}
+
+    def solve(self, start: Start) -> Optional[Plan]:
+        t0 = time.perf_counter()
+        solver = self.instance()
+        sol = solver(p=start.p_dm, **self._bounds, **self._args(start))
+        return self.nlp.plan(sol, solver.stats(), start.pvec, time.perf_counter() - t0, "ipopt",
+                             start.p_dm)
+
+
+class IpoptWarmMethod(IpoptMethod):
+    """Ipopt with warm-start options from a plan's primal and dual values."""
+
+    name = "ipopt_warm"
+
+    def __init__(self, nlp: NLP, options: Mapping, warm_options: Optional[Mapping] = None) -> None:
+        super().__init__(nlp, {**options, **DEFAULT_WARM_IPOPT, **dict(warm_options or {})})
+
+    def accepts(self, start: Start) -> bool:
+        return start.has_multipliers
+
+    def _args(self, start: Start) -> dict:
+        p = start.plan
+        return {"x0": start.dm(0, p.w), "lam_x0": start.dm(1, p.lam_x), "lam_g0": start.dm(2, p.lam_g)}
+
+
+METHODS = {m.name: m for m in (NewtonMethod, RiccatiIPMMethod, IpoptWarmMethod, IpoptMethod)}
+DEFAULT_METHODS = ("newton", "riccati_ipm", "ipopt_warm", "ipopt")
