@@ -215,6 +215,13 @@ def section_plan(args) -> dict:
     out["cold_solve_threads1_s"] = stat(cold1)
     out["warm_solve_threads1_s"] = stat(warm1)
     out["cost_threads1"] = plan1.cost
+    # what the planner's solver.threads: 0 would choose here (cold solves timed)
+    from .core.transcription import fastest_threads
+
+    chosen, timings = fastest_threads(spec.problem, solver.kernels, (1, 2),
+                                      **{k: v for k, v in opts.items() if k not in ("codegen", "threads")})
+    out["threads_measured_s"] = {str(k): v for k, v in timings.items()}
+    out["threads_chosen"] = chosen.threads
     # the cold solve by Ipopt itself (Solver(ipm=False)): what the Riccati IPM replaces
     ipopt_cold = Solver(spec.problem, **opts, ipm=False)
     coldi, itersi, _, _, _, _ = _cold_and_warm(ipopt_cold, args.repeats)

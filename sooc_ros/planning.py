@@ -132,7 +132,7 @@ class ArmPlanningService:
         self.arm: Optional[arm6.Arm6] = None
         self.last_good: Optional[Plan] = None
         self.build_warning: Optional[str] = None
-        self.thread_timings: dict = {}  # threads: 0 -> {threads: s per derivative evaluation}
+        self.thread_timings: dict = {}  # threads: 0 -> {threads: s of its fastest cold solve}
 
     def configure(self, config: PlannerConfig) -> None:
         """Take a new configuration (arm loaded now, so bad model files fail here); NLP rebuilt lazily."""

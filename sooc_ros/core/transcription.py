@@ -150,33 +150,20 @@ class Solver:
                          f"{'warm' if warm_start is not None else 'cold'} start")
 
 
-def fastest_threads(problem: Problem, kernels: StageKernels, candidates=(1, 2), repeats: int = 15,
+def fastest_threads(problem: Problem, kernels: StageKernels, candidates=(1, 2), repeats: int = 2,
                     **options) -> tuple["Solver", dict]:
-    """Build the NLP with each thread count and time one iteration's derivative evaluations
-    (constraint Jacobian, gradient, Lagrangian Hessian) at the default initial guess, here and now:
-    which count is fastest depends on the CPU and on what else runs (one 2-core Xeon was faster
-    with 1 thread, an EPYC with 2). Returns (the fastest Solver, {threads: median seconds})."""
-    from .fastcall import bind
-
-    timings, solvers = {}, {}
-    for c in candidates:
-        s = Solver(problem, kernels=kernels, threads=int(c), **options)
-        fns = s.nlp.functions
-        p = s.parameter_vector()
-        x = s.initial_guess(p)
-        one, lam = np.ones(1), np.full(s.nlp.layout.ng, 0.1)
-        out = lambda f, i: np.zeros(fns[f].nnz_out(i))  # noqa: E731
-        calls = [bind(fns["jac_g"], [x, p], [out("jac_g", 0), out("jac_g", 1)]),
-                 bind(fns["grad_f"], [x, p], [out("grad_f", 0), out("grad_f", 1)]),
-                 bind(fns["hess_lag"], [x, p, one, lam], [out("hess_lag", 0)])]
-        times = []
-        for i in range(repeats + 3):  # 3 warm-up rounds
+    """Build the NLP with each thread count and time cold solves from the default guess here and
+    now (candidates alternating, the fastest of ``repeats`` each): which count is faster depends
+    on the CPU and on what else runs (a 2-core Xeon was faster with 1 thread in one session, with
+    2 in another; timing the derivative evaluations alone picked the slower one). Returns (the
+    fastest Solver, {threads: seconds of its fastest cold solve})."""
+    solvers = {int(c): Solver(problem, kernels=kernels, threads=int(c), **options) for c in candidates}
+    timings = {c: float("inf") for c in solvers}
+    for _ in range(max(1, int(repeats))):
+        for c, s in solvers.items():
             t0 = time.perf_counter()
-            for call in calls:
-                call()
-            if i >= 3:
-                times.append(time.perf_counter() - t0)
-        timings[int(c)], solvers[int(c)] = float(np.median(times)), s
+            s.solve()
+            timings[c] = min(timings[c], time.perf_counter() - t0)
     best = min(timings, key=timings.get)
     return solvers[best], timings
 
