@@ -94,7 +94,32 @@ def _bench(args: argparse.Namespace) -> int:
     return run(args)
 
 
+def _sweep(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from .sweep import Sweep, run
+
+    if args.workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {args.workers}")
+    summary = run(Sweep.load(args.sweep), Path(args.out), backend=args.backend, workers=args.workers,
+                  address=args.address, resume=args.resume, progress=not args.quiet,
+                  figures=not args.no_figures)
+    print(json.dumps(summary, indent=1, default=float))
+    return 0 if summary["failed"] == 0 else 1
+
+
 def register(sub) -> None:
+    p = sub.add_parser("sweep", help="plan + Monte Carlo over a grid of task settings (local pool or Ray)")
+    p.add_argument("sweep", help="sweep YAML (a path, or a name in config/, e.g. sweeps/qvar.yaml)")
+    p.add_argument("--out", required=True, help="output folder (results.csv, results.parquet, figures)")
+    p.add_argument("--backend", choices=("local", "ray"), default="local")
+    p.add_argument("--address", help="Ray cluster address (default: a local cluster for the run)")
+    p.add_argument("--workers", type=int, default=2, help="worker processes / Ray actors")
+    p.add_argument("--resume", action="store_true", help="continue a stopped sweep in --out")
+    p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_sweep)
     from .bench import add_arguments
 
     p = sub.add_parser("bench", help="benchmark planning, Monte Carlo, node, recorder, analysis")

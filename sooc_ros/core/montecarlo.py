@@ -62,6 +62,16 @@ class EulerMaruyama:
             compiled = compiler() is not None and os.environ.get("SOOC_NO_CODEGEN", "") == ""
         self.compiled = compiled
         self._kernels: dict = {}
+        # the parameter values every kernel reads (one array: set_parameters updates it in place)
+        self._p = np.array(system.default_parameter_vector(), float)
+
+    def set_parameters(self, values: np.ndarray) -> None:
+        """New values of the system's parameters (``system.parameter_layout`` order) for later
+        batches; the kernels are not rebuilt."""
+        values = np.asarray(values, float).reshape(-1)
+        if values.shape != self._p.shape or not np.all(np.isfinite(values)):
+            raise ValueError(f"system parameters must be {self._p.size} finite numbers")
+        self._p[:] = values
 
     def prepare(self) -> None:
         """Build (compile, or load from the cache) every kernel now: no later batch compiles."""
@@ -77,17 +87,20 @@ class EulerMaruyama:
         x0, u = ca.SX.sym("x", sysm.n), ca.SX.sym("u", sysm.m)
         t0, d = ca.SX.sym("t0"), ca.SX.sym("d")
         xi = ca.SX.sym("xi", sysm.k * K)
-        x, xs = x0, []
+        pv = self._p
+        p = ca.SX.sym("p", pv.size)  # the system's parameters (noise magnitudes): an input, so a
+        x, xs = x0, []               # new value compiles nothing
         for j in range(K):
             t = t0 + j * d
-            x = x + sysm.f(x, u, t) * d + sysm.G(x, u, t) @ xi[j * sysm.k:(j + 1) * sysm.k] * ca.sqrt(d)
+            x = x + sysm.f_p(x, u, t, p) * d \
+                + sysm.G_p(x, u, t, p) @ xi[j * sysm.k:(j + 1) * sysm.k] * ca.sqrt(d)
             xs.append(x)
-        one = ca.Function(f"em_{sysm.name}_k{K}", [x0, u, t0, d, xi], [x, ca.vertcat(*xs)])
-        mapped = one.map(f"em_{sysm.name}_k{K}_b{B}", "serial", B, [1, 2, 3], [])
+        one = ca.Function(f"em_{sysm.name}_k{K}", [x0, u, t0, d, xi, p], [x, ca.vertcat(*xs)])
+        mapped = one.map(f"em_{sysm.name}_k{K}_b{B}", "serial", B, [1, 2, 3, 5], [])
         n, k = sysm.n, sysm.k
         buf = {"x": np.zeros((B, n)), "u": np.zeros(sysm.m), "t0": np.zeros(1), "d": np.zeros(1),
-               "xi": np.zeros((B, K, k)), "end": np.zeros((B, n)), "all": np.zeros((B, K, n))}
-        ins, outs = [buf[a] for a in ("x", "u", "t0", "d", "xi")], [buf["end"], buf["all"]]
+               "xi": np.zeros((B, K, k)), "p": pv, "end": np.zeros((B, n)), "all": np.zeros((B, K, n))}
+        ins, outs = [buf[a] for a in ("x", "u", "t0", "d", "xi", "p")], [buf["end"], buf["all"]]
         call = None
         if self.compiled:
             try:
@@ -101,7 +114,7 @@ class EulerMaruyama:
         if call is None:
             def call() -> None:  # C-order (B, n) memory is the column-major (n, B) CasADi reads
                 end, allx = mapped(buf["x"].T, buf["u"], buf["t0"][0], buf["d"][0],
-                                   buf["xi"].reshape(B, -1).T)
+                                   buf["xi"].reshape(B, -1).T, buf["p"])
                 buf["end"][:] = np.asarray(end).T
                 buf["all"][:] = np.asarray(allx).T.reshape(B, K, n)
         self._kernels[(K, B)] = (call, buf)

@@ -1,0 +1,539 @@
+"""`sooc sweep`: a grid of task settings, each point planned and checked by Monte Carlo (ROS-free).
+
+A sweep file names a task file (any model), the grid (task fields, each a list or a range) and the
+validation::
+
+    task: arm_reaching.yaml
+    grid:
+      q_var: {log: [1.0, 1.0e5, 11], prepend: [0.0]}   # or a list, {linspace: [lo, hi, n]},
+      T: [0.5, 0.6]                                       # {range: [lo, hi, step]}
+    montecarlo: {samples: 200, seed: 0}
+
+Points are the grid's cartesian product in the file's field order, numbered from 0. Each worker
+process keeps the model's compiled kernels and Monte Carlo steppers for the whole sweep (one
+compile per model structure, none per point); every plan is a cold solve from the default guess
+and the Monte Carlo seed of point i is seed + i, so a point's numbers do not depend on which
+worker ran it or in which order. A point that fails is a row with its status, never a crashed
+sweep. Rows are appended to ``results.csv`` as points finish (a stopped sweep resumes from it)
+and the whole table is written to ``results.parquet`` at the end.
+"""
+from __future__ import annotations
+
+import csv
+import itertools
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Optional
+
+import numpy as np
+
+from .models.tasks import load_task, load_yaml, resolve_config
+
+RESULTS_CSV = "results.csv"
+RESULTS_PARQUET = "results.parquet"
+
+
+class SweepError(ValueError):
+    """A sweep file or output folder that cannot be used (the message names the field)."""
+
+
+# ---------------------------------------------------------------- the sweep file
+def _axis(name: str, spec) -> list:
+    """The values of one grid field: a list, or a mapping with log / linspace / range (and an
+    optional prepend list, e.g. q_var = 0 before a log grid)."""
+    if isinstance(spec, (list, tuple)):
+        values = list(spec)
+    elif isinstance(spec, dict):
+        kinds = [k for k in ("log", "linspace", "range") if k in spec]
+        if len(kinds) != 1:
+            raise SweepError(f"grid.{name} must have exactly one of log, linspace, range (got {sorted(spec)})")
+        args = spec[kinds[0]]
+        if not (isinstance(args, (list, tuple)) and len(args) == 3):
+            raise SweepError(f"grid.{name}.{kinds[0]} must be [start, stop, {'step' if kinds[0] == 'range' else 'n'}]")
+        lo, hi, n = (float(a) for a in args)
+        if kinds[0] == "log":
+            if lo <= 0 or hi <= 0 or n < 1 or n != int(n):
+                raise SweepError(f"grid.{name}.log needs start, stop > 0 and an integer n >= 1, got {args}")
+            values = np.logspace(math.log10(lo), math.log10(hi), int(n)).tolist()
+        elif kinds[0] == "linspace":
+            if n < 1 or n != int(n):
+                raise SweepError(f"grid.{name}.linspace needs an integer n >= 1, got {args}")
+            values = np.linspace(lo, hi, int(n)).tolist()
+        else:
+            if n <= 0:
+                raise SweepError(f"grid.{name}.range needs a step > 0, got {args}")
+            count = int(math.floor((hi - lo) / n + 1e-9)) + 1
+            values = [round(lo + i * n, 12) for i in range(max(count, 0))]
+        values = list(spec.get("prepend", [])) + values
+    else:
+        raise SweepError(f"grid.{name} must be a list or a mapping, got {type(spec).__name__}")
+    if not values:
+        raise SweepError(f"grid.{name} has no values")
+    return [_number(v) for v in values]
+
+
+def _number(v):
+    """YAML 1.1 reads 1.0e4 (no sign in the exponent) as text: numbers written so are numbers."""
+    if isinstance(v, str):
+        try:
+            return float(v)
+        except ValueError:
+            return v
+    return v
+
+
+@dataclass
+class Sweep:
+    """A loaded sweep file: the task file, the grid axes and the Monte Carlo check."""
+
+    task: Path
+    axes: dict  # field -> list of values
+    samples: int = 200
+    seed: int = 0
+    dt: Optional[float] = None
+    source: Optional[Path] = None
+
+    @classmethod
+    def load(cls, path) -> "Sweep":
+        path = Path(path)
+        try:
+            cfg = load_yaml(resolve_config(path))
+        except ValueError as exc:
+            raise SweepError(str(exc)) from None
+        if "task" not in cfg:
+            raise SweepError(f"{path}: missing 'task' (a task file such as arm_reaching.yaml)")
+        grid = cfg.get("grid")
+        if not isinstance(grid, dict) or not grid:
+            raise SweepError(f"{path}: 'grid' must map task fields to values")
+        try:
+            task = resolve_config(cfg["task"], resolve_config(path).parent)
+        except ValueError as exc:
+            raise SweepError(str(exc)) from None
+        axes = {str(k): _axis(str(k), v) for k, v in grid.items()}
+        mc = dict(cfg.get("montecarlo", {}))
+        samples, seed = mc.get("samples", 200), mc.get("seed", 0)
+        if not isinstance(samples, int) or samples < 0:
+            raise SweepError(f"montecarlo.samples must be an integer >= 0, got {samples!r}")
+        if not isinstance(seed, int) or seed < 0:
+            raise SweepError(f"montecarlo.seed must be an integer >= 0, got {seed!r}")
+        sweep = cls(task=task, axes=axes, samples=samples, seed=seed,
+                    dt=float(mc["dt"]) if "dt" in mc else None, source=path)
+        load_task(task, sweep.point(0))  # the first point's fields must be valid task fields
+        return sweep
+
+    @property
+    def size(self) -> int:
+        return int(np.prod([len(v) for v in self.axes.values()]))
+
+    def point(self, index: int) -> dict:
+        """The task overrides of point ``index`` (row-major over the axes in file order)."""
+        for values in itertools.islice(itertools.product(*self.axes.values()), index, index + 1):
+            return dict(zip(self.axes, values))
+        raise IndexError(index)
+
+    def points(self) -> Iterable[tuple]:
+        for i, values in enumerate(itertools.product(*self.axes.values())):
+            yield i, dict(zip(self.axes, values))
+
+    def to_dict(self) -> dict:
+        return {"task": str(self.task), "axes": self.axes, "samples": self.samples,
+                "seed": self.seed, "dt": self.dt}
+
+
+# ---------------------------------------------------------------- one point
+@dataclass
+class Worker:
+    """What a worker keeps for the whole sweep: compiled kernels per model structure and Monte
+    Carlo steppers per system structure (their parameters are set per point)."""
+
+    kernels: object = None
+    steppers: dict = field(default_factory=dict)
+    solvers: dict = field(default_factory=dict)  # NLPs by what a built one fixes (N, T, bounds)
+
+    def solver(self, problem, options: dict):
+        """A Solver whose NLP serves ``problem`` (built once per structure, N, T and bounds; the
+        weights, noise, m0 and P0 are passed at each solve)."""
+        from .core.kernels import structure_signature
+
+        key = (structure_signature(problem, options.get("substeps", 1)), problem.N, problem.T,
+               tuple(problem.u_min), tuple(problem.u_max),
+               None if problem.terminal_mean is None else tuple(np.nan_to_num(problem.terminal_mean, nan=1e300)),
+               tuple((tuple(np.ravel(c.lb)), tuple(np.ravel(c.ub))) for c in problem.terminal_constraints),
+               json.dumps(options, sort_keys=True, default=str))
+        if key not in self.solvers:
+            if len(self.solvers) > 64:  # a sweep over N or T: keep the memory bounded
+                self.solvers.pop(next(iter(self.solvers)))
+            self.solvers[key] = self.kernels.solver(problem, **options)
+        return self.solvers[key]
+
+    def __post_init__(self) -> None:
+        from .core.kernels import KernelCache
+
+        self.kernels = self.kernels or KernelCache()
+
+    def stepper(self, system):
+        from .core.kernels import fingerprint  # noqa: F401 (structure key below)
+        from .core.montecarlo import EulerMaruyama
+
+        key = (system.name, system.n, system.m, system.k, system.f_p.serialize(),
+               system.G_p.serialize())
+        if key not in self.steppers:
+            self.steppers[key] = EulerMaruyama(system)
+        st = self.steppers[key]
+        st.set_parameters(system.default_parameter_vector())
+        return st
+
+    def evaluate(self, sweep_dict: dict, index: int, point: dict) -> list:
+        """The rows of one point (one per problem of the task: the spider has two targets, and a
+        row ``chosen`` names the cheaper). Exceptions become a row with status ERROR."""
+        from .core import monte_carlo
+        from .models import arm6
+
+        base = {"point": index, **{k: _scalar(v) for k, v in point.items()}}
+        try:
+            spec = load_task(sweep_dict["task"], point)
+        except (ValueError, TypeError) as exc:
+            return [{**base, "label": "", "status": "INVALID_POINT", "success": False,
+                     "message": str(exc).splitlines()[0]}]
+        rows = []
+        for label, problem in spec.problems.items():
+            row = {**base, "label": label}
+            try:
+                t0 = time.perf_counter()
+                solver = self.solver(problem, spec.solver)
+                row["build_s"] = time.perf_counter() - t0
+                plan = solver.solve(m0=problem.m0, P0=problem.P0, params=problem.all_parameters)
+                row.update(status=plan.status, success=bool(plan.success),
+                           method=plan.meta.get("method", ""), iterations=plan.iterations,
+                           solve_time_s=plan.solve_time, cost=plan.cost,
+                           effort=float(np.sum(plan.u ** 2) * problem.dt),
+                           **{f"cost.{k}": v for k, v in plan.cost_terms.items()})
+                if spec.arm is not None:
+                    std = arm6.endpoint_std_pred(spec.arm, plan.mean[-1], plan.cov[-1])
+                    row.update(cocontraction_index=arm6.cocontraction_index(plan.u),
+                               endpoint_std_pred_x_m=float(std[0]), endpoint_std_pred_y_m=float(std[1]))
+                else:
+                    row["final_var_pred"] = float(np.trace(plan.cov[-1]))
+                if plan.success and sweep_dict["samples"] > 0:
+                    dt = sweep_dict["dt"] or float(spec.montecarlo.get("dt", min(1e-3, problem.dt / 4)))
+                    system = problem.system
+                    stepper = self.stepper(system)
+                    mc = monte_carlo(stepper.system, plan, samples=sweep_dict["samples"], dt=dt,
+                                     seed=sweep_dict["seed"] + index, stepper=stepper)
+                    row.update(mc_mean_error=mc.mean_error, mc_final_cov_rel_error=mc.final_cov_rel_error)
+                    if spec.arm is not None:
+                        stats = arm6.endpoint_stats(spec.arm, mc.paths[:, -1], spec.task.target_hand,
+                                                    float(spec.montecarlo.get("hit_radius", 0.01)))
+                        row.update(endpoint_std_mc_x_m=stats["endpoint_std_mc_m"][0],
+                                   endpoint_std_mc_y_m=stats["endpoint_std_mc_m"][1],
+                                   hit_rate=stats["hit_rate"],
+                                   endpoint_mean_error_m=stats["endpoint_mean_error_m"])
+                    else:
+                        row["final_var_mc"] = float(np.trace(mc.cov[-1]))
+            except Exception as exc:  # noqa: BLE001 - a failed point is a row, not a crashed sweep
+                row.update(status="ERROR", success=False, message=str(exc).splitlines()[0][:300])
+            rows.append(row)
+        if len(rows) > 1:
+            ok = [r for r in rows if r.get("success")]
+            chosen = min(ok, key=lambda r: r["cost"])["label"] if ok else ""
+            for r in rows:
+                r["chosen"] = r["label"] == chosen
+        return rows
+
+
+def _scalar(v):
+    return json.dumps(v) if isinstance(v, (list, tuple, dict)) else v
+
+
+# ---------------------------------------------------------------- backends
+_WORKER: Optional[Worker] = None  # one per pool process (set by its initializer)
+
+
+def _init_worker() -> None:
+    global _WORKER
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    _WORKER = Worker()
+
+
+def _run_point(args) -> list:
+    sweep_dict, index, point = args
+    return _WORKER.evaluate(sweep_dict, index, point)
+
+
+def run_local(sweep: Sweep, todo: list, workers: int, on_rows) -> None:
+    """Points on a process pool of this machine (``workers`` processes; 1: in this process)."""
+    job = sweep.to_dict()
+    if workers <= 1:
+        w = Worker()
+        for i, p in todo:
+            on_rows(w.evaluate(job, i, p))
+        return
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    ctx = mp.get_context("spawn")  # no forked CasADi / thread state
+    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker) as pool:
+        futures = [pool.submit(_run_point, (job, i, p)) for i, p in todo]
+        for f in as_completed(futures):
+            on_rows(f.result())
+
+
+def run_ray(sweep: Sweep, todo: list, workers: int, address: Optional[str], on_rows) -> None:
+    """Points on a Ray cluster (``address``, or a local one started for the run) by ``workers``
+    actors, each keeping its compiled kernels for the whole sweep."""
+    try:
+        import ray
+    except ImportError:
+        raise SweepError("--backend ray needs Ray: pip install 'ray>=2'") from None
+    started = not ray.is_initialized()
+    if started:
+        ray.init(address=address, num_cpus=None if address else max(1, workers),
+                 include_dashboard=False, log_to_driver=False)
+    try:
+        Actor = ray.remote(num_cpus=1)(_RayWorker)
+        actors = [Actor.remote() for _ in range(max(1, workers))]
+        job = sweep.to_dict()
+        pending = {}
+        queue = list(todo)
+        for a in actors:
+            if queue:
+                i, p = queue.pop(0)
+                pending[a.evaluate.remote(job, i, p)] = a
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            a = pending.pop(done[0])
+            on_rows(ray.get(done[0]))
+            if queue:
+                i, p = queue.pop(0)
+                pending[a.evaluate.remote(job, i, p)] = a
+    finally:
+        if started:
+            ray.shutdown()
+
+
+class _RayWorker:
+    def __init__(self) -> None:
+        os.environ.setdefault("OMP_NUM_THREADS", "1")
+        self.worker = Worker()
+
+    def evaluate(self, job, index, point):
+        return self.worker.evaluate(job, index, point)
+
+
+# ---------------------------------------------------------------- output
+def done_points(out: Path) -> set:
+    """Point numbers already in out/results.csv (a resumed sweep skips them)."""
+    path = out / RESULTS_CSV
+    if not path.is_file():
+        return set()
+    with path.open(newline="") as fh:
+        return {int(r["point"]) for r in csv.DictReader(fh) if r.get("point", "").isdigit()}
+
+
+class RowWriter:
+    """Appends rows to results.csv as they come; the header is the union of the keys seen (a new
+    column rewrites the file once)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.rows: list = []
+        self.columns: list = []
+        if path.is_file():
+            with path.open(newline="") as fh:
+                reader = csv.DictReader(fh)
+                self.columns = list(reader.fieldnames or [])
+                self.rows = [dict(r) for r in reader]
+
+    def add(self, rows: list) -> None:
+        new = [k for r in rows for k in r if k not in self.columns]
+        for k in new:
+            if k not in self.columns:
+                self.columns.append(k)
+        self.rows.extend(rows)
+        if new or not self.path.is_file():
+            self._rewrite()
+        else:
+            with self.path.open("a", newline="") as fh:
+                w = csv.DictWriter(fh, self.columns)
+                for r in rows:
+                    w.writerow(r)
+                fh.flush()
+                os.fsync(fh.fileno())
+
+    def _rewrite(self) -> None:
+        tmp = self.path.with_suffix(".csv.tmp")
+        with tmp.open("w", newline="") as fh:
+            w = csv.DictWriter(fh, self.columns)
+            w.writeheader()
+            for r in self.rows:
+                w.writerow(r)
+        os.replace(tmp, self.path)
+
+
+def table(out: Path) -> list:
+    """The rows of out/results.csv with numbers parsed, sorted by point and label."""
+    with (out / RESULTS_CSV).open(newline="") as fh:
+        rows = [{k: _parse(v) for k, v in r.items()} for r in csv.DictReader(fh)]
+    return sorted(rows, key=lambda r: (r["point"], str(r.get("label", ""))))
+
+
+def _parse(v: str):
+    if v in ("", None):
+        return None
+    if v in ("True", "False"):
+        return v == "True"
+    try:
+        f = float(v)
+    except ValueError:
+        return v
+    return int(f) if f.is_integer() and "." not in v and "e" not in v.lower() else f
+
+
+def write_parquet(rows: list, path: Path) -> Optional[Path]:
+    """The table as Parquet (pyarrow); None when pyarrow is not installed."""
+    try:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+    except ImportError:
+        return None
+    columns = sorted({k for r in rows for k in r}, key=lambda k: (k != "point", k))
+    data = {k: [r.get(k) for r in rows] for k in columns}
+    for k, vals in data.items():  # one type per column: mixed numbers and text become text
+        kinds = {type(v) for v in vals if v is not None}
+        if len(kinds) > 1 and not kinds <= {int, float}:
+            data[k] = [None if v is None else str(v) for v in vals]
+        elif kinds == {int, float}:
+            data[k] = [None if v is None else float(v) for v in vals]
+    pq.write_table(pa.table(data), path)
+    return path
+
+
+# ---------------------------------------------------------------- the command
+def run(sweep: Sweep, out: Path, backend: str = "local", workers: int = 2,
+        address: Optional[str] = None, resume: bool = False, progress: bool = True,
+        figures: bool = True) -> dict:
+    out.mkdir(parents=True, exist_ok=True)
+    manifest = out / "sweep.json"
+    job = sweep.to_dict()
+    if manifest.is_file():
+        old = json.loads(manifest.read_text())
+        if not resume:
+            raise SweepError(f"{out} already holds a sweep; pass --resume to continue it or choose "
+                             "another --out")
+        if old != job:
+            raise SweepError(f"{out} holds another sweep (its sweep.json differs); choose another --out")
+    elif (out / RESULTS_CSV).exists():
+        raise SweepError(f"{out}/{RESULTS_CSV} exists without sweep.json; choose another --out")
+    manifest.write_text(json.dumps(job, indent=1))
+    done = done_points(out)
+    todo = [(i, p) for i, p in sweep.points() if i not in done]
+    writer = RowWriter(out / RESULTS_CSV)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=sweep.size, initial=len(done), unit="point", desc="sweep", dynamic_ncols=True)
+    t0 = time.perf_counter()
+
+    def on_rows(rows):
+        writer.add(rows)
+        if bar is not None:
+            bar.update(1)
+
+    try:
+        if backend == "local":
+            run_local(sweep, todo, workers, on_rows)
+        elif backend == "ray":
+            run_ray(sweep, todo, workers, address, on_rows)
+        else:
+            raise SweepError(f"--backend must be local or ray, got {backend!r}")
+    finally:
+        if bar is not None:
+            bar.close()
+    wall = time.perf_counter() - t0
+    rows = table(out)
+    parquet = write_parquet(rows, out / RESULTS_PARQUET)
+    figs = draw_figures(rows, sweep, out) if figures else []
+    return {"points": sweep.size, "ran": len(todo), "resumed_from": len(done), "wall_s": wall,
+            "points_per_s": len(todo) / wall if wall > 0 and todo else None,
+            "failed": sum(1 for r in rows if not r.get("success")),
+            "csv": str(out / RESULTS_CSV), "parquet": str(parquet) if parquet else None,
+            "figures": [str(f) for f in figs]}
+
+
+def draw_figures(rows: list, sweep: Sweep, out: Path) -> list:
+    """The studies' figures where the grid has their field: effort-variance Pareto front over
+    q_var, end-point std against T, the spider's cost of both targets against g."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figs = []
+    ok = [r for r in rows if r.get("success")]
+    if "q_var" in sweep.axes and ok and "cost.variance" in ok[0]:
+        fig, ax = plt.subplots(figsize=(5.5, 4.2))
+        pts = sorted(ok, key=lambda r: r["q_var"])
+        var = [math.hypot(r["endpoint_std_pred_x_m"], r["endpoint_std_pred_y_m"]) * 1e3 for r in pts]
+        eff = [r["effort"] for r in pts]
+        ax.plot(eff, var, "o-", label="predicted")
+        if all("endpoint_std_mc_x_m" in r and r["endpoint_std_mc_x_m"] is not None for r in pts):
+            n = max(sweep.samples, 2)
+            mc = [math.hypot(r["endpoint_std_mc_x_m"], r["endpoint_std_mc_y_m"]) * 1e3 for r in pts]
+            # standard error of a std from n samples: std / sqrt(2 (n - 1))
+            ax.errorbar(eff, mc, yerr=[m / math.sqrt(2 * (n - 1)) for m in mc], fmt="s", ms=3,
+                        capsize=2, label=f"Monte Carlo ({n} samples, ±1 s.e.)")
+        for r, e, v in zip(pts, eff, var):
+            ax.annotate(f"{r['q_var']:.0e}", (e, v), fontsize=6, xytext=(3, 3), textcoords="offset points")
+        ax.set_xlabel("effort ∫ uᵀu dt (activation² s)")
+        ax.set_ylabel("end-point std |σ_xy| (mm)")
+        ax.set_title("effort–variance trade-off over q_var")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        figs.append(out / "pareto_qvar.png")
+        fig.savefig(figs[-1], dpi=120)
+        plt.close(fig)
+    if "T" in sweep.axes and ok and "endpoint_std_pred_x_m" in ok[0]:
+        fig, ax = plt.subplots(figsize=(5.5, 4.2))
+        pts = sorted(ok, key=lambda r: r["T"])
+        ax.plot([r["T"] for r in pts], [math.hypot(r["endpoint_std_pred_x_m"], r["endpoint_std_pred_y_m"]) * 1e3
+                                         for r in pts], "o-", label="predicted")
+        if all(r.get("endpoint_std_mc_x_m") is not None for r in pts):
+            ax.plot([r["T"] for r in pts], [math.hypot(r["endpoint_std_mc_x_m"], r["endpoint_std_mc_y_m"]) * 1e3
+                                             for r in pts], "s", label="Monte Carlo")
+        ax.set_xlabel("movement time T (s)")
+        ax.set_ylabel("end-point std |σ_xy| (mm)")
+        ax.set_title("precision against movement time")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        figs.append(out / "std_vs_T.png")
+        fig.savefig(figs[-1], dpi=120)
+        plt.close(fig)
+    if "g" in sweep.axes and any(r.get("label") in ("left", "right") for r in rows):
+        fig, ax = plt.subplots(figsize=(5.5, 4.2))
+        for side in ("right", "left"):
+            pts = sorted([r for r in ok if r.get("label") == side], key=lambda r: r["g"])
+            ax.plot([r["g"] for r in pts], [r["cost"] for r in pts], "o-", ms=3, label=f"{side} target")
+        right = {r["g"]: r["cost"] for r in ok if r.get("label") == "right"}
+        left = {r["g"]: r["cost"] for r in ok if r.get("label") == "left"}
+        gs = [g for g in sorted(right) if g in left]
+        d = [right[g] - left[g] for g in gs]
+        for (g0, d0), (g1, d1) in zip(zip(gs, d), zip(gs[1:], d[1:])):
+            if d0 <= 0 < d1:  # the costs cross between g0 and g1: linear interpolation
+                gx = g0 + (g1 - g0) * (-d0) / (d1 - d0)
+                ax.axvline(gx, color="k", ls="--", lw=0.8,
+                           label=f"switch to the left target at g ≈ {gx:.3f}")
+                break
+        ax.set_xlabel("noise magnitude g")
+        ax.set_ylabel("optimal cost")
+        ax.set_title("spider: cost of each target against the noise")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        figs.append(out / "spider_cost_vs_g.png")
+        fig.savefig(figs[-1], dpi=120)
+        plt.close(fig)
+    return figs

@@ -1,0 +1,116 @@
+"""`sooc sweep` (ROS-free): each row against a direct solve, determinism across workers and
+backends' worker counts, resume, failed points, bad files."""
+from __future__ import annotations
+
+import csv
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sooc_ros.core import monte_carlo
+from sooc_ros.core.kernels import KernelCache
+from sooc_ros.models import arm6
+from sooc_ros.models.tasks import load_task
+from sooc_ros.sweep import Sweep, SweepError, run, table
+
+SOOC = [sys.executable, "-m", "sooc_ros.cli"]
+
+
+def _sweep_file(tmp_path: Path, grid: str, samples: int = 60) -> Path:
+    f = tmp_path / "s.yaml"
+    f.write_text(f"task: arm_reaching.yaml\ngrid:\n{grid}\nmontecarlo: {{samples: {samples}, seed: 3}}\n")
+    return f
+
+
+GRID = "  N: [20]\n  q_var: [0.0, 100.0, 1.0e4]\n  T: [0.5, 0.6]\n"
+
+
+def test_rows_are_direct_solves_and_do_not_depend_on_workers(tmp_path):
+    sweep = Sweep.load(_sweep_file(tmp_path, GRID))
+    assert sweep.size == 6 and sweep.point(4) == {"N": 20, "q_var": 1e4, "T": 0.5}
+    one = run(sweep, tmp_path / "one", workers=1, progress=False, figures=False)
+    two = run(sweep, tmp_path / "two", workers=2, progress=False, figures=False)
+    assert one["failed"] == two["failed"] == 0 and one["ran"] == two["ran"] == 6
+    rows1, rows2 = table(tmp_path / "one"), table(tmp_path / "two")
+    skip = {"build_s", "solve_time_s"}  # wall times
+    for a, b in zip(rows1, rows2):
+        assert {k: v for k, v in a.items() if k not in skip} == {k: v for k, v in b.items() if k not in skip}
+    cache = KernelCache()
+    for r in rows1:  # independent: a cold solve of the task file with the point's fields, its MC
+        spec = load_task("arm_reaching.yaml", sweep.point(r["point"]))
+        plan = cache.solver(spec.problem, **spec.solver).solve()
+        assert abs(plan.cost - r["cost"]) <= 1e-8 * abs(plan.cost)
+        assert r["iterations"] == plan.iterations and r["status"] == plan.status
+        mc = monte_carlo(spec.problem.system, plan, samples=60, dt=1e-3, seed=3 + r["point"])
+        stats = arm6.endpoint_stats(spec.arm, mc.paths[:, -1], spec.task.target_hand, 0.01)
+        assert np.isclose(r["endpoint_std_mc_x_m"], stats["endpoint_std_mc_m"][0], rtol=1e-9)
+        assert np.isclose(r["hit_rate"], stats["hit_rate"])
+    assert (tmp_path / "one" / "results.parquet").is_file()
+    pq = pytest.importorskip("pyarrow.parquet")
+    t = pq.read_table(tmp_path / "one" / "results.parquet")
+    assert t.num_rows == 6 and np.allclose(sorted(t.column("cost").to_pylist()),
+                                           sorted(r["cost"] for r in rows1))
+
+
+def test_a_stopped_sweep_resumes_where_it_stopped(tmp_path):
+    sweep = Sweep.load(_sweep_file(tmp_path, "  N: [16]\n  q_var: [0.0, 10.0, 100.0, 1000.0]\n", 20))
+    out = tmp_path / "out"
+    full = run(sweep, out, workers=1, progress=False, figures=False)
+    ref = table(out)
+    csv_path = out / "results.csv"
+    lines = csv_path.read_text().splitlines()
+    csv_path.write_text("\n".join(lines[:3]) + "\n")  # header + 2 rows survive: "stopped"
+    with pytest.raises(SweepError, match="--resume"):
+        run(sweep, out, workers=1, progress=False, figures=False)
+    resumed = run(sweep, out, workers=1, progress=False, figures=False, resume=True)
+    assert full["ran"] == 4 and resumed["resumed_from"] == 2 and resumed["ran"] == 2
+    again = table(out)
+    skip = {"build_s", "solve_time_s"}
+    assert [{k: v for k, v in r.items() if k not in skip} for r in again] == \
+        [{k: v for k, v in r.items() if k not in skip} for r in ref]
+    other = Sweep.load(_sweep_file(tmp_path, "  N: [16]\n  q_var: [5.0]\n", 20))
+    with pytest.raises(SweepError, match="another sweep"):
+        run(other, out, workers=1, progress=False, figures=False, resume=True)
+
+
+def test_failed_points_are_rows_and_bad_files_one_line(tmp_path):
+    f = _sweep_file(tmp_path, "  N: [12]\n  q_var: [10.0, -1.0]\n", 0)
+    r = subprocess.run(SOOC + ["sweep", str(f), "--out", str(tmp_path / "o"), "--quiet", "--workers", "1"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 1, r.stderr  # a point failed; the sweep finished
+    with (tmp_path / "o" / "results.csv").open() as fh:
+        rows = {int(x["point"]): x for x in csv.DictReader(fh)}
+    assert rows[0]["success"] == "True" and rows[1]["status"] == "INVALID_POINT"
+    assert "q_var" in rows[1]["message"]
+    for grid, words in (("  bogus: [1]\n", "bogus"), ("  q_var: {log: [0, 10, 3]}\n", "grid.q_var.log"),
+                        ("  q_var: {linspace: [1, 2]}\n", "grid.q_var.linspace")):
+        bad = tmp_path / "bad.yaml"
+        bad.write_text(f"task: arm_reaching.yaml\ngrid:\n{grid}")
+        r = subprocess.run(SOOC + ["sweep", str(bad), "--out", str(tmp_path / "b")],
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode == 2 and words in r.stderr and "Traceback" not in r.stderr, r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_shipped_sweep_files_load():
+    sizes = {name: Sweep.load(f"sweeps/{name}.yaml").size
+             for name in ("qvar", "movement_time", "spider_noise")}
+    assert sizes == {"qvar": 12, "movement_time": 15, "spider_noise": 21}
+    q = Sweep.load("sweeps/qvar.yaml").axes["q_var"]
+    assert q[0] == 0.0 and np.isclose(q[1], 1.0) and np.isclose(q[-1], 1e5)
+
+
+def test_spider_sweep_finds_the_switch(tmp_path):
+    """Both targets are planned at each g and the cheaper is marked: the bridge (right) for small
+    noise, the detour (left) for large (Section 3.1)."""
+    f = tmp_path / "sp.yaml"
+    f.write_text("task: spider.yaml\ngrid:\n  N: [20]\n  g: [0.0, 1.0]\nmontecarlo: {samples: 0}\n")
+    out = tmp_path / "sp"
+    res = run(Sweep.load(f), out, workers=1, progress=False)
+    rows = table(out)
+    chosen = {r["g"]: r["label"] for r in rows if r["chosen"]}
+    assert chosen == {0.0: "right", 1.0: "left"} and res["failed"] == 0
+    assert any(p.endswith("spider_cost_vs_g.png") for p in res["figures"])
