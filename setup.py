@@ -35,7 +35,7 @@ setup(
         "ros": ["ros-jazzy-rclpy[fastrtps]>=7,<8", "ros-jazzy-common-interfaces>=5,<6",
                 "mcap-ros2-support>=0.5,<1"],
         "test": ["pytest>=7", "hypothesis>=6", "rosbags>=0.10,<1", "pymcap-cli>=0.34,<1"],
-        "sweep": ["pyarrow>=14"],
+        "sweep": ["pyarrow>=14", "ray>=2"],
     },
     python_requires=">=3.10",
     zip_safe=True,

@@ -159,6 +159,7 @@ class Worker:
         weights, noise, m0 and P0 are passed at each solve)."""
         from .core.kernels import structure_signature
 
+        options = {**options, "threads": 1}  # a worker owns one core: points run in parallel
         key = (structure_signature(problem, options.get("substeps", 1)), problem.N, problem.T,
                tuple(problem.u_min), tuple(problem.u_max),
                None if problem.terminal_mean is None else tuple(np.nan_to_num(problem.terminal_mean, nan=1e300)),
@@ -440,6 +441,9 @@ def run(sweep: Sweep, out: Path, backend: str = "local", workers: int = 2,
     t0 = time.perf_counter()
 
     def on_rows(rows):
+        now = time.perf_counter() - t0
+        for r in rows:
+            r["finished_s"] = now  # since this run started (throughput without the start-up)
         writer.add(rows)
         if bar is not None:
             bar.update(1)

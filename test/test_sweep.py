@@ -35,7 +35,7 @@ def test_rows_are_direct_solves_and_do_not_depend_on_workers(tmp_path):
     two = run(sweep, tmp_path / "two", workers=2, progress=False, figures=False)
     assert one["failed"] == two["failed"] == 0 and one["ran"] == two["ran"] == 6
     rows1, rows2 = table(tmp_path / "one"), table(tmp_path / "two")
-    skip = {"build_s", "solve_time_s"}  # wall times
+    skip = {"build_s", "solve_time_s", "finished_s"}  # wall times
     for a, b in zip(rows1, rows2):
         assert {k: v for k, v in a.items() if k not in skip} == {k: v for k, v in b.items() if k not in skip}
     cache = KernelCache()
@@ -68,7 +68,7 @@ def test_a_stopped_sweep_resumes_where_it_stopped(tmp_path):
     resumed = run(sweep, out, workers=1, progress=False, figures=False, resume=True)
     assert full["ran"] == 4 and resumed["resumed_from"] == 2 and resumed["ran"] == 2
     again = table(out)
-    skip = {"build_s", "solve_time_s"}
+    skip = {"build_s", "solve_time_s", "finished_s"}
     assert [{k: v for k, v in r.items() if k not in skip} for r in again] == \
         [{k: v for k, v in r.items() if k not in skip} for r in ref]
     other = Sweep.load(_sweep_file(tmp_path, "  N: [16]\n  q_var: [5.0]\n", 20))
@@ -114,3 +114,18 @@ def test_spider_sweep_finds_the_switch(tmp_path):
     chosen = {r["g"]: r["label"] for r in rows if r["chosen"]}
     assert chosen == {0.0: "right", 1.0: "left"} and res["failed"] == 0
     assert any(p.endswith("spider_cost_vs_g.png") for p in res["figures"])
+
+
+def test_ray_backend_gives_the_local_table(tmp_path):
+    """A 12-point sweep on a local 2-actor Ray cluster started for the run: the same table as
+    the local backend (same seeds, cold solves)."""
+    pytest.importorskip("ray")
+    grid = "  N: [20]\n  q_var: [0.0, 10.0, 100.0, 1000.0, 1.0e4, 1.0e5]\n  T: [0.5, 0.6]\n"
+    sweep = Sweep.load(_sweep_file(tmp_path, grid, 40))
+    assert sweep.size == 12
+    local = run(sweep, tmp_path / "local", workers=2, progress=False, figures=False)
+    ray_ = run(sweep, tmp_path / "ray", backend="ray", workers=2, progress=False, figures=False)
+    assert local["failed"] == ray_["failed"] == 0 and ray_["ran"] == 12
+    skip = {"build_s", "solve_time_s", "finished_s"}
+    strip = lambda rows: [{k: v for k, v in r.items() if k not in skip} for r in rows]  # noqa: E731
+    assert strip(table(tmp_path / "ray")) == strip(table(tmp_path / "local"))
