@@ -8,7 +8,8 @@ import sys
 
 TIMINGS = ["arm_plan.build_s", "arm_plan.cold_solve_s", "arm_plan.warm_solve_s",
            "arm_plan.iterations_cold", "arm_plan.baseline_cold_solve_s",
-           "montecarlo.sample_steps_per_s", "node.overhead_s", "recorder.messages_per_s"]
+           "montecarlo.sample_steps_per_s", "node.overhead_s", "recorder.messages_per_s",
+           "arm_plan.runtime_change_s", "arm_plan_scaling.cold_N60_s", "arm_plan_scaling.cold_N240_s"]
 
 
 def test_bench_tiny_writes_the_documented_keys(tmp_path):
@@ -27,4 +28,7 @@ def test_bench_tiny_writes_the_documented_keys(tmp_path):
     for section in ("arm_plan", "montecarlo", "node", "recorder", "analysis"):
         assert res[section]["peak_mb"] > 0
     assert res["arm_plan"]["speedup_cold_vs_baseline"] > 0
+    assert res["arm_plan"]["runtime_change_new_cache_files"] == 0  # N, T, weights: no compile
+    assert res["arm_plan"]["threads_chosen"] in (1, 2) and res["arm_plan_scaling"]["t240_over_t60"] > 0
+    assert res["sweep"]["local_points_per_s"] > 0 and res["sweep"]["local_1worker_points_per_s"] > 0
     assert "arm_plan:" in r.stdout and "written:" in r.stdout  # the table
