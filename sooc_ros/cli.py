@@ -34,7 +34,9 @@ def _plan(args: argparse.Namespace) -> int:
             print(f"warning: {warning.splitlines()[0]}", file=sys.stderr)
         cache.warnings.clear()
         plan = solver.solve()
-        summary = {"label": label, "build_s": round(build, 3), **plan.summary()}
+        if plan.success and not args.no_grid_error:
+            solver.grid_error(plan)  # plan.meta["grid_error"]: N vs 2N and a 8x finer integration
+        summary = {"label": label, "build_s": round(build, 3), **plan.summary()}  # meta: grid_error
         if spec.arm is not None:
             summary["endpoint_hand_m"] = spec.arm.hand_np(plan.mean[-1, :2]).tolist()
             summary["endpoint_std_pred_m"] = arm6.endpoint_std_pred(spec.arm, plan.mean[-1], plan.cov[-1]).tolist()
@@ -64,7 +66,8 @@ def _plan(args: argparse.Namespace) -> int:
                 print(f"{label}: {s}")
                 continue
             print(f"[{spec.model}/{label}] {s['status']} in {s['iterations']} iterations, "
-                  f"solve {s['solve_time_s']:.3f} s (build {s['build_s']:.2f} s), cost {s['cost']:.4f}")
+                  f"solve {s['solve_time_s']:.3f} s (build {s['build_s']:.2f} s), cost {s['cost']:.4f}"
+                  + (f" ± {s['grid_error']['cost_abs']:.2g} (grid: N vs 2N)" if "grid_error" in s else ""))
             print("  cost terms: " + ", ".join(f"{k} {v:.4f}" for k, v in s["cost_terms"].items()))
             for key in ("endpoint_hand_m", "endpoint_std_pred_m", "endpoint_std_mc_m",
                         "cocontraction_index", "mc_mean_error", "mc_final_cov_rel_error", "plan_file"):
@@ -90,6 +93,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--no-codegen", action="store_true",
                    help="interpreted kernels (no C compiler; slower solves)")
+    p.add_argument("--no-grid-error", action="store_true",
+                   help="skip the discretisation-error estimate (a second solve on 2N intervals)")
     p.set_defaults(func=_plan)
     from . import cli_extra
 

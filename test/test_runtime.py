@@ -117,3 +117,24 @@ def test_methods_named_by_the_caller():
     with pytest.raises(ValueError, match="path constraints"):
         Solver(bounded, methods=["newton", "ipopt"])
     assert Solver(bounded).solve().meta["method"] == "ipopt"  # by default: what can take it
+
+
+def test_simulator_noise_change_compiles_nothing(no_compiler):
+    """The Monte Carlo kernels take the system's parameters as inputs: a simulator with another
+    sigma starts no compiler, and simulates that sigma (the same paths as CasADi's interpreter
+    with the noise written in)."""
+    from sooc_ros.core import monte_carlo
+    from sooc_ros.core.montecarlo import EulerMaruyama
+    from sooc_ros.simulation import SimulationService, SimulatorConfig
+
+    SimulationService(SimulatorConfig(sigma=(0.5, 0.5))).stepper.prepare()
+    cache = sorted(codegen.cache_dir().glob("*.so"))
+    no_compiler()
+    sim = SimulationService(SimulatorConfig(sigma=(0.2, 0.9)))
+    sim.stepper.prepare()
+    assert sorted(codegen.cache_dir().glob("*.so")) == cache
+    plan = Solver(_problem({"N": 12})).solve()
+    a = monte_carlo(sim.system, plan, samples=20, dt=5e-3, seed=4, stepper=sim.stepper)
+    interp = EulerMaruyama(load_arm("arm6.yaml", sigma=(0.2, 0.9)).system(), compiled=False)
+    b = monte_carlo(interp.system, plan, samples=20, dt=5e-3, seed=4, stepper=interp)
+    assert np.allclose(a.paths, b.paths, rtol=1e-10, atol=1e-12)

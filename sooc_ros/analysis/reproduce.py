@@ -8,12 +8,13 @@ from typing import Sequence
 import numpy as np
 from tqdm import tqdm
 
-from ..core import monte_carlo, solve
+from ..core import Solver, monte_carlo, solve
 from ..core.kernels import KernelCache
 from ..models import arm6, spider, stiffness1d
 from ..models.tasks import load_task
 from . import figures as F
 
+FIG1_N = 100
 FIG2_Q_SOOC = (10.0, 20.0, 40.0, 80.0)
 FIG2_Q_LQG = (1.0, 2.0, 4.0, 8.0)
 FIG2_G2 = (0.1, 0.2, 0.3, 0.4)
@@ -24,13 +25,19 @@ FIG2_Q_FOR_G_SWEEP = 10.0  # nor q for panel B (LQG: 1)
 def fig1(out: Path, gs: Sequence[float], samples: int, seed: int, bar) -> dict:
     """Drunken spider: optimal paths to both targets and cost per target against g."""
     costs = {"right": [], "left": []}
+    grid = {"right": [], "left": []}
+    spread = []  # final x, y std: predicted and Monte Carlo (with its standard error)
     plans = {}
     for g in gs:
-        task = spider.SpiderTask(g=float(g))
+        # N = 100: the N vs 2N estimate of every printed cost is below 0.5 % (at the task
+        # file's N = 50 the right target's at g = 1 is 2.8 %: 0.901 against 0.926)
+        task = spider.SpiderTask(g=float(g), N=FIG1_N)
         for side in ("right", "left"):
-            p = solve(spider.problem(task, side))
+            solver = Solver(spider.problem(task, side))
+            p = solver.solve()
             if not p.success:
                 raise RuntimeError(f"spider g={g} {side}: {p.status}")
+            grid[side].append(solver.grid_error(p)["cost_abs"])  # N vs 2N
             costs[side].append(p.cost)
             plans[(g, side)] = (task, p)
             bar.update(1)
@@ -45,7 +52,15 @@ def fig1(out: Path, gs: Sequence[float], samples: int, seed: int, bar) -> dict:
             X, Y = np.meshgrid(np.linspace(-2.3, 1.3, 300), np.linspace(-0.6, 0.6, 200))
             phi = np.where(X <= 0, task.c, np.exp(-Y ** 2 / (2 * task.sigma ** 2)) / (task.sigma * np.sqrt(2 * np.pi)))
             ax.pcolormesh(X, Y, np.minimum(phi, 3 * task.c), cmap="Blues", shading="auto")
+            # the simulated SDE is the whole landscape of eq. 18 (phi switches at x = 0), as in the
+            # paper; each plan's prediction uses its own side's Gaussian expectations
             mc = monte_carlo(spider.system(task, side), p, samples=samples, seed=seed)
+            sd = mc.paths[:, -1].std(0, ddof=1)
+            spread.append({"g": float(g), "target": side,
+                           "pred_std_final": np.sqrt(np.clip(np.diag(p.cov[-1]), 0, None)).tolist(),
+                           "mc_std_final": sd.tolist(),
+                           "mc_std_final_se": (sd / np.sqrt(2 * (samples - 1))).tolist(),
+                           "mc_mean_final": mc.paths[:, -1].mean(0).tolist()})
             for x in mc.paths[:3]:
                 ax.plot(x[:, 0], x[:, 1], color="0.4", lw=0.6)
             ax.plot(mc.mean[:, 0], mc.mean[:, 1], "k", lw=1.2, ls="--", label="Monte Carlo mean")
@@ -53,7 +68,11 @@ def fig1(out: Path, gs: Sequence[float], samples: int, seed: int, bar) -> dict:
             tgt = spider.TARGETS[side]
             ax.plot(*tgt, "r*", ms=12)
             bold = "  (chosen)" if chosen[list(gs).index(g)] == side else ""
-            ax.set(title=f"g = {g:g}, target {side} {tgt}: cost {p.cost:.3f}{bold}", xlabel="x", ylabel="y",
+            err = grid[side][list(gs).index(g)]
+            err_s = f"± {err:.1g}" if err >= 1e-9 else "± <1e-9"
+            ax.set_title(f"g = {g:g}, target {side} {tgt}{bold}\ncost {p.cost:.3f} {err_s} (grid: N vs 2N)",
+                         fontsize=9)
+            ax.set(xlabel="x", ylabel="y",
                    xlim=(-2.3, 1.3), ylim=(-0.6, 0.6))
             ax.legend(fontsize=7, loc="upper left")
             bar.update(1)
@@ -69,12 +88,16 @@ def fig1(out: Path, gs: Sequence[float], samples: int, seed: int, bar) -> dict:
     ax.step(p.t[:-1], p.u[:, 1], where="post", color="0.6", label="v")
     ax.set(xlabel="t", ylabel="control", title=f"controls, g = {gs[-1]:g} ({side})")
     ax.legend(fontsize=8)
-    fig.suptitle("Fig. 1: drunken spider (c = 4, sigma = 0.01, T = 1)")
+    fig.suptitle(f"Fig. 1: drunken spider (c = 4, sigma = 0.01, T = 1, N = {FIG1_N}); Monte Carlo "
+                 f"({samples} samples) simulates the whole landscape, phi switching at x = 0")
     fig.tight_layout()
     fig.savefig(out / "fig1.png", dpi=100)
     plt.close(fig)
     return {"g": [float(g) for g in gs], "cost_right": costs["right"], "cost_left": costs["left"],
-            "chosen": chosen, "figure": str(out / "fig1.png")}
+            "grid_error_right": grid["right"], "grid_error_left": grid["left"],
+            "chosen": chosen, "final_spread": spread,
+            "simulated": "the whole landscape of eq. 18 (phi switches at x = 0)",
+            "figure": str(out / "fig1.png")}
 
 
 def _stiff(cost, q, g2, N=200, T=20.0):
@@ -140,10 +163,12 @@ def fig3(out: Path, qvars: Sequence[float], samples: int, seed: int, bar) -> dic
     cache = KernelCache()  # one compiled structure for every q_var (a run-time parameter)
     for qv in qvars:
         spec = load_task("arm_reaching.yaml", {"q_var": float(qv)})
-        plan = cache.solver(spec.problem, **spec.solver).solve()
+        solver = cache.solver(spec.problem, **spec.solver)
+        plan = solver.solve()
         bar.update(1)
         if not plan.success:
             raise RuntimeError(f"arm q_var={qv}: {plan.status}")
+        grid = solver.grid_error(plan)
         mc = monte_carlo(spec.problem.system, plan, samples=samples, dt=float(spec.montecarlo.get("dt", 1e-3)),
                          seed=seed)
         bar.update(1)
@@ -156,6 +181,8 @@ def fig3(out: Path, qvars: Sequence[float], samples: int, seed: int, bar) -> dic
             "endpoint_std_pred_m": arm6.endpoint_std_pred(arm, plan.mean[-1], plan.cov[-1]).tolist(),
             **arm6.endpoint_stats(arm, mc.paths[:, -1], target, radius),
             "samples": samples, "solve_time_s": plan.solve_time,
+            "grid_error_cost_abs": grid["cost_abs"], "grid_error_final_cov_rel": grid.get("final_cov_rel_2N"),
+            **_speed_and_variance(arm, plan, mc, seed),
             "hand_stiffness_mean_N_per_m": arm6.mean_hand_stiffness(arm6.impedance(arm, plan.mean, plan.u)),
         })
         cols.append((spec, plan, mc, target, radius))
@@ -176,6 +203,28 @@ def fig3(out: Path, qvars: Sequence[float], samples: int, seed: int, bar) -> dic
     fig.savefig(out / "fig3.png", dpi=90)
     plt.close(fig)
     return {"runs": runs, "figure": str(out / "fig3.png")}
+
+
+def _speed_and_variance(arm, plan, mc, seed: int) -> dict:
+    """Hand speed at T: E|v| under the predicted Gaussian N(m_T, P_T) (20,000 draws) against the
+    Monte Carlo mean of |v| (the speed of the predicted mean is 0 at T: not comparable); and the
+    largest relative gap between the Monte Carlo and predicted variances of the joint angles over
+    time (where the predicted variance is above 1e-3 of its maximum), with the Monte Carlo
+    relative standard error of a variance, sqrt(2 / (n - 1))."""
+    rng = np.random.default_rng(seed)
+    mT, PT = plan.mean[-1], plan.cov[-1]
+    L = np.linalg.cholesky(PT + 1e-15 * np.eye(len(mT)))
+    X = mT + rng.standard_normal((20000, len(mT))) @ L.T
+    v_pred = np.linalg.norm(arm.hand_velocity_np(X), axis=1).mean()
+    v_mc = np.linalg.norm(arm.hand_velocity_np(mc.paths[:, -1]), axis=1).mean()
+    pred = plan.cov[:, [0, 1], [0, 1]]
+    emp = mc.cov[:, [0, 1], [0, 1]]
+    ok = pred > 1e-3 * pred.max()
+    rel = np.abs(emp[ok] - pred[ok]) / pred[ok]
+    n = mc.paths.shape[0]
+    return {"speed_T_pred": float(v_pred), "speed_T_mc": float(v_mc),
+            "var_rel_error_max": float(rel.max()) if rel.size else 0.0,
+            "var_rel_error_se": float(np.sqrt(2.0 / max(n - 1, 1)))}
 
 
 def reproduce(which: str, out: str | Path, gs=(0.0, 0.25, 0.5, 0.75, 1.0), qvars=(0.0, 1e4),

@@ -139,24 +139,18 @@ class StageKernels:
         return "kernels built for another structure: " + ", ".join(diff)
 
 
-def build_kernels(problem: Problem, substeps: int = 1, codegen: bool = False,
-                  tag: Optional[str] = None) -> StageKernels:
-    """The kernels of ``problem``'s structure; codegen: compiled to C (cached on disk by source)."""
-    from .riccati import stage_kernels
-
-    t_start = time.perf_counter()
-    substeps = V.positive_int(substeps, "substeps")
+def interval_rk4(problem: Problem, substeps: int) -> ca.Function:
+    """(z, u, t, h, p) -> (z after one interval of length h, each running-cost term's integral over
+    it): RK4 with ``substeps`` steps on the moment ODE and the running-cost quadrature, u held."""
     pb, s = problem, problem.system
-    n, m = s.n, s.m
+    n = s.n
     nz = n + n_vech(n)
-    params = pb.all_parameters
-    lay = layout(params)
+    lay = layout(pb.all_parameters)
     npar = sum(sz for _, sz in lay.values())
     n_user = sum(v.size for v in pb.parameters.values())
     rhs = moment_rhs(s, pb.propagation)
-    running, terminal = pb.cost_terms("running"), pb.cost_terms("terminal")
-
-    z, u, t, h = ca.SX.sym("z", nz), ca.SX.sym("u", m), ca.SX.sym("t"), ca.SX.sym("h")
+    running = pb.cost_terms("running")
+    z, u, t, h = ca.SX.sym("z", nz), ca.SX.sym("u", s.m), ca.SX.sym("t"), ca.SX.sym("h")
     p = ca.SX.sym("p", npar)
     pd = split(p, lay)
     ps = p[n_user:]  # the system's parameters come last
@@ -172,7 +166,7 @@ def build_kernels(problem: Problem, substeps: int = 1, codegen: bool = False,
     nl = len(running)
     hh = h / substeps
     y = ca.vertcat(z, ca.SX.zeros(nl))
-    for i in range(substeps):  # RK4 on (z, running-cost quadrature)
+    for i in range(substeps):
         tt = t + i * hh
         zz = y[:nz]
         k1 = ode(zz, tt)
@@ -180,7 +174,28 @@ def build_kernels(problem: Problem, substeps: int = 1, codegen: bool = False,
         k3 = ode(zz + hh / 2 * k2[:nz], tt + hh / 2)
         k4 = ode(zz + hh * k3[:nz], tt + hh)
         y = y + hh / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    zn, lterms = y[:nz], y[nz:]
+    return ca.Function("interval", [z, u, t, h, p], [y[:nz], y[nz:] if nl else ca.SX(0, 1)])
+
+
+def build_kernels(problem: Problem, substeps: int = 1, codegen: bool = False,
+                  tag: Optional[str] = None) -> StageKernels:
+    """The kernels of ``problem``'s structure; codegen: compiled to C (cached on disk by source)."""
+    from .riccati import stage_kernels
+
+    t_start = time.perf_counter()
+    substeps = V.positive_int(substeps, "substeps")
+    pb, s = problem, problem.system
+    n, m = s.n, s.m
+    nz = n + n_vech(n)
+    params = pb.all_parameters
+    lay = layout(params)
+    npar = sum(sz for _, sz in lay.values())
+    running, terminal = pb.cost_terms("running"), pb.cost_terms("terminal")
+    z, u, t, h = ca.SX.sym("z", nz), ca.SX.sym("u", m), ca.SX.sym("t"), ca.SX.sym("h")
+    p = ca.SX.sym("p", npar)
+    pd = split(p, lay)
+    zn, lterms = interval_rk4(pb, substeps)(z, u, t, h, p)
+    nl = len(running)
     l_s = ca.sum1(lterms) if nl else ca.SX(0)
     hp = [ca.vec(ca.SX(call_with_params(c.fn, (z[:n], u, t), pd))) for c in pb.path_constraints]
     h_s = ca.vertcat(*hp) if hp else ca.SX(0, 1)

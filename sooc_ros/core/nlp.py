@@ -18,7 +18,7 @@ import numpy as np
 
 from . import validation as V
 from .covariance import n_vech, unvech
-from .kernels import StageKernels, build_kernels, terminal_constraints
+from .kernels import StageKernels, build_kernels, interval_rk4, terminal_constraints
 from .moments import moment_rhs, pack
 from .params import call_with_params, layout, split
 from .plan import Plan
@@ -82,11 +82,41 @@ class NLP:
         self.threads = V.positive_int(threads, "threads")
         self.compile_time, self.compiled_now = 0.0, False  # by this build (its kernels or NLP)
         self._riccati = None
+        self._refined = None
         t0 = time.perf_counter()
         self._build(expand)
         self.build_time = time.perf_counter() - t0
         self.layout = Layout(N=problem.N, n=self.n, m=self.m, nz=self.nz, nZ=self._nZ, nU=self._nU,
                              nw=self._nw, ng=int(self.lbg.size))
+
+    def grid_error(self, plan: Plan, pvec: np.ndarray, refine: int = 8) -> dict:
+        """A discretisation-error estimate of a plan of this NLP: its piecewise-constant controls
+        re-integrated with ``refine`` RK4 steps per interval (the plan's grid has ``substeps``),
+        and how far that moves the cost and the final mean and covariance. The plan's own numbers
+        carry about that error from integrating on its grid (the optimum's error from the control
+        grid is not in it). Keys: cost_refined, cost_abs, cost_rel, final_cov_rel (Frobenius),
+        final_mean_abs (max), refine."""
+        refine = V.positive_int(refine, "refine")
+        if self._refined is None or self._refined[0] != refine:
+            F = interval_rk4(self.problem, refine * self.substeps).mapaccum(self.problem.N)
+            zN, p = ca.SX.sym("zN", self.nz), ca.SX.sym("p", self.np_user)
+            pd = split(p, self.param_layout)
+            terms = [ca.SX(t) for t in self._terminal_costs(zN, pd)]
+            T = ca.Function("terminal_terms", [zN, p], [ca.vertcat(*terms) if terms else ca.SX(0, 1)])
+            self._refined = (refine, F, T)
+        _, F, Tf = self._refined
+        N, nz, n = self.problem.N, self.nz, self.n
+        h, pu = float(pvec[nz]), pvec[nz + 1:]
+        tk = h * np.arange(N, dtype=float)
+        Zs, Ls = F(pvec[:nz], plan.u.T, tk[None, :], h, np.tile(pu[:, None], (1, N)))
+        Zs, Ls = np.asarray(Zs), np.asarray(Ls)
+        zN = Zs[:, -1]
+        cost = float(np.sum(Ls)) + float(np.sum(np.asarray(Tf(zN, pu))))
+        P_ref, P = unvech(zN[n:], n), plan.cov[-1]
+        return {"refine": refine, "cost_refined": cost, "cost_abs": abs(cost - plan.cost),
+                "cost_rel": abs(cost - plan.cost) / max(abs(cost), 1e-300),
+                "final_cov_rel": float(np.linalg.norm(P_ref - P) / max(np.linalg.norm(P_ref), 1e-300)),
+                "final_mean_abs": float(np.max(np.abs(zN[:n] - plan.mean[-1])))}
 
     def riccati_functions(self) -> dict:
         """The Newton step (core.riccati) and the KKT residual of this NLP, assembled once on first

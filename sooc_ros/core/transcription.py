@@ -55,6 +55,10 @@ class Solver:
         if max_solve_time is not None:
             opts["max_wall_time"] = V.positive(max_solve_time, "max_solve_time")
         self.problem = problem
+        self._options = dict(transcription=transcription, substeps=substeps, degree=degree,
+                             ipopt=ipopt, expand=expand, max_solve_time=max_solve_time,
+                             codegen=codegen, warm_ipopt=warm_ipopt, structured=structured,
+                             threads=threads, newton=newton, ipm=ipm, methods=methods)
         self.nlp = NLP(problem, transcription=transcription, substeps=substeps, degree=degree,
                        structured=structured, threads=threads, codegen=codegen, expand=expand,
                        kernels=kernels)
@@ -112,12 +116,49 @@ class Solver:
         return m.instance() if m else None
 
     def __getattr__(self, name):  # the NLP's sizes, bounds and values (lbg, kernels, threads, ...)
-        if name in ("nlp", "problem", "methods"):
+        if name in ("nlp", "problem", "methods", "_options"):
             raise AttributeError(name)
         return getattr(self.nlp, name)
 
     def parameter_vector(self, m0=None, P0=None, params: Optional[Mapping] = None) -> np.ndarray:
         return self.nlp.parameter_vector(m0, P0, params)
+
+    def grid_error(self, plan: Plan, refine: int = 8, double: bool = True) -> dict:
+        """Discretisation-error estimates of a plan this solver made, also stored in
+        ``plan.meta["grid_error"]``: the plan's controls re-integrated ``refine`` times finer
+        (core.nlp.NLP.grid_error: the integration error of its numbers), and with ``double`` the
+        same problem solved on 2N intervals (``cost_2N``, ``cost_abs_2N``, ``final_cov_rel_2N``:
+        the error of the optimum from the grid, which re-integration cannot see; a cold solve
+        around the same kernels, no compile). ``cost_abs`` is the larger of the two cost
+        differences: "cost 0.901 ± 0.025 (grid)"."""
+        pvec = getattr(plan, "_pvec", None)
+        pvec = self.parameter_vector() if pvec is None else pvec
+        est = self.nlp.grid_error(plan, pvec, refine)
+        est["cost_abs_refined"] = est["cost_abs"]
+        if double:
+            import dataclasses
+
+            pb = self.problem
+            guess = None if pb.u_guess is None else np.repeat(np.asarray(pb.u_guess), 2, axis=0)
+            fine = dataclasses.replace(pb, N=2 * pb.N, u_guess=guess)
+            kw = dict(self._options)
+            if self.nlp.kernels is not None:
+                kw["kernels"] = self.nlp.kernels
+            p2 = Solver(fine, **kw)
+            plan2 = p2.solve(m0=pvec[:self.n], P0=plan.cov[0], params=dict(zip(
+                self.nlp.param_layout, (pvec[self.nz + 1 + o:self.nz + 1 + o + sz]
+                                        for o, sz in self.nlp.param_layout.values()))))
+            if plan2.success:
+                P2, P = plan2.cov[-1], plan.cov[-1]
+                est.update(cost_2N=plan2.cost, cost_abs_2N=abs(plan2.cost - plan.cost),
+                           final_cov_rel_2N=float(np.linalg.norm(P2 - P) / max(np.linalg.norm(P2), 1e-300)))
+                est["cost_abs"] = max(est["cost_abs"], est["cost_abs_2N"])
+                est["cost_rel"] = est["cost_abs"] / max(abs(plan2.cost), 1e-300)
+            else:
+                est["cost_2N"] = None
+                est["status_2N"] = plan2.status
+        plan.meta["grid_error"] = est
+        return est
 
     def initial_guess(self, pvec: np.ndarray) -> np.ndarray:
         return self.nlp.initial_guess(pvec)
@@ -141,6 +182,7 @@ class Solver:
                 plan = method.solve(start)
                 if plan is not None:
                     plan.solve_time += spent  # a failed try before counts
+                    plan._pvec = pvec  # for grid_error (not saved with the plan)
                     if tried:
                         plan.meta["gave_up"] = tried
                     return plan

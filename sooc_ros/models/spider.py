@@ -4,6 +4,16 @@ dx = phi(x, y) u dt, dy = v dt + g dw, with the landscape phi = c for x <= 0 and
 phi(y) = exp(-y^2 / (2 s^2)) / (s sqrt(2 pi)) for x > 0 (a narrow bridge of width s).
 Each target is solved on its side of the plane with the Gaussian expectations in closed form:
 under y ~ N(m_y, P_yy), E[phi(y)] = N(m_y; 0, s^2 + P_yy) and E[phi'(y)] = -m_y/(s^2+P_yy) E[phi].
+
+Deviation from the paper as printed: eq. 18 reads phi = s / sqrt(2 pi) exp(-y^2 / (2 s^2)); we use
+1 / (s sqrt(2 pi)), the only reading consistent with its Fig. 1B (a bridge whose speed factor
+peaks at 40 for s = 0.01, above the c = 4 of the left half-plane).
+
+Where the method misses: on the midline E[phi'] = 0, so the statistical linearisation predicts no
+spread of x from the spread of y, while the true SDE spreads x strongly on the narrow bridge (at
+g = 1, right target: predicted final std of x 0.032, Monte Carlo about 0.5). The Monte Carlo of
+`sooc reproduce fig1` simulates the whole landscape (phi switching at x = 0), as the paper's
+figure does; each plan's prediction uses its own side's expectations.
 """
 from __future__ import annotations
 

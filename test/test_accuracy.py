@@ -1,0 +1,54 @@
+"""Discretisation-error estimates of a plan (Solver.grid_error) against the orders the methods
+have: the optimum's cost converges as h^2 with piecewise-constant controls (the LQG gap of the
+stiffness task, eq. 22), RK4's integration of a fixed control as h^4."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from sooc_ros.core import Solver
+from sooc_ros.models import spider, stiffness1d
+
+
+def _estimate(N):
+    pb = stiffness1d.problem(stiffness1d.StiffnessTask(N=N))
+    s = Solver(pb)
+    plan = s.solve()
+    return plan, s.grid_error(plan)
+
+
+def test_grid_error_has_the_orders_of_the_method():
+    (p50, e50), (p100, e100) = _estimate(50), _estimate(100)
+    # N vs 2N of the optimum: h^2 (halving h divides it by about 4)
+    assert 3.0 < e50["cost_abs_2N"] / e100["cost_abs_2N"] < 6.0
+    # the same controls integrated 8x finer: RK4's h^4 (about 16)
+    assert 10.0 < e50["cost_abs_refined"] / e100["cost_abs_refined"] < 24.0
+    # the estimate brackets the actual error of the N = 50 cost against the N = 400 one
+    ref = Solver(stiffness1d.problem(stiffness1d.StiffnessTask(N=400))).solve().cost
+    assert abs(p50.cost - ref) <= 2.0 * e50["cost_abs"]
+    assert p50.meta["grid_error"] is e50
+
+
+def test_spider_cost_carries_its_grid_error():
+    """The right target at g = 1: 0.901 at N = 50 against 0.926 at N = 100 (the issue's
+    finding); the estimate says so."""
+    s = Solver(spider.problem(spider.SpiderTask(g=1.0, N=50), "right"))
+    plan = s.solve()
+    e = s.grid_error(plan)
+    assert plan.cost == pytest.approx(0.9006, abs=1e-3)
+    assert e["cost_2N"] == pytest.approx(0.9257, abs=1e-3) and e["cost_abs"] > 0.02
+
+
+def test_sooc_plan_prints_and_saves_the_estimate():
+    r = subprocess.run([sys.executable, "-m", "sooc_ros.cli", "plan", "stiffness1d.yaml", "--N", "40",
+                        "--json"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    (summary,) = [v for v in out.values() if isinstance(v, dict)]
+    assert summary["grid_error"]["cost_abs"] > 0 and "cost_2N" in summary["grid_error"]
+    r = subprocess.run([sys.executable, "-m", "sooc_ros.cli", "plan", "stiffness1d.yaml", "--N", "40"],
+                       capture_output=True, text=True, timeout=300)
+    assert "(grid: N vs 2N)" in r.stdout
