@@ -125,12 +125,12 @@ def test_simulator_noise_change_compiles_nothing(no_compiler):
     with the noise written in)."""
     from sooc_ros.core import monte_carlo
     from sooc_ros.core.montecarlo import EulerMaruyama
-    from sooc_ros.simulation import SimulationService, SimulatorConfig
+    from sooc_ros.simulation import PlantSimulator, SimulatorConfig
 
-    SimulationService(SimulatorConfig(sigma=(0.5, 0.5))).stepper.prepare()
+    PlantSimulator(SimulatorConfig(sigma=(0.5, 0.5))).stepper.prepare()
     cache = sorted(codegen.cache_dir().glob("*.so"))
     no_compiler()
-    sim = SimulationService(SimulatorConfig(sigma=(0.2, 0.9)))
+    sim = PlantSimulator(SimulatorConfig(sigma=(0.2, 0.9)))
     sim.stepper.prepare()
     assert sorted(codegen.cache_dir().glob("*.so")) == cache
     plan = Solver(_problem({"N": 12})).solve()
