@@ -24,7 +24,7 @@ def _plan(args: argparse.Namespace) -> int:
     if args.T is not None:
         overrides["T"] = args.T
     spec = load_task(args.task, overrides)
-    results = {}
+    results, report_keys = {}, []
     cache = KernelCache(codegen=not args.no_codegen)  # the node's compiled kernels and cache
     for label, problem in spec.problems.items():
         t0 = time.perf_counter()
@@ -37,10 +37,9 @@ def _plan(args: argparse.Namespace) -> int:
         if plan.success and not args.no_grid_error:
             solver.grid_error(plan)  # plan.meta["grid_error"]: N vs 2N and a 8x finer integration
         summary = {"label": label, "build_s": round(build, 3), **plan.summary()}  # meta: grid_error
-        if spec.arm is not None:
-            summary["endpoint_hand_m"] = spec.arm.hand_np(plan.mean[-1, :2]).tolist()
-            summary["endpoint_std_pred_m"] = arm6.endpoint_std_pred(spec.arm, plan.mean[-1], plan.cov[-1]).tolist()
-            summary["cocontraction_index"] = arm6.cocontraction_index(plan.u)
+        derived = spec.report(plan)  # the model's derived values (the arm: hand, std, ...)
+        summary.update(derived)
+        report_keys.extend(k for k in derived if k not in report_keys)
         if args.samples:
             mc = monte_carlo(problem.system, plan, samples=args.samples,
                              dt=float(spec.montecarlo.get("dt", 1e-3)), seed=args.seed)
@@ -56,8 +55,9 @@ def _plan(args: argparse.Namespace) -> int:
             name = out if len(spec.problems) == 1 else out.with_name(f"{out.stem}_{label}{out.suffix}")
             saved = plan.save(name)
             summary["plan_file"] = str(saved)
-    if spec.model == "spider":
-        results["chosen"] = min(spec.problems, key=lambda k: results[k]["cost"])
+    if len(spec.problems) > 1:  # alternatives (the spider's targets): the cheaper is chosen
+        ok = [k for k in spec.problems if results[k]["success"]]
+        results["chosen"] = min(ok, key=lambda k: results[k]["cost"]) if ok else None
     if args.json:
         print(json.dumps(results, indent=2, default=float))
     else:
@@ -69,8 +69,8 @@ def _plan(args: argparse.Namespace) -> int:
                   f"solve {s['solve_time_s']:.3f} s (build {s['build_s']:.2f} s), cost {s['cost']:.4f}"
                   + (f" ± {s['grid_error']['cost_abs']:.2g} (grid: N vs 2N)" if "grid_error" in s else ""))
             print("  cost terms: " + ", ".join(f"{k} {v:.4f}" for k, v in s["cost_terms"].items()))
-            for key in ("endpoint_hand_m", "endpoint_std_pred_m", "endpoint_std_mc_m",
-                        "cocontraction_index", "mc_mean_error", "mc_final_cov_rel_error", "plan_file"):
+            for key in report_keys + [k for k in ("endpoint_std_mc_m", "hit_rate", "mc_mean_error",
+                                                  "mc_final_cov_rel_error", "plan_file") if k not in report_keys]:
                 if key in s:
                     v = s[key]
                     v = [round(x, 5) for x in v] if isinstance(v, list) else v

@@ -219,6 +219,8 @@ class Worker:
                                endpoint_std_pred_x_m=float(std[0]), endpoint_std_pred_y_m=float(std[1]))
                 else:
                     row["final_var_pred"] = float(np.trace(plan.cov[-1]))
+                    row.update({k: v for k, v in spec.report(plan).items()  # the model's own values
+                                if isinstance(v, (int, float, bool, str))})
                 if plan.success and sweep_dict["samples"] > 0:
                     dt = sweep_dict["dt"] or float(spec.montecarlo.get("dt", min(1e-3, problem.dt / 4)))
                     system = problem.system
@@ -479,38 +481,47 @@ def draw_figures(rows: list, sweep: Sweep, out: Path) -> list:
 
     figs = []
     ok = [r for r in rows if r.get("success")]
+    arm = bool(ok) and "endpoint_std_pred_x_m" in ok[0]
+
+    def spread(r, kind):  # the arm's end-point std (mm), else the final state's total std
+        if arm:
+            x, y = r.get(f"endpoint_std_{kind}_x_m"), r.get(f"endpoint_std_{kind}_y_m")
+            return None if x is None else math.hypot(x, y) * 1e3
+        v = r.get(f"final_var_{kind}")
+        return None if v is None else math.sqrt(max(v, 0.0))
+
+    spread_label = "end-point std |σ_xy| (mm)" if arm else "final std √tr P(T) (state units)"
     if "q_var" in sweep.axes and ok and "cost.variance" in ok[0]:
         fig, ax = plt.subplots(figsize=(5.5, 4.2))
         pts = sorted(ok, key=lambda r: r["q_var"])
-        var = [math.hypot(r["endpoint_std_pred_x_m"], r["endpoint_std_pred_y_m"]) * 1e3 for r in pts]
+        var = [spread(r, "pred") for r in pts]
         eff = [r["effort"] for r in pts]
         ax.plot(eff, var, "o-", label="predicted")
-        if all("endpoint_std_mc_x_m" in r and r["endpoint_std_mc_x_m"] is not None for r in pts):
+        if all(spread(r, "mc") is not None for r in pts):
             n = max(sweep.samples, 2)
-            mc = [math.hypot(r["endpoint_std_mc_x_m"], r["endpoint_std_mc_y_m"]) * 1e3 for r in pts]
+            mc = [spread(r, "mc") for r in pts]
             # standard error of a std from n samples: std / sqrt(2 (n - 1))
             ax.errorbar(eff, mc, yerr=[m / math.sqrt(2 * (n - 1)) for m in mc], fmt="s", ms=3,
                         capsize=2, label=f"Monte Carlo ({n} samples, ±1 s.e.)")
         for r, e, v in zip(pts, eff, var):
             ax.annotate(f"{r['q_var']:.0e}", (e, v), fontsize=6, xytext=(3, 3), textcoords="offset points")
-        ax.set_xlabel("effort ∫ uᵀu dt (activation² s)")
-        ax.set_ylabel("end-point std |σ_xy| (mm)")
+        ax.set_xlabel("effort ∫ uᵀu dt (control² s)")
+        ax.set_ylabel(spread_label)
         ax.set_title("effort–variance trade-off over q_var")
         ax.legend(fontsize=7)
         fig.tight_layout()
         figs.append(out / "pareto_qvar.png")
         fig.savefig(figs[-1], dpi=120)
         plt.close(fig)
-    if "T" in sweep.axes and ok and "endpoint_std_pred_x_m" in ok[0]:
+    if "T" in sweep.axes and ok:
         fig, ax = plt.subplots(figsize=(5.5, 4.2))
         pts = sorted(ok, key=lambda r: r["T"])
-        ax.plot([r["T"] for r in pts], [math.hypot(r["endpoint_std_pred_x_m"], r["endpoint_std_pred_y_m"]) * 1e3
-                                         for r in pts], "o-", label="predicted")
-        if all(r.get("endpoint_std_mc_x_m") is not None for r in pts):
-            ax.plot([r["T"] for r in pts], [math.hypot(r["endpoint_std_mc_x_m"], r["endpoint_std_mc_y_m"]) * 1e3
-                                             for r in pts], "s", label="Monte Carlo")
+        ax.plot([r["T"] for r in pts], [spread(r, "pred") for r in pts], "o-", label="predicted")
+        if all(spread(r, "mc") is not None for r in pts):
+            ax.plot([r["T"] for r in pts], [spread(r, "mc") for r in pts], "s",
+                    label=f"Monte Carlo ({sweep.samples} samples)")
         ax.set_xlabel("movement time T (s)")
-        ax.set_ylabel("end-point std |σ_xy| (mm)")
+        ax.set_ylabel(spread_label)
         ax.set_title("precision against movement time")
         ax.legend(fontsize=7)
         fig.tight_layout()

@@ -11,6 +11,7 @@ from typing import Optional, Sequence
 import casadi as ca
 import numpy as np
 
+from .base import Model
 from .fields import from_mapping
 from ..core import Problem, StochasticSystem, TerminalConstraint
 
@@ -331,3 +332,21 @@ def reaching_problem(arm: Arm6, task: ReachingTask, propagation: str = "taylor1"
                    parameters={"target": np.asarray(task.target_hand, float),
                                "q_var": float(task.q_var), "q_var_diag": q_diag,
                                "alpha": float(task.alpha)})
+
+
+def _load(config: dict, folder, task: ReachingTask) -> Arm6:
+    from .tasks import load_arm
+
+    return load_arm(config.get("model_parameters", "arm6.yaml"), folder, task.sigma, task.noise_level)
+
+
+def _report(task: ReachingTask, plan, arm: Arm6) -> dict:
+    return {"endpoint_hand_m": arm.hand_np(plan.mean[-1, :2]).tolist(),
+            "endpoint_std_pred_m": endpoint_std_pred(arm, plan.mean[-1], plan.cov[-1]).tolist(),
+            "cocontraction_index": cocontraction_index(plan.u)}
+
+
+MODEL = Model(name="arm6", task=ReachingTask,
+              problems=lambda task, propagation, arm: {"reach": reaching_problem(arm, task, propagation or "taylor1")},
+              load=_load, report=_report, positions=(0, 1), velocities=(2, 3),
+              description="two-link arm, six muscles (Section 3.3)")

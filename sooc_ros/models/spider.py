@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from .base import Model
 from .fields import from_mapping
 from ..core import Problem, StochasticSystem
 
@@ -84,3 +85,10 @@ def problem(task: SpiderTask, side: str, propagation: str = "gaussian") -> Probl
                    P0=np.diag(np.asarray(task.P0, float)),
                    running_cost={"energy": lambda m, P, u, t: ca.sumsqr(u)},
                    terminal_mean=np.asarray(TARGETS[side]), propagation=propagation)
+
+
+MODEL = Model(name="spider", task=SpiderTask,
+              problems=lambda task, propagation, _: {side: problem(task, side, propagation or "gaussian")
+                                                     for side in TARGETS},
+              default_propagation="gaussian", positions=(0, 1),
+              description="drunken spider, two targets: the cheaper is chosen (Section 3.1)")

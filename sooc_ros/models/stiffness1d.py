@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from .base import Model
 from .fields import from_mapping
 from ..core import Problem, StochasticSystem
 
@@ -93,3 +94,8 @@ def problem(task: StiffnessTask, propagation: str = "taylor1") -> Problem:
                    # a stabilising guess: from u = 0 Ipopt's first steps reach gains where RK4 on
                    # dP/dt = 2uP + g^2 is unstable (|2 u h| > 2.78) and it never recovers
                    u_guess=-1.0)
+
+
+MODEL = Model(name="stiffness1d", task=StiffnessTask,
+              problems=lambda task, propagation, _: {task.cost: problem(task, propagation or "taylor1")},
+              positions=(0,), description="open-loop stiffness control (Section 3.2)")

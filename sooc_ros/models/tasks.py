@@ -8,9 +8,10 @@ from typing import Any, Optional
 import yaml
 
 from ..core import Problem
-from . import arm6, spider, stiffness1d
+from . import arm6
+from .base import BUILTIN, get_model
 
-MODELS = ("arm6", "stiffness1d", "spider")
+MODELS = tuple(BUILTIN)
 
 
 def config_dir() -> Path:
@@ -58,6 +59,13 @@ class TaskSpec:
     arm: Optional[arm6.Arm6] = None
     task: Any = None
     source: Optional[Path] = None
+    model_def: Any = None  # models.base.Model
+    context: Any = None  # what the model's load() returned (the arm: Arm6)
+
+    def report(self, plan) -> dict:
+        """The model's derived values of a plan (models.base.Model.report), {} if it has none."""
+        m = self.model_def
+        return dict(m.report(self.task, plan, self.context)) if m is not None and m.report else {}
 
     @property
     def problem(self) -> Problem:
@@ -71,27 +79,25 @@ def load_arm(model_parameters: str | Path = "arm6.yaml", relative_to: Optional[P
 
 
 def load_task(path: str | Path, overrides: Optional[dict] = None) -> TaskSpec:
-    """Read a task YAML (see config/arm_reaching.yaml) with optional task-field overrides."""
+    """Read a task YAML (see config/arm_reaching.yaml) with optional task-field overrides. The
+    file's ``model`` is a built-in name, an installed model's name or 'package.module:attribute'
+    (models.base.get_model)."""
     path = resolve_config(path)
     cfg = load_yaml(path)
-    model = cfg.get("model")
-    if model not in MODELS:
-        raise ValueError(f"{path}: model must be one of {MODELS}, got {model!r}")
+    try:
+        model = get_model(cfg.get("model"))
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
     task_cfg = dict(cfg.get("task", {}))
     task_cfg.update(overrides or {})
     propagation = cfg.get("propagation")
     solver = dict(cfg.get("solver", {}))
     mc = dict(cfg.get("montecarlo", {}))
-    if model == "arm6":
-        task = arm6.ReachingTask.from_dict(task_cfg)
-        arm = load_arm(cfg.get("model_parameters", "arm6.yaml"), path.parent, task.sigma,
-                       task.noise_level)
-        pb = arm6.reaching_problem(arm, task, propagation or "taylor1")
-        return TaskSpec(model, {"reach": pb}, solver, mc, arm=arm, task=task, source=path)
-    if model == "stiffness1d":
-        task = stiffness1d.StiffnessTask.from_dict(task_cfg)
-        pb = stiffness1d.problem(task, propagation or "taylor1")
-        return TaskSpec(model, {task.cost: pb}, solver, mc, task=task, source=path)
-    task = spider.SpiderTask.from_dict(task_cfg)
-    pbs = {side: spider.problem(task, side, propagation or "gaussian") for side in spider.TARGETS}
-    return TaskSpec(model, pbs, solver, mc, task=task, source=path)
+    task = model.make_task(task_cfg)
+    context = model.load(cfg, path.parent, task) if model.load else None
+    problems = model.problems(task, propagation, context)
+    if not isinstance(problems, dict) or not problems:
+        raise ValueError(f"{path}: model {model.name!r} returned no problems")
+    return TaskSpec(model.name, problems, solver, mc,
+                    arm=context if isinstance(context, arm6.Arm6) else None, task=task, source=path,
+                    model_def=model, context=context)

@@ -1,0 +1,98 @@
+"""The model interface: what `sooc plan`, `sooc sweep`, `sooc reproduce` and the services need to
+know of a plant, and where models come from (built-in, ``package.module:attribute``, or an
+installed package's entry point in the group ``sooc_ros.models``).
+
+A model is a :class:`Model`: a task dataclass (its fields are what a task file's ``task:`` may
+set, read by ``task.from_dict``), and a factory from a task to the problems to solve (one, or
+several alternatives such as the spider's two targets, of which the cheaper is chosen). Optional:
+``load`` reads model files named by the task file (the arm's ``model_parameters``), ``report``
+derives the numbers a report shows (the arm's hand position, end-point std, co-contraction),
+``positions`` / ``velocities`` say which state entries a ROS JointState's position and velocity
+fill. Everything the optimiser and the simulator need is in the problems' StochasticSystem.
+"""
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+from typing import Any, Callable, Optional
+
+ENTRY_POINT_GROUP = "sooc_ros.models"
+BUILTIN = {
+    "arm6": "sooc_ros.models.arm6:MODEL",
+    "spider": "sooc_ros.models.spider:MODEL",
+    "stiffness1d": "sooc_ros.models.stiffness1d:MODEL",
+}
+
+
+@dataclass(frozen=True)
+class Model:
+    """See the module docstring.
+
+    problems(task, propagation, context) -> {label: Problem}; propagation None: the model's
+    default. load(config, folder, task) -> context (default None): config is the task file's
+    mapping, folder the task file's folder. report(task, plan, context) -> dict of derived values.
+    """
+
+    name: str
+    task: type
+    problems: Callable[..., dict]
+    default_propagation: str = "taylor1"
+    load: Optional[Callable[..., Any]] = None
+    report: Optional[Callable[..., dict]] = None
+    positions: tuple = ()
+    velocities: tuple = ()
+    description: str = ""
+
+    def make_task(self, fields: dict):
+        """The task from a mapping of its fields (ValueError naming an unknown or bad field)."""
+        if hasattr(self.task, "from_dict"):
+            return self.task.from_dict(dict(fields))
+        from .fields import from_mapping
+
+        return from_mapping(self.task, dict(fields), f"{self.name} task")
+
+
+def installed_models() -> dict:
+    """{name: entry point} of the models installed packages register (group sooc_ros.models)."""
+    from importlib.metadata import entry_points
+
+    return {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)}
+
+
+def _import(ref: str, what: str):
+    module, _, attr = ref.partition(":")
+    if not module or not attr:
+        raise ValueError(f"{what}: expected 'package.module:attribute', got {ref!r}")
+    try:
+        obj = importlib.import_module(module)
+    except ImportError as exc:
+        raise ValueError(f"{what}: cannot import module {module!r} ({exc})") from None
+    for part in attr.split("."):
+        if not hasattr(obj, part):
+            raise ValueError(f"{what}: module {module!r} has no attribute {attr!r}")
+        obj = getattr(obj, part)
+    return obj
+
+
+def get_model(name: str) -> Model:
+    """A built-in model by name, an installed one by its entry-point name, or any model by a
+    ``package.module:attribute`` reference (ValueError naming what was looked for)."""
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"model must be a name or 'package.module:attribute', got {name!r}")
+    if name in BUILTIN:
+        model = _import(BUILTIN[name], f"model {name!r}")
+    elif ":" in name:
+        model = _import(name, f"model {name!r}")
+    else:
+        eps = installed_models()
+        if name not in eps:
+            raise ValueError(f"unknown model {name!r}: built-in {sorted(BUILTIN)}, installed "
+                             f"{sorted(eps)} (entry-point group {ENTRY_POINT_GROUP!r}), or "
+                             "'package.module:attribute'")
+        try:
+            model = eps[name].load()
+        except Exception as exc:  # noqa: BLE001 - a broken plug-in: say which
+            raise ValueError(f"model {name!r} ({eps[name].value}) failed to load: {exc}") from None
+    if not isinstance(model, Model):
+        raise ValueError(f"model {name!r} is a {type(model).__name__}, not a sooc_ros.models.base.Model")
+    return model
