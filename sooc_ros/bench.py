@@ -278,6 +278,8 @@ def section_node(args) -> dict:
 
     from .demo import _executable
     from .nodes import conversions as C
+    from . import contract as T
+    from .contract import parse_stamp
     from .nodes.qos import qos_latched, qos_reliable
 
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -313,16 +315,15 @@ def section_node(args) -> dict:
     def on_status(st):
         v = C.diagnostic_values(st)
         if st.level == DiagnosticStatus.OK:
-            sec, _, nsec = v["request_stamp"].partition(".")
-            solve_times[(int(sec), int(nsec))] = float(v["solve_time_s"])
+            solve_times[parse_stamp(v["request_stamp"])] = float(v["solve_time_s"])
 
-    topics = {"u": "muscle_commands", "m": "predicted_mean", "c": "predicted_covariance"}
+    topics = {"u": T.MUSCLE_COMMANDS, "m": T.PREDICTED_MEAN, "c": T.PREDICTED_COVARIANCE}
     for kind, topic in topics.items():
         client.create_subscription(types[kind], f"{ns}/{topic}",
                                    lambda data, k=kind: arrivals[k].append((time.perf_counter(), data)),
                                    qos_latched(1), raw=True)
-    client.create_subscription(DiagnosticStatus, f"{ns}/plan_status", on_status, qos_latched(10))
-    pub = client.create_publisher(JointState, f"{ns}/initial_state", qos_reliable(10))
+    client.create_subscription(DiagnosticStatus, f"{ns}/{T.PLAN_STATUS}", on_status, qos_latched(10))
+    pub = client.create_publisher(JointState, f"{ns}/{T.INITIAL_STATE}", qos_reliable(10))
     ex = SingleThreadedExecutor()
     ex.add_node(client)
     spin = threading.Thread(target=ex.spin, daemon=True)

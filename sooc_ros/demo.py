@@ -80,7 +80,8 @@ def run_demo(args: argparse.Namespace) -> int:
     from .analysis.report import analyze
     from .models.tasks import load_arm
     from .nodes import conversions as C
-    from .nodes.qos import qos_latched, qos_reliable
+    from . import contract as T
+    from .nodes.qos import qos_reliable, topic_qos
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -97,10 +98,10 @@ def run_demo(args: argparse.Namespace) -> int:
     rclpy.init()
     node = Node("sooc_demo")
     trials, statuses, summaries = [], [], []
-    node.create_subscription(JointTrajectory, "simulated/trial", trials.append, qos_reliable(1000))
-    node.create_subscription(DiagnosticStatus, "plan_status", statuses.append, qos_latched(10))
-    node.create_subscription(DiagnosticStatus, "simulated/summary", summaries.append, qos_latched(10))
-    pub = node.create_publisher(JointState, "initial_state", qos_reliable(10))
+    node.create_subscription(JointTrajectory, T.SIM_TRIAL, trials.append, topic_qos(T.SIM_TRIAL))
+    node.create_subscription(DiagnosticStatus, T.PLAN_STATUS, statuses.append, topic_qos(T.PLAN_STATUS))
+    node.create_subscription(DiagnosticStatus, T.SIM_SUMMARY, summaries.append, topic_qos(T.SIM_SUMMARY))
+    pub = node.create_publisher(JointState, T.INITIAL_STATE, qos_reliable(10))
     ex = SingleThreadedExecutor()
     ex.add_node(node)
     spin = threading.Thread(target=ex.spin, daemon=True)
@@ -110,8 +111,8 @@ def run_demo(args: argparse.Namespace) -> int:
         sim = _Proc("plant_simulator_node", params, out / "simulator.log")
         procs = [planner, sim]
         print("[demo] starting planner and simulator ...", flush=True)
-        _wait(lambda: pub.get_subscription_count() >= 1 and node.count_publishers("simulated/summary") >= 1
-              and node.count_publishers("simulated/trial") >= 1,  # trials are volatile: match first
+        _wait(lambda: pub.get_subscription_count() >= 1 and node.count_publishers(T.SIM_SUMMARY) >= 1
+              and node.count_publishers(T.SIM_TRIAL) >= 1,  # trials are volatile: match first
               60, "planner and simulator", procs)
         recorder = _Proc("recorder_node", params, out / "recorder.log")
         procs.append(recorder)

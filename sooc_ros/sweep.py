@@ -11,9 +11,11 @@ validation::
 
 Points are the grid's cartesian product in the file's field order, numbered from 0. Each worker
 process keeps the model's compiled kernels and Monte Carlo steppers for the whole sweep (one
-compile per model structure, none per point); every plan is a cold solve from the default guess
-and the Monte Carlo seed of point i is seed + i, so a point's numbers do not depend on which
-worker ran it or in which order. A point that fails is a row with its status, never a crashed
+compile per model structure, none per point). By default every plan is a cold solve from the
+default guess and the Monte Carlo seed of point i is seed + i, so a point's numbers do not depend
+on which worker ran it or in which order; ``warm_start: true`` starts each plan from the
+worker's previous plan on the same NLP (a neighbouring point: the same optimum to the solver's
+tolerance, not bit for bit, and the Monte Carlo follows that plan). A point that fails is a row with its status, never a crashed
 sweep. Rows are appended to ``results.csv`` as points finish (a stopped sweep resumes from it)
 and the whole table is written to ``results.parquet`` at the end.
 """
@@ -95,6 +97,7 @@ class Sweep:
     samples: int = 200
     seed: int = 0
     dt: Optional[float] = None
+    warm_start: bool = False
     source: Optional[Path] = None
 
     @classmethod
@@ -120,8 +123,11 @@ class Sweep:
             raise SweepError(f"montecarlo.samples must be an integer >= 0, got {samples!r}")
         if not isinstance(seed, int) or seed < 0:
             raise SweepError(f"montecarlo.seed must be an integer >= 0, got {seed!r}")
+        warm = cfg.get("warm_start", False)
+        if not isinstance(warm, bool):
+            raise SweepError(f"warm_start must be true or false, got {warm!r}")
         sweep = cls(task=task, axes=axes, samples=samples, seed=seed,
-                    dt=float(mc["dt"]) if "dt" in mc else None, source=path)
+                    dt=float(mc["dt"]) if "dt" in mc else None, warm_start=warm, source=path)
         load_task(task, sweep.point(0))  # the first point's fields must be valid task fields
         return sweep
 
@@ -141,7 +147,7 @@ class Sweep:
 
     def to_dict(self) -> dict:
         return {"task": str(self.task), "axes": self.axes, "samples": self.samples,
-                "seed": self.seed, "dt": self.dt}
+                "seed": self.seed, "dt": self.dt, "warm_start": self.warm_start}
 
 
 # ---------------------------------------------------------------- one point
@@ -153,6 +159,7 @@ class Worker:
     kernels: object = None
     steppers: dict = field(default_factory=dict)
     solvers: dict = field(default_factory=dict)  # NLPs by what a built one fixes (N, T, bounds)
+    last: dict = field(default_factory=dict)  # id(solver) -> its last good plan (warm_start)
 
     def solver(self, problem, options: dict):
         """A Solver whose NLP serves ``problem`` (built once per structure, N, T and bounds; the
@@ -167,7 +174,7 @@ class Worker:
                json.dumps(options, sort_keys=True, default=str))
         if key not in self.solvers:
             if len(self.solvers) > 64:  # a sweep over N or T: keep the memory bounded
-                self.solvers.pop(next(iter(self.solvers)))
+                self.last.pop(id(self.solvers.pop(next(iter(self.solvers)))), None)
             self.solvers[key] = self.kernels.solver(problem, **options)
         return self.solvers[key]
 
@@ -177,7 +184,6 @@ class Worker:
         self.kernels = self.kernels or KernelCache()
 
     def stepper(self, system):
-        from .core.kernels import fingerprint  # noqa: F401 (structure key below)
         from .core.montecarlo import EulerMaruyama
 
         key = (system.name, system.n, system.m, system.k, system.f_p.serialize(),
@@ -207,7 +213,11 @@ class Worker:
                 t0 = time.perf_counter()
                 solver = self.solver(problem, spec.solver)
                 row["build_s"] = time.perf_counter() - t0
-                plan = solver.solve(m0=problem.m0, P0=problem.P0, params=problem.all_parameters)
+                warm = self.last.get(id(solver)) if sweep_dict.get("warm_start") else None
+                plan = solver.solve(m0=problem.m0, P0=problem.P0, params=problem.all_parameters,
+                                    warm_start=warm)
+                if plan.success:
+                    self.last[id(solver)] = plan  # the next point on this NLP starts from it
                 row.update(status=plan.status, success=bool(plan.success),
                            method=plan.meta.get("method", ""), iterations=plan.iterations,
                            solve_time_s=plan.solve_time, cost=plan.cost,

@@ -129,3 +129,19 @@ def test_ray_backend_gives_the_local_table(tmp_path):
     skip = {"build_s", "solve_time_s", "finished_s"}
     strip = lambda rows: [{k: v for k, v in r.items() if k not in skip} for r in rows]  # noqa: E731
     assert strip(table(tmp_path / "ray")) == strip(table(tmp_path / "local"))
+
+
+def test_warm_started_sweep_reaches_the_same_optima(tmp_path):
+    """warm_start: true starts each point from the worker's previous plan on the same NLP: the
+    same costs as the cold sweep to the solver's tolerance."""
+    grid = "  N: [20]\n  q_var: [100.0, 200.0, 400.0, 800.0]\n"
+    cold = Sweep.load(_sweep_file(tmp_path, grid, 0))
+    f = tmp_path / "w.yaml"
+    f.write_text(_sweep_file(tmp_path, grid, 0).read_text() + "warm_start: true\n")
+    warm = Sweep.load(f)
+    run(cold, tmp_path / "c", workers=1, progress=False, figures=False)
+    run(warm, tmp_path / "w", workers=1, progress=False, figures=False)
+    rc, rw = table(tmp_path / "c"), table(tmp_path / "w")
+    assert [r["method"] for r in rw][1:] != ["riccati_ipm"] * 3  # warm points did not start cold
+    for a, b in zip(rc, rw):
+        assert b["success"] and abs(a["cost"] - b["cost"]) <= 1e-6 * abs(a["cost"])

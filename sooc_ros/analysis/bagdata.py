@@ -8,7 +8,8 @@ from typing import Optional
 
 import numpy as np
 
-STAMP_PREFIX = "stamp:"
+from .. import contract as T
+from ..contract import parse_stamp, parse_stamp_label
 
 
 def _stamp(h) -> tuple:
@@ -68,8 +69,7 @@ class RecordedPlan:
         return np.stack([self.trials[i] for i in sorted(self.trials)]) if self.trials else np.zeros((0,))
 
 
-PLAN_TOPICS = ("muscle_commands", "predicted_mean", "predicted_covariance", "plan_status",
-               "simulated/summary", "simulated/trial")
+PLAN_TOPICS = T.PLAN_TOPICS + (T.PLAN_STATUS, T.SIM_SUMMARY, T.SIM_TRIAL)
 
 
 def _split(topic: str):
@@ -81,8 +81,7 @@ def _split(topic: str):
 
 
 def _parse_stamp(text: str) -> tuple:
-    sec, _, ns = text.partition(".")
-    return int(sec), int(ns)
+    return parse_stamp(text)
 
 
 @dataclass
@@ -146,30 +145,29 @@ def read_bag_contents(path: str | Path) -> BagContents:
             ns, name = where
             try:
                 msg = decoders.decode(schema, channel, message)
-                if name == "muscle_commands":
+                if name == T.MUSCLE_COMMANDS:
                     commands[(ns, _stamp(msg.header))].append(msg)
-                elif name == "predicted_mean":
+                elif name == T.PREDICTED_MEAN:
                     means[(ns, _stamp(msg.header))].append(msg)
-                elif name == "predicted_covariance":
+                elif name == T.PREDICTED_COVARIANCE:
                     stamp = None
                     for d in msg.layout.dim:
-                        if d.label.startswith(STAMP_PREFIX):
-                            stamp = _parse_stamp(d.label[len(STAMP_PREFIX):])
+                        stamp = parse_stamp_label(d.label) or stamp
                     dims = {d.label: d.size for d in msg.layout.dim}
                     if stamp is None or not {"time", "rows", "cols"} <= set(dims):
                         raise ValueError("predicted_covariance without a stamp or time/rows/cols dims")
                     covs[(ns, stamp)].append(np.asarray(msg.data, float).reshape(
                         dims["time"], dims["rows"], dims["cols"]))
-                elif name == "plan_status":
+                elif name == T.PLAN_STATUS:
                     v = _values(msg)
                     if msg.level == 0 and "request_stamp" in v:
                         statuses[(ns, _parse_stamp(v["request_stamp"]))].append(v)
-                elif name == "simulated/summary":
+                elif name == T.SIM_SUMMARY:
                     v = _values(msg)
                     if "plan_stamp" in v and (msg.level == 0 or v.get("trials", "0") != "0"):
                         key = (ns, _parse_stamp(v["plan_stamp"]))
                         summaries[key].append(v)  # the next trials of this key are the next batch
-                elif name == "simulated/trial":
+                elif name == T.SIM_TRIAL:
                     fid = msg.header.frame_id
                     if not (fid.startswith("trial_") and fid[6:].isdigit()):
                         raise ValueError(f"trial frame_id {fid[:40]!r} is not trial_<i>")

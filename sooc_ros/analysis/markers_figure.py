@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import contract as T
 from . import figures as F
 
 LINE_STRIP, LINE_LIST, POINTS = 4, 5, 8  # visualization_msgs/Marker types drawn here
@@ -20,7 +21,7 @@ def last_marker_arrays(bag: str | Path) -> dict:
 
     summary = read_summary(bag)
     topics = [ch.topic for ch in summary.channels.values()
-              if ch.topic.endswith("plan_markers") or ch.topic.endswith("simulated/markers")]
+              if ch.topic.endswith(T.PLAN_MARKERS) or ch.topic.endswith(T.SIM_MARKERS)]
     last = {}
     with reading(bag, "reading markers"), open(bag, "rb") as f:
         reader = make_reader(f, validate_crcs=True)

@@ -10,16 +10,13 @@ from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-STAMP_LABEL_PREFIX = "stamp:"
+from ..contract import STAMP_LABEL_PREFIX, parse_stamp_label, stamp_label, stamp_str  # noqa: F401 (re-exported)
+
 LEVELS = {"OK": DiagnosticStatus.OK, "WARN": DiagnosticStatus.WARN, "ERROR": DiagnosticStatus.ERROR}
 
 
 def stamp_tuple(stamp: Time) -> tuple[int, int]:
     return int(stamp.sec), int(stamp.nanosec)
-
-
-def stamp_str(stamp: tuple[int, int]) -> str:
-    return f"{stamp[0]}.{stamp[1]:09d}"
 
 
 def to_time(stamp: tuple[int, int]) -> Time:
@@ -121,7 +118,7 @@ def covariance_series(cov: np.ndarray, stamp: tuple[int, int]) -> Float64MultiAr
         MultiArrayDimension(label="time", size=K, stride=K * n * n),
         MultiArrayDimension(label="rows", size=n, stride=n * n),
         MultiArrayDimension(label="cols", size=n, stride=n),
-        MultiArrayDimension(label=STAMP_LABEL_PREFIX + stamp_str(stamp), size=1, stride=1),
+        MultiArrayDimension(label=stamp_label(stamp), size=1, stride=1),
     ]
     msg.data = array("d", np.ascontiguousarray(cov, dtype=float).tobytes())
     return msg
@@ -137,12 +134,7 @@ def covariance_series_arrays(msg: Float64MultiArray) -> tuple[np.ndarray, tuple[
         raise ValueError(f"predicted_covariance has {data.size} values for dims {K}x{n}x{c}")
     stamp = None
     for d in msg.layout.dim:
-        if d.label.startswith(STAMP_LABEL_PREFIX):
-            sec, _, nsec = d.label[len(STAMP_LABEL_PREFIX):].partition(".")
-            try:
-                stamp = (int(sec), int(nsec))
-            except ValueError:
-                raise ValueError(f"predicted_covariance stamp label {d.label!r} is not stamp:<sec>.<nanosec>") from None
+        stamp = parse_stamp_label(d.label) or stamp
     return data.reshape(K, n, n), stamp
 
 

@@ -28,11 +28,13 @@ from . import conversions as C
 from . import markers as M
 from .common import LatestWins, declare_parameters, parse_cli, spin_node
 from .qos import qos_latched, qos_reliable  # noqa: F401 - part of this module's interface too
+from .qos import topic_qos
+from .. import contract as T
 from .common import check_parameter as check_table
 
 NODE_NAME = "sooc_planner"
 from ..planning import CORES  # noqa: E402 (re-exported)
-REQUEST_QUEUE = 1000  # initial_state reader depth (requests waiting for the executor)
+REQUEST_QUEUE = T.REQUEST_QUEUE  # initial_state reader depth (requests waiting for the executor)
 
 
 _T = ReachingTask()
@@ -94,20 +96,22 @@ class PlannerNode(Node):
         self._cov: Optional[np.ndarray] = None
         self._target: Optional[np.ndarray] = None
 
-        self.pub_u = self.create_publisher(JointTrajectory, "muscle_commands", qos_latched(1))
-        self.pub_mean = self.create_publisher(JointTrajectory, "predicted_mean", qos_latched(1))
-        self.pub_cov = self.create_publisher(Float64MultiArray, "predicted_covariance", qos_latched(1))
-        self.pub_markers = self.create_publisher(MarkerArray, "plan_markers", qos_latched(1))
-        self.pub_stiffness = self.create_publisher(Float64MultiArray, "predicted_stiffness", qos_latched(1))
-        self.pub_hand_stiffness = self.create_publisher(Float64MultiArray, "predicted_hand_stiffness",
-                                                        qos_latched(1))
-        self.pub_status = self.create_publisher(DiagnosticStatus, "plan_status", qos_latched(10))
-        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", qos_reliable(10))
+        self.pub_u = self.create_publisher(JointTrajectory, T.MUSCLE_COMMANDS, topic_qos(T.MUSCLE_COMMANDS))
+        self.pub_mean = self.create_publisher(JointTrajectory, T.PREDICTED_MEAN, topic_qos(T.PREDICTED_MEAN))
+        self.pub_cov = self.create_publisher(Float64MultiArray, T.PREDICTED_COVARIANCE, topic_qos(T.PREDICTED_COVARIANCE))
+        self.pub_markers = self.create_publisher(MarkerArray, T.PLAN_MARKERS, topic_qos(T.PLAN_MARKERS))
+        self.pub_stiffness = self.create_publisher(Float64MultiArray, T.PREDICTED_STIFFNESS,
+                                                   topic_qos(T.PREDICTED_STIFFNESS))
+        self.pub_hand_stiffness = self.create_publisher(Float64MultiArray, T.PREDICTED_HAND_STIFFNESS,
+                                                        topic_qos(T.PREDICTED_HAND_STIFFNESS))
+        self.pub_status = self.create_publisher(DiagnosticStatus, T.PLAN_STATUS, topic_qos(T.PLAN_STATUS))
+        self.pub_diag = self.create_publisher(DiagnosticArray, T.DIAGNOSTICS, topic_qos(T.DIAGNOSTICS))
         # a deep reader queue: a burst waits here for the executor instead of being overwritten
         # unseen (at 1 kHz a depth-10 reader lost about half the requests, with no status)
-        self.create_subscription(JointState, "initial_state", self._on_state, qos_reliable(REQUEST_QUEUE))
-        self.create_subscription(Float64MultiArray, "initial_covariance", self._on_cov, qos_latched(1))
-        self.create_subscription(PointStamped, "target", self._on_target, qos_latched(1))
+        self.create_subscription(JointState, T.INITIAL_STATE, self._on_state, topic_qos(T.INITIAL_STATE))
+        self.create_subscription(Float64MultiArray, T.INITIAL_COVARIANCE, self._on_cov,
+                                 topic_qos(T.INITIAL_COVARIANCE))
+        self.create_subscription(PointStamped, T.TARGET, self._on_target, topic_qos(T.TARGET))
         self._mean_msg, self._u_msg = C.TrajectoryBuilder(), C.TrajectoryBuilder()  # worker thread only
         self._jobs = LatestWins("sooc_planner_solver", self._solve, self._superseded, setup=self._build)
         self.get_logger().info("sooc_planner ready (latest-wins request policy)")

@@ -27,10 +27,11 @@ from ..simulation import PlanMessageSet, PlantSimulator, SimulatorConfig
 from . import conversions as C
 from . import markers as M
 from .common import LatestWins, check_parameter, declare_parameters, parse_cli, spin_node
-from .qos import qos_latched, qos_reliable
+from .qos import qos_latched, topic_qos
+from .. import contract as T
 
 NODE_NAME = "sooc_plant_simulator"
-PLAN_QUEUE = 100  # reader depth of the three plan topics
+PLAN_QUEUE = T.PLAN_QUEUE  # reader depth of the three plan topics
 PENDING_SETS = 16  # incomplete plan sets kept while their partner messages are awaited
 _D = SimulatorConfig()
 PARAMETERS = {
@@ -66,17 +67,17 @@ class PlantSimulatorNode(Node):
         self.add_on_set_parameters_callback(self._on_set)
         self._sets: dict[tuple, PlanMessageSet] = {}
         self._done: OrderedDict = OrderedDict()  # stamps already queued (bounded: a long run must not grow)
-        self.pub_js = self.create_publisher(JointState, "simulated/joint_states", qos_reliable(1000))
-        self.pub_hand = self.create_publisher(PointStamped, "simulated/hand", qos_reliable(1000))
-        self.pub_trial = self.create_publisher(JointTrajectory, "simulated/trial", qos_reliable(1000))
-        self.pub_summary = self.create_publisher(DiagnosticStatus, "simulated/summary", qos_latched(10))
-        self.pub_markers = self.create_publisher(MarkerArray, "simulated/markers", qos_latched(1))
+        self.pub_js = self.create_publisher(JointState, T.SIM_JOINT_STATES, topic_qos(T.SIM_JOINT_STATES))
+        self.pub_hand = self.create_publisher(PointStamped, T.SIM_HAND, topic_qos(T.SIM_HAND))
+        self.pub_trial = self.create_publisher(JointTrajectory, T.SIM_TRIAL, topic_qos(T.SIM_TRIAL))
+        self.pub_summary = self.create_publisher(DiagnosticStatus, T.SIM_SUMMARY, topic_qos(T.SIM_SUMMARY))
+        self.pub_markers = self.create_publisher(MarkerArray, T.SIM_MARKERS, topic_qos(T.SIM_MARKERS))
         # deeper reader queues than the planner's depth-1 writers: plans every few ms wait here
         # for the executor instead of overwriting each other unseen (3 of 250 plans at 20 ms got
         # no summary); a late joiner still gets only the latched last plan
-        self.create_subscription(JointTrajectory, "muscle_commands", self._on_commands, qos_latched(PLAN_QUEUE))
-        self.create_subscription(JointTrajectory, "predicted_mean", self._on_mean, qos_latched(PLAN_QUEUE))
-        self.create_subscription(Float64MultiArray, "predicted_covariance", self._on_cov, qos_latched(PLAN_QUEUE))
+        self.create_subscription(JointTrajectory, T.MUSCLE_COMMANDS, self._on_commands, qos_latched(PLAN_QUEUE))
+        self.create_subscription(JointTrajectory, T.PREDICTED_MEAN, self._on_mean, qos_latched(PLAN_QUEUE))
+        self.create_subscription(Float64MultiArray, T.PREDICTED_COVARIANCE, self._on_cov, qos_latched(PLAN_QUEUE))
         self._jobs = LatestWins("sooc_simulator", self._batch,
                                 lambda job: self._summary(job[0], "WARN", "superseded", {"category": "SUPERSEDED"}))
         self.get_logger().info("sooc_plant_simulator ready")
@@ -116,8 +117,8 @@ class PlantSimulatorNode(Node):
 
     def _incomplete(self, stamp: tuple, why: str) -> None:
         old = self._sets.pop(stamp)
-        missing = [n for n, v in (("muscle_commands", old.u), ("predicted_mean", old.q),
-                                  ("predicted_covariance", old.cov)) if v is None]
+        missing = [n for n, v in ((T.MUSCLE_COMMANDS, old.u), (T.PREDICTED_MEAN, old.q),
+                                  (T.PREDICTED_COVARIANCE, old.cov)) if v is None]
         self._summary(old.stamp, "WARN", f"incomplete plan: {', '.join(missing)} never came ({why})",
                       {"trials": 0, "category": "INCOMPLETE"})
 

@@ -1,8 +1,23 @@
-"""The QoS profiles of the topic contract (README, "Planner node"), in one place for every node and
-reader; importing this loads rclpy only, not the solver."""
+"""rclpy QoS profiles of the topic contract (sooc_ros/contract.py holds them as data); importing
+this loads rclpy only, not the solver."""
 from __future__ import annotations
 
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from .. import contract
+
+
+def profile(q: contract.QoS) -> QoSProfile:
+    """The rclpy profile of a contract QoS."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=q.depth,
+                      reliability=ReliabilityPolicy.RELIABLE if q.reliable else ReliabilityPolicy.BEST_EFFORT,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL if q.transient_local
+                      else DurabilityPolicy.VOLATILE)
+
+
+def topic_qos(name: str) -> QoSProfile:
+    """The profile a topic of the contract is published with."""
+    return profile(contract.TOPICS[name][1])
 
 
 def qos_latched(depth: int = 1) -> QoSProfile:

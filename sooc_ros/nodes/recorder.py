@@ -31,14 +31,10 @@ from ..bag.writer import BagWriter
 from . import conversions as C
 from .common import declare_parameters, parse_cli, spin_node
 from .qos import qos_latched
+from .. import contract as T
 
 NODE_NAME = "sooc_recorder"
-DEFAULT_TOPICS = [
-    "initial_state", "initial_covariance", "target", "muscle_commands", "predicted_mean",
-    "predicted_covariance", "plan_status", "/diagnostics", "simulated/joint_states",
-    "simulated/hand", "simulated/trial", "simulated/summary", "plan_markers", "simulated/markers",
-    "predicted_stiffness", "predicted_hand_stiffness",
-]
+DEFAULT_TOPICS = [t for t in T.TOPICS if t != T.RECORDER_STATUS]  # the whole contract
 PARAMETERS = {
     "output": ("out/run.mcap", PT.PARAMETER_STRING, "the .mcap to write (overwritten)", None, None),
     "topics": (DEFAULT_TOPICS, PT.PARAMETER_STRING_ARRAY, "topics to record (relative names resolve "
@@ -109,7 +105,7 @@ class RecorderNode(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
         declare_parameters(self, PARAMETERS, {"compression": ("zstd", "lz4", "none")})
-        self.pub_status = self.create_publisher(DiagnosticStatus, "recorder/status", qos_latched(10))
+        self.pub_status = self.create_publisher(DiagnosticStatus, T.RECORDER_STATUS, qos_latched(10))
         self.writer: Optional[BagWriter] = None
         self.failed: Optional[str] = None
         self._subs = {}

@@ -1,0 +1,109 @@
+"""The topic contract (README, "Planner node" and "Plant simulator node"), ROS-free: topic names,
+their message types and QoS as plain data, and the stamp format that pairs a plan's messages.
+
+Every node, the recorder, replay, the analysis, the demo and the bench take names and QoS from
+here; nodes/qos.py turns a :class:`QoS` into an rclpy profile. Importing this module imports
+nothing but the standard library.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+# ---- planner (relative names: a node's namespace applies)
+INITIAL_STATE = "initial_state"
+INITIAL_COVARIANCE = "initial_covariance"
+TARGET = "target"
+MUSCLE_COMMANDS = "muscle_commands"  # the control trajectory, whatever the model's controls are
+PREDICTED_MEAN = "predicted_mean"
+PREDICTED_COVARIANCE = "predicted_covariance"
+PREDICTED_STIFFNESS = "predicted_stiffness"
+PREDICTED_HAND_STIFFNESS = "predicted_hand_stiffness"
+PLAN_MARKERS = "plan_markers"
+PLAN_STATUS = "plan_status"
+DIAGNOSTICS = "/diagnostics"
+# ---- plant simulator
+SIM_JOINT_STATES = "simulated/joint_states"
+SIM_HAND = "simulated/hand"
+SIM_TRIAL = "simulated/trial"
+SIM_SUMMARY = "simulated/summary"
+SIM_MARKERS = "simulated/markers"
+# ---- recorder
+RECORDER_STATUS = "recorder/status"
+
+# the three messages of one plan, paired by their stamp
+PLAN_TOPICS = (MUSCLE_COMMANDS, PREDICTED_MEAN, PREDICTED_COVARIANCE)
+
+
+@dataclass(frozen=True)
+class QoS:
+    """A topic's QoS: reliable (else best effort), transient_local (latched: late joiners get the
+    last ``depth`` messages; else volatile), keep-last ``depth``."""
+
+    reliable: bool
+    transient_local: bool
+    depth: int
+
+
+def latched(depth: int = 1) -> QoS:
+    return QoS(True, True, depth)
+
+
+def stream(depth: int = 10) -> QoS:
+    return QoS(True, False, depth)
+
+
+REQUEST_QUEUE = 1000  # initial_state: requests kept while the planner is busy (latest wins)
+PLAN_QUEUE = 100  # plan messages a simulator keeps while it pairs them
+TRIAL_QUEUE = 1000  # simulated streams
+
+# name -> (message type, QoS) as published
+TOPICS = {
+    INITIAL_STATE: ("sensor_msgs/msg/JointState", stream(REQUEST_QUEUE)),
+    INITIAL_COVARIANCE: ("std_msgs/msg/Float64MultiArray", latched(1)),
+    TARGET: ("geometry_msgs/msg/PointStamped", latched(1)),
+    MUSCLE_COMMANDS: ("trajectory_msgs/msg/JointTrajectory", latched(1)),
+    PREDICTED_MEAN: ("trajectory_msgs/msg/JointTrajectory", latched(1)),
+    PREDICTED_COVARIANCE: ("std_msgs/msg/Float64MultiArray", latched(1)),
+    PREDICTED_STIFFNESS: ("std_msgs/msg/Float64MultiArray", latched(1)),
+    PREDICTED_HAND_STIFFNESS: ("std_msgs/msg/Float64MultiArray", latched(1)),
+    PLAN_MARKERS: ("visualization_msgs/msg/MarkerArray", latched(1)),
+    PLAN_STATUS: ("diagnostic_msgs/msg/DiagnosticStatus", latched(10)),
+    DIAGNOSTICS: ("diagnostic_msgs/msg/DiagnosticArray", stream(10)),
+    SIM_JOINT_STATES: ("sensor_msgs/msg/JointState", stream(TRIAL_QUEUE)),
+    SIM_HAND: ("geometry_msgs/msg/PointStamped", stream(TRIAL_QUEUE)),
+    SIM_TRIAL: ("trajectory_msgs/msg/JointTrajectory", stream(TRIAL_QUEUE)),
+    SIM_SUMMARY: ("diagnostic_msgs/msg/DiagnosticStatus", latched(10)),
+    SIM_MARKERS: ("visualization_msgs/msg/MarkerArray", latched(1)),
+    RECORDER_STATUS: ("diagnostic_msgs/msg/DiagnosticStatus", latched(10)),
+}
+
+# ---- stamps: a plan's three messages carry the request's stamp; predicted_covariance, which has
+# no header, carries it as a layout dimension labelled STAMP_LABEL_PREFIX + stamp_str(stamp)
+STAMP_LABEL_PREFIX = "stamp:"
+
+
+def stamp_str(stamp: tuple) -> str:
+    """'<sec>.<nanosec as 9 digits>', e.g. (12, 5) -> '12.000000005'."""
+    return f"{int(stamp[0])}.{int(stamp[1]):09d}"
+
+
+def parse_stamp(text: str, field: str = "stamp") -> tuple:
+    """(sec, nanosec) of stamp_str's format (ValueError naming the field otherwise)."""
+    sec, dot, nsec = str(text).partition(".")
+    if not (dot and sec.lstrip("-").isdigit() and nsec.isdigit() and len(nsec) == 9):
+        raise ValueError(f"{field} {text!r} is not <sec>.<nanosec, 9 digits>")
+    return int(sec), int(nsec)
+
+
+def stamp_label(stamp: tuple) -> str:
+    return STAMP_LABEL_PREFIX + stamp_str(stamp)
+
+
+def parse_stamp_label(label: str, field: str = "predicted_covariance stamp label"):
+    """The stamp of a layout label, None if the label is not a stamp label."""
+    if not label.startswith(STAMP_LABEL_PREFIX):
+        return None
+    try:
+        return parse_stamp(label[len(STAMP_LABEL_PREFIX):], field)
+    except ValueError:
+        raise ValueError(f"{field} {label!r} is not stamp:<sec>.<nanosec>") from None
