@@ -131,7 +131,8 @@ def register(sub) -> None:
     p.add_argument("--out", required=True)
     p.add_argument("--g", type=float, nargs="+", help="fig1 noise levels (default 0 0.25 0.5 0.75 1)")
     p.add_argument("--qvar", type=float, nargs="+", help="fig3 variance weights (default 0 1e4)")
-    p.add_argument("--samples", type=int, default=100, help="Monte Carlo size (default 100)")
+    p.add_argument("--samples", type=int, default=None,
+                   help="Monte Carlo size (default: the paper's, 1,000 spider and 2,000 arm trials)")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=_reproduce)
 

@@ -148,6 +148,14 @@ def test_reproduce_cli_small(tmp_path):
                 "endpoint_mean_error_m", "hit_rate", "samples"):
         assert key in run
     assert run["samples"] == 10
+    # accuracy figures: grid-error estimates, the spider's spread, E|v| at T, variance gaps
+    assert all(e >= 0 for e in s["fig1"]["grid_error_right"] + s["fig1"]["grid_error_left"])
+    spread = {(r["g"], r["target"]): r for r in s["fig1"]["final_spread"]}
+    assert set(spread) == {(0.0, "left"), (0.0, "right"), (1.0, "left"), (1.0, "right")}
+    assert all(len(r["mc_std_final_se"]) == 2 for r in spread.values())
+    for key in ("grid_error_cost_abs", "speed_T_pred", "speed_T_mc", "var_rel_error_max", "var_rel_error_se"):
+        assert run[key] >= 0, key
+    assert run["var_rel_error_se"] == pytest.approx((2 / 9) ** 0.5)
     for f in ("fig1.png", "fig2.png", "fig3.png"):
         assert (tmp_path / f).stat().st_size > 10_000
     assert "hit_rate" in s["definitions"] and "cocontraction_index" in s["definitions"]

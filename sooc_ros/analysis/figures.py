@@ -18,47 +18,76 @@ def pyplot():
     return plt
 
 
-def ellipse(ax, center, cov, color, nsig: float = 2.0, lw: float = 0.8) -> None:
+def ellipse(ax, center, cov, color, nsig: float = 2.0, lw: float = 0.8, label=None, ls="-") -> None:
     from ..scene import ellipse_points
 
     pts = ellipse_points(center, cov, nsig, 60)
-    ax.plot(pts[:, 0], pts[:, 1], color=color, lw=lw)
+    ax.plot(pts[:, 0], pts[:, 1], color=color, lw=lw, label=label, ls=ls)
+
+
+MAX_DRAWN = 100  # trials drawn as lines (statistics use all of them)
 
 
 def hand_paths(ax, arm: arm6.Arm6, mean: Optional[np.ndarray], cov: Optional[np.ndarray],
                paths: Optional[np.ndarray], target=None, radius: float = 0.01, title: str = "") -> None:
-    """Trials (grey), their mean (black), predicted mean (red) with 2-sigma ellipses, target (blue)."""
+    """Trials (grey, at most MAX_DRAWN), their mean (black) and the 2-sigma ellipse of their end
+    points (black, dashed), the predicted mean (red) with its 2-sigma ellipses, target (blue)."""
     if paths is not None and len(paths):
-        for x in paths:
+        for x in paths[:MAX_DRAWN]:
             h = arm.hand_np(x[:, :2])
             ax.plot(h[:, 0], h[:, 1], color="0.6", lw=0.4, alpha=0.5)
         hm = arm.hand_np(sample_statistics(paths)[0][:, :2])
-        ax.plot(hm[:, 0], hm[:, 1], "k", lw=2, label="Monte Carlo mean")
+        ax.plot(hm[:, 0], hm[:, 1], "k", lw=2, label=f"Monte Carlo mean ({len(paths)} trials)")
+        if len(paths) > 2:
+            ends = arm.hand_np(paths[:, -1, :2])
+            ellipse(ax, ends.mean(0), np.cov(ends.T), "k", lw=1.0, ls="--",
+                    label="Monte Carlo end points, 2σ")
     if mean is not None:
         hp = arm.hand_np(mean[:, :2])
         ax.plot(hp[:, 0], hp[:, 1], "r", lw=1.5, label="predicted mean")
         if cov is not None:
             K = len(mean)
-            for k in sorted(set(range(0, K, max(1, K // 10))) | {K - 1}):
-                ellipse(ax, hp[k], arm.hand_covariance(mean[k, :2], cov[k][:2, :2]), "r")
+            for i, k in enumerate(sorted(set(range(0, K, max(1, K // 10))) | {K - 1})):
+                ellipse(ax, hp[k], arm.hand_covariance(mean[k, :2], cov[k][:2, :2]), "r",
+                        label="predicted 2σ ellipses" if i == 0 else None)
     if target is not None:
         th = np.linspace(0, 2 * np.pi, 60)
         ax.plot(target[0] + radius * np.cos(th), target[1] + radius * np.sin(th), "b", lw=1.5,
                 label=f"target ({radius * 1e3:.0f} mm)")
-    ax.set(xlabel="x (m)", ylabel="y (m)", title=title or "hand paths (2-sigma ellipses)")
+    ax.set(xlabel="x (m)", ylabel="y (m)", title=title or "hand paths")
     ax.axis("equal")
     ax.legend(fontsize=7, loc="lower right")
 
 
+def predicted_speed(arm: arm6.Arm6, mean: np.ndarray, cov: np.ndarray, draws: int = 4000,
+                    seed: int = 0) -> np.ndarray:
+    """E|v| of the hand at each node under the predicted Gaussian N(m_k, P_k) (sampled)."""
+    rng = np.random.default_rng(seed)
+    out = np.empty(len(mean))
+    for k, (m, P) in enumerate(zip(mean, cov)):
+        w, V = np.linalg.eigh(0.5 * (P + P.T))
+        X = m + (rng.standard_normal((draws, len(m))) * np.sqrt(np.clip(w, 0, None))) @ V.T
+        out[k] = np.linalg.norm(arm.hand_velocity_np(X), axis=1).mean()
+    return out
+
+
 def speed_profiles(ax, arm: arm6.Arm6, t: np.ndarray, mean: Optional[np.ndarray],
-                   paths: Optional[np.ndarray]) -> None:
+                   paths: Optional[np.ndarray], cov: Optional[np.ndarray] = None) -> None:
+    """Hand speed: the Monte Carlo mean of |v| with its standard error against the predicted E|v|
+    under the Gaussian (with cov; comparable), and the speed of the predicted mean (dashed)."""
     if paths is not None and len(paths):
         speeds = np.array([np.linalg.norm(arm.hand_velocity_np(x), axis=1) for x in paths])
-        for s in speeds:
-            ax.plot(t, s, color="0.6", lw=0.4, alpha=0.5)
-        ax.plot(t, speeds.mean(0), "k", lw=2, label="Monte Carlo mean")
+        for sp in speeds[:MAX_DRAWN]:
+            ax.plot(t, sp, color="0.6", lw=0.4, alpha=0.5)
+        mu, se = speeds.mean(0), speeds.std(0, ddof=1) / np.sqrt(max(len(speeds), 2))
+        ax.plot(t, mu, "k", lw=1.5, label=f"Monte Carlo mean |v| ({len(speeds)} trials)")
+        ax.fill_between(t, mu - 2 * se, mu + 2 * se, color="k", alpha=0.25, lw=0,
+                        label="±2 standard errors")
     if mean is not None:
-        ax.plot(t, np.linalg.norm(arm.hand_velocity_np(mean), axis=1), "r", lw=1.5, label="predicted")
+        if cov is not None:
+            ax.plot(t, predicted_speed(arm, mean, cov), "r", lw=1.5, label="predicted E|v| (Gaussian)")
+        ax.plot(t, np.linalg.norm(arm.hand_velocity_np(mean), axis=1), "r--", lw=1.0,
+                label="speed of the predicted mean")
     ax.set(xlabel="t (s)", ylabel="hand speed (m/s)", title="speed profiles")
     ax.legend(fontsize=7)
 
@@ -71,13 +100,19 @@ def controls(ax, t: np.ndarray, u: np.ndarray, names) -> None:
 
 
 def variances(ax, t: np.ndarray, cov: Optional[np.ndarray], paths: Optional[np.ndarray]) -> None:
+    """Joint-angle variances over time: predicted against Monte Carlo with ±2 standard errors of a
+    sample variance (var sqrt(2 / (n - 1)))."""
     for i, name in enumerate(("shoulder", "elbow")):
         style = "-" if i == 0 else "--"
         if paths is not None and len(paths) > 1:
-            ax.plot(t, sample_statistics(paths)[1][:, i, i], "k" + style, label=f"MC var {name}")
+            v = sample_statistics(paths)[1][:, i, i]
+            se = v * np.sqrt(2.0 / (len(paths) - 1))
+            ax.plot(t, v, "k" + style, label=f"Monte Carlo var {name} ({len(paths)} trials)")
+            ax.fill_between(t, v - 2 * se, v + 2 * se, color="k", alpha=0.15, lw=0)
         if cov is not None:
             ax.plot(t, cov[:, i, i], "r" + style, label=f"predicted var {name}")
-    ax.set(xlabel="t (s)", ylabel="joint-angle variance (rad^2)", title="predicted vs Monte Carlo variance")
+    ax.set(xlabel="t (s)", ylabel="joint-angle variance (rad²)",
+           title="variance: predicted vs Monte Carlo (±2 s.e. bands)")
     ax.legend(fontsize=7)
 
 

@@ -45,7 +45,7 @@ def plan_figure(arm: arm6.Arm6, p: RecordedPlan, metrics: dict, path: Path) -> P
     fig, axes = plt.subplots(2, 3, figsize=(16, 8.5))
     paths = p.paths if p.trials else None
     F.hand_paths(axes[0, 0], arm, p.mean, p.cov, paths, metrics.get("target_m"), metrics["hit_radius_m"])
-    F.speed_profiles(axes[0, 1], arm, p.t, p.mean, paths)
+    F.speed_profiles(axes[0, 1], arm, p.t, p.mean, paths, p.cov)
     F.controls(axes[1, 0], p.t, p.u, p.muscle_names)
     F.variances(axes[1, 1], p.t, p.cov, paths)
     if p.mean is not None:

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Sequence
+from typing import Optional, Sequence
 
 import numpy as np
 from tqdm import tqdm
@@ -15,6 +15,7 @@ from ..models.tasks import load_task
 from . import figures as F
 
 FIG1_N = 100
+SPIDER_SAMPLES, ARM_SAMPLES = 1000, 2000  # the paper's Monte Carlo sizes
 FIG2_Q_SOOC = (10.0, 20.0, 40.0, 80.0)
 FIG2_Q_LQG = (1.0, 2.0, 4.0, 8.0)
 FIG2_G2 = (0.1, 0.2, 0.3, 0.4)
@@ -44,17 +45,21 @@ def fig1(out: Path, gs: Sequence[float], samples: int, seed: int, bar) -> dict:
     chosen = ["right" if r < l else "left" for r, l in zip(costs["right"], costs["left"])]
     plt = F.pyplot()
     shown = [gs[0], gs[-1]]
-    fig, axes = plt.subplots(2, 3, figsize=(14, 8))
+    colours = {"left": "tab:orange", "right": "tab:blue"}
+    fig, axes = plt.subplots(3, 5, figsize=(24, 13))
     for row, g in enumerate(shown):
+        mcs = {}
         for col, side in enumerate(("left", "right")):
             task, p = plans[(g, side)]
             ax = axes[row, col]
             X, Y = np.meshgrid(np.linspace(-2.3, 1.3, 300), np.linspace(-0.6, 0.6, 200))
             phi = np.where(X <= 0, task.c, np.exp(-Y ** 2 / (2 * task.sigma ** 2)) / (task.sigma * np.sqrt(2 * np.pi)))
-            ax.pcolormesh(X, Y, np.minimum(phi, 3 * task.c), cmap="Blues", shading="auto")
+            mesh = ax.pcolormesh(X, Y, np.minimum(phi, 3 * task.c), cmap="Blues", shading="auto")
+            fig.colorbar(mesh, ax=ax, label=f"speed factor φ(x, y) (clipped at {3 * task.c:g})")
             # the simulated SDE is the whole landscape of eq. 18 (phi switches at x = 0), as in the
             # paper; each plan's prediction uses its own side's Gaussian expectations
             mc = monte_carlo(spider.system(task, side), p, samples=samples, seed=seed)
+            mcs[side] = (p, mc)
             sd = mc.paths[:, -1].std(0, ddof=1)
             spread.append({"g": float(g), "target": side,
                            "pred_std_final": np.sqrt(np.clip(np.diag(p.cov[-1]), 0, None)).tolist(),
@@ -63,7 +68,7 @@ def fig1(out: Path, gs: Sequence[float], samples: int, seed: int, bar) -> dict:
                            "mc_mean_final": mc.paths[:, -1].mean(0).tolist()})
             for x in mc.paths[:3]:
                 ax.plot(x[:, 0], x[:, 1], color="0.4", lw=0.6)
-            ax.plot(mc.mean[:, 0], mc.mean[:, 1], "k", lw=1.2, ls="--", label="Monte Carlo mean")
+            ax.plot(mc.mean[:, 0], mc.mean[:, 1], "k", lw=1.2, ls="--", label=f"Monte Carlo mean ({samples})")
             ax.plot(p.mean[:, 0], p.mean[:, 1], "k", lw=2.2, label="predicted mean")
             tgt = spider.TARGETS[side]
             ax.plot(*tgt, "r*", ms=12)
@@ -72,26 +77,50 @@ def fig1(out: Path, gs: Sequence[float], samples: int, seed: int, bar) -> dict:
             err_s = f"± {err:.1g}" if err >= 1e-9 else "± <1e-9"
             ax.set_title(f"g = {g:g}, target {side} {tgt}{bold}\ncost {p.cost:.3f} {err_s} (grid: N vs 2N)",
                          fontsize=9)
-            ax.set(xlabel="x", ylabel="y",
-                   xlim=(-2.3, 1.3), ylim=(-0.6, 0.6))
+            ax.set(xlabel="x", ylabel="y", xlim=(-2.3, 1.3), ylim=(-0.6, 0.6))
             ax.legend(fontsize=7, loc="upper left")
             bar.update(1)
-    ax = axes[0, 2]
-    ax.plot(gs, costs["right"], "o-", label="right (close, over the bridge)")
-    ax.plot(gs, costs["left"], "s-", label="left (far, around)")
+        for col, (i, name) in zip((2, 3), enumerate(("x", "y"))):
+            ax = axes[row, col]
+            for side, (p, mc) in mcs.items():
+                c = colours[side]
+                sd_pred = np.sqrt(np.clip(p.cov[:, i, i], 0, None))
+                ax.plot(p.t, p.mean[:, i], color=c, lw=2, label=f"{side}: predicted mean ±1 std")
+                ax.fill_between(p.t, p.mean[:, i] - sd_pred, p.mean[:, i] + sd_pred, color=c, alpha=0.2, lw=0)
+                sd_mc = np.sqrt(np.clip(mc.cov[:, i, i], 0, None))
+                ax.plot(mc.t, mc.mean[:, i], color=c, ls="--", lw=1.2, label=f"{side}: Monte Carlo mean ±1 std")
+                ax.plot(mc.t, mc.mean[:, i] - sd_mc, color=c, ls=":", lw=0.8)
+                ax.plot(mc.t, mc.mean[:, i] + sd_mc, color=c, ls=":", lw=0.8)
+            ax.set(xlabel="t", ylabel=name, title=f"{name}(t), g = {g:g} (Monte Carlo std ± "
+                                                  f"{100 / np.sqrt(2 * (samples - 1)):.1f} % s.e.)")
+            ax.legend(fontsize=7)
+        ax = axes[row, 4]
+        for side, (p, _) in mcs.items():
+            c = colours[side]
+            ax.step(p.t, np.append(p.u[:, 0], p.u[-1, 0]), where="post", color=c, label=f"{side}: u (x speed)")
+            ax.step(p.t, np.append(p.u[:, 1], p.u[-1, 1]), where="post", color=c, ls="--", label=f"{side}: v (y speed)")
+        ax.set(xlabel="t", ylabel="control", title=f"controls, g = {g:g}")
+        ax.legend(fontsize=7)
+    ax = axes[2, 0]
+    ax.plot(gs, costs["right"], "o-", color=colours["right"], label="right (close, over the bridge)")
+    ax.plot(gs, costs["left"], "s-", color=colours["left"], label="left (far, around)")
     ax.set(xlabel="noise g", ylabel="optimal cost", title="cost per target", yscale="log")
     ax.legend(fontsize=8)
-    ax = axes[1, 2]
-    side = chosen[-1]
-    _, p = plans[(gs[-1], side)]
-    ax.step(p.t[:-1], p.u[:, 0], where="post", color="k", label="u")
-    ax.step(p.t[:-1], p.u[:, 1], where="post", color="0.6", label="v")
-    ax.set(xlabel="t", ylabel="control", title=f"controls, g = {gs[-1]:g} ({side})")
-    ax.legend(fontsize=8)
+    ax = axes[2, 1]
+    for side in ("left", "right"):
+        rows = [r for r in spread if r["target"] == side]
+        gg = [r["g"] for r in rows]
+        ax.plot(gg, [r["pred_std_final"][0] for r in rows], "o-", color=colours[side], label=f"{side}: predicted")
+        ax.errorbar(gg, [r["mc_std_final"][0] for r in rows], yerr=[2 * r["mc_std_final_se"][0] for r in rows],
+                    fmt="s--", color=colours[side], capsize=3, label=f"{side}: Monte Carlo ±2 s.e.")
+    ax.set(xlabel="noise g", ylabel="std of x(T)", title="final spread of x: where the linearisation misses")
+    ax.legend(fontsize=7)
+    for ax in axes[2, 2:]:
+        ax.axis("off")
     fig.suptitle(f"Fig. 1: drunken spider (c = 4, sigma = 0.01, T = 1, N = {FIG1_N}); Monte Carlo "
                  f"({samples} samples) simulates the whole landscape, phi switching at x = 0")
     fig.tight_layout()
-    fig.savefig(out / "fig1.png", dpi=100)
+    fig.savefig(out / "fig1.png", dpi=90)
     plt.close(fig)
     return {"g": [float(g) for g in gs], "cost_right": costs["right"], "cost_left": costs["left"],
             "grid_error_right": grid["right"], "grid_error_left": grid["left"],
@@ -187,19 +216,21 @@ def fig3(out: Path, qvars: Sequence[float], samples: int, seed: int, bar) -> dic
         })
         cols.append((spec, plan, mc, target, radius))
     plt = F.pyplot()
-    fig, axes = plt.subplots(4, len(cols), figsize=(6 * len(cols), 17), squeeze=False)
+    fig, axes = plt.subplots(5, len(cols), figsize=(6 * len(cols), 21), squeeze=False)
     for j, (spec, plan, mc, target, radius) in enumerate(cols):
         r = runs[j]
         F.hand_paths(axes[0, j], spec.arm, plan.mean, plan.cov, mc.paths, target, radius,
-                     title=f"q_var = {r['q_var']:g}: hit rate {r['hit_rate']:.2f}")
-        F.speed_profiles(axes[1, j], spec.arm, plan.t, plan.mean, mc.paths)
-        F.controls(axes[2, j], plan.t, plan.u, spec.problem.system.control_names)
-        axes[2, j].set_title(f"controls: effort {r['effort']:.2f}, co-contraction {r['cocontraction_index']:.2f}")
-        F.stiffness_ellipses(axes[3, j], spec.arm, plan.mean, plan.u)
+                     title=f"q_var = {r['q_var']:g}: hit rate {r['hit_rate']:.2f} "
+                           f"(±{np.sqrt(r['hit_rate'] * (1 - r['hit_rate']) / samples):.2f} s.e.)")
+        F.speed_profiles(axes[1, j], spec.arm, plan.t, plan.mean, mc.paths, plan.cov)
+        F.variances(axes[2, j], plan.t, plan.cov, mc.paths)
+        F.controls(axes[3, j], plan.t, plan.u, spec.problem.system.control_names)
+        axes[3, j].set_title(f"controls: effort {r['effort']:.2f}, co-contraction {r['cocontraction_index']:.2f}")
+        F.stiffness_ellipses(axes[4, j], spec.arm, plan.mean, plan.u)
         k_lo, k_hi = r["hand_stiffness_mean_N_per_m"]
-        axes[3, j].set_title(f"hand stiffness (mean eigenvalues {k_lo:.0f} / {k_hi:.0f} N/m)")
+        axes[4, j].set_title(f"hand stiffness (mean eigenvalues {k_lo:.0f} / {k_hi:.0f} N/m)")
     fig.suptitle(f"Fig. 3: arm reaching, {samples} open-loop Monte Carlo trials per plan")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 0.985))
     fig.savefig(out / "fig3.png", dpi=90)
     plt.close(fig)
     return {"runs": runs, "figure": str(out / "fig3.png")}
@@ -228,10 +259,11 @@ def _speed_and_variance(arm, plan, mc, seed: int) -> dict:
 
 
 def reproduce(which: str, out: str | Path, gs=(0.0, 0.25, 0.5, 0.75, 1.0), qvars=(0.0, 1e4),
-              samples: int = 100, seed: int = 0) -> dict:
+              samples: Optional[int] = None, seed: int = 0) -> dict:
+    """samples: Monte Carlo size; None: the paper's, 1,000 for the spider and 2,000 for the arm."""
     if which not in ("fig1", "fig2", "fig3", "all"):
         raise ValueError(f"figure must be fig1, fig2, fig3 or all, got {which!r}")
-    if samples < 2:
+    if samples is not None and samples < 2:
         raise ValueError(f"--samples must be >= 2, got {samples}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -244,10 +276,10 @@ def reproduce(which: str, out: str | Path, gs=(0.0, 0.25, 0.5, 0.75, 1.0), qvars
         for f in todo:
             bar.set_postfix_str(f)
             if f == "fig1":
-                summary["fig1"] = fig1(out, list(gs), samples, seed, bar)
+                summary["fig1"] = fig1(out, list(gs), samples or SPIDER_SAMPLES, seed, bar)
             elif f == "fig2":
                 summary["fig2"] = fig2(out, bar)
             else:
-                summary["fig3"] = fig3(out, list(qvars), samples, seed, bar)
+                summary["fig3"] = fig3(out, list(qvars), samples or ARM_SAMPLES, seed, bar)
     path.write_text(json.dumps(summary, indent=2))
     return summary
