@@ -137,7 +137,18 @@ def _stiff(cost, q, g2, N=200, T=20.0):
     return p
 
 
-def fig2(out: Path, bar) -> dict:
+def _lqg_monte_carlo(t: np.ndarray, k: np.ndarray, g: float, samples: int, seed: int) -> np.ndarray:
+    """Paths (samples, len(t)) of the LQG closed loop dx = k(t) x dt + g dW from x(0) = 0
+    (Euler-Maruyama on the grid t, k held on each step)."""
+    rng = np.random.default_rng(seed)
+    x = np.zeros((samples, len(t)))
+    for i in range(len(t) - 1):
+        d = t[i + 1] - t[i]
+        x[:, i + 1] = x[:, i] + k[i] * x[:, i] * d + g * np.sqrt(d) * rng.standard_normal(samples)
+    return x
+
+
+def fig2(out: Path, bar, samples: int = 1000, seed: int = 0) -> dict:
     """Open-loop stiffness (cost 27) against the LQG gain, for the q = q_f and g^2 sweeps."""
     # cost (24) check against eq. (22)
     t24 = stiffness1d.StiffnessTask()
@@ -158,24 +169,42 @@ def fig2(out: Path, bar) -> dict:
             runs.append({"q": q, "q_f": q, "g2": g2, "u_mean_abs": float(np.mean(np.abs(p.u))),
                          "cost": p.cost, "sweep": label})
             sd = np.sqrt(np.clip(p.cov[:, 0, 0], 0, None))
+            mc = monte_carlo(stiffness1d.system(float(np.sqrt(g2))), p, samples=samples, dt=0.01, seed=seed)
+            sd_mc = np.sqrt(np.clip(mc.cov[:, 0, 0], 0, None))
+            se = sd_mc / np.sqrt(2 * (samples - 1))  # standard error of a std
+            runs[-1].update(std_T_pred=float(sd[-1]), std_T_mc=float(sd_mc[-1]), std_T_mc_se=float(se[-1]))
             ax_u.step(p.t[:-1], p.u[:, 0], where="post", color=c, label=f"q=q_f={q:g}, g²={g2:g}")
             ax_x.plot(p.t, p.mean[:, 0], color=c)
-            ax_x.fill_between(p.t, p.mean[:, 0] - sd, p.mean[:, 0] + sd, color=c, alpha=0.15)
+            ax_x.fill_between(p.t, p.mean[:, 0] - sd, p.mean[:, 0] + sd, color=c, alpha=0.15,
+                              label="predicted ±1 std" if c == colors[0] else None)
+            ax_x.plot(mc.t, mc.mean[:, 0] + sd_mc, color=c, ls="--", lw=0.8,
+                      label=f"Monte Carlo ±1 std ({samples}; ±{100 / np.sqrt(2 * (samples - 1)):.1f} % s.e.)"
+                      if c == colors[0] else None)
+            ax_x.plot(mc.t, mc.mean[:, 0] - sd_mc, color=c, ls="--", lw=0.8)
             bar.update(1)
         for c, (q, g2) in zip(colors, lqg_cases):
             t = np.linspace(0, 20.0, 401)
             k = stiffness1d.lqg_gain(t, q, q, 20.0)
             sd = np.sqrt(stiffness1d.closed_loop_variance(t, k, np.sqrt(g2)))
+            xs = _lqg_monte_carlo(t, k, float(np.sqrt(g2)), samples, seed)
+            sd_mc = xs.std(0, ddof=1)
             ax_k.plot(t, k, color=c, label=f"q=q_f={q:g}, g²={g2:g}")
             ax_lx.plot(t, 0 * t, color=c)
-            ax_lx.fill_between(t, -sd, sd, color=c, alpha=0.15)
-        ax_u.set(title=f"SOOC open-loop u ({label} sweep)", xlabel="t (s)", ylabel="u")
-        ax_k.set(title=f"LQG gain k ({label} sweep)", xlabel="t (s)", ylabel="k")
-        ax_x.set(title="SOOC displacement ± std", xlabel="t (s)", ylabel="x")
-        ax_lx.set(title="LQG displacement ± std", xlabel="t (s)", ylabel="x")
+            ax_lx.fill_between(t, -sd, sd, color=c, alpha=0.15,
+                               label="predicted ±1 std (eq. 22)" if c == colors[0] else None)
+            ax_lx.plot(t, sd_mc, color=c, ls="--", lw=0.8,
+                       label=f"Monte Carlo ±1 std ({samples})" if c == colors[0] else None)
+            ax_lx.plot(t, -sd_mc, color=c, ls="--", lw=0.8)
+        ax_u.set(title=f"SOOC open-loop u ({label} sweep)", xlabel="t (s)", ylabel="u (1/s)")
+        ax_k.set(title=f"LQG gain k ({label} sweep)", xlabel="t (s)", ylabel="k (1/s)")
+        ax_x.set(title="SOOC displacement ± std", xlabel="t (s)", ylabel="x (m)")
+        ax_lx.set(title="LQG displacement ± std", xlabel="t (s)", ylabel="x (m)")
         ax_u.legend(fontsize=7)
         ax_k.legend(fontsize=7)
-    fig.suptitle("Fig. 2: SOOC (cost 27) vs LQG, P(0) = 0, m(0) = 0, T = 20 s")
+        ax_x.legend(fontsize=7)
+        ax_lx.legend(fontsize=7)
+    fig.suptitle("Fig. 2: SOOC (cost 27) vs LQG, P(0) = 0, m(0) = 0, T = 20 s; dx = u x dt + g dW "
+                 "(x in m, u and k in 1/s, g in m/√s)")
     fig.tight_layout()
     fig.savefig(out / "fig2.png", dpi=100)
     plt.close(fig)
@@ -278,7 +307,7 @@ def reproduce(which: str, out: str | Path, gs=(0.0, 0.25, 0.5, 0.75, 1.0), qvars
             if f == "fig1":
                 summary["fig1"] = fig1(out, list(gs), samples or SPIDER_SAMPLES, seed, bar)
             elif f == "fig2":
-                summary["fig2"] = fig2(out, bar)
+                summary["fig2"] = fig2(out, bar, samples or SPIDER_SAMPLES, seed)
             else:
                 summary["fig3"] = fig3(out, list(qvars), samples or ARM_SAMPLES, seed, bar)
     path.write_text(json.dumps(summary, indent=2))
