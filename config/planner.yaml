@@ -29,3 +29,4 @@
       barrier_tol_factor: 100.0      # Ipopt's (default 10): 25 instead of 28 cold iterations on the arm
     max_solve_time: 10.0             # s; a longer solve ends with a TIMEOUT status
     warm_start: true
+    grid_error: false                # true: also solve on 2N intervals, grid_error_cost_abs in plan_status

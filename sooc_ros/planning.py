@@ -49,6 +49,7 @@ class PlannerConfig:
     tol: float = 1e-8
     max_solve_time: float = 10.0
     warm_start: bool = True
+    grid_error: bool = False  # also solve on 2N intervals: the cost's grid error in plan_status
     codegen: bool = True
     threads: int = 0  # 0: the fastest of 1..min(2, cores), measured at each build
     nlp_scaling: str = "none"
@@ -265,6 +266,10 @@ class ArmPlanningService:
             retried = True
         category = classify_status(plan.status)
         values = {**self.report(plan, target), "warm_started": warm is not None and not retried}
+        if self.config.grid_error and plan.success:
+            est = solver.grid_error(plan)  # a cold solve on 2N intervals around the same kernels
+            values.update(grid_error_cost_abs=est["cost_abs"], grid_error_cost_2N=est.get("cost_2N"),
+                          grid_error_final_cov_rel=est.get("final_cov_rel_2N"))
         if category != "OK" or not plan.success:
             category = "SOLVER_FAILURE" if category == "OK" else category
             return PlanOutcome(req, None, "ERROR", category,

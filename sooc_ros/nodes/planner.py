@@ -72,6 +72,9 @@ PARAMETERS = {
                                   "sub-problem is solved at this times mu; Ipopt's default 10)", 1.0, 1e6),
     "max_solve_time": (10.0, PT.PARAMETER_DOUBLE, "wall-time limit of one solve (s)", 0.001, 3600.0),
     "warm_start": (True, PT.PARAMETER_BOOL, "warm-start each plan from the previous one", None, None),
+    "grid_error": (False, PT.PARAMETER_BOOL, "also solve each request on 2N intervals and report the "
+                   "cost's grid error in plan_status (grid_error_cost_abs; about doubles the solve time)",
+                   None, None),
 }
 CHOICES = {"model": ("arm6",), "task.noise_level": NOISE_LEVELS,
            "propagation": ("linear", "taylor1", "taylor2"), "solver.transcription": TRANSCRIPTIONS,
@@ -132,6 +135,7 @@ class PlannerNode(Node):
                              propagation=v["propagation"], transcription=v["solver.transcription"],
                              max_iter=int(v["solver.max_iter"]), tol=float(v["solver.tol"]),
                              max_solve_time=float(v["max_solve_time"]), warm_start=bool(v["warm_start"]),
+                             grid_error=bool(v["grid_error"]),
                              codegen=bool(v["solver.codegen"]), threads=int(v["solver.threads"]),
                              nlp_scaling=str(v["solver.nlp_scaling"]),
                              barrier_tol_factor=float(v["solver.barrier_tol_factor"]),
