@@ -153,6 +153,8 @@ def test_reproduce_cli_small(tmp_path):
     spread = {(r["g"], r["target"]): r for r in s["fig1"]["final_spread"]}
     assert set(spread) == {(0.0, "left"), (0.0, "right"), (1.0, "left"), (1.0, "right")}
     assert all(len(r["mc_std_final_se"]) == 2 for r in spread.values())
+    assert set(s["fig1"]["mc_std_final"]) == {"left g=0", "right g=0", "left g=1", "right g=1"}
+    assert all(r["std_T_mc"] > 0 and r["std_T_mc_se"] > 0 for r in s["fig2"]["cost27"])
     for key in ("grid_error_cost_abs", "speed_T_pred", "speed_T_mc", "var_rel_error_max", "var_rel_error_se"):
         assert run[key] >= 0, key
     assert run["var_rel_error_se"] == pytest.approx((2 / 9) ** 0.5)

@@ -125,6 +125,10 @@ def fig1(out: Path, gs: Sequence[float], samples: int, seed: int, bar) -> dict:
     return {"g": [float(g) for g in gs], "cost_right": costs["right"], "cost_left": costs["left"],
             "grid_error_right": grid["right"], "grid_error_left": grid["left"],
             "chosen": chosen, "final_spread": spread,
+            # the same, keyed "<target> g=<g>": final (x, y) std predicted / Monte Carlo (+ s.e.)
+            "pred_std_final": {f"{r['target']} g={r['g']:g}": r["pred_std_final"] for r in spread},
+            "mc_std_final": {f"{r['target']} g={r['g']:g}": r["mc_std_final"] for r in spread},
+            "mc_std_final_se": {f"{r['target']} g={r['g']:g}": r["mc_std_final_se"] for r in spread},
             "simulated": "the whole landscape of eq. 18 (phi switches at x = 0)",
             "figure": str(out / "fig1.png")}
 
