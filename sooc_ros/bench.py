@@ -452,6 +452,28 @@ def section_analysis(args) -> dict:
     return {"trials": 100, "seconds": stat(times), "bag_bytes": bag.stat().st_size, "peak_mb": peak_mb()}
 
 
+def section_replan(args) -> dict:
+    """Re-planning at 50 Hz over the 0.6 s reach (every 2 intervals of 10 ms), q_var = 1e4, from
+    the true state of Monte Carlo trials (ROS-free, sooc_ros/replanning.py): re-plan wall times,
+    deadline misses against the 20 ms period, and the end-point std of both loops."""
+    from .models.tasks import load_task
+    from .replanning import ShrinkingHorizon, closed_loop, compare
+
+    spec = load_task("arm_reaching.yaml", {"q_var": 1e4})
+    ctrl = ShrinkingHorizon(spec.arm, spec.task, spec.problem.propagation)
+    plan = ctrl.plan(spec.problem.m0)
+    out = {"prebuild_s": ctrl.prebuild(2), "period_s": 2 * ctrl.h}
+    trials = 3 if args.tiny else 10
+    res = closed_loop(ctrl, plan, trials, every=2, seed=0, period=2 * ctrl.h)
+    cmp = compare(ctrl, plan, res)
+    out.update(replan_s=stat(res.replan_s), replans=int(res.replan_s.size),
+               deadline_misses=res.deadline_misses, methods=res.methods, trials=trials,
+               endpoint_std_open_m=cmp["open_loop"]["endpoint_std_mc_m"],
+               endpoint_std_replanned_m=cmp["replanned"]["endpoint_std_mc_m"])
+    out["peak_mb"] = peak_mb()
+    return out
+
+
 def section_sweep(args) -> dict:
     """Sweep throughput: the arm at N = 60 with 200 Monte Carlo samples per point over a q_var grid,
     after the workers started (the first 2 points per worker are excluded as start-up: process
@@ -499,7 +521,8 @@ def section_sweep(args) -> dict:
 
 
 SECTIONS = {"arm_plan": section_plan, "arm_plan_scaling": section_scaling, "montecarlo": section_montecarlo, "node": section_node,
-            "recorder": section_recorder, "analysis": section_analysis, "sweep": section_sweep}
+            "recorder": section_recorder, "analysis": section_analysis, "sweep": section_sweep,
+            "replan": section_replan}
 
 
 def machine() -> dict:

@@ -109,7 +109,25 @@ def _sweep(args: argparse.Namespace) -> int:
     return 0 if summary["failed"] == 0 else 1
 
 
+def _replan(args: argparse.Namespace) -> int:
+    from .replanning import run_comparison
+
+    if args.trials < 2 or args.every < 1 or args.measurement_std < 0:
+        raise ValueError("--trials must be >= 2, --every >= 1 and --measurement-std >= 0")
+    rep = run_comparison(args.out, args.qvar, args.trials, args.every, args.seed, args.measurement_std)
+    print(f"report: {args.out}/report.json, figure: {rep['figure']}")
+    return 0
+
+
 def register(sub) -> None:
+    p = sub.add_parser("replan", help="open-loop plans against re-planning from measured states (ROS-free)")
+    p.add_argument("--out", default="out/replan")
+    p.add_argument("--qvar", type=float, nargs="+", default=[0.0, 1e4])
+    p.add_argument("--trials", type=int, default=30)
+    p.add_argument("--every", type=int, default=2, help="re-plan every this many intervals (2: 20 ms, 50 Hz)")
+    p.add_argument("--measurement-std", type=float, default=0.0, help="std of the measured state's noise")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=_replan)
     p = sub.add_parser("sweep", help="plan + Monte Carlo over a grid of task settings (local pool or Ray)")
     p.add_argument("sweep", help="sweep YAML (a path, or a name in config/, e.g. sweeps/qvar.yaml)")
     p.add_argument("--out", required=True, help="output folder (results.csv, results.parquet, figures)")

@@ -31,4 +31,6 @@ def test_bench_tiny_writes_the_documented_keys(tmp_path):
     assert res["arm_plan"]["runtime_change_new_cache_files"] == 0  # N, T, weights: no compile
     assert res["arm_plan"]["threads_chosen"] in (1, 2) and res["arm_plan_scaling"]["t240_over_t60"] > 0
     assert res["sweep"]["local_points_per_s"] > 0 and res["sweep"]["local_1worker_points_per_s"] > 0
+    assert res["replan"]["replans"] > 0 and res["replan"]["deadline_misses"] >= 0
+    assert 0 < res["replan"]["replan_s"]["min"] <= res["replan"]["replan_s"]["median"]
     assert "arm_plan:" in r.stdout and "written:" in r.stdout  # the table

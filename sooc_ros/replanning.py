@@ -1,0 +1,266 @@
+"""Closed-loop re-planning from measured states (ROS-free): a stochastic receding-horizon
+controller built from the open-loop planner, and the Monte Carlo comparison against the open-loop
+plan (issue 16).
+
+:class:`ShrinkingHorizon` re-plans the arm reach at grid node k from a measured state: the remaining
+horizon [t_k, T] with the same interval length (N - k intervals, same target, zero final velocity),
+P0 = the measurement covariance, warm-started from the previous plan shifted by the elapsed
+intervals (its primal values and multipliers: the multiplier of the continuity row that defined
+z_k becomes the new initial-condition multiplier), so Newton re-planning takes it in a few steps.
+The NLPs of the remaining horizons are assembled around the compiled kernels (no compile) and kept,
+so a 50 Hz loop does not rebuild one per re-plan (:meth:`prebuild` makes them ahead of time).
+
+:func:`closed_loop` runs trials of the SDE in which every ``every`` intervals the controller
+measures the true state (plus optional measurement noise), re-plans, and applies the new controls
+from then on. The re-plan's wall time is recorded; with ``period`` (s) a re-plan slower than it
+is a deadline miss (counted; the controls still apply when ready: ``real_time_factor`` 0 of the
+simulator node).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Optional
+
+import numpy as np
+
+from .core import Plan, Solver
+from .core.kernels import KernelCache
+from .core.montecarlo import EulerMaruyama, draw_initial_states, steps_per_interval
+from .models import arm6
+
+DEFAULT_OPTIONS = {"ipopt": {"nlp_scaling_method": "none", "barrier_tol_factor": 100.0}}
+
+
+def shift_plan(plan: Plan, s: int, nz: int, nT: int) -> Plan:
+    """The plan's NLP values for the horizon that starts s intervals later (a warm start)."""
+    N = plan.N
+    n, m = plan.mean.shape[1], plan.u.shape[1]
+    nZ = nz * (N + 1)
+    Z = plan.w[:nZ].reshape(N + 1, nz)
+    U = plan.w[nZ:nZ + m * N].reshape(N, m)
+    lam_cont = plan.lam_g[nz:nz + nz * N].reshape(N, nz)
+    lam_T = plan.lam_g[nz + nz * N:nz + nz * N + nT]
+    lam_U = plan.lam_x[nZ:nZ + m * N].reshape(N, m)
+    Nn = N - s
+    w = np.concatenate([Z[s:].reshape(-1), U[s:].reshape(-1)])
+    lam_g = np.concatenate([lam_cont[s - 1] if s > 0 else plan.lam_g[:nz], lam_cont[s:].reshape(-1), lam_T])
+    lam_x = np.concatenate([np.zeros(nz * (Nn + 1)), lam_U[s:].reshape(-1)])
+    h = plan.t[1] - plan.t[0]
+    return Plan(t=np.arange(Nn + 1) * h, u=U[s:], mean=plan.mean[s:], cov=plan.cov[s:],
+                cost=plan.cost, cost_terms={}, success=True, status="shifted", iterations=0,
+                solve_time=0.0, w=w, lam_x=lam_x, lam_g=lam_g)
+
+
+@dataclass
+class ShrinkingHorizon:
+    """See the module docstring. task: the reach (its T and N fix the interval length)."""
+
+    arm: arm6.Arm6
+    task: arm6.ReachingTask
+    propagation: str = "taylor1"
+    measurement_cov: np.ndarray = field(default_factory=lambda: np.zeros((4, 4)))
+    options: dict = field(default_factory=lambda: dict(DEFAULT_OPTIONS))
+    cache: Optional[KernelCache] = None
+    min_intervals: int = 2
+
+    def __post_init__(self) -> None:
+        self.cache = self.cache or KernelCache()
+        self.h = self.task.T / self.task.N
+        self._solvers: dict = {}
+
+    def solver(self, n_intervals: int) -> Solver:
+        """The NLP of a horizon of n_intervals (assembled once, around the shared kernels)."""
+        if n_intervals not in self._solvers:
+            import dataclasses
+
+            task = dataclasses.replace(self.task, N=int(n_intervals), T=n_intervals * self.h)
+            pb = arm6.reaching_problem(self.arm, task, self.propagation)
+            self._solvers[n_intervals] = self.cache.solver(pb, **self.options)
+        return self._solvers[n_intervals]
+
+    def prebuild(self, every: int) -> float:
+        """Build the NLPs of every remaining horizon a loop re-planning each ``every`` intervals
+        meets; returns the seconds it took."""
+        t0 = time.perf_counter()
+        for k in range(every, self.task.N - self.min_intervals + 1, every):
+            self.solver(self.task.N - k)
+        return time.perf_counter() - t0
+
+    def plan(self, m0: np.ndarray, P0: Optional[np.ndarray] = None) -> Plan:
+        """The open-loop plan of the whole reach from m0."""
+        return self.solver(self.task.N).solve(m0=m0, P0=self.measurement_cov if P0 is None else P0,
+                                              params={"target": np.asarray(self.task.target_hand, float)})
+
+    def replan(self, x: np.ndarray, previous: Plan, elapsed: int) -> Plan:
+        """Re-plan from the measured state x, ``elapsed`` intervals after ``previous`` started."""
+        n_left = previous.N - elapsed
+        s = self.solver(n_left)
+        warm = shift_plan(previous, elapsed, s.nlp.nz, s.nlp.layout.ng - s.nlp.nz * (n_left + 1))
+        plan = s.solve(m0=x, P0=self.measurement_cov, warm_start=warm,
+                       params={"target": np.asarray(self.task.target_hand, float)})
+        if not plan.success:  # a bad warm start must not cost a solvable plan
+            first = plan
+            plan = s.solve(m0=x, P0=self.measurement_cov,
+                           params={"target": np.asarray(self.task.target_hand, float)})
+            plan.solve_time += first.solve_time
+        return plan
+
+
+@dataclass
+class ClosedLoopResult:
+    """Final states of open-loop and re-planned trials (same noise), the re-plan times."""
+
+    x_open: np.ndarray  # (S, n)
+    x_replan: np.ndarray  # (S, n)
+    u_replan: np.ndarray  # (S, N, m) the controls each re-planned trial applied
+    paths_open: np.ndarray  # (S, N+1, n) on the plan grid
+    paths_replan: np.ndarray
+    replan_s: np.ndarray  # wall time of every re-plan
+    methods: dict
+    failures: int
+    deadline_misses: int
+    period: Optional[float]
+
+
+def closed_loop(ctrl: ShrinkingHorizon, plan: Plan, trials: int, every: int = 2, dt: float = 1e-3,
+                seed: int = 0, measurement_noise: Optional[np.ndarray] = None,
+                period: Optional[float] = None, x0: Optional[np.ndarray] = None) -> ClosedLoopResult:
+    """Trials of the SDE under the open-loop plan and, with the same noise, re-planned from the
+    measured state every ``every`` intervals (see the module docstring)."""
+    system = ctrl.arm.system()
+    stepper = EulerMaruyama(system)
+    rng = np.random.default_rng(seed)
+    N, n = plan.N, plan.mean.shape[1]
+    h = plan.t[1] - plan.t[0]
+    steps = steps_per_interval(h, dt)
+    d = h / steps
+    X0 = draw_initial_states(plan.mean[0], plan.cov[0], trials, rng) if x0 is None else np.asarray(x0, float)
+    noise = rng.standard_normal((trials, N, steps, system.k))  # the same for both loops
+    meas = rng.standard_normal((trials, N, n))
+    L = None if measurement_noise is None else np.linalg.cholesky(
+        np.asarray(measurement_noise, float) + 1e-300 * np.eye(n))
+    po, pr = np.empty((trials, N + 1, n)), np.empty((trials, N + 1, n))
+    po[:, 0], pr[:, 0] = X0, X0
+    X = X0.copy()
+    for k in range(N):  # open loop: all trials at once
+        X, _ = stepper.interval(X, plan.u[k], k * h, d, noise[:, k])
+        po[:, k + 1] = X
+    times, methods, failures, misses = [], {}, 0, 0
+    u_applied = np.empty((trials, N, plan.u.shape[1]))
+    for s in range(trials):
+        current, start, x = plan, 0, X0[s:s + 1].copy()
+        for k in range(N):
+            if k > 0 and k % every == 0 and N - k >= ctrl.min_intervals:
+                y = x[0] + (L @ meas[s, k] if L is not None else 0.0)
+                t0 = time.perf_counter()
+                new = ctrl.replan(y, current, k - start)
+                times.append(time.perf_counter() - t0)
+                methods[new.meta.get("method", "?")] = methods.get(new.meta.get("method", "?"), 0) + 1
+                if period is not None and times[-1] > period:
+                    misses += 1
+                if new.success:
+                    current, start = new, k
+                else:
+                    failures += 1  # keep applying the previous plan
+            u = current.u[k - start]
+            u_applied[s, k] = u
+            x, _ = stepper.interval(x, u, k * h, d, noise[s:s + 1, k])
+            pr[s, k + 1] = x[0]
+    return ClosedLoopResult(po[:, -1], pr[:, -1], u_applied, po, pr, np.asarray(times), methods,
+                            failures, misses, period)
+
+
+def compare(ctrl: ShrinkingHorizon, plan: Plan, res: ClosedLoopResult, radius: float = 0.01) -> dict:
+    """Open loop against re-planned, side by side: end-point std (predicted for the open loop,
+    Monte Carlo for both), hit rate, effort, co-contraction, mean hand stiffness, re-plan times."""
+    arm, target = ctrl.arm, np.asarray(ctrl.task.target_hand, float)
+    h = plan.t[1] - plan.t[0]
+    out = {}
+    for name, xT, U in (("open_loop", res.x_open, np.broadcast_to(plan.u, res.u_replan.shape)),
+                        ("replanned", res.x_replan, res.u_replan)):
+        stats = arm6.endpoint_stats(arm, xT, target, radius)
+        out[name] = {
+            "endpoint_std_mc_m": stats["endpoint_std_mc_m"], "hit_rate": stats["hit_rate"],
+            "endpoint_mean_error_m": stats["endpoint_mean_error_m"],
+            "effort": float(np.mean([arm6.effort(u, h) for u in U])),
+            "cocontraction_index": float(np.mean([arm6.cocontraction_index(u) for u in U])),
+        }
+    out["open_loop"]["endpoint_std_pred_m"] = arm6.endpoint_std_pred(arm, plan.mean[-1], plan.cov[-1]).tolist()
+    out["open_loop"]["hand_stiffness_mean_N_per_m"] = arm6.mean_hand_stiffness(arm6.impedance(arm, plan.mean, plan.u))
+    mean_r = res.paths_replan.mean(0)
+    out["replanned"]["hand_stiffness_mean_N_per_m"] = arm6.mean_hand_stiffness(
+        arm6.impedance(arm, mean_r, res.u_replan.mean(0)))
+    t = res.replan_s
+    out["replan"] = {"replans": int(t.size), "replan_s": {"median": float(np.median(t)), "min": float(t.min()),
+                                                       "max": float(t.max())} if t.size else None,
+                     "methods": res.methods, "failures": res.failures,
+                     "deadline_misses": res.deadline_misses, "period_s": res.period,
+                     "trials": int(res.x_open.shape[0])}
+    return out
+
+
+def run_comparison(out, qvars=(0.0, 1e4), trials: int = 30, every: int = 2, seed: int = 0,
+                   measurement_std: float = 0.0, progress: bool = True) -> dict:
+    """`sooc replan`: open loop against re-planned for each q_var; report.json and a figure of
+    the hand paths of both (Monte Carlo, same noise)."""
+    import json
+    from pathlib import Path
+
+    from .analysis import figures as F
+    from .models.tasks import load_task
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    report, cols = {"trials": trials, "every_intervals": every, "seed": seed,
+                    "measurement_std": measurement_std, "runs": []}, []
+    cache = KernelCache()
+    for qv in qvars:
+        spec = load_task("arm_reaching.yaml", {"q_var": float(qv)})
+        ctrl = ShrinkingHorizon(spec.arm, spec.task, spec.problem.propagation,
+                                measurement_cov=(measurement_std ** 2) * np.eye(4), cache=cache)
+        plan = ctrl.plan(spec.problem.m0, P0=spec.problem.P0)
+        if not plan.success:
+            raise RuntimeError(f"q_var={qv}: {plan.status}")
+        build = ctrl.prebuild(every)
+        period = every * ctrl.h
+        res = closed_loop(ctrl, plan, trials, every, seed=seed, period=period,
+                          measurement_noise=(measurement_std ** 2) * np.eye(4) if measurement_std > 0 else None)
+        row = {"q_var": float(qv), "prebuild_s": build, **compare(ctrl, plan, res)}
+        report["runs"].append(row)
+        cols.append((spec, plan, res, row))
+        if progress:
+            o, r = row["open_loop"], row["replanned"]
+            print(f"q_var {qv:g}: end-point std open loop {np.round(np.multiply(o['endpoint_std_mc_m'], 1e3), 2)} mm "
+                  f"(predicted {np.round(np.multiply(o['endpoint_std_pred_m'], 1e3), 2)}), re-planned "
+                  f"{np.round(np.multiply(r['endpoint_std_mc_m'], 1e3), 2)} mm; hit rate {o['hit_rate']:.2f} -> "
+                  f"{r['hit_rate']:.2f}; co-contraction {o['cocontraction_index']:.2f} -> "
+                  f"{r['cocontraction_index']:.2f}; re-plan median {row['replan']['replan_s']['median'] * 1e3:.1f} ms, "
+                  f"max {row['replan']['replan_s']['max'] * 1e3:.1f} ms, {row['replan']['deadline_misses']} of "
+                  f"{row['replan']['replans']} over the {period * 1e3:.0f} ms period", flush=True)
+    plt = F.pyplot()
+    fig, axes = plt.subplots(1, len(cols), figsize=(6 * len(cols), 6), squeeze=False)
+    for ax, (spec, plan, res, row) in zip(axes[0], cols):
+        for paths, colour, label in ((res.paths_open, "tab:red", "open loop"),
+                                     (res.paths_replan, "tab:blue", "re-planned")):
+            for i, x in enumerate(paths):
+                hxy = spec.arm.hand_np(x[:, :2])
+                ax.plot(hxy[:, 0], hxy[:, 1], color=colour, lw=0.6, alpha=0.5,
+                        label=f"{label} ({len(paths)} trials)" if i == 0 else None)
+        tgt = np.asarray(spec.task.target_hand)
+        th = np.linspace(0, 2 * np.pi, 60)
+        ax.plot(tgt[0] + 0.01 * np.cos(th), tgt[1] + 0.01 * np.sin(th), "k", lw=1, label="target (10 mm)")
+        o, r = row["open_loop"], row["replanned"]
+        ax.set(xlabel="x (m)", ylabel="y (m)", title=(
+            f"q_var = {row['q_var']:g}: end-point std {np.hypot(*o['endpoint_std_mc_m']) * 1e3:.1f} -> "
+            f"{np.hypot(*r['endpoint_std_mc_m']) * 1e3:.2f} mm\nco-contraction {o['cocontraction_index']:.2f} -> "
+            f"{r['cocontraction_index']:.2f}, re-plan every {every * ctrl.h * 1e3:.0f} ms"))
+        ax.axis("equal")
+        ax.legend(fontsize=7, loc="lower right")
+    fig.suptitle("open-loop plan against re-planning from the measured state (same noise)")
+    fig.tight_layout()
+    fig.savefig(out / "replan.png", dpi=100)
+    plt.close(fig)
+    report["figure"] = str(out / "replan.png")
+    (out / "report.json").write_text(json.dumps(report, indent=1, default=float))
+    return report

@@ -1,0 +1,44 @@
+"""Re-planning from measured states (ROS-free, sooc_ros/replanning.py): the warm start of a
+shifted horizon is a KKT point of the shifted problem when nothing was disturbed, and re-planning
+shrinks the Monte Carlo end-point spread below the open-loop plan's (issue 16's target)."""
+from __future__ import annotations
+
+import numpy as np
+
+from sooc_ros.models import arm6
+from sooc_ros.models.tasks import load_arm
+from sooc_ros.replanning import ShrinkingHorizon, closed_loop, compare
+
+ARM = load_arm("arm6.yaml")
+
+
+def _ctrl(q_var=0.0, N=30):
+    task = arm6.ReachingTask(q_var=q_var, N=N, T=0.6)
+    m0 = np.concatenate([ARM.inverse_kinematics(task.start_hand), [0.0, 0.0]])
+    return ShrinkingHorizon(ARM, task), m0
+
+
+def test_undisturbed_replan_keeps_the_plan():
+    """From the predicted state itself (no noise, P0 = 0 as planned) the re-plan of the remaining
+    horizon is the rest of the plan (Bellman), found by Newton from the shifted warm start."""
+    ctrl, m0 = _ctrl(q_var=0.0)
+    plan = ctrl.plan(m0)
+    k = 10
+    new = ctrl.replan(plan.mean[k], plan, k)
+    assert new.success and new.meta["method"] == "newton" and new.iterations <= 3
+    assert np.allclose(new.u, plan.u[k:], atol=1e-6)
+    assert np.allclose(new.mean, plan.mean[k:], atol=1e-8)
+
+
+def test_replanning_shrinks_the_end_point_spread():
+    ctrl, m0 = _ctrl(q_var=0.0)
+    plan = ctrl.plan(m0)
+    res = closed_loop(ctrl, plan, trials=30, every=3, seed=7)
+    cmp = compare(ctrl, plan, res)
+    o, r = cmp["open_loop"], cmp["replanned"]
+    assert res.failures == 0 and cmp["replan"]["replans"] == 30 * 9
+    # the same noise: re-planning from the true state leaves a fraction of the open-loop spread
+    assert np.all(np.asarray(r["endpoint_std_mc_m"]) < 0.25 * np.asarray(o["endpoint_std_mc_m"]))
+    assert r["hit_rate"] >= o["hit_rate"] and r["endpoint_mean_error_m"] < 1e-3
+    # the open-loop Monte Carlo matches its own prediction (50 % band at 30 trials)
+    assert np.allclose(o["endpoint_std_mc_m"], o["endpoint_std_pred_m"], rtol=0.5)
