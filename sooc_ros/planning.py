@@ -102,6 +102,9 @@ class PlanRequest:
     target: Optional[Sequence[float]]
     stamp: tuple = (0, 0)
     received: Optional[float] = None  # time.monotonic() when the request arrived (for wait_s)
+    # (config, (m0, P0, target)) once validated: the solve trusts these typed values while the
+    # configuration they were checked against is the current one
+    valid: Optional[tuple] = None
 
 
 @dataclass
@@ -210,7 +213,16 @@ class ArmPlanningService:
 
     # ---------------------------------------------------------------- validation
     def validate(self, req: PlanRequest) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(m0 (4,), P0 (4,4), target (2,)) or ValueError naming the field and the bound."""
+        """(m0 (4,), P0 (4,4), target (2,)) or ValueError naming the field and the bound; the
+        values are kept on the request (``req.valid``) so that the solve does not check again."""
+        config = self.config
+        if req.valid is not None and req.valid[0] is config:
+            return req.valid[1]
+        values = self._validate(req)
+        req.valid = (config, values)
+        return values
+
+    def _validate(self, req: PlanRequest) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         joints = self.joint_names
         names = list(req.names)
         if len(names) != len(set(names)):

@@ -473,92 +473,14 @@ def run(sweep: Sweep, out: Path, backend: str = "local", workers: int = 2,
     wall = time.perf_counter() - t0
     rows = table(out)
     parquet = write_parquet(rows, out / RESULTS_PARQUET)
-    figs = draw_figures(rows, sweep, out) if figures else []
+    if figures:
+        from .analysis.sweep_figures import draw_figures
+
+        figs = draw_figures(rows, sweep, out)
+    else:
+        figs = []
     return {"points": sweep.size, "ran": len(todo), "resumed_from": len(done), "wall_s": wall,
             "points_per_s": len(todo) / wall if wall > 0 and todo else None,
             "failed": sum(1 for r in rows if not r.get("success")),
             "csv": str(out / RESULTS_CSV), "parquet": str(parquet) if parquet else None,
             "figures": [str(f) for f in figs]}
-
-
-def draw_figures(rows: list, sweep: Sweep, out: Path) -> list:
-    """The studies' figures where the grid has their field: effort-variance Pareto front over
-    q_var, end-point std against T, the spider's cost of both targets against g."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    figs = []
-    ok = [r for r in rows if r.get("success")]
-    arm = bool(ok) and "endpoint_std_pred_x_m" in ok[0]
-
-    def spread(r, kind):  # the arm's end-point std (mm), else the final state's total std
-        if arm:
-            x, y = r.get(f"endpoint_std_{kind}_x_m"), r.get(f"endpoint_std_{kind}_y_m")
-            return None if x is None else math.hypot(x, y) * 1e3
-        v = r.get(f"final_var_{kind}")
-        return None if v is None else math.sqrt(max(v, 0.0))
-
-    spread_label = "end-point std |σ_xy| (mm)" if arm else "final std √tr P(T) (state units)"
-    if "q_var" in sweep.axes and ok and "cost.variance" in ok[0]:
-        fig, ax = plt.subplots(figsize=(5.5, 4.2))
-        pts = sorted(ok, key=lambda r: r["q_var"])
-        var = [spread(r, "pred") for r in pts]
-        eff = [r["effort"] for r in pts]
-        ax.plot(eff, var, "o-", label="predicted")
-        if all(spread(r, "mc") is not None for r in pts):
-            n = max(sweep.samples, 2)
-            mc = [spread(r, "mc") for r in pts]
-            # standard error of a std from n samples: std / sqrt(2 (n - 1))
-            ax.errorbar(eff, mc, yerr=[m / math.sqrt(2 * (n - 1)) for m in mc], fmt="s", ms=3,
-                        capsize=2, label=f"Monte Carlo ({n} samples, ±1 s.e.)")
-        for r, e, v in zip(pts, eff, var):
-            ax.annotate(f"{r['q_var']:.0e}", (e, v), fontsize=6, xytext=(3, 3), textcoords="offset points")
-        ax.set_xlabel("effort ∫ uᵀu dt (control² s)")
-        ax.set_ylabel(spread_label)
-        ax.set_title("effort–variance trade-off over q_var")
-        ax.legend(fontsize=7)
-        fig.tight_layout()
-        figs.append(out / "pareto_qvar.png")
-        fig.savefig(figs[-1], dpi=120)
-        plt.close(fig)
-    if "T" in sweep.axes and ok:
-        fig, ax = plt.subplots(figsize=(5.5, 4.2))
-        pts = sorted(ok, key=lambda r: r["T"])
-        ax.plot([r["T"] for r in pts], [spread(r, "pred") for r in pts], "o-", label="predicted")
-        if all(spread(r, "mc") is not None for r in pts):
-            ax.plot([r["T"] for r in pts], [spread(r, "mc") for r in pts], "s",
-                    label=f"Monte Carlo ({sweep.samples} samples)")
-        ax.set_xlabel("movement time T (s)")
-        ax.set_ylabel(spread_label)
-        ax.set_title("precision against movement time")
-        ax.legend(fontsize=7)
-        fig.tight_layout()
-        figs.append(out / "std_vs_T.png")
-        fig.savefig(figs[-1], dpi=120)
-        plt.close(fig)
-    if "g" in sweep.axes and any(r.get("label") in ("left", "right") for r in rows):
-        fig, ax = plt.subplots(figsize=(5.5, 4.2))
-        for side in ("right", "left"):
-            pts = sorted([r for r in ok if r.get("label") == side], key=lambda r: r["g"])
-            ax.plot([r["g"] for r in pts], [r["cost"] for r in pts], "o-", ms=3, label=f"{side} target")
-        right = {r["g"]: r["cost"] for r in ok if r.get("label") == "right"}
-        left = {r["g"]: r["cost"] for r in ok if r.get("label") == "left"}
-        gs = [g for g in sorted(right) if g in left]
-        d = [right[g] - left[g] for g in gs]
-        for (g0, d0), (g1, d1) in zip(zip(gs, d), zip(gs[1:], d[1:])):
-            if d0 <= 0 < d1:  # the costs cross between g0 and g1: linear interpolation
-                gx = g0 + (g1 - g0) * (-d0) / (d1 - d0)
-                ax.axvline(gx, color="k", ls="--", lw=0.8,
-                           label=f"switch to the left target at g ≈ {gx:.3f}")
-                break
-        ax.set_xlabel("noise magnitude g")
-        ax.set_ylabel("optimal cost")
-        ax.set_title("spider: cost of each target against the noise")
-        ax.legend(fontsize=7)
-        fig.tight_layout()
-        figs.append(out / "spider_cost_vs_g.png")
-        fig.savefig(figs[-1], dpi=120)
-        plt.close(fig)
-    return figs

@@ -138,3 +138,20 @@ def test_simulator_noise_change_compiles_nothing(no_compiler):
     interp = EulerMaruyama(load_arm("arm6.yaml", sigma=(0.2, 0.9)).system(), compiled=False)
     b = monte_carlo(interp.system, plan, samples=20, dt=5e-3, seed=4, stepper=interp)
     assert np.allclose(a.paths, b.paths, rtol=1e-10, atol=1e-12)
+
+
+def test_a_request_is_validated_once():
+    """The node validates a request when it arrives; the solve trusts those typed values (it does
+    not check again) unless the configuration changed in between."""
+    svc = ArmPlanningService(PlannerConfig(task=arm6.ReachingTask(N=12), codegen=False))
+    q0 = svc.ensure_arm().inverse_kinematics((0.0, 0.2))
+    req = PlanRequest(names=arm6.JOINTS, position=q0, velocity=[0.0, 0.0], covariance=None, target=(0.0, 0.4))
+    calls = []
+    original = svc._validate
+    svc._validate = lambda r: calls.append(r) or original(r)
+    svc.validate(req)
+    assert svc.plan(req).category == "OK" and len(calls) == 1
+    svc.configure(dataclasses.replace(svc.config, task=arm6.ReachingTask(N=12, target_hand=(0.05, 0.4))))
+    assert svc.plan(req).category == "OK" and len(calls) == 2  # a new configuration: checked again
+    bad = PlanRequest(names=arm6.JOINTS, position=[0.0, 9.0], velocity=[], covariance=None, target=None)
+    assert "initial_state.position" in svc.plan(bad).message

@@ -144,6 +144,8 @@ class Solver:
             kw = dict(self._options)
             if self.nlp.kernels is not None:
                 kw["kernels"] = self.nlp.kernels
+            else:  # the whole NLP: interpreted, a 2N estimate must not start a compile
+                kw["codegen"] = False
             p2 = Solver(fine, **kw)
             plan2 = p2.solve(m0=pvec[:self.n], P0=plan.cov[0], params=dict(zip(
                 self.nlp.param_layout, (pvec[self.nz + 1 + o:self.nz + 1 + o + sz]
