@@ -60,11 +60,27 @@ class PlannerConfig:
     # structure (the code-generation cache keeps every structure met)
     STRUCTURE = ("model_parameters", "task.noise_level", "propagation", "solver.transcription",
                  "solver.codegen")
-    # numbers the kernels take at run time: a change rebuilds the NLP around the same kernels
-    # (milliseconds, no compiler)
-    RUNTIME = ("task.T", "task.N", "task.q_var", "task.q_var_diag", "task.alpha", "task.sigma",
-               "task.u_min", "task.u_max", "solver.max_iter", "solver.tol", "max_solve_time",
-               "solver.threads", "solver.nlp_scaling", "solver.barrier_tol_factor")
+    # read per request, not by the NLP (the target is a parameter of the compiled code)
+    SOLVE_TIME = ("warm_start", "grid_error", "default_covariance", "task.target_hand",
+                  "task.start_hand", "task.P0")
+    # every other field, derived below (a new field rebuilds the NLP unless classified): numbers
+    # the kernels take at run time, whose change re-assembles the NLP (milliseconds, no compiler)
+    RUNTIME = ()  # (set below: not a dataclass field)
+    SOLVER_FIELDS = ("transcription", "max_iter", "tol", "codegen", "threads", "nlp_scaling",
+                     "barrier_tol_factor")
+
+    @classmethod
+    def parameter_names(cls) -> list:
+        """Every field as its planner parameter name (task.N, solver.tol, max_solve_time, ...)."""
+        import dataclasses
+
+        out = []
+        for f in dataclasses.fields(cls):
+            if f.name == "task":
+                out += [f"task.{t.name}" for t in dataclasses.fields(arm6.ReachingTask)]
+            else:
+                out.append(("solver." if f.name in cls.SOLVER_FIELDS else "") + f.name)
+        return out
 
     def structure_key(self) -> tuple:
         """What the compiled kernels depend on, in the order of STRUCTURE (parameter names)."""
@@ -89,6 +105,10 @@ class PlannerConfig:
             names, other.structure_key() + other.runtime_key(),
             self.structure_key() + self.runtime_key()) if a != b]
         return ", ".join(diff) or "unchanged"
+
+
+PlannerConfig.RUNTIME = tuple(n for n in PlannerConfig.parameter_names()
+                              if n not in PlannerConfig.STRUCTURE + PlannerConfig.SOLVE_TIME)
 
 
 @dataclass

@@ -155,3 +155,24 @@ def test_a_request_is_validated_once():
     assert svc.plan(req).category == "OK" and len(calls) == 2  # a new configuration: checked again
     bad = PlanRequest(names=arm6.JOINTS, position=[0.0, 9.0], velocity=[], covariance=None, target=None)
     assert "initial_state.position" in svc.plan(bad).message
+
+
+def test_every_planner_setting_is_classified():
+    """Each planner field either shapes the compiled kernels (STRUCTURE), is read per request
+    (SOLVE_TIME) or re-assembles the NLP (RUNTIME, derived: a field nobody classified lands there,
+    so a new setting can never be ignored by a stale NLP)."""
+    names = PlannerConfig.parameter_names()
+    groups = (PlannerConfig.STRUCTURE, PlannerConfig.SOLVE_TIME, PlannerConfig.RUNTIME)
+    assert sorted(n for g in groups for n in g) == sorted(names)
+    assert {"task.N", "task.T", "task.q_var", "task.sigma", "task.u_max", "solver.tol"} <= set(PlannerConfig.RUNTIME)
+    base = PlannerConfig()
+    for name in PlannerConfig.RUNTIME:  # each one changes the key
+        if name.startswith("task."):
+            v = getattr(base.task, name[5:])
+            new = (v * 2 + 1) if isinstance(v, (int, float)) else tuple(2 * np.asarray(v) + 1)
+            cfg = dataclasses.replace(base, task=dataclasses.replace(base.task, **{name[5:]: new}))
+        else:
+            attr = name.split(".")[-1]
+            v = getattr(base, attr)
+            cfg = dataclasses.replace(base, **{attr: "gradient-based" if isinstance(v, str) else v * 2 + 1})
+        assert cfg.runtime_key() != base.runtime_key() and name in cfg.changes_from(base), name
