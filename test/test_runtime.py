@@ -111,6 +111,10 @@ def test_methods_named_by_the_caller():
     newton = Solver(pb, methods=["newton", "ipopt"], **unscaled)
     assert newton.solve(m0=[1.05], warm_start=b).meta["method"] == "newton"
     assert newton.solve().meta["method"] == "ipopt"  # Newton takes warm starts only
+    newton.newton.max_total_iter = 0  # Newton gives up at once: the next method solves, the reason is kept
+    fell_back = newton.solve(m0=[1.05], warm_start=b)
+    assert fell_back.meta["method"] == "ipopt" and fell_back.success
+    assert fell_back.meta["gave_up"] == ["newton: 0 steps without convergence"]
     # the Riccati methods need the multiple-shooting structure without path constraints
     bounded = dataclasses.replace(pb, path_constraints=[
         PathConstraint(fn=lambda m, u, t: m[0], lb=[-5.0], ub=[5.0], name="x_bound")])

@@ -84,6 +84,7 @@ class Method:
     def __init__(self, nlp: NLP, options: Mapping) -> None:
         self.nlp = nlp
         self.options = dict(options)
+        self.reason = ""  # why the last solve gave up (returned None)
 
     def accepts(self, start: Start) -> bool:
         raise NotImplementedError
@@ -121,9 +122,10 @@ class NewtonMethod(Method):
         p = start.plan
         try:
             res = self.replanner.solve(p.w, start.pvec, p.lam_g, p.lam_x)
-        except RuntimeError:  # an evaluation error (e.g. NaN) is the next method's to handle
-            res = None
+        except RuntimeError as exc:  # an evaluation error (e.g. NaN) is the next method's to handle
+            res, self.replanner.last_reason = None, f"evaluation error: {exc}"
         if res is None:
+            self.reason = self.replanner.last_reason
             return None
         sol = {"x": res.x, "lam_x": res.lam_x, "lam_g": res.lam_g}
         stats = {"success": True, "return_status": "Newton_Converged", "iter_count": res.iterations}
@@ -169,8 +171,11 @@ class RiccatiIPMMethod(Method):
         guess = self.nlp.initial_guess(start.pvec)
         try:
             res = self.ipm.solve(guess, start.pvec)
-        except RuntimeError:  # an evaluation error (e.g. NaN): Ipopt has the means to recover
-            res = None
+        except RuntimeError as exc:  # an evaluation error (e.g. NaN): Ipopt has the means to recover
+            res, self.reason = None, f"evaluation error: {exc}"
+        else:
+            self.reason = "line search failed, iteration limit or no positive-definite Hessian" \
+                if res is None else ""
         if res is None:
             return None
         sol = {"x": res.x, "lam_x": res.lam_x, "lam_g": res.lam_g}

@@ -107,6 +107,7 @@ class NewtonReplanner:
         tol_dual * max(1, max|grad f(x0)| / 100) (Ipopt scales f so its gradient is <= 100),
         without it (nlp_scaling_method none) tol_dual itself. p: the parameter vector."""
         nZ = self.nZ
+        self.last_reason = ""  # why the last solve gave up
         b = self.buf
         x, lam, lamx, dx, grad = b["x"], b["lam"], b["lam_x"], b["dx"], b["grad"]
         x[:] = x0
@@ -139,6 +140,7 @@ class NewtonReplanner:
                 self._residual()
                 primal, dual = float(b["primal"][0]), float(b["dual"][0])
                 if not (np.isfinite(primal) and np.isfinite(dual)):
+                    self.last_reason = "non-finite residual"
                     return None
                 # primal-dual active set, checked once the iterate is close (so that early
                 # multipliers do not flip controls back and forth): a free control past its
@@ -152,6 +154,7 @@ class NewtonReplanner:
                     if low.any() or high.any() or release.any():
                         changes += 1
                         if changes > self.max_changes:
+                            self.last_reason = f"more than {self.max_changes} active-set changes"
                             return None
                         at_lb, at_ub = (at_lb | low) & ~release, (at_ub | high) & ~release
                         if low.any() or high.any():
@@ -160,6 +163,8 @@ class NewtonReplanner:
                     if primal <= self.tol_primal and dual <= tol_d:
                         return NewtonResult(x.copy(), lam.copy(), lamx.copy(), total, primal, dual, changes)
             if total >= self.max_total_iter or time.perf_counter() > t_end:
+                self.last_reason = (f"{total} steps without convergence" if total >= self.max_total_iter
+                                    else "max_wall_time")
                 return None
             # near the solution the Hessian barely changes: reuse it (the step stays exact to
             # first order, the error still shrinks by orders of magnitude per step)
@@ -170,6 +175,7 @@ class NewtonReplanner:
             b["free"][:] = ~held  # (m, N) column-major = u's order in x
             self._step()
             if not np.all(np.isfinite(dx)):
+                self.last_reason = "non-finite step"
                 return None
             x += dx
             last_step = float(np.max(np.abs(dx)))

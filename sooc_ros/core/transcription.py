@@ -189,7 +189,7 @@ class Solver:
                         plan.meta["gave_up"] = tried
                     return plan
                 spent += time.perf_counter() - t0
-                tried.append(method.name)
+                tried.append(f"{method.name}: {method.reason}" if method.reason else method.name)
         raise ValueError(f"no method of {[m.name for m in self.methods]} takes a "
                          f"{'warm' if warm_start is not None else 'cold'} start")
 
