@@ -115,6 +115,12 @@ def test_methods_named_by_the_caller():
     fell_back = newton.solve(m0=[1.05], warm_start=b)
     assert fell_back.meta["method"] == "ipopt" and fell_back.success
     assert fell_back.meta["gave_up"] == ["newton: 0 steps without convergence"]
+    only_newton = Solver(pb, methods=["newton"], **unscaled)
+    with pytest.raises(ValueError, match="no method of \\['newton'\\] takes a cold start"):
+        only_newton.solve()
+    only_newton.newton.max_total_iter = 0
+    with pytest.raises(RuntimeError, match="gave up: newton: 0 steps without convergence"):
+        only_newton.solve(m0=[1.05], warm_start=b)
     # the Riccati methods need the multiple-shooting structure without path constraints
     bounded = dataclasses.replace(pb, path_constraints=[
         PathConstraint(fn=lambda m, u, t: m[0], lb=[-5.0], ub=[5.0], name="x_bound")])

@@ -190,8 +190,10 @@ class Solver:
                     return plan
                 spent += time.perf_counter() - t0
                 tried.append(f"{method.name}: {method.reason}" if method.reason else method.name)
-        raise ValueError(f"no method of {[m.name for m in self.methods]} takes a "
-                         f"{'warm' if warm_start is not None else 'cold'} start")
+        kind = "warm" if warm_start is not None else "cold"
+        if tried:
+            raise RuntimeError(f"every method that takes a {kind} start gave up: {'; '.join(tried)}")
+        raise ValueError(f"no method of {[m.name for m in self.methods]} takes a {kind} start")
 
 
 def fastest_threads(problem: Problem, kernels: StageKernels, candidates=(1, 2), repeats: int = 2,
