@@ -460,7 +460,7 @@ def section_replan(args) -> dict:
     from .replanning import ShrinkingHorizon, closed_loop, compare
 
     spec = load_task("arm_reaching.yaml", {"q_var": 1e4})
-    ctrl = ShrinkingHorizon(spec.arm, spec.task, spec.problem.propagation)
+    ctrl = ShrinkingHorizon(spec.arm, spec.task, spec.problem.propagation, options=dict(spec.solver))
     plan = ctrl.plan(spec.problem.m0)
     out = {"prebuild_s": ctrl.prebuild(2), "period_s": 2 * ctrl.h}
     trials = 3 if args.tiny else 10

@@ -200,6 +200,7 @@ class ArmPlanningService:
                             self.build_warning = f"code generation failed, solving without it: {exc}"
                             self._kernels = build_kernels(problem, codegen=False)
                         self._kernels_for = cfg.structure_key()
+                    self.thread_timings = {}
                     if cfg.threads == 0:  # the fastest count on this machine, measured now
                         kw.pop("threads")
                         self._solver, self.thread_timings = fastest_threads(

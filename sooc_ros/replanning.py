@@ -29,13 +29,19 @@ from .core.kernels import KernelCache
 from .core.montecarlo import EulerMaruyama, draw_initial_states, steps_per_interval
 from .models import arm6
 
-DEFAULT_OPTIONS = {"ipopt": {"nlp_scaling_method": "none", "barrier_tol_factor": 100.0}}
+
+
+def task_file_options(name: str = "arm_reaching.yaml") -> dict:
+    """The solver settings of a task file (config/arm_reaching.yaml: the planner's too)."""
+    from .models.tasks import load_yaml, resolve_config
+
+    return dict(load_yaml(resolve_config(name)).get("solver", {}))
 
 
 def shift_plan(plan: Plan, s: int, nz: int, nT: int) -> Plan:
     """The plan's NLP values for the horizon that starts s intervals later (a warm start)."""
     N = plan.N
-    n, m = plan.mean.shape[1], plan.u.shape[1]
+    m = plan.u.shape[1]
     nZ = nz * (N + 1)
     Z = plan.w[:nZ].reshape(N + 1, nz)
     U = plan.w[nZ:nZ + m * N].reshape(N, m)
@@ -60,12 +66,16 @@ class ShrinkingHorizon:
     task: arm6.ReachingTask
     propagation: str = "taylor1"
     measurement_cov: np.ndarray = field(default_factory=lambda: np.zeros((4, 4)))
-    options: dict = field(default_factory=lambda: dict(DEFAULT_OPTIONS))
+    options: dict = field(default_factory=task_file_options)
+    # re-plans are small and latency-bound: 1 thread measured faster than the task file's 2
+    # (median 9.6 against 11.2 ms at 50 Hz, q_var = 1e4, this Xeon)
+    threads: int = 1
     cache: Optional[KernelCache] = None
     min_intervals: int = 2
 
     def __post_init__(self) -> None:
         self.cache = self.cache or KernelCache()
+        self.options = {**self.options, "threads": int(self.threads)}
         self.h = self.task.T / self.task.N
         self._solvers: dict = {}
 
@@ -218,7 +228,8 @@ def run_comparison(out, qvars=(0.0, 1e4), trials: int = 30, every: int = 2, seed
     for qv in qvars:
         spec = load_task("arm_reaching.yaml", {"q_var": float(qv)})
         ctrl = ShrinkingHorizon(spec.arm, spec.task, spec.problem.propagation,
-                                measurement_cov=(measurement_std ** 2) * np.eye(4), cache=cache)
+                                measurement_cov=(measurement_std ** 2) * np.eye(4),
+                                options=dict(spec.solver), cache=cache)
         plan = ctrl.plan(spec.problem.m0, P0=spec.problem.P0)
         if not plan.success:
             raise RuntimeError(f"q_var={qv}: {plan.status}")

@@ -89,6 +89,11 @@ class NLP:
         self.layout = Layout(N=problem.N, n=self.n, m=self.m, nz=self.nz, nZ=self._nZ, nU=self._nU,
                              nw=self._nw, ng=int(self.lbg.size))
 
+    def parameter_values(self, pvec: np.ndarray) -> dict:
+        """{name: values} of the parameters in a parameter vector (the inverse of
+        parameter_vector's parameter part)."""
+        return split(np.asarray(pvec, float)[self.nz + 1:], self.param_layout)
+
     def grid_error(self, plan: Plan, pvec: np.ndarray, refine: int = 8) -> dict:
         """A discretisation-error estimate of a plan of this NLP: its piecewise-constant controls
         re-integrated with ``refine`` RK4 steps per interval (the plan's grid has ``substeps``),

@@ -15,7 +15,7 @@ import numpy as np
 
 from . import validation as V
 from .kernels import StageKernels
-from .methods import DEFAULT_METHODS, DEFAULT_WARM_IPOPT, IPM_HELPERS, IPM_IPOPT_OPTIONS, METHODS, Start  # noqa: F401
+from .methods import DEFAULT_METHODS, METHODS, Start
 from .nlp import NLP, TRANSCRIPTIONS  # noqa: F401 (re-exported)
 from .plan import Plan
 from .problem import Problem
@@ -146,10 +146,8 @@ class Solver:
                 kw["kernels"] = self.nlp.kernels
             else:  # the whole NLP: interpreted, a 2N estimate must not start a compile
                 kw["codegen"] = False
-            p2 = Solver(fine, **kw)
-            plan2 = p2.solve(m0=pvec[:self.n], P0=plan.cov[0], params=dict(zip(
-                self.nlp.param_layout, (pvec[self.nz + 1 + o:self.nz + 1 + o + sz]
-                                        for o, sz in self.nlp.param_layout.values()))))
+            plan2 = Solver(fine, **kw).solve(m0=pvec[:self.n], P0=plan.cov[0],
+                                             params=self.nlp.parameter_values(pvec))
             if plan2.success:
                 P2, P = plan2.cov[-1], plan.cov[-1]
                 est.update(cost_2N=plan2.cost, cost_abs_2N=abs(plan2.cost - plan.cost),
