@@ -2,7 +2,8 @@
 # Every parameter is declared with a description and range (ros2 param describe /sooc_planner ...).
 /**/sooc_planner:   # any namespace
   ros__parameters:
-    model: arm6
+    model: arm6                      # arm6 | spider | stiffness1d | an installed model | package.module:attribute
+    task_file: ""                    # a `sooc plan` task file: its values become the task.* defaults
     model_parameters: arm6.yaml      # path, or a file in the package's config/
     task:
       T: 0.6                         # s

@@ -3,6 +3,8 @@
 # planner's, so model mismatch can be studied.
 /**/sooc_plant_simulator:   # any namespace
   ros__parameters:
+    model: arm6                  # as the planner's model (set at start)
+    task_file: ""                # another model's task file (its system parameters, m0, P0, bounds)
     model_parameters: arm6.yaml
     sigma: [0.5, 0.5]            # plant noise per joint
     noise_level: acceleration    # acceleration | torque

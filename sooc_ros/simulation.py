@@ -1,7 +1,11 @@
 """ROS-free plant simulation behind the simulator node: command checks, batches, summaries.
 
-The dynamics are the arm model's (the planner's definition, possibly with other parameters) and the
-integration is the core's Monte Carlo engine, so a batch equals ``core.monte_carlo`` for the seed.
+The dynamics are the model's (the planner's definition, possibly with other parameters: the arm's
+model file, sigma and noise level, another model's system parameters) and the integration is the
+core's Monte Carlo engine, so a batch equals ``core.monte_carlo`` for the seed. Any model of
+models.base serves (``model``: a built-in name, an installed entry point or
+``package.module:attribute``); its first problem's system is the plant (the spider's drift is the
+whole landscape in both of its problems).
 """
 from __future__ import annotations
 
@@ -14,7 +18,9 @@ from .core import Plan, monte_carlo
 from .core import validation as V
 from .core.montecarlo import EulerMaruyama, MonteCarloResult, steps_per_interval
 from .models import arm6
-from .models.tasks import load_arm
+from .models.base import get_model
+from .models.io import StateIO
+from .models.tasks import load_arm, model_task_file, task_spec
 from .scene import BatchScene, batch_scene
 
 
@@ -23,8 +29,14 @@ FINE_LIMIT = 2 * 2**30  # bytes of every-step states a streamed batch may hold
 
 @dataclass
 class SimulatorConfig:
-    """See config/simulator.yaml for meanings and units."""
+    """See config/simulator.yaml for meanings and units. model_parameters, sigma, noise_level,
+    u_min and u_max are the arm's; another model's plant takes ``system`` (its system parameters
+    by name, default the task file's) and its problem's control bounds. initial_state /
+    initial_covariance () = the task's m0 / P0 (the arm: the defaults below)."""
 
+    model: str = "arm6"
+    task_file: str = ""
+    system: dict = field(default_factory=dict)
     model_parameters: str = "arm6.yaml"
     sigma: tuple = (0.5, 0.5)
     noise_level: str = "acceleration"
@@ -47,10 +59,6 @@ class SimulatorConfig:
             raise ValueError(f"trials must be >= 2, got {self.trials}")
         if self.u_min > self.u_max:
             raise ValueError(f"u_min ({self.u_min}) exceeds u_max ({self.u_max})")
-        V.as_vector(self.initial_state, 4, "initial_state")
-        V.as_covariance(np.reshape(np.asarray(self.initial_covariance, float), (4, 4)) if
-                        len(self.initial_covariance) == 16 else self.initial_covariance, 4,
-                        "initial_covariance")
         V.positive(self.hit_radius, "hit_radius")
 
 
@@ -87,22 +95,55 @@ class PlantSimulator:
     def __init__(self, config: SimulatorConfig) -> None:
         config.validate()
         self.config = config
-        self.arm = load_arm(config.model_parameters, sigma=config.sigma,
-                            noise_level=config.noise_level)
-        self.system = self.arm.system()
+        self.arm: Optional[arm6.Arm6] = None  # the arm's hand statistics and scenes
+        model = get_model(config.model)
+        if model.name == "arm6":
+            self.arm = load_arm(config.model_parameters, sigma=config.sigma,
+                                noise_level=config.noise_level)
+            self.system = self.arm.system()
+            m = self.system.m
+            self.u_lo, self.u_hi = np.full(m, float(config.u_min)), np.full(m, float(config.u_max))
+            self.m0, self.P0 = np.asarray(config.initial_state, float), None
+        else:
+            cfg, path = model_task_file(model, config.task_file)
+            pb = task_spec(model, cfg, path).problem
+            self.system, self.u_lo, self.u_hi = pb.system, pb.u_min, pb.u_max
+            self.m0, self.P0 = pb.m0, pb.P0
+        self.io = StateIO.of(model, self.system)
+        n = self.system.n
+        if len(config.initial_state):
+            self.m0 = V.as_vector(config.initial_state, n, "initial_state")
+        if len(config.initial_covariance):
+            P = np.asarray(config.initial_covariance, float)
+            self.P0 = V.as_covariance(P.reshape(n, n) if P.size == n * n else P, n, "initial_covariance")
+        elif self.P0 is None:
+            self.P0 = np.zeros((n, n))
         self.stepper = EulerMaruyama(self.system)  # its compiled kernels serve every batch
+        self.stepper.set_parameters(self.system_parameter_vector(config.system))
+
+    def system_parameter_vector(self, values: dict) -> np.ndarray:
+        """The plant's system parameters: the model's, with the given ones (by name) replaced
+        (ValueError naming an unknown parameter or a wrong size)."""
+        sysm = self.system
+        unknown = sorted(set(values) - set(sysm.parameters))
+        if unknown:
+            raise ValueError(f"system parameters {unknown} are not the plant's (it has "
+                             f"{sorted(sysm.parameters)})")
+        out = []
+        for name, default in sysm.parameters.items():
+            v = np.atleast_1d(np.asarray(values.get(name, default), float)).reshape(-1)
+            if v.shape != np.shape(default) or not np.all(np.isfinite(v)):
+                raise ValueError(f"system.{name} must be {np.size(default)} finite number(s), got {v.tolist()}")
+            out.append(v)
+        return np.concatenate(out) if out else np.zeros(0)
 
     def check_commands(self, pm: PlanMessageSet) -> tuple[np.ndarray, np.ndarray]:
-        """(t (K,), U (K, 6) in the model's muscle order) or ValueError naming the problem."""
-        muscles = list(self.arm.p.muscle_names)
-        names = list(pm.muscle_names or [])
-        if sorted(names) != sorted(muscles) or len(set(names)) != len(names):
-            unknown = sorted(set(names) - set(muscles))
-            raise ValueError(f"muscle_commands.joint_names must be the model's muscles {muscles}"
-                             + (f"; unknown: {V.summary(unknown)}" if unknown else f", got {V.summary(names)}"))
+        """(t (K,), U (K, m) in the model's control order) or ValueError naming the problem."""
+        controls = list(self.io.control_names)
         t, U = np.asarray(pm.t_u, float), np.asarray(pm.u, float)
         if U.ndim != 2 or U.shape[0] < 2:
             raise ValueError(f"muscle_commands needs at least 2 points (got {U.shape[0] if U.ndim else 0})")
+        U = self.io.controls(pm.muscle_names, U)
         if not np.all(np.isfinite(U)):
             raise ValueError("muscle_commands positions contain NaN or inf")
         if not np.all(np.isfinite(t)) or t[0] < 0:
@@ -113,28 +154,26 @@ class PlantSimulator:
             k = int(np.flatnonzero(np.diff(t) <= 0)[0])
             raise ValueError(f"muscle_commands time_from_start must increase: point {k + 1} "
                              f"({t[k + 1]:.6f} s) is not after point {k} ({t[k]:.6f} s)")
-        U = U[:, [names.index(mu) for mu in muscles]]
-        lo, hi = self.config.u_min, self.config.u_max
+        lo, hi = self.u_lo, self.u_hi
         bad = np.argwhere((U < lo - 1e-9) | (U > hi + 1e-9))
         if bad.size:
             k, j = bad[0]
-            raise ValueError(f"muscle_commands activation {muscles[j]} = {U[k, j]:.4g} at point {k} "
-                             f"is outside the model's bounds [{lo}, {hi}]")
+            raise ValueError(f"muscle_commands {'activation ' if self.arm else ''}{controls[j]} = "
+                             f"{U[k, j]:.4g} at point {k} is outside the model's bounds [{lo[j]:g}, {hi[j]:g}]")
         return t, U
 
     def plan_from_messages(self, pm: PlanMessageSet) -> Plan:
         """A Plan built from the messages, or ValueError naming the problem."""
         t, U = self.check_commands(pm)
         N = U.shape[0] - 1  # the last point marks T
-        n = 4
+        n = self.system.n
         have_prediction = pm.q is not None and pm.cov is not None
         if self.config.use_plan_initial_state and not have_prediction:
             raise ValueError("use_plan_initial_state is on but predicted_mean/covariance are missing")
         if have_prediction:
             mean, cov = self._prediction(pm, t, N)
         if not self.config.use_plan_initial_state:
-            m0 = V.as_vector(self.config.initial_state, n, "initial_state")
-            P0 = np.reshape(np.asarray(self.config.initial_covariance, float), (n, n))
+            m0, P0 = V.as_vector(self.m0, n, "initial_state"), np.array(self.P0, float)
             if not have_prediction:  # nothing to compare with: the prediction is the start held
                 mean, cov = np.tile(m0, (N + 1, 1)), np.tile(P0, (N + 1, 1, 1))
             mean[0], cov[0] = m0, P0  # trials start from the configured N(m0, P0)
@@ -144,29 +183,18 @@ class PlantSimulator:
                     control_names=tuple(self.system.control_names))
 
     def check_mean(self, joint_names, q, dq) -> np.ndarray:
-        """predicted_mean as (K, 4) in the model's joint order, or ValueError naming the problem."""
-        joints = list(self.arm.p.joint_names)
-        names = list(joint_names or [])
-        if sorted(names) != sorted(joints) or len(set(names)) != len(names):
-            raise ValueError(f"predicted_mean.joint_names must be {joints}, got {V.summary(names)}")
-        q, dq = np.asarray(q, float), np.asarray(dq, float)
-        if q.ndim != 2 or q.shape[0] < 2 or q.shape[1:] != (2,) or dq.shape != q.shape:
-            raise ValueError(f"predicted_mean needs >= 2 points with 2 positions and 2 velocities, "
-                             f"got {q.shape} / {dq.shape}")
-        order = [names.index(j) for j in joints]
-        mean = np.hstack([q[:, order], dq[:, order]])
-        if not np.all(np.isfinite(mean)):
-            raise ValueError("predicted_mean contains NaN or inf")
-        return mean
+        """predicted_mean as (K, n) in the model's state order, or ValueError naming the problem."""
+        return self.io.trajectory(joint_names, q, dq, "predicted_mean")
 
     def check_cov(self, cov) -> np.ndarray:
-        """predicted_covariance (K, 4, 4): finite, a valid covariance at t = 0."""
+        """predicted_covariance (K, n, n): finite, a valid covariance at t = 0."""
         cov = np.asarray(cov, float)
-        if cov.ndim != 3 or cov.shape[0] < 2 or cov.shape[1:] != (4, 4):
-            raise ValueError(f"predicted_covariance must be Kx4x4 with K >= 2, got {cov.shape}")
+        n = self.system.n
+        if cov.ndim != 3 or cov.shape[0] < 2 or cov.shape[1:] != (n, n):
+            raise ValueError(f"predicted_covariance must be Kx{n}x{n} with K >= 2, got {cov.shape}")
         if not np.all(np.isfinite(cov)):
             raise ValueError("predicted_covariance contains NaN or inf")
-        V.as_covariance(cov[0], 4, "predicted_covariance[t=0]")
+        V.as_covariance(cov[0], n, "predicted_covariance[t=0]")
         return cov.copy()
 
     def _prediction(self, pm: PlanMessageSet, t: np.ndarray, N: int):
@@ -196,9 +224,19 @@ class PlantSimulator:
             self.check_stream_size(plan)
         mc = monte_carlo(self.system, plan, samples=cfg.trials, dt=cfg.dt, seed=seed,
                          fine=fine, progress=progress, stepper=self.stepper, cancelled=cancelled)
-        return BatchResult(stamp, plan, mc, self.summarize(plan, mc, seed), batch_scene(self.arm, mc.paths))
+        scene = batch_scene(self.arm, mc.paths) if self.arm is not None else self.scene(mc.paths)
+        return BatchResult(stamp, plan, mc, self.summarize(plan, mc, seed), scene)
+
+    def scene(self, paths: np.ndarray, max_paths: int = 20) -> BatchScene:
+        """End points and first paths in the plane of model_planning.state_scene."""
+        from .model_planning import plane
+
+        return BatchScene(endpoints=plane(self.io, paths[:, -1:])[:, -1],
+                          paths=[plane(self.io, p[None])[0] for p in paths[:max_paths]])
 
     def summarize(self, plan: Plan, mc: MonteCarloResult, seed) -> dict:
+        if self.arm is None:
+            return self._summarize_positions(plan, mc, seed)
         target = self.arm.hand_np(plan.mean[-1, :2])
         return {
             "trials": mc.samples, "dt": mc.dt, "seed": -1 if seed is None else seed,
@@ -207,4 +245,21 @@ class PlantSimulator:
             "cov_rel_error_final": mc.final_cov_rel_error, "cov_rel_error_max": mc.cov_rel_error,
             "mean_error": mc.mean_error,
             "cocontraction_index": arm6.cocontraction_index(plan.u),
+        }
+
+    def _summarize_positions(self, plan: Plan, mc: MonteCarloResult, seed) -> dict:
+        """A model without a hand: end-point statistics of its positions (model units); a hit is a
+        final position vector within hit_radius of the predicted final mean's."""
+        pos = list(self.io.positions)
+        ends, target = mc.paths[:, -1][:, pos], plan.mean[-1][pos]
+        return {
+            "trials": mc.samples, "dt": mc.dt, "seed": -1 if seed is None else seed,
+            "positions": list(self.io.position_names),
+            "endpoint_mean": ends.mean(0).tolist(), "endpoint_std_mc": ends.std(0, ddof=1).tolist(),
+            "endpoint_std_pred": np.sqrt(np.clip(np.diag(plan.cov[-1])[pos], 0, None)).tolist(),
+            "endpoint_mean_error": float(np.linalg.norm(ends.mean(0) - target)),
+            "hit_rate": float(np.mean(np.linalg.norm(ends - target, axis=1) <= self.config.hit_radius)),
+            "hit_radius": float(self.config.hit_radius),
+            "cov_rel_error_final": mc.final_cov_rel_error, "cov_rel_error_max": mc.cov_rel_error,
+            "mean_error": mc.mean_error,
         }

@@ -46,7 +46,7 @@ def _same(a, b) -> bool:
                 return len(a) == int(b[6:-1]) and not any(a)
             b = yaml.safe_load(b)
         return np.allclose(np.asarray(a, float), np.asarray(b, float))
-    if isinstance(b, str):
+    if isinstance(b, str) and b:  # (an empty string is itself: YAML would read None)
         b = yaml.safe_load(b.replace("1e4", "1.0e+4").replace("1e-8", "1.0e-8"))
     if isinstance(a, bool) or isinstance(b, bool):
         return a is b or a == b

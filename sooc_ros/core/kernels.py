@@ -277,6 +277,11 @@ class KernelCache:
                 self._kernels[key] = build_kernels(problem, substeps, codegen=False)
         return self._kernels[key]
 
+    def has(self, problem: Problem, substeps: int = 1, codegen: Optional[bool] = None) -> bool:
+        """Whether kernels serving problem's structure are built already (no build, no compile)."""
+        codegen = self.codegen if codegen is None else bool(codegen)
+        return (structure_signature(problem, substeps), codegen) in self._kernels
+
     def solver(self, problem: Problem, **options):
         """A Solver of problem with these Solver options (``codegen`` among them overrides the
         cache's default for this problem)."""

@@ -8,7 +8,8 @@ several alternatives such as the spider's two targets, of which the cheaper is c
 ``load`` reads model files named by the task file (the arm's ``model_parameters``), ``report``
 derives the numbers a report shows (the arm's hand position, end-point std, co-contraction),
 ``positions`` / ``velocities`` say which state entries a ROS JointState's position and velocity
-fill. Everything the optimiser and the simulator need is in the problems' StochasticSystem.
+fill (models.io.StateIO), ``task_file`` is the task file the nodes read by default. Everything
+the optimiser and the simulator need is in the problems' StochasticSystem.
 """
 from __future__ import annotations
 
@@ -42,6 +43,8 @@ class Model:
     positions: tuple = ()
     velocities: tuple = ()
     description: str = ""
+    # the task file the nodes read when none is named: a path, or a file in sooc_ros's config/
+    task_file: str = ""
 
     def make_task(self, fields: dict):
         """The task from a mapping of its fields (ValueError naming an unknown or bad field)."""

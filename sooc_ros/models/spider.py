@@ -91,4 +91,4 @@ MODEL = Model(name="spider", task=SpiderTask,
               problems=lambda task, propagation, _: {side: problem(task, side, propagation or "gaussian")
                                                      for side in TARGETS},
               default_propagation="gaussian", positions=(0, 1),
-              description="drunken spider, two targets: the cheaper is chosen (Section 3.1)")
+              task_file="spider.yaml", description="drunken spider, two targets: the cheaper is chosen (Section 3.1)")

@@ -97,4 +97,4 @@ def problem(task: StiffnessTask, propagation: str = "taylor1") -> Problem:
 
 MODEL = Model(name="stiffness1d", task=StiffnessTask,
               problems=lambda task, propagation, _: {task.cost: problem(task, propagation or "taylor1")},
-              positions=(0,), description="open-loop stiffness control (Section 3.2)")
+              positions=(0,), task_file="stiffness1d.yaml", description="open-loop stiffness control (Section 3.2)")

@@ -88,16 +88,38 @@ def load_task(path: str | Path, overrides: Optional[dict] = None) -> TaskSpec:
         model = get_model(cfg.get("model"))
     except ValueError as exc:
         raise ValueError(f"{path}: {exc}") from None
-    task_cfg = dict(cfg.get("task", {}))
+    return task_spec(model, cfg, path, overrides)
+
+
+def model_task_file(model, task_file: str = "") -> tuple[dict, Optional[Path]]:
+    """(the task file's mapping, its path) for the nodes: task_file if given, else the model's
+    own (Model.task_file), else none ({} and None: the task dataclass's defaults). ValueError if
+    the file names another model."""
+    name = task_file or model.task_file
+    if not name:
+        return {"model": model.name}, None
+    path = resolve_config(name)
+    cfg = load_yaml(path)
+    if cfg.get("model") not in (None, model.name) and get_model(cfg.get("model")) is not model:
+        raise ValueError(f"task_file {str(path)!r} is for model {cfg.get('model')!r}, not {model.name!r}")
+    return cfg, path
+
+
+def task_spec(model, cfg: dict, path: Optional[Path], overrides: Optional[dict] = None,
+              propagation: Optional[str] = None) -> TaskSpec:
+    """The TaskSpec of a model and a task file's mapping (path None: no file; model files are
+    then looked for in the working directory and config/), with task-field overrides."""
+    task_cfg = dict(cfg.get("task", {}) or {})
     task_cfg.update(overrides or {})
-    propagation = cfg.get("propagation")
-    solver = dict(cfg.get("solver", {}))
-    mc = dict(cfg.get("montecarlo", {}))
+    propagation = propagation or cfg.get("propagation")
+    solver = dict(cfg.get("solver", {}) or {})
+    mc = dict(cfg.get("montecarlo", {}) or {})
     task = model.make_task(task_cfg)
-    context = model.load(cfg, path.parent, task) if model.load else None
+    where = path if path is not None else f"model {model.name!r}"
+    context = model.load(cfg, path.parent if path is not None else None, task) if model.load else None
     problems = model.problems(task, propagation, context)
     if not isinstance(problems, dict) or not problems:
-        raise ValueError(f"{path}: model {model.name!r} returned no problems")
+        raise ValueError(f"{where}: model {model.name!r} returned no problems")
     return TaskSpec(model.name, problems, solver, mc,
                     arm=context if isinstance(context, arm6.Arm6) else None, task=task, source=path,
                     model_def=model, context=context)

@@ -179,8 +179,14 @@ def declare_parameters(node, table: dict, choices: Optional[dict] = None, read_o
     for name, (_, kind, _, _, _) in table.items():
         if name in overrides:
             overrides[name] = _as_double(overrides[name], kind)
-    node.add_pre_set_parameters_callback(
-        lambda params: [_as_double(p, table[p.name][1]) if p.name in table else p for p in params])
+    # one pre-set callback per node over every table declared (rclpy concatenates what several
+    # callbacks return, so a second one would hand each parameter on twice)
+    known = getattr(node, "_sooc_parameter_kinds", None)
+    if known is None:
+        known = node._sooc_parameter_kinds = {}
+        node.add_pre_set_parameters_callback(
+            lambda params: [_as_double(p, known[p.name]) if p.name in known else p for p in params])
+    known.update({name: spec[1] for name, spec in table.items()})
     for name, (default, kind, desc, lo, hi) in table.items():
         node.declare_parameter(name, default, descriptor(desc, kind, lo, hi, read_only=name in read_only))
         reason = check_parameter(table, name, node.get_parameter(name).value, choices)

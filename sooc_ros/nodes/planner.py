@@ -1,5 +1,12 @@
 """planner_node (node name sooc_planner): plan requests in, open-loop commands and moments out.
 
+``model`` (read-only, set at start) picks the model: arm6 (the default) is served by
+planning.ArmPlanningService with the parameter table below; any other model (built-in, installed
+entry point, ``package.module:attribute``) by model_planning.ModelPlanningService, with
+``task.<field>`` parameters generated from the model's task dataclass and defaults from its task
+file (``task_file``). Topic names and QoS are the same for every model; the messages are sized
+and named by the model (models.io.StateIO).
+
 Request policy: latest wins. One solve runs at a time on a worker thread; a request arriving while
 one is pending (not yet started) replaces it, and the replaced one gets a WARN "superseded" status.
 """
@@ -21,9 +28,12 @@ from visualization_msgs.msg import MarkerArray
 
 from ..core import PROPAGATIONS
 from ..core.codegen import abort_compiles
+from ..models.base import get_model
+from ..models.io import StateIO
 from ..core.transcription import TRANSCRIPTIONS
 from ..models.arm6 import NOISE_LEVELS, ReachingTask
 from ..planning import ArmPlanningService, PlannerConfig, PlanOutcome, PlanRequest
+from ..model_planning import ModelPlannerConfig, ModelPlanningService, solver_defaults, task_parameters
 from . import conversions as C
 from . import markers as M
 from .common import LatestWins, declare_parameters, parse_cli, spin_node
@@ -39,8 +49,16 @@ REQUEST_QUEUE = T.REQUEST_QUEUE  # initial_state reader depth (requests waiting 
 
 _T = ReachingTask()
 # name: (default, type, description, lo, hi)
+HEAD = {  # declared first: they decide the rest of the table
+    "model": ("arm6", PT.PARAMETER_STRING, "the model: arm6, spider, stiffness1d, an installed "
+              "model's name (entry-point group sooc_ros.models) or package.module:attribute; set at "
+              "start", None, None),
+    "task_file": ("", PT.PARAMETER_STRING, "task file (the format of `sooc plan`) whose values are "
+                  "the task.* defaults; empty: the model's own (arm6: the table below); set at start",
+                  None, None),
+}
 PARAMETERS = {
-    "model": ("arm6", PT.PARAMETER_STRING, "model name (only arm6 is served by this node)", None, None),
+    **HEAD,
     "model_parameters": ("arm6.yaml", PT.PARAMETER_STRING,
                          "model parameter YAML: a path or a file in the package's config/", None, None),
     "task.T": (_T.T, PT.PARAMETER_DOUBLE, "movement duration (s)", 0.05, 10.0),
@@ -76,23 +94,106 @@ PARAMETERS = {
                    "cost's grid error in plan_status (grid_error_cost_abs; about doubles the solve time)",
                    None, None),
 }
-CHOICES = {"model": ("arm6",), "task.noise_level": NOISE_LEVELS,
+CHOICES = {"task.noise_level": NOISE_LEVELS,
            "propagation": ("linear", "taylor1", "taylor2"), "solver.transcription": TRANSCRIPTIONS,
            "solver.nlp_scaling": ("none", "gradient-based")}
 
 
-def check_parameter(name: str, value) -> Optional[str]:
+# the solver settings any model's planner declares (the arm's table's entries)
+SOLVER = ("propagation", "solver.transcription", "solver.max_iter", "solver.tol", "solver.codegen",
+          "solver.threads", "solver.nlp_scaling", "solver.barrier_tol_factor", "max_solve_time",
+          "warm_start", "grid_error")
+_KINDS = ((bool, PT.PARAMETER_BOOL), (int, PT.PARAMETER_INTEGER), (float, PT.PARAMETER_DOUBLE),
+          (str, PT.PARAMETER_STRING), (list, PT.PARAMETER_DOUBLE_ARRAY))
+
+
+def model_table(model, task_file: str = "") -> tuple[dict, dict]:
+    """(parameters, choices) of the planner for a model served by ModelPlanningService: HEAD,
+    task.<field> for each field of its task dataclass (defaults: the task file's), and the solver
+    settings (nlp_scaling, barrier_tol_factor and propagation defaults: the task file's)."""
+    table = dict(HEAD)
+    table["model"] = (model.name, *HEAD["model"][1:])
+    table["task_file"] = (task_file, *HEAD["task_file"][1:])
+    for name, value in task_parameters(model, task_file).items():
+        kind = next(k for t, k in _KINDS if isinstance(value, t))
+        table[f"task.{name}"] = (value, kind, f"task field {name!r} of model {model.name!r} "
+                                 "(its task dataclass; units as its task file says)", None, None)
+    d = solver_defaults(model, task_file)
+    for name in SOLVER:
+        default, kind, desc, lo, hi = PARAMETERS[name]
+        default = {"propagation": d["propagation"], "solver.nlp_scaling": d["nlp_scaling"],
+                   "solver.barrier_tol_factor": d["barrier_tol_factor"]}.get(name, default)
+        table[name] = (default, kind, desc.replace(f"one of {PROPAGATIONS[:3]}", f"one of {PROPAGATIONS}"), lo, hi)
+    choices = {k: v for k, v in CHOICES.items() if k in table}
+    choices["propagation"] = PROPAGATIONS
+    return table, choices
+
+
+def arm_table(task_file: str = "") -> tuple[dict, dict, dict]:
+    """(parameters, choices, the file's task fields) of the arm's planner: PARAMETERS, whose
+    defaults are a task file's values when one is named (the arm_reaching.yaml format); fields
+    the table does not declare (start_hand, P0, q_var_diag) come from the file as they are."""
+    if not task_file:
+        return dict(PARAMETERS), dict(CHOICES), {}
+    from ..models.tasks import load_yaml, resolve_config
+
+    path = resolve_config(task_file)
+    cfg = load_yaml(path)
+    if cfg.get("model", "arm6") != "arm6":
+        raise ValueError(f"task_file {str(path)!r} is for model {cfg.get('model')!r}, not 'arm6'")
+    fields = dict(cfg.get("task") or {})
+    ReachingTask.from_dict(dict(fields))  # a bad field: ValueError naming it, at start
+    ipopt = dict((cfg.get("solver") or {}).get("ipopt") or {})
+    given = {f"task.{k}": v for k, v in fields.items()}
+    given.update({"propagation": cfg.get("propagation"),
+                  "model_parameters": str(resolve_config(cfg["model_parameters"], path.parent))
+                  if cfg.get("model_parameters") else None,
+                  "solver.transcription": (cfg.get("solver") or {}).get("transcription"),
+                  "solver.nlp_scaling": ipopt.get("nlp_scaling_method"),
+                  "solver.barrier_tol_factor": ipopt.get("barrier_tol_factor"),
+                  "task_file": task_file})
+    table = dict(PARAMETERS)
+    for name, value in given.items():
+        if name in table and value is not None:
+            default, kind, desc, lo, hi = table[name]
+            if kind == PT.PARAMETER_DOUBLE_ARRAY:
+                value = [float(x) for x in value]
+            elif kind == PT.PARAMETER_DOUBLE:
+                value = float(value)
+            table[name] = (value, kind, desc, lo, hi)
+    return table, dict(CHOICES), {k: v for k, v in fields.items() if f"task.{k}" not in table}
+
+
+def check_parameter(name: str, value, table: Optional[dict] = None, choices: Optional[dict] = None) -> Optional[str]:
     """None if value is acceptable for name, else the reason (field and bound)."""
-    return check_table(PARAMETERS, name, value, CHOICES)
+    return check_table(PARAMETERS if table is None else table, name, value,
+                       CHOICES if choices is None else choices)
 
 
 class PlannerNode(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        declare_parameters(self, PARAMETERS, CHOICES, read_only=("model",))
-        self.service = ArmPlanningService(self._config_from_parameters())
+        declare_parameters(self, HEAD, read_only=tuple(HEAD))
+        model = get_model(self.get_parameter("model").value)  # ValueError: one line, exit 2
+        task_file = self.get_parameter("task_file").value
+        self.model_name = model.name
+        self.file_task: dict = {}
+        if model.name == "arm6":
+            self.table, self.choices, self.file_task = arm_table(task_file)
+        else:
+            self.table, self.choices = model_table(model, task_file)
+        declare_parameters(self, {k: v for k, v in self.table.items() if k not in HEAD},
+                           self.choices)
+        if model.name == "arm6":
+            self.service = ArmPlanningService(self._config_from_parameters())
+            self.service.ensure_arm()
+            arm = self.service.arm
+            self.io = StateIO.of(model, arm.system())
+            self.frame = "shoulder"
+        else:
+            self.service = ModelPlanningService(self._config_from_parameters())
+            self.io, self.frame = self.service.io, model.name
         self.service.on_build = self._on_build
-        self.service.ensure_arm()
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self._shed = 0  # requests superseded so far (each got its WARN status)
@@ -103,10 +204,12 @@ class PlannerNode(Node):
         self.pub_mean = self.create_publisher(JointTrajectory, T.PREDICTED_MEAN, topic_qos(T.PREDICTED_MEAN))
         self.pub_cov = self.create_publisher(Float64MultiArray, T.PREDICTED_COVARIANCE, topic_qos(T.PREDICTED_COVARIANCE))
         self.pub_markers = self.create_publisher(MarkerArray, T.PLAN_MARKERS, topic_qos(T.PLAN_MARKERS))
-        self.pub_stiffness = self.create_publisher(Float64MultiArray, T.PREDICTED_STIFFNESS,
-                                                   topic_qos(T.PREDICTED_STIFFNESS))
-        self.pub_hand_stiffness = self.create_publisher(Float64MultiArray, T.PREDICTED_HAND_STIFFNESS,
-                                                        topic_qos(T.PREDICTED_HAND_STIFFNESS))
+        self.pub_stiffness = self.pub_hand_stiffness = None  # the arm's impedance outputs
+        if model.name == "arm6":
+            self.pub_stiffness = self.create_publisher(Float64MultiArray, T.PREDICTED_STIFFNESS,
+                                                       topic_qos(T.PREDICTED_STIFFNESS))
+            self.pub_hand_stiffness = self.create_publisher(Float64MultiArray, T.PREDICTED_HAND_STIFFNESS,
+                                                            topic_qos(T.PREDICTED_HAND_STIFFNESS))
         self.pub_status = self.create_publisher(DiagnosticStatus, T.PLAN_STATUS, topic_qos(T.PLAN_STATUS))
         self.pub_diag = self.create_publisher(DiagnosticArray, T.DIAGNOSTICS, topic_qos(T.DIAGNOSTICS))
         # a deep reader queue: a burst waits here for the executor instead of being overwritten
@@ -117,13 +220,26 @@ class PlannerNode(Node):
         self.create_subscription(PointStamped, T.TARGET, self._on_target, topic_qos(T.TARGET))
         self._mean_msg, self._u_msg = C.TrajectoryBuilder(), C.TrajectoryBuilder()  # worker thread only
         self._jobs = LatestWins("sooc_planner_solver", self._solve, self._superseded, setup=self._build)
-        self.get_logger().info("sooc_planner ready (latest-wins request policy)")
+        self.get_logger().info(f"sooc_planner ready: model {model.name}, request initial_state names "
+                               f"{list(self.io.position_names)} (latest-wins request policy)")
 
     # ---------------------------------------------------------------- parameters
-    def _config_from_parameters(self, overrides: Optional[dict] = None) -> PlannerConfig:
-        v = {n: self.get_parameter(n).value for n in PARAMETERS}
+    def _config_from_parameters(self, overrides: Optional[dict] = None):
+        v = {n: self.get_parameter(n).value for n in self.table}
         v.update(overrides or {})
+        if self.model_name != "arm6":
+            return ModelPlannerConfig(
+                model=v["model"], task_file=v["task_file"],
+                task={k[5:]: (list(x) if isinstance(x, (list, tuple)) or hasattr(x, "tolist") else x)
+                      for k, x in v.items() if k.startswith("task.")},
+                propagation=v["propagation"], transcription=v["solver.transcription"],
+                max_iter=int(v["solver.max_iter"]), tol=float(v["solver.tol"]),
+                max_solve_time=float(v["max_solve_time"]), warm_start=bool(v["warm_start"]),
+                grid_error=bool(v["grid_error"]), codegen=bool(v["solver.codegen"]),
+                threads=int(v["solver.threads"]), nlp_scaling=str(v["solver.nlp_scaling"]),
+                barrier_tol_factor=float(v["solver.barrier_tol_factor"]))
         task = ReachingTask.from_dict({
+            **self.file_task,  # a task_file's other fields (start_hand, P0, q_var_diag)
             "T": v["task.T"], "N": v["task.N"], "q_var": v["task.q_var"], "alpha": v["task.alpha"],
             "sigma": list(v["task.sigma"]), "noise_level": v["task.noise_level"],
             "u_min": v["task.u_min"], "u_max": v["task.u_max"],
@@ -144,7 +260,7 @@ class PlannerNode(Node):
     def _on_set_parameters(self, params) -> SetParametersResult:
         changes = {}
         for p in params:
-            reason = check_parameter(p.name, p.value)
+            reason = check_parameter(p.name, p.value, self.table, self.choices)
             if reason:
                 return SetParametersResult(successful=False, reason=reason)
             changes[p.name] = p.value
@@ -158,14 +274,15 @@ class PlannerNode(Node):
     # ---------------------------------------------------------------- inputs
     def _on_cov(self, msg: Float64MultiArray) -> None:
         try:
-            self._cov = self.service.check_covariance(C.square_matrix(msg, 4))
+            self._cov = self.service.check_covariance(C.square_matrix(msg, self.io.n))
         except ValueError as exc:
             self._publish_status("ERROR", f"initial_covariance rejected: {exc}",
                                  {"category": "INVALID_REQUEST"}, stamp=(0, 0))
 
     def _on_target(self, msg: PointStamped) -> None:
         try:
-            self._target = self.service.check_target([msg.point.x, msg.point.y])
+            xyz = [msg.point.x, msg.point.y] + ([] if self.model_name == "arm6" else [msg.point.z])
+            self._target = self.service.check_target(xyz)
         except ValueError as exc:
             self._publish_status("ERROR", f"target rejected: {exc}", {"category": "INVALID_REQUEST"},
                                  stamp=C.stamp_tuple(msg.header.stamp))
@@ -189,7 +306,7 @@ class PlannerNode(Node):
     # ---------------------------------------------------------------- solving
     def _on_build(self, reason: str, kernels: bool) -> None:
         codegen = self.service.config.codegen
-        self.get_logger().info(f"building the {self.get_parameter('model').value} NLP ({reason})"
+        self.get_logger().info(f"building the {self.model_name} NLP ({reason})"
                                + ("; its kernels compile first unless the compile cache has this "
                                   "structure (about 12 s on 2 cores)" if codegen and kernels else
                                   "; the compiled kernels serve it (no compile)" if not kernels else ""))
@@ -222,14 +339,15 @@ class PlannerNode(Node):
             plan = out.plan
             # N+1 points: u_k on [t_k, t_k+1); the last point marks T and repeats u_{N-1}
             u = np.vstack([plan.u, plan.u[-1:]])
+            q, dq = self.io.split(plan.mean)
             self.pub_cov.publish(C.covariance_series(plan.cov, stamp))
-            self.pub_mean.publish(self._mean_msg.build(self.service.joint_names, plan.t, plan.mean[:, :2],
-                                                       stamp, velocities=plan.mean[:, 2:4],
-                                                       frame_id="shoulder"))
-            self.pub_u.publish(self._u_msg.build(self.service.muscle_names, plan.t, u, stamp))
-            self.pub_stiffness.publish(C.covariance_series(out.impedance.joint_stiffness, stamp))
-            self.pub_hand_stiffness.publish(C.covariance_series(out.impedance.hand_stiffness, stamp))
-            self.pub_markers.publish(M.plan_markers(out.scene, stamp))
+            self.pub_mean.publish(self._mean_msg.build(self.io.position_names, plan.t, q, stamp,
+                                                       velocities=dq, frame_id=self.frame))
+            self.pub_u.publish(self._u_msg.build(self.io.control_names, plan.t, u, stamp))
+            if out.impedance is not None and self.pub_stiffness is not None:
+                self.pub_stiffness.publish(C.covariance_series(out.impedance.joint_stiffness, stamp))
+                self.pub_hand_stiffness.publish(C.covariance_series(out.impedance.hand_stiffness, stamp))
+            self.pub_markers.publish(M.plan_markers(out.scene, stamp, frame=self.frame))
         values = {"category": out.category, **out.values}
         if out.request.received is not None:  # request received -> plan published, builds included
             values["wait_s"] = time.monotonic() - out.request.received
@@ -237,7 +355,7 @@ class PlannerNode(Node):
 
     def _publish_status(self, level: str, message: str, values: dict, stamp) -> None:
         values = {"request_stamp": C.stamp_str(stamp), **values}
-        st = C.diagnostic(f"{self.get_name()}: plan", level, message, values, hardware_id="arm6")
+        st = C.diagnostic(f"{self.get_name()}: plan", level, message, values, hardware_id=self.model_name)
         self.pub_status.publish(st)
         arr = DiagnosticArray()
         arr.header.stamp = self.get_clock().now().to_msg()

@@ -1,5 +1,11 @@
 """plant_simulator_node (node name sooc_plant_simulator): runs published plans on the noisy plant.
 
+``model`` (read-only, set at start; default arm6) is any model of models.base, as the planner's.
+The arm's plant takes model_parameters, sigma, noise_level and activation bounds; another model's
+takes ``system.<name>`` for each of its system parameters (defaults: its task file's) and its
+problem's control bounds; initial_state / initial_covariance are sized by the model.
+simulated/hand is the arm's (another model has no hand).
+
 Batches: one plan = one batch of `trials` trials, run on a worker thread. A plan that arrives
 mid-batch waits until the batch has finished (batches never mix plans); if several arrive, the
 newest wins and each dropped one gets a WARN summary "superseded".
@@ -9,6 +15,8 @@ from __future__ import annotations
 import time
 from collections import OrderedDict
 from typing import Optional
+
+import numpy as np
 
 from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import PointStamped
@@ -23,6 +31,8 @@ from visualization_msgs.msg import MarkerArray
 from ..core.codegen import abort_compiles
 from ..core.montecarlo import Cancelled
 from ..models.arm6 import NOISE_LEVELS
+from ..models.base import get_model
+from ..models.tasks import model_task_file, task_spec
 from ..simulation import PlanMessageSet, PlantSimulator, SimulatorConfig
 from . import conversions as C
 from . import markers as M
@@ -34,7 +44,15 @@ NODE_NAME = "sooc_plant_simulator"
 PLAN_QUEUE = T.PLAN_QUEUE  # reader depth of the three plan topics
 PENDING_SETS = 16  # incomplete plan sets kept while their partner messages are awaited
 _D = SimulatorConfig()
+HEAD = {  # declared first: they decide the rest of the table
+    "model": ("arm6", PT.PARAMETER_STRING, "the plant's model (as the planner's model); set at start",
+              None, None),
+    "task_file": ("", PT.PARAMETER_STRING, "task file whose system parameters, m0, P0 and control "
+                  "bounds are the defaults (empty: the model's own); not used by arm6; set at start",
+                  None, None),
+}
 PARAMETERS = {
+    **HEAD,
     "model_parameters": (_D.model_parameters, PT.PARAMETER_STRING, "model parameter YAML", None, None),
     "sigma": (list(_D.sigma), PT.PARAMETER_DOUBLE_ARRAY, "plant noise per joint", 0.0, 100.0),
     "noise_level": (_D.noise_level, PT.PARAMETER_STRING, "acceleration or torque", None, None),
@@ -57,13 +75,47 @@ PARAMETERS = {
 
 
 CHOICES = {"noise_level": NOISE_LEVELS}
+COMMON = ("dt", "trials", "seed", "real_time_factor", "publish_stream", "use_plan_initial_state",
+          "initial_state", "initial_covariance", "hit_radius")
+
+
+def model_table(model, task_file: str = "") -> dict:
+    """The simulator's parameters for a model other than the arm: HEAD, the common ones (with
+    initial_state / initial_covariance sized and defaulted by the task's m0 / P0) and
+    system.<name> for each system parameter of the plant (default: the task file's)."""
+    cfg, path = model_task_file(model, task_file)
+    pb = task_spec(model, cfg, path).problem
+    n = pb.system.n
+    table = {"model": (model.name, *HEAD["model"][1:]), "task_file": (task_file, *HEAD["task_file"][1:])}
+    for name in COMMON:
+        table[name] = PARAMETERS[name]
+    table["initial_state"] = ([float(x) for x in pb.m0], PT.PARAMETER_DOUBLE_ARRAY,
+                              f"state {list(pb.system.state_names)} used when use_plan_initial_state is false",
+                              -1e6, 1e6)
+    table["initial_covariance"] = ([float(x) for x in np.asarray(pb.P0).reshape(-1)], PT.PARAMETER_DOUBLE_ARRAY,
+                                   f"{n}x{n} row-major", -1e6, 1e6)
+    table["hit_radius"] = (*PARAMETERS["hit_radius"][:2], "end-point hit radius in the positions' "
+                           "units (a hit: final positions within it of the predicted final mean)", 1e-12, 1e12)
+    for name, value in pb.system.parameters.items():
+        v = np.asarray(value, float).reshape(-1)
+        table[f"system.{name}"] = (float(v[0]) if v.size == 1 else v.tolist(),
+                                   PT.PARAMETER_DOUBLE if v.size == 1 else PT.PARAMETER_DOUBLE_ARRAY,
+                                   f"the plant's system parameter {name!r} (the planner's may differ: "
+                                   "model mismatch)", None, None)
+    return table
 
 
 class PlantSimulatorNode(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        declare_parameters(self, PARAMETERS, CHOICES)
+        declare_parameters(self, HEAD, read_only=tuple(HEAD))
+        model = get_model(self.get_parameter("model").value)  # ValueError: one line, exit 2
+        self.model_name = model.name
+        self.table = PARAMETERS if model.name == "arm6" else \
+            model_table(model, self.get_parameter("task_file").value)
+        declare_parameters(self, {k: v for k, v in self.table.items() if k not in HEAD}, CHOICES)
         self.sim = PlantSimulator(self._config())
+        self.frame = "shoulder" if model.name == "arm6" else model.name
         self.add_on_set_parameters_callback(self._on_set)
         self._sets: dict[tuple, PlanMessageSet] = {}
         self._done: OrderedDict = OrderedDict()  # stamps already queued (bounded: a long run must not grow)
@@ -83,8 +135,16 @@ class PlantSimulatorNode(Node):
         self.get_logger().info("sooc_plant_simulator ready")
 
     def _config(self, overrides: Optional[dict] = None) -> SimulatorConfig:
-        v = {n: self.get_parameter(n).value for n in PARAMETERS}
+        v = {n: self.get_parameter(n).value for n in self.table}
         v.update(overrides or {})
+        if self.model_name != "arm6":
+            return SimulatorConfig(
+                model=v["model"], task_file=v["task_file"],
+                system={k[7:]: x for k, x in v.items() if k.startswith("system.")},
+                dt=float(v["dt"]), trials=int(v["trials"]), seed=int(v["seed"]),
+                use_plan_initial_state=bool(v["use_plan_initial_state"]),
+                initial_state=tuple(v["initial_state"]), initial_covariance=tuple(v["initial_covariance"]),
+                hit_radius=float(v["hit_radius"]))
         return SimulatorConfig(
             model_parameters=v["model_parameters"], sigma=tuple(v["sigma"]), noise_level=v["noise_level"],
             dt=float(v["dt"]), trials=int(v["trials"]), seed=int(v["seed"]), u_min=float(v["u_min"]),
@@ -95,8 +155,8 @@ class PlantSimulatorNode(Node):
     def _on_set(self, params) -> SetParametersResult:
         changes = {}
         for p in params:
-            if p.name in PARAMETERS:
-                reason = check_parameter(PARAMETERS, p.name, p.value, CHOICES)
+            if p.name in self.table:
+                reason = check_parameter(self.table, p.name, p.value, CHOICES)
                 if reason:
                     return SetParametersResult(successful=False, reason=reason)
                 changes[p.name] = p.value
@@ -207,7 +267,7 @@ class PlantSimulatorNode(Node):
 
     def _publish_batch(self, result, sim: PlantSimulator, stream: bool, reused: bool = False) -> None:
         stamp, plan, mc = result.stamp, result.plan, result.mc
-        joints = list(sim.arm.p.joint_names)
+        joints = list(sim.io.position_names)
         rtf = float(self.get_parameter("real_time_factor").value)
         period = plan.T + sim.config.dt  # trial i runs in simulated time [i*period, i*period + T]
         for i in range(mc.samples):
@@ -216,12 +276,12 @@ class PlantSimulatorNode(Node):
             path = mc.paths[i]
             if stream:
                 self._stream_trial(i, stamp, i * period, mc.fine_t, mc.fine_paths[i], joints, sim, rtf)
-            else:  # without the stream, simulated/hand carries each trial's end point (at its T)
+            elif sim.arm is not None:  # without the stream, simulated/hand carries each trial's end point
                 self._publish_hand(C.add_seconds(stamp, i * period + plan.T), sim.arm.hand_np(path[-1, :2]))
-            msg = C.trajectory(joints, plan.t, path[:, :2], stamp, velocities=path[:, 2:4],
-                               frame_id=f"trial_{i}")
+            q, dq = sim.io.split(path)
+            msg = C.trajectory(joints, plan.t, q, stamp, velocities=dq, frame_id=f"trial_{i}")
             self.pub_trial.publish(msg)
-        self.pub_markers.publish(M.batch_markers(result.scene, stamp))
+        self.pub_markers.publish(M.batch_markers(result.scene, stamp, frame=self.frame))
         if reused:
             self._summary(stamp, "WARN", f"{mc.samples} trials; plan stamp re-used: an earlier plan "
                           "with this stamp was simulated too", {**result.summary, "reused_stamp": True})
@@ -229,7 +289,8 @@ class PlantSimulatorNode(Node):
             self._summary(stamp, "OK", f"{mc.samples} trials", result.summary)
 
     def _stream_trial(self, i, stamp, t0, t, X, joints, sim, rtf) -> None:
-        hand = sim.arm.hand_np(X[:, :2])
+        hand = sim.arm.hand_np(X[:, :2]) if sim.arm is not None else None
+        Q, DQ = sim.io.split(X)
         wall0 = time.monotonic()
         for j in range(t.shape[0]):
             if rtf > 0:
@@ -237,10 +298,11 @@ class PlantSimulatorNode(Node):
                 if delay > 0:
                     time.sleep(delay)
             st = C.to_time(C.add_seconds(stamp, t0 + float(t[j])))
-            js = JointState(name=joints, position=X[j, :2].tolist(), velocity=X[j, 2:4].tolist())
+            js = JointState(name=joints, position=Q[j].tolist(), velocity=[] if DQ is None else DQ[j].tolist())
             js.header.stamp, js.header.frame_id = st, f"trial_{i}"
             self.pub_js.publish(js)
-            self._publish_hand(st, hand[j])
+            if hand is not None:
+                self._publish_hand(st, hand[j])
 
     def _publish_hand(self, stamp, xy) -> None:
         pt = PointStamped()
@@ -255,7 +317,7 @@ class PlantSimulatorNode(Node):
     def _summary(self, stamp: tuple, level: str, message: str, values: dict) -> None:
         self.pub_summary.publish(C.diagnostic(f"{self.get_name()}: batch", level, message,
                                               {"plan_stamp": C.stamp_str(stamp), **values},
-                                              hardware_id="arm6"))
+                                              hardware_id=self.model_name))
 
     def close(self) -> bool:
         """False if the worker is still busy (see spin_node); a compile it runs is stopped."""

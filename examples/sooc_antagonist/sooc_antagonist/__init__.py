@@ -7,6 +7,7 @@ signal-dependent motor noise: each muscle's torque noise has a std proportional 
 Co-contraction (u_f + u_e) stiffens the joint against the noise, but raises the noise too.
 """
 from dataclasses import dataclass
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -56,4 +57,5 @@ MODEL = Model(name="antagonist", task=Task, problems=problems, default_propagati
               positions=(0,), velocities=(1,),
               report=lambda task, plan, _: {"final_angle_std_pred_rad": float(np.sqrt(plan.cov[-1][0, 0])),
                                             "cocontraction": float(np.mean(np.minimum(plan.u[:, 0], plan.u[:, 1])))},
-              description="one joint, antagonist muscle pair, signal-dependent noise")
+              description="one joint, antagonist muscle pair, signal-dependent noise",
+              task_file=str(Path(__file__).with_name("antagonist.yaml")))  # what the nodes read

@@ -1,0 +1,297 @@
+"""ROS-free planning service for any model (models.base.Model) behind the planner node.
+
+The node's ``model`` parameter names the model (built-in, installed entry point, or
+``package.module:attribute``) and ``task_file`` the task file (the format of ``sooc plan``; the
+model's own by default). Each field of the model's task dataclass becomes a ``task.<field>``
+parameter whose default is the file's value. A request (``initial_state``) sets the start: the
+model's position coordinates by name, their velocities if the model has any (models.io.StateIO);
+``initial_covariance`` sets P0 (else the task's), a ``target`` message fills the problem's
+``target`` parameter when it has one (x, y, z for its first entries). A model with several
+alternatives (the spider's two targets) has each solved and the cheaper plan published, as
+``sooc plan`` chooses.
+
+The arm keeps its own service (planning.ArmPlanningService: hand-space targets inside the reach,
+impedance outputs, the arm's markers) with the same numbers as before.
+"""
+from __future__ import annotations
+
+import dataclasses
+import threading
+from dataclasses import dataclass, field
+from typing import Callable, Optional
+
+import numpy as np
+
+from .core import Plan
+from .core import validation as V
+from .core.kernels import KernelCache
+from .core.transcription import fastest_threads
+from .models.base import Model, get_model
+from .models.io import StateIO
+from .models.tasks import TaskSpec, model_task_file, task_spec
+from .planning import CORES, PlanOutcome, PlanRequest, classify_status
+from .scene import PlanScene, ellipse_points
+
+COV_LIMIT = 1e6  # |initial_covariance entry| accepted for a model without its own bound
+
+
+@dataclass
+class ModelPlannerConfig:
+    """The planner's settings for a model served through models.base.Model (see module docstring).
+
+    task: task-field values over the task file's (parameter task.<field>); propagation "" = the
+    task file's, else the model's default. The solver fields are the arm planner's (PlannerConfig);
+    nlp_scaling and barrier_tol_factor default to the task file's Ipopt options, else Ipopt's."""
+
+    model: str
+    task_file: str = ""
+    task: dict = field(default_factory=dict)
+    propagation: str = ""
+    transcription: str = "multiple_shooting"
+    max_iter: int = 500
+    tol: float = 1e-8
+    max_solve_time: float = 10.0
+    warm_start: bool = True
+    grid_error: bool = False
+    codegen: bool = True
+    threads: int = 0
+    nlp_scaling: str = "gradient-based"
+    barrier_tol_factor: float = 10.0
+
+    def changes_from(self, other: Optional["ModelPlannerConfig"]) -> str:
+        if other is None:
+            return "first build"
+        a, b = dataclasses.asdict(other), dataclasses.asdict(self)
+        diff = [f"task.{k} {a['task'].get(k)!r} -> {v!r}" for k, v in b["task"].items()
+                if a["task"].get(k) != v]
+        diff += [f"{k} {a[k]!r} -> {b[k]!r}" for k in b if k != "task" and a[k] != b[k]]
+        return ", ".join(diff) or "unchanged"
+
+
+def task_parameters(model: Model, task_file: str = "") -> dict:
+    """{field: value} of the model's task as its task file sets it: the fields a node declares as
+    task.<field> (numbers, strings, flags and number lists; others keep the file's value)."""
+    cfg, path = model_task_file(model, task_file)
+    task = model.make_task(dict(cfg.get("task", {}) or {}))
+    out = {}
+    for f in dataclasses.fields(task):
+        v = getattr(task, f.name)
+        if isinstance(v, (bool, int, float, str)):
+            out[f.name] = v
+        elif isinstance(v, (tuple, list, np.ndarray)) and np.asarray(v).ndim == 1 and \
+                np.asarray(v).dtype.kind in "if" and len(v) > 0:
+            out[f.name] = [float(x) for x in v]
+    return out
+
+
+def solver_defaults(model: Model, task_file: str = "") -> dict:
+    """nlp_scaling / barrier_tol_factor / propagation as the model's task file sets them."""
+    cfg, _ = model_task_file(model, task_file)
+    ipopt = dict((cfg.get("solver") or {}).get("ipopt") or {})
+    return {"nlp_scaling": str(ipopt.get("nlp_scaling_method", "gradient-based")),
+            "barrier_tol_factor": float(ipopt.get("barrier_tol_factor", 10.0)),
+            "propagation": str(cfg.get("propagation") or model.default_propagation)}
+
+
+class ModelPlanningService:
+    """Builds the model's NLP(s) once per configuration around kernels compiled once per
+    structure (a KernelCache), and solves requests on them (thread-safe like ArmPlanningService)."""
+
+    def __init__(self, config: ModelPlannerConfig) -> None:
+        self._lock = threading.Lock()
+        self._build_lock = threading.Lock()
+        self.cache = KernelCache(codegen=config.codegen)
+        self.on_build: Optional[Callable[[str, bool], None]] = None
+        self.build_warning: Optional[str] = None
+        self.thread_timings: dict = {}
+        self.last_good: dict = {}  # label -> Plan
+        self._solvers: Optional[dict] = None
+        self._built_for = None
+        self.config: Optional[ModelPlannerConfig] = None
+        self.configure(config)
+
+    def configure(self, config: ModelPlannerConfig) -> None:
+        """Take a new configuration (task built now, so a bad value fails here, naming it); the
+        NLP is re-assembled on the next request."""
+        model = get_model(config.model)
+        cfg, path = model_task_file(model, config.task_file)
+        spec = task_spec(model, cfg, path, config.task, config.propagation or None)
+        io = StateIO.of(model, spec.problem.system)
+        for label, pb in spec.problems.items():
+            if (tuple(pb.system.state_names), tuple(pb.system.control_names)) != (io.state_names, io.control_names):
+                raise ValueError(f"model {model.name!r}: problem {label!r} has other state or "
+                                 "control names than the first; one topic layout serves them all")
+        with self._lock:
+            self.config, self.spec, self.io, self.model = config, spec, io, model
+
+    @property
+    def joint_names(self) -> tuple:
+        return self.io.position_names
+
+    @property
+    def muscle_names(self) -> tuple:
+        return self.io.control_names
+
+    @property
+    def n(self) -> int:
+        return self.io.n
+
+    def needs_kernels(self, spec: TaskSpec, codegen: bool) -> bool:
+        return any(not self.cache.has(pb, int(spec.solver.get("substeps", 1)), codegen)
+                   for pb in spec.problems.values())
+
+    def _solver_options(self, cfg: ModelPlannerConfig, spec: TaskSpec) -> dict:
+        kw = {k: v for k, v in spec.solver.items() if k not in ("ipopt", "threads", "codegen")}
+        ipopt = dict(spec.solver.get("ipopt") or {})
+        ipopt.update(max_iter=int(cfg.max_iter), tol=float(cfg.tol),
+                     nlp_scaling_method=cfg.nlp_scaling, barrier_tol_factor=float(cfg.barrier_tol_factor))
+        kw.update(transcription=cfg.transcription, max_solve_time=float(cfg.max_solve_time),
+                  ipopt=ipopt, codegen=cfg.codegen)
+        return kw
+
+    def ensure_built(self) -> dict:
+        """{label: Solver} for the current configuration (assembled in milliseconds when the
+        structure's kernels exist; compiled once per structure otherwise)."""
+        with self._build_lock:
+            with self._lock:
+                cfg, spec = self.config, self.spec
+            if self._solvers is not None and self._built_for[1] is spec:
+                return self._solvers
+            if self.on_build is not None:
+                self.on_build(cfg.changes_from(self._built_for[0] if self._built_for else None),
+                              self.needs_kernels(spec, cfg.codegen))
+            self.cache.warnings.clear()
+            solvers, timings = {}, {}
+            for label, pb in spec.problems.items():
+                kw = self._solver_options(cfg, spec)
+                if cfg.threads == 0 and cfg.transcription == "multiple_shooting":
+                    codegen = kw.pop("codegen")
+                    kernels = self.cache.kernels(pb, int(kw.get("substeps", 1)), codegen)
+                    solvers[label], timings[label] = fastest_threads(
+                        pb, kernels, tuple(range(1, min(2, CORES) + 1)), **kw)
+                else:
+                    solvers[label] = self.cache.solver(pb, threads=max(1, int(cfg.threads)), **kw)
+                if cfg.warm_start:
+                    solvers[label].warm_solver()
+            self.build_warning = "; ".join(self.cache.warnings) or None
+            self.thread_timings = next(iter(timings.values())) if len(timings) == 1 else timings
+            self._solvers, self._built_for, self.last_good = solvers, (cfg, spec), {}
+            return solvers
+
+    # ---------------------------------------------------------------- validation
+    def validate(self, req: PlanRequest):
+        """(m0 (n,), P0 (n, n), params {} or {"target": ...}) or ValueError naming the field and
+        the bound; kept on the request for the solve (as ArmPlanningService.validate)."""
+        spec = self.spec
+        if req.valid is not None and req.valid[0] is spec:
+            return req.valid[1]
+        pb = spec.problem
+        m0 = self.io.state(req.names, req.position, req.velocity, pb.m0)
+        P0 = pb.P0 if req.covariance is None else self.check_covariance(req.covariance)
+        params = {} if req.target is None else {"target": self.check_target(req.target)}
+        req.valid = (spec, (m0, P0, params))
+        return m0, P0, params
+
+    def check_covariance(self, P, field: str = "initial_covariance") -> np.ndarray:
+        P0 = V.as_covariance(P, self.n, field)
+        if np.max(np.abs(P0)) > COV_LIMIT:
+            raise ValueError(f"{field} entries must be <= {COV_LIMIT:g} in magnitude, got {np.max(np.abs(P0)):.3g}")
+        return P0
+
+    def target_size(self) -> int:
+        """Entries of the problems' 'target' parameter (0: the model takes no target)."""
+        p = self.spec.problem.parameters.get("target")
+        return 0 if p is None else int(np.asarray(p).size)
+
+    def check_target(self, xyz) -> np.ndarray:
+        """A target message's (x, y, z) cut to the size of the problem's 'target' parameter."""
+        d = self.target_size()
+        if d == 0:
+            raise ValueError(f"model {self.io.model!r} takes no target (its problem has no 'target' parameter)")
+        if d > 3:
+            raise ValueError(f"model {self.io.model!r}: its target has {d} entries, a PointStamped carries 3")
+        xyz = np.asarray(xyz, float).reshape(-1)
+        if np.any(np.abs(xyz[d:]) > 0):
+            raise ValueError(f"target: model {self.io.model!r} takes {d} coordinate(s) (x"
+                             f"{', y' if d > 1 else ''}{', z' if d > 2 else ''}); the others must be 0, got {xyz.tolist()}")
+        return V.as_vector(xyz[:d], d, "target")
+
+    # ---------------------------------------------------------------- solve
+    def plan(self, req: PlanRequest) -> PlanOutcome:
+        solvers = self.ensure_built()
+        try:
+            m0, P0, params = self.validate(req)
+        except ValueError as exc:
+            return PlanOutcome(req, None, "ERROR", "INVALID_REQUEST", str(exc))
+        warm_on = self.config.warm_start
+        plans, spent = {}, 0.0
+        for label, solver in solvers.items():
+            warm = self.last_good.get(label) if warm_on else None
+            plan = solver.solve(m0=m0, P0=P0, params=params or None, warm_start=warm)
+            spent += plan.solve_time
+            if not plan.success and warm is not None:  # a bad warm start must not cost a plan
+                plan = solver.solve(m0=m0, P0=P0, params=params or None)
+                spent += plan.solve_time
+            plans[label] = plan
+        ok = [k for k, p in plans.items() if p.success and classify_status(p.status) == "OK"]
+        label = min(ok, key=lambda k: plans[k].cost) if ok else next(iter(plans))
+        plan = plans[label]
+        values = self.report(plan, label, spent)
+        if len(plans) > 1:
+            values.update({f"cost[{k}]": (p.cost if p.success else "failed") for k, p in plans.items()})
+        if not ok:
+            category = classify_status(plan.status)
+            category = "SOLVER_FAILURE" if category == "OK" else category
+            return PlanOutcome(req, None, "ERROR", category,
+                               f"{category}: solver status {plan.status} after {plan.iterations} "
+                               f"iterations in {spent:.3f} s", values)
+        if self.config.grid_error:
+            est = solvers[label].grid_error(plan)
+            values.update(grid_error_cost_abs=est["cost_abs"], grid_error_cost_2N=est.get("cost_2N"))
+        for k in ok:
+            self.last_good[k] = plans[k]
+        plan.meta.update(stamp=list(req.stamp), label=label)
+        return PlanOutcome(req, plan, "OK", "OK", f"solved in {spent:.3f} s"
+                           + (f" ({label}, the cheapest of {len(plans)})" if len(plans) > 1 else ""),
+                           values, scene=state_scene(self.io, plan.mean, plan.cov))
+
+    def report(self, plan: Plan, label: str, spent: float) -> dict:
+        q_std = np.sqrt(np.clip(np.diag(plan.cov[-1]), 0, None))[list(self.io.positions)]
+        return {
+            "success": plan.success, "solver_status": plan.status, "iterations": plan.iterations,
+            "method": plan.meta.get("method", "ipopt"), "solve_time_s": spent, "cost": plan.cost,
+            **{f"cost.{k}": v for k, v in plan.cost_terms.items()},
+            "model": self.io.model, "problem": label,
+            "endpoint_mean": plan.mean[-1][list(self.io.positions)].tolist(),
+            "endpoint_std_pred": q_std.tolist(),
+            **(self.spec.report(plan) if plan.success else {}),
+        }
+
+
+def plane(io: StateIO, X: np.ndarray) -> np.ndarray:
+    """Paths X (S, K, n) in the drawing plane (S, K, 2): the first two positions, or for a model
+    with one position its value against the movement's fraction 0..1."""
+    X = np.asarray(X, float)
+    pos = list(io.positions[:2])
+    if len(pos) == 2:
+        return X[..., pos]
+    t = np.broadcast_to(np.linspace(0.0, 1.0, X.shape[-2])[:, None], X.shape[:-1] + (1,))
+    return np.concatenate([t, X[..., pos[:1]]], axis=-1)
+
+
+def state_scene(io: StateIO, mean: np.ndarray, cov: np.ndarray, ellipses: int = 6) -> PlanScene:
+    """The mean path and 2-sigma ellipses in the plane of :func:`plane` (one position: its std
+    bars)."""
+    mean, cov = np.asarray(mean, float), np.asarray(cov, float)
+    K = mean.shape[0]
+    path = plane(io, mean[None])[0]
+    pos = list(io.positions[:2])
+    if len(pos) == 2:
+        S = cov[:, pos][:, :, pos]
+    else:
+        S = np.zeros((K, 2, 2))
+        S[:, 1, 1] = cov[:, pos[0], pos[0]]
+    nodes = sorted(set(np.linspace(0, K - 1, max(2, ellipses)).round().astype(int).tolist()))
+    ells = [ellipse_points(path[k], S[k]) for k in nodes if np.trace(S[k]) > 1e-14]
+    empty = np.zeros((0, 2))
+    return PlanScene(path=path, ellipses=ells, target=None, arm_start=empty, arm_end=empty)
