@@ -72,3 +72,21 @@ class cpu_load:
         for p in self.procs:
             p.kill()
             p.wait()
+
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "sooc_antagonist"
+
+
+def install_example() -> None:
+    """pip install the example model package (examples/sooc_antagonist) into this venv, as a
+    user would, unless it is installed already."""
+    import sys
+
+    try:
+        import sooc_antagonist  # noqa: F401
+        return
+    except ImportError:
+        pass
+    r = subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", str(EXAMPLE)],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]

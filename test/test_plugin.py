@@ -16,19 +16,14 @@ from sooc_ros.core import Solver, monte_carlo
 from sooc_ros.models.base import get_model
 from sooc_ros.models.tasks import load_task
 
-EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "sooc_antagonist"
+from procutil import EXAMPLE, install_example
 TASK = EXAMPLE / "sooc_antagonist" / "antagonist.yaml"
 
 
 @pytest.fixture(scope="module", autouse=True)
 def installed():
     """pip install the example into this venv (as a user would), once."""
-    try:
-        import sooc_antagonist  # noqa: F401
-    except ImportError:
-        r = subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", str(EXAMPLE)],
-                           capture_output=True, text=True, timeout=600)
-        assert r.returncode == 0, r.stderr[-3000:]
+    install_example()
 
 
 def test_found_by_entry_point_and_by_reference():
