@@ -190,7 +190,7 @@ class ModelPlanningService:
         P0 = pb.P0 if req.covariance is None else self.check_covariance(req.covariance)
         params = {} if req.target is None else {"target": self.check_target(req.target)}
         req.valid = (spec, (m0, P0, params))
-        return m0, P0, params
+        return req.valid[1]
 
     def check_covariance(self, P, field: str = "initial_covariance") -> np.ndarray:
         P0 = V.as_covariance(P, self.n, field)
