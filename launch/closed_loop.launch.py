@@ -4,6 +4,10 @@ replayed into the simulator instead of the live planner (real ROS 2 installs: `r
     ros2 launch sooc_ros closed_loop.launch.py
     ros2 launch sooc_ros closed_loop.launch.py namespace:=arm1 bag:=out/arm1.mcap
     ros2 launch sooc_ros closed_loop.launch.py replay_bag:=out/run.mcap record:=false
+    ros2 launch sooc_ros closed_loop.launch.py model:=spider
+
+planner_params / simulator_params are the arm's; with another model both nodes read model_params
+(config/model_nodes.yaml: only settings every model has) and start from the model's task file.
 """
 import os
 import sys
@@ -19,6 +23,10 @@ CONFIG = os.path.join(get_package_share_directory("sooc_ros"), "config")
 
 ARGUMENTS = [  # name, default, description
     ("namespace", "", "namespace of the three nodes and their topics (e.g. arm1)"),
+    ("model", "arm6", "the model planned and simulated: arm6, spider, stiffness1d, an installed "
+                      "model's name or package.module:attribute"),
+    ("model_params", os.path.join(CONFIG, "model_nodes.yaml"),
+     "with a model other than arm6: the planner's and simulator's parameter file"),
     ("planner_params", os.path.join(CONFIG, "planner.yaml"), "planner parameter file"),
     ("simulator_params", os.path.join(CONFIG, "simulator.yaml"), "plant simulator parameter file"),
     ("record", "true", "record every planner and simulator topic into `bag`"),
@@ -32,7 +40,9 @@ ARGUMENTS = [  # name, default, description
 
 def generate_launch_description():
     ns = LaunchConfiguration("namespace")
+    model = LaunchConfiguration("model")
     replaying = PythonExpression(["'", LaunchConfiguration("replay_bag"), "' != ''"])
+    arm = PythonExpression(["'", model, "' == 'arm6'"])
     plan_topics = [PathJoinSubstitution(["/", ns, t]) for t in
                    ("muscle_commands", "predicted_mean", "predicted_covariance")]
     return LaunchDescription([
@@ -42,9 +52,17 @@ def generate_launch_description():
             PushRosNamespace(ns),
             Node(package="sooc_ros", executable="planner_node", name="sooc_planner",
                  parameters=[LaunchConfiguration("planner_params")], output="screen",
-                 condition=UnlessCondition(replaying)),
+                 condition=IfCondition(PythonExpression([arm, " and not ", replaying]))),
             Node(package="sooc_ros", executable="plant_simulator_node", name="sooc_plant_simulator",
-                 parameters=[LaunchConfiguration("simulator_params")], output="screen"),
+                 parameters=[LaunchConfiguration("simulator_params")], output="screen",
+                 condition=IfCondition(arm)),
+            # another model: model_params, then model:=
+            Node(package="sooc_ros", executable="planner_node", name="sooc_planner",
+                 parameters=[LaunchConfiguration("model_params"), {"model": model}], output="screen",
+                 condition=IfCondition(PythonExpression(["not ", arm, " and not ", replaying]))),
+            Node(package="sooc_ros", executable="plant_simulator_node", name="sooc_plant_simulator",
+                 parameters=[LaunchConfiguration("model_params"), {"model": model}], output="screen",
+                 condition=UnlessCondition(arm)),
             Node(package="sooc_ros", executable="recorder_node", name="sooc_recorder",
                  parameters=[{"output": LaunchConfiguration("bag")}], output="screen",
                  condition=IfCondition(LaunchConfiguration("record"))),

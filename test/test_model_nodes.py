@@ -6,6 +6,9 @@ published plan is the one `sooc plan` computes for the same task file, and the s
 Monte Carlo std must match it within its standard error)."""
 from __future__ import annotations
 
+import tempfile
+from pathlib import Path
+
 import numpy as np
 import pytest
 import yaml
@@ -38,9 +41,15 @@ class Rig:
     def __init__(self, model: str, trials: int, dt: float) -> None:
         self.ns = f"/m_{model}"
         ros = ["-r", f"__ns:={self.ns}", "-p", f"model:={model}"]
-        self.planner = start_executable("planner_node", ros_args=ros)
-        self.sim = start_executable("plant_simulator_node", ros_args=ros + [
-            "-p", f"trials:={trials}", "-p", f"dt:={dt}", "-p", "seed:=3"])
+        # closed_loop.launch.py's parameter file for such a model (settings every model has)
+        params = Path(__file__).resolve().parents[1] / "config" / "model_nodes.yaml"
+        self.planner = start_executable("planner_node", params, ros_args=ros)
+        cfg = yaml.safe_load(params.read_text())
+        cfg["/**/sooc_plant_simulator"]["ros__parameters"].update(trials=trials, dt=dt, seed=3)
+        self._tmp = tempfile.TemporaryDirectory()
+        sim_params = Path(self._tmp.name) / "sim.yaml"
+        sim_params.write_text(yaml.safe_dump(cfg))
+        self.sim = start_executable("plant_simulator_node", sim_params, ros_args=ros)
         c = self.client = Client(f"m_{model}_client")
         for kind, topic, qos in ((DiagnosticStatus, "plan_status", qos_latched(10)),
                                  (JointTrajectory, "muscle_commands", qos_latched(1)),
@@ -78,6 +87,7 @@ class Rig:
     def close(self) -> str:
         self.client.close()
         out = stop(self.planner) + stop(self.sim)
+        self._tmp.cleanup()
         assert "Traceback" not in out, out[-3000:]
         return out
 

@@ -1,0 +1,8 @@
+# closed_loop.launch.py's parameter file for a model other than arm6 (model:=spider, ...): only
+# settings every model has; each node starts from the model's task file for the rest.
+/**/sooc_planner:
+  ros__parameters:
+    warm_start: true
+/**/sooc_plant_simulator:
+  ros__parameters:
+    trials: 100
