@@ -29,8 +29,9 @@ from .core.transcription import fastest_threads
 from .models.base import Model, get_model
 from .models.io import StateIO
 from .models.tasks import TaskSpec, model_task_file, task_spec
-from .planning import CORES, PlanOutcome, PlanRequest, classify_status
+from .planning import CORES, PlannerConfig, PlanOutcome, PlanRequest, classify_status
 from .scene import PlanScene, ellipse_points
+from .settings import Setting, from_values, like, settings
 
 COV_LIMIT = 1e6  # |initial_covariance entry| accepted for a model without its own bound
 
@@ -46,17 +47,19 @@ class ModelPlannerConfig:
     model: str
     task_file: str = ""
     task: dict = field(default_factory=dict)
-    propagation: str = ""
-    transcription: str = "multiple_shooting"
-    max_iter: int = 500
-    tol: float = 1e-8
-    max_solve_time: float = 10.0
-    warm_start: bool = True
-    grid_error: bool = False
-    codegen: bool = True
-    threads: int = 0
-    nlp_scaling: str = "gradient-based"
-    barrier_tol_factor: float = 10.0
+    # the same parameters as the arm planner's (PlannerConfig), except for these defaults: ""
+    # (the task file's propagation, else the model's) and Ipopt's own scaling
+    propagation: str = like(PlannerConfig, "propagation", "")
+    transcription: str = like(PlannerConfig, "transcription")
+    max_iter: int = like(PlannerConfig, "max_iter")
+    tol: float = like(PlannerConfig, "tol")
+    max_solve_time: float = like(PlannerConfig, "max_solve_time")
+    warm_start: bool = like(PlannerConfig, "warm_start")
+    grid_error: bool = like(PlannerConfig, "grid_error")
+    codegen: bool = like(PlannerConfig, "codegen")
+    threads: int = like(PlannerConfig, "threads")
+    nlp_scaling: str = like(PlannerConfig, "nlp_scaling", "gradient-based")
+    barrier_tol_factor: float = like(PlannerConfig, "barrier_tol_factor", 10.0)
 
     def changes_from(self, other: Optional["ModelPlannerConfig"]) -> str:
         if other is None:
@@ -68,29 +71,37 @@ class ModelPlannerConfig:
         return ", ".join(diff) or "unchanged"
 
 
-def task_parameters(model: Model, task_file: str = "") -> dict:
-    """{field: value} of the model's task as its task file sets it: the fields a node declares as
-    task.<field> (numbers, strings, flags and number lists; others keep the file's value)."""
-    cfg, path = model_task_file(model, task_file)
+def model_settings(model: Model, task_file: str = "") -> list:
+    """The planner's settings for a model (sooc_ros.settings.Setting): task.<field> for each
+    field of its task dataclass (numbers, strings, flags, number lists; defaults: the task
+    file's), then the solver settings, whose propagation, nlp_scaling and barrier_tol_factor
+    defaults are the task file's where it sets them."""
+    cfg, _ = model_task_file(model, task_file)
     task = model.make_task(dict(cfg.get("task", {}) or {}))
-    out = {}
-    for f in dataclasses.fields(task):
-        v = getattr(task, f.name)
-        if isinstance(v, (bool, int, float, str)):
-            out[f.name] = v
-        elif isinstance(v, (tuple, list, np.ndarray)) and np.asarray(v).ndim == 1 and \
-                np.asarray(v).dtype.kind in "if" and len(v) > 0:
-            out[f.name] = [float(x) for x in v]
+    ipopt = dict((cfg.get("solver") or {}).get("ipopt") or {})
+    defaults = ModelPlannerConfig(
+        model=model.name, propagation=str(cfg.get("propagation") or model.default_propagation),
+        **{k: t(ipopt[o]) for k, o, t in (("nlp_scaling", "nlp_scaling_method", str),
+                                          ("barrier_tol_factor", "barrier_tol_factor", float)) if o in ipopt})
+    out = [Setting(s.name, s.default, s.kind, f"task field {s.name!r} of model {model.name!r} (its "
+                   "task dataclass; units as its task file says)", path=s.path)
+           for s in settings(task, "task.")]
+    from .core import PROPAGATIONS
+
+    for s in settings(defaults):
+        if s.name == "propagation":
+            s = dataclasses.replace(s, choices=PROPAGATIONS, description=f"one of {PROPAGATIONS}")
+        out.append(s)
     return out
 
 
-def solver_defaults(model: Model, task_file: str = "") -> dict:
-    """nlp_scaling / barrier_tol_factor / propagation as the model's task file sets them."""
-    cfg, _ = model_task_file(model, task_file)
-    ipopt = dict((cfg.get("solver") or {}).get("ipopt") or {})
-    return {"nlp_scaling": str(ipopt.get("nlp_scaling_method", "gradient-based")),
-            "barrier_tol_factor": float(ipopt.get("barrier_tol_factor", 10.0)),
-            "propagation": str(cfg.get("propagation") or model.default_propagation)}
+def config_from_values(values: dict) -> ModelPlannerConfig:
+    """The configuration of the planner's parameter values (model_settings' names)."""
+    cfg = from_values(ModelPlannerConfig, values, base={"model": values["model"],
+                                                        "task_file": values.get("task_file", "")})
+    cfg.task = {k[5:]: (list(v) if not isinstance(v, (str, bool, int, float)) else v)
+                for k, v in values.items() if k.startswith("task.")}
+    return cfg
 
 
 class ModelPlanningService:

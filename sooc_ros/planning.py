@@ -13,12 +13,13 @@ from typing import Callable, Optional, Sequence
 import numpy as np
 
 from .core import Plan, Solver
-from .core.transcription import fastest_threads
+from .core.transcription import TRANSCRIPTIONS, fastest_threads
 from .core.kernels import StageKernels, build_kernels
 from .core import validation as V
 from .models import arm6
 from .models.tasks import load_arm
 from .scene import PlanScene, plan_scene
+from .settings import group, setting
 
 CORES = max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
 SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level", "Newton_Converged", "IPM_Converged")
@@ -39,22 +40,40 @@ def classify_status(ipopt_status: str) -> str:
 
 @dataclass
 class PlannerConfig:
-    """Everything the planner's NLP depends on (see config/planner.yaml for meanings and units)."""
+    """Everything the planner's NLP depends on (see config/planner.yaml for meanings and units).
+    Each field made with setting() is a planner node parameter (sooc_ros.settings: the node's
+    declarations, config/planner.yaml and the README table come from these fields)."""
 
-    model_parameters: str = "arm6.yaml"
-    task: arm6.ReachingTask = field(default_factory=arm6.ReachingTask)
-    propagation: str = "taylor1"
-    transcription: str = "multiple_shooting"
-    max_iter: int = 500
-    tol: float = 1e-8
-    max_solve_time: float = 10.0
-    warm_start: bool = True
-    grid_error: bool = False  # also solve on 2N intervals: the cost's grid error in plan_status
-    codegen: bool = True
-    threads: int = 0  # 0: the fastest of 1..min(2, cores), measured at each build
-    nlp_scaling: str = "none"
-    barrier_tol_factor: float = 100.0
-    default_covariance: np.ndarray = field(default_factory=lambda: np.zeros((4, 4)))
+    model_parameters: str = setting("arm6.yaml", "model parameter YAML: a path or a file in the "
+                                    "package's config/")
+    task: arm6.ReachingTask = group(arm6.ReachingTask, "task.")
+    propagation: str = setting("taylor1", "one of ('linear', 'taylor1', 'taylor2')",
+                               choices=("linear", "taylor1", "taylor2"))
+    transcription: str = setting("multiple_shooting", f"one of {TRANSCRIPTIONS}",
+                                 name="solver.transcription", choices=TRANSCRIPTIONS)
+    max_iter: int = setting(500, "Ipopt iteration limit", 1, 100000, name="solver.max_iter")
+    tol: float = setting(1e-8, "Ipopt tolerance", 1e-14, 1.0, name="solver.tol")
+    max_solve_time: float = setting(10.0, "wall-time limit of one solve (s)", 0.001, 3600.0)
+    warm_start: bool = setting(True, "warm-start each plan from the previous one")
+    # also solve on 2N intervals: the cost's grid error in plan_status
+    grid_error: bool = setting(False, "also solve each request on 2N intervals and report the "
+                               "cost's grid error in plan_status (grid_error_cost_abs; about doubles "
+                               "the solve time)")
+    codegen: bool = setting(True, "compile the model's kernels to C once per structure (cached on "
+                            "disk); N, T, weights, noise and bounds never compile", name="solver.codegen")
+    threads: int = setting(0, "threads evaluating the per-interval derivatives (0: the faster of 1 "
+                           "and 2, measured at each build; 1: strictly serial; at most the core "
+                           "count)", 0, CORES, name="solver.threads")
+    nlp_scaling: str = setting("none", "Ipopt nlp_scaling_method: none (the arm NLP is well scaled; "
+                               "tol then applies unscaled) or gradient-based",
+                               name="solver.nlp_scaling", choices=("none", "gradient-based"))
+    barrier_tol_factor: float = setting(100.0, "Ipopt barrier_tol_factor (a barrier sub-problem is "
+                                        "solved at this times mu; Ipopt's default 10)", 1.0, 1e6,
+                                        name="solver.barrier_tol_factor")
+    default_covariance: np.ndarray = setting(
+        description="4x4 row-major initial covariance used until initial_covariance arrives",
+        lo=-10.0, hi=10.0, factory=lambda: np.zeros((4, 4)),
+        to_param=lambda P: np.asarray(P, float).reshape(-1), from_param=lambda v: np.reshape(np.asarray(v, float), (4, 4)))
 
     # what the compiled kernels depend on (the model's structure): a change compiles, once per
     # structure (the code-generation cache keeps every structure met)

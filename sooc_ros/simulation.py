@@ -22,6 +22,7 @@ from .models.base import get_model
 from .models.io import StateIO
 from .models.tasks import load_arm, model_task_file, task_spec
 from .scene import BatchScene, batch_scene
+from .settings import setting
 
 
 FINE_LIMIT = 2 * 2**30  # bytes of every-step states a streamed batch may hold
@@ -37,18 +38,23 @@ class SimulatorConfig:
     model: str = "arm6"
     task_file: str = ""
     system: dict = field(default_factory=dict)
-    model_parameters: str = "arm6.yaml"
-    sigma: tuple = (0.5, 0.5)
-    noise_level: str = "acceleration"
-    dt: float = 1e-3
-    trials: int = 100
-    seed: int = 0  # < 0: a fresh random seed per batch
-    u_min: float = 0.0
-    u_max: float = 1.0
-    use_plan_initial_state: bool = True
-    initial_state: tuple = (0.0625, 2.5347, 0.0, 0.0)
-    initial_covariance: tuple = (0.0,) * 16
-    hit_radius: float = 0.01
+    # the settings (sooc_ros.settings) are the simulator node's parameters
+    model_parameters: str = setting("arm6.yaml", "model parameter YAML")
+    sigma: tuple = setting((0.5, 0.5), "plant noise per joint", 0.0, 100.0)
+    noise_level: str = setting("acceleration", "acceleration or torque", choices=arm6.NOISE_LEVELS)
+    dt: float = setting(1e-3, "Euler-Maruyama step upper bound (s)", 1e-6, 0.1)
+    trials: int = setting(100, "trials per plan", 2, 100000)
+    seed: int = setting(0, "noise seed of every batch (< 0: random)", -1, 2**31 - 1)
+    real_time_factor: float = setting(0.0, "1 paces the stream to wall-clock, 0 = as fast as "
+                                      "possible", 0.0, 1000.0)
+    publish_stream: bool = setting(False, "publish simulated/joint_states and hand at every step")
+    u_min: float = setting(0.0, "lowest accepted activation", -1e6, 1e6)
+    u_max: float = setting(1.0, "highest accepted activation", -1e6, float("inf"))
+    use_plan_initial_state: bool = setting(True, "draw x0 from the plan's N(m0, P0) (else from "
+                                           "initial_state / initial_covariance)")
+    initial_state: tuple = setting((0.0625, 2.5347, 0.0, 0.0), "q1, q2, dq1, dq2", -50.0, 50.0)
+    initial_covariance: tuple = setting((0.0,) * 16, "4x4 row-major", -10.0, 10.0)
+    hit_radius: float = setting(0.01, "end-point hit radius (m)", 1e-6, 1.0)
 
     def validate(self) -> None:
         V.positive(self.dt, "dt")

@@ -13,8 +13,8 @@ from sooc_ros.nodes.planner import PARAMETERS
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _yaml_defaults() -> dict:
-    params = yaml.safe_load((REPO / "config" / "planner.yaml").read_text())["/**/sooc_planner"]["ros__parameters"]
+def _yaml_defaults(file: str = "planner.yaml", node: str = "sooc_planner") -> dict:
+    params = yaml.safe_load((REPO / "config" / file).read_text())[f"/**/{node}"]["ros__parameters"]
     flat = {}
 
     def walk(prefix, d):
@@ -64,3 +64,42 @@ def test_node_parameters_yaml_and_readme_agree():
     bad = [(n, declared[n], yml[n], readme[n]) for n in declared
            if not (_same(declared[n], yml[n]) and _same(declared[n], readme[n]))]
     assert not bad, bad
+
+
+def test_simulator_parameters_yaml_and_readme_agree():
+    from sooc_ros.nodes.plant_simulator import PARAMETERS as SIM
+
+    yml = _yaml_defaults("simulator.yaml", "sooc_plant_simulator")
+    declared = {name: spec[0] for name, spec in SIM.items()}
+    assert sorted(yml) == sorted(declared), set(yml) ^ set(declared)
+    bad = [(n, declared[n], yml[n]) for n in declared if not _same(declared[n], yml[n])]
+    assert not bad, bad
+    text = (REPO / "README.md").read_text().split("## Plant simulator node")[1].split("\n## ")[0]
+    missing = [n for n in declared if f"`{n}`" not in text]
+    assert not missing, f"README's simulator section lacks {missing}"
+
+
+def test_parameters_are_generated_from_the_configuration_dataclasses():
+    """Each declared parameter is a field of the node's configuration (sooc_ros.settings), and a
+    configuration built back from the declared defaults is the dataclass's default one."""
+    import dataclasses
+
+    from sooc_ros.nodes.planner import HEAD
+    from sooc_ros.planning import PlannerConfig
+    from sooc_ros.settings import from_values, settings
+    from sooc_ros.simulation import SimulatorConfig
+
+    for cls, table in ((PlannerConfig, PARAMETERS), (SimulatorConfig, None)):
+        if table is None:
+            from sooc_ros.nodes.plant_simulator import PARAMETERS as table
+        specs = settings(cls)
+        assert [s.name for s in specs] == [n for n in table if n not in HEAD]
+        for s in specs:
+            assert table[s.name][2] == s.description and table[s.name][3:] == (s.lo, s.hi)
+        back = from_values(cls, {s.name: s.default for s in specs})
+        ref = cls()
+        for f in dataclasses.fields(cls):
+            assert np.array_equal(np.asarray(getattr(back, f.name) if f.name != "task" else
+                                             dataclasses.astuple(back.task), dtype=object),
+                                  np.asarray(getattr(ref, f.name) if f.name != "task" else
+                                             dataclasses.astuple(ref.task), dtype=object)), f.name

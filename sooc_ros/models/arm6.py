@@ -14,6 +14,7 @@ import numpy as np
 from .base import Model
 from .fields import from_mapping
 from ..core import Problem, StochasticSystem, TerminalConstraint
+from ..settings import setting
 
 JOINTS = ("shoulder", "elbow")
 MUSCLES = ("shoulder_flexor", "shoulder_extensor", "elbow_flexor", "elbow_extensor",
@@ -276,18 +277,21 @@ def effort(u: np.ndarray, dt: float) -> float:
 class ReachingTask:
     """The Fig. 3 task (SI units); see config/arm_reaching.yaml for the meaning of each field."""
 
-    T: float = 0.6
-    N: int = 60
+    # the fields made with setting() are the planner node's task.* parameters (sooc_ros.settings)
+    T: float = setting(0.6, "movement duration (s)", 0.05, 10.0)
+    N: int = setting(60, "number of control intervals", 4, 400)
     start_hand: tuple = (0.0, 0.2)
-    target_hand: tuple = (0.0, 0.4)
+    target_hand: tuple = setting((0.0, 0.4), "hand target (m) used until a target message arrives",
+                                 -1.0, 1.0)
     P0: object = 0.0
-    q_var: float = 1e4
+    q_var: float = setting(1e4, "variance weight of eq. 37", 0.0, 1e8)
     q_var_diag: tuple = (1.0, 1.0, 1e-3, 1e-3)
-    alpha: float = 1.0
-    sigma: Optional[tuple] = (0.5, 0.5)
-    noise_level: Optional[str] = "acceleration"
-    u_min: float = 0.0
-    u_max: float = 1.0
+    alpha: float = setting(1.0, "hand-acceleration cost weight", 0.0, 1e6)
+    sigma: Optional[tuple] = setting((0.5, 0.5), "noise magnitude per joint (rad/s^2/sqrt(Hz) at "
+                                     "acceleration level)", 0.0, 100.0)
+    noise_level: Optional[str] = setting("acceleration", "acceleration or torque", choices=NOISE_LEVELS)
+    u_min: float = setting(0.0, "lower activation bound", 0.0, 100.0)
+    u_max: float = setting(1.0, "upper activation bound (inf = none)", 0.0, float("inf"))
 
     @classmethod
     def from_dict(cls, d: dict) -> "ReachingTask":

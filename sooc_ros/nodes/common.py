@@ -141,6 +141,22 @@ def spin_node(make_node: Callable, argv: list, poll: float = 0.1) -> int:
     return 0
 
 
+_PT = {"bool": ParameterType.PARAMETER_BOOL, "integer": ParameterType.PARAMETER_INTEGER,
+       "double": ParameterType.PARAMETER_DOUBLE, "string": ParameterType.PARAMETER_STRING,
+       "double_array": ParameterType.PARAMETER_DOUBLE_ARRAY}
+
+
+def parameter_table(specs) -> dict:
+    """{name: (default, type, description, lo, hi)} of sooc_ros.settings.Setting entries (the
+    table declare_parameters and check_parameter take)."""
+    return {s.name: (s.default, _PT[s.kind], s.description, s.lo, s.hi) for s in specs}
+
+
+def choices_of(specs) -> dict:
+    """{name: allowed values} of the settings that have choices."""
+    return {s.name: s.choices for s in specs if s.choices}
+
+
 def check_parameter(table: dict, name: str, value, choices: Optional[dict] = None) -> Optional[str]:
     """None if value suits table[name] = (default, type, description, lo, hi), else the reason."""
     if name not in table:

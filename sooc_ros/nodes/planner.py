@@ -30,13 +30,13 @@ from ..core import PROPAGATIONS
 from ..core.codegen import abort_compiles
 from ..models.base import get_model
 from ..models.io import StateIO
-from ..core.transcription import TRANSCRIPTIONS
-from ..models.arm6 import NOISE_LEVELS, ReachingTask
+from ..models.arm6 import ReachingTask
+from ..settings import from_values, settings
 from ..planning import ArmPlanningService, PlannerConfig, PlanOutcome, PlanRequest
-from ..model_planning import ModelPlannerConfig, ModelPlanningService, solver_defaults, task_parameters
+from ..model_planning import ModelPlanningService, config_from_values, model_settings
 from . import conversions as C
 from . import markers as M
-from .common import LatestWins, declare_parameters, parse_cli, spin_node
+from .common import LatestWins, choices_of, declare_parameters, parameter_table, parse_cli, spin_node
 from .qos import qos_latched, qos_reliable  # noqa: F401 - part of this module's interface too
 from .qos import topic_qos
 from .. import contract as T
@@ -47,8 +47,6 @@ from ..planning import CORES  # noqa: E402 (re-exported)
 REQUEST_QUEUE = T.REQUEST_QUEUE  # initial_state reader depth (requests waiting for the executor)
 
 
-_T = ReachingTask()
-# name: (default, type, description, lo, hi)
 HEAD = {  # declared first: they decide the rest of the table
     "model": ("arm6", PT.PARAMETER_STRING, "the model: arm6, spider, stiffness1d, an installed "
               "model's name (entry-point group sooc_ros.models) or package.module:attribute; set at "
@@ -58,75 +56,20 @@ HEAD = {  # declared first: they decide the rest of the table
                   None, None),
 }
 PARAMETERS = {
-    **HEAD,
-    "model_parameters": ("arm6.yaml", PT.PARAMETER_STRING,
-                         "model parameter YAML: a path or a file in the package's config/", None, None),
-    "task.T": (_T.T, PT.PARAMETER_DOUBLE, "movement duration (s)", 0.05, 10.0),
-    "task.N": (_T.N, PT.PARAMETER_INTEGER, "number of control intervals", 4, 400),
-    "task.q_var": (_T.q_var, PT.PARAMETER_DOUBLE, "variance weight of eq. 37", 0.0, 1e8),
-    "task.alpha": (_T.alpha, PT.PARAMETER_DOUBLE, "hand-acceleration cost weight", 0.0, 1e6),
-    "task.sigma": (list(_T.sigma), PT.PARAMETER_DOUBLE_ARRAY,
-                   "noise magnitude per joint (rad/s^2/sqrt(Hz) at acceleration level)", 0.0, 100.0),
-    "task.noise_level": (_T.noise_level, PT.PARAMETER_STRING, "acceleration or torque", None, None),
-    "task.u_min": (_T.u_min, PT.PARAMETER_DOUBLE, "lower activation bound", 0.0, 100.0),
-    "task.u_max": (_T.u_max, PT.PARAMETER_DOUBLE, "upper activation bound (inf = none)", 0.0, float("inf")),
-    "task.target_hand": (list(_T.target_hand), PT.PARAMETER_DOUBLE_ARRAY,
-                         "hand target (m) used until a target message arrives", -1.0, 1.0),
-    "default_covariance": ([0.0] * 16, PT.PARAMETER_DOUBLE_ARRAY,
-                           "4x4 row-major initial covariance used until initial_covariance arrives",
-                           -10.0, 10.0),
-    "propagation": ("taylor1", PT.PARAMETER_STRING, f"one of {PROPAGATIONS[:3]}", None, None),
-    "solver.transcription": ("multiple_shooting", PT.PARAMETER_STRING, f"one of {TRANSCRIPTIONS}", None, None),
-    "solver.max_iter": (500, PT.PARAMETER_INTEGER, "Ipopt iteration limit", 1, 100000),
-    "solver.tol": (1e-8, PT.PARAMETER_DOUBLE, "Ipopt tolerance", 1e-14, 1.0),
-    "solver.codegen": (True, PT.PARAMETER_BOOL, "compile the NLP to C once (cached on disk; first "
-                       "build ~25 s, solves ~8x faster)", None, None),
-    "solver.threads": (0, PT.PARAMETER_INTEGER, "threads evaluating the per-interval derivatives "
-                       "(0: the faster of 1 and 2, measured at each build; 1: strictly serial; at "
-                       "most the core count)", 0, CORES),
-    "solver.nlp_scaling": ("none", PT.PARAMETER_STRING, "Ipopt nlp_scaling_method: none (the arm NLP "
-                           "is well scaled; tol then applies unscaled) or gradient-based", None, None),
-    "solver.barrier_tol_factor": (100.0, PT.PARAMETER_DOUBLE, "Ipopt barrier_tol_factor (a barrier "
-                                  "sub-problem is solved at this times mu; Ipopt's default 10)", 1.0, 1e6),
-    "max_solve_time": (10.0, PT.PARAMETER_DOUBLE, "wall-time limit of one solve (s)", 0.001, 3600.0),
-    "warm_start": (True, PT.PARAMETER_BOOL, "warm-start each plan from the previous one", None, None),
-    "grid_error": (False, PT.PARAMETER_BOOL, "also solve each request on 2N intervals and report the "
-                   "cost's grid error in plan_status (grid_error_cost_abs; about doubles the solve time)",
-                   None, None),
+    **HEAD,  # then every setting of PlannerConfig (sooc_ros.settings): task.T, solver.tol, ...
+    **parameter_table(settings(PlannerConfig)),
 }
-CHOICES = {"task.noise_level": NOISE_LEVELS,
-           "propagation": ("linear", "taylor1", "taylor2"), "solver.transcription": TRANSCRIPTIONS,
-           "solver.nlp_scaling": ("none", "gradient-based")}
-
-
-# the solver settings any model's planner declares (the arm's table's entries)
-SOLVER = ("propagation", "solver.transcription", "solver.max_iter", "solver.tol", "solver.codegen",
-          "solver.threads", "solver.nlp_scaling", "solver.barrier_tol_factor", "max_solve_time",
-          "warm_start", "grid_error")
-_KINDS = ((bool, PT.PARAMETER_BOOL), (int, PT.PARAMETER_INTEGER), (float, PT.PARAMETER_DOUBLE),
-          (str, PT.PARAMETER_STRING), (list, PT.PARAMETER_DOUBLE_ARRAY))
+CHOICES = choices_of(settings(PlannerConfig))
 
 
 def model_table(model, task_file: str = "") -> tuple[dict, dict]:
     """(parameters, choices) of the planner for a model served by ModelPlanningService: HEAD,
-    task.<field> for each field of its task dataclass (defaults: the task file's), and the solver
-    settings (nlp_scaling, barrier_tol_factor and propagation defaults: the task file's)."""
-    table = dict(HEAD)
-    table["model"] = (model.name, *HEAD["model"][1:])
-    table["task_file"] = (task_file, *HEAD["task_file"][1:])
-    for name, value in task_parameters(model, task_file).items():
-        kind = next(k for t, k in _KINDS if isinstance(value, t))
-        table[f"task.{name}"] = (value, kind, f"task field {name!r} of model {model.name!r} "
-                                 "(its task dataclass; units as its task file says)", None, None)
-    d = solver_defaults(model, task_file)
-    for name in SOLVER:
-        default, kind, desc, lo, hi = PARAMETERS[name]
-        default = {"propagation": d["propagation"], "solver.nlp_scaling": d["nlp_scaling"],
-                   "solver.barrier_tol_factor": d["barrier_tol_factor"]}.get(name, default)
-        table[name] = (default, kind, desc.replace(f"one of {PROPAGATIONS[:3]}", f"one of {PROPAGATIONS}"), lo, hi)
-    choices = {k: v for k, v in CHOICES.items() if k in table}
-    choices["propagation"] = PROPAGATIONS
-    return table, choices
+    then model_planning.model_settings (task.<field> from its task dataclass, the solver
+    settings; defaults: its task file's)."""
+    specs = model_settings(model, task_file)
+    table = {"model": (model.name, *HEAD["model"][1:]), "task_file": (task_file, *HEAD["task_file"][1:]),
+             **parameter_table(specs)}
+    return table, choices_of(specs)
 
 
 def arm_table(task_file: str = "") -> tuple[dict, dict, dict]:
@@ -228,34 +171,13 @@ class PlannerNode(Node):
         v = {n: self.get_parameter(n).value for n in self.table}
         v.update(overrides or {})
         if self.model_name != "arm6":
-            return ModelPlannerConfig(
-                model=v["model"], task_file=v["task_file"],
-                task={k[5:]: (list(x) if isinstance(x, (list, tuple)) or hasattr(x, "tolist") else x)
-                      for k, x in v.items() if k.startswith("task.")},
-                propagation=v["propagation"], transcription=v["solver.transcription"],
-                max_iter=int(v["solver.max_iter"]), tol=float(v["solver.tol"]),
-                max_solve_time=float(v["max_solve_time"]), warm_start=bool(v["warm_start"]),
-                grid_error=bool(v["grid_error"]), codegen=bool(v["solver.codegen"]),
-                threads=int(v["solver.threads"]), nlp_scaling=str(v["solver.nlp_scaling"]),
-                barrier_tol_factor=float(v["solver.barrier_tol_factor"]))
-        task = ReachingTask.from_dict({
-            **self.file_task,  # a task_file's other fields (start_hand, P0, q_var_diag)
-            "T": v["task.T"], "N": v["task.N"], "q_var": v["task.q_var"], "alpha": v["task.alpha"],
-            "sigma": list(v["task.sigma"]), "noise_level": v["task.noise_level"],
-            "u_min": v["task.u_min"], "u_max": v["task.u_max"],
-            "target_hand": list(v["task.target_hand"])})
+            return config_from_values(v)
+        cfg = from_values(PlannerConfig, v, base={"task": self.file_task})
+        task = cfg.task  # (a task_file's other fields: start_hand, P0, q_var_diag)
         if task.u_min > task.u_max:
             raise ValueError(f"task.u_min ({task.u_min}) exceeds task.u_max ({task.u_max})")
-        P = ArmPlanningService.check_covariance(np.reshape(v["default_covariance"], (4, 4)), "default_covariance")
-        return PlannerConfig(model_parameters=v["model_parameters"], task=task,
-                             propagation=v["propagation"], transcription=v["solver.transcription"],
-                             max_iter=int(v["solver.max_iter"]), tol=float(v["solver.tol"]),
-                             max_solve_time=float(v["max_solve_time"]), warm_start=bool(v["warm_start"]),
-                             grid_error=bool(v["grid_error"]),
-                             codegen=bool(v["solver.codegen"]), threads=int(v["solver.threads"]),
-                             nlp_scaling=str(v["solver.nlp_scaling"]),
-                             barrier_tol_factor=float(v["solver.barrier_tol_factor"]),
-                             default_covariance=P)
+        cfg.default_covariance = ArmPlanningService.check_covariance(cfg.default_covariance, "default_covariance")
+        return cfg
 
     def _on_set_parameters(self, params) -> SetParametersResult:
         changes = {}

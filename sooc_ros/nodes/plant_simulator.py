@@ -30,20 +30,20 @@ from visualization_msgs.msg import MarkerArray
 
 from ..core.codegen import abort_compiles
 from ..core.montecarlo import Cancelled
-from ..models.arm6 import NOISE_LEVELS
+from ..settings import from_values, settings
 from ..models.base import get_model
 from ..models.tasks import model_task_file, task_spec
 from ..simulation import PlanMessageSet, PlantSimulator, SimulatorConfig
 from . import conversions as C
 from . import markers as M
-from .common import LatestWins, check_parameter, declare_parameters, parse_cli, spin_node
+from .common import (LatestWins, check_parameter, choices_of, declare_parameters, parameter_table,
+                     parse_cli, spin_node)
 from .qos import qos_latched, topic_qos
 from .. import contract as T
 
 NODE_NAME = "sooc_plant_simulator"
 PLAN_QUEUE = T.PLAN_QUEUE  # reader depth of the three plan topics
 PENDING_SETS = 16  # incomplete plan sets kept while their partner messages are awaited
-_D = SimulatorConfig()
 HEAD = {  # declared first: they decide the rest of the table
     "model": ("arm6", PT.PARAMETER_STRING, "the plant's model (as the planner's model); set at start",
               None, None),
@@ -51,30 +51,8 @@ HEAD = {  # declared first: they decide the rest of the table
                   "bounds are the defaults (empty: the model's own); not used by arm6; set at start",
                   None, None),
 }
-PARAMETERS = {
-    **HEAD,
-    "model_parameters": (_D.model_parameters, PT.PARAMETER_STRING, "model parameter YAML", None, None),
-    "sigma": (list(_D.sigma), PT.PARAMETER_DOUBLE_ARRAY, "plant noise per joint", 0.0, 100.0),
-    "noise_level": (_D.noise_level, PT.PARAMETER_STRING, "acceleration or torque", None, None),
-    "dt": (_D.dt, PT.PARAMETER_DOUBLE, "Euler-Maruyama step upper bound (s)", 1e-6, 0.1),
-    "trials": (_D.trials, PT.PARAMETER_INTEGER, "trials per plan", 2, 100000),
-    "seed": (_D.seed, PT.PARAMETER_INTEGER, "noise seed of every batch (< 0: random)", -1, 2**31 - 1),
-    "real_time_factor": (0.0, PT.PARAMETER_DOUBLE, "1 paces the stream to wall-clock, 0 = as fast "
-                         "as possible", 0.0, 1000.0),
-    "publish_stream": (False, PT.PARAMETER_BOOL, "publish simulated/joint_states and hand at every "
-                       "step", None, None),
-    "u_min": (_D.u_min, PT.PARAMETER_DOUBLE, "lowest accepted activation", -1e6, 1e6),
-    "u_max": (_D.u_max, PT.PARAMETER_DOUBLE, "highest accepted activation", -1e6, float("inf")),
-    "use_plan_initial_state": (True, PT.PARAMETER_BOOL, "draw x0 from the plan's N(m0, P0) (else "
-                               "from initial_state / initial_covariance)", None, None),
-    "initial_state": (list(_D.initial_state), PT.PARAMETER_DOUBLE_ARRAY, "q1, q2, dq1, dq2", -50.0, 50.0),
-    "initial_covariance": (list(_D.initial_covariance), PT.PARAMETER_DOUBLE_ARRAY, "4x4 row-major",
-                           -10.0, 10.0),
-    "hit_radius": (_D.hit_radius, PT.PARAMETER_DOUBLE, "end-point hit radius (m)", 1e-6, 1.0),
-}
-
-
-CHOICES = {"noise_level": NOISE_LEVELS}
+PARAMETERS = {**HEAD, **parameter_table(settings(SimulatorConfig))}  # (sooc_ros.settings)
+CHOICES = choices_of(settings(SimulatorConfig))
 COMMON = ("dt", "trials", "seed", "real_time_factor", "publish_stream", "use_plan_initial_state",
           "initial_state", "initial_covariance", "hit_radius")
 
@@ -137,20 +115,9 @@ class PlantSimulatorNode(Node):
     def _config(self, overrides: Optional[dict] = None) -> SimulatorConfig:
         v = {n: self.get_parameter(n).value for n in self.table}
         v.update(overrides or {})
-        if self.model_name != "arm6":
-            return SimulatorConfig(
-                model=v["model"], task_file=v["task_file"],
-                system={k[7:]: x for k, x in v.items() if k.startswith("system.")},
-                dt=float(v["dt"]), trials=int(v["trials"]), seed=int(v["seed"]),
-                use_plan_initial_state=bool(v["use_plan_initial_state"]),
-                initial_state=tuple(v["initial_state"]), initial_covariance=tuple(v["initial_covariance"]),
-                hit_radius=float(v["hit_radius"]))
-        return SimulatorConfig(
-            model_parameters=v["model_parameters"], sigma=tuple(v["sigma"]), noise_level=v["noise_level"],
-            dt=float(v["dt"]), trials=int(v["trials"]), seed=int(v["seed"]), u_min=float(v["u_min"]),
-            u_max=float(v["u_max"]), use_plan_initial_state=bool(v["use_plan_initial_state"]),
-            initial_state=tuple(v["initial_state"]), initial_covariance=tuple(v["initial_covariance"]),
-            hit_radius=float(v["hit_radius"]))
+        base = {"model": v["model"], "task_file": v["task_file"],
+                "system": {k[7:]: x for k, x in v.items() if k.startswith("system.")}}
+        return from_values(SimulatorConfig, v, base=base)
 
     def _on_set(self, params) -> SetParametersResult:
         changes = {}
