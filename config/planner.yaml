@@ -31,3 +31,8 @@
     max_solve_time: 10.0             # s; a longer solve ends with a TIMEOUT status
     warm_start: true
     grid_error: false                # true: also solve on 2N intervals, grid_error_cost_abs in plan_status
+    replan: false                    # re-planning mode: measured states of simulated trials -> replanned_commands
+    replan_measurement_covariance: [0.0, 0.0, 0.0, 0.0,
+                                    0.0, 0.0, 0.0, 0.0,
+                                    0.0, 0.0, 0.0, 0.0,
+                                    0.0, 0.0, 0.0, 0.0]

@@ -22,3 +22,10 @@
                          0.0, 0.0, 0.0, 0.0,
                          0.0, 0.0, 0.0, 0.0]
     hit_radius: 0.01             # m
+    closed_loop: false           # re-plan from measured states (planner with replan: true)
+    replan_period: 0.02          # s between measured states (whole plan intervals)
+    measurement_covariance: [0.0, 0.0, 0.0, 0.0,
+                             0.0, 0.0, 0.0, 0.0,
+                             0.0, 0.0, 0.0, 0.0,
+                             0.0, 0.0, 0.0, 0.0]
+    replan_timeout: 5.0          # s; real_time_factor 0: how long a trial waits for each re-plan

@@ -20,6 +20,7 @@ PREDICTED_STIFFNESS = "predicted_stiffness"
 PREDICTED_HAND_STIFFNESS = "predicted_hand_stiffness"
 PLAN_MARKERS = "plan_markers"
 PLAN_STATUS = "plan_status"
+REPLANNED_COMMANDS = "replanned_commands"  # re-planning mode: a trial's commands from a measured state
 DIAGNOSTICS = "/diagnostics"
 # ---- plant simulator
 SIM_JOINT_STATES = "simulated/joint_states"
@@ -68,6 +69,7 @@ TOPICS = {
     PREDICTED_HAND_STIFFNESS: ("std_msgs/msg/Float64MultiArray", latched(1)),
     PLAN_MARKERS: ("visualization_msgs/msg/MarkerArray", latched(1)),
     PLAN_STATUS: ("diagnostic_msgs/msg/DiagnosticStatus", latched(10)),
+    REPLANNED_COMMANDS: ("trajectory_msgs/msg/JointTrajectory", stream(TRIAL_QUEUE)),
     DIAGNOSTICS: ("diagnostic_msgs/msg/DiagnosticArray", stream(10)),
     SIM_JOINT_STATES: ("sensor_msgs/msg/JointState", stream(TRIAL_QUEUE)),
     SIM_HAND: ("geometry_msgs/msg/PointStamped", stream(TRIAL_QUEUE)),

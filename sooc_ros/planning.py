@@ -74,6 +74,13 @@ class PlannerConfig:
         description="4x4 row-major initial covariance used until initial_covariance arrives",
         lo=-10.0, hi=10.0, factory=lambda: np.zeros((4, 4)),
         to_param=lambda P: np.asarray(P, float).reshape(-1), from_param=lambda v: np.reshape(np.asarray(v, float), (4, 4)))
+    replan: bool = setting(False, "re-planning mode: answer each measured state of a trial on "
+                           "simulated/joint_states with the trial's remaining commands on "
+                           "replanned_commands (shrinking horizon, warm-started)")
+    replan_measurement_covariance: np.ndarray = setting(
+        description="re-planning mode: P0 of each re-plan (the measurement's covariance, 4x4 row-major)",
+        lo=-10.0, hi=10.0, factory=lambda: np.zeros((4, 4)),
+        to_param=lambda P: np.asarray(P, float).reshape(-1), from_param=lambda v: np.reshape(np.asarray(v, float), (4, 4)))
 
     # what the compiled kernels depend on (the model's structure): a change compiles, once per
     # structure (the code-generation cache keeps every structure met)
@@ -81,7 +88,7 @@ class PlannerConfig:
                  "solver.codegen")
     # read per request, not by the NLP (the target is a parameter of the compiled code)
     SOLVE_TIME = ("warm_start", "grid_error", "default_covariance", "task.target_hand",
-                  "task.start_hand", "task.P0")
+                  "task.start_hand", "task.P0", "replan", "replan_measurement_covariance")
     # every other field, derived below (a new field rebuilds the NLP unless classified): numbers
     # the kernels take at run time, whose change re-assembles the NLP (milliseconds, no compiler)
     RUNTIME = ()  # (set below: not a dataclass field)
@@ -237,6 +244,29 @@ class ArmPlanningService:
                     self._solver.warm_solver()  # now, not on the first re-plan
                 self._key, self.last_good, self._built_for = key, None, cfg
             return self._solver
+
+    def replanner(self):
+        """The re-planning mode's replanning.TrialReplanner for the current configuration, made
+        (with the NLP of every remaining horizon, around the compiled kernels) on first use and
+        again after a configuration change; call it from the worker that re-plans."""
+        from .replanning import ShrinkingHorizon, TrialReplanner
+        from .core.kernels import KernelCache
+
+        self.ensure_arm()
+        with self._lock:
+            cfg, arm = self.config, self.arm
+        if getattr(self, "_replanner_for", None) is not cfg:
+            P = self.check_covariance(cfg.replan_measurement_covariance, "replan_measurement_covariance")
+            ctrl = ShrinkingHorizon(arm, cfg.task, cfg.propagation, measurement_cov=P,
+                                    options={"transcription": "multiple_shooting",
+                                             "max_solve_time": cfg.max_solve_time,
+                                             "ipopt": {"max_iter": int(cfg.max_iter), "tol": float(cfg.tol),
+                                                       "nlp_scaling_method": cfg.nlp_scaling,
+                                                       "barrier_tol_factor": float(cfg.barrier_tol_factor)}},
+                                    cache=KernelCache(codegen=cfg.codegen))
+            ctrl.prebuild(1)
+            self._replanner, self._replanner_for = TrialReplanner(ctrl), cfg
+        return self._replanner
 
     def needs_kernels(self, cfg: PlannerConfig) -> bool:
         """Whether building for cfg builds (and maybe compiles) new kernels."""

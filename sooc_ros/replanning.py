@@ -275,3 +275,59 @@ def run_comparison(out, qvars=(0.0, 1e4), trials: int = 30, every: int = 2, seed
     report["figure"] = str(out / "replan.png")
     (out / "report.json").write_text(json.dumps(report, indent=1, default=float))
     return report
+
+
+class TrialReplanner:
+    """The planner node's re-planning mode, ROS-free: the trials of published plans re-planned
+    from their measured states.
+
+    A measured state of trial `trial` stamped S + t, where S is the stamp of a published plan
+    (the newest with S <= stamp < S + T) and t = k h a node of its grid (0 < k <= N - 2), is
+    re-planned over [t, T] (ShrinkingHorizon.replan), warm-started from that trial's previous
+    re-plan, or from the published plan. Stamps are integer nanoseconds.
+    """
+
+    def __init__(self, ctrl: ShrinkingHorizon, keep: int = 16) -> None:
+        from collections import OrderedDict
+
+        self.ctrl = ctrl
+        self.keep = int(keep)
+        self._plans: "OrderedDict[int, Plan]" = OrderedDict()
+        self._trials: dict = {}  # (plan stamp, trial) -> (plan, node it starts at)
+
+    def add_plan(self, stamp_ns: int, plan: Plan) -> None:
+        if plan.N != self.ctrl.task.N or abs(plan.T - self.ctrl.task.T) > 1e-9:
+            raise ValueError(f"a plan of N={plan.N}, T={plan.T} is not the re-planner's task "
+                             f"(N={self.ctrl.task.N}, T={self.ctrl.task.T})")
+        self._plans[int(stamp_ns)] = plan
+        while len(self._plans) > self.keep:
+            old, _ = self._plans.popitem(last=False)
+            for key in [key for key in self._trials if key[0] == old]:
+                del self._trials[key]
+
+    def locate(self, stamp_ns: int) -> tuple[int, int]:
+        """(the plan's stamp, grid node k) of a measured state's stamp, or ValueError saying why."""
+        stamp_ns = int(stamp_ns)
+        h_ns = self.ctrl.h * 1e9
+        for S in reversed(self._plans):
+            plan = self._plans[S]
+            if S <= stamp_ns < S + plan.T * 1e9:
+                k = int(round((stamp_ns - S) / h_ns))
+                if abs((stamp_ns - S) - k * h_ns) > 1e3:  # 1 us
+                    raise ValueError(f"measured state at t = {(stamp_ns - S) * 1e-9:.6f} s is not a "
+                                     f"node of the plan's grid (h = {self.ctrl.h:g} s)")
+                if not 0 < k <= plan.N - self.ctrl.min_intervals:
+                    raise ValueError(f"measured state at node {k}: re-plans start at nodes 1.."
+                                     f"{plan.N - self.ctrl.min_intervals}")
+                return S, k
+        raise ValueError("measured state's stamp is not within a published plan's [stamp, stamp + T]")
+
+    def replan(self, plan_stamp: int, trial: str, k: int, x: np.ndarray) -> Plan:
+        """The plan of the remaining horizon from node k of trial `trial` (its u[0] applies at t_k)."""
+        prev, start = self._trials.get((plan_stamp, trial), (self._plans[plan_stamp], 0))
+        if k <= start:  # a trial that starts again (the same frame re-used): from the published plan
+            prev, start = self._plans[plan_stamp], 0
+        new = self.ctrl.replan(np.asarray(x, float), prev, k - start)
+        if new.success:
+            self._trials[(plan_stamp, trial)] = (new, k)
+        return new

@@ -9,6 +9,7 @@ whole landscape in both of its problems).
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from typing import Optional, Sequence
 
@@ -22,6 +23,7 @@ from .models.base import get_model
 from .models.io import StateIO
 from .models.tasks import load_arm, model_task_file, task_spec
 from .scene import BatchScene, batch_scene
+from .contract import PREDICTED_MEAN
 from .settings import setting
 
 
@@ -55,8 +57,20 @@ class SimulatorConfig:
     initial_state: tuple = setting((0.0625, 2.5347, 0.0, 0.0), "q1, q2, dq1, dq2", -50.0, 50.0)
     initial_covariance: tuple = setting((0.0,) * 16, "4x4 row-major", -10.0, 10.0)
     hit_radius: float = setting(0.01, "end-point hit radius (m)", 1e-6, 1.0)
+    closed_loop: bool = setting(False, "run each trial in closed loop with a re-planning planner: "
+                                "publish the measured state every replan_period, apply the newest "
+                                "replanned_commands (arm6)")
+    replan_period: float = setting(0.02, "closed loop: time between measured states (s; a multiple "
+                                   "of the plan's interval, rounded)", 1e-4, 10.0)
+    measurement_covariance: tuple = setting((0.0,) * 16, "closed loop: covariance of the noise added "
+                                            "to each measured state (4x4 row-major)", -10.0, 10.0)
+    replan_timeout: float = setting(5.0, "closed loop with real_time_factor 0: how long to wait for "
+                                    "each re-plan (s; then the previous commands go on)", 0.01, 600.0)
 
     def validate(self) -> None:
+        if self.closed_loop and self.publish_stream:
+            raise ValueError("closed_loop and publish_stream are exclusive: in closed loop "
+                             "simulated/joint_states carries the measured states")
         V.positive(self.dt, "dt")
         if self.dt > 0.1:
             raise ValueError(f"dt must be <= 0.1 s, got {self.dt}")
@@ -190,7 +204,7 @@ class PlantSimulator:
 
     def check_mean(self, joint_names, q, dq) -> np.ndarray:
         """predicted_mean as (K, n) in the model's state order, or ValueError naming the problem."""
-        return self.io.trajectory(joint_names, q, dq, "predicted_mean")
+        return self.io.trajectory(joint_names, q, dq, PREDICTED_MEAN)
 
     def check_cov(self, cov) -> np.ndarray:
         """predicted_covariance (K, n, n): finite, a valid covariance at t = 0."""
@@ -240,6 +254,31 @@ class PlantSimulator:
         return BatchScene(endpoints=plane(self.io, paths[:, -1:])[:, -1],
                           paths=[plane(self.io, p[None])[0] for p in paths[:max_paths]])
 
+    def run_closed_loop(self, stamp: tuple, plan: Plan, send, wait, replies, cancelled=None) -> BatchResult:
+        """One closed-loop batch (ClosedLoop); its summary compares the re-planned trials with the
+        open-loop plan's prediction and with the open-loop trials under the same noise."""
+        from .core.montecarlo import compare, sample_statistics
+
+        cfg = self.config
+        seed = None if cfg.seed < 0 else int(cfg.seed)
+        pr, po, stats = ClosedLoop(self).run(plan, send, wait, replies, np.random.default_rng(seed),
+                                             cancelled=cancelled)
+        mean, cov = sample_statistics(pr)
+        me, rel, final = compare(plan.mean, plan.cov, mean, cov)
+        mc = MonteCarloResult(t=plan.t, paths=pr, mean=mean, cov=cov, mean_error=me, cov_rel_error=rel,
+                              final_cov_rel_error=final, samples=pr.shape[0], dt=cfg.dt, seed=seed)
+        summary = self.summarize(plan, mc, seed)
+        h = float(plan.t[1] - plan.t[0])
+        summary.update(closed_loop=True, **stats.summary(max(1, round(cfg.replan_period / h)) * h))
+        po_end = po[:, -1]
+        if self.arm is not None:
+            summary["endpoint_std_mc_open_loop_m"] = arm6.endpoint_stats(
+                self.arm, po_end, self.arm.hand_np(plan.mean[-1, :2]), cfg.hit_radius)["endpoint_std_mc_m"]
+        else:
+            summary["endpoint_std_mc_open_loop"] = po_end[:, list(self.io.positions)].std(0, ddof=1).tolist()
+        scene = batch_scene(self.arm, pr) if self.arm is not None else self.scene(pr)
+        return BatchResult(stamp, plan, mc, summary, scene)
+
     def summarize(self, plan: Plan, mc: MonteCarloResult, seed) -> dict:
         if self.arm is None:
             return self._summarize_positions(plan, mc, seed)
@@ -269,3 +308,131 @@ class PlantSimulator:
             "cov_rel_error_final": mc.final_cov_rel_error, "cov_rel_error_max": mc.cov_rel_error,
             "mean_error": mc.mean_error,
         }
+
+
+@dataclass
+class ClosedLoopStats:
+    """What a closed-loop batch measured: per re-plan request its delay (s: measured state sent ->
+    commands received, wall clock) or None (no reply), and whether it missed its deadline (the
+    commands came later than replan_period after the measurement, or never)."""
+
+    delays: list = field(default_factory=list)
+    misses: int = 0
+    missing: int = 0
+    applied: int = 0
+    failed: int = 0  # empty replies: the planner's re-plan failed, the trial kept its commands
+
+    def summary(self, period: float) -> dict:
+        d = np.asarray([x for x in self.delays if x is not None], float)
+        return {"replans": len(self.delays), "replan_period_s": period, "deadline_misses": self.misses,
+                "replies_missing": self.missing, "replans_applied": self.applied,
+                "replans_failed": self.failed,
+                "replan_delay_s": {"median": float(np.median(d)), "min": float(d.min()), "max": float(d.max())}
+                if d.size else None}
+
+
+class ClosedLoop:
+    """Trials of the plant that re-plan from measured states (the simulator's closed_loop mode).
+
+    Every ``replan_period`` (rounded to whole plan intervals) of a trial, ``send(trial, k, y)`` is
+    called with the measured state y (the true state plus N(0, measurement_covariance) noise) at
+    grid node k, and the controls from node k on are replaced by the reply, a (K, m) array of
+    controls on the plan's intervals k, k+1, ... ``replies(trial)`` returns the replies received so
+    far as {k: (controls, arrival time.monotonic())}; a reply with no controls (K = 0) says the
+    re-plan failed, and the trial keeps its commands.
+
+    real_time_factor 0: after each send the trial waits (``wait(trial, k, timeout)`` -> the reply
+    or None) and applies the reply at node k; the wall time it took is the delay it would have had.
+    real_time_factor > 0: the trial runs paced to wall-clock; a reply takes effect at the first
+    interval boundary after it arrived (never before), applied from there on; a reply that
+    arrives more than a period after its measurement is a deadline miss as in the other mode.
+    The open-loop trials of the same batch see the same noise.
+    """
+
+    def __init__(self, sim: "PlantSimulator") -> None:
+        self.sim = sim
+
+    def run(self, plan: Plan, send, wait, replies, rng: np.random.Generator,
+            cancelled=None) -> tuple:
+        """(closed-loop paths (S, N+1, n), open-loop paths, ClosedLoopStats)."""
+        from .core.montecarlo import Cancelled, draw_initial_states
+
+        cfg, system, stepper = self.sim.config, self.sim.system, self.sim.stepper
+        N, n, S = plan.N, system.n, cfg.trials
+        h = float(plan.t[1] - plan.t[0])
+        every = max(1, int(round(cfg.replan_period / h)))
+        period = every * h
+        steps = steps_per_interval(h, cfg.dt)
+        d = h / steps
+        Pm = np.reshape(np.asarray(cfg.measurement_covariance, float), (n, n))
+        L = np.linalg.cholesky(Pm + 1e-300 * np.eye(n)) if np.any(Pm) else None
+        X0 = draw_initial_states(plan.mean[0], plan.cov[0], S, rng)
+        noise = rng.standard_normal((S, N, steps, system.k))
+        meas = rng.standard_normal((S, N, n))
+        po = np.empty((S, N + 1, n))
+        po[:, 0] = X0
+        X = X0.copy()
+        for k in range(N):
+            X, _ = stepper.interval(X, plan.u[k], k * h, d, noise[:, k])
+            po[:, k + 1] = X
+        pr = np.empty_like(po)
+        stats = ClosedLoopStats()
+        rtf = float(cfg.real_time_factor)
+        for i in range(S):
+            U = plan.u.copy()
+            x = X0[i:i + 1].copy()
+            pr[i, 0] = x[0]
+            sent, used = {}, -1  # k -> wall time sent; the node of the reply in use
+            wall0 = time.monotonic()
+            for k in range(N):
+                if cancelled is not None and cancelled():
+                    raise Cancelled("simulation cancelled")
+                if k > 0 and k % every == 0 and N - k >= 2:
+                    y = x[0] + (L @ meas[i, k] if L is not None else 0.0)
+                    sent[k] = time.monotonic()
+                    send(i, k, y)
+                    if rtf == 0:
+                        got = wait(i, k, cfg.replan_timeout)
+                        delay = time.monotonic() - sent[k] if got is not None else None
+                        self._account(stats, delay, period)
+                        if got is not None and len(got):
+                            self._apply(U, got, k, k, N)
+                            stats.applied += 1
+                            used = k
+                        elif got is not None:
+                            stats.failed += 1
+                if rtf > 0:  # replies that arrived during the past intervals apply from node k
+                    for kk, (ctrl, arrived) in sorted(replies(i).items()):
+                        if kk > used and kk in sent and kk <= k:
+                            used = kk
+                            if len(ctrl):
+                                self._apply(U, ctrl, kk, k, N)
+                                stats.applied += 1
+                            else:
+                                stats.failed += 1
+                x, _ = stepper.interval(x, U[k], k * h, d, noise[i:i + 1, k])
+                pr[i, k + 1] = x[0]
+                if rtf > 0:
+                    delay = wall0 + (k + 1) * h / rtf - time.monotonic()
+                    if delay > 0:
+                        time.sleep(delay)
+            if rtf > 0:  # every request of the trial: its delay, or none
+                got = replies(i)
+                for kk, t_sent in sent.items():
+                    self._account(stats, got[kk][1] - t_sent if kk in got else None, period)
+        return pr, po, stats
+
+    @staticmethod
+    def _account(stats: ClosedLoopStats, delay, period: float) -> None:
+        stats.delays.append(delay)
+        if delay is None:
+            stats.missing += 1
+        if delay is None or delay > period:
+            stats.misses += 1
+
+    @staticmethod
+    def _apply(U: np.ndarray, ctrl: np.ndarray, start: int, k: int, N: int) -> None:
+        """Controls planned from node `start` take over from node k (k >= start) to the end."""
+        ctrl = np.asarray(ctrl, float)
+        take = ctrl[k - start:k - start + (N - k)]
+        U[k:k + take.shape[0]] = take

@@ -14,6 +14,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from ..contract import MUSCLE_COMMANDS
 from ..core import validation as V
 
 STATE_LIMIT = 1e6  # |state entry| accepted in a request (beyond it the moments overflow first)
@@ -116,7 +117,7 @@ class StateIO:
             raise ValueError(f"{field} contains NaN or inf")
         return X
 
-    def controls(self, names, U, field: str = "muscle_commands") -> np.ndarray:
+    def controls(self, names, U, field: str = MUSCLE_COMMANDS) -> np.ndarray:
         """Controls (K, m) in the model's order from a trajectory's joint_names and positions."""
         names, want = list(names or []), list(self.control_names)
         if sorted(names) != sorted(want) or len(set(names)) != len(names):

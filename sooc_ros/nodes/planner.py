@@ -12,6 +12,7 @@ one is pending (not yet started) replaces it, and the replaced one gets a WARN "
 """
 from __future__ import annotations
 
+import threading
 import time
 from typing import Optional
 
@@ -162,6 +163,20 @@ class PlannerNode(Node):
                                  topic_qos(T.INITIAL_COVARIANCE))
         self.create_subscription(PointStamped, T.TARGET, self._on_target, topic_qos(T.TARGET))
         self._mean_msg, self._u_msg = C.TrajectoryBuilder(), C.TrajectoryBuilder()  # worker thread only
+        # re-planning mode (arm6): measured states of simulated trials in, a trial's commands out
+        self._replans = None
+        if model.name == "arm6":
+            self.pub_replanned = self.create_publisher(JointTrajectory, T.REPLANNED_COMMANDS,
+                                                       topic_qos(T.REPLANNED_COMMANDS))
+            self.create_subscription(JointState, T.SIM_JOINT_STATES, self._on_measured,
+                                     topic_qos(T.SIM_JOINT_STATES))
+            self._new_plans: list = []  # (stamp ns, plan) published, for the re-plan worker
+            self._replan_shed = 0
+            # set while the re-planner serves the current configuration: a plan is published in
+            # re-planning mode only then, so its first trials are served too
+            self._replan_ready = threading.Event()
+            self._replans = LatestWins("sooc_planner_replan", self._replan, self._replan_superseded,
+                                       setup=self._prepare_replans)
         self._jobs = LatestWins("sooc_planner_solver", self._solve, self._superseded, setup=self._build)
         self.get_logger().info(f"sooc_planner ready: model {model.name}, request initial_state names "
                                f"{list(self.io.position_names)} (latest-wins request policy)")
@@ -191,6 +206,9 @@ class PlannerNode(Node):
             self.service.configure(cfg)
         except ValueError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
+        if self._replans is not None and cfg.replan:
+            self._replan_ready.clear()
+            self._replans.submit(("prepare",))  # the remaining horizons' NLPs, before a trial needs them
         return SetParametersResult(successful=True)
 
     # ---------------------------------------------------------------- inputs
@@ -252,11 +270,69 @@ class PlannerNode(Node):
             outcome = self.service.plan(req)
         except Exception as exc:  # noqa: BLE001 - a solver crash must not kill the node
             outcome = PlanOutcome(req, None, "ERROR", "SOLVER_FAILURE", f"SOLVER_FAILURE: {exc}")
+        if outcome.plan is not None and self._replans is not None and self.service.config.replan \
+                and not self._replan_ready.is_set():
+            self.get_logger().info("re-planning mode: the plan waits for the re-planner's NLPs")
+            self._replans.submit(("prepare",))
+            self._replan_ready.wait(120.0)
         if self._jobs.running:
             self._publish(outcome)
 
+    # ---------------------------------------------------------------- re-planning mode
+    def _on_measured(self, msg: JointState) -> None:
+        if not self.service.config.replan or not msg.header.frame_id.startswith("trial_"):
+            return
+        self._replans.submit(("measured", C.stamp_tuple(msg.header.stamp), msg.header.frame_id,
+                              list(msg.name), list(msg.position), list(msg.velocity)))
+
+    def _replan_superseded(self, job) -> None:
+        self._replan_shed += 1  # its trial goes on with the commands it has (the simulator counts it)
+
+    def _prepare_replans(self) -> None:
+        if self.service.config.replan:
+            self._replan(("prepare",))
+
+    def _replan(self, job) -> None:
+        try:
+            t0 = time.monotonic()
+            fresh = getattr(self.service, "_replanner_for", None) is not self.service.config
+            rp = self.service.replanner()
+            self._replan_ready.set()
+            if fresh:
+                self.get_logger().info(f"re-planning mode: the NLPs of {len(rp.ctrl._solvers)} remaining "
+                                       f"horizons built in {time.monotonic() - t0:.2f} s")
+            while self._new_plans:
+                stamp_ns, plan = self._new_plans.pop(0)
+                rp.add_plan(stamp_ns, plan)
+            if job[0] != "measured":
+                return
+            _, stamp, frame, names, position, velocity = job
+            try:
+                S, k = rp.locate(stamp[0] * 1_000_000_000 + stamp[1])
+                x = self.io.state(names, position, velocity, np.zeros(self.io.n), field=T.SIM_JOINT_STATES)
+            except ValueError as exc:
+                self._publish_status("WARN", f"re-plan refused: {exc}", {"category": "REPLAN_REFUSED",
+                                     "trial": frame}, stamp)
+                return
+            plan = rp.replan(S, frame, k, x)
+            if not plan.success:  # an empty reply: the trial goes on with the commands it has
+                self.pub_replanned.publish(C.trajectory(self.io.control_names, np.zeros(0),
+                                                        np.zeros((0, len(self.io.control_names))),
+                                                        stamp, frame_id=frame))
+                self._publish_status("WARN", f"re-plan failed: {plan.status}", {"category": "REPLAN_FAILED",
+                                     "trial": frame, "node": k}, stamp)
+                return
+            h = rp.ctrl.h
+            u = np.vstack([plan.u, plan.u[-1:]])
+            self.pub_replanned.publish(C.trajectory(self.io.control_names, (k + np.arange(u.shape[0])) * h,
+                                                    u, stamp, frame_id=frame))
+        except Exception as exc:  # noqa: BLE001 - a failed re-plan is reported, the node stays up
+            self._publish_status("ERROR", f"re-plan failed: {exc}", {"category": "REPLAN_FAILED"}, (0, 0))
+
     def _publish(self, out: PlanOutcome) -> None:
         stamp = out.request.stamp
+        if out.plan is not None and self._replans is not None and self.service.config.replan:
+            self._new_plans.append((stamp[0] * 1_000_000_000 + stamp[1], out.plan))
         if out.plan is not None:
             plan = out.plan
             # N+1 points: u_k on [t_k, t_k+1); the last point marks T and repeats u_{N-1}
@@ -287,6 +363,8 @@ class PlannerNode(Node):
     def close(self) -> bool:
         """False if the worker is still busy (see spin_node); a compile it runs is stopped."""
         ended = self._jobs.close()
+        if self._replans is not None:
+            ended = self._replans.close() and ended
         if not ended:
             abort_compiles()
         return ended

@@ -12,6 +12,7 @@ newest wins and each dropped one gets a WARN summary "superseded".
 """
 from __future__ import annotations
 
+import threading
 import time
 from collections import OrderedDict
 from typing import Optional
@@ -108,6 +109,12 @@ class PlantSimulatorNode(Node):
         self.create_subscription(JointTrajectory, T.MUSCLE_COMMANDS, self._on_commands, qos_latched(PLAN_QUEUE))
         self.create_subscription(JointTrajectory, T.PREDICTED_MEAN, self._on_mean, qos_latched(PLAN_QUEUE))
         self.create_subscription(Float64MultiArray, T.PREDICTED_COVARIANCE, self._on_cov, qos_latched(PLAN_QUEUE))
+        # closed-loop mode: the re-planning planner's replies to the measured states
+        self.create_subscription(JointTrajectory, T.REPLANNED_COMMANDS, self._on_replanned,
+                                 topic_qos(T.REPLANNED_COMMANDS))
+        self._cl_cv = threading.Condition()
+        self._cl_batch = None  # (plan stamp, h, N) of the closed-loop batch running
+        self._cl_replies: dict = {}  # trial -> {k: (controls (K, m), arrival time.monotonic())}
         self._jobs = LatestWins("sooc_simulator", self._batch,
                                 lambda job: self._summary(job[0], "WARN", "superseded", {"category": "SUPERSEDED"}))
         self.get_logger().info("sooc_plant_simulator ready")
@@ -218,11 +225,77 @@ class PlantSimulatorNode(Node):
                                       "is simulated too (its summary is a WARN)")
         self._jobs.submit((stamp, plan, self.sim, reused))
 
+    # ---------------------------------------------------------------- closed loop
+    def _on_replanned(self, msg: JointTrajectory) -> None:
+        arrived = time.monotonic()
+        with self._cl_cv:
+            batch = self._cl_batch
+        if batch is None or not msg.header.frame_id.startswith("trial_"):
+            return
+        S, h, N = batch
+        stamp = C.stamp_tuple(msg.header.stamp)
+        try:
+            i = int(msg.header.frame_id[6:])
+            t_rel = C.stamp_to_seconds(stamp) - C.stamp_to_seconds(S)
+            k = int(round(t_rel / h))
+            t, U, _ = C.trajectory_arrays(msg)
+            if not len(t):  # the re-plan failed: the trial keeps its commands
+                t = np.array([k * h])
+            if not 0 < k < N or abs(t_rel - k * h) > 1e-6 or abs(t[0] - k * h) > 1e-6:
+                raise ValueError(f"stamp / first time_from_start ({t_rel:.6f} / {t[0] if len(t) else None} s) "
+                                 f"are not the node of a measured state of this batch")
+            U = self.sim.io.controls(msg.joint_names, U, T.REPLANNED_COMMANDS)
+            if not np.all(np.isfinite(U)) or np.any(U < self.sim.u_lo - 1e-9) or np.any(U > self.sim.u_hi + 1e-9):
+                raise ValueError("controls are not finite or outside the model's bounds")
+        except ValueError as exc:
+            self.get_logger().warning(f"{T.REPLANNED_COMMANDS} {msg.header.frame_id} refused: {exc}")
+            return
+        with self._cl_cv:
+            self._cl_replies.setdefault(i, {})[k] = (U, arrived)
+            self._cl_cv.notify_all()
+
+    def _run_closed_loop(self, stamp, plan, sim):
+        h = float(plan.t[1] - plan.t[0])
+        with self._cl_cv:
+            self._cl_batch, self._cl_replies = (stamp, h, plan.N), {}
+        q_names = list(sim.io.position_names)
+
+        def send(i, k, y):
+            q, dq = sim.io.split(y)
+            js = JointState(name=q_names, position=q.tolist(), velocity=[] if dq is None else dq.tolist())
+            js.header.stamp, js.header.frame_id = C.to_time(C.add_seconds(stamp, k * h)), f"trial_{i}"
+            self.pub_js.publish(js)
+
+        def wait(i, k, timeout):
+            end = time.monotonic() + timeout
+            with self._cl_cv:
+                while k not in self._cl_replies.get(i, {}) and self._jobs.running:
+                    left = end - time.monotonic()
+                    if left <= 0:
+                        return None
+                    self._cl_cv.wait(min(left, 0.1))
+                return self._cl_replies.get(i, {}).get(k, (None,))[0]
+
+        def replies(i):
+            with self._cl_cv:
+                return dict(self._cl_replies.get(i, {}))
+
+        try:
+            return sim.run_closed_loop(stamp, plan, send, wait, replies,
+                                       cancelled=lambda: not self._jobs.running)
+        finally:
+            with self._cl_cv:
+                self._cl_batch = None
+
     # ---------------------------------------------------------------- batches
     def _batch(self, job) -> None:
         stamp, plan, sim, reused = job
         try:
             stream = bool(self.get_parameter("publish_stream").value)
+            if sim.config.closed_loop:
+                result = self._run_closed_loop(stamp, plan, sim)
+                self._publish_batch(result, sim, False, reused)
+                return
             result = sim.run(stamp, plan, fine=stream, cancelled=lambda: not self._jobs.running)
             self._publish_batch(result, sim, stream, reused)
         except Cancelled:  # the node is stopping

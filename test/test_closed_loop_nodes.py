@@ -1,0 +1,94 @@
+"""Re-planning from measured states over DDS (issue 16): plant_simulator_node in closed_loop mode
+publishes each trial's measured state on simulated/joint_states every replan_period, the planner
+in replan mode answers on replanned_commands with the remaining horizon's commands, and the
+simulator applies them. Without measurement noise the re-planned end-point spread must be far
+below the open-loop plan's (the same noise in both, seeded), and every re-plan is accounted for."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import yaml
+from diagnostic_msgs.msg import DiagnosticStatus
+from rosutil import Client, start_executable, stop
+from sensor_msgs.msg import JointState
+from trajectory_msgs.msg import JointTrajectory
+
+from sooc_ros.models.tasks import load_arm
+from sooc_ros.nodes import conversions as C
+from sooc_ros.nodes.qos import qos_latched, qos_reliable
+
+ARM = load_arm("arm6.yaml")
+N = 60  # 10 ms intervals; re-plans every 20 ms at nodes 2, 4, ..., 58
+REPLANS_PER_TRIAL = len(range(2, N - 1, 2))
+
+
+def _run(tmp_path, ns: str, trials: int, rtf: float, q_var: float):
+    pp, sp = tmp_path / "p.yaml", tmp_path / "s.yaml"
+    pp.write_text(yaml.safe_dump({"/**/sooc_planner": {"ros__parameters": {
+        "replan": True, "task": {"N": N, "q_var": q_var}}}}))
+    sp.write_text(yaml.safe_dump({"/**/sooc_plant_simulator": {"ros__parameters": {
+        "trials": trials, "seed": 4, "closed_loop": True, "replan_period": 0.02,
+        "real_time_factor": rtf}}}))
+    planner = start_executable("planner_node", pp, ros_args=["-r", f"__ns:={ns}"])
+    sim = start_executable("plant_simulator_node", sp, ros_args=["-r", f"__ns:={ns}"])
+    c = Client(f"{ns.strip('/')}_client")
+    c.subscribe(DiagnosticStatus, f"{ns}/simulated/summary", qos_latched(10))
+    c.subscribe(DiagnosticStatus, f"{ns}/plan_status", qos_latched(10))
+    c.subscribe(JointTrajectory, f"{ns}/replanned_commands", qos_reliable(1000))
+    pub = c.node.create_publisher(JointState, f"{ns}/initial_state", qos_reliable(10))
+    try:
+        assert c.wait_for_subscriber(pub)
+        assert c.wait_for(lambda: c.node.count_publishers(f"{ns}/simulated/joint_states") >= 1, 30)
+        assert c.wait_for(lambda: c.node.count_subscribers(f"{ns}/simulated/joint_states") >= 1, 30)  # the planner
+        assert c.wait_for(lambda: c.node.count_subscribers(f"{ns}/replanned_commands") >= 2, 30)  # simulator, us
+        msg = JointState(name=["shoulder", "elbow"], position=ARM.inverse_kinematics([0, 0.2]).tolist(),
+                         velocity=[0.0, 0.0])
+        msg.header.stamp.sec = 40
+        pub.publish(msg)
+        key = C.stamp_str((40, 0))
+        find = lambda: [s for s in c.messages(f"{ns}/simulated/summary")  # noqa: E731
+                        if C.diagnostic_values(s).get("plan_stamp") == key]
+        assert c.wait_for(lambda: bool(find()), 300), [s.message for s in c.messages(f"{ns}/plan_status")]
+        st = find()[-1]
+        assert st.level == DiagnosticStatus.OK, st.message
+        vals = {k: yaml.safe_load(v) for k, v in C.diagnostic_values(st).items()}
+
+        return vals, c.messages(f"{ns}/replanned_commands")
+    finally:
+        c.close()
+        out = stop(planner) + stop(sim)
+        assert "Traceback" not in out, out[-3000:]
+
+
+def test_replanning_shrinks_the_spread_with_rtf_0(tmp_path):
+    trials = 30
+    vals, replies = _run(tmp_path, "/cl0", trials, 0.0, 1e4)
+    assert vals["closed_loop"] is True and vals["trials"] == trials
+    # real_time_factor 0: the simulator waits for each re-plan, so every one is answered: applied,
+    # or an empty reply when the re-plan failed (then the trial keeps its commands)
+    assert vals["replans"] == trials * REPLANS_PER_TRIAL
+    assert vals["replies_missing"] == 0
+    assert vals["replans_applied"] + vals["replans_failed"] == vals["replans"]
+    assert vals["replans_failed"] <= 0.02 * vals["replans"]
+    d = vals["replan_delay_s"]
+    assert 0 < d["min"] <= d["median"] <= d["max"]
+    closed, open_ = np.array(vals["endpoint_std_mc_m"]), np.array(vals["endpoint_std_mc_open_loop_m"])
+    # the same noise: re-planning from the true state removes most of the spread (0.4 against 13 mm
+    # here); the sample std's standard error (~13 % at 30 trials) is far below this margin
+    assert np.all(closed < 0.25 * open_), (closed, open_)
+    # each reply: the trial's remaining commands, starting at its measured node
+    r = replies[0]
+    t, U, _ = C.trajectory_arrays(r)
+    k = int(round((C.stamp_to_seconds(C.stamp_tuple(r.header.stamp)) - 40.0) / 0.01))
+    assert r.header.frame_id.startswith("trial_") and abs(t[0] - k * 0.01) < 1e-9 and U.shape[0] == N - k + 1
+
+
+def test_replanning_in_real_time_counts_delays_and_misses(tmp_path):
+    trials = 8
+    vals, _ = _run(tmp_path, "/cl1", trials, 1.0, 0.0)
+    assert vals["replans"] == trials * REPLANS_PER_TRIAL
+    assert 0 < vals["replans_applied"] + vals["replans_failed"] <= vals["replans"]
+    assert 0 <= vals["deadline_misses"] <= vals["replans"]
+    assert vals["replies_missing"] <= vals["deadline_misses"]
+    closed, open_ = np.array(vals["endpoint_std_mc_m"]), np.array(vals["endpoint_std_mc_open_loop_m"])
+    assert np.all(closed < 0.5 * open_), (closed, open_)  # commands take effect after they arrive
