@@ -7,9 +7,13 @@ import sys
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from .demo import run_demo
+    from .demo import run_demo, run_replan_demo
 
-    return run_demo(args)
+    args.out = args.out or ("out/demo_replan" if args.replan else "out/demo")
+    args.trials = args.trials if args.trials is not None else (30 if args.replan else 100)
+    if args.trials < 2:
+        raise ValueError(f"--trials must be >= 2, got {args.trials}")
+    return run_replan_demo(args) if args.replan else run_demo(args)
 
 
 def _record(args: argparse.Namespace) -> int:
@@ -156,11 +160,17 @@ def register(sub) -> None:
 
     p = sub.add_parser("demo", help="the main job: planner, simulator and recorder over DDS, then analysis")
     p.add_argument("--qvar", type=float, default=1e4, help="variance weight q_var (default 1e4)")
-    p.add_argument("--trials", type=int, default=100, help="simulated trials (default 100)")
+    p.add_argument("--trials", type=int, help="simulated trials (default 100; with --replan 30 per q_var)")
     p.add_argument("--N", type=int, default=60, help="control intervals (default 60)")
-    p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
+    p.add_argument("--out", help="output folder (default out/demo, with --replan out/demo_replan)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--timeout", type=float, default=240.0, help="give up after this many seconds")
+    p.add_argument("--replan", action="store_true",
+                   help="re-planning from measured states over DDS instead: q_var 0 and 1e4, open "
+                        "loop and re-planned side by side (out/demo_replan unless --out)")
+    p.add_argument("--real-time-factor", type=float, default=1.0,
+                   help="with --replan: 1 paces the trials to wall-clock (honest delays), 0 waits "
+                        "for each re-plan")
     p.set_defaults(func=_demo)
 
     p = sub.add_parser("record", help="record topics into one .mcap (rosbag2 layout)")

@@ -166,3 +166,123 @@ def run_demo(args: argparse.Namespace) -> int:
           f"  bag     {bag}\n  report  {out / 'report.json'}, {out / 'report.md'}\n"
           f"  figure  {r.get('figure')}")
     return 0
+
+
+def run_replan_demo(args: argparse.Namespace) -> int:
+    """`sooc demo --replan`: the planner in re-planning mode and the simulator in closed loop over
+    DDS, recorded; for each q_var (0 and 1e4) one batch, whose trials are re-planned from measured
+    states and whose open-loop trials see the same noise; then `sooc analyze` of the bag, side by
+    side (report.md's re-planning table, a figure per q_var overlaying both hand paths)."""
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticStatus
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+    from sensor_msgs.msg import JointState
+
+    from .analysis.report import analyze
+    from .models.tasks import load_arm
+    from .nodes import conversions as C
+    from . import contract as T
+    from .nodes.qos import qos_reliable, topic_qos
+
+    qvars = [0.0, 1e4]
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    bag = out / "replan.mcap"
+    params = out / "params.yaml"
+    params.write_text(yaml.safe_dump({
+        "/**/sooc_planner": {"ros__parameters": {"replan": True, "task": {"q_var": qvars[0], "N": int(args.N)}}},
+        "/**/sooc_plant_simulator": {"ros__parameters": {
+            "trials": int(args.trials), "seed": int(args.seed), "closed_loop": True,
+            "replan_period": 0.02, "real_time_factor": float(args.real_time_factor)}},
+        "/**/sooc_recorder": {"ros__parameters": {"output": str(bag)}},
+    }))
+    t_start = time.time()
+    print(f"[demo --replan] q_var {qvars}, N={args.N}, {args.trials} closed-loop trials each at "
+          f"real_time_factor {args.real_time_factor:g}, re-planning every 20 ms; logs in {out}/", flush=True)
+    procs = []
+    rclpy.init()
+    node = Node("sooc_demo_replan")
+    statuses, summaries = [], []
+    node.create_subscription(DiagnosticStatus, T.PLAN_STATUS, statuses.append, topic_qos(T.PLAN_STATUS))
+    node.create_subscription(DiagnosticStatus, T.SIM_SUMMARY, summaries.append, topic_qos(T.SIM_SUMMARY))
+    pub = node.create_publisher(JointState, T.INITIAL_STATE, qos_reliable(10))
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    spin = threading.Thread(target=ex.spin, daemon=True)
+    spin.start()
+    keys = []
+    try:
+        planner = _Proc("planner_node", params, out / "planner.log")
+        sim = _Proc("plant_simulator_node", params, out / "simulator.log")
+        procs = [planner, sim]
+        print("[demo --replan] starting planner and simulator ...", flush=True)
+        _wait(lambda: pub.get_subscription_count() >= 1 and node.count_publishers(T.SIM_SUMMARY) >= 1
+              and node.count_subscribers(T.SIM_JOINT_STATES) >= 1
+              and node.count_subscribers(T.REPLANNED_COMMANDS) >= 1, 60, "planner and simulator", procs)
+        recorder = _Proc("recorder_node", params, out / "recorder.log")
+        procs.append(recorder)
+        needed = ["/initial_state", "/muscle_commands", "/predicted_mean", "/predicted_covariance",
+                  "/plan_status", "/simulated/trial", "/simulated/summary"]
+        _wait(lambda: all(any(f"recording {t} " in ln for ln in recorder.lines) for t in needed), 60,
+              "the recorder to subscribe", procs)
+        _wait(lambda: pub.get_subscription_count() >= 2, 30, "the recorder on initial_state", procs)
+        arm = load_arm("arm6.yaml")
+        q0 = arm.inverse_kinematics([0.0, 0.2])
+        pc = AsyncParameterClient(node, "sooc_planner")
+        for j, qv in enumerate(qvars):
+            if j:
+                fut = pc.set_parameters([Parameter("task.q_var", value=float(qv))])
+                _wait(fut.done, 30, "the planner's parameter service", procs)
+                if not fut.result().results[0].successful:
+                    raise RuntimeError(f"task.q_var {qv}: {fut.result().results[0].reason}")
+            msg = JointState(name=["shoulder", "elbow"], position=q0.tolist(), velocity=[0.0, 0.0])
+            msg.header.stamp = node.get_clock().now().to_msg()
+            key = C.stamp_str(C.stamp_tuple(msg.header.stamp))
+            keys.append(key)
+            print(f"[demo --replan] q_var {qv:g}: plan {key}; {args.trials} trials re-planned ...", flush=True)
+            pub.publish(msg)
+            mine = lambda xs, k, key=key: [s for s in xs if C.diagnostic_values(s).get(k) == key]  # noqa: E731
+            _wait(lambda: bool(mine(statuses, "request_stamp")), args.timeout, "the plan", procs)
+            st = mine(statuses, "request_stamp")[-1]
+            if st.level != DiagnosticStatus.OK:
+                raise RuntimeError(f"planning failed: {st.message}")
+            _wait(lambda: bool(mine(summaries, "plan_stamp")), args.timeout, "the closed-loop batch", procs)
+            sm = mine(summaries, "plan_stamp")[-1]
+            if sm.level != DiagnosticStatus.OK:
+                raise RuntimeError(f"closed-loop batch failed: {sm.message}")
+        time.sleep(1.5)  # > flush_interval, and the open-loop trials sent after each summary's batch
+        recorder.stop()
+        print(f"[demo --replan] bag closed: {bag}", flush=True)
+    finally:
+        for pr in reversed(procs):
+            pr.stop()
+        ex.shutdown(timeout_sec=1.0)
+        spin.join(timeout=2.0)
+        node.destroy_node()
+        rclpy.try_shutdown()
+    print("[demo --replan] analysing the bag ...", flush=True)
+    report = analyze(bag, out)
+    rows = {r["stamp"]: r for r in report["plans"]}
+    side = []
+    mm = lambda v: "/".join(f"{x * 1e3:.2f}" for x in v) if v else "n/a"  # noqa: E731
+    for qv, key in zip(qvars, keys):
+        r = rows[key]["replanning"]
+        o, p, rp = r["open_loop"], r["replanned"], r["replan"]
+        d = rp.get("replan_delay_s") or {}
+        side.append({"q_var": qv, "stamp": key, **r})
+        print(f"[demo --replan] q_var {qv:g}                 open loop        re-planned\n"
+              f"  end-point std MC (mm)   {mm(o.get('endpoint_std_mc_m')):>16} {mm(p.get('endpoint_std_mc_m')):>16}\n"
+              f"  end-point std pred (mm) {mm(o.get('endpoint_std_pred_m')):>16}\n"
+              f"  hit rate                {o.get('hit_rate', float('nan')):>16.2f} {p.get('hit_rate') or float('nan'):>16.2f}\n"
+              f"  effort                  {o.get('effort', float('nan')):>16.3f} {p.get('effort') or float('nan'):>16.3f}\n"
+              f"  co-contraction index    {o.get('cocontraction_index', float('nan')):>16.3f} "
+              f"{p.get('cocontraction_index') or float('nan'):>16.3f}\n"
+              f"  re-plan delay           median {(d.get('median') or float('nan')) * 1e3:.1f} ms, max "
+              f"{(d.get('max') or float('nan')) * 1e3:.1f} ms; {rp.get('deadline_misses')} of "
+              f"{rp.get('replans')} deadlines missed; figure {rows[key].get('replan_figure')}", flush=True)
+    (out / "replan_summary.json").write_text(json.dumps(side, indent=2, default=float))
+    print(f"[demo --replan] done in {time.time() - t_start:.1f} s; report {out / 'report.md'}")
+    return 0

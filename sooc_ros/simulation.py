@@ -107,6 +107,7 @@ class BatchResult:
     mc: MonteCarloResult
     summary: dict = field(default_factory=dict)
     scene: Optional[BatchScene] = None  # end points and first paths, for simulated/markers
+    open_loop_paths: Optional[np.ndarray] = None  # closed-loop batch: the open-loop trials, same noise
 
 
 class PlantSimulator:
@@ -261,8 +262,8 @@ class PlantSimulator:
 
         cfg = self.config
         seed = None if cfg.seed < 0 else int(cfg.seed)
-        pr, po, stats = ClosedLoop(self).run(plan, send, wait, replies, np.random.default_rng(seed),
-                                             cancelled=cancelled)
+        pr, po, U, stats = ClosedLoop(self).run(plan, send, wait, replies, np.random.default_rng(seed),
+                                                cancelled=cancelled)
         mean, cov = sample_statistics(pr)
         me, rel, final = compare(plan.mean, plan.cov, mean, cov)
         mc = MonteCarloResult(t=plan.t, paths=pr, mean=mean, cov=cov, mean_error=me, cov_rel_error=rel,
@@ -271,13 +272,20 @@ class PlantSimulator:
         h = float(plan.t[1] - plan.t[0])
         summary.update(closed_loop=True, **stats.summary(max(1, round(cfg.replan_period / h)) * h))
         po_end = po[:, -1]
+        summary.update(effort_open_loop=arm6.effort(plan.u, h),
+                       effort_replanned=float(np.mean([arm6.effort(u, h) for u in U])))
         if self.arm is not None:
-            summary["endpoint_std_mc_open_loop_m"] = arm6.endpoint_stats(
-                self.arm, po_end, self.arm.hand_np(plan.mean[-1, :2]), cfg.hit_radius)["endpoint_std_mc_m"]
+            ol = arm6.endpoint_stats(self.arm, po_end, self.arm.hand_np(plan.mean[-1, :2]), cfg.hit_radius)
+            summary.update(
+                endpoint_std_mc_open_loop_m=ol["endpoint_std_mc_m"], hit_rate_open_loop=ol["hit_rate"],
+                cocontraction_index_replanned=float(np.mean([arm6.cocontraction_index(u) for u in U])),
+                hand_stiffness_mean_open_loop_N_per_m=arm6.mean_hand_stiffness(arm6.impedance(self.arm, plan.mean, plan.u)),
+                hand_stiffness_mean_replanned_N_per_m=arm6.mean_hand_stiffness(
+                    arm6.impedance(self.arm, pr.mean(0), U.mean(0))))
         else:
             summary["endpoint_std_mc_open_loop"] = po_end[:, list(self.io.positions)].std(0, ddof=1).tolist()
         scene = batch_scene(self.arm, pr) if self.arm is not None else self.scene(pr)
-        return BatchResult(stamp, plan, mc, summary, scene)
+        return BatchResult(stamp, plan, mc, summary, scene, open_loop_paths=po)
 
     def summarize(self, plan: Plan, mc: MonteCarloResult, seed) -> dict:
         if self.arm is None:
@@ -354,7 +362,8 @@ class ClosedLoop:
 
     def run(self, plan: Plan, send, wait, replies, rng: np.random.Generator,
             cancelled=None) -> tuple:
-        """(closed-loop paths (S, N+1, n), open-loop paths, ClosedLoopStats)."""
+        """(closed-loop paths (S, N+1, n), open-loop paths, the controls each closed-loop trial
+        applied (S, N, m), ClosedLoopStats)."""
         from .core.montecarlo import Cancelled, draw_initial_states
 
         cfg, system, stepper = self.sim.config, self.sim.system, self.sim.stepper
@@ -376,6 +385,7 @@ class ClosedLoop:
             X, _ = stepper.interval(X, plan.u[k], k * h, d, noise[:, k])
             po[:, k + 1] = X
         pr = np.empty_like(po)
+        applied = np.empty((S, N, plan.u.shape[1]))
         stats = ClosedLoopStats()
         rtf = float(cfg.real_time_factor)
         for i in range(S):
@@ -420,7 +430,8 @@ class ClosedLoop:
                 got = replies(i)
                 for kk, t_sent in sent.items():
                     self._account(stats, got[kk][1] - t_sent if kk in got else None, period)
-        return pr, po, stats
+            applied[i] = U
+        return pr, po, applied, stats
 
     @staticmethod
     def _account(stats: ClosedLoopStats, delay, period: float) -> None:

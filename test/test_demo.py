@@ -92,3 +92,27 @@ def test_markers_drawn_from_the_demo_bag(demo_out, tmp_path):
     r = subprocess.run([str(Path(sys.prefix) / "bin" / "sooc"), "bag", "markers", str(out / "run.mcap"),
                         str(tmp_path / "m.png")], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and (tmp_path / "m.png").stat().st_size > 10000, r.stderr
+
+
+def test_demo_replan_side_by_side_from_the_bag(tmp_path):
+    """`sooc demo --replan` (closed loop over DDS, both q_var): the analysis of its bag reports
+    open loop and re-planned side by side, with the re-planned trials' statistics recomputed here
+    from the recorded trials, and draws the overlay figure."""
+    out = tmp_path / "replan"
+    r = subprocess.run([str(Path(sys.prefix) / "bin" / "sooc"), "demo", "--replan", "--trials", "6",
+                        "--seed", "2", "--out", str(out)], capture_output=True, text=True, timeout=400)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    assert "open loop" in r.stdout and "re-planned" in r.stdout and "deadlines missed" in r.stdout
+    side = json.loads((out / "replan_summary.json").read_text())
+    assert [s["q_var"] for s in side] == [0.0, 1e4]
+    arm = load_arm("arm6.yaml")
+    plans = {f"{p.stamp[0]}.{p.stamp[1]:09d}": p for p in read_bag(out / "replan.mcap")}
+    for s in side:
+        p = plans[s["stamp"]]
+        assert len(p.trials) == 6 and len(p.open_loop_trials) == 6  # closed loop and open loop, same noise
+        ends = arm.hand_np(np.stack([p.trials[i] for i in sorted(p.trials)])[:, -1, :2])
+        np.testing.assert_allclose(s["replanned"]["endpoint_std_mc_m"], ends.std(0, ddof=1), rtol=1e-9)
+        assert s["replan"]["replans"] == 6 * 29 and Path(out / "report.md").read_text().count("re-planned") >= 2
+        assert np.hypot(*s["replanned"]["endpoint_std_mc_m"]) < np.hypot(*s["open_loop"]["endpoint_std_mc_m"])
+    figs = sorted(out.glob("replan_plan_*.png"))
+    assert len(figs) == 2 and all(f.stat().st_size > 10_000 for f in figs)

@@ -54,6 +54,9 @@ class RecordedPlan:
     status: dict = field(default_factory=dict)
     summary: dict = field(default_factory=dict)
     trials: dict = field(default_factory=dict)  # trial index -> (N+1, 4)
+    # a closed-loop batch: its trials re-planned from measured states, these under the open-loop
+    # plan with the same noise (frame_id open_loop_<i>)
+    open_loop_trials: dict = field(default_factory=dict)
     namespace: str = ""  # the topics' namespace ("" = the root)
     occurrence: int = 0  # > 0: a later plan with the same stamp in the same namespace
 
@@ -119,12 +122,14 @@ def read_bag_contents(path: str | Path) -> BagContents:
     """Plans of a bag, keyed by namespace and stamp together: two arms that share stamps stay two
     plans, and a stamp re-used within one namespace gives one plan per muscle_commands message
     (listed in reused_stamps). Messages that do not decode, or do not fit (a trial whose frame_id
-    is not trial_<i>, a covariance without a stamp), are left out and listed in skipped."""
+    is not trial_<i> or open_loop_<i>, a covariance without a stamp), are left out and listed in
+    skipped."""
     from mcap.reader import make_reader
 
     commands, means, covs = defaultdict(list), defaultdict(list), defaultdict(list)
     statuses, summaries = defaultdict(list), defaultdict(list)
     trials = defaultdict(lambda: defaultdict(dict))  # key -> batch index -> trial -> (N+1, 4)
+    open_trials = defaultdict(lambda: defaultdict(dict))  # closed-loop batches' open-loop trials
     out = BagContents(plans=[])
     decoders = Decoders()
 
@@ -169,11 +174,13 @@ def read_bag_contents(path: str | Path) -> BagContents:
                         summaries[key].append(v)  # the next trials of this key are the next batch
                 elif name == T.SIM_TRIAL:
                     fid = msg.header.frame_id
-                    if not (fid.startswith("trial_") and fid[6:].isdigit()):
-                        raise ValueError(f"trial frame_id {fid[:40]!r} is not trial_<i>")
+                    is_open = fid.startswith("open_loop_") and fid[10:].isdigit()
+                    if not (fid.startswith("trial_") and fid[6:].isdigit()) and not is_open:
+                        raise ValueError(f"trial frame_id {fid[:40]!r} is not trial_<i> or open_loop_<i>")
                     _, q, dq = _traj(msg)
                     key = (ns, _stamp(msg.header))
-                    trials[key][len(summaries[key])][int(fid[6:])] = np.hstack([q, dq])
+                    batch = len(summaries[key])  # (a batch's trials come before its summary)
+                    (open_trials if is_open else trials)[key][batch][int(fid.rpartition("_")[2])] = np.hstack([q, dq])
             except Exception as exc:  # noqa: BLE001 - one odd message must not cost the report
                 skip(channel.topic, message.log_time, f"{type(exc).__name__}: {exc}")
     for key in sorted(commands):
@@ -188,7 +195,8 @@ def read_bag_contents(path: str | Path) -> BagContents:
                 p = RecordedPlan(stamp, list(cm.joint_names), t, U[:-1], namespace=ns,
                                  status={k: _num(v) for k, v in (pick(statuses[key]) or {}).items()},
                                  summary={k: _num(v) for k, v in (pick(summaries[key]) or {}).items()},
-                                 trials=dict(trials[key].get(j, {})), occurrence=j)
+                                 trials=dict(trials[key].get(j, {})), occurrence=j,
+                                 open_loop_trials=dict(open_trials[key].get(j, {})))
                 mean = pick(means[key])
                 if mean is not None:
                     _, q, dq = _traj(mean)

@@ -37,7 +37,61 @@ def plan_metrics(arm: arm6.Arm6, p: RecordedPlan, hit_radius: float) -> dict:
         me, rel, final = compare(p.mean, p.cov, mean, cov)
         out.update({**arm6.endpoint_stats(arm, paths[:, -1], target, hit_radius),
                     "mean_error": me, "cov_rel_error_max": rel, "cov_rel_error_final": final})
+    if p.summary.get("closed_loop") is True:
+        out["replanning"] = replanning_metrics(arm, p, out, hit_radius)
     return out
+
+
+def replanning_metrics(arm: arm6.Arm6, p: RecordedPlan, m: dict, hit_radius: float) -> dict:
+    """A closed-loop batch side by side: the open-loop plan (predicted, and its trials under the
+    same noise) against the trials re-planned from measured states; re-plan delays and misses."""
+    s = p.summary
+    target = np.asarray(m.get("target_m") or arm.hand_np(p.mean[-1, :2]), float)
+    ol = {"endpoint_std_pred_m": m.get("endpoint_std_pred_m"), "effort": m["effort"],
+          "cocontraction_index": m["cocontraction_index"],
+          "hand_stiffness_mean_N_per_m": m.get("hand_stiffness_mean_N_per_m")}
+    if len(p.open_loop_trials) >= 2:
+        ends = np.stack([p.open_loop_trials[i] for i in sorted(p.open_loop_trials)])[:, -1]
+        st = arm6.endpoint_stats(arm, ends, target, hit_radius)
+        ol.update(endpoint_std_mc_m=st["endpoint_std_mc_m"], hit_rate=st["hit_rate"],
+                  trials=len(p.open_loop_trials))
+    rp = {"endpoint_std_mc_m": m.get("endpoint_std_mc_m"), "hit_rate": m.get("hit_rate"),
+          "trials": len(p.trials), "effort": s.get("effort_replanned"),
+          "cocontraction_index": s.get("cocontraction_index_replanned"),
+          "hand_stiffness_mean_N_per_m": s.get("hand_stiffness_mean_replanned_N_per_m")}
+    keys = ("replans", "replans_applied", "replans_failed", "replies_missing", "deadline_misses",
+            "replan_delay_s", "replan_period_s")
+    return {"open_loop": ol, "replanned": rp, "replan": {k: s.get(k) for k in keys}}
+
+
+def replan_figure(arm: arm6.Arm6, p: RecordedPlan, metrics: dict, path: Path) -> Path:
+    """Hand paths of the open-loop trials and of the re-planned ones (same noise), the target."""
+    plt = F.pyplot()
+    fig, ax = plt.subplots(figsize=(7, 7))
+    r = metrics["replanning"]
+    for trials, colour, label in ((p.open_loop_trials, "tab:red", "open loop"), (p.trials, "tab:blue", "re-planned")):
+        for j, i in enumerate(sorted(trials)[:F.MAX_DRAWN]):
+            h = arm.hand_np(trials[i][:, :2])
+            ax.plot(h[:, 0], h[:, 1], color=colour, lw=0.6, alpha=0.5,
+                    label=f"{label} ({len(trials)} trials)" if j == 0 else None)
+    tgt, rad = metrics.get("target_m"), metrics["hit_radius_m"]
+    if tgt is not None:
+        th = np.linspace(0, 2 * np.pi, 60)
+        ax.plot(tgt[0] + rad * np.cos(th), tgt[1] + rad * np.sin(th), "k", lw=1, label=f"target ({rad * 1e3:.0f} mm)")
+    std = lambda v: f"{np.hypot(*v) * 1e3:.2f} mm" if v else "n/a"  # noqa: E731
+    d = r["replan"].get("replan_delay_s") or {}
+    ax.set(xlabel="x (m)", ylabel="y (m)")
+    ax.set_title((
+        f"plan {metrics['stamp']}\nend-point std (|x, y|) {std(r['open_loop'].get('endpoint_std_mc_m'))} open loop, "
+        f"{std(r['replanned'].get('endpoint_std_mc_m'))} re-planned\nre-plan delay median "
+        f"{(d.get('median') or float('nan')) * 1e3:.1f} ms, max {(d.get('max') or float('nan')) * 1e3:.1f} ms, "
+        f"{r['replan'].get('deadline_misses')} of {r['replan'].get('replans')} deadlines missed"), fontsize=9)
+    ax.axis("equal")
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
 
 
 def plan_figure(arm: arm6.Arm6, p: RecordedPlan, metrics: dict, path: Path) -> Path:
@@ -101,6 +155,8 @@ def analyze(bag: str | Path, out: str | Path, model_parameters: str = "arm6.yaml
                 name = "plan_" + p.label.replace(":", "_").replace("#", "_").replace(".", "_") + ".png"
                 try:
                     m["figure"] = str(plan_figure(arm, p, m, out / name))
+                    if "replanning" in m:
+                        m["replan_figure"] = str(replan_figure(arm, p, m, out / ("replan_" + name)))
                 except Exception as exc:  # noqa: BLE001
                     m["figure_error"] = f"{type(exc).__name__}: {exc}"[:300]
             bar.update(1)
@@ -139,6 +195,24 @@ def markdown(report: dict) -> str:
                      f"{_fmt(r.get('endpoint_std_pred_m'), 1e3, 1)} | {_fmt(r.get('endpoint_std_mc_m'), 1e3, 1)} | "
                      f"{_fmt(r.get('endpoint_mean_error_m'), 1e3, 1)} | {_fmt(r.get('hit_rate'))} | "
                      f"{_fmt(r.get('cocontraction_index'), nd=3)} |")
+    cl = [r for r in report["plans"] if r.get("replanning")]
+    if cl:
+        lines += ["", "## Re-planned from measured states (closed-loop batches, same noise)", "",
+                  "| plan | loop | end std MC (mm, x/y) | end std pred (mm) | hit rate | effort | "
+                  "co-contraction | hand stiffness (N/m, min/max) | re-plan delay median/max (ms) | "
+                  "deadline misses |", "|---|---|---|---|---|---|---|---|---|---|"]
+        for r in cl:
+            q = r["replanning"]
+            d = q["replan"].get("replan_delay_s") or {}
+            for name in ("open_loop", "replanned"):
+                x = q[name]
+                extra = (f"{_fmt(d.get('median'), 1e3, 1)} / {_fmt(d.get('max'), 1e3, 1)} | "
+                         f"{q['replan'].get('deadline_misses')} of {q['replan'].get('replans')}"
+                         if name == "replanned" else " | ")
+                lines.append(f"| {r.get('plan', r['stamp'])} | {name.replace('_', ' ')} | "
+                             f"{_fmt(x.get('endpoint_std_mc_m'), 1e3, 2)} | {_fmt(x.get('endpoint_std_pred_m'), 1e3, 2)} | "
+                             f"{_fmt(x.get('hit_rate'))} | {_fmt(x.get('effort'), nd=3)} | "
+                             f"{_fmt(x.get('cocontraction_index'), nd=3)} | {_fmt(x.get('hand_stiffness_mean_N_per_m'), nd=0)} | {extra} |")
     for r in report["plans"]:
         if r.get("error"):
             lines.append(f"\nPlan {r.get('plan', r['stamp'])} could not be analysed: {r['error']}")
@@ -152,4 +226,6 @@ def markdown(report: dict) -> str:
     for r in report["plans"]:
         if r.get("figure"):
             lines.append(f"\n![plan {r['stamp']}]({Path(r['figure']).name})")
+        if r.get("replan_figure"):
+            lines.append(f"\n![re-planned {r['stamp']}]({Path(r['replan_figure']).name})")
     return "\n".join(lines) + "\n"

@@ -321,6 +321,13 @@ class PlantSimulatorNode(Node):
             q, dq = sim.io.split(path)
             msg = C.trajectory(joints, plan.t, q, stamp, velocities=dq, frame_id=f"trial_{i}")
             self.pub_trial.publish(msg)
+        if result.open_loop_paths is not None:  # closed loop: the same noise under the open-loop plan
+            for i, path in enumerate(result.open_loop_paths):
+                if not self._jobs.running:
+                    return
+                q, dq = sim.io.split(path)
+                self.pub_trial.publish(C.trajectory(joints, plan.t, q, stamp, velocities=dq,
+                                                    frame_id=f"open_loop_{i}"))
         self.pub_markers.publish(M.batch_markers(result.scene, stamp, frame=self.frame))
         if reused:
             self._summary(stamp, "WARN", f"{mc.samples} trials; plan stamp re-used: an earlier plan "
