@@ -183,6 +183,7 @@ class ArmPlanningService:
         self.last_good: Optional[Plan] = None
         self.build_warning: Optional[str] = None
         self.thread_timings: dict = {}  # threads: 0 -> {threads: s of its fastest cold solve}
+        self._replanner, self._replanner_for = None, None  # re-planning mode (replanner())
 
     def configure(self, config: PlannerConfig) -> None:
         """Take a new configuration (arm loaded now, so bad model files fail here); NLP rebuilt lazily."""
@@ -255,7 +256,7 @@ class ArmPlanningService:
         self.ensure_arm()
         with self._lock:
             cfg, arm = self.config, self.arm
-        if getattr(self, "_replanner_for", None) is not cfg:
+        if self._replanner_for is not cfg:
             P = self.check_covariance(cfg.replan_measurement_covariance, "replan_measurement_covariance")
             ctrl = ShrinkingHorizon(arm, cfg.task, cfg.propagation, measurement_cov=P,
                                     options={"transcription": "multiple_shooting",
@@ -267,6 +268,10 @@ class ArmPlanningService:
             ctrl.prebuild(1)
             self._replanner, self._replanner_for = TrialReplanner(ctrl), cfg
         return self._replanner
+
+    def replanner_ready(self) -> bool:
+        """Whether replanner() serves the current configuration without building."""
+        return self._replanner_for is self.config
 
     def needs_kernels(self, cfg: PlannerConfig) -> bool:
         """Whether building for cfg builds (and maybe compiles) new kernels."""

@@ -89,6 +89,11 @@ class ShrinkingHorizon:
             self._solvers[n_intervals] = self.cache.solver(pb, **self.options)
         return self._solvers[n_intervals]
 
+    @property
+    def horizons(self) -> int:
+        """How many remaining horizons' NLPs are built."""
+        return len(self._solvers)
+
     def prebuild(self, every: int) -> float:
         """Build the NLPs of every remaining horizon a loop re-planning each ``every`` intervals
         meets; returns the seconds it took."""

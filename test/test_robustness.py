@@ -392,7 +392,9 @@ def test_simulator_plan_every_100ms(tmp_path):
             time.sleep(0.1)
         assert c.wait_for(lambda: keys[-1] in summaries, 60)
         done = [k for k in keys if k in summaries]
-        assert all(summaries[k][-1].level == DiagnosticStatus.OK or summaries[k][-1].message == "superseded" for k in done)
+        bad = [(k, summaries[k][-1].message) for k in done
+               if not (summaries[k][-1].level == DiagnosticStatus.OK or summaries[k][-1].message == "superseded")]
+        assert not bad, bad
         assert summaries[keys[-1]][-1].level == DiagnosticStatus.OK
     finally:
         c.close()

@@ -295,11 +295,11 @@ class PlannerNode(Node):
     def _replan(self, job) -> None:
         try:
             t0 = time.monotonic()
-            fresh = getattr(self.service, "_replanner_for", None) is not self.service.config
+            fresh = not self.service.replanner_ready()
             rp = self.service.replanner()
             self._replan_ready.set()
             if fresh:
-                self.get_logger().info(f"re-planning mode: the NLPs of {len(rp.ctrl._solvers)} remaining "
+                self.get_logger().info(f"re-planning mode: the NLPs of {rp.ctrl.horizons} remaining "
                                        f"horizons built in {time.monotonic() - t0:.2f} s")
             while self._new_plans:
                 stamp_ns, plan = self._new_plans.pop(0)
@@ -333,6 +333,7 @@ class PlannerNode(Node):
         stamp = out.request.stamp
         if out.plan is not None and self._replans is not None and self.service.config.replan:
             self._new_plans.append((stamp[0] * 1_000_000_000 + stamp[1], out.plan))
+            del self._new_plans[:-16]  # the re-planner keeps 16 plans too
         if out.plan is not None:
             plan = out.plan
             # N+1 points: u_k on [t_k, t_k+1); the last point marks T and repeats u_{N-1}
