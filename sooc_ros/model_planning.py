@@ -83,8 +83,8 @@ def model_settings(model: Model, task_file: str = "") -> list:
         model=model.name, propagation=str(cfg.get("propagation") or model.default_propagation),
         **{k: t(ipopt[o]) for k, o, t in (("nlp_scaling", "nlp_scaling_method", str),
                                           ("barrier_tol_factor", "barrier_tol_factor", float)) if o in ipopt})
-    out = [Setting(s.name, s.default, s.kind, f"task field {s.name!r} of model {model.name!r} (its "
-                   "task dataclass; units as its task file says)", path=s.path)
+    out = [Setting(s.name, s.default, s.kind, f"task field {s.path[-1]!r} of model {model.name!r} "
+                   "(its task dataclass; units as its task file says)", path=s.path)
            for s in settings(task, "task.")]
     from .core import PROPAGATIONS
 

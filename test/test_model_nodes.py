@@ -88,7 +88,8 @@ class Rig:
         self.client.close()
         out = stop(self.planner) + stop(self.sim)
         self._tmp.cleanup()
-        assert "Traceback" not in out, out[-3000:]
+        assert "Traceback" not in out and "[ERROR]" not in out, out[-3000:]
+        assert "NLP built in" in out, out[-3000:]  # the start-up build, logged
         return out
 
 

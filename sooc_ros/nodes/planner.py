@@ -253,15 +253,18 @@ class PlannerNode(Node):
 
     def _build(self) -> None:
         try:
-            solver = self.service.ensure_built()
+            built = self.service.ensure_built()  # a Solver, or {problem label: Solver}
             if self.service.build_warning:
                 self.get_logger().warning(self.service.build_warning)
             timings = self.service.thread_timings
-            self.get_logger().info(f"NLP built in {solver.build_time:.2f} s"
-                                   + (f" (compiled in {solver.compile_time:.1f} s)" if solver.compiled_now else "")
-                                   + (f"; {solver.threads} thread(s), measured: " + ", ".join(
-                                       f"{k}: {v * 1e3:.2f} ms" for k, v in timings.items())
-                                      if self.service.config.threads == 0 and timings else ""))
+            for label, solver in (built.items() if isinstance(built, dict) else [("", built)]):
+                measured = timings.get(label, {}) if label and len(built) > 1 else timings
+                self.get_logger().info(
+                    (f"{label}: " if label else "") + f"NLP built in {solver.build_time:.2f} s"
+                    + (f" (compiled in {solver.compile_time:.1f} s)" if solver.compiled_now else "")
+                    + (f"; {solver.threads} thread(s), measured: " + ", ".join(
+                        f"{k}: {v * 1e3:.2f} ms" for k, v in measured.items())
+                       if self.service.config.threads == 0 and measured else ""))
         except Exception as exc:  # noqa: BLE001 - reported, node stays up
             self.get_logger().error(f"building the NLP failed: {exc}")
 
