@@ -158,6 +158,43 @@ def section_scaling(args) -> dict:
     return out
 
 
+def _tiered_first_plan(spec) -> dict:
+    """The planner's first plan from an empty compile cache (ArmPlanningService, tiered compile:
+    -O0 kernels now, -O1 in the background): build, first plan, the background compile's wall
+    time, and the cold solve with each."""
+    from .core.codegen import Background
+    from .planning import ArmPlanningService, PlannerConfig, PlanRequest
+    from .models import arm6 as A
+
+    old = os.environ.get("SOOC_CACHE_DIR")
+    os.environ["SOOC_CACHE_DIR"] = tempfile.mkdtemp(prefix="sooc_bench_tiered_")
+    try:
+        cfg = PlannerConfig(task=A.ReachingTask(**{k: getattr(spec.task, k) for k in ("N", "q_var")}),
+                            threads=1, warm_start=False)
+        svc = ArmPlanningService(cfg)
+        q0 = svc.ensure_arm().inverse_kinematics(spec.task.start_hand)
+        req = lambda: PlanRequest(names=A.JOINTS, position=q0, velocity=[0.0, 0.0], covariance=None,  # noqa: E731
+                                  target=None)
+        t0 = time.perf_counter()
+        svc.ensure_built()
+        build = time.perf_counter() - t0
+        fast = [svc.plan(req()).plan.solve_time for _ in range(3)]
+        first = build + fast[0]
+        Background.wait()
+        background = time.perf_counter() - t0
+        svc.configure(cfg)
+        svc.ensure_built()  # the upgrade: the same NLP around the optimised kernels
+        optimised = [svc.plan(req()).plan.solve_time for _ in range(3)]
+    finally:
+        if old is None:
+            os.environ.pop("SOOC_CACHE_DIR")
+        else:
+            os.environ["SOOC_CACHE_DIR"] = old
+    return {"build_cold_cache_s": build, "first_plan_cold_cache_s": first,
+            "optimised_ready_s": background, "cold_solve_O0_s": stat(fast),
+            "cold_solve_O1_threads1_s": stat(optimised)}
+
+
 def section_plan(args) -> dict:
     from .core import Solver
     from .models.tasks import load_task
@@ -177,9 +214,10 @@ def section_plan(args) -> dict:
         Solver(spec.problem, **opts)
         builds.append(time.perf_counter() - t0)
     out["build_s"] = stat([first])
-    out["build_cold_cache_s"] = first  # the first plan's build from an empty compile cache
+    out["build_cold_cache_optimised_s"] = first  # -O1 at once (what `sooc plan` does)
     out["build_cached_s"] = stat(builds[1:] or builds)
     out["compile_s"] = solver.compile_time
+    out.update(_tiered_first_plan(spec))  # build_cold_cache_s: the planner's first plan
     out.update(_runtime_changes(spec, solver, opts, cache))
     if old is None:
         os.environ.pop("SOOC_CACHE_DIR")

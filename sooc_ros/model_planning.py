@@ -57,6 +57,7 @@ class ModelPlannerConfig:
     warm_start: bool = like(PlannerConfig, "warm_start")
     grid_error: bool = like(PlannerConfig, "grid_error")
     codegen: bool = like(PlannerConfig, "codegen")
+    tiered_compile: bool = like(PlannerConfig, "tiered_compile")
     threads: int = like(PlannerConfig, "threads")
     nlp_scaling: str = like(PlannerConfig, "nlp_scaling", "gradient-based")
     barrier_tol_factor: float = like(PlannerConfig, "barrier_tol_factor", 10.0)
@@ -111,7 +112,7 @@ class ModelPlanningService:
     def __init__(self, config: ModelPlannerConfig) -> None:
         self._lock = threading.Lock()
         self._build_lock = threading.Lock()
-        self.cache = KernelCache(codegen=config.codegen)
+        self.cache = KernelCache(codegen=config.codegen, tiered=config.tiered_compile)
         self.on_build: Optional[Callable[[str, bool], None]] = None
         self.build_warning: Optional[str] = None
         self.thread_timings: dict = {}
@@ -166,10 +167,14 @@ class ModelPlanningService:
         with self._build_lock:
             with self._lock:
                 cfg, spec = self.config, self.spec
-            if self._solvers is not None and self._built_for[1] is spec:
+            self.cache.tiered = cfg.tiered_compile
+            upgraded = self.cache.upgrade()  # a tiered build's optimised kernels, once ready
+            if self._solvers is not None and self._built_for[1] is spec and not upgraded:
                 return self._solvers
             if self.on_build is not None:
-                self.on_build(cfg.changes_from(self._built_for[0] if self._built_for else None),
+                same = self._solvers is not None and self._built_for[1] is spec
+                self.on_build("the optimised (-O1) kernels are ready" if same else
+                              cfg.changes_from(self._built_for[0] if self._built_for else None),
                               self.needs_kernels(spec, cfg.codegen))
             self.cache.warnings.clear()
             solvers, timings = {}, {}

@@ -61,6 +61,10 @@ class PlannerConfig:
                                "the solve time)")
     codegen: bool = setting(True, "compile the model's kernels to C once per structure (cached on "
                             "disk); N, T, weights, noise and bounds never compile", name="solver.codegen")
+    tiered_compile: bool = setting(True, "a structure not in the compile cache is compiled at -O0 "
+                                   "first (seconds) and planned with so, while the -O1 kernels "
+                                   "compile in the background; the next request after they are "
+                                   "ready uses them", name="solver.tiered_compile")
     threads: int = setting(0, "threads evaluating the per-interval derivatives (0: the faster of 1 "
                            "and 2, measured at each build; 1: strictly serial; at most the core "
                            "count)", 0, CORES, name="solver.threads")
@@ -93,7 +97,7 @@ class PlannerConfig:
     # the kernels take at run time, whose change re-assembles the NLP (milliseconds, no compiler)
     RUNTIME = ()  # (set below: not a dataclass field)
     SOLVER_FIELDS = ("transcription", "max_iter", "tol", "codegen", "threads", "nlp_scaling",
-                     "barrier_tol_factor")
+                     "barrier_tol_factor", "tiered_compile")
 
     @classmethod
     def parameter_names(cls) -> list:
@@ -209,20 +213,31 @@ class ArmPlanningService:
             with self._lock:
                 cfg, arm = self.config, self.arm
             key = (cfg.structure_key(), cfg.runtime_key())
+            up = self._kernels.upgraded() if self._kernels is not None else None
+            if up is not None and self._solver is not None and self._key == key:
+                # a tiered build's optimised kernels are ready: the same NLP around them, the
+                # thread count measured before, the warm start kept
+                if self.on_build is not None:
+                    self.on_build("the optimised (-O1) kernels are ready", False)
+                self._kernels = up
+                self._solver = Solver(self._solver.problem, kernels=up, threads=self._solver.threads,
+                                      **self._solver_kw(cfg))
+                if cfg.warm_start:
+                    self._solver.warm_solver()
+                return self._solver
+            if up is not None:
+                self._kernels = up
             if self._solver is None or self._key != key:
                 if self.on_build is not None:
                     self.on_build(cfg.changes_from(self._built_for), self.needs_kernels(cfg))
                 problem = arm6.reaching_problem(arm, cfg.task, cfg.propagation)
-                kw = dict(transcription=cfg.transcription, max_solve_time=cfg.max_solve_time,
-                          threads=cfg.threads,
-                          ipopt={"max_iter": int(cfg.max_iter), "tol": float(cfg.tol),
-                                 "nlp_scaling_method": cfg.nlp_scaling,
-                                 "barrier_tol_factor": float(cfg.barrier_tol_factor)})
+                kw = dict(self._solver_kw(cfg), threads=cfg.threads)
                 if cfg.transcription == "multiple_shooting":
                     if self.needs_kernels(cfg):
                         self._kernels = None
                         try:
-                            self._kernels = build_kernels(problem, codegen=cfg.codegen)
+                            self._kernels = build_kernels(problem, codegen=cfg.codegen,
+                                                          tiered=cfg.tiered_compile)
                         except RuntimeError as exc:  # no compiler / compile failed: interpreted
                             self.build_warning = f"code generation failed, solving without it: {exc}"
                             self._kernels = build_kernels(problem, codegen=False)
@@ -245,6 +260,13 @@ class ArmPlanningService:
                     self._solver.warm_solver()  # now, not on the first re-plan
                 self._key, self.last_good, self._built_for = key, None, cfg
             return self._solver
+
+    @staticmethod
+    def _solver_kw(cfg: PlannerConfig) -> dict:
+        return dict(transcription=cfg.transcription, max_solve_time=cfg.max_solve_time,
+                    ipopt={"max_iter": int(cfg.max_iter), "tol": float(cfg.tol),
+                           "nlp_scaling_method": cfg.nlp_scaling,
+                           "barrier_tol_factor": float(cfg.barrier_tol_factor)})
 
     def replanner(self):
         """The re-planning mode's replanning.TrialReplanner for the current configuration, made

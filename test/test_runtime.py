@@ -72,6 +72,7 @@ def test_planner_applies_every_number_without_a_compile(no_compiler):
                       velocity=[0.0, 0.0], covariance=None, target=(0.0, 0.4))
     first = service.plan(req)
     assert first.category == "OK" and builds[-1][1]  # the first build makes the kernels
+    codegen.Background.wait()  # a tiered first build's optimised kernels (a cold cache)
     cache = sorted(codegen.cache_dir().glob("*.so"))
     no_compiler()
     for change in ({"N": 20}, {"N": 240}, {"T": 0.5}, {"q_var": 3e3}, {"alpha": 0.5},
@@ -186,3 +187,34 @@ def test_every_planner_setting_is_classified():
             v = getattr(base, attr)
             cfg = dataclasses.replace(base, **{attr: "gradient-based" if isinstance(v, str) else v * 2 + 1})
         assert cfg.runtime_key() != base.runtime_key() and name in cfg.changes_from(base), name
+
+
+def test_tiered_build_plans_at_once_then_upgrades(tmp_path, monkeypatch):
+    """An empty compile cache: the planner's first build compiles the kernels at -O0 (seconds)
+    and plans with them while a detached process compiles them at -O1; the next request after
+    that one finished re-assembles the NLP around the optimised kernels (no compile), with the
+    same plan; the background compile leaves only its libraries behind."""
+    monkeypatch.setenv("SOOC_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setenv("TMPDIR", str(tmp_path))
+    import tempfile
+
+    monkeypatch.setattr(tempfile, "tempdir", None)  # TMPDIR read again
+    cfg = PlannerConfig(task=arm6.ReachingTask(N=20), threads=1)
+    service = ArmPlanningService(cfg)
+    builds = []
+    service.on_build = lambda reason, kernels: builds.append(reason)
+    req = lambda: PlanRequest(names=arm6.JOINTS, position=service.ensure_arm().inverse_kinematics((0.0, 0.2)),  # noqa: E731
+                              velocity=[0.0, 0.0], covariance=None, target=(0.0, 0.4))
+    first = service.plan(req())
+    assert first.category == "OK" and service._kernels.pending is not None
+    assert codegen.Background.wait(300)
+    optimised = [p for p in service._kernels.pending]
+    assert all(Path(p).is_file() for p in optimised)
+    service.configure(dataclasses.replace(cfg, warm_start=False))
+    second = service.plan(req())
+    assert builds[-1] == "the optimised (-O1) kernels are ready" and service._kernels.pending is None
+    assert abs(second.plan.cost - first.plan.cost) <= 1e-9 * abs(first.plan.cost)
+    np.testing.assert_allclose(second.plan.u, first.plan.u, atol=1e-7)
+    cache = tmp_path / "cache"
+    assert not list(cache.glob("*.lock")) and not list(cache.glob("*.tmp"))
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith("sooc_cg")]  # sources removed

@@ -21,6 +21,9 @@ from typing import Optional, Sequence
 import casadi as ca
 
 DEFAULT_FLAGS = ("-O1", "-fPIC", "-shared")
+# tiered compiles: a library at FAST_FLAGS first (the arm's kernels: 1.7 s instead of 10.7 s on 2
+# cores; their Hessian runs 1.6x slower), the DEFAULT_FLAGS one in the background
+FAST_FLAGS = ("-O0", "-fPIC", "-shared")
 
 
 def passive_omp_waits() -> None:
@@ -159,20 +162,107 @@ def compile_c(source: Path, flags=DEFAULT_FLAGS, tag: str = "lib") -> tuple[Path
     return libs[0], now, dt
 
 
-def compile_functions(functions: Sequence[ca.Function], tag: str, flags=DEFAULT_FLAGS
-                      ) -> tuple[list, bool, float]:
+def compile_functions(functions: Sequence[ca.Function], tag: str, flags=DEFAULT_FLAGS,
+                      tiered: bool = False) -> tuple[list, bool, float, Optional[list]]:
     """Generate one C file per CasADi function, compile them concurrently (cached) and load them.
 
-    Returns (external functions in the same order, compiled now?, compile seconds); each
+    tiered: when a library is not cached at ``flags``, compile all of them at FAST_FLAGS now and
+    at ``flags`` in the background (:class:`Background`); the fast ones are returned.
+    Returns (external functions in the same order, compiled now?, compile seconds, the paths the
+    optimised libraries will have when the returned ones are the fast ones, else None); each
     external's library path is in :data:`LIBRARY_OF` (for raw calls through core.fastcall)."""
+    pending = None
     with _source_dir() as tmp:
         srcs = [(_generate(tmp, f"{tag}_{f.name()}", [f]), f"{tag}_{f.name()}") for f in functions]
-        libs, now, dt = compile_many(srcs, flags)
+        final = [_cached_name(src, flags, t) for src, t in srcs]
+        if tiered and not all(lib.is_file() for lib in final):
+            libs, now, dt = compile_many(srcs, FAST_FLAGS)
+            Background.start(srcs, flags)
+            pending = final
+        else:
+            libs, now, dt = compile_many(srcs, flags)
+    return load(functions, libs), now, dt, pending
+
+
+def load(functions: Sequence[ca.Function], libs: Sequence[Path]) -> list:
+    """The external functions of compiled libraries (names as the functions'), in their order."""
     passive_omp_waits()
-    exts = [ca.external(f.name(), str(lib)) for f, lib in zip(functions, libs)]
+    exts = [ca.external(f.name() if not isinstance(f, str) else f, str(lib)) for f, lib in zip(functions, libs)]
     for e, lib in zip(exts, libs):
         LIBRARY_OF[e] = Path(lib)
-    return exts, now, dt
+    return exts
+
+
+class Background:
+    """The optimised compiles of tiered builds, in a detached process each (``python -m
+    sooc_ros.core.codegen OPTIMISE FOLDER FLAGS...``): it compiles copies of the sources with
+    compile_many (one gcc per core, cached atomically), removes them and exits, and it outlives the
+    process that started it, so a node stopped early still leaves the optimised libraries for its
+    next start. A lock file beside each library (``.lock``, ignored after 10 minutes) keeps two
+    processes from compiling the same library."""
+
+    _procs: list = []
+    LOCK_AGE = 600.0  # s after which a lock is stale (its process died)
+
+    @classmethod
+    def start(cls, sources: Sequence[tuple[Path, str]], flags) -> None:
+        import json
+        import sys
+
+        todo = []
+        for src, tag in sources:
+            lib = _cached_name(src, flags, tag)
+            lock = lib.with_suffix(".lock")
+            if lib.is_file():
+                continue
+            try:
+                if lock.is_file() and time.time() - lock.stat().st_mtime > cls.LOCK_AGE:
+                    lock.unlink(missing_ok=True)
+                fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+                os.close(fd)
+            except FileExistsError:
+                continue  # another process compiles it
+            todo.append((src, tag, lock))
+        if not todo:
+            return
+        folder = Path(tempfile.mkdtemp(prefix="sooc_cg_bg_"))
+        manifest = []
+        for src, tag, lock in todo:
+            shutil.copyfile(src, folder / src.name)
+            manifest.append({"source": src.name, "tag": tag, "lock": str(lock)})
+        (folder / "manifest.json").write_text(json.dumps(manifest))
+        cls._procs.append(subprocess.Popen(
+            [sys.executable, "-m", "sooc_ros.core.codegen", "OPTIMISE", str(folder), *flags],
+            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            start_new_session=True, env=dict(os.environ, SOOC_CACHE_DIR=str(cache_dir()))))
+
+    @classmethod
+    def wait(cls, timeout: Optional[float] = None) -> bool:
+        """Wait for the background compiles this process started; True if none is left running."""
+        end = None if timeout is None else time.monotonic() + timeout
+        for proc in list(cls._procs):
+            try:
+                proc.wait(None if end is None else max(0.0, end - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+        cls._procs = [p for p in cls._procs if p.poll() is None]
+        return not cls._procs
+
+
+def _optimise(folder: Path, flags: Sequence[str]) -> int:
+    """The detached background compile (Background): compile, unlock, remove the sources."""
+    import json
+
+    manifest = json.loads((folder / "manifest.json").read_text())
+    try:
+        compile_many([(folder / m["source"], m["tag"]) for m in manifest], tuple(flags))
+        return 0
+    except Exception:  # noqa: BLE001 - the fast libraries go on serving; a later start retries
+        return 1
+    finally:
+        for m in manifest:
+            Path(m["lock"]).unlink(missing_ok=True)
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 def _generate(folder: str, name: str, functions: Sequence[ca.Function]) -> Path:
@@ -212,3 +302,11 @@ def nlp_dependencies(solver: ca.Function) -> list:
     """What `solver.generate_dependencies` writes: the NLP oracle and the solver's functions
     (nlp_f, nlp_g, nlp_grad_f, nlp_jac_g, nlp_hess_l, ...), for generate_and_compile."""
     return [solver.oracle()] + [solver.get_function(n) for n in solver.get_function()]
+
+
+if __name__ == "__main__":  # the detached background compile of a tiered build
+    import sys
+
+    if len(sys.argv) >= 3 and sys.argv[1] == "OPTIMISE":
+        raise SystemExit(_optimise(Path(sys.argv[2]), sys.argv[3:]))
+    raise SystemExit("usage: python -m sooc_ros.core.codegen OPTIMISE FOLDER FLAGS...")

@@ -23,9 +23,11 @@ Kernel signatures (nz = n + n(n+1)/2, nh path constraints per node, nT terminal 
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Optional
 
 import casadi as ca
@@ -122,9 +124,23 @@ class StageKernels:
     compile_time: float = 0.0
     build_time: float = 0.0
     libraries: list = field(default_factory=list)
+    # a tiered build's kernels are the fast (-O0) libraries; these are the paths of the optimised
+    # ones that a background compile is making (KERNELS order), None once optimised
+    pending: Optional[tuple] = None
 
     def __getitem__(self, name: str) -> ca.Function:
         return self.functions[name]
+
+    def upgraded(self) -> Optional["StageKernels"]:
+        """The same kernels loaded from the optimised libraries once the background compile has
+        made them all (milliseconds, no compile), else None (also when they are optimised)."""
+        if self.pending is None or not all(Path(p).is_file() for p in self.pending):
+            return None
+        from .codegen import load
+
+        exts = load(list(KERNELS), self.pending)
+        return dataclasses.replace(self, functions=dict(zip(KERNELS, exts)), compiled_now=False,
+                                   compile_time=0.0, pending=None)
 
     def serves(self, problem: Problem, substeps: int) -> Optional[str]:
         """None when these kernels serve ``problem``, else why not."""
@@ -178,8 +194,10 @@ def interval_rk4(problem: Problem, substeps: int) -> ca.Function:
 
 
 def build_kernels(problem: Problem, substeps: int = 1, codegen: bool = False,
-                  tag: Optional[str] = None) -> StageKernels:
-    """The kernels of ``problem``'s structure; codegen: compiled to C (cached on disk by source)."""
+                  tag: Optional[str] = None, tiered: bool = False) -> StageKernels:
+    """The kernels of ``problem``'s structure; codegen: compiled to C (cached on disk by source).
+    tiered: a structure not in the cache is compiled at -O0 first (seconds) and served so, while
+    the -O1 libraries compile in the background; :meth:`StageKernels.upgraded` then loads them."""
     from .riccati import stage_kernels
 
     t_start = time.perf_counter()
@@ -245,7 +263,9 @@ def build_kernels(problem: Problem, substeps: int = 1, codegen: bool = False,
         from .codegen import compile_functions
 
         tag = tag or f"sooc_{s.name}"
-        exts, k.compiled_now, k.compile_time = compile_functions([F[n] for n in KERNELS], tag)
+        exts, k.compiled_now, k.compile_time, pending = compile_functions(
+            [F[n] for n in KERNELS], tag, tiered=tiered)
+        k.pending = tuple(str(p) for p in pending) if pending else None
         k.functions = dict(zip(KERNELS, exts))
         k.compiled = True
     k.build_time = time.perf_counter() - t_start
@@ -261,17 +281,30 @@ class KernelCache:
     codegen: compile the kernels to C; without a compiler (or when a compile fails) the kernels
     are interpreted CasADi and the reason is appended to ``warnings``."""
 
-    def __init__(self, codegen: bool = True) -> None:
+    def __init__(self, codegen: bool = True, tiered: bool = False) -> None:
         self.codegen = bool(codegen)
+        self.tiered = bool(tiered)  # build_kernels(tiered=...): for long-lived processes (nodes)
         self.warnings: list = []
         self._kernels: dict = {}
+
+    def upgrade(self) -> bool:
+        """Swap in the optimised kernels of tiered builds whose background compile is done;
+        True if any were (Solvers made from the old ones keep them: re-make those)."""
+        done = False
+        for key, k in list(self._kernels.items()):
+            new = k.upgraded()
+            if new is not None:
+                self._kernels[key] = new
+                done = True
+        return done
 
     def kernels(self, problem: Problem, substeps: int = 1, codegen: Optional[bool] = None) -> StageKernels:
         codegen = self.codegen if codegen is None else bool(codegen)
         key = (structure_signature(problem, substeps), codegen)
         if key not in self._kernels:
             try:
-                self._kernels[key] = build_kernels(problem, substeps, codegen=codegen)
+                self._kernels[key] = build_kernels(problem, substeps, codegen=codegen,
+                                                   tiered=self.tiered and codegen)
             except RuntimeError as exc:  # no compiler / compile failed: the same kernels interpreted
                 self.warnings.append(f"code generation failed, solving without it: {exc}")
                 self._kernels[key] = build_kernels(problem, substeps, codegen=False)

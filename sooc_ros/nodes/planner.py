@@ -248,7 +248,9 @@ class PlannerNode(Node):
         codegen = self.service.config.codegen
         self.get_logger().info(f"building the {self.model_name} NLP ({reason})"
                                + ("; its kernels compile first unless the compile cache has this "
-                                  "structure (about 12 s on 2 cores)" if codegen and kernels else
+                                  "structure (" + ("at -O0 in about 2 s, at -O1 in the background"
+                                                   if self.service.config.tiered_compile else
+                                                   "about 11 s on 2 cores") + ")" if codegen and kernels else
                                   "; the compiled kernels serve it (no compile)" if not kernels else ""))
 
     def _build(self) -> None:
