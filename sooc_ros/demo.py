@@ -68,20 +68,94 @@ def _wait(pred, timeout: float, what: str, procs=()) -> None:
     raise RuntimeError(f"timed out after {timeout:.0f} s waiting for {what}")
 
 
+class _Session:
+    """The demos' DDS side: a client node (plan_status, simulated/summary and simulated/trial
+    collected, an initial_state publisher), then planner and simulator, then the recorder once
+    they are up, each a subprocess with its log in the output folder. close() stops them all."""
+
+    NEEDED = ["/initial_state", "/muscle_commands", "/predicted_mean", "/predicted_covariance",
+              "/plan_status", "/simulated/trial", "/simulated/summary"]
+
+    def __init__(self, name: str, params: Path, out: Path, ready=lambda node: True) -> None:
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticStatus
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.node import Node
+        from sensor_msgs.msg import JointState
+        from trajectory_msgs.msg import JointTrajectory
+
+        from . import contract as T
+        from .nodes.qos import qos_reliable, topic_qos
+
+        rclpy.init()
+        self.node = node = Node(name)
+        self.trials, self.statuses, self.summaries = [], [], []
+        node.create_subscription(JointTrajectory, T.SIM_TRIAL, self.trials.append, topic_qos(T.SIM_TRIAL))
+        node.create_subscription(DiagnosticStatus, T.PLAN_STATUS, self.statuses.append, topic_qos(T.PLAN_STATUS))
+        node.create_subscription(DiagnosticStatus, T.SIM_SUMMARY, self.summaries.append, topic_qos(T.SIM_SUMMARY))
+        self.pub = pub = node.create_publisher(JointState, T.INITIAL_STATE, qos_reliable(10))
+        self._ex = SingleThreadedExecutor()
+        self._ex.add_node(node)
+        self._spin = threading.Thread(target=self._ex.spin, daemon=True)
+        self._spin.start()
+        self.procs = []
+        try:
+            self.procs = [_Proc("planner_node", params, out / "planner.log"),
+                          _Proc("plant_simulator_node", params, out / "simulator.log")]
+            _wait(lambda: pub.get_subscription_count() >= 1 and node.count_publishers(T.SIM_SUMMARY) >= 1
+                  and node.count_publishers(T.SIM_TRIAL) >= 1 and ready(node),  # volatile trials: match first
+                  60, "planner and simulator", self.procs)
+            self.recorder = _Proc("recorder_node", params, out / "recorder.log")
+            self.procs.append(self.recorder)
+            _wait(lambda: all(any(f"recording {t} " in ln for ln in self.recorder.lines) for t in self.NEEDED),
+                  60, "the recorder to subscribe", self.procs)
+            _wait(lambda: pub.get_subscription_count() >= 2, 30, "the recorder on initial_state", self.procs)
+        except BaseException:
+            self.close()
+            raise
+
+    def request(self, q0, timeout: float) -> tuple:
+        """Publish a plan request from joint angles q0 at rest; (its stamp, its plan_status)."""
+        from diagnostic_msgs.msg import DiagnosticStatus
+        from sensor_msgs.msg import JointState
+
+        from .nodes import conversions as C
+
+        msg = JointState(name=["shoulder", "elbow"], position=list(map(float, q0)), velocity=[0.0, 0.0])
+        msg.header.stamp = self.node.get_clock().now().to_msg()
+        stamp = C.stamp_tuple(msg.header.stamp)
+        self.pub.publish(msg)
+        st = self.wait_for(self.statuses, "request_stamp", stamp, timeout, "the plan")
+        if st.level != DiagnosticStatus.OK:
+            raise RuntimeError(f"planning failed: {st.message}")
+        return stamp, st
+
+    def wait_for(self, inbox: list, key: str, stamp: tuple, timeout: float, what: str):
+        """The last status of inbox whose value `key` is stamp, waited for."""
+        from .nodes import conversions as C
+
+        text = C.stamp_str(stamp)
+        mine = lambda: [s for s in inbox if C.diagnostic_values(s).get(key) == text]  # noqa: E731
+        _wait(lambda: bool(mine()), timeout, what, self.procs)
+        return mine()[-1]
+
+    def close(self) -> None:
+        import rclpy
+
+        for pr in reversed(self.procs):
+            pr.stop()
+        self._ex.shutdown(timeout_sec=1.0)
+        self._spin.join(timeout=2.0)
+        self.node.destroy_node()
+        rclpy.try_shutdown()
+
+
 def run_demo(args: argparse.Namespace) -> int:
-    import rclpy
-    from diagnostic_msgs.msg import DiagnosticStatus
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.node import Node
-    from sensor_msgs.msg import JointState
     from tqdm import tqdm
-    from trajectory_msgs.msg import JointTrajectory
 
     from .analysis.report import analyze
     from .models.tasks import load_arm
     from .nodes import conversions as C
-    from . import contract as T
-    from .nodes.qos import qos_reliable, topic_qos
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -94,64 +168,26 @@ def run_demo(args: argparse.Namespace) -> int:
     }))
     t_start = time.time()
     print(f"[demo] q_var={args.qvar:g}, N={args.N}, {args.trials} trials; logs in {out}/", flush=True)
-    procs = []
-    rclpy.init()
-    node = Node("sooc_demo")
-    trials, statuses, summaries = [], [], []
-    node.create_subscription(JointTrajectory, T.SIM_TRIAL, trials.append, topic_qos(T.SIM_TRIAL))
-    node.create_subscription(DiagnosticStatus, T.PLAN_STATUS, statuses.append, topic_qos(T.PLAN_STATUS))
-    node.create_subscription(DiagnosticStatus, T.SIM_SUMMARY, summaries.append, topic_qos(T.SIM_SUMMARY))
-    pub = node.create_publisher(JointState, T.INITIAL_STATE, qos_reliable(10))
-    ex = SingleThreadedExecutor()
-    ex.add_node(node)
-    spin = threading.Thread(target=ex.spin, daemon=True)
-    spin.start()
+    print("[demo] starting planner and simulator ...", flush=True)
+    session = _Session("sooc_demo", params, out)
     try:
-        planner = _Proc("planner_node", params, out / "planner.log")
-        sim = _Proc("plant_simulator_node", params, out / "simulator.log")
-        procs = [planner, sim]
-        print("[demo] starting planner and simulator ...", flush=True)
-        _wait(lambda: pub.get_subscription_count() >= 1 and node.count_publishers(T.SIM_SUMMARY) >= 1
-              and node.count_publishers(T.SIM_TRIAL) >= 1,  # trials are volatile: match first
-              60, "planner and simulator", procs)
-        recorder = _Proc("recorder_node", params, out / "recorder.log")
-        procs.append(recorder)
-        needed = ["/initial_state", "/muscle_commands", "/predicted_mean", "/predicted_covariance",
-                  "/plan_status", "/simulated/trial", "/simulated/summary"]
-        _wait(lambda: all(any(f"recording {t} " in ln for ln in recorder.lines) for t in needed), 60,
-              "the recorder to subscribe", procs)
-        _wait(lambda: pub.get_subscription_count() >= 2, 30, "the recorder on initial_state", procs)
-        arm = load_arm("arm6.yaml")
-        q0 = arm.inverse_kinematics([0.0, 0.2])
-        msg = JointState(name=["shoulder", "elbow"], position=q0.tolist(), velocity=[0.0, 0.0])
-        msg.header.stamp = node.get_clock().now().to_msg()
-        stamp = C.stamp_tuple(msg.header.stamp)
+        q0 = load_arm("arm6.yaml").inverse_kinematics([0.0, 0.2])
+        print("[demo] requesting the reaching plan; the first request builds the NLP ...", flush=True)
+        stamp, st = session.request(q0, args.timeout)
         key = C.stamp_str(stamp)
-        print(f"[demo] requesting the reaching plan (stamp {key}); first request builds the NLP ...",
-              flush=True)
-        pub.publish(msg)
-        mine = lambda xs, k: [s for s in xs if C.diagnostic_values(s).get(k) == key]  # noqa: E731
-        _wait(lambda: bool(mine(statuses, "request_stamp")), args.timeout, "the plan", procs)
-        st = mine(statuses, "request_stamp")[-1]
-        print(f"[demo] plan: {st.message}", flush=True)
-        if st.level != DiagnosticStatus.OK:
-            raise RuntimeError(f"planning failed: {st.message}")
+        print(f"[demo] plan {key}: {st.message}", flush=True)
         with tqdm(total=args.trials, desc="[demo] trials", unit="trial") as bar:
             def count():
-                n = sum(1 for m in trials if C.stamp_tuple(m.header.stamp) == stamp)
+                n = sum(1 for m in session.trials if C.stamp_tuple(m.header.stamp) == stamp)
                 bar.update(n - bar.n)
-                return n >= args.trials and bool(mine(summaries, "plan_stamp"))
-            _wait(count, args.timeout, "the simulated trials", procs)
+                return n >= args.trials
+            _wait(count, args.timeout, "the simulated trials", session.procs)
+        session.wait_for(session.summaries, "plan_stamp", stamp, args.timeout, "the batch summary")
         time.sleep(1.0)  # > flush_interval: the recorder has everything
-        recorder.stop()
+        session.recorder.stop()
         print(f"[demo] bag closed: {bag}", flush=True)
     finally:
-        for pr in reversed(procs):
-            pr.stop()
-        ex.shutdown(timeout_sec=1.0)
-        spin.join(timeout=2.0)
-        node.destroy_node()
-        rclpy.try_shutdown()
+        session.close()
     print("[demo] analysing the bag ...", flush=True)
     report = analyze(bag, out)
     r = next(p for p in report["plans"] if p["stamp"] == key)
@@ -173,19 +209,14 @@ def run_replan_demo(args: argparse.Namespace) -> int:
     DDS, recorded; for each q_var (0 and 1e4) one batch, whose trials are re-planned from measured
     states and whose open-loop trials see the same noise; then `sooc analyze` of the bag, side by
     side (report.md's re-planning table, a figure per q_var overlaying both hand paths)."""
-    import rclpy
     from diagnostic_msgs.msg import DiagnosticStatus
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.node import Node
     from rclpy.parameter import Parameter
     from rclpy.parameter_client import AsyncParameterClient
-    from sensor_msgs.msg import JointState
 
     from .analysis.report import analyze
     from .models.tasks import load_arm
     from .nodes import conversions as C
     from . import contract as T
-    from .nodes.qos import qos_reliable, topic_qos
 
     qvars = [0.0, 1e4]
     out = Path(args.out)
@@ -202,67 +233,30 @@ def run_replan_demo(args: argparse.Namespace) -> int:
     t_start = time.time()
     print(f"[demo --replan] q_var {qvars}, N={args.N}, {args.trials} closed-loop trials each at "
           f"real_time_factor {args.real_time_factor:g}, re-planning every 20 ms; logs in {out}/", flush=True)
-    procs = []
-    rclpy.init()
-    node = Node("sooc_demo_replan")
-    statuses, summaries = [], []
-    node.create_subscription(DiagnosticStatus, T.PLAN_STATUS, statuses.append, topic_qos(T.PLAN_STATUS))
-    node.create_subscription(DiagnosticStatus, T.SIM_SUMMARY, summaries.append, topic_qos(T.SIM_SUMMARY))
-    pub = node.create_publisher(JointState, T.INITIAL_STATE, qos_reliable(10))
-    ex = SingleThreadedExecutor()
-    ex.add_node(node)
-    spin = threading.Thread(target=ex.spin, daemon=True)
-    spin.start()
+    print("[demo --replan] starting planner and simulator ...", flush=True)
+    session = _Session("sooc_demo_replan", params, out, ready=lambda node: (
+        node.count_subscribers(T.SIM_JOINT_STATES) >= 1 and node.count_subscribers(T.REPLANNED_COMMANDS) >= 1))
     keys = []
     try:
-        planner = _Proc("planner_node", params, out / "planner.log")
-        sim = _Proc("plant_simulator_node", params, out / "simulator.log")
-        procs = [planner, sim]
-        print("[demo --replan] starting planner and simulator ...", flush=True)
-        _wait(lambda: pub.get_subscription_count() >= 1 and node.count_publishers(T.SIM_SUMMARY) >= 1
-              and node.count_subscribers(T.SIM_JOINT_STATES) >= 1
-              and node.count_subscribers(T.REPLANNED_COMMANDS) >= 1, 60, "planner and simulator", procs)
-        recorder = _Proc("recorder_node", params, out / "recorder.log")
-        procs.append(recorder)
-        needed = ["/initial_state", "/muscle_commands", "/predicted_mean", "/predicted_covariance",
-                  "/plan_status", "/simulated/trial", "/simulated/summary"]
-        _wait(lambda: all(any(f"recording {t} " in ln for ln in recorder.lines) for t in needed), 60,
-              "the recorder to subscribe", procs)
-        _wait(lambda: pub.get_subscription_count() >= 2, 30, "the recorder on initial_state", procs)
-        arm = load_arm("arm6.yaml")
-        q0 = arm.inverse_kinematics([0.0, 0.2])
-        pc = AsyncParameterClient(node, "sooc_planner")
+        q0 = load_arm("arm6.yaml").inverse_kinematics([0.0, 0.2])
+        pc = AsyncParameterClient(session.node, "sooc_planner")
         for j, qv in enumerate(qvars):
             if j:
                 fut = pc.set_parameters([Parameter("task.q_var", value=float(qv))])
-                _wait(fut.done, 30, "the planner's parameter service", procs)
+                _wait(fut.done, 30, "the planner's parameter service", session.procs)
                 if not fut.result().results[0].successful:
                     raise RuntimeError(f"task.q_var {qv}: {fut.result().results[0].reason}")
-            msg = JointState(name=["shoulder", "elbow"], position=q0.tolist(), velocity=[0.0, 0.0])
-            msg.header.stamp = node.get_clock().now().to_msg()
-            key = C.stamp_str(C.stamp_tuple(msg.header.stamp))
-            keys.append(key)
-            print(f"[demo --replan] q_var {qv:g}: plan {key}; {args.trials} trials re-planned ...", flush=True)
-            pub.publish(msg)
-            mine = lambda xs, k, key=key: [s for s in xs if C.diagnostic_values(s).get(k) == key]  # noqa: E731
-            _wait(lambda: bool(mine(statuses, "request_stamp")), args.timeout, "the plan", procs)
-            st = mine(statuses, "request_stamp")[-1]
-            if st.level != DiagnosticStatus.OK:
-                raise RuntimeError(f"planning failed: {st.message}")
-            _wait(lambda: bool(mine(summaries, "plan_stamp")), args.timeout, "the closed-loop batch", procs)
-            sm = mine(summaries, "plan_stamp")[-1]
+            stamp, _ = session.request(q0, args.timeout)
+            keys.append(C.stamp_str(stamp))
+            print(f"[demo --replan] q_var {qv:g}: plan {keys[-1]}; {args.trials} trials re-planned ...", flush=True)
+            sm = session.wait_for(session.summaries, "plan_stamp", stamp, args.timeout, "the closed-loop batch")
             if sm.level != DiagnosticStatus.OK:
                 raise RuntimeError(f"closed-loop batch failed: {sm.message}")
-        time.sleep(1.5)  # > flush_interval, and the open-loop trials sent after each summary's batch
-        recorder.stop()
+        time.sleep(1.5)  # > flush_interval: the recorder has everything
+        session.recorder.stop()
         print(f"[demo --replan] bag closed: {bag}", flush=True)
     finally:
-        for pr in reversed(procs):
-            pr.stop()
-        ex.shutdown(timeout_sec=1.0)
-        spin.join(timeout=2.0)
-        node.destroy_node()
-        rclpy.try_shutdown()
+        session.close()
     print("[demo --replan] analysing the bag ...", flush=True)
     report = analyze(bag, out)
     rows = {r["stamp"]: r for r in report["plans"]}

@@ -99,8 +99,11 @@ def test_demo_replan_side_by_side_from_the_bag(tmp_path):
     open loop and re-planned side by side, with the re-planned trials' statistics recomputed here
     from the recorded trials, and draws the overlay figure."""
     out = tmp_path / "replan"
+    # real_time_factor 0 (each re-plan waited for): the comparison does not depend on how busy
+    # the machine is; the paced mode is tested in test_closed_loop_nodes
     r = subprocess.run([str(Path(sys.prefix) / "bin" / "sooc"), "demo", "--replan", "--trials", "6",
-                        "--seed", "2", "--out", str(out)], capture_output=True, text=True, timeout=400)
+                        "--seed", "2", "--real-time-factor", "0", "--out", str(out)],
+                       capture_output=True, text=True, timeout=400)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     assert "open loop" in r.stdout and "re-planned" in r.stdout and "deadlines missed" in r.stdout
     side = json.loads((out / "replan_summary.json").read_text())
