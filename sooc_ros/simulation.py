@@ -411,9 +411,10 @@ class ClosedLoop:
                             used = k
                         elif got is not None:
                             stats.failed += 1
-                if rtf > 0:  # replies that arrived during the past intervals apply from node k
+                if rtf > 0:  # replies that arrived before node k's wall time apply from node k
+                    t_k = wall0 + k * h / rtf  # (later ones wait, even when the trial runs late)
                     for kk, (ctrl, arrived) in sorted(replies(i).items()):
-                        if kk > used and kk in sent and kk <= k:
+                        if kk > used and kk in sent and kk <= k and arrived <= t_k:
                             used = kk
                             if len(ctrl):
                                 self._apply(U, ctrl, kk, k, N)

@@ -231,10 +231,15 @@ class Background:
             shutil.copyfile(src, folder / src.name)
             manifest.append({"source": src.name, "tag": tag, "lock": str(lock)})
         (folder / "manifest.json").write_text(json.dumps(manifest))
-        cls._procs.append(subprocess.Popen(
-            [sys.executable, "-m", "sooc_ros.core.codegen", "OPTIMISE", str(folder), *flags],
-            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-            start_new_session=True, env=dict(os.environ, SOOC_CACHE_DIR=str(cache_dir()))))
+        try:
+            cls._procs.append(subprocess.Popen(
+                [sys.executable, "-m", "sooc_ros.core.codegen", "OPTIMISE", str(folder), *flags],
+                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                start_new_session=True, env=dict(os.environ, SOOC_CACHE_DIR=str(cache_dir()))))
+        except OSError:  # no process: no optimised libraries this time, and no stale locks
+            for _, _, lock in todo:
+                lock.unlink(missing_ok=True)
+            shutil.rmtree(folder, ignore_errors=True)
 
     @classmethod
     def wait(cls, timeout: Optional[float] = None) -> bool:
