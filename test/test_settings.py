@@ -103,3 +103,31 @@ def test_parameters_are_generated_from_the_configuration_dataclasses():
                                              dataclasses.astuple(back.task), dtype=object),
                                   np.asarray(getattr(ref, f.name) if f.name != "task" else
                                              dataclasses.astuple(ref.task), dtype=object)), f.name
+
+
+def test_the_arm_planner_reads_a_task_file_for_its_defaults(tmp_path):
+    """task_file (the `sooc plan` format) sets the arm planner's task.* defaults and passes the
+    fields it does not declare (start_hand, P0, q_var_diag) on to the task; another model's file
+    or an unknown field is refused at start, naming it."""
+    import pytest
+
+    from sooc_ros.nodes.planner import arm_table
+    from sooc_ros.planning import PlannerConfig
+    from sooc_ros.settings import from_values
+
+    task = tmp_path / "reach.yaml"
+    task.write_text(yaml.safe_dump({"model": "arm6", "model_parameters": "arm6.yaml", "propagation": "taylor2",
+                                    "task": {"T": 0.8, "N": 40, "q_var": 1e3, "start_hand": [0.0, 0.25]},
+                                    "solver": {"ipopt": {"nlp_scaling_method": "gradient-based"}}}))
+    table, _, rest = arm_table(str(task))
+    assert table["task.T"][0] == 0.8 and table["task.N"][0] == 40 and table["task.q_var"][0] == 1e3
+    assert table["propagation"][0] == "taylor2" and table["solver.nlp_scaling"][0] == "gradient-based"
+    assert table["task.alpha"][0] == PARAMETERS["task.alpha"][0]  # not in the file: the table's
+    assert rest == {"start_hand": [0.0, 0.25]}
+    cfg = from_values(PlannerConfig, {k: v[0] for k, v in table.items()}, base={"task": rest})
+    assert cfg.task.start_hand == (0.0, 0.25) and cfg.task.N == 40 and cfg.propagation == "taylor2"
+    with pytest.raises(ValueError, match="is for model 'spider'"):
+        arm_table("spider.yaml")
+    task.write_text(yaml.safe_dump({"model": "arm6", "task": {"T": 0.8, "nope": 1}}))
+    with pytest.raises(ValueError, match="unknown field.*nope"):
+        arm_table(str(task))
