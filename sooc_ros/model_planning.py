@@ -30,7 +30,7 @@ from .models.base import Model, get_model
 from .models.io import StateIO
 from .models.tasks import TaskSpec, model_task_file, task_spec
 from .planning import CORES, PlannerConfig, PlanOutcome, PlanRequest, classify_status
-from .scene import PlanScene, ellipse_points
+from .scene import state_scene
 from .settings import Setting, from_values, like, settings
 
 COV_LIMIT = 1e6  # |initial_covariance entry| accepted for a model without its own bound
@@ -135,14 +135,6 @@ class ModelPlanningService:
                                  "control names than the first; one topic layout serves them all")
         with self._lock:
             self.config, self.spec, self.io, self.model = config, spec, io, model
-
-    @property
-    def joint_names(self) -> tuple:
-        return self.io.position_names
-
-    @property
-    def muscle_names(self) -> tuple:
-        return self.io.control_names
 
     @property
     def n(self) -> int:
@@ -282,32 +274,3 @@ class ModelPlanningService:
             "endpoint_std_pred": q_std.tolist(),
             **(self.spec.report(plan) if plan.success else {}),
         }
-
-
-def plane(io: StateIO, X: np.ndarray) -> np.ndarray:
-    """Paths X (S, K, n) in the drawing plane (S, K, 2): the first two positions, or for a model
-    with one position its value against the movement's fraction 0..1."""
-    X = np.asarray(X, float)
-    pos = list(io.positions[:2])
-    if len(pos) == 2:
-        return X[..., pos]
-    t = np.broadcast_to(np.linspace(0.0, 1.0, X.shape[-2])[:, None], X.shape[:-1] + (1,))
-    return np.concatenate([t, X[..., pos[:1]]], axis=-1)
-
-
-def state_scene(io: StateIO, mean: np.ndarray, cov: np.ndarray, ellipses: int = 6) -> PlanScene:
-    """The mean path and 2-sigma ellipses in the plane of :func:`plane` (one position: its std
-    bars)."""
-    mean, cov = np.asarray(mean, float), np.asarray(cov, float)
-    K = mean.shape[0]
-    path = plane(io, mean[None])[0]
-    pos = list(io.positions[:2])
-    if len(pos) == 2:
-        S = cov[:, pos][:, :, pos]
-    else:
-        S = np.zeros((K, 2, 2))
-        S[:, 1, 1] = cov[:, pos[0], pos[0]]
-    nodes = sorted(set(np.linspace(0, K - 1, max(2, ellipses)).round().astype(int).tolist()))
-    ells = [ellipse_points(path[k], S[k]) for k in nodes if np.trace(S[k]) > 1e-14]
-    empty = np.zeros((0, 2))
-    return PlanScene(path=path, ellipses=ells, target=None, arm_start=empty, arm_end=empty)

@@ -73,3 +73,33 @@ def batch_scene(arm: arm6.Arm6, paths: np.ndarray, max_paths: int = 20) -> Batch
     paths = np.asarray(paths, float)
     return BatchScene(endpoints=arm.hand_np(paths[:, -1, :2]),
                       paths=[arm.hand_np(p[:, :2]) for p in paths[:max_paths]])
+
+
+def plane(io, X: np.ndarray) -> np.ndarray:
+    """Paths X (S, K, n) of a model without an arm (io: models.io.StateIO) in the drawing plane
+    (S, K, 2): its first two positions, or for one position its value against the movement's
+    fraction 0..1."""
+    X = np.asarray(X, float)
+    pos = list(io.positions[:2])
+    if len(pos) == 2:
+        return X[..., pos]
+    t = np.broadcast_to(np.linspace(0.0, 1.0, X.shape[-2])[:, None], X.shape[:-1] + (1,))
+    return np.concatenate([t, X[..., pos[:1]]], axis=-1)
+
+
+def state_scene(io, mean: np.ndarray, cov: np.ndarray, ellipses: int = 6) -> PlanScene:
+    """The mean path and 2-sigma ellipses in the plane of :func:`plane` (one position: its std
+    bars)."""
+    mean, cov = np.asarray(mean, float), np.asarray(cov, float)
+    K = mean.shape[0]
+    path = plane(io, mean[None])[0]
+    pos = list(io.positions[:2])
+    if len(pos) == 2:
+        S = cov[:, pos][:, :, pos]
+    else:
+        S = np.zeros((K, 2, 2))
+        S[:, 1, 1] = cov[:, pos[0], pos[0]]
+    nodes = sorted(set(np.linspace(0, K - 1, max(2, ellipses)).round().astype(int).tolist()))
+    ells = [ellipse_points(path[k], S[k]) for k in nodes if np.trace(S[k]) > 1e-14]
+    empty = np.zeros((0, 2))
+    return PlanScene(path=path, ellipses=ells, target=None, arm_start=empty, arm_end=empty)

@@ -22,7 +22,7 @@ from .models import arm6
 from .models.base import get_model
 from .models.io import StateIO
 from .models.tasks import load_arm, model_task_file, task_spec
-from .scene import BatchScene, batch_scene
+from .scene import BatchScene, batch_scene, plane
 from .contract import PREDICTED_MEAN
 from .settings import setting
 
@@ -249,9 +249,7 @@ class PlantSimulator:
         return BatchResult(stamp, plan, mc, self.summarize(plan, mc, seed), scene)
 
     def scene(self, paths: np.ndarray, max_paths: int = 20) -> BatchScene:
-        """End points and first paths in the plane of model_planning.state_scene."""
-        from .model_planning import plane
-
+        """End points and first paths in the plane of scene.state_scene."""
         return BatchScene(endpoints=plane(self.io, paths[:, -1:])[:, -1],
                           paths=[plane(self.io, p[None])[0] for p in paths[:max_paths]])
 

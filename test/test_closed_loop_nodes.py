@@ -6,7 +6,6 @@ below the open-loop plan's (the same noise in both, seeded), and every re-plan i
 from __future__ import annotations
 
 import numpy as np
-import pytest
 import yaml
 from diagnostic_msgs.msg import DiagnosticStatus
 from rosutil import Client, start_executable, stop

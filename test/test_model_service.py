@@ -10,7 +10,8 @@ import pytest
 
 from sooc_ros.core import Solver
 from sooc_ros.core.codegen import cache_dir
-from sooc_ros.model_planning import ModelPlannerConfig, ModelPlanningService, plane
+from sooc_ros.model_planning import ModelPlannerConfig, ModelPlanningService
+from sooc_ros.scene import plane
 from sooc_ros.models.base import get_model
 from sooc_ros.models.io import StateIO
 from sooc_ros.models.tasks import load_task

@@ -181,13 +181,13 @@ def compile_functions(functions: Sequence[ca.Function], tag: str, flags=DEFAULT_
             pending = final
         else:
             libs, now, dt = compile_many(srcs, flags)
-    return load(functions, libs), now, dt, pending
+    return load([f.name() for f in functions], libs), now, dt, pending
 
 
-def load(functions: Sequence[ca.Function], libs: Sequence[Path]) -> list:
-    """The external functions of compiled libraries (names as the functions'), in their order."""
+def load(names: Sequence[str], libs: Sequence[Path]) -> list:
+    """The external functions `names` of compiled libraries (one library each), in their order."""
     passive_omp_waits()
-    exts = [ca.external(f.name() if not isinstance(f, str) else f, str(lib)) for f, lib in zip(functions, libs)]
+    exts = [ca.external(name, str(lib)) for name, lib in zip(names, libs)]
     for e, lib in zip(exts, libs):
         LIBRARY_OF[e] = Path(lib)
     return exts

@@ -27,7 +27,6 @@ from std_msgs.msg import Float64MultiArray
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import MarkerArray
 
-from ..core import PROPAGATIONS
 from ..core.codegen import abort_compiles
 from ..models.base import get_model
 from ..models.io import StateIO
@@ -308,7 +307,10 @@ class PlannerNode(Node):
                                        f"horizons built in {time.monotonic() - t0:.2f} s")
             while self._new_plans:
                 stamp_ns, plan = self._new_plans.pop(0)
-                rp.add_plan(stamp_ns, plan)
+                try:
+                    rp.add_plan(stamp_ns, plan)
+                except ValueError:  # planned before a change of N or T: its trials are not re-planned
+                    pass
             if job[0] != "measured":
                 return
             _, stamp, frame, names, position, velocity = job
