@@ -24,8 +24,9 @@ solver:
   # instead of 10 mu; 25 cold iterations instead of 28 here, 241 instead of 270 over N = 12..80 x
   # q_var = 1e2, 1e4, the same optima (the final tolerance is still tol)
   ipopt: {nlp_scaling_method: none, barrier_tol_factor: 100}
-  # per-interval Jacobian/Hessian on 2 OpenMP threads (waits are passive: with the other core busy
-  # a solve takes about the 1-thread time; bench: cold 61 -> 47 ms, re-plan 10 -> 8 ms)
+  # per-interval Jacobian/Hessian on 2 threads (core/stagemap.c's pool: a helper that is asleep
+  # or whose core is busy takes no stage, so a busy machine costs about the 1-thread time; the
+  # planner node measures 1 against 2 at each build instead: solver.threads 0)
   threads: 2
 montecarlo:
   samples: 100

@@ -160,7 +160,7 @@ def section_scaling(args) -> dict:
 
 def _tiered_first_plan(spec) -> dict:
     """The planner's first plan from an empty compile cache (ArmPlanningService, tiered compile:
-    -O0 kernels now, -O1 in the background): build, first plan, the background compile's wall
+    -O0 kernels now, the optimised ones (codegen.DEFAULT_FLAGS) in the background): build, first plan, the background compile's wall
     time, and the cold solve with each."""
     from .core.codegen import Background
     from .planning import ArmPlanningService, PlannerConfig, PlanRequest
@@ -192,7 +192,7 @@ def _tiered_first_plan(spec) -> dict:
             os.environ["SOOC_CACHE_DIR"] = old
     return {"build_cold_cache_s": build, "first_plan_cold_cache_s": first,
             "optimised_ready_s": background, "cold_solve_O0_s": stat(fast),
-            "cold_solve_O1_threads1_s": stat(optimised)}
+            "cold_solve_optimised_threads1_s": stat(optimised)}
 
 
 def section_plan(args) -> dict:
@@ -214,7 +214,7 @@ def section_plan(args) -> dict:
         Solver(spec.problem, **opts)
         builds.append(time.perf_counter() - t0)
     out["build_s"] = stat([first])
-    out["build_cold_cache_optimised_s"] = first  # -O1 at once (what `sooc plan` does)
+    out["build_cold_cache_optimised_s"] = first  # optimised at once (what `sooc plan` does)
     out["build_cached_s"] = stat(builds[1:] or builds)
     out["compile_s"] = solver.compile_time
     out.update(_tiered_first_plan(spec))  # build_cold_cache_s: the planner's first plan

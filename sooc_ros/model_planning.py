@@ -165,7 +165,7 @@ class ModelPlanningService:
                 return self._solvers
             if self.on_build is not None:
                 same = self._solvers is not None and self._built_for[1] is spec
-                self.on_build("the optimised (-O1) kernels are ready" if same else
+                self.on_build("the optimised kernels are ready" if same else
                               cfg.changes_from(self._built_for[0] if self._built_for else None),
                               self.needs_kernels(spec, cfg.codegen))
             self.cache.warnings.clear()

@@ -62,7 +62,7 @@ class PlannerConfig:
     codegen: bool = setting(True, "compile the model's kernels to C once per structure (cached on "
                             "disk); N, T, weights, noise and bounds never compile", name="solver.codegen")
     tiered_compile: bool = setting(True, "a structure not in the compile cache is compiled at -O0 "
-                                   "first (seconds) and planned with so, while the -O1 kernels "
+                                   "first (seconds) and planned with so, while the optimised kernels "
                                    "compile in the background; the next request after they are "
                                    "ready uses them", name="solver.tiered_compile")
     threads: int = setting(0, "threads evaluating the per-interval derivatives (0: the faster of 1 "
@@ -218,7 +218,7 @@ class ArmPlanningService:
                 # a tiered build's optimised kernels are ready: the same NLP around them, the
                 # thread count measured before, the warm start kept
                 if self.on_build is not None:
-                    self.on_build("the optimised (-O1) kernels are ready", False)
+                    self.on_build("the optimised kernels are ready", False)
                 self._kernels = up
                 self._solver = Solver(self._solver.problem, kernels=up, threads=self._solver.threads,
                                       **self._solver_kw(cfg))

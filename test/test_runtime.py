@@ -212,7 +212,7 @@ def test_tiered_build_plans_at_once_then_upgrades(tmp_path, monkeypatch):
     assert all(Path(p).is_file() for p in optimised)
     service.configure(dataclasses.replace(cfg, warm_start=False))
     second = service.plan(req())
-    assert builds[-1] == "the optimised (-O1) kernels are ready" and service._kernels.pending is None
+    assert builds[-1] == "the optimised kernels are ready" and service._kernels.pending is None
     assert abs(second.plan.cost - first.plan.cost) <= 1e-9 * abs(first.plan.cost)
     np.testing.assert_allclose(second.plan.u, first.plan.u, atol=1e-7)
     cache = tmp_path / "cache"

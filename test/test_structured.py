@@ -180,8 +180,8 @@ def test_code_generation_never_changes_the_working_directory(tmp_path, monkeypat
 
 
 def test_no_environment_change_at_import_and_libraries_tracked_weakly():
-    """Importing the engine sets no environment variable (OMP_WAIT_POLICY is set just before a
-    compiled library is loaded); the external -> library map holds its keys weakly, not by id()."""
+    """Importing the engine sets no environment variable; the external -> library map holds its
+    keys weakly, not by id()."""
     import subprocess
     import sys
 

@@ -20,19 +20,18 @@ from typing import Optional, Sequence
 
 import casadi as ca
 
-DEFAULT_FLAGS = ("-O1", "-fPIC", "-shared")
+# Straight-line SX code for this CPU (the arm's kernels on an AVX-512 Xeon: Riccati stage 6.7 ->
+# 3.7 us, stage Jacobian 5.1 -> 3.3 us against -O1 for the machine in general, the same compile
+# time). A source over LARGE_SOURCE bytes (the stage Hessian, 0.9 MB) gets -O1: at -O2 gcc takes
+# twice as long (26 s instead of 15 s) for no faster code (12.0 against 11.5 us; 14.6 at -O1
+# without -march=native). -march=native code may not run on another CPU: the cache key holds the
+# CPU's identity (_cpu_identity).
+DEFAULT_FLAGS = ("-O2", "-march=native", "-fPIC", "-shared")
+LARGE_FLAGS = ("-O1", "-march=native", "-fPIC", "-shared")
+LARGE_SOURCE = 600_000
 # tiered compiles: a library at FAST_FLAGS first (the arm's kernels: 1.7 s instead of 10.7 s on 2
 # cores; their Hessian runs 1.6x slower), the DEFAULT_FLAGS one in the background
 FAST_FLAGS = ("-O0", "-fPIC", "-shared")
-
-
-def passive_omp_waits() -> None:
-    """OpenMP threads of the compiled derivatives sleep between parallel regions instead of
-    spinning: spinning threads on a 2-core machine whose other core is busy made a solve 1.4x
-    slower than serial, passive ones take about the serial time then and 0.78x of it on an idle
-    machine. libgomp reads OMP_WAIT_POLICY when the first compiled library is loaded, so this runs
-    just before a library is loaded (not at import); a user's own setting wins."""
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
 # compilers running and temporary source folders in use, for abort_compiles()
@@ -84,11 +83,45 @@ def compiler() -> Optional[str]:
     return os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
 
 
+def effective_flags(source: Path, flags) -> tuple:
+    """The flags a source is compiled with: DEFAULT_FLAGS become LARGE_FLAGS for a large one."""
+    flags = tuple(flags)
+    if flags == DEFAULT_FLAGS and source.stat().st_size > LARGE_SOURCE:
+        return LARGE_FLAGS
+    return flags
+
+
+_CPU: Optional[str] = None
+
+
+def _cpu_identity() -> str:
+    """This CPU's model and instruction-set flags (Linux /proc/cpuinfo; else the platform's words)."""
+    global _CPU
+    if _CPU is None:
+        import platform
+
+        lines = []
+        try:
+            with open("/proc/cpuinfo") as f:
+                for line in f:
+                    key = line.split(":", 1)[0].strip()
+                    if key in ("vendor_id", "model name", "flags", "Features", "CPU part") and \
+                            key not in [k for k, _ in lines]:
+                        lines.append((key, line.strip()))
+        except OSError:
+            pass
+        _CPU = "\n".join(v for _, v in lines) or f"{platform.machine()} {platform.processor()}"
+    return _CPU
+
+
 def _cached_name(source: Path, flags, tag: str) -> Path:
+    flags = effective_flags(source, flags)
     h = hashlib.sha256()
     h.update(source.read_bytes())
     h.update(" ".join(flags).encode())
     h.update(ca.__version__.encode())
+    if any("native" in f for f in flags):
+        h.update(_cpu_identity().encode())
     return cache_dir() / f"{tag}_{h.hexdigest()[:20]}.so"
 
 
@@ -139,7 +172,7 @@ def compile_many(sources: Sequence[tuple[Path, str]], flags=DEFAULT_FLAGS) -> tu
             log = tempfile.TemporaryFile()  # not a pipe: a chatty compiler must not block on it
             # its own process group, so that _stop reaches cc1 and as; that also keeps a terminal's
             # Ctrl-C from it, hence the except below
-            proc = subprocess.Popen([cc, *flags, str(src), "-o", str(tmp), "-lm"],
+            proc = subprocess.Popen([cc, *effective_flags(src, flags), str(src), "-o", str(tmp), "-lm"],
                                     stdout=subprocess.DEVNULL, stderr=log, start_new_session=True)
             _RUNNING.add((proc, tmp))
             running.append((src, lib, tmp, proc, log))
@@ -186,7 +219,6 @@ def compile_functions(functions: Sequence[ca.Function], tag: str, flags=DEFAULT_
 
 def load(names: Sequence[str], libs: Sequence[Path]) -> list:
     """The external functions `names` of compiled libraries (one library each), in their order."""
-    passive_omp_waits()
     exts = [ca.external(name, str(lib)) for name, lib in zip(names, libs)]
     for e, lib in zip(exts, libs):
         LIBRARY_OF[e] = Path(lib)
@@ -299,7 +331,6 @@ def generate_and_compile(functions: Sequence[ca.Function], name: str, flags=DEFA
     """One C file name.c with the functions, compiled (cached); (library, compiled now?, seconds)."""
     with _source_dir() as tmp:
         lib = compile_c(_generate(tmp, name, functions), flags, tag=name)
-    passive_omp_waits()
     return lib
 
 

@@ -14,7 +14,7 @@ from typing import Callable, Optional, Sequence
 import casadi as ca
 import numpy as np
 
-from .codegen import generate_and_compile, passive_omp_waits
+from .codegen import generate_and_compile
 
 _real_p = ctypes.POINTER(ctypes.c_double)
 _int = ctypes.c_longlong  # casadi_int
@@ -32,7 +32,6 @@ class CompiledFunction:
         self.name = fn.name()
         if lib is None:
             lib, _, _ = generate_and_compile([fn], self.name, flags)
-        passive_omp_waits()
         self._lib = ctypes.CDLL(str(lib))
         work = getattr(self._lib, f"{self.name}_work")
         sz = [_int(0) for _ in range(4)]
@@ -102,7 +101,11 @@ def bind(fn: ca.Function, inputs, outputs):
     (``Function.buffer``: no DM conversion, ~0.3 us per call plus the evaluation). An output given
     as None is not wanted (written to a scratch array where CasADi needs one)."""
     from .codegen import LIBRARY_OF
+    from .stagewise import BINDERS
 
+    stagewise = BINDERS.get(fn)
+    if stagewise is not None:  # a structured NLP's function, evaluated by compiled loops
+        return stagewise(inputs, outputs)
     lib = LIBRARY_OF.get(fn)
     if lib is not None:
         return CompiledFunction(fn, lib=lib, allow_sparse=True).bind(inputs, outputs)

@@ -197,7 +197,7 @@ def build_kernels(problem: Problem, substeps: int = 1, codegen: bool = False,
                   tag: Optional[str] = None, tiered: bool = False) -> StageKernels:
     """The kernels of ``problem``'s structure; codegen: compiled to C (cached on disk by source).
     tiered: a structure not in the cache is compiled at -O0 first (seconds) and served so, while
-    the -O1 libraries compile in the background; :meth:`StageKernels.upgraded` then loads them."""
+    the optimised libraries compile in the background; :meth:`StageKernels.upgraded` then loads them."""
     from .riccati import stage_kernels
 
     t_start = time.perf_counter()

@@ -9,6 +9,7 @@ collocation and the unstructured NLP build the whole NLP from SX (compiled per N
 """
 from __future__ import annotations
 
+from functools import partial
 import time
 from dataclasses import dataclass
 from typing import Mapping, Optional
@@ -82,6 +83,7 @@ class NLP:
         self.threads = V.positive_int(threads, "threads")
         self.compile_time, self.compiled_now = 0.0, False  # by this build (its kernels or NLP)
         self._riccati = None
+        self._stagewise = None
         self._refined = None
         t0 = time.perf_counter()
         self._build(expand)
@@ -134,6 +136,10 @@ class NLP:
             ng = self.lbg.size
             self._riccati = {"step": step_function(self._structured, ng),
                              "residual": residual_function(self._structured, ng)}
+            if self._stagewise is not None:
+                from .stagewise import BINDERS
+
+                BINDERS[self._riccati["step"]] = partial(self._stagewise.bind, "step")
         return self._riccati
 
     # ---------------------------------------------------------------- building blocks
@@ -346,6 +352,11 @@ class NLP:
             self.riccati_refusal = None
         self._structured = st
         self.functions = dict(fns)  # nlp, grad_f, jac_g, hess_lag (+ riccati_functions())
+        self._stagewise = None
+        if self.riccati_refusal is None and self.kernels.compiled:
+            from .stagewise import register  # compiled loops for the IPM and Newton (core.fastcall.bind)
+
+            self._stagewise = register(st, self.functions, self.lbg.size, self.threads)
         nlp = fns.pop("nlp")
         # lam_p would need derivatives of the nlp itself; parameter multipliers are unused
         extra = {"calc_lam_p": False, "no_nlp_grad": True}

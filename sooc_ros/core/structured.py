@@ -124,6 +124,9 @@ class StructuredNLP:
         self.jac_stage_nz = np.concatenate([jac_where[nz + k * stride + nz + np.arange(nnzJ)]
                                             for k in range(N)])
         self.jac_terminal_nz = jac_where[nz + N * stride + np.arange(rT.size)]
+        # non-zeros of jac holding the +I of z_0 and of each z_{k+1} (constant ones)
+        self.jac_identity_nz = np.concatenate([jac_where[:nz]] + [jac_where[nz + k * stride + eye]
+                                                                  for k in range(N)])
         self.Jz_sparsity, self.JcT_sparsity = Jz, JcT_sp
 
         # ---- Hessian of the Lagrangian (upper triangle)

@@ -247,9 +247,9 @@ class PlannerNode(Node):
         codegen = self.service.config.codegen
         self.get_logger().info(f"building the {self.model_name} NLP ({reason})"
                                + ("; its kernels compile first unless the compile cache has this "
-                                  "structure (" + ("at -O0 in about 2 s, at -O1 in the background"
+                                  "structure (" + ("at -O0 in about 2 s, optimised (-O2, -march=native) in the background"
                                                    if self.service.config.tiered_compile else
-                                                   "about 11 s on 2 cores") + ")" if codegen and kernels else
+                                                   "about 15 s on 2 cores") + ")" if codegen and kernels else
                                   "; the compiled kernels serve it (no compile)" if not kernels else ""))
 
     def _build(self) -> None:
