@@ -218,28 +218,39 @@ class RiccatiIPM:
             return False
         return int(np.sum(ev > 0)) == int(round(nneg))
 
-    def _push(self, u: np.ndarray) -> np.ndarray:
+    def _push(self, u: np.ndarray, push: float = BOUND_PUSH) -> np.ndarray:
         """Ipopt's initial point: strictly inside the bounds (bound_push, bound_frac)."""
         lb, ub = np.where(self.fl, self.lb, -np.inf), np.where(self.fu, self.ub, np.inf)
         width = np.where(self.fl & self.fu, ub - lb, np.inf)
-        pl = np.minimum(BOUND_PUSH * np.maximum(1.0, np.abs(np.where(self.fl, lb, 0))), BOUND_FRAC * width)
-        pu = np.minimum(BOUND_PUSH * np.maximum(1.0, np.abs(np.where(self.fu, ub, 0))), BOUND_FRAC * width)
+        frac = min(BOUND_FRAC, push)
+        pl = np.minimum(push * np.maximum(1.0, np.abs(np.where(self.fl, lb, 0))), frac * width)
+        pu = np.minimum(push * np.maximum(1.0, np.abs(np.where(self.fu, ub, 0))), frac * width)
         u = np.where(self.fl, np.maximum(u, lb + pl), u)
         return np.where(self.fu, np.minimum(u, ub - pu), u)
 
-    def solve(self, x0: np.ndarray, p: np.ndarray) -> Optional[IPMResult]:
-        """Solve from the primal guess x0 (nw) for the parameter vector p."""
+    def solve(self, x0: np.ndarray, p: np.ndarray, lam_g: Optional[np.ndarray] = None,
+              lam_x: Optional[np.ndarray] = None, mu_init: Optional[float] = None,
+              bound_push: float = BOUND_PUSH) -> Optional[IPMResult]:
+        """Solve from the primal guess x0 (nw) for the parameter vector p. A warm start also gives
+        the multipliers of a nearby solution (lam_g; lam_x with nlpsol's signs: its bound
+        multipliers, kept at least mu_init), a small mu_init and bound_push (Ipopt's
+        warm_start_init_point, with warm_start_bound_push = bound_push)."""
         b = self.buf
         nZ, ncomp, ng = self.nZ, self.ncomp, self.ng
         t_end = time.perf_counter() + self.max_wall_time
         x, xt, lam, zL, zU, dx, lam_new = b["x"], b["xt"], b["lam"], b["zL"], b["zU"], b["dx"], b["lam_new"]
+        mu = self.mu_init if mu_init is None else float(mu_init)
         x[:] = x0
-        x[nZ:] = self._push(x[nZ:])
+        x[nZ:] = self._push(x[nZ:], bound_push)
         b["p"][:] = p
-        zL[:] = self.fl  # bound_mult_init_val = 1
-        zU[:] = self.fu
-        lam[:] = 0.0
-        mu = self.mu_init
+        if lam_x is None:
+            zL[:] = self.fl  # bound_mult_init_val = 1
+            zU[:] = self.fu
+        else:
+            lu = np.asarray(lam_x, float)[nZ:]
+            zL[:] = np.where(self.fl, np.maximum(-lu, mu), 0.0)
+            zU[:] = np.where(self.fu, np.maximum(lu, mu), 0.0)
+        lam[:] = 0.0 if lam_g is None else lam_g
         b["mu"][0] = mu
         self._nlp_x()
         self._merit_x()
@@ -251,7 +262,7 @@ class RiccatiIPM:
         while True:
             self._jac()
             self._grad()
-            if it == 0:  # Ipopt's initial multipliers (constr_mult_init_max = 1000)
+            if it == 0 and lam_g is None:  # Ipopt's initial multipliers (constr_mult_init_max = 1000)
                 gls = b["gls"]
                 gls[:] = b["grad"]
                 gls[nZ:] += zU - zL
