@@ -492,22 +492,32 @@ def section_analysis(args) -> dict:
 
 def section_replan(args) -> dict:
     """Re-planning at 50 Hz over the 0.6 s reach (every 2 intervals of 10 ms), q_var = 1e4, from
-    the true state of Monte Carlo trials (ROS-free, sooc_ros/replanning.py): re-plan wall times,
-    deadline misses against the 20 ms period, and the end-point std of both loops."""
+    the true state of Monte Carlo trials (ROS-free, sooc_ros/replanning.py), with the planner
+    node's settings (replan_time_limit, threads): re-plan wall times, deadline misses against the
+    20 ms period, re-plans stopped at their deadline, the end-point std of both loops; then the
+    same trials with every re-plan converged (no deadline, ``*_converged``)."""
     from .models.tasks import load_task
+    from .planning import CORES, PlannerConfig
     from .replanning import ShrinkingHorizon, closed_loop, compare
 
     spec = load_task("arm_reaching.yaml", {"q_var": 1e4})
-    ctrl = ShrinkingHorizon(spec.arm, spec.task, spec.problem.propagation, options=dict(spec.solver))
-    plan = ctrl.plan(spec.problem.m0)
-    out = {"prebuild_s": ctrl.prebuild(2), "period_s": 2 * ctrl.h}
+    limit = PlannerConfig().replan_time_limit or None
+    out = {"time_limit_s": limit, "threads": min(2, CORES)}
     trials = 3 if args.tiny else 10
-    res = closed_loop(ctrl, plan, trials, every=2, seed=0, period=2 * ctrl.h)
-    cmp = compare(ctrl, plan, res)
-    out.update(replan_s=stat(res.replan_s), replans=int(res.replan_s.size),
-               deadline_misses=res.deadline_misses, methods=res.methods, trials=trials,
-               endpoint_std_open_m=cmp["open_loop"]["endpoint_std_mc_m"],
-               endpoint_std_replanned_m=cmp["replanned"]["endpoint_std_mc_m"])
+    for suffix, tl in (("", limit), ("_converged", None)):
+        ctrl = ShrinkingHorizon(spec.arm, spec.task, spec.problem.propagation, options=dict(spec.solver),
+                                threads=min(2, CORES), time_limit=tl)
+        plan = ctrl.plan(spec.problem.m0)
+        out["prebuild" + suffix + "_s"] = ctrl.prebuild(2)
+        out["period_s"] = 2 * ctrl.h
+        res = closed_loop(ctrl, plan, trials, every=2, seed=0, period=2 * ctrl.h)
+        cmp = compare(ctrl, plan, res)
+        out.update({"replan" + suffix + "_s": stat(res.replan_s), "replans" + suffix: int(res.replan_s.size),
+                    "deadline_misses" + suffix: res.deadline_misses,
+                    "stopped_at_deadline" + suffix: res.deadline_iterates, "methods" + suffix: res.methods,
+                    "endpoint_std_replanned" + suffix + "_m": cmp["replanned"]["endpoint_std_mc_m"]})
+        out["endpoint_std_open_m"] = cmp["open_loop"]["endpoint_std_mc_m"]
+    out["trials"] = trials
     out["peak_mb"] = peak_mb()
     return out
 

@@ -85,6 +85,11 @@ class PlannerConfig:
         description="re-planning mode: P0 of each re-plan (the measurement's covariance, 4x4 row-major)",
         lo=-10.0, hi=10.0, factory=lambda: np.zeros((4, 4)),
         to_param=lambda P: np.asarray(P, float).reshape(-1), from_param=lambda v: np.reshape(np.asarray(v, float), (4, 4)))
+    replan_time_limit: float = setting(0.015, "re-planning mode: a re-plan's deadline (s): Newton, "
+                                       "then the warm-started interior-point method until then, whose "
+                                       "iterate (inside the bounds) is published if it has not "
+                                       "converged (a real-time iteration; plan_status REPLAN_DEADLINE); "
+                                       "0: no deadline, every re-plan converges", 0.0, 10.0)
 
     # what the compiled kernels depend on (the model's structure): a change compiles, once per
     # structure (the code-generation cache keeps every structure met)
@@ -92,7 +97,8 @@ class PlannerConfig:
                  "solver.codegen")
     # read per request, not by the NLP (the target is a parameter of the compiled code)
     SOLVE_TIME = ("warm_start", "grid_error", "default_covariance", "task.target_hand",
-                  "task.start_hand", "task.P0", "replan", "replan_measurement_covariance")
+                  "task.start_hand", "task.P0", "replan", "replan_measurement_covariance",
+                  "replan_time_limit")
     # every other field, derived below (a new field rebuilds the NLP unless classified): numbers
     # the kernels take at run time, whose change re-assembles the NLP (milliseconds, no compiler)
     RUNTIME = ()  # (set below: not a dataclass field)
@@ -286,7 +292,9 @@ class ArmPlanningService:
                                              "ipopt": {"max_iter": int(cfg.max_iter), "tol": float(cfg.tol),
                                                        "nlp_scaling_method": cfg.nlp_scaling,
                                                        "barrier_tol_factor": float(cfg.barrier_tol_factor)}},
-                                    cache=KernelCache(codegen=cfg.codegen))
+                                    cache=KernelCache(codegen=cfg.codegen),
+                                    threads=int(cfg.threads) or min(2, CORES),
+                                    time_limit=float(cfg.replan_time_limit) or None)
             ctrl.prebuild(1)
             self._replanner, self._replanner_for = TrialReplanner(ctrl), cfg
         return self._replanner

@@ -67,11 +67,12 @@ class ShrinkingHorizon:
     propagation: str = "taylor1"
     measurement_cov: np.ndarray = field(default_factory=lambda: np.zeros((4, 4)))
     options: dict = field(default_factory=task_file_options)
-    # re-plans are small and latency-bound: 1 thread measured faster than the task file's 2
-    # (median 9.6 against 11.2 ms at 50 Hz, q_var = 1e4, this Xeon)
     threads: int = 1
     cache: Optional[KernelCache] = None
     min_intervals: int = 2
+    # a re-plan's deadline (s): Newton, then the warm-started interior-point method until then,
+    # whose iterate is applied if it has not converged (a real-time iteration); None: converge
+    time_limit: Optional[float] = None
 
     def __post_init__(self) -> None:
         self.cache = self.cache or KernelCache()
@@ -112,6 +113,14 @@ class ShrinkingHorizon:
         n_left = previous.N - elapsed
         s = self.solver(n_left)
         warm = shift_plan(previous, elapsed, s.nlp.nz, s.nlp.layout.ng - s.nlp.nz * (n_left + 1))
+        if self.time_limit is not None:
+            try:
+                return s.solve(m0=x, P0=self.measurement_cov, warm_start=warm,
+                               params={"target": np.asarray(self.task.target_hand, float)},
+                               time_limit=self.time_limit)
+            except RuntimeError as exc:  # every method gave up by the deadline: no second try
+                warm.success, warm.status = False, f"deadline: {exc}"
+                return warm
         plan = s.solve(m0=x, P0=self.measurement_cov, warm_start=warm,
                        params={"target": np.asarray(self.task.target_hand, float)})
         if not plan.success:  # a bad warm start must not cost a solvable plan
@@ -120,6 +129,19 @@ class ShrinkingHorizon:
                            params={"target": np.asarray(self.task.target_hand, float)})
             plan.solve_time += first.solve_time
         return plan
+
+
+def applicable(plan: Plan) -> bool:
+    """Whether a re-plan's controls apply: it converged, or it stopped at its deadline with an
+    interior-point iterate (within the bounds, finite)."""
+    return bool(plan.success or (plan.meta.get("deadline_iterate") and np.all(np.isfinite(plan.u))))
+
+
+def warm_base(plan: Plan) -> bool:
+    """Whether a re-plan makes the warm start of the trial's next one: converged, or Newton's
+    iterate at the deadline (next to a KKT point, multipliers included); an interior-point
+    iterate stopped early is a poorer start than the converged plan before it."""
+    return bool(plan.success or (applicable(plan) and plan.meta.get("method") == "newton"))
 
 
 @dataclass
@@ -136,6 +158,7 @@ class ClosedLoopResult:
     failures: int
     deadline_misses: int
     period: Optional[float]
+    deadline_iterates: int = 0  # re-plans applied as the iterate at their deadline (unconverged)
 
 
 def closed_loop(ctrl: ShrinkingHorizon, plan: Plan, trials: int, every: int = 2, dt: float = 1e-3,
@@ -161,21 +184,25 @@ def closed_loop(ctrl: ShrinkingHorizon, plan: Plan, trials: int, every: int = 2,
     for k in range(N):  # open loop: all trials at once
         X, _ = stepper.interval(X, plan.u[k], k * h, d, noise[:, k])
         po[:, k + 1] = X
-    times, methods, failures, misses = [], {}, 0, 0
+    times, methods, failures, misses, early = [], {}, 0, 0, 0
     u_applied = np.empty((trials, N, plan.u.shape[1]))
     for s in range(trials):
         current, start, x = plan, 0, X0[s:s + 1].copy()
+        base, base_start = plan, 0  # the newest converged plan: the next warm start
         for k in range(N):
             if k > 0 and k % every == 0 and N - k >= ctrl.min_intervals:
                 y = x[0] + (L @ meas[s, k] if L is not None else 0.0)
                 t0 = time.perf_counter()
-                new = ctrl.replan(y, current, k - start)
+                new = ctrl.replan(y, base, k - base_start)
                 times.append(time.perf_counter() - t0)
                 methods[new.meta.get("method", "?")] = methods.get(new.meta.get("method", "?"), 0) + 1
                 if period is not None and times[-1] > period:
                     misses += 1
-                if new.success:
+                if applicable(new):
                     current, start = new, k
+                    early += not new.success
+                    if warm_base(new):
+                        base, base_start = new, k
                 else:
                     failures += 1  # keep applying the previous plan
             u = current.u[k - start]
@@ -183,7 +210,7 @@ def closed_loop(ctrl: ShrinkingHorizon, plan: Plan, trials: int, every: int = 2,
             x, _ = stepper.interval(x, u, k * h, d, noise[s:s + 1, k])
             pr[s, k + 1] = x[0]
     return ClosedLoopResult(po[:, -1], pr[:, -1], u_applied, po, pr, np.asarray(times), methods,
-                            failures, misses, period)
+                            failures, misses, period, early)
 
 
 def compare(ctrl: ShrinkingHorizon, plan: Plan, res: ClosedLoopResult, radius: float = 0.01) -> dict:
@@ -211,6 +238,7 @@ def compare(ctrl: ShrinkingHorizon, plan: Plan, res: ClosedLoopResult, radius: f
                                                        "max": float(t.max())} if t.size else None,
                      "methods": res.methods, "failures": res.failures,
                      "deadline_misses": res.deadline_misses, "period_s": res.period,
+                     "deadline_iterates": res.deadline_iterates, "time_limit_s": ctrl.time_limit,
                      "trials": int(res.x_open.shape[0])}
     return out
 
@@ -328,11 +356,12 @@ class TrialReplanner:
         raise ValueError("measured state's stamp is not within a published plan's [stamp, stamp + T]")
 
     def replan(self, plan_stamp: int, trial: str, k: int, x: np.ndarray) -> Plan:
-        """The plan of the remaining horizon from node k of trial `trial` (its u[0] applies at t_k)."""
+        """The plan of the remaining horizon from node k of trial `trial` (its u[0] applies at t_k),
+        warm-started from the trial's newest re-plan that warm_base takes."""
         prev, start = self._trials.get((plan_stamp, trial), (self._plans[plan_stamp], 0))
         if k <= start:  # a trial that starts again (the same frame re-used): from the published plan
             prev, start = self._plans[plan_stamp], 0
         new = self.ctrl.replan(np.asarray(x, float), prev, k - start)
-        if new.success:
+        if warm_base(new):
             self._trials[(plan_stamp, trial)] = (new, k)
         return new

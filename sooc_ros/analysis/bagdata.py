@@ -59,6 +59,9 @@ class RecordedPlan:
     open_loop_trials: dict = field(default_factory=dict)
     namespace: str = ""  # the topics' namespace ("" = the root)
     occurrence: int = 0  # > 0: a later plan with the same stamp in the same namespace
+    # re-plans of its trials that the planner published as the iterate at their deadline
+    # (plan_status REPLAN_DEADLINE stamped within [stamp, stamp + T))
+    replans_at_deadline: int = 0
 
     @property
     def label(self) -> str:
@@ -128,6 +131,7 @@ def read_bag_contents(path: str | Path) -> BagContents:
 
     commands, means, covs = defaultdict(list), defaultdict(list), defaultdict(list)
     statuses, summaries = defaultdict(list), defaultdict(list)
+    deadline_stamps = defaultdict(list)  # namespace -> stamps (ns) of REPLAN_DEADLINE statuses
     trials = defaultdict(lambda: defaultdict(dict))  # key -> batch index -> trial -> (N+1, 4)
     open_trials = defaultdict(lambda: defaultdict(dict))  # closed-loop batches' open-loop trials
     out = BagContents(plans=[])
@@ -165,7 +169,10 @@ def read_bag_contents(path: str | Path) -> BagContents:
                         dims["time"], dims["rows"], dims["cols"]))
                 elif name == T.PLAN_STATUS:
                     v = _values(msg)
-                    if msg.level == 0 and "request_stamp" in v:
+                    if v.get("category") == "REPLAN_DEADLINE" and "request_stamp" in v:
+                        sec, nsec = _parse_stamp(v["request_stamp"])
+                        deadline_stamps[ns].append(sec * 1_000_000_000 + nsec)
+                    elif msg.level == 0 and "request_stamp" in v:
                         statuses[(ns, _parse_stamp(v["request_stamp"]))].append(v)
                 elif name == T.SIM_SUMMARY:
                     v = _values(msg)
@@ -202,6 +209,10 @@ def read_bag_contents(path: str | Path) -> BagContents:
                     _, q, dq = _traj(mean)
                     p.mean = np.hstack([q, dq])
                 p.cov = pick(covs[key])
+                if deadline_stamps[ns] and len(t):
+                    s0 = stamp[0] * 1_000_000_000 + stamp[1]
+                    s1 = s0 + int(round(float(t[-1]) * 1e9))
+                    p.replans_at_deadline = sum(s0 <= d < s1 for d in deadline_stamps[ns])
                 out.plans.append(p)
             except Exception as exc:  # noqa: BLE001
                 skip(f"{ns}/muscle_commands", 0, f"plan {stamp}: {type(exc).__name__}: {exc}")

@@ -61,7 +61,8 @@ def replanning_metrics(arm: arm6.Arm6, p: RecordedPlan, m: dict, hit_radius: flo
           "hand_stiffness_mean_N_per_m": s.get("hand_stiffness_mean_replanned_N_per_m")}
     keys = ("replans", "replans_applied", "replans_failed", "replies_missing", "deadline_misses",
             "replan_delay_s", "replan_period_s")
-    return {"open_loop": ol, "replanned": rp, "replan": {k: s.get(k) for k in keys}}
+    return {"open_loop": ol, "replanned": rp,
+            "replan": {**{k: s.get(k) for k in keys}, "replans_at_deadline": p.replans_at_deadline}}
 
 
 def replan_figure(arm: arm6.Arm6, p: RecordedPlan, metrics: dict, path: Path) -> Path:
@@ -85,7 +86,8 @@ def replan_figure(arm: arm6.Arm6, p: RecordedPlan, metrics: dict, path: Path) ->
         f"plan {metrics['stamp']}\nend-point std (|x, y|) {std(r['open_loop'].get('endpoint_std_mc_m'))} open loop, "
         f"{std(r['replanned'].get('endpoint_std_mc_m'))} re-planned\nre-plan delay median "
         f"{(d.get('median') or float('nan')) * 1e3:.1f} ms, max {(d.get('max') or float('nan')) * 1e3:.1f} ms, "
-        f"{r['replan'].get('deadline_misses')} of {r['replan'].get('replans')} deadlines missed"), fontsize=9)
+        f"{r['replan'].get('deadline_misses')} of {r['replan'].get('replans')} deadlines missed, "
+        f"{r['replan'].get('replans_at_deadline')} stopped at the deadline"), fontsize=9)
     ax.axis("equal")
     ax.legend(fontsize=8, loc="lower right")
     fig.tight_layout()
@@ -145,7 +147,13 @@ def analyze(bag: str | Path, out: str | Path, model_parameters: str = "arm6.yaml
     report = {"bag": str(bag), "plans": rows, "reused_stamps": contents.reused_stamps,
               "skipped_messages": contents.skipped_count, "skipped": contents.skipped,
               "definitions": {**arm6.DEFINITIONS,
-                              "cov_rel_error_max": "max over t of ||P_mc - P||_F / ||P||_F"}}
+                              "cov_rel_error_max": "max over t of ||P_mc - P||_F / ||P||_F",
+                              "deadline miss": "a re-plan whose reply came later than the re-planning "
+                                               "period after its measured state",
+                              "stopped at the deadline": "a re-plan that had not converged at the "
+                                                         "planner's replan_time_limit and was published "
+                                                         "as its interior-point iterate (inside the "
+                                                         "control bounds; a real-time iteration)"}}
     _write(out, report)  # the numbers are there before any figure is drawn
     todo = [] if not figures else list(zip(contents.plans, rows))[:max_figures]
     if todo:
@@ -200,15 +208,16 @@ def markdown(report: dict) -> str:
         lines += ["", "## Re-planned from measured states (closed-loop batches, same noise)", "",
                   "| plan | loop | end std MC (mm, x/y) | end std pred (mm) | hit rate | effort | "
                   "co-contraction | hand stiffness (N/m, min/max) | re-plan delay median/max (ms) | "
-                  "deadline misses |", "|---|---|---|---|---|---|---|---|---|---|"]
+                  "deadline misses | stopped at the deadline |", "|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in cl:
             q = r["replanning"]
             d = q["replan"].get("replan_delay_s") or {}
             for name in ("open_loop", "replanned"):
                 x = q[name]
                 extra = (f"{_fmt(d.get('median'), 1e3, 1)} / {_fmt(d.get('max'), 1e3, 1)} | "
-                         f"{q['replan'].get('deadline_misses')} of {q['replan'].get('replans')}"
-                         if name == "replanned" else " | ")
+                         f"{q['replan'].get('deadline_misses')} of {q['replan'].get('replans')} | "
+                         f"{q['replan'].get('replans_at_deadline')}"
+                         if name == "replanned" else " | | ")
                 lines.append(f"| {r.get('plan', r['stamp'])} | {name.replace('_', ' ')} | "
                              f"{_fmt(x.get('endpoint_std_mc_m'), 1e3, 2)} | {_fmt(x.get('endpoint_std_pred_m'), 1e3, 2)} | "
                              f"{_fmt(x.get('hit_rate'))} | {_fmt(x.get('effort'), nd=3)} | "

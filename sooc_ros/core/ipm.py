@@ -230,14 +230,15 @@ class RiccatiIPM:
 
     def solve(self, x0: np.ndarray, p: np.ndarray, lam_g: Optional[np.ndarray] = None,
               lam_x: Optional[np.ndarray] = None, mu_init: Optional[float] = None,
-              bound_push: float = BOUND_PUSH) -> Optional[IPMResult]:
+              bound_push: float = BOUND_PUSH, t_end: Optional[float] = None) -> Optional[IPMResult]:
         """Solve from the primal guess x0 (nw) for the parameter vector p. A warm start also gives
         the multipliers of a nearby solution (lam_g; lam_x with nlpsol's signs: its bound
         multipliers, kept at least mu_init), a small mu_init and bound_push (Ipopt's
-        warm_start_init_point, with warm_start_bound_push = bound_push)."""
+        warm_start_init_point, with warm_start_bound_push = bound_push). t_end: a
+        time.perf_counter() deadline before max_wall_time (the iterate then has status 'timeout')."""
         b = self.buf
         nZ, ncomp, ng = self.nZ, self.ncomp, self.ng
-        t_end = time.perf_counter() + self.max_wall_time
+        t_end = min(time.perf_counter() + self.max_wall_time, float("inf") if t_end is None else t_end)
         x, xt, lam, zL, zU, dx, lam_new = b["x"], b["xt"], b["lam"], b["zL"], b["zU"], b["dx"], b["lam_new"]
         mu = self.mu_init if mu_init is None else float(mu_init)
         x[:] = x0

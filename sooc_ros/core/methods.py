@@ -11,6 +11,15 @@ in the plan's solve time). Ipopt never gives up: its failures are plans with suc
 - ``riccati_ipm``: Ipopt's interior-point algorithm with Riccati steps (core.ipm), cold starts;
   Ipopt's iteration counts at a fraction of the time. It is Ipopt's algorithm on the unscaled NLP,
   so it stands in for Ipopt only with ``nlp_scaling_method: none``.
+- ``riccati_ipm_warm``: the same from a plan's primal values with a small initial barrier
+  parameter (WARM_MU_INIT), for the warm starts Newton gives up on.
+
+A solve may have a deadline (``Start.t_end``): Newton and the interior-point methods stop at it
+and return their iterate (status ``Maximum_WallTime_Exceeded``, ``meta["deadline_iterate"]``:
+the controls inside their bounds) if it is close to a solution (Newton: within its active-set
+check's residuals; the IPM: constraint violation <= DEADLINE_PRIMAL), else they give up; a method
+that gives up before the deadline leaves the rest to the next one, and Ipopt, which cannot be
+stopped at it, does not run with a deadline.
 - ``ipopt_warm``: Ipopt with warm-start options from a plan's primal and dual values.
 - ``ipopt``: Ipopt from the default guess (or a plan's primal values without multipliers).
 """
@@ -27,6 +36,12 @@ from .nlp import NLP
 from .plan import Plan
 
 IPM_HELPERS = ("ipm_kkt", "ipm_rhs", "ipm_dirs", "ipm_merit", "ipm_accept")
+# the warm interior-point start's barrier parameter: the re-plans Newton gave up on took the
+# fewest iterations from 1e-3 (against 1e-1, 1e-2, 1e-4, and with the previous bound multipliers)
+WARM_MU_INIT = 1e-3
+# an interior-point iterate stopped by a deadline is returned only once its constraint violation
+# (max |c|: the shooting gaps, the terminal constraints) is this small
+DEADLINE_PRIMAL = 1e-4
 # Ipopt options the Riccati IPM follows (the other ones it takes are tol, max_iter, max_wall_time)
 IPM_IPOPT_OPTIONS = ("mu_init", "barrier_tol_factor", "mu_linear_decrease_factor",
                      "mu_superlinear_decrease_power")
@@ -50,6 +65,11 @@ class Start:
     p_dm: ca.DM
     plan: Optional[Plan] = None
     ng: int = -1  # the NLP's constraint count (multipliers of another size are not used)
+    t_end: float = float("inf")  # time.perf_counter() deadline of the solve
+
+    def left(self) -> float:
+        """Seconds to the deadline (inf without one)."""
+        return self.t_end - time.perf_counter()
 
     @property
     def warm(self) -> bool:
@@ -120,18 +140,25 @@ class NewtonMethod(Method):
     def solve(self, start: Start) -> Optional[Plan]:
         t0 = time.perf_counter()
         p = start.plan
+        deadline = start.t_end < float("inf")
         try:
-            res = self.replanner.solve(p.w, start.pvec, p.lam_g, p.lam_x)
+            res = self.replanner.solve(p.w, start.pvec, p.lam_g, p.lam_x,
+                                       t_end=start.t_end if deadline else None, iterate_at_deadline=deadline)
         except RuntimeError as exc:  # an evaluation error (e.g. NaN) is the next method's to handle
             res, self.replanner.last_reason = None, f"evaluation error: {exc}"
         if res is None:
             self.reason = self.replanner.last_reason
             return None
         sol = {"x": res.x, "lam_x": res.lam_x, "lam_g": res.lam_g}
-        stats = {"success": True, "return_status": "Newton_Converged", "iter_count": res.iterations}
+        status = ("Maximum_WallTime_Exceeded" if not res.converged else
+                  "Newton_Acceptable" if res.wrong_sign > 0 else "Newton_Converged")
+        stats = {"success": res.converged, "iter_count": res.iterations, "return_status": status}
         plan = self.nlp.plan(sol, stats, start.pvec, time.perf_counter() - t0, self.name, start.p_dm)
         plan.meta["replan"] = {"method": "newton", "primal_inf": res.primal_inf,
-                               "dual_inf": res.dual_inf, "active_set_changes": res.active_set_changes}
+                               "dual_inf": res.dual_inf, "active_set_changes": res.active_set_changes,
+                               "wrong_sign_multiplier": res.wrong_sign}
+        if not res.converged:
+            plan.meta["deadline_iterate"] = True  # the Newton iterate at the solve's deadline
         return plan
 
 
@@ -152,25 +179,34 @@ class RiccatiIPMMethod(Method):
         super().__init__(nlp, options)
         from .ipm import RiccatiIPM, helper_functions
 
-        L = nlp.layout
-        fns = {**nlp.functions, **nlp.riccati_functions(),
-               **helper_functions(nlp.lbw, nlp.ubw, nlp.lbg, L.nZ, L.m, L.N,
-                                  nlp.functions["jac_g"].sparsity_out(1))}
-        self.ipm = RiccatiIPM(
-            {k: fns[k] for k in ("nlp", "jac_g", "grad_f", "hess_lag", "step") + IPM_HELPERS},
-            nlp.lbw, nlp.ubw, L.nZ, L.m, L.N, tol=float(options.get("tol", 1e-8)),
-            max_iter=min(200, int(options.get("max_iter", 3000))),
-            max_wall_time=float(options.get("max_wall_time", float("inf"))),
-            **{k: float(v) for k, v in options.items() if k in IPM_IPOPT_OPTIONS})
+        key = ("riccati_ipm", tuple(sorted((k, repr(v)) for k, v in options.items())))
+        shared = nlp.__dict__.setdefault("_ipms", {})  # the cold and warm methods share one
+        if key not in shared:
+            L = nlp.layout
+            fns = {**nlp.functions, **nlp.riccati_functions(),
+                   **helper_functions(nlp.lbw, nlp.ubw, nlp.lbg, L.nZ, L.m, L.N,
+                                      nlp.functions["jac_g"].sparsity_out(1))}
+            shared[key] = RiccatiIPM(
+                {k: fns[k] for k in ("nlp", "jac_g", "grad_f", "hess_lag", "step") + IPM_HELPERS},
+                nlp.lbw, nlp.ubw, L.nZ, L.m, L.N, tol=float(options.get("tol", 1e-8)),
+                max_iter=min(200, int(options.get("max_iter", 3000))),
+                max_wall_time=float(options.get("max_wall_time", float("inf"))),
+                **{k: float(v) for k, v in options.items() if k in IPM_IPOPT_OPTIONS})
+        self.ipm = shared[key]
 
     def accepts(self, start: Start) -> bool:
         return not start.warm
 
+    def _start(self, start: Start) -> tuple[np.ndarray, dict]:
+        """The primal guess and the IPM's start options."""
+        return self.nlp.initial_guess(start.pvec), {}
+
     def solve(self, start: Start) -> Optional[Plan]:
         t0 = time.perf_counter()
-        guess = self.nlp.initial_guess(start.pvec)
+        guess, kw = self._start(start)
+        deadline = start.t_end < float("inf")
         try:
-            res = self.ipm.solve(guess, start.pvec)
+            res = self.ipm.solve(guess, start.pvec, t_end=start.t_end if deadline else None, **kw)
         except RuntimeError as exc:  # an evaluation error (e.g. NaN): Ipopt has the means to recover
             res, self.reason = None, f"evaluation error: {exc}"
         else:
@@ -178,14 +214,33 @@ class RiccatiIPMMethod(Method):
                 if res is None else ""
         if res is None:
             return None
-        sol = {"x": res.x, "lam_x": res.lam_x, "lam_g": res.lam_g}
         converged = res.status == "converged"
+        if not converged and deadline and not (res.iterations > 0 and res.primal_inf <= DEADLINE_PRIMAL):
+            self.reason = (f"deadline after {res.iterations} iterations, the iterate not yet feasible "
+                           f"(primal {res.primal_inf:.1e} > {DEADLINE_PRIMAL:g})")
+            return None
+        sol = {"x": res.x, "lam_x": res.lam_x, "lam_g": res.lam_g}
         stats = {"success": converged, "iter_count": res.iterations,
                  "return_status": "IPM_Converged" if converged else "Maximum_WallTime_Exceeded"}
         plan = self.nlp.plan(sol, stats, start.pvec, time.perf_counter() - t0, self.name, start.p_dm)
         plan.meta["ipm"] = {"primal_inf": res.primal_inf, "dual_inf": res.dual_inf,
                             "compl_inf": res.compl_inf, "regularisations": res.regularisations}
+        if not converged and deadline:
+            plan.meta["deadline_iterate"] = True  # stopped at the solve's deadline, inside the bounds
         return plan
+
+
+class RiccatiIPMWarmMethod(RiccatiIPMMethod):
+    """The Riccati IPM from a plan's primal values, mu_init = WARM_MU_INIT (its multipliers are
+    Ipopt's least-squares ones: starting from the plan's bound multipliers took more iterations)."""
+
+    name = "riccati_ipm_warm"
+
+    def accepts(self, start: Start) -> bool:
+        return start.warm
+
+    def _start(self, start: Start) -> tuple[np.ndarray, dict]:
+        return np.asarray(start.plan.w, float), {"mu_init": WARM_MU_INIT}
 
 
 class IpoptMethod(Method):
@@ -215,6 +270,9 @@ class IpoptMethod(Method):
         return {"x0": ca.DM(self.nlp.initial_guess(start.pvec).tolist())}
 
     def solve(self, start: Start) -> Optional[Plan]:
+        if start.t_end < float("inf"):
+            self.reason = "Ipopt cannot be stopped at the solve's deadline"
+            return None
         t0 = time.perf_counter()
         solver = self.instance()
         sol = solver(p=start.p_dm, **self._bounds, **self._args(start))
@@ -238,5 +296,6 @@ class IpoptWarmMethod(IpoptMethod):
         return {"x0": start.dm(0, p.w), "lam_x0": start.dm(1, p.lam_x), "lam_g0": start.dm(2, p.lam_g)}
 
 
-METHODS = {m.name: m for m in (NewtonMethod, RiccatiIPMMethod, IpoptWarmMethod, IpoptMethod)}
-DEFAULT_METHODS = ("newton", "riccati_ipm", "ipopt_warm", "ipopt")
+METHODS = {m.name: m for m in (NewtonMethod, RiccatiIPMMethod, RiccatiIPMWarmMethod,
+                                IpoptWarmMethod, IpoptMethod)}
+DEFAULT_METHODS = ("newton", "riccati_ipm", "riccati_ipm_warm", "ipopt_warm", "ipopt")

@@ -48,9 +48,13 @@ class KKTPoint:
 
 @dataclass
 class NewtonResult(KKTPoint):
-    """A KKT point reached by Newton steps, with the number of active-set corrections."""
+    """A KKT point reached by Newton steps, with the number of active-set corrections; converged
+    False: the iterate at the caller's deadline (solve(..., t_end, iterate_at_deadline=True))."""
 
     active_set_changes: int
+    converged: bool = True
+    # the largest wrong-signed multiplier of a control kept on its bound (0: a KKT point to tol)
+    wrong_sign: float = 0.0
 
 
 class NewtonReplanner:
@@ -78,6 +82,12 @@ class NewtonReplanner:
         # tuned on the arm re-plans (bench): active-set checks once the dual residual is below
         # check_dual * scale; the Hessian is re-used after steps smaller than reuse_hessian_below
         self.check_dual, self.check_primal, self.reuse_hessian_below = 1e-4, 1e-4, 1e-4
+        # a control released from its bound that the next steps push back past it (a degenerate,
+        # weakly active bound: the full steps overshoot) is not released again while its
+        # wrong-signed multiplier is below sign_tol * the gradient scale; the result is then
+        # acceptable (Ipopt's word), with that multiplier reported, instead of cycling until
+        # max_active_set_changes (the cause of most failed closed-loop re-plans of the arm)
+        self.sign_tol = 1e-3
         # every array in a buffer bound once to the compiled calls (core.fastcall): a CasADi call
         # with DM conversions costs 30-100 us more per call, 2 ms per re-plan
         jac = fns["jac_g"]
@@ -101,11 +111,15 @@ class NewtonReplanner:
                        ["dx", "lam", "lam_x", None, None, None, None])
         self._residual = B("residual", ["J", "grad", "g", "lam", "lam_x", "lbg", "ubg"], ["primal", "dual"])
 
-    def solve(self, x0: np.ndarray, p: np.ndarray, lam_g: np.ndarray, lam_x: np.ndarray
-              ) -> Optional[NewtonResult]:
+    def solve(self, x0: np.ndarray, p: np.ndarray, lam_g: np.ndarray, lam_x: np.ndarray,
+              t_end: Optional[float] = None, iterate_at_deadline: bool = False) -> Optional[NewtonResult]:
         """Tolerances as Ipopt's: with its gradient-based scaling (default) the dual tolerance is
         tol_dual * max(1, max|grad f(x0)| / 100) (Ipopt scales f so its gradient is <= 100),
-        without it (nlp_scaling_method none) tol_dual itself. p: the parameter vector."""
+        without it (nlp_scaling_method none) tol_dual itself. p: the parameter vector. t_end: a
+        time.perf_counter() deadline before max_wall_time; iterate_at_deadline: reaching it
+        returns the current iterate (converged False, held controls on their bounds, free ones
+        inside them to 1e-6) instead of None if it is close to a KKT point (residuals below the
+        active-set check's, check_primal and check_dual)."""
         nZ = self.nZ
         self.last_reason = ""  # why the last solve gave up
         b = self.buf
@@ -123,8 +137,9 @@ class NewtonReplanner:
         at_ub = (lu > 0) & (self._ubu - u < lu) & ~at_lb
         scale = None
         total = 0
-        t_end = time.perf_counter() + self.max_wall_time
+        t_end = min(time.perf_counter() + self.max_wall_time, float("inf") if t_end is None else t_end)
         changes, have_H, last_step = 0, False, np.inf
+        released = np.zeros(u.size, bool)  # controls released from a bound in this solve
         while True:
             held = at_lb | at_ub
             u = x[nZ:]
@@ -150,19 +165,32 @@ class NewtonReplanner:
                     tol_b = self.tol_primal * np.maximum(1.0, np.abs(u))
                     low = ~held & (u < self._lbu - tol_b)
                     high = ~held & (u > self._ubu + tol_b)
-                    release = (at_lb & (lu > tol_d)) | (at_ub & (lu < -tol_d))
+                    wrong = (at_lb & (lu > tol_d)) | (at_ub & (lu < -tol_d))
+                    release = wrong & ~(released & (np.abs(lu) <= self.sign_tol * gscale))
                     if low.any() or high.any() or release.any():
                         changes += 1
                         if changes > self.max_changes:
                             self.last_reason = f"more than {self.max_changes} active-set changes"
                             return None
                         at_lb, at_ub = (at_lb | low) & ~release, (at_ub | high) & ~release
+                        released |= release
                         if low.any() or high.any():
                             continue  # x moves onto the new bounds: evaluate there
                         held = at_lb | at_ub  # releases only: x is unchanged, step from here
                     if primal <= self.tol_primal and dual <= tol_d:
-                        return NewtonResult(x.copy(), lam.copy(), lamx.copy(), total, primal, dual, changes)
+                        kept = wrong & ~release
+                        return NewtonResult(x.copy(), lam.copy(), lamx.copy(), total, primal, dual, changes,
+                                            wrong_sign=float(np.max(np.abs(lu[kept]), initial=0.0)))
             if total >= self.max_total_iter or time.perf_counter() > t_end:
+                if iterate_at_deadline and 0 < total < self.max_total_iter:
+                    # only an iterate in the region where the active set is checked: a Newton
+                    # iterate further out may be anywhere (no line search), and its controls with it
+                    if total > 0 and primal <= self.check_primal and dual <= self.check_dual * gscale:
+                        return NewtonResult(x.copy(), lam.copy(), lamx.copy(), total, primal, dual,
+                                            changes, converged=False)
+                    self.last_reason = (f"deadline after {total} steps, not close to a KKT point "
+                                        f"(primal {primal:.1e}, dual {dual:.1e})")
+                    return None
                 self.last_reason = (f"{total} steps without convergence" if total >= self.max_total_iter
                                     else "max_wall_time")
                 return None

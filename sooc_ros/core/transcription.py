@@ -165,15 +165,21 @@ class Solver:
 
     # ---------------------------------------------------------------- solve
     def solve(self, m0=None, P0=None, params: Optional[Mapping] = None,
-              warm_start: Optional[Plan] = None) -> Plan:
+              warm_start: Optional[Plan] = None, time_limit: Optional[float] = None) -> Plan:
         """Solve for the given initial mean/covariance and parameters; returns a :class:`Plan`.
         A warm start whose size is another NLP's is ignored (a cold solve). Calls from several
-        threads are serialised (the IPM and Newton work in fixed buffers)."""
+        threads are serialised (the IPM and Newton work in fixed buffers). time_limit (s): the
+        solve's deadline, counted from this call (core.methods: an interior-point method stopped
+        by it returns its iterate, ``plan.meta["deadline_iterate"]``)."""
+        t_call = time.perf_counter()
+        if time_limit is not None:
+            time_limit = V.positive(time_limit, "time_limit")
         pvec = self.parameter_vector(m0, P0, params)
         if warm_start is not None and (warm_start.w is None or warm_start.w.shape != (self.nlp.layout.nw,)):
             warm_start = None
         with self._lock:
-            start = Start(pvec, ca.DM(pvec.tolist()), warm_start, self.nlp.layout.ng)
+            start = Start(pvec, ca.DM(pvec.tolist()), warm_start, self.nlp.layout.ng,
+                          t_call + time_limit if time_limit is not None else float("inf"))
             spent, tried = 0.0, []
             for method in self.methods:
                 if not method.accepts(start):

@@ -33,6 +33,7 @@ from ..models.io import StateIO
 from ..models.arm6 import ReachingTask
 from ..settings import from_values, settings
 from ..planning import ArmPlanningService, PlannerConfig, PlanOutcome, PlanRequest
+from ..replanning import applicable
 from ..model_planning import ModelPlanningService, config_from_values, model_settings
 from . import conversions as C
 from . import markers as M
@@ -322,7 +323,7 @@ class PlannerNode(Node):
                                      "trial": frame}, stamp)
                 return
             plan = rp.replan(S, frame, k, x)
-            if not plan.success:  # an empty reply: the trial goes on with the commands it has
+            if not applicable(plan):  # an empty reply: the trial goes on with the commands it has
                 self.pub_replanned.publish(C.trajectory(self.io.control_names, np.zeros(0),
                                                         np.zeros((0, len(self.io.control_names))),
                                                         stamp, frame_id=frame))
@@ -333,6 +334,14 @@ class PlannerNode(Node):
             u = np.vstack([plan.u, plan.u[-1:]])
             self.pub_replanned.publish(C.trajectory(self.io.control_names, (k + np.arange(u.shape[0])) * h,
                                                     u, stamp, frame_id=frame))
+            if not plan.success:  # the interior-point iterate at the deadline (replanning.applicable)
+                ipm = plan.meta.get("ipm", {})
+                self._publish_status("OK", f"re-plan stopped at its {rp.ctrl.time_limit * 1e3:g} ms "
+                                     f"deadline: the interior-point iterate applies",
+                                     {"category": "REPLAN_DEADLINE", "trial": frame, "node": k,
+                                      "primal_inf": ipm.get("primal_inf", float("nan")),
+                                      "dual_inf": ipm.get("dual_inf", float("nan"))},
+                                     stamp)
         except Exception as exc:  # noqa: BLE001 - a failed re-plan is reported, the node stays up
             self._publish_status("ERROR", f"re-plan failed: {exc}", {"category": "REPLAN_FAILED"}, (0, 0))
 
