@@ -70,8 +70,9 @@ class ShrinkingHorizon:
     threads: int = 1
     cache: Optional[KernelCache] = None
     min_intervals: int = 2
-    # a re-plan's deadline (s): Newton, then the warm-started interior-point method until then,
-    # whose iterate is applied if it has not converged (a real-time iteration); None: converge
+    # a re-plan's deadline (s): Newton, then the warm-started interior-point method until then;
+    # an iterate close to a solution applies at the deadline (a real-time iteration), else the
+    # re-plan goes on to a converged plan, late; None: every re-plan converges
     time_limit: Optional[float] = None
 
     def __post_init__(self) -> None:
@@ -113,16 +114,23 @@ class ShrinkingHorizon:
         n_left = previous.N - elapsed
         s = self.solver(n_left)
         warm = shift_plan(previous, elapsed, s.nlp.nz, s.nlp.layout.ng - s.nlp.nz * (n_left + 1))
+        t0 = time.perf_counter()
+        skip = ()
         if self.time_limit is not None:
             try:
-                return s.solve(m0=x, P0=self.measurement_cov, warm_start=warm,
+                plan = s.solve(m0=x, P0=self.measurement_cov, warm_start=warm,
                                params={"target": np.asarray(self.task.target_hand, float)},
                                time_limit=self.time_limit)
-            except RuntimeError as exc:  # every method gave up by the deadline: no second try
-                warm.success, warm.status = False, f"deadline: {exc}"
-                return warm
+                if applicable(plan):
+                    return plan
+            except RuntimeError:  # nothing close to a solution by the deadline: go on to one, late
+                pass
+            skip = ("newton",)  # it had its chance on this start
         plan = s.solve(m0=x, P0=self.measurement_cov, warm_start=warm,
-                       params={"target": np.asarray(self.task.target_hand, float)})
+                       params={"target": np.asarray(self.task.target_hand, float)}, skip=skip)
+        if self.time_limit is not None:
+            plan.solve_time = time.perf_counter() - t0
+            plan.meta["past_deadline"] = True
         if not plan.success:  # a bad warm start must not cost a solvable plan
             first = plan
             plan = s.solve(m0=x, P0=self.measurement_cov,

@@ -165,12 +165,14 @@ class Solver:
 
     # ---------------------------------------------------------------- solve
     def solve(self, m0=None, P0=None, params: Optional[Mapping] = None,
-              warm_start: Optional[Plan] = None, time_limit: Optional[float] = None) -> Plan:
+              warm_start: Optional[Plan] = None, time_limit: Optional[float] = None,
+              skip: Sequence[str] = ()) -> Plan:
         """Solve for the given initial mean/covariance and parameters; returns a :class:`Plan`.
         A warm start whose size is another NLP's is ignored (a cold solve). Calls from several
         threads are serialised (the IPM and Newton work in fixed buffers). time_limit (s): the
         solve's deadline, counted from this call (core.methods: an interior-point method stopped
-        by it returns its iterate, ``plan.meta["deadline_iterate"]``)."""
+        by it returns its iterate, ``plan.meta["deadline_iterate"]``). skip: names of this solver's
+        methods not to try this time (e.g. one that just gave up on the same start)."""
         t_call = time.perf_counter()
         if time_limit is not None:
             time_limit = V.positive(time_limit, "time_limit")
@@ -182,7 +184,7 @@ class Solver:
                           t_call + time_limit if time_limit is not None else float("inf"))
             spent, tried = 0.0, []
             for method in self.methods:
-                if not method.accepts(start):
+                if method.name in skip or not method.accepts(start):
                     continue
                 t0 = time.perf_counter()
                 plan = method.solve(start)
