@@ -171,6 +171,9 @@ def register(sub) -> None:
     p.add_argument("--real-time-factor", type=float, default=1.0,
                    help="with --replan: 1 paces the trials to wall-clock (honest delays), 0 waits "
                         "for each re-plan")
+    p.add_argument("--planner-param", action="append", default=[], metavar="NAME=VALUE",
+                   help="with --replan: a planner parameter (YAML value), e.g. replan_time_limit=0 "
+                        "or solver.threads=1; repeatable")
     p.set_defaults(func=_demo)
 
     p = sub.add_parser("record", help="record topics into one .mcap (rosbag2 layout)")

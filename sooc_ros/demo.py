@@ -223,8 +223,18 @@ def run_replan_demo(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     bag = out / "replan.mcap"
     params = out / "params.yaml"
+    planner = {"replan": True, "task": {"q_var": qvars[0], "N": int(args.N)}}
+    for item in getattr(args, "planner_param", None) or []:  # NAME=VALUE, dotted names nest
+        name, sep, value = item.partition("=")
+        if not sep or not name:
+            raise ValueError(f"--planner-param {item!r}: expected NAME=VALUE")
+        *path, leaf = name.split(".")
+        node = planner
+        for part in path:
+            node = node.setdefault(part, {})
+        node[leaf] = yaml.safe_load(value)
     params.write_text(yaml.safe_dump({
-        "/**/sooc_planner": {"ros__parameters": {"replan": True, "task": {"q_var": qvars[0], "N": int(args.N)}}},
+        "/**/sooc_planner": {"ros__parameters": planner},
         "/**/sooc_plant_simulator": {"ros__parameters": {
             "trials": int(args.trials), "seed": int(args.seed), "closed_loop": True,
             "replan_period": 0.02, "real_time_factor": float(args.real_time_factor)}},

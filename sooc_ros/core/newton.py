@@ -88,6 +88,9 @@ class NewtonReplanner:
         # acceptable (Ipopt's word), with that multiplier reported, instead of cycling until
         # max_active_set_changes (the cause of most failed closed-loop re-plans of the arm)
         self.sign_tol = 1e-3
+        # the largest change of a control per step (closed-loop arm re-plans: 21 of 580 fell back
+        # to the warm IPM with 0.7, 40 with full steps, 26 with 0.5, 59 with 0.2)
+        self.max_control_step = 0.7
         # every array in a buffer bound once to the compiled calls (core.fastcall): a CasADi call
         # with DM conversions costs 30-100 us more per call, 2 ms per re-plan
         jac = fns["jac_g"]
@@ -205,6 +208,12 @@ class NewtonReplanner:
             if not np.all(np.isfinite(dx)):
                 self.last_reason = "non-finite step"
                 return None
+            # a step that moves a control by more than max_control_step (far from the solution,
+            # where the LQ model is poor) is shortened to it: a full one would clamp many controls
+            # to their bounds at once and converge to a wrong active set
+            big = float(np.max(np.abs(dx[nZ:]), initial=0.0))
+            if big > self.max_control_step:
+                dx *= self.max_control_step / big
             x += dx
             last_step = float(np.max(np.abs(dx)))
             total += 1
