@@ -37,3 +37,4 @@
                                     0.0, 0.0, 0.0, 0.0,
                                     0.0, 0.0, 0.0, 0.0,
                                     0.0, 0.0, 0.0, 0.0]
+    replan_time_limit: 0.0           # s; a re-plan's deadline (0: every re-plan converges; see README)

@@ -85,11 +85,12 @@ class PlannerConfig:
         description="re-planning mode: P0 of each re-plan (the measurement's covariance, 4x4 row-major)",
         lo=-10.0, hi=10.0, factory=lambda: np.zeros((4, 4)),
         to_param=lambda P: np.asarray(P, float).reshape(-1), from_param=lambda v: np.reshape(np.asarray(v, float), (4, 4)))
-    replan_time_limit: float = setting(0.015, "re-planning mode: a re-plan's deadline (s): Newton, "
-                                       "then the warm-started interior-point method until then, whose "
-                                       "iterate (inside the bounds) is published if it has not "
-                                       "converged (a real-time iteration; plan_status REPLAN_DEADLINE); "
-                                       "0: no deadline, every re-plan converges", 0.0, 10.0)
+    replan_time_limit: float = setting(0.0, "re-planning mode: a re-plan's deadline (s): Newton, "
+                                       "then the warm-started interior-point method until then; an "
+                                       "iterate close to a solution is published at the deadline (a "
+                                       "real-time iteration; plan_status REPLAN_DEADLINE), else the "
+                                       "re-plan goes on to a converged plan, late; 0: every re-plan "
+                                       "converges", 0.0, 10.0)
 
     # what the compiled kernels depend on (the model's structure): a change compiles, once per
     # structure (the code-generation cache keeps every structure met)

@@ -100,9 +100,11 @@ def test_demo_replan_side_by_side_from_the_bag(tmp_path):
     from the recorded trials, and draws the overlay figure."""
     out = tmp_path / "replan"
     # real_time_factor 0 (each re-plan waited for): the comparison does not depend on how busy
-    # the machine is; the paced mode is tested in test_closed_loop_nodes
+    # the machine is; the paced mode is tested in test_closed_loop_nodes. A 3 ms re-plan deadline:
+    # some re-plans are published as the iterate at it (counted from the bag below)
     r = subprocess.run([str(Path(sys.prefix) / "bin" / "sooc"), "demo", "--replan", "--trials", "6",
-                        "--seed", "2", "--real-time-factor", "0", "--out", str(out)],
+                        "--seed", "2", "--real-time-factor", "0", "--out", str(out),
+                        "--planner-param", "replan_time_limit=0.003"],
                        capture_output=True, text=True, timeout=400)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     assert "open loop" in r.stdout and "re-planned" in r.stdout and "deadlines missed" in r.stdout
@@ -119,3 +121,20 @@ def test_demo_replan_side_by_side_from_the_bag(tmp_path):
         assert np.hypot(*s["replanned"]["endpoint_std_mc_m"]) < np.hypot(*s["open_loop"]["endpoint_std_mc_m"])
     figs = sorted(out.glob("replan_plan_*.png"))
     assert len(figs) == 2 and all(f.stat().st_size > 10_000 for f in figs)
+    # the planner's REPLAN_DEADLINE statuses, read by mcap-ros2-support (not the analysis' reader),
+    # counted per batch as report.json does: stamped within [plan stamp, plan stamp + T)
+    from mcap_ros2.reader import read_ros2_messages
+
+    stamps = []
+    for m in read_ros2_messages(str(out / "replan.mcap"), topics=["/plan_status"]):
+        values = {kv.key: kv.value for kv in m.ros_msg.values}
+        if values.get("category") == "REPLAN_DEADLINE":
+            sec, _, nsec = values["request_stamp"].partition(".")
+            stamps.append(int(sec) * 1_000_000_000 + int(nsec))
+    report = {r["stamp"]: r for r in json.loads((out / "report.json").read_text())["plans"]}
+    for s in side:
+        sec, _, nsec = s["stamp"].partition(".")
+        s0 = int(sec) * 1_000_000_000 + int(nsec)
+        expected = sum(s0 <= d < s0 + 600_000_000 for d in stamps)
+        assert report[s["stamp"]]["replanning"]["replan"]["replans_at_deadline"] == expected
+    assert stamps, "a 3 ms deadline published no iterate at it"

@@ -125,3 +125,45 @@ def test_concurrent_solves_are_serialised(arm):
     for i in range(2):
         ref = solver.solve(m0=plan.mean[0] + np.deg2rad([1.0 + i, 0, 0, 0]))
         assert out[i].success and np.array_equal(out[i].u, ref.u)
+
+
+def test_warm_ipm_reaches_the_cold_optimum_in_fewer_iterations(arm):
+    """riccati_ipm_warm (Newton's fallback): from a plan for another initial state, the optimum the
+    cold IPM finds from the default guess, a KKT point, in fewer iterations."""
+    spec, _, plan = arm
+    warm_only = Solver(spec.problem, **spec.solver, methods=["riccati_ipm_warm"])
+    cold = Solver(spec.problem, **spec.solver, methods=["riccati_ipm"], kernels=warm_only.kernels)
+    m0 = plan.mean[0] + np.deg2rad([5.0, -5.0, 20.0, -20.0])  # beyond Newton's comfort
+    w, c = warm_only.solve(m0=m0, warm_start=plan), cold.solve(m0=m0)
+    assert w.meta["method"] == "riccati_ipm_warm" and w.status == "IPM_Converged"
+    assert abs(w.cost - c.cost) < 1e-7 * c.cost and np.max(np.abs(w.u - c.u)) < 1e-4
+    assert w.iterations < c.iterations
+    with pytest.raises(ValueError, match="no method of \\['riccati_ipm_warm'\\] takes a cold start"):
+        warm_only.solve()
+
+
+def test_a_solve_deadline_returns_an_iterate_inside_the_bounds_or_gives_up(arm):
+    """time_limit: the interior-point iterate at the deadline is returned only once it is close
+    to feasible; Ipopt, which cannot be stopped at it, does not run."""
+    from sooc_ros.core.methods import DEADLINE_PRIMAL
+
+    spec, solver, _ = arm
+    cold = Solver(spec.problem, **spec.solver, methods=["riccati_ipm"], kernels=solver.kernels)
+    full = cold.solve()
+    for limit in (1e-3, 3e-3, 1e-2):
+        try:
+            p = cold.solve(time_limit=limit)
+        except RuntimeError as exc:
+            assert "not yet feasible" in str(exc)
+            continue
+        if p.success:
+            assert p.iterations == full.iterations
+            continue
+        assert p.meta["deadline_iterate"] and p.meta["ipm"]["primal_inf"] <= DEADLINE_PRIMAL
+        assert 0 < p.iterations < full.iterations and p.solve_time < limit + 0.005
+        assert np.all(p.u >= 0.0) and np.all(p.u <= 1.0)
+    ipopt = Solver(spec.problem, **spec.solver, methods=["ipopt"], kernels=solver.kernels)
+    with pytest.raises(RuntimeError, match="Ipopt cannot be stopped at the solve's deadline"):
+        ipopt.solve(time_limit=1.0)
+    with pytest.raises(ValueError, match="time_limit"):
+        cold.solve(time_limit=-1.0)

@@ -42,3 +42,39 @@ def test_replanning_shrinks_the_end_point_spread():
     assert r["hit_rate"] >= o["hit_rate"] and r["endpoint_mean_error_m"] < 1e-3
     # the open-loop Monte Carlo matches its own prediction (50 % band at 30 trials)
     assert np.allclose(o["endpoint_std_mc_m"], o["endpoint_std_pred_m"], rtol=0.5)
+
+
+def test_replanning_against_a_deadline():
+    """With a re-plan deadline (time_limit) every re-plan still applies: converged, an iterate
+    close to a solution at the deadline (inside the bounds: Newton's within its active-set check
+    residuals, the interior-point one with max |c| <= DEADLINE_PRIMAL), or a converged plan late;
+    and re-planning still shrinks the spread."""
+    from sooc_ros.core.methods import DEADLINE_PRIMAL
+    from sooc_ros.replanning import applicable
+
+    ctrl, m0 = _ctrl(q_var=1e4)
+    ctrl.time_limit = 0.003  # short: re-plans stop at it (25 of 72 here), or go on to convergence late
+    plan = ctrl.plan(m0)
+    seen = []
+    replan = ctrl.replan
+
+    def record(x, previous, elapsed):
+        new = replan(x, previous, elapsed)
+        seen.append(new)
+        return new
+    ctrl.replan = record
+    res = closed_loop(ctrl, plan, trials=8, every=3, seed=3)
+    assert res.failures == 0 and all(applicable(p) for p in seen)
+    early = [p for p in seen if not p.success]
+    late = [p for p in seen if p.meta.get("past_deadline")]
+    assert res.deadline_iterates == len(early) and len(early) + len(late) >= 1
+    for p in early:
+        assert p.meta["deadline_iterate"] and p.status == "Maximum_WallTime_Exceeded"
+        assert np.all(p.u >= ctrl.task.u_min - 1e-12) and np.all(p.u <= ctrl.task.u_max + 1e-12)
+        if p.meta["method"] == "newton":
+            assert p.meta["replan"]["primal_inf"] <= 1e-4
+        else:
+            assert p.meta["method"] == "riccati_ipm_warm" and p.meta["ipm"]["primal_inf"] <= DEADLINE_PRIMAL
+    assert all(p.success for p in late)
+    cmp = compare(ctrl, plan, res)
+    assert np.all(np.asarray(cmp["replanned"]["endpoint_std_mc_m"]) < np.asarray(cmp["open_loop"]["endpoint_std_mc_m"]))

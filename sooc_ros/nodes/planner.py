@@ -336,7 +336,7 @@ class PlannerNode(Node):
                                                     u, stamp, frame_id=frame))
             if not plan.success:  # the interior-point iterate at the deadline (replanning.applicable)
                 ipm = plan.meta.get("ipm", {})
-                self._publish_status("OK", f"re-plan stopped at its {rp.ctrl.time_limit * 1e3:g} ms "
+                self._publish_status("OK", f"re-plan stopped at its {(rp.ctrl.time_limit or 0) * 1e3:g} ms "
                                      f"deadline: the interior-point iterate applies",
                                      {"category": "REPLAN_DEADLINE", "trial": frame, "node": k,
                                       "primal_inf": ipm.get("primal_inf", float("nan")),
