@@ -495,16 +495,16 @@ def section_replan(args) -> dict:
     the true state of Monte Carlo trials (ROS-free, sooc_ros/replanning.py), with the planner
     node's settings (replan_time_limit, threads): re-plan wall times, deadline misses against the
     20 ms period, re-plans stopped at their deadline, the end-point std of both loops; then the
-    same trials with every re-plan converged (no deadline, ``*_converged``)."""
+    same trials with a 15 ms re-plan deadline (``*_deadline``; with the node's default of none)."""
     from .models.tasks import load_task
     from .planning import CORES, PlannerConfig
     from .replanning import ShrinkingHorizon, closed_loop, compare
 
     spec = load_task("arm_reaching.yaml", {"q_var": 1e4})
     limit = PlannerConfig().replan_time_limit or None
-    out = {"time_limit_s": limit, "threads": min(2, CORES)}
+    out = {"time_limit_s": limit, "time_limit_deadline_s": limit or 0.015, "threads": min(2, CORES)}
     trials = 3 if args.tiny else 10
-    for suffix, tl in (("", limit), ("_converged", None)):
+    for suffix, tl in (("", limit), ("_deadline", limit or 0.015)):
         ctrl = ShrinkingHorizon(spec.arm, spec.task, spec.problem.propagation, options=dict(spec.solver),
                                 threads=min(2, CORES), time_limit=tl)
         plan = ctrl.plan(spec.problem.m0)

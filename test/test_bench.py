@@ -33,7 +33,7 @@ def test_bench_tiny_writes_the_documented_keys(tmp_path):
     assert res["sweep"]["local_points_per_s"] > 0 and res["sweep"]["local_1worker_points_per_s"] > 0
     assert res["replan"]["replans"] > 0 and res["replan"]["deadline_misses"] >= 0
     assert 0 < res["replan"]["replan_s"]["min"] <= res["replan"]["replan_s"]["median"]
-    rp = res["replan"]  # with the planner's deadline, then every re-plan converged
-    assert rp["replans_converged"] == rp["replans"] and rp["stopped_at_deadline_converged"] == 0
-    assert 0 <= rp["stopped_at_deadline"] <= rp["replans"] and rp["time_limit_s"] > 0
+    rp = res["replan"]  # the planner's default (every re-plan converges), then a 15 ms deadline
+    assert rp["replans_deadline"] == rp["replans"] and rp["stopped_at_deadline"] == 0
+    assert 0 <= rp["stopped_at_deadline_deadline"] <= rp["replans"] and rp["time_limit_deadline_s"] == 0.015
     assert "arm_plan:" in r.stdout and "written:" in r.stdout  # the table
