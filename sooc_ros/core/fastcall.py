@@ -20,6 +20,22 @@ _real_p = ctypes.POINTER(ctypes.c_double)
 _int = ctypes.c_longlong  # casadi_int
 
 
+def open_library(lib, name: str) -> tuple:
+    """(the loaded library, its function ``name``'s work sizes (sz_arg, sz_res, sz_iw, sz_w)), the
+    function checked out once (incref/checkout, where the generated code has them)."""
+    cdll = ctypes.CDLL(str(lib))
+    work = getattr(cdll, f"{name}_work")
+    sz = [_int(0) for _ in range(4)]
+    work.argtypes = [ctypes.POINTER(_int)] * 4
+    if work(*[ctypes.byref(s) for s in sz]) != 0:
+        raise RuntimeError(f"{name}_work failed")
+    for f in ("incref", "checkout"):
+        g = getattr(cdll, f"{name}_{f}", None)
+        if g is not None:
+            g()
+    return cdll, tuple(int(s.value) for s in sz)
+
+
 class CompiledFunction:
     """fn compiled to C (or loaded from ``lib``, a library generated from fn); __call__(inputs,
     outputs) on contiguous float64 numpy arrays whose memory holds each argument's non-zeros in
@@ -32,13 +48,7 @@ class CompiledFunction:
         self.name = fn.name()
         if lib is None:
             lib, _, _ = generate_and_compile([fn], self.name, flags)
-        self._lib = ctypes.CDLL(str(lib))
-        work = getattr(self._lib, f"{self.name}_work")
-        sz = [_int(0) for _ in range(4)]
-        work.argtypes = [ctypes.POINTER(_int)] * 4
-        if work(*[ctypes.byref(s) for s in sz]) != 0:
-            raise RuntimeError(f"{self.name}_work failed")
-        n_arg, n_res, n_iw, n_w = (int(s.value) for s in sz)
+        self._lib, (n_arg, n_res, n_iw, n_w) = open_library(lib, self.name)
         self._arg = (_real_p * max(n_arg, fn.n_in()))()
         self._res = (_real_p * max(n_res, fn.n_out()))()
         self._iw = (_int * max(1, n_iw))()
@@ -46,10 +56,6 @@ class CompiledFunction:
         self._f = getattr(self._lib, self.name)
         self._f.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int]
         self._f.restype = ctypes.c_int
-        for f in ("incref", "checkout"):
-            g = getattr(self._lib, f"{self.name}_{f}", None)
-            if g is not None:
-                g()
         self.sizes_in = [fn.nnz_in(i) for i in range(fn.n_in())]
         self.sizes_out = [fn.nnz_out(i) for i in range(fn.n_out())]
         if not allow_sparse:

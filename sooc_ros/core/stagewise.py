@@ -26,6 +26,7 @@ import casadi as ca
 import numpy as np
 
 from .codegen import LIBRARY_OF, compile_c
+from .fastcall import open_library
 
 DRIVER_FLAGS = ("-O2", "-fPIC", "-shared", "-pthread")
 _int = ctypes.c_longlong  # casadi_int
@@ -60,19 +61,10 @@ class Kernel:
         if lib is None:
             raise ValueError(f"{fn.name()} is not a compiled kernel")
         self.fn, self.name = fn, fn.name()
-        self._lib = ctypes.CDLL(str(lib))
-        work = getattr(self._lib, f"{self.name}_work")
-        sz = [_int(0) for _ in range(4)]
-        work.argtypes = [ctypes.POINTER(_int)] * 4
-        if work(*[ctypes.byref(s) for s in sz]) != 0:
-            raise RuntimeError(f"{self.name}_work failed")
-        self.sz_arg, self.sz_res, self.sz_iw, self.sz_w = (max(1, int(s.value)) for s in sz)
+        self._lib, sz = open_library(lib, self.name)
+        self.sz_arg, self.sz_res, self.sz_iw, self.sz_w = (max(1, v) for v in sz)
         self.sz_arg, self.sz_res = max(self.sz_arg, fn.n_in()), max(self.sz_res, fn.n_out())
         self.address = ctypes.cast(getattr(self._lib, self.name), _ptr).value
-        for f in ("incref", "checkout"):
-            g = getattr(self._lib, f"{self.name}_{f}", None)
-            if g is not None:
-                g()
 
 
 Slot = Optional[tuple]  # (array, offset, stride) in float64 elements, or None (zeros / not computed)
@@ -206,7 +198,7 @@ class StagewiseNLP:
         tk = np.zeros(N)
         fill = self._fg(x, p, tk, True, False) if outs[0] is not None else None
         GL = np.zeros((N, nz + m))
-        gphi, JcT = np.zeros(nz), np.zeros(max(self.cT_rows.size, 1))
+        gphi = np.zeros(nz)
         grad = StageMap(self.k["stage_grad"], N, self._stage_parts(x, p, tk), [(GL, 0, nz + m)])
         term = StageMap(self.k["term_jac"], 1, [(x, N * nz, 0), (p, nz + 1, 0)], [(gphi, 0, 0), None])
         out = outs[1] if outs[1] is not None else np.zeros(self.nw)
