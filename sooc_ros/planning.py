@@ -22,7 +22,8 @@ from .scene import PlanScene, plan_scene
 from .settings import group, setting
 
 CORES = max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
-SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level", "Newton_Converged", "IPM_Converged")
+SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level", "Newton_Converged", "Newton_Acceptable",
+                    "IPM_Converged")
 
 
 def classify_status(ipopt_status: str) -> str:

@@ -175,7 +175,8 @@ def test_target_override_moves_the_end_point(planner):
     client.pub_target.publish(target)
     time.sleep(0.5)
     stamp = request(client)
-    assert status_for(client, stamp).level == DiagnosticStatus.OK
+    st = status_for(client, stamp)
+    assert st.level == DiagnosticStatus.OK, st.message
     _, q, _ = C.trajectory_arrays(latest(client, "predicted_mean", stamp))
     np.testing.assert_allclose(ARM.hand_np(q[-1]), [0.05, 0.38], atol=1e-6)
     target.point.x, target.point.y = 0.0, 0.4
@@ -189,7 +190,8 @@ def test_burst_latest_wins(planner):
     statuses = [status_for(client, s, timeout=120) for s in stamps]
     levels = [s.level for s in statuses]
     assert levels[-1] == DiagnosticStatus.OK
-    assert all(lv in (DiagnosticStatus.OK, DiagnosticStatus.WARN) for lv in levels)
+    assert all(lv in (DiagnosticStatus.OK, DiagnosticStatus.WARN) for lv in levels), \
+        [s.message for s in statuses]
     superseded = [s for s in statuses if s.level == DiagnosticStatus.WARN]
     assert superseded and all(s.message == "superseded" for s in superseded)
     latest(client, "muscle_commands", stamps[-1])
