@@ -13,6 +13,8 @@ in the plan's solve time). Ipopt never gives up: its failures are plans with suc
   so it stands in for Ipopt only with ``nlp_scaling_method: none``.
 - ``riccati_ipm_warm``: the same from a plan's primal values with a small initial barrier
   parameter (WARM_MU_INIT), for the warm starts Newton gives up on.
+- ``ipopt_warm``: Ipopt with warm-start options from a plan's primal and dual values.
+- ``ipopt``: Ipopt from the default guess (or a plan's primal values without multipliers).
 
 A solve may have a deadline (``Start.t_end``): Newton and the interior-point methods stop at it
 and return their iterate (status ``Maximum_WallTime_Exceeded``, ``meta["deadline_iterate"]``:
@@ -20,8 +22,6 @@ the controls inside their bounds) if it is close to a solution (Newton: within i
 check's residuals; the IPM: constraint violation <= DEADLINE_PRIMAL), else they give up; a method
 that gives up before the deadline leaves the rest to the next one, and Ipopt, which cannot be
 stopped at it, does not run with a deadline.
-- ``ipopt_warm``: Ipopt with warm-start options from a plan's primal and dual values.
-- ``ipopt``: Ipopt from the default guess (or a plan's primal values without multipliers).
 """
 from __future__ import annotations
 
@@ -180,7 +180,7 @@ class RiccatiIPMMethod(Method):
         from .ipm import RiccatiIPM, helper_functions
 
         key = ("riccati_ipm", tuple(sorted((k, repr(v)) for k, v in options.items())))
-        shared = nlp.__dict__.setdefault("_ipms", {})  # the cold and warm methods share one
+        shared = nlp.ipms  # the cold and warm methods of one NLP share one IPM (its buffers)
         if key not in shared:
             L = nlp.layout
             fns = {**nlp.functions, **nlp.riccati_functions(),

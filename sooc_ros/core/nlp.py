@@ -84,6 +84,7 @@ class NLP:
         self.compile_time, self.compiled_now = 0.0, False  # by this build (its kernels or NLP)
         self._riccati = None
         self._stagewise = None
+        self.ipms: dict = {}  # core.methods: the Riccati IPM of each option set
         self._refined = None
         t0 = time.perf_counter()
         self._build(expand)
