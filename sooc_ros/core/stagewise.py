@@ -144,7 +144,6 @@ class StagewiseNLP:
         nz, m, N, nT = st.nz, st.m, st.N, st.nT
         self.nz, self.m, self.N, self.nT = nz, m, N, nT
         self.nZ, self.nw = nz * (N + 1), st.nw
-        self.npar = K["stage"].nnz_in(4)
         self.nnzJ, self.nnzH = st.Jz_sparsity.nnz(), st.Hs_sparsity.nnz()
         self.ar = np.arange(N, dtype=float)
         self.cT_rows, self.cT_cols = _triplets(st.JcT_sparsity)
@@ -156,8 +155,9 @@ class StagewiseNLP:
         nz, m, nZ = self.nz, self.m, self.nZ
         return [(x, 0, nz), (x, nZ, m), (tk, 0, 1), (p, nz, 0), (p, nz + 1, 0)]
 
-    def _fg(self, x, p, tk, want_f: bool, want_g: bool):
-        """Maps for f and g at x: a function that fills (f, g) given output arrays."""
+    def _fg(self, x, p, tk):
+        """The maps of f and g at x (t_k into tk): a function fill(f_out, g_out) that fills the
+        arrays given (None: not wanted)."""
         nz, N, nT = self.nz, self.N, self.nT
         zn, l = np.zeros(N * nz), np.zeros(N)
         phi, cT = np.zeros(1), np.zeros(max(nT, 1))
@@ -189,14 +189,14 @@ class StagewiseNLP:
 
     def _bind_nlp(self, ins, outs):
         x, p = ins
-        fill = self._fg(x, p, np.zeros(self.N), outs[0] is not None, outs[1] is not None)
+        fill = self._fg(x, p, np.zeros(self.N))
         return lambda: fill(outs[0], outs[1])
 
     def _bind_grad_f(self, ins, outs):
         x, p = ins
         nz, m, N, nZ = self.nz, self.m, self.N, self.nZ
         tk = np.zeros(N)
-        fill = self._fg(x, p, tk, True, False) if outs[0] is not None else None
+        fill = self._fg(x, p, tk) if outs[0] is not None else None
         GL = np.zeros((N, nz + m))
         gphi = np.zeros(nz)
         grad = StageMap(self.k["stage_grad"], N, self._stage_parts(x, p, tk), [(GL, 0, nz + m)])
@@ -220,7 +220,7 @@ class StagewiseNLP:
         x, p = ins
         nz, N, st = self.nz, self.N, self.st
         tk = np.zeros(N)
-        fill = self._fg(x, p, tk, False, True)
+        fill = self._fg(x, p, tk)
         JZ = np.zeros(N * self.nnzJ)
         JcT = np.zeros(max(st.jac_terminal_nz.size, 1))
         jac = StageMap(self.k["stage_jac"], N, self._stage_parts(x, p, tk), [(JZ, 0, self.nnzJ), None],
