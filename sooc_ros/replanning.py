@@ -141,7 +141,7 @@ class ShrinkingHorizon:
 
 def applicable(plan: Plan) -> bool:
     """Whether a re-plan's controls apply: it converged, or it stopped at its deadline with an
-    interior-point iterate (within the bounds, finite)."""
+    iterate close to a solution (Newton's or the interior-point method's: within the bounds)."""
     return bool(plan.success or (plan.meta.get("deadline_iterate") and np.all(np.isfinite(plan.u))))
 
 
@@ -196,7 +196,7 @@ def closed_loop(ctrl: ShrinkingHorizon, plan: Plan, trials: int, every: int = 2,
     u_applied = np.empty((trials, N, plan.u.shape[1]))
     for s in range(trials):
         current, start, x = plan, 0, X0[s:s + 1].copy()
-        base, base_start = plan, 0  # the newest converged plan: the next warm start
+        base, base_start = plan, 0  # the newest plan warm_base takes: the next warm start
         for k in range(N):
             if k > 0 and k % every == 0 and N - k >= ctrl.min_intervals:
                 y = x[0] + (L @ meas[s, k] if L is not None else 0.0)

@@ -334,13 +334,14 @@ class PlannerNode(Node):
             u = np.vstack([plan.u, plan.u[-1:]])
             self.pub_replanned.publish(C.trajectory(self.io.control_names, (k + np.arange(u.shape[0])) * h,
                                                     u, stamp, frame_id=frame))
-            if not plan.success:  # the interior-point iterate at the deadline (replanning.applicable)
-                ipm = plan.meta.get("ipm", {})
+            if not plan.success:  # an iterate at the deadline (replanning.applicable)
+                method = plan.meta.get("method", "?")
+                res = plan.meta.get("replan" if method == "newton" else "ipm", {})
                 self._publish_status("OK", f"re-plan stopped at its {(rp.ctrl.time_limit or 0) * 1e3:g} ms "
-                                     f"deadline: the interior-point iterate applies",
+                                     f"deadline: the {method} iterate applies",
                                      {"category": "REPLAN_DEADLINE", "trial": frame, "node": k,
-                                      "primal_inf": ipm.get("primal_inf", float("nan")),
-                                      "dual_inf": ipm.get("dual_inf", float("nan"))},
+                                      "method": method, "primal_inf": res.get("primal_inf", float("nan")),
+                                      "dual_inf": res.get("dual_inf", float("nan"))},
                                      stamp)
         except Exception as exc:  # noqa: BLE001 - a failed re-plan is reported, the node stays up
             self._publish_status("ERROR", f"re-plan failed: {exc}", {"category": "REPLAN_FAILED"}, (0, 0))
