@@ -218,3 +218,22 @@ def test_tiered_build_plans_at_once_then_upgrades(tmp_path, monkeypatch):
     cache = tmp_path / "cache"
     assert not list(cache.glob("*.lock")) and not list(cache.glob("*.tmp"))
     assert not [p for p in tmp_path.iterdir() if p.name.startswith("sooc_cg")]  # sources removed
+
+
+def test_a_stopping_process_starts_no_background_compile(tmp_path):
+    """Background.refuse() (spin_node calls it when a node stops): a compile the node's worker
+    finishes meanwhile starts no detached optimised compile, and leaves no lock."""
+    import os
+    import subprocess
+    import sys
+
+    src = tmp_path / "probe.c"
+    src.write_text("double probe(double x) { return 2 * x; }\n")
+    code = ("import sys; from pathlib import Path; from sooc_ros.core.codegen import Background, DEFAULT_FLAGS; "
+            "Background.refuse(); Background.start([(Path(sys.argv[1]), 'probe')], DEFAULT_FLAGS); "
+            "print(len(Background._procs))")
+    r = subprocess.run([sys.executable, "-c", code, str(src)], capture_output=True, text=True, timeout=120,
+                       env={**os.environ, "SOOC_CACHE_DIR": str(tmp_path / "cache")})
+    assert r.returncode == 0 and r.stdout.strip() == "0", r.stdout + r.stderr
+    cache = tmp_path / "cache"
+    assert not cache.exists() or not any(cache.iterdir())  # no library, no lock

@@ -234,12 +234,22 @@ class Background:
     processes from compiling the same library."""
 
     _procs: list = []
+    _refused = False
     LOCK_AGE = 600.0  # s after which a lock is stale (its process died)
+
+    @classmethod
+    def refuse(cls) -> None:
+        """Start no more background compiles in this process (a node that is shutting down: a
+        fast compile its worker finishes meanwhile must not leave a detached one running)."""
+        cls._refused = True
 
     @classmethod
     def start(cls, sources: Sequence[tuple[Path, str]], flags) -> None:
         import json
         import sys
+
+        if cls._refused:
+            return
 
         todo = []
         for src, tag in sources:

@@ -119,6 +119,9 @@ def spin_node(make_node: Callable, argv: list, poll: float = 0.1) -> int:
         pass
     finally:
         ended = True
+        from ..core.codegen import Background
+
+        Background.refuse()  # a compile the stopping node is finishing starts no detached one
         if node is not None:
             close = getattr(node, "close", None)
             if close:
