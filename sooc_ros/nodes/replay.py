@@ -2,12 +2,14 @@
 
 Pacing: at any --rate, a publisher sends at most its depth of messages before every reliable
 subscriber has acknowledged them (a reader acknowledges what it has stored). Volatile topics are
-republished with depth PACE_WINDOW = 5, so a subscriber of depth 10 (rclpy's usual) always has room
-for the next window while it takes the last one: at --rate 1000 a depth-10 subscriber got 5,000 of
-5,000, also with two CPU-bound processes beside it (before: 4,542-4,738; with windows of 10, 4,990
-under that load). Transient-local topics keep their recorded depth (what late joiners get). Each
+republished with depth PACE_WINDOW = 3, so a subscriber of depth 10 (rclpy's usual) has room for
+three more windows while it takes the last one: at --rate 1000 a depth-10 subscriber beside two
+CPU-bound processes got 5,000 of 5,000 in every local run (before the pacing: 4,542-4,738; with
+windows of 10, 4,990; with windows of 5, 4,985-4,996 in two of five fresh-clone CI runs). An
+acknowledgement says stored, not taken, so a reader starved for longer than that can still
+overwrite some. Transient-local topics keep their recorded depth (what late joiners get). Each
 window costs one acknowledgement round trip (~5-6 ms with Fast DDS), so one topic replays at most
-about 800 messages/s. What is not acknowledged within 5 s is reported and the exit status is 1."""
+about 500 messages/s. What is not acknowledged within 5 s is reported and the exit status is 1."""
 from __future__ import annotations
 
 import sys
@@ -22,7 +24,7 @@ from ..bag.qos import replay_profile
 from .recorder import get_message
 
 NODE_NAME = "sooc_replay"
-PACE_WINDOW = 5  # messages a volatile topic's publisher may have unacknowledged
+PACE_WINDOW = 3  # messages a volatile topic's publisher may have unacknowledged
 
 
 class ReplayNode(Node):
