@@ -4,7 +4,7 @@ Pacing: at any --rate, a publisher sends at most its depth of messages before ev
 subscriber has acknowledged them (a reader acknowledges what it has stored). Volatile topics are
 republished with depth PACE_WINDOW = 3, so a subscriber of depth 10 (rclpy's usual) has room for
 three more windows while it takes the last one: at --rate 1000 a depth-10 subscriber beside two
-CPU-bound processes got 5,000 of 5,000 in every local run (before the pacing: 4,542-4,738; with
+CPU-bound processes got 5,000 of 5,000 in 10 of 11 local runs (before the pacing: 4,542-4,738; with
 windows of 10, 4,990; with windows of 5, 4,985-4,996 in two of five fresh-clone CI runs). An
 acknowledgement says stored, not taken, so a reader starved for longer than that can still
 overwrite some. Transient-local topics keep their recorded depth (what late joiners get). Each
