@@ -8,8 +8,8 @@ CPU-bound processes got 5,000 of 5,000 in 10 of 11 local runs (before the pacing
 windows of 10, 4,990; with windows of 5, 4,985-4,996 in two of five fresh-clone CI runs). An
 acknowledgement says stored, not taken, so a reader starved for longer than that can still
 overwrite some. Transient-local topics keep their recorded depth (what late joiners get). Each
-window costs one acknowledgement round trip (~5-6 ms with Fast DDS), so one topic replays at most
-about 500 messages/s. What is not acknowledged within 5 s is reported and the exit status is 1."""
+window costs one acknowledgement round trip (~5-6 ms with Fast DDS), which bounds how fast one
+topic replays. What is not acknowledged within 5 s is reported and the exit status is 1."""
 from __future__ import annotations
 
 import sys
