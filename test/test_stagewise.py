@@ -42,8 +42,9 @@ def _compare(solver, seed):
     fns = {**nlp.functions, **nlp.riccati_functions()}
     x, p, lam = _point(solver, rng)
     L = nlp.layout
+    fns["terms"] = nlp._terms_fn  # each cost term's value, for the Plan
     for name, ins in (("nlp", [x, p]), ("grad_f", [x, p]), ("jac_g", [x, p]),
-                      ("hess_lag", [x, p, [1.0], lam])):
+                      ("hess_lag", [x, p, [1.0], lam]), ("terms", [x, p])):
         ref, got = _mx(fns[name], ins), _stagewise(fns[name], ins)
         for i, (r, o) in enumerate(zip(ref, got)):
             assert np.allclose(o, r, rtol=1e-12, atol=1e-12 * max(1.0, np.max(np.abs(r), initial=0))), \

@@ -153,7 +153,7 @@ class NewtonMethod(Method):
         status = ("Maximum_WallTime_Exceeded" if not res.converged else
                   "Newton_Acceptable" if res.wrong_sign > 0 else "Newton_Converged")
         stats = {"success": res.converged, "iter_count": res.iterations, "return_status": status}
-        plan = self.nlp.plan(sol, stats, start.pvec, time.perf_counter() - t0, self.name, start.p_dm)
+        plan = self.nlp.plan(sol, stats, start.pvec, time.perf_counter() - t0, self.name)
         plan.meta["replan"] = {"method": "newton", "primal_inf": res.primal_inf,
                                "dual_inf": res.dual_inf, "active_set_changes": res.active_set_changes,
                                "wrong_sign_multiplier": res.wrong_sign}
@@ -222,7 +222,7 @@ class RiccatiIPMMethod(Method):
         sol = {"x": res.x, "lam_x": res.lam_x, "lam_g": res.lam_g}
         stats = {"success": converged, "iter_count": res.iterations,
                  "return_status": "IPM_Converged" if converged else "Maximum_WallTime_Exceeded"}
-        plan = self.nlp.plan(sol, stats, start.pvec, time.perf_counter() - t0, self.name, start.p_dm)
+        plan = self.nlp.plan(sol, stats, start.pvec, time.perf_counter() - t0, self.name)
         plan.meta["ipm"] = {"primal_inf": res.primal_inf, "dual_inf": res.dual_inf,
                             "compl_inf": res.compl_inf, "regularisations": res.regularisations}
         if not converged and deadline:
@@ -276,8 +276,7 @@ class IpoptMethod(Method):
         t0 = time.perf_counter()
         solver = self.instance()
         sol = solver(p=start.p_dm, **self._bounds, **self._args(start))
-        return self.nlp.plan(sol, solver.stats(), start.pvec, time.perf_counter() - t0, "ipopt",
-                             start.p_dm)
+        return self.nlp.plan(sol, solver.stats(), start.pvec, time.perf_counter() - t0, "ipopt")
 
 
 class IpoptWarmMethod(IpoptMethod):

@@ -10,6 +10,7 @@ collocation and the unstructured NLP build the whole NLP from SX (compiled per N
 from __future__ import annotations
 
 from functools import partial
+import threading
 import time
 from dataclasses import dataclass
 from typing import Mapping, Optional
@@ -19,6 +20,7 @@ import numpy as np
 
 from . import validation as V
 from .covariance import n_vech, unvech
+from .fastcall import bind
 from .kernels import StageKernels, build_kernels, interval_rk4, terminal_constraints
 from .moments import moment_rhs, pack
 from .params import call_with_params, layout, split
@@ -69,6 +71,7 @@ class NLP:
         self.np_user = sum(sz for _, sz in self.param_layout.values())
         self._n_problem_params = sum(v.size for v in problem.parameters.values())
         self.kernels = kernels
+        self._terms_lock, self._terms_call = threading.Lock(), None  # (_terms)
         if kernels is not None:
             if transcription != "multiple_shooting" or not structured:
                 raise ValueError("kernels serve the structured multiple-shooting transcription only")
@@ -357,7 +360,8 @@ class NLP:
         if self.riccati_refusal is None and self.kernels.compiled:
             from .stagewise import register  # compiled loops for the IPM and Newton (core.fastcall.bind)
 
-            self._stagewise = register(st, self.functions, self.lbg.size, self.threads)
+            self._stagewise = register(st, {**self.functions, "terms": self._terms_fn}, self.lbg.size,
+                                       self.threads)
         nlp = fns.pop("nlp")
         # lam_p would need derivatives of the nlp itself; parameter multipliers are unused
         extra = {"calc_lam_p": False, "no_nlp_grad": True}
@@ -398,13 +402,29 @@ class NLP:
             w0 = np.concatenate([w0, Zc.reshape(-1, order="F")])
         return w0
 
-    def plan(self, sol, stats, pvec, wall, method: str, p_dm=None) -> Plan:
+    def _terms(self, w: np.ndarray, pvec: np.ndarray) -> np.ndarray:
+        """Each cost term's value at w (core.fastcall.bind on buffers bound once: compiled loops
+        where the kernels are, CasADi's evaluation without DM conversions elsewhere)."""
+        with self._terms_lock:
+            if self._terms_call is None:
+                fn = self._terms_fn
+                ins = [np.zeros(fn.nnz_in(0)), np.zeros(fn.nnz_in(1))]
+                self._terms_out = np.zeros(fn.nnz_out(0))
+                self._terms_call = (bind(fn, ins, [self._terms_out]), ins)
+            call, (x, p) = self._terms_call
+            x[:] = w
+            p[:] = pvec
+            call()
+            return self._terms_out.copy()
+
+    def plan(self, sol, stats, pvec, wall, method: str) -> Plan:
         """The Plan of a solution (x, lam_x, lam_g as DM or numpy) and its solver statistics: the one
         place a Plan is made."""
         pb, n, N = self.problem, self.n, self.problem.N
         dms = all(isinstance(v, ca.DM) for v in sol.values())
         w, lam_x, lam_g = (np.array(v.full() if isinstance(v, ca.DM) else v, float).reshape(-1)
                            for v in (sol["x"], sol["lam_x"], sol["lam_g"]))
+        terms = self._terms(w, pvec)  # at the solution as returned (before the clipping below)
         # controls onto their bounds: Ipopt relaxes bounds by 1e-8 (bound_relax_factor), Newton
         # keeps them to 1e-9; a consumer checking u_min <= u <= u_max exactly must not see 1+1e-9
         w[self._nZ:self._nZ + self._nU] = np.clip(w[self._nZ:self._nZ + self._nU],
@@ -413,7 +433,6 @@ class NLP:
         Z = w[:self._nZ].reshape((self.nz, N + 1), order="F").T.copy()
         Z[0] = pvec[:self.nz]  # z(0) = (m0, vech P0) is an equality constraint; report it exactly
         U = w[self._nZ:self._nZ + self._nU].reshape((self.m, N), order="F").T
-        terms = self._terms_fn(sol["x"], p_dm if p_dm is not None else pvec).full().reshape(-1)
         status = str(stats.get("return_status", "unknown"))
         ok = bool(stats.get("success", False)) and np.all(np.isfinite(w))
         plan = Plan(

@@ -128,7 +128,7 @@ def _triplets(sp: ca.Sparsity) -> tuple[np.ndarray, np.ndarray]:
 
 
 class StagewiseNLP:
-    """Binders for the ``nlp``, ``grad_f``, ``jac_g``, ``hess_lag`` and ``step`` functions of a
+    """Binders for the ``nlp``, ``grad_f``, ``jac_g``, ``hess_lag``, ``step`` and ``terms`` functions of a
     StructuredNLP without path constraints whose kernels are compiled: :meth:`bind` takes the
     arrays of the MX function's inputs and outputs (non-zeros, as core.fastcall.bind) and returns
     a call of no arguments that fills the outputs (None: not wanted)."""
@@ -138,8 +138,9 @@ class StagewiseNLP:
             raise ValueError("stage-wise evaluation needs an NLP without path constraints")
         K = st.kernels
         self.k = {name: Kernel(K[name]) for name in (
-            "stage", "stage_jac", "stage_grad", "stage_hess", "terminal", "term_jac", "term_hess",
-            "riccati_bwd", "riccati_fwd", "newton_node", "newton_stage")}
+            "stage", "stage_terms", "stage_jac", "stage_grad", "stage_hess", "terminal",
+            "terminal_terms", "term_jac", "term_hess", "riccati_bwd", "riccati_fwd", "newton_node",
+            "newton_stage")}
         self.st, self.ng, self.threads = st, int(ng), max(1, int(threads))
         nz, m, N, nT = st.nz, st.m, st.N, st.nT
         self.nz, self.m, self.N, self.nT = nz, m, N, nT
@@ -191,6 +192,29 @@ class StagewiseNLP:
         x, p = ins
         fill = self._fg(x, p, np.zeros(self.N))
         return lambda: fill(outs[0], outs[1])
+
+    def _bind_terms(self, ins, outs):
+        """Each cost term's value (running terms summed over the intervals, then the terminal
+        ones): what a Plan reports, after every solve."""
+        x, p = ins
+        nz, N = self.nz, self.N
+        nl = self.k["stage_terms"].fn.nnz_out(0)
+        nt = self.k["terminal_terms"].fn.nnz_out(0)
+        tk = np.zeros(N)
+        LT, TT = np.zeros((N, max(nl, 1))), np.zeros(max(nt, 1))
+        stage = StageMap(self.k["stage_terms"], N, self._stage_parts(x, p, tk), [(LT, 0, max(nl, 1))])
+        term = StageMap(self.k["terminal_terms"], 1, [(x, N * nz, 0), (p, nz + 1, 0)], [(TT, 0, 0)])
+        out = outs[0]
+
+        def call() -> None:
+            np.multiply(self.ar, p[nz], out=tk)
+            if nl:
+                stage()
+                LT[:, :nl].sum(axis=0, out=out[:nl])
+            if nt:
+                term()
+                out[nl:nl + nt] = TT[:nt]
+        return call
 
     def _bind_grad_f(self, ins, outs):
         x, p = ins
@@ -354,7 +378,7 @@ class StagewiseNLP:
 
 
 def register(st, functions: dict, ng: int, threads: int = 1) -> Optional[StagewiseNLP]:
-    """Stage-wise binders for ``functions`` (any of nlp, grad_f, jac_g, hess_lag, step) of the
+    """Stage-wise binders for ``functions`` (any of nlp, grad_f, jac_g, hess_lag, step, terms) of the
     StructuredNLP st, where it qualifies (compiled kernels, no path constraints, a compiler for
     the driver); None where it does not (core.fastcall.bind then evaluates the MX functions)."""
     try:
@@ -365,6 +389,6 @@ def register(st, functions: dict, ng: int, threads: int = 1) -> Optional[Stagewi
     except (ValueError, RuntimeError, OSError):
         return None
     for name, fn in functions.items():
-        if name in ("nlp", "grad_f", "jac_g", "hess_lag", "step"):
+        if name in ("nlp", "grad_f", "jac_g", "hess_lag", "step", "terms"):
             BINDERS[fn] = partial(sw.bind, name)
     return sw
