@@ -7,8 +7,10 @@ local) makes the recorder re-subscribe with the weaker profile, with a WARN log 
 channel's offered_qos_profiles metadata stays the one written when the topic was first seen.
 
 Messages are taken raw (the CDR bytes are stored untouched) from subscriptions on an internal node
-`<name>_io` that no executor spins: one thread takes them straight from the subscriptions (the
-executor's per-callback overhead would cap the rate at a few thousand messages per second).
+`<name>_io` that no executor spins: one thread waits on a wait set of those subscriptions and takes
+every waiting message straight from them (the executor's per-callback overhead would cap the rate
+at a few thousand messages per second). It sleeps while nothing arrives: polling every 0.5 ms, as
+it once did, slowed a planner's solves on the same 2 cores by 1.3-1.6x.
 Guarantee: every received message is written once; after SIGKILL everything up to the last
 completed chunk is on disk (a chunk completes when it reaches chunk_size bytes or flush_interval
 seconds have passed), and `sooc bag repair` rebuilds the summary. SIGINT / SIGTERM close the file
@@ -25,6 +27,8 @@ from diagnostic_msgs.msg import DiagnosticStatus
 from rcl_interfaces.msg import ParameterType as PT
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 
 from ..bag.qos import offered_qos_yaml
 from ..bag.writer import BagWriter
@@ -114,6 +118,7 @@ class RecorderNode(Node):
         self._lock = threading.Lock()
         self._io = Node(f"{self.get_name()}_io", namespace=self.get_namespace(), context=self.context,
                         start_parameter_services=False)
+        self._wake = self._io.create_guard_condition(lambda: None)  # new subscriptions, stop
         self._wanted = [self.resolve_topic_name(t) for t in self.get_parameter("topics").value]
         try:
             self.writer = BagWriter(self.get_parameter("output").value,
@@ -192,6 +197,7 @@ class RecorderNode(Node):
             rec.subs.append(self._io.create_subscription(msg_class, topic, lambda _: None, qos, raw=True))
             with self._lock:
                 self._subs[topic] = rec
+            self._wake.trigger()
             self.get_logger().info(f"recording {topic} [{type_name}]")
 
     def _adapt(self, topic: str, rec: "_Recording", pubs) -> None:
@@ -213,6 +219,7 @@ class RecorderNode(Node):
         with self._lock:
             rec.subs.append(sub)
             rec.qos, rec.retire_at = qos, now + RETIRE_AFTER
+        self._wake.trigger()
         what = []
         if weaker_r:
             what.append("best effort (a publisher offers only best effort; messages lost on the "
@@ -260,11 +267,30 @@ class RecorderNode(Node):
                     self._io.destroy_subscription(sub)
         return n
 
+    def _wait(self, timeout: float) -> None:
+        """Until a subscription has a message, a new one is made (the guard condition) or timeout
+        (s) has passed (a replaced subscription is retired on this thread, in _drain)."""
+        from contextlib import ExitStack
+
+        with self._lock:
+            subs = [s for r in self._subs.values() if r is not None for s in r.subs]
+        with ExitStack() as stack:
+            for sub in subs:
+                stack.enter_context(sub.handle)
+            stack.enter_context(self._wake.handle)
+            stack.enter_context(self.context.handle)
+            ws = _rclpy.WaitSet(len(subs), 1, 0, 0, 0, 0, self.context.handle)
+            ws.clear_entities()
+            for sub in subs:
+                ws.add_subscription(sub.handle)
+            ws.add_guard_condition(self._wake.handle)
+            ws.wait(int(timeout * 1e9))
+
     def _take_loop(self) -> None:
         while not self._stop.is_set():
             try:
                 if self._drain() == 0:
-                    time.sleep(0.0005)
+                    self._wait(0.1)
             except Exception as exc:  # noqa: BLE001 - e.g. shutdown racing a take
                 if not self._stop.is_set():
                     self.get_logger().error(f"recording loop: {exc}")
@@ -284,6 +310,7 @@ class RecorderNode(Node):
 
     def close(self) -> None:
         self._stop.set()
+        self._wake.trigger()
         self._taker.join(timeout=2.0)
         try:
             self._drain()  # what DDS already delivered is "received": write it too
