@@ -38,3 +38,4 @@
                                     0.0, 0.0, 0.0, 0.0,
                                     0.0, 0.0, 0.0, 0.0]
     replan_time_limit: 0.0           # s; a re-plan's deadline (0: every re-plan converges; see README)
+    replan_give_up: 0.05             # s; a re-plan not converged (nor close) by then gives up (0: never)

@@ -493,7 +493,7 @@ def section_analysis(args) -> dict:
 def section_replan(args) -> dict:
     """Re-planning at 50 Hz over the 0.6 s reach (every 2 intervals of 10 ms), q_var = 1e4, from
     the true state of Monte Carlo trials (ROS-free, sooc_ros/replanning.py), with the planner
-    node's settings (replan_time_limit, threads): re-plan wall times, deadline misses against the
+    node's settings (replan_time_limit, replan_give_up, threads): re-plan wall times, deadline misses against the
     20 ms period, re-plans stopped at their deadline, the end-point std of both loops; then the
     same trials with a 15 ms re-plan deadline (``*_deadline``; with the node's default of none)."""
     from .models.tasks import load_task
@@ -502,11 +502,13 @@ def section_replan(args) -> dict:
 
     spec = load_task("arm_reaching.yaml", {"q_var": 1e4})
     limit = PlannerConfig().replan_time_limit or None
-    out = {"time_limit_s": limit, "time_limit_deadline_s": limit or 0.015, "threads": min(2, CORES)}
+    give_up = PlannerConfig().replan_give_up or None
+    out = {"time_limit_s": limit, "time_limit_deadline_s": limit or 0.015, "give_up_s": give_up,
+           "threads": min(2, CORES)}
     trials = 3 if args.tiny else 10
     for suffix, tl in (("", limit), ("_deadline", limit or 0.015)):
         ctrl = ShrinkingHorizon(spec.arm, spec.task, spec.problem.propagation, options=dict(spec.solver),
-                                threads=min(2, CORES), time_limit=tl)
+                                threads=min(2, CORES), time_limit=tl, give_up=give_up)
         plan = ctrl.plan(spec.problem.m0)
         out["prebuild" + suffix + "_s"] = ctrl.prebuild(2)
         out["period_s"] = 2 * ctrl.h

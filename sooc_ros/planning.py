@@ -92,6 +92,12 @@ class PlannerConfig:
                                        "real-time iteration; plan_status REPLAN_DEADLINE), else the "
                                        "re-plan goes on to a converged plan, late; 0: every re-plan "
                                        "converges", 0.0, 10.0)
+    replan_give_up: float = setting(0.05, "re-planning mode: a re-plan that has neither converged "
+                                    "nor come close to a solution by then (s) gives up: an empty "
+                                    "reply and a REPLAN_FAILED status, the trial keeps its commands, "
+                                    "and the next measured state is served; 0: no limit (a re-plan "
+                                    "that cannot converge runs every fallback, hundreds of ms)",
+                                    0.0, 10.0)
 
     # what the compiled kernels depend on (the model's structure): a change compiles, once per
     # structure (the code-generation cache keeps every structure met)
@@ -100,7 +106,7 @@ class PlannerConfig:
     # read per request, not by the NLP (the target is a parameter of the compiled code)
     SOLVE_TIME = ("warm_start", "grid_error", "default_covariance", "task.target_hand",
                   "task.start_hand", "task.P0", "replan", "replan_measurement_covariance",
-                  "replan_time_limit")
+                  "replan_time_limit", "replan_give_up")
     # every other field, derived below (a new field rebuilds the NLP unless classified): numbers
     # the kernels take at run time, whose change re-assembles the NLP (milliseconds, no compiler)
     RUNTIME = ()  # (set below: not a dataclass field)
@@ -296,7 +302,8 @@ class ArmPlanningService:
                                                        "barrier_tol_factor": float(cfg.barrier_tol_factor)}},
                                     cache=KernelCache(codegen=cfg.codegen),
                                     threads=int(cfg.threads) or min(2, CORES),
-                                    time_limit=float(cfg.replan_time_limit) or None)
+                                    time_limit=float(cfg.replan_time_limit) or None,
+                                    give_up=float(cfg.replan_give_up) or None)
             ctrl.prebuild(1)
             self._replanner, self._replanner_for = TrialReplanner(ctrl), cfg
         return self._replanner

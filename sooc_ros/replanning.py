@@ -74,6 +74,12 @@ class ShrinkingHorizon:
     # an iterate close to a solution applies at the deadline (a real-time iteration), else the
     # re-plan goes on to a converged plan, late; None: every re-plan converges
     time_limit: Optional[float] = None
+    # s after which a re-plan gives up (a failed Plan: the trial keeps its commands; an iterate
+    # close to a solution by then applies, as at time_limit); None: no limit. A re-plan that cannot
+    # converge (from a state that cannot reach the target in the intervals left) otherwise runs
+    # every fallback to its end: 160-580 ms for the arm's last re-plans, during which the next
+    # measured states (the next trial's first ones) wait and are superseded
+    give_up: Optional[float] = None
 
     def __post_init__(self) -> None:
         self.cache = self.cache or KernelCache()
@@ -115,28 +121,48 @@ class ShrinkingHorizon:
         s = self.solver(n_left)
         warm = shift_plan(previous, elapsed, s.nlp.nz, s.nlp.layout.ng - s.nlp.nz * (n_left + 1))
         t0 = time.perf_counter()
+        target = {"target": np.asarray(self.task.target_hand, float)}
+
+        def left() -> Optional[float]:
+            return None if self.give_up is None else self.give_up - (time.perf_counter() - t0)
+
+        def attempt(start: Optional[Plan], limit: Optional[float], skip=()) -> Optional[Plan]:
+            if limit is not None and limit <= 0:
+                return None
+            try:
+                return s.solve(m0=x, P0=self.measurement_cov, warm_start=start, params=target,
+                               time_limit=limit, skip=skip)
+            except RuntimeError:  # every method gave up (by the limit, where one was given)
+                if limit is None:
+                    raise
+                return None
+
         skip = ()
         if self.time_limit is not None:
-            try:
-                plan = s.solve(m0=x, P0=self.measurement_cov, warm_start=warm,
-                               params={"target": np.asarray(self.task.target_hand, float)},
-                               time_limit=self.time_limit)
-                if applicable(plan):
-                    return plan
-            except RuntimeError:  # nothing close to a solution by the deadline: go on to one, late
-                pass
-            skip = ("newton",)  # it had its chance on this start
-        plan = s.solve(m0=x, P0=self.measurement_cov, warm_start=warm,
-                       params={"target": np.asarray(self.task.target_hand, float)}, skip=skip)
-        if self.time_limit is not None:
-            plan.solve_time = time.perf_counter() - t0
+            soft = self.time_limit if left() is None else min(self.time_limit, left())
+            plan = attempt(warm, soft)
+            if plan is not None and applicable(plan):
+                return plan
+            skip = ("newton",)  # it had its chance on this start; go on to a converged plan, late
+        plan = attempt(warm, left(), skip)
+        if plan is not None and self.time_limit is not None:
             plan.meta["past_deadline"] = True
-        if not plan.success:  # a bad warm start must not cost a solvable plan
+        if plan is None or not applicable(plan):  # a bad warm start must not cost a solvable plan
             first = plan
-            plan = s.solve(m0=x, P0=self.measurement_cov,
-                           params={"target": np.asarray(self.task.target_hand, float)})
-            plan.solve_time += first.solve_time
+            plan = attempt(None, left())
+            if plan is not None and first is not None:
+                plan.meta["warm_attempt"] = first.status
+        if plan is None:
+            return self._gave_up(warm, time.perf_counter() - t0)
+        plan.solve_time = time.perf_counter() - t0
         return plan
+
+    def _gave_up(self, warm: Plan, spent: float) -> Plan:
+        """A failed Plan: no method converged (nor came close) within give_up."""
+        return Plan(t=warm.t, u=np.full_like(warm.u, np.nan), mean=warm.mean, cov=warm.cov, cost=np.nan,
+                    cost_terms={}, success=False, iterations=0, solve_time=spent,
+                    status=f"gave up after {spent * 1e3:.0f} ms (give_up {self.give_up * 1e3:g} ms)",
+                    meta={"method": "none", "gave_up_s": spent})
 
 
 def applicable(plan: Plan) -> bool:

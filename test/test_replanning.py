@@ -78,3 +78,23 @@ def test_replanning_against_a_deadline():
     assert all(p.success for p in late)
     cmp = compare(ctrl, plan, res)
     assert np.all(np.asarray(cmp["replanned"]["endpoint_std_mc_m"]) < np.asarray(cmp["open_loop"]["endpoint_std_mc_m"]))
+
+
+def test_a_replan_that_cannot_converge_gives_up():
+    """From the start posture with two intervals (20 ms) left the target cannot be reached: with
+    give_up the re-plan returns a failed plan (not applicable: the trial keeps its commands) by
+    the limit instead of running every fallback (Ipopt then proves infeasibility, ~200 ms); a
+    solvable re-plan under the same limit still converges."""
+    from sooc_ros.replanning import applicable
+
+    ctrl, m0 = _ctrl(q_var=0.0)
+    ctrl.give_up = 0.05
+    plan = ctrl.plan(m0)
+    N = plan.N
+    ctrl.solver(2)  # the 2-interval NLP assembled before the clock runs
+    new = ctrl.replan(m0, plan, N - 2)
+    assert not new.success and not applicable(new) and new.status.startswith("gave up after")
+    # the limit is checked between iterations and methods: one of each may overrun it
+    assert new.meta["gave_up_s"] <= ctrl.give_up + 0.1
+    ok = ctrl.replan(plan.mean[10], plan, 10)
+    assert ok.success and np.allclose(ok.u, plan.u[10:], atol=1e-6)
