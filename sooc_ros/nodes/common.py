@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import time
 import sys
 from typing import Callable, Optional
 
@@ -255,5 +256,84 @@ class LatestWins:
         with self._cv:
             self.running = False
             self._cv.notify_all()
+        self.thread.join(timeout)
+        return not self.thread.is_alive()
+
+
+def wait_on(context, subscriptions, guards, timeout: float) -> None:
+    """Block until one of the subscriptions has a message, a guard condition is triggered or
+    timeout (s) has passed: rcl's wait set, without an executor (GIL released while waiting)."""
+    from contextlib import ExitStack
+
+    from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+
+    with ExitStack() as stack:
+        for e in (*subscriptions, *guards):
+            stack.enter_context(e.handle)
+        stack.enter_context(context.handle)
+        ws = _rclpy.WaitSet(len(subscriptions), len(guards), 0, 0, 0, 0, context.handle)
+        ws.clear_entities()
+        for sub in subscriptions:
+            ws.add_subscription(sub.handle)
+        for gc in guards:
+            ws.add_guard_condition(gc.handle)
+        ws.wait(int(timeout * 1e9))
+
+
+class TakingWorker(LatestWins):
+    """LatestWins whose jobs also come straight from one subscription: its thread waits on a wait
+    set of that subscription (made on ``io_node``, a node no executor spins) and a guard condition
+    that submit() triggers, takes every waiting message and runs the newest one's job (``to_job(msg)``;
+    None: not a job), the older ones going to on_dropped. A message reaches its job without an
+    executor callback or a hand-over between threads: over DDS on 2 cores each of those cost about
+    1 ms of a 20 ms re-planning period."""
+
+    def __init__(self, name: str, run: Callable, on_dropped: Callable, io_node, msg_type, topic: str,
+                 qos, to_job: Callable, setup: Optional[Callable] = None) -> None:
+        self._io, self._to_job = io_node, to_job
+        self._sub = io_node.create_subscription(msg_type, topic, lambda _: None, qos)
+        self._wake = io_node.create_guard_condition(lambda: None)
+        super().__init__(name, run, on_dropped, setup)
+
+    def submit(self, job) -> None:
+        super().submit(job)
+        self._wake.trigger()
+
+    def _take(self) -> None:
+        """Every waiting message; the newest job becomes the pending one (latest wins)."""
+        while True:
+            with self._sub.handle:
+                got = self._sub.handle.take_message(self._sub.msg_type, False)
+            if got is None:
+                return
+            job = self._to_job(got[0])
+            if job is not None:
+                with self._cv:
+                    dropped, self._pending = self._pending, job
+                if dropped is not None:
+                    self._on_dropped(dropped)
+
+    def _loop(self) -> None:
+        if self._setup is not None:
+            self._setup()
+        while self.running:
+            try:
+                self._take()
+                with self._cv:
+                    job, self._pending = self._pending, None
+                if job is None:
+                    wait_on(self._io.context, [self._sub], [self._wake], 0.1)
+                    continue
+            except Exception:  # noqa: BLE001 - a take racing the node's shutdown
+                if not self.running:
+                    return
+                time.sleep(0.01)
+                continue
+            self._run(job)
+
+    def close(self, timeout: float = 0.5) -> bool:
+        with self._cv:
+            self.running = False
+        self._wake.trigger()
         self.thread.join(timeout)
         return not self.thread.is_alive()

@@ -77,13 +77,14 @@ class TrajectoryBuilder:
     def build(self, names: Sequence[str], t: np.ndarray, positions: np.ndarray, stamp: tuple[int, int],
               velocities: np.ndarray | None = None, frame_id: str = "") -> JointTrajectory:
         t = np.asarray(t, float)
-        key = (tuple(names), t.tobytes(), velocities is not None, frame_id)
+        key = (tuple(names), t.tobytes(), velocities is not None)
         if self._msg is None or key != self._key or len(self._msg.points) != positions.shape[0]:
             self._msg = trajectory(names, t, positions, stamp, velocities, frame_id)
             self._key = key
             return self._msg
         msg = self._msg
         msg.header.stamp = to_time(stamp)
+        msg.header.frame_id = frame_id
         rows = np.ascontiguousarray(positions, dtype=float)
         vel = np.ascontiguousarray(velocities, dtype=float) if velocities is not None else None
         for k, pt in enumerate(msg.points):

@@ -37,7 +37,7 @@ from ..replanning import applicable
 from ..model_planning import ModelPlanningService, config_from_values, model_settings
 from . import conversions as C
 from . import markers as M
-from .common import LatestWins, choices_of, declare_parameters, parameter_table, parse_cli, spin_node
+from .common import LatestWins, TakingWorker, choices_of, declare_parameters, parameter_table, parse_cli, spin_node
 from .qos import qos_latched, qos_reliable  # noqa: F401 - part of this module's interface too
 from .qos import topic_qos
 from .. import contract as T
@@ -168,15 +168,20 @@ class PlannerNode(Node):
         if model.name == "arm6":
             self.pub_replanned = self.create_publisher(JointTrajectory, T.REPLANNED_COMMANDS,
                                                        topic_qos(T.REPLANNED_COMMANDS))
-            self.create_subscription(JointState, T.SIM_JOINT_STATES, self._on_measured,
-                                     topic_qos(T.SIM_JOINT_STATES))
             self._new_plans: list = []  # (stamp ns, plan) published, for the re-plan worker
+            self._reply_builders: dict = {}  # start node k -> its replies' message (worker only)
             self._replan_shed = 0
             # set while the re-planner serves the current configuration: a plan is published in
             # re-planning mode only then, so its first trials are served too
             self._replan_ready = threading.Event()
-            self._replans = LatestWins("sooc_planner_replan", self._replan, self._replan_superseded,
-                                       setup=self._prepare_replans)
+            # the measured states go straight to the re-plan worker: it takes them from a
+            # subscription of its own node (sooc_planner_io, no executor), the newest first
+            self._io = Node(f"{NODE_NAME}_io", namespace=self.get_namespace(), context=self.context,
+                            start_parameter_services=False)
+            self._replans = TakingWorker("sooc_planner_replan", self._replan, self._replan_superseded,
+                                         self._io, JointState, self.resolve_topic_name(T.SIM_JOINT_STATES),
+                                         topic_qos(T.SIM_JOINT_STATES), self._measured_job,
+                                         setup=self._prepare_replans)
         self._jobs = LatestWins("sooc_planner_solver", self._solve, self._superseded, setup=self._build)
         self.get_logger().info(f"sooc_planner ready: model {model.name}, request initial_state names "
                                f"{list(self.io.position_names)} (latest-wins request policy)")
@@ -284,11 +289,12 @@ class PlannerNode(Node):
             self._publish(outcome)
 
     # ---------------------------------------------------------------- re-planning mode
-    def _on_measured(self, msg: JointState) -> None:
+    def _measured_job(self, msg: JointState):
+        """The re-plan job of a measured state (on the re-plan worker), or None: not a trial's."""
         if not self.service.config.replan or not msg.header.frame_id.startswith("trial_"):
-            return
-        self._replans.submit(("measured", C.stamp_tuple(msg.header.stamp), msg.header.frame_id,
-                              list(msg.name), list(msg.position), list(msg.velocity)))
+            return None
+        return ("measured", C.stamp_tuple(msg.header.stamp), msg.header.frame_id,
+                list(msg.name), list(msg.position), list(msg.velocity))
 
     def _replan_superseded(self, job) -> None:
         self._replan_shed += 1  # its trial goes on with the commands it has (the simulator counts it)
@@ -332,12 +338,15 @@ class PlannerNode(Node):
                 return
             h = rp.ctrl.h
             u = np.vstack([plan.u, plan.u[-1:]])
-            self.pub_replanned.publish(C.trajectory(self.io.control_names, (k + np.arange(u.shape[0])) * h,
-                                                    u, stamp, frame_id=frame))
+            builder = self._reply_builders.setdefault(k, C.TrajectoryBuilder())  # the grid of node k
+            self.pub_replanned.publish(builder.build(self.io.control_names, (k + np.arange(u.shape[0])) * h,
+                                                     u, stamp, frame_id=frame))
             if not plan.success:  # an iterate at the deadline (replanning.applicable)
                 method = plan.meta.get("method", "?")
                 res = plan.meta.get("replan" if method == "newton" else "ipm", {})
-                self._publish_status("OK", f"re-plan stopped at its {(rp.ctrl.time_limit or 0) * 1e3:g} ms "
+                limit = rp.ctrl.give_up if plan.meta.get("past_deadline") or not rp.ctrl.time_limit \
+                    else rp.ctrl.time_limit  # the soft deadline, or the give-up limit after it
+                self._publish_status("OK", f"re-plan stopped at its {(limit or 0) * 1e3:g} ms "
                                      f"deadline: the {method} iterate applies",
                                      {"category": "REPLAN_DEADLINE", "trial": frame, "node": k,
                                       "method": method, "primal_inf": res.get("primal_inf", float("nan")),
@@ -383,6 +392,8 @@ class PlannerNode(Node):
         ended = self._jobs.close()
         if self._replans is not None:
             ended = self._replans.close() and ended
+            if ended:
+                self._io.destroy_node()
         if not ended:
             abort_compiles()
         return ended
