@@ -92,6 +92,11 @@ class PlannerConfig:
                                        "real-time iteration; plan_status REPLAN_DEADLINE), else the "
                                        "re-plan goes on to a converged plan, late; 0: every re-plan "
                                        "converges", 0.0, 10.0)
+    replan_lookahead: int = setting(1, "re-planning mode: each re-plan starts this many plan "
+                                    "intervals after its measured state, from the state predicted "
+                                    "there under the trial's current commands, which the reply "
+                                    "repeats first (a reply takes effect only at an interval "
+                                    "boundary after it arrived); 0: from the measured state", 0, 10)
     replan_give_up: float = setting(0.05, "re-planning mode: a re-plan that has neither converged "
                                     "nor come close to a solution by then (s) gives up: an empty "
                                     "reply and a REPLAN_FAILED status, the trial keeps its commands, "
@@ -106,7 +111,7 @@ class PlannerConfig:
     # read per request, not by the NLP (the target is a parameter of the compiled code)
     SOLVE_TIME = ("warm_start", "grid_error", "default_covariance", "task.target_hand",
                   "task.start_hand", "task.P0", "replan", "replan_measurement_covariance",
-                  "replan_time_limit", "replan_give_up")
+                  "replan_time_limit", "replan_give_up", "replan_lookahead")
     # every other field, derived below (a new field rebuilds the NLP unless classified): numbers
     # the kernels take at run time, whose change re-assembles the NLP (milliseconds, no compiler)
     RUNTIME = ()  # (set below: not a dataclass field)
@@ -305,7 +310,7 @@ class ArmPlanningService:
                                     time_limit=float(cfg.replan_time_limit) or None,
                                     give_up=float(cfg.replan_give_up) or None)
             ctrl.prebuild(1)
-            self._replanner, self._replanner_for = TrialReplanner(ctrl), cfg
+            self._replanner, self._replanner_for = TrialReplanner(ctrl, lookahead=int(cfg.replan_lookahead)), cfg
         return self._replanner
 
     def replanner_ready(self) -> bool:

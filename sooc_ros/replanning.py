@@ -115,8 +115,23 @@ class ShrinkingHorizon:
         return self.solver(self.task.N).solve(m0=m0, P0=self.measurement_cov if P0 is None else P0,
                                               params={"target": np.asarray(self.task.target_hand, float)})
 
-    def replan(self, x: np.ndarray, previous: Plan, elapsed: int) -> Plan:
-        """Re-plan from the measured state x, ``elapsed`` intervals after ``previous`` started."""
+    def predict(self, x: np.ndarray, u: np.ndarray, P0: Optional[np.ndarray] = None) -> tuple:
+        """(mean, covariance) one interval after the state x (covariance P0, default the
+        measurement's) under the control u: the model's moment dynamics, as the plans use them."""
+        from .core.covariance import unvech
+
+        s = self.solver(self.task.N)
+        P = self.measurement_cov if P0 is None else P0
+        pvec = s.parameter_vector(m0=x, P0=P, params={"target": np.asarray(self.task.target_hand, float)})
+        nz, n = s.nlp.nz, s.nlp.n
+        z1 = np.asarray(s.nlp.kernels["stage"](pvec[:nz], np.asarray(u, float), 0.0, pvec[nz],
+                                                pvec[nz + 1:])[0], float).reshape(-1)
+        return z1[:n], unvech(z1[n:], n)
+
+    def replan(self, x: np.ndarray, previous: Plan, elapsed: int, P0: Optional[np.ndarray] = None) -> Plan:
+        """Re-plan from the state x (covariance P0, default the measurement's), ``elapsed``
+        intervals after ``previous`` started."""
+        P0 = self.measurement_cov if P0 is None else P0
         n_left = previous.N - elapsed
         s = self.solver(n_left)
         warm = shift_plan(previous, elapsed, s.nlp.nz, s.nlp.layout.ng - s.nlp.nz * (n_left + 1))
@@ -130,7 +145,7 @@ class ShrinkingHorizon:
             if limit is not None and limit <= 0:
                 return None
             try:
-                return s.solve(m0=x, P0=self.measurement_cov, warm_start=start, params=target,
+                return s.solve(m0=x, P0=P0, warm_start=start, params=target,
                                time_limit=limit, skip=skip)
             except RuntimeError:  # every method gave up (by the limit, where one was given)
                 if limit is None:
@@ -352,13 +367,22 @@ class TrialReplanner:
     (the newest with S <= stamp < S + T) and t = k h a node of its grid (0 < k <= N - 2), is
     re-planned over [t, T] (ShrinkingHorizon.replan), warm-started from that trial's previous
     re-plan, or from the published plan. Stamps are integer nanoseconds.
+
+    lookahead L (intervals): the re-plan starts L intervals after the measurement, from the state
+    predicted there (the moment dynamics from the measured state and its covariance under the
+    controls the trial applies meanwhile: its newest re-plan's, as far as the planner knows), and
+    those L controls come first in the reply (``meta["bridge_u"]``). Over DDS a reply takes effect
+    only at the first interval boundary after it arrived; planned for the measured node itself, its
+    first controls would be applied late, to a state they were not planned for, and the trial would
+    drift from the plan the next re-plan starts from. 0: from the measured state.
     """
 
-    def __init__(self, ctrl: ShrinkingHorizon, keep: int = 16) -> None:
+    def __init__(self, ctrl: ShrinkingHorizon, keep: int = 16, lookahead: int = 0) -> None:
         from collections import OrderedDict
 
         self.ctrl = ctrl
         self.keep = int(keep)
+        self.lookahead = int(lookahead)
         self._plans: "OrderedDict[int, Plan]" = OrderedDict()
         self._trials: dict = {}  # (plan stamp, trial) -> (plan, node it starts at)
 
@@ -390,12 +414,19 @@ class TrialReplanner:
         raise ValueError("measured state's stamp is not within a published plan's [stamp, stamp + T]")
 
     def replan(self, plan_stamp: int, trial: str, k: int, x: np.ndarray) -> Plan:
-        """The plan of the remaining horizon from node k of trial `trial` (its u[0] applies at t_k),
-        warm-started from the trial's newest re-plan that warm_base takes."""
+        """The plan of the remaining horizon from node k + lookahead of trial `trial` (its u[0]
+        applies there; the controls before it are ``meta["bridge_u"]``), warm-started from the
+        trial's newest re-plan that warm_base takes."""
         prev, start = self._trials.get((plan_stamp, trial), (self._plans[plan_stamp], 0))
-        if k <= start:  # a trial that starts again (the same frame re-used): from the published plan
+        if k < start:  # a trial that starts again (the same frame re-used): from the published plan
             prev, start = self._plans[plan_stamp], 0
-        new = self.ctrl.replan(np.asarray(x, float), prev, k - start)
+        L = self.lookahead if k + self.lookahead <= prev.N + start - self.ctrl.min_intervals else 0
+        bridge = prev.u[k - start:k - start + L]
+        m, P = np.asarray(x, float), self.ctrl.measurement_cov
+        for u in bridge:
+            m, P = self.ctrl.predict(m, u, P)
+        new = self.ctrl.replan(m, prev, k + L - start, P0=P)
+        new.meta["start_node"], new.meta["bridge_u"] = k + L, bridge.copy()
         if warm_base(new):
-            self._trials[(plan_stamp, trial)] = (new, k)
+            self._trials[(plan_stamp, trial)] = (new, k + L)
         return new

@@ -98,3 +98,34 @@ def test_a_replan_that_cannot_converge_gives_up():
     assert new.meta["gave_up_s"] <= ctrl.give_up + 0.1
     ok = ctrl.replan(plan.mean[10], plan, 10)
     assert ok.success and np.allclose(ok.u, plan.u[10:], atol=1e-6)
+
+
+def test_lookahead_replans_from_the_predicted_state():
+    """TrialReplanner(lookahead=1): the reply is the control the trial applies now, then the
+    re-plan from the state predicted one interval on; the prediction's mean is the noise-free
+    plant's (Euler-Maruyama with zero noise, an independent integration) and, from the plan's
+    own state and covariance, the plan's next node (Bellman: the re-plan is the rest of the plan)."""
+    from sooc_ros.core.montecarlo import EulerMaruyama
+    from sooc_ros.replanning import TrialReplanner
+
+    ctrl, m0 = _ctrl(q_var=0.0)
+    plan = ctrl.plan(m0)
+    k = 10
+    # the moment dynamics' mean from a point state is the deterministic plant's (to the step error)
+    m1, P1 = ctrl.predict(plan.mean[k], plan.u[k], np.zeros((4, 4)))
+    em = EulerMaruyama(ctrl.arm.system())
+    steps = 2000
+    x, _ = em.interval(plan.mean[k][None, :], plan.u[k], k * ctrl.h, ctrl.h / steps,
+                       np.zeros((1, steps, ctrl.arm.system().k)))
+    assert np.allclose(m1, x[0], rtol=0, atol=2e-5 * (1 + np.abs(x[0])).max())
+    assert np.allclose(P1, P1.T) and np.linalg.eigvalsh(P1).min() >= -1e-15 and np.trace(P1) > 0
+    # from the plan's own moments the prediction is the plan's next node
+    mk, Pk = ctrl.predict(plan.mean[k], plan.u[k], plan.cov[k])
+    assert np.allclose(mk, plan.mean[k + 1], atol=1e-7) and np.allclose(Pk, plan.cov[k + 1], atol=1e-9)
+    tr = TrialReplanner(ctrl, lookahead=1)
+    tr.add_plan(0, plan)
+    ctrl.measurement_cov = plan.cov[k]
+    new = tr.replan(0, "trial_0", k, plan.mean[k])
+    assert new.success and new.meta["start_node"] == k + 1
+    assert np.allclose(new.meta["bridge_u"], plan.u[k:k + 1])
+    assert np.allclose(new.u, plan.u[k + 1:], atol=1e-6)

@@ -337,7 +337,8 @@ class PlannerNode(Node):
                                      "trial": frame, "node": k}, stamp)
                 return
             h = rp.ctrl.h
-            u = np.vstack([plan.u, plan.u[-1:]])
+            # the controls until the re-plan's start node (lookahead), then the re-plan's
+            u = np.vstack([plan.meta.get("bridge_u", np.zeros((0, plan.u.shape[1]))), plan.u, plan.u[-1:]])
             builder = self._reply_builders.setdefault(k, C.TrajectoryBuilder())  # the grid of node k
             self.pub_replanned.publish(builder.build(self.io.control_names, (k + np.arange(u.shape[0])) * h,
                                                      u, stamp, frame_id=frame))
