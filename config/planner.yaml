@@ -39,4 +39,5 @@
                                     0.0, 0.0, 0.0, 0.0]
     replan_time_limit: 0.0           # s; a re-plan's deadline (0: every re-plan converges; see README)
     replan_lookahead: 1              # plan intervals; re-plan from the state predicted this far on (0: the measured one)
+    replan_spin: 0.03                # s the re-plan worker polls (a busy core) before it sleeps (0: sleep at once)
     replan_give_up: 0.05             # s; a re-plan not converged (nor close) by then gives up (0: never)

@@ -97,6 +97,10 @@ class PlannerConfig:
                                     "there under the trial's current commands, which the reply "
                                     "repeats first (a reply takes effect only at an interval "
                                     "boundary after it arrived); 0: from the measured state", 0, 10)
+    replan_spin: float = setting(0.03, "re-planning mode: after a re-plan the worker polls for "
+                                 "the next measured state this long (s) before it sleeps, keeping "
+                                 "its core busy (a solve on a core that has just slept ran ~1.5x "
+                                 "slower on 2-core VMs); 0: it sleeps at once", 0.0, 1.0)
     replan_give_up: float = setting(0.05, "re-planning mode: a re-plan that has neither converged "
                                     "nor come close to a solution by then (s) gives up: an empty "
                                     "reply and a REPLAN_FAILED status, the trial keeps its commands, "
@@ -111,7 +115,7 @@ class PlannerConfig:
     # read per request, not by the NLP (the target is a parameter of the compiled code)
     SOLVE_TIME = ("warm_start", "grid_error", "default_covariance", "task.target_hand",
                   "task.start_hand", "task.P0", "replan", "replan_measurement_covariance",
-                  "replan_time_limit", "replan_give_up", "replan_lookahead")
+                  "replan_time_limit", "replan_give_up", "replan_lookahead", "replan_spin")
     # every other field, derived below (a new field rebuilds the NLP unless classified): numbers
     # the kernels take at run time, whose change re-assembles the NLP (milliseconds, no compiler)
     RUNTIME = ()  # (set below: not a dataclass field)

@@ -286,11 +286,16 @@ class TakingWorker(LatestWins):
     that submit() triggers, takes every waiting message and runs the newest one's job (``to_job(msg)``;
     None: not a job), the older ones going to on_dropped. A message reaches its job without an
     executor callback or a hand-over between threads: over DDS on 2 cores each of those cost about
-    1 ms of a 20 ms re-planning period."""
+    1 ms of a 20 ms re-planning period.
+
+    spin (s): after a job the thread polls for the next message this long before it sleeps, so
+    its core stays busy: on these 2-core VMs a solve that starts on a core that has just slept
+    runs about 1.5x slower (the arm's re-plans: 1.65-1.85 against 1.04-1.16 ms per Newton step),
+    and with spin 0.03 `sooc demo --replan` missed 20-30 % fewer deadlines. It costs that core."""
 
     def __init__(self, name: str, run: Callable, on_dropped: Callable, io_node, msg_type, topic: str,
-                 qos, to_job: Callable, setup: Optional[Callable] = None) -> None:
-        self._io, self._to_job = io_node, to_job
+                 qos, to_job: Callable, setup: Optional[Callable] = None, spin: float = 0.0) -> None:
+        self._io, self._to_job, self.spin = io_node, to_job, float(spin)
         self._sub = io_node.create_subscription(msg_type, topic, lambda _: None, qos)
         self._wake = io_node.create_guard_condition(lambda: None)
         super().__init__(name, run, on_dropped, setup)
@@ -316,13 +321,15 @@ class TakingWorker(LatestWins):
     def _loop(self) -> None:
         if self._setup is not None:
             self._setup()
+        spin_until = 0.0
         while self.running:
             try:
                 self._take()
                 with self._cv:
                     job, self._pending = self._pending, None
-                if job is None:
-                    wait_on(self._io.context, [self._sub], [self._wake], 0.1)
+                if job is None:  # a poll while spinning (the core stays busy), else a sleep
+                    wait_on(self._io.context, [self._sub], [self._wake],
+                            0.0 if time.perf_counter() < spin_until else 0.1)
                     continue
             except Exception:  # noqa: BLE001 - a take racing the node's shutdown
                 if not self.running:
@@ -330,6 +337,7 @@ class TakingWorker(LatestWins):
                 time.sleep(0.01)
                 continue
             self._run(job)
+            spin_until = time.perf_counter() + self.spin
 
     def close(self, timeout: float = 0.5) -> bool:
         with self._cv:

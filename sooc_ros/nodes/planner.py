@@ -181,7 +181,8 @@ class PlannerNode(Node):
             self._replans = TakingWorker("sooc_planner_replan", self._replan, self._replan_superseded,
                                          self._io, JointState, self.resolve_topic_name(T.SIM_JOINT_STATES),
                                          topic_qos(T.SIM_JOINT_STATES), self._measured_job,
-                                         setup=self._prepare_replans)
+                                         setup=self._prepare_replans,
+                                         spin=self.service.config.replan_spin)
         self._jobs = LatestWins("sooc_planner_solver", self._solve, self._superseded, setup=self._build)
         self.get_logger().info(f"sooc_planner ready: model {model.name}, request initial_state names "
                                f"{list(self.io.position_names)} (latest-wins request policy)")
@@ -211,6 +212,8 @@ class PlannerNode(Node):
             self.service.configure(cfg)
         except ValueError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
+        if self._replans is not None:
+            self._replans.spin = float(cfg.replan_spin)
         if self._replans is not None and cfg.replan:
             self._replan_ready.clear()
             self._replans.submit(("prepare",))  # the remaining horizons' NLPs, before a trial needs them
