@@ -91,3 +91,66 @@ def test_replanning_in_real_time_counts_delays_and_misses(tmp_path):
     assert vals["replies_missing"] <= vals["deadline_misses"]
     closed, open_ = np.array(vals["endpoint_std_mc_m"]), np.array(vals["endpoint_std_mc_open_loop_m"])
     assert np.all(closed < 0.5 * open_), (closed, open_)  # commands take effect after they arrive
+
+
+def test_hostile_measured_states_are_refused_and_the_planner_goes_on(tmp_path):
+    """A re-planning planner fed bad measured states (NaN, unknown names, wrong lengths, a stamp
+    off the plan's grid or outside every plan, a far-out but finite state) answers each with a
+    WARN naming the reason (REPLAN_REFUSED) or an empty reply and REPLAN_FAILED, never crashes,
+    and then answers a good one with the remaining horizon's commands."""
+    import time
+
+    ns = "/clhostile"
+    pp = tmp_path / "p.yaml"
+    pp.write_text(yaml.safe_dump({"/**/sooc_planner": {"ros__parameters": {
+        "replan": True, "task": {"N": N, "q_var": 0.0}}}}))
+    planner = start_executable("planner_node", pp, ros_args=["-r", f"__ns:={ns}"])
+    c = Client("clhostile_client")
+    c.subscribe(DiagnosticStatus, f"{ns}/plan_status", qos_latched(10))
+    c.subscribe(JointTrajectory, f"{ns}/replanned_commands", qos_reliable(1000))
+    c.subscribe(JointTrajectory, f"{ns}/predicted_mean", qos_latched(10))
+    pub = c.node.create_publisher(JointState, f"{ns}/initial_state", qos_reliable(10))
+    meas = c.node.create_publisher(JointState, f"{ns}/simulated/joint_states", qos_reliable(1000))
+    h = 0.6 / N
+
+    def measured(k, names=("shoulder", "elbow"), position=None, velocity=(0.0, 0.0), dt=0.0, frame="trial_0"):
+        m = JointState(name=list(names), position=[float(v) for v in position], velocity=list(velocity))
+        sec, nsec = divmod(round((40 + k * h + dt) * 1e9), 1_000_000_000)
+        m.header.stamp.sec, m.header.stamp.nanosec, m.header.frame_id = int(sec), int(nsec), frame
+        return m
+
+    def statuses(cat):
+        return [s for s in c.messages(f"{ns}/plan_status") if C.diagnostic_values(s).get("category") == cat]
+    try:
+        assert c.wait_for_subscriber(pub) and c.wait_for_subscriber(meas)
+        q0 = ARM.inverse_kinematics([0, 0.2])
+        start = JointState(name=["shoulder", "elbow"], position=q0.tolist(), velocity=[0.0, 0.0])
+        start.header.stamp.sec = 40
+        pub.publish(start)
+        assert c.wait_for(lambda: bool(c.messages(f"{ns}/predicted_mean")), 300)
+        _, q, _ = C.trajectory_arrays(c.messages(f"{ns}/predicted_mean")[-1])
+        bad = [measured(2, position=[float("nan"), 0.1]),
+               measured(2, names=("shoulder", "wrist"), position=q[2]),
+               measured(2, names=("shoulder",), position=q[2][:1]),
+               measured(2, position=q[2], velocity=(0.0,)),
+               measured(2, position=q[2], dt=0.003),  # between grid nodes
+               measured(2, position=q[2], dt=5.0)]  # after the plan's end
+        for m in bad:
+            meas.publish(m)
+            time.sleep(0.05)  # one at a time: a newer one would supersede a pending one
+        assert c.wait_for(lambda: len(statuses("REPLAN_REFUSED")) >= len(bad), 60), \
+            [s.message for s in c.messages(f"{ns}/plan_status")]
+        assert all(s.level == DiagnosticStatus.WARN for s in statuses("REPLAN_REFUSED"))
+        meas.publish(measured(4, position=[3.0, -2.5], velocity=(40.0, -40.0)))  # finite, far out
+        assert c.wait_for(lambda: len(statuses("REPLAN_FAILED")) >= 1, 60)
+        empty = [r for r in c.messages(f"{ns}/replanned_commands") if not r.points]
+        assert len(empty) == 1
+        meas.publish(measured(6, position=q[6]))  # a good one: the remaining horizon's commands
+        good = lambda: [r for r in c.messages(f"{ns}/replanned_commands") if r.points]  # noqa: E731
+        assert c.wait_for(lambda: bool(good()), 60)
+        t, U, _ = C.trajectory_arrays(good()[-1])
+        assert np.isclose(t[0], 6 * h) and len(t) == N - 6 + 1 and np.isclose(t[-1], 0.6)
+    finally:
+        c.close()
+        out = stop(planner)
+        assert "Traceback" not in out, out[-3000:]
