@@ -340,8 +340,6 @@ class TakingWorker(LatestWins):
             spin_until = time.perf_counter() + self.spin
 
     def close(self, timeout: float = 0.5) -> bool:
-        with self._cv:
-            self.running = False
+        self.running = False  # before the wake-up, which the waiting thread must see it after
         self._wake.trigger()
-        self.thread.join(timeout)
-        return not self.thread.is_alive()
+        return super().close(timeout)
