@@ -28,12 +28,10 @@ from rcl_interfaces.msg import ParameterType as PT
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
-
 from ..bag.qos import offered_qos_yaml
 from ..bag.writer import BagWriter
 from . import conversions as C
-from .common import declare_parameters, parse_cli, spin_node
+from .common import declare_parameters, parse_cli, spin_node, wait_on
 from .qos import qos_latched
 from .. import contract as T
 
@@ -270,21 +268,9 @@ class RecorderNode(Node):
     def _wait(self, timeout: float) -> None:
         """Until a subscription has a message, a new one is made (the guard condition) or timeout
         (s) has passed (a replaced subscription is retired on this thread, in _drain)."""
-        from contextlib import ExitStack
-
         with self._lock:
             subs = [s for r in self._subs.values() if r is not None for s in r.subs]
-        with ExitStack() as stack:
-            for sub in subs:
-                stack.enter_context(sub.handle)
-            stack.enter_context(self._wake.handle)
-            stack.enter_context(self.context.handle)
-            ws = _rclpy.WaitSet(len(subs), 1, 0, 0, 0, 0, self.context.handle)
-            ws.clear_entities()
-            for sub in subs:
-                ws.add_subscription(sub.handle)
-            ws.add_guard_condition(self._wake.handle)
-            ws.wait(int(timeout * 1e9))
+        wait_on(self.context, subs, [self._wake], timeout)
 
     def _take_loop(self) -> None:
         while not self._stop.is_set():
