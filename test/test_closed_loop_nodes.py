@@ -98,7 +98,6 @@ def test_hostile_measured_states_are_refused_and_the_planner_goes_on(tmp_path):
     off the plan's grid or outside every plan, a far-out but finite state) answers each with a
     WARN naming the reason (REPLAN_REFUSED) or an empty reply and REPLAN_FAILED, never crashes,
     and then answers a good one with the remaining horizon's commands."""
-    import time
 
     ns = "/clhostile"
     pp = tmp_path / "p.yaml"
@@ -135,11 +134,10 @@ def test_hostile_measured_states_are_refused_and_the_planner_goes_on(tmp_path):
                measured(2, position=q[2], velocity=(0.0,)),
                measured(2, position=q[2], dt=0.003),  # between grid nodes
                measured(2, position=q[2], dt=5.0)]  # after the plan's end
-        for m in bad:
+        for i, m in enumerate(bad):  # one at a time: a newer one would supersede a pending one
             meas.publish(m)
-            time.sleep(0.05)  # one at a time: a newer one would supersede a pending one
-        assert c.wait_for(lambda: len(statuses("REPLAN_REFUSED")) >= len(bad), 60), \
-            [s.message for s in c.messages(f"{ns}/plan_status")]
+            assert c.wait_for(lambda: len(statuses("REPLAN_REFUSED")) >= i + 1, 60), \
+                [s.message for s in c.messages(f"{ns}/plan_status")]
         assert all(s.level == DiagnosticStatus.WARN for s in statuses("REPLAN_REFUSED"))
         meas.publish(measured(4, position=[3.0, -2.5], velocity=(40.0, -40.0)))  # finite, far out
         assert c.wait_for(lambda: len(statuses("REPLAN_FAILED")) >= 1, 60)

@@ -6,6 +6,7 @@ import threading
 import time
 
 import rclpy
+from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_msgs.msg import String
@@ -40,7 +41,7 @@ def test_taking_worker_runs_the_newest_message_and_submitted_jobs():
         assert _until(lambda: ran == ["a"])  # running, held at the gate
         for d in ("b", "skip", "c"):  # they wait in the subscription meanwhile
             pub.publish(String(data=d))
-        time.sleep(0.3)
+        assert pub.wait_for_all_acked(Duration(seconds=10))  # stored in the worker's reader
         gate.set()
         assert _until(lambda: ran == ["a", "c"]), ran  # the newest job; "skip" is no job
         assert dropped == ["b"]

@@ -409,13 +409,13 @@ class NLP:
             if self._terms_call is None:
                 fn = self._terms_fn
                 ins = [np.zeros(fn.nnz_in(0)), np.zeros(fn.nnz_in(1))]
-                self._terms_out = np.zeros(fn.nnz_out(0))
-                self._terms_call = (bind(fn, ins, [self._terms_out]), ins)
-            call, (x, p) = self._terms_call
+                out = np.zeros(fn.nnz_out(0))
+                self._terms_call = (bind(fn, ins, [out]), ins, out)
+            call, (x, p), out = self._terms_call
             x[:] = w
             p[:] = pvec
             call()
-            return self._terms_out.copy()
+            return out.copy()
 
     def plan(self, sol, stats, pvec, wall, method: str) -> Plan:
         """The Plan of a solution (x, lam_x, lam_g as DM or numpy) and its solver statistics: the one

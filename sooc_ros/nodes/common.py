@@ -3,8 +3,9 @@ from __future__ import annotations
 
 import argparse
 import os
-import time
 import sys
+import time
+from contextlib import ExitStack
 from typing import Callable, Optional
 
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
@@ -263,8 +264,6 @@ class LatestWins:
 def wait_on(context, subscriptions, guards, timeout: float) -> None:
     """Block until one of the subscriptions has a message, a guard condition is triggered or
     timeout (s) has passed: rcl's wait set, without an executor (GIL released while waiting)."""
-    from contextlib import ExitStack
-
     from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 
     with ExitStack() as stack:
