@@ -223,7 +223,8 @@ def run_replan_demo(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     bag = out / "replan.mcap"
     params = out / "params.yaml"
-    planner = {"replan": True, "task": {"q_var": qvars[0], "N": int(args.N)}}
+    # the re-plan worker under SCHED_FIFO where permitted, as a real-time controller would run
+    planner = {"replan": True, "replan_priority": 10, "task": {"q_var": qvars[0], "N": int(args.N)}}
     for item in getattr(args, "planner_param", None) or []:  # NAME=VALUE, dotted names nest
         name, sep, value = item.partition("=")
         if not sep or not name:

@@ -107,6 +107,11 @@ class PlannerConfig:
                                     "and the next measured state is served; 0: no limit (a re-plan "
                                     "that cannot converge runs every fallback, hundreds of ms)",
                                     0.0, 10.0)
+    replan_priority: int = setting(0, "re-planning mode: the re-plan worker thread's SCHED_FIFO "
+                                   "(real-time) priority, 1-99, where the system permits it (root, "
+                                   "CAP_SYS_NICE or an rtprio limit; else a warning and normal "
+                                   "scheduling); other processes then never delay a re-plan that "
+                                   "is running; 0: normal scheduling", 0, 99)
 
     # what the compiled kernels depend on (the model's structure): a change compiles, once per
     # structure (the code-generation cache keeps every structure met)
@@ -115,7 +120,8 @@ class PlannerConfig:
     # read per request, not by the NLP (the target is a parameter of the compiled code)
     SOLVE_TIME = ("warm_start", "grid_error", "default_covariance", "task.target_hand",
                   "task.start_hand", "task.P0", "replan", "replan_measurement_covariance",
-                  "replan_time_limit", "replan_give_up", "replan_lookahead", "replan_spin")
+                  "replan_time_limit", "replan_give_up", "replan_lookahead", "replan_spin",
+                  "replan_priority")
     # every other field, derived below (a new field rebuilds the NLP unless classified): numbers
     # the kernels take at run time, whose change re-assembles the NLP (milliseconds, no compiler)
     RUNTIME = ()  # (set below: not a dataclass field)

@@ -385,6 +385,10 @@ class TrialReplanner:
         self.lookahead = int(lookahead)
         self._plans: "OrderedDict[int, Plan]" = OrderedDict()
         self._trials: dict = {}  # (plan stamp, trial) -> (plan, node it starts at)
+        # (plan stamp, node) -> the re-plan from the published plan's own mean there: the warm
+        # start of every later trial's first re-plan at that node (see first_warm_start)
+        self._references: dict = {}
+        self._wanted: list = []  # (plan stamp, node) of references to make (prepare)
 
     def add_plan(self, stamp_ns: int, plan: Plan) -> None:
         if plan.N != self.ctrl.task.N or abs(plan.T - self.ctrl.task.T) > 1e-9:
@@ -393,8 +397,9 @@ class TrialReplanner:
         self._plans[int(stamp_ns)] = plan
         while len(self._plans) > self.keep:
             old, _ = self._plans.popitem(last=False)
-            for key in [key for key in self._trials if key[0] == old]:
-                del self._trials[key]
+            for table in (self._trials, self._references):
+                for key in [key for key in table if key[0] == old]:
+                    del table[key]
 
     def locate(self, stamp_ns: int) -> tuple[int, int]:
         """(the plan's stamp, grid node k) of a measured state's stamp, or ValueError saying why."""
@@ -413,20 +418,61 @@ class TrialReplanner:
                 return S, k
         raise ValueError("measured state's stamp is not within a published plan's [stamp, stamp + T]")
 
-    def replan(self, plan_stamp: int, trial: str, k: int, x: np.ndarray) -> Plan:
-        """The plan of the remaining horizon from node k + lookahead of trial `trial` (its u[0]
-        applies there; the controls before it are ``meta["bridge_u"]``), warm-started from the
-        trial's newest re-plan that warm_base takes."""
-        prev, start = self._trials.get((plan_stamp, trial), (self._plans[plan_stamp], 0))
-        if k < start:  # a trial that starts again (the same frame re-used): from the published plan
-            prev, start = self._plans[plan_stamp], 0
+    def _start(self, x, prev: Plan, start: int, k: int) -> tuple:
+        """(L, the bridge controls, predicted mean and covariance at node k + L) of a re-plan
+        from the state x measured at node k of a trial applying prev (from node start)."""
         L = self.lookahead if k + self.lookahead <= prev.N + start - self.ctrl.min_intervals else 0
         bridge = prev.u[k - start:k - start + L]
         m, P = np.asarray(x, float), self.ctrl.measurement_cov
         for u in bridge:
             m, P = self.ctrl.predict(m, u, P)
-        new = self.ctrl.replan(m, prev, k + L - start, P0=P)
+        return L, bridge, m, P
+
+    def replan(self, plan_stamp: int, trial: str, k: int, x: np.ndarray) -> Plan:
+        """The plan of the remaining horizon from node k + lookahead of trial `trial` (its u[0]
+        applies there; the controls before it are ``meta["bridge_u"]``), warm-started from the
+        trial's newest re-plan that warm_base takes; a trial's first re-plan from the reference
+        re-plan at that node (first_warm_start), once there is one."""
+        published = self._plans[plan_stamp]
+        prev, start = self._trials.get((plan_stamp, trial), (published, 0))
+        if k < start:  # a trial that starts again (the same frame re-used): from the published plan
+            prev, start = published, 0
+        L, bridge, m, P = self._start(x, prev, start, k)
+        warm, elapsed = prev, k + L - start
+        if start == 0:
+            ref = self.first_warm_start(plan_stamp, k)
+            if ref is not None:
+                warm, elapsed = ref, 0
+        new = self.ctrl.replan(m, warm, elapsed, P0=P)
         new.meta["start_node"], new.meta["bridge_u"] = k + L, bridge.copy()
+        new.meta["warm_start"] = "reference" if warm is not prev else "trial" if start else "published"
         if warm_base(new):
             self._trials[(plan_stamp, trial)] = (new, k + L)
         return new
+
+    def first_warm_start(self, plan_stamp: int, k: int) -> Optional[Plan]:
+        """The warm start of a trial's first re-plan, from a state measured at node k: the
+        re-plan of the published plan from its own mean at node k, as if a trial had been measured
+        there (made by prepare(); None until then: the call asks for it).
+
+        The published plan is optimal for its initial covariance, a re-plan for the measurement's:
+        under q_var 1e4 the re-plans co-contract half as much, and a first re-plan warm-started
+        from the published plan took 10 Newton steps instead of 4 from this reference."""
+        key = (int(plan_stamp), int(k))
+        if key not in self._references and key not in self._wanted:
+            self._wanted.append(key)
+        return self._references.get(key)
+
+    def prepare(self) -> bool:
+        """Make one reference re-plan that first_warm_start asked for (the planner node calls it
+        between re-plans); False if none was wanted."""
+        while self._wanted:
+            stamp, k = self._wanted.pop(0)
+            published = self._plans.get(stamp)
+            if published is None or (stamp, k) in self._references:
+                continue
+            L, _, m, P = self._start(published.mean[k], published, 0, k)
+            ref = self.ctrl.replan(m, published, k + L, P0=P)
+            self._references[(stamp, k)] = ref if warm_base(ref) else None
+            return True
+        return False

@@ -129,3 +129,45 @@ def test_lookahead_replans_from_the_predicted_state():
     assert new.success and new.meta["start_node"] == k + 1
     assert np.allclose(new.meta["bridge_u"], plan.u[k:k + 1])
     assert np.allclose(new.u, plan.u[k + 1:], atol=1e-6)
+
+
+def _perturbed_states(plan, nodes, seed, scale):
+    """States near the plan's mean at those nodes: the plan's own spread times scale (a trial's
+    measured state under q_var 1e4 is about one standard deviation off)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in nodes:
+        sd = np.sqrt(np.clip(np.diag(plan.cov[k]), 0, None)) + 1e-3
+        out.append((k, plan.mean[k] + scale * sd * rng.standard_normal(sd.size)))
+    return out
+
+
+def test_first_replans_warm_start_from_the_reference():
+    """TrialReplanner: a trial's first re-plan asks for the reference re-plan at its node (the
+    published plan re-planned from its own mean with the measurement's covariance); prepare()
+    makes it once; later trials' first re-plans warm-start from it and reach the same optimum as
+    from the published plan, in fewer Newton steps (q_var 1e4: the re-plans co-contract less than
+    the plan). An evicted plan takes its references with it."""
+    from sooc_ros.replanning import TrialReplanner
+
+    ctrl, m0 = _ctrl(q_var=1e4)
+    plan = ctrl.plan(m0, P0=np.diag([1e-4, 1e-4, 0.0, 0.0]))
+    tr = TrialReplanner(ctrl, lookahead=1, keep=2)
+    tr.add_plan(0, plan)
+    k = 2
+    (_, x0), (_, x1) = _perturbed_states(plan, [k, k], seed=5, scale=1.0)
+    first = tr.replan(0, "trial_0", k, x0)
+    assert first.success and first.meta["warm_start"] == "published"
+    assert tr.prepare() and not tr.prepare()
+    cold = TrialReplanner(ctrl, lookahead=1)
+    cold.add_plan(0, plan)
+    a, b = tr.replan(0, "trial_1", k, x1), cold.replan(0, "trial_1", k, x1)
+    assert a.meta["warm_start"] == "reference" and b.meta["warm_start"] == "published"
+    assert a.success and b.success and a.meta["start_node"] == b.meta["start_node"] == k + 1
+    assert np.allclose(a.u, b.u, atol=1e-6) and abs(a.cost - b.cost) <= 1e-9 * abs(b.cost)
+    assert a.iterations < b.iterations
+    # the trial's next re-plan warm-starts from its own first one
+    assert tr.replan(0, "trial_1", k + 2, plan.mean[k + 2]).meta["warm_start"] == "trial"
+    tr.add_plan(1, plan)
+    tr.add_plan(2, plan)  # keep=2: plan 0 and its reference go
+    assert tr.first_warm_start(1, k) is None and all(key[0] != 0 for key in tr._references)

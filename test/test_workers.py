@@ -51,3 +51,57 @@ def test_taking_worker_runs_the_newest_message_and_submitted_jobs():
         assert worker.close(2.0)
         pub_node.destroy_node()
         io.destroy_node()
+
+
+def test_taking_worker_calls_idle_between_jobs_and_on_wake():
+    """idle runs on the worker's thread when no job waits: again at once while it has work
+    (True); wake() has it called again; a job submitted meanwhile still runs."""
+    if not rclpy.ok():
+        rclpy.init()
+    qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+    io = Node("sooc_test_tw_idle")
+    work, done, ran = [1, 2], [], []
+
+    def idle():
+        done.append((threading.current_thread().name, work.pop(0) if work else None))
+        return bool(done[-1][1])
+    worker = TakingWorker("sooc_test_tw_idle", ran.append, lambda _: None, io, String,
+                          "/sooc_test_tw_idle", qos, lambda m: m.data, idle=idle)
+    try:
+        assert _until(lambda: len(done) >= 3)  # both items of work, then a call that found none
+        assert [d[1] for d in done[:3]] == [1, 2, None]
+        assert all(d[0] == "sooc_test_tw_idle" for d in done)
+        work.append(3)
+        worker.wake()
+        assert _until(lambda: 3 in [d[1] for d in done])
+        worker.submit("x")
+        assert _until(lambda: ran == ["x"])
+    finally:
+        assert worker.close(2.0)
+        io.destroy_node()
+
+
+def test_realtime_priority_is_applied_to_the_calling_thread_or_refused_with_a_reason():
+    """realtime_priority (the planner's replan_priority): SCHED_FIFO for that thread only, and
+    back; where the system refuses it, the reason, and the thread keeps its scheduling."""
+    import os
+
+    from sooc_ros.nodes.common import realtime_priority
+
+    seen = {}
+
+    def probe():
+        before = os.sched_getscheduler(0)
+        why = realtime_priority(10)
+        seen["fifo"] = (why, os.sched_getscheduler(0), os.sched_getparam(0).sched_priority, before)
+        seen["back"] = (realtime_priority(0), os.sched_getscheduler(0))
+    t = threading.Thread(target=probe)
+    t.start()
+    t.join(5.0)
+    why, policy, prio, before = seen["fifo"]
+    if why is None:
+        assert policy == os.SCHED_FIFO and prio == 10
+        assert seen["back"] == (None, os.SCHED_OTHER)
+    else:  # e.g. not root: said, nothing changed
+        assert why and policy == before
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER  # the test's own thread was never touched

@@ -156,7 +156,7 @@ class NewtonMethod(Method):
         plan = self.nlp.plan(sol, stats, start.pvec, time.perf_counter() - t0, self.name)
         plan.meta["replan"] = {"method": "newton", "primal_inf": res.primal_inf,
                                "dual_inf": res.dual_inf, "active_set_changes": res.active_set_changes,
-                               "wrong_sign_multiplier": res.wrong_sign}
+                               "wrong_sign_multiplier": res.wrong_sign, "gradient_scale": res.gradient_scale}
         if not res.converged:
             plan.meta["deadline_iterate"] = True  # the Newton iterate at the solve's deadline
         return plan

@@ -55,6 +55,7 @@ class NewtonResult(KKTPoint):
     converged: bool = True
     # the largest wrong-signed multiplier of a control kept on its bound (0: a KKT point to tol)
     wrong_sign: float = 0.0
+    gradient_scale: float = 1.0  # max(1, max|grad f(x0)| / 100): sign_tol and the check scale by it
 
 
 class NewtonReplanner:
@@ -183,14 +184,15 @@ class NewtonReplanner:
                     if primal <= self.tol_primal and dual <= tol_d:
                         kept = wrong & ~release
                         return NewtonResult(x.copy(), lam.copy(), lamx.copy(), total, primal, dual, changes,
-                                            wrong_sign=float(np.max(np.abs(lu[kept]), initial=0.0)))
+                                            wrong_sign=float(np.max(np.abs(lu[kept]), initial=0.0)),
+                                            gradient_scale=gscale)
             if total >= self.max_total_iter or time.perf_counter() > t_end:
                 if iterate_at_deadline and 0 < total < self.max_total_iter:
                     # only an iterate in the region where the active set is checked: a Newton
                     # iterate further out may be anywhere (no line search), and its controls with it
                     if total > 0 and primal <= self.check_primal and dual <= self.check_dual * gscale:
                         return NewtonResult(x.copy(), lam.copy(), lamx.copy(), total, primal, dual,
-                                            changes, converged=False)
+                                            changes, converged=False, gradient_scale=gscale)
                     self.last_reason = (f"deadline after {total} steps, not close to a KKT point "
                                         f"(primal {primal:.1e}, dual {dual:.1e})")
                     return None

@@ -279,6 +279,22 @@ def wait_on(context, subscriptions, guards, timeout: float) -> None:
         ws.wait(int(timeout * 1e9))
 
 
+def realtime_priority(priority: int) -> Optional[str]:
+    """Schedule the calling thread under SCHED_FIFO at ``priority`` (1-99), or back under normal
+    scheduling (0); None if done, else the system's refusal (e.g. "[Errno 1] Operation not
+    permitted": it needs root, CAP_SYS_NICE or an rtprio limit). Linux: pid 0 is this thread."""
+    import os
+
+    try:
+        if priority > 0:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
+        else:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (OSError, AttributeError, ValueError) as exc:  # AttributeError: not Linux
+        return str(exc)
+    return None
+
+
 class TakingWorker(LatestWins):
     """LatestWins whose jobs also come straight from one subscription: its thread waits on a wait
     set of that subscription (made on ``io_node``, a node no executor spins) and a guard condition
@@ -290,17 +306,27 @@ class TakingWorker(LatestWins):
     spin (s): after a job the thread polls for the next message this long before it sleeps, so
     its core stays busy: on these 2-core VMs a solve that starts on a core that has just slept
     runs about 1.5x slower (the arm's re-plans: 1.65-1.85 against 1.04-1.16 ms per Newton step),
-    and with spin 0.03 `sooc demo --replan` missed 20-30 % fewer deadlines. It costs that core."""
+    and with spin 0.03 `sooc demo --replan` missed 20-30 % fewer deadlines. It costs that core.
+
+    idle: called on the thread whenever no job is waiting: after a job, on wake(), and at least
+    every 0.1 s while the thread sleeps. It returns True if it did some work (the messages are then
+    looked at again before it is called next), False if it had none; it must be quick then: while
+    spinning it is called at every poll."""
 
     def __init__(self, name: str, run: Callable, on_dropped: Callable, io_node, msg_type, topic: str,
-                 qos, to_job: Callable, setup: Optional[Callable] = None, spin: float = 0.0) -> None:
-        self._io, self._to_job, self.spin = io_node, to_job, float(spin)
+                 qos, to_job: Callable, setup: Optional[Callable] = None, spin: float = 0.0,
+                 idle: Optional[Callable] = None) -> None:
+        self._io, self._to_job, self.spin, self._idle = io_node, to_job, float(spin), idle
         self._sub = io_node.create_subscription(msg_type, topic, lambda _: None, qos)
         self._wake = io_node.create_guard_condition(lambda: None)
         super().__init__(name, run, on_dropped, setup)
 
     def submit(self, job) -> None:
         super().submit(job)
+        self._wake.trigger()
+
+    def wake(self) -> None:
+        """Have the thread look at its messages and call idle, without a job."""
         self._wake.trigger()
 
     def _take(self) -> None:
@@ -327,6 +353,8 @@ class TakingWorker(LatestWins):
                 with self._cv:
                     job, self._pending = self._pending, None
                 if job is None:  # a poll while spinning (the core stays busy), else a sleep
+                    if self._idle is not None and self._idle():
+                        continue
                     wait_on(self._io.context, [self._sub], [self._wake],
                             0.0 if time.perf_counter() < spin_until else 0.1)
                     continue

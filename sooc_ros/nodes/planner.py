@@ -37,7 +37,8 @@ from ..replanning import applicable
 from ..model_planning import ModelPlanningService, config_from_values, model_settings
 from . import conversions as C
 from . import markers as M
-from .common import LatestWins, TakingWorker, choices_of, declare_parameters, parameter_table, parse_cli, spin_node
+from .common import (LatestWins, TakingWorker, choices_of, declare_parameters, parameter_table, parse_cli,
+                     realtime_priority, spin_node)
 from .qos import qos_latched, qos_reliable  # noqa: F401 - part of this module's interface too
 from .qos import topic_qos
 from .. import contract as T
@@ -171,6 +172,7 @@ class PlannerNode(Node):
             self._new_plans: list = []  # (stamp ns, plan) published, for the re-plan worker
             self._reply_builders: dict = {}  # start node k -> its replies' message (worker only)
             self._replan_shed = 0
+            self._priority = 0  # the re-plan worker's SCHED_FIFO priority (0: normal scheduling)
             # set while the re-planner serves the current configuration: a plan is published in
             # re-planning mode only then, so its first trials are served too
             self._replan_ready = threading.Event()
@@ -182,7 +184,7 @@ class PlannerNode(Node):
                                          self._io, JointState, self.resolve_topic_name(T.SIM_JOINT_STATES),
                                          topic_qos(T.SIM_JOINT_STATES), self._measured_job,
                                          setup=self._prepare_replans,
-                                         spin=self.service.config.replan_spin)
+                                         spin=self.service.config.replan_spin, idle=self._replan_idle)
         self._jobs = LatestWins("sooc_planner_solver", self._solve, self._superseded, setup=self._build)
         self.get_logger().info(f"sooc_planner ready: model {model.name}, request initial_state names "
                                f"{list(self.io.position_names)} (latest-wins request policy)")
@@ -300,14 +302,55 @@ class PlannerNode(Node):
                 list(msg.name), list(msg.position), list(msg.velocity))
 
     def _replan_superseded(self, job) -> None:
-        self._replan_shed += 1  # its trial goes on with the commands it has (the simulator counts it)
+        if job[0] == "measured":
+            self._replan_shed += 1  # its trial goes on with the commands it has (the simulator counts it)
+
+    def _add_new_plans(self, rp) -> None:
+        while self._new_plans:
+            try:
+                stamp_ns, plan = self._new_plans.pop(0)
+            except IndexError:  # trimmed meanwhile by the thread that publishes
+                return
+            try:
+                rp.add_plan(stamp_ns, plan)
+            except ValueError:  # planned before a change of N or T: its trials are not re-planned
+                pass
+
+    def _replan_idle(self) -> bool:
+        """Between re-plans (on the re-plan worker): newly published plans join the re-planner,
+        which then makes the reference re-plan its trials' first re-plans warm-start from."""
+        if not self.service.config.replan or not self.service.replanner_ready():
+            return False
+        try:
+            rp = self.service.replanner()
+            self._add_new_plans(rp)
+            return rp.prepare()
+        except Exception as exc:  # noqa: BLE001 - reported, the node stays up
+            self.get_logger().error(f"re-planning mode: preparing a warm start failed: {exc}")
+            return False
 
     def _prepare_replans(self) -> None:
         if self.service.config.replan:
             self._replan(("prepare",))
 
+    def _apply_priority(self) -> None:
+        """replan_priority for the re-plan worker (its own thread: called there)."""
+        want = int(self.service.config.replan_priority)
+        if want == self._priority:
+            return
+        why = realtime_priority(want)
+        if why is None:
+            self._priority = want
+            self.get_logger().info(f"re-planning mode: the re-plan worker runs under "
+                                   + (f"SCHED_FIFO, priority {want}" if want else "normal scheduling"))
+        else:
+            self._priority = want  # said once, not at every re-plan
+            self.get_logger().warning(f"replan_priority {want}: the re-plan worker keeps its scheduling "
+                                      f"(SCHED_FIFO refused: {why})")
+
     def _replan(self, job) -> None:
         try:
+            self._apply_priority()
             t0 = time.monotonic()
             fresh = not self.service.replanner_ready()
             rp = self.service.replanner()
@@ -315,12 +358,7 @@ class PlannerNode(Node):
             if fresh:
                 self.get_logger().info(f"re-planning mode: the NLPs of {rp.ctrl.horizons} remaining "
                                        f"horizons built in {time.monotonic() - t0:.2f} s")
-            while self._new_plans:
-                stamp_ns, plan = self._new_plans.pop(0)
-                try:
-                    rp.add_plan(stamp_ns, plan)
-                except ValueError:  # planned before a change of N or T: its trials are not re-planned
-                    pass
+            self._add_new_plans(rp)
             if job[0] != "measured":
                 return
             _, stamp, frame, names, position, velocity = job
@@ -364,6 +402,7 @@ class PlannerNode(Node):
         if out.plan is not None and self._replans is not None and self.service.config.replan:
             self._new_plans.append((stamp[0] * 1_000_000_000 + stamp[1], out.plan))
             del self._new_plans[:-16]  # the re-planner keeps 16 plans too
+            self._replans.wake()  # it joins the re-planner now, not with its first measured state
         if out.plan is not None:
             plan = out.plan
             # N+1 points: u_k on [t_k, t_k+1); the last point marks T and repeats u_{N-1}
