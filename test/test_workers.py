@@ -82,26 +82,37 @@ def test_taking_worker_calls_idle_between_jobs_and_on_wake():
 
 
 def test_realtime_priority_is_applied_to_the_calling_thread_or_refused_with_a_reason():
-    """realtime_priority (the planner's replan_priority): SCHED_FIFO for that thread only, and
-    back; where the system refuses it, the reason, and the thread keeps its scheduling."""
+    """realtime_priority (the planner's replan_priority): SCHED_FIFO for the calling thread only,
+    and back; where the system refuses it, the reason, and the thread keeps its scheduling."""
     import os
 
     from sooc_ros.nodes.common import realtime_priority
 
-    seen = {}
+    other, release, seen = {}, threading.Event(), {}
+
+    def bystander():
+        other["tid"] = threading.get_native_id()
+        release.wait(10.0)
 
     def probe():
         before = os.sched_getscheduler(0)
         why = realtime_priority(10)
-        seen["fifo"] = (why, os.sched_getscheduler(0), os.sched_getparam(0).sched_priority, before)
+        seen["fifo"] = (why, os.sched_getscheduler(0), os.sched_getparam(0).sched_priority, before,
+                        os.sched_getscheduler(other["tid"]))
         seen["back"] = (realtime_priority(0), os.sched_getscheduler(0))
+    b = threading.Thread(target=bystander)
+    b.start()
+    assert _until(lambda: "tid" in other)
     t = threading.Thread(target=probe)
     t.start()
     t.join(5.0)
-    why, policy, prio, before = seen["fifo"]
+    release.set()
+    b.join(5.0)
+    why, policy, prio, before, bystander_policy = seen["fifo"]
     if why is None:
         assert policy == os.SCHED_FIFO and prio == 10
         assert seen["back"] == (None, os.SCHED_OTHER)
     else:  # e.g. not root: said, nothing changed
         assert why and policy == before
-    assert os.sched_getscheduler(0) == os.SCHED_OTHER  # the test's own thread was never touched
+    assert bystander_policy == os.SCHED_OTHER  # another thread of the process is not touched
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER
