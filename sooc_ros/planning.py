@@ -320,7 +320,10 @@ class ArmPlanningService:
                                     time_limit=float(cfg.replan_time_limit) or None,
                                     give_up=float(cfg.replan_give_up) or None)
             ctrl.prebuild(1)
-            self._replanner, self._replanner_for = TrialReplanner(ctrl, lookahead=int(cfg.replan_lookahead)), cfg
+            new = TrialReplanner(ctrl, lookahead=int(cfg.replan_lookahead))
+            if self._replanner is not None:  # where the loop measures first, for the next plans
+                new.first_node = self._replanner.first_node
+            self._replanner, self._replanner_for = new, cfg
         return self._replanner
 
     def replanner_ready(self) -> bool:

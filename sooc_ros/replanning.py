@@ -104,8 +104,10 @@ class ShrinkingHorizon:
 
     def prebuild(self, every: int) -> float:
         """Build the NLPs of every remaining horizon a loop re-planning each ``every`` intervals
-        meets; returns the seconds it took."""
+        meets, and the whole reach's (plan and predict use it: built on the first re-plan instead,
+        it made that re-plan 80 ms late); returns the seconds it took."""
         t0 = time.perf_counter()
+        self.solver(self.task.N)
         for k in range(every, self.task.N - self.min_intervals + 1, every):
             self.solver(self.task.N - k)
         return time.perf_counter() - t0
@@ -389,12 +391,17 @@ class TrialReplanner:
         # start of every later trial's first re-plan at that node (see first_warm_start)
         self._references: dict = {}
         self._wanted: list = []  # (plan stamp, node) of references to make (prepare)
+        # the node of the newest first re-plan asked for: a new plan's reference there is made
+        # before its trials measure (the loop's period does not change from plan to plan)
+        self.first_node: Optional[int] = None
 
     def add_plan(self, stamp_ns: int, plan: Plan) -> None:
         if plan.N != self.ctrl.task.N or abs(plan.T - self.ctrl.task.T) > 1e-9:
             raise ValueError(f"a plan of N={plan.N}, T={plan.T} is not the re-planner's task "
                              f"(N={self.ctrl.task.N}, T={self.ctrl.task.T})")
         self._plans[int(stamp_ns)] = plan
+        if self.first_node is not None and 0 < self.first_node <= plan.N - self.ctrl.min_intervals:
+            self._wanted.append((int(stamp_ns), self.first_node))
         while len(self._plans) > self.keep:
             old, _ = self._plans.popitem(last=False)
             for table in (self._trials, self._references):
@@ -453,12 +460,14 @@ class TrialReplanner:
     def first_warm_start(self, plan_stamp: int, k: int) -> Optional[Plan]:
         """The warm start of a trial's first re-plan, from a state measured at node k: the
         re-plan of the published plan from its own mean at node k, as if a trial had been measured
-        there (made by prepare(); None until then: the call asks for it).
+        there (made by prepare(); None until then: the call asks for it, and k becomes
+        ``first_node``, where the references of the plans added next are made at once).
 
         The published plan is optimal for its initial covariance, a re-plan for the measurement's:
         under q_var 1e4 the re-plans co-contract half as much, and a first re-plan warm-started
         from the published plan took 10 Newton steps instead of 4 from this reference."""
         key = (int(plan_stamp), int(k))
+        self.first_node = int(k)
         if key not in self._references and key not in self._wanted:
             self._wanted.append(key)
         return self._references.get(key)

@@ -168,6 +168,9 @@ def test_first_replans_warm_start_from_the_reference():
     assert a.iterations < b.iterations
     # the trial's next re-plan warm-starts from its own first one
     assert tr.replan(0, "trial_1", k + 2, plan.mean[k + 2]).meta["warm_start"] == "trial"
+    # a new plan's reference at the node where its trials' first re-plans came is made at once
     tr.add_plan(1, plan)
+    assert tr.first_node == k and tr.prepare() and not tr.prepare()
+    assert tr.first_warm_start(1, k) is not None
     tr.add_plan(2, plan)  # keep=2: plan 0 and its reference go
-    assert tr.first_warm_start(1, k) is None and all(key[0] != 0 for key in tr._references)
+    assert all(key[0] != 0 for key in tr._references)
