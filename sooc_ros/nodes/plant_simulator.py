@@ -38,7 +38,7 @@ from ..simulation import PlanMessageSet, PlantSimulator, SimulatorConfig
 from . import conversions as C
 from . import markers as M
 from .common import (LatestWins, check_parameter, choices_of, declare_parameters, parameter_table,
-                     parse_cli, spin_node)
+                     parse_cli, spin_node, wait_on)
 from .qos import qos_latched, topic_qos
 from .. import contract as T
 
@@ -109,9 +109,16 @@ class PlantSimulatorNode(Node):
         self.create_subscription(JointTrajectory, T.MUSCLE_COMMANDS, self._on_commands, qos_latched(PLAN_QUEUE))
         self.create_subscription(JointTrajectory, T.PREDICTED_MEAN, self._on_mean, qos_latched(PLAN_QUEUE))
         self.create_subscription(Float64MultiArray, T.PREDICTED_COVARIANCE, self._on_cov, qos_latched(PLAN_QUEUE))
-        # closed-loop mode: the re-planning planner's replies to the measured states
-        self.create_subscription(JointTrajectory, T.REPLANNED_COMMANDS, self._on_replanned,
-                                 topic_qos(T.REPLANNED_COMMANDS))
+        # closed-loop mode: the re-planning planner's replies to the measured states, taken by the
+        # batch's own thread from a subscription of the internal node sooc_plant_simulator_io (no
+        # executor): at each interval boundary a trial sees every reply DDS has received by then,
+        # and a reply's arrival time is its DDS reception time (an executor callback added about
+        # 1 ms, and a reply received but not yet dispatched missed its boundary)
+        self._io = Node(f"{self.get_name()}_io", namespace=self.get_namespace(), context=self.context,
+                        start_parameter_services=False)
+        self._reply_sub = self._io.create_subscription(
+            JointTrajectory, self.resolve_topic_name(T.REPLANNED_COMMANDS), lambda _: None,
+            topic_qos(T.REPLANNED_COMMANDS))
         self._cl_cv = threading.Condition()
         self._cl_batch = None  # (plan stamp, h, N) of the closed-loop batch running
         self._cl_replies: dict = {}  # trial -> {k: (controls (K, m), arrival time.monotonic())}
@@ -226,8 +233,24 @@ class PlantSimulatorNode(Node):
         self._jobs.submit((stamp, plan, self.sim, reused))
 
     # ---------------------------------------------------------------- closed loop
-    def _on_replanned(self, msg: JointTrajectory) -> None:
-        arrived = time.monotonic()
+    def _take_replies(self, keep: bool = True) -> None:
+        """Every reply waiting in the subscription, each stamped with its DDS reception time (on
+        time.monotonic()'s clock); keep False: dropped."""
+        while True:
+            with self._reply_sub.handle:
+                got = self._reply_sub.handle.take_message(self._reply_sub.msg_type, False)
+            if got is None:
+                return
+            msg, info = got
+            if not keep:
+                continue
+            received = (info or {}).get("received_timestamp") or 0
+            arrived = time.monotonic()
+            if received > 0:  # the system clock's ns: as long ago on the monotonic clock
+                arrived -= min(max(0.0, (time.time_ns() - received) * 1e-9), 1.0)
+            self._on_replanned(msg, arrived)
+
+    def _on_replanned(self, msg: JointTrajectory, arrived: float) -> None:
         with self._cl_cv:
             batch = self._cl_batch
         if batch is None or not msg.header.frame_id.startswith("trial_"):
@@ -256,6 +279,7 @@ class PlantSimulatorNode(Node):
 
     def _run_closed_loop(self, stamp, plan, sim):
         h = float(plan.t[1] - plan.t[0])
+        self._take_replies(keep=False)  # late replies to an earlier batch's states
         with self._cl_cv:
             self._cl_batch, self._cl_replies = (stamp, h, plan.N), {}
         q_names = list(sim.io.position_names)
@@ -268,15 +292,19 @@ class PlantSimulatorNode(Node):
 
         def wait(i, k, timeout):
             end = time.monotonic() + timeout
-            with self._cl_cv:
-                while k not in self._cl_replies.get(i, {}) and self._jobs.running:
-                    left = end - time.monotonic()
-                    if left <= 0:
-                        return None
-                    self._cl_cv.wait(min(left, 0.1))
-                return self._cl_replies.get(i, {}).get(k, (None,))[0]
+            while self._jobs.running:
+                self._take_replies()
+                with self._cl_cv:
+                    if k in self._cl_replies.get(i, {}):
+                        return self._cl_replies[i][k][0]
+                left = end - time.monotonic()
+                if left <= 0:
+                    return None
+                wait_on(self.context, [self._reply_sub], [], min(left, 0.1))
+            return None
 
         def replies(i):
+            self._take_replies()
             with self._cl_cv:
                 return dict(self._cl_replies.get(i, {}))
 
@@ -369,7 +397,9 @@ class PlantSimulatorNode(Node):
     def close(self) -> bool:
         """False if the worker is still busy (see spin_node); a compile it runs is stopped."""
         ended = self._jobs.close()
-        if not ended:
+        if ended:
+            self._io.destroy_node()
+        else:
             abort_compiles()
         return ended
 
