@@ -130,10 +130,12 @@ class ShrinkingHorizon:
                                                 pvec[nz + 1:])[0], float).reshape(-1)
         return z1[:n], unvech(z1[n:], n)
 
-    def replan(self, x: np.ndarray, previous: Plan, elapsed: int, P0: Optional[np.ndarray] = None) -> Plan:
+    def replan(self, x: np.ndarray, previous: Plan, elapsed: int, P0: Optional[np.ndarray] = None,
+               give_up: Optional[float] = None) -> Plan:
         """Re-plan from the state x (covariance P0, default the measurement's), ``elapsed``
-        intervals after ``previous`` started."""
+        intervals after ``previous`` started; give_up: this re-plan's, instead of self.give_up."""
         P0 = self.measurement_cov if P0 is None else P0
+        give_up = self.give_up if give_up is None else give_up
         n_left = previous.N - elapsed
         s = self.solver(n_left)
         warm = shift_plan(previous, elapsed, s.nlp.nz, s.nlp.layout.ng - s.nlp.nz * (n_left + 1))
@@ -141,7 +143,7 @@ class ShrinkingHorizon:
         target = {"target": np.asarray(self.task.target_hand, float)}
 
         def left() -> Optional[float]:
-            return None if self.give_up is None else self.give_up - (time.perf_counter() - t0)
+            return None if give_up is None else give_up - (time.perf_counter() - t0)
 
         def attempt(start: Optional[Plan], limit: Optional[float], skip=()) -> Optional[Plan]:
             if limit is not None and limit <= 0:
@@ -170,15 +172,15 @@ class ShrinkingHorizon:
             if plan is not None and first is not None:
                 plan.meta["warm_attempt"] = first.status
         if plan is None:
-            return self._gave_up(warm, time.perf_counter() - t0)
+            return self._gave_up(warm, time.perf_counter() - t0, give_up)
         plan.solve_time = time.perf_counter() - t0
         return plan
 
-    def _gave_up(self, warm: Plan, spent: float) -> Plan:
+    def _gave_up(self, warm: Plan, spent: float, give_up: float) -> Plan:
         """A failed Plan: no method converged (nor came close) within give_up."""
         return Plan(t=warm.t, u=np.full_like(warm.u, np.nan), mean=warm.mean, cov=warm.cov, cost=np.nan,
                     cost_terms={}, success=False, iterations=0, solve_time=spent,
-                    status=f"gave up after {spent * 1e3:.0f} ms (give_up {self.give_up * 1e3:g} ms)",
+                    status=f"gave up after {spent * 1e3:.0f} ms (give_up {give_up * 1e3:g} ms)",
                     meta={"method": "none", "gave_up_s": spent})
 
 
@@ -394,6 +396,16 @@ class TrialReplanner:
         # the node of the newest first re-plan asked for: a new plan's reference there is made
         # before its trials measure (the loop's period does not change from plan to plan)
         self.first_node: Optional[int] = None
+        # (plan stamp, trial) -> the node of its newest measured state
+        self._last_k: dict = {}
+        # the newest re-planned trial (the simulator runs one at a time): (key, the node its next
+        # state is expected at), the re-plan prepare predicted for it (key, plan, start node, the
+        # trial's plan it was predicted from), and when that state is due (time.monotonic())
+        self._next_wanted: Optional[tuple] = None
+        self._next: Optional[tuple] = None
+        self._due: Optional[float] = None
+        self._period: Optional[float] = None  # s between the newest trial's measured states
+        self._fast: float = 0.0  # s the newest re-plan from a prediction took
 
     def add_plan(self, stamp_ns: int, plan: Plan) -> None:
         if plan.N != self.ctrl.task.N or abs(plan.T - self.ctrl.task.T) > 1e-9:
@@ -404,7 +416,7 @@ class TrialReplanner:
             self._wanted.append((int(stamp_ns), self.first_node))
         while len(self._plans) > self.keep:
             old, _ = self._plans.popitem(last=False)
-            for table in (self._trials, self._references):
+            for table in (self._trials, self._references, self._last_k):
                 for key in [key for key in table if key[0] == old]:
                     del table[key]
 
@@ -435,26 +447,43 @@ class TrialReplanner:
             m, P = self.ctrl.predict(m, u, P)
         return L, bridge, m, P
 
-    def replan(self, plan_stamp: int, trial: str, k: int, x: np.ndarray) -> Plan:
+    def replan(self, plan_stamp: int, trial: str, k: int, x: np.ndarray,
+               measured_at: Optional[float] = None) -> Plan:
         """The plan of the remaining horizon from node k + lookahead of trial `trial` (its u[0]
         applies there; the controls before it are ``meta["bridge_u"]``), warm-started from the
-        trial's newest re-plan that warm_base takes; a trial's first re-plan from the reference
-        re-plan at that node (first_warm_start), once there is one."""
+        re-plan prepare() predicted for this state, else from the trial's newest re-plan that
+        warm_base takes; a trial's first re-plan from the reference re-plan at that node
+        (first_warm_start), once there is one. measured_at: the state's time.monotonic(), from
+        which the next one's is expected (prepare's time budget)."""
+        key = (int(plan_stamp), trial)
         published = self._plans[plan_stamp]
-        prev, start = self._trials.get((plan_stamp, trial), (published, 0))
+        prev, start = self._trials.get(key, (published, 0))
         if k < start:  # a trial that starts again (the same frame re-used): from the published plan
             prev, start = published, 0
         L, bridge, m, P = self._start(x, prev, start, k)
-        warm, elapsed = prev, k + L - start
+        warm, elapsed, kind = prev, k + L - start, "trial" if start else "published"
+        predicted, self._next = self._next, None
         if start == 0:
             ref = self.first_warm_start(plan_stamp, k)
             if ref is not None:
-                warm, elapsed = ref, 0
+                warm, elapsed, kind = ref, 0, "reference"
+        elif predicted is not None and predicted[0] == key and predicted[2] == k + L and predicted[3] is prev:
+            warm, elapsed, kind = predicted[1], 0, "predicted"
         new = self.ctrl.replan(m, warm, elapsed, P0=P)
         new.meta["start_node"], new.meta["bridge_u"] = k + L, bridge.copy()
-        new.meta["warm_start"] = "reference" if warm is not prev else "trial" if start else "published"
+        new.meta["warm_start"] = kind
+        if kind == "predicted":
+            self._fast = new.solve_time
         if warm_base(new):
-            self._trials[(plan_stamp, trial)] = (new, k + L)
+            self._trials[key] = (new, k + L)
+        # the trial's next state: as far on as this one from the one before (the loop's period)
+        every = k - self._last_k[key] if 0 < self._last_k.get(key, 0) < k else k
+        self._last_k[key] = k
+        self._next_wanted = None
+        if warm_base(new) and k + every <= published.N - self.ctrl.min_intervals:
+            self._next_wanted = (key, k + every)
+            self._period = every * self.ctrl.h
+            self._due = None if measured_at is None else measured_at + self._period
         return new
 
     def first_warm_start(self, plan_stamp: int, k: int) -> Optional[Plan]:
@@ -472,9 +501,21 @@ class TrialReplanner:
             self._wanted.append(key)
         return self._references.get(key)
 
-    def prepare(self) -> bool:
-        """Make one reference re-plan that first_warm_start asked for (the planner node calls it
-        between re-plans); False if none was wanted."""
+    def prepare(self, margin: float = 0.001) -> bool:
+        """Between re-plans (the planner node calls it when no measured state waits): make one
+        reference re-plan that first_warm_start asked for, else the predicted re-plan of the
+        newest re-planned trial's next measured state: its newest re-plan re-planned from its own
+        mean at that node, as if measured there. That state's re-plan then warm-starts from it and
+        only corrects the measured deviation: under q_var 1e4, 3 Newton steps instead of 8 (the
+        prediction takes the others: each re-plan starts from the measurement's covariance, not
+        the one its predecessor propagated there).
+
+        The prediction's time limit: until the next state is due (replan's measured_at; unknown:
+        the re-planner's give_up) less ``margin`` s, plus as long as the newest re-plan from a
+        prediction took (at most half the period): finishing a little late and then re-planning
+        fast beats re-planning from the trial's plan, which takes as long as the prediction. (Not
+        starting a prediction that the newest one's duration says will not finish was worse over
+        DDS: after one slow re-plan none was made again.) False if there was nothing to make."""
         while self._wanted:
             stamp, k = self._wanted.pop(0)
             published = self._plans.get(stamp)
@@ -484,4 +525,18 @@ class TrialReplanner:
             ref = self.ctrl.replan(m, published, k + L, P0=P)
             self._references[(stamp, k)] = ref if warm_base(ref) else None
             return True
-        return False
+        if self._next_wanted is None:
+            return False
+        (key, k), self._next_wanted = self._next_wanted, None
+        if key not in self._trials:
+            return False
+        prev, start = self._trials[key]
+        budget = None if self._due is None else (self._due - margin - time.monotonic()
+                                                 + min(self._fast, 0.5 * (self._period or 0.0)))
+        if budget is not None and budget <= 0:
+            return False
+        L, _, m, P = self._start(prev.mean[k - start], prev, start, k)
+        pred = self.ctrl.replan(m, prev, k + L - start, P0=P, give_up=budget)
+        if warm_base(pred):
+            self._next = (key, pred, k + L, prev)
+        return True

@@ -3,6 +3,8 @@ shifted horizon is a KKT point of the shifted problem when nothing was disturbed
 shrinks the Monte Carlo end-point spread below the open-loop plan's (issue 16's target)."""
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from sooc_ros.models import arm6
@@ -158,7 +160,9 @@ def test_first_replans_warm_start_from_the_reference():
     (_, x0), (_, x1) = _perturbed_states(plan, [k, k], seed=5, scale=1.0)
     first = tr.replan(0, "trial_0", k, x0)
     assert first.success and first.meta["warm_start"] == "published"
-    assert tr.prepare() and not tr.prepare()
+    assert tr.prepare() and tr._references[(0, k)] is not None
+    tr.prepare()  # (trial_0's next re-plan predicted: test_the_next_replan_warm_starts_from_its_prediction)
+    assert not tr.prepare()
     cold = TrialReplanner(ctrl, lookahead=1)
     cold.add_plan(0, plan)
     a, b = tr.replan(0, "trial_1", k, x1), cold.replan(0, "trial_1", k, x1)
@@ -166,11 +170,50 @@ def test_first_replans_warm_start_from_the_reference():
     assert a.success and b.success and a.meta["start_node"] == b.meta["start_node"] == k + 1
     assert np.allclose(a.u, b.u, atol=1e-6) and abs(a.cost - b.cost) <= 1e-9 * abs(b.cost)
     assert a.iterations < b.iterations
-    # the trial's next re-plan warm-starts from its own first one
+    # the trial's next re-plan warm-starts from its own first one (nothing predicted meanwhile)
     assert tr.replan(0, "trial_1", k + 2, plan.mean[k + 2]).meta["warm_start"] == "trial"
     # a new plan's reference at the node where its trials' first re-plans came is made at once
     tr.add_plan(1, plan)
-    assert tr.first_node == k and tr.prepare() and not tr.prepare()
+    assert tr.first_node == k and tr.prepare() and (1, k) in tr._references
     assert tr.first_warm_start(1, k) is not None
     tr.add_plan(2, plan)  # keep=2: plan 0 and its reference go
     assert all(key[0] != 0 for key in tr._references)
+
+
+def test_the_next_replan_warm_starts_from_its_prediction():
+    """TrialReplanner.prepare, between re-plans: the trial's next measured state (as far on as
+    this one from the one before) re-planned in advance from its newest re-plan's own mean. The
+    re-plan of the measured state then starts from that prediction and reaches the optimum it
+    reaches from the trial's re-plan (hold nothing: Newton converges to one KKT point here), in
+    fewer Newton steps; a prediction past its time budget is not made, and one made for another
+    node or from an older re-plan of the trial is not used."""
+    from sooc_ros.replanning import TrialReplanner
+
+    ctrl, m0 = _ctrl(q_var=1e4)
+    plan = ctrl.plan(m0, P0=np.diag([1e-4, 1e-4, 0.0, 0.0]))
+    states = _perturbed_states(plan, [2, 4, 6, 8], seed=6, scale=1.0)
+    fast, plain = TrialReplanner(ctrl, lookahead=1), TrialReplanner(ctrl, lookahead=1)
+    for tr in (fast, plain):
+        tr.add_plan(0, plan)
+    steps = {"fast": 0, "plain": 0}
+    for k, x in states:
+        a, b = fast.replan(0, "trial_0", k, x), plain.replan(0, "trial_0", k, x)
+        assert a.success and b.success and a.meta["start_node"] == b.meta["start_node"] == k + 1
+        assert a.meta["warm_start"] == ("predicted" if k > 2 else "published") and b.meta["warm_start"] != "predicted"
+        assert np.allclose(a.u, b.u, atol=1e-5) and abs(a.cost - b.cost) <= 1e-8 * abs(b.cost)
+        if k > 2:
+            steps["fast"] += a.iterations
+            steps["plain"] += b.iterations
+        while fast.prepare():  # the reference, then the prediction for node k + 2
+            pass
+        assert fast._next is not None and fast._next[2] == k + 3
+    assert steps["fast"] < steps["plain"]
+    # no time left before the next state is due: nothing is predicted
+    late = TrialReplanner(ctrl, lookahead=1)
+    late.add_plan(0, plan)
+    late.replan(0, "trial_0", 2, states[0][1], measured_at=time.monotonic() - 1.0)
+    assert late.prepare() and (0, 2) in late._references  # a reference has no time budget
+    assert not late.prepare() and late._next is None
+    # a prediction for another node is not used
+    fast._next = (fast._next[0], fast._next[1], 99, fast._next[3])
+    assert fast.replan(0, "trial_0", 10, plan.mean[10]).meta["warm_start"] == "trial"

@@ -12,6 +12,7 @@ one is pending (not yet started) replaces it, and the replaced one gets a WARN "
 """
 from __future__ import annotations
 
+import gc
 import threading
 import time
 from typing import Optional
@@ -299,7 +300,7 @@ class PlannerNode(Node):
         if not self.service.config.replan or not msg.header.frame_id.startswith("trial_"):
             return None
         return ("measured", C.stamp_tuple(msg.header.stamp), msg.header.frame_id,
-                list(msg.name), list(msg.position), list(msg.velocity))
+                list(msg.name), list(msg.position), list(msg.velocity), time.monotonic())
 
     def _replan_superseded(self, job) -> None:
         if job[0] == "measured":
@@ -358,10 +359,13 @@ class PlannerNode(Node):
             if fresh:
                 self.get_logger().info(f"re-planning mode: the NLPs of {rp.ctrl.horizons} remaining "
                                        f"horizons built in {time.monotonic() - t0:.2f} s")
+                # the NLPs are long-lived: out of the cyclic collector's sight, its full collections
+                # stop traversing them (each took ~90 ms of a re-plan, 3 times per demo run)
+                gc.freeze()
             self._add_new_plans(rp)
             if job[0] != "measured":
                 return
-            _, stamp, frame, names, position, velocity = job
+            _, stamp, frame, names, position, velocity, taken = job
             try:
                 S, k = rp.locate(stamp[0] * 1_000_000_000 + stamp[1])
                 x = self.io.state(names, position, velocity, np.zeros(self.io.n), field=T.SIM_JOINT_STATES)
@@ -369,7 +373,7 @@ class PlannerNode(Node):
                 self._publish_status("WARN", f"re-plan refused: {exc}", {"category": "REPLAN_REFUSED",
                                      "trial": frame}, stamp)
                 return
-            plan = rp.replan(S, frame, k, x)
+            plan = rp.replan(S, frame, k, x, measured_at=taken)
             if not applicable(plan):  # an empty reply: the trial goes on with the commands it has
                 self.pub_replanned.publish(C.trajectory(self.io.control_names, np.zeros(0),
                                                         np.zeros((0, len(self.io.control_names))),
@@ -402,6 +406,7 @@ class PlannerNode(Node):
         if out.plan is not None and self._replans is not None and self.service.config.replan:
             self._new_plans.append((stamp[0] * 1_000_000_000 + stamp[1], out.plan))
             del self._new_plans[:-16]  # the re-planner keeps 16 plans too
+            gc.freeze()  # what this plan's NLP build made, as after the re-planner's (see _replan)
             self._replans.wake()  # it joins the re-planner now, not with its first measured state
         if out.plan is not None:
             plan = out.plan
