@@ -107,6 +107,12 @@ class PlannerConfig:
                                     "and the next measured state is served; 0: no limit (a re-plan "
                                     "that cannot converge runs every fallback, hundreds of ms)",
                                     0.0, 10.0)
+    replan_predict: bool = setting(True, "re-planning mode: between re-plans the worker predicts "
+                                   "the trial's next re-plan (from its newest re-plan's own mean at "
+                                   "the next measured node), from which that state's re-plan then "
+                                   "starts: fewer Newton steps under q_var 1e4 (3.6 against 8.5), "
+                                   "none saved at q_var 0; false: re-plans start from the trial's "
+                                   "newest re-plan")
     replan_priority: int = setting(0, "re-planning mode: the re-plan worker thread's SCHED_FIFO "
                                    "(real-time) priority, 1-99, where the system permits it (root, "
                                    "CAP_SYS_NICE or an rtprio limit; else a warning and normal "
@@ -121,7 +127,7 @@ class PlannerConfig:
     SOLVE_TIME = ("warm_start", "grid_error", "default_covariance", "task.target_hand",
                   "task.start_hand", "task.P0", "replan", "replan_measurement_covariance",
                   "replan_time_limit", "replan_give_up", "replan_lookahead", "replan_spin",
-                  "replan_priority")
+                  "replan_priority", "replan_predict")
     # every other field, derived below (a new field rebuilds the NLP unless classified): numbers
     # the kernels take at run time, whose change re-assembles the NLP (milliseconds, no compiler)
     RUNTIME = ()  # (set below: not a dataclass field)
@@ -320,7 +326,7 @@ class ArmPlanningService:
                                     time_limit=float(cfg.replan_time_limit) or None,
                                     give_up=float(cfg.replan_give_up) or None)
             ctrl.prebuild(1)
-            new = TrialReplanner(ctrl, lookahead=int(cfg.replan_lookahead))
+            new = TrialReplanner(ctrl, lookahead=int(cfg.replan_lookahead), predict=bool(cfg.replan_predict))
             if self._replanner is not None:  # where the loop measures first, for the next plans
                 new.first_node = self._replanner.first_node
             self._replanner, self._replanner_for = new, cfg

@@ -381,12 +381,14 @@ class TrialReplanner:
     drift from the plan the next re-plan starts from. 0: from the measured state.
     """
 
-    def __init__(self, ctrl: ShrinkingHorizon, keep: int = 16, lookahead: int = 0) -> None:
+    def __init__(self, ctrl: ShrinkingHorizon, keep: int = 16, lookahead: int = 0,
+                 predict: bool = True) -> None:
         from collections import OrderedDict
 
         self.ctrl = ctrl
         self.keep = int(keep)
         self.lookahead = int(lookahead)
+        self.predict = bool(predict)  # prepare() predicts the next re-plan (False: references only)
         self._plans: "OrderedDict[int, Plan]" = OrderedDict()
         self._trials: dict = {}  # (plan stamp, trial) -> (plan, node it starts at)
         # (plan stamp, node) -> the re-plan from the published plan's own mean there: the warm
@@ -525,7 +527,7 @@ class TrialReplanner:
             ref = self.ctrl.replan(m, published, k + L, P0=P)
             self._references[(stamp, k)] = ref if warm_base(ref) else None
             return True
-        if self._next_wanted is None:
+        if self._next_wanted is None or not self.predict:
             return False
         (key, k), self._next_wanted = self._next_wanted, None
         if key not in self._trials:

@@ -214,6 +214,12 @@ def test_the_next_replan_warm_starts_from_its_prediction():
     late.replan(0, "trial_0", 2, states[0][1], measured_at=time.monotonic() - 1.0)
     assert late.prepare() and (0, 2) in late._references  # a reference has no time budget
     assert not late.prepare() and late._next is None
+    # predict=False (the planner's replan_predict): references only
+    off = TrialReplanner(ctrl, lookahead=1, predict=False)
+    off.add_plan(0, plan)
+    off.replan(0, "trial_0", 2, states[0][1])
+    assert off.prepare() and not off.prepare() and off._next is None
+    assert off.replan(0, "trial_0", 4, states[1][1]).meta["warm_start"] == "trial"
     # a prediction for another node is not used
     fast._next = (fast._next[0], fast._next[1], 99, fast._next[3])
     assert fast.replan(0, "trial_0", 10, plan.mean[10]).meta["warm_start"] == "trial"
