@@ -508,7 +508,7 @@ class TrialReplanner:
         reference re-plan that first_warm_start asked for, else the predicted re-plan of the
         newest re-planned trial's next measured state: its newest re-plan re-planned from its own
         mean at that node, as if measured there. That state's re-plan then warm-starts from it and
-        only corrects the measured deviation: under q_var 1e4, 3 Newton steps instead of 8 (the
+        only corrects the measured deviation: under q_var 1e4, 3.6 Newton steps instead of 8.5 (the
         prediction takes the others: each re-plan starts from the measurement's covariance, not
         the one its predecessor propagated there).
 
