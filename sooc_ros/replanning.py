@@ -382,7 +382,7 @@ class TrialReplanner:
     """
 
     def __init__(self, ctrl: ShrinkingHorizon, keep: int = 16, lookahead: int = 0,
-                 predict: bool = True) -> None:
+                 predict: bool = False) -> None:
         from collections import OrderedDict
 
         self.ctrl = ctrl

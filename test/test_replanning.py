@@ -192,7 +192,7 @@ def test_the_next_replan_warm_starts_from_its_prediction():
     ctrl, m0 = _ctrl(q_var=1e4)
     plan = ctrl.plan(m0, P0=np.diag([1e-4, 1e-4, 0.0, 0.0]))
     states = _perturbed_states(plan, [2, 4, 6, 8], seed=6, scale=1.0)
-    fast, plain = TrialReplanner(ctrl, lookahead=1), TrialReplanner(ctrl, lookahead=1)
+    fast, plain = TrialReplanner(ctrl, lookahead=1, predict=True), TrialReplanner(ctrl, lookahead=1)
     for tr in (fast, plain):
         tr.add_plan(0, plan)
     steps = {"fast": 0, "plain": 0}
@@ -209,13 +209,13 @@ def test_the_next_replan_warm_starts_from_its_prediction():
         assert fast._next is not None and fast._next[2] == k + 3
     assert steps["fast"] < steps["plain"]
     # no time left before the next state is due: nothing is predicted
-    late = TrialReplanner(ctrl, lookahead=1)
+    late = TrialReplanner(ctrl, lookahead=1, predict=True)
     late.add_plan(0, plan)
     late.replan(0, "trial_0", 2, states[0][1], measured_at=time.monotonic() - 1.0)
     assert late.prepare() and (0, 2) in late._references  # a reference has no time budget
     assert not late.prepare() and late._next is None
-    # predict=False (the planner's replan_predict): references only
-    off = TrialReplanner(ctrl, lookahead=1, predict=False)
+    # predict=False (the default; the planner's replan_predict): references only
+    off = TrialReplanner(ctrl, lookahead=1)
     off.add_plan(0, plan)
     off.replan(0, "trial_0", 2, states[0][1])
     assert off.prepare() and not off.prepare() and off._next is None
