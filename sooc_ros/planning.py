@@ -117,8 +117,8 @@ class PlannerConfig:
     replan_priority: int = setting(0, "re-planning mode: the re-plan worker thread's SCHED_FIFO "
                                    "(real-time) priority, 1-99, where the system permits it (root, "
                                    "CAP_SYS_NICE or an rtprio limit; else a warning and normal "
-                                   "scheduling); other processes then never delay a re-plan that "
-                                   "is running; 0: normal scheduling", 0, 99)
+                                   "scheduling); no thread of normal priority then delays a "
+                                   "re-plan that is running; 0: normal scheduling", 0, 99)
 
     # what the compiled kernels depend on (the model's structure): a change compiles, once per
     # structure (the code-generation cache keeps every structure met)

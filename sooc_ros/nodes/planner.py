@@ -319,7 +319,8 @@ class PlannerNode(Node):
 
     def _replan_idle(self) -> bool:
         """Between re-plans (on the re-plan worker): newly published plans join the re-planner,
-        which then makes the reference re-plan its trials' first re-plans warm-start from."""
+        which then makes the reference re-plan its trials' first re-plans warm-start from, and
+        with replan_predict the prediction of the next re-plan (TrialReplanner.prepare)."""
         if not self.service.config.replan or not self.service.replanner_ready():
             return False
         try:
@@ -342,7 +343,7 @@ class PlannerNode(Node):
         why = realtime_priority(want)
         if why is None:
             self._priority = want
-            self.get_logger().info(f"re-planning mode: the re-plan worker runs under "
+            self.get_logger().info("re-planning mode: the re-plan worker runs under "
                                    + (f"SCHED_FIFO, priority {want}" if want else "normal scheduling"))
         else:
             self._priority = want  # said once, not at every re-plan

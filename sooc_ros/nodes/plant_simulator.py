@@ -12,7 +12,6 @@ newest wins and each dropped one gets a WARN summary "superseded".
 """
 from __future__ import annotations
 
-import threading
 import time
 from collections import OrderedDict
 from typing import Optional
@@ -119,7 +118,7 @@ class PlantSimulatorNode(Node):
         self._reply_sub = self._io.create_subscription(
             JointTrajectory, self.resolve_topic_name(T.REPLANNED_COMMANDS), lambda _: None,
             topic_qos(T.REPLANNED_COMMANDS))
-        self._cl_cv = threading.Condition()
+        # the batch thread's alone (it takes the replies itself, _take_replies)
         self._cl_batch = None  # (plan stamp, h, N) of the closed-loop batch running
         self._cl_replies: dict = {}  # trial -> {k: (controls (K, m), arrival time.monotonic())}
         self._jobs = LatestWins("sooc_simulator", self._batch,
@@ -251,8 +250,7 @@ class PlantSimulatorNode(Node):
             self._on_replanned(msg, arrived)
 
     def _on_replanned(self, msg: JointTrajectory, arrived: float) -> None:
-        with self._cl_cv:
-            batch = self._cl_batch
+        batch = self._cl_batch
         if batch is None or not msg.header.frame_id.startswith("trial_"):
             return
         S, h, N = batch
@@ -273,15 +271,12 @@ class PlantSimulatorNode(Node):
         except ValueError as exc:
             self.get_logger().warning(f"{T.REPLANNED_COMMANDS} {msg.header.frame_id} refused: {exc}")
             return
-        with self._cl_cv:
-            self._cl_replies.setdefault(i, {})[k] = (U, arrived)
-            self._cl_cv.notify_all()
+        self._cl_replies.setdefault(i, {})[k] = (U, arrived)
 
     def _run_closed_loop(self, stamp, plan, sim):
         h = float(plan.t[1] - plan.t[0])
         self._take_replies(keep=False)  # late replies to an earlier batch's states
-        with self._cl_cv:
-            self._cl_batch, self._cl_replies = (stamp, h, plan.N), {}
+        self._cl_batch, self._cl_replies = (stamp, h, plan.N), {}
         q_names = list(sim.io.position_names)
 
         def send(i, k, y):
@@ -294,9 +289,8 @@ class PlantSimulatorNode(Node):
             end = time.monotonic() + timeout
             while self._jobs.running:
                 self._take_replies()
-                with self._cl_cv:
-                    if k in self._cl_replies.get(i, {}):
-                        return self._cl_replies[i][k][0]
+                if k in self._cl_replies.get(i, {}):
+                    return self._cl_replies[i][k][0]
                 left = end - time.monotonic()
                 if left <= 0:
                     return None
@@ -305,15 +299,13 @@ class PlantSimulatorNode(Node):
 
         def replies(i):
             self._take_replies()
-            with self._cl_cv:
-                return dict(self._cl_replies.get(i, {}))
+            return dict(self._cl_replies.get(i, {}))
 
         try:
             return sim.run_closed_loop(stamp, plan, send, wait, replies,
                                        cancelled=lambda: not self._jobs.running)
         finally:
-            with self._cl_cv:
-                self._cl_batch = None
+            self._cl_batch = None
 
     # ---------------------------------------------------------------- batches
     def _batch(self, job) -> None:
