@@ -295,6 +295,13 @@ def realtime_priority(priority: int) -> Optional[str]:
     return None
 
 
+def take(sub, raw: bool = False) -> Optional[tuple]:
+    """(message, message info) of the oldest message waiting in a subscription no executor
+    spins, or None if none waits; raw: the serialized bytes instead of the message."""
+    with sub.handle:
+        return sub.handle.take_message(sub.msg_type, raw)
+
+
 class TakingWorker(LatestWins):
     """LatestWins whose jobs also come straight from one subscription: its thread waits on a wait
     set of that subscription (made on ``io_node``, a node no executor spins) and a guard condition
@@ -332,8 +339,7 @@ class TakingWorker(LatestWins):
     def _take(self) -> None:
         """Every waiting message; the newest job becomes the pending one (latest wins)."""
         while True:
-            with self._sub.handle:
-                got = self._sub.handle.take_message(self._sub.msg_type, False)
+            got = take(self._sub)
             if got is None:
                 return
             job = self._to_job(got[0])

@@ -37,7 +37,7 @@ from ..simulation import PlanMessageSet, PlantSimulator, SimulatorConfig
 from . import conversions as C
 from . import markers as M
 from .common import (LatestWins, check_parameter, choices_of, declare_parameters, parameter_table,
-                     parse_cli, spin_node, wait_on)
+                     parse_cli, spin_node, take, wait_on)
 from .qos import qos_latched, topic_qos
 from .. import contract as T
 
@@ -236,8 +236,7 @@ class PlantSimulatorNode(Node):
         """Every reply waiting in the subscription, each stamped with its DDS reception time (on
         time.monotonic()'s clock); keep False: dropped."""
         while True:
-            with self._reply_sub.handle:
-                got = self._reply_sub.handle.take_message(self._reply_sub.msg_type, False)
+            got = take(self._reply_sub)
             if got is None:
                 return
             msg, info = got

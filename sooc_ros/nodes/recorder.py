@@ -31,7 +31,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from ..bag.qos import offered_qos_yaml
 from ..bag.writer import BagWriter
 from . import conversions as C
-from .common import declare_parameters, parse_cli, spin_node, wait_on
+from .common import declare_parameters, parse_cli, spin_node, take, wait_on
 from .qos import qos_latched
 from .. import contract as T
 
@@ -232,8 +232,7 @@ class RecorderNode(Node):
     def _drain_one(self, topic: str, rec: "_Recording", sub) -> int:
         n = 0
         while True:
-            with sub.handle:
-                got = sub.handle.take_message(sub.msg_type, True)
+            got = take(sub, raw=True)
             if got is None:
                 return n
             data, info = got
