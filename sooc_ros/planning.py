@@ -107,13 +107,14 @@ class PlannerConfig:
                                     "and the next measured state is served; 0: no limit (a re-plan "
                                     "that cannot converge runs every fallback, hundreds of ms)",
                                     0.0, 10.0)
-    replan_predict: bool = setting(False, "re-planning mode: between re-plans the worker predicts "
+    replan_predict: bool = setting(True, "re-planning mode: between re-plans the worker predicts "
                                    "the trial's next re-plan (from its newest re-plan's own mean at "
                                    "the next measured node), from which that state's re-plan then "
-                                   "starts: fewer Newton steps under q_var 1e4 (3.6 against 8.5), "
-                                   "none saved at q_var 0, and it costs the worker about a re-plan's "
-                                   "time (on 2 cores over DDS no fewer misses); false: re-plans "
-                                   "start from the trial's newest re-plan")
+                                   "starts (q_var 1e4: 3.6 against 8.5 Newton steps); the prediction "
+                                   "yields to the measured state at once, runs on the worker's "
+                                   "thread alone, and is made only while re-plans from the trial's "
+                                   "plan take more than 4 Newton steps (q_var 0: 3, none saved); "
+                                   "false: re-plans start from the trial's newest re-plan")
     replan_priority: int = setting(0, "re-planning mode: the re-plan worker thread's SCHED_FIFO "
                                    "(real-time) priority, 1-99, where the system permits it (root, "
                                    "CAP_SYS_NICE or an rtprio limit; else a warning and normal "

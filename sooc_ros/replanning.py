@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Optional
+from typing import Callable, Optional
 
 import numpy as np
 
@@ -175,6 +175,27 @@ class ShrinkingHorizon:
             return self._gave_up(warm, time.perf_counter() - t0, give_up)
         plan.solve_time = time.perf_counter() - t0
         return plan
+
+    def newton_iterate(self, x: np.ndarray, previous: Plan, elapsed: int, P0: Optional[np.ndarray] = None,
+                       time_limit: Optional[float] = None,
+                       interrupt: Optional[Callable[[], bool]] = None) -> Optional[Plan]:
+        """Newton alone from ``previous`` shifted by ``elapsed`` intervals, for the state x (as
+        replan): its converged plan, or its iterate when time_limit (s) or interrupt (called
+        between steps) stopped it close to a KKT point; None otherwise (no fallback runs). A warm
+        start made in spare time, which must yield at once to a re-plan that is due."""
+        P0 = self.measurement_cov if P0 is None else P0
+        n_left = previous.N - elapsed
+        s = self.solver(n_left)
+        warm = shift_plan(previous, elapsed, s.nlp.nz, s.nlp.layout.ng - s.nlp.nz * (n_left + 1))
+        if time_limit is not None and time_limit <= 0:
+            return None
+        try:
+            plan = s.solve(m0=x, P0=P0, warm_start=warm, params={"target": np.asarray(self.task.target_hand, float)},
+                           time_limit=time_limit, interrupt=interrupt,
+                           skip=tuple(m.name for m in s.methods if m.name != "newton"))
+        except RuntimeError:  # Newton gave up
+            return None
+        return plan if warm_base(plan) else None
 
     def _gave_up(self, warm: Plan, spent: float, give_up: float) -> Plan:
         """A failed Plan: no method converged (nor came close) within give_up."""
@@ -381,14 +402,19 @@ class TrialReplanner:
     drift from the plan the next re-plan starts from. 0: from the measured state.
     """
 
+    # predict a trial's next re-plan only while a re-plan from its own plan takes more Newton steps
+    # than this (q_var 0: 3, where a prediction saves nothing and only takes CPU; 1e4: 8-9)
+    PREDICT_ABOVE = 4
+
     def __init__(self, ctrl: ShrinkingHorizon, keep: int = 16, lookahead: int = 0,
-                 predict: bool = False) -> None:
+                 predict: bool = False, alone: bool = True) -> None:
         from collections import OrderedDict
 
         self.ctrl = ctrl
         self.keep = int(keep)
         self.lookahead = int(lookahead)
         self.predict = bool(predict)  # prepare() predicts the next re-plan (False: references only)
+        self.alone = bool(alone)  # prepare()'s solves on the calling thread only (no stage helper)
         self._plans: "OrderedDict[int, Plan]" = OrderedDict()
         self._trials: dict = {}  # (plan stamp, trial) -> (plan, node it starts at)
         # (plan stamp, node) -> the re-plan from the published plan's own mean there: the warm
@@ -408,6 +434,9 @@ class TrialReplanner:
         self._due: Optional[float] = None
         self._period: Optional[float] = None  # s between the newest trial's measured states
         self._fast: float = 0.0  # s the newest re-plan from a prediction took
+        # (plan stamp, trial) -> Newton steps a re-plan from the trial's own plan took last (its
+        # newest re-plan warm-started from it, or its newest prediction, which starts there too)
+        self._steps: dict = {}
 
     def add_plan(self, stamp_ns: int, plan: Plan) -> None:
         if plan.N != self.ctrl.task.N or abs(plan.T - self.ctrl.task.T) > 1e-9:
@@ -418,7 +447,7 @@ class TrialReplanner:
             self._wanted.append((int(stamp_ns), self.first_node))
         while len(self._plans) > self.keep:
             old, _ = self._plans.popitem(last=False)
-            for table in (self._trials, self._references, self._last_k):
+            for table in (self._trials, self._references, self._last_k, self._steps):
                 for key in [key for key in table if key[0] == old]:
                     del table[key]
 
@@ -476,6 +505,9 @@ class TrialReplanner:
         new.meta["warm_start"] = kind
         if kind == "predicted":
             self._fast = new.solve_time
+        elif kind == "trial":  # (one that left Newton was hard: predict the next)
+            self._steps[key] = (new.iterations if new.success and new.meta.get("method") == "newton"
+                                else self.PREDICT_ABOVE + 1)
         if warm_base(new):
             self._trials[key] = (new, k + L)
         # the trial's next state: as far on as this one from the one before (the loop's period)
@@ -503,7 +535,17 @@ class TrialReplanner:
             self._wanted.append(key)
         return self._references.get(key)
 
-    def prepare(self, margin: float = 0.001) -> bool:
+    def prepare(self, margin: float = 0.001, interrupt: Optional[Callable[[], bool]] = None) -> bool:
+        """See _prepare; with ``alone`` its solves evaluate their stages on the calling thread
+        only (core.stagewise.serial): spare-time work leaves the other cores to other processes."""
+        if not self.alone:
+            return self._prepare(margin, interrupt)
+        from .core.stagewise import serial
+
+        with serial():
+            return self._prepare(margin, interrupt)
+
+    def _prepare(self, margin: float, interrupt: Optional[Callable[[], bool]]) -> bool:
         """Between re-plans (the planner node calls it when no measured state waits): make one
         reference re-plan that first_warm_start asked for, else the predicted re-plan of the
         newest re-planned trial's next measured state: its newest re-plan re-planned from its own
@@ -517,7 +559,13 @@ class TrialReplanner:
         prediction took (at most half the period): finishing a little late and then re-planning
         fast beats re-planning from the trial's plan, which takes as long as the prediction. (Not
         starting a prediction that the newest one's duration says will not finish was worse over
-        DDS: after one slow re-plan none was made again.) False if there was nothing to make."""
+        DDS: after one slow re-plan none was made again.)
+
+        interrupt (called between Newton steps; True: a measured state has come): the prediction
+        is Newton alone (ShrinkingHorizon.newton_iterate), it stops at once, and its iterate is the
+        warm start if it is close to a KKT point (Newton's deadline rule); the time limit is then
+        a period past the due time. Under q_var 1e4 a prediction stopped after 5 ms left the
+        re-plan 5.0 Newton steps instead of 8.5 (8 ms: 4.4). False if there was nothing to make."""
         while self._wanted:
             stamp, k = self._wanted.pop(0)
             published = self._plans.get(stamp)
@@ -530,15 +578,22 @@ class TrialReplanner:
         if self._next_wanted is None or not self.predict:
             return False
         (key, k), self._next_wanted = self._next_wanted, None
-        if key not in self._trials:
+        if key not in self._trials or self._steps.get(key, self.PREDICT_ABOVE + 1) <= self.PREDICT_ABOVE:
             return False
         prev, start = self._trials[key]
-        budget = None if self._due is None else (self._due - margin - time.monotonic()
-                                                 + min(self._fast, 0.5 * (self._period or 0.0)))
-        if budget is not None and budget <= 0:
-            return False
         L, _, m, P = self._start(prev.mean[k - start], prev, start, k)
-        pred = self.ctrl.replan(m, prev, k + L - start, P0=P, give_up=budget)
-        if warm_base(pred):
+        if interrupt is not None:
+            limit = self.ctrl.give_up if self._due is None else (
+                max(0.0, self._due - time.monotonic()) + (self._period or 0.0))
+            pred = self.ctrl.newton_iterate(m, prev, k + L - start, P0=P, time_limit=limit, interrupt=interrupt)
+        else:
+            budget = None if self._due is None else (self._due - margin - time.monotonic()
+                                                     + min(self._fast, 0.5 * (self._period or 0.0)))
+            if budget is not None and budget <= 0:
+                return False
+            pred = self.ctrl.replan(m, prev, k + L - start, P0=P, give_up=budget)
+        if pred is not None and warm_base(pred):
             self._next = (key, pred, k + L, prev)
+        # a prediction that did not converge took more steps than it had: predict the next one too
+        self._steps[key] = pred.iterations if pred is not None and pred.success else self.PREDICT_ABOVE + 1
         return True

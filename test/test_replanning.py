@@ -214,7 +214,7 @@ def test_the_next_replan_warm_starts_from_its_prediction():
     late.replan(0, "trial_0", 2, states[0][1], measured_at=time.monotonic() - 1.0)
     assert late.prepare() and (0, 2) in late._references  # a reference has no time budget
     assert not late.prepare() and late._next is None
-    # predict=False (the default; the planner's replan_predict): references only
+    # predict=False (TrialReplanner's default; the planner's replan_predict false): references only
     off = TrialReplanner(ctrl, lookahead=1)
     off.add_plan(0, plan)
     off.replan(0, "trial_0", 2, states[0][1])
@@ -223,3 +223,77 @@ def test_the_next_replan_warm_starts_from_its_prediction():
     # a prediction for another node is not used
     fast._next = (fast._next[0], fast._next[1], 99, fast._next[3])
     assert fast.replan(0, "trial_0", 10, plan.mean[10]).meta["warm_start"] == "trial"
+
+
+def test_a_prediction_stops_at_an_interrupt_and_its_iterate_is_a_warm_start():
+    """ShrinkingHorizon.newton_iterate: Newton alone, stopped between steps when interrupt says
+    so (a measured state has come): one step before convergence its iterate comes back (not
+    converged, a deadline iterate) and a re-plan warm-started from it reaches the converged
+    optimum in fewer steps than from the trial's plan; stopped after the first step it is the
+    iterate or nothing, never another method's plan."""
+    ctrl, m0 = _ctrl(q_var=1e4)
+    plan = ctrl.plan(m0, P0=np.diag([1e-4, 1e-4, 0.0, 0.0]))
+    (k, x), = _perturbed_states(plan, [4], seed=8, scale=1.0)
+    full = ctrl.newton_iterate(x, plan, k)
+    ref = ctrl.replan(x, plan, k)
+    assert full.success and full.meta["method"] == "newton" and full.iterations >= 3
+    assert np.allclose(full.u, ref.u, atol=1e-6)
+
+    def after(n):
+        calls = []
+
+        def interrupt():
+            calls.append(1)
+            return len(calls) >= n
+        return interrupt, calls
+
+    stop, calls = after(full.iterations - 1)
+    part = ctrl.newton_iterate(x, plan, k, interrupt=stop)
+    assert len(calls) == full.iterations - 1
+    assert part is not None and not part.success and part.meta["deadline_iterate"]
+    assert part.iterations == full.iterations - 1
+    from_part = ctrl.replan(x, part, 0)
+    assert from_part.success and np.allclose(from_part.u, ref.u, atol=1e-6)
+    assert from_part.iterations < ref.iterations
+    stop, calls = after(1)
+    early = ctrl.newton_iterate(x, plan, k, interrupt=stop)
+    assert len(calls) == 1
+    assert early is None or (early.meta["method"] == "newton" and early.iterations == 1)
+
+
+def test_predictions_yield_to_interrupts_and_are_made_only_where_they_save_steps():
+    """TrialReplanner.prepare(interrupt): the prediction stops when interrupt says a state has
+    come; an interrupted (unconverged) prediction keeps predictions on for the trial. A trial
+    whose re-plan from its own plan took at most PREDICT_ABOVE Newton steps gets none (q_var 0:
+    a prediction saves nothing there), one that took more gets one."""
+    from sooc_ros.replanning import TrialReplanner
+
+    ctrl, m0 = _ctrl(q_var=1e4)
+    plan = ctrl.plan(m0, P0=np.diag([1e-4, 1e-4, 0.0, 0.0]))
+    states = _perturbed_states(plan, [2, 4], seed=6, scale=1.0)
+    tr = TrialReplanner(ctrl, lookahead=1, predict=True)
+    tr.add_plan(0, plan)
+    tr.replan(0, "trial_0", *states[0])
+    assert tr.prepare()  # the reference at node 2
+    calls = []
+    assert tr.prepare(interrupt=lambda: calls.append(1) or True)
+    assert len(calls) == 1  # stopped after its first step
+    assert tr._steps[(0, "trial_0")] > tr.PREDICT_ABOVE
+    # q_var 0, unperturbed: a re-plan from the trial's plan takes 1 step, nothing is predicted
+    ctrl0, m00 = _ctrl(q_var=0.0)
+    plan0 = ctrl0.plan(m00)
+    easy = TrialReplanner(ctrl0, lookahead=1, predict=True)
+    easy.add_plan(0, plan0)
+    easy.replan(0, "trial_0", 2, plan0.mean[2])
+    assert easy.prepare() and easy.prepare()  # the reference; the prediction for node 4 (1 step)
+    assert easy._steps[(0, "trial_0")] <= easy.PREDICT_ABOVE
+    assert easy.replan(0, "trial_0", 4, plan0.mean[4]).meta["warm_start"] == "predicted"
+    assert not easy.prepare() and easy._next is None
+    easy_r = easy.replan(0, "trial_0", 6, plan0.mean[6])
+    assert easy_r.meta["warm_start"] == "trial" and easy_r.iterations <= easy.PREDICT_ABOVE
+    assert not easy.prepare()
+    # a state three standard deviations off takes more steps: the next re-plan is predicted
+    (k, x), = _perturbed_states(plan0, [8], seed=9, scale=3.0)
+    hard = easy.replan(0, "trial_0", k, x)
+    assert hard.meta["warm_start"] == "trial" and hard.iterations > easy.PREDICT_ABOVE
+    assert easy.prepare() and easy._next is not None and easy._next[2] == k + 3

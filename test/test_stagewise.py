@@ -114,3 +114,35 @@ def test_stage_map_checks_its_buffers():
         out[:] = 0
         m()
         assert np.all(out == out[0]) and out[0] != 0
+
+
+def test_serial_runs_a_pooled_map_on_the_calling_thread_only_and_only_there(monkeypatch):
+    """stagewise.serial(): inside the block a pooled StageMap calls the C driver with one thread
+    (the same values), on this thread only (another thread's calls stay pooled), and it nests."""
+    import threading
+
+    spec = load_task("arm_reaching.yaml", {"N": 8})
+    solver = Solver(spec.problem, **spec.solver, codegen=True)
+    k = SW.Kernel(solver.kernels["terminal"])
+    x, p, out = np.linspace(0.1, 1.0, 14), np.ones(10), np.zeros(3)
+    real, used = SW.driver(), []
+
+    def recording(*args):  # the thread count is the driver's 4th argument
+        used.append(args[3])
+        return real(*args)
+    monkeypatch.setattr(SW, "driver", lambda: recording)
+    pooled = SW.StageMap(k, 3, [(x, 0, 0), (p, 0, 0)], [(out, 0, 1), None], threads=2)
+    pooled()
+    want = out.copy()
+    with SW.serial():
+        out[:] = 0
+        pooled()
+        assert np.array_equal(out, want)
+        other = threading.Thread(target=pooled)
+        other.start()
+        other.join()
+        with SW.serial():
+            pooled()
+        pooled()
+    pooled()
+    assert used == [2, 1, 2, 1, 1, 2]

@@ -21,13 +21,14 @@ and return their iterate (status ``Maximum_WallTime_Exceeded``, ``meta["deadline
 the controls inside their bounds) if it is close to a solution (Newton: within its active-set
 check's residuals; the IPM: constraint violation <= DEADLINE_PRIMAL), else they give up; a method
 that gives up before the deadline leaves the rest to the next one, and Ipopt, which cannot be
-stopped at it, does not run with a deadline.
+stopped at it, does not run with a deadline. ``Start.interrupt`` ends a Newton solve the same way
+when it says so (checked between steps; the other methods do not look at it).
 """
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Mapping, Optional
+from typing import Callable, Mapping, Optional
 
 import casadi as ca
 import numpy as np
@@ -66,6 +67,8 @@ class Start:
     plan: Optional[Plan] = None
     ng: int = -1  # the NLP's constraint count (multipliers of another size are not used)
     t_end: float = float("inf")  # time.perf_counter() deadline of the solve
+    # called between Newton steps: True ends the solve as its deadline does (Newton only)
+    interrupt: Optional[Callable[[], bool]] = None
 
     def left(self) -> float:
         """Seconds to the deadline (inf without one)."""
@@ -140,10 +143,11 @@ class NewtonMethod(Method):
     def solve(self, start: Start) -> Optional[Plan]:
         t0 = time.perf_counter()
         p = start.plan
-        deadline = start.t_end < float("inf")
+        deadline = start.t_end < float("inf") or start.interrupt is not None
         try:
             res = self.replanner.solve(p.w, start.pvec, p.lam_g, p.lam_x,
-                                       t_end=start.t_end if deadline else None, iterate_at_deadline=deadline)
+                                       t_end=start.t_end if start.t_end < float("inf") else None,
+                                       iterate_at_deadline=deadline, interrupt=start.interrupt)
         except RuntimeError as exc:  # an evaluation error (e.g. NaN) is the next method's to handle
             res, self.replanner.last_reason = None, f"evaluation error: {exc}"
         if res is None:

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Optional
+from typing import Callable, Optional
 
 import numpy as np
 
@@ -116,14 +116,17 @@ class NewtonReplanner:
         self._residual = B("residual", ["J", "grad", "g", "lam", "lam_x", "lbg", "ubg"], ["primal", "dual"])
 
     def solve(self, x0: np.ndarray, p: np.ndarray, lam_g: np.ndarray, lam_x: np.ndarray,
-              t_end: Optional[float] = None, iterate_at_deadline: bool = False) -> Optional[NewtonResult]:
+              t_end: Optional[float] = None, iterate_at_deadline: bool = False,
+              interrupt: Optional[Callable[[], bool]] = None) -> Optional[NewtonResult]:
         """Tolerances as Ipopt's: with its gradient-based scaling (default) the dual tolerance is
         tol_dual * max(1, max|grad f(x0)| / 100) (Ipopt scales f so its gradient is <= 100),
         without it (nlp_scaling_method none) tol_dual itself. p: the parameter vector. t_end: a
         time.perf_counter() deadline before max_wall_time; iterate_at_deadline: reaching it
         returns the current iterate (converged False, held controls on their bounds, free ones
         inside them to 1e-6) instead of None if it is close to a KKT point (residuals below the
-        active-set check's, check_primal and check_dual)."""
+        active-set check's, check_primal and check_dual). interrupt: called before each step after
+        the first; True ends the solve as the deadline does (e.g. a re-planner's prediction that a
+        measured state, which must not wait for it, has come)."""
         nZ = self.nZ
         self.last_reason = ""  # why the last solve gave up
         b = self.buf
@@ -186,7 +189,8 @@ class NewtonReplanner:
                         return NewtonResult(x.copy(), lam.copy(), lamx.copy(), total, primal, dual, changes,
                                             wrong_sign=float(np.max(np.abs(lu[kept]), initial=0.0)),
                                             gradient_scale=gscale)
-            if total >= self.max_total_iter or time.perf_counter() > t_end:
+            if total >= self.max_total_iter or time.perf_counter() > t_end or (
+                    interrupt is not None and total > 0 and interrupt()):
                 if iterate_at_deadline and 0 < total < self.max_total_iter:
                     # only an iterate in the region where the active set is checked: a Newton
                     # iterate further out may be anywhere (no line search), and its controls with it

@@ -18,6 +18,7 @@ from __future__ import annotations
 import ctypes
 import threading
 import weakref
+from contextlib import contextmanager
 from functools import partial
 from pathlib import Path
 from typing import Callable, Optional, Sequence
@@ -70,6 +71,22 @@ class Kernel:
 Slot = Optional[tuple]  # (array, offset, stride) in float64 elements, or None (zeros / not computed)
 
 
+_serial = threading.local()
+
+
+@contextmanager
+def serial():
+    """Within the block, every StageMap called on this thread evaluates its stages on this thread
+    alone (no pool helper): work that must leave the other cores to other processes, such as a
+    re-planner's predictions between re-plans. Other threads are not affected."""
+    before = getattr(_serial, "on", False)
+    _serial.on = True
+    try:
+        yield
+    finally:
+        _serial.on = before
+
+
 class StageMap:
     """kernel at stages k = 0..N-1 (N-1..0 when reverse): argument i at arrays ins[i] = (a, offset,
     stride) + k * stride, in order when threads <= 1, else split over threads. Checked once here;
@@ -110,10 +127,11 @@ class StageMap:
                 ctypes.addressof(self._in[0]), ctypes.addressof(self._in[1]), kernel.sz_res, fn.n_out(),
                 ctypes.addressof(self._out[0]), ctypes.addressof(self._out[1]),
                 ctypes.addressof(self._iw), kernel.sz_iw, ctypes.addressof(self._w), kernel.sz_w)
+        alone = args[:3] + (1,) + args[4:]  # the same stages on the calling thread only
         name = kernel.name
 
         def call() -> None:
-            rc = f(*args)
+            rc = f(*(alone if getattr(_serial, "on", False) else args))
             if rc:
                 raise RuntimeError(f"{name} failed at stage {rc - 1}")
         self.call = call

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import threading
 import time
-from typing import Mapping, Optional, Sequence
+from typing import Callable, Mapping, Optional, Sequence
 
 import casadi as ca
 import numpy as np
@@ -166,13 +166,14 @@ class Solver:
     # ---------------------------------------------------------------- solve
     def solve(self, m0=None, P0=None, params: Optional[Mapping] = None,
               warm_start: Optional[Plan] = None, time_limit: Optional[float] = None,
-              skip: Sequence[str] = ()) -> Plan:
+              skip: Sequence[str] = (), interrupt: Optional[Callable[[], bool]] = None) -> Plan:
         """Solve for the given initial mean/covariance and parameters; returns a :class:`Plan`.
         A warm start whose size is another NLP's is ignored (a cold solve). Calls from several
         threads are serialised (the IPM and Newton work in fixed buffers). time_limit (s): the
         solve's deadline, counted from this call (core.methods: an interior-point method stopped
         by it returns its iterate, ``plan.meta["deadline_iterate"]``). skip: names of this solver's
-        methods not to try this time (e.g. one that just gave up on the same start)."""
+        methods not to try this time (e.g. one that just gave up on the same start). interrupt:
+        called between Newton steps; True stops Newton as the deadline does (core.methods)."""
         t_call = time.perf_counter()
         if time_limit is not None:
             time_limit = V.positive(time_limit, "time_limit")
@@ -181,7 +182,7 @@ class Solver:
             warm_start = None
         with self._lock:
             start = Start(pvec, ca.DM(pvec.tolist()), warm_start, self.nlp.layout.ng,
-                          t_call + time_limit if time_limit is not None else float("inf"))
+                          t_call + time_limit if time_limit is not None else float("inf"), interrupt)
             spent, tried = 0.0, []
             for method in self.methods:
                 if method.name in skip or not method.accepts(start):

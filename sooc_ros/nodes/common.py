@@ -318,7 +318,7 @@ class TakingWorker(LatestWins):
     idle: called on the thread whenever no job is waiting: after a job, on wake(), and at least
     every 0.1 s while the thread sleeps. It returns True if it did some work (the messages are then
     looked at again before it is called next), False if it had none; it must be quick then: while
-    spinning it is called at every poll."""
+    spinning it is called at every poll. Idle work that can stop early asks job_waiting()."""
 
     def __init__(self, name: str, run: Callable, on_dropped: Callable, io_node, msg_type, topic: str,
                  qos, to_job: Callable, setup: Optional[Callable] = None, spin: float = 0.0,
@@ -335,6 +335,12 @@ class TakingWorker(LatestWins):
     def wake(self) -> None:
         """Have the thread look at its messages and call idle, without a job."""
         self._wake.trigger()
+
+    def job_waiting(self) -> bool:
+        """Whether a job waits (the subscription's messages taken first): idle work that can stop
+        calls it, on the worker's thread only, to yield at once to a job that has come."""
+        self._take()
+        return self._pending is not None
 
     def _take(self) -> None:
         """Every waiting message; the newest job becomes the pending one (latest wins)."""

@@ -326,7 +326,8 @@ class PlannerNode(Node):
         try:
             rp = self.service.replanner()
             self._add_new_plans(rp)
-            return rp.prepare()
+            # a prediction yields to the measured state it prepares for as soon as it comes
+            return rp.prepare(interrupt=self._replans.job_waiting)
         except Exception as exc:  # noqa: BLE001 - reported, the node stays up
             self.get_logger().error(f"re-planning mode: preparing a warm start failed: {exc}")
             return False
