@@ -213,7 +213,7 @@ def run_replan_demo(args: argparse.Namespace) -> int:
     from rclpy.parameter import Parameter
     from rclpy.parameter_client import AsyncParameterClient
 
-    from .analysis.report import analyze
+    from .analysis.report import in_stalls, analyze
     from .models.tasks import load_arm
     from .nodes import conversions as C
     from . import contract as T
@@ -287,7 +287,8 @@ def run_replan_demo(args: argparse.Namespace) -> int:
               f"{p.get('cocontraction_index') or float('nan'):>16.3f}\n"
               f"  re-plan delay           median {(d.get('median') or float('nan')) * 1e3:.1f} ms, max "
               f"{(d.get('max') or float('nan')) * 1e3:.1f} ms; {rp.get('deadline_misses')} of "
-              f"{rp.get('replans')} deadlines missed; figure {rows[key].get('replan_figure')}", flush=True)
+              f"{rp.get('replans')} deadlines missed{in_stalls(rp)}; figure {rows[key].get('replan_figure')}",
+              flush=True)
     (out / "replan_summary.json").write_text(json.dumps(side, indent=2, default=float))
     print(f"[demo --replan] done in {time.time() - t_start:.1f} s; report {out / 'report.md'}")
     return 0

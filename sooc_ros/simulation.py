@@ -316,25 +316,44 @@ class PlantSimulator:
         }
 
 
+STALL = 0.005  # s: a paced trial whose lateness jumps by more than this in one interval stalled
+
+
 @dataclass
 class ClosedLoopStats:
     """What a closed-loop batch measured: per re-plan request its delay (s: measured state sent ->
     commands received, wall clock) or None (no reply), and whether it missed its deadline (the
-    commands came later than replan_period after the measurement, or never)."""
+    commands came later than replan_period after the measurement, or never).
+
+    stalls (real_time_factor > 0): (start, end, s) of each interval in which the simulator's own
+    lateness behind wall-clock grew by more than STALL s: the plant simulation itself stood still
+    (on the 2-core VMs this project runs on the whole machine stops for 30-55 ms once a second,
+    both cores, a SCHED_FIFO thread included). A miss whose request window (the measured node's
+    wall time, or its sending if earlier, to a period after the sending) overlaps a stall is also
+    counted in ``misses_in_stalls``: the loop's clock broke there, whatever the planner did."""
 
     delays: list = field(default_factory=list)
     misses: int = 0
     missing: int = 0
     applied: int = 0
     failed: int = 0  # empty replies: the planner's re-plan failed, the trial kept its commands
+    stalls: list = field(default_factory=list)
+    misses_in_stalls: int = 0
+    paced: bool = False  # real_time_factor > 0: stalls were looked for
 
     def summary(self, period: float) -> dict:
         d = np.asarray([x for x in self.delays if x is not None], float)
-        return {"replans": len(self.delays), "replan_period_s": period, "deadline_misses": self.misses,
-                "replies_missing": self.missing, "replans_applied": self.applied,
-                "replans_failed": self.failed,
-                "replan_delay_s": {"median": float(np.median(d)), "min": float(d.min()), "max": float(d.max())}
-                if d.size else None}
+        lost = np.asarray([s[2] for s in self.stalls], float)
+        out = {"replans": len(self.delays), "replan_period_s": period, "deadline_misses": self.misses,
+               "replies_missing": self.missing, "replans_applied": self.applied,
+               "replans_failed": self.failed,
+               "replan_delay_s": {"median": float(np.median(d)), "min": float(d.min()), "max": float(d.max())}
+               if d.size else None}
+        if self.paced:  # (unpaced: no such keys)
+            out.update(simulator_stalls={"count": int(lost.size), "total_s": float(lost.sum()),
+                                         "max_s": float(lost.max(initial=0.0))},
+                       deadline_misses_in_stalls=self.misses_in_stalls)
+        return out
 
 
 class ClosedLoop:
@@ -384,17 +403,24 @@ class ClosedLoop:
             po[:, k + 1] = X
         pr = np.empty_like(po)
         applied = np.empty((S, N, plan.u.shape[1]))
-        stats = ClosedLoopStats()
         rtf = float(cfg.real_time_factor)
+        stats = ClosedLoopStats(paced=rtf > 0)
         for i in range(S):
             U = plan.u.copy()
             x = X0[i:i + 1].copy()
             pr[i, 0] = x[0]
             sent, used = {}, -1  # k -> wall time sent; the node of the reply in use
             wall0 = time.monotonic()
+            top, late = wall0, 0.0  # the previous interval's start, its lateness behind wall-clock
             for k in range(N):
                 if cancelled is not None and cancelled():
                     raise Cancelled("simulation cancelled")
+                if rtf > 0 and k > 0:
+                    now = time.monotonic()
+                    now_late = max(0.0, now - (wall0 + k * h / rtf))
+                    if now_late - late > STALL:
+                        stats.stalls.append((top, now, now_late - late))
+                    top, late = now, now_late
                 if k > 0 and k % every == 0 and N - k >= 2:
                     y = x[0] + (L @ meas[i, k] if L is not None else 0.0)
                     sent[k] = time.monotonic()
@@ -428,17 +454,23 @@ class ClosedLoop:
             if rtf > 0:  # every request of the trial: its delay, or none
                 got = replies(i)
                 for kk, t_sent in sent.items():
-                    self._account(stats, got[kk][1] - t_sent if kk in got else None, period)
+                    missed = self._account(stats, got[kk][1] - t_sent if kk in got else None, period)
+                    begin = min(t_sent, wall0 + kk * h / rtf)
+                    if missed and any(a < t_sent + period and b > begin for a, b, _ in stats.stalls):
+                        stats.misses_in_stalls += 1
             applied[i] = U
         return pr, po, applied, stats
 
     @staticmethod
-    def _account(stats: ClosedLoopStats, delay, period: float) -> None:
+    def _account(stats: ClosedLoopStats, delay, period: float) -> bool:
+        """Count a request; True if it missed its deadline."""
         stats.delays.append(delay)
         if delay is None:
             stats.missing += 1
         if delay is None or delay > period:
             stats.misses += 1
+            return True
+        return False
 
     @staticmethod
     def _apply(U: np.ndarray, ctrl: np.ndarray, start: int, k: int, N: int) -> None:

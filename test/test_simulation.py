@@ -129,3 +129,32 @@ def test_plan_scene_geometry_is_the_arm_and_its_2_sigma_ellipses():
     paths = np.tile(mean, (30, 1, 1))
     bs = batch_scene(arm, paths, max_paths=5)
     assert bs.endpoints.shape == (30, 2) and len(bs.paths) == 5
+
+
+def test_closed_loop_reports_the_simulators_own_stalls():
+    """real_time_factor 1: an interval in which the simulator's lateness behind wall-clock jumps
+    (here its thread stands still for 60 ms inside one request) is a stall, and the request whose
+    window it overlaps is a miss counted among deadline_misses_in_stalls; the other requests,
+    answered at once, are not misses. With real_time_factor 0 no stalls are looked for (no such
+    keys)."""
+    plan = constant_plan(0.6, 30)
+    sim = PlantSimulator(SimulatorConfig(trials=2, closed_loop=True, real_time_factor=1.0,
+                                         replan_period=0.04, seed=3))
+    replies = {}
+
+    def send(i, k, y):
+        if (i, k) == (1, 10):
+            time.sleep(0.06)
+        replies.setdefault(i, {})[k] = (plan.u[k:], time.monotonic())
+
+    res = sim.run_closed_loop((1, 0), plan, send, lambda i, k, t: None, lambda i: replies.get(i, {}))
+    s = res.summary
+    assert s["replans"] == 2 * 14 and s["deadline_misses"] >= 1 and s["deadline_misses_in_stalls"] >= 1
+    assert s["deadline_misses"] - s["deadline_misses_in_stalls"] == 0  # the others were in time
+    st = s["simulator_stalls"]
+    assert st["count"] >= 1 and 0.03 <= st["max_s"] <= 0.07  # 60 ms less the interval's slack
+    fast = PlantSimulator(SimulatorConfig(trials=2, closed_loop=True, real_time_factor=0.0,
+                                          replan_period=0.04, seed=3))
+    out = fast.run_closed_loop((1, 0), plan, lambda i, k, y: None,
+                               lambda i, k, t: plan.u[k:], lambda i: {}).summary
+    assert "simulator_stalls" not in out and "deadline_misses_in_stalls" not in out

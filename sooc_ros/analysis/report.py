@@ -60,9 +60,18 @@ def replanning_metrics(arm: arm6.Arm6, p: RecordedPlan, m: dict, hit_radius: flo
           "cocontraction_index": s.get("cocontraction_index_replanned"),
           "hand_stiffness_mean_N_per_m": s.get("hand_stiffness_mean_replanned_N_per_m")}
     keys = ("replans", "replans_applied", "replans_failed", "replies_missing", "deadline_misses",
-            "replan_delay_s", "replan_period_s")
+            "replan_delay_s", "replan_period_s", "simulator_stalls", "deadline_misses_in_stalls")
     return {"open_loop": ol, "replanned": rp,
             "replan": {**{k: s.get(k) for k in keys}, "replans_at_deadline": p.replans_at_deadline}}
+
+
+def in_stalls(replan: dict) -> str:
+    """' (K during N simulator stalls)' where the simulator looked for stalls, else ''."""
+    st = replan.get("simulator_stalls")
+    if not isinstance(st, dict) or "count" not in st:
+        return ""
+    return (f" ({replan.get('deadline_misses_in_stalls')} during {st['count']} simulator stalls, "
+            f"{st['total_s'] * 1e3:.0f} ms)")
 
 
 def replan_figure(arm: arm6.Arm6, p: RecordedPlan, metrics: dict, path: Path) -> Path:
@@ -86,7 +95,8 @@ def replan_figure(arm: arm6.Arm6, p: RecordedPlan, metrics: dict, path: Path) ->
         f"plan {metrics['stamp']}\nend-point std (|x, y|) {std(r['open_loop'].get('endpoint_std_mc_m'))} open loop, "
         f"{std(r['replanned'].get('endpoint_std_mc_m'))} re-planned\nre-plan delay median "
         f"{(d.get('median') or float('nan')) * 1e3:.1f} ms, max {(d.get('max') or float('nan')) * 1e3:.1f} ms, "
-        f"{r['replan'].get('deadline_misses')} of {r['replan'].get('replans')} deadlines missed, "
+        f"{r['replan'].get('deadline_misses')} of {r['replan'].get('replans')} deadlines missed"
+        f"{in_stalls(r['replan'])}, "
         f"{r['replan'].get('replans_at_deadline')} stopped at the deadline"), fontsize=9)
     ax.axis("equal")
     ax.legend(fontsize=8, loc="lower right")
@@ -215,7 +225,8 @@ def markdown(report: dict) -> str:
             for name in ("open_loop", "replanned"):
                 x = q[name]
                 extra = (f"{_fmt(d.get('median'), 1e3, 1)} / {_fmt(d.get('max'), 1e3, 1)} | "
-                         f"{q['replan'].get('deadline_misses')} of {q['replan'].get('replans')} | "
+                         f"{q['replan'].get('deadline_misses')} of {q['replan'].get('replans')}"
+                         f"{in_stalls(q['replan'])} | "
                          f"{q['replan'].get('replans_at_deadline')}"
                          if name == "replanned" else " | | ")
                 lines.append(f"| {r.get('plan', r['stamp'])} | {name.replace('_', ' ')} | "
