@@ -570,16 +570,17 @@ def section_sweep(args) -> dict:
     return out
 
 
-def _spin_for_stalls(core: int, seconds: float) -> tuple:
+def _spin_for_stalls(core: int, seconds: float, priority: int = 0) -> tuple:
     """(gaps (start time.monotonic(), s) > 5 ms between two reads of the clock, priority refused
-    or None): a process pinned to ``core`` spinning for ``seconds`` (section_platform)."""
+    or None): a process pinned to ``core`` spinning for ``seconds`` (section_platform), under
+    SCHED_FIFO at ``priority`` if > 0."""
     from .nodes.common import realtime_priority
 
     try:
         os.sched_setaffinity(0, {core})
     except (OSError, AttributeError):
         pass
-    why = realtime_priority(10)
+    why = realtime_priority(priority) if priority else None
     gaps = []
     end = time.monotonic() + seconds
     last = time.monotonic()
@@ -593,27 +594,36 @@ def _spin_for_stalls(core: int, seconds: float) -> tuple:
 
 def section_platform(args) -> dict:
     """The machine's own stalls, which every timing here and every re-planning deadline over DDS
-    inherit: a process per core spins for ``seconds`` (under SCHED_FIFO, as the planner's re-plan
-    worker, where permitted) and records every gap > 5 ms between two reads of the clock, on an
-    otherwise idle machine. On the 2-core VMs of this project both cores stood still together for
-    30-55 ms about once a second in some hours, in others a few times a minute."""
+    inherit: a process per core spins for ``seconds`` at normal priority and records every gap
+    > 5 ms between two reads of the clock, on an otherwise idle machine; then one process on one
+    core the same under SCHED_FIFO (``fifo_*``), where permitted: Linux throttles real-time
+    threads to sched_rt_runtime_us of each sched_rt_period_us (950 of 1000 ms by default), so a
+    real-time thread that never sleeps stands still for the rest of every period."""
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
-    seconds = 2.0 if args.tiny else 20.0
+    seconds = 2.0 if args.tiny else 10.0
     cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else [0]
-    with ProcessPoolExecutor(len(cores), mp_context=mp.get_context("spawn")) as pool:
+    ctx = mp.get_context("spawn")
+    with ProcessPoolExecutor(len(cores), mp_context=ctx) as pool:
         done = list(pool.map(_spin_for_stalls, cores, [seconds] * len(cores)))
-    gaps = [g for got, _ in done for g in got]
-    lost = np.asarray([g[1] for g in gaps], float)
-    # stalls of several cores at once (starts within 10 ms) count once here
-    starts = np.sort([g[0] for g in gaps])
-    together = int(np.sum(np.diff(starts) > 0.01) + 1) if starts.size else 0
-    return {"seconds": seconds, "cores_watched": len(cores), "stalls": int(lost.size),
-            "stalls_per_s_per_core": lost.size / seconds / len(cores),
-            "stalled_fraction": float(lost.sum()) / seconds / len(cores),
-            "stall_ms": stat(lost * 1e3) if lost.size else None, "distinct_stall_times": together,
-            "realtime_priority": not any(why for _, why in done)}
+    with ProcessPoolExecutor(1, mp_context=ctx) as pool:
+        fifo, refused = pool.submit(_spin_for_stalls, cores[-1], seconds, 10).result()
+
+    def summary(gaps, n_cores, prefix=""):
+        lost = np.asarray([g[1] for g in gaps], float)
+        return {prefix + "stalls": int(lost.size),
+                prefix + "stalled_fraction": float(lost.sum()) / seconds / n_cores,
+                prefix + "stall_ms": stat(lost * 1e3) if lost.size else None}
+    out = {"seconds": seconds, "cores_watched": len(cores),
+           **summary([g for got, _ in done for g in got], len(cores))}
+    out.update(summary(fifo, 1, "fifo_") if refused is None else {"fifo_refused": refused})
+    for name in ("sched_rt_runtime_us", "sched_rt_period_us"):
+        try:
+            out[name] = int(Path(f"/proc/sys/kernel/{name}").read_text())
+        except (OSError, ValueError):
+            out[name] = None
+    return out
 
 
 SECTIONS = {"arm_plan": section_plan, "arm_plan_scaling": section_scaling, "montecarlo": section_montecarlo, "node": section_node,

@@ -37,6 +37,7 @@ def test_bench_tiny_writes_the_documented_keys(tmp_path):
     assert rp["replans_deadline"] == rp["replans"] and rp["stopped_at_deadline"] == 0
     assert 0 <= rp["stopped_at_deadline_deadline"] <= rp["replans"] and rp["time_limit_deadline_s"] == 0.015
     pf = res["platform"]  # the machine's own stalls (a spinning process per core)
-    assert pf["cores_watched"] >= 1 and pf["stalls"] >= pf["distinct_stall_times"] >= 0
+    assert pf["cores_watched"] >= 1 and pf["stalls"] >= 0 and "sched_rt_runtime_us" in pf
     assert 0 <= pf["stalled_fraction"] < 1 and (pf["stall_ms"] is None or pf["stall_ms"]["min"] > 5)
+    assert "fifo_refused" in pf or 0 <= pf["fifo_stalled_fraction"] < 1
     assert "arm_plan:" in r.stdout and "written:" in r.stdout  # the table
