@@ -116,3 +116,41 @@ def test_realtime_priority_is_applied_to_the_calling_thread_or_refused_with_a_re
         assert why and policy == before
     assert bystander_policy == os.SCHED_OTHER  # another thread of the process is not touched
     assert os.sched_getscheduler(0) == os.SCHED_OTHER
+
+
+def test_realtime_while_running_is_real_time_only_inside_a_job():
+    """RealtimeWhileRunning (the planner's re-plan worker): SCHED_FIFO from enter() to leave(),
+    normal scheduling outside (a real-time thread that also spins between jobs is throttled by
+    Linux for 50 ms a second), the priority read at each enter(); the first switch and a refusal
+    are said once, and a refused priority is not asked for again."""
+    import os
+
+    from sooc_ros.nodes.common import RealtimeWhileRunning, realtime_priority
+
+    said, seen, want = [], [], {"p": 10}
+    rt = RealtimeWhileRunning(lambda: want["p"], lambda level, text: said.append((level, text)))
+
+    def job():
+        for _ in range(2):
+            rt.enter()
+            seen.append((os.sched_getscheduler(0), rt.current))
+            rt.leave()
+            seen.append((os.sched_getscheduler(0), rt.current))
+        want["p"] = 0  # replan_priority set to 0: jobs run at normal scheduling too
+        rt.enter()
+        seen.append((os.sched_getscheduler(0), rt.current))
+        rt.leave()
+    probe = realtime_priority(10)  # may this process use SCHED_FIFO at all?
+    realtime_priority(0)
+    t = threading.Thread(target=job)
+    t.start()
+    t.join(5.0)
+    other = os.sched_getscheduler(0)  # this thread was never switched
+    assert other == os.SCHED_OTHER
+    normal = (os.SCHED_OTHER, 0)
+    if probe is None:
+        assert seen == [(os.SCHED_FIFO, 10), normal, (os.SCHED_FIFO, 10), normal, normal]
+        assert [lvl for lvl, _ in said] == ["info"] and "priority 10" in said[0][1]
+    else:  # refused (no CAP_SYS_NICE): said once, never asked again, normal scheduling throughout
+        assert seen == [normal] * 5
+        assert [lvl for lvl, _ in said] == ["warning"] and "refused" in said[0][1]

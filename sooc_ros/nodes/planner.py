@@ -38,8 +38,8 @@ from ..replanning import applicable
 from ..model_planning import ModelPlanningService, config_from_values, model_settings
 from . import conversions as C
 from . import markers as M
-from .common import (LatestWins, TakingWorker, choices_of, declare_parameters, parameter_table, parse_cli,
-                     realtime_priority, spin_node)
+from .common import (LatestWins, RealtimeWhileRunning, TakingWorker, choices_of, declare_parameters,
+                     parameter_table, parse_cli, spin_node)
 from .qos import qos_latched, qos_reliable  # noqa: F401 - part of this module's interface too
 from .qos import topic_qos
 from .. import contract as T
@@ -173,9 +173,12 @@ class PlannerNode(Node):
             self._new_plans: list = []  # (stamp ns, plan) published, for the re-plan worker
             self._reply_builders: dict = {}  # start node k -> its replies' message (worker only)
             self._replan_shed = 0
-            self._priority = 0  # the re-plan worker's SCHED_FIFO priority now (0: normal scheduling)
-            self._priority_refused: Optional[int] = None  # a priority the system refused (said once)
-            self._priority_said = False
+            # replan_priority (SCHED_FIFO) while the worker re-plans, normal scheduling for its
+            # spin, predictions and references: kept real-time throughout, Linux's real-time
+            # throttling stopped it for 45-50 ms every second (two or three misses each)
+            self._realtime = RealtimeWhileRunning(
+                lambda: self.service.config.replan_priority,
+                lambda level, text: getattr(self.get_logger(), level)(f"re-plan worker (replan_priority): {text}"))
             # set while the re-planner serves the current configuration: a plan is published in
             # re-planning mode only then, so its first trials are served too
             self._replan_ready = threading.Event()
@@ -338,27 +341,6 @@ class PlannerNode(Node):
         if self.service.config.replan:
             self._replan(("prepare",))
 
-    def _apply_priority(self, running: bool) -> None:
-        """replan_priority for the re-plan worker (its own thread: called there) while it re-plans
-        (running), normal scheduling between re-plans: for its spin, predictions and references.
-        Linux throttles real-time threads: one runnable for more than sched_rt_runtime_us (950 ms)
-        of a second is stopped for the rest of it, so a worker kept under SCHED_FIFO while it
-        spins or predicts stood still for 45-50 ms every second (two or three misses each)."""
-        want = int(self.service.config.replan_priority) if running else 0
-        if want == self._priority or self._priority_refused == want:
-            return
-        why = realtime_priority(want)
-        if why is None:
-            if want and not self._priority_said:
-                self._priority_said = True
-                self.get_logger().info(f"re-planning mode: the re-plan worker re-plans under SCHED_FIFO, "
-                                       f"priority {want} (normal scheduling between re-plans)")
-            self._priority = want
-        else:
-            self._priority_refused = want  # said once, not at every re-plan
-            self.get_logger().warning(f"replan_priority {want}: the re-plan worker keeps its scheduling "
-                                      f"(SCHED_FIFO refused: {why})")
-
     def _replan(self, job) -> None:
         try:
             t0 = time.monotonic()
@@ -374,7 +356,7 @@ class PlannerNode(Node):
             self._add_new_plans(rp)
             if job[0] != "measured":
                 return
-            self._apply_priority(True)
+            self._realtime.enter()
             _, stamp, frame, names, position, velocity, taken = job
             try:
                 S, k = rp.locate(stamp[0] * 1_000_000_000 + stamp[1])
@@ -411,7 +393,7 @@ class PlannerNode(Node):
         except Exception as exc:  # noqa: BLE001 - a failed re-plan is reported, the node stays up
             self._publish_status("ERROR", f"re-plan failed: {exc}", {"category": "REPLAN_FAILED"}, (0, 0))
         finally:
-            self._apply_priority(False)
+            self._realtime.leave()
 
     def _publish(self, out: PlanOutcome) -> None:
         stamp = out.request.stamp
