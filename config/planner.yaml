@@ -42,4 +42,4 @@
     replan_spin: 0.03                # s the re-plan worker polls (a busy core) before it sleeps (0: sleep at once)
     replan_give_up: 0.05             # s; a re-plan not converged (nor close) by then gives up (0: never)
     replan_predict: true             # between re-plans, predict the trial's next re-plan as its warm start (false: none)
-    replan_priority: 0               # SCHED_FIFO priority (1-99) of the re-plan worker where permitted (0: normal scheduling)
+    replan_priority: 0               # SCHED_FIFO priority (1-99) of the re-plan worker while it re-plans, where permitted (0: normal scheduling)

@@ -116,7 +116,9 @@ class PlannerConfig:
                                    "plan take more than 4 Newton steps (q_var 0: 3, none saved); "
                                    "false: re-plans start from the trial's newest re-plan")
     replan_priority: int = setting(0, "re-planning mode: the re-plan worker thread's SCHED_FIFO "
-                                   "(real-time) priority, 1-99, where the system permits it (root, "
+                                   "(real-time) priority, 1-99, while it re-plans (normal scheduling "
+                                   "between re-plans: Linux throttles a real-time thread runnable "
+                                   "for 950 ms of a second), where the system permits it (root, "
                                    "CAP_SYS_NICE or an rtprio limit; else a warning and normal "
                                    "scheduling); no thread of normal priority then delays a "
                                    "re-plan that is running; 0: normal scheduling", 0, 99)

@@ -327,8 +327,7 @@ class ClosedLoopStats:
 
     stalls (real_time_factor > 0): (start, end, s) of each interval in which the simulator's own
     lateness behind wall-clock grew by more than STALL s: the plant simulation itself stood still
-    (on the 2-core VMs this project runs on the whole machine stops for 30-55 ms once a second,
-    both cores, a SCHED_FIFO thread included). A miss whose request window (the measured node's
+    (its process starved, or the machine stopped). A miss whose request window (the measured node's
     wall time, or its sending if earlier, to a period after the sending) overlaps a stall is also
     counted in ``misses_in_stalls``: the loop's clock broke there, whatever the planner did."""
 
