@@ -554,18 +554,18 @@ class TrialReplanner:
         prediction takes the others: each re-plan starts from the measurement's covariance, not
         the one its predecessor propagated there).
 
-        The prediction's time limit: until the next state is due (replan's measured_at; unknown:
-        the re-planner's give_up) less ``margin`` s, plus as long as the newest re-plan from a
-        prediction took (at most half the period): finishing a little late and then re-planning
-        fast beats re-planning from the trial's plan, which takes as long as the prediction. (Not
-        starting a prediction that the newest one's duration says will not finish was worse over
-        DDS: after one slow re-plan none was made again.)
-
-        interrupt (called between Newton steps; True: a measured state has come): the prediction
-        is Newton alone (ShrinkingHorizon.newton_iterate), it stops at once, and its iterate is the
-        warm start if it is close to a KKT point (Newton's deadline rule); the time limit is then
-        a period past the due time. Under q_var 1e4 a prediction stopped after 5 ms left the
-        re-plan 5.0 Newton steps instead of 8.5 (8 ms: 4.4). False if there was nothing to make."""
+        The prediction is Newton alone (ShrinkingHorizon.newton_iterate): its converged plan, or
+        its iterate where it stopped if that is close to a KKT point (Newton's deadline rule), is
+        the warm start. It stops at its time limit, and with ``interrupt`` (called between Newton
+        steps; True: a measured state has come) at once when the state comes; the limit is then a
+        period past the state's due time (replan's measured_at; unknown: the re-planner's
+        give_up). Without interrupt the limit is the due time less ``margin`` s, plus as long as
+        the newest re-plan from a prediction took (at most half the period): finishing a little
+        late and then re-planning fast beats re-planning from the trial's plan. (Not starting a
+        prediction that the newest one's duration says will not finish was worse over DDS: after
+        one slow re-plan none was made again.) Under q_var 1e4 a prediction stopped after 5 ms
+        left the re-plan 5.0 Newton steps instead of 8.5 (8 ms: 4.4). False if there was nothing
+        to make."""
         while self._wanted:
             stamp, k = self._wanted.pop(0)
             published = self._plans.get(stamp)
@@ -582,16 +582,15 @@ class TrialReplanner:
             return False
         prev, start = self._trials[key]
         L, _, m, P = self._start(prev.mean[k - start], prev, start, k)
-        if interrupt is not None:
-            limit = self.ctrl.give_up if self._due is None else (
-                max(0.0, self._due - time.monotonic()) + (self._period or 0.0))
-            pred = self.ctrl.newton_iterate(m, prev, k + L - start, P0=P, time_limit=limit, interrupt=interrupt)
+        if self._due is None:
+            limit = self.ctrl.give_up
+        elif interrupt is not None:  # it stops when the state comes; the limit is a safeguard
+            limit = max(0.0, self._due - time.monotonic()) + (self._period or 0.0)
         else:
-            budget = None if self._due is None else (self._due - margin - time.monotonic()
-                                                     + min(self._fast, 0.5 * (self._period or 0.0)))
-            if budget is not None and budget <= 0:
+            limit = self._due - margin - time.monotonic() + min(self._fast, 0.5 * (self._period or 0.0))
+            if limit <= 0:
                 return False
-            pred = self.ctrl.replan(m, prev, k + L - start, P0=P, give_up=budget)
+        pred = self.ctrl.newton_iterate(m, prev, k + L - start, P0=P, time_limit=limit, interrupt=interrupt)
         if pred is not None and warm_base(pred):
             self._next = (key, pred, k + L, prev)
         # a prediction that did not converge took more steps than it had: predict the next one too
