@@ -145,8 +145,7 @@ class NewtonMethod(Method):
         p = start.plan
         deadline = start.t_end < float("inf") or start.interrupt is not None
         try:
-            res = self.replanner.solve(p.w, start.pvec, p.lam_g, p.lam_x,
-                                       t_end=start.t_end if start.t_end < float("inf") else None,
+            res = self.replanner.solve(p.w, start.pvec, p.lam_g, p.lam_x, t_end=start.t_end,
                                        iterate_at_deadline=deadline, interrupt=start.interrupt)
         except RuntimeError as exc:  # an evaluation error (e.g. NaN) is the next method's to handle
             res, self.replanner.last_reason = None, f"evaluation error: {exc}"
