@@ -55,7 +55,11 @@ def stream(depth: int = 10) -> QoS:
 
 REQUEST_QUEUE = 1000  # initial_state: requests kept while the planner is busy (latest wins)
 PLAN_QUEUE = 100  # plan messages a simulator keeps while it pairs them
-TRIAL_QUEUE = 1000  # simulated streams
+TRIAL_QUEUE = 1000  # what our readers of the simulated streams keep (READ_DEPTH)
+# the simulator's writers of its streams: a batch at real_time_factor 0 is a burst of trials x
+# steps messages, sent in windows of this depth, each acknowledged by every reliable reader
+# before the next (nodes.common.AckPacer); with 1000, 1 in 7 of 16,000 messages was lost
+BURST_DEPTH = 100
 
 # name -> (message type, QoS) as published
 TOPICS = {
@@ -71,13 +75,16 @@ TOPICS = {
     PLAN_STATUS: ("diagnostic_msgs/msg/DiagnosticStatus", latched(10)),
     REPLANNED_COMMANDS: ("trajectory_msgs/msg/JointTrajectory", stream(TRIAL_QUEUE)),
     DIAGNOSTICS: ("diagnostic_msgs/msg/DiagnosticArray", stream(10)),
-    SIM_JOINT_STATES: ("sensor_msgs/msg/JointState", stream(TRIAL_QUEUE)),
-    SIM_HAND: ("geometry_msgs/msg/PointStamped", stream(TRIAL_QUEUE)),
-    SIM_TRIAL: ("trajectory_msgs/msg/JointTrajectory", stream(TRIAL_QUEUE)),
+    SIM_JOINT_STATES: ("sensor_msgs/msg/JointState", stream(BURST_DEPTH)),
+    SIM_HAND: ("geometry_msgs/msg/PointStamped", stream(BURST_DEPTH)),
+    SIM_TRIAL: ("trajectory_msgs/msg/JointTrajectory", stream(BURST_DEPTH)),
     SIM_SUMMARY: ("diagnostic_msgs/msg/DiagnosticStatus", latched(10)),
     SIM_MARKERS: ("visualization_msgs/msg/MarkerArray", latched(1)),
     RECORDER_STATUS: ("diagnostic_msgs/msg/DiagnosticStatus", latched(10)),
 }
+# topics our readers subscribe with a deeper queue than the writers' (a reader that falls behind
+# a window keeps the rest instead of overwriting it)
+READ_DEPTH = {SIM_JOINT_STATES: TRIAL_QUEUE, SIM_HAND: TRIAL_QUEUE, SIM_TRIAL: TRIAL_QUEUE}
 
 # ---- stamps: a plan's three messages carry the request's stamp; predicted_covariance, which has
 # no header, carries it as a layout dimension labelled STAMP_LABEL_PREFIX + stamp_str(stamp)

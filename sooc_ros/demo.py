@@ -85,12 +85,12 @@ class _Session:
         from trajectory_msgs.msg import JointTrajectory
 
         from . import contract as T
-        from .nodes.qos import qos_reliable, topic_qos
+        from .nodes.qos import qos_reliable, reader_qos, topic_qos
 
         rclpy.init()
         self.node = node = Node(name)
         self.trials, self.statuses, self.summaries = [], [], []
-        node.create_subscription(JointTrajectory, T.SIM_TRIAL, self.trials.append, topic_qos(T.SIM_TRIAL))
+        node.create_subscription(JointTrajectory, T.SIM_TRIAL, self.trials.append, reader_qos(T.SIM_TRIAL))
         node.create_subscription(DiagnosticStatus, T.PLAN_STATUS, self.statuses.append, topic_qos(T.PLAN_STATUS))
         node.create_subscription(DiagnosticStatus, T.SIM_SUMMARY, self.summaries.append, topic_qos(T.SIM_SUMMARY))
         self.pub = pub = node.create_publisher(JointState, T.INITIAL_STATE, qos_reliable(10))

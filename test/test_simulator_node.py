@@ -168,11 +168,21 @@ def test_with_planner_trials_and_std_agree_with_prediction(tmp_path):
         assert c.wait_for(lambda: c.node.count_publishers(f"{ns}/simulated/trial") >= 1, 30)
         msg = JointState(name=["shoulder", "elbow"], position=ARM.inverse_kinematics([0, 0.2]).tolist(),
                          velocity=[0.0, 0.0])
+        # trials are volatile, and seeing the simulator's writer here does not mean it has matched
+        # our reader yet: batches from stamp 70 on are the handshake, until one arrives whole
+        for sec in range(70, 75):
+            msg.header.stamp.sec = sec
+            pub.publish(msg)
+            assert summary_for(c, ns, (sec, 0), timeout=180).level == DiagnosticStatus.OK
+            if c.wait_for(lambda: len(trials_for(c, ns, (sec, 0))) == trials, 5):
+                break
+        else:
+            raise AssertionError(f"no batch arrived whole: {len(trials_for(c, ns, (sec, 0)))} of {trials} trials")
         msg.header.stamp.sec = 77
         pub.publish(msg)
         st = summary_for(c, ns, (77, 0), timeout=180)
         assert st.level == DiagnosticStatus.OK, st.message
-        assert c.wait_for(lambda: len(trials_for(c, ns, (77, 0))) == trials, 20)
+        assert c.wait_for(lambda: len(trials_for(c, ns, (77, 0))) == trials, 20), len(trials_for(c, ns, (77, 0)))
         vals = C.diagnostic_values(st)
         mc_std = np.array(yaml.safe_load(vals["endpoint_std_mc_m"]))
         pred = np.array(yaml.safe_load(vals["endpoint_std_pred_m"]))
@@ -227,6 +237,47 @@ def test_stream_counts_stamps_and_real_time_pacing(tmp_path, plan, rtf):
             assert wall == pytest.approx(trials * plan.T, rel=0.15)
         else:
             assert wall < 0.5 * trials * plan.T
+    finally:
+        c.close()
+        assert "Traceback" not in stop(proc)
+
+
+def test_a_stream_longer_than_the_writers_depth_arrives_whole(tmp_path, plan):
+    """At real_time_factor 0 a batch's stream is a burst of trials x steps messages, many times the
+    writers' depth (contract.BURST_DEPTH); a keep-all reliable reader must get every one of them,
+    in order (with depth-1000 writers and no pacing, 6,834 of 8,008 arrived)."""
+    from geometry_msgs.msg import PointStamped
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    from sooc_ros import contract
+
+    trials, dt = 8, 5e-4
+    steps = int(round(plan.T / dt)) + 1
+    assert trials * steps > 50 * contract.BURST_DEPTH
+    sp = tmp_path / "s.yaml"
+    sp.write_text(yaml.safe_dump({"/**/sooc_plant_simulator": {"ros__parameters": {
+        "trials": trials, "seed": 2, "dt": dt, "publish_stream": True, "real_time_factor": 0.0}}}))
+    ns = "/burst"
+    proc = start_executable("plant_simulator_node", sp, ros_args=["-r", f"__ns:={ns}"])
+    c = _client(ns, "burst_client")
+    js, hand = [], []
+    keep_all = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
+    c.node.create_subscription(JointState, f"{ns}/simulated/joint_states", js.append, keep_all)
+    c.node.create_subscription(PointStamped, f"{ns}/simulated/hand", hand.append, keep_all)
+    c.pub_u = c.node.create_publisher(JointTrajectory, f"{ns}/muscle_commands", qos_latched(1))
+    c.pub_m = c.node.create_publisher(JointTrajectory, f"{ns}/predicted_mean", qos_latched(1))
+    c.pub_c = c.node.create_publisher(Float64MultiArray, f"{ns}/predicted_covariance", qos_latched(1))
+    try:
+        assert c.wait_for_subscriber(c.pub_u)
+        assert c.wait_for(lambda: c.node.count_publishers(f"{ns}/simulated/joint_states") >= 1, 10)
+        time.sleep(1.0)  # volatile: let the simulator's writers match our readers
+        stamp, _ = publish_plan(c, plan)
+        st = summary_for(c, ns, stamp, timeout=60)
+        assert st.level == DiagnosticStatus.OK, st.message
+        assert "undelivered_messages" not in C.diagnostic_values(st)
+        assert c.wait_for(lambda: len(js) == trials * steps and len(hand) == trials * steps, 10), (len(js), len(hand))
+        t_sim = np.array([C.stamp_to_seconds(C.stamp_tuple(m.header.stamp)) for m in js])
+        assert np.all(np.diff(t_sim) > 0)  # none lost, none twice, in order
     finally:
         c.close()
         assert "Traceback" not in stop(proc)

@@ -215,6 +215,50 @@ def declare_parameters(node, table: dict, choices: Optional[dict] = None, read_o
             raise ValueError(f"parameter {reason}")
 
 
+class AckPacer:
+    """Keeps a burst on a keep-last reliable writer from overwriting what its readers have not
+    received: after every `depth` messages on a publisher (its QoS depth), and at flush(), it
+    waits until every matched reliable subscriber has acknowledged them. A reader that has not
+    within `timeout` s is given up on; those messages are counted in `undelivered`. `cancelled()`
+    ends a wait early (a node that is stopping).
+
+    Why at exactly the depth, and why a small one (contract.BURST_DEPTH): a Fast DDS writer whose
+    history is full piggybacks a heartbeat on each sample, so its readers acknowledge at once
+    (a wait took ~5 ms); waited for earlier, the acknowledgements come with the periodic
+    heartbeat, up to 3 s later. And a burst longer than a reader's shared-memory port queue
+    (~500 messages) is partly dropped and repaired only at that heartbeat: waits after 1000
+    stalled 3 s two or three times per 8000 messages, after 100 or 200 never in 8 runs."""
+
+    def __init__(self, timeout: float = 5.0, cancelled: Callable = lambda: False) -> None:
+        self.timeout, self._cancelled = timeout, cancelled
+        self.undelivered = 0
+        self._unacked: dict = {}
+
+    def published(self, pub) -> None:
+        """Call after each publish on pub."""
+        n = self._unacked.get(pub, 0) + 1
+        self._unacked[pub] = n
+        if n >= pub.qos_profile.depth:
+            self._settle(pub)
+
+    def flush(self) -> None:
+        """Wait for the rest of every publisher's messages (before a summary that says they are out)."""
+        for pub in [p for p, n in self._unacked.items() if n]:
+            self._settle(pub)
+
+    def _settle(self, pub) -> None:
+        import time
+
+        from rclpy.duration import Duration
+
+        n, self._unacked[pub] = self._unacked[pub], 0
+        end = time.monotonic() + self.timeout
+        while not pub.wait_for_all_acked(Duration(seconds=min(0.1, self.timeout))):
+            if self._cancelled() or time.monotonic() >= end:
+                self.undelivered += n
+                return
+
+
 class LatestWins:
     """Runs one job at a time on a worker thread; a job submitted while another waits replaces it
     and the replaced one is handed to on_dropped (the nodes' "superseded" policy)."""

@@ -41,7 +41,7 @@ from . import markers as M
 from .common import (LatestWins, RealtimeWhileRunning, TakingWorker, choices_of, declare_parameters,
                      parameter_table, parse_cli, spin_node)
 from .qos import qos_latched, qos_reliable  # noqa: F401 - part of this module's interface too
-from .qos import topic_qos
+from .qos import reader_qos, topic_qos
 from .. import contract as T
 from .common import check_parameter as check_table
 
@@ -188,7 +188,7 @@ class PlannerNode(Node):
                             start_parameter_services=False)
             self._replans = TakingWorker("sooc_planner_replan", self._replan, self._replan_superseded,
                                          self._io, JointState, self.resolve_topic_name(T.SIM_JOINT_STATES),
-                                         topic_qos(T.SIM_JOINT_STATES), self._measured_job,
+                                         reader_qos(T.SIM_JOINT_STATES), self._measured_job,
                                          setup=self._prepare_replans,
                                          spin=self.service.config.replan_spin, idle=self._replan_idle)
         self._jobs = LatestWins("sooc_planner_solver", self._solve, self._superseded, setup=self._build)

@@ -36,13 +36,14 @@ from ..models.tasks import model_task_file, task_spec
 from ..simulation import PlanMessageSet, PlantSimulator, SimulatorConfig
 from . import conversions as C
 from . import markers as M
-from .common import (LatestWins, check_parameter, choices_of, declare_parameters, parameter_table,
+from .common import (AckPacer, LatestWins, check_parameter, choices_of, declare_parameters, parameter_table,
                      parse_cli, spin_node, take, wait_on)
 from .qos import qos_latched, topic_qos
 from .. import contract as T
 
 NODE_NAME = "sooc_plant_simulator"
 PLAN_QUEUE = T.PLAN_QUEUE  # reader depth of the three plan topics
+ACK_TIMEOUT = 5.0  # s a batch waits for its readers' acknowledgements of a window (AckPacer)
 PENDING_SETS = 16  # incomplete plan sets kept while their partner messages are awaited
 HEAD = {  # declared first: they decide the rest of the table
     "model": ("arm6", PT.PARAMETER_STRING, "the plant's model (as the planner's model); set at start",
@@ -121,6 +122,7 @@ class PlantSimulatorNode(Node):
         # the batch thread's alone (it takes the replies itself, _take_replies)
         self._cl_batch = None  # (plan stamp, h, N) of the closed-loop batch running
         self._cl_replies: dict = {}  # trial -> {k: (controls (K, m), arrival time.monotonic())}
+        self._acks = AckPacer(ACK_TIMEOUT)  # the batch thread's own, new per batch (_publish_batch)
         self._jobs = LatestWins("sooc_simulator", self._batch,
                                 lambda job: self._summary(job[0], "WARN", "superseded", {"category": "SUPERSEDED"}))
         self.get_logger().info("sooc_plant_simulator ready")
@@ -282,7 +284,7 @@ class PlantSimulatorNode(Node):
             q, dq = sim.io.split(y)
             js = JointState(name=q_names, position=q.tolist(), velocity=[] if dq is None else dq.tolist())
             js.header.stamp, js.header.frame_id = C.to_time(C.add_seconds(stamp, k * h)), f"trial_{i}"
-            self.pub_js.publish(js)
+            self.pub_js.publish(js)  # paced by the loop itself: a wait for acknowledgements would delay it
 
         def wait(i, k, timeout):
             end = time.monotonic() + timeout
@@ -329,6 +331,11 @@ class PlantSimulatorNode(Node):
         joints = list(sim.io.position_names)
         rtf = float(self.get_parameter("real_time_factor").value)
         period = plan.T + sim.config.dt  # trial i runs in simulated time [i*period, i*period + T]
+        # a burst longer than a writer's depth would overwrite messages its readers have not yet
+        # received: each window of BURST_DEPTH waits for their acknowledgements. The last, partial
+        # window is not waited for: without a full history Fast DDS asks for acknowledgements only
+        # with its periodic heartbeat, and the summary would come up to 3 s later
+        self._acks = AckPacer(ACK_TIMEOUT, cancelled=lambda: not self._jobs.running)
         for i in range(mc.samples):
             if not self._jobs.running:
                 return
@@ -339,20 +346,31 @@ class PlantSimulatorNode(Node):
                 self._publish_hand(C.add_seconds(stamp, i * period + plan.T), sim.arm.hand_np(path[-1, :2]))
             q, dq = sim.io.split(path)
             msg = C.trajectory(joints, plan.t, q, stamp, velocities=dq, frame_id=f"trial_{i}")
-            self.pub_trial.publish(msg)
+            self._publish(self.pub_trial, msg)
         if result.open_loop_paths is not None:  # closed loop: the same noise under the open-loop plan
             for i, path in enumerate(result.open_loop_paths):
                 if not self._jobs.running:
                     return
                 q, dq = sim.io.split(path)
-                self.pub_trial.publish(C.trajectory(joints, plan.t, q, stamp, velocities=dq,
-                                                    frame_id=f"open_loop_{i}"))
+                self._publish(self.pub_trial, C.trajectory(joints, plan.t, q, stamp, velocities=dq,
+                                                           frame_id=f"open_loop_{i}"))
         self.pub_markers.publish(M.batch_markers(result.scene, stamp, frame=self.frame))
+        summary = dict(result.summary)
+        if self._acks.undelivered:
+            summary["undelivered_messages"] = self._acks.undelivered
         if reused:
             self._summary(stamp, "WARN", f"{mc.samples} trials; plan stamp re-used: an earlier plan "
-                          "with this stamp was simulated too", {**result.summary, "reused_stamp": True})
+                          "with this stamp was simulated too", {**summary, "reused_stamp": True})
+        elif self._acks.undelivered:
+            self._summary(stamp, "WARN", f"{mc.samples} trials; {self._acks.undelivered} messages were "
+                          f"not acknowledged by every reliable subscriber within {ACK_TIMEOUT:g} s (a window of "
+                          f"{T.BURST_DEPTH})", summary)
         else:
-            self._summary(stamp, "OK", f"{mc.samples} trials", result.summary)
+            self._summary(stamp, "OK", f"{mc.samples} trials", summary)
+
+    def _publish(self, pub, msg) -> None:
+        pub.publish(msg)
+        self._acks.published(pub)
 
     def _stream_trial(self, i, stamp, t0, t, X, joints, sim, rtf) -> None:
         hand = sim.arm.hand_np(X[:, :2]) if sim.arm is not None else None
@@ -366,7 +384,7 @@ class PlantSimulatorNode(Node):
             st = C.to_time(C.add_seconds(stamp, t0 + float(t[j])))
             js = JointState(name=joints, position=Q[j].tolist(), velocity=[] if DQ is None else DQ[j].tolist())
             js.header.stamp, js.header.frame_id = st, f"trial_{i}"
-            self.pub_js.publish(js)
+            self._publish(self.pub_js, js)
             if hand is not None:
                 self._publish_hand(st, hand[j])
 
@@ -375,7 +393,7 @@ class PlantSimulatorNode(Node):
         pt.header.stamp = stamp if not isinstance(stamp, tuple) else C.to_time(stamp)
         pt.header.frame_id = "shoulder"
         pt.point.x, pt.point.y = float(xy[0]), float(xy[1])
-        self.pub_hand.publish(pt)
+        self._publish(self.pub_hand, pt)
 
     def _error(self, stamp: tuple, message: str) -> None:
         self._summary(stamp, "ERROR", message, {"trials": 0})

@@ -20,6 +20,12 @@ def topic_qos(name: str) -> QoSProfile:
     return profile(contract.TOPICS[name][1])
 
 
+def reader_qos(name: str) -> QoSProfile:
+    """The profile our nodes subscribe to a topic of the contract with (contract.READ_DEPTH)."""
+    q = contract.TOPICS[name][1]
+    return profile(contract.QoS(q.reliable, q.transient_local, contract.READ_DEPTH.get(name, q.depth)))
+
+
 def qos_latched(depth: int = 1) -> QoSProfile:
     """Reliable, transient local: plans, statuses and markers that late joiners still get."""
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,

@@ -21,6 +21,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy
 
 from ..bag.qos import replay_profile
+from .common import AckPacer
 from .recorder import get_message
 
 NODE_NAME = "sooc_replay"
@@ -61,9 +62,9 @@ class ReplayNode(Node):
 
         self.create_service(Trigger, "~/resume", self._on_resume)
         self.published = 0
-        self.undelivered = 0  # messages some reliable subscriber did not acknowledge in time
-        self.ack_timeout = 5.0
-        self._unacked: dict = {}
+        # a keep-last writer overwrites what is not yet acknowledged, and a reader gets at most its
+        # depth at once: after depth messages on a publisher, wait for every reliable subscriber
+        self.acks = AckPacer(timeout=5.0)
         self.done = threading.Event()
 
     def _on_resume(self, request, response):
@@ -98,27 +99,12 @@ class ReplayNode(Node):
                         time.sleep(wait)
                     pub.publish(message.data)
                     self.published += 1
-                    self._pace(pub)
+                    self.acks.published(pub)
             if not self.loop:
                 break
-        for pub in self.publishers_by_channel.values():
-            self._pace(pub, final=True)
+        self.acks.flush()
         self.done.set()
         return self.published
-
-    def _pace(self, pub, final: bool = False) -> None:
-        """After `depth` messages on a publisher, wait until every reliable subscriber has them
-        (a keep-last writer overwrites what is not yet acknowledged, and a reader gets at most
-        its depth at once). What is not acknowledged within ack_timeout is counted undelivered."""
-        from rclpy.duration import Duration
-
-        n = self._unacked.get(pub, 0) + (0 if final else 1)
-        if n < pub.qos_profile.depth and not (final and n):
-            self._unacked[pub] = n
-            return
-        self._unacked[pub] = 0
-        if not pub.wait_for_all_acked(Duration(seconds=self.ack_timeout)):
-            self.undelivered += n
 
 
 def run(path: str, rate: float, topics, loop: bool, start_paused: bool) -> int:
@@ -146,9 +132,9 @@ def run(path: str, rate: float, topics, loop: bool, start_paused: bool) -> int:
                 threading.Thread(target=lambda: (sys.stdin.readline(), node.resume()), daemon=True).start()
         n = node.play()
         print(f"published {n} messages from {path}")
-        if node.undelivered:
-            print(f"sooc replay: {node.undelivered} of {n} messages were not acknowledged by every "
-                  f"reliable subscriber within {node.ack_timeout:g} s", file=sys.stderr)
+        if node.acks.undelivered:
+            print(f"sooc replay: {node.acks.undelivered} of {n} messages were not acknowledged by every "
+                  f"reliable subscriber within {node.acks.timeout:g} s", file=sys.stderr)
             status = 1
         time.sleep(0.5)  # let the last messages leave before the publishers go away
     except KeyboardInterrupt:
