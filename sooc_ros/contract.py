@@ -56,10 +56,12 @@ def stream(depth: int = 10) -> QoS:
 REQUEST_QUEUE = 1000  # initial_state: requests kept while the planner is busy (latest wins)
 PLAN_QUEUE = 100  # plan messages a simulator keeps while it pairs them
 TRIAL_QUEUE = 1000  # what our readers of the simulated streams keep (READ_DEPTH)
-# the simulator's writers of its streams: a batch at real_time_factor 0 is a burst of trials x
-# steps messages, sent in windows of this depth, each acknowledged by every reliable reader
-# before the next (nodes.common.AckPacer); with 1000, 1 in 7 of 16,000 messages was lost
-BURST_DEPTH = 100
+# the simulator's writers: a batch is a burst (trials x steps messages at real_time_factor 0),
+# sent in windows of the writer's depth, each acknowledged by every reliable reader before the
+# next (nodes.common.AckPacer; with depth 1000 and no waiting, 1 in 7 of 16,000 joint states was
+# lost). A window must stay well under ~100 KB: trials of N = 60 are ~4 KB each
+BURST_DEPTH = 100  # joint states and hand points (~100 bytes)
+TRIAL_BURST_DEPTH = 10  # simulated/trial
 
 # name -> (message type, QoS) as published
 TOPICS = {
@@ -77,7 +79,7 @@ TOPICS = {
     DIAGNOSTICS: ("diagnostic_msgs/msg/DiagnosticArray", stream(10)),
     SIM_JOINT_STATES: ("sensor_msgs/msg/JointState", stream(BURST_DEPTH)),
     SIM_HAND: ("geometry_msgs/msg/PointStamped", stream(BURST_DEPTH)),
-    SIM_TRIAL: ("trajectory_msgs/msg/JointTrajectory", stream(BURST_DEPTH)),
+    SIM_TRIAL: ("trajectory_msgs/msg/JointTrajectory", stream(TRIAL_BURST_DEPTH)),
     SIM_SUMMARY: ("diagnostic_msgs/msg/DiagnosticStatus", latched(10)),
     SIM_MARKERS: ("visualization_msgs/msg/MarkerArray", latched(1)),
     RECORDER_STATUS: ("diagnostic_msgs/msg/DiagnosticStatus", latched(10)),

@@ -222,12 +222,14 @@ class AckPacer:
     within `timeout` s is given up on; those messages are counted in `undelivered`. `cancelled()`
     ends a wait early (a node that is stopping).
 
-    Why at exactly the depth, and why a small one (contract.BURST_DEPTH): a Fast DDS writer whose
-    history is full piggybacks a heartbeat on each sample, so its readers acknowledge at once
-    (a wait took ~5 ms); waited for earlier, the acknowledgements come with the periodic
-    heartbeat, up to 3 s later. And a burst longer than a reader's shared-memory port queue
-    (~500 messages) is partly dropped and repaired only at that heartbeat: waits after 1000
-    stalled 3 s two or three times per 8000 messages, after 100 or 200 never in 8 runs."""
+    Why at exactly the depth, and why a small window (contract.BURST_DEPTH, TRIAL_BURST_DEPTH):
+    a Fast DDS writer whose history is full piggybacks a heartbeat on each sample, so its readers
+    acknowledge at once (~5 ms); waited for earlier, the acknowledgements come with the periodic
+    heartbeat, up to 3 s later. And a window of more than ~100 KB overflows the reader's shared
+    memory and is repaired only at that heartbeat. Measured, windows of 100 messages: 2 points'
+    JointTrajectory (~150 B) never stalled, 21 points (~1.3 KB) stalled 3 s in 1 of 4 windows,
+    61 (~4 KB) in every one; windows of 10: 61 points never, 201 in 1 of 30.
+    """
 
     def __init__(self, timeout: float = 5.0, cancelled: Callable = lambda: False) -> None:
         self.timeout, self._cancelled = timeout, cancelled

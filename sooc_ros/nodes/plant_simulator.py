@@ -332,7 +332,7 @@ class PlantSimulatorNode(Node):
         rtf = float(self.get_parameter("real_time_factor").value)
         period = plan.T + sim.config.dt  # trial i runs in simulated time [i*period, i*period + T]
         # a burst longer than a writer's depth would overwrite messages its readers have not yet
-        # received: each window of BURST_DEPTH waits for their acknowledgements. The last, partial
+        # received: each window (the writer's depth) waits for their acknowledgements. The last, partial
         # window is not waited for: without a full history Fast DDS asks for acknowledgements only
         # with its periodic heartbeat, and the summary would come up to 3 s later
         self._acks = AckPacer(ACK_TIMEOUT, cancelled=lambda: not self._jobs.running)
@@ -363,8 +363,7 @@ class PlantSimulatorNode(Node):
                           "with this stamp was simulated too", {**summary, "reused_stamp": True})
         elif self._acks.undelivered:
             self._summary(stamp, "WARN", f"{mc.samples} trials; {self._acks.undelivered} messages were "
-                          f"not acknowledged by every reliable subscriber within {ACK_TIMEOUT:g} s (a window of "
-                          f"{T.BURST_DEPTH})", summary)
+                          f"not acknowledged by every reliable subscriber within {ACK_TIMEOUT:g} s", summary)
         else:
             self._summary(stamp, "OK", f"{mc.samples} trials", summary)
 
