@@ -1,5 +1,6 @@
 """The nodes' worker policies over real DDS (rclpy): nodes.common.TakingWorker takes a
-subscription's messages on its own thread and runs the newest (latest wins)."""
+subscription's messages on its own thread and runs the newest (latest wins); AckPacer waits
+for each window's acknowledgements, and for a dead reader only once."""
 from __future__ import annotations
 
 import threading
@@ -154,3 +155,58 @@ def test_realtime_while_running_is_real_time_only_inside_a_job():
     else:  # refused (no CAP_SYS_NICE): said once, never asked again, normal scheduling throughout
         assert seen == [normal] * 5
         assert [lvl for lvl, _ in said] == ["warning"] and "refused" in said[0][1]
+
+
+_DEAD_READER = """
+import rclpy
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from std_msgs.msg import String
+rclpy.init()
+n = rclpy.create_node("pacer_dead_reader")
+n.create_subscription(String, "/pacer_test", lambda m: None, QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
+print("ready", flush=True)
+while True:
+    rclpy.spin_once(n, timeout_sec=0.1)
+"""
+
+
+def test_ack_pacer_waits_per_window_and_gives_a_dead_reader_up_once():
+    """AckPacer (nodes.common): a live reliable reader acknowledges each window at once; a reader
+    killed without leaving stays matched, and the pacer waits for it once (one timeout), not once
+    per window, and counts every message from that window on as undelivered."""
+    import signal
+    import subprocess
+    import sys
+
+    from sooc_ros.nodes.common import AckPacer
+
+    if not rclpy.ok():
+        rclpy.init()
+    node = Node("pacer_writer")
+    pub = node.create_publisher(String, "/pacer_test", QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE))
+    reader = subprocess.Popen([sys.executable, "-c", _DEAD_READER], stdout=subprocess.PIPE, text=True)
+    try:
+        assert reader.stdout.readline().strip() == "ready"
+        assert _until(lambda: pub.get_subscription_count() == 1, 30)
+        time.sleep(0.5)  # both sides matched
+        acks = AckPacer(timeout=0.5)
+        t0 = time.monotonic()
+        for _ in range(20):  # 4 windows
+            pub.publish(String(data="x"))
+            acks.published(pub)
+        assert acks.undelivered == 0 and time.monotonic() - t0 < 0.5
+        reader.send_signal(signal.SIGKILL)
+        reader.wait()
+        acks = AckPacer(timeout=0.5)
+        t0 = time.monotonic()
+        for _ in range(25):  # 5 windows, the first one waited for
+            pub.publish(String(data="x"))
+            acks.published(pub)
+        took = time.monotonic() - t0
+        assert pub.get_subscription_count() == 1, "the killed reader should still be matched (its lease)"
+        assert acks.undelivered == 25
+        assert 0.5 <= took < 1.5, took  # one timeout, not five
+    finally:
+        if reader.poll() is None:
+            reader.kill()
+        node.destroy_node()

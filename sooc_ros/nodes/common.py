@@ -218,9 +218,11 @@ def declare_parameters(node, table: dict, choices: Optional[dict] = None, read_o
 class AckPacer:
     """Keeps a burst on a keep-last reliable writer from overwriting what its readers have not
     received: after every `depth` messages on a publisher (its QoS depth), and at flush(), it
-    waits until every matched reliable subscriber has acknowledged them. A reader that has not
-    within `timeout` s is given up on; those messages are counted in `undelivered`. `cancelled()`
-    ends a wait early (a node that is stopping).
+    waits until every matched reliable subscriber has acknowledged them. A window not
+    acknowledged within `timeout` s gives that publisher up for the rest of this pacer's life (a
+    reader killed without leaving stays matched for its lease, and would cost `timeout` per
+    window): that window and every later message on it are counted in `undelivered`.
+    `cancelled()` ends a wait early (a node that is stopping).
 
     Why at exactly the depth, and why a small window (contract.BURST_DEPTH, TRIAL_BURST_DEPTH):
     a Fast DDS writer whose history is full piggybacks a heartbeat on each sample, so its readers
@@ -235,9 +237,13 @@ class AckPacer:
         self.timeout, self._cancelled = timeout, cancelled
         self.undelivered = 0
         self._unacked: dict = {}
+        self._given_up: set = set()
 
     def published(self, pub) -> None:
         """Call after each publish on pub."""
+        if pub in self._given_up:
+            self.undelivered += 1
+            return
         n = self._unacked.get(pub, 0) + 1
         self._unacked[pub] = n
         if n >= pub.qos_profile.depth:
@@ -258,6 +264,7 @@ class AckPacer:
         while not pub.wait_for_all_acked(Duration(seconds=min(0.1, self.timeout))):
             if self._cancelled() or time.monotonic() >= end:
                 self.undelivered += n
+                self._given_up.add(pub)
                 return
 
 
