@@ -34,6 +34,13 @@ def _client(ns, name):
     return c
 
 
+def _plan_publishers(c, ns):
+    """The planner's three plan topics, published by the test client (publish_plan)."""
+    c.pub_u = c.node.create_publisher(JointTrajectory, f"{ns}/muscle_commands", qos_latched(1))
+    c.pub_m = c.node.create_publisher(JointTrajectory, f"{ns}/predicted_mean", qos_latched(1))
+    c.pub_c = c.node.create_publisher(Float64MultiArray, f"{ns}/predicted_covariance", qos_latched(1))
+
+
 @pytest.fixture(scope="module")
 def simulator(tmp_path_factory):
     path = tmp_path_factory.mktemp("sim") / "sim.yaml"
@@ -41,9 +48,7 @@ def simulator(tmp_path_factory):
         "trials": TRIALS, "seed": SEED, "dt": 1e-3}}}))
     proc = start_executable("plant_simulator_node", path, ros_args=["-r", "__ns:=/simtest"])
     c = _client("/simtest", "sim_test_client")
-    c.pub_u = c.node.create_publisher(JointTrajectory, "/simtest/muscle_commands", qos_latched(1))
-    c.pub_m = c.node.create_publisher(JointTrajectory, "/simtest/predicted_mean", qos_latched(1))
-    c.pub_c = c.node.create_publisher(Float64MultiArray, "/simtest/predicted_covariance", qos_latched(1))
+    _plan_publishers(c, "/simtest")
     assert c.wait_for_subscriber(c.pub_u), stop(proc)
     # trials are volatile: our subscription must be matched before any plan goes out
     assert c.wait_for(lambda: c.node.count_publishers("/simtest/simulated/trial") >= 1, 30)
@@ -217,9 +222,7 @@ def test_stream_counts_stamps_and_real_time_pacing(tmp_path, plan, rtf):
     c.node.create_subscription(JointState, f"{ns}/simulated/joint_states",
                                lambda m: js.append((time.monotonic(), m)), qos_reliable(1000))
     c.node.create_subscription(PointStamped, f"{ns}/simulated/hand", hand.append, qos_reliable(1000))
-    c.pub_u = c.node.create_publisher(JointTrajectory, f"{ns}/muscle_commands", qos_latched(1))
-    c.pub_m = c.node.create_publisher(JointTrajectory, f"{ns}/predicted_mean", qos_latched(1))
-    c.pub_c = c.node.create_publisher(Float64MultiArray, f"{ns}/predicted_covariance", qos_latched(1))
+    _plan_publishers(c, ns)
     try:
         assert c.wait_for_subscriber(c.pub_u)
         assert c.wait_for(lambda: c.node.count_publishers(f"{ns}/simulated/joint_states") >= 1, 10)
@@ -264,9 +267,7 @@ def test_a_stream_longer_than_the_writers_depth_arrives_whole(tmp_path, plan):
     keep_all = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
     c.node.create_subscription(JointState, f"{ns}/simulated/joint_states", js.append, keep_all)
     c.node.create_subscription(PointStamped, f"{ns}/simulated/hand", hand.append, keep_all)
-    c.pub_u = c.node.create_publisher(JointTrajectory, f"{ns}/muscle_commands", qos_latched(1))
-    c.pub_m = c.node.create_publisher(JointTrajectory, f"{ns}/predicted_mean", qos_latched(1))
-    c.pub_c = c.node.create_publisher(Float64MultiArray, f"{ns}/predicted_covariance", qos_latched(1))
+    _plan_publishers(c, ns)
     try:
         assert c.wait_for_subscriber(c.pub_u)
         assert c.wait_for(lambda: c.node.count_publishers(f"{ns}/simulated/joint_states") >= 1, 10)
