@@ -248,7 +248,7 @@ def test_stream_counts_stamps_and_real_time_pacing(tmp_path, plan, rtf):
 def test_a_stream_longer_than_the_writers_depth_arrives_whole(tmp_path, plan):
     """At real_time_factor 0 a batch's stream is a burst of trials x steps messages, many times the
     writers' depth (contract.BURST_DEPTH); a keep-all reliable reader must get every one of them,
-    in order (with depth-1000 writers and no pacing, 6,834 of 8,008 arrived)."""
+    in order (with depth-1000 writers and no pacing, 6,834 of 9,608 joint states arrived)."""
     from geometry_msgs.msg import PointStamped
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
