@@ -10,6 +10,7 @@ from typing import Callable, Optional
 
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 ParameterType)
+from rclpy.duration import Duration
 
 
 def parse_cli(prog: str, description: str, argv: Optional[list] = None) -> list:
@@ -250,15 +251,12 @@ class AckPacer:
             self._settle(pub)
 
     def flush(self) -> None:
-        """Wait for the rest of every publisher's messages (before a summary that says they are out)."""
+        """Wait for the rest of every publisher's messages, a partial window included (the end of
+        a replay; without a full history its acknowledgements may take a periodic heartbeat, 3 s)."""
         for pub in [p for p, n in self._unacked.items() if n]:
             self._settle(pub)
 
     def _settle(self, pub) -> None:
-        import time
-
-        from rclpy.duration import Duration
-
         n, self._unacked[pub] = self._unacked[pub], 0
         end = time.monotonic() + self.timeout
         while not pub.wait_for_all_acked(Duration(seconds=min(0.1, self.timeout))):
