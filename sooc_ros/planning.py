@@ -218,7 +218,7 @@ class PlanRequest:
     # task they were checked against is the current one
     valid: Optional[tuple] = None
     # a request with a handle (the planning action): progress(method, iteration, primal_inf,
-    # dual_inf) at each iteration, cancelled() asked there (True: a CANCELED outcome)
+    # dual_inf, objective) at each iteration, cancelled() asked there (True: a CANCELED outcome)
     progress: Optional[Callable] = None
     cancelled: Optional[Callable[[], bool]] = None
     done: Optional[object] = None  # the action's future the node completes with the outcome
@@ -436,6 +436,7 @@ class PlanningService:
 
     # ---------------------------------------------------------------- solve
     def plan(self, req: PlanRequest) -> PlanOutcome:
+        queued = None if req.received is None else time.monotonic() - req.received  # bench: node
         solvers = self.ensure_built()
         try:
             m0, P0, params = self.validate(req)
@@ -464,6 +465,8 @@ class PlanningService:
         if target is not None:
             plan.meta["target"] = np.asarray(target, float).reshape(-1).tolist()
         values = {**self.report(plan, label, spent), "warm_started": warmed[label]}
+        if queued is not None:
+            values["queue_s"] = queued  # request received -> its solve started
         if len(plans) > 1:
             values.update({f"cost[{k}]": (p.cost if p.success else "failed") for k, p in plans.items()})
         if not ok:
@@ -480,8 +483,10 @@ class PlanningService:
             self.last_good[k] = plans[k]
         plan.meta.update(stamp=list(req.stamp), label=label)
         t0 = time.perf_counter()
-        outputs, scene = self._outputs(plan), self._scene(plan)
-        values["outputs_s"] = time.perf_counter() - t0  # the model's outputs and the scene (bench: node)
+        outputs = self._outputs(plan)
+        t1 = time.perf_counter()
+        scene = self._scene(plan)
+        values["outputs_s"], values["scene_s"] = t1 - t0, time.perf_counter() - t1  # (bench: node)
         return PlanOutcome(req, plan, "OK", "OK", f"solved in {spent:.3f} s"
                            + (f" ({label}, the cheapest of {len(plans)})" if len(plans) > 1 else ""),
                            values, outputs=outputs, scene=scene)

@@ -322,22 +322,38 @@ def test_replay_start_paused_waits_for_resume(tmp_path):
         client.close()
 
 
-def test_trajectory_builder_reuses_points_and_equals_a_fresh_message():
-    from sooc_ros.nodes.conversions import TrajectoryBuilder, trajectory, trajectory_arrays
+def test_trajectory_cdr_is_the_trajectory_message_rclpy_reads():
+    """The numpy-written JointTrajectory bytes the planner and simulator publish: rclpy decodes them
+    to the message C.trajectory builds (names, stamps, every value, times to the nanosecond), and
+    they equal the generic encoder's (zero padding) for every alignment of names, frame and sizes."""
+    from rclpy.serialization import deserialize_message
+    from trajectory_msgs.msg import JointTrajectory
+
+    from sooc_ros.bag.cdr import encode
+    from sooc_ros.nodes.conversions import trajectory, trajectory_arrays, trajectory_cdr
 
     rng = np.random.default_rng(5)
-    t = np.linspace(0, 0.6, 61)
-    b = TrajectoryBuilder()
-    first = b.build(["a", "b"], t, rng.random((61, 2)), (1, 2), velocities=rng.random((61, 2)))
-    points = first.points
-    pos, vel = rng.random((61, 2)), rng.random((61, 2))
-    again = b.build(["a", "b"], t, pos, (3, 4), velocities=vel)
-    assert again is first and again.points[0] is points[0]  # reused, not rebuilt
-    assert again == trajectory(["a", "b"], t, pos, (3, 4), velocities=vel)
-    tt, p2, v2 = trajectory_arrays(again)
-    assert np.array_equal(p2, pos) and np.array_equal(v2, vel) and np.allclose(tt, t)
-    other = b.build(["a", "b"], t[:31], pos[:31], (5, 6))  # new grid and no velocities: rebuilt
-    assert other is not first and other == trajectory(["a", "b"], t[:31], pos[:31], (5, 6))
+    for _ in range(200):
+        K, J = int(rng.integers(0, 70)), int(rng.integers(0, 8))
+        names = ["abcdefg"[:int(rng.integers(0, 8))] for _ in range(J)]
+        t = np.sort(rng.uniform(0, 5, K))
+        pos = rng.normal(size=(K, J))
+        vel = rng.normal(size=(K, J)) if rng.random() < 0.5 else None
+        frame = "x" * int(rng.integers(0, 9))
+        stamp = (int(rng.integers(0, 2 ** 31)), int(rng.integers(0, 10 ** 9)))
+        data = trajectory_cdr(names, t, pos, stamp, velocities=vel, frame_id=frame)
+        got, want = deserialize_message(data, JointTrajectory), trajectory(names, t, pos, stamp, vel, frame)
+        assert got == want
+        tt, p2, v2 = trajectory_arrays(got)
+        assert np.array_equal(p2.reshape(K, J), pos) and (vel is None or K == 0 or np.array_equal(v2, vel))
+        ns = [int(round(x * 1e9)) for x in t]
+        assert data == encode("trajectory_msgs/msg/JointTrajectory", {
+            "header": {"stamp": {"sec": stamp[0], "nanosec": stamp[1]}, "frame_id": frame}, "joint_names": names,
+            "points": [{"positions": pos[k], "velocities": [] if vel is None else vel[k],
+                        "time_from_start": {"sec": ns[k] // 10 ** 9, "nanosec": ns[k] % 10 ** 9}}
+                       for k in range(K)]})
+    with pytest.raises(ValueError, match="times for"):
+        trajectory_cdr(["a"], np.zeros(3), np.zeros((2, 1)), (0, 0))
 
 
 def test_repair_refuses_an_output_that_is_the_input(tmp_path, bag_with_every_type):
@@ -440,6 +456,58 @@ def test_analyze_keys_plans_by_namespace_and_stamp_and_skips_what_it_cannot_read
     assert "UnicodeDecodeError" in reasons and "not trial_<i>" in reasons, reasons
     assert all(Path(p["figure"]).is_file() for p in report["plans"])
     assert len({p["figure"] for p in report["plans"]}) == 4
+
+
+def test_analyze_reads_the_typed_plan_as_it_reads_the_three_topics(tmp_path):
+    """A bag with only the typed plan (sooc_interfaces/msg/Plan) and the trials gives the numbers
+    a bag with the three plan topics and a status gives for the same plan and trials; a bag with
+    both reads each stamp once, from the typed plan."""
+    from sooc_ros.analysis.bagdata import read_bag_contents
+    from sooc_ros.analysis.report import Analysed, plan_metrics
+    from sooc_ros.core import Solver, monte_carlo
+    from sooc_ros.models.tasks import load_task
+    from sooc_ros.nodes.conversions import covariance_series, diagnostic, plan_message, trajectory
+
+    spec = load_task("arm_reaching.yaml", {"N": 20})
+    plan = Solver(spec.problem).solve()
+    paths = monte_carlo(spec.problem.system, plan, samples=40, seed=3).paths
+    stamp = (7, 5)
+    u = np.vstack([plan.u, plan.u[-1:]])
+    status = {"request_stamp": C.stamp_str(stamp), "solve_time_s": plan.solve_time, "cost": plan.cost,
+              "iterations": plan.iterations}
+    three = [("/muscle_commands", "trajectory_msgs/msg/JointTrajectory", trajectory(plan.control_names, plan.t, u, stamp)),
+             ("/predicted_mean", "trajectory_msgs/msg/JointTrajectory",
+              trajectory(["shoulder", "elbow"], plan.t, plan.mean[:, :2], stamp, plan.mean[:, 2:])),
+             ("/predicted_covariance", "std_msgs/msg/Float64MultiArray", covariance_series(plan.cov, stamp)),
+             ("/plan_status", "diagnostic_msgs/msg/DiagnosticStatus", diagnostic("p", "OK", "solved", status))]
+    typed = [("/plan", "sooc_interfaces/msg/Plan", plan_message(plan, stamp, "arm6", "shoulder", {}))]
+    trials = [("/simulated/trial", "trajectory_msgs/msg/JointTrajectory",
+               trajectory(["shoulder", "elbow"], plan.t, x[:, :2], stamp, x[:, 2:], frame_id=f"trial_{i}"))
+              for i, x in enumerate(paths)]
+
+    def bag(name, messages):
+        w = BagWriter(tmp_path / name)
+        for i, (topic, type_name, msg) in enumerate(messages):
+            if not w.has_topic(topic):
+                w.add_topic(topic, type_name, _qos())
+            w.write_message(topic, msg, 10 ** 9 + i)
+        w.close()
+        return read_bag_contents(tmp_path / name)
+
+    a = Analysed()
+    from_topics, from_typed, from_both = bag("three.mcap", three + trials), bag("typed.mcap", typed + trials), \
+        bag("both.mcap", three + typed + trials)
+    assert [p.source for p in from_topics.plans] == ["topics"] and [p.source for p in from_typed.plans] == ["plan"]
+    assert [p.source for p in from_both.plans] == ["plan"] and not from_both.reused_stamps
+    want, got = plan_metrics(a, from_topics.plans[0], 0.01), plan_metrics(a, from_typed.plans[0], 0.01)
+    assert got["trials"] == 40 and set(got) == set(want)
+    for k, v in want.items():
+        if isinstance(v, str):
+            assert got[k] == v, k
+        else:  # the trajectories' time_from_start is rounded to 1 ns, the typed plan's t is not
+            np.testing.assert_allclose(got[k], v, rtol=1e-7, atol=1e-12, err_msg=k)
+    np.testing.assert_array_equal(from_typed.plans[0].cov, plan.cov)
+    np.testing.assert_array_equal(from_typed.plans[0].u, plan.u)
 
 
 def test_analyze_writes_the_report_before_figures_and_can_skip_them(tmp_path):

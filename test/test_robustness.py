@@ -42,14 +42,17 @@ stamps = st.builds(Time, sec=st.integers(-2**31, 2**31 - 1), nanosec=st.integers
 
 
 class Spy:
-    """Counts what a node publishes (wraps the real publisher; the message still goes out)."""
+    """Counts what a node publishes (wraps the real publisher; the message still goes out).
+    Serialised messages (bytes) are kept decoded, as a subscriber reads them."""
 
     def __init__(self, pub):
         self.pub, self.msgs = pub, []
         self._publish = pub.publish
 
     def __call__(self, msg):
-        self.msgs.append(msg)
+        from rclpy.serialization import deserialize_message
+
+        self.msgs.append(deserialize_message(msg, self.pub.msg_type) if isinstance(msg, bytes) else msg)
         self._publish(msg)
 
 

@@ -1,4 +1,6 @@
-"""Read the planner / simulator topics of a bag into arrays, paired by stamp (no rclpy)."""
+"""Read the planner / simulator topics of a bag into arrays, paired by stamp (no rclpy): a plan is
+its typed message (``plan``) where the bag has one, else its three topics (muscle_commands,
+predicted_mean, predicted_covariance)."""
 from __future__ import annotations
 
 from collections import defaultdict
@@ -10,6 +12,7 @@ import numpy as np
 
 from .. import contract as T
 from ..contract import parse_stamp, parse_stamp_label
+from ..typed_plan import plan_arrays
 
 
 def _stamp(h) -> tuple:
@@ -62,6 +65,8 @@ class RecordedPlan:
     # re-plans of its trials that the planner published as the iterate at their deadline
     # (plan_status REPLAN_DEADLINE stamped within [stamp, stamp + T))
     replans_at_deadline: int = 0
+    outputs: dict = field(default_factory=dict)  # the model's series (typed plan): name -> (N+1, r, c)
+    source: str = "topics"  # "plan": its typed message, "topics": the three plan topics
 
     @property
     def label(self) -> str:
@@ -75,7 +80,7 @@ class RecordedPlan:
         return np.stack([self.trials[i] for i in sorted(self.trials)]) if self.trials else np.zeros((0,))
 
 
-PLAN_TOPICS = T.PLAN_TOPICS + (T.PLAN_STATUS, T.SIM_SUMMARY, T.SIM_TRIAL)
+PLAN_TOPICS = T.PLAN_TOPICS + (T.PLAN, T.PLAN_STATUS, T.SIM_SUMMARY, T.SIM_TRIAL)
 
 
 def _split(topic: str):
@@ -123,13 +128,14 @@ def read_bag(path: str | Path) -> list[RecordedPlan]:
 
 def read_bag_contents(path: str | Path) -> BagContents:
     """Plans of a bag, keyed by namespace and stamp together: two arms that share stamps stay two
-    plans, and a stamp re-used within one namespace gives one plan per muscle_commands message
-    (listed in reused_stamps). Messages that do not decode, or do not fit (a trial whose frame_id
+    plans, and a stamp re-used within one namespace gives one plan per typed plan (else per
+    muscle_commands message), listed in reused_stamps. A stamp with a typed plan is read from it. Messages that do not decode, or do not fit (a trial whose frame_id
     is not trial_<i> or open_loop_<i>, a covariance without a stamp), are left out and listed in
     skipped."""
     from mcap.reader import make_reader
 
     commands, means, covs = defaultdict(list), defaultdict(list), defaultdict(list)
+    typed = defaultdict(list)  # (namespace, stamp) -> plan_arrays of its typed plans
     statuses, summaries = defaultdict(list), defaultdict(list)
     deadline_stamps = defaultdict(list)  # namespace -> stamps (ns) of REPLAN_DEADLINE statuses
     trials = defaultdict(lambda: defaultdict(dict))  # key -> batch index -> trial -> (N+1, 4)
@@ -154,7 +160,15 @@ def read_bag_contents(path: str | Path) -> BagContents:
             ns, name = where
             try:
                 msg = decoders.decode(schema, channel, message)
-                if name == T.MUSCLE_COMMANDS:
+                if name == T.PLAN:
+                    a = plan_arrays(msg)
+                    a.update(names=list(msg.control_names), status={
+                        "cost": float(msg.cost), "solve_time_s": float(msg.solve_time),
+                        "iterations": int(msg.iterations), "solver_status": msg.solver_status,
+                        "method": msg.method, "model": msg.model, "problem": msg.problem,
+                        **{f"cost.{k}": float(v) for k, v in zip(msg.cost_term_names, msg.cost_terms)}})
+                    typed[(ns, _stamp(msg.header))].append(a)
+                elif name == T.MUSCLE_COMMANDS:
                     commands[(ns, _stamp(msg.header))].append(msg)
                 elif name == T.PREDICTED_MEAN:
                     means[(ns, _stamp(msg.header))].append(msg)
@@ -190,30 +204,40 @@ def read_bag_contents(path: str | Path) -> BagContents:
                     (open_trials if is_open else trials)[key][batch][int(fid.rpartition("_")[2])] = np.hstack([q, dq])
             except Exception as exc:  # noqa: BLE001 - one odd message must not cost the report
                 skip(channel.topic, message.log_time, f"{type(exc).__name__}: {exc}")
-    for key in sorted(commands):
+    for key in sorted(set(commands) | set(typed)):
         ns, stamp = key
-        if len(commands[key]) > 1:
+        count = len(typed[key]) or len(commands[key])
+        if count > 1:
             out.reused_stamps.append({"namespace": ns or "/", "stamp": f"{stamp[0]}.{stamp[1]:09d}",
-                                      "plans": len(commands[key])})
-        for j, cm in enumerate(commands[key]):
+                                      "plans": count})
+        for j in range(count):
             try:
-                t, U, _ = _traj(cm)
                 pick = lambda seq: seq[j] if j < len(seq) else None  # noqa: E731 - j-th of a re-used stamp
-                p = RecordedPlan(stamp, list(cm.joint_names), t, U[:-1], namespace=ns,
-                                 status={k: _num(v) for k, v in (pick(statuses[key]) or {}).items()},
-                                 summary={k: _num(v) for k, v in (pick(summaries[key]) or {}).items()},
-                                 trials=dict(trials[key].get(j, {})), occurrence=j,
-                                 open_loop_trials=dict(open_trials[key].get(j, {})))
-                mean = pick(means[key])
-                if mean is not None:
-                    _, q, dq = _traj(mean)
-                    p.mean = np.hstack([q, dq])
-                p.cov = pick(covs[key])
+                status = {k: _num(v) for k, v in (pick(statuses[key]) or {}).items()}
+                common = dict(namespace=ns, summary={k: _num(v) for k, v in (pick(summaries[key]) or {}).items()},
+                              trials=dict(trials[key].get(j, {})), occurrence=j,
+                              open_loop_trials=dict(open_trials[key].get(j, {})))
+                if typed[key]:
+                    a = typed[key][j]
+                    t = a["t"]
+                    p = RecordedPlan(stamp, a["names"], t, a["controls"], mean=a["mean"], cov=a["covariance"],
+                                     status={**a["status"], **status}, outputs=a["outputs"], source="plan",
+                                     **common)
+                else:
+                    cm = commands[key][j]
+                    t, U, _ = _traj(cm)
+                    p = RecordedPlan(stamp, list(cm.joint_names), t, U[:-1], status=status, **common)
+                    mean = pick(means[key])
+                    if mean is not None:
+                        _, q, dq = _traj(mean)
+                        p.mean = np.hstack([q, dq])
+                    p.cov = pick(covs[key])
                 if deadline_stamps[ns] and len(t):
                     s0 = stamp[0] * 1_000_000_000 + stamp[1]
                     s1 = s0 + int(round(float(t[-1]) * 1e9))
                     p.replans_at_deadline = sum(s0 <= d < s1 for d in deadline_stamps[ns])
                 out.plans.append(p)
             except Exception as exc:  # noqa: BLE001
-                skip(f"{ns}/muscle_commands", 0, f"plan {stamp}: {type(exc).__name__}: {exc}")
+                topic = T.PLAN if typed[key] else T.MUSCLE_COMMANDS
+                skip(f"{ns}/{topic}", 0, f"plan {stamp}: {type(exc).__name__}: {exc}")
     return out

@@ -40,10 +40,11 @@ def section_node(args) -> dict:
     # is the client's cost, not the node's; it is measured separately (client_decode_s).
     from rclpy.serialization import deserialize_message
 
+    from sooc_interfaces.msg import Plan as PlanMsg
     from visualization_msgs.msg import MarkerArray
 
     types = {"u": JointTrajectory, "m": JointTrajectory, "c": Float64MultiArray,
-             "k": Float64MultiArray, "h": Float64MultiArray, "mk": MarkerArray}
+             "k": Float64MultiArray, "h": Float64MultiArray, "mk": MarkerArray, "p": PlanMsg}
     arrivals = {k: [] for k in types}
     got = {k: {} for k in types}
     decode = []
@@ -68,11 +69,14 @@ def section_node(args) -> dict:
         if st.level == DiagnosticStatus.OK:
             stamp = parse_stamp(v["request_stamp"])
             solve_times[stamp] = float(v["solve_time_s"])
-            parts[stamp] = (float(v.get("outputs_s", "nan")), float(v.get("publish_s", "nan")),
-                            float(v.get("wait_s", "nan")))
+            parts[stamp] = (float(v.get("outputs_s", "nan")) + float(v.get("scene_s", "nan")),
+                            float(v.get("publish_s", "nan")),
+                            float(v.get("wait_s", "nan")), float(v.get("queue_s", "nan")),
+                            float(v.get("outputs_s", "nan")))
 
     topics = {"u": T.MUSCLE_COMMANDS, "m": T.PREDICTED_MEAN, "c": T.PREDICTED_COVARIANCE,
-              "k": T.PREDICTED_STIFFNESS, "h": T.PREDICTED_HAND_STIFFNESS, "mk": T.PLAN_MARKERS}
+              "k": T.PREDICTED_STIFFNESS, "h": T.PREDICTED_HAND_STIFFNESS, "mk": T.PLAN_MARKERS,
+              "p": T.PLAN}
     for kind, topic in topics.items():
         client.create_subscription(types[kind], f"{ns}/{topic}",
                                    lambda data, k=kind: arrivals[k].append((time.perf_counter(), data)),
@@ -118,17 +122,20 @@ def section_node(args) -> dict:
     outputs = [s[0] for s in split]
     publish = [s[1] for s in split]
     rest = [h - s[0] - s[1] for h, s in zip(overheads, split)]
-    inside = [s[2] - s[3] for s in split]  # request received -> plan published, less the solve
-    return {"overhead_s": stat(overheads), "outputs_s": stat(outputs), "publish_s": stat(publish),
-            "dds_and_intake_s": stat(rest), "in_planner_s": stat(inside),
+    queue = [s[3] for s in split]
+    model_outputs = [s[4] for s in split]
+    inside = [s[2] - s[5] for s in split]  # request received -> plan published, less the solve
+    return {"overhead_s": stat(overheads), "outputs_s": stat(outputs), "model_outputs_s": stat(model_outputs),
+            "publish_s": stat(publish),
+            "dds_and_intake_s": stat(rest), "queue_s": stat(queue), "in_planner_s": stat(inside),
             "dds_s": stat([h - i for h, i in zip(overheads, inside)]),
             "client_decode_s": stat(client_decode), "N": args.N,
             "note": "planner in its own process; overhead = request published -> every plan message "
-                    "(commands, mean, covariance, joint and hand stiffness, markers) taken by the "
+                    "(commands, mean, covariance, joint and hand stiffness, markers, the typed plan) taken by the "
                     "client (rclpy raw subscriptions), less the solve; its split from the planner's "
-                    "status: outputs_s (impedance, scene), publish_s (building and writing the plan's "
+                    "status: outputs_s (the model's outputs and the scene; model_outputs_s the outputs alone: the arm's joint and hand stiffness along the plan), publish_s (building and writing the plan's "
                     "messages), dds_and_intake_s (the rest: the request's delivery and intake, the "
                     "messages' delivery), in_planner_s (request taken -> plan published, less the solve: "
                     "intake, validation, report, outputs, publishing) and dds_s (the rest: delivery "
-                    "both ways); client_decode_s = rclpy decoding of the six messages in "
+                    "both ways); client_decode_s = rclpy decoding of the seven messages in "
                     "Python; peak_mb is the requesting process", "peak_mb": peak_mb()}

@@ -10,6 +10,8 @@ from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
+from ..bag.cdr import encode
+from ..typed_plan import plan_arrays  # noqa: F401 (re-exported)
 from ..contract import STAMP_LABEL_PREFIX, parse_stamp_label, stamp_label, stamp_str  # noqa: F401 (re-exported)
 
 LEVELS = {"OK": DiagnosticStatus.OK, "WARN": DiagnosticStatus.WARN, "ERROR": DiagnosticStatus.ERROR}
@@ -70,37 +72,98 @@ def trajectory(names: Sequence[str], t: np.ndarray, positions: np.ndarray, stamp
     return msg
 
 
-class TrajectoryBuilder:
-    """:func:`trajectory` for a publisher that sends the same time grid again and again.
+def _point_layout(phase: int, J: int, velocities: bool) -> tuple:
+    """Byte offsets, from the point's start, of one JointTrajectoryPoint with J positions (and J
+    velocities, or none) in classic CDR when it starts at ``phase`` (its offset mod 8): the
+    positions' count, positions, velocities' count, velocities, accelerations' and effort's
+    counts (0), time_from_start; and the point's length."""
+    p = phase
+    at = []
 
-    Creating a JointTrajectoryPoint costs ~5 us in rclpy, 0.3 ms for the 61 points of a plan;
-    the builder keeps the last message and only replaces its stamp and rows when the grid, the
-    names and the field set are unchanged (publish() serialises at once, so reuse is safe).
-    The returned message is overwritten by the next build: publish it before building again.
-    """
+    def seq(n: int) -> None:
+        nonlocal p
+        p += -p % 4
+        at.append(p - phase)
+        p += 4
+        if n:
+            p += -p % 8
+        at.append(p - phase)
+        p += 8 * n
 
-    def __init__(self) -> None:
-        self._msg: JointTrajectory | None = None
-        self._key = None
+    seq(J)
+    seq(J if velocities else 0)
+    for _ in range(2):  # accelerations, effort: empty
+        p += -p % 4
+        at.append(p - phase)
+        p += 4
+    p += -p % 4
+    at.append(p - phase)  # time_from_start: int32 sec, uint32 nanosec
+    p += 8
+    return tuple(at), p - phase
 
-    def build(self, names: Sequence[str], t: np.ndarray, positions: np.ndarray, stamp: tuple[int, int],
-              velocities: np.ndarray | None = None, frame_id: str = "") -> JointTrajectory:
-        t = np.asarray(t, float)
-        key = (tuple(names), t.tobytes(), velocities is not None)
-        if self._msg is None or key != self._key or len(self._msg.points) != positions.shape[0]:
-            self._msg = trajectory(names, t, positions, stamp, velocities, frame_id)
-            self._key = key
-            return self._msg
-        msg = self._msg
-        msg.header.stamp = to_time(stamp)
-        msg.header.frame_id = frame_id
-        rows = np.ascontiguousarray(positions, dtype=float)
-        vel = np.ascontiguousarray(velocities, dtype=float) if velocities is not None else None
-        for k, pt in enumerate(msg.points):
-            pt.positions = array("d", rows[k].tobytes())
-            if vel is not None:
-                pt.velocities = array("d", vel[k].tobytes())
-        return msg
+
+_LAYOUTS: dict = {}
+
+
+def trajectory_cdr(names: Sequence[str], t: np.ndarray, positions: np.ndarray, stamp: tuple[int, int],
+                   velocities: np.ndarray | None = None, frame_id: str = "") -> bytes:
+    """:func:`trajectory` serialised (the bytes rclpy's serialize_message gives, which a publisher
+    takes as they are), written with numpy: building a plan's 61 points as rclpy objects costs
+    more than solving a warm re-plan."""
+    pos = np.ascontiguousarray(positions, dtype="<f8")
+    K, J = pos.shape
+    t = np.asarray(t, float).reshape(-1)
+    if t.size != K:
+        raise ValueError(f"trajectory: {t.size} times for {K} points")
+    vel = None if velocities is None else np.ascontiguousarray(velocities, dtype="<f8")
+    if vel is not None and vel.shape != pos.shape:
+        raise ValueError(f"trajectory: velocities {vel.shape} for positions {pos.shape}")
+    head = encode("trajectory_msgs/msg/JointTrajectory",
+                  {"header": {"stamp": {"sec": int(stamp[0]), "nanosec": int(stamp[1])}, "frame_id": frame_id},
+                   "joint_names": list(names)})
+    # a point's layout depends only on its offset mod 8, so the offsets repeat after a few points
+    # (a cycle of the phase): walk until a phase comes again, then tile the cycle
+    off = len(head) - 4  # the body's offset (after the 4-byte encapsulation header)
+    starts, rels, lengths, seen = [], [], [], {}
+    while len(starts) < K and off % 8 not in seen:
+        seen[off % 8] = len(starts)
+        key = (off % 8, J, vel is not None)
+        lay = _LAYOUTS.get(key)
+        if lay is None:
+            lay = _LAYOUTS[key] = _point_layout(*key)
+        starts.append(off)
+        rels.append(lay[0])
+        lengths.append(lay[1])
+        off += lay[1]
+    starts_a, rel = np.array(starts, np.int64), np.array(rels, np.int64).reshape(-1, 7)
+    if len(starts) < K:
+        c0 = seen[off % 8]
+        period, span, more = len(starts) - c0, off - starts[c0], K - len(starts)
+        j = np.arange(more)
+        idx = c0 + j % period
+        starts_a = np.concatenate([starts_a, starts_a[idx] + span * (j // period + 1)])
+        rel = np.concatenate([rel, rel[idx]])
+        off = int(starts_a[-1]) + lengths[idx[-1]]
+    buf = np.zeros(4 + off, np.uint8)
+    buf[:len(head)] = np.frombuffer(head, np.uint8)
+    buf[len(head) - 4:len(head)] = np.frombuffer(np.uint32(K).astype("<u4").tobytes(), np.uint8)
+    at = starts_a[:, None] + rel + 4  # absolute offsets in buf
+
+    def put(col: int, values: np.ndarray) -> None:
+        if not K:
+            return
+        b = values.view(np.uint8).reshape(K, -1)
+        buf[at[:, col:col + 1] + np.arange(b.shape[1])] = b
+
+    put(0, np.full(K, J, "<u4"))
+    if J:
+        put(1, pos)
+    put(2, np.full(K, J if vel is not None else 0, "<u4"))
+    if vel is not None and J:
+        put(3, vel)
+    ns = np.rint(t * 1e9).astype(np.int64)
+    put(6, np.column_stack([(ns // 1_000_000_000).astype("<i4"), (ns % 1_000_000_000).astype("<i4")]).astype("<u4"))
+    return buf.tobytes()
 
 
 def trajectory_arrays(msg: JointTrajectory) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -142,30 +205,6 @@ def plan_message(plan, stamp: tuple[int, int], model: str, frame: str, outputs: 
     msg.solver_status, msg.method = str(plan.status), str(plan.meta.get("method", "ipopt"))
     msg.iterations, msg.solve_time = int(plan.iterations), float(plan.solve_time)
     return msg
-
-
-def plan_arrays(msg) -> dict:
-    """sooc_interfaces/msg/Plan -> {t (K,), u (N, m), mean (K, n), cov (K, n, n), outputs, ...}
-    (ValueError naming a block whose size does not fit the names)."""
-    n, m = len(msg.state_names), len(msg.control_names)
-    t = np.asarray(msg.t, float)
-    K = t.size
-    blocks = {"controls": (max(K - 1, 0), m), "mean": (K, n), "covariance": (K, n, n)}
-    out = {"t": t}
-    for name, shape in blocks.items():
-        a = np.asarray(getattr(msg, name), float)
-        if a.size != int(np.prod(shape)):
-            raise ValueError(f"plan.{name} has {a.size} values, expected {'x'.join(map(str, shape))}")
-        out[name] = a.reshape(shape)
-    data, at, outs = np.asarray(msg.outputs, float), 0, {}
-    for k, r, c in zip(msg.output_names, msg.output_rows, msg.output_cols):
-        size = K * r * c
-        if at + size > data.size:
-            raise ValueError(f"plan.outputs is too short for output {k!r} ({K}x{r}x{c})")
-        outs[k], at = data[at:at + size].reshape(K, r, c), at + size
-    out["outputs"] = outs
-    out["stamp"] = (msg.header.stamp.sec, msg.header.stamp.nanosec)
-    return out
 
 
 def covariance_series(cov: np.ndarray, stamp: tuple[int, int]) -> Float64MultiArray:

@@ -361,15 +361,15 @@ class PlantSimulatorNode(Node):
                 if end is not None:
                     self._publish_hand(C.add_seconds(stamp, i * period + plan.T), end)
             q, dq = sim.io.split(path)
-            msg = C.trajectory(joints, plan.t, q, stamp, velocities=dq, frame_id=f"trial_{i}")
-            self._publish(self.pub_trial, msg)
+            self._publish(self.pub_trial, C.trajectory_cdr(joints, plan.t, q, stamp, velocities=dq,
+                                                           frame_id=f"trial_{i}"))
         if result.open_loop_paths is not None:  # closed loop: the same noise under the open-loop plan
             for i, path in enumerate(result.open_loop_paths):
                 if not self._jobs.running:
                     return
                 q, dq = sim.io.split(path)
-                self._publish(self.pub_trial, C.trajectory(joints, plan.t, q, stamp, velocities=dq,
-                                                           frame_id=f"open_loop_{i}"))
+                self._publish(self.pub_trial, C.trajectory_cdr(joints, plan.t, q, stamp, velocities=dq,
+                                                               frame_id=f"open_loop_{i}"))
         self.pub_markers.publish(M.batch_markers_cdr(result.scene, stamp, frame=self.frame))
         summary = dict(result.summary)
         if self._acks.undelivered:

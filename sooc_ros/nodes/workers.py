@@ -1,5 +1,6 @@
-"""The nodes' worker threads: the latest-wins request policy and the worker that takes its own
-subscription's messages (no executor)."""
+"""The nodes' worker threads: the latest-wins request policy, the worker that takes its own
+subscription's messages, and the intake thread that takes a subscription's messages for another
+(neither with an executor)."""
 from __future__ import annotations
 
 import time
@@ -180,6 +181,50 @@ class TakingWorker(LatestWins):
         self.running = False  # before the wake-up, which the waiting thread must see it after
         self._wake.trigger()
         return super().close(timeout)
+
+
+class Intake:
+    """A thread that takes one subscription's messages as they come and hands each to
+    on_message(msg), in order: a wait set of its own on ``io_node`` (a node no executor spins)
+    instead of an executor callback, whose wait-set rebuild and dispatch on 2 cores delayed a
+    request's hand-over to the solver by about half a millisecond. on_message must be quick (it
+    runs between two takes) and report its own errors; one it raises goes to on_error and the
+    thread goes on."""
+
+    def __init__(self, name: str, io_node, msg_type, topic: str, qos, on_message: Callable,
+                 on_error: Callable[[Exception], None]) -> None:
+        import threading
+
+        self._io, self._on_message, self._on_error = io_node, on_message, on_error
+        self._sub = io_node.create_subscription(msg_type, topic, lambda _: None, qos)
+        self._wake = io_node.create_guard_condition(lambda: None)
+        self.running = True
+        self.thread = threading.Thread(target=self._loop, name=name, daemon=True)
+        self.thread.start()
+
+    def _loop(self) -> None:
+        while self.running:
+            try:
+                got = take(self._sub)
+                if got is None:
+                    wait_on(self._io.context, [self._sub], [self._wake], 0.1)
+                    continue
+            except Exception:  # noqa: BLE001 - a take racing the node's shutdown
+                if not self.running:
+                    return
+                time.sleep(0.01)
+                continue
+            try:
+                self._on_message(got[0])
+            except Exception as exc:  # noqa: BLE001 - one bad message must not end the intake
+                self._on_error(exc)
+
+    def close(self, timeout: float = 0.5) -> bool:
+        """Stop taking; True if the thread ended."""
+        self.running = False
+        self._wake.trigger()
+        self.thread.join(timeout)
+        return not self.thread.is_alive()
 
 
 def reader_node(owner):
