@@ -26,6 +26,13 @@ $(IFACES): $(STAMP) interfaces/build.py $(wildcard interfaces/sooc_interfaces/* 
 
 setup: $(STAMP) $(IFACES)
 
+# Foxglove's own bag readers (npm) for the tests that decode our bags as Foxglove does; without
+# npm on the machine those tests are skipped, saying so
+NPM := $(shell command -v npm 2>/dev/null)
+FOXGLOVE := test/foxglove/node_modules/.package-lock.json
+$(FOXGLOVE): test/foxglove/package.json test/foxglove/package-lock.json
+	cd test/foxglove && npm ci --no-audit --no-fund --loglevel=error
+
 # Always reinstall the package itself (not its dependencies) so the venv runs the current tree.
 install: setup
 	$(PY) -m pip install --quiet --no-deps --force-reinstall .
@@ -33,7 +40,7 @@ install: setup
 demo: install
 	$(VENV)/bin/sooc demo
 
-test: install
+test: install $(if $(NPM),$(FOXGLOVE))
 	cd test && ../$(PY) -m pytest -q -p no:cacheprovider .
 
 bench: install

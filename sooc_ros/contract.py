@@ -9,8 +9,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-# ---- planner (relative names: a node's namespace applies); PLAN_ACTION is its action
+# ---- planner (relative names: a node's namespace applies); PLAN_ACTION is its action, GET_PLAN its service
 PLAN_ACTION = "plan_motion"  # sooc_interfaces/action/PlanMotion
+GET_PLAN = "get_plan"  # sooc_interfaces/srv/GetPlan: the one-shot call
 INITIAL_STATE = "initial_state"
 INITIAL_COVARIANCE = "initial_covariance"
 TARGET = "target"

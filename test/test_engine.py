@@ -209,3 +209,33 @@ def test_callables_get_the_parameter_dict_only_when_they_ask():
     closure = solve(Problem(system, running_cost=lambda m, P, u, t, w=4.0: (m[0] ** 2 + P[0, 0]) * (u[0] ** 2 + w), **kw))
     plain = solve(Problem(system, running_cost=lambda m, P, u, t: (m[0] ** 2 + P[0, 0]) * (u[0] ** 2 + 4.0), **kw))
     assert closure.success and abs(closure.cost - plain.cost) < 1e-10
+
+
+def test_ipopt_reports_every_iteration_and_stops_at_the_one_after_a_cancel():
+    """Ipopt's iterations reach progress() through its iteration callback: one call per iteration
+    (0 .. iter_count), the last one's objective the plan's cost and its primal infeasibility
+    within Ipopt's tolerance; cancelled() true stops Ipopt at the next iteration with
+    errors.Cancelled, and the instance then solves as before."""
+    from sooc_ros.core.errors import Cancelled
+    from sooc_ros.models.tasks import load_task
+
+    spec = load_task("arm_reaching.yaml", {"N": 20})
+    s = Solver(spec.problem, methods=("ipopt",), codegen=False)
+    seen = []
+    plan = s.solve(progress=lambda *a: seen.append(a))
+    assert plan.success and plan.meta["method"] == "ipopt"
+    assert [a[1] for a in seen] == list(range(plan.iterations + 1)) and {a[0] for a in seen} == {"ipopt"}
+    method, it, primal, dual, objective = seen[-1]
+    assert objective == pytest.approx(plan.cost, rel=1e-9) and primal <= 1e-6 and np.isnan(dual)
+    assert seen[0][2] > 1e-3  # the default guess is not feasible: the first iterate's violation shows
+    asked = []
+
+    def cancelled():
+        asked.append(1)
+        return len(asked) > 3
+
+    with pytest.raises(Cancelled, match="ipopt iteration 2"):
+        s.solve(cancelled=cancelled)
+    assert len(asked) == 4  # asked before the method, then at iterations 0, 1 and 2 (True: stopped there)
+    again = s.solve()
+    assert again.success and again.cost == pytest.approx(plan.cost, rel=1e-12)

@@ -1,6 +1,7 @@
-"""The planner's action plan_motion (sooc_interfaces/action/PlanMotion) and its typed Plan, over
-DDS with rclpy's ActionClient: feedback while it solves, a result equal to the topic path's
-plan, cancel between iterations, a newer goal preempting a running one; the typed plan on the
+"""The planner's action plan_motion (sooc_interfaces/action/PlanMotion), its service get_plan and
+its typed Plan, over DDS with rclpy's ActionClient and a service client: feedback while it
+solves, a result equal to the topic path's plan, cancel between iterations, a newer goal
+preempting a running one, calls in the latest-wins queue; the typed plan on the
 `plan` topic decodes in an independent reader (rosbags) from a recorded bag."""
 from __future__ import annotations
 
@@ -126,6 +127,46 @@ def test_a_newer_goal_preempts_the_running_one(planner):
     assert "initial_state.position" in res.result.status.message
 
 
+def test_get_plan_answers_with_the_plan_and_waits_in_the_latest_wins_queue(planner):
+    """The service get_plan: the same plan as the action's for the same request (cold solves, cost
+    to 1e-8); two calls made while a goal solves: the first is superseded by the second (SUPERSEDED,
+    no plan), the second and the goal are answered; an invalid call answers INVALID_REQUEST."""
+    from sooc_interfaces.srv import GetPlan
+
+    client, PlanMotion = planner
+    cli = client.node.create_client(GetPlan, f"{NS}/get_plan")
+    assert cli.wait_for_service(timeout_sec=30)
+
+    def request(sec, q=Q0):
+        r = GetPlan.Request()
+        r.initial_state = _goal(PlanMotion, sec, q).initial_state
+        return r
+
+    q = Q0 + np.deg2rad([1.0, 1.0])
+    call = cli.call_async(request(61, q))
+    assert client.wait_for(call.done, 120)
+    got = call.result()
+    assert got.status.category == "OK" and len(got.plan.controls) > 0, got.status.message
+    _, result = _send(client, _goal(PlanMotion, 62, q), [])
+    assert client.wait_for(result.done, 120)
+    assert got.plan.cost == pytest.approx(result.result().result.plan.cost, rel=1e-8)
+    assert (got.plan.header.stamp.sec, got.status.request_stamp.sec) == (61, 61)
+
+    feedback = []
+    _, running = _send(client, _goal(PlanMotion, 63, Q0 + np.deg2rad([-2.0, 2.0])), feedback)
+    assert client.wait_for(lambda: bool(feedback), 60)  # solving
+    first, second = cli.call_async(request(64)), cli.call_async(request(65, q))
+    assert client.wait_for(first.done, 60) and client.wait_for(second.done, 120)
+    assert first.result().status.category == "SUPERSEDED" and len(first.result().plan.controls) == 0
+    assert second.result().status.category == "OK" and second.result().plan.header.stamp.sec == 65
+    assert client.wait_for(running.done, 60) and running.result().status == GoalStatus.STATUS_SUCCEEDED
+
+    bad = cli.call_async(request(66, [0.0, 9.0]))
+    assert client.wait_for(bad.done, 30)
+    assert bad.result().status.category == "INVALID_REQUEST" and "initial_state.position" in bad.result().status.message
+    client.node.destroy_client(cli)
+
+
 def test_the_typed_plan_is_recorded_and_decodes_in_an_independent_reader(planner, tmp_path):
     """The recorder takes the latched typed plan (its schema from share/sooc_interfaces/msg);
     rosbags decodes it to the values the planner published."""
@@ -155,6 +196,32 @@ def test_the_typed_plan_is_recorded_and_decodes_in_an_independent_reader(planner
     assert got and got[-1].model == "arm6" and got[-1].cost == pytest.approx(sent.cost, rel=1e-15)
     np.testing.assert_array_equal(got[-1].covariance, np.asarray(sent.covariance))
     assert list(got[-1].output_names) == list(sent.output_names)
+    # and Foxglove's own readers (@mcap/core, @foxglove/rosmsg2-serialization) from the bag's schema
+    fox = foxglove_read(bag, f"{NS}/plan")
+    assert (fox["schema"], fox["encoding"], fox["message_encoding"]) == ("sooc_interfaces/msg/Plan", "ros2msg", "cdr")
+    last = fox["messages"][-1]
+    assert last["model"] == "arm6" and last["cost"] == sent.cost and last["iterations"] == sent.iterations
+    assert last["header"]["stamp"] == {"sec": sent.header.stamp.sec, "nanosec": sent.header.stamp.nanosec}
+    for name in ("t", "controls", "mean", "covariance", "outputs"):
+        np.testing.assert_array_equal(last[name], np.asarray(getattr(sent, name)), err_msg=name)
+    assert last["output_names"] == list(sent.output_names) and last["state_names"] == list(sent.state_names)
+
+
+def foxglove_read(bag, topic: str) -> dict:
+    """test/foxglove/read_bag.mjs: the topic's messages as Foxglove's readers decode them (node and
+    the npm packages, which `make test` installs where npm is; skipped, saying why, without them)."""
+    import json
+    import shutil
+    import subprocess
+    from pathlib import Path
+
+    here = Path(__file__).resolve().parent / "foxglove"
+    if shutil.which("node") is None or not (here / "node_modules" / "@mcap" / "core").is_dir():
+        pytest.skip("Foxglove's readers need node and `npm ci` in test/foxglove (make test does it where npm is)")
+    r = subprocess.run(["node", str(here / "read_bag.mjs"), str(bag), topic], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout)
 
 
 def test_the_simulator_runs_a_typed_plan_once_whichever_way_it_comes(planner, tmp_path):
@@ -201,7 +268,7 @@ def test_the_simulator_runs_a_typed_plan_once_whichever_way_it_comes(planner, tm
 
 def test_the_interfaces_are_in_the_ament_index_ros2_interface_reads():
     """What `ros2 interface list/show` reads (rosidl_runtime_py through the ament index): the
-    package's rosidl_interfaces resource names Plan, PlanStatus and PlanMotion, and each file is
+    package's rosidl_interfaces resource names Plan, PlanStatus, PlanMotion and GetPlan, and each file is
     installed under share/sooc_interfaces."""
     from ament_index_python.packages import get_package_share_directory
     from ament_index_python.resources import get_resource
@@ -209,9 +276,11 @@ def test_the_interfaces_are_in_the_ament_index_ros2_interface_reads():
 
     content, _ = get_resource("rosidl_interfaces", "sooc_interfaces")
     names = set(content.split())
-    assert {"msg/Plan.msg", "msg/PlanStatus.msg", "action/PlanMotion.action"} <= names
+    assert {"msg/Plan.msg", "msg/PlanStatus.msg", "action/PlanMotion.action", "srv/GetPlan.srv"} <= names
     share = Path(get_package_share_directory("sooc_interfaces"))
     for name in names:
         assert (share / name).is_file(), name
     text = (share / "action" / "PlanMotion.action").read_text()
     assert text.count("---") == 2 and "Plan plan" in text
+    text = (share / "srv" / "GetPlan.srv").read_text()
+    assert text.count("---") == 1 and "PlanStatus status" in text

@@ -11,6 +11,7 @@ find_package(action_msgs REQUIRED)
 rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/Plan.msg"
   "msg/PlanStatus.msg"
+  "srv/GetPlan.srv"
   "action/PlanMotion.action"
   DEPENDENCIES builtin_interfaces std_msgs sensor_msgs action_msgs
 )

@@ -5,7 +5,7 @@
   <version>0.1.0</version>
   <description>Messages and the planning action of sooc_ros: a typed plan (controls, predicted
     mean and covariance, the model's output series, cost and solver report), a typed plan status,
-    and PlanMotion (a plan request with feedback and cancel).</description>
+    PlanMotion (a plan request with feedback and cancel) and GetPlan (a one-shot plan call).</description>
   <maintainer email="sooc@example.org">sooc_ros maintainers</maintainer>
   <license>Apache-2.0</license>
 

@@ -69,9 +69,11 @@ class Start:
     t_end: float = float("inf")  # time.perf_counter() deadline of the solve
     # called between Newton steps: True ends the solve as its deadline does (Newton only)
     interrupt: Optional[Callable[[], bool]] = None
-    # called at each iteration of Newton and the interior-point methods with (method, iteration,
-    # primal infeasibility, dual infeasibility); it may raise errors.Cancelled to stop the solve
-    progress: Optional[Callable[[str, int, float, float], None]] = None
+    # called at each iteration of every method with (method, iteration, primal infeasibility,
+    # dual infeasibility, objective; NaN where a method does not have it at hand: Newton's and the
+    # interior-point methods' objective, Ipopt's dual infeasibility); it may raise
+    # errors.Cancelled to stop the solve there
+    progress: Optional[Callable[[str, int, float, float, float], None]] = None
 
     def left(self) -> float:
         """Seconds to the deadline (inf without one)."""
@@ -118,11 +120,12 @@ class Method:
     def solve(self, start: Start) -> Optional[Plan]:
         raise NotImplementedError
 
-    def _progress(self, start: Start) -> Optional[Callable[[int, float, float], None]]:
-        """The start's progress callback for this method's iterations (None without one)."""
+    def _progress(self, start: Start) -> Optional[Callable[..., None]]:
+        """The start's progress callback for this method's iterations, (iteration, primal, dual,
+        objective = NaN) (None without one)."""
         if start.progress is None:
             return None
-        return lambda it, primal, dual: start.progress(self.name, it, primal, dual)
+        return lambda it, primal, dual, objective=float("nan"): start.progress(self.name, it, primal, dual, objective)
 
 
 class NewtonMethod(Method):
@@ -257,22 +260,81 @@ class RiccatiIPMWarmMethod(RiccatiIPMMethod):
         return np.asarray(start.plan.w, float), {"mu_init": WARM_MU_INIT}
 
 
+class IpoptIterations(ca.Callback):
+    """Ipopt's iteration callback (nlpsol's ``iteration_callback``, given once, when the instance
+    is made): during a solve its ``hook(iteration, objective, primal_inf)`` is called at every
+    Ipopt iteration, primal_inf being the largest bound or constraint violation of the iterate.
+    An error the hook raises (errors.Cancelled from a progress callback) stops Ipopt there
+    (User_Requested_Stop) and is kept in ``stopped`` for the solve to raise again."""
+
+    def __init__(self, nlp: NLP, n_p: int) -> None:
+        ca.Callback.__init__(self)
+        nx, ng = nlp.lbw.size, nlp.lbg.size
+        self._sparsity = [ca.Sparsity.dense(n, 1) for n in (nx, 1, ng, nx, ng, n_p)]  # nlpsol's outputs
+        self._bounds = (nlp.lbw, nlp.ubw, nlp.lbg, nlp.ubg)
+        self.hook: Optional[Callable[[int, float, float], None]] = None
+        self.stopped: Optional[BaseException] = None
+        self.iteration = 0
+        self.construct("sooc_ipopt_iterations", {})
+
+    def get_n_in(self) -> int:
+        return ca.nlpsol_n_out()
+
+    def get_n_out(self) -> int:
+        return 1
+
+    def get_name_in(self, i: int) -> str:
+        return ca.nlpsol_out(i)
+
+    def get_name_out(self, i: int) -> str:
+        return "stop"
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        return self._sparsity[i]
+
+    def get_sparsity_out(self, i: int) -> ca.Sparsity:
+        return ca.Sparsity.dense(1, 1)
+
+    def begin(self, hook: Optional[Callable[[int, float, float], None]]) -> None:
+        self.hook, self.stopped, self.iteration = hook, None, 0
+
+    def eval(self, arg):
+        it, self.iteration = self.iteration, self.iteration + 1
+        if self.hook is None or self.stopped is not None:
+            return [0]
+        x, g = np.asarray(arg[0], float).ravel(), np.asarray(arg[2], float).ravel()
+        lbx, ubx, lbg, ubg = self._bounds
+        primal = max(float(np.max(np.maximum(lbg - g, g - ubg), initial=0.0)),
+                     float(np.max(np.maximum(lbx - x, x - ubx), initial=0.0)), 0.0)
+        try:
+            self.hook(it, float(arg[1]), primal)
+        except Exception as exc:  # noqa: BLE001 - raised again by the solve, after Ipopt stops
+            self.stopped = exc
+            return [1]
+        return [0]
+
+
 class IpoptMethod(Method):
-    """Ipopt from the default guess, or from a plan's primal values."""
+    """Ipopt from the default guess, or from a plan's primal values. A start's progress callback
+    is called at each Ipopt iteration (the objective and primal infeasibility of the iterate; the
+    dual infeasibility, which the iteration callback does not see, as NaN) and may stop it there."""
 
     name = "ipopt"
 
     def __init__(self, nlp: NLP, options: Mapping) -> None:
         super().__init__(nlp, options)
         self._instance = None
+        self._iterations: Optional[IpoptIterations] = None
         # numpy -> DM costs ~120 ns per element, a list half, a DM nothing
         self._bounds = {k: ca.DM(v.tolist()) for k, v in
                         (("lbx", nlp.lbw), ("ubx", nlp.ubw), ("lbg", nlp.lbg), ("ubg", nlp.ubg))}
 
-    def instance(self) -> ca.Function:
-        """The nlpsol instance (Ipopt options are per instance), made on first use."""
+    def instance(self, n_p: Optional[int] = None) -> ca.Function:
+        """The nlpsol instance (Ipopt options are per instance), made on first use with its
+        iteration callback (n_p: the parameter vector's size; None: the default vector's)."""
         if self._instance is None:
-            self._instance = self.nlp.make_ipopt(self.options)
+            self._iterations = IpoptIterations(self.nlp, self.nlp.parameter_vector().size if n_p is None else n_p)
+            self._instance = self.nlp.make_ipopt(self.options, {"iteration_callback": self._iterations})
         return self._instance
 
     def accepts(self, start: Start) -> bool:
@@ -288,8 +350,15 @@ class IpoptMethod(Method):
             self.reason = "Ipopt cannot be stopped at the solve's deadline"
             return None
         t0 = time.perf_counter()
-        solver = self.instance()
-        sol = solver(p=start.p_dm, **self._bounds, **self._args(start))
+        solver = self.instance(start.pvec.size)
+        progress = self._progress(start)
+        self._iterations.begin(None if progress is None else lambda it, f, primal: progress(it, primal, float("nan"), f))
+        try:
+            sol = solver(p=start.p_dm, **self._bounds, **self._args(start))
+        finally:
+            stopped, self._iterations.hook = self._iterations.stopped, None
+        if stopped is not None:
+            raise stopped
         return self.nlp.plan(sol, solver.stats(), start.pvec, time.perf_counter() - t0, "ipopt")
 
 

@@ -326,10 +326,13 @@ class NLP:
                 lib, self.compiled_now, self.compile_time = generate_and_compile(
                     nlp_dependencies(plain), "sooc_nlp")
                 source = str(lib)
-                make = lambda o: ca.nlpsol("sooc", "ipopt", source, {**common, "ipopt": o})  # noqa: E731
+                make = lambda o, extra=None: ca.nlpsol("sooc", "ipopt", source,  # noqa: E731
+                                                       {**common, **(extra or {}), "ipopt": o})
             else:
-                make = lambda o: ca.nlpsol("sooc", "ipopt", nlp, {**common, "expand": expand, "ipopt": o})  # noqa: E731
-        self.make_ipopt = make  # Ipopt options -> an nlpsol instance of this NLP
+                make = lambda o, extra=None: ca.nlpsol("sooc", "ipopt", nlp, {  # noqa: E731
+                    **common, **(extra or {}), "expand": expand, "ipopt": o})
+        # (Ipopt options, nlpsol options such as iteration_callback) -> an nlpsol instance of this NLP
+        self.make_ipopt = make
 
     def _structured_maker(self, w, P_, z0, h, pu, common):
         """nlpsol factory whose Jacobian/Hessian come from per-interval derivatives (core.structured)."""
@@ -363,7 +366,8 @@ class NLP:
         nlp = fns.pop("nlp")
         # lam_p would need derivatives of the nlp itself; parameter multipliers are unused
         extra = {"calc_lam_p": False, "no_nlp_grad": True}
-        return lambda o: ca.nlpsol("sooc", "ipopt", nlp, {**common, **fns, **extra, "ipopt": o})
+        return lambda o, more=None: ca.nlpsol("sooc", "ipopt", nlp, {**common, **fns, **extra, **(more or {}),
+                                                                     "ipopt": o})
 
     # ---------------------------------------------------------------- values
     def parameter_vector(self, m0=None, P0=None, params: Optional[Mapping] = None) -> np.ndarray:

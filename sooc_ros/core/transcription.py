@@ -169,7 +169,7 @@ class Solver:
     def solve(self, m0=None, P0=None, params: Optional[Mapping] = None,
               warm_start: Optional[Plan] = None, time_limit: Optional[float] = None,
               skip: Sequence[str] = (), interrupt: Optional[Callable[[], bool]] = None,
-              progress: Optional[Callable[[str, int, float, float], None]] = None,
+              progress: Optional[Callable[[str, int, float, float, float], None]] = None,
               cancelled: Optional[Callable[[], bool]] = None) -> Plan:
         """Solve for the given initial mean/covariance and parameters; returns a :class:`Plan`.
         A warm start whose size is another NLP's is ignored (a cold solve). Calls from several
@@ -178,10 +178,10 @@ class Solver:
         by it returns its iterate, ``plan.meta["deadline_iterate"]``). skip: names of this solver's
         methods not to try this time (e.g. one that just gave up on the same start). interrupt:
         called between Newton steps; True stops Newton as the deadline does (core.methods).
-        progress(method, iteration, primal_inf, dual_inf): called at each iteration of Newton and
-        the interior-point methods (Ipopt's own iterations are not reported). cancelled(): asked
-        at each of those iterations and before each method; True raises errors.Cancelled (Ipopt
-        runs to its end first)."""
+        progress(method, iteration, primal_inf, dual_inf, objective): called at each iteration of
+        every method (NaN for what a method does not have at hand: Newton's and the
+        interior-point methods' objective, Ipopt's dual infeasibility). cancelled(): asked at each
+        of those iterations and before each method; True raises errors.Cancelled."""
         t_call = time.perf_counter()
         if time_limit is not None:
             time_limit = V.positive(time_limit, "time_limit")
@@ -191,9 +191,9 @@ class Solver:
         if cancelled is not None:
             report = progress
 
-            def progress(method, it, primal, dual):
+            def progress(method, it, primal, dual, objective=float("nan")):
                 if report is not None:
-                    report(method, it, primal, dual)
+                    report(method, it, primal, dual, objective)
                 if cancelled():
                     raise Cancelled(f"cancelled at {method} iteration {it}")
         with self._lock:
@@ -208,7 +208,7 @@ class Solver:
                     raise Cancelled(f"cancelled before {method.name}")
                 t0 = time.perf_counter()
                 plan = method.solve(start)
-                if cancelled is not None and cancelled():  # (Ipopt, which cannot stop sooner)
+                if cancelled is not None and cancelled():  # (after a method's last iteration)
                     raise Cancelled(f"cancelled during {method.name}")
                 if plan is not None:
                     plan.solve_time += spent  # a failed try before counts

@@ -1,9 +1,11 @@
-"""The planner's action ``plan_motion`` (sooc_interfaces/action/PlanMotion): a plan request with
-a handle. A goal is the topic path's request (initial state, covariance, target) with feedback
-at each solver iteration (Newton and the interior-point methods; Ipopt's own iterations are not
-reported) and cancel between iterations; the latest goal wins, as on the topic path: a new goal
-preempts the running one, which ends CANCELED ("preempted"). The plan is also published on the
-planner's topics, like any other."""
+"""The planner's request handles: the action ``plan_motion`` (sooc_interfaces/action/PlanMotion)
+and the service ``get_plan`` (sooc_interfaces/srv/GetPlan). A goal is the topic path's request
+(initial state, covariance, target) with feedback at each solver iteration (core.methods: what a
+method does not have at hand is NaN) and cancel between iterations;
+the latest goal wins, as on the topic path: a new goal preempts the running one, which ends
+ABORTED ("preempted"). A service call is the same request answered with its plan and status; it
+waits in the latest-wins queue like a topic request (superseded by a newer one while it waits).
+Either plan is also published on the planner's topics, like any other."""
 from __future__ import annotations
 
 import threading
@@ -11,15 +13,17 @@ from typing import Callable, Optional
 
 import numpy as np
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
+from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.task import Future
 from sooc_interfaces.action import PlanMotion
 from sooc_interfaces.msg import PlanStatus
+from sooc_interfaces.srv import GetPlan
 
 from .. import contract as T
 from ..planning import PlanOutcome, PlanRequest
 from . import conversions as C
 
-__all__ = ["PlanMotionServer", "status_message"]
+__all__ = ["GetPlanServer", "PlanMotionServer", "status_message"]
 
 LEVELS = {"OK": PlanStatus.OK, "WARN": PlanStatus.WARN, "ERROR": PlanStatus.ERROR}
 
@@ -57,7 +61,8 @@ class PlanMotionServer:
         target = None if len(goal.target) == 0 else list(goal.target) + [0.0] * (3 - len(goal.target))
         req = self._make_request(js, cov, target)
         req.cancelled = lambda: handle.is_cancel_requested or entry["preempted"]
-        req.progress = lambda method, it, primal, dual: self._feedback(entry, method, it, primal, dual)
+        req.progress = lambda method, it, primal, dual, objective: self._feedback(entry, method, it, primal, dual,
+                                                                                  objective)
         done = Future(executor=self.node.executor)
         done.add_done_callback(lambda _: None)  # (wakes the executor when the worker finishes it)
         req.done = done
@@ -80,28 +85,23 @@ class PlanMotionServer:
         elif out.category == "CANCELED" and handle.is_cancel_requested:
             handle.canceled()
         else:
-            if out.category == "CANCELED":
+            if out.category in ("CANCELED", "SUPERSEDED"):
                 result.status.message = f"preempted by a newer goal ({out.message})"
             handle.abort()
         return result
 
     def _check(self, req: PlanRequest) -> Optional[PlanOutcome]:
-        try:
-            C.checked_stamp(req.stamp, "plan_motion goal initial_state")
-            self.node.service.validate(req)
-        except ValueError as exc:
-            return PlanOutcome(req, None, "ERROR", "INVALID_REQUEST", str(exc))
-        return None
+        return checked(self.node, req, "plan_motion goal initial_state")
 
     async def _solved(self, req: PlanRequest, done: Future) -> PlanOutcome:
         self._submit(req)
         return await done
 
-    def _feedback(self, entry: dict, method: str, it: int, primal: float, dual: float) -> None:
+    def _feedback(self, entry: dict, method: str, it: int, primal: float, dual: float, objective: float) -> None:
         fb = PlanMotion.Feedback()
         fb.method, fb.iteration = method, int(it)
         fb.primal_infeasibility, fb.dual_infeasibility = float(primal), float(dual)
-        fb.objective = float("nan")
+        fb.objective = float(objective)
         entry["handle"].publish_feedback(fb)
 
     @staticmethod
@@ -113,3 +113,48 @@ class PlanMotionServer:
 
     def destroy(self) -> None:
         self.server.destroy()
+
+
+def checked(node, req: PlanRequest, field: str) -> Optional[PlanOutcome]:
+    """None if the node's planning service takes the request, else its INVALID_REQUEST outcome."""
+    try:
+        C.checked_stamp(req.stamp, field)
+        node.service.validate(req)
+    except ValueError as exc:
+        return PlanOutcome(req, None, "ERROR", "INVALID_REQUEST", str(exc))
+    return None
+
+
+class GetPlanServer:
+    """The one-shot service of a planner node: a request waits for its outcome (an async callback:
+    the executor serves other callbacks meanwhile) and the response carries the typed plan and
+    status. Its plan is finished by PlanMotionServer.finish, as a goal's."""
+
+    def __init__(self, node, submit: Callable[[PlanRequest], None], make_request: Callable[..., PlanRequest],
+                 model: str, frame: str) -> None:
+        self.node, self._submit, self._make_request = node, submit, make_request
+        self.model, self.frame = model, frame
+        # reentrant: a call waits for its plan in a coroutine, which holds a mutually exclusive
+        # group (the node's default) until it returns, so the next call, parameter sets and the
+        # other topics would wait for that plan
+        self.server = node.create_service(GetPlan, T.GET_PLAN, self._call,
+                                          callback_group=ReentrantCallbackGroup())
+
+    async def _call(self, request, response):
+        cov = None if len(request.covariance) == 0 else np.asarray(request.covariance, float)
+        target = None if len(request.target) == 0 else list(request.target) + [0.0] * (3 - len(request.target))
+        req = self._make_request(request.initial_state, cov, target)
+        out = checked(self.node, req, "get_plan initial_state")
+        if out is None:
+            done = Future(executor=self.node.executor)
+            done.add_done_callback(lambda _: None)  # (wakes the executor when the worker finishes it)
+            req.done = done
+            self._submit(req)
+            out = await done
+        response.status = status_message(self.node, out, self.model)
+        if out.plan is not None:
+            response.plan = C.plan_message(out.plan, out.request.stamp, self.model, self.frame, out.outputs)
+        return response
+
+    def destroy(self) -> None:
+        self.node.destroy_service(self.server)

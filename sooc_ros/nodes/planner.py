@@ -39,10 +39,10 @@ from . import conversions as C
 from . import markers as M
 from .cli import parse_cli
 from .params import choices_of, declare_parameters, parameter_table
-from .plan_action import PlanMotionServer
+from .plan_action import GetPlanServer, PlanMotionServer
 from .realtime import RealtimeWhileRunning
 from .spin import spin_node
-from .workers import LatestWins, TakingWorker, reader_node
+from .workers import Intake, LatestWins, TakingWorker, reader_node
 from .qos import qos_latched, qos_reliable  # noqa: F401 - part of this module's interface too
 from .qos import reader_qos, topic_qos
 from .. import contract as T
@@ -116,17 +116,14 @@ class PlannerNode(Node):
         self.pub_diag = self.create_publisher(DiagnosticArray, T.DIAGNOSTICS, topic_qos(T.DIAGNOSTICS))
         # a deep reader queue: a burst waits here for the executor instead of being overwritten
         # unseen (at 1 kHz a depth-10 reader lost about half the requests, with no status)
-        self.create_subscription(JointState, T.INITIAL_STATE, self._on_state, topic_qos(T.INITIAL_STATE))
         self.create_subscription(Float64MultiArray, T.INITIAL_COVARIANCE, self._on_cov,
                                  topic_qos(T.INITIAL_COVARIANCE))
         self.create_subscription(PointStamped, T.TARGET, self._on_target, topic_qos(T.TARGET))
-        self._mean_msg, self._u_msg = C.TrajectoryBuilder(), C.TrajectoryBuilder()  # worker thread only
         # re-planning mode: measured states of simulated trials in, a trial's commands out
         self._replans = None
         self.pub_replanned = self.create_publisher(JointTrajectory, T.REPLANNED_COMMANDS,
                                                    topic_qos(T.REPLANNED_COMMANDS))
         self._new_plans: list = []  # (stamp ns, plan) published, for the re-plan worker
-        self._reply_builders: dict = {}  # start node k -> its replies' message (worker only)
         self._replan_shed = 0
         # replan_priority (SCHED_FIFO) while the worker re-plans, normal scheduling for its
         # spin, predictions and references: kept real-time throughout, Linux's real-time
@@ -147,8 +144,14 @@ class PlannerNode(Node):
                                      spin=self.service.config.replan_spin, idle=self._replan_idle,
                                      listen=bool(self.service.config.replan))  # (subscribed once replan is on)
         self._jobs = LatestWins("sooc_planner_solver", self._solve, self._superseded, setup=self._build)
+        # requests are taken by a thread of their own (no executor callback before the solve's
+        # hand-over), which checks each at once, during a build or a solve too
+        self._intake = Intake("sooc_planner_intake", self._io, JointState, self.resolve_topic_name(T.INITIAL_STATE),
+                              topic_qos(T.INITIAL_STATE), self._on_state,
+                              lambda exc: self.get_logger().error(f"{T.INITIAL_STATE} message not handled: {exc!r}"))
         # the planning action: the same requests with feedback, cancel and a result (plan_action)
         self._action = PlanMotionServer(self, self._jobs.submit, self._action_request, self.model_name, self.frame)
+        self._get_plan = GetPlanServer(self, self._jobs.submit, self._action_request, self.model_name, self.frame)
         self.get_logger().info(f"sooc_planner ready: model {model.name}, request initial_state names "
                                f"{list(self.io.position_names)} (latest-wins request policy)")
 
@@ -222,6 +225,8 @@ class PlannerNode(Node):
                                  stamp=C.stamp_tuple(msg.header.stamp))
 
     def _on_state(self, msg: JointState) -> None:
+        """An initial_state message (on the intake thread): its request to the solver, or an
+        INVALID_REQUEST status naming the field."""
         req = PlanRequest(names=list(msg.name), position=list(msg.position),
                           velocity=list(msg.velocity), covariance=self._cov, target=self._target,
                           stamp=C.stamp_tuple(msg.header.stamp), received=time.monotonic())
@@ -234,8 +239,8 @@ class PlannerNode(Node):
         self._jobs.submit(req)
 
     def _action_request(self, js: JointState, covariance, target) -> PlanRequest:
-        """A planning-action goal as a request (no covariance or target: the topics', else the
-        task's, as on the topic path)."""
+        """A planning-action goal or get_plan call as a request (no covariance or target: the
+        topics', else the task's, as on the topic path)."""
         return PlanRequest(names=list(js.name), position=list(js.position), velocity=list(js.velocity),
                            covariance=self._cov if covariance is None else covariance,
                            target=self._target if target is None else target,
@@ -245,7 +250,7 @@ class PlannerNode(Node):
         self._shed += 1
         self._publish_status("WARN", "superseded", {"category": "SUPERSEDED", "superseded_total": self._shed},
                              stamp=req.stamp)
-        PlanMotionServer.finish(req, PlanOutcome(req, None, "WARN", "CANCELED", "CANCELED: superseded by a newer request"))
+        PlanMotionServer.finish(req, PlanOutcome(req, None, "WARN", "SUPERSEDED", "SUPERSEDED: a newer request came while it waited"))
 
     # ---------------------------------------------------------------- solving
     def _on_build(self, reason: str, kernels: bool) -> None:
@@ -376,9 +381,8 @@ class PlannerNode(Node):
                 return
             h = rp.ctrl.h
             u = rp.reply_controls(plan)
-            builder = self._reply_builders.setdefault(k, C.TrajectoryBuilder())  # the grid of node k
-            self.pub_replanned.publish(builder.build(self.io.control_names, (k + np.arange(u.shape[0])) * h,
-                                                     u, stamp, frame_id=frame))
+            self.pub_replanned.publish(C.trajectory_cdr(self.io.control_names, (k + np.arange(u.shape[0])) * h,
+                                                        u, stamp, frame_id=frame))
             if not plan.success:  # an iterate at the deadline (replanning.applicable)
                 method = plan.meta.get("method", "?")
                 res = plan.meta.get("replan" if method == "newton" else "ipm", {})
@@ -407,9 +411,9 @@ class PlannerNode(Node):
             u = np.vstack([plan.u, plan.u[-1:]])
             q, dq = self.io.split(plan.mean)
             self.pub_cov.publish(C.covariance_series(plan.cov, stamp))
-            self.pub_mean.publish(self._mean_msg.build(self.io.position_names, plan.t, q, stamp,
-                                                       velocities=dq, frame_id=self.frame))
-            self.pub_u.publish(self._u_msg.build(self.io.control_names, plan.t, u, stamp))
+            self.pub_mean.publish(C.trajectory_cdr(self.io.position_names, plan.t, q, stamp,
+                                                   velocities=dq, frame_id=self.frame))
+            self.pub_u.publish(C.trajectory_cdr(self.io.control_names, plan.t, u, stamp))
             for name, series in out.outputs.items():
                 self.pub_outputs[name].publish(C.covariance_series(series, stamp))
             self.pub_plan.publish(C.plan_message(plan, stamp, self.model_name, self.frame, out.outputs))
@@ -436,7 +440,9 @@ class PlannerNode(Node):
         """False if a worker is still busy (see spin_node); a compile it runs is stopped."""
         self._configurer.shutdown(wait=False, cancel_futures=True)
         self._action.destroy()
-        ended = self._jobs.close() and not self._configuring.is_set()
+        self._get_plan.destroy()
+        ended = self._intake.close()
+        ended = self._jobs.close() and not self._configuring.is_set() and ended
         if self._replans is not None:
             ended = self._replans.close() and ended
             if ended:
