@@ -33,13 +33,13 @@ def test_grid_error_has_the_orders_of_the_method():
 
 
 def test_spider_cost_carries_its_grid_error():
-    """The right target at g = 1: 0.901 at N = 50 against 0.926 at N = 100 (the issue's
-    finding); the estimate says so."""
+    """The right target at g = 1 (expectations over both sides of x = 0): 1.014 at N = 50 against
+    0.996 at N = 100, a grid error of almost 2 %; the estimate says so."""
     s = Solver(spider.problem(spider.SpiderTask(g=1.0, N=50), "right"))
     plan = s.solve()
     e = s.grid_error(plan)
-    assert plan.cost == pytest.approx(0.9006, abs=1e-3)
-    assert e["cost_2N"] == pytest.approx(0.9257, abs=1e-3) and e["cost_abs"] > 0.02
+    assert plan.cost == pytest.approx(1.0143, abs=1e-3)
+    assert e["cost_2N"] == pytest.approx(0.9962, abs=1e-3) and e["cost_abs"] > 0.015
 
 
 def test_sooc_plan_prints_and_saves_the_estimate():

@@ -128,6 +128,51 @@ def test_spider_chooses_target_by_noise(g, chosen):
     assert min(costs, key=costs.get) == chosen
 
 
+@pytest.mark.parametrize("m,P", [((0.0, 0.0), ((1e-3, 0.0), (0.0, 1e-3))),
+                                 ((0.05, 0.01), ((4e-3, 1e-3), (1e-3, 2e-3))),
+                                 ((-0.02, -0.03), ((1e-2, -3e-3), (-3e-3, 5e-3)))])
+def test_spider_expectations_over_both_sides_are_the_monte_carlo_and_bonnets_derivatives(m, P):
+    """E[phi] over the whole landscape (the step at x = 0 and the bridge) against 400,000 samples of
+    N(m, P) within 4 standard errors; E[d phi/dx], E[d phi/dy] against central differences of
+    E[phi] in m (Bonnet's theorem), and E[d phi/dy] against the samples' y-derivative (x > 0)."""
+    import casadi as ca
+
+    ms, Ps = ca.SX.sym("m", 2), ca.SX.sym("P", 2, 2)
+    f = ca.Function("f", [ms, Ps], list(spider.expectations(ms, Ps, 4.0, 0.01)))
+    m, P = np.array(m), np.array(P)
+    E, dx, dy = (float(v) for v in f(m, P))
+    X = np.random.default_rng(1).multivariate_normal(m, P, 400_000)
+    bridge = np.exp(-X[:, 1] ** 2 / (2 * 0.01 ** 2)) / (0.01 * np.sqrt(2 * np.pi))
+    phi = np.where(X[:, 0] <= 0, 4.0, bridge)
+    assert abs(E - phi.mean()) <= 4 * phi.std() / np.sqrt(phi.size)
+    dphi_dy = np.where(X[:, 0] <= 0, 0.0, -X[:, 1] / 0.01 ** 2 * bridge)
+    assert abs(dy - dphi_dy.mean()) <= 4 * dphi_dy.std() / np.sqrt(phi.size) + 1e-9
+    h = 1e-6
+    for d, e in ((dx, (h, 0.0)), (dy, (0.0, h))):
+        fd = (float(f(m + e, P)[0]) - float(f(m - e, P)[0])) / (2 * h)
+        assert d == pytest.approx(fd, rel=1e-6, abs=1e-6)
+
+
+def test_spider_final_means_match_the_monte_carlo_where_one_gaussian_can():
+    """With the expectations over both sides: y(T) (linear, Gaussian) within 3 standard errors for
+    both targets; x(T) of the right target, over the bridge, within 3 standard errors at g = 0.5
+    and 1; the left target's x(T) is bimodal (trials that start at x > 0 off the bridge's midline
+    hardly move), which the bimodality coefficient says (> 5/9) and the mean cannot match."""
+    from sooc_ros.analysis.reproduce import BIMODAL, _final_stats
+
+    for g in (0.5, 1.0):
+        task = spider.SpiderTask(g=g, N=100)
+        for side in ("left", "right"):
+            p = solve(spider.problem(task, side))
+            mc = monte_carlo(spider.system(task, side), p, samples=2000, seed=0)
+            r = _final_stats(g, side, p, mc, 2000)
+            assert r["mean_error_in_se"][1] < 3 and r["unimodal"][1], r
+            if side == "right":
+                assert r["mean_error_in_se"][0] < 3, r
+            else:
+                assert r["bimodality_coefficient"][0] > BIMODAL and r["mean_error_in_se"][0] > 3, r
+
+
 def test_spider_taylor_misses_the_noise():
     # with taylor1 the bridge looks as wide at g = 1 as at g = 0: the right target stays cheap
     task = spider.SpiderTask(g=1.0)

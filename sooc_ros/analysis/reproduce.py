@@ -25,12 +25,46 @@ FIG2_G2_FOR_Q_SWEEP = 0.2  # the caption does not give g for panel A
 FIG2_Q_FOR_G_SWEEP = 10.0  # nor q for panel B (LQG: 1)
 
 
+def bimodality_coefficient(x: np.ndarray) -> float:
+    """Sarle's bimodality coefficient (g1^2 + 1) / (g2 + 3 (n-1)^2 / ((n-2)(n-3))), sample skewness
+    g1 and excess kurtosis g2: 1/3 for a Gaussian, above 5/9 (a uniform's) it suggests two modes."""
+    x = np.asarray(x, float)
+    n = x.size
+    d = x - x.mean()
+    m2 = np.mean(d ** 2)
+    if n < 4 or m2 <= 0:
+        return float("nan")
+    g1, g2 = np.mean(d ** 3) / m2 ** 1.5, np.mean(d ** 4) / m2 ** 2 - 3
+    return float((g1 ** 2 + 1) / (g2 + 3 * (n - 1) ** 2 / ((n - 2) * (n - 3))))
+
+
+BIMODAL = 5 / 9  # bimodality coefficient above which one Gaussian is not expected to match
+
+
+def _final_stats(g: float, side: str, p, mc, samples: int) -> dict:
+    """Predicted against Monte Carlo at T: mean and std of x and y with standard errors, the mean's
+    error in standard errors, and the bimodality coefficient of each."""
+    end = mc.paths[:, -1]
+    sd = end.std(0, ddof=1)
+    pred_mean, pred_std = p.mean[-1], np.sqrt(np.clip(np.diag(p.cov[-1]), 0, None))
+    mean_se = sd / np.sqrt(samples)
+    bc = [bimodality_coefficient(end[:, i]) for i in range(2)]
+    return {"g": float(g), "target": side,
+            "pred_mean_final": pred_mean.tolist(), "mc_mean_final": end.mean(0).tolist(),
+            "mc_mean_final_se": mean_se.tolist(),
+            "mean_error_in_se": (np.abs(end.mean(0) - pred_mean) / mean_se).tolist(),
+            "pred_std_final": pred_std.tolist(), "mc_std_final": sd.tolist(),
+            "mc_std_final_se": (sd / np.sqrt(2 * (samples - 1))).tolist(),
+            "bimodality_coefficient": bc, "unimodal": [b <= BIMODAL for b in bc]}
+
+
 def fig1(out: Path, gs: Sequence[float], samples: int, seed: int, bar) -> dict:
-    """Drunken spider: optimal paths to both targets and cost per target against g."""
+    """Drunken spider: optimal paths to both targets and cost per target against g; predicted
+    against Monte Carlo mean and std of the final state for every g and target."""
     costs = {"right": [], "left": []}
     grid = {"right": [], "left": []}
-    spread = []  # final x, y std: predicted and Monte Carlo (with its standard error)
-    plans = {}
+    spread = []  # final x, y: predicted and Monte Carlo (with standard errors), bimodality
+    plans, mcs_all = {}, {}
     for g in gs:
         # N = 100: the N vs 2N estimate of every printed cost is below 0.5 % (at the task
         # file's N = 50 the right target's at g = 1 is 2.8 %: 0.901 against 0.926)
@@ -43,6 +77,10 @@ def fig1(out: Path, gs: Sequence[float], samples: int, seed: int, bar) -> dict:
             grid[side].append(solver.grid_error(p)["cost_abs"])  # N vs 2N
             costs[side].append(p.cost)
             plans[(g, side)] = (task, p)
+            # the simulated SDE is the whole landscape of eq. 18 (phi switches at x = 0), the one
+            # the plans' Gaussian expectations are taken over
+            mcs_all[(g, side)] = mc = monte_carlo(spider.system(task, side), p, samples=samples, seed=seed)
+            spread.append(_final_stats(g, side, p, mc, samples))
             bar.update(1)
     chosen = ["right" if r < l else "left" for r, l in zip(costs["right"], costs["left"])]
     plt = F.pyplot()
@@ -58,16 +96,8 @@ def fig1(out: Path, gs: Sequence[float], samples: int, seed: int, bar) -> dict:
             phi = np.where(X <= 0, task.c, np.exp(-Y ** 2 / (2 * task.sigma ** 2)) / (task.sigma * np.sqrt(2 * np.pi)))
             mesh = ax.pcolormesh(X, Y, np.minimum(phi, 3 * task.c), cmap="Blues", shading="auto")
             fig.colorbar(mesh, ax=ax, label=f"speed factor φ(x, y) (clipped at {3 * task.c:g})")
-            # the simulated SDE is the whole landscape of eq. 18 (phi switches at x = 0), as in the
-            # paper; each plan's prediction uses its own side's Gaussian expectations
-            mc = monte_carlo(spider.system(task, side), p, samples=samples, seed=seed)
+            mc = mcs_all[(g, side)]
             mcs[side] = (p, mc)
-            sd = mc.paths[:, -1].std(0, ddof=1)
-            spread.append({"g": float(g), "target": side,
-                           "pred_std_final": np.sqrt(np.clip(np.diag(p.cov[-1]), 0, None)).tolist(),
-                           "mc_std_final": sd.tolist(),
-                           "mc_std_final_se": (sd / np.sqrt(2 * (samples - 1))).tolist(),
-                           "mc_mean_final": mc.paths[:, -1].mean(0).tolist()})
             for x in mc.paths[:3]:
                 ax.plot(x[:, 0], x[:, 1], color="0.4", lw=0.6)
             ax.plot(mc.mean[:, 0], mc.mean[:, 1], "k", lw=1.2, ls="--", label=f"Monte Carlo mean ({samples})")
@@ -115,12 +145,38 @@ def fig1(out: Path, gs: Sequence[float], samples: int, seed: int, bar) -> dict:
         ax.plot(gg, [r["pred_std_final"][0] for r in rows], "o-", color=colours[side], label=f"{side}: predicted")
         ax.errorbar(gg, [r["mc_std_final"][0] for r in rows], yerr=[2 * r["mc_std_final_se"][0] for r in rows],
                     fmt="s--", color=colours[side], capsize=3, label=f"{side}: Monte Carlo ±2 s.e.")
-    ax.set(xlabel="noise g", ylabel="std of x(T)", title="final spread of x: where the linearisation misses")
+    ax.set(xlabel="noise g", ylabel="std of x(T)", yscale="log",
+           title="final spread of x: one Gaussian against the trials")
     ax.legend(fontsize=7)
-    for ax in axes[2, 2:]:
-        ax.axis("off")
-    fig.suptitle(f"Fig. 1: drunken spider (c = 4, sigma = 0.01, T = 1, N = {FIG1_N}); Monte Carlo "
-                 f"({samples} samples) simulates the whole landscape, phi switching at x = 0")
+    for ax, g in zip(axes[2, 2:4], shown):  # the distributions behind those numbers
+        ends = np.concatenate([mcs_all[(g, side)].paths[:, -1, 0] for side in ("left", "right")])
+        lo, hi = min(-2.6, float(ends.min())), max(1.6, float(ends.max()))
+        for side in ("left", "right"):
+            _, p = plans[(g, side)]
+            end = mcs_all[(g, side)].paths[:, -1, 0]
+            row = next(r for r in spread if r["target"] == side and r["g"] == float(g))
+            ax.hist(end, bins=80, range=(lo, hi), density=True, color=colours[side], alpha=0.45,
+                    label=f"{side}: Monte Carlo (bimodality {row['bimodality_coefficient'][0]:.2f}; > 5/9: two modes)")
+            mu, sd = p.mean[-1, 0], max(float(np.sqrt(max(p.cov[-1, 0, 0], 0.0))), 1e-6)
+            xs = np.linspace(mu - 4 * sd, mu + 4 * sd, 200)
+            ax.plot(xs, np.exp(-(xs - mu) ** 2 / (2 * sd ** 2)) / (sd * np.sqrt(2 * np.pi)), color=colours[side],
+                    lw=1.5, label=f"{side}: predicted N({mu:.2f}, {sd:.3f}²)")
+        ax.set(xlabel="x(T)", ylabel="density (log)", yscale="log", ylim=(1e-2, None),
+               title=f"x(T), g = {g:g}: trials and the predicted Gaussian")
+        ax.legend(fontsize=7)
+    ax = axes[2, 4]
+    for side, mark in (("left", "s"), ("right", "o")):
+        rows = [r for r in spread if r["target"] == side]
+        for i, (name, ls) in enumerate((("x", "-"), ("y", ":"))):
+            ax.plot([r["g"] for r in rows], [r["mean_error_in_se"][i] for r in rows], marker=mark, ls=ls,
+                    color=colours[side], label=f"{side}: {name}(T)")
+    ax.axhline(3, color="k", lw=0.8, ls="--", label="3 standard errors")
+    ax.set(xlabel="noise g", ylabel="|Monte Carlo mean − predicted| / s.e.", yscale="symlog",
+           title="final mean: Monte Carlo against predicted")
+    ax.legend(fontsize=7)
+    fig.suptitle(f"Fig. 1: drunken spider (c = 4, sigma = 0.01, T = 1, N = {FIG1_N}); the plans' Gaussian "
+                 f"expectations and the Monte Carlo ({samples} samples) both take the whole landscape, phi "
+                 "switching at x = 0")
     fig.tight_layout()
     fig.savefig(out / "fig1.png", dpi=90)
     plt.close(fig)
@@ -131,7 +187,8 @@ def fig1(out: Path, gs: Sequence[float], samples: int, seed: int, bar) -> dict:
             "pred_std_final": {f"{r['target']} g={r['g']:g}": r["pred_std_final"] for r in spread},
             "mc_std_final": {f"{r['target']} g={r['g']:g}": r["mc_std_final"] for r in spread},
             "mc_std_final_se": {f"{r['target']} g={r['g']:g}": r["mc_std_final_se"] for r in spread},
-            "simulated": "the whole landscape of eq. 18 (phi switches at x = 0)",
+            "simulated": "the whole landscape of eq. 18 (phi switches at x = 0), as the plans' expectations",
+            "bimodal_above": BIMODAL,
             "figure": str(out / "fig1.png")}
 
 

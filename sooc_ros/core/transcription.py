@@ -132,7 +132,7 @@ class Solver:
         same problem solved on 2N intervals (``cost_2N``, ``cost_abs_2N``, ``final_cov_rel_2N``:
         the error of the optimum from the grid, which re-integration cannot see; a cold solve
         around the same kernels, no compile). ``cost_abs`` is the larger of the two cost
-        differences: "cost 0.901 ± 0.025 (grid)"."""
+        differences: "cost 1.014 ± 0.018 (grid)"."""
         pvec = getattr(plan, "_pvec", None)
         pvec = self.parameter_vector() if pvec is None else pvec
         est = self.nlp.grid_error(plan, pvec, refine)

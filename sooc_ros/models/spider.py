@@ -2,18 +2,25 @@
 
 dx = phi(x, y) u dt, dy = v dt + g dw, with the landscape phi = c for x <= 0 and
 phi(y) = exp(-y^2 / (2 s^2)) / (s sqrt(2 pi)) for x > 0 (a narrow bridge of width s).
-Each target is solved on its side of the plane with the Gaussian expectations in closed form:
-under y ~ N(m_y, P_yy), E[phi(y)] = N(m_y; 0, s^2 + P_yy) and E[phi'(y)] = -m_y/(s^2+P_yy) E[phi].
+
+Both targets' plans use the Gaussian expectations of eq. (11) over the whole landscape, in
+closed form (:func:`expectations`): for (x, y) ~ N(m, P),
+
+    E[phi] = c Phi(-m_x / sqrt(P_xx)) + N(m_y; 0, v) Phi((m_x - P_xy m_y / v) / sqrt(P_xx - P_xy^2 / v)),
+
+v = s^2 + P_yy (the bridge term is the density of y + e, e ~ N(0, s^2), at 0, times P(x > 0)
+given y + e = 0), and E[d phi / d(x, y)] = d E[phi] / d(m_x, m_y) (Bonnet's theorem for a
+Gaussian), the step at x = 0 included. The Monte Carlo simulates the same landscape.
 
 Deviation from the paper as printed: eq. 18 reads phi = s / sqrt(2 pi) exp(-y^2 / (2 s^2)); we use
 1 / (s sqrt(2 pi)), the only reading consistent with its Fig. 1B (a bridge whose speed factor
 peaks at 40 for s = 0.01, above the c = 4 of the left half-plane).
 
-Where the method misses: on the midline E[phi'] = 0, so the statistical linearisation predicts no
-spread of x from the spread of y, while the true SDE spreads x strongly on the narrow bridge (at
-g = 1, right target: predicted final std of x 0.032, Monte Carlo about 0.5). The Monte Carlo of
-`sooc reproduce fig1` simulates the whole landscape (phi switching at x = 0), as the paper's
-figure does; each plan's prediction uses its own side's expectations.
+Where one Gaussian cannot follow the spider (docs/reproducing.md has the numbers): half the
+trials start at x > 0, and one that starts off the bridge's midline sits where phi ~ 0 and hardly
+moves, so the left target's x(T) has a second mode near 0; on the bridge each trial moves at the
+phi of its own y, so the right target's x(T) spreads far more than the linearisation predicts.
+`sooc reproduce fig1` shows the histograms, its summary the bimodality coefficients.
 """
 from __future__ import annotations
 
@@ -27,6 +34,9 @@ from .fields import from_mapping
 from ..core import Problem, StochasticSystem
 
 TARGETS = {"right": (1.0, 0.0), "left": (-2.0, 0.0)}
+# the smallest x variance the expectations take (an iterate's covariance need not be positive):
+# a std of 1e-4, far below the initial 0.03, so no plan it accepts feels it
+VAR_FLOOR = 1e-8
 
 
 @dataclass
@@ -47,8 +57,32 @@ def bridge(y, s: float):
     return ca.exp(-y ** 2 / (2 * s ** 2)) / (s * np.sqrt(2 * np.pi))
 
 
+def _Phi(z):
+    return 0.5 * (1 + ca.erf(z / np.sqrt(2)))
+
+
+def _pdf(z):
+    return ca.exp(-z ** 2 / 2) / np.sqrt(2 * np.pi)
+
+
+def expectations(m, P, c, s):
+    """(E[phi], E[d phi / dx], E[d phi / dy]) for (x, y) ~ N(m, P) over the whole landscape
+    (see the module docstring), CasADi expressions of m (2,), P (2, 2), c and s."""
+    mx, my, Pxx, Pxy, Pyy = m[0], m[1], P[0, 0], P[0, 1], P[1, 1]
+    sx = ca.sqrt(ca.fmax(Pxx, VAR_FLOOR))
+    v = s ** 2 + Pyy
+    G = ca.exp(-my ** 2 / (2 * v)) / ca.sqrt(2 * np.pi * v)  # N(m_y; 0, v)
+    r = ca.sqrt(ca.fmax(Pxx - Pxy ** 2 / v, VAR_FLOOR))  # > 0 for any P >= 0 (s > 0)
+    z = (mx - Pxy * my / v) / r
+    Ephi = c * _Phi(-mx / sx) + G * _Phi(z)
+    dx = -c * _pdf(mx / sx) / sx + G * _pdf(z) / r
+    dy = -my / v * G * _Phi(z) - G * _pdf(z) * Pxy / (v * r)
+    return Ephi, dx, dy
+
+
 def system(task: SpiderTask, side: str) -> StochasticSystem:
-    """The SDE with the full landscape; gaussian_moments of the given side ('right' or 'left')."""
+    """The SDE with the full landscape and its Gaussian moments over it (side, 'right' or
+    'left', names the system after the target it is planned for)."""
     if side not in TARGETS:
         raise ValueError(f"side must be one of {tuple(TARGETS)}, got {side!r}")
     c, s, g = float(task.c), float(task.sigma), float(task.g)
@@ -61,14 +95,9 @@ def system(task: SpiderTask, side: str) -> StochasticSystem:
         return ca.vertcat(phi * u[0], u[1])
 
     def gaussian_moments(m, P, u, t, p):
-        if side == "left":
-            Ephi, Edphi = p["c"], 0.0
-        else:
-            var = p["s"] ** 2 + P[1, 1]
-            Ephi = ca.exp(-m[1] ** 2 / (2 * var)) / ca.sqrt(2 * np.pi * var)
-            Edphi = -m[1] / var * Ephi
+        Ephi, dx, dy = expectations(m, P, p["c"], p["s"])
         b = ca.vertcat(Ephi * u[0], u[1])
-        A = ca.vertcat(ca.horzcat(0, Edphi * u[0]), ca.horzcat(0, 0))
+        A = ca.vertcat(ca.horzcat(dx * u[0], dy * u[0]), ca.horzcat(0, 0))
         HH = ca.diag(ca.vertcat(0, p["g"] ** 2))
         return b, A, HH
 
