@@ -66,8 +66,7 @@ def fig1(out: Path, gs: Sequence[float], samples: int, seed: int, bar) -> dict:
     spread = []  # final x, y: predicted and Monte Carlo (with standard errors), bimodality
     plans, mcs_all = {}, {}
     for g in gs:
-        # N = 100: the N vs 2N estimate of every printed cost is below 0.5 % (at the task
-        # file's N = 50 the right target's at g = 1 is 2.8 %: 0.901 against 0.926)
+        # every printed cost carries its N vs 2N estimate (figure titles, summary.json)
         task = spider.SpiderTask(g=float(g), N=FIG1_N)
         for side in ("right", "left"):
             solver = Solver(spider.problem(task, side))
