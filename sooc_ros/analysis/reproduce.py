@@ -236,13 +236,11 @@ def fig2(out: Path, bar, samples: int = 1000, seed: int = 0) -> dict:
             se = sd_mc / np.sqrt(2 * (samples - 1))  # standard error of a std
             runs[-1].update(std_T_pred=float(sd[-1]), std_T_mc=float(sd_mc[-1]), std_T_mc_se=float(se[-1]))
             ax_u.step(p.t[:-1], p.u[:, 0], where="post", color=c, label=f"q=q_f={q:g}, g²={g2:g}")
-            ax_x.plot(p.t, p.mean[:, 0], color=c)
-            ax_x.fill_between(p.t, p.mean[:, 0] - sd, p.mean[:, 0] + sd, color=c, alpha=0.15,
-                              label="predicted ±1 std" if c == colors[0] else None)
-            ax_x.plot(mc.t, mc.mean[:, 0] + sd_mc, color=c, ls="--", lw=0.8,
-                      label=f"Monte Carlo ±1 std ({samples}; ±{100 / np.sqrt(2 * (samples - 1)):.1f} % s.e.)"
-                      if c == colors[0] else None)
-            ax_x.plot(mc.t, mc.mean[:, 0] - sd_mc, color=c, ls="--", lw=0.8)
+            # the mean stays 0 (m0 = 0): the std is what the stiffness shapes
+            ax_x.plot(p.t, sd, color=c, label=f"q=q_f={q:g}, g²={g2:g}: predicted")
+            every = max(1, mc.t.size // 12)
+            ax_x.errorbar(mc.t[::every], sd_mc[::every], yerr=2 * se[::every], fmt="o", ms=3, color=c,
+                          capsize=2, label="Monte Carlo ±2 s.e." if c == colors[0] else None)
             bar.update(1)
         for c, (q, g2) in zip(colors, lqg_cases):
             t = np.linspace(0, 20.0, 401)
@@ -251,22 +249,25 @@ def fig2(out: Path, bar, samples: int = 1000, seed: int = 0) -> dict:
             xs = _lqg_monte_carlo(t, k, float(np.sqrt(g2)), samples, seed)
             sd_mc = xs.std(0, ddof=1)
             ax_k.plot(t, k, color=c, label=f"q=q_f={q:g}, g²={g2:g}")
-            ax_lx.plot(t, 0 * t, color=c)
-            ax_lx.fill_between(t, -sd, sd, color=c, alpha=0.15,
-                               label="predicted ±1 std (eq. 22)" if c == colors[0] else None)
-            ax_lx.plot(t, sd_mc, color=c, ls="--", lw=0.8,
-                       label=f"Monte Carlo ±1 std ({samples})" if c == colors[0] else None)
-            ax_lx.plot(t, -sd_mc, color=c, ls="--", lw=0.8)
-        ax_u.set(title=f"SOOC open-loop u ({label} sweep)", xlabel="t (s)", ylabel="u (1/s)")
-        ax_k.set(title=f"LQG gain k ({label} sweep)", xlabel="t (s)", ylabel="k (1/s)")
-        ax_x.set(title="SOOC displacement ± std", xlabel="t (s)", ylabel="x (m)")
-        ax_lx.set(title="LQG displacement ± std", xlabel="t (s)", ylabel="x (m)")
+            ax_lx.plot(t, sd, color=c, label=f"q=q_f={q:g}, g²={g2:g}: eq. 22")
+            every = max(1, t.size // 12)
+            ax_lx.errorbar(t[::every], sd_mc[::every], yerr=2 * sd_mc[::every] / np.sqrt(2 * (samples - 1)),
+                           fmt="o", ms=3, color=c, capsize=2,
+                           label="Monte Carlo ±2 s.e." if c == colors[0] else None)
+        if label == "q":
+            ax_u.set(title=f"SOOC open-loop u, q sweep (g² = {FIG2_G2_FOR_Q_SWEEP:g})", xlabel="t", ylabel="u")
+            ax_k.set(title=f"LQG gain k, q sweep (g² = {FIG2_G2_FOR_Q_SWEEP:g})", xlabel="t", ylabel="k")
+        else:
+            ax_u.set(title=f"SOOC open-loop u, g² sweep (q = q_f = {FIG2_Q_FOR_G_SWEEP:g})", xlabel="t", ylabel="u")
+            ax_k.set(title="LQG gain k, g² sweep (q = q_f = 1): the same for every g", xlabel="t", ylabel="k")
+        ax_x.set(title=f"SOOC: std of x ({samples} trials)", xlabel="t", ylabel="std of x")
+        ax_lx.set(title=f"LQG: std of x ({samples} trials)", xlabel="t", ylabel="std of x")
         ax_u.legend(fontsize=7)
         ax_k.legend(fontsize=7)
         ax_x.legend(fontsize=7)
         ax_lx.legend(fontsize=7)
-    fig.suptitle("Fig. 2: SOOC (cost 27) vs LQG, P(0) = 0, m(0) = 0, T = 20 s; dx = u x dt + g dW "
-                 "(x in m, u and k in 1/s, g in m/√s)")
+    fig.suptitle("Fig. 2: SOOC (cost 27) vs LQG, P(0) = 0, m(0) = 0, T = 20, N = 200; dx = u x dt + g dW "
+                 "(a dimensionless toy problem; with m0 = P0 = 0 the plan depends on q g² and q_f g² only)")
     fig.tight_layout()
     fig.savefig(out / "fig2.png", dpi=100)
     plt.close(fig)
