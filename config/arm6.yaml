@@ -24,5 +24,6 @@ muscles:
   b0: 54.1     # N s/m
   b: 108.1     # N s/m
 noise:
-  level: acceleration    # acceleration (eq. 36) or torque (G = [0; M(q)^-1 diag(sigma)])
-  sigma: [0.5, 0.5]
+  level: acceleration    # acceleration (eq. 36), torque (G = [0; M(q)^-1 diag(sigma)]) or activation
+  sigma: [0.5, 0.5]      # (signal-dependent: G = [0; -M(q)^-1 A diag(activation_sigma u)], one channel per muscle)
+  activation_sigma: 0.0  # N/sqrt(Hz) of tension noise per unit activation (level activation)

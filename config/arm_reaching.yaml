@@ -11,7 +11,8 @@ task:
   q_var_diag: [1.0, 1.0, 1.0e-3, 1.0e-3]
   alpha: 1.0             # weight of the hand-acceleration cost
   sigma: [0.5, 0.5]      # noise magnitude (overrides arm6.yaml noise.sigma)
-  noise_level: acceleration
+  noise_level: acceleration  # or torque, or activation (signal-dependent, with activation_sigma)
+  activation_sigma: 0.0  # N/sqrt(Hz) per unit activation (noise_level activation only)
   u_min: 0.0
   u_max: 1.0
 propagation: taylor1

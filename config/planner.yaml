@@ -12,7 +12,8 @@
       q_var_diag: [1.0, 1.0, 0.001, 0.001]   # final-variance weights of q1, q2, q1_dot, q2_dot
       alpha: 1.0                     # hand-acceleration weight
       sigma: [0.5, 0.5]              # noise magnitude per joint
-      noise_level: acceleration      # acceleration | torque
+      noise_level: acceleration      # acceleration | torque | activation (signal-dependent)
+      activation_sigma: 0.0          # N/sqrt(Hz) per unit activation (noise_level activation)
       u_min: 0.0
       u_max: 1.0
       target_hand: [0.0, 0.4]        # m, default target until a target message arrives

@@ -15,7 +15,8 @@
       q_var_diag: [1.0, 1.0, 0.001, 0.001]
       alpha: 1.0
       sigma: [0.5, 0.5]          # plant noise per joint
-      noise_level: acceleration  # acceleration | torque
+      noise_level: acceleration  # acceleration | torque | activation (signal-dependent)
+      activation_sigma: 0.0      # N/sqrt(Hz) per unit activation (noise_level activation)
       u_min: 0.0                 # activations outside [u_min, u_max] are refused
       u_max: 1.0
     model_parameters: arm6.yaml
@@ -36,4 +37,5 @@
     replan_timeout: 5.0          # s; real_time_factor 0: how long a trial waits for each re-plan
     measurement_covariance: [0.0]   # n x n row-major, or v for v I
     system:
-      sigma: [0.5, 0.5]          # the plant's system parameter over the task's
+      sigma: [0.5, 0.5]          # the plant's system parameters over the task's
+      activation_sigma: 0.0

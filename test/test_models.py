@@ -173,6 +173,30 @@ def test_spider_final_means_match_the_monte_carlo_where_one_gaussian_can():
                 assert r["bimodality_coefficient"][0] > BIMODAL and r["mean_error_in_se"][0] > 3, r
 
 
+def test_arm_activation_noise_is_signal_dependent_and_the_monte_carlo_agrees():
+    """noise_level activation: G = [0; -M(q)^-1 A diag(s u)] (six channels, none at u = 0), against
+    the arm's own inertia and moment arms in numpy; a plan's predicted end-point std within 3
+    standard errors of 1,000 Monte Carlo trials."""
+    import casadi as ca
+
+    from sooc_ros.models import endpoints as E
+
+    spec = load_task("arm_reaching.yaml", {"N": 40, "noise_level": "activation", "activation_sigma": 2.4})
+    system, arm = spec.problem.system, spec.context
+    assert system.k == 6
+    x, u = np.array([0.3, 1.9, 0.2, -0.1]), np.linspace(0.1, 0.6, 6)
+    G = np.asarray(system.G(x, u, 0.0))
+    M = np.asarray(ca.Function("M", [], [arm._inertia(ca.DM(x[:2]))])()["o0"])
+    np.testing.assert_allclose(G[2:], -np.linalg.solve(M, arm.p.A @ np.diag(2.4 * u)), rtol=1e-12)
+    assert np.all(G[:2] == 0) and np.all(np.asarray(system.G(x, np.zeros(6), 0.0)) == 0)
+    plan = solve(spec.problem)
+    assert plan.success
+    mc = monte_carlo(system, plan, samples=1000, seed=2)
+    pred = E.predicted_std(spec.model_def, spec.task, spec.context, plan.mean[-1], plan.cov[-1])
+    ends = E.endpoints(spec.model_def, spec.task, spec.context, mc.paths[:, -1]).std(0, ddof=1)
+    assert np.all(np.abs(ends - pred) <= 3 * ends / np.sqrt(2 * 999)), (pred, ends)
+
+
 def test_spider_taylor_misses_the_noise():
     # with taylor1 the bridge looks as wide at g = 1 as at g = 0: the right target stays cheap
     task = spider.SpiderTask(g=1.0)

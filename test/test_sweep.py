@@ -176,3 +176,31 @@ def test_sweep_figures_carry_monte_carlo_error_bars(tmp_path, monkeypatch):
     std = 1e3 * np.hypot(0.003 * 0.5, 0.004 * 0.5)
     assert abs((seg[1][1] - seg[0][1]) / 2 - std / np.sqrt(400)) < 1e-9
     assert len(seen["pareto_qvar.png"][0]) == 1
+
+
+def test_std_vs_T_draws_one_line_per_value_of_the_other_axes(tmp_path, monkeypatch):
+    """A T x noise_level grid (movement_time_noise.yaml): one predicted line and one set of Monte
+    Carlo bars per noise model, each labelled with its value."""
+    from types import SimpleNamespace
+
+    from matplotlib.container import ErrorbarContainer
+
+    from sooc_ros.analysis import sweep_figures as SF
+
+    seen = {}
+    real = SF._save
+
+    def keep(plt, fig, ax, path):
+        seen[path.name] = ([c for c in ax.containers if isinstance(c, ErrorbarContainer)],
+                           [ln.get_label() for ln in ax.get_lines()])
+        return real(plt, fig, ax, path)
+    monkeypatch.setattr(SF, "_save", keep)
+    rows = [{"success": True, "T": T, "noise_level": lvl, "effort": 1.0,
+             "endpoint_std_pred_x_m": 0.003 * T * k, "endpoint_std_pred_y_m": 0.004 * T,
+             "endpoint_std_mc_x_m": 0.003 * T * k, "endpoint_std_mc_y_m": 0.004 * T}
+            for lvl, k in (("acceleration", 1.0), ("activation", 2.0)) for T in (0.3, 0.6, 0.9)]
+    SF.draw_figures(rows, SimpleNamespace(axes={"T": [0.3, 0.6, 0.9], "noise_level": ["acceleration", "activation"]},
+                                          samples=201), tmp_path)
+    bars, labels = seen["std_vs_T.png"]
+    assert len(bars) == 2
+    assert {"noise_level = acceleration: predicted", "noise_level = activation: predicted"} <= set(labels)

@@ -37,8 +37,9 @@ def draw_figures(rows: list, sweep, out: Path) -> list:
     def mc_bars(ax, xs, pts, **kw):  # Monte Carlo points with ±1 standard error of a std
         n = max(sweep.samples, 2)
         mc = [spread(r, "mc") for r in pts]
+        first = not any(getattr(h, "get_label", lambda: "")().startswith("Monte Carlo") for h in ax.containers)
         ax.errorbar(xs, mc, yerr=[m / math.sqrt(2 * (n - 1)) for m in mc], fmt="s", ms=3,
-                    capsize=2, label=f"Monte Carlo ({n} samples, ±1 s.e.)", **kw)
+                    capsize=2, label=f"Monte Carlo ({n} samples, ±1 s.e.)" if first else None, **kw)
     if "q_var" in sweep.axes and ok and "cost.variance" in ok[0]:
         fig, ax = plt.subplots(figsize=(5.5, 4.2))
         pts = sorted(ok, key=lambda r: r["q_var"])
@@ -54,11 +55,23 @@ def draw_figures(rows: list, sweep, out: Path) -> list:
         ax.set_title("effort–variance trade-off over q_var")
         figs.append(_save(plt, fig, ax, out / "pareto_qvar.png"))
     if "T" in sweep.axes and ok:
-        fig, ax = plt.subplots(figsize=(5.5, 4.2))
-        pts = sorted(ok, key=lambda r: r["T"])
-        ax.plot([r["T"] for r in pts], [spread(r, "pred") for r in pts], "o-", label="predicted")
-        if all(spread(r, "mc") is not None for r in pts):
-            mc_bars(ax, [r["T"] for r in pts], pts)
+        fig, ax = plt.subplots(figsize=(6.5, 4.6))
+        # one line per value of the grid's other axes (e.g. the noise model and q_var)
+        others = [a for a in sweep.axes if a != "T" and len({repr(r.get(a)) for r in ok}) > 1]
+        groups: dict = {}
+        for r in ok:
+            groups.setdefault(tuple(r.get(a) for a in others), []).append(r)
+        if any(len(g) < 2 for g in groups.values()):  # not a product grid: one line
+            others, groups = [], {(): ok}
+        for i, (key, rows_) in enumerate(sorted(groups.items(), key=lambda kv: str(kv[0]))):
+            pts = sorted(rows_, key=lambda r: r["T"])
+            name = ", ".join(f"{a} = {v:g}" if isinstance(v, (int, float)) else f"{a} = {v}"
+                             for a, v in zip(others, key))
+            colour = f"C{i % 10}"
+            ax.plot([r["T"] for r in pts], [spread(r, "pred") for r in pts], "o-", color=colour,
+                    label=f"{name}: predicted" if name else "predicted")
+            if all(spread(r, "mc") is not None for r in pts):
+                mc_bars(ax, [r["T"] for r in pts], pts, color=colour)
         ax.set_xlabel("movement time T (s)")
         ax.set_ylabel(spread_label)
         ax.set_title("precision against movement time")

@@ -23,7 +23,10 @@ JOINTS = ("shoulder", "elbow")
 MUSCLES = ("shoulder_flexor", "shoulder_extensor", "elbow_flexor", "elbow_extensor",
            "biarticular_flexor", "biarticular_extensor")
 ANTAGONIST_PAIRS = ((0, 1), (2, 3), (4, 5))
-NOISE_LEVELS = ("acceleration", "torque")
+# acceleration: G = [0; diag(sigma)] (eq. 36); torque: [0; M(q)^-1 diag(sigma)]; activation
+# (signal-dependent): each muscle's tension noise has std activation_sigma * u_i, so
+# G = [0; -M(q)^-1 A diag(activation_sigma * u)] with one noise channel per muscle
+NOISE_LEVELS = ("acceleration", "torque", "activation")
 
 
 @dataclass
@@ -47,12 +50,13 @@ class Arm6Params:
     b: float
     sigma: np.ndarray
     noise_level: str = "acceleration"
+    activation_sigma: float = 0.0  # N/sqrt(Hz) of tension noise per unit activation (level activation)
     joint_names: tuple = JOINTS
     muscle_names: tuple = MUSCLES
 
     @classmethod
     def from_dict(cls, cfg: dict, sigma: Optional[Sequence[float]] = None,
-                  noise_level: Optional[str] = None) -> "Arm6Params":
+                  noise_level: Optional[str] = None, activation_sigma: Optional[float] = None) -> "Arm6Params":
         try:
             seg, mus, noise = cfg["segments"], cfg["muscles"], cfg.get("noise", {})
             p = cls(
@@ -62,6 +66,8 @@ class Arm6Params:
                 k0=float(mus["k0"]), k=float(mus["k"]), b0=float(mus["b0"]), b=float(mus["b"]),
                 sigma=np.asarray(sigma if sigma is not None else noise.get("sigma", [0.5, 0.5]), float),
                 noise_level=str(noise_level or noise.get("level", "acceleration")),
+                activation_sigma=float(activation_sigma if activation_sigma is not None
+                                       else noise.get("activation_sigma", 0.0)),
                 joint_names=tuple(cfg.get("joints", JOINTS)),
                 muscle_names=tuple(mus.get("names", MUSCLES)),
             )
@@ -80,6 +86,8 @@ class Arm6Params:
             raise ValueError(f"arm6 noise sigma must be 2 finite values >= 0, got {self.sigma}")
         if self.noise_level not in NOISE_LEVELS:
             raise ValueError(f"arm6 noise level must be one of {NOISE_LEVELS}, got {self.noise_level!r}")
+        if not (np.isfinite(self.activation_sigma) and self.activation_sigma >= 0):
+            raise ValueError(f"arm6 noise activation_sigma must be finite and >= 0, got {self.activation_sigma}")
         for name in ("I1", "I2", "M2", "L1", "L2", "Lg2"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"arm6 segments.{name} must be > 0, got {getattr(self, name)}")
@@ -224,15 +232,19 @@ class Arm6:
             return ca.vertcat(x[2:4], self.forward_dynamics(x[:2], x[2:4], u))
 
         def dispersion(x, u, t, par):  # the noise magnitudes are a run-time parameter
+            if p.noise_level == "activation":  # signal-dependent: one channel per muscle
+                S = ca.solve(self._inertia(x[:2]), -ca.DM(p.A) @ ca.diag(par["activation_sigma"] * u))
+                return ca.vertcat(ca.SX.zeros(2, 6), S)
             S = ca.diag(par["sigma"])
             if p.noise_level == "torque":
                 S = ca.solve(self._inertia(x[:2]), S)
             return ca.vertcat(ca.SX.zeros(2, 2), S)
 
         names = tuple(p.joint_names) + tuple(f"{j}_velocity" for j in p.joint_names)
-        return StochasticSystem(n=4, m=6, k=2, drift=drift, dispersion=dispersion,
-                                state_names=names, control_names=tuple(p.muscle_names), name="arm6",
-                                parameters={"sigma": np.asarray(p.sigma, float)})
+        return StochasticSystem(n=4, m=6, k=6 if p.noise_level == "activation" else 2, drift=drift,
+                                dispersion=dispersion, state_names=names, control_names=tuple(p.muscle_names),
+                                name="arm6", parameters={"sigma": np.asarray(p.sigma, float),
+                                                         "activation_sigma": float(p.activation_sigma)})
 
 
 @dataclass
@@ -318,7 +330,10 @@ class ReachingTask:
     alpha: float = setting(1.0, "hand-acceleration cost weight", 0.0, 1e6)
     sigma: Optional[tuple] = setting((0.5, 0.5), "noise magnitude per joint (rad/s^2/sqrt(Hz) at "
                                      "acceleration level)", 0.0, 100.0)
-    noise_level: Optional[str] = setting("acceleration", "acceleration or torque", choices=NOISE_LEVELS)
+    noise_level: Optional[str] = setting("acceleration", "acceleration, torque or activation "
+                                         "(signal-dependent: activation_sigma)", choices=NOISE_LEVELS)
+    activation_sigma: float = setting(0.0, "noise_level activation: tension-noise std per unit activation "
+                                      "of each muscle (N/sqrt(Hz))", 0.0, 1e4)
     u_min: float = setting(0.0, "lower activation bound", 0.0, 100.0)
     u_max: float = setting(1.0, "upper activation bound (inf = none)", 0.0, float("inf"))
 
@@ -380,15 +395,17 @@ def reaching_problem(arm: Arm6, task: ReachingTask, propagation: str = "taylor1"
                                "alpha": float(task.alpha)})
 
 
-def load_arm(model_parameters="arm6.yaml", relative_to=None, sigma=None, noise_level=None) -> Arm6:
+def load_arm(model_parameters="arm6.yaml", relative_to=None, sigma=None, noise_level=None,
+             activation_sigma=None) -> Arm6:
     """The arm of a model parameter file (a path, or a file in the package's config/), with the
     noise overridden where given."""
     cfg = load_yaml(resolve_config(model_parameters, relative_to))
-    return Arm6(Arm6Params.from_dict(cfg, sigma=sigma, noise_level=noise_level))
+    return Arm6(Arm6Params.from_dict(cfg, sigma=sigma, noise_level=noise_level, activation_sigma=activation_sigma))
 
 
 def _load(config: dict, folder, task: ReachingTask) -> Arm6:
-    return load_arm(config.get("model_parameters", "arm6.yaml"), folder, task.sigma, task.noise_level)
+    return load_arm(config.get("model_parameters", "arm6.yaml"), folder, task.sigma, task.noise_level,
+                    task.activation_sigma)
 
 
 def _report(task: ReachingTask, plan, arm: Arm6) -> dict:
