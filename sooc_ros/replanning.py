@@ -270,9 +270,20 @@ class ClosedLoopResult:
 
 def closed_loop(ctrl: ShrinkingHorizon, plan: Plan, trials: int, every: int = 2, dt: float = 1e-3,
                 seed: int = 0, measurement_noise: Optional[np.ndarray] = None,
-                period: Optional[float] = None, x0: Optional[np.ndarray] = None) -> ClosedLoopResult:
+                period: Optional[float] = None, x0: Optional[np.ndarray] = None,
+                delay_in: int = 0, delay_out: int = 0) -> ClosedLoopResult:
     """Trials of the SDE under the open-loop plan and, with the same noise, re-planned from the
-    measured state every ``every`` intervals (see the module docstring)."""
+    measured state every ``every`` intervals (see the module docstring).
+
+    delay_in (intervals): a re-plan at node k measures the state of node k - delay_in (plus the
+    measurement noise); delay_out (intervals): its commands take effect at node k + delay_out. The
+    re-planner predicts the measured state through the commands applied in between with the
+    model's moment dynamics (the measurement covariance grows by the process noise on the way) and
+    plans from node k + delay_out with that mean and covariance as m0 and P0. A re-plan whose
+    commands would start with fewer than ctrl.min_intervals left is not made."""
+    delay_in, delay_out = int(delay_in), int(delay_out)
+    if delay_in < 0 or delay_out < 0:
+        raise ValueError(f"delays must be >= 0 intervals, got delay_in={delay_in}, delay_out={delay_out}")
     system = ctrl.system
     stepper = EulerMaruyama(system)
     rng = np.random.default_rng(seed)
@@ -293,25 +304,45 @@ def closed_loop(ctrl: ShrinkingHorizon, plan: Plan, trials: int, every: int = 2,
         po[:, k + 1] = X
     times, methods, failures, misses, early = [], {}, 0, 0, 0
     u_applied = np.empty((trials, N, plan.u.shape[1]))
+    delayed = delay_in + delay_out > 0
+    P_meas = ctrl.measurement_cov
     for s in range(trials):
         current, start, x = plan, 0, X0[s:s + 1].copy()
         base, base_start = plan, 0  # the newest plan warm_base takes: the next warm start
+        pending: list = []  # (node, plan): computed re-plans waiting for their delay_out
         for k in range(N):
-            if k > 0 and k % every == 0 and N - k >= ctrl.min_intervals:
-                y = x[0] + (L @ meas[s, k] if L is not None else 0.0)
+            j = k + delay_out  # where this node's re-plan takes effect
+            if k > 0 and k % every == 0 and N - j >= ctrl.min_intervals and k - delay_in >= 0:
+                km = k - delay_in
+                y = pr[s, km] + (L @ meas[s, k] if L is not None else 0.0)
                 t0 = time.perf_counter()
-                new = ctrl.replan(y, base, k - base_start)
+                P0 = None
+                if delayed:  # predicted to node j through the commands of [km, j)
+                    P0 = P_meas
+                    for i in range(km, j):
+                        if i < k:
+                            ui = u_applied[s, i]
+                        else:  # what will apply until then: the newest pending plan, else the current one
+                            owner, o_start = current, start
+                            for node, pl in pending:
+                                if node <= i:
+                                    owner, o_start = pl, node
+                            ui = owner.u[i - o_start]
+                        y, P0 = ctrl.predict(y, ui, P0)
+                new = ctrl.replan(y, base, j - base_start, P0=P0)
                 times.append(time.perf_counter() - t0)
                 methods[new.meta.get("method", "?")] = methods.get(new.meta.get("method", "?"), 0) + 1
                 if period is not None and times[-1] > period:
                     misses += 1
                 if applicable(new):
-                    current, start = new, k
+                    pending.append((j, new))
                     early += not new.success
                     if warm_base(new):
-                        base, base_start = new, k
+                        base, base_start = new, j
                 else:
                     failures += 1  # keep applying the previous plan
+            while pending and pending[0][0] <= k:  # a re-plan's commands from its node on
+                start, current = pending.pop(0)
             u = current.u[k - start]
             u_applied[s, k] = u
             x, _ = stepper.interval(x, u, k * h, d, noise[s:s + 1, k])
@@ -723,3 +754,102 @@ class TrialReplanner:
         # a prediction that did not converge took more steps than it had: predict the next one too
         self._steps[key] = pred.iterations if pred is not None and pred.success else self.PREDICT_ABOVE + 1
         return True
+
+
+def run_delay_study(out, task_file: str = "", delays: Sequence[float] = (0.0, 0.03, 0.06, 0.09, 0.12, 0.15),
+                    measurement_stds: Sequence[float] = (0.0, 0.01), trials: int = 60, every: int = 2,
+                    seed: int = 0, delay_out: float = 0.0, give_up: Optional[float] = 0.05,
+                    progress: bool = True) -> dict:
+    """`sooc replan --delays`: the paper's case for open-loop impedance against re-planning under
+    feedback delay and measurement noise. For each measurement std and each sensory delay (s,
+    rounded to whole intervals; the commands take effect ``delay_out`` s after the re-plan), the
+    same noise drives (a) the task's open-loop SOOC plan (its variance cost: co-contraction),
+    (b) re-planning from the delayed, noisy state without the variance cost (q_var = 0) and (c)
+    re-planning with the SOOC cost kept. End-point std and effort of each, with Monte Carlo
+    standard errors, into report.json and delay.png."""
+    import json
+    from pathlib import Path
+
+    from .analysis import figures as F
+    from .models.tasks import load_task
+
+    task_file = task_file or get_model(DEFAULT).task_file
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    cache = KernelCache()
+    base = load_task(task_file)
+    qv_sooc = float(getattr(base.task, "q_var", 0.0))
+    variants = {"open_loop_sooc": None, "replan_no_variance_cost": 0.0, "replan_sooc": qv_sooc}
+    report = {"task_file": task_file, "trials": trials, "every_intervals": every, "seed": seed,
+              "q_var_sooc": qv_sooc, "delay_out_s": delay_out, "rows": [],
+              "variants": {"open_loop_sooc": "(a) the task's open-loop plan (variance cost kept)",
+                           "replan_no_variance_cost": "(b) re-planning from delayed, noisy states, q_var = 0",
+                           "replan_sooc": f"(c) re-planning with the SOOC cost, q_var = {qv_sooc:g}"}}
+    n_runs = len(measurement_stds) * len(delays)
+    run_i = 0
+    for sm in measurement_stds:
+        ctrls = {}
+        for name, qv in (("replan_no_variance_cost", 0.0), ("replan_sooc", qv_sooc)):
+            spec = load_task(task_file, {"q_var": qv})
+            noise = (float(sm) ** 2) * np.eye(spec.problem.system.n)
+            ctrl = ShrinkingHorizon.of_spec(spec, measurement_cov=noise, cache=cache, give_up=give_up)
+            _check_every(ctrl, every)
+            plan = ctrl.plan(spec.problem.m0, P0=spec.problem.P0)
+            if not plan.success:
+                raise RuntimeError(f"{spec.model} q_var={qv:g}: {plan.status}")
+            ctrl.prebuild(every)
+            ctrls[name] = (spec, ctrl, plan)
+        for d in delays:
+            run_i += 1
+            spec, ctrl, _ = ctrls["replan_sooc"]
+            d_in, d_out = int(round(float(d) / ctrl.h)), int(round(float(delay_out) / ctrl.h))
+            row = {"measurement_std": float(sm), "delay_s": d_in * ctrl.h, "delay_out_s": d_out * ctrl.h}
+            for name, (spec, ctrl, plan) in ctrls.items():
+                res = closed_loop(ctrl, plan, trials, every, seed=seed, delay_in=d_in, delay_out=d_out,
+                                  measurement_noise=ctrl.measurement_cov if sm > 0 else None)
+                h = ctrl.h
+                loops = [(name, res.x_replan, res.u_replan)]
+                if name == "replan_sooc":
+                    loops.append(("open_loop_sooc", res.x_open, np.broadcast_to(plan.u, res.u_replan.shape)))
+                for key, xT, U in loops:
+                    ends = E.endpoints(spec.model_def, spec.task, spec.context, xT)
+                    std = float(np.sqrt(np.sum(ends.var(0, ddof=1))))
+                    eff = np.array([E.effort(u, h) for u in U])
+                    row[key] = {"endpoint_std": std, "endpoint_std_se": std / np.sqrt(2 * (trials - 1)),
+                                "effort": float(eff.mean()), "effort_se": float(eff.std(ddof=1) / np.sqrt(trials)),
+                                "replans": int(res.replan_s.size) if key != "open_loop_sooc" else 0}
+            report["rows"].append(row)
+            if progress:
+                a, b, c = (row[k]["endpoint_std"] for k in ("open_loop_sooc", "replan_no_variance_cost", "replan_sooc"))
+                print(f"[{run_i}/{n_runs}] measurement std {sm:g}, delay {row['delay_s'] * 1e3:.0f} ms: "
+                      f"end-point std (a) {a * 1e3:.2f}, (b) {b * 1e3:.2f}, (c) {c * 1e3:.2f} mm", flush=True)
+    report["unit"] = base.model_def.endpoint_unit or "model units"
+    plt = F.pyplot()
+    cols = len(measurement_stds)
+    fig, axes = plt.subplots(2, cols, figsize=(6 * cols, 8), squeeze=False)
+    styles = {"open_loop_sooc": ("tab:red", "o"), "replan_no_variance_cost": ("tab:blue", "s"),
+              "replan_sooc": ("tab:green", "^")}
+    scale = 1e3 if report["unit"] == "m" else 1.0
+    unit = "mm" if report["unit"] == "m" else report["unit"]
+    for c, sm in enumerate(measurement_stds):
+        rows = [r for r in report["rows"] if r["measurement_std"] == float(sm)]
+        xs = [r["delay_s"] * 1e3 for r in rows]
+        for key, (colour, mark) in styles.items():
+            axes[0, c].errorbar(xs, [r[key]["endpoint_std"] * scale for r in rows],
+                                yerr=[2 * r[key]["endpoint_std_se"] * scale for r in rows], color=colour,
+                                marker=mark, capsize=3, label=report["variants"][key])
+            axes[1, c].errorbar(xs, [r[key]["effort"] for r in rows], yerr=[2 * r[key]["effort_se"] for r in rows],
+                                color=colour, marker=mark, capsize=3, label=report["variants"][key])
+        axes[0, c].set(xlabel="sensory delay (ms)", ylabel=f"end-point std √(σx² + σy²) ({unit})",
+                       title=f"measurement noise std {sm:g} (state units): precision, ±2 s.e.")
+        axes[1, c].set(xlabel="sensory delay (ms)", ylabel="effort ∫ uᵀu dt", title="effort, ±2 s.e.")
+        for ax in axes[:, c]:
+            ax.legend(fontsize=7)
+    fig.suptitle(f"{base.model}: open-loop impedance against re-planning under feedback delay "
+                 f"({trials} trials each, the same noise; re-plans every {every * ctrls['replan_sooc'][1].h * 1e3:.0f} ms)")
+    fig.tight_layout()
+    fig.savefig(out / "delay.png", dpi=100)
+    plt.close(fig)
+    report["figure"] = str(out / "delay.png")
+    (out / "report.json").write_text(json.dumps(report, indent=1, default=float))
+    return report

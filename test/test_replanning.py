@@ -383,3 +383,61 @@ def test_reply_controls_and_deadline_of():
     assert rp.deadline_of(plan) == 0.05
     rp.ctrl = SimpleNamespace(time_limit=None, give_up=None)
     assert rp.deadline_of(plan) == 0.0
+
+
+def test_a_delayed_replan_predicts_the_measured_state_through_the_applied_commands():
+    """A re-plan at node k measures the state of node k - 5 and its commands take effect at k + 2:
+    it predicts from the trial's own state at k - 5 through exactly the commands the trial applies
+    on [k - 5, k + 2) (those already applied and those still to come), starts the re-plan at k + 2
+    with the predicted mean and covariance, and the trial switches to it there."""
+    ctrl, m0 = _ctrl(q_var=0.0)
+    plan = ctrl.plan(m0)
+    calls, replans = [], []
+    predict, replan = ctrl.predict, ctrl.replan
+
+    def spy_predict(x, u, P0=None):
+        out = predict(x, u, P0)
+        calls.append((np.array(x), np.array(u), out))
+        return out
+
+    def spy_replan(x, previous, elapsed, P0=None, give_up=None):
+        new = replan(x, previous, elapsed, P0=P0, give_up=give_up)
+        replans.append((np.array(x), P0, len(calls), new))
+        return new
+    ctrl.predict, ctrl.replan = spy_predict, spy_replan
+    res = closed_loop(ctrl, plan, trials=1, every=3, seed=1, delay_in=5, delay_out=2)
+    assert res.failures == 0 and len(replans) == res.replan_s.size > 0
+    done = 0
+    for i, (x, P0, upto, new) in enumerate(replans):
+        k = 6 + 3 * i  # the first node k >= 5 with k % every == 0
+        mine = calls[done:upto]
+        done = upto
+        assert len(mine) == 7
+        np.testing.assert_array_equal(mine[0][0], res.paths_replan[0, k - 5])  # the measured state
+        for step, (_, u, _) in enumerate(mine):
+            np.testing.assert_array_equal(u, res.u_replan[0, k - 5 + step])
+        np.testing.assert_array_equal(x, mine[-1][2][0])
+        np.testing.assert_array_equal(P0, mine[-1][2][1])
+        np.testing.assert_allclose(res.u_replan[0, k + 2], new.u[0])  # it applies from k + 2
+
+
+def test_under_feedback_delay_co_contraction_returns_and_replanning_loses_its_edge(tmp_path):
+    """The delay study (sooc replan --delays), 40 trials, no measurement noise: at zero delay
+    re-planning without the variance cost (b) ends more precisely than the open-loop SOOC plan (a)
+    by more than 3 standard errors; at 150 ms its spread has grown by more than 3 standard errors
+    and is no smaller than (a)'s; re-planning with the SOOC cost (c) spends more effort at 150 ms
+    than at 0 (co-contraction comes back) by more than 3 standard errors."""
+    from sooc_ros.replanning import run_delay_study
+
+    rep = run_delay_study(tmp_path, delays=(0.0, 0.15), measurement_stds=(0.0,), trials=40, progress=False)
+    r0, r1 = rep["rows"]
+    a, b, c = "open_loop_sooc", "replan_no_variance_cost", "replan_sooc"
+
+    def gap(x, y, key):  # x - y in standard errors of the difference
+        se = np.hypot(x[key + "_se"], y[key + "_se"])
+        return (x[key] - y[key]) / se
+
+    assert gap(r0[a], r0[b], "endpoint_std") > 3
+    assert gap(r1[b], r0[b], "endpoint_std") > 3 and r1[b]["endpoint_std"] >= r1[a]["endpoint_std"]
+    assert gap(r1[c], r0[c], "effort") > 3
+    assert (tmp_path / "delay.png").stat().st_size > 10_000

@@ -8,12 +8,24 @@ from pathlib import Path
 
 
 def _replan(args: argparse.Namespace) -> int:
-    from ..replanning import run_comparison
+    from ..replanning import run_comparison, run_delay_study
 
-    if args.trials < 2 or args.every < 1 or args.measurement_std < 0:
+    stds = args.measurement_std if args.measurement_std is not None else [0.0]
+    if args.trials < 2 or args.every < 1 or any(v < 0 for v in stds):
         raise ValueError("--trials must be >= 2, --every >= 1 and --measurement-std >= 0")
+    if args.delays is not None:
+        if any(d < 0 for d in args.delays) or args.delay_out < 0:
+            raise ValueError("--delays and --delay-out must be >= 0 (s)")
+        if args.qvar:
+            raise ValueError("--qvar does not apply with --delays (it compares q_var 0 with the task's)")
+        rep = run_delay_study(args.out, args.task or "", args.delays, stds if args.measurement_std is not None
+                              else (0.0, 0.01), args.trials, args.every, args.seed, args.delay_out)
+        print(f"report: {args.out}/report.json, figure: {rep['figure']}")
+        return 0
+    if len(stds) != 1:
+        raise ValueError("--measurement-std takes one value unless --delays is given")
     rep = run_comparison(args.out, args.task or "", args.qvar, args.trials, args.every, args.seed,
-                         args.measurement_std)
+                         stds[0])
     print(f"report: {args.out}/report.json, figure: {rep['figure']}")
     return 0
 
@@ -66,7 +78,14 @@ def register(sub) -> None:
                                                           "the task's own)")
     p.add_argument("--trials", type=int, default=30)
     p.add_argument("--every", type=int, default=2, help="re-plan every this many intervals (2: 20 ms, 50 Hz)")
-    p.add_argument("--measurement-std", type=float, default=0.0, help="std of the measured state's noise")
+    p.add_argument("--measurement-std", type=float, nargs="+",
+                   help="std of the measured state's noise (default 0; with --delays one column per value, "
+                        "default 0 and 0.01)")
+    p.add_argument("--delays", type=float, nargs="+",
+                   help="sensory delays (s): the open-loop SOOC plan against re-planning from the delayed, "
+                        "noisy state with and without the variance cost, per delay (report.json, delay.png)")
+    p.add_argument("--delay-out", type=float, default=0.0, help="with --delays: s from a re-plan to its "
+                                                                 "commands taking effect")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=_replan)
 
