@@ -19,6 +19,7 @@ simulator node).
 """
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Optional, Sequence
@@ -425,7 +426,6 @@ def run_comparison(out, task_file: str = "", qvars: Optional[Sequence[float]] = 
     of ``qvars`` (None: the task's own); report.json (one row of :func:`compare` per run) and a
     figure per run: the end points' paths in their plane (a model with a 2-D end point: the
     arm's hand) with the hit radius, else the first position over time."""
-    import json
     from pathlib import Path
 
     from .analysis import figures as F
@@ -470,10 +470,15 @@ def run_comparison(out, task_file: str = "", qvars: Optional[Sequence[float]] = 
     for ax, (spec, ctrl, plan, res, row) in zip(axes[0], cols):
         _comparison_axes(ax, spec, ctrl, plan, res, row, radius, every)
     fig.suptitle(f"{report['model']}: open-loop plan against re-planning from the measured state (same noise)")
+    return _write(plt, fig, out, "replan.png", report)
+
+
+def _write(plt, fig, out, name: str, report: dict) -> dict:
+    """The study's figure as out/name and its report (with the figure's path) as out/report.json."""
     fig.tight_layout()
-    fig.savefig(out / "replan.png", dpi=100)
+    fig.savefig(out / name, dpi=100)
     plt.close(fig)
-    report["figure"] = str(out / "replan.png")
+    report["figure"] = str(out / name)
     (out / "report.json").write_text(json.dumps(report, indent=1, default=float))
     return report
 
@@ -767,7 +772,6 @@ def run_delay_study(out, task_file: str = "", delays: Sequence[float] = (0.0, 0.
     (b) re-planning from the delayed, noisy state without the variance cost (q_var = 0) and (c)
     re-planning with the SOOC cost kept. End-point std and effort of each, with Monte Carlo
     standard errors, into report.json and delay.png."""
-    import json
     from pathlib import Path
 
     from .analysis import figures as F
@@ -779,7 +783,6 @@ def run_delay_study(out, task_file: str = "", delays: Sequence[float] = (0.0, 0.
     cache = KernelCache()
     base = load_task(task_file)
     qv_sooc = float(getattr(base.task, "q_var", 0.0))
-    variants = {"open_loop_sooc": None, "replan_no_variance_cost": 0.0, "replan_sooc": qv_sooc}
     report = {"task_file": task_file, "trials": trials, "every_intervals": every, "seed": seed,
               "q_var_sooc": qv_sooc, "delay_out_s": delay_out, "rows": [],
               "variants": {"open_loop_sooc": "(a) the task's open-loop plan (variance cost kept)",
@@ -847,9 +850,4 @@ def run_delay_study(out, task_file: str = "", delays: Sequence[float] = (0.0, 0.
             ax.legend(fontsize=7)
     fig.suptitle(f"{base.model}: open-loop impedance against re-planning under feedback delay "
                  f"({trials} trials each, the same noise; re-plans every {every * ctrls['replan_sooc'][1].h * 1e3:.0f} ms)")
-    fig.tight_layout()
-    fig.savefig(out / "delay.png", dpi=100)
-    plt.close(fig)
-    report["figure"] = str(out / "delay.png")
-    (out / "report.json").write_text(json.dumps(report, indent=1, default=float))
-    return report
+    return _write(plt, fig, out, "delay.png", report)

@@ -60,8 +60,8 @@ def test_replanning_against_a_deadline():
     seen = []
     replan = ctrl.replan
 
-    def record(x, previous, elapsed):
-        new = replan(x, previous, elapsed)
+    def record(x, previous, elapsed, P0=None):
+        new = replan(x, previous, elapsed, P0=P0)
         seen.append(new)
         return new
     ctrl.replan = record

@@ -102,7 +102,7 @@ def test_stage_map_checks_its_buffers():
     spec = load_task("arm_reaching.yaml", {"N": 8})
     solver = Solver(spec.problem, **spec.solver, codegen=True)
     k = SW.Kernel(solver.kernels["terminal"])
-    x, p = np.zeros(14), np.ones(10)
+    x, p = np.zeros(14), np.ones(solver.kernels["terminal"].nnz_in(1))  # the parameter vector
     with pytest.raises(ValueError, match="terminal: input 0 needs 28 elements, has 14"):
         SW.StageMap(k, 2, [(x, 0, 14), (p, 0, 0)], [None, None])
     with pytest.raises(ValueError, match="terminal: input 1 must be contiguous float64"):
@@ -124,7 +124,7 @@ def test_serial_runs_a_pooled_map_on_the_calling_thread_only_and_only_there(monk
     spec = load_task("arm_reaching.yaml", {"N": 8})
     solver = Solver(spec.problem, **spec.solver, codegen=True)
     k = SW.Kernel(solver.kernels["terminal"])
-    x, p, out = np.linspace(0.1, 1.0, 14), np.ones(10), np.zeros(3)
+    x, p, out = np.linspace(0.1, 1.0, 14), np.ones(solver.kernels["terminal"].nnz_in(1)), np.zeros(3)
     real, used = SW.driver(), []
 
     def recording(*args):  # the thread count is the driver's 4th argument

@@ -72,6 +72,15 @@ def wait_on(context, subscriptions, guards, timeout: float) -> None:
         ws.wait(int(timeout * 1e9))
 
 
+def _shutting_down(running: bool) -> bool:
+    """After a take or wait that raised: True if the worker is stopping (its thread ends), else
+    False after a short pause (the error was a take racing something else; the loop goes on)."""
+    if not running:
+        return True
+    time.sleep(0.01)
+    return False
+
+
 def take(sub, raw: bool = False) -> Optional[tuple]:
     """(message, message info) of the oldest message waiting in a subscription no executor
     spins, or None if none waits; raw: the serialized bytes instead of the message."""
@@ -170,9 +179,8 @@ class TakingWorker(LatestWins):
                             0.0 if time.perf_counter() < spin_until else 0.1)
                     continue
             except Exception:  # noqa: BLE001 - a take racing the node's shutdown
-                if not self.running:
+                if _shutting_down(self.running):
                     return
-                time.sleep(0.01)
                 continue
             self._run(job)
             spin_until = time.perf_counter() + self.spin
@@ -210,9 +218,8 @@ class Intake:
                     wait_on(self._io.context, [self._sub], [self._wake], 0.1)
                     continue
             except Exception:  # noqa: BLE001 - a take racing the node's shutdown
-                if not self.running:
+                if _shutting_down(self.running):
                     return
-                time.sleep(0.01)
                 continue
             try:
                 self._on_message(got[0])
