@@ -122,6 +122,9 @@ def fig1(out: Path, gs: Sequence[float], samples: int, seed: int, bar) -> dict:
                 ax.plot(mc.t, mc.mean[:, i], color=c, ls="--", lw=1.2, label=f"{side}: Monte Carlo mean ±1 std")
                 ax.plot(mc.t, mc.mean[:, i] - sd_mc, color=c, ls=":", lw=0.8)
                 ax.plot(mc.t, mc.mean[:, i] + sd_mc, color=c, ls=":", lw=0.8)
+                se = 2 * sd_mc / np.sqrt(samples)  # the Monte Carlo mean's ±2 standard errors
+                ax.fill_between(mc.t, mc.mean[:, i] - se, mc.mean[:, i] + se, color=c, alpha=0.5, lw=0,
+                                label=f"{side}: Monte Carlo mean ±2 s.e.")
             ax.set(xlabel="t", ylabel=name, title=f"{name}(t), g = {g:g} (Monte Carlo std ± "
                                                   f"{100 / np.sqrt(2 * (samples - 1)):.1f} % s.e.)")
             ax.legend(fontsize=7)
