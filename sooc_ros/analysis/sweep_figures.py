@@ -34,12 +34,11 @@ def draw_figures(rows: list, sweep, out: Path) -> list:
 
     spread_label = "end-point std √(σx² + σy²) (mm)" if arm else "final std √tr P(T) (state units)"
 
-    def mc_bars(ax, xs, pts, **kw):  # Monte Carlo points with ±1 standard error of a std
+    def mc_bars(ax, xs, pts, labelled=True, **kw):  # Monte Carlo points with ±1 standard error of a std
         n = max(sweep.samples, 2)
         mc = [spread(r, "mc") for r in pts]
-        first = not any(getattr(h, "get_label", lambda: "")().startswith("Monte Carlo") for h in ax.containers)
         ax.errorbar(xs, mc, yerr=[m / math.sqrt(2 * (n - 1)) for m in mc], fmt="s", ms=3,
-                    capsize=2, label=f"Monte Carlo ({n} samples, ±1 s.e.)" if first else None, **kw)
+                    capsize=2, label=f"Monte Carlo ({n} samples, ±1 s.e.)" if labelled else None, **kw)
     if "q_var" in sweep.axes and ok and "cost.variance" in ok[0]:
         fig, ax = plt.subplots(figsize=(5.5, 4.2))
         pts = sorted(ok, key=lambda r: r["q_var"])
@@ -71,7 +70,7 @@ def draw_figures(rows: list, sweep, out: Path) -> list:
             ax.plot([r["T"] for r in pts], [spread(r, "pred") for r in pts], "o-", color=colour,
                     label=f"{name}: predicted" if name else "predicted")
             if all(spread(r, "mc") is not None for r in pts):
-                mc_bars(ax, [r["T"] for r in pts], pts, color=colour)
+                mc_bars(ax, [r["T"] for r in pts], pts, labelled=i == 0, color=colour)
         ax.set_xlabel("movement time T (s)")
         ax.set_ylabel(spread_label)
         ax.set_title("precision against movement time")

@@ -69,10 +69,7 @@ def section_node(args) -> dict:
         if st.level == DiagnosticStatus.OK:
             stamp = parse_stamp(v["request_stamp"])
             solve_times[stamp] = float(v["solve_time_s"])
-            parts[stamp] = (float(v.get("outputs_s", "nan")) + float(v.get("scene_s", "nan")),
-                            float(v.get("publish_s", "nan")),
-                            float(v.get("wait_s", "nan")), float(v.get("queue_s", "nan")),
-                            float(v.get("outputs_s", "nan")))
+            parts[stamp] = {k: float(v.get(k, "nan")) for k in ("outputs_s", "scene_s", "publish_s", "wait_s", "queue_s")}
 
     topics = {"u": T.MUSCLE_COMMANDS, "m": T.PREDICTED_MEAN, "c": T.PREDICTED_COVARIANCE,
               "k": T.PREDICTED_STIFFNESS, "h": T.PREDICTED_HAND_STIFFNESS, "mk": T.PLAN_MARKERS,
@@ -108,7 +105,7 @@ def section_node(args) -> dict:
                 collect()
             if i > 0:  # the first request includes the one-time NLP build
                 overheads.append(max(got[k][stamp] for k in got) - sent - solve_times[stamp])
-                split.append(parts[stamp] + (solve_times[stamp],))
+                split.append({**parts[stamp], "solve_s": solve_times[stamp]})
     finally:
         ex.shutdown(timeout_sec=1.0)
         spin.join(timeout=2.0)
@@ -119,15 +116,14 @@ def section_node(args) -> dict:
     for kind, dt in decode:
         per_request.setdefault(kind, []).append(dt)
     client_decode = [sum(v[i] for v in per_request.values()) for i in range(min(map(len, per_request.values())))]
-    outputs = [s[0] for s in split]
-    publish = [s[1] for s in split]
-    rest = [h - s[0] - s[1] for h, s in zip(overheads, split)]
-    queue = [s[3] for s in split]
-    model_outputs = [s[4] for s in split]
-    inside = [s[2] - s[5] for s in split]  # request received -> plan published, less the solve
-    return {"overhead_s": stat(overheads), "outputs_s": stat(outputs), "model_outputs_s": stat(model_outputs),
-            "publish_s": stat(publish),
-            "dds_and_intake_s": stat(rest), "queue_s": stat(queue), "in_planner_s": stat(inside),
+    outputs = [s["outputs_s"] + s["scene_s"] for s in split]
+    publish = [s["publish_s"] for s in split]
+    rest = [h - o - p for h, o, p in zip(overheads, outputs, publish)]
+    inside = [s["wait_s"] - s["solve_s"] for s in split]  # request received -> plan published, less the solve
+    return {"overhead_s": stat(overheads), "outputs_s": stat(outputs),
+            "model_outputs_s": stat([s["outputs_s"] for s in split]), "publish_s": stat(publish),
+            "dds_and_intake_s": stat(rest), "queue_s": stat([s["queue_s"] for s in split]),
+            "in_planner_s": stat(inside),
             "dds_s": stat([h - i for h, i in zip(overheads, inside)]),
             "client_decode_s": stat(client_decode), "N": args.N,
             "note": "planner in its own process; overhead = request published -> every plan message "

@@ -54,18 +54,12 @@ class PlanMotionServer:
                                    cancel_callback=lambda handle: CancelResponse.ACCEPT)
 
     async def _execute(self, handle):
-        goal = handle.request
-        js = goal.initial_state
         entry = {"handle": handle, "preempted": False}
-        cov = None if len(goal.covariance) == 0 else np.asarray(goal.covariance, float)
-        target = None if len(goal.target) == 0 else list(goal.target) + [0.0] * (3 - len(goal.target))
-        req = self._make_request(js, cov, target)
+        req = request_of(self._make_request, handle.request)
         req.cancelled = lambda: handle.is_cancel_requested or entry["preempted"]
         req.progress = lambda method, it, primal, dual, objective: self._feedback(entry, method, it, primal, dual,
                                                                                   objective)
-        done = Future(executor=self.node.executor)
-        done.add_done_callback(lambda _: None)  # (wakes the executor when the worker finishes it)
-        req.done = done
+        done = awaitable(self.node, req)
         with self._lock:  # latest wins: the goal served until now is preempted
             if self._active is not None:
                 self._active["preempted"] = True
@@ -115,6 +109,21 @@ class PlanMotionServer:
         self.server.destroy()
 
 
+def request_of(make_request: Callable[..., PlanRequest], goal) -> PlanRequest:
+    """A PlanMotion goal's or GetPlan request's PlanRequest (empty covariance or target: None)."""
+    cov = None if len(goal.covariance) == 0 else np.asarray(goal.covariance, float)
+    target = None if len(goal.target) == 0 else list(goal.target) + [0.0] * (3 - len(goal.target))
+    return make_request(goal.initial_state, cov, target)
+
+
+def awaitable(node, req: PlanRequest) -> Future:
+    """The future the node's finish() completes with the request's outcome (req.done)."""
+    done = Future(executor=node.executor)
+    done.add_done_callback(lambda _: None)  # (wakes the executor when the worker finishes it)
+    req.done = done
+    return done
+
+
 def checked(node, req: PlanRequest, field: str) -> Optional[PlanOutcome]:
     """None if the node's planning service takes the request, else its INVALID_REQUEST outcome."""
     try:
@@ -141,14 +150,10 @@ class GetPlanServer:
                                           callback_group=ReentrantCallbackGroup())
 
     async def _call(self, request, response):
-        cov = None if len(request.covariance) == 0 else np.asarray(request.covariance, float)
-        target = None if len(request.target) == 0 else list(request.target) + [0.0] * (3 - len(request.target))
-        req = self._make_request(request.initial_state, cov, target)
+        req = request_of(self._make_request, request)
         out = checked(self.node, req, "get_plan initial_state")
         if out is None:
-            done = Future(executor=self.node.executor)
-            done.add_done_callback(lambda _: None)  # (wakes the executor when the worker finishes it)
-            req.done = done
+            done = awaitable(self.node, req)
             self._submit(req)
             out = await done
         response.status = status_message(self.node, out, self.model)

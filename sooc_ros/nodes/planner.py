@@ -114,8 +114,6 @@ class PlannerNode(Node):
                             for name in self.service.output_names}  # the model's series (Model.outputs)
         self.pub_status = self.create_publisher(DiagnosticStatus, T.PLAN_STATUS, topic_qos(T.PLAN_STATUS))
         self.pub_diag = self.create_publisher(DiagnosticArray, T.DIAGNOSTICS, topic_qos(T.DIAGNOSTICS))
-        # a deep reader queue: a burst waits here for the executor instead of being overwritten
-        # unseen (at 1 kHz a depth-10 reader lost about half the requests, with no status)
         self.create_subscription(Float64MultiArray, T.INITIAL_COVARIANCE, self._on_cov,
                                  topic_qos(T.INITIAL_COVARIANCE))
         self.create_subscription(PointStamped, T.TARGET, self._on_target, topic_qos(T.TARGET))
@@ -145,7 +143,9 @@ class PlannerNode(Node):
                                      listen=bool(self.service.config.replan))  # (subscribed once replan is on)
         self._jobs = LatestWins("sooc_planner_solver", self._solve, self._superseded, setup=self._build)
         # requests are taken by a thread of their own (no executor callback before the solve's
-        # hand-over), which checks each at once, during a build or a solve too
+        # hand-over), which checks each at once, during a build or a solve too; its reader queue
+        # is deep (topic_qos: REQUEST_QUEUE), so a burst waits there instead of being overwritten
+        # unseen
         self._intake = Intake("sooc_planner_intake", self._io, JointState, self.resolve_topic_name(T.INITIAL_STATE),
                               topic_qos(T.INITIAL_STATE), self._on_state,
                               lambda exc: self.get_logger().error(f"{T.INITIAL_STATE} message not handled: {exc!r}"))

@@ -3,6 +3,7 @@ subscription's messages, and the intake thread that takes a subscription's messa
 (neither with an executor)."""
 from __future__ import annotations
 
+import threading
 import time
 from contextlib import ExitStack
 from typing import Callable, Optional
@@ -13,8 +14,6 @@ class LatestWins:
     and the replaced one is handed to on_dropped (the nodes' "superseded" policy)."""
 
     def __init__(self, name: str, run: Callable, on_dropped: Callable, setup: Optional[Callable] = None) -> None:
-        import threading
-
         self._run, self._on_dropped, self._setup = run, on_dropped, setup
         self._cv = threading.Condition()
         self._pending = None
@@ -127,10 +126,6 @@ class TakingWorker(LatestWins):
         self._listen = True
         self._wake.trigger()
 
-    @property
-    def listening(self) -> bool:
-        return self._sub is not None
-
     def submit(self, job) -> None:
         super().submit(job)
         self._wake.trigger()
@@ -201,8 +196,6 @@ class Intake:
 
     def __init__(self, name: str, io_node, msg_type, topic: str, qos, on_message: Callable,
                  on_error: Callable[[Exception], None]) -> None:
-        import threading
-
         self._io, self._on_message, self._on_error = io_node, on_message, on_error
         self._sub = io_node.create_subscription(msg_type, topic, lambda _: None, qos)
         self._wake = io_node.create_guard_condition(lambda: None)
