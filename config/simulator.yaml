@@ -35,6 +35,8 @@
     closed_loop: false           # re-plan from measured states (planner with replan: true)
     replan_period: 0.02          # s between measured states (whole plan intervals)
     replan_timeout: 5.0          # s; real_time_factor 0: how long a trial waits for each re-plan
+    sensory_delay: 0.0           # s (whole plan intervals); the measured state sent at node k is node k - delay's
+    command_delay: 0.0           # s (whole plan intervals) from a re-plan's arrival to its effect
     measurement_covariance: [0.0]   # n x n row-major, or v for v I
     system:
       sigma: [0.5, 0.5]          # the plant's system parameters over the task's

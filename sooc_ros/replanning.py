@@ -518,17 +518,21 @@ class TrialReplanner:
     from their measured states.
 
     A measured state of trial `trial` stamped S + t, where S is the stamp of a published plan
-    (the newest with S <= stamp < S + T) and t = k h a node of its grid (0 < k <= N - 2), is
+    (the newest with S <= stamp < S + T) and t = k h a node of its grid (0 <= k <= N - 2), is
     re-planned over [t, T] (ShrinkingHorizon.replan), warm-started from that trial's previous
     re-plan, or from the published plan. Stamps are integer nanoseconds.
 
     lookahead L (intervals): the re-plan starts L intervals after the measurement, from the state
     predicted there (the moment dynamics from the measured state and its covariance under the
-    controls the trial applies meanwhile: its newest re-plan's, as far as the planner knows), and
-    those L controls come first in the reply (``meta["bridge_u"]``). Over DDS a reply takes effect
-    only at the first interval boundary after it arrived; planned for the measured node itself, its
-    first controls would be applied late, to a state they were not planned for, and the trial would
-    drift from the plan the next re-plan starts from. 0: from the measured state.
+    controls the trial applies meanwhile, as far as the planner knows: the published plan's,
+    each re-plan's from its start node on), and those L controls come first in the reply
+    (``meta["bridge_u"]``). Over DDS a reply takes effect only at the first interval boundary after
+    it arrived; planned for the measured node itself, its first controls would be applied late, to
+    a state they were not planned for, and the trial would drift from the plan the next re-plan
+    starts from. 0: from the measured state. Under a sensory delay D and a command delay D_out
+    (intervals: the simulator's sensory_delay and command_delay), L = D + D_out (+ 1 in real time,
+    for the re-plan's own time) re-plans for the node the reply takes effect at, as
+    ``closed_loop(delay_in=D, delay_out=D_out)`` does; L may exceed the period.
     """
 
     # predict a trial's next re-plan only while a re-plan from its own plan takes more Newton steps
@@ -572,17 +576,20 @@ class TrialReplanner:
         # (plan stamp, trial) -> Newton steps a re-plan from the trial's own plan took last (its
         # newest re-plan warm-started from it, or its newest prediction, which starts there too)
         self._steps: dict = {}
+        # (plan stamp, trial) -> (N, m) the controls the trial applies, as far as the planner
+        # knows: the published plan's, each applicable re-plan's from its start node on
+        self._applied: dict = {}
 
     def add_plan(self, stamp_ns: int, plan: Plan) -> None:
         if plan.N != self.ctrl.task.N or abs(plan.T - self.ctrl.task.T) > 1e-9:
             raise ValueError(f"a plan of N={plan.N}, T={plan.T} is not the re-planner's task "
                              f"(N={self.ctrl.task.N}, T={self.ctrl.task.T})")
         self._plans[int(stamp_ns)] = plan
-        if self.first_node is not None and 0 < self.first_node <= plan.N - self.ctrl.min_intervals:
+        if self.first_node is not None and 0 <= self.first_node <= plan.N - self.ctrl.min_intervals:
             self._wanted.append((int(stamp_ns), self.first_node))
         while len(self._plans) > self.keep:
             old, _ = self._plans.popitem(last=False)
-            for table in (self._trials, self._references, self._last_k, self._steps):
+            for table in (self._trials, self._references, self._last_k, self._steps, self._applied):
                 for key in [key for key in table if key[0] == old]:
                     del table[key]
 
@@ -597,17 +604,17 @@ class TrialReplanner:
                 if abs((stamp_ns - S) - k * h_ns) > 1e3:  # 1 us
                     raise ValueError(f"measured state at t = {(stamp_ns - S) * 1e-9:.6f} s is not a "
                                      f"node of the plan's grid (h = {self.ctrl.h:g} s)")
-                if not 0 < k <= plan.N - self.ctrl.min_intervals:
-                    raise ValueError(f"measured state at node {k}: re-plans start at nodes 1.."
+                if not 0 <= k <= plan.N - self.ctrl.min_intervals:
+                    raise ValueError(f"measured state at node {k}: re-plans start at nodes 0.."
                                      f"{plan.N - self.ctrl.min_intervals}")
                 return S, k
         raise ValueError("measured state's stamp is not within a published plan's [stamp, stamp + T]")
 
-    def _start(self, x, prev: Plan, start: int, k: int) -> tuple:
+    def _start(self, x, applied: np.ndarray, k: int) -> tuple:
         """(L, the bridge controls, predicted mean and covariance at node k + L) of a re-plan
-        from the state x measured at node k of a trial applying prev (from node start)."""
-        L = self.lookahead if k + self.lookahead <= prev.N + start - self.ctrl.min_intervals else 0
-        bridge = prev.u[k - start:k - start + L]
+        from the state x measured at node k of a trial applying the controls `applied` (N, m)."""
+        L = self.lookahead if k + self.lookahead <= applied.shape[0] - self.ctrl.min_intervals else 0
+        bridge = applied[k:k + L]
         m, P = np.asarray(x, float), self.ctrl.measurement_cov
         for u in bridge:
             m, P = self.ctrl.predict(m, u, P)
@@ -624,9 +631,11 @@ class TrialReplanner:
         key = (int(plan_stamp), trial)
         published = self._plans[plan_stamp]
         prev, start = self._trials.get(key, (published, 0))
-        if k < start:  # a trial that starts again (the same frame re-used): from the published plan
+        if k < self._last_k.get(key, -1):  # a trial that starts again (the same frame re-used)
             prev, start = published, 0
-        L, bridge, m, P = self._start(x, prev, start, k)
+            self._applied.pop(key, None)
+        applied = self._applied.setdefault(key, published.u.copy())
+        L, bridge, m, P = self._start(x, applied, k)
         warm, elapsed, kind = prev, k + L - start, "trial" if start else "published"
         predicted, self._next = self._next, None
         if start == 0:
@@ -645,12 +654,14 @@ class TrialReplanner:
                                 else self.PREDICT_ABOVE + 1)
         if warm_base(new):
             self._trials[key] = (new, k + L)
+        if applicable(new):
+            applied[k + L:] = new.u[:applied.shape[0] - k - L]
         # the trial's next state: as far on as this one from the one before (the loop's period)
-        every = k - self._last_k[key] if 0 < self._last_k.get(key, 0) < k else k
+        every = k - self._last_k[key] if -1 < self._last_k.get(key, -1) < k else k
         self._last_k[key] = k
         self._touch(key)
         self._next_wanted = None
-        if warm_base(new) and k + every <= published.N - self.ctrl.min_intervals:
+        if warm_base(new) and 0 < every and k + every <= published.N - self.ctrl.min_intervals:
             self._next_wanted = (key, k + every)
             self._period = every * self.ctrl.h
             self._due = None if measured_at is None else measured_at + self._period
@@ -664,10 +675,11 @@ class TrialReplanner:
             old, _ = self._last_k.popitem(last=False)
             self._trials.pop(old, None)
             self._steps.pop(old, None)
+            self._applied.pop(old, None)
 
     def trials_held(self) -> int:
         """Distinct (plan, trial) pairs whose state is kept (at most max_trials)."""
-        return len(set(self._trials) | set(self._last_k) | set(self._steps))
+        return len(set(self._trials) | set(self._last_k) | set(self._steps) | set(self._applied))
 
     def first_warm_start(self, plan_stamp: int, k: int) -> Optional[Plan]:
         """The warm start of a trial's first re-plan, from a state measured at node k: the
@@ -734,7 +746,7 @@ class TrialReplanner:
             published = self._plans.get(stamp)
             if published is None or (stamp, k) in self._references:
                 continue
-            L, _, m, P = self._start(published.mean[k], published, 0, k)
+            L, _, m, P = self._start(published.mean[k], published.u, k)
             ref = self.ctrl.replan(m, published, k + L, P0=P)
             self._references[(stamp, k)] = ref if warm_base(ref) else None
             return True
@@ -744,7 +756,9 @@ class TrialReplanner:
         if key not in self._trials or self._steps.get(key, self.PREDICT_ABOVE + 1) <= self.PREDICT_ABOVE:
             return False
         prev, start = self._trials[key]
-        L, _, m, P = self._start(prev.mean[k - start], prev, start, k)
+        if k < start:  # (a lookahead longer than the period) no mean of prev's there to start from
+            return False
+        L, _, m, P = self._start(prev.mean[k - start], self._applied[key], k)
         if self._due is None:
             limit = self.ctrl.give_up
         elif interrupt is not None:  # it stops when the state comes; the limit is a safeguard
@@ -761,6 +775,21 @@ class TrialReplanner:
         return True
 
 
+def paired_std_difference(x: np.ndarray, y: np.ndarray, resamples: int = 2000, seed: int = 0) -> dict:
+    """std(x) - std(y) of two end-point samples (S, d) of the same trials (the same noise drove
+    both; std: the square root of the summed variances) and its standard error by the paired
+    bootstrap: the trials resampled together, so the noise they share cancels from the spread of
+    the difference (the independent standard errors' root sum of squares overstates it)."""
+    x, y = np.asarray(x, float).reshape(len(x), -1), np.asarray(y, float).reshape(len(y), -1)
+    if x.shape != y.shape or x.shape[0] < 2:
+        raise ValueError(f"paired samples must have the same shape with >= 2 trials, got {x.shape} and {y.shape}")
+    spread = lambda z: np.sqrt(np.sum(z.var(axis=-2, ddof=1), axis=-1))  # noqa: E731
+    idx = np.random.default_rng(seed).integers(0, x.shape[0], (int(resamples), x.shape[0]))
+    boot = spread(x[idx]) - spread(y[idx])
+    d = float(spread(x) - spread(y))
+    return {"difference": d, "se": float(boot.std(ddof=1)), "resamples": int(resamples)}
+
+
 def run_delay_study(out, task_file: str = "", delays: Sequence[float] = (0.0, 0.03, 0.06, 0.09, 0.12, 0.15),
                     measurement_stds: Sequence[float] = (0.0, 0.01), trials: int = 60, every: int = 2,
                     seed: int = 0, delay_out: float = 0.0, give_up: Optional[float] = 0.05,
@@ -771,7 +800,8 @@ def run_delay_study(out, task_file: str = "", delays: Sequence[float] = (0.0, 0.
     same noise drives (a) the task's open-loop SOOC plan (its variance cost: co-contraction),
     (b) re-planning from the delayed, noisy state without the variance cost (q_var = 0) and (c)
     re-planning with the SOOC cost kept. End-point std and effort of each, with Monte Carlo
-    standard errors, into report.json and delay.png."""
+    standard errors, and (b) - (a), (c) - (a) with paired-bootstrap standard errors
+    (paired_std_difference) into report.json, and delay.png."""
     from pathlib import Path
 
     from .analysis import figures as F
@@ -807,6 +837,7 @@ def run_delay_study(out, task_file: str = "", delays: Sequence[float] = (0.0, 0.
             spec, ctrl, _ = ctrls["replan_sooc"]
             d_in, d_out = int(round(float(d) / ctrl.h)), int(round(float(delay_out) / ctrl.h))
             row = {"measurement_std": float(sm), "delay_s": d_in * ctrl.h, "delay_out_s": d_out * ctrl.h}
+            ends_of = {}
             for name, (spec, ctrl, plan) in ctrls.items():
                 res = closed_loop(ctrl, plan, trials, every, seed=seed, delay_in=d_in, delay_out=d_out,
                                   measurement_noise=ctrl.measurement_cov if sm > 0 else None)
@@ -815,12 +846,18 @@ def run_delay_study(out, task_file: str = "", delays: Sequence[float] = (0.0, 0.
                 if name == "replan_sooc":
                     loops.append(("open_loop_sooc", res.x_open, np.broadcast_to(plan.u, res.u_replan.shape)))
                 for key, xT, U in loops:
-                    ends = E.endpoints(spec.model_def, spec.task, spec.context, xT)
-                    std = float(np.sqrt(np.sum(ends.var(0, ddof=1))))
+                    ends = ends_of[key] = E.endpoints(spec.model_def, spec.task, spec.context, xT)
+                    var = ends.reshape(trials, -1).var(0, ddof=1)
+                    std = float(np.sqrt(np.sum(var)))  # its s.e.: the delta method, Gaussian end points
                     eff = np.array([E.effort(u, h) for u in U])
-                    row[key] = {"endpoint_std": std, "endpoint_std_se": std / np.sqrt(2 * (trials - 1)),
+                    row[key] = {"endpoint_std": std,
+                                "endpoint_std_se": float(np.sqrt(2 * np.sum(var ** 2) / (trials - 1)) / (2 * std))
+                                if std > 0 else 0.0,
                                 "effort": float(eff.mean()), "effort_se": float(eff.std(ddof=1) / np.sqrt(trials)),
                                 "replans": int(res.replan_s.size) if key != "open_loop_sooc" else 0}
+            row["paired"] = {f"{x}_minus_open_loop": paired_std_difference(ends_of[x], ends_of["open_loop_sooc"],
+                                                                         seed=seed)
+                             for x in ("replan_no_variance_cost", "replan_sooc")}
             report["rows"].append(row)
             if progress:
                 a, b, c = (row[k]["endpoint_std"] for k in ("open_loop_sooc", "replan_no_variance_cost", "replan_sooc"))
@@ -829,7 +866,7 @@ def run_delay_study(out, task_file: str = "", delays: Sequence[float] = (0.0, 0.
     report["unit"] = base.model_def.endpoint_unit or "model units"
     plt = F.pyplot()
     cols = len(measurement_stds)
-    fig, axes = plt.subplots(2, cols, figsize=(6 * cols, 8), squeeze=False)
+    fig, axes = plt.subplots(3, cols, figsize=(6 * cols, 11), squeeze=False)
     styles = {"open_loop_sooc": ("tab:red", "o"), "replan_no_variance_cost": ("tab:blue", "s"),
               "replan_sooc": ("tab:green", "^")}
     scale = 1e3 if report["unit"] == "m" else 1.0
@@ -846,6 +883,14 @@ def run_delay_study(out, task_file: str = "", delays: Sequence[float] = (0.0, 0.
         axes[0, c].set(xlabel="sensory delay (ms)", ylabel=f"end-point std √(σx² + σy²) ({unit})",
                        title=f"measurement noise std {sm:g} (state units): precision, ±2 s.e.")
         axes[1, c].set(xlabel="sensory delay (ms)", ylabel="effort ∫ uᵀu dt", title="effort, ±2 s.e.")
+        for key in ("replan_no_variance_cost", "replan_sooc"):
+            colour, mark = styles[key]
+            pd = [r["paired"][f"{key}_minus_open_loop"] for r in rows]
+            axes[2, c].errorbar(xs, [p["difference"] * scale for p in pd], yerr=[2 * p["se"] * scale for p in pd],
+                                color=colour, marker=mark, capsize=3, label=f"{report['variants'][key][:3]} − (a)")
+        axes[2, c].axhline(0.0, color="tab:red", lw=1)
+        axes[2, c].set(xlabel="sensory delay (ms)", ylabel=f"end-point std difference ({unit})",
+                       title="against the open-loop plan (a), ±2 paired-bootstrap s.e. (> 0: (a) more precise)")
         for ax in axes[:, c]:
             ax.legend(fontsize=7)
     fig.suptitle(f"{base.model}: open-loop impedance against re-planning under feedback delay "

@@ -65,6 +65,11 @@ class SimulatorConfig:
                                    "of the plan's interval, rounded)", 1e-4, 10.0)
     replan_timeout: float = setting(5.0, "closed loop with real_time_factor 0: how long to wait for "
                                     "each re-plan (s; then the previous commands go on)", 0.01, 600.0)
+    sensory_delay: float = setting(0.0, "closed loop: age of each measured state (s, rounded to whole "
+                                   "plan intervals): the state sent at node k is node k - delay's, "
+                                   "stamped with its own time", 0.0, 10.0)
+    command_delay: float = setting(0.0, "closed loop: time from a re-plan's arrival to its effect (s, "
+                                   "rounded to whole plan intervals)", 0.0, 10.0)
 
     def validate(self) -> None:
         if self.closed_loop and self.publish_stream:
@@ -315,6 +320,7 @@ class PlantSimulator:
         summary = self.summarize(plan, mc, seed)
         h = float(plan.t[1] - plan.t[0])
         summary.update(closed_loop=True, **stats.summary(max(1, round(cfg.replan_period / h)) * h))
+        summary.update(sensory_delay_s=round(cfg.sensory_delay / h) * h, command_delay_s=round(cfg.command_delay / h) * h)
         model, task, ctx = self.model, self.task, self.context
         target = E.endpoints(model, task, ctx, plan.mean[-1])
         ol = E.endpoint_stats(model, task, ctx, po[:, -1], target, cfg.hit_radius)
@@ -394,19 +400,24 @@ class NoReplanner(Exception):
 class ClosedLoop:
     """Trials of the plant that re-plan from measured states (the simulator's closed_loop mode).
 
-    Every ``replan_period`` (rounded to whole plan intervals) of a trial, ``send(trial, k, y)`` is
-    called with the measured state y (the true state plus N(0, measurement_covariance) noise) at
-    grid node k, and the controls from node k on are replaced by the reply, a (K, m) array of
-    controls on the plan's intervals k, k+1, ... ``replies(trial)`` returns the replies received so
-    far as {k: (controls, arrival time.monotonic())}; a reply with no controls (K = 0) says the
-    re-plan failed, and the trial keeps its commands.
+    Every ``replan_period`` (rounded to whole plan intervals) of a trial, at grid node k,
+    ``send(trial, j, y)`` is called with the measured state y of node j = k - D (the true state
+    there plus N(0, measurement_covariance) noise; D: sensory_delay in whole intervals, and no
+    state is sent while j < 0), and the controls from the node the reply takes effect at on are
+    replaced by the reply, a (K, m) array of controls on the plan's intervals j, j+1, ...
+    ``replies(trial)`` returns the replies received so far as {j: (controls, arrival
+    time.monotonic())}; a reply with no controls (K = 0) says the re-plan failed, and the trial
+    keeps its commands.
 
-    real_time_factor 0: after each send the trial waits (``wait(trial, k, timeout)`` -> the reply
-    or None) and applies the reply at node k; the wall time it took is the delay it would have had.
-    real_time_factor > 0: the trial runs paced to wall-clock; a reply takes effect at the first
-    interval boundary after it arrived (never before), applied from there on; a reply that
-    arrives more than a period after its measurement is a deadline miss as in the other mode.
-    The open-loop trials of the same batch see the same noise.
+    real_time_factor 0: after each send the trial waits (``wait(trial, j, timeout)`` -> the reply
+    or None) and applies the reply at node k + D_out (D_out: command_delay in whole intervals);
+    the wall time it took is the delay it would have had. real_time_factor > 0: the trial runs
+    paced to wall-clock; a reply takes effect at the first interval boundary at least
+    command_delay after it arrived (never before), applied from there on; a reply that arrives
+    more than a period after it was sent is a deadline miss as in the other mode. No state is
+    sent whose reply would take effect with fewer than two intervals left. The open-loop trials
+    of the same batch see the same noise (the noise of replanning.closed_loop for the seed: the
+    ROS-free loop with delay_in D and delay_out D_out).
     """
 
     def __init__(self, sim: "PlantSimulator") -> None:
@@ -423,6 +434,7 @@ class ClosedLoop:
         h = float(plan.t[1] - plan.t[0])
         every = max(1, int(round(cfg.replan_period / h)))
         period = every * h
+        D, D_out = int(round(cfg.sensory_delay / h)), int(round(cfg.command_delay / h))
         steps = steps_per_interval(h, cfg.dt)
         d = h / steps
         Pm = self.sim.measurement_cov
@@ -444,7 +456,8 @@ class ClosedLoop:
             U = plan.u.copy()
             x = X0[i:i + 1].copy()
             pr[i, 0] = x[0]
-            sent, used = {}, -1  # k -> wall time sent; the node of the reply in use
+            sent, used = {}, -1  # measured node -> wall time sent; the node of the reply in use
+            pending: list = []  # real_time_factor 0: (node it takes effect at, measured node, reply)
             wall0 = time.monotonic()
             top, late = wall0, 0.0  # the previous interval's start, its lateness behind wall-clock
             for k in range(N):
@@ -456,29 +469,33 @@ class ClosedLoop:
                     if now_late - late > STALL:
                         stats.stalls.append((top, now, now_late - late))
                     top, late = now, now_late
-                if k > 0 and k % every == 0 and N - k >= 2 and stats.replanner_lost:
+                j = k - D  # the node whose state is measured now
+                ask = k > 0 and k % every == 0 and N - k - D_out >= 2 and j >= 0
+                if ask and stats.replanner_lost:
                     stats.unasked += 1  # no re-planner: the rest of the batch runs open loop
                     self._account(stats, None, period)
-                elif k > 0 and k % every == 0 and N - k >= 2:
-                    y = x[0] + (L @ meas[i, k] if L is not None else 0.0)
-                    sent[k] = time.monotonic()
-                    send(i, k, y)
+                elif ask:
+                    y = pr[i, j] + (L @ meas[i, k] if L is not None else 0.0)
+                    sent[j] = time.monotonic()
+                    send(i, j, y)
                     if rtf == 0:
                         try:
-                            got = wait(i, k, cfg.replan_timeout)
+                            got = wait(i, j, cfg.replan_timeout)
                         except NoReplanner:
                             got, stats.replanner_lost = None, True
-                        delay = time.monotonic() - sent[k] if got is not None else None
+                        delay = time.monotonic() - sent[j] if got is not None else None
                         self._account(stats, delay, period)
                         if got is not None and len(got):
-                            self._apply(U, got, k, k, N)
-                            stats.applied += 1
-                            used = k
+                            pending.append((k + D_out, j, got))
                         elif got is not None:
                             stats.failed += 1
-                if rtf > 0:  # replies that arrived before node k's wall time apply from node k
-                    t_k = wall0 + k * h / rtf  # (later ones wait, even when the trial runs late)
-                    for kk, (ctrl, arrived) in sorted(replies(i).items()):
+                while pending and pending[0][0] <= k:  # a reply's commands from its node on
+                    _, jj, got = pending.pop(0)
+                    self._apply(U, got, jj, k, N)
+                    stats.applied += 1
+                if rtf > 0:  # replies that arrived command_delay before node k's wall time apply
+                    t_k = wall0 + (k - D_out) * h / rtf  # from node k (later ones wait, even when
+                    for kk, (ctrl, arrived) in sorted(replies(i).items()):  # the trial runs late)
                         if kk > used and kk in sent and kk <= k and arrived <= t_k:
                             used = kk
                             if len(ctrl):
@@ -496,7 +513,7 @@ class ClosedLoop:
                 got = replies(i)
                 for kk, t_sent in sent.items():
                     missed = self._account(stats, got[kk][1] - t_sent if kk in got else None, period)
-                    begin = min(t_sent, wall0 + kk * h / rtf)
+                    begin = min(t_sent, wall0 + (kk + D) * h / rtf)  # (the node it was sent at)
                     if missed and any(a < t_sent + period and b > begin for a, b, _ in stats.stalls):
                         stats.misses_in_stalls += 1
             applied[i] = U

@@ -35,13 +35,13 @@ def _batch_of(c, ns: str, pub, names, position, sec: int):
     st = find()[-1]
     return st, {k: yaml.safe_load(v) for k, v in C.diagnostic_values(st).items()}
 
-def _run(tmp_path, ns: str, trials: int, rtf: float, q_var: float):
+def _run(tmp_path, ns: str, trials: int, rtf: float, q_var: float, planner=None, simulator=None):
     pp, sp = tmp_path / "p.yaml", tmp_path / "s.yaml"
     pp.write_text(yaml.safe_dump({"/**/sooc_planner": {"ros__parameters": {
-        "replan": True, "task": {"N": N, "q_var": q_var}}}}))
+        "replan": True, "task": {"N": N, "q_var": q_var}, **(planner or {})}}}))
     sp.write_text(yaml.safe_dump({"/**/sooc_plant_simulator": {"ros__parameters": {
         "trials": trials, "seed": 4, "closed_loop": True, "replan_period": 0.02,
-        "real_time_factor": rtf}}}))
+        "real_time_factor": rtf, **(simulator or {})}}}))
     planner = start_executable("planner_node", pp, ros_args=["-r", f"__ns:={ns}"])
     sim = start_executable("plant_simulator_node", sp, ros_args=["-r", f"__ns:={ns}"])
     c = Client(f"{ns.strip('/')}_client")
@@ -96,6 +96,39 @@ def test_replanning_in_real_time_counts_delays_and_misses(tmp_path):
     assert vals["replies_missing"] <= vals["deadline_misses"]
     closed, open_ = np.array(vals["endpoint_std_mc_m"]), np.array(vals["endpoint_std_mc_open_loop_m"])
     assert np.all(closed < 0.5 * open_), (closed, open_)  # commands take effect after they arrive
+
+
+def test_delayed_noisy_replanning_over_dds_is_the_ros_free_loop(tmp_path):
+    """The simulator measures each state 50 ms late with noise (std 0.01 per state entry), and its
+    replies take effect 20 ms after they come (real_time_factor 0); the planner re-plans with the
+    measurement's covariance as P0 from the state it predicts 7 intervals on (the two delays).
+    The batch's re-planned end-point spread and effort are those of the ROS-free
+    closed_loop(delay_in=5, delay_out=2) for the same seed and plan."""
+    from sooc_ros.models.tasks import load_task
+    from sooc_ros.replanning import ShrinkingHorizon, closed_loop, compare
+
+    trials, v = 8, 1e-4
+    vals, _ = _run(tmp_path, "/cldelay", trials, 0.0, 0.0,
+                   planner={"replan_lookahead": 7, "replan_measurement_covariance": [v]},
+                   simulator={"sensory_delay": 0.05, "command_delay": 0.02, "measurement_covariance": [v]})
+    assert vals["sensory_delay_s"] == 0.05 and vals["command_delay_s"] == 0.02
+    # measured at nodes 6, 8, ... (node 0 at 5 intervals' age), none answered with < 2 intervals left
+    per_trial = len([k for k in range(2, N - 2 - 1, 2) if k - 5 >= 0])
+    assert vals["replans"] == trials * per_trial and vals["replies_missing"] == 0
+    spec = load_task("arm_reaching.yaml", {"N": N, "q_var": 0.0})
+    ctrl = ShrinkingHorizon.of_spec(spec, measurement_cov=v * np.eye(4))
+    m0 = np.concatenate([ARM.inverse_kinematics([0, 0.2]), [0.0, 0.0]])
+    plan = ctrl.plan(m0, P0=spec.problem.P0)
+    res = closed_loop(ctrl, plan, trials, every=2, seed=4, measurement_noise=v * np.eye(4), delay_in=5, delay_out=2)
+    ref = compare(ctrl, plan, res)
+    # the planner's plan (its predicted end-point spread), simulated with the same noise
+    np.testing.assert_allclose(vals["endpoint_std_pred_m"], ref["open_loop"]["endpoint_std_pred_m"], rtol=1e-6)
+    # the same re-plans fail (none converges from a noisy state near the end: the trial keeps its commands)
+    assert vals["replans_failed"] == res.failures < 0.1 * vals["replans"]
+    assert vals["replans_applied"] == vals["replans"] - res.failures
+    np.testing.assert_allclose(vals["endpoint_std_mc_m"], ref["replanned"]["endpoint_std_mc_m"], rtol=1e-5)
+    np.testing.assert_allclose(vals["effort_replanned"], ref["replanned"]["effort"], rtol=1e-6)
+    np.testing.assert_allclose(vals["endpoint_std_mc_open_loop_m"], ref["open_loop"]["endpoint_std_mc_m"], rtol=1e-9)
 
 
 def test_hostile_measured_states_are_refused_and_the_planner_goes_on(tmp_path):

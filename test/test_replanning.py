@@ -6,10 +6,11 @@ from __future__ import annotations
 import time
 
 import numpy as np
+import pytest
 
 from sooc_ros.models import arm6
 from sooc_ros.models.tasks import load_arm
-from sooc_ros.replanning import ShrinkingHorizon, closed_loop, compare
+from sooc_ros.replanning import ShrinkingHorizon, applicable, closed_loop, compare
 
 ARM = load_arm("arm6.yaml")
 
@@ -440,4 +441,70 @@ def test_under_feedback_delay_co_contraction_returns_and_replanning_loses_its_ed
     assert gap(r0[a], r0[b], "endpoint_std") > 3
     assert gap(r1[b], r0[b], "endpoint_std") > 3 and r1[b]["endpoint_std"] >= r1[a]["endpoint_std"]
     assert gap(r1[c], r0[c], "effort") > 3
+    # the paired differences: the same trials' std, their bootstrap s.e. below the independent one
+    pb = r1["paired"]["replan_no_variance_cost_minus_open_loop"]
+    assert np.isclose(pb["difference"], r1[b]["endpoint_std"] - r1[a]["endpoint_std"], rtol=1e-12, atol=0)
+    assert 0 < pb["se"] < np.hypot(r1[a]["endpoint_std_se"], r1[b]["endpoint_std_se"])
     assert (tmp_path / "delay.png").stat().st_size > 10_000
+
+
+def test_the_paired_bootstrap_of_a_std_difference():
+    """paired_std_difference: for independent Gaussian samples its standard error is the two
+    spreads' (the delta method: sqrt(2 sum sigma_j^4 / (S - 1)) / (2 spread) each, root sum of
+    squares) to the bootstrap's 10 %; for a sample and the same sample plus small noise it is far
+    below that."""
+    from sooc_ros.replanning import paired_std_difference
+
+    rng = np.random.default_rng(11)
+    S = 400
+    x, y = rng.normal(0, 2.0, (S, 2)), rng.normal(0, 1.0, (S, 2))
+    out = paired_std_difference(x, y, seed=1)
+    spread = lambda z: np.sqrt(z.var(0, ddof=1).sum())  # noqa: E731
+    assert np.isclose(out["difference"], spread(x) - spread(y), rtol=1e-12)
+    se = lambda sigma: np.sqrt(2 * 2 * sigma ** 4 / (S - 1)) / (2 * np.sqrt(2) * sigma)  # noqa: E731
+    independent = np.hypot(se(2.0), se(1.0))
+    assert abs(out["se"] / independent - 1) < 0.1, (out["se"], independent)
+    close = paired_std_difference(x + rng.normal(0, 0.01, x.shape), x, seed=1)
+    assert close["se"] < 0.05 * np.sqrt(2) * se(2.0)
+    with pytest.raises(ValueError, match="same shape"):
+        paired_std_difference(x, y[:10])
+
+
+def test_the_simulators_delayed_loop_with_the_trial_replanner_is_the_ros_free_loop():
+    """The simulator's closed loop with a sensory delay D, a command delay D_out and measurement
+    noise, answered by the planner node's TrialReplanner with lookahead D + D_out, ends where the
+    ROS-free closed_loop(delay_in=D, delay_out=D_out) ends for the same seed: the same delayed,
+    noisy measured states, the same predictions through the commands applied across the delays
+    (the lookahead longer than the period), the replies taking effect where both assume."""
+    from sooc_ros.replanning import TrialReplanner
+    from sooc_ros.simulation import PlantSimulator, SimulatorConfig
+
+    ctrl, m0 = _ctrl(q_var=0.0)  # N = 30, h = 20 ms
+    D, D_out, every, trials, seed = 3, 1, 2, 3, 5
+    ctrl.measurement_cov = 1e-4 * np.eye(4)
+    plan = ctrl.plan(m0, P0=np.diag([1e-4, 1e-4, 0.0, 0.0]))
+    assert plan.success
+    ref = closed_loop(ctrl, plan, trials=trials, every=every, seed=seed, delay_in=D, delay_out=D_out,
+                      measurement_noise=ctrl.measurement_cov)
+    assert ref.failures == 0 and ref.replan_s.size > 0
+    sim = PlantSimulator(SimulatorConfig(trials=trials, closed_loop=True, seed=seed, dt=1e-3,
+                                         replan_period=every * ctrl.h, sensory_delay=D * ctrl.h,
+                                         command_delay=D_out * ctrl.h, measurement_covariance=(1e-4,),
+                                         task={"N": 30, "q_var": 0.0}))
+    tr = TrialReplanner(ctrl, lookahead=D + D_out)
+    tr.add_plan(0, plan)
+    asked, replies = [], {}
+
+    def send(i, j, y):
+        asked.append((i, j))
+        new = tr.replan(0, f"trial_{i}", j, y)
+        replies[(i, j)] = TrialReplanner.reply_controls(new) if applicable(new) else np.zeros((0, 6))
+
+    out = sim.run_closed_loop((0, 0), plan, send, lambda i, j, timeout: replies[(i, j)], lambda i: {})
+    per_trial = [j for i, j in asked if i == 0]
+    # measured at nodes 2, 4, ... of the trial, each D intervals old, none replied to with < 2 left
+    assert per_trial == [k - D for k in range(every, 30 - D_out - 1, every) if k - D >= 0]
+    assert len(asked) == ref.replan_s.size and out.summary["replans_applied"] == len(asked)
+    assert out.summary["sensory_delay_s"] == D * ctrl.h and out.summary["command_delay_s"] == D_out * ctrl.h
+    np.testing.assert_allclose(out.mc.paths[:, -1], ref.x_replan, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(out.open_loop_paths[:, -1], ref.x_open, rtol=0, atol=1e-12)
