@@ -25,6 +25,10 @@
   <exec_depend>launch</exec_depend>
   <exec_depend>launch_ros</exec_depend>
   <exec_depend>ros2launch</exec_depend>
+  <!-- closed_loop.launch.py robot:=true / rviz:=true start these where installed -->
+  <exec_depend>robot_state_publisher</exec_depend>
+  <exec_depend>tf2_ros</exec_depend>
+  <exec_depend>rviz2</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
@@ -40,6 +44,7 @@
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-hypothesis</test_depend>
   <test_depend>python3-rosbags-pip</test_depend>
+  <test_depend>liburdfdom-tools</test_depend>  <!-- check_urdf; yourdfpy comes from the test extra (pip) -->
 
   <export>
     <build_type>ament_python</build_type>

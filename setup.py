@@ -45,7 +45,8 @@ setup(
                 "ros-jazzy-ament-cmake-pytest>=2.5,<3", "ros-jazzy-ament-package>=0.16,<1",
                 "catkin-pkg>=1,<2"],
         "test": ["pytest>=7", "hypothesis>=6", "rosbags>=0.10,<1", "pymcap-cli>=0.34,<1",
-                 "colcon-common-extensions>=0.3,<1"],
+                 "colcon-common-extensions>=0.3,<1",
+                 "yourdfpy>=0.0.56,<1", "cmeel-urdfdom>=4,<7"],  # the URDF's kinematics, urdfdom's check_urdf
         "sweep": ["pyarrow>=14", "ray>=2"],
     },
     python_requires=">=3.10",

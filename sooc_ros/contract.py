@@ -23,6 +23,7 @@ PREDICTED_STIFFNESS = OUTPUT_PREFIX + "stiffness"  # the arm's joint stiffness (
 PREDICTED_HAND_STIFFNESS = OUTPUT_PREFIX + "hand_stiffness"
 PLAN = "plan"  # the typed plan (sooc_interfaces/msg/Plan): controls, mean, covariance, outputs, cost
 PLAN_MARKERS = "plan_markers"
+PREDICTED_JOINT_STATES = "predicted/joint_states"  # plan_player_node: the mean played for robot_state_publisher
 PLAN_STATUS = "plan_status"
 REPLANNED_COMMANDS = "replanned_commands"  # re-planning mode: a trial's commands from a measured state
 DIAGNOSTICS = "/diagnostics"
@@ -79,6 +80,7 @@ TOPICS = {
     PREDICTED_HAND_STIFFNESS: ("std_msgs/msg/Float64MultiArray", latched(1)),
     PLAN: ("sooc_interfaces/msg/Plan", latched(1)),
     PLAN_MARKERS: ("visualization_msgs/msg/MarkerArray", latched(1)),
+    PREDICTED_JOINT_STATES: ("sensor_msgs/msg/JointState", stream(10)),
     PLAN_STATUS: ("diagnostic_msgs/msg/DiagnosticStatus", latched(10)),
     REPLANNED_COMMANDS: ("trajectory_msgs/msg/JointTrajectory", stream(TRIAL_QUEUE)),
     DIAGNOSTICS: ("diagnostic_msgs/msg/DiagnosticArray", stream(10)),

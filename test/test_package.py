@@ -127,10 +127,14 @@ def test_nodes_start_errors_are_one_line_and_params_files_resolve(tmp_path):
 def test_launch_files_declare_described_arguments_and_real_executables(repo_root):
     """`launch` is not on PyPI, so the launch files are read, not run, here (the README's
     `ros2 launch` lines were run with a real Jazzy launch): every argument has a default and a
-    description, every Node names an installed executable, closed_loop starts all three nodes."""
+    description, every Node of sooc_ros names an installed executable and every other Node's
+    package is declared in package.xml, closed_loop starts all four of ours (the player with
+    robot:=true) and robot_state_publisher, tf2_ros's static transform and rviz2 where installed."""
     import ast
+    import xml.etree.ElementTree as ET
 
     executables = {p.name for p in (repo_root / "launchers").iterdir()}
+    declared_pkgs = {e.text for e in ET.parse(repo_root / "package.xml").getroot() if e.tag == "exec_depend"}
     for path in sorted((repo_root / "launch").glob("*.launch.py")):
         tree = ast.parse(path.read_text())
         calls = [n for n in ast.walk(tree) if isinstance(n, ast.Call) and isinstance(n.func, ast.Name)]
@@ -138,11 +142,16 @@ def test_launch_files_declare_described_arguments_and_real_executables(repo_root
         assert declared, path
         for c in declared:
             assert {"default_value", "description"} <= {k.arg for k in c.keywords}, (path, ast.dump(c)[:200])
-        nodes = [c for c in calls if c.func.id == "Node"]
-        exes = {k.value.value for c in nodes for k in c.keywords if k.arg == "executable"}
+        nodes = [{k.arg: k.value.value for c in [c] for k in c.keywords if k.arg in ("package", "executable")}
+                 for c in calls if c.func.id == "Node"]
+        exes = {n["executable"] for n in nodes if n["package"] == "sooc_ros"}
         assert exes and exes <= executables, (path, exes)
+        others = {(n["package"], n["executable"]) for n in nodes if n["package"] != "sooc_ros"}
+        assert {p for p, _ in others} <= declared_pkgs, (path, others)
         if path.name == "closed_loop.launch.py":
-            assert exes == {"planner_node", "plant_simulator_node", "recorder_node"}
+            assert exes == {"planner_node", "plant_simulator_node", "recorder_node", "plan_player_node"}
+            assert others == {("robot_state_publisher", "robot_state_publisher"), ("rviz2", "rviz2"),
+                              ("tf2_ros", "static_transform_publisher")}
             table = next(n.value for n in tree.body if isinstance(n, ast.Assign)
                          and getattr(n.targets[0], "id", "") == "ARGUMENTS")
             names = []

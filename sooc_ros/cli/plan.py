@@ -6,6 +6,8 @@ import json
 import sys
 from pathlib import Path
 
+from ..models.base import DEFAULT as DEFAULT_MODEL
+
 
 def _plan(args: argparse.Namespace) -> int:
     import time
@@ -89,7 +91,8 @@ def _models(args: argparse.Namespace) -> int:
         try:
             m = get_model(name)
             rows.append({"name": name, "default": name == DEFAULT, "task_file": m.task_file,
-                         "description": m.description, "outputs": list(m.output_names)})
+                         "description": m.description, "outputs": list(m.output_names),
+                         "urdf": m.urdf is not None})
         except ValueError as exc:  # a broken plug-in is listed with its reason
             rows.append({"name": name, "error": str(exc)})
     if args.json:
@@ -102,11 +105,29 @@ def _models(args: argparse.Namespace) -> int:
     return 0
 
 
+def _urdf(args: argparse.Namespace) -> int:
+    """A model's robot description (models.urdf), to stdout or --out."""
+    from ..models.base import get_model
+    from ..models.urdf import describe
+
+    text = describe(get_model(args.model), args.task or "")
+    if args.out:
+        Path(args.out).write_text(text)
+    else:
+        sys.stdout.write(text)
+    return 0
+
+
 def register(sub) -> None:
     """Add this area's subcommands to the `sooc` parser."""
     p = sub.add_parser("models", help="list the models the nodes and `sooc plan` serve")
     p.add_argument("--json", action="store_true", help="print them as JSON")
     p.set_defaults(func=_models)
+    p = sub.add_parser("urdf", help="print a model's URDF (robot_state_publisher's robot_description)")
+    p.add_argument("--model", default=DEFAULT_MODEL, help="a model name (`sooc models`; default %(default)s)")
+    p.add_argument("--task", help="its task file (default the model's own): model files such as the arm's parameters")
+    p.add_argument("--out", help="write it to this file instead of stdout")
+    p.set_defaults(func=_urdf)
     p = sub.add_parser("plan", help="solve a task file and print a summary / write the plan")
     p.add_argument("task", help="task YAML (a path, or a name in the package's config/)")
     p.add_argument("--out", help="write the plan (.npz)")

@@ -477,6 +477,25 @@ def batch_scene(arm: Arm6, paths: np.ndarray, max_paths: int = 20) -> BatchScene
                       paths=[arm.hand_np(p[:, :2]) for p in paths[:max_paths]])
 
 
+def urdf(arm: Arm6) -> str:
+    """The arm in the shoulder frame (markers' frame): a revolute joint per joint name about z,
+    the upper arm (L1) and forearm (L2) along x at zero angle, the hand a fixed frame at the
+    forearm's end (the model's hand position). Kinematics only: no inertials (the paper's I1,
+    I2 with M, Lg do not make a rigid body's inertia about its centre of mass: I1 < M1 Lg1^2)."""
+    from .urdf import Robot
+
+    p = arm.p
+    r = Robot("arm6")
+    r.link("shoulder", ("sphere", 0.03), colour="joint")
+    for name, parent, child, L, at in ((p.joint_names[0], "shoulder", "upper_arm", p.L1, 0.0),
+                                       (p.joint_names[1], "upper_arm", "forearm", p.L2, p.L1)):
+        r.joint(name, "revolute", parent, child, xyz=(at, 0.0, 0.0), limits=(-np.pi, np.pi, 0.0, 0.0))
+        r.link(child, ("cylinder", 0.02, L), origin=(L / 2, 0.0, 0.0), rpy=(0.0, np.pi / 2, 0.0))
+    r.joint("hand", "fixed", "forearm", "hand", xyz=(p.L2, 0.0, 0.0))
+    r.link("hand", ("sphere", 0.025), colour="joint")
+    return r.text()
+
+
 MODEL = Model(name="arm6", task=ReachingTask,
               problems=lambda task, propagation, arm: {"reach": reaching_problem(arm, task, propagation or "taylor1")},
               load=_load, report=_report, positions=(0, 1), velocities=(2, 3),
@@ -488,4 +507,4 @@ MODEL = Model(name="arm6", task=ReachingTask,
               endpoint=lambda task, arm, X: arm.hand_np(np.asarray(X)[..., :2]),
               endpoint_covariance=lambda task, arm, m, P: arm.hand_covariance(m[:2], P[:2, :2]),
               endpoint_unit="m", controls_report=_controls_report, definitions=DEFINITIONS,
-              description="two-link arm, six muscles (Section 3.3)")
+              urdf=lambda task, arm: urdf(arm), description="two-link arm, six muscles (Section 3.3)")

@@ -21,7 +21,8 @@ point whose spread and hit rate are reported (the arm: the hand, in ``endpoint_u
 positions), ``endpoint_covariance`` predicts that point's covariance from a state's mean and
 covariance, and ``controls_report`` gives values of one movement's controls along its states
 (the arm: co-contraction and hand stiffness), reported for plans, batches and re-planned trials
-(models.endpoints).
+(models.endpoints). ``urdf`` describes the plant as a robot (models.urdf: the arm's links, the
+chain's masses) for robot_state_publisher and RViz.
 """
 from __future__ import annotations
 
@@ -102,6 +103,9 @@ class Model:
     controls_report: Optional[Callable[..., dict]] = None
     # what the model's reported values mean, by name (reports print them)
     definitions: dict = field(default_factory=dict)
+    # urdf(task, context) -> a URDF (str) whose movable joints are JointState position names
+    # (models.urdf: robot_state_publisher and RViz show the predicted mean moving)
+    urdf: Optional[Callable[..., str]] = None
 
     def make_task(self, fields: dict):
         """The task from a mapping of its fields (ValueError naming an unknown or bad field)."""

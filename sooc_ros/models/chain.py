@@ -102,6 +102,26 @@ def _report(task: ChainTask, plan, _context) -> dict:
             "cocontraction": float(np.mean(np.minimum(plan.u[:, 0::2], plan.u[:, 1::2])))}
 
 
+SPACING = 0.1  # m between the masses' rest positions in the drawing
+
+
+def urdf(task: ChainTask) -> str:
+    """The k masses as boxes on prismatic joints along x from the wall (joint x_i: mass i's
+    displacement from its rest position, SPACING * i from the wall)."""
+    from .urdf import Robot
+
+    k = int(task.k)
+    r = Robot(f"chain{k}")
+    r.link("wall", ("box", 0.01, 0.1, 0.1), origin=(-0.005, 0.0, 0.0), colour="joint")
+    for i in range(1, k + 1):
+        r.joint(f"x{i}", "prismatic", "wall", f"mass{i}", xyz=(SPACING * i, 0.0, 0.0), axis=(1.0, 0.0, 0.0),
+                limits=(-SPACING / 2, SPACING / 2, F_MAX, 0.0))
+        r.link(f"mass{i}", ("box", 0.04, 0.04, 0.04), colour="mass", mass=MASS,
+               izz=MASS * 2 * 0.04 ** 2 / 12)  # a 4 cm cube's
+    return r.text()
+
+
 MODEL = Model(name="chain", task=ChainTask,
               problems=lambda task, propagation, _: {"reach": problem(task, propagation or "taylor1")},
-              report=_report, task_file="chain.yaml", description="a chain of k masses with muscle pairs (n = 2k states)")
+              report=_report, task_file="chain.yaml", urdf=lambda task, _: urdf(task),
+              description="a chain of k masses with muscle pairs (n = 2k states)")
