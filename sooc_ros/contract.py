@@ -25,6 +25,7 @@ PLAN = "plan"  # the typed plan (sooc_interfaces/msg/Plan): controls, mean, cova
 PLAN_MARKERS = "plan_markers"
 PREDICTED_JOINT_STATES = "predicted/joint_states"  # plan_player_node: the mean played for robot_state_publisher
 PLAN_STATUS = "plan_status"
+LATEST_STATUS = "plan_status/latest"  # the newest status alone, typed (`ros2 topic echo --once`)
 REPLANNED_COMMANDS = "replanned_commands"  # re-planning mode: a trial's commands from a measured state
 DIAGNOSTICS = "/diagnostics"
 # ---- plant simulator
@@ -82,6 +83,7 @@ TOPICS = {
     PLAN_MARKERS: ("visualization_msgs/msg/MarkerArray", latched(1)),
     PREDICTED_JOINT_STATES: ("sensor_msgs/msg/JointState", stream(10)),
     PLAN_STATUS: ("diagnostic_msgs/msg/DiagnosticStatus", latched(10)),
+    LATEST_STATUS: ("sooc_interfaces/msg/PlanStatus", latched(1)),
     REPLANNED_COMMANDS: ("trajectory_msgs/msg/JointTrajectory", stream(TRIAL_QUEUE)),
     DIAGNOSTICS: ("diagnostic_msgs/msg/DiagnosticArray", stream(10)),
     SIM_JOINT_STATES: ("sensor_msgs/msg/JointState", stream(BURST_DEPTH)),

@@ -167,6 +167,38 @@ def test_get_plan_answers_with_the_plan_and_waits_in_the_latest_wins_queue(plann
     client.node.destroy_client(cli)
 
 
+def test_a_late_reader_of_the_latest_status_gets_only_the_newest(planner):
+    """plan_status keeps the last 10 statuses for readers that match them by stamp; a reader
+    joining late on plan_status/latest (`ros2 topic echo --once`) gets exactly one status, typed:
+    the newest, equal to plan_status's newest (request stamp, category, cost)."""
+    from sooc_interfaces.msg import PlanStatus
+
+    client, _ = planner
+    for sec in (71, 72):  # two statuses more, one after the other
+        msg = JointState(name=["shoulder", "elbow"], position=[float(v) for v in Q0 + 0.01 * (sec - 70)])
+        msg.header.stamp.sec = sec
+        client.pub_state.publish(msg)
+        key = C.stamp_str((sec, 0))
+        assert client.wait_for(lambda: any(C.diagnostic_values(s).get("request_stamp") == key
+                                           for s in client.messages(f"{NS}/plan_status")), 120)
+    assert len(client.messages(f"{NS}/plan_status")) >= 3
+    newest = client.messages(f"{NS}/plan_status")[-1]
+    late = Client("latest_status_reader")
+    try:
+        late.subscribe(PlanStatus, f"{NS}/plan_status/latest", qos_latched(10))  # deeper than the writer's 1
+        assert late.wait_for(lambda: bool(late.messages(f"{NS}/plan_status/latest")), 30)
+        time.sleep(1.0)  # nothing older follows
+        got = late.messages(f"{NS}/plan_status/latest")
+        assert len(got) == 1, [(C.stamp_str(C.stamp_tuple(g.request_stamp)), g.category, g.message) for g in got]
+        vals = C.diagnostic_values(newest)
+        assert C.stamp_str(C.stamp_tuple(got[0].request_stamp)) == vals["request_stamp"] == C.stamp_str((72, 0))
+        assert got[0].category == vals["category"] == "OK" and got[0].level == PlanStatus.OK
+        assert abs(got[0].cost - float(vals["cost"])) <= 1e-12 * abs(got[0].cost) and got[0].model == "arm6"
+        assert got[0].solve_time > 0 and got[0].message == newest.message
+    finally:
+        late.close()
+
+
 def test_the_typed_plan_is_recorded_and_decodes_in_an_independent_reader(planner, tmp_path):
     """The recorder takes the latched typed plan (its schema from share/sooc_interfaces/msg);
     rosbags decodes it to the values the planner published."""

@@ -23,20 +23,28 @@ from .. import contract as T
 from ..planning import PlanOutcome, PlanRequest
 from . import conversions as C
 
-__all__ = ["GetPlanServer", "PlanMotionServer", "status_message"]
+__all__ = ["GetPlanServer", "PlanMotionServer", "status_message", "typed_status"]
 
 LEVELS = {"OK": PlanStatus.OK, "WARN": PlanStatus.WARN, "ERROR": PlanStatus.ERROR}
 
 
-def status_message(node, out: PlanOutcome, model: str) -> PlanStatus:
-    """A plan outcome as sooc_interfaces/msg/PlanStatus."""
+def typed_status(node, level: str, category: str, message: str, request_stamp: tuple, model: str,
+                 values: dict) -> PlanStatus:
+    """A status as sooc_interfaces/msg/PlanStatus (values: solve_time_s and cost where known)."""
     st = PlanStatus()
     st.header.stamp = node.get_clock().now().to_msg()
-    st.request_stamp = C.to_time(out.request.stamp)
-    st.level, st.category, st.message, st.model = LEVELS.get(out.level, PlanStatus.ERROR), out.category, out.message, model
-    st.solve_time = float(out.values.get("solve_time_s", 0.0) or 0.0)
-    st.cost = float(out.plan.cost) if out.plan is not None else float("nan")
+    st.request_stamp = C.to_time(request_stamp)
+    st.level, st.category, st.message, st.model = LEVELS.get(level, PlanStatus.ERROR), category, message, model
+    st.solve_time = float(values.get("solve_time_s", 0.0) or 0.0)
+    cost = values.get("cost")
+    st.cost = float(cost) if isinstance(cost, (int, float)) else float("nan")
     return st
+
+
+def status_message(node, out: PlanOutcome, model: str) -> PlanStatus:
+    """A plan outcome as sooc_interfaces/msg/PlanStatus."""
+    return typed_status(node, out.level, out.category, out.message, out.request.stamp, model,
+                        {**out.values, "cost": float(out.plan.cost) if out.plan is not None else None})
 
 
 class PlanMotionServer:

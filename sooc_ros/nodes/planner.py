@@ -29,7 +29,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import MarkerArray
-from sooc_interfaces.msg import Plan as PlanMsg
+from sooc_interfaces.msg import Plan as PlanMsg, PlanStatus
 
 from ..core.codegen import abort_compiles
 from ..models.base import DEFAULT, get_model
@@ -39,7 +39,7 @@ from . import conversions as C
 from . import markers as M
 from .cli import parse_cli
 from .params import choices_of, declare_parameters, parameter_table
-from .plan_action import GetPlanServer, PlanMotionServer
+from .plan_action import GetPlanServer, PlanMotionServer, typed_status
 from .realtime import RealtimeWhileRunning
 from .spin import spin_node
 from .workers import Intake, LatestWins, TakingWorker, reader_node
@@ -113,6 +113,7 @@ class PlannerNode(Node):
                                                         topic_qos(T.output_topic(name)))
                             for name in self.service.output_names}  # the model's series (Model.outputs)
         self.pub_status = self.create_publisher(DiagnosticStatus, T.PLAN_STATUS, topic_qos(T.PLAN_STATUS))
+        self.pub_latest = self.create_publisher(PlanStatus, T.LATEST_STATUS, topic_qos(T.LATEST_STATUS))
         self.pub_diag = self.create_publisher(DiagnosticArray, T.DIAGNOSTICS, topic_qos(T.DIAGNOSTICS))
         self.create_subscription(Float64MultiArray, T.INITIAL_COVARIANCE, self._on_cov,
                                  topic_qos(T.INITIAL_COVARIANCE))
@@ -435,6 +436,8 @@ class PlannerNode(Node):
         arr.header.stamp = self.get_clock().now().to_msg()
         arr.status = [st]
         self.pub_diag.publish(arr)
+        self.pub_latest.publish(typed_status(self, level, str(values.get("category", "")), message, stamp,
+                                             self.model_name, values))
 
     def close(self) -> bool:
         """False if a worker is still busy (see spin_node); a compile it runs is stopped."""
