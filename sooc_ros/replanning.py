@@ -890,7 +890,7 @@ def run_delay_study(out, task_file: str = "", delays: Sequence[float] = (0.0, 0.
                                 color=colour, marker=mark, capsize=3, label=f"{report['variants'][key][:3]} − (a)")
         axes[2, c].axhline(0.0, color="tab:red", lw=1)
         axes[2, c].set(xlabel="sensory delay (ms)", ylabel=f"end-point std difference ({unit})",
-                       title="against the open-loop plan (a), ±2 paired-bootstrap s.e. (> 0: (a) more precise)")
+                       title="minus (a), ±2 paired-bootstrap s.e. (> 0: (a) more precise)")
         for ax in axes[:, c]:
             ax.legend(fontsize=7)
     fig.suptitle(f"{base.model}: open-loop impedance against re-planning under feedback delay "

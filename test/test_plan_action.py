@@ -5,7 +5,10 @@ preempting a running one, calls in the latest-wins queue; the typed plan on the
 `plan` topic decodes in an independent reader (rosbags) from a recorded bag."""
 from __future__ import annotations
 
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -259,7 +262,8 @@ def foxglove_read(bag, topic: str) -> dict:
 def test_the_simulator_runs_a_typed_plan_once_whichever_way_it_comes(planner, tmp_path):
     """The plant simulator takes the typed plan as it takes the three plan topics: a planner's
     plan (published both ways) gets one batch, and a plan published only as sooc_interfaces/Plan
-    gets a batch equal to the one of the same plan on the three topics (same seed)."""
+    gets a batch equal to the one of the same plan on the three topics (same seed), also when
+    `sooc replay` publishes it from a bag that holds only the typed plan."""
     from sooc_interfaces.msg import Plan
 
     client, PlanMotion = planner
@@ -293,6 +297,24 @@ def test_the_simulator_runs_a_typed_plan_once_whichever_way_it_comes(planner, tm
         # equal but for the trajectories' time_from_start, which a JointTrajectory rounds to 1 ns
         for k in ("endpoint_std_mc_m", "endpoint_mean_m"):
             np.testing.assert_allclose(yaml.safe_load(only[k]), yaml.safe_load(both[k]), rtol=1e-6)
+        # and replayed from a bag (`sooc replay`) that holds only the typed plan: the same batch
+        from sooc_ros.bag.qos import offered_qos_yaml
+        from sooc_ros.bag.writer import BagWriter
+
+        typed.header.stamp.sec = 53
+        bag = tmp_path / "typed_only.mcap"
+        w = BagWriter(bag)
+        w.add_topic(f"{NS}/plan", "sooc_interfaces/msg/Plan", offered_qos_yaml([qos_latched(1)]))
+        w.write_message(f"{NS}/plan", typed, 10**9)
+        w.close()
+        r = subprocess.run([str(Path(sys.prefix) / "bin" / "sooc"), "replay", str(bag)], capture_output=True,
+                           text=True, timeout=60)
+        assert r.returncode == 0, r.stdout + r.stderr
+        k3 = C.stamp_str((53, 0))
+        assert client.wait_for(lambda: bool(of(k3)), 60)
+        replayed = C.diagnostic_values(of(k3)[0])
+        for k in ("endpoint_std_mc_m", "endpoint_mean_m"):
+            assert yaml.safe_load(replayed[k]) == yaml.safe_load(only[k])
     finally:
         out = stop(sim)
         assert "Traceback" not in out, out
