@@ -792,7 +792,7 @@ def paired_std_difference(x: np.ndarray, y: np.ndarray, resamples: int = 2000, s
 
 def run_delay_study(out, task_file: str = "", delays: Sequence[float] = (0.0, 0.03, 0.06, 0.09, 0.12, 0.15),
                     measurement_stds: Sequence[float] = (0.0, 0.01), trials: int = 60, every: int = 2,
-                    seed: int = 0, delay_out: float = 0.0, give_up: Optional[float] = 0.05,
+                    seed: int = 0, delay_out: float = 0.0, give_up: Optional[float] = None,
                     progress: bool = True) -> dict:
     """`sooc replan --delays`: the paper's case for open-loop impedance against re-planning under
     feedback delay and measurement noise. For each measurement std and each sensory delay (s,
@@ -801,7 +801,9 @@ def run_delay_study(out, task_file: str = "", delays: Sequence[float] = (0.0, 0.
     (b) re-planning from the delayed, noisy state without the variance cost (q_var = 0) and (c)
     re-planning with the SOOC cost kept. End-point std and effort of each, with Monte Carlo
     standard errors, and (b) - (a), (c) - (a) with paired-bootstrap standard errors
-    (paired_std_difference) into report.json, and delay.png."""
+    (paired_std_difference) into report.json, and delay.png. give_up None: no wall-clock limit on
+    a re-plan (it converges or fails on its own), so the figures do not depend on the machine's
+    load; a limit makes re-plans the loaded machine could not finish in time fail."""
     from pathlib import Path
 
     from .analysis import figures as F

@@ -9,6 +9,9 @@ import pytest
 os.environ.setdefault("AMENT_PREFIX_PATH", sys.prefix)
 os.environ.setdefault("MPLBACKEND", "Agg")
 REPO = Path(__file__).resolve().parents[1]
+# `colcon test` runs `python -m pytest` in the source folder, which puts it first on sys.path:
+# the tests are of the installed package (install/sooc_ros), as with make test
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != REPO]
 
 
 @pytest.fixture(scope="session")

@@ -1,10 +1,39 @@
 """Process helpers for tests (no ROS): who is running, stopping one within a time limit."""
 from __future__ import annotations
 
+import os
+import shutil
 import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
+
+
+def package_prefix() -> Path:
+    """The install prefix of sooc_ros, as `ros2 run` finds it: the venv (make test) or a colcon
+    workspace's install/sooc_ros (colcon test), from the ament index."""
+    from ament_index_python.packages import get_package_prefix
+
+    return Path(get_package_prefix("sooc_ros"))
+
+
+def share_dir() -> Path:
+    return package_prefix() / "share" / "sooc_ros"
+
+
+def sooc_exe() -> str:
+    """The `sooc` command: the launcher in lib/sooc_ros, where both installs put it."""
+    return str(package_prefix() / "lib" / "sooc_ros" / "sooc")
+
+
+def tool(name: str) -> str:
+    """A command of a pip-installed test tool (pymcap-cli, check_urdf): the interpreter's bin/
+    first, else PATH."""
+    here = Path(sys.executable).parent / name
+    found = str(here) if here.is_file() and os.access(here, os.X_OK) else shutil.which(name)
+    assert found, f"{name} is not installed (the test extra)"
+    return found
 
 
 def processes_naming(text: str) -> list:

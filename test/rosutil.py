@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import os
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -29,7 +28,7 @@ def start_executable(name: str, params_file: Path | None = None, extra=(), ros_a
     cmd += list(extra)
     if rargs:
         cmd += ["--ros-args"] + rargs
-    env = dict(os.environ, **(env or {}), AMENT_PREFIX_PATH=sys.prefix, PYTHONUNBUFFERED="1")
+    env = dict(os.environ, **(env or {}), PYTHONUNBUFFERED="1")  # AMENT_PREFIX_PATH: conftest's or colcon's
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
 
 

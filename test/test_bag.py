@@ -1,11 +1,11 @@
 """Recording, repair, replay and analysis: checked with independent readers (rosbags, mcap_ros2)."""
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
+from procutil import sooc_exe, tool
 import pytest
 import yaml
 from builtin_interfaces.msg import Time
@@ -231,7 +231,7 @@ def test_sigkill_then_repair_recovers_completed_chunks(tmp_path):
     assert pos[:n] == [float(i) for i in range(n)]
     assert res["messages"] == len(pos) >= n
     # the CLI does the same
-    r = subprocess.run([str(Path(sys.prefix) / "bin" / "sooc"), "bag", "repair", str(bag),
+    r = subprocess.run([sooc_exe(), "bag", "repair", str(bag),
                         str(tmp_path / "fixed2.mcap")], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and '"messages"' in r.stdout
 
@@ -265,7 +265,7 @@ def test_replay_timing_and_qos(tmp_path):
     arrivals = []
     client.node.create_subscription(JointState, "/replay_ns/initial_state",
                                     lambda m: arrivals.append((time.monotonic(), m.position[0])), qos_reliable(10))
-    proc = subprocess.Popen([str(Path(sys.prefix) / "bin" / "sooc"), "replay", str(bag), "--rate", "2"],
+    proc = subprocess.Popen([sooc_exe(), "replay", str(bag), "--rate", "2"],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         out = proc.communicate(timeout=60)[0]
@@ -282,7 +282,7 @@ def test_replay_timing_and_qos(tmp_path):
 def test_replay_keeps_transient_local(tmp_path):
     bag = tmp_path / "timed.mcap"
     _timed_bag(bag, n=1)
-    proc = subprocess.Popen([str(Path(sys.prefix) / "bin" / "sooc"), "replay", str(bag), "--loop",
+    proc = subprocess.Popen([sooc_exe(), "replay", str(bag), "--loop",
                              "--topics", "/replay_ns/plan_status"], stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
     client = Client("late_replay")
@@ -305,7 +305,7 @@ def test_replay_start_paused_waits_for_resume(tmp_path):
     client = Client("paused_test")
     got = []
     client.node.create_subscription(JointState, "/replay_ns/initial_state", got.append, qos_reliable(10))
-    proc = subprocess.Popen([str(Path(sys.prefix) / "bin" / "sooc"), "replay", str(bag), "--start-paused"],
+    proc = subprocess.Popen([sooc_exe(), "replay", str(bag), "--start-paused"],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True)
     try:
         cli = client.node.create_client(Trigger, "/sooc_replay/resume")
@@ -365,7 +365,7 @@ def test_repair_refuses_an_output_that_is_the_input(tmp_path, bag_with_every_typ
     before = src.read_bytes()
     os.link(src, tmp_path / "hard.mcap")
     (tmp_path / "soft.mcap").symlink_to(src)
-    sooc = str(Path(sys.prefix) / "bin" / "sooc")
+    sooc = sooc_exe()
     for out in (src, tmp_path / "." / src.name, tmp_path / "hard.mcap", tmp_path / "soft.mcap"):
         r = subprocess.run([sooc, "bag", "repair", str(src), str(out)], capture_output=True, text=True,
                            timeout=60)
@@ -442,7 +442,7 @@ def test_analyze_keys_plans_by_namespace_and_stamp_and_skips_what_it_cannot_read
               extra=[("/arm1/plan_status", "diagnostic_msgs/msg/DiagnosticStatus", raw),
                      ("/arm1/simulated/trial", "trajectory_msgs/msg/JointTrajectory", serialize_message(odd))])
     out = tmp_path / "rep"
-    r = subprocess.run([str(Path(sys.prefix) / "bin" / "sooc"), "analyze", str(bag), "--out", str(out)],
+    r = subprocess.run([sooc_exe(), "analyze", str(bag), "--out", str(out)],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
     report = json.loads((out / "report.json").read_text())
@@ -516,13 +516,13 @@ def test_analyze_writes_the_report_before_figures_and_can_skip_them(tmp_path):
     bag = tmp_path / "many.mcap"
     _plan_bag(bag, [("", (100 + i, 0), 0) for i in range(300)])
     out = tmp_path / "nofig"
-    r = subprocess.run([str(Path(sys.prefix) / "bin" / "sooc"), "analyze", str(bag), "--out", str(out),
+    r = subprocess.run([sooc_exe(), "analyze", str(bag), "--out", str(out),
                         "--no-figures"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     report = json.loads((out / "report.json").read_text())
     assert len(report["plans"]) == 300 and not list(out.glob("*.png"))
     out2 = tmp_path / "two"
-    r = subprocess.run([str(Path(sys.prefix) / "bin" / "sooc"), "analyze", str(bag), "--out", str(out2),
+    r = subprocess.run([sooc_exe(), "analyze", str(bag), "--out", str(out2),
                         "--max-figures", "2"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert len(list(out2.glob("*.png"))) == 2 and "figures" in r.stderr  # the progress bar
@@ -567,7 +567,7 @@ def test_offline_tools_on_a_bad_file_exit_2_with_one_line(tmp_path, kind):
         bad.write_bytes(bytes(b))
     elif kind == "text":
         bad.write_text("not a bag\n" * 50)
-    sooc = str(Path(sys.prefix) / "bin" / "sooc")
+    sooc = sooc_exe()
     for args in (["bag", "info", str(bad)], ["analyze", str(bad), "--out", str(tmp_path / "rep")],
                  ["replay", str(bad)], ["bag", "repair", str(bad), str(tmp_path / "fixed.mcap")]):
         r = subprocess.run([sooc, *args], capture_output=True, text=True, timeout=60)
@@ -640,7 +640,7 @@ def test_recorded_bag_passes_mcap_doctor(tmp_path):
         proc.send_signal(signal.SIGINT)
         proc.communicate(timeout=15)
         client.close()
-    r = subprocess.run([str(Path(sys.prefix) / "bin" / "pymcap-cli"), "doctor", str(bag), "--format", "jsonl"],
+    r = subprocess.run([tool("pymcap-cli"), "doctor", str(bag), "--format", "jsonl"],
                        capture_output=True, text=True, timeout=120)
     findings = [json.loads(line) for line in r.stdout.splitlines() if line.strip().startswith("{")]
     bad = [f for f in findings if f.get("severity") in ("error", "warning")]

@@ -1,10 +1,10 @@
 """The demo end to end at a small size, and the analysis against the core Monte Carlo."""
 import json
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
+from procutil import sooc_exe, tool
 import pytest
 
 from sooc_ros.analysis.bagdata import read_bag
@@ -17,7 +17,7 @@ TRIALS = 30
 @pytest.fixture(scope="module")
 def demo_out(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo")
-    r = subprocess.run([str(Path(sys.prefix) / "bin" / "sooc"), "demo", "--N", "20", "--trials",
+    r = subprocess.run([sooc_exe(), "demo", "--N", "20", "--trials",
                         str(TRIALS), "--seed", "4", "--out", str(out)],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
@@ -63,7 +63,7 @@ def test_analysis_equals_core_monte_carlo_for_same_seed(demo_out):
 
 def test_sooc_analyze_cli_on_the_demo_bag(demo_out, tmp_path):
     out, _ = demo_out
-    r = subprocess.run([str(Path(sys.prefix) / "bin" / "sooc"), "analyze", str(out / "run.mcap"),
+    r = subprocess.run([sooc_exe(), "analyze", str(out / "run.mcap"),
                         "--out", str(tmp_path)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert json.loads((tmp_path / "report.json").read_text())["plans"][0]["trials"] == TRIALS
@@ -72,7 +72,7 @@ def test_sooc_analyze_cli_on_the_demo_bag(demo_out, tmp_path):
 def test_demo_bag_passes_mcap_doctor(demo_out):
     """The demo bag has no error and no warning under `pymcap-cli doctor`."""
     out, _ = demo_out
-    r = subprocess.run([str(Path(sys.prefix) / "bin" / "pymcap-cli"), "doctor", str(out / "run.mcap"),
+    r = subprocess.run([tool("pymcap-cli"), "doctor", str(out / "run.mcap"),
                         "--format", "jsonl"], capture_output=True, text=True, timeout=120)
     findings = [json.loads(line) for line in r.stdout.splitlines() if line.strip().startswith("{")]
     assert findings, r.stdout + r.stderr
@@ -89,7 +89,7 @@ def test_markers_drawn_from_the_demo_bag(demo_out, tmp_path):
     assert set(arrays) == {"/plan_markers", "/simulated/markers"}
     ends = next(m for m in arrays["/simulated/markers"].markers if m.ns == "batch/endpoints")
     assert len(ends.points) == TRIALS
-    r = subprocess.run([str(Path(sys.prefix) / "bin" / "sooc"), "bag", "markers", str(out / "run.mcap"),
+    r = subprocess.run([sooc_exe(), "bag", "markers", str(out / "run.mcap"),
                         str(tmp_path / "m.png")], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and (tmp_path / "m.png").stat().st_size > 10000, r.stderr
 
@@ -102,7 +102,7 @@ def test_demo_replan_side_by_side_from_the_bag(tmp_path):
     # real_time_factor 0 (each re-plan waited for): the comparison does not depend on how busy
     # the machine is; the paced mode is tested in test_closed_loop_nodes. A 3 ms re-plan deadline:
     # some re-plans are published as the iterate at it (counted from the bag below)
-    r = subprocess.run([str(Path(sys.prefix) / "bin" / "sooc"), "demo", "--replan", "--trials", "6",
+    r = subprocess.run([sooc_exe(), "demo", "--replan", "--trials", "6",
                         "--seed", "2", "--real-time-factor", "0", "--out", str(out),
                         "--planner-param", "replan_time_limit=0.003"],
                        capture_output=True, text=True, timeout=400)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import yaml
 from builtin_interfaces.msg import Time
-from procutil import cpu_load
+from procutil import cpu_load, sooc_exe
 from rosutil import Client, start_executable
 from sensor_msgs.msg import JointState
 
@@ -167,8 +167,6 @@ def test_replay_at_rate_1000_delivers_every_message(tmp_path):
     than a few windows overwrites some (fresh-clone CI runs lost 4 and 15 of 5,000 with windows of
     5), and Fast DDS then delivered two messages after a later one in one local run of eleven."""
     import subprocess
-    import sys
-    from pathlib import Path
 
     from sooc_ros.bag.qos import offered_qos_yaml
     from sooc_ros.bag.writer import BagWriter
@@ -185,7 +183,7 @@ def test_replay_at_rate_1000_delivers_every_message(tmp_path):
     client.node.create_subscription(JointState, topic, lambda m: got.append(m.position[0]), qos_reliable(10))
     from std_srvs.srv import Trigger
 
-    proc = subprocess.Popen([str(Path(sys.prefix) / "bin" / "sooc"), "replay", str(bag), "--rate", "1000",
+    proc = subprocess.Popen([sooc_exe(), "replay", str(bag), "--rate", "1000",
                              "--start-paused"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             stdin=subprocess.DEVNULL, text=True)
     try:

@@ -1,10 +1,9 @@
 """The paper's three examples as models (Section 3, 4; arm_model.md)."""
 import json
 import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
+from procutil import sooc_exe, share_dir
 import pytest
 
 from sooc_ros.core import Solver, monte_carlo, solve
@@ -49,7 +48,7 @@ def test_arm_kinematics_and_impedance():
 
 def test_arm_torque_level_noise_uses_inverse_inertia():
     params = arm6.Arm6Params.from_dict(
-        __import__("yaml").safe_load(open(Path(sys.prefix) / "share/sooc_ros/config/arm6.yaml")),
+        __import__("yaml").safe_load(open(share_dir() / "config/arm6.yaml")),
         noise_level="torque")
     arm = arm6.Arm6(params)
     x = np.array([0.3, 1.2, 0.0, 0.0])
@@ -205,7 +204,7 @@ def test_spider_taylor_misses_the_noise():
 
 
 def test_reproduce_cli_small(tmp_path):
-    r = subprocess.run([str(Path(sys.prefix) / "bin" / "sooc"), "reproduce", "all", "--out", str(tmp_path),
+    r = subprocess.run([sooc_exe(), "reproduce", "all", "--out", str(tmp_path),
                         "--g", "0", "1", "--qvar", "0", "--samples", "10"],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]

@@ -4,7 +4,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from conftest import EXECUTABLES
+from procutil import package_prefix, share_dir, sooc_exe
+
+# what the README's `colcon test` line runs
+COLCON_TEST_SUBSET = ("test/test_contract.py", "test/test_robot.py")
 
 
 def _ros2run_lookup(package: str, executable: str) -> Path:
@@ -19,8 +25,7 @@ def _ros2run_lookup(package: str, executable: str) -> Path:
 
 
 def test_every_executable_found_and_runs_help():
-    env = dict(os.environ, AMENT_PREFIX_PATH=sys.prefix)
-    os.environ["AMENT_PREFIX_PATH"] = sys.prefix
+    env = dict(os.environ)
     for exe in EXECUTABLES:
         path = _ros2run_lookup("sooc_ros", exe)
         assert path.read_text().startswith("#!/bin/sh")
@@ -34,7 +39,7 @@ def test_ros2_run_finds_the_sooc_command():
     PATH): the launcher runs the CLI."""
     path = _ros2run_lookup("sooc_ros", "sooc")
     r = subprocess.run([str(path), "plan", "stiffness1d.yaml", "--N", "20", "--no-grid-error"],
-                       capture_output=True, text=True, env=dict(os.environ, AMENT_PREFIX_PATH=sys.prefix),
+                       capture_output=True, text=True, env=dict(os.environ),
                        timeout=300)
     assert r.returncode == 0 and "[stiffness1d/cost24]" in r.stdout, r.stderr[-2000:]
 
@@ -61,8 +66,8 @@ def test_core_does_not_import_rclpy(repo_root):
 
 
 def test_sooc_cli_plan_spider(tmp_path):
-    sooc = Path(sys.prefix) / "bin" / "sooc"
-    r = subprocess.run([str(sooc), "plan", "spider.yaml", "--json", "--out", str(tmp_path / "p.npz")],
+    sooc = sooc_exe()
+    r = subprocess.run([sooc, "plan", "spider.yaml", "--json", "--out", str(tmp_path / "p.npz")],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     import json
@@ -75,13 +80,13 @@ def test_sooc_cli_plan_spider(tmp_path):
 def test_sooc_cli_reports_bad_task_file(tmp_path):
     bad = tmp_path / "bad.yaml"
     bad.write_text("model: arm6\ntask: {N: -3}\n")
-    sooc = Path(sys.prefix) / "bin" / "sooc"
-    r = subprocess.run([str(sooc), "plan", str(bad)], capture_output=True, text=True, timeout=120)
+    sooc = sooc_exe()
+    r = subprocess.run([sooc, "plan", str(bad)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "N" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_cli_missing_files_are_clear_errors(tmp_path):
-    sooc = str(Path(sys.prefix) / "bin" / "sooc")
+    sooc = sooc_exe()
     for args in (["replay", str(tmp_path / "none.mcap")], ["analyze", str(tmp_path / "none.mcap"), "--out", str(tmp_path)],
                  ["bag", "info", str(tmp_path / "none.mcap")], ["bag", "repair", str(tmp_path / "none.mcap"), str(tmp_path / "o.mcap")]):
         r = subprocess.run([sooc, *args], capture_output=True, text=True, timeout=60)
@@ -97,7 +102,7 @@ def test_nodes_start_errors_are_one_line_and_params_files_resolve(tmp_path):
     from procutil import Output
     from rosutil import installed_executable
 
-    env = dict(os.environ, AMENT_PREFIX_PATH=sys.prefix)
+    env = dict(os.environ)
     bad_value = tmp_path / "bad.yaml"
     bad_value.write_text("/**/sooc_planner:\n  ros__parameters:\n    task:\n      N: 2\n")
     broken = tmp_path / "broken.yaml"
@@ -173,7 +178,7 @@ def test_sooc_plan_T_overrides_the_duration():
     from sooc_ros.core import Solver
     from sooc_ros.models.tasks import load_task
 
-    sooc = str(Path(sys.prefix) / "bin" / "sooc")
+    sooc = sooc_exe()
     r = subprocess.run([sooc, "plan", "stiffness1d.yaml", "--T", "1.0", "--N", "20", "--json"],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
@@ -220,13 +225,11 @@ def test_the_rviz_config_and_foxglove_layout_show_the_contracts_marker_topics():
     parse, and subscribe to the contract's marker topics with the QoS they are published with
     (latched: RViz needs Transient Local to get the last plan)."""
     import json
-    from pathlib import Path
-
     import yaml
 
     from sooc_ros import contract as T
 
-    share = Path(sys.prefix) / "share" / "sooc_ros"
+    share = share_dir()
     rviz = yaml.safe_load((share / "rviz" / "sooc.rviz").read_text())
     displays = {d["Topic"]["Value"]: d["Topic"] for d in rviz["Visualization Manager"]["Displays"] if "Topic" in d}
     assert set(displays) == {"/" + T.PLAN_MARKERS, "/" + T.SIM_MARKERS}
@@ -247,8 +250,12 @@ def test_a_colcon_workspace_builds_both_packages_and_runs_from_its_install(repo_
     """The tracked files as a workspace's src/sooc_ros: `colcon build --base-paths src
     src/sooc_ros/interfaces` builds sooc_interfaces (ament_cmake) and sooc_ros (ament_python);
     with install/setup.bash sourced, Python imports both from the install, `sooc` and the planner
-    node run from install/sooc_ros/lib/sooc_ros (what `ros2 run sooc_ros ...` starts)."""
+    node run from install/sooc_ros/lib/sooc_ros (what `ros2 run sooc_ros ...` starts), and
+    `colcon test` runs the documented subset there, passing."""
     import shutil
+
+    if package_prefix() != Path(sys.prefix):  # (under colcon test itself: not a workspace in a workspace)
+        pytest.skip("run by make test: builds a workspace over the venv's prefix")
 
     files = subprocess.run(["git", "-C", str(repo_root), "ls-files"], capture_output=True, text=True,
                            check=True).stdout.split()
@@ -274,3 +281,10 @@ def test_a_colcon_workspace_builds_both_packages_and_runs_from_its_install(repo_
     assert all(line.startswith(str(ws / "install")) for line in lines[:2]), r.stdout[-2000:] + r.stderr[-2000:]
     assert '"name": "arm6"' in r.stdout, r.stdout[-2000:]
     assert "sooc_planner ready" in r.stderr + r.stdout and "Traceback" not in r.stderr, r.stderr[-2000:]
+    # colcon test, the README's subset: the installed package's tests from the workspace
+    script = (f"source {ws / 'install' / 'setup.bash'} && {prefix / 'bin' / 'colcon'} test --packages-select sooc_ros "
+              f"--pytest-args {' '.join(COLCON_TEST_SUBSET)} && {prefix / 'bin' / 'colcon'} test-result --verbose")
+    r = subprocess.run(["bash", "-c", script], cwd=ws, env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0 and " 0 errors, 0 failures" in r.stdout, (r.stdout + r.stderr)[-3000:]
+    tests = int(r.stdout.split("Summary: ")[-1].split(" tests")[0])
+    assert tests >= 10, r.stdout[-2000:]

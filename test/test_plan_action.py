@@ -6,11 +6,10 @@ preempting a running one, calls in the latest-wins queue; the typed plan on the
 from __future__ import annotations
 
 import subprocess
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
+from procutil import sooc_exe
 import pytest
 import yaml
 from action_msgs.msg import GoalStatus
@@ -307,7 +306,7 @@ def test_the_simulator_runs_a_typed_plan_once_whichever_way_it_comes(planner, tm
         w.add_topic(f"{NS}/plan", "sooc_interfaces/msg/Plan", offered_qos_yaml([qos_latched(1)]))
         w.write_message(f"{NS}/plan", typed, 10**9)
         w.close()
-        r = subprocess.run([str(Path(sys.prefix) / "bin" / "sooc"), "replay", str(bag)], capture_output=True,
+        r = subprocess.run([sooc_exe(), "replay", str(bag)], capture_output=True,
                            text=True, timeout=60)
         assert r.returncode == 0, r.stdout + r.stderr
         k3 = C.stamp_str((53, 0))

@@ -5,13 +5,12 @@ plan_player_node plays the newest predicted_mean on predicted/joint_states with 
 joint names, along the plan's mean."""
 from __future__ import annotations
 
-import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from procutil import tool
 
 from sooc_ros.models.base import get_model
 from sooc_ros.models.tasks import load_arm
@@ -29,9 +28,7 @@ def _load(tmp_path, text: str, name: str):
 
 
 def _check_urdf(path: Path) -> str:
-    exe = shutil.which("check_urdf", path=str(Path(sys.prefix) / "bin")) or shutil.which("check_urdf")
-    assert exe, "urdfdom's check_urdf (cmeel-urdfdom, the test extra) is not installed"
-    out = subprocess.run([exe, str(path)], capture_output=True, text=True, timeout=30)
+    out = subprocess.run([tool("check_urdf"), str(path)], capture_output=True, text=True, timeout=30)
     assert out.returncode == 0, out.stdout + out.stderr
     return out.stdout
 
