@@ -59,3 +59,18 @@ def test_sooc_plan_and_sweep_run_the_plugin(tmp_path):
     assert r.returncode == 0, r.stderr
     res = json.loads(r.stdout)
     assert res["points"] == 2 and res["failed"] == 0
+
+
+def test_a_plugins_urdf_is_described_and_checked(tmp_path):
+    """The plug-in's urdf hook through `sooc urdf --model antagonist`: its one joint is its
+    JointState position q, and urdfdom's check_urdf parses it."""
+    from procutil import sooc_exe, tool
+
+    from sooc_ros.models.urdf import movable_joints
+
+    r = subprocess.run([sooc_exe(), "urdf", "--model", "antagonist", "--out", str(tmp_path / "a.urdf")],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert movable_joints((tmp_path / "a.urdf").read_text()) == ["q"]
+    out = subprocess.run([tool("check_urdf"), str(tmp_path / "a.urdf")], capture_output=True, text=True, timeout=30)
+    assert out.returncode == 0 and "root Link: base has 1 child(ren)" in out.stdout, out.stdout + out.stderr

@@ -53,9 +53,20 @@ def problems(task: Task, propagation, context) -> dict:
     return {"reach": pb}
 
 
+def urdf(task, _) -> str:
+    """The joint as a robot (sooc urdf --model antagonist): a 0.3 m segment turning about z."""
+    from sooc_ros.models.urdf import Robot
+
+    r = Robot("antagonist")
+    r.link("base", ("sphere", 0.03), colour="joint")
+    r.joint("q", "revolute", "base", "segment", limits=(-np.pi, np.pi, 0.0, 0.0))
+    r.link("segment", ("cylinder", 0.02, 0.3), origin=(0.15, 0.0, 0.0), rpy=(0.0, np.pi / 2, 0.0))
+    return r.text()
+
+
 MODEL = Model(name="antagonist", task=Task, problems=problems, default_propagation="linear",
               positions=(0,), velocities=(1,),
               report=lambda task, plan, _: {"final_angle_std_pred_rad": float(np.sqrt(plan.cov[-1][0, 0])),
                                             "cocontraction": float(np.mean(np.minimum(plan.u[:, 0], plan.u[:, 1])))},
-              description="one joint, antagonist muscle pair, signal-dependent noise",
+              description="one joint, antagonist muscle pair, signal-dependent noise", urdf=urdf,
               task_file=str(Path(__file__).with_name("antagonist.yaml")))  # what the nodes read
