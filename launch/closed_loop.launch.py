@@ -65,7 +65,7 @@ def _missing(what: str, package: str) -> LogInfo:
 def _robot_and_rviz(context):
     """robot:=true / rviz:=true (see the module docstring)."""
     from sooc_ros.models.base import get_model
-    from sooc_ros.models.urdf import describe
+    from sooc_ros.models.description import describe
 
     out = []
     if context.perform_substitution(LaunchConfiguration("robot")).lower() == "true":

@@ -14,7 +14,8 @@ from procutil import tool
 
 from sooc_ros.models.base import get_model
 from sooc_ros.models.tasks import load_arm
-from sooc_ros.models.urdf import describe, movable_joints
+from sooc_ros.models.description import describe
+from sooc_ros.models.urdf import movable_joints
 from sooc_ros.playback import Playback, PlayerConfig
 
 yourdfpy = pytest.importorskip("yourdfpy")

@@ -108,7 +108,7 @@ def _models(args: argparse.Namespace) -> int:
 def _urdf(args: argparse.Namespace) -> int:
     """A model's robot description (models.urdf), to stdout or --out."""
     from ..models.base import get_model
-    from ..models.urdf import describe
+    from ..models.description import describe
 
     text = describe(get_model(args.model), args.task or "")
     if args.out:

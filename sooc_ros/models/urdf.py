@@ -1,18 +1,12 @@
-"""Robot descriptions: a model's optional ``urdf`` hook returns a URDF whose movable joints are
-among its JointState position names, so robot_state_publisher turns the predicted mean's joint states
-(plan_player_node) into TF and RViz draws the links moving along the plan.
-
-A small builder for the hooks (links with a visual and an inertial, joints) and ``describe``,
-which loads a model's task file, calls its hook and checks what it returned.
-"""
+"""URDF for the models' optional ``urdf`` hook: a small builder (links with a visual and an
+inertial, joints) and the movable joints of a URDF. models.description loads a model's task
+file, calls its hook and checks what it returned."""
 from __future__ import annotations
 
 import xml.etree.ElementTree as ET
 from typing import Optional, Sequence
 
-from .base import Model, ModelError, call_hook
-
-__all__ = ["Robot", "describe", "movable_joints"]
+__all__ = ["Robot", "movable_joints"]
 
 COLOURS = {"link": (0.35, 0.45, 0.65, 1.0), "joint": (0.2, 0.2, 0.2, 1.0), "mass": (0.75, 0.45, 0.2, 1.0)}
 
@@ -83,29 +77,3 @@ def movable_joints(urdf: str) -> list:
     if root.tag != "robot":
         raise ValueError(f"a URDF's root element is <robot>, got <{root.tag}>")
     return [j.get("name") for j in root.iter("joint") if j.get("type") != "fixed"]
-
-
-def describe(model: Model, task_file: str = "", files: Optional[dict] = None, task: Optional[dict] = None) -> str:
-    """The model's URDF for its task file (default the model's own), file keys and task fields.
-    ValueError if the model has none; ModelError if its hook fails, returns no URDF, or one
-    whose movable joints are not distinct JointState position names of the model (a state
-    carried as a position but not a joint, such as the chain's velocities, is left out)."""
-    from .io import StateIO
-    from .tasks import model_task_file, task_spec
-
-    if model.urdf is None:
-        raise ValueError(f"model {model.name!r} has no robot description (no urdf hook)")
-    cfg, path = model_task_file(model, task_file)
-    spec = task_spec(model, {**cfg, **(files or {})}, path, task or {})
-    text = call_hook(model.name, "urdf", model.urdf, spec.task, spec.context)
-    if not isinstance(text, str):
-        raise ModelError(f"model {model.name!r}: its urdf returned {type(text).__name__}, not a URDF string")
-    try:
-        joints = movable_joints(text)
-    except ValueError as exc:
-        raise ModelError(f"model {model.name!r}: its urdf: {exc}") from None
-    want = list(StateIO.of(model, spec.problem.system).position_names)
-    if not joints or not set(joints) <= set(want) or len(set(joints)) != len(joints):
-        raise ModelError(f"model {model.name!r}: its urdf's movable joints {joints} must be distinct "
-                         f"and among its JointState positions {want}")
-    return text
