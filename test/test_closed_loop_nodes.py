@@ -103,13 +103,15 @@ def test_delayed_noisy_replanning_over_dds_is_the_ros_free_loop(tmp_path):
     replies take effect 20 ms after they come (real_time_factor 0); the planner re-plans with the
     measurement's covariance as P0 from the state it predicts 7 intervals on (the two delays).
     The batch's re-planned end-point spread and effort are those of the ROS-free
-    closed_loop(delay_in=5, delay_out=2) for the same seed and plan."""
+    closed_loop(delay_in=5, delay_out=2) for the same seed and plan (neither gives a re-plan a
+    wall-clock limit, so a loaded machine changes neither)."""
     from sooc_ros.models.tasks import load_task
     from sooc_ros.replanning import ShrinkingHorizon, closed_loop, compare
 
     trials, v = 8, 1e-4
     vals, _ = _run(tmp_path, "/cldelay", trials, 0.0, 0.0,
-                   planner={"replan_lookahead": 7, "replan_measurement_covariance": [v]},
+                   planner={"replan_lookahead": 7, "replan_measurement_covariance": [v],
+                            "replan_give_up": 0.0},  # no wall-clock limit, as the ROS-free loop's
                    simulator={"sensory_delay": 0.05, "command_delay": 0.02, "measurement_covariance": [v]})
     assert vals["sensory_delay_s"] == 0.05 and vals["command_delay_s"] == 0.02
     # measured at nodes 6, 8, ... (node 0 at 5 intervals' age), none answered with < 2 intervals left
