@@ -308,9 +308,9 @@ def closed_loop(ctrl: ShrinkingHorizon, plan: Plan, trials: int, every: int = 2,
     delayed = delay_in + delay_out > 0
     P_meas = ctrl.measurement_cov
     for s in range(trials):
-        current, start, x = plan, 0, X0[s:s + 1].copy()
+        x = X0[s:s + 1].copy()
+        known = plan.u.copy()  # the controls the trial applies: each re-plan's from its node j on
         base, base_start = plan, 0  # the newest plan warm_base takes: the next warm start
-        pending: list = []  # (node, plan): computed re-plans waiting for their delay_out
         for k in range(N):
             j = k + delay_out  # where this node's re-plan takes effect
             if k > 0 and k % every == 0 and N - j >= ctrl.min_intervals and k - delay_in >= 0:
@@ -320,15 +320,7 @@ def closed_loop(ctrl: ShrinkingHorizon, plan: Plan, trials: int, every: int = 2,
                 P0 = None
                 if delayed:  # predicted to node j through the commands of [km, j)
                     P0 = P_meas
-                    for i in range(km, j):
-                        if i < k:
-                            ui = u_applied[s, i]
-                        else:  # what will apply until then: the newest pending plan, else the current one
-                            owner, o_start = current, start
-                            for node, pl in pending:
-                                if node <= i:
-                                    owner, o_start = pl, node
-                            ui = owner.u[i - o_start]
+                    for ui in known[km:j]:
                         y, P0 = ctrl.predict(y, ui, P0)
                 new = ctrl.replan(y, base, j - base_start, P0=P0)
                 times.append(time.perf_counter() - t0)
@@ -336,17 +328,14 @@ def closed_loop(ctrl: ShrinkingHorizon, plan: Plan, trials: int, every: int = 2,
                 if period is not None and times[-1] > period:
                     misses += 1
                 if applicable(new):
-                    pending.append((j, new))
+                    known[j:] = new.u[:N - j]
                     early += not new.success
                     if warm_base(new):
                         base, base_start = new, j
                 else:
                     failures += 1  # keep applying the previous plan
-            while pending and pending[0][0] <= k:  # a re-plan's commands from its node on
-                start, current = pending.pop(0)
-            u = current.u[k - start]
-            u_applied[s, k] = u
-            x, _ = stepper.interval(x, u, k * h, d, noise[s:s + 1, k])
+            u_applied[s, k] = known[k]
+            x, _ = stepper.interval(x, known[k], k * h, d, noise[s:s + 1, k])
             pr[s, k + 1] = x[0]
     return ClosedLoopResult(po[:, -1], pr[:, -1], u_applied, po, pr, np.asarray(times), methods,
                             failures, misses, period, early)

@@ -320,7 +320,6 @@ class PlantSimulator:
         summary = self.summarize(plan, mc, seed)
         h = float(plan.t[1] - plan.t[0])
         summary.update(closed_loop=True, **stats.summary(max(1, round(cfg.replan_period / h)) * h))
-        summary.update(sensory_delay_s=round(cfg.sensory_delay / h) * h, command_delay_s=round(cfg.command_delay / h) * h)
         model, task, ctx = self.model, self.task, self.context
         target = E.endpoints(model, task, ctx, plan.mean[-1])
         ol = E.endpoint_stats(model, task, ctx, po[:, -1], target, cfg.hit_radius)
@@ -374,13 +373,16 @@ class ClosedLoopStats:
     paced: bool = False  # real_time_factor > 0: stalls were looked for
     replanner_lost: bool = False  # a wait found no re-planner (NoReplanner): none asked after it
     unasked: int = 0  # the requests not sent for that reason (the trials went on open loop)
+    sensory_delay_s: float = 0.0  # sensory_delay and command_delay, rounded to whole intervals
+    command_delay_s: float = 0.0
 
     def summary(self, period: float) -> dict:
         d = np.asarray([x for x in self.delays if x is not None], float)
         lost = np.asarray([s[2] for s in self.stalls], float)
         out = {"replans": len(self.delays), "replan_period_s": period, "deadline_misses": self.misses,
                "replies_missing": self.missing, "replans_applied": self.applied,
-               "replans_failed": self.failed,
+               "replans_failed": self.failed, "sensory_delay_s": self.sensory_delay_s,
+               "command_delay_s": self.command_delay_s,
                "replan_delay_s": {"median": float(np.median(d)), "min": float(d.min()), "max": float(d.max())}
                if d.size else None}
         if self.replanner_lost:
@@ -451,7 +453,7 @@ class ClosedLoop:
         pr = np.empty_like(po)
         applied = np.empty((S, N, plan.u.shape[1]))
         rtf = float(cfg.real_time_factor)
-        stats = ClosedLoopStats(paced=rtf > 0)
+        stats = ClosedLoopStats(paced=rtf > 0, sensory_delay_s=D * h, command_delay_s=D_out * h)
         for i in range(S):
             U = plan.u.copy()
             x = X0[i:i + 1].copy()

@@ -14,6 +14,7 @@ import numpy as np
 from .base import Model
 from .fields import from_mapping
 from .files import load_yaml, resolve_config
+from .urdf import Robot
 from ..core import Problem, StochasticSystem, TerminalConstraint
 from ..core import validation as V
 from ..scene import BatchScene, PlanScene, circle_points, ellipses_points
@@ -482,8 +483,6 @@ def urdf(arm: Arm6) -> str:
     the upper arm (L1) and forearm (L2) along x at zero angle, the hand a fixed frame at the
     forearm's end (the model's hand position). Kinematics only: no inertials (the paper's I1,
     I2 with M, Lg do not make a rigid body's inertia about its centre of mass: I1 < M1 Lg1^2)."""
-    from .urdf import Robot
-
     p = arm.p
     r = Robot("arm6")
     r.link("shoulder", ("sphere", 0.03), colour="joint")

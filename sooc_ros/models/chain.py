@@ -21,6 +21,7 @@ import numpy as np
 
 from .base import Model
 from .fields import from_mapping
+from .urdf import Robot
 from ..core import Problem, StochasticSystem, TerminalConstraint
 
 MASS, F_MAX, K_MUSCLE, DAMPING, K_SPRING, K_CUBIC = 1.0, 20.0, 10.0, 2.0, 20.0, 50.0  # kg, N, N/m, N s/m, N/m, N/m^3
@@ -108,8 +109,6 @@ SPACING = 0.1  # m between the masses' rest positions in the drawing
 def urdf(task: ChainTask) -> str:
     """The k masses as boxes on prismatic joints along x from the wall (joint x_i: mass i's
     displacement from its rest position, SPACING * i from the wall)."""
-    from .urdf import Robot
-
     k = int(task.k)
     r = Robot(f"chain{k}")
     r.link("wall", ("box", 0.01, 0.1, 0.1), origin=(-0.005, 0.0, 0.0), colour="joint")
