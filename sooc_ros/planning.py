@@ -483,9 +483,12 @@ class PlanningService:
             self.last_good[k] = plans[k]
         plan.meta.update(stamp=list(req.stamp), label=label)
         t0 = time.perf_counter()
-        outputs = self._outputs(plan)
-        t1 = time.perf_counter()
-        scene = self._scene(plan)
+        try:
+            outputs = self._outputs(plan)
+            t1 = time.perf_counter()
+            scene = self._scene(plan)
+        except ModelError as exc:  # the model's hook, not the solver: no plan is published
+            return PlanOutcome(req, None, "ERROR", "MODEL_FAILURE", f"MODEL_FAILURE: {exc}", values)
         values["outputs_s"], values["scene_s"] = t1 - t0, time.perf_counter() - t1  # (bench: node)
         return PlanOutcome(req, plan, "OK", "OK", f"solved in {spent:.3f} s"
                            + (f" ({label}, the cheapest of {len(plans)})" if len(plans) > 1 else ""),
@@ -499,7 +502,21 @@ class PlanningService:
         if not isinstance(out, dict) or set(out) - set(m.output_names):
             raise ModelError(f"model {m.name!r}: its outputs returned {sorted(out) if isinstance(out, dict) else type(out).__name__}, "
                              f"expected a dict with keys among output_names {list(m.output_names)}")
-        return {k: np.asarray(v, float) for k, v in out.items()}
+        K = plan.mean.shape[0]
+        checked = {}
+        for k, v in out.items():  # a plug-in's series reaches publishers only whole and finite
+            try:
+                arr = np.asarray(v, float)
+            except (TypeError, ValueError):
+                arr = None
+            if arr is None or arr.ndim != 3 or arr.shape[0] != K or 0 in arr.shape:
+                got = type(v).__name__ if arr is None else f"shape {arr.shape}"
+                raise ModelError(f"model {m.name!r}: its outputs[{k!r}] must be a ({K}, a, b) series "
+                                 f"(one a x b matrix per node), got {got}")
+            if not np.all(np.isfinite(arr)):
+                raise ModelError(f"model {m.name!r}: its outputs[{k!r}] contains NaN or inf")
+            checked[k] = arr
+        return checked
 
     def _scene(self, plan: Plan) -> PlanScene:
         m = self.model

@@ -109,6 +109,73 @@ def test_planner_refuses_a_parameter_its_plugin_raises_on_and_stays_up(monkeypat
     assert "Traceback" not in out, out[-3000:]
 
 
+def test_a_plugins_outputs_are_checked_before_they_reach_a_publisher(hostile_path):
+    """outputs returning a scalar or NaN (issue 42 item 1): the plan is refused naming the hook and
+    the key; a good series is published as it is."""
+    from sooc_ros.planning import PlannerConfig, PlanningService, PlanRequest
+
+    import hostile_models
+
+    for q, words in ((5.0, None), (hostile_models.BAD, "outputs['s'] must be a (21, a, b) series"),
+                     (hostile_models.BAD + 1, "outputs['s'] contains NaN")):
+        svc = PlanningService(PlannerConfig(model="hostile_models:BAD_OUTPUTS", task={"q_var": q},
+                                            codegen=False))
+        out = svc.plan(PlanRequest(names=["x"], position=[1.0], velocity=[], covariance=None, target=None))
+        if words is None:
+            assert out.level == "OK" and out.outputs["s"].shape == (21, 1, 1), out.message
+        else:
+            assert out.level == "ERROR" and out.plan is None and words in out.message, out.message
+
+
+def test_a_plugin_whose_outputs_are_bad_does_not_stop_the_planner(monkeypatch):
+    """Over DDS: the bad outputs' request gets an ERROR status naming the hook, and the requests
+    after it (the parameter set back to a good value) are planned: the solver thread lives."""
+    from diagnostic_msgs.msg import DiagnosticStatus
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+    from rosutil import Client, start_executable, stop
+    from sensor_msgs.msg import JointState
+
+    import hostile_models
+    from sooc_ros.nodes import conversions as C
+    from sooc_ros.nodes.qos import qos_latched, qos_reliable
+
+    monkeypatch.setenv("PYTHONPATH", ENV["PYTHONPATH"])
+    ns = "/hostile_out"
+    proc = start_executable("planner_node", ros_args=["-r", f"__ns:={ns}", "-p", "model:=hostile_models:BAD_OUTPUTS",
+                                                      "-p", f"task.q_var:={hostile_models.BAD}"])
+    client = Client("hostile_out_client")
+    client.subscribe(DiagnosticStatus, f"{ns}/plan_status", qos_latched(10))
+    pub = client.node.create_publisher(JointState, f"{ns}/initial_state", qos_reliable(10))
+    try:
+        assert client.wait_for_subscriber(pub)
+
+        def status(sec):
+            msg = JointState(name=["x"], position=[1.0])
+            msg.header.stamp.sec = sec
+            pub.publish(msg)
+            key = C.stamp_str((sec, 0))
+            find = lambda: [s for s in client.messages(f"{ns}/plan_status")  # noqa: E731
+                            if C.diagnostic_values(s).get("request_stamp") == key]
+            assert client.wait_for(lambda: bool(find()), 120), f"no status for request {sec}"
+            return find()[-1]
+
+        first = status(1)
+        assert first.level == DiagnosticStatus.ERROR and "outputs['s']" in first.message, first.message
+        assert status(2).level == DiagnosticStatus.ERROR  # the same bad value: refused again, answered
+        pc = AsyncParameterClient(client.node, f"{ns}/sooc_planner")
+        assert pc.wait_for_services(60.0)
+        fut = pc.set_parameters([Parameter("task.q_var", value=5.0)])
+        assert client.wait_for(fut.done, 60) and fut.result().results[0].successful
+        good = status(3)
+        assert good.level == DiagnosticStatus.OK, good.message
+        assert proc.poll() is None
+    finally:
+        client.close()
+        out = stop(proc)
+    assert "Traceback" not in out, out[-3000:]
+
+
 # ---------------------------------------------------------------- 2, 3. sweep output
 def _sweep_file(tmp_path, model: str, grid: str, samples: int = 0, name: str = "s.yaml") -> Path:
     task = tmp_path / f"{model.lower()}.yaml"
@@ -348,17 +415,22 @@ def test_a_damaged_library_is_rebuilt_with_a_warning_never_loaded(tmp_path):
         assert f"{lib} is damaged" in r.stderr and "code generation failed" not in r.stderr, (how, r.stderr)
         assert abs(json.loads(r.stdout)["cost24"]["cost"] - cost) <= 1e-9 * abs(cost)
         assert lib.stat().st_size > 0 and "damaged" not in _sooc(*args, env=env).stderr
-    # a library from before checksums (none beside it): a whole one is adopted, a cut one rebuilt
+    # a checksum file that is missing, empty or garbled is never trusted, nor written anew over a
+    # library (issue 42 item 2: a flipped library beside an empty checksum was sealed and loaded)
     lib, sums = libs[-1], Path(f"{libs[-1]}.sha256")
-    sums.unlink()
-    before = lib.stat().st_mtime_ns
-    r = _sooc(*args, env=env)
-    assert r.returncode == 0 and "damaged" not in r.stderr and sums.is_file(), r.stderr
-    assert lib.stat().st_mtime_ns == before  # not compiled again
-    sums.unlink()
-    _damage(lib, "truncated")
-    r = _sooc(*args, env=env)
-    assert r.returncode == 0 and f"{lib} is damaged (no checksum beside it and cut short" in r.stderr, r.stderr
+    for how, text in (("flipped", None), ("flipped", ""), ("flipped", "garbage\n"),
+                      ("none", f"{lib.stat().st_size} {'0' * 63}\n")):
+        if how == "flipped":
+            _damage(lib, how)
+        if text is None:
+            sums.unlink()
+        else:
+            sums.write_text(text)
+        r = _sooc(*args, env=env)
+        assert r.returncode == 0, (how, text, r.returncode, r.stderr[-3000:])
+        assert f"{lib} is damaged" in r.stderr, (text, r.stderr)
+        assert abs(json.loads(r.stdout)["cost24"]["cost"] - cost) <= 1e-9 * abs(cost)
+        assert "damaged" not in _sooc(*args, env=env).stderr
 
 
 def test_an_unwritable_cache_is_said_once_and_plans_compile_elsewhere(tmp_path):

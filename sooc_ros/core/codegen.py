@@ -133,32 +133,6 @@ def _digest(path: Path) -> str:
     return h.hexdigest()
 
 
-def _elf_damage(lib: Path, size: int) -> Optional[str]:
-    """None if lib looks like a whole ELF shared object (its header, and its section header table
-    within the file, where the linker puts it last), else what is wrong."""
-    import struct
-
-    try:
-        with open(lib, "rb") as fh:
-            head = fh.read(64)
-    except OSError as exc:
-        return f"unreadable ({exc})"
-    if len(head) < 52 or head[:4] != b"\x7fELF" or head[4] not in (1, 2) or head[5] not in (1, 2):
-        return "not an ELF file"
-    end = "<" if head[5] == 1 else ">"
-    if head[4] == 2:
-        if len(head) < 64:
-            return "its ELF header is cut short"
-        shoff, = struct.unpack_from(end + "Q", head, 0x28)
-        shentsize, shnum = struct.unpack_from(end + "HH", head, 0x3A)
-    else:
-        shoff, = struct.unpack_from(end + "I", head, 0x20)
-        shentsize, shnum = struct.unpack_from(end + "HH", head, 0x2E)
-    if shoff + shentsize * shnum > size:
-        return f"cut short ({size} bytes, its section headers end at {shoff + shentsize * shnum})"
-    return None
-
-
 def _sum_file(lib: Path) -> Path:
     return lib.with_name(lib.name + SUM_SUFFIX)
 
@@ -177,10 +151,30 @@ def _write_sum(lib: Path, size: int, digest: str) -> None:
     os.replace(t, sums)
 
 
+def _seal_mismatch(lib: Path, size: int) -> Optional[str]:
+    """None when lib's checksum file is whole (one line: its size and a 64-digit SHA-256) and
+    matches it, else what is wrong. Only _seal writes that file, after a compile succeeded; a
+    library without one, or with an empty or garbled one, is never trusted (nor sealed anew)."""
+    try:
+        text = _sum_file(lib).read_text()
+    except OSError:
+        return "no checksum beside it"
+    parts = text.split()
+    if (len(parts) != 2 or not text.endswith("\n") or not parts[0].isdigit()
+            or len(parts[1]) != 64 or any(c not in "0123456789abcdef" for c in parts[1])):
+        return "its checksum file is not whole"
+    if int(parts[0]) != size:
+        return f"{size} bytes, {int(parts[0])} when compiled"
+    if _digest(lib) != parts[1]:
+        return "its checksum differs from the one written when compiled"
+    return None
+
+
 def usable(lib: Path) -> bool:
     """Whether lib exists and matches the size and checksum written when it was compiled. A
-    damaged one (truncated, altered, empty, no checksum) is never loaded: it is removed where the
-    cache can be written, with a warning naming it, and compiled again by the caller."""
+    damaged one (truncated, altered, empty, no checksum or a checksum file that is not whole) is
+    never loaded: it is removed where the cache can be written, with a warning naming it, and
+    compiled again by the caller."""
     lib = Path(lib)
     try:
         st = lib.stat()
@@ -188,23 +182,7 @@ def usable(lib: Path) -> bool:
         return False
     if _VERIFIED.get(lib) == (st.st_size, st.st_mtime_ns):
         return True
-    try:
-        size, digest = _sum_file(lib).read_text().split()
-        size = int(size)
-    except (OSError, ValueError):
-        # a library compiled before checksums existed: adopted (sealed now) if it is a whole ELF
-        # file, its section headers inside it (a truncated one has lost them), else rebuilt
-        reason = _elf_damage(lib, st.st_size)
-        if reason is None:
-            try:
-                _write_sum(lib, st.st_size, _digest(lib))
-            except OSError:
-                pass  # a read-only cache: checked again next time
-        else:
-            reason = f"no checksum beside it and {reason}"
-    else:
-        reason = (f"{st.st_size} bytes, {size} when compiled" if st.st_size != size else
-                  None if _digest(lib) == digest else "its checksum differs from the one written when compiled")
+    reason = _seal_mismatch(lib, st.st_size)
     if reason is None:
         _VERIFIED[lib] = (st.st_size, st.st_mtime_ns)
         return True

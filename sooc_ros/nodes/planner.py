@@ -291,7 +291,13 @@ class PlannerNode(Node):
             self._replans.submit(("prepare",))
             self._replan_ready.wait(120.0)
         if self._jobs.running:
-            self._publish(outcome)
+            try:
+                self._publish(outcome)
+            except Exception as exc:  # noqa: BLE001 - nothing a plan holds may stop this thread
+                outcome = PlanOutcome(req, None, "ERROR", "SOLVER_FAILURE",
+                                      f"SOLVER_FAILURE: publishing the plan failed: {exc}")
+                self._publish_status(outcome.level, outcome.message, {"category": outcome.category},
+                                     req.stamp)
         PlanMotionServer.finish(req, outcome)
 
     # ---------------------------------------------------------------- re-planning mode

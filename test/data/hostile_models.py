@@ -58,8 +58,19 @@ def _killer(task, propagation, context):
     return {"x": _problem(task)}
 
 
-def _model(name, factory):
-    return Model(name=name, task=Task, problems=factory, positions=(0,))
+def _outputs(task, plan, context):
+    """A series per node, as the hook's contract says, except at q_var = BAD: a scalar (issue 42
+    item 1: it killed the planner's solver thread), and at q_var = BAD + 1 a NaN."""
+    import numpy as np
+
+    if task.q_var == BAD:
+        return {"s": 5.0}
+    series = np.ones((plan.mean.shape[0], 1, 1))
+    return {"s": series * (np.nan if task.q_var == BAD + 1 else 1.0)}
+
+
+def _model(name, factory, **kw):
+    return Model(name=name, task=Task, problems=factory, positions=(0,), **kw)
 
 
 RAISES = _model("raises", _raises)
@@ -67,3 +78,5 @@ RETURNS_STR = _model("returns_str", _returns_str)
 RETURNS_LIST = _model("returns_list", _returns_list)
 SLOW = _model("slow", _slow)
 KILLER = _model("killer", _killer)
+BAD_OUTPUTS = _model("bad_outputs", lambda task, propagation, context: {"x": _problem(task)},
+                     outputs=_outputs, output_names=("s",))
