@@ -57,6 +57,7 @@ BUILTIN = {
     "chain": "sooc_ros.models.chain:MODEL",
     "spider": "sooc_ros.models.spider:MODEL",
     "stiffness1d": "sooc_ros.models.stiffness1d:MODEL",
+    "urdf": "sooc_ros.models.robot:MODEL",
 }
 
 
@@ -75,8 +76,10 @@ class Model:
     default_propagation: str = "taylor1"
     load: Optional[Callable[..., Any]] = None
     report: Optional[Callable[..., dict]] = None
-    positions: tuple = ()
-    velocities: tuple = ()
+    # the state entries a JointState's position / velocity fill: indices, or a callable of the
+    # system's state dimension n (a model whose size comes from its task: the urdf model's joints)
+    positions: Any = ()
+    velocities: Any = ()
     description: str = ""
     # the task file the nodes read when none is named: a path, or a file in sooc_ros's config/
     task_file: str = ""
@@ -106,6 +109,20 @@ class Model:
     # urdf(task, context) -> a URDF (str) whose movable joints are JointState position names
     # (models.urdf: robot_state_publisher and RViz show the predicted mean moving)
     urdf: Optional[Callable[..., str]] = None
+
+    def state_split(self, n: int) -> tuple:
+        """(positions, velocities) as index tuples for a system of n states (ModelError if a
+        callable's answer is not a sequence of integers)."""
+        out = []
+        for hook in ("positions", "velocities"):
+            v = getattr(self, hook)
+            if callable(v):
+                v = call_hook(self.name, hook, v, n)
+            try:
+                out.append(tuple(int(i) for i in v))
+            except (TypeError, ValueError):
+                raise ModelError(f"model {self.name!r}: its {hook} must be state indices, got {v!r}") from None
+        return tuple(out)
 
     def make_task(self, fields: dict):
         """The task from a mapping of its fields (ValueError naming an unknown or bad field)."""

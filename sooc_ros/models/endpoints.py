@@ -31,7 +31,7 @@ def axes(model: Model, task: Any, context: Any, system) -> list:
 
 
 def _positions(model: Model, n: int) -> list:
-    return list(model.positions) or list(range(n))
+    return list(model.state_split(n)[0]) or list(range(n))
 
 
 def endpoints(model: Model, task: Any, context: Any, X) -> np.ndarray:

@@ -35,8 +35,9 @@ class StateIO:
         """The mapping of a models.base.Model and its StochasticSystem (ValueError if the model's
         positions/velocities do not split the state as the module docstring says)."""
         n = system.n
-        pos = tuple(int(i) for i in (model.positions or range(n)))
-        vel = tuple(int(i) for i in model.velocities)
+        pos, vel = model.state_split(n) if hasattr(model, "state_split") else (
+            tuple(model.positions), tuple(model.velocities))
+        pos = pos or tuple(range(n))
         where = f"model {model.name!r}"
         bad = [i for i in pos + vel if not 0 <= i < n]
         if bad:

@@ -1,0 +1,284 @@
+"""Any rigid-body robot from its URDF (model ``urdf``): joint torques with additive or
+signal-dependent torque noise, the end effector to a target at rest.
+
+The task names the URDF (a file, or a robot of the ``example-robot-data`` package such as
+``panda`` or ``ur5``), the joints to actuate (default: every movable joint) and the end-effector
+frame (default: the last link of the chain). Joints not actuated are fixed at zero (the reduced
+URDF, also what ``sooc urdf`` prints). The dynamics are adam's (``adam-robotics``: CasADi CRBA
+and RNEA from the URDF, fixed base, gravity -9.80665 m/s^2 along the root's z):
+
+    q'' = M(q)^-1 (tau - h(q, q')),   dq'' = M(q)^-1 diag(sigma) dW           (additive)
+                                      dq'' = M(q)^-1 diag(sigma |tau|) dW      (noise: signal)
+
+State (q, q'), controls the joint torques tau (N m) within +-tau_max (default the URDF's effort
+limits). Cost: r * |tau|^2 integrated, plus q_var * tr(J P_qq J^T) at T (J the end effector's
+position Jacobian: its predicted positional variance, m^2). The end effector's mean reaches
+``target`` (m, in the root frame) at rest; the mean joint angles stay within the URDF's limits.
+"""
+from __future__ import annotations
+
+import os
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+import casadi as ca
+import numpy as np
+
+from .base import Model
+from .fields import from_mapping
+from ..core import PathConstraint, Problem, StochasticSystem, TerminalConstraint
+
+__all__ = ["RobotTask", "RobotDynamics", "find_urdf", "reduced_urdf", "MODEL"]
+
+GRAVITY = 9.80665  # m/s^2, along -z of the root frame
+MOVABLE = ("revolute", "continuous", "prismatic")
+NOISE = ("additive", "signal")
+# example-robot-data robots by a short name (else <name>_description/urdf/<name>.urdf is tried)
+KNOWN = {"panda": "panda_description/urdf/panda.urdf", "ur5": "ur_description/urdf/ur5_robot.urdf",
+         "ur3": "ur_description/urdf/ur3_robot.urdf", "ur10": "ur_description/urdf/ur10_robot.urdf",
+         "z1": "z1_description/urdf/z1.urdf", "so100": "so_arm_description/urdf/so100.urdf"}
+
+
+@dataclass
+class RobotTask:
+    urdf: str = "panda"      # a URDF file (beside the task file, or a path) or an example-robot-data robot
+    joints: str = ""         # the actuated joints, comma-separated ("" every movable joint)
+    end_effector: str = ""   # its frame (a link; "" the last link of the actuated chain)
+    q0: tuple = ()           # initial joint positions, rad or m (() zeros)
+    target: tuple = ()       # the end effector's final mean position, m, root frame (3 numbers)
+    T: float = 0.8           # s
+    N: int = 60
+    r: float = 1.0           # effort weight, (N m)^-2 s^-1
+    q_var: float = 1e3       # weight of the end effector's final positional variance, m^-2
+    sigma: float = 0.005     # torque noise std, N m / sqrt(s) (noise: signal: per N m of torque)
+    noise: str = "additive"  # additive | signal
+    tau_max: float = 0.0     # torque bound, N m (0: each joint's URDF effort limit)
+    P0: float = 0.0          # initial variance of each joint position, rad^2
+    joint_limits: bool = True  # keep the mean joint positions within the URDF's limits
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "RobotTask":
+        d = dict(d)
+        if isinstance(d.get("joints"), (list, tuple)):
+            if not all(isinstance(j, str) and j and "," not in j for j in d["joints"]):
+                raise ValueError(f"urdf task.joints must be joint names, got {d['joints']!r}")
+            d["joints"] = ",".join(d["joints"])
+        for name in ("urdf", "joints", "end_effector", "noise"):
+            if name in d and not isinstance(d[name], str):
+                raise ValueError(f"urdf task.{name} must be a string, got {d[name]!r}")
+        task = from_mapping(cls, d, "urdf task")
+        if task.noise not in NOISE:
+            raise ValueError(f"urdf task.noise must be one of {NOISE}, got {task.noise!r}")
+        for name in ("T", "r", "q_var", "sigma", "tau_max", "P0"):
+            v = getattr(task, name)
+            if not (np.isfinite(v) and v >= 0) or (name == "T" and v <= 0):
+                raise ValueError(f"urdf task.{name} must be finite and {'> 0' if name == 'T' else '>= 0'}, got {v}")
+        if task.N < 1:
+            raise ValueError(f"urdf task.N must be >= 1, got {task.N}")
+        if task.target and len(task.target) != 3:
+            raise ValueError(f"urdf task.target must be 3 numbers (x, y, z in m), got {len(task.target)}")
+        return task
+
+
+def find_urdf(name: str, folder: Optional[Path] = None) -> Path:
+    """The URDF file a task names: a file (beside the task file, or as given), else a robot of the
+    example-robot-data package (ValueError naming what was looked for)."""
+    p = Path(name)
+    for cand in ([folder / p] if folder is not None else []) + [p]:
+        if cand.is_file():
+            return cand
+    try:
+        from importlib.metadata import PackageNotFoundError, distribution
+
+        root = Path(distribution("example-robot-data").locate_file(
+            "cmeel.prefix/share/example-robot-data/robots"))
+    except PackageNotFoundError:
+        root = None
+    if root is not None and root.is_dir() and "/" not in name and name:
+        for rel in (KNOWN.get(name), f"{name}_description/urdf/{name}.urdf"):
+            if rel and (root / rel).is_file():
+                return root / rel
+    known = sorted(KNOWN) if root is not None else "(example-robot-data is not installed)"
+    raise ValueError(f"urdf task.urdf: {name!r} is neither a file nor an example-robot-data robot {known}")
+
+
+def reduced_urdf(text: str, joints: list) -> str:
+    """The URDF with every movable joint not in ``joints`` made fixed (at zero; its mimic, axis,
+    limit and dynamics removed), so a parser sees exactly the actuated joints."""
+    root = ET.fromstring(text)
+    for j in root.findall("joint"):
+        if j.get("type") in MOVABLE + ("floating", "planar") and j.get("name") not in joints:
+            j.set("type", "fixed")
+            for c in list(j):
+                if c.tag in ("mimic", "axis", "limit", "dynamics", "safety_controller", "calibration"):
+                    j.remove(c)
+    return ET.tostring(root, encoding="unicode")
+
+
+def _quiet(fn, *args):
+    """fn(*args) with file descriptor 2 closed (urdf_parser_py prints each attribute it does not
+    know, e.g. the Panda's friction terms, straight to stderr)."""
+    saved = os.dup(2)
+    null = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(null, 2)
+        return fn(*args)
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(null)
+
+
+class RobotDynamics:
+    """A URDF's actuated joints, limits, end effector and adam's CasADi dynamics of them."""
+
+    def __init__(self, path: Path, joints: str = "", end_effector: str = "") -> None:
+        try:
+            text = Path(path).read_text()
+            root = ET.fromstring(text)
+        except (OSError, ET.ParseError, UnicodeDecodeError) as exc:
+            raise ValueError(f"urdf task.urdf: {path} is not a readable URDF ({exc})") from None
+        movable = [j for j in root.findall("joint") if j.get("type") in MOVABLE]
+        names = [j.get("name") for j in movable]
+        want = [s.strip() for s in joints.split(",") if s.strip()] if joints else names
+        unknown = [j for j in want if j not in names]
+        if unknown or not want or len(set(want)) != len(want):
+            raise ValueError(f"urdf task.joints must be distinct movable joints of {Path(path).name} "
+                             f"{names}, got {want}")
+        by_name = {j.get("name"): j for j in movable}
+        self.path, self.joints, self.nq = Path(path), list(want), len(want)
+        self.name = root.get("name") or Path(path).stem
+        self.text = reduced_urdf(text, self.joints)
+        lo, hi, effort = [], [], []
+        for j in self.joints:
+            lim = by_name[j].find("limit")
+            cont = by_name[j].get("type") == "continuous" or lim is None
+            lo.append(-np.inf if cont else float(lim.get("lower", "-inf")))
+            hi.append(np.inf if cont else float(lim.get("upper", "inf")))
+            effort.append(float(lim.get("effort", "inf")) if lim is not None else np.inf)
+        self.lower, self.upper, self.effort = np.array(lo), np.array(hi), np.array(effort)
+        children = {j.find("child").get("link") for j in root.findall("joint")}
+        parents = {j.find("parent").get("link") for j in root.findall("joint")}
+        self.root_link = next(iter(sorted(parents - children)), "")
+        last = by_name[self.joints[-1]].find("child").get("link")
+        self.end_effector = end_effector or last
+        links = {lk.get("name") for lk in root.findall("link")}
+        if self.end_effector not in links:
+            raise ValueError(f"urdf task.end_effector must be a link of {Path(path).name}, got {self.end_effector!r}")
+        import adam.casadi as adam_casadi
+
+        self.kd = _quiet(adam_casadi.KinDynComputations, self.text, self.joints, self.root_link)
+        q, dq = ca.SX.sym("q", self.nq), ca.SX.sym("dq", self.nq)
+        H, v0 = ca.SX.eye(4), ca.SX.zeros(6)
+        self.M = ca.Function("M", [q], [self.kd.mass_matrix(H, q)[6:, 6:]], {"cse": True})
+        self.h = ca.Function("h", [q, dq], [self.kd.bias_force(H, q, v0, dq)[6:]], {"cse": True})
+        fk = self.kd.forward_kinematics(self.end_effector, H, q)[:3, 3]
+        self.fk = ca.Function("fk", [q], [fk], {"cse": True})
+        self.J = ca.Function("J", [q], [ca.jacobian(fk, q)], {"cse": True})
+
+    def hand(self, Q) -> np.ndarray:
+        """End-effector positions (..., 3) of joint positions (..., nq)."""
+        Q = np.asarray(Q, float)
+        flat = Q.reshape(-1, self.nq)
+        out = np.array(self.fk.map(flat.shape[0])(flat.T)).T if flat.size else np.zeros((0, 3))
+        return out.reshape(Q.shape[:-1] + (3,))
+
+    def hand_covariance(self, q, Pqq) -> np.ndarray:
+        J = np.array(self.J(np.asarray(q, float)))
+        return J @ np.asarray(Pqq, float) @ J.T
+
+    def torque_bound(self, tau_max: float) -> np.ndarray:
+        b = np.full(self.nq, float(tau_max)) if tau_max > 0 else self.effort
+        if not np.all(np.isfinite(b)) or np.any(b <= 0):
+            raise ValueError("urdf task.tau_max must be > 0 where the URDF gives no effort limit "
+                             f"(joints {[j for j, e in zip(self.joints, b) if not np.isfinite(e) or e <= 0]})")
+        return b
+
+
+def system(dyn: RobotDynamics, task: RobotTask) -> StochasticSystem:
+    nq = dyn.nq
+
+    def drift(x, u, t):
+        q, dq = x[:nq], x[nq:]
+        return ca.vertcat(dq, ca.solve(dyn.M(q), u - dyn.h(q, dq)))
+
+    def dispersion(x, u, t, p):
+        scale = p["sigma"] * (ca.fabs(u) if task.noise == "signal" else ca.SX.ones(nq))
+        return ca.vertcat(ca.SX.zeros(nq, nq), ca.solve(dyn.M(x[:nq]), ca.diag(scale)))
+
+    names = tuple(dyn.joints) + tuple(f"{j}_velocity" for j in dyn.joints)
+    return StochasticSystem(n=2 * nq, m=nq, k=nq, drift=drift, dispersion=dispersion,
+                            name=f"urdf_{dyn.name}_{nq}", state_names=names,
+                            control_names=tuple(f"{j}_torque" for j in dyn.joints),
+                            parameters={"sigma": float(task.sigma)})
+
+
+def _q0(dyn: RobotDynamics, task: RobotTask) -> np.ndarray:
+    q0 = np.zeros(dyn.nq) if not task.q0 else np.asarray(task.q0, float)
+    if q0.shape != (dyn.nq,):
+        raise ValueError(f"urdf task.q0 must have {dyn.nq} entries (joints {dyn.joints}), got {q0.size}")
+    return q0
+
+
+def problem(dyn: RobotDynamics, task: RobotTask, propagation: str = "taylor1") -> Problem:
+    nq = dyn.nq
+    if not task.target:
+        raise ValueError("urdf task.target must be given: the end effector's final position (x, y, z in m)")
+    J = dyn.J
+    bound = dyn.torque_bound(task.tau_max)
+    paths = []
+    if task.joint_limits and np.any(np.isfinite(dyn.lower) | np.isfinite(dyn.upper)):
+        paths.append(PathConstraint(lambda m, u, t: m[:nq], dyn.lower, dyn.upper, "joint_limits"))
+    return Problem(system(dyn, task), T=task.T, N=task.N,
+                   m0=np.concatenate([_q0(dyn, task), np.zeros(nq)]),
+                   P0=np.diag([task.P0] * nq + [0.0] * nq),
+                   running_cost={"effort": lambda m, P, u, t, p: p["r"] * ca.sumsqr(u)},
+                   terminal_cost={"variance": lambda m, P, p: p["q_var"] * ca.trace(
+                       J(m[:nq]) @ P[:nq, :nq] @ J(m[:nq]).T)},
+                   terminal_constraints=[TerminalConstraint(
+                       lambda m, P, p: ca.vertcat(dyn.fk(m[:nq]) - p["target"], m[nq:]),
+                       [0.0] * (3 + nq), [0.0] * (3 + nq), "target")],
+                   path_constraints=paths, u_min=-bound, u_max=bound, propagation=propagation,
+                   parameters={"target": np.asarray(task.target, float), "q_var": float(task.q_var),
+                               "r": float(task.r)})
+
+
+def _load(config: dict, folder, task: RobotTask) -> RobotDynamics:
+    return RobotDynamics(find_urdf(task.urdf, Path(folder) if folder else None), task.joints, task.end_effector)
+
+
+def _check(task: RobotTask, dyn: RobotDynamics, field: str, value) -> None:
+    if field == "target":
+        v = np.asarray(value, float).reshape(-1)
+        if v.shape != (3,) or not np.all(np.isfinite(v)):
+            raise ValueError(f"target must be 3 finite numbers (x, y, z in m), got {v.size}")
+    elif field == "m0":
+        q = np.asarray(value, float)[:dyn.nq]
+        out = np.flatnonzero((q < dyn.lower - 1e-9) | (q > dyn.upper + 1e-9))
+        if out.size:
+            i = int(out[0])
+            raise ValueError(f"initial_state.position: {dyn.joints[i]} = {q[i]:.4g} outside its URDF "
+                             f"limits [{dyn.lower[i]:.4g}, {dyn.upper[i]:.4g}]")
+
+
+def _report(task: RobotTask, plan, dyn: RobotDynamics) -> dict:
+    nq = dyn.nq
+    mT, PT = plan.mean[-1], plan.cov[-1]
+    C = dyn.hand_covariance(mT[:nq], PT[:nq, :nq])
+    return {"hand_mean_pred_m": dyn.hand(mT[:nq]).tolist(),
+            "hand_std_pred_m": np.sqrt(np.clip(np.diag(C), 0, None)).tolist(),
+            "min_cov_eigenvalue": float(np.linalg.eigvalsh(0.5 * (PT + PT.T)).min())}
+
+
+MODEL = Model(name="urdf", task=RobotTask,
+              problems=lambda task, propagation, dyn: {"reach": problem(dyn, task, propagation or "taylor1")},
+              load=_load, report=_report, check=_check,
+              positions=lambda n: range(n // 2), velocities=lambda n: range(n // 2, n),
+              task_file="panda.yaml",
+              endpoint=lambda task, dyn, X: dyn.hand(np.asarray(X)[..., :dyn.nq]),
+              endpoint_covariance=lambda task, dyn, m, P: dyn.hand_covariance(m[:dyn.nq], P[:dyn.nq, :dyn.nq]),
+              endpoint_unit="m", urdf=lambda task, dyn: dyn.text,
+              description="any rigid-body robot from its URDF: joint torques with torque noise, "
+                          "the end effector to a target at rest")
