@@ -13,7 +13,10 @@ and RNEA from the URDF, fixed base, gravity -9.80665 m/s^2 along the root's z):
 State (q, q'), controls the joint torques tau (N m) within +-tau_max (default the URDF's effort
 limits). Cost: r * |tau|^2 integrated, plus q_var * tr(J P_qq J^T) at T (J the end effector's
 position Jacobian: its predicted positional variance, m^2). The end effector's mean reaches
-``target`` (m, in the root frame) at rest; the mean joint angles stay within the URDF's limits.
+``target`` (m, in the root frame) at rest, in the coordinates its joints move (a planar arm's
+constant z is not a constraint); with ``joint_limits`` the mean joint positions stay within the
+URDF's limits, else the report's ``joint_limit_margin`` (rad or m, negative: outside) says how
+near the plan comes to them.
 """
 from __future__ import annotations
 
@@ -56,7 +59,9 @@ class RobotTask:
     noise: str = "additive"  # additive | signal
     tau_max: float = 0.0     # torque bound, N m (0: each joint's URDF effort limit)
     P0: float = 0.0          # initial variance of each joint position, rad^2
-    joint_limits: bool = True  # keep the mean joint positions within the URDF's limits
+    # keep the mean joint positions within the URDF's limits (path constraints: solved by Ipopt,
+    # the Riccati methods take control bounds only); the report says whether the plan keeps them
+    joint_limits: bool = False
 
     @classmethod
     def from_dict(cls, d: dict) -> "RobotTask":
@@ -176,6 +181,11 @@ class RobotDynamics:
         self.h = ca.Function("h", [q, dq], [self.kd.bias_force(H, q, v0, dq)[6:]], {"cse": True})
         fk = self.kd.forward_kinematics(self.end_effector, H, q)[:3, 3]
         self.fk = ca.Function("fk", [q], [fk], {"cse": True})
+        # the end effector's coordinates the joints move (a planar arm's z is constant): only these
+        # are constrained to the target, a constant row would make the constraints rank-deficient
+        self.moving = [i for i in range(3) if ca.depends_on(fk[i], q)]
+        self.fixed_at = {i: float(ca.evalf(ca.substitute(fk[i], q, ca.DM.zeros(self.nq))))
+                         for i in range(3) if i not in self.moving}
         self.J = ca.Function("J", [q], [ca.jacobian(fk, q)], {"cse": True})
 
     def hand(self, Q) -> np.ndarray:
@@ -226,6 +236,11 @@ def problem(dyn: RobotDynamics, task: RobotTask, propagation: str = "taylor1") -
     nq = dyn.nq
     if not task.target:
         raise ValueError("urdf task.target must be given: the end effector's final position (x, y, z in m)")
+    for i, v in dyn.fixed_at.items():
+        if abs(task.target[i] - v) > 1e-9:
+            raise ValueError(f"urdf task.target[{i}] must be {v:.9g}: the joints {dyn.joints} do not move "
+                             f"the end effector along {'xyz'[i]}")
+    rows = dyn.moving
     J = dyn.J
     bound = dyn.torque_bound(task.tau_max)
     paths = []
@@ -238,8 +253,8 @@ def problem(dyn: RobotDynamics, task: RobotTask, propagation: str = "taylor1") -
                    terminal_cost={"variance": lambda m, P, p: p["q_var"] * ca.trace(
                        J(m[:nq]) @ P[:nq, :nq] @ J(m[:nq]).T)},
                    terminal_constraints=[TerminalConstraint(
-                       lambda m, P, p: ca.vertcat(dyn.fk(m[:nq]) - p["target"], m[nq:]),
-                       [0.0] * (3 + nq), [0.0] * (3 + nq), "target")],
+                       lambda m, P, p: ca.vertcat((dyn.fk(m[:nq]) - p["target"])[rows], m[nq:]),
+                       [0.0] * (len(rows) + nq), [0.0] * (len(rows) + nq), "target")],
                    path_constraints=paths, u_min=-bound, u_max=bound, propagation=propagation,
                    parameters={"target": np.asarray(task.target, float), "q_var": float(task.q_var),
                                "r": float(task.r)})
@@ -254,6 +269,10 @@ def _check(task: RobotTask, dyn: RobotDynamics, field: str, value) -> None:
         v = np.asarray(value, float).reshape(-1)
         if v.shape != (3,) or not np.all(np.isfinite(v)):
             raise ValueError(f"target must be 3 finite numbers (x, y, z in m), got {v.size}")
+        for i, c in dyn.fixed_at.items():
+            if abs(v[i] - c) > 1e-9:
+                raise ValueError(f"target.{'xyz'[i]} must be {c:.9g}: the joints do not move the end "
+                                 f"effector along {'xyz'[i]}, got {v[i]:.9g}")
     elif field == "m0":
         q = np.asarray(value, float)[:dyn.nq]
         out = np.flatnonzero((q < dyn.lower - 1e-9) | (q > dyn.upper + 1e-9))
@@ -269,7 +288,9 @@ def _report(task: RobotTask, plan, dyn: RobotDynamics) -> dict:
     C = dyn.hand_covariance(mT[:nq], PT[:nq, :nq])
     return {"hand_mean_pred_m": dyn.hand(mT[:nq]).tolist(),
             "hand_std_pred_m": np.sqrt(np.clip(np.diag(C), 0, None)).tolist(),
-            "min_cov_eigenvalue": float(np.linalg.eigvalsh(0.5 * (PT + PT.T)).min())}
+            "min_cov_eigenvalue": float(np.linalg.eigvalsh(0.5 * (PT + PT.T)).min()),
+            "joint_limit_margin": float(np.min(np.concatenate([
+                plan.mean[:, :nq] - dyn.lower, dyn.upper - plan.mean[:, :nq]], axis=1)))}
 
 
 MODEL = Model(name="urdf", task=RobotTask,
