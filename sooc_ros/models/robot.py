@@ -174,7 +174,7 @@ class RobotDynamics:
             raise ValueError(f"urdf task.end_effector must be a link of {Path(path).name}, got {self.end_effector!r}")
         import adam.casadi as adam_casadi
 
-        self.kd = _quiet(adam_casadi.KinDynComputations, self.text, self.joints, self.root_link)
+        self.kd = _quiet(adam_casadi.KinDynComputations, self.text, self.joints)
         q, dq = ca.SX.sym("q", self.nq), ca.SX.sym("dq", self.nq)
         H, v0 = ca.SX.eye(4), ca.SX.zeros(6)
         self.M = ca.Function("M", [q], [self.kd.mass_matrix(H, q)[6:, 6:]], {"cse": True})

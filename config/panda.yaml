@@ -1,0 +1,20 @@
+# Franka Panda from example-robot-data's URDF (the `urdf` model): its seven arm joints driven by
+# torques (the fingers fixed), additive torque noise; the hand's tool centre point moves 10 cm
+# along y and 5 cm down from the ready posture, at rest, in 0.8 s.
+model: urdf
+task:
+  urdf: panda
+  joints: [panda_joint1, panda_joint2, panda_joint3, panda_joint4, panda_joint5, panda_joint6, panda_joint7]
+  end_effector: panda_hand_tcp
+  q0: [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]   # rad, the ready posture
+  target: [0.30702, 0.1, 0.43687]                       # m, base frame
+  T: 0.8
+  N: 60
+  r: 1.0
+  q_var: 1.0e+3
+  sigma: 0.005           # N m / sqrt(s)
+  noise: additive
+  tau_max: 0.0           # the URDF's effort limits (87 / 12 N m)
+propagation: taylor1
+solver: {ipopt: {nlp_scaling_method: none}}
+montecarlo: {samples: 2000, dt: 0.001}

@@ -1,0 +1,18 @@
+# Universal Robots UR5 from example-robot-data's URDF (the `urdf` model): six joint torques,
+# additive torque noise; the tool flange moves 10 cm along x at rest in 0.8 s.
+model: urdf
+task:
+  urdf: ur5
+  end_effector: tool0
+  q0: [0.0, -1.57, 1.57, -1.57, -1.57, 0.0]   # rad
+  target: [0.38717, 0.10922, 0.43178]          # m, base frame
+  T: 0.8
+  N: 60
+  r: 1.0
+  q_var: 1.0e+3
+  sigma: 0.005
+  noise: additive
+  tau_max: 0.0           # the URDF's effort limits (150 / 28 N m)
+propagation: taylor1
+solver: {ipopt: {nlp_scaling_method: none}}
+montecarlo: {samples: 2000, dt: 0.001}

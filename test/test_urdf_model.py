@@ -1,0 +1,167 @@
+"""The urdf model (issue 38): any robot from its URDF. Its dynamics against Pinocchio (an
+independent implementation of the same URDF), its plan against Monte Carlo on the noisy plant,
+the Riccati interior-point method against Ipopt on rigid-body dynamics, and bad task input."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sooc_ros.models.base import get_model
+from sooc_ros.models.robot import RobotDynamics, RobotTask, find_urdf, system
+from sooc_ros.models.tasks import load_task
+
+pin = pytest.importorskip("pinocchio")
+
+PANDA_JOINTS = ",".join(f"panda_joint{i}" for i in range(1, 8))
+ROBOTS = [("planar2", "", "hand"), ("panda", PANDA_JOINTS, "panda_hand_tcp"), ("ur5", "", "tool0")]
+
+
+def _config(name: str) -> Path:
+    from sooc_ros.models.files import config_dir
+
+    return config_dir() / name
+
+
+def _pinocchio(dyn: RobotDynamics):
+    model = pin.buildModelFromXML(dyn.text)  # the reduced URDF: the same joints as the model's
+    model.gravity.linear = np.array([0.0, 0.0, -9.80665])
+    names = [model.names[i] for i in range(1, model.njoints)]
+    assert names == dyn.joints, names
+    return model, model.createData()
+
+
+@pytest.mark.parametrize("robot,joints,ee", ROBOTS)
+def test_dynamics_equal_pinocchios_at_random_states(robot, joints, ee):
+    """M(q), the bias forces h(q, q'), the drift's forward dynamics, the end effector's position
+    and its Jacobian equal Pinocchio's (CRBA, nonLinearEffects, ABA, frame placement and
+    Jacobian) to 1e-9 at 20 random states; the dispersion is M^-1 sigma."""
+    dyn = RobotDynamics(find_urdf(str(_config("planar2.urdf")) if robot == "planar2" else robot), joints, ee)
+    model, data = _pinocchio(dyn)
+    sys_ = system(dyn, RobotTask(urdf=robot, sigma=0.3))
+    n = dyn.nq
+    frame = model.getFrameId(ee)
+    rng = np.random.default_rng(7)
+    lo = np.where(np.isfinite(dyn.lower), dyn.lower, -np.pi)
+    hi = np.where(np.isfinite(dyn.upper), dyn.upper, np.pi)
+    for _ in range(20):
+        q, v, tau = rng.uniform(lo, hi), rng.uniform(-2, 2, n), rng.uniform(-5, 5, n)
+        M = pin.crba(model, data, q)
+        M = np.triu(M) + np.triu(M, 1).T
+        np.testing.assert_allclose(np.array(dyn.M(q)), M, atol=1e-9)
+        np.testing.assert_allclose(np.array(dyn.h(q, v)).ravel(), pin.nonLinearEffects(model, data, q, v), atol=1e-9)
+        f = np.array(sys_.f(np.r_[q, v], tau, 0.0)).ravel()
+        np.testing.assert_allclose(f[:n], v, atol=0)
+        np.testing.assert_allclose(f[n:], pin.aba(model, data, q, v, tau), atol=1e-9)
+        G = np.array(sys_.G(np.r_[q, v], tau, 0.0))
+        np.testing.assert_allclose(G[n:], 0.3 * np.linalg.inv(M), atol=1e-9)
+        pin.forwardKinematics(model, data, q)
+        pin.updateFramePlacements(model, data)
+        np.testing.assert_allclose(dyn.hand(q), data.oMf[frame].translation, atol=1e-9)
+        Jp = pin.computeFrameJacobian(model, data, q, frame, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)[:3]
+        np.testing.assert_allclose(np.array(dyn.J(q)), Jp, atol=1e-9)
+
+
+def test_unactuated_joints_are_fixed_as_pinocchios_reduced_model():
+    """The Panda with its fingers not actuated: the model's reduced URDF has the dynamics of
+    Pinocchio's buildReducedModel of the full URDF at zero finger positions."""
+    dyn = RobotDynamics(find_urdf("panda"), PANDA_JOINTS, "panda_hand_tcp")
+    full = pin.buildModelFromUrdf(str(find_urdf("panda")))
+    full.gravity.linear = np.array([0.0, 0.0, -9.80665])
+    lock = [full.getJointId(n) for n in ("panda_finger_joint1", "panda_finger_joint2")]
+    red = pin.buildReducedModel(full, lock, pin.neutral(full))
+    data = red.createData()
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        q, v, tau = rng.uniform(-1, 1, 7), rng.uniform(-1, 1, 7), rng.uniform(-3, 3, 7)
+        f = np.array(system(dyn, RobotTask()).f(np.r_[q, v], tau, 0.0)).ravel()
+        np.testing.assert_allclose(f[7:], pin.aba(red, data, q, v, tau), atol=1e-9)
+
+
+def _plan_cli(task: Path, *extra):
+    r = subprocess.run([sys.executable, "-m", "sooc_ros.cli", "plan", str(task), "--json", *extra],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return json.loads(r.stdout)["reach"]
+
+
+def test_planar_arm_plan_holds_against_monte_carlo():
+    """`sooc plan planar2.yaml --samples 4000`: the Riccati IPM's plan (no Ipopt fallback) and the
+    hand's predicted std within 3 standard errors of Monte Carlo on the noisy plant (the std's
+    standard error sigma / sqrt(2 (S - 1)) per coordinate); the mean within 5 standard errors plus
+    0.5 mm (first-order propagation neglects the curvature's mean shift, and Monte Carlo's
+    Euler-Maruyama step its own bias: issue 41)."""
+    out = _plan_cli(_config("planar2.yaml"), "--samples", "4000", "--seed", "3", "--no-grid-error")
+    assert out["success"] and out["method"] == "riccati_ipm", (out["method"], out["status"])
+    S = 4000
+    pred, mc = np.array(out["hand_std_pred_m"][:2]), np.array(out["endpoint_std_mc_m"][:2])
+    se = mc / np.sqrt(2 * (S - 1))
+    assert np.all(np.abs(pred - mc) <= 3 * se), (pred, mc, se)
+    mean_err = np.abs(np.array(out["endpoint_mean_m"][:2]) - np.array(out["hand_mean_pred_m"][:2]))
+    assert np.all(mean_err <= 5 * mc / np.sqrt(S) + 5e-4), mean_err
+    assert out["min_cov_eigenvalue"] >= 0 and out["joint_limit_margin"] > 0
+
+
+def test_riccati_ipm_converges_on_the_planar_arm_to_ipopts_optimum():
+    """Rigid-body dynamics (dense M(q), solve): the Riccati IPM converges by itself, to Ipopt's
+    cost (1e-7 relative) and controls (1e-4 N m); a re-plan 1 degree away converges by Newton."""
+    from sooc_ros.core import Solver
+
+    spec = load_task(_config("planar2.yaml"), {"N": 30})
+    ours = Solver(spec.problem, **spec.solver, codegen=True)
+    assert [m.name for m in ours.methods][:2] == ["newton", "riccati_ipm"]
+    plan = ours.solve()
+    ref = Solver(spec.problem, **spec.solver, codegen=True, methods=["ipopt"]).solve()
+    assert plan.meta["method"] == "riccati_ipm" and plan.success, plan.status
+    assert abs(plan.cost - ref.cost) <= 1e-7 * abs(ref.cost)
+    np.testing.assert_allclose(plan.u, ref.u, atol=1e-4)
+    m0 = spec.problem.m0.copy()
+    m0[0] += np.pi / 180
+    re = ours.solve(m0=m0, warm_start=plan)
+    assert re.success and re.meta["method"] == "newton", (re.meta.get("method"), re.status)
+
+
+@pytest.mark.parametrize("fields,words", [
+    ({"urdf": "no_such_robot"}, "neither a file nor an example-robot-data robot"),
+    ({"joints": ["shoulder", "wrist"]}, "must be distinct movable joints of planar2.urdf"),
+    ({"end_effector": "nowhere"}, "end_effector must be a link"),
+    ({"q0": [0.1]}, "q0 must have 2 entries"),
+    ({"target": [0.1, 0.4, 0.2]}, "target[2] must be 0: the joints ['shoulder', 'elbow'] do not move"),
+    ({"target": [0.1, 0.4]}, "target must be 3 numbers"),
+    ({"noise": "pink"}, "noise must be one of"),
+    ({"sigma": -1.0}, "sigma must be finite and >= 0"),
+])
+def test_bad_robot_tasks_are_refused_naming_the_field(tmp_path, fields, words):
+    import yaml
+
+    cfg = yaml.safe_load(_config("planar2.yaml").read_text())
+    cfg["task"].update(fields)
+    cfg["task"]["urdf"] = fields.get("urdf", str(_config("planar2.urdf")))
+    f = tmp_path / "t.yaml"
+    f.write_text(yaml.safe_dump(cfg))
+    r = subprocess.run([sys.executable, "-m", "sooc_ros.cli", "plan", str(f)], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr[-2000:]
+    assert len(r.stderr.strip().splitlines()) == 1 and words in r.stderr, r.stderr
+
+
+def test_the_robots_urdf_hook_is_its_reduced_urdf():
+    """`describe` (sooc urdf): the reduced URDF, its movable joints the JointState positions."""
+    from sooc_ros.models.description import describe
+    from sooc_ros.models.urdf import movable_joints
+
+    text = describe(get_model("urdf"), str(_config("planar2.yaml")))
+    assert movable_joints(text) == ["shoulder", "elbow"]
+    spec = load_task(_config("planar2.yaml"))
+    from sooc_ros.models.io import StateIO
+
+    io = StateIO.of(spec.model_def, spec.problem.system)
+    assert io.position_names == ("shoulder", "elbow") and io.velocities == (2, 3)
+    assert spec.problem.system.control_names == ("shoulder_torque", "elbow_torque")
+    # the panda's fingers are fixed joints in its description
+    panda = describe(get_model("urdf"), str(_config("panda.yaml")))
+    assert movable_joints(panda) == PANDA_JOINTS.split(",")
