@@ -165,3 +165,46 @@ def test_the_robots_urdf_hook_is_its_reduced_urdf():
     # the panda's fingers are fixed joints in its description
     panda = describe(get_model("urdf"), str(_config("panda.yaml")))
     assert movable_joints(panda) == PANDA_JOINTS.split(",")
+
+
+def test_cubature_moments_are_the_exact_moments_of_a_linear_sde():
+    """core.validity on a double integrator with constant noise (eq. 5 is exact): the cubature
+    rule's means and covariances equal the plan's along the whole plan (the means to RK4's
+    error; the covariances to 1e-3 relative: the diffusion's splitting is second order in the
+    step, the plan's RK4 of eq. 5 fourth order)."""
+    from sooc_ros.core import Problem, Solver, StochasticSystem
+    from sooc_ros.core.validity import cubature_moments
+
+    s = StochasticSystem(n=2, m=1, k=1, drift=lambda x, u, t: ca_vertcat(x[1], u[0] - 0.5 * x[1]),
+                         dispersion=lambda x, u, t: ca_vertcat(0.0, 0.3))
+    pb = Problem(s, T=1.0, N=20, m0=[0.0, 0.0], P0=[[0.01, 0.002], [0.002, 0.02]],
+                 running_cost=lambda m, P, u, t: u[0] ** 2, terminal_mean=[1.0, 0.0], propagation="linear")
+    plan = Solver(pb).solve()
+    means, covs = cubature_moments(s, plan)
+    np.testing.assert_allclose(means, plan.mean, atol=1e-7)
+    np.testing.assert_allclose(covs, plan.cov, rtol=1e-3, atol=1e-9)
+
+
+def ca_vertcat(*args):
+    import casadi as ca
+
+    return ca.vertcat(*args)
+
+
+def test_a_plan_beyond_its_linearisation_is_warned_of(tmp_path):
+    """The planar arm at sigma = 0.05 N m/sqrt(s): Monte Carlo's hand std is about twice the
+    first-order prediction (the issue's 2-4x); `sooc plan` says so on stderr (the cubature rule's
+    covariance is far from the plan's), and says nothing at the task's own noise."""
+    import yaml
+
+    cfg = yaml.safe_load(_config("planar2.yaml").read_text())
+    cfg["task"].update(sigma=0.05, urdf=str(_config("planar2.urdf")))
+    f = tmp_path / "noisy.yaml"
+    f.write_text(yaml.safe_dump(cfg))
+    for task, warned in ((f, True), (_config("planar2.yaml"), False)):
+        r = subprocess.run([sys.executable, "-m", "sooc_ros.cli", "plan", str(task), "--json", "--no-grid-error"],
+                           capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, r.stderr[-2000:]
+        out = json.loads(r.stdout)["reach"]
+        assert ("first-order prediction does not hold" in r.stderr) == warned, (task, r.stderr)
+        assert (out["propagation_mismatch"] > 0.2) == warned and bool(out["propagation_warning"]) == warned

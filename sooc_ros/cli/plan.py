@@ -41,6 +41,12 @@ def _plan(args: argparse.Namespace) -> int:
         derived = spec.report(plan)  # the model's derived values (the arm: hand, std, ...)
         summary.update(derived)
         report_keys.extend(k for k in derived if k not in report_keys)
+        if plan.success:
+            check = E.propagation_check(spec.model_def, spec.task, spec.context, problem.system, plan)
+            summary.update(check)
+            report_keys.extend(k for k in check if k not in report_keys and k != "propagation_warning")
+            if check["propagation_warning"]:
+                print(f"warning: [{label}] {check['propagation_warning']}", file=sys.stderr)
         if args.samples:
             mc = monte_carlo(problem.system, plan, samples=args.samples,
                              dt=float(spec.montecarlo.get("dt", 1e-3)), seed=args.seed)

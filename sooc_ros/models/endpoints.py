@@ -57,6 +57,39 @@ def predicted_std(model: Model, task: Any, context: Any, m, P) -> np.ndarray:
     return np.sqrt(np.clip(np.diag(S), 0, None))
 
 
+def propagation_check(model: Model, task: Any, context: Any, system, plan) -> dict:
+    """How far the plan is from where its propagation holds (core.validity): the reported point's
+    std at T by the cubature rule beside the plan's, their covariances' relative distance
+    (``propagation_mismatch``), the smallest eigenvalue of the plan's covariance along the plan,
+    and ``propagation_warning`` (a sentence, "" when neither exceeds its bound)."""
+    from ..core.validity import MISMATCH_WARN, cubature_moments
+
+    means, covs = cubature_moments(system, plan)
+    mT, PT = np.asarray(plan.mean[-1], float), np.asarray(plan.cov[-1], float)
+
+    def cov_of(m, P):
+        if model.endpoint_covariance is None:
+            pos = _positions(model, m.shape[0])
+            return P[np.ix_(pos, pos)]
+        return np.asarray(call_hook(model.name, "endpoint_covariance", model.endpoint_covariance,
+                                    task, context, m, P), float)
+
+    C_plan, C_cub = cov_of(mT, PT), cov_of(means[-1], covs[-1])
+    mismatch = float(np.linalg.norm(C_plan - C_cub) / max(np.linalg.norm(C_cub), 1e-300))
+    min_eig = float(min(np.linalg.eigvalsh(0.5 * (P + P.T)).min() for P in plan.cov))
+    scale = max(float(np.abs(np.diagonal(plan.cov, axis1=1, axis2=2)).max()), 1e-300)
+    warning = []
+    if min_eig < -1e-9 * scale:
+        warning.append(f"the predicted covariance is indefinite (smallest eigenvalue {min_eig:.3g})")
+    if mismatch > MISMATCH_WARN:
+        warning.append(f"the end point's predicted covariance is {mismatch:.0%} from a sigma-point "
+                       f"propagation of the same controls (bound {MISMATCH_WARN:.0%}): the first-order "
+                       "prediction does not hold at this spread")
+    return {key(model, "endpoint_std_cubature"): np.sqrt(np.clip(np.diag(C_cub), 0, None)).tolist(),
+            "propagation_mismatch": mismatch, "min_cov_eigenvalue_path": min_eig,
+            "propagation_warning": "; ".join(warning)}
+
+
 def endpoint_stats(model: Model, task: Any, context: Any, x_T, target, radius: float) -> dict:
     """Monte Carlo statistics of final states x_T (S, n) against the target point (the reported
     point's coordinates): mean, std, the mean's error, the fraction within radius."""
