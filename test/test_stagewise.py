@@ -54,8 +54,8 @@ def _compare(solver, seed):
     H, = _mx(fns["hess_lag"], [x, p, [1.0], lam])
     free = (rng.random(L.m * L.N) > 0.2).astype(float)
     sigma = rng.random(L.m * L.N)
-    for delta in (0.0, 1e-3):
-        ins = [J, H, grad, g, free, sigma, [delta]]
+    for delta, delta_c in ((0.0, 0.0), (1e-3, 0.0), (0.0, 1e-6)):
+        ins = [J, H, grad, g, free, sigma, [delta], [delta_c]]
         ref, got = _mx(fns["step"], ins), _stagewise(fns["step"], ins)
         for i, (r, o) in enumerate(zip(ref, got)):
             scale = max(1.0, np.max(np.abs(r), initial=0))

@@ -208,3 +208,28 @@ def test_a_plan_beyond_its_linearisation_is_warned_of(tmp_path):
         out = json.loads(r.stdout)["reach"]
         assert ("first-order prediction does not hold" in r.stderr) == warned, (task, r.stderr)
         assert (out["propagation_mismatch"] > 0.2) == warned and bool(out["propagation_warning"]) == warned
+
+
+def test_riccati_ipm_solves_rank_deficient_terminal_constraints():
+    """The planar arm's target constrained twice over (its final velocities fixed by a second,
+    identical constraint: a Jacobian without full row rank, as a robot's end-effector constraint
+    at a singular posture): the terminal constraints' Schur complement is singular at every
+    delta_w, so without Ipopt's delta_c the IPM gave up (and Ipopt, to which it fell back, runs
+    off to an unbounded cost here); with it the IPM converges to the optimum of the problem
+    constrained once, which has the same feasible set (Ipopt's cost 1e-7 relative, controls
+    1e-4 N m)."""
+    import dataclasses
+
+    from sooc_ros.core import Solver, TerminalConstraint
+
+    spec = load_task(_config("planar2.yaml"), {"N": 30})
+    pb = spec.problem
+    twice = TerminalConstraint(lambda m, P: m[2:], [0.0, 0.0], [0.0, 0.0], "velocities_again")
+    pb2 = dataclasses.replace(pb, terminal_constraints=list(pb.terminal_constraints) + [twice])
+    ours = Solver(pb2, **spec.solver, codegen=True, methods=["riccati_ipm"])
+    plan = ours.solve()
+    ref = Solver(pb, **spec.solver, codegen=True, methods=["ipopt"]).solve()
+    assert plan.meta["method"] == "riccati_ipm" and plan.success, plan.status
+    assert ref.success and abs(plan.cost - ref.cost) <= 1e-7 * abs(ref.cost), (plan.cost, ref.cost)
+    np.testing.assert_allclose(plan.u, ref.u, atol=1e-4)
+    assert plan.meta["ipm"]["regularisations"] >= 1

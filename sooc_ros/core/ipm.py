@@ -15,7 +15,8 @@ mu^1.5)) once the barrier error is below 10 mu), fraction-to-the-boundary step r
 line search on (theta = ||c||_1, phi = barrier objective) with Ipopt's constants, least-squares
 initial multipliers, and inertia correction by delta_w I (Ipopt's schedule) when the KKT matrix
 has the wrong inertia, read off the recursion: its negative LDL' pivots against the positive
-eigenvalues of the terminal constraints' Schur complement. (Requiring every stage's reduced H_uu
+eigenvalues of the terminal constraints' Schur complement. Terminal constraints whose Jacobian has lost rank (a zero
+eigenvalue of that Schur complement) get Ipopt's delta_c = 1e-8 mu^0.25 first. (Requiring every stage's reduced H_uu
 to be positive definite instead, on N = 24: 16 regularisations instead of 7, 37 iterations
 against Ipopt's 31.) On the arm it takes Ipopt's iteration count within 1 to the same optimum (N = 12..80,
 q_var = 1e2, 1e4). Left out: the restoration phase and second-order corrections; where Ipopt
@@ -41,6 +42,7 @@ GAMMA_THETA, GAMMA_PHI, DELTA, S_THETA, S_PHI, ETA_PHI = 1e-5, 1e-8, 1.0, 1.1, 2
 GAMMA_ALPHA = 0.05
 DELTA_W0, DELTA_W_MIN, DELTA_W_MAX = 1e-4, 1e-20, 1e40
 BOUND_PUSH, BOUND_FRAC, CONSTR_MULT_INIT_MAX = 1e-2, 1e-2, 1e3
+DELTA_C, KAPPA_C = 1e-8, 0.25  # jacobian_regularization_value, _exponent
 
 
 
@@ -166,7 +168,8 @@ class RiccatiIPM:
             H=fns["hess_lag"].nnz_out(0), one=1, lam=ng, zL=nU, zU=nU, zL2=nU, zU2=nU, lam_x=nw,
             c=ng, mu=1, gb=nw, sigma=nU, phi=1, ones=nU, delta=1, dx=nw, lam_new=ng,
             tau=1, dzL=nU, dzU=nU, a_max=1, a_z=1, dphi=1, rel=1, theta_t=1, phi_t=1, smin=1,
-            a_z_in=1, nneg=1, minabs=1, S=fns["step"].nnz_out(6), H0=fns["hess_lag"].nnz_out(0), c0=ng, sigma0=nU, one_d=1, gls=nw).items()}
+            a_z_in=1, nneg=1, minabs=1, S=fns["step"].nnz_out(6), H0=fns["hess_lag"].nnz_out(0), c0=ng, sigma0=nU, one_d=1, gls=nw,
+            delta_c=1, zero=1).items()}
         b["one_d"][0] = 1.0
         b["one"][0] = 1.0
         b["ones"][:] = 1.0
@@ -180,7 +183,7 @@ class RiccatiIPM:
         self._kkt = bind(fns["ipm_kkt"], [b[k] for k in ("x", "grad", "J", "g", "lam", "zL", "zU")],
                          self._kkt_out + [b["c"], b["lam_x"]])
         self._rhs = B("ipm_rhs", ["x", "f", "grad", "zL", "zU", "mu"], ["gb", "sigma", "phi"])
-        self._step = B("step", ["J", "H", "gb", "c", "ones", "sigma", "delta"],
+        self._step = B("step", ["J", "H", "gb", "c", "ones", "sigma", "delta", "delta_c"],
                        ["dx", "lam_new", None, None, "nneg", "minabs", "S"])
         self.nT = fns["step"].size1_out(6)
         self._dirs = B("ipm_dirs", ["x", "dx", "zL", "zU", "mu", "tau", "grad"],
@@ -188,12 +191,13 @@ class RiccatiIPM:
         self._merit_x = B("ipm_merit", ["x", "f", "g", "mu"], ["theta_t", "phi_t", "smin"])
         self._merit_t = B("ipm_merit", ["xt", "ft", "gt", "mu"], ["theta_t", "phi_t", "smin"])
         # least-squares multipliers: the LQ step of min 1/2 |dx|^2 + (grad f - z)' dx, J dx = 0
-        self._ls = B("step", ["J", "H0", "gls", "c0", "ones", "sigma0", "one_d"],
+        self._ls = B("step", ["J", "H0", "gls", "c0", "ones", "sigma0", "one_d", "zero"],
                      [None, "lam_new", None, None, None, None, None])
         self._accept = B("ipm_accept", ["x", "zL", "zU", "dzL", "dzU", "a_z_in", "mu"], ["zL2", "zU2"])
         # set to a list to record per iteration (it, mu, theta, phi, dual_inf, alpha, alpha_max,
         # alpha_z, delta_w, f-type step, max |alpha dx|)
         self.trace: Optional[list] = None
+        self.failure = ""  # why the last solve returned None (one sentence), "" after a result
 
     def _inertia_ok(self) -> bool:
         """Whether the step's KKT matrix has Ipopt's wanted inertia (n positive, m negative
@@ -217,6 +221,18 @@ class RiccatiIPM:
         if np.min(np.abs(ev)) <= 1e-12 * max(1.0, np.max(np.abs(ev))):
             return False
         return int(np.sum(ev > 0)) == int(round(nneg))
+
+    def _constraints_singular(self) -> bool:
+        """Whether the terminal constraints' Schur complement S has a (numerically) zero
+        eigenvalue: their Jacobian has lost rank (e.g. two constraints on one quantity), which
+        delta_w cannot fix and Ipopt's delta_c does."""
+        if self.nT == 0:
+            return False
+        S = self.buf["S"].reshape(self.nT, self.nT)
+        if not np.all(np.isfinite(S)):
+            return False
+        ev = np.abs(np.linalg.eigvalsh(0.5 * (S + S.T)))
+        return bool(ev.min() <= 1e-10 * max(1.0, ev.max()))
 
     def _push(self, u: np.ndarray, push: float = BOUND_PUSH) -> np.ndarray:
         """Ipopt's initial point: strictly inside the bounds (bound_push, bound_frac)."""
@@ -288,7 +304,10 @@ class RiccatiIPM:
                 progress(it, primal_inf, dual_inf)
             if e0 <= self.tol or it >= self.max_iter or time.perf_counter() > t_end:
                 if e0 > self.tol and it >= self.max_iter:
+                    self.failure = (f"iteration limit {self.max_iter} (constraint violation {primal_inf:.2e}, "
+                                    f"dual infeasibility {dual_inf:.2e})")
                     return None
+                self.failure = ""
                 return IPMResult(x.copy(), lam.copy(), b["lam_x"].copy(), it, primal_inf, dual_inf,
                                  compl_inf, mu, "converged" if e0 <= self.tol else "timeout", n_reg)
             # monotone barrier update (eq. 7): possibly several times at one iterate
@@ -304,25 +323,34 @@ class RiccatiIPM:
             self._hess()
             self._rhs()
             phi = float(b["phi"][0])
-            # inertia correction (Ipopt's delta_w schedule) until every reduced H_uu is PD
+            # inertia correction (Ipopt's delta_w schedule) until every reduced H_uu is PD; singular
+            # terminal constraints first get Ipopt's delta_c = 1e-8 mu^0.25 (jacobian_regularization)
             delta = 0.0
+            b["delta_c"][0] = 0.0
             while True:
                 b["delta"][0] = delta
                 self._step()
                 if self._inertia_ok():
                     break
+                if b["delta_c"][0] == 0.0 and self._constraints_singular():
+                    b["delta_c"][0] = DELTA_C * mu ** KAPPA_C
+                    n_reg += 1
+                    continue
                 n_reg += 1
                 if delta == 0.0:
                     delta = DELTA_W0 if delta_last == 0.0 else max(DELTA_W_MIN, delta_last / 3)
                 else:
                     delta *= 100.0 if delta_last == 0.0 else 8.0
                 if delta > DELTA_W_MAX:
+                    self.failure = (f"no inertia correction up to delta_w {DELTA_W_MAX:g} made the KKT "
+                                    f"matrix's inertia right at iteration {it}")
                     return None
             if delta > 0:
                 delta_last = delta
             self._dirs()
             a_max, a_z, dphi, rel = (float(b[k][0]) for k in ("a_max", "a_z", "dphi", "rel"))
             if not (np.isfinite(dphi) and np.isfinite(rel)):
+                self.failure = f"the Newton step is not finite at iteration {it}"
                 return None
             # filter line search (Wachter & Biegler 2006, Section 2.3), no second-order correction
             a_min = GAMMA_ALPHA * min(GAMMA_THETA, -GAMMA_PHI * theta / dphi if dphi < 0 else np.inf,
@@ -349,8 +377,11 @@ class RiccatiIPM:
                 if accepted:
                     break
                 alpha *= 0.5
-                if alpha < a_min:
-                    return None  # Ipopt would enter its restoration phase
+                if alpha < a_min:  # Ipopt would enter its restoration phase
+                    self.failure = (f"line search: no acceptable step longer than {a_min:.1e} at iteration "
+                                    f"{it} (constraint violation {theta:.2e}, dual infeasibility {dual_inf:.2e}; "
+                                    "Ipopt would restore feasibility)")
+                    return None
             if not f_type:
                 filt.append(((1 - GAMMA_THETA) * theta, phi - GAMMA_PHI * theta))
             if self.trace is not None:

@@ -227,8 +227,7 @@ class RiccatiIPMMethod(Method):
         except RuntimeError as exc:  # an evaluation error (e.g. NaN): Ipopt has the means to recover
             res, self.reason = None, f"evaluation error: {exc}"
         else:
-            self.reason = "line search failed, iteration limit or no positive-definite Hessian" \
-                if res is None else ""
+            self.reason = (self.ipm.failure or "gave up") if res is None else ""
         if res is None:
             return None
         converged = res.status == "converged"

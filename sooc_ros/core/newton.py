@@ -99,7 +99,7 @@ class NewtonReplanner:
         z = np.zeros
         b = self.buf = {k: z(n) for k, n in dict(
             x=nw, p=npar, g=ng, J=jac.nnz_out(1), f=1, grad=nw, H=fns["hess_lag"].nnz_out(0),
-            one=1, lam=ng, lam_x=nw, dx=nw, gc=ng, free=m * N, sigma0=m * N, delta0=1,
+            one=1, lam=ng, lam_x=nw, dx=nw, gc=ng, free=m * N, sigma0=m * N, delta0=1, delta_c0=1,
             primal=1, dual=1, lbg=ng, ubg=ng).items()}
         b["one"][0] = 1.0
         b["lbg"][:], b["ubg"][:] = lbg, ubg
@@ -111,7 +111,7 @@ class NewtonReplanner:
         self._grad = B("grad_f", ["x", "p"], ["f", "grad"])
         self._hess = B("hess_lag", ["x", "p", "one", "lam"], ["H"])
         # the step's multipliers overwrite lam and lam_x in place
-        self._step = B("step", ["J", "H", "grad", "gc", "free", "sigma0", "delta0"],
+        self._step = B("step", ["J", "H", "grad", "gc", "free", "sigma0", "delta0", "delta_c0"],
                        ["dx", "lam", "lam_x", None, None, None, None])
         self._residual = B("residual", ["J", "grad", "g", "lam", "lam_x", "lbg", "ubg"], ["primal", "dual"])
 

@@ -131,10 +131,11 @@ def step_function(st: StructuredNLP, ng: int) -> ca.Function:
     """The Newton step. Inputs: jac_g (its sparsity), hess_lag (triu, at the current multipliers),
     grad_f, g (constraint values, whose initial rows carry the new z0), free-control mask (m, N),
     sigma (m, N: added to the diagonal of each H_uu, an interior-point barrier Hessian), delta
-    (added to the whole diagonal of H). Outputs: dx (nw), lam_g (ng), lam_x (nw) of the LQ
+    (added to the whole diagonal of H), delta_c (subtracted from the diagonal of the terminal
+    constraints' block: Ipopt's delta_c, for constraints whose Jacobian loses rank). Outputs: dx (nw), lam_g (ng), lam_x (nw) of the LQ
     problem; the smallest LDL' pivot of the reduced H_uu over the stages (> 0: every stage's
     reduced Hessian is positive definite), the number of negative pivots, the smallest |pivot|
-    and S (nT x nT), the terminal constraints' Schur complement (C dz_N / d nu): the KKT matrix
+    and S (nT x nT), the terminal constraints' Schur complement (C dz_N / d nu, less delta_c I): the KKT matrix
     has the inertia of an LQ problem that is strictly convex on its constraints exactly when S
     has as many positive eigenvalues as there are negative pivots, and none zero (Haynsworth
     inertia additivity; S is negative definite when every reduced H_uu is positive definite)."""
@@ -145,7 +146,7 @@ def step_function(st: StructuredNLP, ng: int) -> ca.Function:
     jac_nz, hess_nz = jac_in.nz, hess_in.nz
     grad, gval = ca.MX.sym("grad", nw), ca.MX.sym("g", ng)
     free = ca.MX.sym("free", m, N)
-    sigma, delta = ca.MX.sym("sigma", m, N), ca.MX.sym("delta")
+    sigma, delta, delta_c = ca.MX.sym("sigma", m, N), ca.MX.sym("delta"), ca.MX.sym("delta_c")
     K = st.kernels
     bwd, fwd = K["riccati_bwd"], K["riccati_fwd"]
     Jst = -ca.MX(ca.repmat(st.Jz_sparsity, 1, N), jac_nz[st.jac_stage_nz.tolist()])
@@ -178,7 +179,7 @@ def step_function(st: StructuredNLP, ng: int) -> ca.Function:
     Kf, kf, Ef = cols(Ks, nz, rev), cols(kvs, 1, rev), cols(Es, nT, rev)
     forward = fwd.mapaccum("riccati_forward", N, 2)
     dzs, Ms, du0, duM = forward(r0, ca.MX(nz, nT), Kf, kf, Ef, Jst, fst)
-    S = C @ Ms[:, (N - 1) * nT:]
+    S = C @ Ms[:, (N - 1) * nT:] - delta_c * ca.MX.eye(nT)  # delta_c: rank-deficient constraints
     nu = ca.solve(S, -cT - C @ dzs[:, N - 1], "qr") if nT else ca.MX(0, 1)
     dZ, lam_cost = K["newton_node"].map(N + 1)(ca.horzcat(r0, dzs), ca.horzcat(ca.MX(nz, nT), Ms),
                                            Pf, pf, Gf, nu)
@@ -188,10 +189,10 @@ def step_function(st: StructuredNLP, ng: int) -> ca.Function:
     dx = ca.vertcat(ca.vec(dZ), ca.vec(dU))
     lam_g = ca.vertcat(lam_init, ca.vec(lam_cont), nu)
     lam_x = ca.vertcat(ca.MX(nZ, 1), ca.vec(lam_U))
-    return ca.Function("newton_step", [jac_in, hess_in, grad, gval, free, sigma, delta],
+    return ca.Function("newton_step", [jac_in, hess_in, grad, gval, free, sigma, delta, delta_c],
                        [ca.densify(dx), ca.densify(lam_g), ca.densify(lam_x), ca.mmin(pivots),
                         ca.sum2(nnegs), ca.mmin(minabs), ca.densify(S if nT else ca.MX(0, 0))],
-                       ["jac", "hess", "grad", "g", "free", "sigma", "delta"],
+                       ["jac", "hess", "grad", "g", "free", "sigma", "delta", "delta_c"],
                        ["dx", "lam_g", "lam_x", "min_pivot", "neg_pivots", "min_abs_pivot", "S"])
 
 

@@ -311,7 +311,7 @@ class StagewiseNLP:
 
     def _bind_step(self, ins, outs):
         """The Riccati step of core.riccati.step_function, stage by stage."""
-        J, H, grad, g, free, sigma, delta = ins
+        J, H, grad, g, free, sigma, delta, delta_c = ins
         nz, m, N, nT, nZ, st = self.nz, self.m, self.N, self.nT, self.nZ, self.st
         nzu, nJ, nH = nz + m, self.nnzJ, self.nnzH
         dx = outs[0] if outs[0] is not None else np.zeros(self.nw)
@@ -379,6 +379,7 @@ class StagewiseNLP:
             if nT:
                 MN = M[N].reshape(nT, nz).T          # column-major nz x nT
                 S = Cd @ MN
+                S[np.arange(nT), np.arange(nT)] -= delta_c[0]
                 try:
                     nu[:nT] = np.linalg.solve(S, -g[cT_at:cT_at + nT] - Cd @ dz[N])
                 except np.linalg.LinAlgError:
