@@ -68,10 +68,12 @@ def test_structured_codegen_matches_and_is_cached(tmp_path, monkeypatch):
     ref = Solver(pb).solve()
     first = Solver(pb, codegen=True)
     assert first.compiled_now and first.compile_time > 0
-    libs = sorted(tmp_path.glob("*.so"))
+    # the stage-loop driver is compiled once per process, into this cache when this test runs first
+    kernels = lambda: sorted(p for p in tmp_path.glob("*.so") if not p.name.startswith("sooc_stagemap"))  # noqa: E731
+    libs = kernels()
     assert len(libs) == len(KERNELS)  # one library per kernel, none per N or per number
     again = Solver(pb, codegen=True)
-    assert not again.compiled_now and sorted(tmp_path.glob("*.so")) == libs
+    assert not again.compiled_now and kernels() == libs
     for s in (first, again):
         plan = s.solve()
         assert plan.success and plan.iterations == ref.iterations
@@ -87,7 +89,7 @@ def test_structured_codegen_matches_and_is_cached(tmp_path, monkeypatch):
         fields = {**task.__dict__, **change}
         pb2 = stiffness1d.problem(stiffness1d.StiffnessTask(**fields))
         other = Solver(pb2, codegen=True)
-        assert not other.compiled_now and sorted(tmp_path.glob("*.so")) == libs, change
+        assert not other.compiled_now and kernels() == libs, change
         plan, interp = other.solve(), Solver(pb2).solve()
         assert plan.success and interp.success, change
         assert abs(plan.cost - interp.cost) <= 1e-8 * abs(interp.cost), change
