@@ -40,6 +40,8 @@
   <exec_depend>mcap-ros2-support</exec_depend>
   <!-- sweeps on Ray and the Parquet table are the "sweep" extra of setup.py
        (pip install ".[sweep]"): ray and pyarrow, not needed to plan -->
+  <!-- the urdf model's adam-robotics and example-robot-data are the "robots" extra of setup.py
+       (pip install ".[robots]"; no rosdep key exists for them), not needed by the other models -->
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-hypothesis</test_depend>

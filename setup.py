@@ -33,7 +33,6 @@ setup(
         "tqdm>=4.60,<5",
         "mcap>=1.1,<2",
         "zstandard>=0.21",
-        "adam-robotics[casadi]>=0.5,<1",  # the urdf model's rigid-body dynamics (CasADi CRBA/RNEA)
     ],
     extras_require={
         "ros": ["ros-jazzy-rclpy[fastrtps]>=7,<8", "ros-jazzy-common-interfaces>=5,<6",
@@ -48,9 +47,10 @@ setup(
         "test": ["pytest>=7", "hypothesis>=6", "rosbags>=0.10,<1", "pymcap-cli>=0.34,<1",
                  "colcon-common-extensions>=0.3,<1",
                  "yourdfpy>=0.0.56,<1", "cmeel-urdfdom>=4,<7",  # the URDF's kinematics, urdfdom's check_urdf
-                 "pin>=3,<5", "example-robot-data>=6,<7"],  # Pinocchio: the urdf model's oracle
+                 "pin>=3,<5"],  # Pinocchio: the urdf model's oracle
         "sweep": ["pyarrow>=14", "ray>=2"],
-        "robots": ["example-robot-data>=6,<7"],  # the urdf model's robots by name (panda, ur5, ...)
+        # the urdf model: adam's rigid-body dynamics in CasADi, example-robot-data's robots by name
+        "robots": ["adam-robotics[casadi]>=0.5,<1", "example-robot-data>=6,<7"],
     },
     python_requires=">=3.10",
     zip_safe=True,

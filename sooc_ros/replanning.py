@@ -435,7 +435,8 @@ def run_comparison(out, task_file: str = "", qvars: Optional[Sequence[float]] = 
         _check_every(ctrl, every)
         plan = ctrl.plan(spec.problem.m0, P0=spec.problem.P0)
         if not plan.success:
-            raise RuntimeError(f"{spec.model}{'' if qv is None else f' q_var={qv:g}'}: {plan.status}")
+            raise SolveError(f"the open-loop plan of {spec.model}{'' if qv is None else f' q_var={qv:g}'} "
+                             f"failed: {plan.status}")
         build = ctrl.prebuild(every)
         period = every * ctrl.h
         res = closed_loop(ctrl, plan, trials, every, seed=seed, period=period,
@@ -820,7 +821,7 @@ def run_delay_study(out, task_file: str = "", delays: Sequence[float] = (0.0, 0.
             _check_every(ctrl, every)
             plan = ctrl.plan(spec.problem.m0, P0=spec.problem.P0)
             if not plan.success:
-                raise RuntimeError(f"{spec.model} q_var={qv:g}: {plan.status}")
+                raise SolveError(f"the open-loop plan of {spec.model} q_var={qv:g} failed: {plan.status}")
             ctrl.prebuild(every)
             ctrls[name] = (spec, ctrl, plan)
         for d in delays:

@@ -40,6 +40,10 @@ def test_bench_tiny_writes_the_documented_keys(tmp_path):
     ss = res["state_scaling"]  # the chain, k = 1 and 2 with --tiny: sizes, first plan, compile
     assert (ss["k1_nz"], ss["k2_nz"]) == (5, 14) and ss["k2_first_plan_s"] >= ss["k2_first_build_s"] > 0
     assert ss["k2_cost_gap"] < 1e-5 and ss["k2_ipopt_over_cold"] > 0 and ss["k2_compiler_peak_mb"] >= 0
+    rb = res["robots"]  # the urdf model's planar arm (UR5 and Panda only with --robots-all)
+    assert rb["planar2_nz"] == 14 and rb["planar2_first_plan_s"] >= rb["planar2_first_build_s"] > 0
+    assert rb["planar2_cost_gap"] < 1e-6 and rb["planar2_ipopt_over_cold"] > 0 and rb["planar2_libraries_mb"] > 0
+    assert rb["planar2_method"] == "riccati_ipm" and rb["planar2_own_method_targets"].endswith("/10")
     pf = res["platform"]  # the machine's own stalls (a spinning process per core)
     assert pf["cores_watched"] >= 1 and pf["stalls"] >= 0 and "sched_rt_runtime_us" in pf
     assert 0 <= pf["stalled_fraction"] < 1 and (pf["stall_ms"] is None or pf["stall_ms"]["min"] > 5)

@@ -464,12 +464,61 @@ def _unwritable_probe(path: str):
     ("task: {q: true}\n", ["field 'q' must be like 4.0", "True"]),
     ("solver: {bogus_opt: 3}\n", ["solver: unknown option(s) ['bogus_opt']", "transcription"]),
     ("solver: [1]\n", ["'solver' must be a mapping"]),
+    # issue 42 items 8, 9, 11: Ipopt's options, montecarlo's keys, a file Ipopt would write
+    ("solver: {ipopt: {bogus_option_x: 3}}\n", ["no such Ipopt option 'bogus_option_x'"]),
+    ("solver: {ipopt: {max_iter: -5}}\n", ["solver.ipopt.max_iter", "refused by Ipopt"]),
+    ("solver: {warm_ipopt: {tol: abc}}\n", ["solver.warm_ipopt.tol", "refused by Ipopt"]),
+    ("solver: {ipopt: {output_file: /tmp/sooc_anywhere.txt}}\n", ["output_file is not taken from a task file"]),
+    ("montecarlo: {bogus_key: 1, samples: 5}\n", ["montecarlo: unknown key(s) ['bogus_key']"]),
+    ("montecarlo: {dt: -1.0}\n", ["montecarlo.dt must be finite and > 0"]),
+    ("montecarlo: {samples: 2.5}\n", ["montecarlo.samples must be a whole number"]),
+    ("task: {N: .inf}\n", ["field 'N' must be like", "inf"]),
 ])
 def test_task_file_mistakes_are_refused_naming_the_key(tmp_path, text, words):
     f = tmp_path / "t.yaml"
     f.write_text("model: stiffness1d\n" + text)
     line = _one_line_exit_2(_sooc("plan", f))
     assert all(w in line for w in words), line
+
+
+@pytest.mark.parametrize("args,words", [
+    (["--delays", "inf"], "--delays and --delay-out must be finite"),
+    (["--delays", "0.05", "--delay-out", "inf"], "--delays and --delay-out must be finite"),
+    (["--trials", "3000000"], "--trials must be in [2, 100000]"),
+    (["--measurement-std", "nan"], "--measurement-std must be finite"),
+    (["--task", "FAILING"], "failed"),
+])
+def test_sooc_replan_refuses_at_once_in_one_line(tmp_path, args, words):
+    """Issue 42 items 8, 10: infinite delays (OverflowError after 51 s), three million trials (a
+    26.8 GiB noise array), a NaN noise std (refused after 25 s) and a task whose open-loop plan
+    fails (a RuntimeError traceback): each one line, exit 2, before any work."""
+    if "FAILING" in args:
+        task = tmp_path / "failing.yaml"
+        task.write_text("model: stiffness1d\ntask: {N: 20}\nsolver: {ipopt: {max_iter: 1}}\n")
+        args = ["--task", str(task)]
+    line = _one_line_exit_2(_sooc("replan", "--out", tmp_path / "out", "--trials", "2", *args, timeout=120))
+    assert words in line, line
+
+
+def test_hostile_yaml_is_one_line_exit_2_quickly(tmp_path):
+    """Issue 42 items 7, 8: a 480-byte alias bomb (9 levels of 10 aliases: 10^9 numbers once
+    expanded; it ran > 120 s to 2 GB), a 20,000-deep list (RecursionError) and an 8 GB sparse file
+    (MemoryError) are each refused in one line naming the file, within a minute; the alias bomb's
+    message is short (a 336-byte one gave 4.3 MB)."""
+    lines = ["a0: &a0 [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]"]
+    for k in range(1, 10):
+        lines.append(f"a{k}: &a{k} [" + ", ".join([f"*a{k - 1}"] * 10) + "]")
+    bomb = tmp_path / "bomb.yaml"
+    bomb.write_text("model: stiffness1d\nanchors:\n" + "".join(f"  {ln}\n" for ln in lines) + "task: {q: *a9}\n")
+    deep = tmp_path / "deep.yaml"
+    deep.write_text("model: stiffness1d\ntask: {q: " + "[" * 20000 + "]" * 20000 + "}\n")
+    huge = tmp_path / "huge.yaml"
+    with open(huge, "wb") as fh:
+        fh.truncate(8 << 30)
+    for path, words in ((bomb, "aliases are expanded"), (deep, "nested deeper than"), (huge, "bytes; a task or model file is at most")):
+        line = _one_line_exit_2(_sooc("plan", path, timeout=60))  # (the bomb hung > 120 s)
+        assert words in line and str(path) in line and len(line) < 600, line
+
 
 
 def test_a_boolean_field_takes_only_true_or_false():
@@ -731,6 +780,54 @@ def test_a_slow_factory_blocks_neither_requests_nor_a_stop(monkeypatch):
         client.close()
         text = stop(proc)
     assert "Traceback" not in text, text[-3000:]
+
+
+def test_a_change_that_fails_after_it_was_accepted_is_set_back(monkeypatch):
+    """Issue 42 item 4: task.q_var = 666 on a plug-in that takes 1.5 s and then raises there: the
+    set is accepted (it outlasts CONFIGURE_WAIT), then the CONFIGURE_FAILED status says the value
+    was set back, `param get` shows the value in effect again, and later sets of other
+    parameters succeed and take effect (before, each rebuilt with the bad q_var and failed)."""
+    from diagnostic_msgs.msg import DiagnosticStatus
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+    from rosutil import Client, start_executable, stop
+
+    from sooc_ros.nodes.qos import qos_latched
+
+    import hostile_models
+
+    monkeypatch.setenv("PYTHONPATH", ENV["PYTHONPATH"])
+    ns = "/late_fail"
+    proc = start_executable("planner_node", ros_args=["-r", f"__ns:={ns}", "-p", "model:=hostile_models:LATE_RAISES",
+                                                      "-p", "task.q_var:=5.0"])
+    client = Client("late_fail_client")
+    client.subscribe(DiagnosticStatus, f"{ns}/plan_status", qos_latched(10))
+    try:
+        pc = AsyncParameterClient(client.node, f"{ns}/sooc_planner")
+        assert pc.wait_for_services(60.0)
+        fut = pc.set_parameters([Parameter("task.q_var", value=hostile_models.BAD)])
+        assert client.wait_for(fut.done, 30) and fut.result().results[0].successful  # accepted unseen
+        failed = lambda: [m for m in client.messages(f"{ns}/plan_status")  # noqa: E731
+                          if "CONFIGURE_FAILED" in str(C_values(m))]
+        assert client.wait_for(lambda: bool(failed()), 30), "no CONFIGURE_FAILED status"
+        assert "task.q_var = 5.0 set back" in failed()[-1].message and "late bug" in failed()[-1].message
+        got = pc.get_parameters(["task.q_var"])
+        assert client.wait_for(got.done, 30) and got.result().values[0].double_value == 5.0
+        for name, value in (("task.T", 1.2), ("solver.tol", 1e-7)):
+            fut = pc.set_parameters([Parameter(name, value=value)])
+            assert client.wait_for(fut.done, 30) and fut.result().results[0].successful, name
+        assert len(failed()) == 1  # the later sets rebuilt with q_var 5.0 and succeeded
+        assert proc.poll() is None
+    finally:
+        client.close()
+        text = stop(proc)
+    assert "Traceback" not in text, text[-3000:]
+
+
+def C_values(msg) -> dict:
+    from sooc_ros.nodes import conversions as C
+
+    return C.diagnostic_values(msg)
 
 
 def test_sooc_replan_with_no_replan_node_is_one_line(tmp_path):

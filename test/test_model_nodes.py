@@ -38,9 +38,9 @@ def _values(st) -> dict:
 class Rig:
     """Planner + simulator of one model in their own namespace, and a client."""
 
-    def __init__(self, model: str, trials: int, dt: float) -> None:
+    def __init__(self, model: str, trials: int, dt: float, task_file: str = "") -> None:
         self.ns = f"/m_{model}"
-        ros = ["-r", f"__ns:={self.ns}", "-p", f"model:={model}"]
+        ros = ["-r", f"__ns:={self.ns}", "-p", f"model:={model}"] + (["-p", f"task_file:={task_file}"] if task_file else [])
         # closed_loop.launch.py's parameter file for such a model (settings every model has)
         params = Path(__file__).resolve().parents[1] / "config" / "model_nodes.yaml"
         self.planner = start_executable("planner_node", params, ros_args=ros)

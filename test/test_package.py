@@ -193,7 +193,8 @@ def test_sooc_plan_T_overrides_the_duration():
 
 def test_package_xml_declares_every_import(repo_root):
     """Every third-party module the package, its launch files and launchers import is declared in
-    package.xml with its rosdep key (the sweep extra's ray and pyarrow are setup.py's)."""
+    package.xml with its rosdep key (the sweep extra's ray and pyarrow, the robots extra's adam
+    are setup.py's)."""
     import ast
     import sys
     import xml.etree.ElementTree as ET
@@ -201,7 +202,7 @@ def test_package_xml_declares_every_import(repo_root):
     keys = {"casadi": "casadi-pip", "numpy": "python3-numpy", "yaml": "python3-yaml",
             "matplotlib": "python3-matplotlib", "tqdm": "python3-tqdm", "mcap": "mcap-ros2-support",
             "mcap_ros2": "mcap-ros2-support"}
-    extras = {"ray", "pyarrow"}
+    extras = {"ray", "pyarrow", "adam"}  # setup.py's sweep and robots extras (no rosdep keys)
     declared = {e.text for e in ET.parse(repo_root / "package.xml").getroot()
                 if e.tag in ("exec_depend", "depend", "build_depend", "test_depend")}
     files = [*(repo_root / "sooc_ros").rglob("*.py"), *(repo_root / "launch").glob("*.py"),

@@ -169,6 +169,57 @@ def test_get_plan_answers_with_the_plan_and_waits_in_the_latest_wins_queue(plann
     client.node.destroy_client(cli)
 
 
+def test_goals_and_calls_with_a_covariance_are_planned_and_checked(planner):
+    """A goal's and a get_plan call's covariance is n x n row-major (issue 42 item 3: every one
+    was refused as shape (16,)): 1e-4 I is planned, and its predicted initial covariance is that
+    matrix; an asymmetric, a NaN and a 15-value one are refused naming the field and the bound;
+    a parameter set of task.P0 and replan_measurement_covariance in the same 16-value form is
+    taken, and a wrong size refused."""
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+    from sooc_interfaces.srv import GetPlan
+
+    client, PlanMotion = planner
+    cov = (1e-4 * np.eye(4)).ravel().tolist()
+    goal = _goal(PlanMotion, 71)
+    goal.covariance = cov
+    _, result = _send(client, goal, [])
+    assert client.wait_for(result.done, 120)
+    res = result.result()
+    assert res.status == GoalStatus.STATUS_SUCCEEDED, res.result.status.message
+    P = np.asarray(res.result.plan.covariance, float).reshape(-1, 4, 4)
+    np.testing.assert_allclose(P[0], 1e-4 * np.eye(4), atol=1e-15)
+    cli = client.node.create_client(GetPlan, f"{NS}/get_plan")
+    assert cli.wait_for_service(timeout_sec=30)
+    asym = np.array(cov).reshape(4, 4)
+    asym[0, 1] = 5e-5
+    for sec, bad, words in ((72, asym.ravel().tolist(), "symmetric"), (73, [float("nan")] * 16, "NaN"),
+                            (74, cov[:15], "initial_covariance")):
+        r = GetPlan.Request()
+        r.initial_state = _goal(PlanMotion, sec).initial_state
+        r.covariance = bad
+        call = cli.call_async(r)
+        assert client.wait_for(call.done, 60)
+        st = call.result().status
+        assert st.category == "INVALID_REQUEST" and words in st.message, (sec, st.message)
+    r = GetPlan.Request()
+    r.initial_state = _goal(PlanMotion, 75).initial_state
+    r.covariance = cov
+    call = cli.call_async(r)
+    assert client.wait_for(call.done, 120) and call.result().status.category == "OK", call.result().status.message
+    client.node.destroy_client(cli)
+    pc = AsyncParameterClient(client.node, f"{NS}/sooc_planner")
+    assert pc.wait_for_services(30.0)
+    for name, value, ok in (("task.P0", cov, True), ("replan_measurement_covariance", cov, True),
+                            ("replan_measurement_covariance", cov[:15], False), ("task.P0", [0.0], True)):
+        fut = pc.set_parameters([Parameter(name, value=value)])
+        assert client.wait_for(fut.done, 60)
+        got = fut.result().results[0]
+        assert got.successful == ok, (name, len(value), got.reason)
+        if not ok:
+            assert name in got.reason and "16" in got.reason, got.reason
+
+
 def test_a_late_reader_of_the_latest_status_gets_only_the_newest(planner):
     """plan_status keeps the last 10 statuses for readers that match them by stamp; a reader
     joining late on plan_status/latest (`ros2 topic echo --once`) gets exactly one status, typed:

@@ -39,10 +39,12 @@ def _pinocchio(dyn: RobotDynamics):
 def test_dynamics_equal_pinocchios_at_random_states(robot, joints, ee):
     """M(q), the bias forces h(q, q'), the drift's forward dynamics, the end effector's position
     and its Jacobian equal Pinocchio's (CRBA, nonLinearEffects, ABA, frame placement and
-    Jacobian) to 1e-9 at 20 random states; the dispersion is M^-1 sigma."""
+    Jacobian) to 1e-9 at 20 random states; the dispersion is M^-1 sigma (additive) or
+    M^-1 sigma diag(|tau|) (signal-dependent)."""
     dyn = RobotDynamics(find_urdf(str(_config("planar2.urdf")) if robot == "planar2" else robot), joints, ee)
     model, data = _pinocchio(dyn)
     sys_ = system(dyn, RobotTask(urdf=robot, sigma=0.3))
+    signal = system(dyn, RobotTask(urdf=robot, sigma=0.3, noise="signal"))
     n = dyn.nq
     frame = model.getFrameId(ee)
     rng = np.random.default_rng(7)
@@ -59,6 +61,9 @@ def test_dynamics_equal_pinocchios_at_random_states(robot, joints, ee):
         np.testing.assert_allclose(f[n:], pin.aba(model, data, q, v, tau), atol=1e-9)
         G = np.array(sys_.G(np.r_[q, v], tau, 0.0))
         np.testing.assert_allclose(G[n:], 0.3 * np.linalg.inv(M), atol=1e-9)
+        np.testing.assert_allclose(G[:n], 0.0, atol=0)
+        Gs = np.array(signal.G(np.r_[q, v], tau, 0.0))  # noise: signal, std sigma |tau|
+        np.testing.assert_allclose(Gs[n:], 0.3 * np.linalg.inv(M) @ np.diag(np.abs(tau)), atol=1e-9)
         pin.forwardKinematics(model, data, q)
         pin.updateFramePlacements(model, data)
         np.testing.assert_allclose(dyn.hand(q), data.oMf[frame].translation, atol=1e-9)
@@ -233,3 +238,64 @@ def test_riccati_ipm_solves_rank_deficient_terminal_constraints():
     assert ref.success and abs(plan.cost - ref.cost) <= 1e-7 * abs(ref.cost), (plan.cost, ref.cost)
     np.testing.assert_allclose(plan.u, ref.u, atol=1e-4)
     assert plan.meta["ipm"]["regularisations"] >= 1
+
+
+def test_the_robot_plans_and_simulates_through_both_nodes():
+    """planner_node and plant_simulator_node with `model:=urdf task_file:=planar2.yaml`: the
+    JointState names are the URDF's joints, the plan equals the ROS-free one, and the simulator's
+    end-point spread of its trials matches the plan's prediction within 4 standard errors plus the
+    first-order propagation's few per cent (3 % here: see the cubature check above)."""
+    from diagnostic_msgs.msg import DiagnosticStatus
+    from test_model_nodes import Rig, _values
+
+    from sooc_ros.core import Solver
+
+    r = Rig("urdf", 1000, 1e-3, task_file="planar2.yaml")
+    try:
+        spec = load_task(_config("planar2.yaml"))
+        m0 = spec.problem.m0
+        r.request(11, ["elbow", "shoulder"], [m0[1], m0[0]], [0.0, 0.0])  # any order
+        st = r.status(11)
+        assert st.level == DiagnosticStatus.OK, st.message
+        vals = _values(st)
+        direct = Solver(spec.problem, **spec.solver).solve()
+        np.testing.assert_allclose(vals["cost"], direct.cost, rtol=1e-6)
+        mean = r.msgs("predicted_mean")[-1]
+        assert list(mean.joint_names) == ["shoulder", "elbow"] and len(mean.points[0].velocities) == 2
+        assert list(r.msgs("muscle_commands")[-1].joint_names) == ["shoulder_torque", "elbow_torque"]
+        sm = r.summary(11)
+        assert sm.level == DiagnosticStatus.OK, sm.message
+        sv = _values(sm)
+        mc, pred = np.array(sv["endpoint_std_mc_m"][:2]), np.array(sv["endpoint_std_pred_m"][:2])
+        se = pred / np.sqrt(2 * (1000 - 1))
+        assert np.all(np.abs(mc - pred) < 4 * se + 0.03 * pred), (mc, pred)
+    finally:
+        r.close()
+
+
+def test_an_antagonistic_pair_per_joint_co_contracts_when_variance_costs():
+    """actuation: antagonistic (a variable-stiffness pair per joint): the drift is Pinocchio's
+    forward dynamics of the pair's torque tau_max (u+ - u-) - (k0 + k (u+ + u-)) (q - q_rest); and
+    the paper's result on a robot: with the end point's variance costed (q_var 1e4) the plan
+    co-contracts more and its predicted hand spread is smaller than without (q_var 0)."""
+    from sooc_ros.core import Solver
+
+    fields = {"actuation": "antagonistic", "noise": "additive", "sigma": 0.01, "k_activation": 20.0,
+              "k0": 1.0, "q_rest": [0.5, 1.0]}
+    spec = load_task(_config("planar2.yaml"), fields)
+    dyn, s = spec.context, spec.problem.system
+    model, data = _pinocchio(dyn)
+    rng = np.random.default_rng(5)
+    for _ in range(5):
+        q, v, u = rng.uniform(0.1, 2.0, 2), rng.uniform(-1, 1, 2), rng.uniform(0, 1, 4)
+        tau = 5.0 * (u[0::2] - u[1::2]) - (1.0 + 20.0 * (u[0::2] + u[1::2])) * (q - [0.5, 1.0])
+        f = np.array(s.f(np.r_[q, v], u, 0.0)).ravel()
+        np.testing.assert_allclose(f[2:], pin.aba(model, data, q, v, tau), atol=1e-9)
+    out = {}
+    for qv in (0.0, 1e4):
+        sp = load_task(_config("planar2.yaml"), {**fields, "q_var": qv})
+        plan = Solver(sp.problem, **sp.solver, codegen=True).solve()
+        assert plan.success, (qv, plan.status)
+        out[qv] = sp.report(plan)
+    assert out[1e4]["cocontraction"] > 3 * out[0.0]["cocontraction"], out
+    assert np.all(np.array(out[1e4]["hand_std_pred_m"][:2]) < np.array(out[0.0]["hand_std_pred_m"][:2])), out

@@ -22,6 +22,7 @@ from .montecarlo import section_montecarlo
 from .node import section_node
 from .recorder import section_recorder
 from .replan import section_replan
+from .robots import _robot_point, section_robots
 from .stalls import section_platform
 from .state_scaling import _chain_point, section_state_scaling
 from .sweep import section_sweep
@@ -32,8 +33,9 @@ __all__ = ["SECTIONS", "run", "add_arguments", "main", "machine"]
 SECTIONS = {"arm_plan": section_plan, "arm_plan_scaling": section_scaling, "montecarlo": section_montecarlo,
             "node": section_node, "recorder": section_recorder, "analysis": section_analysis,
             "sweep": section_sweep, "replan": section_replan, "platform": section_platform,
-            "state_scaling": section_state_scaling}
-_INTERNAL = {"_chain_point": _chain_point}  # one state_scaling point, in a process of its own
+            "state_scaling": section_state_scaling, "robots": section_robots}
+_INTERNAL = {"_chain_point": _chain_point,  # one state_scaling point, in a process of its own
+             "_robot_point": _robot_point}  # one robot's phase (section robots)
 
 
 def machine() -> dict:
@@ -71,6 +73,8 @@ def run(args: argparse.Namespace) -> int:
         cmd += ["--no-codegen"] if args.no_codegen else []
         cmd += ["--no-baseline"] if args.no_baseline else []
         cmd += ["--tiny"] if args.tiny else []
+        cmd += ["--robots-all"] if args.robots_all else []
+        cmd += ["--robot-timeout", str(args.robot_timeout)]
         r = subprocess.run(cmd, capture_output=True, text=True)
         if r.returncode != 0:
             print(r.stdout[-2000:], r.stderr[-4000:], file=sys.stderr)
@@ -106,6 +110,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-baseline", action="store_true")
     p.add_argument("--tiny", action="store_true", help="smoke-test sizes (format check, not timings)")
     p.add_argument("--sections", nargs="+", choices=list(SECTIONS))
+    p.add_argument("--robots-all", action="store_true",
+                   help="section robots: also the UR5 and the Panda (each stopped after --robot-timeout)")
+    p.add_argument("--robot-timeout", type=float, default=900.0, help="s per robot phase (section robots)")
 
 
 def main() -> int:
@@ -114,6 +121,8 @@ def main() -> int:
     p.add_argument("--section", choices=list(SECTIONS) + list(_INTERNAL))
     p.add_argument("--chain-k", type=int, default=1)
     p.add_argument("--chain-phase", choices=("first", "warm"), default="warm")
+    p.add_argument("--robot", default="planar2.yaml")
+    p.add_argument("--robot-phase", choices=("first", "warm"), default="warm")
     args = p.parse_args()
     if args.section:
         res = {**SECTIONS, **_INTERNAL}[args.section](args)

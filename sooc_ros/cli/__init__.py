@@ -22,6 +22,12 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (ValueError, OSError) as exc:  # bad input or a missing / unwritable file: say which
-        print(f"sooc {args.command}: error: {exc}", file=sys.stderr)
+    except Exception as exc:  # noqa: BLE001 - bad input, a missing / unwritable file or a plan a
+        # study needs that failed (core.errors, imported only here: `sooc --help` needs no casadi)
+        from ..core.errors import SoocError
+
+        if not isinstance(exc, (ValueError, OSError, SoocError)):
+            raise
+        text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        print(f"sooc {args.command}: error: {text[:2000]}", file=sys.stderr)
         return 2

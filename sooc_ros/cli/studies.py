@@ -7,15 +7,23 @@ import sys
 from pathlib import Path
 
 
+MAX_TRIALS = 100_000  # trials of `sooc replan` (each keeps its noise and path: ~2 kB per interval)
+MAX_DELAY_S = 10.0    # s, sensory and command delays of `sooc replan --delays`
+
+
 def _replan(args: argparse.Namespace) -> int:
     from ..replanning import run_comparison, run_delay_study
 
+    import math
+
     stds = args.measurement_std if args.measurement_std is not None else [0.0]
-    if args.trials < 2 or args.every < 1 or any(v < 0 for v in stds):
-        raise ValueError("--trials must be >= 2, --every >= 1 and --measurement-std >= 0")
+    if not 2 <= args.trials <= MAX_TRIALS or args.every < 1:
+        raise ValueError(f"--trials must be in [2, {MAX_TRIALS}] and --every >= 1")
+    if not all(math.isfinite(v) and 0 <= v <= 1e3 for v in stds):
+        raise ValueError(f"--measurement-std must be finite and in [0, 1000], got {stds[:4]}")
     if args.delays is not None:
-        if any(d < 0 for d in args.delays) or args.delay_out < 0:
-            raise ValueError("--delays and --delay-out must be >= 0 (s)")
+        if not all(math.isfinite(d) and 0 <= d <= MAX_DELAY_S for d in list(args.delays) + [args.delay_out]):
+            raise ValueError(f"--delays and --delay-out must be finite and in [0, {MAX_DELAY_S:g}] s")
         if args.qvar:
             raise ValueError("--qvar does not apply with --delays (it compares q_var 0 with the task's)")
         rep = run_delay_study(args.out, args.task or "", args.delays, stds if args.measurement_std is not None

@@ -380,3 +380,41 @@ class IpoptWarmMethod(IpoptMethod):
 METHODS = {m.name: m for m in (NewtonMethod, RiccatiIPMMethod, RiccatiIPMWarmMethod,
                                 IpoptWarmMethod, IpoptMethod)}
 DEFAULT_METHODS = ("newton", "riccati_ipm", "riccati_ipm_warm", "ipopt_warm", "ipopt")
+
+
+# Ipopt options a task file may not set: they name files Ipopt writes or reads
+IPOPT_FILE_OPTIONS = ("output_file", "option_file_name")
+
+
+def ipopt_option_error(options: Mapping, where: str = "solver.ipopt") -> Optional[str]:
+    """None when Ipopt takes every option (each tried on a one-variable problem, its output
+    silenced), else one sentence naming the first it refuses and why."""
+    import os
+
+    for name in options:
+        if name in IPOPT_FILE_OPTIONS:
+            return f"{where}.{name} is not taken from a task file (Ipopt would write or read that file)"
+    x = ca.MX.sym("x")
+    for name, value in options.items():
+        if not isinstance(value, (bool, int, float, str)) or isinstance(value, bool):
+            return f"{where}.{name} must be a number or a string, got {type(value).__name__}"
+        saved = os.dup(1)
+        null = os.open(os.devnull, os.O_WRONLY)
+        try:
+            os.dup2(null, 1)
+            probe = ca.nlpsol("ipopt_option_probe", "ipopt", {"x": x, "f": x ** 2},
+                              {"ipopt": {"print_level": 0, "sb": "yes", name: value}, "print_time": False})
+            probe(x0=1.0)
+            refused = probe.stats().get("return_status", "") == "Invalid_Option"
+        except RuntimeError as exc:
+            refused = True
+            text = str(exc).strip().splitlines()[-1] if str(exc).strip() else ""
+            if "No such IPOPT option" in text:
+                return f"{where}: no such Ipopt option {name!r}"
+        finally:
+            os.dup2(saved, 1)
+            os.close(saved)
+            os.close(null)
+        if refused:
+            return f"{where}.{name} = {str(value)[:60]!r} is refused by Ipopt (of the wrong type or outside its range)"
+    return None

@@ -5,6 +5,8 @@ import dataclasses
 
 import numpy as np
 
+from ..text import bounded
+
 
 def from_mapping(cls, d: dict, what: str):
     fields = {f.name: f for f in dataclasses.fields(cls)}
@@ -32,8 +34,9 @@ def from_mapping(cls, d: dict, what: str):
                     value = float(value)
             elif isinstance(default, tuple) and value is not None:
                 value = tuple(float(v) for v in np.asarray(value, float).reshape(-1))
-        except (TypeError, ValueError):
-            raise ValueError(f"{what}: field {name!r} must be like {default!r}, got {value!r}") from None
+        except (TypeError, ValueError, OverflowError):
+            raise ValueError(f"{what}: field {name!r} must be like {default!r}, got "
+                             f"{bounded(repr(value), 200)}") from None
         if isinstance(value, float) and not np.isfinite(value) and name not in ("u_max", "u_min"):
             raise ValueError(f"{what}: field {name!r} must be finite, got {value}")
         out[name] = value

@@ -11,7 +11,9 @@ and RNEA from the URDF, fixed base, gravity -9.80665 m/s^2 along the root's z):
                                       dq'' = M(q)^-1 diag(sigma |tau|) dW      (noise: signal)
 
 State (q, q'), controls the joint torques tau (N m) within +-tau_max (default the URDF's effort
-limits). Cost: r * |tau|^2 integrated, plus q_var * tr(J P_qq J^T) at T (J the end effector's
+limits), or with ``actuation: antagonistic`` a variable-stiffness pair per joint (the paper's
+co-contraction on a robot): activations u+, u- in [0, 1], torque tau_max (u+ - u-) minus the
+stiffness k0 + k_activation (u+ + u-) times q - q_rest, noise per activation when signal-dependent. Cost: r * |tau|^2 integrated, plus q_var * tr(J P_qq J^T) at T (J the end effector's
 position Jacobian: its predicted positional variance, m^2). The end effector's mean reaches
 ``target`` (m, in the root frame) at rest, in the coordinates its joints move (a planar arm's
 constant z is not a constraint); with ``joint_limits`` the mean joint positions stay within the
@@ -38,6 +40,7 @@ __all__ = ["RobotTask", "RobotDynamics", "find_urdf", "reduced_urdf", "MODEL"]
 GRAVITY = 9.80665  # m/s^2, along -z of the root frame
 MOVABLE = ("revolute", "continuous", "prismatic")
 NOISE = ("additive", "signal")
+ACTUATION = ("torque", "antagonistic")
 # example-robot-data robots by a short name (else <name>_description/urdf/<name>.urdf is tried)
 KNOWN = {"panda": "panda_description/urdf/panda.urdf", "ur5": "ur_description/urdf/ur5_robot.urdf",
          "ur3": "ur_description/urdf/ur3_robot.urdf", "ur10": "ur_description/urdf/ur10_robot.urdf",
@@ -58,6 +61,12 @@ class RobotTask:
     sigma: float = 0.005     # torque noise std, N m / sqrt(s) (noise: signal: per N m of torque)
     noise: str = "additive"  # additive | signal
     tau_max: float = 0.0     # torque bound, N m (0: each joint's URDF effort limit)
+    # torque: the controls are the joint torques; antagonistic: a variable-stiffness pair per joint,
+    # activations u+ and u- in [0, 1], torque tau_max (u+ - u-) - (k0 + k_activation (u+ + u-)) (q - q_rest)
+    actuation: str = "torque"
+    k0: float = 0.0          # N m/rad, the pair's stiffness at rest (antagonistic)
+    k_activation: float = 20.0  # N m/rad per unit of summed activation (antagonistic)
+    q_rest: tuple = ()       # rad, the pair's rest posture (() q0)
     P0: float = 0.0          # initial variance of each joint position, rad^2
     # keep the mean joint positions within the URDF's limits (path constraints: solved by Ipopt,
     # the Riccati methods take control bounds only); the report says whether the plan keeps them
@@ -76,7 +85,9 @@ class RobotTask:
         task = from_mapping(cls, d, "urdf task")
         if task.noise not in NOISE:
             raise ValueError(f"urdf task.noise must be one of {NOISE}, got {task.noise!r}")
-        for name in ("T", "r", "q_var", "sigma", "tau_max", "P0"):
+        if task.actuation not in ACTUATION:
+            raise ValueError(f"urdf task.actuation must be one of {ACTUATION}, got {task.actuation!r}")
+        for name in ("T", "r", "q_var", "sigma", "tau_max", "P0", "k0", "k_activation"):
             v = getattr(task, name)
             if not (np.isfinite(v) and v >= 0) or (name == "T" and v <= 0):
                 raise ValueError(f"urdf task.{name} must be finite and {'> 0' if name == 'T' else '>= 0'}, got {v}")
@@ -172,7 +183,11 @@ class RobotDynamics:
         links = {lk.get("name") for lk in root.findall("link")}
         if self.end_effector not in links:
             raise ValueError(f"urdf task.end_effector must be a link of {Path(path).name}, got {self.end_effector!r}")
-        import adam.casadi as adam_casadi
+        try:
+            import adam.casadi as adam_casadi
+        except ImportError as exc:
+            raise ValueError(f"the urdf model needs adam-robotics with CasADi ({exc}): "
+                             "pip install \"sooc_ros[robots]\" (or \"adam-robotics[casadi]\")") from None
 
         self.kd = _quiet(adam_casadi.KinDynComputations, self.text, self.joints)
         q, dq = ca.SX.sym("q", self.nq), ca.SX.sym("dq", self.nq)
@@ -208,21 +223,56 @@ class RobotDynamics:
 
 
 def system(dyn: RobotDynamics, task: RobotTask) -> StochasticSystem:
+    """Torque actuation: controls tau, noise M^-1 sigma (additive) or M^-1 sigma |tau| (signal).
+    Antagonistic: controls (u+, u-) of each joint in turn, tau as RobotTask says; noise M^-1 sigma
+    (additive, per joint) or M^-1 sigma tau_max (u+ dW+ - u- dW-) (signal, per activation)."""
     nq = dyn.nq
+    pair = task.actuation == "antagonistic"
+    tau_max = ca.DM(dyn.torque_bound(task.tau_max)) if pair else None
+    q_rest = ca.DM(_q_rest(dyn, task)) if pair else None
 
-    def drift(x, u, t):
+    def torque(x, u, p):
+        if not pair:
+            return u
+        up, um = u[0::2], u[1::2]
+        stiffness = p["k0"] + p["k_activation"] * (up + um)
+        return tau_max * (up - um) - stiffness * (x[:nq] - q_rest)
+
+    def drift(x, u, t, p):
         q, dq = x[:nq], x[nq:]
-        return ca.vertcat(dq, ca.solve(dyn.M(q), u - dyn.h(q, dq)))
+        return ca.vertcat(dq, ca.solve(dyn.M(q), torque(x, u, p) - dyn.h(q, dq)))
 
     def dispersion(x, u, t, p):
-        scale = p["sigma"] * (ca.fabs(u) if task.noise == "signal" else ca.SX.ones(nq))
-        return ca.vertcat(ca.SX.zeros(nq, nq), ca.solve(dyn.M(x[:nq]), ca.diag(scale)))
+        if task.noise == "additive":
+            B = p["sigma"] * ca.SX.eye(nq)
+        elif not pair:
+            B = p["sigma"] * ca.diag(ca.fabs(u))
+        else:  # one channel per activation, its torque's sign
+            B = ca.SX.zeros(nq, 2 * nq)
+            for j in range(nq):
+                B[j, 2 * j] = p["sigma"] * tau_max[j] * u[2 * j]
+                B[j, 2 * j + 1] = -p["sigma"] * tau_max[j] * u[2 * j + 1]
+        return ca.vertcat(ca.SX.zeros(nq, B.shape[1]), ca.solve(dyn.M(x[:nq]), B))
 
     names = tuple(dyn.joints) + tuple(f"{j}_velocity" for j in dyn.joints)
-    return StochasticSystem(n=2 * nq, m=nq, k=nq, drift=drift, dispersion=dispersion,
-                            name=f"urdf_{dyn.name}_{nq}", state_names=names,
-                            control_names=tuple(f"{j}_torque" for j in dyn.joints),
-                            parameters={"sigma": float(task.sigma)})
+    controls = (tuple(f"{j}_{side}" for j in dyn.joints for side in ("plus", "minus")) if pair
+                else tuple(f"{j}_torque" for j in dyn.joints))
+    params = {"sigma": float(task.sigma)}
+    if pair:
+        params.update(k0=float(task.k0), k_activation=float(task.k_activation))
+    return StochasticSystem(n=2 * nq, m=len(controls), k=2 * nq if pair and task.noise == "signal" else nq,
+                            drift=drift, dispersion=dispersion,
+                            name=f"urdf_{dyn.name}_{nq}{'_pair' if pair else ''}", state_names=names,
+                            control_names=controls, parameters=params)
+
+
+def _q_rest(dyn: RobotDynamics, task: RobotTask) -> np.ndarray:
+    if not task.q_rest:
+        return _q0(dyn, task)
+    q = np.asarray(task.q_rest, float)
+    if q.shape != (dyn.nq,):
+        raise ValueError(f"urdf task.q_rest must have {dyn.nq} entries (joints {dyn.joints}), got {q.size}")
+    return q
 
 
 def _q0(dyn: RobotDynamics, task: RobotTask) -> np.ndarray:
@@ -242,20 +292,24 @@ def problem(dyn: RobotDynamics, task: RobotTask, propagation: str = "taylor1") -
                              f"the end effector along {'xyz'[i]}")
     rows = dyn.moving
     J = dyn.J
+    pair = task.actuation == "antagonistic"
     bound = dyn.torque_bound(task.tau_max)
+    # effort: the torques squared, or each activation's torque (tau_max u) squared
+    weight = ca.DM(np.repeat(bound, 2) ** 2) if pair else ca.DM.ones(nq)
     paths = []
     if task.joint_limits and np.any(np.isfinite(dyn.lower) | np.isfinite(dyn.upper)):
         paths.append(PathConstraint(lambda m, u, t: m[:nq], dyn.lower, dyn.upper, "joint_limits"))
     return Problem(system(dyn, task), T=task.T, N=task.N,
                    m0=np.concatenate([_q0(dyn, task), np.zeros(nq)]),
                    P0=np.diag([task.P0] * nq + [0.0] * nq),
-                   running_cost={"effort": lambda m, P, u, t, p: p["r"] * ca.sumsqr(u)},
+                   running_cost={"effort": lambda m, P, u, t, p: p["r"] * ca.dot(weight, u ** 2)},
                    terminal_cost={"variance": lambda m, P, p: p["q_var"] * ca.trace(
                        J(m[:nq]) @ P[:nq, :nq] @ J(m[:nq]).T)},
                    terminal_constraints=[TerminalConstraint(
                        lambda m, P, p: ca.vertcat((dyn.fk(m[:nq]) - p["target"])[rows], m[nq:]),
                        [0.0] * (len(rows) + nq), [0.0] * (len(rows) + nq), "target")],
-                   path_constraints=paths, u_min=-bound, u_max=bound, propagation=propagation,
+                   path_constraints=paths, u_min=0.0 if pair else -bound, u_max=1.0 if pair else bound,
+                   propagation=propagation,
                    parameters={"target": np.asarray(task.target, float), "q_var": float(task.q_var),
                                "r": float(task.r)})
 
@@ -290,7 +344,16 @@ def _report(task: RobotTask, plan, dyn: RobotDynamics) -> dict:
             "hand_std_pred_m": np.sqrt(np.clip(np.diag(C), 0, None)).tolist(),
             "min_cov_eigenvalue": float(np.linalg.eigvalsh(0.5 * (PT + PT.T)).min()),
             "joint_limit_margin": float(np.min(np.concatenate([
-                plan.mean[:, :nq] - dyn.lower, dyn.upper - plan.mean[:, :nq]], axis=1)))}
+                plan.mean[:, :nq] - dyn.lower, dyn.upper - plan.mean[:, :nq]], axis=1))),
+            **(_pair_report(task, plan.u) if task.actuation == "antagonistic" else {})}
+
+
+def _pair_report(task: RobotTask, u: np.ndarray) -> dict:
+    """Co-contraction (the mean of min(u+, u-) over the movement and the joints) and each joint's
+    stiffness k0 + k_activation (u+ + u-) over the last interval, N m/rad."""
+    up, um = u[:, 0::2], u[:, 1::2]
+    return {"cocontraction": float(np.mean(np.minimum(up, um))),
+            "joint_stiffness_final": (task.k0 + task.k_activation * (up[-1] + um[-1])).tolist()}
 
 
 MODEL = Model(name="urdf", task=RobotTask,

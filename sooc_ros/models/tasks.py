@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any, Optional
 
 from ..core import Problem, Solver
+from ..core.methods import ipopt_option_error
 from .arm6 import load_arm  # noqa: F401 (re-exported)
 from .base import BUILTIN, TASK_FILE_KEYS, ModelError, call_hook, get_model
 from .files import config_dir, load_yaml, resolve_config  # noqa: F401 (re-exported)
@@ -106,6 +107,32 @@ def model_task_file(model, task_file: str = "") -> tuple[dict, Optional[Path]]:
     return cfg, path
 
 
+MONTECARLO_KEYS = {"samples": int, "dt": float, "hit_radius": float, "seed": int}
+
+
+def montecarlo_settings(mc: dict, where: str = "") -> dict:
+    """A task file's montecarlo: mapping checked: known keys only (samples, dt, hit_radius,
+    seed), samples and seed whole numbers >= 0, dt and hit_radius finite and > 0."""
+    import math
+
+    unknown = sorted(str(k) for k in mc if k not in MONTECARLO_KEYS)
+    if unknown:
+        raise ValueError(f"{where}montecarlo: unknown key(s) {unknown}; known: {sorted(MONTECARLO_KEYS)}")
+    out = {}
+    for key, value in mc.items():
+        kind = MONTECARLO_KEYS[key]
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+        if kind is int:
+            ok = ok and float(value).is_integer() and 0 <= value <= 10 ** 9
+        else:
+            ok = ok and value > 0
+        if not ok:
+            raise ValueError(f"{where}montecarlo.{key} must be {'a whole number >= 0' if kind is int else 'finite and > 0'}, "
+                             f"got {str(value)[:100]!r}")
+        out[key] = kind(value)
+    return out
+
+
 def task_spec(model, cfg: dict, path: Optional[Path], overrides: Optional[dict] = None,
               propagation: Optional[str] = None) -> TaskSpec:
     """The TaskSpec of a model and a task file's mapping (path None: no file; model files are
@@ -126,9 +153,13 @@ def task_spec(model, cfg: dict, path: Optional[Path], overrides: Optional[dict] 
     bad = sorted(str(k) for k in solver if k not in SOLVER_KEYS)
     if bad:
         raise ValueError(f"{where}solver: unknown option(s) {bad}; known: {sorted(SOLVER_KEYS)}")
-    if not isinstance(solver.get("ipopt") or {}, dict):
-        raise ValueError(f"{where}solver.ipopt must be a mapping of Ipopt options")
-    mc = dict(cfg.get("montecarlo", {}) or {})
+    for key in ("ipopt", "warm_ipopt"):
+        if not isinstance(solver.get(key) or {}, dict):
+            raise ValueError(f"{where}solver.{key} must be a mapping of Ipopt options")
+        why = ipopt_option_error(solver.get(key) or {}, f"solver.{key}")
+        if why:
+            raise ValueError(f"{where}{why}")
+    mc = montecarlo_settings(cfg.get("montecarlo", {}) or {}, where)
     task = model.make_task(task_cfg)
     context = call_hook(model.name, "load", model.load, cfg, path.parent if path is not None else None,
                         task) if model.load else None

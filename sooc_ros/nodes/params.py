@@ -34,6 +34,9 @@ def choices_of(specs) -> dict:
     return {s.name: s.choices for s in specs if s.choices}
 
 
+MAX_ARRAY = 10_000  # entries of a double-array parameter (a 100 x 100 covariance)
+
+
 def check_parameter(table: dict, name: str, value, choices: Optional[dict] = None) -> Optional[str]:
     """None if value suits table[name] = (default, type, description, lo, hi), else the reason."""
     if name not in table:
@@ -44,8 +47,14 @@ def check_parameter(table: dict, name: str, value, choices: Optional[dict] = Non
 
         return f"{name} must be one of {list(choices[name])}, got {bounded(repr(value), 200)}"
     values = list(value) if kind == ParameterType.PARAMETER_DOUBLE_ARRAY else [value]
-    if kind == ParameterType.PARAMETER_DOUBLE_ARRAY and len(values) != len(default):
-        return f"{name} must have {len(default)} entries, got {len(values)}"
+    if kind == ParameterType.PARAMETER_DOUBLE_ARRAY:
+        # a one-entry default is the "one number v (v I) or an n x n row-major matrix" form of a
+        # covariance (task.P0, replan_measurement_covariance, measurement_covariance): its
+        # consumer checks the size against the model's n; a longer default is a fixed-size vector
+        if len(default) > 1 and len(values) != len(default):
+            return f"{name} must have {len(default)} entries, got {len(values)}"
+        if len(values) > MAX_ARRAY:
+            return f"{name} must have at most {MAX_ARRAY} entries, got {len(values)}"
     if lo is not None:
         for v in values:
             if v != v or not (lo <= v <= hi):

@@ -120,6 +120,9 @@ class PlanMotionServer:
 def request_of(make_request: Callable[..., PlanRequest], goal) -> PlanRequest:
     """A PlanMotion goal's or GetPlan request's PlanRequest (empty covariance or target: None)."""
     cov = None if len(goal.covariance) == 0 else np.asarray(goal.covariance, float)
+    if cov is not None:  # n x n row-major, as initial_covariance's data: the service checks n
+        k = int(round(np.sqrt(cov.size)))
+        cov = cov.reshape(k, k) if k * k == cov.size else cov
     target = None if len(goal.target) == 0 else list(goal.target) + [0.0] * (3 - len(goal.target))
     return make_request(goal.initial_state, cov, target)
 

@@ -98,6 +98,10 @@ class PlannerNode(Node):
         self.service.on_build = self._on_build
         self._configurer = ThreadPoolExecutor(1, thread_name_prefix="sooc_planner_configure")
         self._configuring = threading.Event()  # set while it runs (close: a busy thread ends the process)
+        # the parameter values of the configuration in effect: a change that fails after it was
+        # accepted is set back to these (otherwise it stays shown, and every later rebuild reads it)
+        self._good = {n: self.get_parameter(n).value for n in self.table}
+        self._restoring = None  # the thread setting them back (a set from any other is checked)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self._shed = 0  # requests superseded so far (each got its WARN status)
@@ -163,6 +167,8 @@ class PlannerNode(Node):
         return config_from_values(v, self.model)
 
     def _on_set_parameters(self, params) -> SetParametersResult:
+        if self._restoring == threading.get_ident():  # the values in effect, set back (_configured_late)
+            return SetParametersResult(successful=True)
         changes = {}
         for p in params:
             reason = check_parameter(p.name, p.value, self.table, self.choices)
@@ -179,8 +185,9 @@ class PlannerNode(Node):
         job = self._configurer.submit(self._configure, cfg)
         try:
             job.result(timeout=CONFIGURE_WAIT)
+            self._good.update(changes)
         except FutureTimeout:
-            job.add_done_callback(lambda f, names=sorted(changes): self._configured_late(f, names))
+            job.add_done_callback(lambda f, ch=dict(changes): self._configured_late(f, ch))
         except ValueError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
         except Exception as exc:  # noqa: BLE001 - whatever user code raised: refused, node up
@@ -201,14 +208,28 @@ class PlannerNode(Node):
             self._replan_ready.clear()
             self._replans.submit(("prepare",))  # the remaining horizons' NLPs, before a trial needs them
 
-    def _configured_late(self, job, names: list) -> None:
+    def _configured_late(self, job, changes: dict) -> None:
+        """A parameter change accepted before its configuration finished: kept if that succeeded,
+        else set back to the values of the configuration in effect, said in the log and status."""
+        from rclpy.parameter import Parameter
+
+        names = sorted(changes)
         exc = job.exception()
-        if exc is not None:
-            text = str(exc) if isinstance(exc, ValueError) else f"{type(exc).__name__}: {exc}"
-            self.get_logger().error(f"parameter change {names} failed after it was accepted: {text}; "
-                                    "the previous configuration stays")
-            self._publish_status("ERROR", f"parameter change {names} failed: {text}",
-                                 {"category": "CONFIGURE_FAILED"}, stamp=(0, 0))
+        if exc is None:
+            self._good.update(changes)
+            return
+        text = str(exc) if isinstance(exc, ValueError) else f"{type(exc).__name__}: {exc}"
+        back = {n: self._good[n] for n in names if n in self._good}
+        self._restoring = threading.get_ident()
+        try:
+            self.set_parameters([Parameter(n, value=v) for n, v in back.items()])
+        finally:
+            self._restoring = None
+        shown = ", ".join(f"{n} = {v!r}" for n, v in back.items())
+        self.get_logger().error(f"parameter change {names} failed after it was accepted: {text}; "
+                                f"the previous configuration stays ({shown} set back)")
+        self._publish_status("ERROR", f"parameter change {names} failed: {text}; {shown} set back",
+                             {"category": "CONFIGURE_FAILED"}, stamp=(0, 0))
 
     # ---------------------------------------------------------------- inputs
     def _on_cov(self, msg: Float64MultiArray) -> None:

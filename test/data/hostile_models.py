@@ -47,6 +47,15 @@ def _slow(task, propagation, context):
     return {"x": _problem(task)}
 
 
+def _late_raises(task, propagation, context):
+    """At q_var = BAD: 1.5 s (past the planner's 1 s CONFIGURE_WAIT, so the set is accepted
+    first), then an exception (issue 42 item 4)."""
+    if task.q_var == BAD:
+        time.sleep(1.5)
+        raise RuntimeError("the plug-in's late bug")
+    return {"x": _problem(task)}
+
+
 def _killer(task, propagation, context):
     """SIGKILL of its own process at q_var = BAD: every time, or (kill_once_file) the first time."""
     if task.q_var == BAD:
@@ -77,6 +86,7 @@ RAISES = _model("raises", _raises)
 RETURNS_STR = _model("returns_str", _returns_str)
 RETURNS_LIST = _model("returns_list", _returns_list)
 SLOW = _model("slow", _slow)
+LATE_RAISES = _model("late_raises", _late_raises)
 KILLER = _model("killer", _killer)
 BAD_OUTPUTS = _model("bad_outputs", lambda task, propagation, context: {"x": _problem(task)},
                      outputs=_outputs, output_names=("s",))

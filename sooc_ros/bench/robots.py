@@ -1,0 +1,114 @@
+"""Section robots: robots of the urdf model (models.robot) from their URDF.
+
+Each robot's task file runs in two processes on an empty compile cache of its own: 'first' (the
+first plan: symbolic build, code generation and compile included; the compiler's peak memory;
+the compiled libraries' size) and 'warm' (cold plans by the default methods and by Ipopt alone on
+the same NLP, a warm re-plan 1 degree away, and ten random reachable targets: how many the
+default method solves without falling back to Ipopt). ROBOTS always; LARGE with --robots-all,
+each stopped after --robot-timeout s (reported as not finished).
+"""
+from __future__ import annotations
+
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .common import peak_mb, stat
+
+ROBOTS = ("planar2.yaml",)
+LARGE = ("ur5.yaml", "panda.yaml")
+
+
+def _robot_point(args) -> dict:
+    from ..core import Solver
+    from ..core.codegen import cache_dir
+    from ..models.tasks import load_task
+
+    t0 = time.perf_counter()
+    spec = load_task(args.robot)
+    pb = spec.problem
+    solver = Solver(pb, **{**spec.solver, "codegen": True})
+    out = {"robot": args.robot, "n": pb.system.n, "nz": pb.system.n + pb.system.n * (pb.system.n + 1) // 2,
+           "build_s": time.perf_counter() - t0, "methods": [m.name for m in solver.methods]}
+    if args.robot_phase == "first":
+        plan = solver.solve()
+        out.update(first_plan_s=time.perf_counter() - t0, status=plan.status, method=plan.meta.get("method"),
+                   peak_mb=peak_mb(),
+                   compiler_peak_mb=resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0,
+                   libraries_mb=sum(p.stat().st_size for p in Path(cache_dir()).glob("*.so")) / 1e6)
+        return out
+    ip = Solver(pb, **{**spec.solver, "codegen": True, "methods": ["ipopt"]})
+    cold, ipt, plan, ref = [], [], None, None
+    for _ in range(max(1, args.repeats)):  # interleaved: both sides see the same machine
+        plan = solver.solve()
+        ref = ip.solve()
+        cold.append(plan.solve_time)
+        ipt.append(ref.solve_time)
+    m0 = pb.m0.copy()
+    m0[0] += np.pi / 180
+    warm = []
+    for _ in range(max(1, args.repeats)):
+        w = solver.solve(m0=m0, warm_start=plan)
+        warm.append(w.solve_time)
+    dyn, nq = spec.context, spec.context.nq
+    rng = np.random.default_rng(0)
+    own = 0
+    for _ in range(10):  # a reachable target: the end effector at a posture near the start
+        q = pb.m0[:nq] + rng.uniform(-0.3, 0.3, nq)
+        target = dyn.hand(q)
+        target[[i for i in range(3) if i not in dyn.moving]] = [dyn.fixed_at[i] for i in range(3) if i not in dyn.moving]
+        p = solver.solve(params={"target": target})
+        own += int(p.success and p.meta.get("method") in ("riccati_ipm", "riccati_ipm_warm", "newton"))
+    out.update(cold_solve_s=stat(cold), method=plan.meta.get("method"), iterations=plan.iterations,
+               ipopt_cold_s=stat(ipt), ipopt_iterations=ref.iterations,
+               ipopt_over_cold=float(np.median(ipt) / np.median(cold)),
+               cost_gap=abs(ref.cost - plan.cost) / abs(ref.cost),
+               warm_replan_s=stat(warm), warm_method=w.meta.get("method"),
+               own_method_targets=f"{own}/10", peak_mb=peak_mb())
+    return out
+
+
+def section_robots(args) -> dict:
+    """See the module docstring."""
+    robots = ROBOTS + (LARGE if getattr(args, "robots_all", False) else ())
+    timeout = float(getattr(args, "robot_timeout", 900.0))
+    out = {}
+    for robot in robots:
+        key = Path(robot).stem
+        with tempfile.TemporaryDirectory(prefix="sooc_bench_robot_") as cache:
+            point = {}
+            for phase in ("first", "warm"):
+                cmd = [sys.executable, "-m", "sooc_ros.bench", "--section", "_robot_point", "--robot", robot,
+                       "--robot-phase", phase, "--repeats", str(args.repeats)]
+                proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                        env=dict(os.environ, SOOC_CACHE_DIR=cache))
+                try:
+                    stdout, stderr = proc.communicate(timeout=timeout)
+                except subprocess.TimeoutExpired:
+                    proc.terminate()  # SIGTERM: the compile stops its compilers (core.codegen)
+                    try:
+                        proc.communicate(timeout=30)
+                    except subprocess.TimeoutExpired:
+                        proc.kill()
+                        proc.communicate()
+                    point[f"{phase}_not_finished_after_s"] = timeout
+                    break
+                if proc.returncode != 0:
+                    raise RuntimeError(f"robot {robot} {phase}: {stderr[-2000:]}")
+                res = json.loads(stdout.strip().splitlines()[-1])
+                if phase == "first":
+                    point.update({k: res[k] for k in ("n", "nz", "first_plan_s", "build_s", "compiler_peak_mb",
+                                                      "libraries_mb", "peak_mb", "status")})
+                    point["first_build_s"] = point.pop("build_s")
+                else:
+                    point.update({k: v for k, v in res.items() if k not in ("robot", "n", "nz", "build_s")})
+        out.update({f"{key}_{k}": v for k, v in point.items()})
+        print(f"[bench] robots {key}: {point}", file=sys.stderr, flush=True)
+    return out
