@@ -113,7 +113,8 @@ def test_planar_arm_plan_holds_against_monte_carlo():
 
 def test_riccati_ipm_converges_on_the_planar_arm_to_ipopts_optimum():
     """Rigid-body dynamics (dense M(q), solve): the Riccati IPM converges by itself, to Ipopt's
-    cost (1e-7 relative) and controls (1e-4 N m); a re-plan 1 degree away converges by Newton."""
+    cost (1e-7 relative) and controls (1e-4 N m) in Ipopt's iteration count (+1); a re-plan 1
+    degree away converges by Newton."""
     from sooc_ros.core import Solver
 
     spec = load_task(_config("planar2.yaml"), {"N": 30})
@@ -124,6 +125,8 @@ def test_riccati_ipm_converges_on_the_planar_arm_to_ipopts_optimum():
     assert plan.meta["method"] == "riccati_ipm" and plan.success, plan.status
     assert abs(plan.cost - ref.cost) <= 1e-7 * abs(ref.cost)
     np.testing.assert_allclose(plan.u, ref.u, atol=1e-4)
+    # Ipopt's iteration count: its second-order corrections matter here (without them 25 against 14)
+    assert plan.iterations <= ref.iterations + 1, (plan.iterations, ref.iterations)
     m0 = spec.problem.m0.copy()
     m0[0] += np.pi / 180
     re = ours.solve(m0=m0, warm_start=plan)

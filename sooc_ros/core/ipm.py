@@ -19,7 +19,7 @@ eigenvalues of the terminal constraints' Schur complement. Terminal constraints 
 eigenvalue of that Schur complement) get Ipopt's delta_c = 1e-8 mu^0.25 first. (Requiring every stage's reduced H_uu
 to be positive definite instead, on N = 24: 16 regularisations instead of 7, 37 iterations
 against Ipopt's 31.) On the arm it takes Ipopt's iteration count within 1 to the same optimum (N = 12..80,
-q_var = 1e2, 1e4). Left out: the restoration phase and second-order corrections; where Ipopt
+q_var = 1e2, 1e4). Second-order corrections as Ipopt's (max_soc 4, kappa_soc 0.99). Left out: the restoration phase; where Ipopt
 would need them this returns None and the caller runs Ipopt itself. Only problems qualify whose
 inequalities are all control bounds (as for Newton re-planning).
 """
@@ -43,6 +43,7 @@ GAMMA_ALPHA = 0.05
 DELTA_W0, DELTA_W_MIN, DELTA_W_MAX = 1e-4, 1e-20, 1e40
 BOUND_PUSH, BOUND_FRAC, CONSTR_MULT_INIT_MAX = 1e-2, 1e-2, 1e3
 DELTA_C, KAPPA_C = 1e-8, 0.25  # jacobian_regularization_value, _exponent
+MAX_SOC, KAPPA_SOC = 4, 0.99   # max_soc, kappa_soc
 
 
 
@@ -149,8 +150,11 @@ class RiccatiIPM:
                  tol: float = 1e-8, max_iter: int = 200, max_wall_time: float = float("inf"),
                  mu_init: float = 0.1, barrier_tol_factor: float = KAPPA_EPS,
                  mu_linear_decrease_factor: float = KAPPA_MU,
-                 mu_superlinear_decrease_power: float = THETA_MU) -> None:
-        """The barrier options are Ipopt's of the same names (and defaults)."""
+                 mu_superlinear_decrease_power: float = THETA_MU, lbg: Optional[np.ndarray] = None,
+                 max_soc: int = MAX_SOC) -> None:
+        """The barrier options are Ipopt's of the same names (and defaults). lbg: the constraints'
+        bounds (all equalities), for the second-order corrections (max_soc of them; none without
+        lbg)."""
         self.nZ, self.m, self.N = nZ, m, N
         self.tol, self.max_iter, self.max_wall_time, self.mu_init = tol, max_iter, max_wall_time, mu_init
         self.kappa_eps, self.kappa_mu = barrier_tol_factor, mu_linear_decrease_factor
@@ -169,7 +173,10 @@ class RiccatiIPM:
             c=ng, mu=1, gb=nw, sigma=nU, phi=1, ones=nU, delta=1, dx=nw, lam_new=ng,
             tau=1, dzL=nU, dzU=nU, a_max=1, a_z=1, dphi=1, rel=1, theta_t=1, phi_t=1, smin=1,
             a_z_in=1, nneg=1, minabs=1, S=fns["step"].nnz_out(6), H0=fns["hess_lag"].nnz_out(0), c0=ng, sigma0=nU, one_d=1, gls=nw,
-            delta_c=1, zero=1).items()}
+            delta_c=1, zero=1, c_soc=ng, dx_soc=nw, lam_soc=ng, dzL_s=nU, dzU_s=nU, a_max_s=1,
+            a_z_s=1, dphi_s=1, rel_s=1).items()}
+        self.lbg = None if lbg is None else np.asarray(lbg, float).reshape(-1)
+        self.max_soc = int(max_soc) if self.lbg is not None else 0
         b["one_d"][0] = 1.0
         b["one"][0] = 1.0
         b["ones"][:] = 1.0
@@ -193,6 +200,11 @@ class RiccatiIPM:
         # least-squares multipliers: the LQ step of min 1/2 |dx|^2 + (grad f - z)' dx, J dx = 0
         self._ls = B("step", ["J", "H0", "gls", "c0", "ones", "sigma0", "one_d", "zero"],
                      [None, "lam_new", None, None, None, None, None])
+        # second-order corrections: the same KKT matrix, the constraint residual corrected
+        self._step_soc = B("step", ["J", "H", "gb", "c_soc", "ones", "sigma", "delta", "delta_c"],
+                           ["dx_soc", "lam_soc", None, None, None, None, None])
+        self._dirs_soc = B("ipm_dirs", ["x", "dx_soc", "zL", "zU", "mu", "tau", "grad"],
+                           ["dzL_s", "dzU_s", "a_max_s", "a_z_s", "dphi_s", "rel_s"])
         self._accept = B("ipm_accept", ["x", "zL", "zU", "dzL", "dzU", "a_z_in", "mu"], ["zL2", "zU2"])
         # set to a list to record per iteration (it, mu, theta, phi, dual_inf, alpha, alpha_max,
         # alpha_z, delta_w, f-type step, max |alpha dx|)
@@ -233,6 +245,39 @@ class RiccatiIPM:
             return False
         ev = np.abs(np.linalg.eigvalsh(0.5 * (S + S.T)))
         return bool(ev.min() <= 1e-10 * max(1.0, ev.max()))
+
+    def _second_order_correction(self, alpha: float, judge, theta_trial: float):
+        """Ipopt's second-order corrections (Wachter & Biegler 2006, A-5.5 to A-5.9) after the full
+        trial step alpha was rejected with no less constraint violation: steps with the same KKT
+        matrix whose constraint residual is alpha c(x) + c(x_trial), accumulated, at most max_soc,
+        given up once one does not reduce the violation by kappa_soc. On success the trial point is
+        in xt, its multipliers' steps in lam_new, dzL, dzU; returns (step, alpha_z, f-type)."""
+        b = self.buf
+        c_soc = b["c_soc"]
+        np.multiply(b["c"], alpha, out=c_soc)
+        c_soc += b["gt"] - self.lbg
+        theta_old = theta_trial
+        for _ in range(self.max_soc):
+            self._step_soc()
+            self._dirs_soc()
+            a_soc = float(b["a_max_s"][0])
+            if not (np.isfinite(a_soc) and np.all(np.isfinite(b["dx_soc"]))):
+                return None
+            np.multiply(b["dx_soc"], a_soc, out=b["xt"])
+            b["xt"] += b["x"]
+            self._nlp_t()
+            self._merit_t()
+            accepted, f_type, theta_t = judge(alpha)
+            if accepted:
+                b["lam_new"][:] = b["lam_soc"]
+                b["dzL"][:], b["dzU"][:] = b["dzL_s"], b["dzU_s"]
+                return a_soc, float(b["a_z_s"][0]), f_type
+            if not theta_t <= KAPPA_SOC * theta_old:
+                return None
+            theta_old = theta_t
+            c_soc *= a_soc
+            c_soc += b["gt"] - self.lbg
+        return None
 
     def _push(self, u: np.ndarray, push: float = BOUND_PUSH) -> np.ndarray:
         """Ipopt's initial point: strictly inside the bounds (bound_push, bound_frac)."""
@@ -277,7 +322,7 @@ class RiccatiIPM:
         theta0 = float(b["theta_t"][0])
         theta_max, theta_min = 1e4 * max(1.0, theta0), 1e-4 * max(1.0, theta0)
         filt: list[tuple[float, float]] = []
-        delta_last, n_reg, it = 0.0, 0, 0
+        delta_last, n_reg, it, n_soc = 0.0, 0, 0, 0
         ko = self._kkt_out
         while True:
             self._jac()
@@ -352,30 +397,43 @@ class RiccatiIPM:
             if not (np.isfinite(dphi) and np.isfinite(rel)):
                 self.failure = f"the Newton step is not finite at iteration {it}"
                 return None
-            # filter line search (Wachter & Biegler 2006, Section 2.3), no second-order correction
+            # filter line search (Wachter & Biegler 2006, Section 2.3) with second-order corrections
             a_min = GAMMA_ALPHA * min(GAMMA_THETA, -GAMMA_PHI * theta / dphi if dphi < 0 else np.inf,
                                       DELTA * theta ** S_THETA / (-dphi) ** S_PHI if dphi < 0 else np.inf)
             tiny = rel < 10 * np.finfo(float).eps
+
+            def judge(alpha_):
+                """(accepted, f-type, theta) of the trial point in xt for the step length alpha_."""
+                theta_t, phi_t, smin = float(b["theta_t"][0]), float(b["phi_t"][0]), float(b["smin"][0])
+                ok = smin > 0 and np.isfinite(phi_t) and np.isfinite(theta_t)
+                switching = dphi < 0 and alpha_ * (-dphi) ** S_PHI > DELTA * theta ** S_THETA
+                f_type_ = switching and theta <= theta_min
+                if ok and tiny:
+                    return True, f_type_, theta_t
+                if not ok or theta_t > theta_max or any(theta_t >= th and phi_t >= ph for th, ph in filt):
+                    return False, f_type_, theta_t
+                if f_type_:
+                    return phi_t <= phi + ETA_PHI * alpha_ * dphi, f_type_, theta_t
+                return (theta_t <= (1 - GAMMA_THETA) * theta or phi_t <= phi - GAMMA_PHI * theta), f_type_, theta_t
+
             alpha = a_max
+            first = True
             while True:
                 np.multiply(dx, alpha, out=xt)
                 xt += x
                 self._nlp_t()
                 self._merit_t()
-                theta_t, phi_t, smin = float(b["theta_t"][0]), float(b["phi_t"][0]), float(b["smin"][0])
-                ok = smin > 0 and np.isfinite(phi_t) and np.isfinite(theta_t)
-                switching = dphi < 0 and alpha * (-dphi) ** S_PHI > DELTA * theta ** S_THETA
-                f_type = switching and theta <= theta_min
-                if ok and tiny:
-                    accepted = True
-                elif not ok or theta_t > theta_max or any(theta_t >= th and phi_t >= ph for th, ph in filt):
-                    accepted = False
-                elif f_type:
-                    accepted = phi_t <= phi + ETA_PHI * alpha * dphi
-                else:
-                    accepted = theta_t <= (1 - GAMMA_THETA) * theta or phi_t <= phi - GAMMA_PHI * theta
+                accepted, f_type, theta_t = judge(alpha)
                 if accepted:
+                    step = alpha
                     break
+                if first and theta_t >= theta and self.max_soc:
+                    soc = self._second_order_correction(alpha, judge, theta_t)
+                    if soc is not None:
+                        step, a_z, f_type = soc
+                        n_soc += 1
+                        break
+                first = False
                 alpha *= 0.5
                 if alpha < a_min:  # Ipopt would enter its restoration phase
                     self.failure = (f"line search: no acceptable step longer than {a_min:.1e} at iteration "
@@ -385,10 +443,10 @@ class RiccatiIPM:
             if not f_type:
                 filt.append(((1 - GAMMA_THETA) * theta, phi - GAMMA_PHI * theta))
             if self.trace is not None:
-                self.trace.append((it, mu, theta, phi, dual_inf, alpha, a_max, a_z, delta, f_type,
-                                   float(np.max(np.abs(dx))) * alpha))
+                self.trace.append((it, mu, theta, phi, dual_inf, step, a_max, a_z, delta, f_type,
+                                   float(np.max(np.abs(xt - x)))))
             x[:] = xt
-            lam += alpha * (lam_new - lam)
+            lam += step * (lam_new - lam)
             b["a_z_in"][0] = a_z
             self._accept()
             zL[:], zU[:] = b["zL2"], b["zU2"]

@@ -207,7 +207,7 @@ class RiccatiIPMMethod(Method):
                 nlp.lbw, nlp.ubw, L.nZ, L.m, L.N, tol=float(options.get("tol", 1e-8)),
                 max_iter=min(200, int(options.get("max_iter", 3000))),
                 max_wall_time=float(options.get("max_wall_time", float("inf"))),
-                **{k: float(v) for k, v in options.items() if k in IPM_IPOPT_OPTIONS})
+                lbg=nlp.lbg, **{k: float(v) for k, v in options.items() if k in IPM_IPOPT_OPTIONS})
         self.ipm = shared[key]
 
     def accepts(self, start: Start) -> bool:
