@@ -47,6 +47,11 @@ def status_message(node, out: PlanOutcome, model: str) -> PlanStatus:
                         {**out.values, "cost": float(out.plan.cost) if out.plan is not None else None})
 
 
+# s a finished goal's result stays with the server for a late get_result (rclpy's default, 900 s,
+# kept every plan of a long run of goals: memory grew with the goals served)
+RESULT_TIMEOUT = 60
+
+
 class PlanMotionServer:
     """The action server of a planner node. submit(request) hands a PlanRequest to the node's
     solve worker; the node calls finish(request, outcome) when its plan (or refusal) is out."""
@@ -59,7 +64,8 @@ class PlanMotionServer:
         self._active: Optional[dict] = None  # the goal now served: {"handle", "request", "preempted"}
         self.server = ActionServer(node, PlanMotion, T.PLAN_ACTION, execute_callback=self._execute,
                                    goal_callback=lambda goal: GoalResponse.ACCEPT,
-                                   cancel_callback=lambda handle: CancelResponse.ACCEPT)
+                                   cancel_callback=lambda handle: CancelResponse.ACCEPT,
+                                   result_timeout=RESULT_TIMEOUT)
 
     async def _execute(self, handle):
         entry = {"handle": handle, "preempted": False}
@@ -84,7 +90,7 @@ class PlanMotionServer:
         if out.plan is not None:
             result.plan = C.plan_message(out.plan, out.request.stamp, self.model, self.frame, out.outputs)
             handle.succeed()
-        elif out.category == "CANCELED" and handle.is_cancel_requested:
+        elif handle.is_cancel_requested:  # asked to cancel: CANCELED, also when a newer goal came first
             handle.canceled()
         else:
             if out.category in ("CANCELED", "SUPERSEDED"):
