@@ -427,6 +427,9 @@ class PlanningService:
         if d > 3:
             raise ValueError(f"model {self.io.model!r}: its target has {d} entries, a PointStamped carries 3")
         xyz = np.asarray(xyz, float).reshape(-1)
+        if xyz.size not in (3, d):  # a point, as the target topic's; or the model's own size
+            raise ValueError(f"target must be a point (x, y, z) or the model's {d} coordinate(s), "
+                             f"got {xyz.size} value(s)")
         if np.any(np.abs(xyz[d:]) > 0):
             raise ValueError(f"target: model {self.io.model!r} takes {d} coordinate(s) (x"
                              f"{', y' if d > 1 else ''}{', z' if d > 2 else ''}); the others must be 0, got {xyz.tolist()}")

@@ -121,6 +121,14 @@ def test_a_newer_goal_preempts_the_running_one(planner):
     a, b = r1.result(), r2.result()
     assert a.status == GoalStatus.STATUS_ABORTED and "preempted" in a.result.status.message, a.result.status.message
     assert b.status == GoalStatus.STATUS_SUCCEEDED and b.result.status.category == "OK"
+    # a target of the wrong size is refused, not padded or cut (issue 43 item 3)
+    for sec, target in ((34, [0.1]), (36, [0.0, 0.4, 0.0, 0.0])):
+        g = _goal(PlanMotion, sec)
+        g.target = target
+        _, rt = _send(client, g, [])
+        assert client.wait_for(rt.done, 30)
+        res = rt.result()
+        assert res.status == GoalStatus.STATUS_ABORTED and "target must be a point (x, y, z)" in res.result.status.message
     # an invalid goal is refused with the field named, the server stays up
     bad, rb = _send(client, _goal(PlanMotion, 33, [0.0, 9.0]), [])
     assert client.wait_for(rb.done, 30)
@@ -388,3 +396,20 @@ def test_the_interfaces_are_in_the_ament_index_ros2_interface_reads():
     assert text.count("---") == 2 and "Plan plan" in text
     text = (share / "srv" / "GetPlan.srv").read_text()
     assert text.count("---") == 1 and "PlanStatus status" in text
+
+
+def test_no_interface_comment_is_found_in_its_own_field_line():
+    """Issue 43 item 4: `ros2 interface show` cut a nested Plan's `float64 solve_time  # s` to a
+    bare `float64` (it looks for the comment's text in the line, and "s" is in solve_time). No
+    field line of an installed interface may carry a comment whose text occurs before the '#'."""
+    from ament_index_python.packages import get_package_share_directory
+    from pathlib import Path
+
+    share = Path(get_package_share_directory("sooc_interfaces"))
+    bad = []
+    for f in sorted([*share.glob("msg/*.msg"), *share.glob("srv/*.srv"), *share.glob("action/*.action")]):
+        for line in f.read_text().splitlines():
+            code, sep, comment = line.partition("#")
+            if sep and code.strip() and comment.strip() and comment.strip() in code:
+                bad.append(f"{f.name}: {line.strip()}")
+    assert not bad, bad

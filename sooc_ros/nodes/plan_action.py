@@ -129,7 +129,7 @@ def request_of(make_request: Callable[..., PlanRequest], goal) -> PlanRequest:
     if cov is not None:  # n x n row-major, as initial_covariance's data: the service checks n
         k = int(round(np.sqrt(cov.size)))
         cov = cov.reshape(k, k) if k * k == cov.size else cov
-    target = None if len(goal.target) == 0 else list(goal.target) + [0.0] * (3 - len(goal.target))
+    target = None if len(goal.target) == 0 else list(goal.target)  # a point (x, y, z): never padded
     return make_request(goal.initial_state, cov, target)
 
 

@@ -22,4 +22,4 @@ float64[] cost_terms
 string solver_status             # the method's own status (Solve_Succeeded, Newton_Converged, ...)
 string method                    # ipopt, riccati_ipm, newton, ...
 uint32 iterations
-float64 solve_time               # s
+float64 solve_time               # [s]

@@ -10,5 +10,5 @@ uint8 level                               # OK, WARN or ERROR
 string category                           # OK, INVALID_REQUEST, TIMEOUT, ITERATION_LIMIT, INFEASIBLE, SOLVER_FAILURE, MODEL_FAILURE, SUPERSEDED, CANCELED, ...
 string message
 string model
-float64 solve_time                        # s (0: not solved)
+float64 solve_time                        # [s] (0: not solved)
 float64 cost                              # NaN: no plan
