@@ -27,6 +27,7 @@ def _plan(args: argparse.Namespace) -> int:
     spec = load_task(args.task, overrides)
     results, report_keys = {}, []
     cache = KernelCache(codegen=not args.no_codegen)  # the node's compiled kernels and cache
+    cache.progress = lambda text: print(f"sooc plan: {text}", file=sys.stderr, flush=True)
     for label, problem in spec.problems.items():
         t0 = time.perf_counter()
         solver = cache.solver(problem, **spec.solver)

@@ -29,7 +29,7 @@ import hashlib
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional
+from typing import Callable, Optional
 
 import casadi as ca
 import numpy as np
@@ -259,12 +259,26 @@ def riccati_choice(nz: int, riccati: str = "auto") -> str:
     return riccati
 
 
+def _operations(functions) -> int:
+    """The elementary operations of the (SX) functions, those that have a count."""
+    total = 0
+    for f in functions:
+        try:
+            total += int(f.n_instructions()) if f.is_a("SXFunction") else 0
+        except RuntimeError:
+            pass
+    return total
+
+
 def build_kernels(problem: Problem, substeps: int = 1, codegen: bool = False,
-                  tag: Optional[str] = None, tiered: bool = False, riccati: str = "auto") -> StageKernels:
+                  tag: Optional[str] = None, tiered: bool = False, riccati: str = "auto",
+                  progress: Optional[Callable[[str], None]] = None) -> StageKernels:
     """The kernels of ``problem``'s structure; codegen: compiled to C (cached on disk by source).
     tiered: a structure not in the cache is compiled at -O0 first (seconds) and served so, while
     the optimised libraries compile in the background; :meth:`StageKernels.upgraded` then loads them.
-    riccati: the backward Riccati step as generated code or numeric blocks ('auto': by nz)."""
+    riccati: the backward Riccati step as generated code or numeric blocks ('auto': by nz).
+    progress(text): told at each phase of a build that is not a cache hit (symbolic kernels, their
+    derivatives, code generation and compile) with the time spent so far."""
     from .riccati import stage_kernels
 
     t_start = time.perf_counter()
@@ -285,6 +299,11 @@ def build_kernels(problem: Problem, substeps: int = 1, codegen: bool = False,
             k = _from_libraries(pb, substeps, how, signature, knames, libs)
             k.build_time = time.perf_counter() - t_start
             return k
+    def say(text: str) -> None:
+        if progress is not None:
+            progress(f"{tag}: {text} ({time.perf_counter() - t_start:.1f} s)")
+
+    say(f"building its kernels symbolically (n = {n}, n_z = {nz}, m = {m}): the interval step")
     params = pb.all_parameters
     lay = layout(params)
     npar = sum(sz for _, sz in lay.values())
@@ -308,9 +327,11 @@ def build_kernels(problem: Problem, substeps: int = 1, codegen: bool = False,
     # 59k to 43k operations and gcc -O1 compiles it in half the time (10 s instead of 21 s)
     zn, l_s, h_s = F["stage"](*ins)
     zu = ca.vertcat(z, u)
+    say("the step's Jacobian")
     Jz, Jh = ca.jacobian(zn, zu), ca.jacobian(h_s, zu)
     F["stage_jac"] = ca.Function("stage_jac", ins, [Jz, Jh], cse)
     F["stage_grad"] = ca.Function("stage_grad", ins, [ca.gradient(l_s, zu)], cse)
+    say("the step's Hessian")
     lam, mu, sig = ca.SX.sym("lam", nz), ca.SX.sym("mu", nh), ca.SX.sym("sigma")
     lag = sig * l_s - ca.dot(lam, zn) + (ca.dot(mu, h_s) if nh else 0)
     Hs = ca.triu(ca.hessian(lag, zu)[0])  # z_k precedes u_k in w: triu stays triu
@@ -342,10 +363,12 @@ def build_kernels(problem: Problem, substeps: int = 1, codegen: bool = False,
     if codegen:
         from .codegen import compile_functions
 
+        say(f"generating and compiling {len(knames)} kernels ({_operations(F[kn] for kn in knames):,} operations)")
         exts, k.compiled_now, k.compile_time, pending = compile_functions(
             [F[kn] for kn in knames], tag, tiered=tiered, key=key)
         k.pending = tuple(str(p) for p in pending) if pending else None
         k.functions = {**F, **dict(zip(knames, exts))}
         k.compiled = True
     k.build_time = time.perf_counter() - t_start
+    say("kernels ready")
     return k

@@ -261,6 +261,9 @@ class KernelCache:
         self.tiered = bool(tiered)  # build_kernels(tiered=...): for long-lived processes (nodes)
         self.warnings: list = []
         self._kernels: dict = {}
+        # progress(text): told what a kernel build is doing (a large model's symbolic build and
+        # compile take minutes); `sooc plan` prints it, the planner node logs it
+        self.progress: Optional[Callable[[str], None]] = None
 
     def upgrade(self) -> bool:
         """Swap in the optimised kernels of tiered builds whose background compile is done;
@@ -279,7 +282,7 @@ class KernelCache:
         if key not in self._kernels:
             try:
                 self._kernels[key] = build_kernels(problem, substeps, codegen=codegen,
-                                                   tiered=self.tiered and codegen)
+                                                   tiered=self.tiered and codegen, progress=self.progress)
             except CompileError as exc:  # no compiler / compile failed: the same kernels interpreted
                 self.warnings.append(f"code generation failed, solving without it: {exc}")
                 self._kernels[key] = build_kernels(problem, substeps, codegen=False)

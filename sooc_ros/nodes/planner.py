@@ -96,6 +96,7 @@ class PlannerNode(Node):
         self.service = PlanningService(self._config_from_parameters())
         self.io, self.frame = self.service.io, self.service.frame
         self.service.on_build = self._on_build
+        self.service.cache.progress = lambda text: self.get_logger().info(text)  # a long build's phases
         self._configurer = ThreadPoolExecutor(1, thread_name_prefix="sooc_planner_configure")
         self._configuring = threading.Event()  # set while it runs (close: a busy thread ends the process)
         # the parameter values of the configuration in effect: a change that fails after it was
