@@ -228,8 +228,10 @@ def test_one_visible_node_per_process_under_a_rename():
     try:
         def names():
             return [n for n, s in c.node.get_node_names_and_namespaces() if s == ns]
+        # (each reader node appears when its process has made it: wait for both, not the planner's only)
         assert c.wait_for(lambda: {"planner2", "sim2"} <= set(names())
-                          and sum(n.startswith("_planner2_reader_") for n in names()) == 1, 60), names()
+                          and sum(n.startswith("_planner2_reader_") for n in names()) == 1
+                          and sum(n.startswith("_sim2_reader_") for n in names()) == 1, 60), names()
         visible = [n for n in names() if not n.startswith("_")]
         assert sorted(visible) == ["planner2", "sim2"], names()
         assert sum(n.startswith("_sim2_reader_") for n in names()) == 1, names()
