@@ -302,3 +302,27 @@ def test_an_antagonistic_pair_per_joint_co_contracts_when_variance_costs():
         out[qv] = sp.report(plan)
     assert out[1e4]["cocontraction"] > 3 * out[0.0]["cocontraction"], out
     assert np.all(np.array(out[1e4]["hand_std_pred_m"][:2]) < np.array(out[0.0]["hand_std_pred_m"][:2])), out
+
+
+def test_the_robot_replans_and_sweeps(tmp_path):
+    """`sooc replan --task planar2.yaml` (re-planning from measured states, ROS-free) and `sooc
+    sweep` over q_var take the robot as any model: every re-plan is made (Newton or the IPM, no
+    failure), and each sweep point is planned with its predicted and Monte Carlo end-point std."""
+    import csv
+
+    r = subprocess.run([sys.executable, "-m", "sooc_ros.cli", "replan", "--task", str(_config("planar2.yaml")),
+                        "--trials", "2", "--out", str(tmp_path / "replan")], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    rep = json.loads((tmp_path / "replan" / "report.json").read_text())
+    stats = rep["runs"][0]["replan"]
+    assert rep["model"] == "urdf" and stats["replans"] > 0 and stats["failures"] == 0, stats
+    sweep = tmp_path / "sweep.yaml"
+    sweep.write_text(f"task: {_config('planar2.yaml')}\ngrid:\n  q_var: [0.0, 1.0e+3]\nmontecarlo: {{samples: 50, seed: 0}}\n")
+    r = subprocess.run([sys.executable, "-m", "sooc_ros.cli", "sweep", str(sweep), "--out", str(tmp_path / "sw"),
+                        "--quiet", "--no-figures"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    with (tmp_path / "sw" / "results.csv").open(newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [float(x["q_var"]) for x in rows] == [0.0, 1e3] and all(x["success"] == "True" for x in rows)
+    assert float(rows[1]["endpoint_std_pred_x_m"]) < float(rows[0]["endpoint_std_pred_x_m"])
+    assert all(float(x["endpoint_std_mc_x_m"]) > 0 for x in rows)
