@@ -13,7 +13,8 @@ and RNEA from the URDF, fixed base, gravity -9.80665 m/s^2 along the root's z):
 State (q, q'), controls the joint torques tau (N m) within +-tau_max (default the URDF's effort
 limits), or with ``actuation: antagonistic`` a variable-stiffness pair per joint (the paper's
 co-contraction on a robot): activations u+, u- in [0, 1], torque tau_max (u+ - u-) minus the
-stiffness k0 + k_activation (u+ + u-) times q - q_rest, noise per activation when signal-dependent. Cost: r * |tau|^2 integrated, plus q_var * tr(J P_qq J^T) at T (J the end effector's
+stiffness k0 + k_activation (u+ + u-) times q - q_rest, noise per activation when
+signal-dependent. Cost: r * |tau|^2 integrated, plus q_var * tr(J P_qq J^T) at T (J the end effector's
 position Jacobian: its predicted positional variance, m^2). The end effector's mean reaches
 ``target`` (m, in the root frame) at rest, in the coordinates its joints move (a planar arm's
 constant z is not a constraint); with ``joint_limits`` the mean joint positions stay within the
@@ -189,7 +190,8 @@ class RobotDynamics:
             raise ValueError(f"the urdf model needs adam-robotics with CasADi ({exc}): "
                              "pip install \"sooc_ros[robots]\" (or \"adam-robotics[casadi]\")") from None
 
-        self.kd = _quiet(adam_casadi.KinDynComputations, self.text, self.joints)
+        self.kd = _quiet(adam_casadi.KinDynComputations, self.text, self.joints, None,
+                         np.array([0.0, 0.0, -GRAVITY, 0.0, 0.0, 0.0]))
         q, dq = ca.SX.sym("q", self.nq), ca.SX.sym("dq", self.nq)
         H, v0 = ca.SX.eye(4), ca.SX.zeros(6)
         self.M = ca.Function("M", [q], [self.kd.mass_matrix(H, q)[6:, 6:]], {"cse": True})
