@@ -322,7 +322,7 @@ def test_the_robot_replans_and_sweeps(tmp_path):
                         "--quiet", "--no-figures"], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     with (tmp_path / "sw" / "results.csv").open(newline="") as fh:
-        rows = list(csv.DictReader(fh))
+        rows = sorted(csv.DictReader(fh), key=lambda x: int(x["point"]))  # (workers finish in any order)
     assert [float(x["q_var"]) for x in rows] == [0.0, 1e3] and all(x["success"] == "True" for x in rows)
     assert float(rows[1]["endpoint_std_pred_x_m"]) < float(rows[0]["endpoint_std_pred_x_m"])
     assert all(float(x["endpoint_std_mc_x_m"]) > 0 for x in rows)

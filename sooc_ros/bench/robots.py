@@ -29,13 +29,14 @@ LARGE = ("ur5.yaml", "panda.yaml")
 def _robot_point(args) -> dict:
     from ..core import Solver
     from ..core.codegen import cache_dir
+    from ..core.covariance import n_vech
     from ..models.tasks import load_task
 
     t0 = time.perf_counter()
     spec = load_task(args.robot)
     pb = spec.problem
     solver = Solver(pb, **{**spec.solver, "codegen": True})
-    out = {"robot": args.robot, "n": pb.system.n, "nz": pb.system.n + pb.system.n * (pb.system.n + 1) // 2,
+    out = {"robot": args.robot, "n": pb.system.n, "nz": pb.system.n + n_vech(pb.system.n),
            "build_s": time.perf_counter() - t0, "methods": [m.name for m in solver.methods]}
     if args.robot_phase == "first":
         plan = solver.solve()
@@ -62,9 +63,7 @@ def _robot_point(args) -> dict:
     own = 0
     for _ in range(10):  # a reachable target: the end effector at a posture near the start
         q = pb.m0[:nq] + rng.uniform(-0.3, 0.3, nq)
-        target = dyn.hand(q)
-        target[[i for i in range(3) if i not in dyn.moving]] = [dyn.fixed_at[i] for i in range(3) if i not in dyn.moving]
-        p = solver.solve(params={"target": target})
+        p = solver.solve(params={"target": dyn.hand(q)})
         own += int(p.success and p.meta.get("method") in ("riccati_ipm", "riccati_ipm_warm", "newton"))
     out.update(cold_solve_s=stat(cold), method=plan.meta.get("method"), iterations=plan.iterations,
                ipopt_cold_s=stat(ipt), ipopt_iterations=ref.iterations,

@@ -15,11 +15,13 @@ mu^1.5)) once the barrier error is below 10 mu), fraction-to-the-boundary step r
 line search on (theta = ||c||_1, phi = barrier objective) with Ipopt's constants, least-squares
 initial multipliers, and inertia correction by delta_w I (Ipopt's schedule) when the KKT matrix
 has the wrong inertia, read off the recursion: its negative LDL' pivots against the positive
-eigenvalues of the terminal constraints' Schur complement. Terminal constraints whose Jacobian has lost rank (a zero
-eigenvalue of that Schur complement) get Ipopt's delta_c = 1e-8 mu^0.25 first. (Requiring every stage's reduced H_uu
+eigenvalues of the terminal constraints' Schur complement. Terminal constraints whose Jacobian
+has lost rank (a zero eigenvalue of that Schur complement) get Ipopt's delta_c = 1e-8 mu^0.25
+first. (Requiring every stage's reduced H_uu
 to be positive definite instead, on N = 24: 16 regularisations instead of 7, 37 iterations
 against Ipopt's 31.) On the arm it takes Ipopt's iteration count within 1 to the same optimum (N = 12..80,
-q_var = 1e2, 1e4). Second-order corrections as Ipopt's (max_soc 4, kappa_soc 0.99). Left out: the restoration phase; where Ipopt
+q_var = 1e2, 1e4). Second-order corrections as Ipopt's (max_soc 4, kappa_soc 0.99). Left out:
+the restoration phase; where Ipopt
 would need them this returns None and the caller runs Ipopt itself. Only problems qualify whose
 inequalities are all control bounds (as for Newton re-planning).
 """
@@ -322,7 +324,7 @@ class RiccatiIPM:
         theta0 = float(b["theta_t"][0])
         theta_max, theta_min = 1e4 * max(1.0, theta0), 1e-4 * max(1.0, theta0)
         filt: list[tuple[float, float]] = []
-        delta_last, n_reg, it, n_soc = 0.0, 0, 0, 0
+        delta_last, n_reg, it = 0.0, 0, 0
         ko = self._kkt_out
         while True:
             self._jac()
@@ -431,7 +433,6 @@ class RiccatiIPM:
                     soc = self._second_order_correction(alpha, judge, theta_t)
                     if soc is not None:
                         step, a_z, f_type = soc
-                        n_soc += 1
                         break
                 first = False
                 alpha *= 0.5

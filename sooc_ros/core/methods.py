@@ -386,35 +386,40 @@ DEFAULT_METHODS = ("newton", "riccati_ipm", "riccati_ipm_warm", "ipopt_warm", "i
 IPOPT_FILE_OPTIONS = ("output_file", "option_file_name")
 
 
-def ipopt_option_error(options: Mapping, where: str = "solver.ipopt") -> Optional[str]:
-    """None when Ipopt takes every option (each tried on a one-variable problem, its output
-    silenced), else one sentence naming the first it refuses and why."""
-    import os
+_OPTION_VERDICTS: dict = {}  # (name, repr(value)) -> None or the refusal: each probed once
 
+
+def ipopt_option_error(options: Mapping, where: str = "solver.ipopt") -> Optional[str]:
+    """None when Ipopt takes every option (each tried once per process on a one-variable problem,
+    its output silenced), else one sentence naming the first it refuses and why."""
     for name in options:
         if name in IPOPT_FILE_OPTIONS:
             return f"{where}.{name} is not taken from a task file (Ipopt would write or read that file)"
-    x = ca.MX.sym("x")
     for name, value in options.items():
-        if not isinstance(value, (bool, int, float, str)) or isinstance(value, bool):
+        if isinstance(value, bool) or not isinstance(value, (int, float, str)):
             return f"{where}.{name} must be a number or a string, got {type(value).__name__}"
-        saved = os.dup(1)
-        null = os.open(os.devnull, os.O_WRONLY)
-        try:
-            os.dup2(null, 1)
+        key = (name, repr(value))
+        if key not in _OPTION_VERDICTS:
+            _OPTION_VERDICTS[key] = _probe_option(name, value)
+        if _OPTION_VERDICTS[key]:
+            return f"{where}{_OPTION_VERDICTS[key]}"
+    return None
+
+
+def _probe_option(name: str, value) -> Optional[str]:
+    """None if Ipopt takes the option, else the refusal (after the field's path)."""
+    from .quiet import silenced
+
+    x = ca.MX.sym("x")
+    try:
+        with silenced(1):  # Ipopt lists a refused option's documentation on stdout
             probe = ca.nlpsol("ipopt_option_probe", "ipopt", {"x": x, "f": x ** 2},
                               {"ipopt": {"print_level": 0, "sb": "yes", name: value}, "print_time": False})
             probe(x0=1.0)
-            refused = probe.stats().get("return_status", "") == "Invalid_Option"
-        except RuntimeError as exc:
-            refused = True
-            text = str(exc).strip().splitlines()[-1] if str(exc).strip() else ""
-            if "No such IPOPT option" in text:
-                return f"{where}: no such Ipopt option {name!r}"
-        finally:
-            os.dup2(saved, 1)
-            os.close(saved)
-            os.close(null)
-        if refused:
-            return f"{where}.{name} = {str(value)[:60]!r} is refused by Ipopt (of the wrong type or outside its range)"
-    return None
+        if probe.stats().get("return_status", "") != "Invalid_Option":
+            return None
+    except RuntimeError as exc:
+        text = str(exc).strip().splitlines()[-1] if str(exc).strip() else ""
+        if "No such IPOPT option" in text:
+            return f": no such Ipopt option {name!r}"
+    return f".{name} = {str(value)[:60]!r} is refused by Ipopt (of the wrong type or outside its range)"

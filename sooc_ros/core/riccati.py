@@ -132,13 +132,14 @@ def step_function(st: StructuredNLP, ng: int) -> ca.Function:
     grad_f, g (constraint values, whose initial rows carry the new z0), free-control mask (m, N),
     sigma (m, N: added to the diagonal of each H_uu, an interior-point barrier Hessian), delta
     (added to the whole diagonal of H), delta_c (subtracted from the diagonal of the terminal
-    constraints' block: Ipopt's delta_c, for constraints whose Jacobian loses rank). Outputs: dx (nw), lam_g (ng), lam_x (nw) of the LQ
-    problem; the smallest LDL' pivot of the reduced H_uu over the stages (> 0: every stage's
-    reduced Hessian is positive definite), the number of negative pivots, the smallest |pivot|
-    and S (nT x nT), the terminal constraints' Schur complement (C dz_N / d nu, less delta_c I): the KKT matrix
-    has the inertia of an LQ problem that is strictly convex on its constraints exactly when S
-    has as many positive eigenvalues as there are negative pivots, and none zero (Haynsworth
-    inertia additivity; S is negative definite when every reduced H_uu is positive definite)."""
+    constraints' block: Ipopt's delta_c, for constraints whose Jacobian loses rank). Outputs: dx
+    (nw), lam_g (ng), lam_x (nw) of the LQ problem; the smallest LDL' pivot of the reduced H_uu
+    over the stages (> 0: every stage's reduced Hessian is positive definite), the number of
+    negative pivots, the smallest |pivot| and S (nT x nT), the terminal constraints' Schur
+    complement (C dz_N / d nu, less delta_c I): the KKT matrix has the inertia of an LQ problem
+    that is strictly convex on its constraints exactly when S has as many positive eigenvalues as
+    there are negative pivots, and none zero (Haynsworth inertia additivity; S is negative
+    definite when every reduced H_uu is positive definite)."""
     nz, m, N, nT = st.nz, st.m, st.N, st.nT
     nZ, nw = nz * (N + 1), st.nw
     jac_in = ca.MX.sym("jac", st.jac_sparsity)

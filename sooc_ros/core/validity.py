@@ -3,8 +3,9 @@ cubature (sigma-point) rule, independent of the linearisation the plan was made 
 
 At each interval the 2n points m +- sqrt(n) L e_j (L L' = P) are integrated through the drift
 with RK4, their mean and covariance plus the diffusion (the points' mean of G G', half before and
-half after the drift: a Strang splitting, second order in the step) are the next moments (the cubature Kalman filter's prediction; exact for linear drifts,
-third-degree accurate otherwise, positive semidefinite by construction). Where the drift curves
+half after the drift: a Strang splitting, second order in the step) are the next moments (the
+cubature Kalman filter's prediction; exact for linear drifts, third-degree accurate otherwise,
+positive semidefinite by construction). Where the drift curves
 over the spread of the state, the plan's first-order covariance and this one part; the plan's
 report gives their distance and warns beyond :data:`MISMATCH_WARN`.
 """

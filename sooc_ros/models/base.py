@@ -110,20 +110,6 @@ class Model:
     # (models.urdf: robot_state_publisher and RViz show the predicted mean moving)
     urdf: Optional[Callable[..., str]] = None
 
-    def state_split(self, n: int) -> tuple:
-        """(positions, velocities) as index tuples for a system of n states (ModelError if a
-        callable's answer is not a sequence of integers)."""
-        out = []
-        for hook in ("positions", "velocities"):
-            v = getattr(self, hook)
-            if callable(v):
-                v = call_hook(self.name, hook, v, n)
-            try:
-                out.append(tuple(int(i) for i in v))
-            except (TypeError, ValueError):
-                raise ModelError(f"model {self.name!r}: its {hook} must be state indices, got {v!r}") from None
-        return tuple(out)
-
     def make_task(self, fields: dict):
         """The task from a mapping of its fields (ValueError naming an unknown or bad field)."""
         if hasattr(self.task, "from_dict"):
@@ -131,6 +117,22 @@ class Model:
         from .fields import from_mapping
 
         return call_hook(self.name, "task class", from_mapping, self.task, dict(fields), f"{self.name} task")
+
+
+def state_split(model, n: int) -> tuple:
+    """(positions, velocities) of a model (anything with ``name``, ``positions`` and
+    ``velocities``) as index tuples for a system of n states: Model.positions / velocities are
+    indices or callables of n (ModelError if a callable's answer is not state indices)."""
+    out = []
+    for hook in ("positions", "velocities"):
+        v = getattr(model, hook)
+        if callable(v):
+            v = call_hook(model.name, hook, v, n)
+        try:
+            out.append(tuple(int(i) for i in v))
+        except (TypeError, ValueError):
+            raise ModelError(f"model {model.name!r}: its {hook} must be state indices, got {v!r}") from None
+    return tuple(out)
 
 
 def installed_models() -> dict:

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from .base import Model, ModelError, call_hook
+from .base import Model, ModelError, call_hook, state_split
 
 __all__ = ["key", "axes", "endpoints", "predicted_std", "endpoint_stats", "controls_values", "effort", "mean_values"]
 
@@ -31,7 +31,7 @@ def axes(model: Model, task: Any, context: Any, system) -> list:
 
 
 def _positions(model: Model, n: int) -> list:
-    return list(model.state_split(n)[0]) or list(range(n))
+    return list(state_split(model, n)[0]) or list(range(n))
 
 
 def endpoints(model: Model, task: Any, context: Any, X) -> np.ndarray:
@@ -45,16 +45,19 @@ def endpoints(model: Model, task: Any, context: Any, X) -> np.ndarray:
     return out
 
 
-def predicted_std(model: Model, task: Any, context: Any, m, P) -> np.ndarray:
-    """Per-axis std of the reported point predicted from a state's mean m (n,) and covariance P."""
+def predicted_covariance(model: Model, task: Any, context: Any, m, P) -> np.ndarray:
+    """The reported point's covariance predicted from a state's mean m (n,) and covariance P."""
     m, P = np.asarray(m, float), np.asarray(P, float)
     if model.endpoint_covariance is None:
         pos = _positions(model, m.shape[0])
-        S = P[np.ix_(pos, pos)]
-    else:
-        S = np.asarray(call_hook(model.name, "endpoint_covariance", model.endpoint_covariance,
-                                 task, context, m, P), float)
-    return np.sqrt(np.clip(np.diag(S), 0, None))
+        return P[np.ix_(pos, pos)]
+    return np.asarray(call_hook(model.name, "endpoint_covariance", model.endpoint_covariance,
+                                task, context, m, P), float)
+
+
+def predicted_std(model: Model, task: Any, context: Any, m, P) -> np.ndarray:
+    """Per-axis std of the reported point predicted from a state's mean m (n,) and covariance P."""
+    return np.sqrt(np.clip(np.diag(predicted_covariance(model, task, context, m, P)), 0, None))
 
 
 def propagation_check(model: Model, task: Any, context: Any, system, plan) -> dict:
@@ -65,16 +68,8 @@ def propagation_check(model: Model, task: Any, context: Any, system, plan) -> di
     from ..core.validity import MISMATCH_WARN, cubature_moments
 
     means, covs = cubature_moments(system, plan)
-    mT, PT = np.asarray(plan.mean[-1], float), np.asarray(plan.cov[-1], float)
-
-    def cov_of(m, P):
-        if model.endpoint_covariance is None:
-            pos = _positions(model, m.shape[0])
-            return P[np.ix_(pos, pos)]
-        return np.asarray(call_hook(model.name, "endpoint_covariance", model.endpoint_covariance,
-                                    task, context, m, P), float)
-
-    C_plan, C_cub = cov_of(mT, PT), cov_of(means[-1], covs[-1])
+    C_plan = predicted_covariance(model, task, context, plan.mean[-1], plan.cov[-1])
+    C_cub = predicted_covariance(model, task, context, means[-1], covs[-1])
     mismatch = float(np.linalg.norm(C_plan - C_cub) / max(np.linalg.norm(C_cub), 1e-300))
     min_eig = float(min(np.linalg.eigvalsh(0.5 * (P + P.T)).min() for P in plan.cov))
     scale = max(float(np.abs(np.diagonal(plan.cov, axis1=1, axis2=2)).max()), 1e-300)

@@ -16,6 +16,7 @@ import numpy as np
 
 from ..contract import MUSCLE_COMMANDS
 from ..core import validation as V
+from .base import state_split
 
 STATE_LIMIT = 1e6  # |state entry| accepted in a request (beyond it the moments overflow first)
 
@@ -35,8 +36,7 @@ class StateIO:
         """The mapping of a models.base.Model and its StochasticSystem (ValueError if the model's
         positions/velocities do not split the state as the module docstring says)."""
         n = system.n
-        pos, vel = model.state_split(n) if hasattr(model, "state_split") else (
-            tuple(model.positions), tuple(model.velocities))
+        pos, vel = state_split(model, n)
         pos = pos or tuple(range(n))
         where = f"model {model.name!r}"
         bad = [i for i in pos + vel if not 0 <= i < n]

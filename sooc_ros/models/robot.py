@@ -23,7 +23,6 @@ near the plan comes to them.
 """
 from __future__ import annotations
 
-import os
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,6 +34,7 @@ import numpy as np
 from .base import Model
 from .fields import from_mapping
 from ..core import PathConstraint, Problem, StochasticSystem, TerminalConstraint
+from ..core.quiet import silenced
 
 __all__ = ["RobotTask", "RobotDynamics", "find_urdf", "reduced_urdf", "MODEL"]
 
@@ -134,20 +134,6 @@ def reduced_urdf(text: str, joints: list) -> str:
     return ET.tostring(root, encoding="unicode")
 
 
-def _quiet(fn, *args):
-    """fn(*args) with file descriptor 2 closed (urdf_parser_py prints each attribute it does not
-    know, e.g. the Panda's friction terms, straight to stderr)."""
-    saved = os.dup(2)
-    null = os.open(os.devnull, os.O_WRONLY)
-    try:
-        os.dup2(null, 2)
-        return fn(*args)
-    finally:
-        os.dup2(saved, 2)
-        os.close(saved)
-        os.close(null)
-
-
 class RobotDynamics:
     """A URDF's actuated joints, limits, end effector and adam's CasADi dynamics of them."""
 
@@ -176,9 +162,6 @@ class RobotDynamics:
             hi.append(np.inf if cont else float(lim.get("upper", "inf")))
             effort.append(float(lim.get("effort", "inf")) if lim is not None else np.inf)
         self.lower, self.upper, self.effort = np.array(lo), np.array(hi), np.array(effort)
-        children = {j.find("child").get("link") for j in root.findall("joint")}
-        parents = {j.find("parent").get("link") for j in root.findall("joint")}
-        self.root_link = next(iter(sorted(parents - children)), "")
         last = by_name[self.joints[-1]].find("child").get("link")
         self.end_effector = end_effector or last
         links = {lk.get("name") for lk in root.findall("link")}
@@ -190,8 +173,9 @@ class RobotDynamics:
             raise ValueError(f"the urdf model needs adam-robotics with CasADi ({exc}): "
                              "pip install \"sooc_ros[robots]\" (or \"adam-robotics[casadi]\")") from None
 
-        self.kd = _quiet(adam_casadi.KinDynComputations, self.text, self.joints, None,
-                         np.array([0.0, 0.0, -GRAVITY, 0.0, 0.0, 0.0]))
+        with silenced(2):  # urdf_parser_py prints each attribute it does not know (the Panda's friction)
+            self.kd = adam_casadi.KinDynComputations(self.text, self.joints, None,
+                                                     np.array([0.0, 0.0, -GRAVITY, 0.0, 0.0, 0.0]))
         q, dq = ca.SX.sym("q", self.nq), ca.SX.sym("dq", self.nq)
         H, v0 = ca.SX.eye(4), ca.SX.zeros(6)
         self.M = ca.Function("M", [q], [self.kd.mass_matrix(H, q)[6:, 6:]], {"cse": True})
@@ -212,6 +196,27 @@ class RobotDynamics:
         out = np.array(self.fk.map(flat.shape[0])(flat.T)).T if flat.size else np.zeros((0, 3))
         return out.reshape(Q.shape[:-1] + (3,))
 
+    def target_error(self, target, field: str = "target") -> Optional[str]:
+        """None if target is 3 finite numbers whose coordinates the joints cannot move are the end
+        effector's own, else the reason naming field."""
+        v = np.asarray(target, float).reshape(-1)
+        if v.shape != (3,) or not np.all(np.isfinite(v)):
+            return f"{field} must be 3 finite numbers (x, y, z in m), got {v.size}"
+        for i, c in self.fixed_at.items():
+            if abs(v[i] - c) > 1e-9:
+                return (f"{field}[{i}] must be {c:.9g}: the joints {self.joints} do not move the end "
+                        f"effector along {'xyz'[i]}, got {v[i]:.9g}")
+        return None
+
+    def joint_vector(self, value, field: str, default) -> np.ndarray:
+        """value (joint positions, one per actuated joint) or default when value is empty."""
+        if not value:
+            return np.asarray(default, float)
+        q = np.asarray(value, float)
+        if q.shape != (self.nq,):
+            raise ValueError(f"{field} must have {self.nq} entries (joints {self.joints}), got {q.size}")
+        return q
+
     def hand_covariance(self, q, Pqq) -> np.ndarray:
         J = np.array(self.J(np.asarray(q, float)))
         return J @ np.asarray(Pqq, float) @ J.T
@@ -231,7 +236,7 @@ def system(dyn: RobotDynamics, task: RobotTask) -> StochasticSystem:
     nq = dyn.nq
     pair = task.actuation == "antagonistic"
     tau_max = ca.DM(dyn.torque_bound(task.tau_max)) if pair else None
-    q_rest = ca.DM(_q_rest(dyn, task)) if pair else None
+    q_rest = ca.DM(dyn.joint_vector(task.q_rest, "urdf task.q_rest", _q0(dyn, task))) if pair else None
 
     def torque(x, u, p):
         if not pair:
@@ -268,30 +273,17 @@ def system(dyn: RobotDynamics, task: RobotTask) -> StochasticSystem:
                             control_names=controls, parameters=params)
 
 
-def _q_rest(dyn: RobotDynamics, task: RobotTask) -> np.ndarray:
-    if not task.q_rest:
-        return _q0(dyn, task)
-    q = np.asarray(task.q_rest, float)
-    if q.shape != (dyn.nq,):
-        raise ValueError(f"urdf task.q_rest must have {dyn.nq} entries (joints {dyn.joints}), got {q.size}")
-    return q
-
-
 def _q0(dyn: RobotDynamics, task: RobotTask) -> np.ndarray:
-    q0 = np.zeros(dyn.nq) if not task.q0 else np.asarray(task.q0, float)
-    if q0.shape != (dyn.nq,):
-        raise ValueError(f"urdf task.q0 must have {dyn.nq} entries (joints {dyn.joints}), got {q0.size}")
-    return q0
+    return dyn.joint_vector(task.q0, "urdf task.q0", np.zeros(dyn.nq))
 
 
 def problem(dyn: RobotDynamics, task: RobotTask, propagation: str = "taylor1") -> Problem:
     nq = dyn.nq
     if not task.target:
         raise ValueError("urdf task.target must be given: the end effector's final position (x, y, z in m)")
-    for i, v in dyn.fixed_at.items():
-        if abs(task.target[i] - v) > 1e-9:
-            raise ValueError(f"urdf task.target[{i}] must be {v:.9g}: the joints {dyn.joints} do not move "
-                             f"the end effector along {'xyz'[i]}")
+    why = dyn.target_error(task.target, "urdf task.target")
+    if why:
+        raise ValueError(why)
     rows = dyn.moving
     J = dyn.J
     pair = task.actuation == "antagonistic"
@@ -321,15 +313,10 @@ def _load(config: dict, folder, task: RobotTask) -> RobotDynamics:
 
 
 def _check(task: RobotTask, dyn: RobotDynamics, field: str, value) -> None:
-    if field == "target":
-        v = np.asarray(value, float).reshape(-1)
-        if v.shape != (3,) or not np.all(np.isfinite(v)):
-            raise ValueError(f"target must be 3 finite numbers (x, y, z in m), got {v.size}")
-        for i, c in dyn.fixed_at.items():
-            if abs(v[i] - c) > 1e-9:
-                raise ValueError(f"target.{'xyz'[i]} must be {c:.9g}: the joints do not move the end "
-                                 f"effector along {'xyz'[i]}, got {v[i]:.9g}")
-    elif field == "m0":
+    why = dyn.target_error(value) if field == "target" else None
+    if why:
+        raise ValueError(why)
+    if field == "m0":
         q = np.asarray(value, float)[:dyn.nq]
         out = np.flatnonzero((q < dyn.lower - 1e-9) | (q > dyn.upper + 1e-9))
         if out.size:
