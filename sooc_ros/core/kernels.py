@@ -50,6 +50,12 @@ KERNELS = ("stage", "stage_terms", "stage_jac", "stage_grad", "stage_hess", "ter
 # state_scaling section.
 RICCATI_GENERATED_MAX_NZ = 20
 RICCATI_CHOICES = ("auto", "generated", "numeric")
+# how the step's Jacobian and Hessian are made: 'expanded' (one SX graph, core.kernels) or
+# 'composed' (an MX graph of the model's small functions, core.composed); 'auto' composes where
+# core.composed.composable allows it and the model's function (f, df/dx, G G^T) has more than
+# COMPOSED_MIN_MODEL_OPS SX operations
+DERIVATIVE_CHOICES = ("auto", "expanded", "composed")
+COMPOSED_MIN_MODEL_OPS = 5_000
 
 
 def terminal_constraints(problem: Problem, zN, pd) -> list:
@@ -136,6 +142,7 @@ class StageKernels:
     # ones that a background compile is making (KERNELS order), None once optimised
     pending: Optional[tuple] = None
     riccati: str = "generated"  # how riccati_bwd runs: generated code, or numeric dense blocks
+    derivatives: str = "expanded"  # how stage, stage_jac and stage_hess were made (DERIVATIVE_CHOICES)
 
     @property
     def compiled_names(self) -> list:
@@ -208,11 +215,12 @@ def interval_rk4(problem: Problem, substeps: int) -> ca.Function:
     return ca.Function("interval", [z, u, t, h, p], [y[:nz], y[nz:] if nl else ca.SX(0, 1)])
 
 
-_GENERATOR_SOURCES = ("kernels.py", "riccati.py", "codegen.py", "moments.py", "covariance.py", "params.py")
+_GENERATOR_SOURCES = ("kernels.py", "composed.py", "riccati.py", "codegen.py", "moments.py", "covariance.py",
+                      "params.py")
 _GENERATOR_HASH: Optional[str] = None
 
 
-def kernel_key(signature: tuple, riccati: str) -> str:
+def kernel_key(signature: tuple, riccati: str, derivatives: str = "expanded") -> str:
     """What the kernels' C is generated from: the structure signature (the model's expressions
     with every parameter symbolic, sizes, names), the Riccati choice and this package's
     generating code; core.codegen caches the libraries under it, so a structure met before loads
@@ -223,7 +231,7 @@ def kernel_key(signature: tuple, riccati: str) -> str:
         for name in _GENERATOR_SOURCES:
             h.update((Path(__file__).parent / name).read_bytes())
         _GENERATOR_HASH = h.hexdigest()
-    return hashlib.sha256(f"{signature!r}|{riccati}|{_GENERATOR_HASH}".encode()).hexdigest()[:32]
+    return hashlib.sha256(f"{signature!r}|{riccati}|{derivatives}|{_GENERATOR_HASH}".encode()).hexdigest()[:32]
 
 
 def _from_libraries(problem: Problem, substeps: int, how: str, signature: tuple, names: list,
@@ -270,13 +278,33 @@ def _operations(functions) -> int:
     return total
 
 
+def derivative_choice(problem: Problem, derivatives: str = "auto") -> str:
+    """'expanded' or 'composed': how the step's derivatives are made (DERIVATIVE_CHOICES)."""
+    from .composed import composable, model_function
+
+    if derivatives not in DERIVATIVE_CHOICES:
+        raise InvalidProblem(f"derivatives must be one of {DERIVATIVE_CHOICES}, got {derivatives!r}")
+    if derivatives == "expanded":
+        return derivatives
+    why = composable(problem)
+    if derivatives == "composed":
+        if why is not None:
+            raise InvalidProblem(f"derivatives 'composed' do not serve this problem: {why}")
+        return derivatives
+    if why is None and model_function(problem).n_instructions() > COMPOSED_MIN_MODEL_OPS:
+        return "composed"
+    return "expanded"
+
+
 def build_kernels(problem: Problem, substeps: int = 1, codegen: bool = False,
                   tag: Optional[str] = None, tiered: bool = False, riccati: str = "auto",
-                  progress: Optional[Callable[[str], None]] = None) -> StageKernels:
+                  progress: Optional[Callable[[str], None]] = None,
+                  derivatives: str = "auto") -> StageKernels:
     """The kernels of ``problem``'s structure; codegen: compiled to C (cached on disk by source).
     tiered: a structure not in the cache is compiled at -O0 first (seconds) and served so, while
     the optimised libraries compile in the background; :meth:`StageKernels.upgraded` then loads them.
     riccati: the backward Riccati step as generated code or numeric blocks ('auto': by nz).
+    derivatives: the step's derivatives expanded or composed (DERIVATIVE_CHOICES, derivative_choice).
     progress(text): told at each phase of a build that is not a cache hit (symbolic kernels, their
     derivatives, code generation and compile) with the time spent so far."""
     from .riccati import stage_kernels
@@ -287,8 +315,9 @@ def build_kernels(problem: Problem, substeps: int = 1, codegen: bool = False,
     n, m = s.n, s.m
     nz = n + n_vech(n)
     how = riccati_choice(nz, riccati)
+    deriv = derivative_choice(pb, derivatives)
     signature = structure_signature(pb, substeps)
-    key = kernel_key(signature, how)
+    key = kernel_key(signature, how, deriv)
     tag = tag or f"sooc_{s.name}"
     knames = [kn for kn in KERNELS if not (kn == "riccati_bwd" and how == "numeric")]
     if codegen:  # a structure compiled before: its libraries, nothing built or generated
@@ -297,6 +326,7 @@ def build_kernels(problem: Problem, substeps: int = 1, codegen: bool = False,
         libs = cached_libraries(knames, key, tag)
         if libs is not None:
             k = _from_libraries(pb, substeps, how, signature, knames, libs)
+            k.derivatives = deriv
             k.build_time = time.perf_counter() - t_start
             return k
     def say(text: str) -> None:
@@ -323,19 +353,28 @@ def build_kernels(problem: Problem, substeps: int = 1, codegen: bool = False,
     cse = {"cse": True}  # common subexpressions: the arm's stage Hessian 71k -> 59k operations
     F["stage"] = ca.Function("stage", ins, [zn, l_s, h_s], names, ["z_next", "l", "h_path"], cse)
     F["stage_terms"] = ca.Function("stage_terms", ins, [lterms if nl else ca.SX(0, 1)], cse)
-    # differentiate the common-subexpression-eliminated stage: on the arm the Hessian shrinks from
-    # 59k to 43k operations and gcc -O1 compiles it in half the time (10 s instead of 21 s)
-    zn, l_s, h_s = F["stage"](*ins)
     zu = ca.vertcat(z, u)
-    say("the step's Jacobian")
-    Jz, Jh = ca.jacobian(zn, zu), ca.jacobian(h_s, zu)
-    F["stage_jac"] = ca.Function("stage_jac", ins, [Jz, Jh], cse)
     F["stage_grad"] = ca.Function("stage_grad", ins, [ca.gradient(l_s, zu)], cse)
-    say("the step's Hessian")
     lam, mu, sig = ca.SX.sym("lam", nz), ca.SX.sym("mu", nh), ca.SX.sym("sigma")
-    lag = sig * l_s - ca.dot(lam, zn) + (ca.dot(mu, h_s) if nh else 0)
-    Hs = ca.triu(ca.hessian(lag, zu)[0])  # z_k precedes u_k in w: triu stays triu
-    F["stage_hess"] = ca.Function("stage_hess", ins + [lam, mu, sig], [Hs], cse)
+    if deriv == "composed":
+        from .composed import composed_kernels
+
+        say("the step's derivatives, composed of the model's function")
+        path_fn = ca.Function("h_path", ins[:3] + [p], [h_s])
+        parts, sp = composed_kernels(pb, substeps, path_fn)
+        F.update(parts)
+    else:
+        # differentiate the common-subexpression-eliminated stage: on the arm the Hessian shrinks
+        # from 59k to 43k operations and gcc -O1 compiles it in half the time (10 s instead of 21 s)
+        zn, l_s, h_s = F["stage"](*ins)
+        say("the step's Jacobian")
+        Jz, Jh = ca.jacobian(zn, zu), ca.jacobian(h_s, zu)
+        F["stage_jac"] = ca.Function("stage_jac", ins, [Jz, Jh], cse)
+        say("the step's Hessian")
+        lag = sig * l_s - ca.dot(lam, zn) + (ca.dot(mu, h_s) if nh else 0)
+        Hs = ca.triu(ca.hessian(lag, zu)[0])  # z_k precedes u_k in w: triu stays triu
+        F["stage_hess"] = ca.Function("stage_hess", ins + [lam, mu, sig], [Hs], cse)
+        sp = {"Jz": Jz.sparsity(), "Jh": Jh.sparsity(), "Hs": Hs.sparsity()}
 
     zN = ca.SX.sym("zN", nz)
     pdN = pd
@@ -354,12 +393,11 @@ def build_kernels(problem: Problem, substeps: int = 1, codegen: bool = False,
     lamT, sigT = ca.SX.sym("lamT", nT), ca.SX.sym("sigma")
     HT = ca.triu(ca.hessian(sigT * phi + (ca.dot(lamT, cT) if nT else 0), zN)[0])
     F["term_hess"] = ca.Function("term_hess", [zN, p, lamT, sigT], [HT], cse)
-    sp = {"Jz": Jz.sparsity(), "Jh": Jh.sparsity(), "Hs": Hs.sparsity(), "JcT": JcT.sparsity(),
-          "HT": HT.sparsity()}
+    sp.update(JcT=JcT.sparsity(), HT=HT.sparsity())
     F.update(stage_kernels(nz, m, nT, sp["Jz"], sp["Hs"], numeric=how == "numeric"))
     k = StageKernels(functions=F, nz=nz, m=m, nh=nh, nT=nT, npar=npar, param_layout=lay,
                      running_terms=tuple(running), terminal_terms=tuple(terminal),
-                     signature=signature, sparsity=sp, riccati=how)
+                     signature=signature, sparsity=sp, riccati=how, derivatives=deriv)
     if codegen:
         from .codegen import compile_functions
 

@@ -1,0 +1,91 @@
+"""Composed stage kernels (issue 38 item 2): the step's exact derivatives as an MX graph of the
+model's small functions. Checked against the expanded SX derivatives (CasADi's AD on another
+graph), central finite differences of the step, and the plans both give."""
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from sooc_ros.core import InvalidProblem, Solver
+from sooc_ros.core.composed import composable
+from sooc_ros.core.kernels import build_kernels, derivative_choice
+from sooc_ros.models.files import config_dir
+from sooc_ros.models.tasks import load_task
+
+pytest.importorskip("adam")
+
+
+def _dense(x) -> np.ndarray:
+    return np.array(ca.densify(ca.DM(x)))
+
+
+def _point(K, pb, seed: int):
+    rng = np.random.default_rng(seed)
+    n = pb.system.n
+    z = np.concatenate([pb.m0 + 0.2 * rng.normal(size=n), 1e-3 * rng.normal(size=K.nz - n)])
+    pv = np.concatenate([np.atleast_1d(v) for v in pb.all_parameters.values()])
+    return [z, rng.normal(size=K.m), 0.05, pb.T / pb.N, pv], rng
+
+
+@pytest.mark.parametrize("fields,substeps", [({}, 1), ({"joint_limits": True, "noise": "signal"}, 2)])
+def test_composed_kernels_equal_the_expanded_ones_and_finite_differences(fields, substeps):
+    """On the planar arm (dense M(q), torque noise through M^-1; with joint-limit path constraints
+    and signal-dependent noise, two RK4 substeps), at 5 random points: the composed step, its
+    Jacobian and its Lagrangian's Hessian equal the expanded kernels' to 1e-10 relative, and the
+    Jacobian equals central differences of the step to 1e-6."""
+    spec = load_task(config_dir() / "planar2.yaml", {"N": 20, **fields})
+    pb = spec.problem
+    E = build_kernels(pb, substeps, derivatives="expanded")
+    C = build_kernels(pb, substeps, derivatives="composed")
+    assert (E.derivatives, C.derivatives) == ("expanded", "composed")
+    for seed in range(5):
+        args, rng = _point(E, pb, seed)
+        lam, mu = rng.normal(size=E.nz), rng.normal(size=E.nh)
+        for name, extra in (("stage", []), ("stage_jac", []), ("stage_hess", [lam, mu, 0.7])):
+            e, c = E[name](*args, *extra), C[name](*args, *extra)
+            e, c = (e, c) if isinstance(e, (list, tuple)) else ([e], [c])
+            for a, b in zip(e, c):
+                a, b = _dense(a), _dense(b)
+                np.testing.assert_allclose(b, a, rtol=0, atol=1e-10 * max(1.0, np.abs(a).max(initial=0.0)), err_msg=name)
+        J = _dense(C["stage_jac"](*args)[0])
+        zu, eps = np.concatenate([args[0], args[1]]), 1e-6
+        for j in range(zu.size):
+            d = np.zeros(zu.size)
+            d[j] = eps
+            hi = _dense(C["stage"](zu[:E.nz] + d[:E.nz], zu[E.nz:] + d[E.nz:], *args[2:])[0])
+            lo = _dense(C["stage"](zu[:E.nz] - d[:E.nz], zu[E.nz:] - d[E.nz:], *args[2:])[0])
+            np.testing.assert_allclose(J[:, j], ((hi - lo) / (2 * eps)).ravel(), atol=1e-6)
+    if fields:
+        assert C.nh > 0  # the joint limits' path constraints are in the composed Hessian
+
+
+def test_composed_kernels_plan_what_the_expanded_ones_plan():
+    """The Riccati IPM on the planar arm: the same iterations and the same optimum (1e-9) with
+    either kind of kernel, compiled."""
+    spec = load_task(config_dir() / "planar2.yaml", {"N": 30})
+    pb = spec.problem
+    plans = [Solver(pb, kernels=build_kernels(pb, codegen=True, derivatives=d), **spec.solver).solve()
+             for d in ("expanded", "composed")]
+    assert all(p.success for p in plans)
+    assert plans[0].meta["method"] == plans[1].meta["method"] == "riccati_ipm"
+    assert plans[0].iterations == plans[1].iterations
+    assert abs(plans[0].cost - plans[1].cost) <= 1e-9 * abs(plans[0].cost)
+    np.testing.assert_allclose(plans[1].u, plans[0].u, atol=1e-7)
+
+
+def test_which_derivatives_serve_which_problem():
+    """auto keeps the small models expanded (the chain and the paper's arm keep their kernels);
+    composed is refused, saying why, where its structure does not hold (a Gaussian propagation,
+    a running cost curved in P); an unknown choice is refused naming the choices."""
+    for name in ("planar2.yaml", "arm_reaching.yaml", "chain.yaml"):
+        assert derivative_choice(load_task(config_dir() / name).problem) == "expanded"
+    spider = load_task(config_dir() / "spider.yaml").problem
+    with pytest.raises(InvalidProblem, match="propagation 'gaussian'"):
+        derivative_choice(spider, "composed")
+    pb = load_task(config_dir() / "planar2.yaml").problem
+    assert composable(pb) is None
+    pb.running_cost = {**pb.cost_terms("running"), "p2": lambda m, P, u, t: ca.sumsqr(P)}
+    assert "curved in the covariance" in composable(pb)
+    with pytest.raises(InvalidProblem, match="derivatives must be one of"):
+        derivative_choice(pb, "fast")
