@@ -7,9 +7,10 @@ f, unrolled once per direction, and its C grows far faster than the dynamics' ow
 2.0 M operations in the step's Jacobian, 5.9 M in its Hessian). Here the step is an MX graph that
 calls one small function of the model, fAG(x, u, t, p) -> (f, df/dx, G G^T), four times (the RK4
 stages) and does the covariance algebra A P + P A^T + G G^T as dense matrix products. Its
-derivatives are taken on that graph, one direction at a time, and looped over directions in the
-generated C (CasADi's serial map), so the generated code holds fAG, one forward and one reverse
-derivative of it and one forward-over-reverse derivative, whatever the number of directions.
+derivatives are taken on that graph in one sweep over all directions that calls the model's
+function's one-direction derivatives once per direction, so the generated code holds fAG, one
+forward and one reverse derivative of it and one forward-over-reverse derivative, whatever the
+number of directions, and the nominal values are shared by all directions.
 
 Which directions are needed follows from the structure of the propagations this serves
 (``linear`` and ``taylor1``): the mean does not depend on P and the covariance ODE is linear in P,
@@ -38,6 +39,9 @@ from .problem import Problem
 __all__ = ["composable", "composed_kernels", "model_function", "COMPOSED_PROPAGATIONS"]
 
 COMPOSED_PROPAGATIONS = ("linear", "taylor1")
+# the model's functions are differentiated one direction at a time: a sweep over k directions
+# calls the one-direction derivative k times (its C once) and shares the nominal values
+ONE_DIRECTION = {"cse": True, "max_num_dir": 1}
 
 
 def model_function(problem: Problem) -> ca.Function:
@@ -47,7 +51,7 @@ def model_function(problem: Problem) -> ca.Function:
     ps = ca.SX.sym("p", int(s.default_parameter_vector().size))
     f = s.f_p(x, u, t, ps)
     G = s.G_p(x, u, t, ps)
-    return ca.Function("fAG", [x, u, t, ps], [f, ca.jacobian(f, x), G @ G.T], {"cse": True})
+    return ca.Function("fAG", [x, u, t, ps], [f, ca.jacobian(f, x), G @ G.T], ONE_DIRECTION)
 
 
 def composable(problem: Problem) -> Optional[str]:
@@ -105,7 +109,8 @@ def composed_kernels(problem: Problem, substeps: int, path_fn: ca.Function,
     terms = [ca.SX(call_with_params(fn, (zs[:n], unvech(zs[n:], n), u, t), pd)) for fn in running.values()]
     nl = len(terms)
     integrand = ca.Function("integrand", [zs, u, t, p], [ca.vertcat(*terms) if nl else ca.SX(0, 1)],
-                            {"cse": True})
+                            ONE_DIRECTION)
+    path = ca.Function("path", [zs, u, t, p], [path_fn(zs, u, t, p)], ONE_DIRECTION)
 
     Zm, ZP = ca.MX.sym("zm", n), ca.MX.sym("zP", nv)
     U, T, H, Pv = ca.MX.sym("u", m), ca.MX.sym("t"), ca.MX.sym("h"), ca.MX.sym("p", npar)
@@ -129,7 +134,7 @@ def composed_kernels(problem: Problem, substeps: int, path_fn: ca.Function,
         y = y + hh / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
     zn = y[:nz]
     l = ca.sum1(y[nz:]) if nl else ca.MX(0)
-    hp = path_fn(ca.vertcat(Zm, ZP), U, T, Pv)
+    hp = path(ca.vertcat(Zm, ZP), U, T, Pv)
     nh = hp.shape[0]
     inner = [Zm, ZP, U, T, H, Pv]
     zu = ca.vertcat(Zm, ZP, U)
@@ -146,19 +151,16 @@ def composed_kernels(problem: Problem, substeps: int, path_fn: ca.Function,
     D = np.zeros((nz + m, len(mu_dirs)))
     D[mu_dirs, np.arange(len(mu_dirs))] = 1.0
     seeds = ca.DM(D)
-    d = ca.MX.sym("d", nz + m)
 
-    # Jacobian: the mean and control columns one directional derivative at a time (a loop in C),
-    # the P columns by one MX Jacobian (the model's function has zero seeds there)
-    jvp = ca.Function("stage_jvp", inner + [d], [ca.jtimes(zn, zu, d)])
-    Jmu = jvp.map(len(mu_dirs), "serial")(*inner, seeds)
+    # Jacobian: its mean and control columns in one forward sweep, its P columns by one MX
+    # Jacobian (the model's functions get zero seeds there and are not differentiated)
+    Jmu = ca.jtimes(zn, zu, seeds)
     JP = ca.densify(ca.jacobian(zn, ZP))
     Jfull = ca.horzcat(Jmu[:, :n], JP, Jmu[:, n:])
     Jh = ca.jacobian(hp, zu) if nh else ca.MX(0, nz + m)
 
-    # Hessian of the stage Lagrangian: its mean and control columns by forward-over-reverse
-    hvp = ca.Function("stage_hvp", inner + [lam, mu, sig, d], [ca.jtimes(grad, zu, d)])
-    C = hvp.map(len(mu_dirs), "serial")(*inner, lam, mu, sig, seeds)  # (nz + m) x |mu_dirs|
+    # Hessian of the stage Lagrangian: its mean and control columns, forward over reverse
+    C = ca.jtimes(grad, zu, seeds)  # (nz + m) x |mu_dirs|
     col_of = {j: k for k, j in enumerate(mu_dirs)}
     r, c = sparsity["Hs"].get_triplet()
     idx = []
