@@ -89,3 +89,31 @@ def test_which_derivatives_serve_which_problem():
     assert "curved in the covariance" in composable(pb)
     with pytest.raises(InvalidProblem, match="derivatives must be one of"):
         derivative_choice(pb, "fast")
+
+
+def test_a_long_generated_function_is_spilled_into_pieces_that_compute_the_same(tmp_path, monkeypatch):
+    """core.codegen.spill_large_functions: a straight-line function above the threshold becomes
+    pieces over one array of its values; compiled, it returns CasADi's own evaluation bit for bit,
+    and a function under the threshold is left as generated."""
+    import subprocess
+
+    from sooc_ros.core import codegen
+
+    x = ca.SX.sym("x", 5)
+    e = x
+    for _ in range(30):
+        e = ca.sin(1.1 * e + ca.cos(e[::-1]))
+    f = ca.Function("spilled", [x], [ca.jacobian(e, x)], {"cse": True})
+    plain = codegen._generate(str(tmp_path), "plain", [f]).read_text()
+    assert "_piece" not in plain
+    monkeypatch.setattr(codegen, "SPILL_MIN_STATEMENTS", 100)
+    monkeypatch.setattr(codegen, "SPILL_PIECE", 300)
+    src = codegen._generate(str(tmp_path), "spilled", [f])
+    text = src.read_text()
+    assert text.count("_piece") >= 2 * (f.n_instructions() // 300), "not cut into pieces"
+    lib = tmp_path / "spilled.so"
+    subprocess.run([codegen.compiler(), "-O1", "-fPIC", "-shared", str(src), "-o", str(lib), "-lm"], check=True)
+    g = ca.external("spilled", str(lib))
+    for seed in range(3):
+        v = np.random.default_rng(seed).normal(size=5)
+        np.testing.assert_array_equal(_dense(g(v)), _dense(f(v)))

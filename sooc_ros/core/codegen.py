@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -478,7 +479,60 @@ def _generate(folder: str, name: str, functions: Sequence[ca.Function]) -> Path:
     gen = ca.CodeGenerator(f"{name}.c", {})
     for f in functions:
         gen.add(f)
-    return Path(gen.generate(str(folder) + os.sep))
+    path = Path(gen.generate(str(folder) + os.sep))
+    text = path.read_text()
+    spilled = spill_large_functions(text)
+    if spilled is not text:
+        path.write_text(spilled)
+    return path
+
+
+# A straight-line function (CasADi's code for an SX function) of more statements than this keeps
+# its values in a stack array and is cut into pieces of SPILL_PIECE statements: gcc's register
+# allocation grows much faster than the length of one function with thousands of live values
+# (`sooc bench`'s robots section compiles such kernels)
+SPILL_MIN_STATEMENTS = 100_000
+SPILL_PIECE = 2_000
+_SX_FUNCTION = re.compile(r"^static int (casadi_f\d+)\(const casadi_real\*\* arg, casadi_real\*\* res, "
+                          r"casadi_int\* iw, casadi_real\* w, int mem\) \{\n", re.M)
+_LOCAL = re.compile(r"\ba(\d+)\b")
+_CALL = re.compile(r"\bcasadi_f\d+\(")
+
+
+def spill_large_functions(text: str) -> str:
+    """The generated C with each straight-line function of more than SPILL_MIN_STATEMENTS
+    statements rewritten as pieces sharing an array of its values (the same statements in the
+    same order: the same numbers); ``text`` itself when there is none."""
+    out, pos = [], 0
+    for mt in _SX_FUNCTION.finditer(text):
+        end = text.find("\n}\n", mt.end())
+        if end < 0:
+            break
+        lines = text[mt.end():end].split("\n")
+        decls = [ln for ln in lines if ln.lstrip().startswith("casadi_real a")]
+        body = [ln for ln in lines if ln.strip() and not ln.lstrip().startswith("casadi_real a")]
+        if len(body) < SPILL_MIN_STATEMENTS or body[-1].strip() != "return 0;":
+            continue
+        body = body[:-1]
+        if any("return" in ln or "for (" in ln or "{" in ln or _CALL.search(ln) for ln in body):
+            continue  # not straight-line code of scalar statements
+        nvars = 1 + max((int(v) for ln in decls for v in _LOCAL.findall(ln)), default=-1)
+        name = mt.group(1)
+        out.append(text[pos:mt.start()])
+        pieces = [body[i:i + SPILL_PIECE] for i in range(0, len(body), SPILL_PIECE)]
+        for k, piece in enumerate(pieces):
+            out.append(f"static void {name}_piece{k}(const casadi_real** arg, casadi_real** res, casadi_real* a) {{\n")
+            out.append("\n".join(_LOCAL.sub(lambda v: f"a[{int(v.group(1))}]", ln) for ln in piece))
+            out.append("\n}\n\n")
+        out.append(mt.group(0))
+        out.append(f"  casadi_real a[{max(nvars, 1)}];\n")
+        out.extend(f"  {name}_piece{k}(arg, res, a);\n" for k in range(len(pieces)))
+        out.append("  return 0;\n}\n")
+        pos = end + 3
+    if not out:
+        return text
+    out.append(text[pos:])
+    return "".join(out)
 
 
 @contextlib.contextmanager
