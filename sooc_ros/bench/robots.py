@@ -37,11 +37,12 @@ def _robot_point(args) -> dict:
     pb = spec.problem
     solver = Solver(pb, **{**spec.solver, "codegen": True})
     out = {"robot": args.robot, "n": pb.system.n, "nz": pb.system.n + n_vech(pb.system.n),
-           "build_s": time.perf_counter() - t0, "methods": [m.name for m in solver.methods]}
+           "build_s": time.perf_counter() - t0, "methods": [m.name for m in solver.methods],
+           "derivatives": solver.nlp.kernels.derivatives}
     if args.robot_phase == "first":
         plan = solver.solve()
         out.update(first_plan_s=time.perf_counter() - t0, status=plan.status, method=plan.meta.get("method"),
-                   peak_mb=peak_mb(),
+                   peak_mb=peak_mb(), generated_c_mb=solver.nlp.kernels.source_bytes / 1e6,
                    compiler_peak_mb=resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0,
                    libraries_mb=sum(p.stat().st_size for p in Path(cache_dir()).glob("*.so")) / 1e6)
         return out
@@ -103,8 +104,8 @@ def section_robots(args) -> dict:
                     raise RuntimeError(f"robot {robot} {phase}: {stderr[-2000:]}")
                 res = json.loads(stdout.strip().splitlines()[-1])
                 if phase == "first":
-                    point.update({k: res[k] for k in ("n", "nz", "first_plan_s", "build_s", "compiler_peak_mb",
-                                                      "libraries_mb", "peak_mb", "status")})
+                    point.update({k: res[k] for k in ("n", "nz", "derivatives", "first_plan_s", "build_s",
+                                                      "generated_c_mb", "compiler_peak_mb", "libraries_mb", "peak_mb", "status")})
                     point["first_build_s"] = point.pop("build_s")
                 else:
                     point.update({k: v for k, v in res.items() if k not in ("robot", "n", "nz", "build_s")})

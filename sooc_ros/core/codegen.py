@@ -341,7 +341,7 @@ def compile_c(source: Path, flags=DEFAULT_FLAGS, tag: str = "lib") -> tuple[Path
 
 
 def compile_functions(functions: Sequence[ca.Function], tag: str, flags=DEFAULT_FLAGS,
-                      tiered: bool = False, key: Optional[str] = None) -> tuple[list, bool, float, Optional[list]]:
+                      tiered: bool = False, key: Optional[str] = None) -> tuple[list, bool, float, Optional[list], int]:
     """Generate one C file per CasADi function, compile them concurrently (cached) and load them.
     key: what determines the functions' code (see the module docstring); the libraries are then
     cached under it (:func:`cached_libraries` finds them without the functions).
@@ -349,7 +349,8 @@ def compile_functions(functions: Sequence[ca.Function], tag: str, flags=DEFAULT_
     tiered: when a library is not cached at ``flags``, compile all of them at FAST_FLAGS now and
     at ``flags`` in the background (:class:`Background`); the fast ones are returned.
     Returns (external functions in the same order, compiled now?, compile seconds, the paths the
-    optimised libraries will have when the returned ones are the fast ones, else None); each
+    optimised libraries will have when the returned ones are the fast ones, else None, the bytes of
+    C generated: 0 when every library was cached); each
     external's library path is in :data:`LIBRARY_OF` (for raw calls through core.fastcall)."""
     pending = None
 
@@ -360,9 +361,10 @@ def compile_functions(functions: Sequence[ca.Function], tag: str, flags=DEFAULT_
     if key:
         hit = cached_libraries([f.name() for f in functions], key, tag, flags)
         if hit is not None:
-            return load([f.name() for f in functions], hit), False, 0.0, None
+            return load([f.name() for f in functions], hit), False, 0.0, None, 0
     with _source_dir() as tmp:
         srcs = [(_generate(tmp, f"{tag}_{f.name()}", [f]), f"{tag}_{f.name()}") for f in functions]
+        source_bytes = sum(src.stat().st_size for src, _ in srcs)
         final = [lib or _cached_name(src, flags, t) for (src, t), lib in zip(srcs, named(flags))]
         if tiered and not all(usable(lib) for lib in final):
             libs, now, dt = compile_many([(src, t, lib) for (src, t), lib in zip(srcs, named(FAST_FLAGS))],
@@ -371,7 +373,7 @@ def compile_functions(functions: Sequence[ca.Function], tag: str, flags=DEFAULT_
             pending = final
         else:
             libs, now, dt = compile_many([(src, t, lib) for (src, t), lib in zip(srcs, final)], flags)
-    return load([f.name() for f in functions], libs), now, dt, pending
+    return load([f.name() for f in functions], libs), now, dt, pending, source_bytes
 
 
 def load(names: Sequence[str], libs: Sequence[Path]) -> list:

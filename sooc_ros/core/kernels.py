@@ -143,6 +143,7 @@ class StageKernels:
     pending: Optional[tuple] = None
     riccati: str = "generated"  # how riccati_bwd runs: generated code, or numeric dense blocks
     derivatives: str = "expanded"  # how stage, stage_jac and stage_hess were made (DERIVATIVE_CHOICES)
+    source_bytes: int = 0  # the C generated for them by this build (0: built from the cache)
 
     @property
     def compiled_names(self) -> list:
@@ -402,7 +403,7 @@ def build_kernels(problem: Problem, substeps: int = 1, codegen: bool = False,
         from .codegen import compile_functions
 
         say(f"generating and compiling {len(knames)} kernels ({_operations(F[kn] for kn in knames):,} operations)")
-        exts, k.compiled_now, k.compile_time, pending = compile_functions(
+        exts, k.compiled_now, k.compile_time, pending, k.source_bytes = compile_functions(
             [F[kn] for kn in knames], tag, tiered=tiered, key=key)
         k.pending = tuple(str(p) for p in pending) if pending else None
         k.functions = {**F, **dict(zip(knames, exts))}

@@ -290,6 +290,9 @@ def problem(dyn: RobotDynamics, task: RobotTask, propagation: str = "taylor1") -
     bound = dyn.torque_bound(task.tau_max)
     # effort: the torques squared, or each activation's torque (tau_max u) squared
     weight = ca.DM(np.repeat(bound, 2) ** 2) if pair else ca.DM.ones(nq)
+    # the initial guess holds the start posture: the torques that balance gravity there (the
+    # uncontrolled arm falls, and a fall is a poor first iterate), within the bounds
+    hold = None if pair else np.clip(np.array(dyn.h(_q0(dyn, task), np.zeros(nq))).ravel(), -bound, bound)
     paths = []
     if task.joint_limits and np.any(np.isfinite(dyn.lower) | np.isfinite(dyn.upper)):
         paths.append(PathConstraint(lambda m, u, t: m[:nq], dyn.lower, dyn.upper, "joint_limits"))
@@ -303,7 +306,7 @@ def problem(dyn: RobotDynamics, task: RobotTask, propagation: str = "taylor1") -
                        lambda m, P, p: ca.vertcat((dyn.fk(m[:nq]) - p["target"])[rows], m[nq:]),
                        [0.0] * (len(rows) + nq), [0.0] * (len(rows) + nq), "target")],
                    path_constraints=paths, u_min=0.0 if pair else -bound, u_max=1.0 if pair else bound,
-                   propagation=propagation,
+                   propagation=propagation, u_guess=hold,
                    parameters={"target": np.asarray(task.target, float), "q_var": float(task.q_var),
                                "r": float(task.r)})
 
