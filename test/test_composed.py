@@ -117,3 +117,34 @@ def test_a_long_generated_function_is_spilled_into_pieces_that_compute_the_same(
     for seed in range(3):
         v = np.random.default_rng(seed).normal(size=5)
         np.testing.assert_array_equal(_dense(g(v)), _dense(f(v)))
+
+
+def test_a_six_joint_robot_gets_composed_kernels_that_match_finite_differences():
+    """The UR5 (example-robot-data, 12 states): auto composes its derivatives; uncompiled, at one
+    point, the Jacobian's columns equal central differences of the step (1e-6) and the Hessian's
+    mean and control columns central differences of the Lagrangian's gradient (1e-5)."""
+    pb = load_task(config_dir() / "ur5.yaml", {"N": 20}).problem
+    assert derivative_choice(pb) == "composed"
+    K = build_kernels(pb, derivatives="composed")
+    args, rng = _point(K, pb, 3)
+    lam, sig = rng.normal(size=K.nz), 0.7
+    nz, n = K.nz, pb.system.n
+    zu = np.concatenate([args[0], args[1]])
+    J = _dense(K["stage_jac"](*args)[0])
+    Hu = _dense(K["stage_hess"](*args, lam, np.zeros(0), sig))
+    H = Hu + np.triu(Hu, 1).T
+
+    def step(v):
+        return _dense(K["stage"](v[:nz], v[nz:], *args[2:])[0]).ravel()
+
+    def grad(v):  # d/d(z, u) of sigma l - lam' z_next, from the (exact) Jacobian and running cost
+        Jv = _dense(K["stage_jac"](v[:nz], v[nz:], *args[2:])[0])
+        g = _dense(K["stage_grad"](v[:nz], v[nz:], *args[2:])).ravel()
+        return sig * g - Jv.T @ lam
+
+    for j in list(range(0, n, 3)) + [n + 5, nz + 2]:  # mean, covariance and control columns
+        d = np.zeros(zu.size)
+        d[j] = 1e-6
+        np.testing.assert_allclose(J[:, j], (step(zu + d) - step(zu - d)) / 2e-6, atol=1e-6, rtol=1e-6)
+        if j < n or j >= nz:
+            np.testing.assert_allclose(H[:, j], (grad(zu + d) - grad(zu - d)) / 2e-6, atol=1e-5, rtol=1e-5)
