@@ -14,5 +14,5 @@ task:
   noise: additive
   tau_max: 0.0           # the URDF's effort limits (150 / 28 N m)
 propagation: taylor1
-solver: {ipopt: {nlp_scaling_method: none}}
+solver: {ipopt: {nlp_scaling_method: none}, threads: 2}   # the per-interval derivatives on two threads
 montecarlo: {samples: 2000, dt: 0.001}
