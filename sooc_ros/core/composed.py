@@ -32,6 +32,7 @@ import casadi as ca
 import numpy as np
 
 from .errors import InvalidProblem
+from .integrate import rk4
 from .covariance import _triu_indices, n_vech, unvech
 from .params import call_with_params, layout, split
 from .problem import Problem
@@ -122,16 +123,7 @@ def composed_kernels(problem: Problem, substeps: int, path_fn: ca.Function,
         dz = ca.vertcat(fv, ca.vec(AP + AP.T + Q)[half])
         return ca.vertcat(dz, integrand(zz, U, tt, Pv)) if nl else dz
 
-    hh = H / substeps
-    y = ca.vertcat(Zm, ZP, ca.MX.zeros(nl))
-    for i in range(substeps):
-        tt = T + i * hh
-        zz = y[:nz]
-        k1 = ode(zz, tt)
-        k2 = ode(zz + hh / 2 * k1[:nz], tt + hh / 2)
-        k3 = ode(zz + hh / 2 * k2[:nz], tt + hh / 2)
-        k4 = ode(zz + hh * k3[:nz], tt + hh)
-        y = y + hh / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    y = rk4(ode, ca.vertcat(Zm, ZP, ca.MX.zeros(nl)), T, H, substeps, nz)
     zn = y[:nz]
     l = ca.sum1(y[nz:]) if nl else ca.MX(0)
     hp = path(ca.vertcat(Zm, ZP), U, T, Pv)

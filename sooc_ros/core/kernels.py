@@ -38,6 +38,8 @@ from .errors import InvalidProblem
 from . import validation as V
 from .codegen import usable
 from .covariance import n_vech, unvech
+from .composed import composable, composed_kernels, model_function
+from .integrate import rk4
 from .moments import moment_rhs
 from .params import call_with_params, layout, split
 from .problem import Problem
@@ -203,20 +205,11 @@ def interval_rk4(problem: Problem, substeps: int) -> ca.Function:
         return ca.vertcat(rhs(zz, u, tt, ps), integrands(zz, tt))
 
     nl = len(running)
-    hh = h / substeps
-    y = ca.vertcat(z, ca.SX.zeros(nl))
-    for i in range(substeps):
-        tt = t + i * hh
-        zz = y[:nz]
-        k1 = ode(zz, tt)
-        k2 = ode(zz + hh / 2 * k1[:nz], tt + hh / 2)
-        k3 = ode(zz + hh / 2 * k2[:nz], tt + hh / 2)
-        k4 = ode(zz + hh * k3[:nz], tt + hh)
-        y = y + hh / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    y = rk4(ode, ca.vertcat(z, ca.SX.zeros(nl)), t, h, substeps, nz)
     return ca.Function("interval", [z, u, t, h, p], [y[:nz], y[nz:] if nl else ca.SX(0, 1)])
 
 
-_GENERATOR_SOURCES = ("kernels.py", "composed.py", "riccati.py", "codegen.py", "moments.py", "covariance.py",
+_GENERATOR_SOURCES = ("kernels.py", "composed.py", "integrate.py", "riccati.py", "codegen.py", "moments.py", "covariance.py",
                       "params.py")
 _GENERATOR_HASH: Optional[str] = None
 
@@ -281,8 +274,6 @@ def _operations(functions) -> int:
 
 def derivative_choice(problem: Problem, derivatives: str = "auto") -> str:
     """'expanded' or 'composed': how the step's derivatives are made (DERIVATIVE_CHOICES)."""
-    from .composed import composable, model_function
-
     if derivatives not in DERIVATIVE_CHOICES:
         raise InvalidProblem(f"derivatives must be one of {DERIVATIVE_CHOICES}, got {derivatives!r}")
     if derivatives == "expanded":
@@ -358,8 +349,6 @@ def build_kernels(problem: Problem, substeps: int = 1, codegen: bool = False,
     F["stage_grad"] = ca.Function("stage_grad", ins, [ca.gradient(l_s, zu)], cse)
     lam, mu, sig = ca.SX.sym("lam", nz), ca.SX.sym("mu", nh), ca.SX.sym("sigma")
     if deriv == "composed":
-        from .composed import composed_kernels
-
         say("the step's derivatives, composed of the model's function")
         path_fn = ca.Function("h_path", ins[:3] + [p], [h_s])
         parts, sp = composed_kernels(pb, substeps, path_fn)
