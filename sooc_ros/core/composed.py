@@ -3,11 +3,10 @@ generated functions, for dynamics whose expanded (SX) derivatives are too large 
 
 The expanded kernels (core.kernels) differentiate the whole RK4 step of the moment ODE as one
 scalar expression graph: for dense rigid-body dynamics its Hessian holds the third derivatives of
-f, unrolled once per direction, and its C grows far faster than the dynamics' own (a 6-joint arm:
-2.0 M operations in the step's Jacobian, 5.9 M in its Hessian). Here the step is an MX graph that
-calls one small function of the model, fAG(x, u, t, p) -> (f, df/dx, G G^T), four times (the RK4
-stages) and does the covariance algebra A P + P A^T + G G^T as dense matrix products. Its
-derivatives are taken on that graph in one sweep over all directions that calls the model's
+f, unrolled once per direction, and its C grows far faster than the dynamics' own (docs/models.md
+has the figures). Here the step is an MX graph that calls one small function of the model,
+fAG(x, u, t, p) -> (f, df/dx, G G^T), four times (the RK4 stages) and does the covariance algebra
+A P + P A^T + G G^T as dense matrix products. Its derivatives are taken on that graph in one sweep over all directions that calls the model's
 function's one-direction derivatives once per direction, so the generated code holds fAG, one
 forward and one reverse derivative of it and one forward-over-reverse derivative, whatever the
 number of directions, and the nominal values are shared by all directions.
@@ -17,8 +16,8 @@ Which directions are needed follows from the structure of the propagations this 
 so the Lagrangian's Hessian has no (P, P) block, and its columns along the mean and control
 directions give every non-zero (the (P, mean) blocks by symmetry). The Jacobian's mean and control
 columns are the same directional derivatives; its P columns come from one MX Jacobian in which the
-model's function is not differentiated at all (its seeds are structurally zero). Both facts are
-checked on the problem's sparsity before composing (:func:`composable`).
+model's function is not differentiated at all (its seeds are structurally zero). :func:`composable`
+checks the problem for it, and :func:`composed_kernels` the Hessian's sparsity.
 
 The arithmetic is the expanded step's (same RK4 stages, same products), so both kinds of kernel
 return the same numbers to rounding; test_composed checks that against the expanded kernels and
