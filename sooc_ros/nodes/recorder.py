@@ -312,12 +312,15 @@ class RecorderNode(Node):
         except Exception:  # noqa: BLE001
             pass
         self._io.destroy_node()
-        if self.writer is not None and not self.writer.closed:
-            try:
-                self.writer.close()
-                self.get_logger().info(f"closed {self.writer.path} ({self.writer.count} messages)")
-            except OSError as exc:
-                self.get_logger().error(f"closing {self.writer.path} failed: {exc}")
+        # under the writing lock: a taking thread that has not stopped yet (the join above timed
+        # out under load) must not write into the file while its summary is written
+        with self._lock:
+            if self.writer is not None and not self.writer.closed:
+                try:
+                    self.writer.close()
+                    self.get_logger().info(f"closed {self.writer.path} ({self.writer.count} messages)")
+                except OSError as exc:
+                    self.get_logger().error(f"closing {self.writer.path} failed: {exc}")
 
 
 def main(argv=None) -> int:
