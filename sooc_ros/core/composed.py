@@ -6,10 +6,11 @@ scalar expression graph: for dense rigid-body dynamics its Hessian holds the thi
 f, unrolled once per direction, and its C grows far faster than the dynamics' own (docs/models.md
 has the figures). Here the step is an MX graph that calls one small function of the model,
 fAG(x, u, t, p) -> (f, df/dx, G G^T), four times (the RK4 stages) and does the covariance algebra
-A P + P A^T + G G^T as dense matrix products. Its derivatives are taken on that graph in one sweep over all directions that calls the model's
-function's one-direction derivatives once per direction, so the generated code holds fAG, one
-forward and one reverse derivative of it and one forward-over-reverse derivative, whatever the
-number of directions, and the nominal values are shared by all directions.
+A P + P A^T + G G^T as dense matrix products. Its derivatives are taken on that graph in one sweep
+over all directions that calls the model's function's one-direction derivatives once per
+direction, so the generated code holds fAG, one forward and one reverse derivative of it and one
+forward-over-reverse derivative, whatever the number of directions, and the nominal values are
+shared by all directions.
 
 Which directions are needed follows from the structure of the propagations this serves
 (``linear`` and ``taylor1``): the mean does not depend on P and the covariance ODE is linear in P,
@@ -86,11 +87,10 @@ def _gather(sp: ca.Sparsity, dense: ca.MX) -> ca.MX:
     return ca.MX(sp, dense.nz[idx] if idx else ca.MX(0, 1))
 
 
-def composed_kernels(problem: Problem, substeps: int, path_fn: ca.Function,
-                     fAG: Optional[ca.Function] = None) -> tuple[dict, dict]:
+def composed_kernels(problem: Problem, substeps: int, path_fn: ca.Function) -> tuple[dict, dict]:
     """({'stage', 'stage_jac', 'stage_hess'}, {'Jz', 'Jh', 'Hs'}): MX functions with the signatures
     of the expanded kernels (core.kernels' docstring) and the sparsities of their derivative
-    outputs. path_fn(z, u, t, p) -> h_path (SX, the path constraints); fAG: model_function's."""
+    outputs. path_fn(z, u, t, p) -> h_path (SX, the path constraints)."""
     pb, s = problem, problem.system
     n, m = s.n, s.m
     nv = n_vech(n)
@@ -100,7 +100,7 @@ def composed_kernels(problem: Problem, substeps: int, path_fn: ca.Function,
     n_user = sum(v.size for v in pb.parameters.values())
     full, half = _vech_maps(n)
 
-    fAG = fAG if fAG is not None else model_function(pb)
+    fAG = model_function(pb)
     u, t = ca.SX.sym("u", m), ca.SX.sym("t")
     # the running-cost integrands, each a function of (m, P, u, t)
     zs, p = ca.SX.sym("z", nz), ca.SX.sym("p", npar)

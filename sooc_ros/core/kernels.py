@@ -343,17 +343,16 @@ def build_kernels(problem: Problem, substeps: int = 1, codegen: bool = False,
     names = ["z", "u", "t", "h", "p"]
     F = {}
     cse = {"cse": True}  # common subexpressions: the arm's stage Hessian 71k -> 59k operations
-    F["stage"] = ca.Function("stage", ins, [zn, l_s, h_s], names, ["z_next", "l", "h_path"], cse)
     F["stage_terms"] = ca.Function("stage_terms", ins, [lterms if nl else ca.SX(0, 1)], cse)
     zu = ca.vertcat(z, u)
     F["stage_grad"] = ca.Function("stage_grad", ins, [ca.gradient(l_s, zu)], cse)
-    lam, mu, sig = ca.SX.sym("lam", nz), ca.SX.sym("mu", nh), ca.SX.sym("sigma")
     if deriv == "composed":
         say("the step's derivatives, composed of the model's function")
         path_fn = ca.Function("h_path", ins[:3] + [p], [h_s])
         parts, sp = composed_kernels(pb, substeps, path_fn)
         F.update(parts)
     else:
+        F["stage"] = ca.Function("stage", ins, [zn, l_s, h_s], names, ["z_next", "l", "h_path"], cse)
         # differentiate the common-subexpression-eliminated stage: on the arm the Hessian shrinks
         # from 59k to 43k operations and gcc -O1 compiles it in half the time (10 s instead of 21 s)
         zn, l_s, h_s = F["stage"](*ins)
@@ -361,6 +360,7 @@ def build_kernels(problem: Problem, substeps: int = 1, codegen: bool = False,
         Jz, Jh = ca.jacobian(zn, zu), ca.jacobian(h_s, zu)
         F["stage_jac"] = ca.Function("stage_jac", ins, [Jz, Jh], cse)
         say("the step's Hessian")
+        lam, mu, sig = ca.SX.sym("lam", nz), ca.SX.sym("mu", nh), ca.SX.sym("sigma")
         lag = sig * l_s - ca.dot(lam, zn) + (ca.dot(mu, h_s) if nh else 0)
         Hs = ca.triu(ca.hessian(lag, zu)[0])  # z_k precedes u_k in w: triu stays triu
         F["stage_hess"] = ca.Function("stage_hess", ins + [lam, mu, sig], [Hs], cse)
