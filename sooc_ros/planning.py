@@ -90,8 +90,9 @@ class PlannerConfig:
     threads: int = setting(0, "threads evaluating the per-interval derivatives (0: the faster of 1 "
                            "and 2, measured at each build; 1: strictly serial; at most the core "
                            "count)", 0, CORES, name="solver.threads")
-    nlp_scaling: str = setting("", "Ipopt nlp_scaling_method: none (tol then applies unscaled; for "
-                               "a well-scaled NLP) or gradient-based; empty: the task file's, else "
+    nlp_scaling: str = setting("", "Ipopt nlp_scaling_method (the Riccati methods follow both): none "
+                               "(tol applies to the problem as written) or gradient-based (tol to "
+                               "the problem scaled at the start); empty: the task file's, else "
                                "gradient-based", name="solver.nlp_scaling",
                                choices=("", "none", "gradient-based"))
     barrier_tol_factor: float = setting(0.0, "Ipopt barrier_tol_factor (a barrier sub-problem is "

@@ -32,12 +32,22 @@ def _problem(task_fields: dict) -> arm6.ReachingTask:
 
 @pytest.mark.parametrize("case", REFERENCE, ids=lambda c: f"{c['task']}-{c['method']}")
 def test_costs_equal_the_solver_before_the_change(case):
-    plan = Solver(_problem(case["task"]), **case["solver"]).solve()
+    """Ipopt's cases are Ipopt's (named: the default list now starts with the Riccati IPM under
+    its scaling too); the default list reaches their optimum, Ipopt's iterations within one."""
+    problem = _problem(case["task"])
+    named = {"methods": ["ipopt"]} if case["method"] == "ipopt" else {}
+    solver = Solver(problem, **case["solver"], **named)
+    plan = solver.solve()
     assert plan.success and plan.meta["method"] == case["method"]
     assert plan.iterations == case["iterations"]
     assert abs(plan.cost - case["cost"]) <= 1e-8 * abs(case["cost"])
     for name, value in case["terms"].items():
         assert abs(plan.cost_terms[name] - value) <= 1e-8 * max(abs(case["cost"]), 1.0), name
+    if named:  # both stop at the scaled problem's tolerance: the cost agrees to 1e-6 (as test_ipm)
+        default = Solver(problem, **case["solver"], kernels=solver.kernels).solve()
+        assert default.meta["method"] == "riccati_ipm" and default.success
+        assert abs(default.iterations - case["iterations"]) <= 1
+        assert abs(default.cost - case["cost"]) <= 1e-6 * abs(case["cost"])
 
 
 def test_kernels_refuse_another_structure():
@@ -92,13 +102,13 @@ def test_planner_applies_every_number_without_a_compile(no_compiler):
 
 def test_methods_named_by_the_caller():
     """Callers choose the methods and their order; one the NLP cannot take is an error naming why
-    (it used to be skipped in silence, e.g. the IPM under Ipopt's gradient scaling)."""
+    (it used to be skipped in silence, e.g. the IPM under a scaling it does not follow)."""
     from sooc_ros.core import PathConstraint
     from sooc_ros.models import stiffness1d
 
     pb = stiffness1d.problem(stiffness1d.StiffnessTask(N=20))
-    with pytest.raises(ValueError, match="nlp_scaling_method is 'gradient-based'"):
-        Solver(pb, methods=["riccati_ipm", "ipopt"])
+    with pytest.raises(ValueError, match="not 'equilibration-based'"):
+        Solver(pb, methods=["riccati_ipm", "ipopt"], ipopt={"nlp_scaling_method": "equilibration-based"})
     with pytest.raises(ValueError, match="unknown method 'sqp'"):
         Solver(pb, methods=["sqp"])
     unscaled = {"ipopt": {"nlp_scaling_method": "none"}}

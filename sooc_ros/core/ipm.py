@@ -20,7 +20,8 @@ has lost rank (a zero eigenvalue of that Schur complement) get Ipopt's delta_c =
 first. (Requiring every stage's reduced H_uu
 to be positive definite instead, on N = 24: 16 regularisations instead of 7, 37 iterations
 against Ipopt's 31.) On the arm it takes Ipopt's iteration count within 1 to the same optimum (N = 12..80,
-q_var = 1e2, 1e4). Second-order corrections as Ipopt's (max_soc 4, kappa_soc 0.99). Left out:
+q_var = 1e2, 1e4). Ipopt's problem scaling (nlp_scaling_method gradient-based or none) as
+RiccatiIPM's docstring says. Second-order corrections as Ipopt's (max_soc 4, kappa_soc 0.99). Left out:
 the restoration phase; where Ipopt
 would need them this returns None and the caller runs Ipopt itself. Only problems qualify whose
 inequalities are all control bounds (as for Newton re-planning).
@@ -42,6 +43,8 @@ KAPPA_EPS, KAPPA_MU, THETA_MU, TAU_MIN = 10.0, 0.2, 1.5, 0.99
 KAPPA_SIGMA, S_MAX = 1e10, 100.0
 GAMMA_THETA, GAMMA_PHI, DELTA, S_THETA, S_PHI, ETA_PHI = 1e-5, 1e-8, 1.0, 1.1, 2.3, 1e-8
 GAMMA_ALPHA = 0.05
+CONSTR_VIOL_TOL, DUAL_INF_TOL, COMPL_INF_TOL = 1e-4, 1.0, 1e-4  # Ipopt's absolute criteria
+SCALING_MAX_GRADIENT, SCALING_MIN_VALUE = 100.0, 1e-8  # nlp_scaling_max_gradient, _min_value
 DELTA_W0, DELTA_W_MIN, DELTA_W_MAX = 1e-4, 1e-20, 1e40
 BOUND_PUSH, BOUND_FRAC, CONSTR_MULT_INIT_MAX = 1e-2, 1e-2, 1e3
 DELTA_C, KAPPA_C = 1e-8, 0.25  # jacobian_regularization_value, _exponent
@@ -65,7 +68,7 @@ def helper_functions(lbx: np.ndarray, ubx: np.ndarray, lbg: np.ndarray, nZ: int,
     lbg_c = ca.DM(np.asarray(lbg, float))
     inf = ca.inf
     x, dx, grad = ca.MX.sym("x", nw), ca.MX.sym("dx", nw), ca.MX.sym("grad", nw)
-    g, lam = ca.MX.sym("g", ng), ca.MX.sym("lam", ng)
+    g, lam, dcs = ca.MX.sym("g", ng), ca.MX.sym("lam", ng), ca.MX.sym("dcs", ng)
     J = ca.MX.sym("J", jac_sparsity)
     zL, zU, dzL, dzU = (ca.MX.sym(k, nU) for k in ("zL", "zU", "dzL", "dzU"))
     f, mu, tau, a_z = (ca.MX.sym(k) for k in ("f", "mu", "tau", "a_z"))
@@ -89,17 +92,18 @@ def helper_functions(lbx: np.ndarray, ubx: np.ndarray, lbg: np.ndarray, nZ: int,
 
     sL, sU = slacks(x)
     c = g - lbg_c
+    cs = dcs * c  # the constraints as Ipopt's scaled problem has them (dcs: its row scaling)
     lam_x = ca.densify(ca.vertcat(ca.MX(nZ, 1), zU - zL))  # nlpsol's sign: + on an active upper bound
     dual = grad + ca.mtimes(J.T, lam) + lam_x
     cL, cU = mL * sL * zL, mU * sU * zU
     comp = ca.vertcat(cL, cU)
     mask2 = ca.vertcat(mL, mU)
-    kkt = ca.Function("ipm_kkt", [x, grad, J, g, lam, zL, zU], [
-        ca.mmax(ca.fabs(c)), ca.mmax(ca.fabs(dual)), ca.sum1(ca.fabs(c)), fmin(comp, mask2),
-        fmax(comp, mask2), ca.sum1(ca.fabs(lam)), ca.sum1(zL) + ca.sum1(zU), ca.sum1(comp), c,
-        lam_x], ["x", "grad", "J", "g", "lam", "zL", "zU"],
+    kkt = ca.Function("ipm_kkt", [x, grad, J, g, lam, zL, zU, dcs], [
+        ca.mmax(ca.fabs(cs)), ca.mmax(ca.fabs(dual)), ca.sum1(ca.fabs(cs)), fmin(comp, mask2),
+        fmax(comp, mask2), ca.sum1(ca.fabs(lam / dcs)), ca.sum1(zL) + ca.sum1(zU), ca.sum1(comp),
+        ca.mmax(ca.fabs(c)), c, lam_x], ["x", "grad", "J", "g", "lam", "zL", "zU", "dcs"],
         ["primal_inf", "dual_inf", "theta", "comp_min", "comp_max", "sum_lam", "sum_z", "comp_sum",
-         "c", "lam_x"])
+         "primal_inf_unscaled", "c", "lam_x"])
     gb = grad + ca.vertcat(ca.MX(nZ, 1), -mL * mu / sL + mU * mu / sU)  # barrier gradient
     sigma = ca.reshape(mL * zL / sL + mU * zU / sU, m, N)               # eq. 13: z / s
     rhs = ca.Function("ipm_rhs", [x, f, grad, zL, zU, mu], [gb, sigma, barrier(f, sL, sU, mu)],
@@ -112,9 +116,9 @@ def helper_functions(lbx: np.ndarray, ubx: np.ndarray, lbg: np.ndarray, nZ: int,
         ca.fmin(frac(zL, dzL_e, mL), frac(zU, dzU_e, mU)), ca.dot(gb, dx),
         ca.mmax(ca.fabs(dx) / (1 + ca.fabs(x)))],
         ["x", "dx", "zL", "zU", "mu", "tau", "grad"], ["dzL", "dzU", "a_max", "a_z", "dphi", "rel_step"])
-    merit = ca.Function("ipm_merit", [x, f, g, mu], [
-        ca.sum1(ca.fabs(c)), barrier(f, sL, sU, mu), ca.fmin(fmin(sL, mL), fmin(sU, mU))],
-        ["x", "f", "g", "mu"], ["theta", "phi", "min_slack"])
+    merit = ca.Function("ipm_merit", [x, f, g, mu, dcs], [
+        ca.sum1(ca.fabs(cs)), barrier(f, sL, sU, mu), ca.fmin(fmin(sL, mL), fmin(sU, mU))],
+        ["x", "f", "g", "mu", "dcs"], ["theta", "phi", "min_slack"])
     # accepted step: multipliers updated and kept within kappa_sigma of mu / s (eq. 16)
     zLn, zUn = zL + a_z * dzL, zU + a_z * dzU
     zLn = mL * ca.fmin(ca.fmax(zLn, mu / (KAPPA_SIGMA * sL)), KAPPA_SIGMA * mu / sL)
@@ -153,10 +157,31 @@ class RiccatiIPM:
                  mu_init: float = 0.1, barrier_tol_factor: float = KAPPA_EPS,
                  mu_linear_decrease_factor: float = KAPPA_MU,
                  mu_superlinear_decrease_power: float = THETA_MU, lbg: Optional[np.ndarray] = None,
-                 max_soc: int = MAX_SOC) -> None:
-        """The barrier options are Ipopt's of the same names (and defaults). lbg: the constraints'
-        bounds (all equalities), for the second-order corrections (max_soc of them; none without
-        lbg)."""
+                 max_soc: int = MAX_SOC, nlp_scaling_method: str = "gradient-based",
+                 nlp_scaling_max_gradient: float = SCALING_MAX_GRADIENT,
+                 nlp_scaling_min_value: float = SCALING_MIN_VALUE, obj_scaling_factor: float = 1.0,
+                 constr_viol_tol: float = CONSTR_VIOL_TOL, dual_inf_tol: float = DUAL_INF_TOL,
+                 compl_inf_tol: float = COMPL_INF_TOL) -> None:
+        """The barrier, scaling and termination options are Ipopt's of the same names (and
+        defaults). lbg: the constraints' bounds (all equalities), for the second-order corrections
+        (max_soc of them; none without lbg).
+
+        nlp_scaling_method ``gradient-based`` (Ipopt's default) or ``none``: as Ipopt, the solve
+        works on the problem scaled at the starting point, the objective by df = min(1,
+        max_gradient / max |grad f|) (times obj_scaling_factor) and, when a constraint's gradient
+        is larger than max_gradient, every constraint by its own such factor (at least min_value).
+        The iterates run on df f (the multipliers in its units); the row scaling changes only the
+        measures (the filter's constraint violation, the optimality error, the multipliers'
+        size), not the Newton step, which does not depend on it. tol then applies to the scaled
+        problem, and the absolute criteria (constr_viol_tol, dual_inf_tol, compl_inf_tol) to the
+        unscaled one; results are unscaled."""
+        if nlp_scaling_method not in ("gradient-based", "none"):
+            raise ValueError(f"nlp_scaling_method {nlp_scaling_method!r}: the Riccati IPM follows "
+                             "'gradient-based' and 'none'")
+        self.scaling = nlp_scaling_method
+        self.max_gradient, self.min_scale = float(nlp_scaling_max_gradient), float(nlp_scaling_min_value)
+        self.obj_factor = float(obj_scaling_factor)
+        self.abs_tols = (float(constr_viol_tol), float(dual_inf_tol), float(compl_inf_tol))
         self.nZ, self.m, self.N = nZ, m, N
         self.tol, self.max_iter, self.max_wall_time, self.mu_init = tol, max_iter, max_wall_time, mu_init
         self.kappa_eps, self.kappa_mu = barrier_tol_factor, mu_linear_decrease_factor
@@ -176,20 +201,24 @@ class RiccatiIPM:
             tau=1, dzL=nU, dzU=nU, a_max=1, a_z=1, dphi=1, rel=1, theta_t=1, phi_t=1, smin=1,
             a_z_in=1, nneg=1, minabs=1, S=fns["step"].nnz_out(6), H0=fns["hess_lag"].nnz_out(0), c0=ng, sigma0=nU, one_d=1, gls=nw,
             delta_c=1, zero=1, c_soc=ng, dx_soc=nw, lam_soc=ng, dzL_s=nU, dzU_s=nU, a_max_s=1,
-            a_z_s=1, dphi_s=1, rel_s=1).items()}
+            a_z_s=1, dphi_s=1, rel_s=1, dcs=ng).items()}
         self.lbg = None if lbg is None else np.asarray(lbg, float).reshape(-1)
         self.max_soc = int(max_soc) if self.lbg is not None else 0
         b["one_d"][0] = 1.0
-        b["one"][0] = 1.0
+        b["one"][0] = 1.0  # the Hessian's objective factor: df
+        b["dcs"][:] = 1.0
+        self.df = 1.0
+        jrows = np.asarray(fns["jac_g"].sparsity_out(1).get_triplet()[0], dtype=np.intp)
+        self._jac_rows = jrows  # the row of each Jacobian non-zero
         b["ones"][:] = 1.0
-        self._kkt_out = [z(1) for _ in range(8)]
+        self._kkt_out = [z(1) for _ in range(9)]
         B = lambda k, ins, outs: bind(fns[k], [b[i] for i in ins], [b[o] if o else None for o in outs])  # noqa: E731
         self._nlp_x = B("nlp", ["x", "p"], ["f", "g"])
         self._nlp_t = B("nlp", ["xt", "p"], ["ft", "gt"])
         self._jac = B("jac_g", ["x", "p"], ["g", "J"])
         self._grad = B("grad_f", ["x", "p"], ["f", "grad"])
         self._hess = B("hess_lag", ["x", "p", "one", "lam"], ["H"])
-        self._kkt = bind(fns["ipm_kkt"], [b[k] for k in ("x", "grad", "J", "g", "lam", "zL", "zU")],
+        self._kkt = bind(fns["ipm_kkt"], [b[k] for k in ("x", "grad", "J", "g", "lam", "zL", "zU", "dcs")],
                          self._kkt_out + [b["c"], b["lam_x"]])
         self._rhs = B("ipm_rhs", ["x", "f", "grad", "zL", "zU", "mu"], ["gb", "sigma", "phi"])
         self._step = B("step", ["J", "H", "gb", "c", "ones", "sigma", "delta", "delta_c"],
@@ -197,8 +226,8 @@ class RiccatiIPM:
         self.nT = fns["step"].size1_out(6)
         self._dirs = B("ipm_dirs", ["x", "dx", "zL", "zU", "mu", "tau", "grad"],
                        ["dzL", "dzU", "a_max", "a_z", "dphi", "rel"])
-        self._merit_x = B("ipm_merit", ["x", "f", "g", "mu"], ["theta_t", "phi_t", "smin"])
-        self._merit_t = B("ipm_merit", ["xt", "ft", "gt", "mu"], ["theta_t", "phi_t", "smin"])
+        self._merit_x = B("ipm_merit", ["x", "f", "g", "mu", "dcs"], ["theta_t", "phi_t", "smin"])
+        self._merit_t = B("ipm_merit", ["xt", "ft", "gt", "mu", "dcs"], ["theta_t", "phi_t", "smin"])
         # least-squares multipliers: the LQ step of min 1/2 |dx|^2 + (grad f - z)' dx, J dx = 0
         self._ls = B("step", ["J", "H0", "gls", "c0", "ones", "sigma0", "one_d", "zero"],
                      [None, "lam_new", None, None, None, None, None])
@@ -267,7 +296,7 @@ class RiccatiIPM:
                 return None
             np.multiply(b["dx_soc"], a_soc, out=b["xt"])
             b["xt"] += b["x"]
-            self._nlp_t()
+            self._eval_t()
             self._merit_t()
             accepted, f_type, theta_t = judge(alpha)
             if accepted:
@@ -280,6 +309,45 @@ class RiccatiIPM:
             c_soc *= a_soc
             c_soc += b["gt"] - self.lbg
         return None
+
+    def _scale(self) -> None:
+        """Ipopt's scaling of the problem at the current x (the starting point): df, and the
+        constraint rows' factors dcs (all 1 unless a constraint gradient exceeds max_gradient)."""
+        b = self.buf
+        df, b["dcs"][:] = self.obj_factor, 1.0
+        if self.scaling == "gradient-based":
+            self._jac()
+            self._grad()
+            gmax = float(np.max(np.abs(b["grad"]), initial=0.0))
+            if gmax > self.max_gradient:
+                df *= max(self.max_gradient / gmax, self.min_scale)
+            rowmax = np.zeros(self.ng)
+            np.maximum.at(rowmax, self._jac_rows, np.abs(b["J"]))
+            if np.max(rowmax, initial=0.0) > self.max_gradient:
+                b["dcs"][:] = np.clip(self.max_gradient / np.maximum(rowmax, 1e-300), self.min_scale, 1.0)
+        if not (np.isfinite(df) and np.all(np.isfinite(b["dcs"]))):
+            raise RuntimeError("the objective's or the constraints' gradient is not finite at the start")
+        self.df = df
+        b["one"][0] = df
+
+    def _eval_x(self) -> None:
+        """f and g at x (f scaled)."""
+        self._nlp_x()
+        if self.df != 1.0:
+            self.buf["f"] *= self.df
+
+    def _eval_t(self) -> None:
+        """f and g at the trial point xt (f scaled)."""
+        self._nlp_t()
+        if self.df != 1.0:
+            self.buf["ft"] *= self.df
+
+    def _eval_grad(self) -> None:
+        """f and its gradient at x (both scaled)."""
+        self._grad()
+        if self.df != 1.0:
+            self.buf["f"] *= self.df
+            self.buf["grad"] *= self.df
 
     def _push(self, u: np.ndarray, push: float = BOUND_PUSH) -> np.ndarray:
         """Ipopt's initial point: strictly inside the bounds (bound_push, bound_frac)."""
@@ -308,36 +376,40 @@ class RiccatiIPM:
         x, xt, lam, zL, zU, dx, lam_new = b["x"], b["xt"], b["lam"], b["zL"], b["zU"], b["dx"], b["lam_new"]
         mu = self.mu_init if mu_init is None else float(mu_init)
         x[:] = x0
-        x[nZ:] = self._push(x[nZ:], bound_push)
         b["p"][:] = p
+        self._scale()  # at the starting point, as Ipopt
+        df, dcs = self.df, b["dcs"]
+        x[nZ:] = self._push(x[nZ:], bound_push)
         if lam_x is None:
             zL[:] = self.fl  # bound_mult_init_val = 1
             zU[:] = self.fu
         else:
-            lu = np.asarray(lam_x, float)[nZ:]
+            lu = df * np.asarray(lam_x, float)[nZ:]
             zL[:] = np.where(self.fl, np.maximum(-lu, mu), 0.0)
             zU[:] = np.where(self.fu, np.maximum(lu, mu), 0.0)
-        lam[:] = 0.0 if lam_g is None else lam_g
+        lam[:] = 0.0 if lam_g is None else df * np.asarray(lam_g, float)
         b["mu"][0] = mu
-        self._nlp_x()
+        self._eval_x()
         self._merit_x()
         theta0 = float(b["theta_t"][0])
         theta_max, theta_min = 1e4 * max(1.0, theta0), 1e-4 * max(1.0, theta0)
         filt: list[tuple[float, float]] = []
         delta_last, n_reg, it = 0.0, 0, 0
         ko = self._kkt_out
+        tol_p, tol_d, tol_c = self.abs_tols
         while True:
             self._jac()
-            self._grad()
+            self._eval_grad()
             if it == 0 and lam_g is None:  # Ipopt's initial multipliers (constr_mult_init_max = 1000)
                 gls = b["gls"]
                 gls[:] = b["grad"]
                 gls[nZ:] += zU - zL
                 self._ls()
-                if np.all(np.isfinite(lam_new)) and np.max(np.abs(lam_new), initial=0.0) <= CONSTR_MULT_INIT_MAX:
+                if np.all(np.isfinite(lam_new)) and \
+                        np.max(np.abs(lam_new / dcs), initial=0.0) <= CONSTR_MULT_INIT_MAX:
                     lam[:] = lam_new
             self._kkt()
-            primal_inf, dual_inf, theta, cmin, cmax, sum_lam, sum_z, _ = (float(v[0]) for v in ko)
+            primal_inf, dual_inf, theta, cmin, cmax, sum_lam, sum_z, _, primal_u = (float(v[0]) for v in ko)
             # Ipopt's scaled optimality error (Wachter & Biegler 2006, eq. 5)
             s_d = max(S_MAX, (sum_lam + sum_z) / (ng + ncomp)) / S_MAX
             s_c = max(S_MAX, sum_z / max(ncomp, 1)) / S_MAX
@@ -347,16 +419,18 @@ class RiccatiIPM:
                 return max(dual_inf / s_d, primal_inf, comp / s_c), comp
 
             e0, compl_inf = err(0.0)
+            dual_u, compl_u = dual_inf / df, compl_inf / df  # the unscaled problem's
             if progress is not None:
-                progress(it, primal_inf, dual_inf)
-            if e0 <= self.tol or it >= self.max_iter or time.perf_counter() > t_end:
-                if e0 > self.tol and it >= self.max_iter:
-                    self.failure = (f"iteration limit {self.max_iter} (constraint violation {primal_inf:.2e}, "
-                                    f"dual infeasibility {dual_inf:.2e})")
+                progress(it, primal_u, dual_u)
+            done = e0 <= self.tol and primal_u <= tol_p and dual_u <= tol_d and compl_u <= tol_c
+            if done or it >= self.max_iter or time.perf_counter() > t_end:
+                if not done and it >= self.max_iter:
+                    self.failure = (f"iteration limit {self.max_iter} (constraint violation {primal_u:.2e}, "
+                                    f"dual infeasibility {dual_u:.2e})")
                     return None
                 self.failure = ""
-                return IPMResult(x.copy(), lam.copy(), b["lam_x"].copy(), it, primal_inf, dual_inf,
-                                 compl_inf, mu, "converged" if e0 <= self.tol else "timeout", n_reg)
+                return IPMResult(x.copy(), lam / df, b["lam_x"] / df, it, primal_u, dual_u, compl_u,
+                                 mu, "converged" if done else "timeout", n_reg)
             # monotone barrier update (eq. 7): possibly several times at one iterate
             mu_changed = False
             while err(mu)[0] <= self.kappa_eps * mu and mu > self.tol / 10:
@@ -423,7 +497,7 @@ class RiccatiIPM:
             while True:
                 np.multiply(dx, alpha, out=xt)
                 xt += x
-                self._nlp_t()
+                self._eval_t()
                 self._merit_t()
                 accepted, f_type, theta_t = judge(alpha)
                 if accepted:
@@ -438,7 +512,7 @@ class RiccatiIPM:
                 alpha *= 0.5
                 if alpha < a_min:  # Ipopt would enter its restoration phase
                     self.failure = (f"line search: no acceptable step longer than {a_min:.1e} at iteration "
-                                    f"{it} (constraint violation {theta:.2e}, dual infeasibility {dual_inf:.2e}; "
+                                    f"{it} (constraint violation {primal_u:.2e}, dual infeasibility {dual_u:.2e}; "
                                     "Ipopt would restore feasibility)")
                     return None
             if not f_type:

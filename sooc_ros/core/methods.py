@@ -9,8 +9,8 @@ in the plan's solve time). Ipopt never gives up: its failures are plans with suc
 - ``newton``: Newton re-planning on the KKT conditions with Riccati steps (core.newton), from a
   warm start with multipliers; 3-6 iterations where warm Ipopt needs 7 or more.
 - ``riccati_ipm``: Ipopt's interior-point algorithm with Riccati steps (core.ipm), cold starts;
-  Ipopt's iteration counts at a fraction of the time. It is Ipopt's algorithm on the unscaled NLP,
-  so it stands in for Ipopt only with ``nlp_scaling_method: none``.
+  Ipopt's iteration counts at a fraction of the time, with Ipopt's problem scaling
+  (``nlp_scaling_method`` gradient-based, its default, or none).
 - ``riccati_ipm_warm``: the same from a plan's primal values with a small initial barrier
   parameter (WARM_MU_INIT), for the warm starts Newton gives up on.
 - ``ipopt_warm``: Ipopt with warm-start options from a plan's primal and dual values.
@@ -45,7 +45,10 @@ WARM_MU_INIT = 1e-3
 DEADLINE_PRIMAL = 1e-4
 # Ipopt options the Riccati IPM follows (the other ones it takes are tol, max_iter, max_wall_time)
 IPM_IPOPT_OPTIONS = ("mu_init", "barrier_tol_factor", "mu_linear_decrease_factor",
-                     "mu_superlinear_decrease_power")
+                     "mu_superlinear_decrease_power", "nlp_scaling_max_gradient",
+                     "nlp_scaling_min_value", "obj_scaling_factor", "constr_viol_tol", "dual_inf_tol",
+                     "compl_inf_tol")
+IPM_SCALINGS = ("gradient-based", "none")  # the nlp_scaling_method values it follows
 
 DEFAULT_WARM_IPOPT = {
     "warm_start_init_point": "yes",
@@ -186,9 +189,9 @@ class RiccatiIPMMethod(Method):
         if nlp.riccati_refusal:
             return f"the Riccati IPM needs Riccati steps, and {nlp.riccati_refusal}"
         scaling = str(options.get("nlp_scaling_method", "gradient-based"))
-        if scaling != "none":
-            return (f"the Riccati IPM is Ipopt's algorithm on the unscaled NLP, and Ipopt's "
-                    f"nlp_scaling_method is {scaling!r} (set it to 'none')")
+        if scaling not in IPM_SCALINGS:
+            return (f"the Riccati IPM follows Ipopt's nlp_scaling_method {' and '.join(IPM_SCALINGS)}, "
+                    f"not {scaling!r}")
         return None
 
     def __init__(self, nlp: NLP, options: Mapping) -> None:
@@ -207,7 +210,8 @@ class RiccatiIPMMethod(Method):
                 nlp.lbw, nlp.ubw, L.nZ, L.m, L.N, tol=float(options.get("tol", 1e-8)),
                 max_iter=min(200, int(options.get("max_iter", 3000))),
                 max_wall_time=float(options.get("max_wall_time", float("inf"))),
-                lbg=nlp.lbg, **{k: float(v) for k, v in options.items() if k in IPM_IPOPT_OPTIONS})
+                lbg=nlp.lbg, nlp_scaling_method=str(options.get("nlp_scaling_method", "gradient-based")),
+                **{k: float(v) for k, v in options.items() if k in IPM_IPOPT_OPTIONS})
         self.ipm = shared[key]
 
     def accepts(self, start: Start) -> bool:
