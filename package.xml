@@ -33,7 +33,7 @@
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
-  <exec_depend>python3-zstandard</exec_depend>
+  <!-- zstd compression of bags: zstandard, which mcap requires (no rosdep key exists for it) -->
   <!-- pip keys of rosdistro's python.yaml (rosdep installs them with pip) -->
   <exec_depend>casadi-pip</exec_depend>
   <!-- mcap-ros2-support brings the mcap reader and writer with it -->

@@ -221,6 +221,25 @@ def test_package_xml_declares_every_import(repo_root):
 
 
 
+def test_every_rosdep_key_exists(repo_root):
+    """Every dependency key in package.xml is a rosdep key (rosdistro's rosdep/base.yaml or
+    rosdep/python.yaml), a package released into Jazzy (jazzy/distribution.yaml) or a package of
+    this workspace: a copy of those key lists is in test/data/rosdep_keys.json (its source named
+    there). rosdep install fails on any other key; python3-zstandard was one."""
+    import json
+    import xml.etree.ElementTree as ET
+
+    lists = json.loads((repo_root / "test" / "data" / "rosdep_keys.json").read_text())
+    known = set(lists["base.yaml"]) | set(lists["python.yaml"]) | set(lists["jazzy"])
+    assert {"python3-numpy", "rclpy", "liburdfdom-tools"} <= known and "python3-zstandard" not in known
+    manifests = [repo_root / "package.xml", repo_root / "interfaces" / "sooc_interfaces" / "package.xml"]
+    workspace = {ET.parse(p).getroot().findtext("name") for p in manifests}
+    keys = [e.text.strip() for p in manifests for e in ET.parse(p).getroot()
+            if e.tag.endswith("depend")]
+    unknown = sorted(k for k in keys if k not in known and k not in workspace)
+    assert not unknown, f"not rosdep keys: {unknown}"
+
+
 def test_the_rviz_config_and_foxglove_layout_show_the_contracts_marker_topics():
     """rviz/sooc.rviz (YAML) and foxglove/sooc_layout.json (JSON) are installed with the package,
     parse, and subscribe to the contract's marker topics with the QoS they are published with
