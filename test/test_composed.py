@@ -28,10 +28,12 @@ def _point(K, pb, seed: int):
     return [z, rng.normal(size=K.m), 0.05, pb.T / pb.N, pv], rng
 
 
-@pytest.mark.parametrize("fields,substeps", [({}, 1), ({"joint_limits": True, "noise": "signal"}, 2)])
+@pytest.mark.parametrize("fields,substeps", [({}, 1), ({"joint_limits": True, "noise": "signal"}, 2),
+                                             ({"covariance_step": "rk4"}, 1)])
 def test_composed_kernels_equal_the_expanded_ones_and_finite_differences(fields, substeps):
     """On the planar arm (dense M(q), torque noise through M^-1; with joint-limit path constraints
-    and signal-dependent noise, two RK4 substeps), at 5 random points: the composed step, its
+    and signal-dependent noise, two RK4 substeps; with the congruent covariance step, the urdf
+    model's default, and with RK4's), at 5 random points: the composed step, its
     Jacobian and its Lagrangian's Hessian equal the expanded kernels' to 1e-10 relative, and the
     Jacobian equals central differences of the step to 1e-6."""
     spec = load_task(config_dir() / "planar2.yaml", {"N": 20, **fields})
@@ -56,7 +58,8 @@ def test_composed_kernels_equal_the_expanded_ones_and_finite_differences(fields,
             hi = _dense(C["stage"](zu[:E.nz] + d[:E.nz], zu[E.nz:] + d[E.nz:], *args[2:])[0])
             lo = _dense(C["stage"](zu[:E.nz] - d[:E.nz], zu[E.nz:] - d[E.nz:], *args[2:])[0])
             np.testing.assert_allclose(J[:, j], ((hi - lo) / (2 * eps)).ravel(), atol=1e-6)
-    if fields:
+    assert pb.covariance_step == fields.get("covariance_step", "congruent")
+    if "joint_limits" in fields:
         assert C.nh > 0  # the joint limits' path constraints are in the composed Hessian
 
 

@@ -4,6 +4,7 @@ Imports casadi and numpy only.
 """
 from .covariance import n_vech, unvech, vech
 from .errors import CompileError, EvaluationError, InvalidProblem, SoocError, SolveError
+from .integrate import COVARIANCE_STEPS
 from .montecarlo import MonteCarloResult, monte_carlo, simulate
 from .moments import PROPAGATIONS, moment_rhs
 from .plan import Plan
@@ -14,6 +15,6 @@ from .transcription import Solver, solve
 __all__ = [
     "StochasticSystem", "Problem", "TerminalConstraint", "PathConstraint", "expected_quadratic",
     "Solver", "solve", "Plan", "monte_carlo", "simulate", "MonteCarloResult", "moment_rhs",
-    "PROPAGATIONS", "vech", "unvech", "n_vech",
+    "PROPAGATIONS", "COVARIANCE_STEPS", "vech", "unvech", "n_vech",
     "SoocError", "CompileError", "SolveError", "EvaluationError", "InvalidProblem",
 ]

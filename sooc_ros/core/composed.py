@@ -32,7 +32,7 @@ import casadi as ca
 import numpy as np
 
 from .errors import InvalidProblem
-from .integrate import rk4
+from .integrate import rk4, rk4_congruent
 from .covariance import _triu_indices, n_vech, unvech
 from .params import call_with_params, layout, split
 from .problem import Problem
@@ -116,15 +116,22 @@ def composed_kernels(problem: Problem, substeps: int, path_fn: ca.Function) -> t
     U, T, H, Pv = ca.MX.sym("u", m), ca.MX.sym("t"), ca.MX.sym("h"), ca.MX.sym("p", npar)
     PS = Pv[n_user:]
 
-    def ode(zz, tt):
-        fv, A, Q = fAG(zz[:n], U, tt, PS)
-        AP = ca.mtimes(A, ca.reshape(zz[n:][full], n, n))
-        dz = ca.vertcat(fv, ca.vec(AP + AP.T + Q)[half])
-        return ca.vertcat(dz, integrand(zz, U, tt, Pv)) if nl else dz
+    if pb.covariance_step == "congruent":
+        mn, Pn, q = rk4_congruent(lambda mm, PP, tt: fAG(mm, U, tt, PS),
+                                  (lambda mm, PP, tt: integrand(ca.vertcat(mm, ca.vec(PP)[half]), U, tt, Pv))
+                                  if nl else None, Zm, ca.reshape(ZP[full], n, n), T, H, substeps)
+        zn = ca.vertcat(mn, ca.vec(Pn)[half])
+        l = ca.sum1(q) if nl else ca.MX(0)
+    else:
+        def ode(zz, tt):
+            fv, A, Q = fAG(zz[:n], U, tt, PS)
+            AP = ca.mtimes(A, ca.reshape(zz[n:][full], n, n))
+            dz = ca.vertcat(fv, ca.vec(AP + AP.T + Q)[half])
+            return ca.vertcat(dz, integrand(zz, U, tt, Pv)) if nl else dz
 
-    y = rk4(ode, ca.vertcat(Zm, ZP, ca.MX.zeros(nl)), T, H, substeps, nz)
-    zn = y[:nz]
-    l = ca.sum1(y[nz:]) if nl else ca.MX(0)
+        y = rk4(ode, ca.vertcat(Zm, ZP, ca.MX.zeros(nl)), T, H, substeps, nz)
+        zn = y[:nz]
+        l = ca.sum1(y[nz:]) if nl else ca.MX(0)
     hp = path(ca.vertcat(Zm, ZP), U, T, Pv)
     nh = hp.shape[0]
     inner = [Zm, ZP, U, T, H, Pv]

@@ -37,10 +37,10 @@ import numpy as np
 from .errors import InvalidProblem
 from . import validation as V
 from .codegen import usable
-from .covariance import n_vech, unvech
+from .covariance import n_vech, unvech, vech
 from .composed import composable, composed_kernels, model_function
-from .integrate import rk4
-from .moments import moment_rhs
+from .integrate import rk4, rk4_congruent
+from .moments import moment_rhs, moment_terms
 from .params import call_with_params, layout, split
 from .problem import Problem
 
@@ -111,7 +111,7 @@ def structure_signature(problem: Problem, substeps: int) -> tuple:
     parameter layout, term and constraint names, and the expressions' fingerprint."""
     pb, s = problem, problem.system
     fixed = None if pb.terminal_mean is None else tuple(np.isnan(pb.terminal_mean).tolist())
-    return (fingerprint(pb), s.name, s.n, s.m, s.k, pb.propagation, int(substeps),
+    return (fingerprint(pb), s.name, s.n, s.m, s.k, pb.propagation, pb.covariance_step, int(substeps),
             tuple((k, v.size) for k, v in pb.all_parameters.items()),
             tuple(pb.cost_terms("running")), tuple(pb.cost_terms("terminal")), fixed,
             pb.terminal_mean_lb is not None or pb.terminal_mean_ub is not None,
@@ -189,22 +189,30 @@ def interval_rk4(problem: Problem, substeps: int) -> ca.Function:
     lay = layout(pb.all_parameters)
     npar = sum(sz for _, sz in lay.values())
     n_user = sum(v.size for v in pb.parameters.values())
-    rhs = moment_rhs(s, pb.propagation)
     running = pb.cost_terms("running")
     z, u, t, h = ca.SX.sym("z", nz), ca.SX.sym("u", s.m), ca.SX.sym("t"), ca.SX.sym("h")
     p = ca.SX.sym("p", npar)
     pd = split(p, lay)
     ps = p[n_user:]  # the system's parameters come last
+    nl = len(running)
 
-    def integrands(zz, tt):
-        mm, PP = zz[:n], unvech(zz[n:], n)
+    def integrands_mP(mm, PP, tt):
         terms = [ca.SX(call_with_params(fn, (mm, PP, u, tt), pd)) for fn in running.values()]
         return ca.vertcat(*terms) if terms else ca.SX(0, 1)
+
+    if pb.covariance_step == "congruent":
+        mt = moment_terms(s, pb.propagation)
+        mn, Pn, q = rk4_congruent(lambda mm, PP, tt: mt(mm, PP, u, tt, ps),
+                                  integrands_mP if nl else None, z[:n], unvech(z[n:], n), t, h, substeps)
+        return ca.Function("interval", [z, u, t, h, p], [ca.vertcat(mn, vech(Pn)), q if nl else ca.SX(0, 1)])
+    rhs = moment_rhs(s, pb.propagation)
+
+    def integrands(zz, tt):
+        return integrands_mP(zz[:n], unvech(zz[n:], n), tt)
 
     def ode(zz, tt):
         return ca.vertcat(rhs(zz, u, tt, ps), integrands(zz, tt))
 
-    nl = len(running)
     y = rk4(ode, ca.vertcat(z, ca.SX.zeros(nl)), t, h, substeps, nz)
     return ca.Function("interval", [z, u, t, h, p], [y[:nz], y[nz:] if nl else ca.SX(0, 1)])
 

@@ -13,9 +13,10 @@ from .system import StochasticSystem
 PROPAGATIONS = ("linear", "taylor1", "taylor2", "gaussian")
 
 
-def moment_rhs(system: StochasticSystem, propagation: str = "taylor1") -> ca.Function:
-    """Function (z, u, t, p) -> dz/dt for the chosen propagation, p the system's parameter vector
-    (``system.parameter_layout``; empty for a system without parameters).
+def moment_terms(system: StochasticSystem, propagation: str = "taylor1") -> ca.Function:
+    """Function (m, P, u, t, p) -> (b, A, HH) of the chosen propagation: dm/dt = b and dP/dt =
+    A P + P A' + HH, p the system's parameter vector (``system.parameter_layout``; empty for a
+    system without parameters).
 
     - ``linear``: eq. 5, exact for linear SDEs (refuses systems that are not);
     - ``taylor1``: eq. 17;
@@ -25,12 +26,11 @@ def moment_rhs(system: StochasticSystem, propagation: str = "taylor1") -> ca.Fun
     if propagation not in PROPAGATIONS:
         raise InvalidProblem(f"propagation must be one of {PROPAGATIONS}, got {propagation!r}")
     n = system.n
-    z = ca.SX.sym("z", n + n_vech(n))
+    m = ca.SX.sym("m", n)
+    P = ca.SX.sym("P", n, n)
     u = ca.SX.sym("u", system.m)
     t = ca.SX.sym("t")
     ps = ca.SX.sym("p", int(system.default_parameter_vector().size))
-    m = z[:n]
-    P = unvech(z[n:], n)
     if propagation == "gaussian":
         if system.gaussian_moments is None:
             raise InvalidProblem(
@@ -55,6 +55,20 @@ def moment_rhs(system: StochasticSystem, propagation: str = "taylor1") -> ca.Fun
         if propagation == "taylor2":  # eq. 48: b~ = f + 1/2 d2f/dx2 . P
             corr = ca.vertcat(*[ca.trace(H(m, u, t, ps) @ P) for H in system.hessians_x()])
             b = b + 0.5 * corr
+    return ca.Function("moment_terms", [m, P, u, t, ps], [b, A, HH], ["m", "P", "u", "t", "p"],
+                       ["b", "A", "HH"])
+
+
+def moment_rhs(system: StochasticSystem, propagation: str = "taylor1") -> ca.Function:
+    """Function (z, u, t, p) -> dz/dt, z = (m, vech(P)), of :func:`moment_terms`' propagation."""
+    terms = moment_terms(system, propagation)
+    n = system.n
+    z = ca.SX.sym("z", n + n_vech(n))
+    u = ca.SX.sym("u", system.m)
+    t = ca.SX.sym("t")
+    ps = ca.SX.sym("p", terms.size1_in(4))
+    P = unvech(z[n:], n)
+    b, A, HH = terms(z[:n], P, u, t, ps)
     dP = A @ P + P @ A.T + HH  # eq. 9 / 11 / 17
     return ca.Function("moment_rhs", [z, u, t, ps], [ca.vertcat(b, vech(dP))],
                        ["z", "u", "t", "p"], ["dz"])

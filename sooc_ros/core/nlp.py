@@ -60,6 +60,9 @@ class NLP:
                  expand: bool = True, kernels: Optional[StageKernels] = None) -> None:
         if transcription not in TRANSCRIPTIONS:
             raise InvalidProblem(f"transcription must be one of {TRANSCRIPTIONS}, got {transcription!r}")
+        if transcription != "multiple_shooting" and problem.covariance_step != "rk4":
+            raise InvalidProblem(f"covariance_step {problem.covariance_step!r} needs the "
+                                 f"multiple_shooting transcription, not {transcription!r}")
         self.problem = problem
         self.transcription = transcription
         self.substeps = V.positive_int(substeps, "substeps")
@@ -161,30 +164,6 @@ class NLP:
         terms = [ca.SX(call_with_params(fn, (m, P, u, t), pd)) for fn in self._running.values()]
         return ca.Function("L", [z, u, t, p], [ca.vertcat(*terms) if terms else ca.SX(0, 1)])
 
-    def _interval_rk4(self, L: ca.Function) -> ca.Function:
-        """One interval of RK4 on (z, running-cost quadrature): (z, u, t0, h, p) -> (z_next, l)."""
-        z = ca.SX.sym("z", self.nz)
-        u = ca.SX.sym("u", self.m)
-        t0, hi = ca.SX.sym("t0"), ca.SX.sym("h")
-        p = ca.SX.sym("p", self.np_user)
-        h = hi / self.substeps
-        nl = L.size1_out(0)
-        ps = self._sys_params(p)
-
-        def ode(zz, tt):
-            return ca.vertcat(self.rhs(zz, u, tt, ps), L(zz, u, tt, p))
-
-        y = ca.vertcat(z, ca.SX.zeros(nl))
-        for i in range(self.substeps):
-            tt = t0 + i * h
-            zz = y[:self.nz]
-            k1 = ode(zz, tt)
-            k2 = ode(zz + h / 2 * k1[:self.nz], tt + h / 2)
-            k3 = ode(zz + h / 2 * k2[:self.nz], tt + h / 2)
-            k4 = ode(zz + h * k3[:self.nz], tt + h)
-            y = y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        return ca.Function("F", [z, u, t0, hi, p], [y[:self.nz], y[self.nz:]])
-
     def _interval_collocation(self, L: ca.Function) -> ca.Function:
         """(z_k, Zc, u, t0, h, p) -> (defects, z_end, l) for Legendre collocation of given degree."""
         d, nz = self.degree, self.nz
@@ -254,7 +233,7 @@ class NLP:
             L = None
         else:
             L = self._running_fn()
-            F1 = self._interval_rk4(L)
+            F1 = interval_rk4(pb, self.substeps)
         nterms = len(self._running)
         # default initial guess: forward rollout of the moment dynamics, one call for all N steps
         zr, Ur, pr = ca.MX.sym("z0", nz), ca.MX.sym("U", m, N), ca.MX.sym("p", 1 + self.np_user)

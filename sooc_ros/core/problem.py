@@ -9,6 +9,7 @@ import numpy as np
 
 from .errors import InvalidProblem
 from . import validation as V
+from .integrate import COVARIANCE_STEPS
 from .moments import PROPAGATIONS
 from .params import as_parameters, call_with_params, takes_params  # noqa: F401 (re-exported)
 from .system import StochasticSystem
@@ -56,7 +57,10 @@ class Problem:
     ``parameters`` declares named values (name -> default array) that callables receive as a dict
     ``p`` of symbols in their last argument (when they ask for it, see core.params); a built solver
     re-solves for new values without a rebuild. The system's own parameters (``system.parameters``)
-    are run-time values too and reach the callables in the same dict.
+    are run-time values too and reach the callables in the same dict. ``covariance_step``: how an
+    interval integrates P (core.integrate): ``rk4`` (RK4 on the Lyapunov equation, which can turn
+    P indefinite where h times the dynamics' Jacobian is large, and a variance cost unbounded
+    below), or ``congruent`` (P+ = Phi P Phi' + Q: positive semidefinite by construction).
     """
 
     system: StochasticSystem
@@ -67,6 +71,7 @@ class Problem:
     running_cost: Union[RunningCost, Mapping[str, RunningCost], None] = None
     terminal_cost: Union[TerminalCost, Mapping[str, TerminalCost], None] = None
     propagation: str = "taylor1"
+    covariance_step: str = "rk4"  # core.integrate.COVARIANCE_STEPS: rk4, or congruent (PSD)
     u_min: Union[float, Sequence[float], None] = None
     u_max: Union[float, Sequence[float], None] = None
     u_guess: Union[float, Sequence[float], np.ndarray, None] = None
@@ -89,6 +94,9 @@ class Problem:
         self.P0 = V.as_covariance(self.P0, s.n, "P0")
         if self.propagation not in PROPAGATIONS:
             raise InvalidProblem(f"propagation must be one of {PROPAGATIONS}, got {self.propagation!r}")
+        if self.covariance_step not in COVARIANCE_STEPS:
+            raise InvalidProblem(f"covariance_step must be one of {COVARIANCE_STEPS}, got "
+                                 f"{self.covariance_step!r}")
         self.u_min = V.as_bounds(self.u_min, s.m, "u_min", -np.inf)
         self.u_max = V.as_bounds(self.u_max, s.m, "u_max", np.inf)
         bad = np.flatnonzero(self.u_min > self.u_max)

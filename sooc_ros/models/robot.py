@@ -33,7 +33,7 @@ import numpy as np
 
 from .base import Model
 from .fields import from_mapping
-from ..core import PathConstraint, Problem, StochasticSystem, TerminalConstraint
+from ..core import COVARIANCE_STEPS, PathConstraint, Problem, StochasticSystem, TerminalConstraint
 from ..core.quiet import silenced
 
 __all__ = ["RobotTask", "RobotDynamics", "find_urdf", "reduced_urdf", "MODEL"]
@@ -72,6 +72,10 @@ class RobotTask:
     # keep the mean joint positions within the URDF's limits (path constraints: solved by Ipopt,
     # the Riccati methods take control bounds only); the report says whether the plan keeps them
     joint_limits: bool = False
+    # how each interval integrates the covariance (core.integrate): congruent keeps it positive
+    # semidefinite for any step (a robot's fast joints made RK4's indefinite, the variance cost
+    # unbounded below); rk4: RK4 on the Lyapunov equation
+    covariance_step: str = "congruent"
 
     @classmethod
     def from_dict(cls, d: dict) -> "RobotTask":
@@ -80,7 +84,7 @@ class RobotTask:
             if not all(isinstance(j, str) and j and "," not in j for j in d["joints"]):
                 raise ValueError(f"urdf task.joints must be joint names, got {d['joints']!r}")
             d["joints"] = ",".join(d["joints"])
-        for name in ("urdf", "joints", "end_effector", "noise"):
+        for name in ("urdf", "joints", "end_effector", "noise", "covariance_step"):
             if name in d and not isinstance(d[name], str):
                 raise ValueError(f"urdf task.{name} must be a string, got {d[name]!r}")
         task = from_mapping(cls, d, "urdf task")
@@ -88,6 +92,9 @@ class RobotTask:
             raise ValueError(f"urdf task.noise must be one of {NOISE}, got {task.noise!r}")
         if task.actuation not in ACTUATION:
             raise ValueError(f"urdf task.actuation must be one of {ACTUATION}, got {task.actuation!r}")
+        if task.covariance_step not in COVARIANCE_STEPS:
+            raise ValueError(f"urdf task.covariance_step must be one of {COVARIANCE_STEPS}, got "
+                             f"{task.covariance_step!r}")
         for name in ("T", "r", "q_var", "sigma", "tau_max", "P0", "k0", "k_activation"):
             v = getattr(task, name)
             if not (np.isfinite(v) and v >= 0) or (name == "T" and v <= 0):
@@ -306,7 +313,7 @@ def problem(dyn: RobotDynamics, task: RobotTask, propagation: str = "taylor1") -
                        lambda m, P, p: ca.vertcat((dyn.fk(m[:nq]) - p["target"])[rows], m[nq:]),
                        [0.0] * (len(rows) + nq), [0.0] * (len(rows) + nq), "target")],
                    path_constraints=paths, u_min=0.0 if pair else -bound, u_max=1.0 if pair else bound,
-                   propagation=propagation, u_guess=hold,
+                   propagation=propagation, covariance_step=task.covariance_step, u_guess=hold,
                    parameters={"target": np.asarray(task.target, float), "q_var": float(task.q_var),
                                "r": float(task.r)})
 
