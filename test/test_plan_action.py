@@ -14,7 +14,9 @@ import pytest
 import yaml
 from action_msgs.msg import GoalStatus
 from diagnostic_msgs.msg import DiagnosticStatus
+from rcl_interfaces.msg import Log
 from rclpy.action import ActionClient
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rosutil import Client, start_executable, stop
 from sensor_msgs.msg import JointState
 
@@ -40,6 +42,9 @@ def planner(tmp_path_factory):
     client = Client("action_test_client")
     client.subscribe(DiagnosticStatus, f"{NS}/plan_status", qos_latched(10))
     client.subscribe(Plan, f"{NS}/plan", qos_latched(1))
+    # the node's log as ROS carries it (every node publishes its log lines on /rosout)
+    client.subscribe(Log, "/rosout", QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+                                                durability=DurabilityPolicy.TRANSIENT_LOCAL))
     client.pub_state = client.node.create_publisher(JointState, f"{NS}/initial_state", qos_reliable(10))
     client.action = ActionClient(client.node, PlanMotion, f"{NS}/plan_motion")
     assert client.action.wait_for_server(timeout_sec=60), stop(proc)
@@ -135,6 +140,46 @@ def test_a_newer_goal_preempts_the_running_one(planner):
     res = rb.result()
     assert res.status == GoalStatus.STATUS_ABORTED and res.result.status.category == "INVALID_REQUEST"
     assert "initial_state.position" in res.result.status.message
+
+
+def test_refusals_cancels_and_preemptions_are_logged_with_the_stamp(planner):
+    """What is not a plan goes to the node's log (on /rosout) with the request's stamp: a refused
+    goal, a refused topic request and a refused get_plan call at WARN, a cancel and a preemption
+    at INFO (issue 43 item 7)."""
+    from sooc_interfaces.srv import GetPlan
+
+    client, PlanMotion = planner
+    bad = _goal(PlanMotion, 41)
+    bad.initial_state.name = ["shoulder", "knee"]
+    _, rb = _send(client, bad, [])
+    msg = JointState(name=["shoulder"], position=[0.1])
+    msg.header.stamp.sec = 42
+    client.pub_state.publish(msg)
+    srv = client.node.create_client(GetPlan, f"{NS}/get_plan")
+    assert srv.wait_for_service(timeout_sec=30)
+    req = GetPlan.Request()
+    req.initial_state = JointState(name=["shoulder", "elbow"], position=[0.1, float("nan")])
+    req.initial_state.header.stamp.sec = 43
+    call = srv.call_async(req)
+    feedback = []
+    h, rc = _send(client, _goal(PlanMotion, 44, Q0 + np.deg2rad([2.5, -2.0])), feedback)
+    assert client.wait_for(lambda: bool(feedback), 60)
+    h.cancel_goal_async()
+    first = []
+    _, r1 = _send(client, _goal(PlanMotion, 45, Q0 + np.deg2rad([3.0, -1.5])), first)
+    assert client.wait_for(lambda: bool(first), 60)
+    _, r2 = _send(client, _goal(PlanMotion, 46), [])
+    assert all(client.wait_for(f.done, 120) for f in (rb, call, rc, r1, r2))
+
+    def logged(level, *words):
+        return any(m.level == level and all(w in m.msg for w in words) and m.name.endswith("sooc_planner")
+                   for m in client.messages("/rosout"))
+    assert client.wait_for(lambda: logged(Log.WARN, "41.000000000", "INVALID_REQUEST"), 10), \
+        [m.msg for m in client.messages("/rosout")][-20:]
+    assert logged(Log.WARN, "42.000000000", "INVALID_REQUEST") and logged(Log.WARN, "43.000000000", "INVALID_REQUEST")
+    assert logged(Log.INFO, "44.000000000", "canceled")
+    assert logged(Log.INFO, "45.000000000", "preempted")
+    assert not logged(Log.WARN, "46.000000000")  # its plan is logged at INFO as a plan
 
 
 def test_get_plan_answers_with_the_plan_and_waits_in_the_latest_wins_queue(planner):

@@ -41,6 +41,24 @@ def typed_status(node, level: str, category: str, message: str, request_stamp: t
     return st
 
 
+# outcomes logged at INFO (a request the planner was told to drop); the other failures at WARN
+INFO_CATEGORIES = ("CANCELED", "SUPERSEDED")
+
+
+def log_outcome(node, level: str, category: str, message: str, stamp: tuple, what: str = "request") -> None:
+    """The node's log line of an outcome that is not a plan (successes are logged with the plan):
+    refusals, solver failures and timeouts at WARN, cancels and supersedes at INFO, each with the
+    request's stamp."""
+    if level == "OK":
+        return
+    head = category or level
+    text = f"{what} {C.stamp_str(stamp)}: " + (message if message.startswith(head) else f"{head}: {message}")
+    if category in INFO_CATEGORIES:  # (one severity per call site: rclpy refuses a change)
+        node.get_logger().info(text)
+    else:
+        node.get_logger().warning(text)
+
+
 def status_message(node, out: PlanOutcome, model: str) -> PlanStatus:
     """A plan outcome as sooc_interfaces/msg/PlanStatus."""
     return typed_status(node, out.level, out.category, out.message, out.request.stamp, model,
@@ -80,6 +98,9 @@ class PlanMotionServer:
             self._active = entry
         try:
             refusal = self._check(req)
+            if refusal is not None:  # (a solved goal's outcome is logged where it is published)
+                log_outcome(self.node, refusal.level, refusal.category, refusal.message, req.stamp,
+                            "plan_motion goal")
             out = refusal if refusal is not None else await self._solved(req, done)
         finally:
             with self._lock:
@@ -92,9 +113,11 @@ class PlanMotionServer:
             handle.succeed()
         elif handle.is_cancel_requested:  # asked to cancel: CANCELED, also when a newer goal came first
             handle.canceled()
+            self.node.get_logger().info(f"plan_motion goal {C.stamp_str(req.stamp)}: canceled")
         else:
             if out.category in ("CANCELED", "SUPERSEDED"):
                 result.status.message = f"preempted by a newer goal ({out.message})"
+                self.node.get_logger().info(f"plan_motion goal {C.stamp_str(req.stamp)}: preempted by a newer goal")
             handle.abort()
         return result
 
@@ -169,7 +192,9 @@ class GetPlanServer:
     async def _call(self, request, response):
         req = request_of(self._make_request, request)
         out = checked(self.node, req, "get_plan initial_state")
-        if out is None:
+        if out is not None:
+            log_outcome(self.node, out.level, out.category, out.message, req.stamp, "get_plan request")
+        else:
             done = awaitable(self.node, req)
             self._submit(req)
             out = await done

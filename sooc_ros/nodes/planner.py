@@ -39,7 +39,7 @@ from . import conversions as C
 from . import markers as M
 from .cli import parse_cli
 from .params import choices_of, declare_parameters, parameter_table
-from .plan_action import GetPlanServer, PlanMotionServer, typed_status
+from .plan_action import GetPlanServer, PlanMotionServer, log_outcome, typed_status
 from .realtime import RealtimeWhileRunning
 from .spin import spin_node
 from .workers import Intake, LatestWins, TakingWorker, reader_node
@@ -458,6 +458,7 @@ class PlannerNode(Node):
 
     def _publish_status(self, level: str, message: str, values: dict, stamp) -> None:
         values = {"request_stamp": C.stamp_str(stamp), **values}
+        log_outcome(self, level, str(values.get("category", "")), message, stamp)
         st = C.diagnostic(f"{self.get_name()}: plan", level, message, values, hardware_id=self.model_name)
         self.pub_status.publish(st)
         arr = DiagnosticArray()
