@@ -23,6 +23,7 @@ from .node import section_node
 from .recorder import section_recorder
 from .replan import section_replan
 from .robots import _robot_point, section_robots
+from .soak import section_soak
 from .stalls import section_platform
 from .state_scaling import _chain_point, section_state_scaling
 from .sweep import section_sweep
@@ -33,7 +34,9 @@ __all__ = ["SECTIONS", "run", "add_arguments", "main", "machine"]
 SECTIONS = {"arm_plan": section_plan, "arm_plan_scaling": section_scaling, "montecarlo": section_montecarlo,
             "node": section_node, "recorder": section_recorder, "analysis": section_analysis,
             "sweep": section_sweep, "replan": section_replan, "platform": section_platform,
-            "state_scaling": section_state_scaling, "robots": section_robots}
+            "state_scaling": section_state_scaling, "robots": section_robots, "soak": section_soak}
+# sections a full run leaves out (named with --sections): the soak takes --soak-seconds of an idle machine
+ON_REQUEST = ("soak",)
 _INTERNAL = {"_chain_point": _chain_point,  # one state_scaling point, in a process of its own
              "_robot_point": _robot_point}  # one robot's phase (section robots)
 
@@ -64,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
     results = {"machine": machine(), "date": datetime.datetime.now().isoformat(timespec="seconds"),
                "settings": {k: getattr(args, k) for k in ("N", "repeats", "baseline_repeats", "samples",
                                                            "messages", "no_codegen", "no_baseline", "tiny")}}
-    names = args.sections or list(SECTIONS)
+    names = args.sections or [n for n in SECTIONS if n not in ON_REQUEST]
     for name in names:
         print(f"[bench] {name} ...", flush=True)
         cmd = [sys.executable, "-m", "sooc_ros.bench", "--section", name, "--N", str(args.N),
@@ -74,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
         cmd += ["--no-baseline"] if args.no_baseline else []
         cmd += ["--tiny"] if args.tiny else []
         cmd += ["--robots-all"] if args.robots_all else []
-        cmd += ["--robot-timeout", str(args.robot_timeout)]
+        cmd += ["--robot-timeout", str(args.robot_timeout), "--soak-seconds", str(args.soak_seconds)]
         r = subprocess.run(cmd, capture_output=True, text=True)
         if r.returncode != 0:
             print(r.stdout[-2000:], r.stderr[-4000:], file=sys.stderr)
@@ -113,6 +116,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robots-all", action="store_true",
                    help="section robots: also the UR5 and the Panda (each stopped after --robot-timeout)")
     p.add_argument("--robot-timeout", type=float, default=900.0, help="s per robot phase (section robots)")
+    p.add_argument("--soak-seconds", type=float, default=600.0,
+                   help="section soak (only when named in --sections): how long the mix runs")
 
 
 def main() -> int:
