@@ -725,6 +725,38 @@ def test_the_replanners_trial_state_is_bounded_under_10000_distinct_trials():
     assert (0, "trial_9744") in tr._last_k and tr.trials_held() == 256
 
 
+def test_a_planner_rebuilt_40_times_keeps_one_nlp(tmp_path, monkeypatch):
+    """task.q_var flipped 40 times with a plan after each (what the 10-minute soak does every 5 s):
+    the NLPs of earlier configurations are freed, not kept by the stage-wise binders' registry
+    (its values held their own weak keys: the soak's planner grew 137 MB in 10 minutes, about 1
+    MB per rebuild). Counted as live objects (at most the current NLP and the one being
+    replaced), and the process's RSS grows < 0.2 MB per rebuild over the last 30 (measured 0.04)."""
+    import dataclasses
+    import gc
+
+    from sooc_ros.core.structured import StructuredNLP
+    from sooc_ros.planning import PlannerConfig, PlanningService, PlanRequest
+
+    monkeypatch.setenv("SOOC_CACHE_DIR", str(tmp_path))
+
+    def rss_mb():
+        with open("/proc/self/status") as fh:
+            return next(int(ln.split()[1]) / 1024 for ln in fh if ln.startswith("VmRSS"))
+
+    cfg = PlannerConfig(threads=1, tiered_compile=False)
+    svc = PlanningService(cfg)
+    rss = []
+    for i in range(40):
+        svc.configure(dataclasses.replace(cfg, task={"q_var": 2e4 if i % 2 else 1e4}))
+        out = svc.plan(PlanRequest(names=["shoulder", "elbow"], position=[0.0625, 2.5347],
+                                   velocity=[0.0, 0.0], covariance=None, target=None, stamp=(i + 1, 0)))
+        assert out.category == "OK", out.message
+        gc.collect()
+        rss.append(rss_mb())
+        assert sum(isinstance(o, StructuredNLP) for o in gc.get_objects()) <= 2
+    assert (rss[-1] - rss[9]) / 30 < 0.2, rss
+
+
 # ---------------------------------------------------------------- 7. a slow plug-in factory
 def test_a_slow_factory_blocks_neither_requests_nor_a_stop(monkeypatch):
     """A factory that takes 20 s at a parameter set: the set is answered within CONFIGURE_WAIT

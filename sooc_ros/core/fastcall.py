@@ -115,8 +115,9 @@ def bind(fn: ca.Function, inputs, outputs):
     (``Function.buffer``: no DM conversion, ~0.3 us per call plus the evaluation). An output given
     as None is not wanted (written to a scratch array where CasADi needs one)."""
     stagewise = BINDERS.get(fn)
-    if stagewise is not None:  # a structured NLP's function, evaluated by compiled loops
-        return stagewise(inputs, outputs)
+    call = None if stagewise is None else stagewise(inputs, outputs)
+    if call is not None:  # a structured NLP's function, evaluated by compiled loops
+        return call
     lib = LIBRARY_OF.get(fn)
     if lib is not None:
         return CompiledFunction(fn, lib=lib, allow_sparse=True).bind(inputs, outputs)

@@ -17,8 +17,8 @@ from __future__ import annotations
 
 import ctypes
 import threading
+import weakref
 from contextlib import contextmanager
-from functools import partial
 from pathlib import Path
 from typing import Callable, Optional, Sequence
 
@@ -142,6 +142,20 @@ def _triplets(sp: ca.Sparsity) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(r, int), np.asarray(c, int)
 
 
+class _WeakBinder:
+    """A BINDERS value: its StagewiseNLP's bind for one function, the StagewiseNLP held weakly.
+    The function (BINDERS' weak key) is reachable from that object, and a value that holds its
+    key keeps the entry, with every NLP rebuilt since, for the life of the process (a planner
+    whose parameters changed under load grew by about 1 MB per rebuild)."""
+
+    def __init__(self, owner: "StagewiseNLP", name: str) -> None:
+        self._owner, self._name = weakref.ref(owner), name
+
+    def __call__(self, inputs, outputs):
+        owner = self._owner()
+        return None if owner is None else owner.bind(self._name, inputs, outputs)
+
+
 class StagewiseNLP:
     """Binders for the ``nlp``, ``grad_f``, ``jac_g``, ``hess_lag``, ``step`` and ``terms`` functions of a
     StructuredNLP without path constraints whose kernels are compiled: :meth:`bind` takes the
@@ -200,7 +214,7 @@ class StagewiseNLP:
     # ---------------------------------------------------------------- binders
     def serve(self, name: str, fn: ca.Function) -> None:
         """core.fastcall.bind evaluates fn (this NLP's function ``name``) stage by stage from now on."""
-        BINDERS[fn] = partial(self.bind, name)
+        BINDERS[fn] = _WeakBinder(self, name)
 
     def bind(self, name: str, inputs: Sequence[np.ndarray], outputs: Sequence[Optional[np.ndarray]]
              ) -> Callable[[], None]:
