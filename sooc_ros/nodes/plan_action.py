@@ -42,14 +42,17 @@ def typed_status(node, level: str, category: str, message: str, request_stamp: t
 
 
 # outcomes logged at INFO (a request the planner was told to drop); the other failures at WARN
-INFO_CATEGORIES = ("CANCELED", "SUPERSEDED")
+INFO_CATEGORIES = ("CANCELED",)
+# not logged: latest-wins shedding, counted in the status (superseded_total); a line per request
+# at 1 kHz cost the intake a third of its statuses
+UNLOGGED_CATEGORIES = ("SUPERSEDED",)
 
 
 def log_outcome(node, level: str, category: str, message: str, stamp: tuple, what: str = "request") -> None:
     """The node's log line of an outcome that is not a plan (successes are logged with the plan):
-    refusals, solver failures and timeouts at WARN, cancels and supersedes at INFO, each with the
-    request's stamp."""
-    if level == "OK":
+    refusals, solver failures and timeouts at WARN, cancels at INFO, each with the request's
+    stamp; supersedes are not logged (UNLOGGED_CATEGORIES)."""
+    if level == "OK" or category in UNLOGGED_CATEGORIES:
         return
     head = category or level
     text = f"{what} {C.stamp_str(stamp)}: " + (message if message.startswith(head) else f"{head}: {message}")
