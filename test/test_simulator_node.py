@@ -235,11 +235,16 @@ def test_stream_counts_stamps_and_real_time_pacing(tmp_path, plan, rtf):
         assert np.all(np.diff(t_sim) > 0)  # simulated time, trial after trial
         assert js[0][1].header.frame_id == "trial_0" and js[-1][1].header.frame_id == f"trial_{trials - 1}"
         np.testing.assert_allclose(t_sim[steps], plan.T + 0.002, atol=1e-6)  # trial 1 starts at T + dt
-        wall = js[-1][0] - js[0][0]
+        # the pace from the middle 80 % of the stream: its arrival times against its simulated
+        # times (first to last arrival counted a late first sample, a DDS repair, as a fast pace:
+        # 0.97 s for 1.2 s once in a CI run)
+        arrival = np.array([t for t, _ in js])
+        lo, hi = int(0.1 * arrival.size), int(0.9 * arrival.size)
+        wall, sim = arrival[hi] - arrival[lo], t_sim[hi] - t_sim[lo]
         if rtf == 1.0:
-            assert wall == pytest.approx(trials * plan.T, rel=0.15)
+            assert wall == pytest.approx(sim, rel=0.15)
         else:
-            assert wall < 0.5 * trials * plan.T
+            assert wall < 0.5 * sim
     finally:
         c.close()
         assert "Traceback" not in stop(proc)
