@@ -228,12 +228,7 @@ class NLP:
         if structured and self.kernels is None:  # else the caller's kernels: nothing compiles
             self.kernels = build_kernels(pb, self.substeps, codegen=self.codegen)
             self.compiled_now, self.compile_time = self.kernels.compiled_now, self.kernels.compile_time
-        if structured:
-            F1 = self.kernels["stage"]  # (z, u, t, h, p) -> (z_next, l, h_path)
-            L = None
-        else:
-            L = self._running_fn()
-            F1 = interval_rk4(pb, self.substeps)
+        F1 = self.kernels["stage"] if structured else interval_rk4(pb, self.substeps)  # (z, u, t, h, p) -> (z_next, l, ...)
         nterms = len(self._running)
         # default initial guess: forward rollout of the moment dynamics, one call for all N steps
         zr, Ur, pr = ca.MX.sym("z0", nz), ca.MX.sym("U", m, N), ca.MX.sym("p", 1 + self.np_user)
@@ -247,7 +242,7 @@ class NLP:
         elif self.transcription == "multiple_shooting":
             Znext, l = F1.map(N)(Z[:, :-1], U, tk, hsym, pu)
         else:
-            Fc = self._interval_collocation(L).map(N)
+            Fc = self._interval_collocation(self._running_fn()).map(N)
             Zc = ca.MX.sym("Zc", nz, self.degree * N)
             blocks.append(ca.vec(Zc))
             defects, Znext, l = Fc(Z[:, :-1], Zc, U, tk, hsym, pu)

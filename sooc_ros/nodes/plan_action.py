@@ -41,25 +41,20 @@ def typed_status(node, level: str, category: str, message: str, request_stamp: t
     return st
 
 
-# outcomes logged at INFO (a request the planner was told to drop); the other failures at WARN
-INFO_CATEGORIES = ("CANCELED",)
-# not logged: latest-wins shedding, counted in the status (superseded_total); a line per request
-# at 1 kHz cost the intake a third of its statuses
-UNLOGGED_CATEGORIES = ("SUPERSEDED",)
+# not logged here: latest-wins shedding, counted in the status (superseded_total; a line per
+# request at 1 kHz cost the intake a third of its statuses), and cancels, which the action server
+# logs once, saying whether the goal was cancelled or preempted
+UNLOGGED_CATEGORIES = ("SUPERSEDED", "CANCELED")
 
 
 def log_outcome(node, level: str, category: str, message: str, stamp: tuple, what: str = "request") -> None:
-    """The node's log line of an outcome that is not a plan (successes are logged with the plan):
-    refusals, solver failures and timeouts at WARN, cancels at INFO, each with the request's
-    stamp; supersedes are not logged (UNLOGGED_CATEGORIES)."""
+    """The node's WARN line, with the request's stamp, of an outcome that is not a plan: a
+    refusal, a solver failure or a timeout (successes are logged with the plan)."""
     if level == "OK" or category in UNLOGGED_CATEGORIES:
         return
     head = category or level
-    text = f"{what} {C.stamp_str(stamp)}: " + (message if message.startswith(head) else f"{head}: {message}")
-    if category in INFO_CATEGORIES:  # (one severity per call site: rclpy refuses a change)
-        node.get_logger().info(text)
-    else:
-        node.get_logger().warning(text)
+    node.get_logger().warning(f"{what} {C.stamp_str(stamp)}: "
+                              + (message if message.startswith(head) else f"{head}: {message}"))
 
 
 def status_message(node, out: PlanOutcome, model: str) -> PlanStatus:
