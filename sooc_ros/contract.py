@@ -114,6 +114,42 @@ def topic_spec(name: str) -> tuple:
 # a window keeps the rest instead of overwriting it)
 READ_DEPTH = {SIM_JOINT_STATES: TRIAL_QUEUE, SIM_HAND: TRIAL_QUEUE, SIM_TRIAL: TRIAL_QUEUE}
 
+# ---- error codes (nav2_msgs / moveit_msgs style): what kept a request from a plan, as an integer
+# with its name, the same on every path (plan_status, plan_status/latest, the plan_motion action's
+# result, the get_plan service's response). sooc_interfaces/msg/PlanStatus.msg declares the same
+# constants (test_contract compares them); the names are also plan_status's "error_code" value.
+ERROR_CODES = {
+    "NONE": 0,                # a plan
+    "UNKNOWN": 1,
+    "INVALID_STATE": 10,      # initial_state: names, sizes, stamp, non-finite or out-of-range values
+    "INVALID_COVARIANCE": 11,  # the request's covariance (or initial_covariance): shape, symmetry, PSD, size
+    "INVALID_TARGET": 12,     # the target: size, frame, outside what the model reaches
+    "INVALID_REQUEST": 13,    # any other part of a request
+    "TIMEOUT": 20,            # the solver's time limit
+    "ITERATION_LIMIT": 21,
+    "INFEASIBLE": 22,         # the solver found the problem locally infeasible
+    "SOLVER_FAILED": 23,      # any other solver failure
+    "MODEL_FAILURE": 24,      # the model's own hook (outputs, scene) failed on the plan
+    "PREEMPTED": 30,          # a newer goal took over (the action goal ends ABORTED)
+    "CANCELED": 31,           # the client cancelled (the action goal ends CANCELED)
+    "SUPERSEDED": 32,         # a newer request came while it waited in the latest-wins queue
+    "CONFIGURE_FAILED": 40,   # the planner's configuration could not be built
+    "REPLAN_REFUSED": 50,     # re-planning mode: a measured state refused
+    "REPLAN_FAILED": 51,      # re-planning mode: the re-plan's solve failed (the trial keeps its commands)
+    "REPLAN_DEADLINE": 52,    # re-planning mode: the re-plan came after its interval began
+    "REPLAN_SUPERSEDED": 53,  # re-planning mode: a newer measurement came while it waited
+}
+ERROR_NAMES = {v: k for k, v in ERROR_CODES.items()}
+
+
+def error_code(name: str) -> int:
+    """The integer of an error-code name (KeyError naming it if it is not one)."""
+    try:
+        return ERROR_CODES[name]
+    except KeyError:
+        raise KeyError(f"{name!r} is not an error code of the contract ({', '.join(ERROR_CODES)})") from None
+
+
 # ---- stamps: a plan's three messages carry the request's stamp; predicted_covariance, which has
 # no header, carries it as a layout dimension labelled STAMP_LABEL_PREFIX + stamp_str(stamp)
 STAMP_LABEL_PREFIX = "stamp:"

@@ -18,11 +18,13 @@ import dataclasses
 import os
 import threading
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Callable, Optional, Sequence
 
 import numpy as np
 
+from . import contract
 from .core import PROPAGATIONS, Plan
 from .core import validation as V
 from .core.errors import Cancelled
@@ -34,8 +36,8 @@ from .replanning import ShrinkingHorizon, horizon_options, trial_replanner
 from .scene import PlanScene, state_scene
 from .settings import setting, settings
 
-__all__ = ["CORES", "PlannerConfig", "PlanRequest", "PlanOutcome", "PlanningService", "classify_status",
-           "planner_settings", "config_from_values"]
+__all__ = ["CORES", "PlannerConfig", "PlanRequest", "PlanOutcome", "PlanningService", "RequestError", "classify_status",
+           "refusal_code", "refused_as", "planner_settings", "config_from_values"]
 
 CORES = max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
 SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level", "Newton_Converged", "Newton_Acceptable",
@@ -44,16 +46,44 @@ COV_LIMIT = 1e6  # |initial_covariance entry| accepted where the model's check s
 
 
 def classify_status(ipopt_status: str) -> str:
-    """Ipopt's return status -> OK, TIMEOUT, ITERATION_LIMIT, INFEASIBLE or SOLVER_FAILURE."""
+    """A solver's return status -> the error-code name (contract.ERROR_CODES): NONE, TIMEOUT,
+    ITERATION_LIMIT, INFEASIBLE or SOLVER_FAILED."""
     if ipopt_status in SUCCESS_STATUSES:
-        return "OK"
+        return "NONE"
     if "Time" in ipopt_status:
         return "TIMEOUT"
     if ipopt_status == "Maximum_Iterations_Exceeded":
         return "ITERATION_LIMIT"
     if "Infeasible" in ipopt_status or ipopt_status == "Restoration_Failed":
         return "INFEASIBLE"
-    return "SOLVER_FAILURE"
+    return "SOLVER_FAILED"
+
+
+class RequestError(ValueError):
+    """A request refused: ``error`` names its error code (contract.ERROR_CODES: INVALID_STATE,
+    INVALID_COVARIANCE, INVALID_TARGET, INVALID_REQUEST); the message names the field and the bound."""
+
+    def __init__(self, error: str, message: str) -> None:
+        contract.error_code(error)
+        super().__init__(message)
+        self.error = error
+
+
+def refusal_code(exc: Exception) -> str:
+    """The error-code name of a refused request's exception (INVALID_REQUEST unless it says)."""
+    return getattr(exc, "error", "INVALID_REQUEST")
+
+
+@contextmanager
+def refused_as(error: str):
+    """A ValueError raised inside becomes a RequestError with this error code (one that already
+    names its code keeps it)."""
+    try:
+        yield
+    except RequestError:
+        raise
+    except ValueError as exc:
+        raise RequestError(error, str(exc)) from exc
 
 
 @dataclass
@@ -219,7 +249,8 @@ class PlanRequest:
     # task they were checked against is the current one
     valid: Optional[tuple] = None
     # a request with a handle (the planning action): progress(method, iteration, primal_inf,
-    # dual_inf, objective) at each iteration, cancelled() asked there (True: a CANCELED outcome)
+    # dual_inf, objective) at each iteration, cancelled() asked there (truthy: the solve stops;
+    # its outcome's error code is the value when it is one, PREEMPTED, else CANCELED)
     progress: Optional[Callable] = None
     cancelled: Optional[Callable[[], bool]] = None
     done: Optional[object] = None  # the action's future the node completes with the outcome
@@ -230,7 +261,7 @@ class PlanOutcome:
     request: PlanRequest
     plan: Optional[Plan]
     level: str  # OK / WARN / ERROR
-    category: str  # OK, INVALID_REQUEST, TIMEOUT, INFEASIBLE, ...
+    error: str  # its error-code name (contract.ERROR_CODES): NONE, INVALID_STATE, TIMEOUT, ...
     message: str
     values: dict = field(default_factory=dict)
     outputs: dict = field(default_factory=dict)  # with a plan: the model's series (Model.outputs)
@@ -398,10 +429,13 @@ class PlanningService:
         if req.valid is not None and req.valid[0] is spec:
             return req.valid[1]
         pb = spec.problem
-        m0 = self.io.state(req.names, req.position, req.velocity, pb.m0)
-        self._check(m0, "initial_state")
-        P0 = pb.P0 if req.covariance is None else self.check_covariance(req.covariance)
-        params = {} if req.target is None else {"target": self.check_target(req.target)}
+        with refused_as("INVALID_STATE"):
+            m0 = self.io.state(req.names, req.position, req.velocity, pb.m0)
+            self._check(m0, "initial_state")
+        with refused_as("INVALID_COVARIANCE"):
+            P0 = pb.P0 if req.covariance is None else self.check_covariance(req.covariance)
+        with refused_as("INVALID_TARGET"):
+            params = {} if req.target is None else {"target": self.check_target(req.target)}
         req.valid = (spec, (m0, P0, params))
         return req.valid[1]
 
@@ -445,7 +479,7 @@ class PlanningService:
         try:
             m0, P0, params = self.validate(req)
         except ValueError as exc:
-            return PlanOutcome(req, None, "ERROR", "INVALID_REQUEST", str(exc))
+            return PlanOutcome(req, None, "ERROR", refusal_code(exc), str(exc))
         warm_on = self.config.warm_start
         plans, spent, warmed = {}, 0.0, {}
         hooks = {"progress": req.progress, "cancelled": req.cancelled}
@@ -461,8 +495,10 @@ class PlanningService:
                     warmed[label] = False
                 plans[label] = plan
         except Cancelled as exc:
-            return PlanOutcome(req, None, "WARN", "CANCELED", f"CANCELED: {exc}")
-        ok = [k for k, p in plans.items() if p.success and classify_status(p.status) == "OK"]
+            why = req.cancelled() if req.cancelled is not None else None
+            error = why if why in ("CANCELED", "PREEMPTED") else "CANCELED"
+            return PlanOutcome(req, None, "WARN", error, f"{error}: {exc}")
+        ok = [k for k, p in plans.items() if p.success and classify_status(p.status) == "NONE"]
         label = min(ok, key=lambda k: plans[k].cost) if ok else next(iter(plans))
         plan = plans[label]
         target = params.get("target", self.spec.problems[label].parameters.get("target"))
@@ -474,10 +510,10 @@ class PlanningService:
         if len(plans) > 1:
             values.update({f"cost[{k}]": (p.cost if p.success else "failed") for k, p in plans.items()})
         if not ok:
-            category = classify_status(plan.status)
-            category = "SOLVER_FAILURE" if category == "OK" else category
-            return PlanOutcome(req, None, "ERROR", category,
-                               f"{category}: solver status {plan.status} after {plan.iterations} "
+            error = classify_status(plan.status)
+            error = "SOLVER_FAILED" if error == "NONE" else error
+            return PlanOutcome(req, None, "ERROR", error,
+                               f"{error}: solver status {plan.status} after {plan.iterations} "
                                f"iterations in {spent:.3f} s", values)
         if self.config.grid_error:
             est = solvers[label].grid_error(plan)  # a cold solve on 2N intervals around the same kernels
@@ -494,7 +530,7 @@ class PlanningService:
         except ModelError as exc:  # the model's hook, not the solver: no plan is published
             return PlanOutcome(req, None, "ERROR", "MODEL_FAILURE", f"MODEL_FAILURE: {exc}", values)
         values["outputs_s"], values["scene_s"] = t1 - t0, time.perf_counter() - t1  # (bench: node)
-        return PlanOutcome(req, plan, "OK", "OK", f"solved in {spent:.3f} s"
+        return PlanOutcome(req, plan, "OK", "NONE", f"solved in {spent:.3f} s"
                            + (f" ({label}, the cheapest of {len(plans)})" if len(plans) > 1 else ""),
                            values, outputs=outputs, scene=scene)
 

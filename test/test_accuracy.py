@@ -64,7 +64,7 @@ def test_planner_reports_the_grid_error_when_asked():
     q0 = svc.spec.context.inverse_kinematics((0.0, 0.2))
     out = svc.plan(PlanRequest(names=arm6.JOINTS, position=q0, velocity=[0.0, 0.0], covariance=None,
                                target=(0.0, 0.4)))
-    assert out.category == "OK"
+    assert out.error == "NONE"
     v = out.values
     ref = Solver(arm6.reaching_problem(svc.spec.context, arm6.ReachingTask(N=40)),
                  ipopt={"nlp_scaling_method": "none", "barrier_tol_factor": 100.0}).solve()

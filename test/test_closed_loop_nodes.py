@@ -159,7 +159,7 @@ def test_hostile_measured_states_are_refused_and_the_planner_goes_on(tmp_path):
         return m
 
     def statuses(cat):
-        return [s for s in c.messages(f"{ns}/plan_status") if C.diagnostic_values(s).get("category") == cat]
+        return [s for s in c.messages(f"{ns}/plan_status") if C.diagnostic_values(s).get("error_code") == cat]
     try:
         assert c.wait_for_subscriber(pub) and c.wait_for_subscriber(meas)
         q0 = ARM.inverse_kinematics([0, 0.2])

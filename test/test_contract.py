@@ -65,3 +65,29 @@ def test_topic_names_are_spelled_only_in_the_contract():
             if re.search(r'["\']' + re.escape(name) + r'["\']', text):
                 offenders.append(f"{path.relative_to(PKG)}: {name}")
     assert not offenders, offenders
+
+
+def test_error_codes_are_one_table_in_the_contract_and_the_message():
+    """contract.ERROR_CODES, the constants of PlanStatus.msg (parsed from the file) and those of
+    the generated Python class are the same integers; every error-code name the package uses is
+    in the table (a misspelt one would raise where the status is published)."""
+    msg = Path(__file__).resolve().parents[1] / "interfaces" / "sooc_interfaces" / "msg" / "PlanStatus.msg"
+    declared = {m.group(1): int(m.group(2))
+                for m in re.finditer(r"^uint16 ([A-Z_]+) = (\d+)", msg.read_text(), re.M)}
+    assert declared == T.ERROR_CODES
+    assert len(set(T.ERROR_CODES.values())) == len(T.ERROR_CODES) and T.ERROR_CODES["NONE"] == 0
+    from sooc_interfaces.msg import PlanStatus
+
+    assert {k: getattr(PlanStatus, k) for k in T.ERROR_CODES} == T.ERROR_CODES
+    used = set()
+    for path in PKG.rglob("*.py"):
+        text = path.read_text()
+        used |= set(re.findall(r'"error_code": "([A-Z_]+)"', text))
+        used |= set(re.findall(r'PlanOutcome\([^()]*?"(?:OK|WARN|ERROR)", "([A-Z_]+)"', text))
+        used |= set(re.findall(r'(?:refused_as|RequestError)\("([A-Z_]+)"', text))
+        used |= set(re.findall(r'error="([A-Z_]+)"', text))
+    assert {"INVALID_STATE", "INVALID_COVARIANCE", "INVALID_TARGET", "PREEMPTED", "SUPERSEDED",
+            "SOLVER_FAILED", "REPLAN_DEADLINE"} <= used, used
+    assert used <= set(T.ERROR_CODES), used - set(T.ERROR_CODES)
+    with pytest.raises(KeyError, match="'SOLVER_FAILURE' is not an error code"):
+        T.error_code("SOLVER_FAILURE")

@@ -128,7 +128,7 @@ def test_demo_replan_side_by_side_from_the_bag(tmp_path):
     stamps = []
     for m in read_ros2_messages(str(out / "replan.mcap"), topics=["/plan_status"]):
         values = {kv.key: kv.value for kv in m.ros_msg.values}
-        if values.get("category") == "REPLAN_DEADLINE":
+        if values.get("error_code") == "REPLAN_DEADLINE":
             sec, _, nsec = values["request_stamp"].partition(".")
             stamps.append(int(sec) * 1_000_000_000 + int(nsec))
     report = {r["stamp"]: r for r in json.loads((out / "report.json").read_text())["plans"]}

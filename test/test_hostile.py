@@ -683,7 +683,7 @@ def test_stamps_with_nanosec_over_a_second_are_refused_and_superseded_states_are
             m.header.stamp.sec, m.header.stamp.nanosec, m.header.frame_id = 50, 20_000_000, f"trial_{i}"
             js.publish(m)
         sup = lambda: [s for s in c.messages(f"{ns}/plan_status")  # noqa: E731
-                       if C.diagnostic_values(s).get("category") == "REPLAN_SUPERSEDED"]
+                       if C.diagnostic_values(s).get("error_code") == "REPLAN_SUPERSEDED"]
         assert c.wait_for(lambda: len(sup()) >= 1, 60), "no REPLAN_SUPERSEDED status"
         totals = [int(C.diagnostic_values(s)["replan_superseded_total"]) for s in sup()]
         assert totals == list(range(1, len(totals) + 1))
@@ -750,7 +750,7 @@ def test_a_planner_rebuilt_40_times_keeps_one_nlp(tmp_path, monkeypatch):
         svc.configure(dataclasses.replace(cfg, task={"q_var": 2e4 if i % 2 else 1e4}))
         out = svc.plan(PlanRequest(names=["shoulder", "elbow"], position=[0.0625, 2.5347],
                                    velocity=[0.0, 0.0], covariance=None, target=None, stamp=(i + 1, 0)))
-        assert out.category == "OK", out.message
+        assert out.error == "NONE", out.message
         gc.collect()
         rss.append(rss_mb())
         assert sum(isinstance(o, StructuredNLP) for o in gc.get_objects()) <= 2

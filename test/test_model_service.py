@@ -75,7 +75,7 @@ def test_requests_are_validated_once_and_name_the_field(spider):
     with pytest.raises(ValueError, match="initial_covariance is not positive semi-definite"):
         spider.validate(req)
     out = spider.plan(req)
-    assert out.level == "ERROR" and out.category == "INVALID_REQUEST" and out.plan is None
+    assert out.level == "ERROR" and out.error == "INVALID_COVARIANCE" and out.plan is None
     with pytest.raises(ValueError, match="takes no target"):
         spider.check_target([1.0, 0.0, 0.0])
     ok = _request(spider, [0.0, 0.1])

@@ -23,6 +23,7 @@ from sensor_msgs.msg import JointState
 from sooc_ros.models.tasks import load_arm
 from sooc_ros.nodes import conversions as C
 from sooc_ros.nodes.planner import qos_latched, qos_reliable
+from sooc_interfaces.msg import PlanStatus
 
 N = 200  # a cold solve of ~0.1-0.2 s: long enough to cancel and preempt between its iterations
 Q0 = load_arm("arm6.yaml").inverse_kinematics([0.0, 0.2])
@@ -78,7 +79,8 @@ def test_a_goal_gets_feedback_and_the_topic_paths_plan(planner):
     res = result.result()
     assert res.status == GoalStatus.STATUS_SUCCEEDED, res.result.status.message
     plan = C.plan_arrays(res.result.plan)
-    assert res.result.status.category == "OK" and res.result.plan.model == "arm6"
+    assert res.result.status.error_code == PlanStatus.NONE and res.result.plan.model == "arm6"
+    assert (res.result.error_code, res.result.error_msg, res.result.status.error_msg) == (PlanStatus.NONE, "", "")
     assert plan["controls"].shape == (N, 6) and plan["covariance"].shape == (N + 1, 4, 4)
     assert set(res.result.plan.output_names) == {"stiffness", "hand_stiffness"}
     assert plan["outputs"]["hand_stiffness"].shape == (N + 1, 2, 2)
@@ -112,7 +114,8 @@ def test_cancel_stops_the_solve_between_iterations(planner):
     waited = time.monotonic() - t0
     res = result.result()
     assert res.status == GoalStatus.STATUS_CANCELED, (res.status, res.result.status.message)
-    assert res.result.status.category == "CANCELED" and waited < 0.5, waited
+    assert res.result.status.error_code == res.result.error_code == PlanStatus.CANCELED and waited < 0.5, waited
+    assert res.result.error_msg.startswith("CANCELED")
     assert client.wait_for(cancel.done, 5) and len(res.result.plan.controls) == 0
 
 
@@ -125,7 +128,8 @@ def test_a_newer_goal_preempts_the_running_one(planner):
     assert client.wait_for(r1.done, 10) and client.wait_for(r2.done, 120)
     a, b = r1.result(), r2.result()
     assert a.status == GoalStatus.STATUS_ABORTED and "preempted" in a.result.status.message, a.result.status.message
-    assert b.status == GoalStatus.STATUS_SUCCEEDED and b.result.status.category == "OK"
+    assert a.result.error_code == a.result.status.error_code == PlanStatus.PREEMPTED, a.result.error_code
+    assert b.status == GoalStatus.STATUS_SUCCEEDED and b.result.error_code == PlanStatus.NONE
     # a target of the wrong size is refused, not padded or cut (issue 43 item 3)
     for sec, target in ((34, [0.1]), (36, [0.0, 0.4, 0.0, 0.0])):
         g = _goal(PlanMotion, sec)
@@ -134,11 +138,12 @@ def test_a_newer_goal_preempts_the_running_one(planner):
         assert client.wait_for(rt.done, 30)
         res = rt.result()
         assert res.status == GoalStatus.STATUS_ABORTED and "target must be a point (x, y, z)" in res.result.status.message
+        assert res.result.error_code == PlanStatus.INVALID_TARGET and res.result.error_msg == res.result.status.message
     # an invalid goal is refused with the field named, the server stays up
     bad, rb = _send(client, _goal(PlanMotion, 33, [0.0, 9.0]), [])
     assert client.wait_for(rb.done, 30)
     res = rb.result()
-    assert res.status == GoalStatus.STATUS_ABORTED and res.result.status.category == "INVALID_REQUEST"
+    assert res.status == GoalStatus.STATUS_ABORTED and res.result.error_code == PlanStatus.INVALID_STATE
     assert "initial_state.position" in res.result.status.message
 
 
@@ -174,9 +179,9 @@ def test_refusals_cancels_and_preemptions_are_logged_with_the_stamp(planner):
     def logged(level, *words):
         return any(m.level == level and all(w in m.msg for w in words) and m.name.endswith("sooc_planner")
                    for m in client.messages("/rosout"))
-    assert client.wait_for(lambda: logged(Log.WARN, "41.000000000", "INVALID_REQUEST"), 10), \
+    assert client.wait_for(lambda: logged(Log.WARN, "41.000000000", "INVALID_STATE"), 10), \
         [m.msg for m in client.messages("/rosout")][-20:]
-    assert logged(Log.WARN, "42.000000000", "INVALID_REQUEST") and logged(Log.WARN, "43.000000000", "INVALID_REQUEST")
+    assert logged(Log.WARN, "42.000000000", "INVALID_STATE") and logged(Log.WARN, "43.000000000", "INVALID_STATE")
     assert logged(Log.INFO, "44.000000000", "canceled")
     assert logged(Log.INFO, "45.000000000", "preempted")
     assert not logged(Log.WARN, "46.000000000")  # its plan is logged at INFO as a plan
@@ -201,7 +206,7 @@ def test_get_plan_answers_with_the_plan_and_waits_in_the_latest_wins_queue(plann
     call = cli.call_async(request(61, q))
     assert client.wait_for(call.done, 120)
     got = call.result()
-    assert got.status.category == "OK" and len(got.plan.controls) > 0, got.status.message
+    assert got.status.error_code == got.error_code == PlanStatus.NONE and len(got.plan.controls) > 0, got.status.message
     _, result = _send(client, _goal(PlanMotion, 62, q), [])
     assert client.wait_for(result.done, 120)
     assert got.plan.cost == pytest.approx(result.result().result.plan.cost, rel=1e-8)
@@ -212,13 +217,13 @@ def test_get_plan_answers_with_the_plan_and_waits_in_the_latest_wins_queue(plann
     assert client.wait_for(lambda: bool(feedback), 60)  # solving
     first, second = cli.call_async(request(64)), cli.call_async(request(65, q))
     assert client.wait_for(first.done, 60) and client.wait_for(second.done, 120)
-    assert first.result().status.category == "SUPERSEDED" and len(first.result().plan.controls) == 0
-    assert second.result().status.category == "OK" and second.result().plan.header.stamp.sec == 65
+    assert first.result().error_code == PlanStatus.SUPERSEDED and len(first.result().plan.controls) == 0
+    assert second.result().error_code == PlanStatus.NONE and second.result().plan.header.stamp.sec == 65
     assert client.wait_for(running.done, 60) and running.result().status == GoalStatus.STATUS_SUCCEEDED
 
     bad = cli.call_async(request(66, [0.0, 9.0]))
     assert client.wait_for(bad.done, 30)
-    assert bad.result().status.category == "INVALID_REQUEST" and "initial_state.position" in bad.result().status.message
+    assert bad.result().error_code == PlanStatus.INVALID_STATE and "initial_state.position" in bad.result().error_msg
     client.node.destroy_client(cli)
 
 
@@ -254,12 +259,13 @@ def test_goals_and_calls_with_a_covariance_are_planned_and_checked(planner):
         call = cli.call_async(r)
         assert client.wait_for(call.done, 60)
         st = call.result().status
-        assert st.category == "INVALID_REQUEST" and words in st.message, (sec, st.message)
+        assert st.error_code == call.result().error_code == PlanStatus.INVALID_COVARIANCE and words in st.message, \
+            (sec, st.error_code, st.message)
     r = GetPlan.Request()
     r.initial_state = _goal(PlanMotion, 75).initial_state
     r.covariance = cov
     call = cli.call_async(r)
-    assert client.wait_for(call.done, 120) and call.result().status.category == "OK", call.result().status.message
+    assert client.wait_for(call.done, 120) and call.result().error_code == PlanStatus.NONE, call.result().status.message
     client.node.destroy_client(cli)
     pc = AsyncParameterClient(client.node, f"{NS}/sooc_planner")
     assert pc.wait_for_services(30.0)
@@ -276,9 +282,7 @@ def test_goals_and_calls_with_a_covariance_are_planned_and_checked(planner):
 def test_a_late_reader_of_the_latest_status_gets_only_the_newest(planner):
     """plan_status keeps the last 10 statuses for readers that match them by stamp; a reader
     joining late on plan_status/latest (`ros2 topic echo --once`) gets exactly one status, typed:
-    the newest, equal to plan_status's newest (request stamp, category, cost)."""
-    from sooc_interfaces.msg import PlanStatus
-
+    the newest, equal to plan_status's newest (request stamp, error code, cost)."""
     client, _ = planner
     for sec in (71, 72):  # two statuses more, one after the other
         msg = JointState(name=["shoulder", "elbow"], position=[float(v) for v in Q0 + 0.01 * (sec - 70)])
@@ -295,10 +299,10 @@ def test_a_late_reader_of_the_latest_status_gets_only_the_newest(planner):
         assert late.wait_for(lambda: bool(late.messages(f"{NS}/plan_status/latest")), 30)
         time.sleep(1.0)  # nothing older follows
         got = late.messages(f"{NS}/plan_status/latest")
-        assert len(got) == 1, [(C.stamp_str(C.stamp_tuple(g.request_stamp)), g.category, g.message) for g in got]
+        assert len(got) == 1, [(C.stamp_str(C.stamp_tuple(g.request_stamp)), g.error_code, g.message) for g in got]
         vals = C.diagnostic_values(newest)
         assert C.stamp_str(C.stamp_tuple(got[0].request_stamp)) == vals["request_stamp"] == C.stamp_str((72, 0))
-        assert got[0].category == vals["category"] == "OK" and got[0].level == PlanStatus.OK
+        assert got[0].error_code == PlanStatus.NONE and vals["error_code"] == "NONE" and got[0].level == PlanStatus.OK
         assert abs(got[0].cost - float(vals["cost"])) <= 1e-12 * abs(got[0].cost) and got[0].model == "arm6"
         assert got[0].solve_time > 0 and got[0].message == newest.message
     finally:

@@ -422,7 +422,7 @@ def test_infeasible_target_is_named(tmp_path):
         assert c.wait_for(lambda: bool(c.messages("/infeas/plan_status")), 180)
         st_ = c.messages("/infeas/plan_status")[-1]
         assert st_.level == DiagnosticStatus.ERROR
-        assert C.diagnostic_values(st_)["category"] in ("INFEASIBLE", "ITERATION_LIMIT"), st_.message
+        assert C.diagnostic_values(st_)["error_code"] in ("INFEASIBLE", "ITERATION_LIMIT"), st_.message
     finally:
         c.close()
         stop(proc)

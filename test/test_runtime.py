@@ -81,7 +81,7 @@ def test_planner_applies_every_number_without_a_compile(no_compiler):
     req = PlanRequest(names=arm6.JOINTS, position=service.spec.context.inverse_kinematics((0.0, 0.2)),
                       velocity=[0.0, 0.0], covariance=None, target=(0.0, 0.4, 0.0))
     first = service.plan(req)
-    assert first.category == "OK" and builds[-1][1]  # the first build makes the kernels
+    assert first.error == "NONE" and builds[-1][1]  # the first build makes the kernels
     codegen.Background.wait()  # a tiered first build's optimised kernels (a cold cache)
     cache = sorted(codegen.cache_dir().glob("*.so"))
     no_compiler()
@@ -90,7 +90,7 @@ def test_planner_applies_every_number_without_a_compile(no_compiler):
         task = dataclasses.replace(arm6.ReachingTask(N=30), **change)
         service.configure(dataclasses.replace(cfg, task={"N": 30, **change}))
         out = service.plan(req)
-        assert out.category == "OK", (change, out.message)
+        assert out.error == "NONE", (change, out.message)
         assert builds[-1][1] is False, change  # the compiled kernels served it
         ref = Solver(_problem(dataclasses.asdict(task)),
                      ipopt={"nlp_scaling_method": "none", "barrier_tol_factor": 100.0}).solve(
@@ -171,9 +171,9 @@ def test_a_request_is_validated_once():
     original = svc._check  # each validation checks the state once (the model's hook)
     svc._check = lambda value, field: (calls.append(field) if field == "initial_state" else None) or original(value, field)
     svc.validate(req)
-    assert svc.plan(req).category == "OK" and len(calls) == 1
+    assert svc.plan(req).error == "NONE" and len(calls) == 1
     svc.configure(dataclasses.replace(svc.config, task={"N": 12, "target_hand": (0.05, 0.4)}))
-    assert svc.plan(req).category == "OK" and len(calls) == 2  # a new configuration: checked again
+    assert svc.plan(req).error == "NONE" and len(calls) == 2  # a new configuration: checked again
     bad = PlanRequest(names=arm6.JOINTS, position=[0.0, 9.0], velocity=[], covariance=None, target=None)
     assert "initial_state.position" in svc.plan(bad).message
 
@@ -218,7 +218,7 @@ def test_tiered_build_plans_at_once_then_upgrades(tmp_path, monkeypatch):
                               velocity=[0.0, 0.0], covariance=None, target=(0.0, 0.4, 0.0))
     first = service.plan(req())
     kernels = lambda: service._solvers["reach"].kernels  # noqa: E731
-    assert first.category == "OK" and kernels().pending is not None
+    assert first.error == "NONE" and kernels().pending is not None
     assert codegen.Background.wait(300)
     optimised = [p for p in kernels().pending]
     assert all(Path(p).is_file() for p in optimised)

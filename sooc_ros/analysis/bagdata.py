@@ -183,7 +183,7 @@ def read_bag_contents(path: str | Path) -> BagContents:
                         dims["time"], dims["rows"], dims["cols"]))
                 elif name == T.PLAN_STATUS:
                     v = _values(msg)
-                    if v.get("category") == "REPLAN_DEADLINE" and "request_stamp" in v:
+                    if v.get("error_code", v.get("category")) == "REPLAN_DEADLINE" and "request_stamp" in v:
                         sec, nsec = _parse_stamp(v["request_stamp"])
                         deadline_stamps[ns].append(sec * 1_000_000_000 + nsec)
                     elif msg.level == 0 and "request_stamp" in v:

@@ -3,11 +3,12 @@ and the service ``get_plan`` (sooc_interfaces/srv/GetPlan). A goal is the topic 
 (initial state, covariance, target) with feedback at each solver iteration (core.methods: what a
 method does not have at hand is NaN) and cancel between iterations;
 the latest goal wins, as on the topic path: a new goal preempts the running one, which ends
-ABORTED ("preempted"). A service call is the same request answered with its plan and status; it
+ABORTED (error code PREEMPTED). A service call is the same request answered with its plan and status; it
 waits in the latest-wins queue like a topic request (superseded by a newer one while it waits).
 Either plan is also published on the planner's topics, like any other."""
 from __future__ import annotations
 
+import dataclasses
 import threading
 from typing import Callable, Optional
 
@@ -20,7 +21,7 @@ from sooc_interfaces.msg import PlanStatus
 from sooc_interfaces.srv import GetPlan
 
 from .. import contract as T
-from ..planning import PlanOutcome, PlanRequest
+from ..planning import PlanOutcome, PlanRequest, refusal_code, refused_as
 from . import conversions as C
 
 __all__ = ["GetPlanServer", "PlanMotionServer", "status_message", "typed_status"]
@@ -28,13 +29,16 @@ __all__ = ["GetPlanServer", "PlanMotionServer", "status_message", "typed_status"
 LEVELS = {"OK": PlanStatus.OK, "WARN": PlanStatus.WARN, "ERROR": PlanStatus.ERROR}
 
 
-def typed_status(node, level: str, category: str, message: str, request_stamp: tuple, model: str,
+def typed_status(node, level: str, error: str, message: str, request_stamp: tuple, model: str,
                  values: dict) -> PlanStatus:
-    """A status as sooc_interfaces/msg/PlanStatus (values: solve_time_s and cost where known)."""
+    """A status as sooc_interfaces/msg/PlanStatus: error is its error-code name (contract.ERROR_CODES);
+    values: solve_time_s and cost where known."""
     st = PlanStatus()
     st.header.stamp = node.get_clock().now().to_msg()
     st.request_stamp = C.to_time(request_stamp)
-    st.level, st.category, st.message, st.model = LEVELS.get(level, PlanStatus.ERROR), category, message, model
+    st.level, st.message, st.model = LEVELS.get(level, PlanStatus.ERROR), message, model
+    st.error_code = T.error_code(error)
+    st.error_msg = "" if error == "NONE" else message
     st.solve_time = float(values.get("solve_time_s", 0.0) or 0.0)
     cost = values.get("cost")
     st.cost = float(cost) if isinstance(cost, (int, float)) else float("nan")
@@ -44,22 +48,22 @@ def typed_status(node, level: str, category: str, message: str, request_stamp: t
 # not logged here: latest-wins shedding, counted in the status (superseded_total; a line per
 # request at 1 kHz cost the intake a third of its statuses), and cancels, which the action server
 # logs once, saying whether the goal was cancelled or preempted
-UNLOGGED_CATEGORIES = ("SUPERSEDED", "CANCELED")
+UNLOGGED_ERRORS = ("SUPERSEDED", "CANCELED", "PREEMPTED")
 
 
-def log_outcome(node, level: str, category: str, message: str, stamp: tuple, what: str = "request") -> None:
+def log_outcome(node, level: str, error: str, message: str, stamp: tuple, what: str = "request") -> None:
     """The node's WARN line, with the request's stamp, of an outcome that is not a plan: a
     refusal, a solver failure or a timeout (successes are logged with the plan)."""
-    if level == "OK" or category in UNLOGGED_CATEGORIES:
+    if level == "OK" or error in UNLOGGED_ERRORS:
         return
-    head = category or level
+    head = error or level
     node.get_logger().warning(f"{what} {C.stamp_str(stamp)}: "
                               + (message if message.startswith(head) else f"{head}: {message}"))
 
 
 def status_message(node, out: PlanOutcome, model: str) -> PlanStatus:
     """A plan outcome as sooc_interfaces/msg/PlanStatus."""
-    return typed_status(node, out.level, out.category, out.message, out.request.stamp, model,
+    return typed_status(node, out.level, out.error, out.message, out.request.stamp, model,
                         {**out.values, "cost": float(out.plan.cost) if out.plan is not None else None})
 
 
@@ -86,7 +90,8 @@ class PlanMotionServer:
     async def _execute(self, handle):
         entry = {"handle": handle, "preempted": False}
         req = request_of(self._make_request, handle.request)
-        req.cancelled = lambda: handle.is_cancel_requested or entry["preempted"]
+        req.cancelled = lambda: ("CANCELED" if handle.is_cancel_requested
+                                 else "PREEMPTED" if entry["preempted"] else None)
         req.progress = lambda method, it, primal, dual, objective: self._feedback(entry, method, it, primal, dual,
                                                                                   objective)
         done = awaitable(self.node, req)
@@ -97,24 +102,29 @@ class PlanMotionServer:
         try:
             refusal = self._check(req)
             if refusal is not None:  # (a solved goal's outcome is logged where it is published)
-                log_outcome(self.node, refusal.level, refusal.category, refusal.message, req.stamp,
+                log_outcome(self.node, refusal.level, refusal.error, refusal.message, req.stamp,
                             "plan_motion goal")
             out = refusal if refusal is not None else await self._solved(req, done)
         finally:
             with self._lock:
                 if self._active is entry:
                     self._active = None
+        if out.plan is None and out.error in ("CANCELED", "PREEMPTED", "SUPERSEDED"):
+            if handle.is_cancel_requested:  # asked to cancel: CANCELED, also when a newer goal came first
+                out = dataclasses.replace(out, error="CANCELED")
+            elif entry["preempted"]:
+                out = dataclasses.replace(out, error="PREEMPTED", message=f"preempted by a newer goal ({out.message})")
         result = PlanMotion.Result()
         result.status = status_message(self.node, out, self.model)
+        result.error_code, result.error_msg = result.status.error_code, result.status.error_msg
         if out.plan is not None:
             result.plan = C.plan_message(out.plan, out.request.stamp, self.model, self.frame, out.outputs)
             handle.succeed()
-        elif handle.is_cancel_requested:  # asked to cancel: CANCELED, also when a newer goal came first
+        elif handle.is_cancel_requested:
             handle.canceled()
             self.node.get_logger().info(f"plan_motion goal {C.stamp_str(req.stamp)}: canceled")
         else:
-            if out.category in ("CANCELED", "SUPERSEDED"):
-                result.status.message = f"preempted by a newer goal ({out.message})"
+            if out.error == "PREEMPTED":
                 self.node.get_logger().info(f"plan_motion goal {C.stamp_str(req.stamp)}: preempted by a newer goal")
             handle.abort()
         return result
@@ -163,12 +173,14 @@ def awaitable(node, req: PlanRequest) -> Future:
 
 
 def checked(node, req: PlanRequest, field: str) -> Optional[PlanOutcome]:
-    """None if the node's planning service takes the request, else its INVALID_REQUEST outcome."""
+    """None if the node's planning service takes the request, else its refusal (INVALID_STATE,
+    INVALID_COVARIANCE, INVALID_TARGET or INVALID_REQUEST)."""
     try:
-        C.checked_stamp(req.stamp, field)
+        with refused_as("INVALID_STATE"):
+            C.checked_stamp(req.stamp, field)
         node.service.validate(req)
     except ValueError as exc:
-        return PlanOutcome(req, None, "ERROR", "INVALID_REQUEST", str(exc))
+        return PlanOutcome(req, None, "ERROR", refusal_code(exc), str(exc))
     return None
 
 
@@ -191,12 +203,13 @@ class GetPlanServer:
         req = request_of(self._make_request, request)
         out = checked(self.node, req, "get_plan initial_state")
         if out is not None:
-            log_outcome(self.node, out.level, out.category, out.message, req.stamp, "get_plan request")
+            log_outcome(self.node, out.level, out.error, out.message, req.stamp, "get_plan request")
         else:
             done = awaitable(self.node, req)
             self._submit(req)
             out = await done
         response.status = status_message(self.node, out, self.model)
+        response.error_code, response.error_msg = response.status.error_code, response.status.error_msg
         if out.plan is not None:
             response.plan = C.plan_message(out.plan, out.request.stamp, self.model, self.frame, out.outputs)
         return response

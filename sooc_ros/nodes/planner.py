@@ -33,7 +33,8 @@ from sooc_interfaces.msg import Plan as PlanMsg, PlanStatus
 
 from ..core.codegen import abort_compiles
 from ..models.base import DEFAULT, get_model
-from ..planning import CORES, PlanningService, PlanOutcome, PlanRequest, config_from_values, planner_settings
+from ..planning import (CORES, PlanningService, PlanOutcome, PlanRequest, config_from_values, planner_settings,
+                        refusal_code, refused_as)
 from ..replanning import applicable
 from . import conversions as C
 from . import markers as M
@@ -230,7 +231,7 @@ class PlannerNode(Node):
         self.get_logger().error(f"parameter change {names} failed after it was accepted: {text}; "
                                 f"the previous configuration stays ({shown} set back)")
         self._publish_status("ERROR", f"parameter change {names} failed: {text}; {shown} set back",
-                             {"category": "CONFIGURE_FAILED"}, stamp=(0, 0))
+                             {"error_code": "CONFIGURE_FAILED"}, stamp=(0, 0))
 
     # ---------------------------------------------------------------- inputs
     def _on_cov(self, msg: Float64MultiArray) -> None:
@@ -238,26 +239,27 @@ class PlannerNode(Node):
             self._cov = self.service.check_covariance(C.square_matrix(msg, self.io.n))
         except ValueError as exc:
             self._publish_status("ERROR", f"initial_covariance rejected: {exc}",
-                                 {"category": "INVALID_REQUEST"}, stamp=(0, 0))
+                                 {"error_code": "INVALID_COVARIANCE"}, stamp=(0, 0))
 
     def _on_target(self, msg: PointStamped) -> None:
         try:
             self._target = self.service.check_target([msg.point.x, msg.point.y, msg.point.z])
         except ValueError as exc:
-            self._publish_status("ERROR", f"target rejected: {exc}", {"category": "INVALID_REQUEST"},
+            self._publish_status("ERROR", f"target rejected: {exc}", {"error_code": "INVALID_TARGET"},
                                  stamp=C.stamp_tuple(msg.header.stamp))
 
     def _on_state(self, msg: JointState) -> None:
         """An initial_state message (on the intake thread): its request to the solver, or an
-        INVALID_REQUEST status naming the field."""
+        INVALID_STATE / INVALID_COVARIANCE / INVALID_TARGET status naming the field."""
         req = PlanRequest(names=list(msg.name), position=list(msg.position),
                           velocity=list(msg.velocity), covariance=self._cov, target=self._target,
                           stamp=C.stamp_tuple(msg.header.stamp), received=time.monotonic())
         try:
-            C.checked_stamp(req.stamp, T.INITIAL_STATE)
+            with refused_as("INVALID_STATE"):
+                C.checked_stamp(req.stamp, T.INITIAL_STATE)
             self.service.validate(req)
         except ValueError as exc:
-            self._publish_status("ERROR", str(exc), {"category": "INVALID_REQUEST"}, stamp=req.stamp)
+            self._publish_status("ERROR", str(exc), {"error_code": refusal_code(exc)}, stamp=req.stamp)
             return
         self._jobs.submit(req)
 
@@ -271,7 +273,7 @@ class PlannerNode(Node):
 
     def _superseded(self, req: PlanRequest) -> None:
         self._shed += 1
-        self._publish_status("WARN", "superseded", {"category": "SUPERSEDED", "superseded_total": self._shed},
+        self._publish_status("WARN", "superseded", {"error_code": "SUPERSEDED", "superseded_total": self._shed},
                              stamp=req.stamp)
         PlanMotionServer.finish(req, PlanOutcome(req, None, "WARN", "SUPERSEDED", "SUPERSEDED: a newer request came while it waited"))
 
@@ -306,7 +308,7 @@ class PlannerNode(Node):
         try:
             outcome = self.service.plan(req)
         except Exception as exc:  # noqa: BLE001 - a solver crash must not kill the node
-            outcome = PlanOutcome(req, None, "ERROR", "SOLVER_FAILURE", f"SOLVER_FAILURE: {exc}")
+            outcome = PlanOutcome(req, None, "ERROR", "SOLVER_FAILED", f"SOLVER_FAILED: {exc}")
         if outcome.plan is not None and self._replans is not None and self.service.config.replan \
                 and not self._replan_ready.is_set():
             self.get_logger().info("re-planning mode: the plan waits for the re-planner's NLPs")
@@ -316,9 +318,9 @@ class PlannerNode(Node):
             try:
                 self._publish(outcome)
             except Exception as exc:  # noqa: BLE001 - nothing a plan holds may stop this thread
-                outcome = PlanOutcome(req, None, "ERROR", "SOLVER_FAILURE",
-                                      f"SOLVER_FAILURE: publishing the plan failed: {exc}")
-                self._publish_status(outcome.level, outcome.message, {"category": outcome.category},
+                outcome = PlanOutcome(req, None, "ERROR", "SOLVER_FAILED",
+                                      f"SOLVER_FAILED: publishing the plan failed: {exc}")
+                self._publish_status(outcome.level, outcome.message, {"error_code": outcome.error},
                                      req.stamp)
         PlanMotionServer.finish(req, outcome)
 
@@ -339,7 +341,7 @@ class PlannerNode(Node):
         _, stamp, frame = job[:3]
         self._empty_reply(stamp, frame)
         self._publish_status("WARN", "re-plan superseded by a newer measured state",
-                             {"category": "REPLAN_SUPERSEDED", "trial": frame,
+                             {"error_code": "REPLAN_SUPERSEDED", "trial": frame,
                               "replan_superseded_total": self._replan_shed}, stamp)
 
     def _empty_reply(self, stamp, frame: str) -> None:
@@ -399,13 +401,13 @@ class PlannerNode(Node):
                 S, k = rp.locate(stamp[0] * 1_000_000_000 + stamp[1])
                 x = self.io.state(names, position, velocity, np.zeros(self.io.n), field=T.SIM_JOINT_STATES)
             except ValueError as exc:
-                self._publish_status("WARN", f"re-plan refused: {exc}", {"category": "REPLAN_REFUSED",
+                self._publish_status("WARN", f"re-plan refused: {exc}", {"error_code": "REPLAN_REFUSED",
                                      "trial": frame}, stamp)
                 return
             plan = rp.replan(S, frame, k, x, measured_at=taken)
             if not applicable(plan):  # an empty reply: the trial goes on with the commands it has
                 self._empty_reply(stamp, frame)
-                self._publish_status("WARN", f"re-plan failed: {plan.status}", {"category": "REPLAN_FAILED",
+                self._publish_status("WARN", f"re-plan failed: {plan.status}", {"error_code": "REPLAN_FAILED",
                                      "trial": frame, "node": k}, stamp)
                 return
             h = rp.ctrl.h
@@ -417,12 +419,12 @@ class PlannerNode(Node):
                 res = plan.meta.get("replan" if method == "newton" else "ipm", {})
                 self._publish_status("OK", f"re-plan stopped at its {rp.deadline_of(plan) * 1e3:g} ms "
                                      f"deadline: the {method} iterate applies",
-                                     {"category": "REPLAN_DEADLINE", "trial": frame, "node": k,
+                                     {"error_code": "REPLAN_DEADLINE", "trial": frame, "node": k,
                                       "method": method, "primal_inf": res.get("primal_inf", float("nan")),
                                       "dual_inf": res.get("dual_inf", float("nan"))},
                                      stamp)
         except Exception as exc:  # noqa: BLE001 - a failed re-plan is reported, the node stays up
-            self._publish_status("ERROR", f"re-plan failed: {exc}", {"category": "REPLAN_FAILED"}, (0, 0))
+            self._publish_status("ERROR", f"re-plan failed: {exc}", {"error_code": "REPLAN_FAILED"}, (0, 0))
         finally:
             self._realtime.leave()
 
@@ -447,7 +449,7 @@ class PlannerNode(Node):
                 self.pub_outputs[name].publish(C.covariance_series(series, stamp))
             self.pub_plan.publish(C.plan_message(plan, stamp, self.model_name, self.frame, out.outputs))
             self.pub_markers.publish(M.plan_markers_cdr(out.scene, stamp, frame=self.frame))
-        values = {"category": out.category, **out.values}
+        values = {"error_code": out.error, **out.values}
         if out.plan is not None:
             values["publish_s"] = time.perf_counter() - t0  # building and writing the plan's messages
         if out.request.received is not None:  # request received -> plan published, builds included
@@ -457,15 +459,18 @@ class PlannerNode(Node):
             self.get_logger().info(f"plan {C.stamp_str(stamp)}: {out.message}")
 
     def _publish_status(self, level: str, message: str, values: dict, stamp) -> None:
-        values = {"request_stamp": C.stamp_str(stamp), **values}
-        log_outcome(self, level, str(values.get("category", "")), message, stamp)
+        """plan_status (values: "error_code", its contract.ERROR_CODES name, and what the outcome
+        reports), /diagnostics, plan_status/latest (typed) and the log line of a failure."""
+        values = {"request_stamp": C.stamp_str(stamp), "error_code": "NONE", **values}
+        error = str(values["error_code"])
+        log_outcome(self, level, error, message, stamp)
         st = C.diagnostic(f"{self.get_name()}: plan", level, message, values, hardware_id=self.model_name)
         self.pub_status.publish(st)
         arr = DiagnosticArray()
         arr.header.stamp = self.get_clock().now().to_msg()
         arr.status = [st]
         self.pub_diag.publish(arr)
-        self.pub_latest.publish(typed_status(self, level, str(values.get("category", "")), message, stamp,
+        self.pub_latest.publish(typed_status(self, level, error, message, stamp,
                                              self.model_name, values))
 
     def close(self) -> bool:
