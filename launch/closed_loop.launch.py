@@ -2,8 +2,8 @@
 replayed into the simulator instead of the live planner (real ROS 2 installs: `ros2 launch`).
 
     ros2 launch sooc_ros closed_loop.launch.py
-    ros2 launch sooc_ros closed_loop.launch.py namespace:=arm1 bag:=out/arm1.mcap
-    ros2 launch sooc_ros closed_loop.launch.py replay_bag:=out/run.mcap record:=false
+    ros2 launch sooc_ros closed_loop.launch.py namespace:=arm1 bag:=out/arm1
+    ros2 launch sooc_ros closed_loop.launch.py replay_bag:=out/run record:=false
     ros2 launch sooc_ros closed_loop.launch.py model:=<a model>
     ros2 launch sooc_ros closed_loop.launch.py robot:=true rviz:=true
 
@@ -38,8 +38,8 @@ ARGUMENTS = [  # name, default, description
     ("simulator_params", os.path.join(CONFIG, "model_nodes.yaml"), "plant simulator parameter file "
                                                                    "(simulator.yaml: the arm's full table)"),
     ("record", "true", "record every planner and simulator topic into `bag`"),
-    ("bag", "out/run.mcap", "the .mcap the recorder writes (overwritten)"),
-    ("replay_bag", "", "a recorded .mcap whose plans (muscle_commands, predicted_mean, "
+    ("bag", "out/run", "the bag the recorder writes: a rosbag2 folder, or NAME.mcap for one file (replaced)"),
+    ("replay_bag", "", "a recorded bag whose plans (muscle_commands, predicted_mean, "
                        "predicted_covariance) are replayed into the simulator instead of running "
                        "the planner; empty = live planner"),
     ("replay_rate", "1.0", "replay speed factor (with replay_bag)"),

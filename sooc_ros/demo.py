@@ -171,7 +171,7 @@ def run_demo(args: argparse.Namespace) -> int:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    bag = out / "run.mcap"
+    bag = out / "run"  # a rosbag2 folder: run/run_0.mcap, run/metadata.yaml
     params = out / "params.yaml"
     params.write_text(yaml.safe_dump({
         "/**/sooc_planner": {"ros__parameters": {"task": {"q_var": float(args.qvar), "N": int(args.N)}}},
@@ -232,7 +232,7 @@ def run_replan_demo(args: argparse.Namespace) -> int:
     qvars = [0.0, 1e4]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    bag = out / "replan.mcap"
+    bag = out / "replan"
     params = out / "params.yaml"
     # the re-plan worker under SCHED_FIFO where permitted, as a real-time controller would run
     planner = {"replan": True, "replan_priority": 10, "task": {"q_var": qvars[0], "N": int(args.N)}}

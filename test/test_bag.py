@@ -143,7 +143,7 @@ def test_file_layout_is_rosbag2s(bag_with_every_type):
 
 
 def test_recorder_node_records_everything_and_closes_on_sigterm(tmp_path):
-    bag = tmp_path / "rec.mcap"
+    bag = tmp_path / "rec"  # a rosbag2 folder, as `ros2 bag record -o rec`
     params = tmp_path / "r.yaml"
     params.write_text(yaml.safe_dump({"/**/sooc_recorder": {"ros__parameters": {
         "output": str(bag), "topics": ["initial_state", "plan_status"]}}}))
@@ -168,6 +168,17 @@ def test_recorder_node_records_everything_and_closes_on_sigterm(tmp_path):
         out = proc.communicate(timeout=10)[0]
         client.close()
     assert proc.returncode == 0 and "Traceback" not in out, out
+    assert sorted(p.name for p in bag.iterdir()) == ["metadata.yaml", "rec_0.mcap"]
+    from rosbags.rosbag2 import Reader
+
+    with Reader(bag) as rb:  # rosbags' rosbag2 reader: metadata.yaml's counts and QoS
+        counts = {c.topic: c.msgcount for c in rb.connections}
+        qos = {c.topic: c.ext.offered_qos_profiles for c in rb.connections}
+        assert rb.message_count == sum(counts.values()) == sum(1 for _ in rb.messages())
+    assert counts["/recns/initial_state"] == 2000
+    # one entry per publisher, from the graph (which carries no history depth, as rosbag2 records it)
+    assert [(q.durability.name, q.reliability.name) for q in qos["/recns/plan_status"]] == [("TRANSIENT_LOCAL", "RELIABLE")]
+    assert [q.durability.name for q in qos["/recns/initial_state"]] == ["VOLATILE"]
     from rosbags.highlevel import AnyReader
 
     with AnyReader([bag]) as reader:
@@ -179,7 +190,7 @@ def test_recorder_node_records_everything_and_closes_on_sigterm(tmp_path):
     assert got["/recns/plan_status"][0].message == "latched before the recorder started"
     from mcap.reader import make_reader
 
-    with open(bag, "rb") as f:
+    with open(bag / "rec_0.mcap", "rb") as f:
         msgs = list(make_reader(f).iter_messages(topics=["/recns/initial_state"]))
     # as rosbag2: publish_time = the sender's timestamp (not the header stamp), at most log_time
     for _, _, m in msgs:
@@ -187,7 +198,7 @@ def test_recorder_node_records_everything_and_closes_on_sigterm(tmp_path):
 
 
 def test_sigkill_then_repair_recovers_completed_chunks(tmp_path):
-    bag = tmp_path / "killed.mcap"
+    bag = tmp_path / "killed"
     params = tmp_path / "r.yaml"
     params.write_text(yaml.safe_dump({"/**/sooc_recorder": {"ros__parameters": {
         "output": str(bag), "topics": ["initial_state"], "chunk_size": 4096, "flush_interval": 0.2,
@@ -220,7 +231,11 @@ def test_sigkill_then_repair_recovers_completed_chunks(tmp_path):
         proc.kill()
         proc.wait()
         client.close()
-    fixed = tmp_path / "fixed.mcap"
+    # the killed folder's metadata.yaml says what its last flush put on disk
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert meta["version"] == 9 and meta["relative_file_paths"] == ["killed_0.mcap"]
+    assert n <= meta["message_count"] <= n + 30, meta["message_count"]
+    fixed = tmp_path / "fixed"  # repaired into a rosbag2 folder
     res = repair(bag, fixed)
     assert res["truncated"]
     from rosbags.highlevel import AnyReader
@@ -229,11 +244,72 @@ def test_sigkill_then_repair_recovers_completed_chunks(tmp_path):
         pos = [reader.deserialize(raw, c.msgtype).position[0]
                for c, _, raw in reader.messages(connections=reader.connections)]
     assert pos[:n] == [float(i) for i in range(n)]
-    assert res["messages"] == len(pos) >= n
+    assert res["messages"] == len(pos) >= meta["message_count"]
+    fixed_meta = yaml.safe_load((fixed / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert fixed_meta["message_count"] == len(pos) and fixed_meta["relative_file_paths"] == ["fixed_0.mcap"]
     # the CLI does the same
     r = subprocess.run([sooc_exe(), "bag", "repair", str(bag),
                         str(tmp_path / "fixed2.mcap")], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and '"messages"' in r.stdout
+
+
+def test_a_bag_folder_is_rosbag2s_layout_and_every_reader_opens_it(tmp_path, bag_with_every_type):
+    """An output without .mcap is a rosbag2 folder (NAME/NAME_0.mcap, metadata.yaml version 9):
+    its metadata counts what is on disk after each flush, rosbags' rosbag2 reader (which reads
+    metadata.yaml) opens it, our readers take the folder and the bare file alike, a previous bag
+    there is replaced and a folder with other files is refused."""
+    from rclpy.qos import DurabilityPolicy, QoSProfile
+    from rosbags.rosbag2 import Reader
+    from std_msgs.msg import String
+    from sooc_ros.bag.errors import BagError, bag_file
+    from sooc_ros.bag.info import info
+
+    folder = tmp_path / "run"
+    w = BagWriter(folder)
+    q = offered_qos_yaml([QoSProfile(depth=7, durability=DurabilityPolicy.TRANSIENT_LOCAL)])
+    w.add_topic("/a/initial_state", "sensor_msgs/msg/JointState", q)
+    w.add_topic("/b", "std_msgs/msg/String", offered_qos_yaml([QoSProfile(depth=3)]))
+    meta = lambda: yaml.safe_load((folder / "metadata.yaml").read_text())["rosbag2_bagfile_information"]  # noqa: E731
+    assert meta()["message_count"] == 0  # written at once: a killed recorder leaves one
+    for i in range(100):
+        w.write_message("/a/initial_state", JointState(name=["x"], position=[float(i)]), 10**9 + i * 1000)
+    assert meta()["message_count"] == 0
+    w.flush()
+    assert meta()["message_count"] == 100 and meta()["duration"] == {"nanoseconds": 99_000}
+    for i in range(5):
+        w.write_message("/b", String(data=str(i)), 2 * 10**9 + i)
+    w.close()
+    assert sorted(p.name for p in folder.iterdir()) == ["metadata.yaml", "run_0.mcap"]
+    m = meta()
+    assert (m["version"], m["storage_identifier"], m["ros_distro"], m["message_count"]) == (9, "mcap", "jazzy", 105)
+    assert m["starting_time"] == {"nanoseconds_since_epoch": 10**9} and m["duration"] == {"nanoseconds": 10**9 + 4}
+    assert m["files"] == [{"path": "run_0.mcap", "starting_time": {"nanoseconds_since_epoch": 10**9},
+                           "duration": {"nanoseconds": 10**9 + 4}, "message_count": 105}]
+    with Reader(folder) as rb:
+        got = {c.topic: (c.msgtype, c.msgcount, [p.depth for p in c.ext.offered_qos_profiles]) for c in rb.connections}
+        assert got == {"/a/initial_state": ("sensor_msgs/msg/JointState", 100, [7]), "/b": ("std_msgs/msg/String", 5, [3])}
+        assert sum(1 for _ in rb.messages()) == 105
+    assert bag_file(folder) == folder / "run_0.mcap"
+    text = info(folder)
+    assert "messages: 105" in text and "/b  std_msgs/msg/String  5 msgs" in text
+    path, msgs = bag_with_every_type  # a bare .mcap is still read as before
+    assert bag_file(path) == path and f"messages: {len(msgs)}" in info(path)
+    r = subprocess.run([sooc_exe(), "bag", "info", str(folder)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "messages: 105" in r.stdout, r.stderr
+    BagWriter(folder).close()  # a previous bag is replaced
+    assert meta()["message_count"] == 0 and sorted(p.name for p in folder.iterdir()) == ["metadata.yaml", "run_0.mcap"]
+    (folder / "notes.txt").write_text("mine")
+    with pytest.raises(ValueError, match="notes.txt"):
+        BagWriter(folder)
+    assert (folder / "notes.txt").read_text() == "mine"
+    split = tmp_path / "split"
+    split.mkdir()
+    for k in (0, 1):
+        (split / f"split_{k}.mcap").write_bytes((folder / "run_0.mcap").read_bytes())
+    with pytest.raises(BagError, match="2 storage files"):
+        bag_file(split)
+    r = subprocess.run([sooc_exe(), "bag", "info", str(split)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
 
 
 def test_recorder_unwritable_path_is_a_clear_error_node_alive(tmp_path):

@@ -36,7 +36,7 @@ def test_demo_writes_bag_report_and_figure(demo_out):
     assert Path(plan["figure"]).is_file() and (out / "report.md").is_file()
     from rosbags.highlevel import AnyReader
 
-    with AnyReader([out / "run.mcap"]) as reader:
+    with AnyReader([out / "run"]) as reader:
         topics = {c.topic for c in reader.connections}
         n = sum(1 for _ in reader.messages(connections=reader.connections))
     assert {"/initial_state", "/muscle_commands", "/predicted_mean", "/predicted_covariance",
@@ -47,7 +47,7 @@ def test_demo_writes_bag_report_and_figure(demo_out):
 def test_analysis_equals_core_monte_carlo_for_same_seed(demo_out):
     out, _ = demo_out
     report = json.loads((out / "report.json").read_text())["plans"][0]
-    (rec,) = read_bag(out / "run.mcap")
+    (rec,) = read_bag(out / "run")
     arm = load_arm("arm6.yaml")
     plan = Plan(t=rec.t, u=rec.u, mean=rec.mean, cov=rec.cov, cost=0.0, cost_terms={}, success=True,
                 status="", iterations=0, solve_time=0.0)
@@ -63,7 +63,7 @@ def test_analysis_equals_core_monte_carlo_for_same_seed(demo_out):
 
 def test_sooc_analyze_cli_on_the_demo_bag(demo_out, tmp_path):
     out, _ = demo_out
-    r = subprocess.run([sooc_exe(), "analyze", str(out / "run.mcap"),
+    r = subprocess.run([sooc_exe(), "analyze", str(out / "run"),
                         "--out", str(tmp_path)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert json.loads((tmp_path / "report.json").read_text())["plans"][0]["trials"] == TRIALS
@@ -72,7 +72,7 @@ def test_sooc_analyze_cli_on_the_demo_bag(demo_out, tmp_path):
 def test_demo_bag_passes_mcap_doctor(demo_out):
     """The demo bag has no error and no warning under `pymcap-cli doctor`."""
     out, _ = demo_out
-    r = subprocess.run([tool("pymcap-cli"), "doctor", str(out / "run.mcap"),
+    r = subprocess.run([tool("pymcap-cli"), "doctor", str(out / "run" / "run_0.mcap"),
                         "--format", "jsonl"], capture_output=True, text=True, timeout=120)
     findings = [json.loads(line) for line in r.stdout.splitlines() if line.strip().startswith("{")]
     assert findings, r.stdout + r.stderr
@@ -85,11 +85,11 @@ def test_markers_drawn_from_the_demo_bag(demo_out, tmp_path):
     from sooc_ros.analysis.markers_figure import last_marker_arrays
 
     out, _ = demo_out
-    arrays = last_marker_arrays(out / "run.mcap")
+    arrays = last_marker_arrays(out / "run")
     assert set(arrays) == {"/plan_markers", "/simulated/markers"}
     ends = next(m for m in arrays["/simulated/markers"].markers if m.ns == "batch/endpoints")
     assert len(ends.points) == TRIALS
-    r = subprocess.run([sooc_exe(), "bag", "markers", str(out / "run.mcap"),
+    r = subprocess.run([sooc_exe(), "bag", "markers", str(out / "run"),
                         str(tmp_path / "m.png")], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and (tmp_path / "m.png").stat().st_size > 10000, r.stderr
 
@@ -111,7 +111,7 @@ def test_demo_replan_side_by_side_from_the_bag(tmp_path):
     side = json.loads((out / "replan_summary.json").read_text())
     assert [s["q_var"] for s in side] == [0.0, 1e4]
     arm = load_arm("arm6.yaml")
-    plans = {f"{p.stamp[0]}.{p.stamp[1]:09d}": p for p in read_bag(out / "replan.mcap")}
+    plans = {f"{p.stamp[0]}.{p.stamp[1]:09d}": p for p in read_bag(out / "replan")}
     for s in side:
         p = plans[s["stamp"]]
         assert len(p.trials) == 6 and len(p.open_loop_trials) == 6  # closed loop and open loop, same noise
@@ -126,7 +126,7 @@ def test_demo_replan_side_by_side_from_the_bag(tmp_path):
     from mcap_ros2.reader import read_ros2_messages
 
     stamps = []
-    for m in read_ros2_messages(str(out / "replan.mcap"), topics=["/plan_status"]):
+    for m in read_ros2_messages(str(out / "replan" / "replan_0.mcap"), topics=["/plan_status"]):
         values = {kv.key: kv.value for kv in m.ros_msg.values}
         if values.get("error_code") == "REPLAN_DEADLINE":
             sec, _, nsec = values["request_stamp"].partition(".")

@@ -148,8 +148,9 @@ def read_bag_contents(path: str | Path) -> BagContents:
         if len(out.skipped) < BagContents.SKIP_KEEP:
             out.skipped.append({"topic": topic, "log_time_ns": int(log_time), "reason": reason[:300]})
 
-    from ..bag.errors import read_summary, reading
+    from ..bag.errors import bag_file, read_summary, reading
 
+    path = bag_file(path)  # a rosbag2 folder's .mcap, or the file
     read_summary(path)
     with reading(path, "reading messages"), open(path, "rb") as f:
         reader = make_reader(f, validate_crcs=True)

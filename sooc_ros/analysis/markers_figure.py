@@ -16,9 +16,10 @@ def last_marker_arrays(bag: str | Path) -> dict:
     """{topic: the last MarkerArray recorded on it} for the *plan_markers / *simulated/markers topics."""
     from mcap.reader import make_reader
 
-    from ..bag.errors import read_summary, reading
+    from ..bag.errors import bag_file, read_summary, reading
     from .bagdata import Decoders
 
+    bag = bag_file(bag)  # a rosbag2 folder's .mcap, or the file
     summary = read_summary(bag)
     topics = [ch.topic for ch in summary.channels.values()
               if ch.topic.endswith(T.PLAN_MARKERS) or ch.topic.endswith(T.SIM_MARKERS)]

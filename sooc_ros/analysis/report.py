@@ -165,7 +165,7 @@ def analyze(bag: str | Path, out: str | Path, model_parameters: str = "",
     most max_figures) with a progress bar, then the report again with the figures' paths.
     A plan whose metrics or figure fail is reported with its error; the rest goes on."""
     bag, out = Path(bag), Path(out)
-    if not bag.is_file():
+    if not bag.exists():
         raise ValueError(f"bag {str(bag)!r} not found")
     if max_figures is not None and max_figures < 0:
         raise ValueError(f"--max-figures must be >= 0, got {max_figures}")

@@ -19,9 +19,37 @@ class BagError(ValueError):
 REPAIR_HINT = "`sooc bag repair {path} OUT` recovers its complete chunks"
 
 
-def check_file(path: str | Path) -> Path:
-    """The path of an existing, non-empty file that starts with the mcap magic (else BagError)."""
+def bag_file(path: str | Path) -> Path:
+    """The .mcap of a bag: a rosbag2 folder's storage file (metadata.yaml's relative_file_paths,
+    else the folder's one .mcap), or the path itself (BagError: a folder without one .mcap)."""
     path = Path(path)
+    if not path.is_dir():
+        return path
+    meta = path / "metadata.yaml"
+    names = []
+    if meta.is_file():
+        import yaml
+
+        try:
+            info = yaml.safe_load(meta.read_text())["rosbag2_bagfile_information"]
+            names = [Path(str(p)).name for p in info["relative_file_paths"]]
+            storage = info.get("storage_identifier", "mcap")
+        except Exception as exc:  # noqa: BLE001 - YAMLError, KeyError, TypeError: one line
+            raise BagError(f"{meta}: not rosbag2 metadata ({type(exc).__name__}: {str(exc)[:120]})") from None
+        if storage != "mcap":
+            raise BagError(f"{path}: storage {storage!r}; only mcap bags are read")
+    else:  # e.g. a recorder killed before its first metadata.yaml
+        names = sorted(p.name for p in path.glob("*.mcap"))
+    if len(names) != 1:
+        raise BagError(f"{path}: a bag folder with {len(names)} storage files ({', '.join(names[:3]) or 'none'}); "
+                       "one .mcap is read (split bags are not)")
+    return path / names[0]
+
+
+def check_file(path: str | Path) -> Path:
+    """The .mcap of a bag (a file, or a rosbag2 folder's: bag_file) when it exists, is not empty
+    and starts with the mcap magic (else BagError)."""
+    path = bag_file(path)
     if not path.exists():
         raise BagError(f"{path}: not found")
     if not path.is_file():
@@ -48,7 +76,8 @@ def reading(path: str | Path, what: str = "reading"):
 
 
 def read_summary(path: str | Path):
-    """The summary of a complete bag, or BagError (truncated bags are told how to repair)."""
+    """The summary of a complete bag (a file or a rosbag2 folder), or BagError (truncated bags are
+    told how to repair)."""
     from mcap.reader import make_reader
 
     path = check_file(path)

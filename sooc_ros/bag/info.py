@@ -5,8 +5,9 @@ from pathlib import Path
 
 
 def info(path: str | Path) -> str:
-    from .errors import read_summary, reading
+    from .errors import bag_file, read_summary, reading
 
+    path = bag_file(path)  # a rosbag2 folder's .mcap, or the file
     summary = read_summary(path)
     st = summary.statistics
     dur = (st.message_end_time - st.message_start_time) * 1e-9

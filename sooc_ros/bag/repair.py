@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 from pathlib import Path
 
 from mcap.exceptions import McapError
@@ -12,7 +13,8 @@ from .writer import BagWriter
 
 
 def repair(src: str | Path, dst: str | Path, chunk_size: int = 1024 * 1024) -> dict:
-    """Copy every schema, channel and message that can be read from src into a complete dst.
+    """Copy every schema, channel and message that can be read from src (a .mcap or a rosbag2
+    folder) into a complete dst (a .mcap, or a folder: BagWriter's layout).
 
     Returns {"messages": n, "channels": c, "truncated": bool, "error": str}.
     """
@@ -24,14 +26,28 @@ def repair(src: str | Path, dst: str | Path, chunk_size: int = 1024 * 1024) -> d
         raise ValueError(f"repair: output {str(dst)!r} is the input file itself")
     if dst.exists():
         raise ValueError(f"repair: output {str(dst)!r} exists; remove it or choose another name")
-    partial = dst.with_name(f".{dst.name}.partial")
+    # dst: a .mcap file, or a rosbag2 folder (BagWriter's layout, named after dst)
+    folder = dst.suffix != ".mcap"
+    partial = dst.with_name(f".{dst.name}.partial" + ("" if folder else ".mcap"))
     try:
         out = BagWriter(partial, chunk_size=chunk_size)
         result = _copy(src, out)
         out.close()
+        if folder:  # the storage file takes the folder's final name, as rosbag2's NAME_0.mcap
+            os.replace(out.path, partial / f"{dst.name}_0.mcap")
+            meta = out.metadata()
+            info = meta["rosbag2_bagfile_information"]
+            info["relative_file_paths"] = [f"{dst.name}_0.mcap"]
+            info["files"][0]["path"] = f"{dst.name}_0.mcap"
+            import yaml
+
+            (partial / "metadata.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
         os.replace(partial, dst)  # the output appears complete, or not at all
     finally:
-        partial.unlink(missing_ok=True)
+        if partial.is_dir():
+            shutil.rmtree(partial, ignore_errors=True)
+        else:
+            partial.unlink(missing_ok=True)
     return result
 
 

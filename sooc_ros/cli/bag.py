@@ -64,7 +64,7 @@ def register(sub) -> None:
     mk.add_argument("bag")
     mk.add_argument("out")
     mk.set_defaults(func=_markers)
-    r = bsub.add_parser("repair", help="rebuild the summary of a truncated .mcap")
+    r = bsub.add_parser("repair", help="rebuild the summary of a truncated bag (a folder or a .mcap)")
     r.add_argument("input")
     r.add_argument("output")
     r.set_defaults(func=_repair)

@@ -54,14 +54,14 @@ def register(sub) -> None:
                         "or solver.threads=1; repeatable")
     p.set_defaults(func=_demo)
 
-    p = sub.add_parser("record", help="record topics into one .mcap (rosbag2 layout)")
-    p.add_argument("output", help="OUT.mcap")
+    p = sub.add_parser("record", help="record topics into a bag, as `ros2 bag record -o OUT`")
+    p.add_argument("output", help="OUT: a rosbag2 folder (OUT/OUT_0.mcap, OUT/metadata.yaml); OUT.mcap: one file")
     p.add_argument("--topics", nargs="+", help="topics (default: every planner, simulator, status topic)")
     p.add_argument("--chunk-size", type=int, default=262144)
     p.add_argument("--flush-interval", type=float, default=0.5)
     p.set_defaults(func=_record)
 
-    p = sub.add_parser("replay", help="publish a recorded .mcap like `ros2 bag play`")
+    p = sub.add_parser("replay", help="publish a recorded bag (a folder or a .mcap) like `ros2 bag play`")
     p.add_argument("bag")
     p.add_argument("--rate", type=float, default=1.0)
     p.add_argument("--topics", nargs="+")

@@ -1,4 +1,5 @@
-"""recorder_node (node name sooc_recorder): records topics into one rosbag2-compatible .mcap.
+"""recorder_node (node name sooc_recorder): records topics into a bag in rosbag2's layout (a folder with
+NAME_0.mcap and metadata.yaml, or one .mcap).
 
 Topics are subscribed as their publishers appear (type and QoS taken from the graph, as rosbag2
 does: reliable and transient local only if every publisher offers it). A publisher that appears
@@ -41,7 +42,8 @@ from .. import contract as T
 NODE_NAME = "sooc_recorder"
 DEFAULT_TOPICS = [t for t in T.TOPICS if t != T.RECORDER_STATUS]  # the whole contract
 PARAMETERS = {
-    "output": ("out/run.mcap", PT.PARAMETER_STRING, "the .mcap to write (overwritten)", None, None),
+    "output": ("out/run", PT.PARAMETER_STRING, "the bag to write: a rosbag2 folder (NAME/NAME_0.mcap, "
+               "NAME/metadata.yaml), or NAME.mcap for one file (a previous bag there is replaced)", None, None),
     "topics": (DEFAULT_TOPICS, PT.PARAMETER_STRING_ARRAY, "topics to record (relative names resolve "
                "in the node's namespace)", None, None),
     "chunk_size": (262144, PT.PARAMETER_INTEGER, "chunk size (bytes) before compression", 1024, 1 << 30),
@@ -324,9 +326,9 @@ class RecorderNode(Node):
 
 
 def main(argv=None) -> int:
-    argv = parse_cli("recorder_node", "Records SOOC planner / simulator topics into one .mcap "
-                     "(rosbag2 layout).", argv,
-                     example="-p output:=run.mcap -r __ns:=/arm1")
+    argv = parse_cli("recorder_node", "Records SOOC planner / simulator topics into a bag "
+                     "(rosbag2's layout: a folder with metadata.yaml, or one .mcap).", argv,
+                     example="-p output:=out/run -r __ns:=/arm1")
     return spin_node(RecorderNode, argv)
 
 

@@ -39,14 +39,14 @@ class ReplayNode(Node):
         super().__init__(NODE_NAME)
         if not rate > 0:
             raise ValueError(f"--rate must be > 0, got {rate}")
-        from ..bag.errors import read_summary
+        from ..bag.errors import bag_file, read_summary
 
-        self.path, self.rate, self.loop = path, float(rate), loop
+        self.path, self.rate, self.loop = bag_file(path), float(rate), loop
         self.topics = set(topics) if topics else None
         self._resume = threading.Event()
         if not start_paused:
             self._resume.set()
-        summary = read_summary(path)
+        summary = read_summary(self.path)
         self.publishers_by_channel = {}
         for cid, ch in summary.channels.items():
             if self.topics is not None and ch.topic not in self.topics:
