@@ -54,6 +54,50 @@ def test_taking_worker_runs_the_newest_message_and_submitted_jobs():
         io.destroy_node()
 
 
+def test_own_subscriptions_are_the_nodes_and_its_executor_leaves_them_alone():
+    """A subscription made by OwnSubscriptions is the node's (the graph lists it under the node)
+    and the executor spinning that node never takes from it: every message waits for take(), in
+    order, while a plain subscription of the same node on the same topic gets its callbacks."""
+    from rclpy.executors import SingleThreadedExecutor
+    from sooc_ros.nodes.workers import OwnSubscriptions, take, wait_on
+
+    if not rclpy.ok():
+        rclpy.init()
+    qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+    node, pub_node = Node("sooc_test_own"), Node("sooc_test_own_pub")
+    own = OwnSubscriptions(node)
+    sub = own.create_subscription(String, "/sooc_test_own", lambda m: None, qos)
+    seen = []
+    node.create_subscription(String, "/sooc_test_own", lambda m: seen.append(m.data), qos)
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    spinner = threading.Thread(target=ex.spin, daemon=True)
+    spinner.start()
+    pub = pub_node.create_publisher(String, "/sooc_test_own", qos)
+    try:
+        assert _until(lambda: pub.get_subscription_count() == 2)
+        infos = pub_node.get_subscriptions_info_by_topic("/sooc_test_own")
+        assert [i.node_name for i in infos] == ["sooc_test_own", "sooc_test_own"]
+        for i in range(5):
+            pub.publish(String(data=str(i)))
+        assert _until(lambda: seen == ["0", "1", "2", "3", "4"]), seen  # the executor's own
+        time.sleep(0.3)
+        got = []
+        while (m := take(sub)) is not None:
+            got.append(m[0].data)
+        assert got == ["0", "1", "2", "3", "4"]  # none taken by the executor
+        wake = own.create_guard_condition(lambda: None)
+        wake.trigger()
+        t0 = time.monotonic()
+        wait_on(node.context, [sub], [wake], 5.0)
+        assert time.monotonic() - t0 < 1.0
+    finally:
+        ex.shutdown()
+        own.destroy()
+        node.destroy_node()
+        pub_node.destroy_node()
+
+
 def test_taking_worker_calls_idle_between_jobs_and_on_wake():
     """idle runs on the worker's thread when no job waits: again at once while it has work
     (True); wake() has it called again; a job submitted meanwhile still runs."""
@@ -212,12 +256,17 @@ def test_ack_pacer_waits_per_window_and_gives_a_dead_reader_up_once():
         node.destroy_node()
 
 
-def test_one_visible_node_per_process_under_a_rename():
-    """The readers a worker takes from itself live on a hidden node (its name starts with "_",
-    so `ros2 node list` shows one node per process) that a `__node` rename does not touch: with
-    `-r __node:=planner2` exactly one node is called planner2 (before: two, the `_io` one renamed
-    too), and every visible name is unique."""
+def test_every_subscription_belongs_to_its_node_under_a_rename():
+    """The subscriptions a worker takes from itself (the planner's initial_state and measured
+    states, the simulator's re-plan replies) are the node's own (issue 43 item 1: they were on a
+    hidden `_<name>_reader_<pid>` node): with `-r __node:=planner2` the namespace has exactly the
+    two nodes, the graph lists those topics' subscriptions under them (what `ros2 node info` and
+    `ros2 topic info -v` print), and a request on initial_state is still answered."""
+    from diagnostic_msgs.msg import DiagnosticStatus
     from rosutil import Client, start_executable, stop
+    from sensor_msgs.msg import JointState
+    from sooc_ros.nodes import conversions as C
+    from sooc_ros.nodes.planner import qos_latched, qos_reliable
 
     ns = "/rename"
     planner = start_executable("planner_node", ros_args=["-r", f"__ns:={ns}", "-r", "__node:=planner2",
@@ -227,14 +276,28 @@ def test_one_visible_node_per_process_under_a_rename():
     c = Client("rename_client")
     try:
         def names():
-            return [n for n, s in c.node.get_node_names_and_namespaces() if s == ns]
-        # (each reader node appears when its process has made it: wait for both, not the planner's only)
-        assert c.wait_for(lambda: {"planner2", "sim2"} <= set(names())
-                          and sum(n.startswith("_planner2_reader_") for n in names()) == 1
-                          and sum(n.startswith("_sim2_reader_") for n in names()) == 1, 60), names()
-        visible = [n for n in names() if not n.startswith("_")]
-        assert sorted(visible) == ["planner2", "sim2"], names()
-        assert sum(n.startswith("_sim2_reader_") for n in names()) == 1, names()
+            return sorted(n for n, s in c.node.get_node_names_and_namespaces() if s == ns)
+
+        def subscribed(node):
+            return {t for t, _ in c.node.get_subscriber_names_and_types_by_node(node, ns)}
+
+        want = {"planner2": {f"{ns}/initial_state", f"{ns}/simulated/joint_states", f"{ns}/target"},
+                "sim2": {f"{ns}/replanned_commands", f"{ns}/plan"}}
+        assert c.wait_for(lambda: names() == ["planner2", "sim2"]
+                          and all(w <= subscribed(n) for n, w in want.items()), 60), \
+            (names(), {n: subscribed(n) for n in ("planner2", "sim2") if n in names()})
+        for topic, node in ((f"{ns}/initial_state", "planner2"), (f"{ns}/replanned_commands", "sim2")):
+            assert [(i.node_name, i.node_namespace) for i in c.node.get_subscriptions_info_by_topic(topic)] \
+                == [(node, ns)], topic
+        status = f"{ns}/plan_status"
+        c.subscribe(DiagnosticStatus, status, qos_latched(10))
+        pub = c.node.create_publisher(JointState, f"{ns}/initial_state", qos_reliable(10))
+        assert c.wait_for(lambda: pub.get_subscription_count() >= 1, 30)
+        msg = JointState(name=["shoulder", "elbow"], position=[0.3, 1.2])
+        msg.header.stamp.sec = 7
+        pub.publish(msg)
+        assert c.wait_for(lambda: any(C.diagnostic_values(m).get("request_stamp") == "7.000000000"
+                                      for m in c.messages(status)), 120)
     finally:
         c.close()
         stop(planner)

@@ -43,7 +43,7 @@ from .params import choices_of, declare_parameters, parameter_table
 from .plan_action import GetPlanServer, PlanMotionServer, log_outcome, typed_status
 from .realtime import RealtimeWhileRunning
 from .spin import spin_node
-from .workers import Intake, LatestWins, TakingWorker, reader_node
+from .workers import Intake, LatestWins, TakingWorker, OwnSubscriptions
 from .qos import qos_latched, qos_reliable  # noqa: F401 - part of this module's interface too
 from .qos import reader_qos, topic_qos
 from .. import contract as T
@@ -140,8 +140,8 @@ class PlannerNode(Node):
         # re-planning mode only then, so its first trials are served too
         self._replan_ready = threading.Event()
         # the measured states go straight to the re-plan worker: it takes them from a
-        # subscription of its own hidden reader node (workers.reader_node, no executor), the newest first
-        self._io = reader_node(self)
+        # subscription of the node's own that its executor does not wait on (workers.OwnSubscriptions), the newest first
+        self._io = OwnSubscriptions(self)
         self._replans = TakingWorker("sooc_planner_replan", self._replan, self._replan_superseded,
                                      self._io, JointState, self.resolve_topic_name(T.SIM_JOINT_STATES),
                                      reader_qos(T.SIM_JOINT_STATES), self._measured_job,
@@ -483,7 +483,7 @@ class PlannerNode(Node):
         if self._replans is not None:
             ended = self._replans.close() and ended
             if ended:
-                self._io.destroy_node()
+                self._io.destroy()
         if not ended:
             abort_compiles()
         return ended

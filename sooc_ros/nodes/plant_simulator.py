@@ -40,7 +40,7 @@ from .cli import parse_cli
 from .pacing import AckPacer
 from .params import check_parameter, choices_of, declare_parameters, parameter_table
 from .spin import spin_node
-from .workers import LatestWins, reader_node, take, wait_on
+from .workers import LatestWins, OwnSubscriptions, take, wait_on
 from .qos import qos_latched, topic_qos
 from .. import contract as T
 
@@ -97,11 +97,11 @@ class PlantSimulatorNode(Node):
         # the two (the typed plan, or the three topics paired by stamp) completes it first
         self.create_subscription(PlanMsg, T.PLAN, self._on_plan, qos_latched(PLAN_QUEUE))
         # closed-loop mode: the re-planning planner's replies to the measured states, taken by the
-        # batch's own thread from a subscription of its hidden reader node (workers.reader_node, no
-        # executor): at each interval boundary a trial sees every reply DDS has received by then,
+        # batch's own thread from a subscription of the node's own that its executor does not wait on
+        # (workers.OwnSubscriptions): at each interval boundary a trial sees every reply DDS has received by then,
         # and a reply's arrival time is its DDS reception time (an executor callback added about
         # 1 ms, and a reply received but not yet dispatched missed its boundary)
-        self._io = reader_node(self)
+        self._io = OwnSubscriptions(self)
         self._reply_sub = self._io.create_subscription(
             JointTrajectory, self.resolve_topic_name(T.REPLANNED_COMMANDS), lambda _: None,
             topic_qos(T.REPLANNED_COMMANDS))
@@ -433,7 +433,7 @@ class PlantSimulatorNode(Node):
         """False if the worker is still busy (see spin_node); a compile it runs is stopped."""
         ended = self._jobs.close()
         if ended:
-            self._io.destroy_node()
+            self._io.destroy()
         else:
             abort_compiles()
         return ended

@@ -7,8 +7,8 @@ later and that subscription cannot receive (best effort after reliable, volatile
 local) makes the recorder re-subscribe with the weaker profile, with a WARN log and status; the
 channel's offered_qos_profiles metadata stays the one written when the topic was first seen.
 
-Messages are taken raw (the CDR bytes are stored untouched) from subscriptions on an internal node
-`_<name>_reader_<pid>` (hidden, workers.reader_node) that no executor spins: one thread waits on a wait set of those subscriptions and takes
+Messages are taken raw (the CDR bytes are stored untouched) from the node's own subscriptions that its
+executor does not wait on (workers.OwnSubscriptions): one thread waits on a wait set of those subscriptions and takes
 every waiting message straight from them (the executor's per-callback overhead would cap the rate
 at a few thousand messages per second). It sleeps while nothing arrives: polling every 0.5 ms, as
 it once did, slowed a planner's solves on the same 2 cores by 1.3-1.6x.
@@ -35,7 +35,7 @@ from . import conversions as C
 from .cli import parse_cli
 from .params import declare_parameters
 from .spin import spin_node
-from .workers import reader_node, take, wait_on
+from .workers import OwnSubscriptions, take, wait_on
 from .qos import qos_latched
 from .. import contract as T
 
@@ -121,7 +121,7 @@ class RecorderNode(Node):
         self._type_warned: set = set()
         self._next_adapt = 0.0
         self._lock = threading.Lock()
-        self._io = reader_node(self)
+        self._io = OwnSubscriptions(self)
         self._wake = self._io.create_guard_condition(lambda: None)  # new subscriptions, stop
         self._wanted = [self.resolve_topic_name(t) for t in self.get_parameter("topics").value]
         try:
@@ -313,7 +313,7 @@ class RecorderNode(Node):
             self._drain()  # what DDS already delivered is "received": write it too
         except Exception:  # noqa: BLE001
             pass
-        self._io.destroy_node()
+        self._io.destroy()
         # under the writing lock: a taking thread that has not stopped yet (the join above timed
         # out under load) must not write into the file while its summary is written
         with self._lock:

@@ -1,6 +1,7 @@
 """The nodes' worker threads: the latest-wins request policy, the worker that takes its own
 subscription's messages, and the intake thread that takes a subscription's messages for another
-(neither with an executor)."""
+(neither with an executor), on subscriptions of the node's own that its executor does not wait on
+(OwnSubscriptions)."""
 from __future__ import annotations
 
 import threading
@@ -89,7 +90,7 @@ def take(sub, raw: bool = False) -> Optional[tuple]:
 
 class TakingWorker(LatestWins):
     """LatestWins whose jobs also come straight from one subscription: its thread waits on a wait
-    set of that subscription (made on ``io_node``, a node no executor spins) and a guard condition
+    set of that subscription (made by ``io_node``, an OwnSubscriptions: no executor waits on it) and a guard condition
     that submit() triggers, takes every waiting message and runs the newest one's job (``to_job(msg)``;
     None: not a job), the older ones going to on_dropped. A message reaches its job without an
     executor callback or a hand-over between threads: over DDS on 2 cores each of those cost about
@@ -188,7 +189,7 @@ class TakingWorker(LatestWins):
 
 class Intake:
     """A thread that takes one subscription's messages as they come and hands each to
-    on_message(msg), in order: a wait set of its own on ``io_node`` (a node no executor spins)
+    on_message(msg), in order: a wait set of its own on a subscription of ``io_node`` (OwnSubscriptions: no executor waits on it)
     instead of an executor callback, whose wait-set rebuild and dispatch on 2 cores delayed a
     request's hand-over to the solver by about half a millisecond. on_message must be quick (it
     runs between two takes) and report its own errors; one it raises goes to on_error and the
@@ -227,15 +228,57 @@ class Intake:
         return not self.thread.is_alive()
 
 
-def reader_node(owner):
-    """The node whose subscriptions a worker thread takes from itself, with no executor: hidden
-    (its name starts with "_", so `ros2 node list` shows one node per process), named after its
-    owner and the process (no two collide), and deaf to the command line's remaps (a `__node`
-    rename renames the owner only: the owner resolves the topics it reads)."""
-    import os
+class OwnSubscriptions:
+    """Subscriptions of ``owner``'s own rcl node (`ros2 node info` lists them under it) that no
+    executor waits on: a worker thread takes their messages itself (wait_on, take), without an
+    executor's callback or a hand-over between threads. They are made as rclpy's
+    Node.create_subscription makes them, but not registered with the node's entities, so the
+    executor that spins the node never takes from them; guard conditions likewise. The interface
+    is the part of a node's the workers use (create_subscription, destroy_subscription,
+    create_guard_condition, context); destroy() ends them all, before the owner's destroy_node."""
 
-    from rclpy.node import Node
+    def __init__(self, owner) -> None:
+        self.owner, self.context = owner, owner.context
+        self._subs: list = []
+        self._guards: list = []
+        self._lock = threading.Lock()
 
-    return Node(f"_{owner.get_name()}_reader_{os.getpid()}", namespace=owner.get_namespace(),
-                context=owner.context, start_parameter_services=False, use_global_arguments=False,
-                enable_rosout=False)
+    def create_subscription(self, msg_type, topic: str, callback: Callable, qos, raw: bool = False):
+        from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+        from rclpy.event_handler import SubscriptionEventCallbacks
+        from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+        from rclpy.qos import QoSProfile
+        from rclpy.subscription import Subscription
+        from rclpy.type_support import check_is_valid_msg_type
+
+        check_is_valid_msg_type(msg_type)
+        qos = QoSProfile(depth=qos) if isinstance(qos, int) else qos
+        with self.owner.handle:  # the owner's remaps apply to the name, as to any of its subscriptions
+            impl = _rclpy.Subscription(self.owner.handle, msg_type, topic, qos.get_c_qos_profile())
+        sub = Subscription(impl, msg_type, topic, callback, MutuallyExclusiveCallbackGroup(), qos, raw,
+                           event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False))
+        with self._lock:
+            self._subs.append(sub)
+        return sub
+
+    def destroy_subscription(self, sub) -> bool:
+        with self._lock:
+            if sub not in self._subs:
+                return False
+            self._subs.remove(sub)
+        sub.destroy()
+        return True
+
+    def create_guard_condition(self, callback: Callable):
+        from rclpy.guard_condition import GuardCondition
+
+        gc = GuardCondition(callback, None, context=self.context)
+        with self._lock:
+            self._guards.append(gc)
+        return gc
+
+    def destroy(self) -> None:
+        with self._lock:
+            subs, guards, self._subs, self._guards = self._subs, self._guards, [], []
+        for e in (*subs, *guards):
+            e.destroy()
