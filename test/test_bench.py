@@ -7,7 +7,7 @@ import subprocess
 import sys
 
 TIMINGS = ["arm_plan.build_s", "arm_plan.cold_solve_s", "arm_plan.warm_solve_s",
-           "arm_plan.iterations_cold", "arm_plan.baseline_cold_solve_s",
+           "arm_plan.iterations_cold",
            "montecarlo.sample_steps_per_s", "node.overhead_s", "recorder.messages_per_s",
            "arm_plan.runtime_change_s", "arm_plan_scaling.cold_N60_s", "arm_plan_scaling.cold_N240_s",
            "state_scaling.k1_cold_solve_s", "state_scaling.k2_warm_replan_s", "state_scaling.k2_ipopt_cold_s"]
@@ -28,7 +28,14 @@ def test_bench_tiny_writes_the_documented_keys(tmp_path):
         assert 0 < v["min"] <= v["median"] <= v["max"] and v["runs"] >= 1, (key, v)
     for section in ("arm_plan", "montecarlo", "node", "recorder", "analysis"):
         assert res[section]["peak_mb"] > 0
-    assert res["arm_plan"]["speedup_cold_vs_baseline"] > 0
+    bl = res["baselines"]  # the Opti baselines: construction, first solve, steady re-solve, apart
+    for name in ("arm", "chain_k2"):
+        ip = bl[name]["ipopt"]
+        assert ip["success"] and ip["cost_gap"] < 1e-6 and 0 < ip["construction_s"] and 0 < ip["first_solve_s"]
+        st = ip["steady_resolve_s"]
+        assert 0 < st["min"] <= st["median"] <= st["max"] and st["runs"] == 2
+        assert ip["cold_speedup"] > 0 and ip["warm_speedup"] > 0 and ip["first_plan_speedup"] > 0
+        assert "status" in bl[name]["fatrop"] and bl[name]["ours_build_from_cache_s"] > 0
     assert res["arm_plan"]["runtime_change_new_cache_files"] == 0  # N, T, weights: no compile
     assert res["arm_plan"]["threads_chosen"] in (1, 2) and res["arm_plan_scaling"]["t240_over_t60"] > 0
     assert res["sweep"]["local_points_per_s"] > 0 and res["sweep"]["local_1worker_points_per_s"] > 0

@@ -18,6 +18,7 @@ from pathlib import Path
 from .analysis import section_analysis
 from .arm_plan import section_plan
 from .arm_plan_scaling import section_scaling
+from .baselines import section_baselines
 from .montecarlo import section_montecarlo
 from .node import section_node
 from .recorder import section_recorder
@@ -31,7 +32,7 @@ from .sweep import section_sweep
 __all__ = ["SECTIONS", "run", "add_arguments", "main", "machine"]
 
 # the sections in the order a full run takes them
-SECTIONS = {"arm_plan": section_plan, "arm_plan_scaling": section_scaling, "montecarlo": section_montecarlo,
+SECTIONS = {"arm_plan": section_plan, "baselines": section_baselines, "arm_plan_scaling": section_scaling, "montecarlo": section_montecarlo,
             "node": section_node, "recorder": section_recorder, "analysis": section_analysis,
             "sweep": section_sweep, "replan": section_replan, "platform": section_platform,
             "state_scaling": section_state_scaling, "robots": section_robots, "soak": section_soak}

@@ -1,4 +1,5 @@
-"""Section arm_plan: the arm's NLP build, cold solve and warm re-plan against a naive CasADi Opti baseline."""
+"""Section arm_plan: the arm's NLP build, cold solve and warm re-plan, against Ipopt on the same NLP
+(the naive Opti baselines are section baselines)."""
 from __future__ import annotations
 
 import os
@@ -11,55 +12,6 @@ from pathlib import Path
 import numpy as np
 
 from .common import stat, peak_mb
-
-
-def naive_opti_solve(spec) -> tuple[float, float, int, float]:
-    """The baseline: CasADi Opti, RK4 multiple shooting on (m, full n x n P), expanded SX, exact
-    Hessian. Same dynamics, costs and constraints as the arm task. Returns (build s, solve s, it, cost)."""
-    import casadi as ca
-
-    pb, arm = spec.problem, spec.context
-    s, n, N, h = pb.system, pb.system.n, pb.N, pb.dt
-    t0 = time.perf_counter()
-    opti = ca.Opti()
-    M = opti.variable(n, N + 1)
-    Ps = [opti.variable(n, n) for _ in range(N + 1)]
-    U = opti.variable(s.m, N)
-    target = opti.parameter(2)
-    m, u, t = ca.MX.sym("m", n), ca.MX.sym("u", s.m), ca.MX.sym("t")
-    P = ca.MX.sym("P", n, n)
-    A = ca.jacobian(s.f(m, u, t), m)
-    G = s.G(m, u, t)
-    rhs = ca.Function("rhs", [m, P, u, t], [s.f(m, u, t), A @ P + P @ A.T + G @ G.T,
-                                            ca.sumsqr(u) + spec.task.alpha * ca.sumsqr(arm.hand_acceleration(m[:2], m[2:], u))])
-    J = 0
-    for k in range(N):
-        tk = k * h
-        k1 = rhs(M[:, k], Ps[k], U[:, k], tk)
-        k2 = rhs(M[:, k] + h / 2 * k1[0], Ps[k] + h / 2 * k1[1], U[:, k], tk + h / 2)
-        k3 = rhs(M[:, k] + h / 2 * k2[0], Ps[k] + h / 2 * k2[1], U[:, k], tk + h / 2)
-        k4 = rhs(M[:, k] + h * k3[0], Ps[k] + h * k3[1], U[:, k], tk + h)
-        opti.subject_to(M[:, k + 1] == M[:, k] + h / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0]))
-        opti.subject_to(Ps[k + 1] == Ps[k] + h / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1]))
-        J += h / 6 * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2])
-        opti.subject_to(opti.bounded(pb.u_min, U[:, k], pb.u_max))
-    Qbar = spec.task.q_var * np.diag(spec.task.q_var_diag)
-    J += ca.trace(ca.DM(Qbar) @ Ps[N])
-    opti.subject_to(M[:, 0] == pb.m0)
-    opti.subject_to(Ps[0] == pb.P0)
-    opti.subject_to(arm.hand(M[:2, N]) == target)
-    opti.subject_to(M[2:, N] == 0)
-    opti.set_value(target, spec.task.target_hand)
-    opti.minimize(J)
-    opti.set_initial(M, np.tile(pb.m0[:, None], (1, N + 1)))
-    opti.solver("ipopt", {"expand": True, "print_time": False},
-                {"print_level": 0, "sb": "yes", "tol": 1e-8, "hessian_approximation": "exact",
-                 **dict(spec.solver.get("ipopt", {}))})  # the same Ipopt options as ours
-    build = time.perf_counter() - t0
-    t1 = time.perf_counter()
-    sol = opti.solve_limited()
-    solve = time.perf_counter() - t1
-    return build, solve, int(sol.stats()["iter_count"]), float(sol.value(J))
 
 
 def _cold_and_warm(solver, repeats: int):
@@ -222,16 +174,5 @@ def section_plan(args) -> dict:
     out["cold_solve_ipopt_s"] = stat(coldi)
     out["iterations_cold_ipopt"] = stat(itersi)
     out["cold_method"] = plan.meta.get("method", "ipopt")
-    if not args.no_baseline:
-        bb, bs, bi, bc = [], [], [], []
-        for _ in range(args.baseline_repeats):
-            b, s_, it, c = naive_opti_solve(spec)
-            bb.append(b), bs.append(s_), bi.append(it), bc.append(c)
-        out["baseline_build_s"] = stat(bb)
-        out["baseline_cold_solve_s"] = stat(bs)
-        out["baseline_iterations"] = stat(bi)
-        out["baseline_cost"] = float(np.median(bc))
-        out["speedup_cold_vs_baseline"] = out["baseline_cold_solve_s"]["median"] / out["cold_solve_s"]["median"]
-        out["speedup_warm_vs_baseline"] = out["baseline_cold_solve_s"]["median"] / out["warm_solve_s"]["median"]
     out["peak_mb"] = peak_mb()
     return out
