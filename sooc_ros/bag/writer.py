@@ -3,7 +3,7 @@
 An output path without the .mcap suffix is a bag folder as `ros2 bag record -o NAME` writes it:
 NAME/NAME_0.mcap and NAME/metadata.yaml (rosbag2's metadata, version 9 as Jazzy writes it:
 message counts, start and duration, each topic with its type and offered QoS). A path ending in
-.mcap is that one file, without metadata. Every completed chunk goes straight to the operating
+.mcap, or one that exists and is not a folder, is that one file, without metadata. Every completed chunk goes straight to the operating
 system (no user-space buffer), so after a SIGKILL every message of every completed chunk is on
 disk; `flush()` (the recorder calls it every `flush_interval` s) completes the chunk in progress
 and rewrites metadata.yaml (atomically) with what is on disk. `repair()` rebuilds a file's summary.
@@ -27,10 +27,11 @@ METADATA_VERSION = 9  # rosbag2's metadata version in Jazzy
 
 
 def storage_paths(output: str | Path) -> tuple[Optional[Path], Path]:
-    """(bag folder or None, the .mcap file) of an output path: NAME.mcap is one file; any other
-    path is a rosbag2 folder NAME/ holding NAME_0.mcap and metadata.yaml."""
+    """(bag folder or None, the .mcap file) of an output path: NAME.mcap, or a path that exists
+    and is not a folder (a file, a device), is one file; any other path is a rosbag2 folder NAME/
+    holding NAME_0.mcap and metadata.yaml."""
     out = Path(output)
-    if out.suffix == ".mcap":
+    if out.suffix == ".mcap" or (out.exists() and not out.is_dir()):
         return None, out
     return out, out / f"{out.name}_0.mcap"
 
@@ -38,9 +39,6 @@ def storage_paths(output: str | Path) -> tuple[Optional[Path], Path]:
 def _writable_folder(folder: Path) -> None:
     """A bag folder to write: new, empty, or a bag of ours (metadata.yaml and .mcap files only,
     replaced as a file output is); anything else is refused, so no user file is overwritten."""
-    if folder.exists() and not folder.is_dir():
-        raise ValueError(f"{folder} exists and is not a folder (a bag is written as a folder; "
-                         "name a .mcap file for one file)")
     if folder.is_dir():
         other = [p.name for p in folder.iterdir()
                  if not (p.name in (METADATA, f".{METADATA}.tmp") or p.suffix == ".mcap")]
