@@ -26,28 +26,19 @@ def repair(src: str | Path, dst: str | Path, chunk_size: int = 1024 * 1024) -> d
         raise ValueError(f"repair: output {str(dst)!r} is the input file itself")
     if dst.exists():
         raise ValueError(f"repair: output {str(dst)!r} exists; remove it or choose another name")
-    # dst: a .mcap file, or a rosbag2 folder (BagWriter's layout, named after dst)
+    # dst: a .mcap file, or a rosbag2 folder (BagWriter's layout, named after dst), written under
+    # a hidden partial name and renamed
     folder = dst.suffix != ".mcap"
-    partial = dst.with_name(f".{dst.name}.partial" + ("" if folder else ".mcap"))
+    partial = dst.with_name(f".{dst.name}.partial")
     try:
-        out = BagWriter(partial, chunk_size=chunk_size)
+        out = BagWriter(partial / dst.name if folder else partial.with_suffix(".partial.mcap"),
+                        chunk_size=chunk_size)
         result = _copy(src, out)
         out.close()
-        if folder:  # the storage file takes the folder's final name, as rosbag2's NAME_0.mcap
-            os.replace(out.path, partial / f"{dst.name}_0.mcap")
-            meta = out.metadata()
-            info = meta["rosbag2_bagfile_information"]
-            info["relative_file_paths"] = [f"{dst.name}_0.mcap"]
-            info["files"][0]["path"] = f"{dst.name}_0.mcap"
-            import yaml
-
-            (partial / "metadata.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
-        os.replace(partial, dst)  # the output appears complete, or not at all
+        os.replace(out.folder if folder else out.path, dst)  # the output appears complete, or not at all
     finally:
-        if partial.is_dir():
-            shutil.rmtree(partial, ignore_errors=True)
-        else:
-            partial.unlink(missing_ok=True)
+        shutil.rmtree(partial, ignore_errors=True)
+        partial.with_suffix(".partial.mcap").unlink(missing_ok=True)
     return result
 
 
