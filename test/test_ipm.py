@@ -199,3 +199,50 @@ def test_a_solve_deadline_returns_an_iterate_inside_the_bounds_or_gives_up(arm):
         ipopt.solve(time_limit=1.0)
     with pytest.raises(ValueError, match="time_limit"):
         cold.solve(time_limit=-1.0)
+
+
+@pytest.fixture(scope="module")
+def planar2():
+    """The urdf model's planar two-link arm and its own IPM and Ipopt, on one set of kernels."""
+    spec = load_task("planar2.yaml")
+    ours = Solver(spec.problem, **spec.solver, codegen=True, methods=["riccati_ipm"])
+    ipopt = Solver(spec.problem, **spec.solver, methods=["ipopt"], kernels=ours.kernels)
+    return spec, ours, ipopt
+
+
+# the planar arm's hand at these joint angles as its target: the filter line search finds no
+# acceptable step on the way (found among 20 random targets, 6 of which did so)
+RESTORED = [(-0.6180529521276106, 0.23305527105705814), (1.0148085531751387, 0.26717115061092866)]
+
+
+@pytest.mark.parametrize("q", RESTORED)
+def test_ipm_restores_feasibility_where_its_line_search_fails_and_reaches_ipopts_optimum(planar2, q):
+    """Without a feasibility restoration the IPM gave up on these (and Ipopt ran from scratch);
+    with it, it converges by itself to Ipopt's optimum, every restoration step reducing the
+    constraint violation."""
+    spec, ours, ipopt = planar2
+    ipm = ours.ipm
+    ipm.trace = []
+    try:
+        plan = ours.solve(params={"target": spec.context.hand(np.array(q))})
+    finally:
+        trace, ipm.trace = ipm.trace, None
+    assert plan.meta["method"] == "riccati_ipm" and plan.status == "IPM_Converged"
+    assert plan.meta["ipm"]["restorations"] >= 1
+    resto = [t for t in trace if t[9] == "restoration"]
+    assert resto and all(0 < t[5] <= 1 for t in resto)
+    ref = ipopt.solve(params={"target": spec.context.hand(np.array(q))})
+    assert ref.status == "Solve_Succeeded"
+    assert abs(plan.cost - ref.cost) <= 1e-7 * abs(ref.cost), (plan.cost, ref.cost)
+    np.testing.assert_allclose(plan.u, ref.u, atol=1e-4)
+
+
+def test_ipm_gives_up_at_once_with_the_reason_on_an_unreachable_target(planar2):
+    """A target 0.9 m from the shoulder of an arm 0.6 m long: the restoration stalls at a point
+    of least infeasibility and the IPM says so (Ipopt takes hundreds of iterations to declare
+    the problem infeasible)."""
+    spec, ours, _ = planar2
+    with pytest.raises(RuntimeError) as err:
+        ours.solve(params={"target": np.array([0.9, 0.0, 0.0])})
+    msg = str(err.value)
+    assert "feasibility restoration stalled" in msg and "locally least infeasibility" in msg, msg

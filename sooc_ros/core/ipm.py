@@ -21,10 +21,13 @@ first. (Requiring every stage's reduced H_uu
 to be positive definite instead, on N = 24: 16 regularisations instead of 7, 37 iterations
 against Ipopt's 31.) On the arm it takes Ipopt's iteration count within 1 to the same optimum (N = 12..80,
 q_var = 1e2, 1e4). Ipopt's problem scaling (nlp_scaling_method gradient-based or none) as
-RiccatiIPM's docstring says. Second-order corrections as Ipopt's (max_soc 4, kappa_soc 0.99). Left out:
-the restoration phase; where Ipopt
-would need them this returns None and the caller runs Ipopt itself. Only problems qualify whose
-inequalities are all control bounds (as for Newton re-planning).
+RiccatiIPM's docstring says. Second-order corrections as Ipopt's (max_soc 4, kappa_soc 0.99).
+Where the line search finds no acceptable step, a feasibility restoration (RiccatiIPM._restore:
+Gauss-Newton steps to the nearest point of the linearised constraints, the same recursion without
+second derivatives) takes over until the filter accepts a point, as Ipopt's restoration phase
+does; where that stalls (a point of locally least infeasibility), at the iteration limit or
+without an inertia correction, this returns None with the reason and the caller runs Ipopt. Only
+problems qualify whose inequalities are all control bounds (as for Newton re-planning).
 """
 from __future__ import annotations
 
@@ -49,6 +52,8 @@ DELTA_W0, DELTA_W_MIN, DELTA_W_MAX = 1e-4, 1e-20, 1e40
 BOUND_PUSH, BOUND_FRAC, CONSTR_MULT_INIT_MAX = 1e-2, 1e-2, 1e3
 DELTA_C, KAPPA_C = 1e-8, 0.25  # jacobian_regularization_value, _exponent
 MAX_SOC, KAPPA_SOC = 4, 0.99   # max_soc, kappa_soc
+KAPPA_RESTO = 0.9  # kappa_resto: restoration ends once the violation is below this fraction of its start
+RESTO_ARMIJO, RESTO_MIN_STEP = 1e-4, 1e-10  # the restoration's sufficient decrease of theta, shortest step
 
 
 
@@ -129,16 +134,21 @@ def helper_functions(lbx: np.ndarray, ubx: np.ndarray, lbg: np.ndarray, nZ: int,
             "ipm_accept": accept}
 
 
+class _RestorationFailed(Exception):
+    """The feasibility restoration gave up (its message says why)."""
+
+
 @dataclass
 class IPMResult(KKTPoint):
     """The interior-point result (lam_x = z_U - z_L, unscaled residuals), with the final
-    complementarity and barrier parameter, status ('converged' or 'timeout') and how many times
-    the Hessian was regularised."""
+    complementarity and barrier parameter, status ('converged' or 'timeout'), how many times
+    the Hessian was regularised and how many times feasibility was restored."""
 
     compl_inf: float
     mu: float
     status: str
     regularisations: int
+    restorations: int = 0  # how many times feasibility was restored
 
 
 class RiccatiIPM:
@@ -146,9 +156,9 @@ class RiccatiIPM:
 
     fns: the compiled ``nlp`` ((x, p) -> (f, g)), ``grad_f``, ``jac_g``, ``hess_lag`` (nlpsol
     signatures), the ``step`` function of :func:`core.newton.step_function` and those of
-    :func:`helper_functions`. :meth:`solve` returns None where Ipopt's restoration phase would
-    take over (line search failure), when the iteration limit is hit or the Hessian cannot be
-    made positive definite on the controls; the caller then runs Ipopt. Every array lives in a
+    :func:`helper_functions`. :meth:`solve` returns None (``failure`` says why) where the
+    feasibility restoration stalls, when the iteration limit is hit or the Hessian cannot be made
+    positive definite on the controls; the caller then runs Ipopt. Every array lives in a
     buffer bound to the compiled calls once (one solve at a time: not thread-safe).
     """
 
@@ -208,6 +218,10 @@ class RiccatiIPM:
         b["one"][0] = 1.0  # the Hessian's objective factor: df
         b["dcs"][:] = 1.0
         self.df = 1.0
+        self._lbg0 = np.zeros(ng) if self.lbg is None else self.lbg
+        for k, n in (("gb_r", nw), ("c_r", ng), ("sigma_r", nU), ("delta_r", 1), ("delta_c_r", 1),
+                     ("dx_r", nw), ("nneg_r", 1), ("minabs_r", 1), ("S_r", fns["step"].nnz_out(6))):
+            b[k] = z(n)
         jrows = np.asarray(fns["jac_g"].sparsity_out(1).get_triplet()[0], dtype=np.intp)
         self._jac_rows = jrows  # the row of each Jacobian non-zero
         b["ones"][:] = 1.0
@@ -236,6 +250,10 @@ class RiccatiIPM:
                            ["dx_soc", "lam_soc", None, None, None, None, None])
         self._dirs_soc = B("ipm_dirs", ["x", "dx_soc", "zL", "zU", "mu", "tau", "grad"],
                            ["dzL_s", "dzU_s", "a_max_s", "a_z_s", "dphi_s", "rel_s"])
+        # feasibility restoration: the step of min zeta/2 |x + dx - x_R|^2 - mu sum log(s) subject
+        # to the linearised constraints (the Hessian's buffer H0 stays zero)
+        self._step_r = B("step", ["J", "H0", "gb_r", "c_r", "ones", "sigma_r", "delta_r", "delta_c_r"],
+                         ["dx_r", None, None, None, "nneg_r", "minabs_r", "S_r"])
         self._accept = B("ipm_accept", ["x", "zL", "zU", "dzL", "dzU", "a_z_in", "mu"], ["zL2", "zU2"])
         # set to a list to record per iteration (it, mu, theta, phi, dual_inf, alpha, alpha_max,
         # alpha_z, delta_w, f-type step, max |alpha dx|)
@@ -359,6 +377,111 @@ class RiccatiIPM:
         u = np.where(self.fl, np.maximum(u, lb + pl), u)
         return np.where(self.fu, np.minimum(u, ub - pu), u)
 
+    def _restore(self, it: int, mu: float, filt: list, theta_max: float, t_end: float,
+                 progress: Optional[Callable[[int, float, float], None]]) -> int:
+        """Feasibility restoration, entered where the filter line search finds no acceptable step
+        (Wachter & Biegler 2006, Section 3.3, with a Gauss-Newton restoration in place of Ipopt's
+        slack-augmented interior-point one: any method that reduces theta may restore, Section
+        2.3). From x_R = x, each step is the point nearest x_R (weight zeta = sqrt(mu), and the
+        barrier -mu log(s) on the control bounds) on the linearised constraints: the same Riccati
+        recursion with the Lagrangian's Hessian replaced by zeta I, so an iteration needs the
+        Jacobian but no second derivatives. Its line search asks only that the constraint
+        violation theta = |c|_1 decrease (Armijo) inside the bounds (fraction to the boundary).
+        It ends as Ipopt's does: once theta <= kappa_resto theta(x_R) at a point the filter
+        accepts; the bound multipliers are then reset to mu / s (the constraint multipliers
+        are re-initialised by the caller). Returns the iteration count; raises _RestorationFailed
+        with the reason (no decrease: a point of locally minimal infeasibility; the iteration
+        limit; the deadline)."""
+        b = self.buf
+        x, xt, nZ = b["x"], b["xt"], self.nZ
+        lb, ub, fl, fu = self.lb, self.ub, self.fl, self.fu
+        xR = x.copy()
+        self._nlp_x()
+        theta_R = float(np.sum(np.abs(b["dcs"] * (b["g"] - self._lbg0))))
+        viol_R = float(np.max(np.abs(b["g"] - self._lbg0), initial=0.0))  # max |c|, as reported
+        mu_main, mu = mu, max(mu, viol_R)  # Ipopt's restoration barrier: far from feasible, far from the bounds
+        start = it
+        while True:
+            if it >= self.max_iter:
+                self._nlp_x()
+                raise _RestorationFailed(
+                    f"the iteration limit {self.max_iter} came during feasibility restoration (constraint "
+                    f"violation {viol_R:.2e} -> {np.max(np.abs(b['g'] - self._lbg0), initial=0.0):.2e})")
+            if time.perf_counter() > t_end:
+                raise _RestorationFailed("the deadline came during feasibility restoration")
+            self._jac()
+            c_r = b["c_r"]
+            np.subtract(b["g"], self._lbg0, out=c_r)
+            theta = float(np.sum(np.abs(b["dcs"] * c_r)))
+            viol = float(np.max(np.abs(c_r), initial=0.0))
+            if progress is not None:
+                progress(it, viol, float("nan"))
+            mu = max(mu_main, min(mu, viol))  # the barrier and the proximity weight shrink with theta
+            zeta = float(np.sqrt(mu))
+            tau = max(TAU_MIN, 1.0 - mu)
+            b["delta_r"][0] = zeta
+            u = x[nZ:]
+            sL, sU = np.where(fl, u - lb, 1.0), np.where(fu, ub - u, 1.0)
+            gb = b["gb_r"]
+            np.subtract(x, xR, out=gb)
+            gb *= zeta
+            gb[nZ:] += np.where(fl, -mu / sL, 0.0) + np.where(fu, mu / sU, 0.0)
+            b["sigma_r"][:] = np.where(fl, mu / sL ** 2, 0.0) + np.where(fu, mu / sU ** 2, 0.0)
+            b["delta_c_r"][0] = 0.0
+            self._step_r()
+            if self.nT and not self._schur_negative(b["S_r"]):  # dependent constraints: Ipopt's delta_c
+                b["delta_c_r"][0] = DELTA_C * mu ** KAPPA_C
+                self._step_r()
+            dx = b["dx_r"]
+            if not np.all(np.isfinite(dx)):
+                raise _RestorationFailed(f"the restoration step is not finite at iteration {it}")
+            du = dx[nZ:]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                lim = np.concatenate([np.where(fl & (du < 0), -tau * sL / du, np.inf),
+                                      np.where(fu & (du > 0), tau * sU / du, np.inf)])
+            alpha = min(1.0, float(np.min(lim, initial=np.inf)))
+            while True:
+                np.multiply(dx, alpha, out=xt)
+                xt += x
+                self._eval_t()
+                self._merit_t()
+                # phi_t: the main problem's barrier objective (buf mu stays the main one), as the filter's
+                theta_t, phi_t, smin = (float(b[k][0]) for k in ("theta_t", "phi_t", "smin"))
+                if smin > 0 and np.isfinite(theta_t) and np.isfinite(phi_t) \
+                        and theta_t <= (1.0 - RESTO_ARMIJO * alpha) * theta:
+                    break
+                alpha *= 0.5
+                if alpha < RESTO_MIN_STEP:
+                    raise _RestorationFailed(
+                        f"feasibility restoration stalled after {it - start} iterations: no step reduces "
+                        f"the constraint violation {viol:.2e} ({viol_R:.2e} when it began), a point of "
+                        "locally least infeasibility: the constraints (e.g. the target) may not be "
+                        "reachable")
+            if self.trace is not None:
+                self.trace.append((it, mu, theta, float("nan"), float("nan"), alpha, alpha, float("nan"),
+                                   zeta, "restoration", float(np.max(np.abs(xt - x)))))
+            x[:] = xt
+            it += 1
+            if theta_t <= KAPPA_RESTO * theta_R and theta_t <= theta_max \
+                    and not any(theta_t >= th and phi_t >= ph for th, ph in filt):
+                u = x[nZ:]
+                b["zL"][:] = np.where(fl, mu_main / np.where(fl, u - lb, 1.0), 0.0)
+                b["zU"][:] = np.where(fu, mu_main / np.where(fu, ub - u, 1.0), 0.0)
+                return it
+
+    @staticmethod
+    def _schur_negative(S_flat: np.ndarray) -> bool:
+        """Whether the terminal constraints' Schur complement is negative definite (a Cholesky test)."""
+        n = int(round(np.sqrt(S_flat.size)))
+        S = S_flat.reshape(n, n)
+        if not np.all(np.isfinite(S)):
+            return False
+        try:
+            np.linalg.cholesky(-0.5 * (S + S.T))
+            return True
+        except np.linalg.LinAlgError:
+            return False
+
     def solve(self, x0: np.ndarray, p: np.ndarray, lam_g: Optional[np.ndarray] = None,
               lam_x: Optional[np.ndarray] = None, mu_init: Optional[float] = None,
               bound_push: float = BOUND_PUSH, t_end: Optional[float] = None,
@@ -394,13 +517,15 @@ class RiccatiIPM:
         theta0 = float(b["theta_t"][0])
         theta_max, theta_min = 1e4 * max(1.0, theta0), 1e-4 * max(1.0, theta0)
         filt: list[tuple[float, float]] = []
-        delta_last, n_reg, it = 0.0, 0, 0
+        delta_last, n_reg, it, n_resto, reset_lam = 0.0, 0, 0, 0, False
         ko = self._kkt_out
         tol_p, tol_d, tol_c = self.abs_tols
         while True:
             self._jac()
             self._eval_grad()
-            if it == 0 and lam_g is None:  # Ipopt's initial multipliers (constr_mult_init_max = 1000)
+            if (it == 0 and lam_g is None) or reset_lam:  # Ipopt's initial multipliers (constr_mult_init_max = 1000)
+                reset_lam = False
+                lam[:] = 0.0
                 gls = b["gls"]
                 gls[:] = b["grad"]
                 gls[nZ:] += zU - zL
@@ -430,7 +555,7 @@ class RiccatiIPM:
                     return None
                 self.failure = ""
                 return IPMResult(x.copy(), lam / df, b["lam_x"] / df, it, primal_u, dual_u, compl_u,
-                                 mu, "converged" if done else "timeout", n_reg)
+                                 mu, "converged" if done else "timeout", n_reg, n_resto)
             # monotone barrier update (eq. 7): possibly several times at one iterate
             mu_changed = False
             while err(mu)[0] <= self.kappa_eps * mu and mu > self.tol / 10:
@@ -510,11 +635,20 @@ class RiccatiIPM:
                         break
                 first = False
                 alpha *= 0.5
-                if alpha < a_min:  # Ipopt would enter its restoration phase
+                if alpha < a_min:
+                    break
+            if alpha < a_min:  # no acceptable step: restore feasibility (the filter keeps this point)
+                filt.append(((1 - GAMMA_THETA) * theta, phi - GAMMA_PHI * theta))
+                try:
+                    it = self._restore(it, mu, filt, theta_max, t_end, progress)
+                except _RestorationFailed as exc:
                     self.failure = (f"line search: no acceptable step longer than {a_min:.1e} at iteration "
-                                    f"{it} (constraint violation {primal_u:.2e}, dual infeasibility {dual_u:.2e}; "
-                                    "Ipopt would restore feasibility)")
+                                    f"{it} (constraint violation {primal_u:.2e}, dual infeasibility "
+                                    f"{dual_u:.2e}), and {exc}")
                     return None
+                n_resto += 1
+                reset_lam = True
+                continue
             if not f_type:
                 filt.append(((1 - GAMMA_THETA) * theta, phi - GAMMA_PHI * theta))
             if self.trace is not None:

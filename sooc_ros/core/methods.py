@@ -244,7 +244,8 @@ class RiccatiIPMMethod(Method):
                  "return_status": "IPM_Converged" if converged else "Maximum_WallTime_Exceeded"}
         plan = self.nlp.plan(sol, stats, start.pvec, time.perf_counter() - t0, self.name)
         plan.meta["ipm"] = {"primal_inf": res.primal_inf, "dual_inf": res.dual_inf,
-                            "compl_inf": res.compl_inf, "regularisations": res.regularisations}
+                            "compl_inf": res.compl_inf, "regularisations": res.regularisations,
+                            "restorations": res.restorations}
         if not converged and deadline:
             plan.meta["deadline_iterate"] = True  # stopped at the solve's deadline, inside the bounds
         return plan
