@@ -71,6 +71,35 @@ def test_dynamics_equal_pinocchios_at_random_states(robot, joints, ee):
         np.testing.assert_allclose(np.array(dyn.J(q)), Jp, atol=1e-9)
 
 
+@pytest.mark.parametrize("robot,joints,ee", ROBOTS)
+def test_the_reach_bound_holds_at_pinocchios_placements(robot, joints, ee):
+    """Targets beyond the reach are refused before any solve (an unreachable target otherwise
+    costs a solve that cannot succeed): the bound must hold at every posture (Pinocchio's frame
+    placements at 3,000 random postures, measured from Pinocchio's placement of the first
+    joint), and for the planar arm it is its stretched length (attained at elbow 0)."""
+    dyn = RobotDynamics(find_urdf(str(_config("planar2.urdf")) if robot == "planar2" else robot), joints, ee)
+    model, data = _pinocchio(dyn)
+    centre, radius, first = dyn.reach
+    assert first == dyn.joints[0]
+    frame = model.getFrameId(ee)
+    rng = np.random.default_rng(3)
+    lo = np.where(np.isfinite(dyn.lower), dyn.lower, -np.pi)
+    hi = np.where(np.isfinite(dyn.upper), dyn.upper, np.pi)
+    far = 0.0
+    for q in rng.uniform(lo, hi, (3000, dyn.nq)):
+        pin.forwardKinematics(model, data, q)
+        pin.updateFramePlacements(model, data)
+        np.testing.assert_allclose(data.oMi[1].translation, centre, atol=1e-12)
+        far = max(far, float(np.linalg.norm(data.oMf[frame].translation - centre)))
+    assert far <= radius * (1 + 1e-12)
+    if robot == "planar2":
+        pin.forwardKinematics(model, data, np.array([0.4, 0.0]))
+        pin.updateFramePlacements(model, data)
+        assert abs(np.linalg.norm(data.oMf[frame].translation - centre) - radius) < 1e-12
+        assert dyn.target_error(centre + [radius * 0.999, 0, 0]) is None
+        assert "reach" in dyn.target_error(centre + [radius * 1.001, 0, 0])
+
+
 def test_unactuated_joints_are_fixed_as_pinocchios_reduced_model():
     """The Panda with its fingers not actuated: the model's reduced URDF has the dynamics of
     Pinocchio's buildReducedModel of the full URDF at zero finger positions."""
@@ -140,6 +169,7 @@ def test_riccati_ipm_converges_on_the_planar_arm_to_ipopts_optimum():
     ({"q0": [0.1]}, "q0 must have 2 entries"),
     ({"target": [0.1, 0.4, 0.2]}, "target[2] must be 0: the joints ['shoulder', 'elbow'] do not move"),
     ({"target": [0.1, 0.4]}, "target must be 3 numbers"),
+    ({"target": [0.9, 0.0, 0.0]}, "must be within the arm's reach: (0.9, 0, 0) m is 0.9 m from shoulder"),
     ({"noise": "pink"}, "noise must be one of"),
     ({"sigma": -1.0}, "sigma must be finite and >= 0"),
 ])

@@ -195,6 +195,37 @@ class RobotDynamics:
         self.fixed_at = {i: float(ca.evalf(ca.substitute(fk[i], q, ca.DM.zeros(self.nq))))
                          for i in range(3) if i not in self.moving}
         self.J = ca.Function("J", [q], [ca.jacobian(fk, q)], {"cse": True})
+        self.reach = self._reach(root, by_name)
+
+    def _reach(self, root, by_name: dict) -> Optional[tuple]:
+        """(centre, radius, first joint): every end-effector position the joints can reach lies
+        within radius of centre, the origin of the first actuated joint on the chain to the end
+        effector (nothing before it moves): the sum of the distances between the actuated joints'
+        origins along the chain and on to the end effector, which a revolute joint does not
+        change, plus each prismatic joint's largest travel. None where it has no bound (an
+        unlimited prismatic joint) or no actuated joint moves the end effector."""
+        parent_joint = {j.find("child").get("link"): j for j in root.findall("joint")
+                        if j.find("child") is not None and j.find("parent") is not None}
+        chain, link = [], self.end_effector
+        while link in parent_joint and len(chain) <= len(parent_joint):
+            j = parent_joint[link]
+            chain.append(j.get("name"))
+            link = j.find("parent").get("link")
+        actuated = [name for name in reversed(chain) if name in self.joints]
+        if not actuated:
+            return None
+        H, q0 = ca.DM.eye(4), ca.DM.zeros(self.nq)
+
+        def origin(link_name: str) -> np.ndarray:
+            return np.array(ca.evalf(self.kd.forward_kinematics(link_name, H, q0)[:3, 3])).ravel()
+
+        points = [origin(by_name[j].find("child").get("link")) for j in actuated] + [origin(self.end_effector)]
+        radius = float(sum(np.linalg.norm(b - a) for a, b in zip(points, points[1:])))
+        for j in actuated:
+            if by_name[j].get("type") == "prismatic":
+                i = self.joints.index(j)
+                radius += max(abs(self.lower[i]), abs(self.upper[i]))
+        return (points[0], radius, actuated[0]) if np.isfinite(radius) else None
 
     def hand(self, Q) -> np.ndarray:
         """End-effector positions (..., 3) of joint positions (..., nq)."""
@@ -213,6 +244,13 @@ class RobotDynamics:
             if abs(v[i] - c) > 1e-9:
                 return (f"{field}[{i}] must be {c:.9g}: the joints {self.joints} do not move the end "
                         f"effector along {'xyz'[i]}, got {v[i]:.9g}")
+        if self.reach is not None:
+            centre, radius, first = self.reach
+            d = float(np.linalg.norm(v - centre))
+            if d > radius * (1 + 1e-9):
+                return (f"{field} must be within the arm's reach: ({', '.join(f'{c:.4g}' for c in v)}) m is "
+                        f"{d:.4g} m from {first}, and no posture puts {self.end_effector} more than "
+                        f"{radius:.4g} m from it")
         return None
 
     def joint_vector(self, value, field: str, default) -> np.ndarray:
