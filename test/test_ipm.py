@@ -237,6 +237,21 @@ def test_ipm_restores_feasibility_where_its_line_search_fails_and_reaches_ipopts
     np.testing.assert_allclose(plan.u, ref.u, atol=1e-4)
 
 
+def test_the_filter_bounds_the_constraint_violation_where_the_objective_is_unbounded(planar2):
+    """theta_max_fact = 10 (Ipopt's is 1e4), the default of both the IPM and Ipopt: off the
+    feasible set an indefinite covariance makes the variance cost as negative as it likes, and
+    with 1e4 the IPM traded violation for it on this target (violation 1.8e3 at its iteration
+    limit, 3 of 60 random targets so); bounded, it converges to Ipopt's optimum."""
+    from sooc_ros.core.transcription import DEFAULT_IPOPT
+
+    assert DEFAULT_IPOPT["theta_max_fact"] == 10.0
+    spec, ours, ipopt = planar2
+    target = spec.context.hand(np.array([0.3872499829308457, 2.0701448475755364]))
+    plan, ref = ours.solve(params={"target": target}), ipopt.solve(params={"target": target})
+    assert plan.meta["method"] == "riccati_ipm" and plan.success and ref.success
+    assert abs(plan.cost - ref.cost) <= 1e-7 * abs(ref.cost), (plan.cost, ref.cost)
+
+
 def test_ipm_gives_up_at_once_with_the_reason_on_an_unreachable_target(planar2):
     """A target 0.9 m from the shoulder of an arm 0.6 m long: the restoration stalls at a point
     of least infeasibility and the IPM says so (Ipopt takes hundreds of iterations to declare

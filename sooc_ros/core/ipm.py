@@ -46,6 +46,7 @@ KAPPA_EPS, KAPPA_MU, THETA_MU, TAU_MIN = 10.0, 0.2, 1.5, 0.99
 KAPPA_SIGMA, S_MAX = 1e10, 100.0
 GAMMA_THETA, GAMMA_PHI, DELTA, S_THETA, S_PHI, ETA_PHI = 1e-5, 1e-8, 1.0, 1.1, 2.3, 1e-8
 GAMMA_ALPHA = 0.05
+THETA_MAX_FACT = 1e4  # theta_max_fact: the filter's largest constraint violation, times max(1, theta_0)
 CONSTR_VIOL_TOL, DUAL_INF_TOL, COMPL_INF_TOL = 1e-4, 1.0, 1e-4  # Ipopt's absolute criteria
 SCALING_MAX_GRADIENT, SCALING_MIN_VALUE = 100.0, 1e-8  # nlp_scaling_max_gradient, _min_value
 DELTA_W0, DELTA_W_MIN, DELTA_W_MAX = 1e-4, 1e-20, 1e40
@@ -171,7 +172,7 @@ class RiccatiIPM:
                  nlp_scaling_max_gradient: float = SCALING_MAX_GRADIENT,
                  nlp_scaling_min_value: float = SCALING_MIN_VALUE, obj_scaling_factor: float = 1.0,
                  constr_viol_tol: float = CONSTR_VIOL_TOL, dual_inf_tol: float = DUAL_INF_TOL,
-                 compl_inf_tol: float = COMPL_INF_TOL) -> None:
+                 compl_inf_tol: float = COMPL_INF_TOL, theta_max_fact: float = THETA_MAX_FACT) -> None:
         """The barrier, scaling and termination options are Ipopt's of the same names (and
         defaults). lbg: the constraints' bounds (all equalities), for the second-order corrections
         (max_soc of them; none without lbg).
@@ -191,6 +192,7 @@ class RiccatiIPM:
         self.scaling = nlp_scaling_method
         self.max_gradient, self.min_scale = float(nlp_scaling_max_gradient), float(nlp_scaling_min_value)
         self.obj_factor = float(obj_scaling_factor)
+        self.theta_max_fact = float(theta_max_fact)
         self.abs_tols = (float(constr_viol_tol), float(dual_inf_tol), float(compl_inf_tol))
         self.nZ, self.m, self.N = nZ, m, N
         self.tol, self.max_iter, self.max_wall_time, self.mu_init = tol, max_iter, max_wall_time, mu_init
@@ -515,7 +517,7 @@ class RiccatiIPM:
         self._eval_x()
         self._merit_x()
         theta0 = float(b["theta_t"][0])
-        theta_max, theta_min = 1e4 * max(1.0, theta0), 1e-4 * max(1.0, theta0)
+        theta_max, theta_min = self.theta_max_fact * max(1.0, theta0), 1e-4 * max(1.0, theta0)
         filt: list[tuple[float, float]] = []
         delta_last, n_reg, it, n_resto, reset_lam = 0.0, 0, 0, 0, False
         ko = self._kkt_out

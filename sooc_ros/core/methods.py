@@ -47,7 +47,7 @@ DEADLINE_PRIMAL = 1e-4
 IPM_IPOPT_OPTIONS = ("mu_init", "barrier_tol_factor", "mu_linear_decrease_factor",
                      "mu_superlinear_decrease_power", "nlp_scaling_max_gradient",
                      "nlp_scaling_min_value", "obj_scaling_factor", "constr_viol_tol", "dual_inf_tol",
-                     "compl_inf_tol")
+                     "compl_inf_tol", "theta_max_fact")
 IPM_SCALINGS = ("gradient-based", "none")  # the nlp_scaling_method values it follows
 
 DEFAULT_WARM_IPOPT = {

@@ -27,6 +27,10 @@ DEFAULT_IPOPT = {
     "sb": "yes",
     "tol": 1e-8,
     "hessian_approximation": "exact",
+    # the filter's largest constraint violation, times max(1, theta_0): Ipopt's 1e4 lets the iterates
+    # trade constraint violation for objective where the objective is unbounded off the feasible
+    # set (a covariance variable made indefinite makes q_var tr(J P J') as negative as it likes)
+    "theta_max_fact": 10.0,
 }
 
 
