@@ -31,6 +31,8 @@ import json
 import math
 import os
 import signal
+import subprocess
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -449,9 +451,16 @@ def run_ray(sweep: Sweep, todo, workers: int, address: Optional[str], on_rows) -
     except ImportError:
         raise SweepError("--backend ray needs Ray: pip install 'ray>=2'") from None
     started = not ray.is_initialized()
+    guard = None
     if started:
+        main = threading.current_thread() is threading.main_thread()
+        ours = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)} if main else {}
         ray.init(address=address, num_cpus=None if address else max(1, workers),
                  include_dashboard=False, log_to_driver=False)
+        for sig, handler in ours.items():  # Ray's core worker replaces them (a stack dump, exit 15)
+            signal.signal(sig, handler)
+        if address is None:
+            guard = _reaper()
     try:
         Actor = ray.remote(num_cpus=1, max_restarts=-1, max_task_retries=STRIKES - 1)(_RayWorker)
         actors = [Actor.remote() for _ in range(max(1, workers))]
@@ -476,6 +485,65 @@ def run_ray(sweep: Sweep, todo, workers: int, address: Optional[str], on_rows) -
     finally:
         if started:
             ray.shutdown()
+        if guard is not None:
+            guard.kill()  # nothing left to reap
+            guard.wait()
+
+
+# The local Ray instance's reaper: it notes this process's descendants (gcs_server, raylet, their
+# agents and the workers) every REAP_PERIOD seconds and, told by the kernel that this process
+# died (PR_SET_PDEATHSIG, SIGKILL included), kills those still running (the same start time:
+# not a reused pid). Ray stops its server and raylet then, but its agents ran on for minutes.
+REAP_PERIOD = 0.5
+_REAPER = r'''
+import ctypes, os, signal, sys, time
+parent = int(sys.argv[1])
+ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+if os.getppid() != parent:
+    sys.exit(0)
+def table():
+    out = {}
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat") as fh:
+                    st = fh.read()
+            except OSError:
+                continue
+            rest = st[st.rindex(")") + 2:].split()
+            out[int(d)] = (int(rest[1]), rest[19])  # parent, start time
+    return out
+seen = {}
+def note():
+    t, todo = table(), [parent]
+    while todo:
+        p = todo.pop()
+        for c, (pp, start) in t.items():
+            if pp == p and c not in seen and c != os.getpid():
+                seen[c] = start
+                todo.append(c)
+def reap(*_):
+    t = table()
+    for pid, start in seen.items():
+        if pid in t and t[pid][1] == start:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except OSError:
+                pass
+    os._exit(0)
+signal.signal(signal.SIGTERM, reap)
+while True:
+    note()
+    time.sleep(float(sys.argv[2]))
+'''
+
+
+def _reaper() -> Optional[subprocess.Popen]:
+    """The reaper of this process's local Ray instance (Linux), None elsewhere."""
+    if not Path("/proc/self/stat").is_file():
+        return None
+    return subprocess.Popen([sys.executable, "-I", "-S", "-c", _REAPER, str(os.getpid()), str(REAP_PERIOD)],
+                            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
 class _RayWorker:

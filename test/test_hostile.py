@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -308,12 +309,12 @@ def _alive(pid: int) -> bool:
         return False
 
 
-def _start_big_sweep(tmp_path, workers: int = 2):
+def _start_big_sweep(tmp_path, workers: int = 2, backend: str = "local"):
     """A 10^6-point grid (stiffness1d-sized points): started, its first rows written."""
     f = _sweep_file(tmp_path, "SLOW", "  q_var: {linspace: [1.0, 2.0, 1000]}\n  T: {linspace: [0.5, 1.0, 1000]}\n")
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "sooc_ros.cli", "sweep", str(f), "--out", str(out),
-                             "--quiet", "--workers", str(workers), "--no-figures"], env=ENV,
+                             "--quiet", "--workers", str(workers), "--no-figures", "--backend", backend], env=ENV,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     csv_path = out / "results.csv"
     end = time.time() + 120
@@ -348,12 +349,21 @@ def test_a_million_point_grid_starts_at_once_in_little_memory_and_sigint_stops_i
     assert len(rows) >= 2 and all(r["success"] for r in rows)
 
 
+@pytest.mark.parametrize("backend", ["local", "ray"])
 @pytest.mark.parametrize("sig", [9, 15])
-def test_workers_die_with_a_killed_or_terminated_sweep(tmp_path, sig):
-    proc, out = _start_big_sweep(tmp_path)
-    family = _children(proc.pid)
-    family += [c for p in list(family) for c in _children(p)]
-    assert len(family) >= 2, family  # the two workers (and the resource tracker)
+def test_workers_die_with_a_killed_or_terminated_sweep(tmp_path, sig, backend):
+    """Every process a sweep started ends with it: the pool's workers, and a local Ray
+    instance's server, raylet, workers and agents (its agents ran on for minutes after a SIGKILL,
+    and a SIGTERM ended in Ray's stack dump with exit 15)."""
+    if backend == "ray":
+        pytest.importorskip("ray")
+    proc, out = _start_big_sweep(tmp_path, backend=backend)
+    family, todo = [], [proc.pid]
+    while todo:
+        kids = [c for c in _children(todo.pop()) if c not in family]
+        family += kids
+        todo += kids
+    assert len(family) >= 2, family  # the two workers (and the resource tracker; Ray's processes)
     t0 = time.time()
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=10)
@@ -431,6 +441,83 @@ def test_a_damaged_library_is_rebuilt_with_a_warning_never_loaded(tmp_path):
         assert f"{lib} is damaged" in r.stderr, (text, r.stderr)
         assert abs(json.loads(r.stdout)["cost24"]["cost"] - cost) <= 1e-9 * abs(cost)
         assert "damaged" not in _sooc(*args, env=env).stderr
+
+
+def _processes() -> dict:
+    """pid -> (parent pid, command name, state) of every process, from /proc."""
+    out = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                st = (d / "stat").read_text()
+            except OSError:
+                continue
+            rest = st[st.rindex(")") + 2:].split()
+            out[int(d.name)] = (int(rest[1]), st[st.index("(") + 1:st.rindex(")")], rest[0])
+    return out
+
+
+def _descendants(pid: int) -> dict:
+    ps, found, todo = _processes(), {}, [pid]
+    while todo:
+        parent = todo.pop()
+        for child, (pp, comm, _) in ps.items():
+            if pp == parent and child not in found:
+                found[child] = comm
+                todo.append(child)
+    return found
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").is_file(), reason="reads /proc")
+def test_two_planners_on_one_cache_and_one_killed_mid_compile(tmp_path):
+    """Two `sooc plan` of the planar arm on one empty cache, one SIGKILLed while its compilers
+    run: its compilers die with it (they ran on for seconds to minutes as orphans before, the
+    Panda's using gigabytes), the other plans; a third run compiles nothing and plans the same
+    cost; every library in the cache has its whole, matching checksum; the killed one's partial
+    outputs and generated sources are gone after the next compile."""
+    import json
+
+    from sooc_ros.core import codegen
+
+    cache = tmp_path / "cache"
+    env = dict(ENV, SOOC_CACHE_DIR=str(cache))
+    args = [sys.executable, "-m", "sooc_ros.cli", "plan", "planar2.yaml", "--json", "--no-grid-error"]
+    victim = subprocess.Popen(args, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    other = subprocess.Popen(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        t0, compilers = time.time(), {}
+        while time.time() - t0 < 120 and victim.poll() is None:
+            compilers = {p: c for p, c in _descendants(victim.pid).items() if c in ("gcc", "cc1", "as")}
+            if "cc1" in compilers.values():
+                break
+            time.sleep(0.01)
+        assert "cc1" in compilers.values(), "the victim never ran a compiler"
+        victim.kill()
+        victim.wait()
+        deadline, alive = time.time() + 10, compilers
+        while alive and time.time() < deadline:
+            ps = _processes()
+            alive = {p: c for p, c in compilers.items() if p in ps and ps[p][1] == c and ps[p][2] != "Z"}
+            time.sleep(0.1)
+        assert not alive, f"compilers outlived the killed planner: {alive}"
+        out, err = other.communicate(timeout=300)
+    finally:
+        for proc in (victim, other):
+            if proc.poll() is None:
+                proc.kill()
+    assert other.returncode == 0, err[-3000:]
+    cost = json.loads(out)["reach"]["cost"]
+    libs = sorted(cache.glob("*.so"))
+    stamps = {p: p.stat().st_mtime_ns for p in libs}
+    third = _sooc("plan", "planar2.yaml", "--json", "--no-grid-error", env=env)
+    assert third.returncode == 0, third.stderr[-3000:]
+    assert abs(json.loads(third.stdout)["reach"]["cost"] - cost) <= 1e-12 * abs(cost)
+    assert sorted(cache.glob("*.so")) == libs and all(p.stat().st_mtime_ns == stamps[p] for p in libs)
+    assert all(codegen._seal_mismatch(p, p.stat().st_size) is None for p in libs)
+    codegen._sweep_partial(cache)
+    codegen._sweep_sources(Path(tempfile.gettempdir()))
+    assert not list(cache.glob("*.tmp"))
+    assert not list(Path(tempfile.gettempdir()).glob(f"sooc_cg_{victim.pid}_*"))
 
 
 def test_an_unwritable_cache_is_said_once_and_plans_compile_elsewhere(tmp_path):

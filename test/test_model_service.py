@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 from sooc_ros.core import Solver
-from sooc_ros.core.codegen import cache_dir
 from sooc_ros.planning import PlannerConfig, PlanningService
 from sooc_ros.scene import plane
 from sooc_ros.models.base import get_model
@@ -83,9 +82,27 @@ def test_requests_are_validated_once_and_name_the_field(spider):
     assert spider.validate(ok) is first  # the typed values are kept on the request
 
 
-def test_runtime_changes_compile_nothing(spider):
+def test_runtime_changes_compile_nothing(spider, monkeypatch):
+    """N, T and the model's numbers change at run time without a compile (nor a tiered
+    build's background one). Judged by the compiler calls: the cache folder's listing also
+    changes when an earlier test's background compile finishes."""
+    from sooc_ros.core import codegen
+
     spider.plan(_request(spider, [0.0, 0.0]))  # kernels built (or loaded) for the structure
-    before = sorted(p.name for p in cache_dir().iterdir()) if cache_dir().exists() else []
+    compiled = []
+    real_many, real_start = codegen.compile_many, codegen.Background.start
+
+    def many(*a, **k):
+        out = real_many(*a, **k)
+        compiled.append(out[1])
+        return out
+
+    def start(sources, flags):
+        compiled.append(("background", [str(s[0]) for s in sources]))
+        return real_start(sources, flags)
+
+    monkeypatch.setattr(codegen, "compile_many", many)
+    monkeypatch.setattr(codegen.Background, "start", staticmethod(start))
     cfg = spider.config
     for task in ({"N": 80}, {"T": 1.5}, {"g": 0.5}, {"c": 3.0}):
         spider.configure(PlannerConfig(model="spider", task=task, nlp_scaling=cfg.nlp_scaling))
@@ -94,8 +111,7 @@ def test_runtime_changes_compile_nothing(spider):
         assert out.level == "OK", (task, out.message)
         if "N" in task:
             assert out.plan.u.shape[0] == 80
-    after = sorted(p.name for p in cache_dir().iterdir()) if cache_dir().exists() else []
-    assert after == before
+    assert not [c for c in compiled if c], compiled
     with pytest.raises(ValueError, match="sigma"):
         spider.configure(PlannerConfig(model="spider", task={"sigma": -1.0}))
 

@@ -40,6 +40,78 @@ LARGE_SOURCE = 600_000
 FAST_FLAGS = ("-O0", "-fPIC", "-shared")
 
 
+# The compiler runs under this guard, the leader of its own process group: told by the kernel
+# (PR_SET_PDEATHSIG) when the thread that started it dies, even by SIGKILL, it stops gcc and its
+# children (cc1, as), which would otherwise run on as orphans for minutes and gigabytes; a SIGTERM
+# to the group (_stop) reaches it the same way. argv: the parent's pid, then the compiler's.
+_GUARD = r'''
+import ctypes, os, signal, subprocess, sys
+ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+if os.getppid() != int(sys.argv[1]):  # the parent died before that was set
+    sys.exit(1)
+try:
+    child = subprocess.Popen(sys.argv[2:])
+except OSError as exc:
+    sys.stderr.write(f"cannot run the C compiler {sys.argv[2]!r}: {exc.strerror or exc}\n")
+    sys.exit(127)
+def stop(*_):
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    os.killpg(0, signal.SIGTERM)  # gcc removes its temporary files
+    try:
+        child.wait(0.5)
+    except subprocess.TimeoutExpired:
+        pass
+    os.killpg(0, signal.SIGKILL)
+signal.signal(signal.SIGTERM, stop)
+sys.exit(child.wait())
+'''
+_GUARDED = os.name == "posix" and os.uname().sysname == "Linux"
+
+
+def _compiler_command(argv: list) -> list:
+    """argv run under _GUARD where the kernel has PR_SET_PDEATHSIG (Linux), else as it is."""
+    if not _GUARDED:
+        return argv
+    import sys
+
+    return [sys.executable, "-I", "-S", "-c", _GUARD, str(os.getpid()), *argv]
+
+
+def _sweep_partial(folder: Path) -> None:
+    """Remove the partial outputs (``*.<pid>.tmp``) that processes since killed left in folder."""
+    try:
+        entries = list(folder.glob("*.tmp"))
+    except OSError:
+        return
+    for f in entries:
+        if f.name.count(".") >= 2 and _dead(f.name.rsplit(".", 2)[-2]):
+            f.unlink(missing_ok=True)
+
+
+def _dead(pid: str) -> bool:
+    """Whether no process has this pid (a digit string) any more."""
+    if not pid.isdigit() or int(pid) == os.getpid():
+        return False
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return True
+    except (PermissionError, OverflowError, OSError):
+        pass  # alive (another user's), or not a pid
+    return False
+
+
+def _sweep_sources(folder: Path) -> None:
+    """Remove the generated-source folders (``sooc_cg_<pid>_*``) of processes since killed."""
+    try:
+        entries = list(folder.glob("sooc_cg_*_*"))
+    except OSError:
+        return
+    for d in entries:
+        if d.is_dir() and _dead(d.name.split("_")[2]):
+            shutil.rmtree(d, ignore_errors=True)
+
+
 # compilers running and temporary source folders in use, for abort_compiles()
 _RUNNING: set = set()
 _TEMP_DIRS: set = set()
@@ -279,6 +351,10 @@ def compile_many(sources: Sequence[tuple], flags=DEFAULT_FLAGS) -> tuple[list, b
     cc = compiler()
     if cc is None:
         raise CompileError("code generation needs a C compiler (gcc) on PATH or in $CC")
+    if shutil.which(cc) is None:
+        raise CompileError(f"cannot run the C compiler {cc!r}: not found, or not executable")
+    for folder in {lib.parent for _, lib in todo}:
+        _sweep_partial(folder)
     t0 = time.perf_counter()
     # largest first, at most one gcc per core: the big Hessian file sets the wall time and the
     # small ones fit beside it instead of slowing it down
@@ -314,7 +390,8 @@ def compile_many(sources: Sequence[tuple], flags=DEFAULT_FLAGS) -> tuple[list, b
             # its own process group, so that _stop reaches cc1 and as; that also keeps a terminal's
             # Ctrl-C from it, hence the except below
             try:
-                proc = subprocess.Popen([cc, *effective_flags(src, flags), str(src), "-o", str(tmp), "-lm"],
+                proc = subprocess.Popen(_compiler_command([cc, *effective_flags(src, flags), str(src), "-o",
+                                                           str(tmp), "-lm"]),
                                         stdout=subprocess.DEVNULL, stderr=log, start_new_session=True)
             except OSError as exc:  # $CC names nothing runnable
                 log.close()
@@ -539,8 +616,10 @@ def spill_large_functions(text: str) -> str:
 
 @contextlib.contextmanager
 def _source_dir():
-    """A temporary folder for generated C files, known to abort_compiles while in use."""
-    with tempfile.TemporaryDirectory(prefix="sooc_cg_", ignore_cleanup_errors=True) as tmp:
+    """A temporary folder for generated C files, known to abort_compiles while in use; named
+    with this process's pid, so that the folders of processes since killed are removed here."""
+    _sweep_sources(Path(tempfile.gettempdir()))
+    with tempfile.TemporaryDirectory(prefix=f"sooc_cg_{os.getpid()}_", ignore_cleanup_errors=True) as tmp:
         _TEMP_DIRS.add(tmp)
         try:
             yield tmp
