@@ -772,7 +772,12 @@ def _run_locked(sweep, out, backend, workers, address, resume, progress, figures
         now = time.perf_counter() - t0
         for r in rows:
             r["finished_s"] = now  # since this run started (throughput without the start-up)
-        writer.add(rows)
+        try:
+            writer.add(rows)
+        except OSError as exc:  # a full disk, the file size limit (ulimit -f): the rows so far are whole
+            raise SweepError(
+                f"{writer.path}: {exc.strerror or exc} after {len(done) + len(ran)} of {sweep.size} points "
+                "(their rows are whole); make room and run it again with --resume") from None
         ran.add(rows[0]["point"])
         if bar is not None:
             bar.update(1)

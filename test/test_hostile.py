@@ -263,6 +263,62 @@ def test_a_second_sweep_into_the_same_folder_is_refused(tmp_path):
     assert [r["point"] for r in table(out)] == [0, 1, 2]
 
 
+def test_two_resumes_at_once_run_the_rest_once(tmp_path, hostile_path):
+    """A sweep stopped half-way, then two `--resume` started together: exactly one runs the
+    points left (the other exits 2 with one line naming it), and the table has every point once."""
+    from sooc_ros import sweep as S
+
+    # 1 s a point: the two processes start together, well within the 4 s the first holds the folder
+    f = _sweep_file(tmp_path, "SLOW", "  q_var: [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]\n  sleep_s: [1.0]\n")
+    out = tmp_path / "out"
+    S.run(S.Sweep.load(f), out, workers=2, progress=False, figures=False)
+    csv_path = out / "results.csv"
+    lines = csv_path.read_bytes().splitlines(keepends=True)
+    csv_path.write_bytes(b"".join(lines[:3]))  # points 0 and 1 done, as a stopped sweep leaves it
+    cmd = [sys.executable, "-m", "sooc_ros.cli", "sweep", str(f), "--out", str(out), "--quiet", "--workers", "1",
+           "--resume", "--no-figures"]
+    procs = [subprocess.Popen(cmd, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for _ in range(2)]
+    results = [(p.wait(120), p.stdout.read(), p.stderr.read()) for p in procs]
+    assert sorted(rc for rc, _, _ in results) == [0, 2], results
+    _, _, refused = next(r for r in results if r[0] == 2)
+    assert len(refused.strip().splitlines()) == 1 and "in use by another sweep" in refused, refused
+    _, done, _ = next(r for r in results if r[0] == 0)
+    assert '"ran": 4' in done and '"resumed_from": 2' in done, done
+    assert [r["point"] for r in S.table(out)] == [0, 1, 2, 3, 4, 5]
+
+
+def test_the_file_size_limit_ends_a_sweep_in_one_line_and_resume_finishes_it(tmp_path):
+    """`ulimit -f` (RLIMIT_FSIZE) below what results.csv needs: the sweep ends with one line
+    naming the file, the points done and --resume (before: `[Errno 27] File too large`); the rows
+    on disk are whole; --resume without the limit runs only the rest."""
+    import resource
+
+    from sooc_ros import sweep as S
+
+    f = _sweep_file(tmp_path, "SLOW", "  q_var: {linspace: [1.0, 2.0, 40]}\n")
+    out = tmp_path / "out"
+    limit = 6000  # bytes: the header and some twenty rows
+
+    def cap():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    r = subprocess.run([sys.executable, "-m", "sooc_ros.cli", "sweep", str(f), "--out", str(out), "--quiet",
+                        "--workers", "1", "--no-figures"], env=ENV, capture_output=True, text=True,
+                       timeout=300, preexec_fn=cap)
+    text = _one_line_exit_2(r)
+    assert "results.csv: File too large after" in text and "--resume" in text, text
+    written = S.table(out)
+    points = [row["point"] for row in written]
+    assert 0 < len(points) < 40 and points == list(range(len(points)))
+    assert all(isinstance(row["cost"], float) for row in written)
+    assert (out / "results.csv").stat().st_size <= limit
+    again = _sooc("sweep", f, "--out", out, "--quiet", "--workers", "1", "--resume", "--no-figures")
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert f'"resumed_from": {len(points)}' in again.stdout and f'"ran": {40 - len(points)}' in again.stdout
+    assert [row["point"] for row in S.table(out)] == list(range(40))
+
+
 # ---------------------------------------------------------------- 8, 9, 10. sweeps that are stopped
 @pytest.mark.parametrize("backend", ["local", "ray"])
 def test_a_killed_worker_is_replaced_and_a_point_that_kills_twice_is_a_failed_row(tmp_path, backend):
