@@ -533,6 +533,59 @@ def test_shutdown_within_2s(tmp_path, exe, sig):
             assert make_reader(f).get_summary() is not None  # closed with its summary
 
 
+STOPPED_WHILE_MADE = r"""
+import sys
+import rclpy
+from rclpy.parameter import Parameter
+from sooc_ros.bag import writer as W
+from sooc_ros.nodes import recorder as R, spin as S
+
+where, out = sys.argv[1], sys.argv[2]
+
+
+def stopped(*_a, **_k):
+    raise S._Stopped()  # what spin._construct's handler raises when SIGTERM comes
+
+
+if where == "discover":  # after the bag is open: the node's first discovery
+    R.RecorderNode._discover = stopped
+else:  # inside the bag's own opening, after the file exists
+    W.BagWriter._write_metadata = stopped
+rclpy.init(args=[])
+node = S._construct(lambda: R.RecorderNode(parameter_overrides=[Parameter("output", value=out)]),
+                    __import__("threading").Event())
+print("made" if node is not None else "stopped")
+"""
+
+
+@pytest.mark.parametrize("where", ["discover", "opening"])
+@pytest.mark.parametrize("layout", ["file.mcap", "folder"])
+def test_a_recorder_stopped_while_it_is_made_leaves_a_whole_bag_or_none(tmp_path, where, layout):
+    """SIGTERM right after the recorder says `writing` (a shutdown test's flake under load: exit 0
+    but a file without its summary): the node being made is closed as it unwinds, its bag
+    whole and readable; stopped while the bag itself opens, no half-begun file stays."""
+    import subprocess
+    import sys
+
+    from mcap.reader import make_reader
+
+    out = tmp_path / layout
+    r = subprocess.run([sys.executable, "-c", STOPPED_WHILE_MADE, where, str(out)], capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 0 and r.stdout.strip() == "stopped", (r.stdout, r.stderr[-2000:])
+    mcap = out if layout.endswith(".mcap") else out / f"{layout}_0.mcap"
+    if where == "opening":
+        assert not mcap.exists() and not (out / "metadata.yaml").exists()
+        return
+    with open(mcap, "rb") as f:
+        assert make_reader(f).get_summary() is not None
+    if layout == "folder":
+        from rosbags.rosbag2 import Reader
+
+        with Reader(out) as reader:
+            assert reader.message_count == 0
+
+
 def test_planner_stops_mid_build():
     """SIGTERM while the solver thread is still building the NLP, at offsets across the build:
     exit 0 within 2 s each time, no abort from C++ state torn down under the build (before the fix

@@ -107,14 +107,6 @@ class BagWriter:
             _writable_folder(self.folder)
         elif self.path.parent and not self.path.parent.exists():
             self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._raw = _Unbuffered(self.path)
-        # no attachment index: with none written, its summary offset would point at an empty
-        # group (`mcap doctor`: SUMMARY_OFFSET_WITHOUT_GROUP)
-        self._writer = Writer(_Stream(self._raw), chunk_size=chunk_size,
-                              compression=COMPRESSIONS[compression],
-                              index_types=IndexType.CHUNK | IndexType.MESSAGE | IndexType.METADATA)
-        self._writer.start(profile="ros2", library="sooc_ros")
-        self._writer.add_metadata("rosbag2", {"ROS_DISTRO": ROS_DISTRO})  # as rosbag2's mcap storage
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._seq: dict[int, int] = {}
@@ -126,7 +118,23 @@ class BagWriter:
         self.bytes = 0
         self._dirty = False
         self.closed = False
-        self._write_metadata()
+        self._raw = _Unbuffered(self.path)
+        try:
+            # no attachment index: with none written, its summary offset would point at an empty
+            # group (`mcap doctor`: SUMMARY_OFFSET_WITHOUT_GROUP)
+            self._writer = Writer(_Stream(self._raw), chunk_size=chunk_size,
+                                  compression=COMPRESSIONS[compression],
+                                  index_types=IndexType.CHUNK | IndexType.MESSAGE | IndexType.METADATA)
+            self._writer.start(profile="ros2", library="sooc_ros")
+            self._writer.add_metadata("rosbag2", {"ROS_DISTRO": ROS_DISTRO})  # as rosbag2's mcap storage
+            self._write_metadata()
+        except BaseException:  # interrupted (a stop while a node is made): no half-begun bag stays
+            self._raw.close()
+            if self.path.is_file():  # never a device such as /dev/full
+                self.path.unlink(missing_ok=True)
+            if self.folder is not None:
+                (self.folder / METADATA).unlink(missing_ok=True)
+            raise
 
     def add_topic(self, topic: str, type_name: str, offered_qos: str = "",
                   definition: Optional[str] = None) -> int:

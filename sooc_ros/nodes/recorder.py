@@ -116,31 +116,39 @@ class RecorderNode(Node):
         declare_parameters(self, PARAMETERS, {"compression": ("zstd", "lz4", "none")})
         self.pub_status = self.create_publisher(DiagnosticStatus, T.RECORDER_STATUS, qos_latched(10))
         self.writer: Optional[BagWriter] = None
-        self.failed: Optional[str] = None
-        self._subs = {}
-        self._type_warned: set = set()
-        self._next_adapt = 0.0
-        self._lock = threading.Lock()
-        self._io = OwnSubscriptions(self)
-        self._wake = self._io.create_guard_condition(lambda: None)  # new subscriptions, stop
-        self._wanted = [self.resolve_topic_name(t) for t in self.get_parameter("topics").value]
         try:
-            self.writer = BagWriter(self.get_parameter("output").value,
-                                    chunk_size=int(self.get_parameter("chunk_size").value),
-                                    compression=self.get_parameter("compression").value)
-        except (OSError, ValueError) as exc:
-            self._fail(f"cannot open {self.get_parameter('output').value!r} for writing: {exc}")
-        self.create_timer(float(self.get_parameter("discovery_period").value), self._discover)
-        self.create_timer(float(self.get_parameter("flush_interval").value), self._flush)
-        self.create_timer(float(self.get_parameter("status_period").value), self._report)
-        self._discover()
-        self._status("OK" if self.failed is None else "ERROR", self.failed or "recording")
-        self._stop = threading.Event()
-        self._taker = threading.Thread(target=self._take_loop, name="sooc_recorder_io", daemon=True)
-        self._taker.start()
-        if self.failed is None:  # a start-up line: users (and the shutdown test) see it is up
-            self.get_logger().info(f"writing {self.writer.path}; recording {len(self._wanted)} topics "
-                                   "as their publishers appear")
+            self.failed: Optional[str] = None
+            self._subs = {}
+            self._type_warned: set = set()
+            self._next_adapt = 0.0
+            self._lock = threading.Lock()
+            self._io = OwnSubscriptions(self)
+            self._wake = self._io.create_guard_condition(lambda: None)  # new subscriptions, stop
+            self._wanted = [self.resolve_topic_name(t) for t in self.get_parameter("topics").value]
+            try:
+                self.writer = BagWriter(self.get_parameter("output").value,
+                                        chunk_size=int(self.get_parameter("chunk_size").value),
+                                        compression=self.get_parameter("compression").value)
+            except (OSError, ValueError) as exc:
+                self._fail(f"cannot open {self.get_parameter('output').value!r} for writing: {exc}")
+            self.create_timer(float(self.get_parameter("discovery_period").value), self._discover)
+            self.create_timer(float(self.get_parameter("flush_interval").value), self._flush)
+            self.create_timer(float(self.get_parameter("status_period").value), self._report)
+            self._discover()
+            self._status("OK" if self.failed is None else "ERROR", self.failed or "recording")
+            self._stop = threading.Event()
+            self._taker = threading.Thread(target=self._take_loop, name="sooc_recorder_io", daemon=True)
+            self._taker.start()
+            if self.failed is None:  # a start-up line: users (and the shutdown test) see it is up
+                self.get_logger().info(f"writing {self.writer.path}; recording {len(self._wanted)} topics "
+                                       "as their publishers appear")
+        except BaseException:  # a stop while it is made (spin._construct raises in __init__)
+            if getattr(self, "_stop", None) is not None:
+                self._stop.set()
+            if self.writer is not None and not self.writer.closed:
+                with self._lock:  # the taking thread may be writing
+                    self.writer.close()  # a whole, readable bag, not one without its summary
+            raise
 
     def _status(self, level: str, message: str) -> None:
         values = {"output": self.get_parameter("output").value,
