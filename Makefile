@@ -41,7 +41,7 @@ demo: install
 	$(VENV)/bin/sooc demo
 
 test: install $(if $(NPM),$(FOXGLOVE))
-	cd test && ../$(PY) -m pytest -q -p no:cacheprovider .
+	cd test && ../$(PY) -m pytest -q -p no:cacheprovider --durations=25 .
 
 bench: install
 	$(VENV)/bin/sooc bench
