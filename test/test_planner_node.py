@@ -315,3 +315,48 @@ def test_the_planner_reads_measured_states_only_in_replanning_mode(planner):
     assert _set(client, replan=True)[0].successful
     assert client.wait_for(lambda: client.node.count_subscribers(topic) >= 1, 20)
     assert _set(client, replan=False)[0].successful
+
+
+def test_a_namespaced_planner_started_as_its_launch_file_does_answers_every_request():
+    """planner.launch.py with namespace:=arm1 runs `planner_node --ros-args -r __node:=sooc_planner
+    -r __ns:=/arm1 --params-file <share>/config/planner.yaml` (the real ros2 launch's command line):
+    every topic under /arm1, and 20 requests 0.3 s apart each answered (one such run once left a
+    request unanswered for 22 s on a loaded machine)."""
+    import ast
+    from pathlib import Path
+
+    from ament_index_python.packages import get_package_share_directory
+
+    share = Path(get_package_share_directory("sooc_ros"))
+    tree = ast.parse((share / "launch" / "planner.launch.py").read_text())
+    node = next(n for n in ast.walk(tree) if isinstance(n, ast.Call) and getattr(n.func, "id", "") == "Node")
+    kw = {k.arg: k.value for k in node.keywords}
+    assert kw["name"].value == "sooc_planner" and ast.unparse(kw["namespace"]) == "LaunchConfiguration('namespace')"
+    proc = start_executable("planner_node", share / "config" / "planner.yaml",
+                            ros_args=["-r", "__node:=sooc_planner", "-r", "__ns:=/arm1"])
+    c = Client("arm1_probe")
+    try:
+        c.subscribe(DiagnosticStatus, "/arm1/plan_status", qos_latched(10))
+        pub = c.node.create_publisher(JointState, "/arm1/initial_state", qos_reliable(10))
+        assert c.wait_for_subscriber(pub, 120), stop(proc)
+        assert c.wait_for(lambda: ("sooc_planner", "/arm1") in c.node.get_node_names_and_namespaces(), 10)
+        waited = []
+        for i in range(20):
+            msg = JointState(name=["shoulder", "elbow"], position=[0.0625 + 0.01 * (i % 3), 1.26],
+                             velocity=[0.0, 0.0])
+            msg.header.stamp.sec = 500 + i
+            key = C.stamp_str((500 + i, 0))
+            t0 = time.time()
+            pub.publish(msg)
+            # the first request builds the NLP; a lost sample is repaired at the 3 s heartbeat
+            assert c.wait_for(lambda: any(C.diagnostic_values(s).get("request_stamp") == key
+                                          for s in c.messages("/arm1/plan_status")), 120 if i == 0 else 10), \
+                (i, waited)
+            waited.append(time.time() - t0)
+            time.sleep(0.3)
+        topics = {t for t, _ in c.node.get_topic_names_and_types()}
+        assert {"/arm1/plan", "/arm1/muscle_commands", "/arm1/predicted_mean"} <= topics
+        assert not {"/plan", "/muscle_commands", "/initial_state"} & topics
+    finally:
+        c.close()
+        stop(proc)
