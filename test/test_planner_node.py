@@ -354,9 +354,11 @@ def test_a_namespaced_planner_started_as_its_launch_file_does_answers_every_requ
                 (i, waited)
             waited.append(time.time() - t0)
             time.sleep(0.3)
-        topics = {t for t, _ in c.node.get_topic_names_and_types()}
-        assert {"/arm1/plan", "/arm1/muscle_commands", "/arm1/predicted_mean"} <= topics
-        assert not {"/plan", "/muscle_commands", "/initial_state"} & topics
+        # the planner's own topics (this module's root-namespace planner and clients share the graph)
+        own = {t for t, _ in c.node.get_publisher_names_and_types_by_node("sooc_planner", "/arm1")}
+        own |= {t for t, _ in c.node.get_subscriber_names_and_types_by_node("sooc_planner", "/arm1")}
+        assert {"/arm1/plan", "/arm1/muscle_commands", "/arm1/predicted_mean", "/arm1/initial_state"} <= own
+        assert not [t for t in own if not t.startswith("/arm1/") and t not in ("/rosout", "/parameter_events", "/diagnostics")], own
     finally:
         c.close()
         stop(proc)

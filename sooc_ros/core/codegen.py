@@ -20,7 +20,7 @@ import tempfile
 import time
 import weakref
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 import casadi as ca
 
@@ -58,7 +58,7 @@ def stop(*_):
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     os.killpg(0, signal.SIGTERM)  # gcc removes its temporary files
     try:
-        child.wait(0.5)
+        child.wait(0.2)
     except subprocess.TimeoutExpired:
         pass
     os.killpg(0, signal.SIGKILL)
@@ -77,15 +77,29 @@ def _compiler_command(argv: list) -> list:
     return [sys.executable, "-I", "-S", "-c", _GUARD, str(os.getpid()), *argv]
 
 
-def _sweep_partial(folder: Path) -> None:
-    """Remove the partial outputs (``*.<pid>.tmp``) that processes since killed left in folder."""
+def _sweep_dead(folder: Path, pattern: str, pid_of: Callable[[str], str]) -> None:
+    """Remove what processes since killed left in folder: the entries matching pattern whose
+    name's pid (pid_of(name)) is no process's any more."""
     try:
-        entries = list(folder.glob("*.tmp"))
+        entries = list(folder.glob(pattern))
     except OSError:
         return
-    for f in entries:
-        if f.name.count(".") >= 2 and _dead(f.name.rsplit(".", 2)[-2]):
-            f.unlink(missing_ok=True)
+    for entry in entries:
+        if _dead(pid_of(entry.name)):
+            if entry.is_dir():
+                shutil.rmtree(entry, ignore_errors=True)
+            else:
+                entry.unlink(missing_ok=True)
+
+
+def _sweep_partial(folder: Path) -> None:
+    """The partial outputs (``*.<pid>.tmp``) of dead processes."""
+    _sweep_dead(folder, "*.tmp", lambda name: name.rsplit(".", 2)[-2] if name.count(".") >= 2 else "")
+
+
+def _sweep_sources(folder: Path) -> None:
+    """The generated-source folders (``sooc_cg_<pid>_*``) of dead processes."""
+    _sweep_dead(folder, "sooc_cg_*_*", lambda name: name.split("_")[2])
 
 
 def _dead(pid: str) -> bool:
@@ -99,17 +113,6 @@ def _dead(pid: str) -> bool:
     except (PermissionError, OverflowError, OSError):
         pass  # alive (another user's), or not a pid
     return False
-
-
-def _sweep_sources(folder: Path) -> None:
-    """Remove the generated-source folders (``sooc_cg_<pid>_*``) of processes since killed."""
-    try:
-        entries = list(folder.glob("sooc_cg_*_*"))
-    except OSError:
-        return
-    for d in entries:
-        if d.is_dir() and _dead(d.name.split("_")[2]):
-            shutil.rmtree(d, ignore_errors=True)
 
 
 # compilers running and temporary source folders in use, for abort_compiles()
@@ -385,6 +388,9 @@ def compile_many(sources: Sequence[tuple], flags=DEFAULT_FLAGS) -> tuple[list, b
                     continue
                 finish(done)
                 running.remove(done)
+            if _ABORTED:  # abort_compiles ran while this waited for a slot: start no more
+                errors.append("compiling stopped: the process is shutting down")
+                break
             tmp = lib.with_suffix(f".{os.getpid()}.tmp")
             log = tempfile.TemporaryFile()  # not a pipe: a chatty compiler must not block on it
             # its own process group, so that _stop reaches cc1 and as; that also keeps a terminal's
@@ -398,6 +404,8 @@ def compile_many(sources: Sequence[tuple], flags=DEFAULT_FLAGS) -> tuple[list, b
                 raise CompileError(f"cannot run the C compiler {cc!r}: {exc.strerror or exc}") from None
             _RUNNING.add((proc, tmp))
             running.append((src, lib, tmp, proc, log))
+            if _ABORTED:  # abort_compiles ran as it started, and may not have seen it
+                _stop(proc, tmp)
         while running:
             finish(running[0])  # still listed while it waits: an interrupt there must stop it
             running.pop(0)
