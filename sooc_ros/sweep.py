@@ -519,7 +519,7 @@ def note():
     while todo:
         p = todo.pop()
         for c, (pp, start) in t.items():
-            if pp == p and c not in seen and c != os.getpid():
+            if pp == p and c != os.getpid():  # the whole tree each time: workers come later
                 seen[c] = start
                 todo.append(c)
 def reap(*_):
