@@ -365,6 +365,24 @@ def _alive(pid: int) -> bool:
         return False
 
 
+def _family(pid: int) -> dict:
+    """pid -> command name of every descendant of pid."""
+    found, todo = {}, [pid]
+    while todo:
+        try:
+            kids = _children(todo.pop())
+        except OSError:  # it ended meanwhile
+            continue
+        for c in kids:
+            if c not in found:
+                try:
+                    found[c] = Path(f"/proc/{c}/comm").read_text().strip()
+                except OSError:
+                    found[c] = ""
+                todo.append(c)
+    return found
+
+
 def _start_big_sweep(tmp_path, workers: int = 2, backend: str = "local"):
     """A 10^6-point grid (stiffness1d-sized points): started, its first rows written."""
     f = _sweep_file(tmp_path, "SLOW", "  q_var: {linspace: [1.0, 2.0, 1000]}\n  T: {linspace: [0.5, 1.0, 1000]}\n")
@@ -414,11 +432,7 @@ def test_workers_die_with_a_killed_or_terminated_sweep(tmp_path, sig, backend):
     if backend == "ray":
         pytest.importorskip("ray")
     proc, out = _start_big_sweep(tmp_path, backend=backend)
-    family, todo = [], [proc.pid]
-    while todo:
-        kids = [c for c in _children(todo.pop()) if c not in family]
-        family += kids
-        todo += kids
+    family = list(_family(proc.pid))
     assert len(family) >= 2, family  # the two workers (and the resource tracker; Ray's processes)
     t0 = time.time()
     proc.send_signal(sig)
@@ -499,38 +513,13 @@ def test_a_damaged_library_is_rebuilt_with_a_warning_never_loaded(tmp_path):
         assert "damaged" not in _sooc(*args, env=env).stderr
 
 
-def _processes() -> dict:
-    """pid -> (parent pid, command name, state) of every process, from /proc."""
-    out = {}
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                st = (d / "stat").read_text()
-            except OSError:
-                continue
-            rest = st[st.rindex(")") + 2:].split()
-            out[int(d.name)] = (int(rest[1]), st[st.index("(") + 1:st.rindex(")")], rest[0])
-    return out
-
-
-def _descendants(pid: int) -> dict:
-    ps, found, todo = _processes(), {}, [pid]
-    while todo:
-        parent = todo.pop()
-        for child, (pp, comm, _) in ps.items():
-            if pp == parent and child not in found:
-                found[child] = comm
-                todo.append(child)
-    return found
-
-
 @pytest.mark.skipif(not Path("/proc/self/stat").is_file(), reason="reads /proc")
 def test_two_planners_on_one_cache_and_one_killed_mid_compile(tmp_path):
     """Two `sooc plan` of the planar arm on one empty cache, one SIGKILLed while its compilers
     run: its compilers die with it (they ran on for seconds to minutes as orphans before, the
     Panda's using gigabytes), the other plans; a third run compiles nothing and plans the same
     cost; every library in the cache has its whole, matching checksum; the killed one's partial
-    outputs and generated sources are gone after the next compile."""
+    outputs and generated sources are what the sweep a compile starts with removes."""
     import json
 
     from sooc_ros.core import codegen
@@ -543,7 +532,7 @@ def test_two_planners_on_one_cache_and_one_killed_mid_compile(tmp_path):
     try:
         t0, compilers = time.time(), {}
         while time.time() - t0 < 120 and victim.poll() is None:
-            compilers = {p: c for p, c in _descendants(victim.pid).items() if c in ("gcc", "cc1", "as")}
+            compilers = {p: c for p, c in _family(victim.pid).items() if c in ("gcc", "cc1", "as")}
             if "cc1" in compilers.values():
                 break
             time.sleep(0.01)
@@ -552,8 +541,7 @@ def test_two_planners_on_one_cache_and_one_killed_mid_compile(tmp_path):
         victim.wait()
         deadline, alive = time.time() + 10, compilers
         while alive and time.time() < deadline:
-            ps = _processes()
-            alive = {p: c for p, c in compilers.items() if p in ps and ps[p][1] == c and ps[p][2] != "Z"}
+            alive = {p: c for p, c in compilers.items() if _alive(p)}
             time.sleep(0.1)
         assert not alive, f"compilers outlived the killed planner: {alive}"
         out, err = other.communicate(timeout=300)

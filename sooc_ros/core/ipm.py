@@ -222,7 +222,7 @@ class RiccatiIPM:
         self.df = 1.0
         self._lbg0 = np.zeros(ng) if self.lbg is None else self.lbg
         for k, n in (("gb_r", nw), ("c_r", ng), ("sigma_r", nU), ("delta_r", 1), ("delta_c_r", 1),
-                     ("dx_r", nw), ("nneg_r", 1), ("minabs_r", 1), ("S_r", fns["step"].nnz_out(6))):
+                     ("dx_r", nw), ("S_r", fns["step"].nnz_out(6))):
             b[k] = z(n)
         jrows = np.asarray(fns["jac_g"].sparsity_out(1).get_triplet()[0], dtype=np.intp)
         self._jac_rows = jrows  # the row of each Jacobian non-zero
@@ -255,7 +255,7 @@ class RiccatiIPM:
         # feasibility restoration: the step of min zeta/2 |x + dx - x_R|^2 - mu sum log(s) subject
         # to the linearised constraints (the Hessian's buffer H0 stays zero)
         self._step_r = B("step", ["J", "H0", "gb_r", "c_r", "ones", "sigma_r", "delta_r", "delta_c_r"],
-                         ["dx_r", None, None, None, "nneg_r", "minabs_r", "S_r"])
+                         ["dx_r", None, None, None, None, None, "S_r"])
         self._accept = B("ipm_accept", ["x", "zL", "zU", "dzL", "dzU", "a_z_in", "mu"], ["zL2", "zU2"])
         # set to a list to record per iteration (it, mu, theta, phi, dual_inf, alpha, alpha_max,
         # alpha_z, delta_w, f-type step, max |alpha dx|)
@@ -273,13 +273,9 @@ class RiccatiIPM:
             return False
         if self.nT == 0:
             return nneg == 0
-        S = b["S"].reshape(self.nT, self.nT)
         if nneg == 0:  # the usual case: S must be negative definite (a Cholesky test, ~5 us)
-            try:
-                np.linalg.cholesky(-0.5 * (S + S.T))
-                return True
-            except np.linalg.LinAlgError:
-                return False
+            return self._schur_negative(b["S"])
+        S = b["S"].reshape(self.nT, self.nT)
         ev = np.linalg.eigvalsh(0.5 * (S + S.T))
         if np.min(np.abs(ev)) <= 1e-12 * max(1.0, np.max(np.abs(ev))):
             return False
