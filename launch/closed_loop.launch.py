@@ -5,6 +5,7 @@ replayed into the simulator instead of the live planner (real ROS 2 installs: `r
     ros2 launch sooc_ros closed_loop.launch.py namespace:=arm1 bag:=out/arm1
     ros2 launch sooc_ros closed_loop.launch.py replay_bag:=out/run record:=false
     ros2 launch sooc_ros closed_loop.launch.py model:=<a model>
+    ros2 launch sooc_ros closed_loop.launch.py autostart:=false   (then `ros2 lifecycle set`)
     ros2 launch sooc_ros closed_loop.launch.py robot:=true rviz:=true
 
 Both nodes start from the model's task file; planner_params / simulator_params (default
@@ -37,6 +38,8 @@ ARGUMENTS = [  # name, default, description
                                                                  "model's task file; planner.yaml: the arm's full table)"),
     ("simulator_params", os.path.join(CONFIG, "model_nodes.yaml"), "plant simulator parameter file "
                                                                    "(simulator.yaml: the arm's full table)"),
+    ("autostart", "true", "configure and activate the planner and the simulator at start; false: "
+                          "managed nodes, brought up with `ros2 lifecycle set <node> configure` and `activate`"),
     ("record", "true", "record every planner and simulator topic into `bag`"),
     ("bag", "out/run", "the bag the recorder writes: a rosbag2 folder, or NAME.mcap for one file (replaced)"),
     ("replay_bag", "", "a recorded bag whose plans (muscle_commands, predicted_mean, "
@@ -97,6 +100,7 @@ def _robot_and_rviz(context):
 def generate_launch_description():
     ns = LaunchConfiguration("namespace")
     model = LaunchConfiguration("model")
+    autostart = LaunchConfiguration("autostart")
     replaying = PythonExpression(["'", LaunchConfiguration("replay_bag"), "' != ''"])
     plan_topics = [PathJoinSubstitution(["/", ns, t]) for t in
                    ("muscle_commands", "predicted_mean", "predicted_covariance")]
@@ -106,10 +110,10 @@ def generate_launch_description():
         GroupAction([
             PushRosNamespace(ns),
             Node(package="sooc_ros", executable="planner_node", name="sooc_planner",
-                 parameters=[LaunchConfiguration("planner_params"), {"model": model}], output="screen",
+                 parameters=[LaunchConfiguration("planner_params"), {"model": model, "autostart": autostart}], output="screen",
                  condition=UnlessCondition(replaying)),
             Node(package="sooc_ros", executable="plant_simulator_node", name="sooc_plant_simulator",
-                 parameters=[LaunchConfiguration("simulator_params"), {"model": model}], output="screen"),
+                 parameters=[LaunchConfiguration("simulator_params"), {"model": model, "autostart": autostart}], output="screen"),
             Node(package="sooc_ros", executable="recorder_node", name="sooc_recorder",
                  parameters=[{"output": LaunchConfiguration("bag")}], output="screen",
                  condition=IfCondition(LaunchConfiguration("record"))),

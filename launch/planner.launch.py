@@ -13,7 +13,11 @@ def generate_launch_description():
     return LaunchDescription([
         DeclareLaunchArgument("namespace", default_value="", description="namespace of the planner and its topics"),
         DeclareLaunchArgument("params_file", default_value=params, description="planner parameter file"),
+        DeclareLaunchArgument("autostart", default_value="true",
+                              description="configure and activate at start; false: a managed node, brought up "
+                                          "with `ros2 lifecycle set <node> configure`, then `activate`"),
         Node(package="sooc_ros", executable="planner_node", name="sooc_planner",
              namespace=LaunchConfiguration("namespace"),
-             parameters=[LaunchConfiguration("params_file")], output="screen"),
+             parameters=[LaunchConfiguration("params_file"), {"autostart": LaunchConfiguration("autostart")}],
+             output="screen"),
     ])

@@ -134,6 +134,7 @@ ERROR_CODES = {
     "CANCELED": 31,           # the client cancelled (the action goal ends CANCELED)
     "SUPERSEDED": 32,         # a newer request came while it waited in the latest-wins queue
     "CONFIGURE_FAILED": 40,   # the planner's configuration could not be built
+    "INACTIVE": 41,           # a managed planner that is not active (lifecycle) refused the request
     "REPLAN_REFUSED": 50,     # re-planning mode: a measured state refused
     "REPLAN_FAILED": 51,      # re-planning mode: the re-plan's solve failed (the trial keeps its commands)
     "REPLAN_DEADLINE": 52,    # re-planning mode: the re-plan came after its interval began

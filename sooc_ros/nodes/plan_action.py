@@ -24,7 +24,10 @@ from .. import contract as T
 from ..planning import PlanOutcome, PlanRequest, refusal_code, refused_as
 from . import conversions as C
 
-__all__ = ["GetPlanServer", "PlanMotionServer", "status_message", "typed_status"]
+__all__ = ["GetPlanServer", "PlanMotionServer", "status_message", "typed_status", "INACTIVE"]
+
+INACTIVE = ("INACTIVE: the planner is not active (a managed node: `ros2 lifecycle set <node> activate`); "
+            "the request is not planned")
 
 LEVELS = {"OK": PlanStatus.OK, "WARN": PlanStatus.WARN, "ERROR": PlanStatus.ERROR}
 
@@ -83,9 +86,18 @@ class PlanMotionServer:
         self._lock = threading.Lock()
         self._active: Optional[dict] = None  # the goal now served: {"handle", "request", "preempted"}
         self.server = ActionServer(node, PlanMotion, T.PLAN_ACTION, execute_callback=self._execute,
-                                   goal_callback=lambda goal: GoalResponse.ACCEPT,
+                                   goal_callback=self._goal,
                                    cancel_callback=lambda handle: CancelResponse.ACCEPT,
                                    result_timeout=RESULT_TIMEOUT)
+
+    def _goal(self, goal) -> GoalResponse:
+        """Accepted while the node serves (a managed node that is not active rejects it, as
+        nav2's servers do)."""
+        if getattr(self.node, "serving", True):
+            return GoalResponse.ACCEPT
+        self.node.get_logger().warning(f"plan_motion goal {C.stamp_str(C.stamp_tuple(goal.initial_state.header.stamp))}: "
+                                       f"rejected: {INACTIVE}")
+        return GoalResponse.REJECT
 
     async def _execute(self, handle):
         entry = {"handle": handle, "preempted": False}
@@ -175,6 +187,8 @@ def awaitable(node, req: PlanRequest) -> Future:
 def checked(node, req: PlanRequest, field: str) -> Optional[PlanOutcome]:
     """None if the node's planning service takes the request, else its refusal (INVALID_STATE,
     INVALID_COVARIANCE, INVALID_TARGET or INVALID_REQUEST)."""
+    if not getattr(node, "serving", True):
+        return PlanOutcome(req, None, "ERROR", "INACTIVE", INACTIVE)
     try:
         with refused_as("INVALID_STATE"):
             C.checked_stamp(req.stamp, field)

@@ -24,7 +24,6 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PointStamped
 from rcl_interfaces.msg import ParameterType as PT
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from trajectory_msgs.msg import JointTrajectory
@@ -39,8 +38,9 @@ from ..replanning import applicable
 from . import conversions as C
 from . import markers as M
 from .cli import parse_cli
+from .managed import ManagedNode
 from .params import choices_of, declare_parameters, parameter_table
-from .plan_action import GetPlanServer, PlanMotionServer, log_outcome, typed_status
+from .plan_action import INACTIVE, GetPlanServer, PlanMotionServer, log_outcome, typed_status
 from .realtime import RealtimeWhileRunning
 from .spin import spin_node
 from .workers import Intake, LatestWins, TakingWorker, OwnSubscriptions
@@ -84,7 +84,12 @@ def check_parameter(name: str, value, table: Optional[dict] = None, choices: Opt
                        CHOICES if choices is None else choices)
 
 
-class PlannerNode(Node):
+class PlannerNode(ManagedNode):
+    """The planner as a managed node (managed.ManagedNode): its parameters are declared at start;
+    configure makes the planning service, its topics, action and service and builds the NLP (with
+    autostart the build runs in the background and the first requests wait for it); it serves
+    while active."""
+
     def __init__(self, **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
         declare_parameters(self, HEAD, read_only=tuple(HEAD))
@@ -94,6 +99,14 @@ class PlannerNode(Node):
         self.table, self.choices = model_table(model, self.get_parameter("task_file").value)
         declare_parameters(self, {k: v for k, v in self.table.items() if k not in HEAD},
                            self.choices)
+        self.service = None  # configure makes it
+        self._restoring = None  # the thread setting parameters back (a set from any other is checked)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.start()
+
+    def make(self) -> None:
+        """configure: the planning service, topics, workers, action and service (the NLP build
+        starts on the solver thread; without autostart configure waits for it)."""
         self.service = PlanningService(self._config_from_parameters())
         self.io, self.frame = self.service.io, self.service.frame
         self.service.on_build = self._on_build
@@ -103,31 +116,27 @@ class PlannerNode(Node):
         # the parameter values of the configuration in effect: a change that fails after it was
         # accepted is set back to these (otherwise it stays shown, and every later rebuild reads it)
         self._good = {n: self.get_parameter(n).value for n in self.table}
-        self._restoring = None  # the thread setting them back (a set from any other is checked)
-        self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self._shed = 0  # requests superseded so far (each got its WARN status)
         self._cov: Optional[np.ndarray] = None
         self._target: Optional[np.ndarray] = None
 
-        self.pub_u = self.create_publisher(JointTrajectory, T.MUSCLE_COMMANDS, topic_qos(T.MUSCLE_COMMANDS))
-        self.pub_mean = self.create_publisher(JointTrajectory, T.PREDICTED_MEAN, topic_qos(T.PREDICTED_MEAN))
-        self.pub_cov = self.create_publisher(Float64MultiArray, T.PREDICTED_COVARIANCE, topic_qos(T.PREDICTED_COVARIANCE))
-        self.pub_markers = self.create_publisher(MarkerArray, T.PLAN_MARKERS, topic_qos(T.PLAN_MARKERS))
-        self.pub_plan = self.create_publisher(PlanMsg, T.PLAN, topic_qos(T.PLAN))  # the typed plan
-        self.pub_outputs = {name: self.create_publisher(Float64MultiArray, T.output_topic(name),
-                                                        topic_qos(T.output_topic(name)))
+        pub = self.publisher
+        self.pub_u = pub(JointTrajectory, T.MUSCLE_COMMANDS, topic_qos(T.MUSCLE_COMMANDS))
+        self.pub_mean = pub(JointTrajectory, T.PREDICTED_MEAN, topic_qos(T.PREDICTED_MEAN))
+        self.pub_cov = pub(Float64MultiArray, T.PREDICTED_COVARIANCE, topic_qos(T.PREDICTED_COVARIANCE))
+        self.pub_markers = pub(MarkerArray, T.PLAN_MARKERS, topic_qos(T.PLAN_MARKERS))
+        self.pub_plan = pub(PlanMsg, T.PLAN, topic_qos(T.PLAN))  # the typed plan
+        self.pub_outputs = {name: pub(Float64MultiArray, T.output_topic(name), topic_qos(T.output_topic(name)))
                             for name in self.service.output_names}  # the model's series (Model.outputs)
-        self.pub_status = self.create_publisher(DiagnosticStatus, T.PLAN_STATUS, topic_qos(T.PLAN_STATUS))
-        self.pub_latest = self.create_publisher(PlanStatus, T.LATEST_STATUS, topic_qos(T.LATEST_STATUS))
-        self.pub_diag = self.create_publisher(DiagnosticArray, T.DIAGNOSTICS, topic_qos(T.DIAGNOSTICS))
-        self.create_subscription(Float64MultiArray, T.INITIAL_COVARIANCE, self._on_cov,
-                                 topic_qos(T.INITIAL_COVARIANCE))
-        self.create_subscription(PointStamped, T.TARGET, self._on_target, topic_qos(T.TARGET))
+        self.pub_status = pub(DiagnosticStatus, T.PLAN_STATUS, topic_qos(T.PLAN_STATUS))
+        self.pub_latest = pub(PlanStatus, T.LATEST_STATUS, topic_qos(T.LATEST_STATUS))
+        self.pub_diag = pub(DiagnosticArray, T.DIAGNOSTICS, topic_qos(T.DIAGNOSTICS))
+        self.subscription(Float64MultiArray, T.INITIAL_COVARIANCE, self._on_cov, topic_qos(T.INITIAL_COVARIANCE))
+        self.subscription(PointStamped, T.TARGET, self._on_target, topic_qos(T.TARGET))
         # re-planning mode: measured states of simulated trials in, a trial's commands out
         self._replans = None
-        self.pub_replanned = self.create_publisher(JointTrajectory, T.REPLANNED_COMMANDS,
-                                                   topic_qos(T.REPLANNED_COMMANDS))
+        self.pub_replanned = pub(JointTrajectory, T.REPLANNED_COMMANDS, topic_qos(T.REPLANNED_COMMANDS))
         self._new_plans: list = []  # (stamp ns, plan) published, for the re-plan worker
         self._replan_shed = 0
         # replan_priority (SCHED_FIFO) while the worker re-plans, normal scheduling for its
@@ -139,6 +148,8 @@ class PlannerNode(Node):
         # set while the re-planner serves the current configuration: a plan is published in
         # re-planning mode only then, so its first trials are served too
         self._replan_ready = threading.Event()
+        self._built = threading.Event()  # the first build has ended (self._build_error: how)
+        self._build_error: Optional[str] = None
         # the measured states go straight to the re-plan worker: it takes them from a
         # subscription of the node's own that its executor does not wait on (workers.OwnSubscriptions), the newest first
         self._io = OwnSubscriptions(self)
@@ -159,8 +170,38 @@ class PlannerNode(Node):
         # the planning action: the same requests with feedback, cancel and a result (plan_action)
         self._action = PlanMotionServer(self, self._jobs.submit, self._action_request, self.model_name, self.frame)
         self._get_plan = GetPlanServer(self, self._jobs.submit, self._action_request, self.model_name, self.frame)
-        self.get_logger().info(f"sooc_planner ready: model {model.name}, request initial_state names "
+        self.owned(self._action.destroy)
+        self.owned(self._get_plan.destroy)
+        if not self.autostart:  # a managed configure ends with the NLP built
+            while not self._built.wait(0.1):
+                if self.interrupted.is_set():
+                    raise RuntimeError("stopped (SIGINT / SIGTERM) while the NLP was being built")
+            if self._build_error:
+                raise RuntimeError(f"building the NLP failed: {self._build_error}")
+        self.get_logger().info(f"sooc_planner ready: model {self.model_name}, request initial_state names "
                                f"{list(self.io.position_names)} (latest-wins request policy)")
+
+    def unmake(self) -> bool:
+        """Stop the workers (a compile a build runs is stopped); True if they ended. The planning
+        service goes with them."""
+        configurer = getattr(self, "_configurer", None)
+        if configurer is not None:
+            configurer.shutdown(wait=False, cancel_futures=True)
+        ended = True
+        for worker in ("_intake", "_jobs", "_replans"):
+            w = getattr(self, worker, None)
+            if w is not None:
+                ended = w.close() and ended
+        configuring = getattr(self, "_configuring", None)
+        ended = ended and not (configuring is not None and configuring.is_set())
+        if not ended:
+            abort_compiles()
+            return False
+        if getattr(self, "_io", None) is not None:
+            self._io.destroy()
+            self._io = None
+        self.service = None
+        return True
 
     # ---------------------------------------------------------------- parameters
     def _config_from_parameters(self, overrides: Optional[dict] = None):
@@ -181,6 +222,8 @@ class PlannerNode(Node):
             cfg = self._config_from_parameters(changes)
         except ValueError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
+        if self.service is None:  # unconfigured: configure reads the values
+            return SetParametersResult(successful=True)
         # a model's own code (its problems factory) runs off the executor: a set waits for it
         # CONFIGURE_WAIT s and is refused if it fails by then; a slower one is accepted, and if it
         # fails later that is an ERROR status and the previous configuration stays
@@ -254,6 +297,9 @@ class PlannerNode(Node):
         req = PlanRequest(names=list(msg.name), position=list(msg.position),
                           velocity=list(msg.velocity), covariance=self._cov, target=self._target,
                           stamp=C.stamp_tuple(msg.header.stamp), received=time.monotonic())
+        if not self.serving:  # inactive: said in the log (its publishers are off)
+            log_outcome(self, "ERROR", "INACTIVE", INACTIVE, req.stamp)
+            return
         try:
             with refused_as("INVALID_STATE"):
                 C.checked_stamp(req.stamp, T.INITIAL_STATE)
@@ -302,7 +348,10 @@ class PlannerNode(Node):
                         f"{k}: {v * 1e3:.2f} ms" for k, v in measured.items())
                        if self.service.config.threads == 0 and measured else ""))
         except Exception as exc:  # noqa: BLE001 - reported, node stays up
+            self._build_error = str(exc)
             self.get_logger().error(f"building the NLP failed: {exc}")
+        finally:
+            self._built.set()
 
     def _solve(self, req: PlanRequest) -> None:
         try:
@@ -327,7 +376,7 @@ class PlannerNode(Node):
     # ---------------------------------------------------------------- re-planning mode
     def _measured_job(self, msg: JointState):
         """The re-plan job of a measured state (on the re-plan worker), or None: not a trial's."""
-        if not self.service.config.replan or not msg.header.frame_id.startswith("trial_"):
+        if not self.serving or not self.service.config.replan or not msg.header.frame_id.startswith("trial_"):
             return None
         return ("measured", C.stamp_tuple(msg.header.stamp), msg.header.frame_id,
                 list(msg.name), list(msg.position), list(msg.velocity), time.monotonic())
@@ -472,22 +521,6 @@ class PlannerNode(Node):
         self.pub_diag.publish(arr)
         self.pub_latest.publish(typed_status(self, level, error, message, stamp,
                                              self.model_name, values))
-
-    def close(self) -> bool:
-        """False if a worker is still busy (see spin_node); a compile it runs is stopped."""
-        self._configurer.shutdown(wait=False, cancel_futures=True)
-        self._action.destroy()
-        self._get_plan.destroy()
-        ended = self._intake.close()
-        ended = self._jobs.close() and not self._configuring.is_set() and ended
-        if self._replans is not None:
-            ended = self._replans.close() and ended
-            if ended:
-                self._io.destroy()
-        if not ended:
-            abort_compiles()
-        return ended
-
 
 def main(argv=None) -> int:
     argv = parse_cli("planner_node", "SOOC planner: initial_state requests -> open-loop muscle "

@@ -23,7 +23,6 @@ from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import PointStamped
 from rcl_interfaces.msg import ParameterType as PT
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from trajectory_msgs.msg import JointTrajectory
@@ -37,6 +36,7 @@ from ..simulation import NoReplanner, PlanMessageSet, PlantSimulator, SimulatorC
 from . import conversions as C
 from . import markers as M
 from .cli import parse_cli
+from .managed import ManagedNode
 from .pacing import AckPacer
 from .params import check_parameter, choices_of, declare_parameters, parameter_table
 from .spin import spin_node
@@ -69,7 +69,10 @@ def model_table(model, task_file: str = "") -> tuple[dict, dict]:
 PARAMETERS, CHOICES = model_table(get_model(DEFAULT))  # the default model's table (docs, simulator.yaml)
 
 
-class PlantSimulatorNode(Node):
+class PlantSimulatorNode(ManagedNode):
+    """The plant simulator as a managed node (managed.ManagedNode): configure makes the plant,
+    its topics and its batch worker; it runs batches while active."""
+
     def __init__(self, **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
         declare_parameters(self, HEAD, read_only=tuple(HEAD))
@@ -77,25 +80,30 @@ class PlantSimulatorNode(Node):
         self.model, self.model_name = model, model.name
         self.table, self.choices = model_table(model, self.get_parameter("task_file").value)
         declare_parameters(self, {k: v for k, v in self.table.items() if k not in HEAD}, self.choices)
+        self.sim = None  # configure makes it
+        self.add_on_set_parameters_callback(self._on_set)
+        self.start()
+
+    def make(self) -> None:
         self.sim = PlantSimulator(self._config())
         self.frame = self.sim.frame
-        self.add_on_set_parameters_callback(self._on_set)
         self._sets: dict[tuple, PlanMessageSet] = {}
         self._done: OrderedDict = OrderedDict()  # stamps already queued (bounded: a long run must not grow)
-        self.pub_js = self.create_publisher(JointState, T.SIM_JOINT_STATES, topic_qos(T.SIM_JOINT_STATES))
-        self.pub_hand = self.create_publisher(PointStamped, T.SIM_HAND, topic_qos(T.SIM_HAND))
-        self.pub_trial = self.create_publisher(JointTrajectory, T.SIM_TRIAL, topic_qos(T.SIM_TRIAL))
-        self.pub_summary = self.create_publisher(DiagnosticStatus, T.SIM_SUMMARY, topic_qos(T.SIM_SUMMARY))
-        self.pub_markers = self.create_publisher(MarkerArray, T.SIM_MARKERS, topic_qos(T.SIM_MARKERS))
+        pub, sub = self.publisher, self.subscription
+        self.pub_js = pub(JointState, T.SIM_JOINT_STATES, topic_qos(T.SIM_JOINT_STATES))
+        self.pub_hand = pub(PointStamped, T.SIM_HAND, topic_qos(T.SIM_HAND))
+        self.pub_trial = pub(JointTrajectory, T.SIM_TRIAL, topic_qos(T.SIM_TRIAL))
+        self.pub_summary = pub(DiagnosticStatus, T.SIM_SUMMARY, topic_qos(T.SIM_SUMMARY))
+        self.pub_markers = pub(MarkerArray, T.SIM_MARKERS, topic_qos(T.SIM_MARKERS))
         # deeper reader queues than the planner's depth-1 writers: plans every few ms wait here
         # for the executor instead of overwriting each other unseen (3 of 250 plans at 20 ms got
         # no summary); a late joiner still gets only the latched last plan
-        self.create_subscription(JointTrajectory, T.MUSCLE_COMMANDS, self._on_commands, qos_latched(PLAN_QUEUE))
-        self.create_subscription(JointTrajectory, T.PREDICTED_MEAN, self._on_mean, qos_latched(PLAN_QUEUE))
-        self.create_subscription(Float64MultiArray, T.PREDICTED_COVARIANCE, self._on_cov, qos_latched(PLAN_QUEUE))
+        sub(JointTrajectory, T.MUSCLE_COMMANDS, self._on_commands, qos_latched(PLAN_QUEUE))
+        sub(JointTrajectory, T.PREDICTED_MEAN, self._on_mean, qos_latched(PLAN_QUEUE))
+        sub(Float64MultiArray, T.PREDICTED_COVARIANCE, self._on_cov, qos_latched(PLAN_QUEUE))
         # or the whole plan in one typed message: a stamp is simulated once, from whichever of
         # the two (the typed plan, or the three topics paired by stamp) completes it first
-        self.create_subscription(PlanMsg, T.PLAN, self._on_plan, qos_latched(PLAN_QUEUE))
+        sub(PlanMsg, T.PLAN, self._on_plan, qos_latched(PLAN_QUEUE))
         # closed-loop mode: the re-planning planner's replies to the measured states, taken by the
         # batch's own thread from a subscription of the node's own that its executor does not wait on
         # (workers.OwnSubscriptions): at each interval boundary a trial sees every reply DDS has received by then,
@@ -112,6 +120,18 @@ class PlantSimulatorNode(Node):
         self._jobs = LatestWins("sooc_simulator", self._batch,
                                 lambda job: self._summary(job[0], "WARN", "superseded", {"category": "SUPERSEDED"}))
         self.get_logger().info("sooc_plant_simulator ready")
+
+    def unmake(self) -> bool:
+        """Stop the batch worker (a compile it runs is stopped); True if it ended."""
+        jobs = getattr(self, "_jobs", None)
+        if jobs is not None and not jobs.close():
+            abort_compiles()
+            return False
+        if getattr(self, "_io", None) is not None:
+            self._io.destroy()
+            self._io = None
+        self._jobs, self.sim = None, None
+        return True
 
     def _config(self, overrides: Optional[dict] = None) -> SimulatorConfig:
         v = {n: self.get_parameter(n).value for n in self.table}
@@ -130,7 +150,8 @@ class PlantSimulatorNode(Node):
             sim = PlantSimulator(self._config(changes))
         except ValueError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
-        self.sim = sim
+        if self.sim is not None:  # configured (else configure makes it from the values)
+            self.sim = sim
         return SetParametersResult(successful=True)
 
     # ---------------------------------------------------------------- inputs
@@ -241,6 +262,10 @@ class PlantSimulatorNode(Node):
         if reused:
             self.get_logger().warning(f"plan stamp {C.stamp_str(stamp)} re-used: a second plan with it "
                                       "is simulated too (its summary is a WARN)")
+        if not self.serving:  # a managed simulator that is not active (its publishers are off)
+            self.get_logger().warning(f"plan {C.stamp_str(stamp)} not simulated: the simulator is not active "
+                                      "(`ros2 lifecycle set <node> activate`)")
+            return
         self._jobs.submit((stamp, plan, self.sim, reused))
 
     # ---------------------------------------------------------------- closed loop
@@ -428,16 +453,6 @@ class PlantSimulatorNode(Node):
             self.get_logger().info(text)
         else:  # the summary itself says ERROR where it is one
             self.get_logger().warning(text)
-
-    def close(self) -> bool:
-        """False if the worker is still busy (see spin_node); a compile it runs is stopped."""
-        ended = self._jobs.close()
-        if ended:
-            self._io.destroy()
-        else:
-            abort_compiles()
-        return ended
-
 
 def main(argv=None) -> int:
     argv = parse_cli("plant_simulator_node", "Runs published SOOC plans on the model's stochastic plant "

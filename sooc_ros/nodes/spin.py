@@ -69,8 +69,15 @@ def spin_node(make_node: Callable, argv: list, poll: float = 0.1) -> int:
     except RCLError as exc:  # e.g. a params file that does not parse
         print(f"{prog}: error: {str(exc).splitlines()[0]}", file=sys.stderr)
         return 2
-    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     node = None
+
+    def on_signal(*_):
+        stop.set()
+        interrupt = getattr(node, "interrupt", None)  # a managed node's configure waiting for a build
+        if interrupt is not None:
+            interrupt()
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     executor = SingleThreadedExecutor()  # nodes solve on their own worker threads
     try:
         try:

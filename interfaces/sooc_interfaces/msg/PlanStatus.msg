@@ -22,6 +22,7 @@ uint16 PREEMPTED = 30            # a newer goal took over (the goal ends ABORTED
 uint16 CANCELED = 31             # the client cancelled (the goal ends CANCELED)
 uint16 SUPERSEDED = 32           # a newer request came while it waited (latest wins)
 uint16 CONFIGURE_FAILED = 40     # the planner's configuration could not be built
+uint16 INACTIVE = 41             # a managed planner that is not active (lifecycle) refused the request
 uint16 REPLAN_REFUSED = 50       # re-planning mode: a measured state refused
 uint16 REPLAN_FAILED = 51        # re-planning mode: the re-plan failed (the trial keeps its commands)
 uint16 REPLAN_DEADLINE = 52      # re-planning mode: the re-plan came after its interval began
