@@ -74,16 +74,18 @@ class EulerMaruyama:
             raise InvalidProblem(f"system parameters must be {self._p.size} finite numbers")
         self._p[:] = values
 
-    def prepare(self) -> None:
-        """Build (compile, or load from the cache) every kernel now: no later batch compiles."""
+    def prepare(self, per_sample: bool = False) -> None:
+        """Build (compile, or load from the cache) every kernel now: no later batch compiles
+        (per_sample: those of a feedback law's controls)."""
         for K in self.STEP_BLOCKS:
             for B in self.SAMPLE_BLOCKS:
-                self._kernel(K, B)
+                self._kernel(K, B, per_sample)
 
-    def _kernel(self, K: int, B: int):
-        """(call, buffers) of K steps on B samples; buffers: x, u, t0, d, xi in and x_end, x_all out."""
-        if (K, B) in self._kernels:
-            return self._kernels[(K, B)]
+    def _kernel(self, K: int, B: int, per_sample: bool = False):
+        """(call, buffers) of K steps on B samples; buffers: x, u, t0, d, xi in and x_end, x_all
+        out; per_sample: u is (B, m), each sample's own (a feedback law), else (m,), shared."""
+        if (K, B, per_sample) in self._kernels:
+            return self._kernels[(K, B, per_sample)]
         sysm = self.system
         x0, u = ca.SX.sym("x", sysm.n), ca.SX.sym("u", sysm.m)
         t0, d = ca.SX.sym("t0"), ca.SX.sym("d")
@@ -97,9 +99,11 @@ class EulerMaruyama:
                 + sysm.G_p(x, u, t, p) @ xi[j * sysm.k:(j + 1) * sysm.k] * ca.sqrt(d)
             xs.append(x)
         one = ca.Function(f"em_{sysm.name}_k{K}", [x0, u, t0, d, xi, p], [x, ca.vertcat(*xs)])
-        mapped = one.map(f"em_{sysm.name}_k{K}_b{B}", "serial", B, [1, 2, 3, 5], [])
+        mapped = one.map(f"em_{sysm.name}_k{K}_b{B}" + ("_fb" if per_sample else ""), "serial", B,
+                         [2, 3, 5] if per_sample else [1, 2, 3, 5], [])
         n, k = sysm.n, sysm.k
-        buf = {"x": np.zeros((B, n)), "u": np.zeros(sysm.m), "t0": np.zeros(1), "d": np.zeros(1),
+        buf = {"x": np.zeros((B, n)), "u": np.zeros((B, sysm.m) if per_sample else sysm.m),
+               "t0": np.zeros(1), "d": np.zeros(1),
                "xi": np.zeros((B, K, k)), "p": pv, "end": np.zeros((B, n)), "all": np.zeros((B, K, n))}
         ins, outs = [buf[a] for a in ("x", "u", "t0", "d", "xi", "p")], [buf["end"], buf["all"]]
         call = None
@@ -114,22 +118,24 @@ class EulerMaruyama:
                 warnings.warn(f"Monte Carlo without compiled code: {exc}")
         if call is None:
             def call() -> None:  # C-order (B, n) memory is the column-major (n, B) CasADi reads
-                end, allx = mapped(buf["x"].T, buf["u"], buf["t0"][0], buf["d"][0],
+                end, allx = mapped(buf["x"].T, buf["u"].T, buf["t0"][0], buf["d"][0],
                                    buf["xi"].reshape(B, -1).T, buf["p"])
                 buf["end"][:] = np.asarray(end).T
                 buf["all"][:] = np.asarray(allx).T.reshape(B, K, n)
-        self._kernels[(K, B)] = (call, buf)
-        return self._kernels[(K, B)]
+        self._kernels[(K, B, per_sample)] = (call, buf)
+        return self._kernels[(K, B, per_sample)]
 
     def interval(self, X: np.ndarray, u: np.ndarray, t0: float, d: float, Xi: np.ndarray,
                  fine: bool = False, cancelled: Optional[Callable[[], bool]] = None):
         """X (S, n) at t0 -> (X after Xi.shape[1] steps of size d (S, n), states after each step
-        (S, steps, n) or None). Xi (S, steps, k): standard normals. ``cancelled()`` is asked
-        before each block of samples (Cancelled is raised)."""
+        (S, steps, n) or None). u: (m,), held for every sample, or (S, m), each sample's own.
+        Xi (S, steps, k): standard normals. ``cancelled()`` is asked before each block of
+        samples (Cancelled is raised)."""
         S, steps = Xi.shape[0], Xi.shape[1]
         n = self.system.n
-        if not self._kernels:
-            self.prepare()  # all at once: a later batch of another size or step count compiles nothing
+        per_sample = np.ndim(u) == 2
+        if not any(key[2] == per_sample for key in self._kernels):
+            self.prepare(per_sample)  # all at once: a later batch of another size or step count compiles nothing
         out = np.empty((S, n))
         out_all = np.empty((S, steps, n)) if fine else None
         s = 0
@@ -144,9 +150,13 @@ class EulerMaruyama:
             j = 0
             while j < steps:
                 K = next(kk for kk in self.STEP_BLOCKS if steps - j >= kk)
-                call, buf = self._kernel(K, B)
+                call, buf = self._kernel(K, B, per_sample)
                 buf["x"][:] = x
-                buf["u"][:] = u
+                if per_sample:
+                    buf["u"][:b] = u[s:s + b]
+                    buf["u"][b:] = u[s]
+                else:
+                    buf["u"][:] = u
                 buf["t0"][0], buf["d"][0] = t0 + j * d, d
                 buf["xi"][:b] = Xi[s:s + b, j:j + K]
                 buf["xi"][b:] = 0.0
@@ -172,8 +182,12 @@ def simulate(system: StochasticSystem, t_grid: np.ndarray, u: np.ndarray, x0: np
              dt: float = 1e-3, rng: Optional[np.random.Generator] = None,
              progress: Optional[Callable[[int, int], None]] = None,
              stepper: Optional[EulerMaruyama] = None, fine: bool = False,
-             cancelled: Optional[Callable[[], bool]] = None):
+             cancelled: Optional[Callable[[], bool]] = None,
+             feedback: Optional[Callable[[int, np.ndarray], np.ndarray]] = None):
     """Integrate S samples from x0 (S, n) with piecewise-constant u (N, m) held on each interval.
+
+    feedback(k, X (S, n)) -> the samples' controls (S, m) on interval k from their states at
+    t_k (a feedback law, e.g. core.feedback.FeedbackLaw.controls); None: u for every sample.
 
     Each interval [t_k, t_k+1) is split into ceil(h/dt) equal EM steps, so dt is an upper bound
     and the grid nodes are hit exactly; the noise of an interval is drawn NOISE_CHUNK steps at a
@@ -193,10 +207,11 @@ def simulate(system: StochasticSystem, t_grid: np.ndarray, u: np.ndarray, x0: np
         h = t_grid[kk + 1] - t_grid[kk]
         steps = steps_per_interval(h, dt)
         d = h / steps
+        uk = u[kk] if feedback is None else np.asarray(feedback(kk, X), float).reshape(S, system.m)
         for j0 in range(0, steps, NOISE_CHUNK):
             c = min(NOISE_CHUNK, steps - j0)
             Xi = rng.standard_normal((S, c, system.k))
-            X, X_all = stepper.interval(X, u[kk], float(t_grid[kk]) + j0 * d, d, Xi, fine, cancelled)
+            X, X_all = stepper.interval(X, uk, float(t_grid[kk]) + j0 * d, d, Xi, fine, cancelled)
             if fine:
                 fine_x.append(X_all)
         if fine:

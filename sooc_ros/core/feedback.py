@@ -1,0 +1,246 @@
+"""Feedback around a SOOC plan: time-varying LQG gains K_k and the covariance they predict.
+
+The plan's open-loop controls ū and mean m̄ are the nominal trajectory. Each interval k is
+linearised along it: the mean's RK4 step from m̄_k under ū_k gives Φ_k = ∂m_{k+1}/∂m_k and
+Γ_k = ∂m_{k+1}/∂u_k, and the noise the interval adds, W_k = ∫ Φ(t_{k+1}, s) G Gᵀ Φ(t_{k+1}, s)ᵀ ds
+(core.integrate.rk4_congruent, with the first-order Taylor terms f, ∂f/∂x, G Gᵀ at the mean).
+A deviation δx_k = x(t_k) − m̄_k fed back as u = ū_k + K_k δx_k, held over the interval (the
+sample-and-hold a controller applies), evolves as δx_{k+1} = (Φ_k + Γ_k K_k) δx_k + w_k,
+w_k ~ N(0, W_k), so the closed loop's covariance is
+
+    P_{k+1} = (Φ_k + Γ_k K_k) P_k (Φ_k + Γ_k K_k)ᵀ + W_k,   P_0 = the plan's,
+
+and K = 0 gives back the open-loop prediction (to the integrators' accuracy).
+
+The weights are the task's own cost. The expected cost of a Gaussian state is a function of
+(m, P, u): its coefficient of P is the state weight (E[xᵀQx] = mᵀQm + tr(QP): a cost's
+∂/∂P is the quadratic weight of a deviation), its curvature in u the control weight and its
+mixed (m, u) curvature the cross weight, each at the plan's (m̄_k, P̄_k, ū_k); the running cost
+is integrated over the interval (times h), the terminal cost's ∂/∂P weights δx_N. The gains
+minimise E[Σ_k h(δx_kᵀ Q_k δx_k + ½ δu_kᵀ R_k δu_k + δx_kᵀ S_k δu_k) + δx_Nᵀ Q_N δx_N] on the
+linearisation (discrete-time Riccati recursion), with each stage's joint weight made positive
+semidefinite (negative eigenvalues set to zero: see _psd). A control whose planned value lies on one of its
+bounds gets no feedback on that interval (its row of K_k is zero): the bound is active, and a
+feedback law may only move it inwards; the simulator clips what it applies to the bounds.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping, Optional
+
+import casadi as ca
+import numpy as np
+
+from .errors import InvalidProblem
+from .integrate import rk4_congruent
+from .params import call_with_params, layout, split
+from .plan import Plan
+from .problem import Problem
+
+__all__ = ["FeedbackDesigner", "FeedbackLaw", "lqg_gains", "linearise", "closed_loop_covariance", "riccati_gains"]
+
+SUBSTEPS = 4  # RK4 steps per interval of the linearisation (the plan's own may be 1)
+BOUND_TOL = 1e-6  # a planned control within this (relative to its range, or absolute) of a bound: on it
+
+
+@dataclass
+class FeedbackLaw:
+    """u_k = clip(ū_k + K_k (x(t_k) − m̄_k), u_min, u_max), held on [t_k, t_k+1).
+
+    gains (N, m, n); mean (N+1, n) and u (N, m): the plan's; cov (N+1, n, n): the closed loop's
+    predicted covariance at the nodes; open_loop_cov (N+1, n, n): the same recursion with K = 0
+    (the linearisation's own open-loop prediction, beside the plan's)."""
+
+    gains: np.ndarray
+    mean: np.ndarray
+    u: np.ndarray
+    u_min: np.ndarray
+    u_max: np.ndarray
+    cov: np.ndarray
+    open_loop_cov: np.ndarray
+
+    def controls(self, k: int, X: np.ndarray) -> np.ndarray:
+        """The controls (S, m) of states X (S, n) at node k."""
+        U = self.u[k] + (np.asarray(X, float) - self.mean[k]) @ self.gains[k].T
+        return np.clip(U, self.u_min, self.u_max)
+
+
+def _interval_function(problem: Problem) -> ca.Function:
+    """(m, u, t, h, p_system) -> (m_next, Φ, Γ, W): the mean's RK4 step and its linearisation."""
+    s = problem.system
+    n, m = s.n, s.m
+    x, u, t, h = ca.SX.sym("x", n), ca.SX.sym("u", m), ca.SX.sym("t"), ca.SX.sym("h")
+    ps = ca.SX.sym("p", int(s.default_parameter_vector().size))
+    xs, us, ts = ca.SX.sym("xs", n), ca.SX.sym("us", m), ca.SX.sym("ts")
+    f = s.f_p(xs, us, ts, ps)
+    G = s.G_p(xs, us, ts, ps)
+    terms = ca.Function("terms", [xs, us, ts, ps], [f, ca.jacobian(f, xs), G @ G.T])
+    mn, Pn, _ = rk4_congruent(lambda mm, PP, tt: terms(mm, u, tt, ps), None, x, ca.SX.zeros(n, n),
+                              t, h, SUBSTEPS)
+    Phi = ca.jacobian(mn, x)
+    Gam = ca.jacobian(mn, u)
+    return ca.Function("feedback_interval", [x, u, t, h, ps], [mn, Phi, Gam, Pn])
+
+
+def _weight_functions(problem: Problem):
+    """(running (m, P, u, t, p) -> (Q, R, S), terminal (m, P, p) -> Q_N): the cost's weights."""
+    s = problem.system
+    n, m = s.n, s.m
+    mm, P, u, t = ca.SX.sym("m", n), ca.SX.sym("P", n, n), ca.SX.sym("u", m), ca.SX.sym("t")
+    lay = layout(problem.all_parameters)
+    p = ca.SX.sym("p", sum(sz for _, sz in lay.values()))
+    pd = split(p, lay)
+    L = ca.SX(0)
+    for fn in problem.cost_terms("running").values():
+        L = L + ca.SX(call_with_params(fn, (mm, P, u, t), pd))
+    Phi_T = ca.SX(0)
+    for fn in problem.cost_terms("terminal").values():
+        Phi_T = Phi_T + ca.SX(call_with_params(fn, (mm, P), pd))
+
+    def dP(expr):  # ∂expr/∂P as a symmetric n x n matrix (P's entries are independent symbols)
+        g = ca.reshape(ca.jacobian(expr, ca.vec(P)), n, n)
+        return (g + g.T) / 2
+
+    gu = ca.gradient(L, u)
+    running = ca.Function("weights", [mm, P, u, t, p], [dP(L), ca.jacobian(gu, u), ca.jacobian(gu, mm).T])
+    terminal = ca.Function("terminal_weight", [mm, P, p], [dP(Phi_T)])
+    return running, terminal
+
+
+def _parameter_vectors(problem: Problem, params: Optional[Mapping]) -> tuple[np.ndarray, np.ndarray]:
+    """(all parameters in layout order, the system's) with params' values over the defaults."""
+    values = dict(problem.all_parameters)
+    for name, value in dict(params or {}).items():
+        if name not in values:
+            raise InvalidProblem(f"unknown parameter {name!r}; declared: {sorted(values)}")
+        values[name] = np.atleast_1d(np.asarray(value, float)).reshape(-1)
+    lay = layout(problem.all_parameters)
+    full = np.concatenate([np.asarray(values[k], float).reshape(-1) for k in lay]) if lay else np.zeros(0)
+    sl = problem.system.parameter_layout
+    sysv = np.concatenate([np.asarray(values[k], float).reshape(-1) for k in sl]) if sl else np.zeros(0)
+    return full, sysv
+
+
+def closed_loop_covariance(Phi, Gam, W, gains, P0) -> np.ndarray:
+    """P_k (N+1, n, n) of δx_{k+1} = (Φ_k + Γ_k K_k) δx_k + w_k from P_0."""
+    N, n = Phi.shape[0], Phi.shape[1]
+    P = np.empty((N + 1, n, n))
+    P[0] = P0
+    for k in range(N):
+        Acl = Phi[k] + Gam[k] @ gains[k]
+        Pk = Acl @ P[k] @ Acl.T + W[k]
+        P[k + 1] = 0.5 * (Pk + Pk.T)
+    return P
+
+
+def _psd(Q, R, S):
+    """Each stage's joint weight [[Q, S], [Sᵀ, R]] with its negative eigenvalues set to zero:
+    a cost curved downwards in some direction (the arm's hand-acceleration term is not convex in
+    the activations) would make the gains exploit it; iLQR regularises its weights the same way."""
+    n = Q.shape[1]
+    J = np.concatenate([np.concatenate([Q, S], axis=2), np.concatenate([S.transpose(0, 2, 1), R], axis=2)], axis=1)
+    J = 0.5 * (J + J.transpose(0, 2, 1))
+    w, U = np.linalg.eigh(J)
+    J = np.einsum("kij,kj,klj->kil", U, np.clip(w, 0.0, None), U)
+    return J[:, :n, :n], J[:, n:, n:], J[:, :n, n:]
+
+
+def riccati_gains(Phi, Gam, Q, R, S, V_N, free=None) -> np.ndarray:
+    """K (N, m, n) minimising Σ_k (δx_kᵀ Q_k δx_k + δu_kᵀ R_k δu_k + 2 δx_kᵀ S_k δu_k) + δx_Nᵀ V_N δx_N
+    subject to δx_{k+1} = Φ_k δx_k + Γ_k δu_k, with δu_k = K_k δx_k (the discrete-time Riccati
+    recursion); free (N, m) bool: the controls fed back on each interval (the others' rows of K
+    are zero)."""
+    N, n, m = Gam.shape[0], Gam.shape[1], Gam.shape[2]
+    free = np.ones((N, m), bool) if free is None else np.asarray(free, bool)
+    K = np.zeros((N, m, n))
+    V = np.asarray(V_N, float)
+    for k in range(N - 1, -1, -1):
+        V = 0.5 * (V + V.T)
+        Vk = Q[k] + Phi[k].T @ V @ Phi[k]
+        f = free[k]
+        if f.any():
+            G = Gam[k][:, f]
+            Huu = R[k][np.ix_(f, f)] + G.T @ V @ G
+            # (a control the cost and the plan do not weigh: semidefinite; a relative 1e-9 makes it definite)
+            Huu = 0.5 * (Huu + Huu.T) + (1e-9 * max(np.trace(Huu) / Huu.shape[0], 0.0) + 1e-300) * np.eye(Huu.shape[0])
+            Hux = S[k][:, f].T + G.T @ V @ Phi[k]
+            try:
+                c = np.linalg.cholesky(Huu)
+            except np.linalg.LinAlgError:
+                raise InvalidProblem(f"feedback gains: the control curvature is not positive definite on "
+                                     f"interval {k}") from None
+            Kf = -np.linalg.solve(c.T, np.linalg.solve(c, Hux))
+            K[k][f] = Kf
+            Vk = Vk + Hux.T @ Kf
+        V = Vk
+    return K
+
+
+class FeedbackDesigner:
+    """The feedback law of any plan of one problem: its linearisation and weight functions are
+    built once (``law`` then costs a mapped evaluation and an N-step recursion)."""
+
+    def __init__(self, problem: Problem) -> None:
+        self.problem = problem
+        s = problem.system
+        self.n, self.m = s.n, s.m
+        self._interval = _interval_function(problem)
+        self._running, self._terminal = _weight_functions(problem)
+        self._maps: dict = {}
+        m = self.m
+        self.u_min = np.array(np.broadcast_to(np.asarray(problem.u_min, float), (m,)))
+        self.u_max = np.array(np.broadcast_to(np.asarray(problem.u_max, float), (m,)))
+        span = np.where(np.isfinite(self.u_max - self.u_min), self.u_max - self.u_min, 1.0)
+        self._tol = BOUND_TOL * np.maximum(span, 1.0)
+
+    def _mapped(self, N: int):
+        if N not in self._maps:
+            self._maps[N] = (self._interval.map(N), self._running.map(N))
+        return self._maps[N]
+
+    def linearise(self, plan: Plan, params: Optional[Mapping] = None):
+        """(Φ (N, n, n), Γ (N, n, m), W (N, n, n)) along the plan (see the module docstring)."""
+        _, sysv = _parameter_vectors(self.problem, params)
+        n, m, N = self.n, self.m, plan.N
+        F, _ = self._mapped(N)
+        t = np.asarray(plan.t, float)
+        _, Phi, Gam, W = F(plan.mean[:-1].T, plan.u.T, t[:-1], np.diff(t), np.tile(sysv[:, None], (1, N)))
+        Phi = np.asarray(Phi).reshape(n, N, n).transpose(1, 0, 2)
+        Gam = np.asarray(Gam).reshape(n, N, m).transpose(1, 0, 2)
+        W = np.asarray(W).reshape(n, N, n).transpose(1, 0, 2)
+        return Phi, Gam, 0.5 * (W + W.transpose(0, 2, 1))
+
+    def law(self, plan: Plan, params: Optional[Mapping] = None) -> FeedbackLaw:
+        """The feedback law around ``plan`` (a plan of this problem, whose cost gives the weights)."""
+        n, m, N = self.n, self.m, plan.N
+        if plan.u.shape != (N, m) or plan.mean.shape != (N + 1, n) or plan.cov.shape != (N + 1, n, n):
+            raise InvalidProblem(f"plan shapes do not fit the problem (n = {n}, m = {m})")
+        full, _ = _parameter_vectors(self.problem, params)
+        Phi, Gam, W = self.linearise(plan, params)
+        _, running = self._mapped(N)
+        t = np.asarray(plan.t, float)
+        h = np.diff(t)
+        Wr, Rr, Sr = running(plan.mean[:-1].T, np.hstack(list(plan.cov[:-1])), plan.u.T, t[:-1],
+                             np.tile(full[:, None], (1, N)))
+        Q = np.asarray(Wr).reshape(n, N, n).transpose(1, 0, 2) * h[:, None, None] * 2.0
+        R = np.asarray(Rr).reshape(m, N, m).transpose(1, 0, 2) * h[:, None, None]
+        S = np.asarray(Sr).reshape(n, N, m).transpose(1, 0, 2) * h[:, None, None]
+        Q, R, S = _psd(Q, R, S)
+        V = _psd(2.0 * np.asarray(self._terminal(plan.mean[-1], plan.cov[-1], full))[None],
+                 np.zeros((1, 0, 0)), np.zeros((1, n, 0)))[0][0]
+        free = (plan.u > self.u_min + self._tol) & (plan.u < self.u_max - self._tol)
+        K = riccati_gains(Phi, Gam, Q, R, S, V, free)
+        P = closed_loop_covariance(Phi, Gam, W, K, plan.cov[0])
+        P_open = closed_loop_covariance(Phi, Gam, W, np.zeros_like(K), plan.cov[0])
+        return FeedbackLaw(gains=K, mean=np.array(plan.mean), u=np.array(plan.u), u_min=self.u_min.copy(),
+                           u_max=self.u_max.copy(), cov=P, open_loop_cov=P_open)
+
+
+def linearise(problem: Problem, plan: Plan, params: Optional[Mapping] = None):
+    """FeedbackDesigner(problem).linearise(plan, params)."""
+    return FeedbackDesigner(problem).linearise(plan, params)
+
+
+def lqg_gains(problem: Problem, plan: Plan, params: Optional[Mapping] = None) -> FeedbackLaw:
+    """FeedbackDesigner(problem).law(plan, params): build once and reuse it for many plans."""
+    return FeedbackDesigner(problem).law(plan, params)

@@ -1,0 +1,154 @@
+"""Feedback gains around a SOOC plan (core.feedback): the linearisation against the plan's own
+propagation, the Riccati gains against a batch least-squares solution of the same LQR, and the
+closed loop's predicted covariance against Monte Carlo under the feedback law."""
+import numpy as np
+import pytest
+
+from sooc_ros.core import Solver
+from sooc_ros.core.feedback import FeedbackDesigner, closed_loop_covariance, riccati_gains
+from sooc_ros.core.montecarlo import draw_initial_states, sample_statistics, simulate
+from sooc_ros.models.tasks import load_task
+
+
+@pytest.fixture(scope="module")
+def planar2():
+    """The urdf model's planar two-link arm (torques within +-5 N m, none on a bound)."""
+    spec = load_task("planar2.yaml")
+    plan = Solver(spec.problem, **spec.solver).solve()
+    assert plan.success, plan.status
+    return spec.problem, plan, FeedbackDesigner(spec.problem)
+
+
+@pytest.fixture(scope="module")
+def arm():
+    """The paper's arm: activations in [0, 1], several on their bounds."""
+    spec = load_task("arm_reaching.yaml", {"N": 40})
+    plan = Solver(spec.problem, **spec.solver).solve()
+    assert plan.success, plan.status
+    return spec.problem, plan, FeedbackDesigner(spec.problem)
+
+
+@pytest.mark.parametrize("which", ["planar2", "arm"])
+def test_without_feedback_the_recursion_is_the_plans_own_covariance(which, request):
+    """K = 0: P_{k+1} = Φ_k P_k Φ_kᵀ + W_k from the plan's P_0 reproduces the planned covariance
+    (the arm's plan integrates the Lyapunov equation by RK4, planar2's by the congruent step on one
+    RK4 step per interval; the linearisation takes four): relative error below 1e-3 at every node."""
+    problem, plan, designer = request.getfixturevalue(which)
+    law = designer.law(plan)
+    num = np.linalg.norm(law.open_loop_cov - plan.cov, axis=(1, 2))
+    den = np.linalg.norm(plan.cov, axis=(1, 2))
+    assert np.all(num[1:] <= 1e-3 * den[1:]), (num[1:] / den[1:]).max()
+    np.testing.assert_allclose(law.open_loop_cov[0], plan.cov[0])
+
+
+def test_the_riccati_gains_are_the_batch_least_squares_optimum():
+    """On random time-varying data (N = 6, n = 3, m = 2, a cross weight): for each unit initial
+    deviation, the controls K_k δx_k along the closed loop equal the minimiser of the same
+    quadratic cost over the whole control sequence (a dense least-squares solve); with one control
+    held (not free) on an interval, that control's row of K is zero and the others are the
+    optimum with it fixed at zero."""
+    rng = np.random.default_rng(3)
+    N, n, m = 6, 3, 2
+    Phi = np.eye(n) + 0.3 * rng.standard_normal((N, n, n))
+    Gam = rng.standard_normal((N, n, m))
+    Q, R, S = [], [], []
+    for _ in range(N):
+        J = rng.standard_normal((n + m, n + m))
+        J = J @ J.T + 0.1 * np.eye(n + m)
+        Q.append(J[:n, :n]), R.append(J[n:, n:]), S.append(J[:n, n:])
+    Q, R, S = map(np.array, (Q, R, S))
+    VN = np.eye(n) * 2.0
+    for free in (np.ones((N, m), bool), np.array([[True, True]] * 2 + [[False, True]] + [[True, True]] * 3)):
+        K = riccati_gains(Phi, Gam, Q, R, S, VN, free)
+        assert np.all(K[~free] == 0.0)
+        idx = [(k, j) for k in range(N) for j in range(m) if free[k, j]]
+
+        def cost(x0, du):
+            x, c = x0, 0.0
+            u_all = np.zeros((N, m))
+            for (k, j), v in zip(idx, du):
+                u_all[k, j] = v
+            for k in range(N):
+                u = u_all[k]
+                c += x @ Q[k] @ x + u @ R[k] @ u + 2 * x @ S[k] @ u
+                x = Phi[k] @ x + Gam[k] @ u
+            return c + x @ VN @ x
+
+        for i in range(n):
+            x0 = np.eye(n)[i]
+            # the cost is quadratic in du: its Hessian and gradient by exact polarisation
+            d = len(idx)
+            c0 = cost(x0, np.zeros(d))
+            E = np.eye(d)
+            H = np.array([[cost(x0, E[a] + E[b]) - cost(x0, E[a]) - cost(x0, E[b]) + c0 for b in range(d)]
+                          for a in range(d)])
+            g = np.array([(cost(x0, E[a]) - cost(x0, -E[a])) / 2 for a in range(d)])
+            du = np.linalg.solve(H, -g)
+            x, fb = x0, []
+            for k in range(N):
+                u = K[k] @ x
+                fb.extend(u[free[k]])
+                x = Phi[k] @ x + Gam[k] @ u
+            # (to 1e-6: riccati_gains adds 1e-9 of H_uu's mean eigenvalue to H_uu)
+            np.testing.assert_allclose(fb, du, rtol=1e-6, atol=1e-8)
+
+
+def test_the_closed_loop_covariance_holds_in_monte_carlo_and_is_far_below_the_open_loop(planar2):
+    """4,000 trials of the planar arm under u = ū_k + K_k (x(t_k) − m̄_k) (seeded, dt 1e-3, no
+    control reaches a bound): every entry of the final covariance within 3 standard errors of the
+    predicted closed loop's (SE of a sample covariance entry: √((P_ii P_jj + P_ij²)/(S−1))), the
+    mean (extrapolated to dt -> 0) within 3 SE of the plan's, and the hand's positional variance below a hundredth of the
+    open loop's."""
+    problem, plan, designer = planar2
+    law = designer.law(plan)
+    S = 4000
+    rng = np.random.default_rng(11)
+    x0 = draw_initial_states(plan.mean[0], plan.cov[0], S, rng)
+    paths = simulate(problem.system, plan.t, plan.u, x0, 1e-3, rng, feedback=law.controls)
+    for k in range(plan.N):  # the law never clipped (else the linear prediction would not hold)
+        raw = law.u[k] + (paths[:, k] - law.mean[k]) @ law.gains[k].T
+        assert np.all((raw > law.u_min) & (raw < law.u_max))
+    mean, cov = sample_statistics(paths)
+    P = law.cov[-1]
+    se = np.sqrt((np.outer(np.diag(P), np.diag(P)) + P ** 2) / (S - 1))
+    z = (cov[-1] - P) / se
+    assert np.all(np.abs(z) < 3.0), np.round(z, 2)
+    # the mean: Euler-Maruyama's own bias (weak order 1: linear in dt) is ~19 SE of this tight
+    # closed loop at dt 1e-3 (the noise-free closed loop tracks the plan's mean to 1e-7), so the
+    # mean is judged extrapolated to dt -> 0 from dt and dt / 4: (4 m(dt/4) - m(dt)) / 3, whose SE
+    # is sqrt(17) / 3 times a single run's
+    rng = np.random.default_rng(12)
+    fine = simulate(problem.system, plan.t, plan.u, draw_initial_states(plan.mean[0], plan.cov[0], S, rng),
+                    2.5e-4, rng, feedback=law.controls)
+    extrapolated = (4 * fine[:, -1].mean(axis=0) - mean[-1]) / 3
+    z_mean = (extrapolated - plan.mean[-1]) / (np.sqrt(17) / 3 * np.sqrt(np.diag(P) / S))
+    assert np.all(np.abs(z_mean) < 3.0), z_mean
+    assert np.all(np.diag(P)[:2] < 0.01 * np.diag(plan.cov[-1])[:2])
+
+
+def test_controls_on_a_bound_get_no_feedback_and_the_law_clips(arm):
+    """The arm's activations planned at 0 or 1 are not fed back on their interval (their rows of
+    K are zero), the others are; the law's controls stay within [0, 1] for states far off the plan."""
+    problem, plan, designer = arm
+    law = designer.law(plan)
+    on_bound = (plan.u <= 1e-6) | (plan.u >= 1 - 1e-6)
+    assert on_bound.any() and (~on_bound).any()
+    rows = np.abs(law.gains).sum(axis=2)
+    assert np.all(rows[on_bound] == 0.0) and np.all(rows[~on_bound] > 0.0)
+    X = plan.mean[10] + np.random.default_rng(0).standard_normal((50, problem.system.n))
+    U = law.controls(10, X)
+    assert np.all((U >= 0.0) & (U <= 1.0))
+    np.testing.assert_allclose(closed_loop_covariance(*designer.linearise(plan), law.gains, plan.cov[0]), law.cov)
+
+
+def test_per_sample_controls_simulate_what_shared_controls_do(planar2):
+    """simulate's feedback path (each sample's own controls, a second set of Euler-Maruyama
+    kernels) gives the open-loop path's states when every sample gets the plan's controls (same
+    seed: the same noise)."""
+    problem, plan, _ = planar2
+    runs = []
+    for fb in (None, lambda k, X: np.tile(plan.u[k], (X.shape[0], 1))):
+        rng = np.random.default_rng(5)
+        x0 = draw_initial_states(plan.mean[0], plan.cov[0], 300, rng)
+        runs.append(simulate(problem.system, plan.t, plan.u, x0, 1e-3, rng, feedback=fb))
+    np.testing.assert_allclose(runs[1], runs[0], rtol=0, atol=1e-12)
