@@ -31,6 +31,7 @@
     max_solve_time: 10.0             # s; a longer solve ends with a TIMEOUT status
     warm_start: true
     grid_error: false                # true: also solve on 2N intervals, grid_error_cost_abs in plan_status
+    gains: false                     # true: LQG feedback gains and the closed loop's covariance in the typed plan
     replan: false                    # re-planning mode: measured states of simulated trials -> replanned_commands
     replan_measurement_covariance: [0.0]   # n x n row-major, or v for v I
     replan_time_limit: 0.0           # s; a re-plan's deadline (0: every re-plan converges; see README)

@@ -32,6 +32,7 @@
     publish_stream: false        # simulated/joint_states + simulated/hand at every step
     use_plan_initial_state: true # x0 ~ N(plan mean, plan covariance at t = 0)
     hit_radius: 0.01             # m (the arm's hand)
+    feedback: false              # apply a typed plan's gains (planner with gains: true), u clipped to the bounds
     closed_loop: false           # re-plan from measured states (planner with replan: true)
     replan_period: 0.02          # s between measured states (whole plan intervals)
     replan_timeout: 5.0          # s; real_time_factor 0: how long a trial waits for each re-plan

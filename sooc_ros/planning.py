@@ -27,7 +27,8 @@ import numpy as np
 from . import contract
 from .core import PROPAGATIONS, Plan
 from .core import validation as V
-from .core.errors import Cancelled
+from .core.errors import Cancelled, InvalidProblem
+from .core.feedback import FeedbackDesigner
 from .core.transcription import TRANSCRIPTIONS, KernelCache, fastest_threads
 from .models.base import DEFAULT, Model, ModelError, call_hook, get_model
 from .models.io import StateIO
@@ -111,6 +112,9 @@ class PlannerConfig:
     grid_error: bool = setting(False, "also solve each request on 2N intervals and report the "
                                "cost's grid error in plan_status (grid_error_cost_abs; about doubles "
                                "the solve time)")
+    gains: bool = setting(False, "compute time-varying LQG feedback gains around each plan (the "
+                          "task's cost as weights; core.feedback) and publish them in the typed plan "
+                          "with the closed loop's predicted covariance")
     codegen: bool = setting(True, "compile the model's kernels to C once per structure (cached on "
                             "disk); N, T, weights, noise and bounds never compile", name="solver.codegen")
     tiered_compile: bool = setting(True, "a structure not in the compile cache is compiled at -O0 "
@@ -179,7 +183,7 @@ class PlannerConfig:
     PROBLEM = ("model", "task_file", "task", "files", "propagation")
     SOLVER = ("transcription", "max_iter", "tol", "max_solve_time", "codegen", "threads",
               "nlp_scaling", "barrier_tol_factor")
-    PER_REQUEST = ("warm_start", "grid_error", "tiered_compile", "replan", "replan_measurement_covariance",
+    PER_REQUEST = ("warm_start", "grid_error", "gains", "tiered_compile", "replan", "replan_measurement_covariance",
                    "replan_time_limit", "replan_lookahead", "replan_spin", "replan_give_up",
                    "replan_predict", "replan_priority")
 
@@ -287,6 +291,7 @@ class PlanningService:
         self._solvers: Optional[dict] = None
         self._built_for = None
         self._replanner, self._replanner_for = None, None  # re-planning mode (replanner())
+        self._designers: dict = {}  # problem label -> core.feedback.FeedbackDesigner (gains)
         self.config: Optional[PlannerConfig] = None
         self.configure(config)
 
@@ -519,6 +524,15 @@ class PlanningService:
             est = solvers[label].grid_error(plan)  # a cold solve on 2N intervals around the same kernels
             values.update(grid_error_cost_abs=est["cost_abs"], grid_error_cost_2N=est.get("cost_2N"),
                           grid_error_final_cov_rel=est.get("final_cov_rel_2N"))
+        if self.config.gains:
+            t0 = time.perf_counter()
+            try:
+                law = self._designer(label).law(plan, params or None)
+                plan.gains, plan.closed_loop_cov = law.gains, law.cov
+                values["gains_clip_risk"] = law.clip_risk()
+            except InvalidProblem as exc:  # the plan stands; its status says why it has no gains
+                values["gains_error"] = str(exc)
+            values["gains_s"] = time.perf_counter() - t0
         for k in ok:
             self.last_good[k] = plans[k]
         plan.meta.update(stamp=list(req.stamp), label=label)
@@ -533,6 +547,15 @@ class PlanningService:
         return PlanOutcome(req, plan, "OK", "NONE", f"solved in {spent:.3f} s"
                            + (f" ({label}, the cheapest of {len(plans)})" if len(plans) > 1 else ""),
                            values, outputs=outputs, scene=scene)
+
+    def _designer(self, label: str) -> FeedbackDesigner:
+        """The feedback designer of a problem (built once per problem: its functions are
+        symbolic, the gains of each plan numeric)."""
+        problem = self.spec.problems[label]
+        cached = self._designers.get(label)
+        if cached is None or cached.problem is not problem:
+            cached = self._designers[label] = FeedbackDesigner(problem)
+        return cached
 
     def _outputs(self, plan: Plan) -> dict:
         m = self.model

@@ -17,6 +17,7 @@ import numpy as np
 
 from .core import Plan, monte_carlo
 from .core import validation as V
+from .core.feedback import FeedbackLaw
 from .core.montecarlo import EulerMaruyama, MonteCarloResult, steps_per_interval
 from .models import endpoints as E
 from .models.base import DEFAULT, Model, call_hook, get_model
@@ -58,6 +59,10 @@ class SimulatorConfig:
                                            "initial_state / initial_covariance)")
     hit_radius: float = setting(0.01, "end-point hit radius (the end point's units: the arm's "
                                 "hand, m; else the positions')", 1e-12, 1e12)
+    feedback: bool = setting(False, "apply the feedback gains a typed plan carries (the planner's "
+                             "gains parameter): u = u_k + K_k (x(t_k) - mean_k) on each interval, "
+                             "clipped to the control bounds; the summary compares the trials with "
+                             "the closed loop's predicted covariance")
     closed_loop: bool = setting(False, "run each trial in closed loop with a re-planning planner: "
                                 "publish the measured state every replan_period, apply the newest "
                                 "replanned_commands")
@@ -72,6 +77,9 @@ class SimulatorConfig:
                                    "rounded to whole plan intervals)", 0.0, 10.0)
 
     def validate(self) -> None:
+        if self.closed_loop and self.feedback:
+            raise ValueError("closed_loop and feedback are exclusive: in closed loop the re-planner's "
+                             "commands are applied")
         if self.closed_loop and self.publish_stream:
             raise ValueError("closed_loop and publish_stream are exclusive: in closed loop "
                              "simulated/joint_states carries the measured states")
@@ -135,6 +143,8 @@ class PlanMessageSet:
     q: Optional[np.ndarray] = None
     dq: Optional[np.ndarray] = None
     cov: Optional[np.ndarray] = None
+    gains: Optional[np.ndarray] = None  # (N, m, n), from a typed plan that carries them
+    closed_loop_cov: Optional[np.ndarray] = None
 
     def complete(self, need_prediction: bool = True) -> bool:
         return self.u is not None and (not need_prediction or (self.q is not None and self.cov is not None))
@@ -246,10 +256,19 @@ class PlantSimulator:
             if not have_prediction:  # nothing to compare with: the prediction is the start held
                 mean, cov = np.tile(m0, (N + 1, 1)), np.tile(P0, (N + 1, 1, 1))
             mean[0], cov[0] = m0, P0  # trials start from the configured N(m0, P0)
+        gains = closed = None
+        if pm.gains is not None:
+            gains, closed = np.asarray(pm.gains, float), np.asarray(pm.closed_loop_cov, float)
+            m = self.system.m
+            if gains.shape != (N, m, n) or closed.shape != (N + 1, n, n):
+                raise ValueError(f"plan.gains / closed_loop_covariance must be {N}x{m}x{n} / {N + 1}x{n}x{n}, "
+                                 f"got {gains.shape} / {closed.shape}")
+            if not (np.all(np.isfinite(gains)) and np.all(np.isfinite(closed))):
+                raise ValueError("plan.gains / closed_loop_covariance contain NaN or inf")
         return Plan(t=t, u=U[:-1], mean=mean, cov=cov, cost=float("nan"), cost_terms={},
                     success=True, status="from messages", iterations=0, solve_time=0.0,
                     state_names=tuple(self.system.state_names),
-                    control_names=tuple(self.system.control_names))
+                    control_names=tuple(self.system.control_names), gains=gains, closed_loop_cov=closed)
 
     def check_mean(self, joint_names, q, dq) -> np.ndarray:
         """predicted_mean as (K, n) in the model's state order, or ValueError naming the problem."""
@@ -291,9 +310,33 @@ class PlantSimulator:
         seed = None if cfg.seed < 0 else int(cfg.seed)
         if fine:
             self.check_stream_size(plan)
-        mc = monte_carlo(self.system, plan, samples=cfg.trials, dt=cfg.dt, seed=seed,
-                         fine=fine, progress=progress, stepper=self.stepper, cancelled=cancelled)
-        return BatchResult(stamp, plan, mc, self.summarize(plan, mc, seed), self.scene(mc.paths))
+        law = None
+        if cfg.feedback and plan.gains is not None:
+            law = FeedbackLaw(gains=plan.gains, mean=plan.mean, u=plan.u, u_min=np.asarray(self.u_lo, float),
+                              u_max=np.asarray(self.u_hi, float), cov=plan.closed_loop_cov, open_loop_cov=plan.cov)
+        mc = monte_carlo(self.system, plan, samples=cfg.trials, dt=cfg.dt, seed=seed, fine=fine,
+                         progress=progress, stepper=self.stepper, cancelled=cancelled,
+                         feedback=None if law is None else law.controls,
+                         predicted_cov=None if law is None else law.cov)
+        summary = self.summarize(plan, mc, seed)
+        if cfg.feedback:
+            summary.update(self._feedback_values(plan, mc, law))
+        return BatchResult(stamp, plan, mc, summary, self.scene(mc.paths))
+
+    def _feedback_values(self, plan: Plan, mc: MonteCarloResult, law) -> dict:
+        """What a feedback batch reports: whether the gains applied, the predicted end-point std
+        of the closed loop (endpoint_std_pred is the open loop's), and how often the law's controls
+        were clipped to the bounds (where they were, the linear prediction does not hold)."""
+        if law is None:
+            return {"feedback": "none: the plan carries no gains (the planner's gains parameter)"}
+        model, task, ctx = self.model, self.task, self.context
+        clipped = [np.mean(np.abs(law.controls(k, mc.paths[:, k])
+                                  - (law.u[k] + (mc.paths[:, k] - law.mean[k]) @ law.gains[k].T)) > 0)
+                   for k in range(plan.N)]
+        return {"feedback": "applied",
+                E.key(model, "endpoint_std_pred_closed_loop"):
+                    E.predicted_std(model, task, ctx, plan.mean[-1], law.cov[-1]).tolist(),
+                "feedback_clipped_fraction": float(np.mean(clipped))}
 
     def scene(self, paths: np.ndarray, max_paths: int = 20) -> BatchScene:
         """End points and first paths: the model's drawing (Model.batch_scene), else in the plane

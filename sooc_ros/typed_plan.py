@@ -9,7 +9,8 @@ __all__ = ["plan_arrays"]
 
 def plan_arrays(msg) -> dict:
     """sooc_interfaces/msg/Plan -> {t (K,), controls (N, m), mean (K, n), covariance (K, n, n),
-    outputs {name: (K, r, c)}, stamp}
+    outputs {name: (K, r, c)}, stamp, and where the plan has them gains (N, m, n) and
+    closed_loop_covariance (K, n, n)}
     (ValueError naming a block whose size does not fit the names)."""
     n, m = len(msg.state_names), len(msg.control_names)
     t = np.asarray(msg.t, float)
@@ -21,6 +22,16 @@ def plan_arrays(msg) -> dict:
         if a.size != int(np.prod(shape)):
             raise ValueError(f"plan.{name} has {a.size} values, expected {'x'.join(map(str, shape))}")
         out[name] = a.reshape(shape)
+    gains = np.asarray(getattr(msg, "gains", ()), float)  # (older plans have no gains)
+    if gains.size:
+        blocks = {"gains": (max(K - 1, 0), m, n), "closed_loop_covariance": (K, n, n)}
+        for name, shape in blocks.items():
+            a = np.asarray(getattr(msg, name), float)
+            if a.size != int(np.prod(shape)):
+                raise ValueError(f"plan.{name} has {a.size} values, expected {'x'.join(map(str, shape))}")
+            out[name] = a.reshape(shape)
+    elif len(getattr(msg, "closed_loop_covariance", ())):
+        raise ValueError("plan.closed_loop_covariance is set without plan.gains")
     data, at, outs = np.asarray(msg.outputs, float), 0, {}
     for k, r, c in zip(msg.output_names, msg.output_rows, msg.output_cols):
         size = K * r * c

@@ -101,6 +101,7 @@ def test_the_closed_loop_covariance_holds_in_monte_carlo_and_is_far_below_the_op
     open loop's."""
     problem, plan, designer = planar2
     law = designer.law(plan)
+    assert law.clip_risk() == 0.0
     S = 4000
     rng = np.random.default_rng(11)
     x0 = draw_initial_states(plan.mean[0], plan.cov[0], S, rng)
@@ -131,6 +132,10 @@ def test_controls_on_a_bound_get_no_feedback_and_the_law_clips(arm):
     K are zero), the others are; the law's controls stay within [0, 1] for states far off the plan."""
     problem, plan, designer = arm
     law = designer.law(plan)
+    # its predicted control bands cross [0, 1] on most fed-back intervals: a clipped law, said
+    # (in Monte Carlo, 4,000 trials at N = 60: clipped on half the intervals, the hand's spread
+    # twice the open loop's)
+    assert law.clip_risk() > 0.3
     on_bound = (plan.u <= 1e-6) | (plan.u >= 1 - 1e-6)
     assert on_bound.any() and (~on_bound).any()
     rows = np.abs(law.gains).sum(axis=2)
@@ -152,3 +157,49 @@ def test_per_sample_controls_simulate_what_shared_controls_do(planar2):
         x0 = draw_initial_states(plan.mean[0], plan.cov[0], 300, rng)
         runs.append(simulate(problem.system, plan.t, plan.u, x0, 1e-3, rng, feedback=fb))
     np.testing.assert_allclose(runs[1], runs[0], rtol=0, atol=1e-12)
+
+
+def test_the_planning_service_publishes_the_gains_and_the_simulator_applies_them():
+    """PlanningService with gains: the plan carries the designer's gains and closed-loop
+    covariance (and gains_s); PlantSimulator with feedback runs a plan rebuilt from the typed
+    plan's arrays with them: never clipped on planar2, its trials' final covariance within 25 %
+    (Frobenius) of the closed loop's (200 trials: each sample variance's relative SE is 10 %),
+    and its end-point spread far below the open loop's prediction; a plan without gains runs
+    open loop and says so."""
+    from sooc_ros.nodes.conversions import plan_message
+    from sooc_ros.planning import PlannerConfig, PlanningService, PlanRequest
+    from sooc_ros.simulation import PlanMessageSet, PlantSimulator, SimulatorConfig
+    from sooc_ros.typed_plan import plan_arrays
+
+    svc = PlanningService(PlannerConfig(model="urdf", task_file="planar2.yaml", gains=True))
+    out = svc.plan(PlanRequest(names=list(svc.io.position_names), position=[0.3, 1.2], velocity=[],
+                               covariance=None, target=None))
+    assert out.plan is not None, out.message
+    plan = out.plan
+    N, n, m = plan.N, plan.mean.shape[1], plan.u.shape[1]
+    assert plan.gains.shape == (N, m, n) and plan.closed_loop_cov.shape == (N + 1, n, n)
+    assert out.values["gains_s"] > 0 and "gains_error" not in out.values and out.values["gains_clip_risk"] == 0.0
+    law = FeedbackDesigner(svc.spec.problems[plan.meta["label"]]).law(plan)
+    np.testing.assert_allclose(plan.gains, law.gains, rtol=1e-12, atol=1e-12)
+    a = plan_arrays(plan_message(plan, (1, 0), "urdf", "world", {}))
+    np.testing.assert_array_equal(a["gains"], plan.gains)
+    np.testing.assert_array_equal(a["closed_loop_covariance"], plan.closed_loop_cov)
+    sim = PlantSimulator(SimulatorConfig(model="urdf", task_file="planar2.yaml", trials=200, feedback=True))
+    q, dq = sim.io.split(a["mean"])
+    pm = PlanMessageSet((1, 0), muscle_names=list(plan.control_names), t_u=a["t"],
+                        u=np.vstack([a["controls"], a["controls"][-1:]]), joint_names=list(sim.io.position_names),
+                        t_m=a["t"], q=q, dq=dq, cov=a["covariance"], gains=a["gains"],
+                        closed_loop_cov=a["closed_loop_covariance"])
+    res = sim.run((1, 0), sim.plan_from_messages(pm))
+    s = res.summary
+    assert s["feedback"] == "applied" and s["feedback_clipped_fraction"] == 0.0
+    assert s["cov_rel_error_final"] < 0.25, s["cov_rel_error_final"]
+    closed, open_ = np.array(s["endpoint_std_pred_closed_loop_m"]), np.array(s["endpoint_std_pred_m"])
+    moving = open_ > 0  # (the planar arm's hand has no z spread)
+    assert moving.sum() == 2
+    assert np.all(closed[moving] < 0.1 * open_[moving])
+    assert np.all(np.array(s["endpoint_std_mc_m"])[moving] < 0.2 * open_[moving])
+    plain = PlantSimulator(SimulatorConfig(model="urdf", task_file="planar2.yaml", trials=20, feedback=True))
+    pm.gains = pm.closed_loop_cov = None
+    s2 = plain.run((1, 0), plain.plan_from_messages(pm)).summary
+    assert s2["feedback"].startswith("none")

@@ -287,3 +287,47 @@ def test_a_stream_longer_than_the_writers_depth_arrives_whole(tmp_path, plan):
     finally:
         c.close()
         assert "Traceback" not in stop(proc)
+
+
+def test_a_planner_with_gains_and_a_simulator_with_feedback_close_the_loop(tmp_path):
+    """planner gains:=true publishes the typed plan with its LQG gains and closed-loop covariance
+    (N x m x n and (N + 1) x n x n values); simulator feedback:=true waits for that typed plan and
+    applies the gains: its summary says so, no control was clipped on the planar arm (torques
+    within 5 N m), and the hand's spread is a fraction of the open loop's prediction and within
+    25 % of the closed loop's (200 trials: the sample std's SE is 5 %; the rest is Euler-Maruyama's
+    dt bias and the linearisation)."""
+    from sooc_interfaces.msg import Plan as PlanMsg
+
+    common = {"model": "urdf", "task_file": "planar2.yaml"}
+    pp, sp = tmp_path / "p.yaml", tmp_path / "s.yaml"
+    pp.write_text(yaml.safe_dump({"/**/sooc_planner": {"ros__parameters": {"gains": True}}}))
+    sp.write_text(yaml.safe_dump({"/**/sooc_plant_simulator": {"ros__parameters": {
+        "trials": 200, "seed": 3, "feedback": True}}}))
+    ns = "/gains"
+    extra = [a for k, v in common.items() for a in ("-p", f"{k}:={v}")]
+    planner = start_executable("planner_node", pp, ros_args=["-r", f"__ns:={ns}", *extra])
+    sim = start_executable("plant_simulator_node", sp, ros_args=["-r", f"__ns:={ns}", *extra])
+    c = _client(ns, "gains_client")
+    c.subscribe(PlanMsg, f"{ns}/plan", qos_latched(1))
+    pub = c.node.create_publisher(JointState, f"{ns}/initial_state", qos_reliable(10))
+    try:
+        assert c.wait_for_subscriber(pub, 60)
+        assert c.wait_for(lambda: c.node.count_subscribers(f"{ns}/plan") >= 2, 60)  # the simulator, us
+        msg = JointState(name=["shoulder", "elbow"], position=[0.3, 1.2], velocity=[0.0, 0.0])
+        msg.header.stamp.sec = 90
+        pub.publish(msg)
+        st = summary_for(c, ns, (90, 0), timeout=300)
+        assert st.level == DiagnosticStatus.OK, st.message
+        typed = c.messages(f"{ns}/plan")[-1]
+        N, n, m = len(typed.t) - 1, len(typed.state_names), len(typed.control_names)
+        assert len(typed.gains) == N * m * n and len(typed.closed_loop_covariance) == (N + 1) * n * n
+        vals = {k: yaml.safe_load(v) for k, v in C.diagnostic_values(st).items()}
+        assert vals["feedback"] == "applied" and vals["feedback_clipped_fraction"] == 0.0
+        mc = np.array(vals["endpoint_std_mc_m"])[:2]
+        open_, closed = np.array(vals["endpoint_std_pred_m"])[:2], np.array(vals["endpoint_std_pred_closed_loop_m"])[:2]
+        assert np.all(mc < 0.2 * open_), (mc, open_)
+        np.testing.assert_allclose(mc, closed, rtol=0.25)
+    finally:
+        c.close()
+        assert "Traceback" not in stop(planner)
+        assert "Traceback" not in stop(sim)

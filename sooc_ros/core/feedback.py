@@ -31,7 +31,7 @@ from typing import Mapping, Optional
 import casadi as ca
 import numpy as np
 
-from .errors import InvalidProblem
+from .errors import CompileError, InvalidProblem
 from .integrate import rk4_congruent
 from .params import call_with_params, layout, split
 from .plan import Plan
@@ -59,10 +59,56 @@ class FeedbackLaw:
     cov: np.ndarray
     open_loop_cov: np.ndarray
 
+    def clip_risk(self) -> float:
+        """The fraction of the fed-back controls (u_k,i with a non-zero gain row) whose predicted
+        closed-loop band u_k,i ± 2 std (std² = diag(K_k P_k K_kᵀ)) crosses a bound: where the law is
+        clipped that often the closed loop is no longer the linear one its covariance predicts
+        (the arm's activations near 0 and 1: feedback clipped on half the intervals does worse
+        than the open loop)."""
+        var = np.einsum("kin,knm,kim->ki", self.gains, self.cov[:-1], self.gains)
+        sd = np.sqrt(np.clip(var, 0.0, None))
+        fed = np.abs(self.gains).sum(axis=2) > 0
+        if not fed.any():
+            return 0.0
+        crosses = (self.u - 2 * sd < self.u_min) | (self.u + 2 * sd > self.u_max)
+        return float(np.mean(crosses[fed]))
+
     def controls(self, k: int, X: np.ndarray) -> np.ndarray:
         """The controls (S, m) of states X (S, n) at node k."""
         U = self.u[k] + (np.asarray(X, float) - self.mean[k]) @ self.gains[k].T
         return np.clip(U, self.u_min, self.u_max)
+
+
+class _Mapped:
+    """A mapped function called on numpy arrays with the map's axis first: each input (N, a) (an
+    interval's vector, or its a x b matrix column-major), each output (N, rows, cols); compiled C
+    on fixed buffers (core.fastcall) where asked, else CasADi's virtual machine."""
+
+    def __init__(self, fn: ca.Function, compiled: bool) -> None:
+        self.fn, self.N = fn, None
+        self._call = None
+        self.shapes = [fn.sparsity_out(i).shape for i in range(fn.n_out())]
+        self.N = fn.size2_in(0)  # the map's count (input 0 is a vector per interval)
+        self._outs = [(r, c // self.N) for r, c in self.shapes]
+        if compiled:
+            try:
+                from .fastcall import CompiledFunction
+
+                self._ins = [np.zeros((self.N, fn.size1_in(i))) for i in range(fn.n_in())]
+                self._res = [np.zeros((self.N, c, r)) for r, c in self._outs]
+                self._call = CompiledFunction(fn).bind(self._ins, self._res)
+            except (CompileError, OSError):  # no working compiler: the virtual machine
+                self._call = None
+
+    def __call__(self, *inputs):
+        if self._call is not None:
+            for buf, a in zip(self._ins, inputs):
+                buf[:] = a
+            self._call()
+            return [r.transpose(0, 2, 1).copy() for r in self._res]
+        res = self.fn(*[np.asarray(a, float).T for a in inputs])
+        res = res if isinstance(res, (list, tuple)) else [res]
+        return [np.asarray(v).reshape(r, self.N, c).transpose(1, 0, 2) for v, (r, c) in zip(res, self._outs)]
 
 
 def _interval_function(problem: Problem) -> ca.Function:
@@ -79,7 +125,7 @@ def _interval_function(problem: Problem) -> ca.Function:
                               t, h, SUBSTEPS)
     Phi = ca.jacobian(mn, x)
     Gam = ca.jacobian(mn, u)
-    return ca.Function("feedback_interval", [x, u, t, h, ps], [mn, Phi, Gam, Pn])
+    return ca.Function("feedback_interval", [x, u, t, h, ps], [ca.densify(e) for e in (mn, Phi, Gam, Pn)])
 
 
 def _weight_functions(problem: Problem):
@@ -102,8 +148,9 @@ def _weight_functions(problem: Problem):
         return (g + g.T) / 2
 
     gu = ca.gradient(L, u)
-    running = ca.Function("weights", [mm, P, u, t, p], [dP(L), ca.jacobian(gu, u), ca.jacobian(gu, mm).T])
-    terminal = ca.Function("terminal_weight", [mm, P, p], [dP(Phi_T)])
+    running = ca.Function("weights", [mm, ca.vec(P), u, t, p],
+                          [ca.densify(e) for e in (dP(L), ca.jacobian(gu, u), ca.jacobian(gu, mm).T)])
+    terminal = ca.Function("terminal_weight", [mm, ca.vec(P), p], [ca.densify(dP(Phi_T))])
     return running, terminal
 
 
@@ -154,23 +201,27 @@ def riccati_gains(Phi, Gam, Q, R, S, V_N, free=None) -> np.ndarray:
     free = np.ones((N, m), bool) if free is None else np.asarray(free, bool)
     K = np.zeros((N, m, n))
     V = np.asarray(V_N, float)
+    solve, eye = np.linalg.solve, np.eye(m)
     for k in range(N - 1, -1, -1):
         V = 0.5 * (V + V.T)
-        Vk = Q[k] + Phi[k].T @ V @ Phi[k]
+        VPhi = V @ Phi[k]
+        Vk = Q[k] + Phi[k].T @ VPhi
         f = free[k]
-        if f.any():
-            G = Gam[k][:, f]
-            Huu = R[k][np.ix_(f, f)] + G.T @ V @ G
-            # (a control the cost and the plan do not weigh: semidefinite; a relative 1e-9 makes it definite)
-            Huu = 0.5 * (Huu + Huu.T) + (1e-9 * max(np.trace(Huu) / Huu.shape[0], 0.0) + 1e-300) * np.eye(Huu.shape[0])
-            Hux = S[k][:, f].T + G.T @ V @ Phi[k]
-            try:
-                c = np.linalg.cholesky(Huu)
-            except np.linalg.LinAlgError:
-                raise InvalidProblem(f"feedback gains: the control curvature is not positive definite on "
-                                     f"interval {k}") from None
-            Kf = -np.linalg.solve(c.T, np.linalg.solve(c, Hux))
-            K[k][f] = Kf
+        nf = int(f.sum())
+        if nf:
+            G = Gam[k] if nf == m else Gam[k][:, f]
+            Huu = (R[k] if nf == m else R[k][np.ix_(f, f)]) + G.T @ V @ G
+            # Huu is positive semidefinite (the weights are, and so V); a relative 1e-9 makes it
+            # definite where a control is weighed by neither the cost nor the plan
+            Huu = 0.5 * (Huu + Huu.T) + (1e-9 * max(np.trace(Huu) / nf, 0.0) + 1e-300) * eye[:nf, :nf]
+            Hux = (S[k] if nf == m else S[k][:, f]).T + G.T @ VPhi
+            Kf = -solve(Huu, Hux)
+            if not np.all(np.isfinite(Kf)):
+                raise InvalidProblem(f"feedback gains: not finite on interval {k}")
+            if nf == m:
+                K[k] = Kf
+            else:
+                K[k][f] = Kf
             Vk = Vk + Hux.T @ Kf
         V = Vk
     return K
@@ -180,8 +231,16 @@ class FeedbackDesigner:
     """The feedback law of any plan of one problem: its linearisation and weight functions are
     built once (``law`` then costs a mapped evaluation and an N-step recursion)."""
 
-    def __init__(self, problem: Problem) -> None:
+    def __init__(self, problem: Problem, compiled: Optional[bool] = None) -> None:
+        """compiled: evaluate the linearisation as compiled C (None: where a compiler is there and
+        SOOC_NO_CODEGEN is unset; cached on disk by content), else by CasADi's virtual machine."""
+        import os
+
+        from .codegen import compiler
+
         self.problem = problem
+        self.compiled = (compiler() is not None and os.environ.get("SOOC_NO_CODEGEN", "") == ""
+                         if compiled is None else bool(compiled))
         s = problem.system
         self.n, self.m = s.n, s.m
         self._interval = _interval_function(problem)
@@ -194,20 +253,20 @@ class FeedbackDesigner:
         self._tol = BOUND_TOL * np.maximum(span, 1.0)
 
     def _mapped(self, N: int):
+        """(interval, weights) over N intervals: each a call(inputs) -> outputs on arrays whose
+        first axis is the interval (per interval: inputs as vectors, outputs as matrices)."""
         if N not in self._maps:
-            self._maps[N] = (self._interval.map(N), self._running.map(N))
+            self._maps[N] = (_Mapped(self._interval.map(N), self.compiled),
+                             _Mapped(self._running.map(N), self.compiled))
         return self._maps[N]
 
     def linearise(self, plan: Plan, params: Optional[Mapping] = None):
         """(Φ (N, n, n), Γ (N, n, m), W (N, n, n)) along the plan (see the module docstring)."""
         _, sysv = _parameter_vectors(self.problem, params)
-        n, m, N = self.n, self.m, plan.N
+        N = plan.N
         F, _ = self._mapped(N)
         t = np.asarray(plan.t, float)
-        _, Phi, Gam, W = F(plan.mean[:-1].T, plan.u.T, t[:-1], np.diff(t), np.tile(sysv[:, None], (1, N)))
-        Phi = np.asarray(Phi).reshape(n, N, n).transpose(1, 0, 2)
-        Gam = np.asarray(Gam).reshape(n, N, m).transpose(1, 0, 2)
-        W = np.asarray(W).reshape(n, N, n).transpose(1, 0, 2)
+        _, Phi, Gam, W = F(plan.mean[:-1], plan.u, t[:-1, None], np.diff(t)[:, None], np.tile(sysv, (N, 1)))
         return Phi, Gam, 0.5 * (W + W.transpose(0, 2, 1))
 
     def law(self, plan: Plan, params: Optional[Mapping] = None) -> FeedbackLaw:
@@ -220,13 +279,13 @@ class FeedbackDesigner:
         _, running = self._mapped(N)
         t = np.asarray(plan.t, float)
         h = np.diff(t)
-        Wr, Rr, Sr = running(plan.mean[:-1].T, np.hstack(list(plan.cov[:-1])), plan.u.T, t[:-1],
-                             np.tile(full[:, None], (1, N)))
-        Q = np.asarray(Wr).reshape(n, N, n).transpose(1, 0, 2) * h[:, None, None] * 2.0
-        R = np.asarray(Rr).reshape(m, N, m).transpose(1, 0, 2) * h[:, None, None]
-        S = np.asarray(Sr).reshape(n, N, m).transpose(1, 0, 2) * h[:, None, None]
+        Wr, Rr, Sr = running(plan.mean[:-1], plan.cov[:-1].transpose(0, 2, 1).reshape(N, n * n), plan.u,
+                             t[:-1, None], np.tile(full, (N, 1)))
+        Q = Wr * h[:, None, None] * 2.0
+        R = Rr * h[:, None, None]
+        S = Sr * h[:, None, None]
         Q, R, S = _psd(Q, R, S)
-        V = _psd(2.0 * np.asarray(self._terminal(plan.mean[-1], plan.cov[-1], full))[None],
+        V = _psd(2.0 * np.asarray(self._terminal(plan.mean[-1], plan.cov[-1].T.reshape(-1), full))[None],
                  np.zeros((1, 0, 0)), np.zeros((1, n, 0)))[0][0]
         free = (plan.u > self.u_min + self._tol) & (plan.u < self.u_max - self._tol)
         K = riccati_gains(Phi, Gam, Q, R, S, V, free)

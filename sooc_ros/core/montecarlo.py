@@ -249,12 +249,15 @@ def monte_carlo(system: StochasticSystem, plan: Plan, samples: int = 1000, dt: f
                 seed: Optional[int] = None, x0: Optional[np.ndarray] = None,
                 progress: Optional[Callable[[int, int], None]] = None,
                 fine: bool = False, stepper: Optional[EulerMaruyama] = None,
-                cancelled: Optional[Callable[[], bool]] = None) -> MonteCarloResult:
+                cancelled: Optional[Callable[[], bool]] = None,
+                feedback: Optional[Callable[[int, np.ndarray], np.ndarray]] = None,
+                predicted_cov: Optional[np.ndarray] = None) -> MonteCarloResult:
     """Run the SDE under plan.u from x0 ~ N(plan.mean[0], plan.cov[0]) (or the given x0 (S, n)).
 
     ``fine`` keeps the states at every Euler-Maruyama step too (fine_t, fine_paths); a
     ``stepper`` built for the system is reused (its compiled kernels); see simulate for
-    ``cancelled``."""
+    ``cancelled`` and ``feedback`` (a feedback law instead of plan.u); the errors are against
+    ``predicted_cov`` where given (a closed loop's), else plan.cov."""
     if samples < 2:
         raise InvalidProblem(f"samples must be >= 2, got {samples}")
     if not (dt > 0 and np.isfinite(dt)):
@@ -263,13 +266,13 @@ def monte_carlo(system: StochasticSystem, plan: Plan, samples: int = 1000, dt: f
     if x0 is None:
         x0 = draw_initial_states(plan.mean[0], plan.cov[0], samples, rng)
     fine_t = fine_paths = None
-    kw = dict(stepper=stepper, cancelled=cancelled)
+    kw = dict(stepper=stepper, cancelled=cancelled, feedback=feedback)
     if fine:
         paths, fine_t, fine_paths = simulate(system, plan.t, plan.u, x0, dt, rng, progress, fine=True, **kw)
     else:
         paths = simulate(system, plan.t, plan.u, x0, dt, rng, progress, **kw)
     mean, cov = sample_statistics(paths)
-    me, rel, final = compare(plan.mean, plan.cov, mean, cov)
+    me, rel, final = compare(plan.mean, plan.cov if predicted_cov is None else predicted_cov, mean, cov)
     return MonteCarloResult(t=plan.t, paths=paths, mean=mean, cov=cov, mean_error=me,
                             cov_rel_error=rel, final_cov_rel_error=final, samples=samples,
                             dt=dt, seed=seed, fine_t=fine_t, fine_paths=fine_paths)

@@ -9,12 +9,17 @@ from typing import Optional
 import numpy as np
 
 
+ARRAYS = ("t", "u", "mean", "cov", "w", "lam_x", "lam_g", "gains", "closed_loop_cov")  # saved as arrays
+
+
 @dataclass
 class Plan:
     """Result of a solve on the grid t_0..t_N.
 
     t (N+1,) s; u (N, m), u[k] held on [t_k, t_k+1); mean (N+1, n); cov (N+1, n, n), symmetric.
     cost_terms maps each running / terminal term name to its value; solve_time in s (wall).
+    gains (N, m, n), where computed (core.feedback): the feedback law u = u_k + K_k (x(t_k) -
+    mean_k) held on [t_k, t_k+1), and closed_loop_cov (N+1, n, n) its predicted covariance.
     """
 
     t: np.ndarray
@@ -31,6 +36,8 @@ class Plan:
     state_names: tuple = ()
     control_names: tuple = ()
     meta: dict = field(default_factory=dict)
+    gains: Optional[np.ndarray] = field(default=None, repr=False)
+    closed_loop_cov: Optional[np.ndarray] = field(default=None, repr=False)
     # NLP primal/dual vectors, kept for warm starts of the same problem structure.
     w: Optional[np.ndarray] = field(default=None, repr=False)
     lam_x: Optional[np.ndarray] = field(default=None, repr=False)
@@ -55,10 +62,8 @@ class Plan:
     def save(self, path: str | Path) -> Path:
         """Write an .npz (arrays) with the scalar fields as JSON inside."""
         path = Path(path)
-        info = {k: v for k, v in asdict(self).items()
-                if k not in ("t", "u", "mean", "cov", "w", "lam_x", "lam_g")}
-        arrays = {k: getattr(self, k) for k in ("t", "u", "mean", "cov", "w", "lam_x", "lam_g")
-                  if getattr(self, k) is not None}
+        info = {k: v for k, v in asdict(self).items() if k not in ARRAYS}
+        arrays = {k: getattr(self, k) for k in ARRAYS if getattr(self, k) is not None}
         np.savez(path, info=np.array(json.dumps(info, default=_jsonable)), **arrays)
         return path if path.suffix == ".npz" else path.with_suffix(path.suffix + ".npz")
 

@@ -193,6 +193,8 @@ def plan_message(plan, stamp: tuple[int, int], model: str, frame: str, outputs: 
     msg.state_names, msg.control_names = list(plan.state_names), list(plan.control_names)
     flat = lambda a: array("d", np.ascontiguousarray(a, dtype=float).tobytes())  # noqa: E731
     msg.t, msg.controls, msg.mean, msg.covariance = flat(plan.t), flat(plan.u), flat(plan.mean), flat(plan.cov)
+    if getattr(plan, "gains", None) is not None:
+        msg.gains, msg.closed_loop_covariance = flat(plan.gains), flat(plan.closed_loop_cov)
     names = list(outputs)
     msg.output_names = names
     msg.output_rows = [int(np.shape(outputs[k])[1]) for k in names]

@@ -167,7 +167,8 @@ class PlantSimulatorNode(ManagedNode):
     def _incomplete(self, stamp: tuple, why: str) -> None:
         old = self._sets.pop(stamp)
         missing = [n for n, v in ((T.MUSCLE_COMMANDS, old.u), (T.PREDICTED_MEAN, old.q),
-                                  (T.PREDICTED_COVARIANCE, old.cov)) if v is None]
+                                  (T.PREDICTED_COVARIANCE, old.cov)) if v is None] \
+            or [f"{T.PLAN} (feedback simulates the typed plan, which carries the gains)"]
         self._summary(old.stamp, "WARN", f"incomplete plan: {', '.join(missing)} never came ({why})",
                       {"trials": 0, "category": "INCOMPLETE"})
 
@@ -227,7 +228,8 @@ class PlantSimulatorNode(ManagedNode):
             pm = PlanMessageSet(stamp, muscle_names=list(msg.control_names), t_u=a["t"],
                                 u=np.vstack([a["controls"], a["controls"][-1:]]),
                                 joint_names=list(self.sim.io.position_names), t_m=a["t"], q=q, dq=dq,
-                                cov=a["covariance"])
+                                cov=a["covariance"], gains=a.get("gains"),
+                                closed_loop_cov=a.get("closed_loop_covariance"))
             if list(msg.state_names) != list(self.sim.io.state_names):
                 raise ValueError(f"state_names must be {list(self.sim.io.state_names)}, got {list(msg.state_names)}")
             self.sim.check_commands(pm)
@@ -242,6 +244,8 @@ class PlantSimulatorNode(ManagedNode):
     def _maybe_queue(self, stamp: tuple, source: str = "topics") -> None:
         slot = self._sets.get(stamp)
         if slot is None or not slot.complete(self.sim.config.use_plan_initial_state):
+            return
+        if source == "topics" and self.sim.config.feedback:  # the gains come with the typed plan only
             return
         for older in list(self._sets):  # begun before this one, complete after it: never (each
             if older == stamp:             # topic arrives in order; a depth-1 writer may drop one)

@@ -10,6 +10,11 @@ float64[] t                      # N + 1 node times (s) from the start; u_k hold
 float64[] controls               # N x m
 float64[] mean                   # (N + 1) x n: the predicted mean at each node
 float64[] covariance             # (N + 1) x n x n: the predicted covariance at each node
+# feedback around the plan (the planner's gains parameter; empty when not computed): the
+# time-varying LQG gains K_k of u = u_k + K_k (x(t_k) - mean_k), held on [t_k, t_k+1) and
+# clipped to the control bounds, and the covariance the closed loop is predicted to have
+float64[] gains                  # N x m x n
+float64[] closed_loop_covariance # (N + 1) x n x n
 # the model's extra series (the arm's joint and hand stiffness): output k is (N + 1) x
 # output_rows[k] x output_cols[k] numbers of outputs, in the order of output_names
 string[] output_names
