@@ -19,6 +19,7 @@ from .analysis import section_analysis
 from .arm_plan import section_plan
 from .arm_plan_scaling import section_scaling
 from .baselines import section_baselines
+from .gains import section_gains
 from .montecarlo import section_montecarlo
 from .node import section_node
 from .recorder import section_recorder
@@ -34,7 +35,7 @@ __all__ = ["SECTIONS", "run", "add_arguments", "main", "machine"]
 # the sections in the order a full run takes them
 SECTIONS = {"arm_plan": section_plan, "baselines": section_baselines, "arm_plan_scaling": section_scaling, "montecarlo": section_montecarlo,
             "node": section_node, "recorder": section_recorder, "analysis": section_analysis,
-            "sweep": section_sweep, "replan": section_replan, "platform": section_platform,
+            "sweep": section_sweep, "replan": section_replan, "gains": section_gains, "platform": section_platform,
             "state_scaling": section_state_scaling, "robots": section_robots, "soak": section_soak}
 # sections a full run leaves out (named with --sections): the soak takes --soak-seconds of an idle machine
 ON_REQUEST = ("soak",)
