@@ -203,3 +203,17 @@ def test_the_planning_service_publishes_the_gains_and_the_simulator_applies_them
     pm.gains = pm.closed_loop_cov = None
     s2 = plain.run((1, 0), plain.plan_from_messages(pm)).summary
     assert s2["feedback"].startswith("none")
+
+
+@pytest.mark.parametrize("which", ["planar2", "arm"])
+def test_the_compiled_recursions_are_numpys(which, request):
+    """The gains and covariances from the compiled recursions (one generated function over the N
+    stages, casadi's pivoted QR for each H_uu) equal numpy's loops (riccati_gains,
+    closed_loop_covariance): to 1e-6 relative (the arm's H_uu is regularised at 1e-9 of its scale,
+    so its condition number reaches ~1e9)."""
+    problem, plan, designer = request.getfixturevalue(which)
+    if not designer.compiled:
+        pytest.skip("no C compiler")
+    a, b = FeedbackDesigner(problem, compiled=False).law(plan), designer.law(plan)
+    for x, y in ((a.gains, b.gains), (a.cov, b.cov), (a.open_loop_cov, b.open_loop_cov)):
+        assert np.abs(x - y).max() <= 1e-6 * np.abs(x).max()

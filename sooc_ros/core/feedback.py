@@ -227,6 +227,73 @@ def riccati_gains(Phi, Gam, Q, R, S, V_N, free=None) -> np.ndarray:
     return K
 
 
+def _recursions(n: int, m: int, N: int) -> ca.Function:
+    """(V_N, Φ, Γ, Q, R, S, mask, W, P_0) -> (K, P, P_open): riccati_gains (the mask: 1 where a
+    control is fed back) and closed_loop_covariance with and without K, as one function of
+    horzcat'ed stage blocks (stage 0 first) for compiled C: the same arithmetic, without numpy's
+    per-call overhead of the N-step loops."""
+    V, Phi, Gam, Q = ca.MX.sym("V", n, n), ca.MX.sym("Phi", n, n), ca.MX.sym("Gam", n, m), ca.MX.sym("Q", n, n)
+    R, S, mask = ca.MX.sym("R", m, m), ca.MX.sym("S", n, m), ca.MX.sym("mask", m)
+    D = ca.diag(mask)
+    Huu = R + ca.mtimes([Gam.T, V, Gam])
+    Huu = (Huu + Huu.T) / 2
+    DH = ca.mtimes([D, Huu, D])
+    nf = ca.fmax(ca.sum1(mask), 1)
+    reg = 1e-9 * ca.fmax(ca.trace(DH) / nf, 0) + 1e-300
+    H = DH + reg * D + (ca.DM.eye(m) - D)  # a held control: an identity row, a zero right-hand side
+    VPhi = ca.mtimes(V, Phi)
+    Hux = ca.mtimes(D, S.T + ca.mtimes(Gam.T, VPhi))
+    K = -ca.solve(H, Hux, "qr")  # (casadi's sparse QR: a generated, pivoted factorisation)
+    Vp = Q + ca.mtimes(Phi.T, VPhi) + ca.mtimes(Hux.T, K)
+    back = ca.Function("riccati_stage", [V, Phi, Gam, Q, R, S, mask], [(Vp + Vp.T) / 2, K])
+    P, Kk, W = ca.MX.sym("P", n, n), ca.MX.sym("K", m, n), ca.MX.sym("W", n, n)
+    Acl = Phi + ca.mtimes(Gam, Kk)
+    Pn = ca.mtimes([Acl, P, Acl.T]) + W
+    fwd = ca.Function("covariance_stage", [P, Phi, Gam, Kk, W], [(Pn + Pn.T) / 2])
+    # the backward pass runs stage N-1 first: its stage inputs in reverse, then K reversed back
+    VN, P0 = ca.MX.sym("V_N", n, n), ca.MX.sym("P_0", n, n)
+    blocks = {name: ca.MX.sym(name, r, c * N) for name, (r, c) in
+              {"Phi": (n, n), "Gam": (n, m), "Q": (n, n), "R": (m, m), "S": (n, m), "mask": (m, 1), "W": (n, n)}.items()}
+
+    def reverse(X, c):
+        return ca.horzcat(*[X[:, k * c:(k + 1) * c] for k in range(N - 1, -1, -1)])
+
+    acc = back.mapaccum("riccati", N, [0], [0])
+    _, Krev = acc(VN, reverse(blocks["Phi"], n), reverse(blocks["Gam"], m), reverse(blocks["Q"], n),
+                  reverse(blocks["R"], m), reverse(blocks["S"], m), reverse(blocks["mask"], 1))
+    Kall = reverse(Krev, n)
+    cov = fwd.mapaccum("covariance", N, [0], [0])
+    Pall = ca.horzcat(P0, cov(P0, blocks["Phi"], blocks["Gam"], Kall, blocks["W"]))
+    Popen = ca.horzcat(P0, cov(P0, blocks["Phi"], blocks["Gam"], ca.MX.zeros(m, n * N), blocks["W"]))
+    ins = [VN, *blocks.values(), P0]
+    return ca.Function(f"feedback_recursions_n{n}_m{m}_N{N}", ins, [Kall, Pall, Popen])
+
+
+class _Recursions:
+    """_recursions compiled (core.fastcall, cached on disk) on numpy buffers: arrays with the
+    stage first, each stage's matrix as numpy holds it."""
+
+    def __init__(self, n: int, m: int, N: int) -> None:
+        from .fastcall import CompiledFunction
+
+        self.n, self.m, self.N = n, m, N
+        fn = _recursions(n, m, N)
+        # column-major (r, c*N) blocks = C-order (N, c, r): stage k's matrix transposed
+        self._ins = [np.zeros((n, n)), np.zeros((N, n, n)), np.zeros((N, m, n)), np.zeros((N, n, n)),
+                     np.zeros((N, m, m)), np.zeros((N, m, n)), np.zeros((N, m)), np.zeros((N, n, n)),
+                     np.zeros((n, n))]
+        self._res = [np.zeros((N, n, m)), np.zeros((N + 1, n, n)), np.zeros((N + 1, n, n))]
+        self._call = CompiledFunction(fn).bind(self._ins, self._res)
+
+    def __call__(self, Phi, Gam, Q, R, S, V_N, free, W, P0):
+        T = lambda a: np.asarray(a, float).transpose(0, 2, 1)  # noqa: E731
+        for buf, a in zip(self._ins, (np.asarray(V_N, float).T, T(Phi), T(Gam), T(Q), T(R), T(S),
+                                      np.asarray(free, float), T(W), np.asarray(P0, float).T)):
+            buf[:] = a
+        self._call()
+        return self._res[0].transpose(0, 2, 1).copy(), T(self._res[1]).copy(), T(self._res[2]).copy()
+
+
 class FeedbackDesigner:
     """The feedback law of any plan of one problem: its linearisation and weight functions are
     built once (``law`` then costs a mapped evaluation and an N-step recursion)."""
@@ -260,6 +327,18 @@ class FeedbackDesigner:
                              _Mapped(self._running.map(N), self.compiled))
         return self._maps[N]
 
+    def _compiled_recursions(self, N: int):
+        """The gains' and covariances' recursions over N stages as compiled C, or None (numpy)."""
+        if not self.compiled:
+            return None
+        key = ("recursions", N)
+        if key not in self._maps:
+            try:
+                self._maps[key] = _Recursions(self.n, self.m, N)
+            except (CompileError, OSError):
+                self._maps[key] = None
+        return self._maps[key]
+
     def linearise(self, plan: Plan, params: Optional[Mapping] = None):
         """(Φ (N, n, n), Γ (N, n, m), W (N, n, n)) along the plan (see the module docstring)."""
         _, sysv = _parameter_vectors(self.problem, params)
@@ -288,9 +367,15 @@ class FeedbackDesigner:
         V = _psd(2.0 * np.asarray(self._terminal(plan.mean[-1], plan.cov[-1].T.reshape(-1), full))[None],
                  np.zeros((1, 0, 0)), np.zeros((1, n, 0)))[0][0]
         free = (plan.u > self.u_min + self._tol) & (plan.u < self.u_max - self._tol)
-        K = riccati_gains(Phi, Gam, Q, R, S, V, free)
-        P = closed_loop_covariance(Phi, Gam, W, K, plan.cov[0])
-        P_open = closed_loop_covariance(Phi, Gam, W, np.zeros_like(K), plan.cov[0])
+        rec = self._compiled_recursions(N)
+        if rec is not None:
+            K, P, P_open = rec(Phi, Gam, Q, R, S, V, free, W, plan.cov[0])
+            if not np.all(np.isfinite(K)):
+                raise InvalidProblem("feedback gains: not finite")
+        else:
+            K = riccati_gains(Phi, Gam, Q, R, S, V, free)
+            P = closed_loop_covariance(Phi, Gam, W, K, plan.cov[0])
+            P_open = closed_loop_covariance(Phi, Gam, W, np.zeros_like(K), plan.cov[0])
         return FeedbackLaw(gains=K, mean=np.array(plan.mean), u=np.array(plan.u), u_min=self.u_min.copy(),
                            u_max=self.u_max.copy(), cov=P, open_loop_cov=P_open)
 
