@@ -1,0 +1,67 @@
+"""The Kalman filter of re-planning (core.estimation) against Monte Carlo: the arm's plant under
+its open-loop plan, measured every 2 intervals with noise; the filter's error covariance and its
+innovations' statistics against the trials'."""
+import numpy as np
+import pytest
+
+from sooc_ros.core.estimation import KalmanFilter
+from sooc_ros.core.montecarlo import draw_initial_states, simulate
+from sooc_ros.models.tasks import load_task
+from sooc_ros.replanning import ShrinkingHorizon
+
+S = 600  # trials
+EVERY = 2
+M = 1e-4  # measurement covariance: 0.01 rad (and rad/s) per state entry
+
+
+@pytest.fixture(scope="module")
+def filtered():
+    spec = load_task("arm_reaching.yaml", {"N": 60})
+    ctrl = ShrinkingHorizon.of_spec(spec, measurement_cov=M * np.eye(4))
+    plan = ctrl.plan(spec.problem.m0, P0=spec.problem.P0 + 1e-4 * np.eye(4))
+    rng = np.random.default_rng(8)
+    x0 = draw_initial_states(plan.mean[0], plan.cov[0], S, rng)
+    # dt 2.5e-4: at 1e-3 Euler-Maruyama's own bias of the joint angles' mean (weak order 1) is
+    # 4-6 SE of this filter's error; a quarter of the step leaves 0.5-1.3 SE
+    paths = simulate(ctrl.system, plan.t, plan.u, x0, 2.5e-4, rng)
+    nodes = list(range(EVERY, plan.N, EVERY))
+    y = paths[:, nodes] + np.sqrt(M) * rng.standard_normal((S, len(nodes), 4))
+    errors, covs, innov = [], [], []
+    for s in range(S):
+        kf = KalmanFilter(ctrl.predict, M * np.eye(4), plan.mean[0], plan.cov[0])
+        for i, k in enumerate(nodes):
+            kf.advance(plan.u[kf.k:k])
+            kf.update(y[s, i])
+        errors.append(paths[s, nodes[-1]] - kf.x)
+        covs.append(kf.P)
+        # whitened innovations: N(0, I) and independent over time if the filter is right
+        innov.append([np.linalg.solve(np.linalg.cholesky(Sk), nu) for _, nu, Sk in kf.innovations])
+    return np.array(errors), np.array(covs), np.array(innov)
+
+
+def test_the_filters_error_covariance_holds_in_monte_carlo(filtered):
+    """At the last measured node: every entry of the trials' estimation-error covariance within 3
+    SE of the filter's (mean over trials: the EKF's covariance depends a little on the path), and
+    the error's mean within 3 SE of zero; and the filter's error is well below the measurement's."""
+    e, P, _ = filtered
+    Pm = P.mean(axis=0)
+    C = np.cov(e.T)
+    se = np.sqrt((np.outer(np.diag(Pm), np.diag(Pm)) + Pm ** 2) / (S - 1))
+    assert np.all(np.abs(C - Pm) < 3 * se), np.round((C - Pm) / se, 2)
+    assert np.all(np.abs(e.mean(axis=0)) < 3 * np.sqrt(np.diag(Pm) / S))
+    assert np.all(np.diag(Pm) < M)
+
+
+def test_the_innovations_are_white(filtered):
+    """The whitened innovations, pooled over trials and updates: covariance the identity (each
+    entry within 3 SE), and their correlation one and two updates apart zero (within 3 SE)."""
+    _, _, v = filtered  # (S, updates, n)
+    flat = v.reshape(-1, v.shape[2])
+    cnt = flat.shape[0]
+    C0 = flat.T @ flat / cnt
+    se0 = np.sqrt((1 + np.eye(4)) / cnt)  # var of a product of independent / equal N(0, 1)
+    assert np.all(np.abs(C0 - np.eye(4)) < 3 * se0), np.round((C0 - np.eye(4)) / se0, 2)
+    for lag in (1, 2):
+        a, b = v[:, :-lag].reshape(-1, 4), v[:, lag:].reshape(-1, 4)
+        C = a.T @ b / a.shape[0]
+        assert np.all(np.abs(C) < 3 / np.sqrt(a.shape[0])), (lag, np.round(C * np.sqrt(a.shape[0]), 2))
