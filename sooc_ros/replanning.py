@@ -28,6 +28,7 @@ import numpy as np
 
 from .core import Plan, Problem, Solver
 from .core.errors import SolveError
+from .core.estimation import KalmanFilter
 from .core.transcription import KernelCache
 from .core.montecarlo import EulerMaruyama, draw_initial_states, steps_per_interval
 from .models import endpoints as E
@@ -272,7 +273,7 @@ class ClosedLoopResult:
 def closed_loop(ctrl: ShrinkingHorizon, plan: Plan, trials: int, every: int = 2, dt: float = 1e-3,
                 seed: int = 0, measurement_noise: Optional[np.ndarray] = None,
                 period: Optional[float] = None, x0: Optional[np.ndarray] = None,
-                delay_in: int = 0, delay_out: int = 0) -> ClosedLoopResult:
+                delay_in: int = 0, delay_out: int = 0, estimate: bool = False) -> ClosedLoopResult:
     """Trials of the SDE under the open-loop plan and, with the same noise, re-planned from the
     measured state every ``every`` intervals (see the module docstring).
 
@@ -281,7 +282,12 @@ def closed_loop(ctrl: ShrinkingHorizon, plan: Plan, trials: int, every: int = 2,
     re-planner predicts the measured state through the commands applied in between with the
     model's moment dynamics (the measurement covariance grows by the process noise on the way) and
     plans from node k + delay_out with that mean and covariance as m0 and P0. A re-plan whose
-    commands would start with fewer than ctrl.min_intervals left is not made."""
+    commands would start with fewer than ctrl.min_intervals left is not made.
+
+    estimate: each trial's measurements go through a Kalman filter (core.estimation, from the
+    plan's N(m0, P0), the measurement covariance ctrl.measurement_cov) and each re-plan starts
+    from the filter's estimate and error covariance, predicted to node k + delay_out, instead of
+    from the raw measurement with the measurement's covariance."""
     delay_in, delay_out = int(delay_in), int(delay_out)
     if delay_in < 0 or delay_out < 0:
         raise ValueError(f"delays must be >= 0 intervals, got delay_in={delay_in}, delay_out={delay_out}")
@@ -311,6 +317,7 @@ def closed_loop(ctrl: ShrinkingHorizon, plan: Plan, trials: int, every: int = 2,
         x = X0[s:s + 1].copy()
         known = plan.u.copy()  # the controls the trial applies: each re-plan's from its node j on
         base, base_start = plan, 0  # the newest plan warm_base takes: the next warm start
+        kf = KalmanFilter(ctrl.predict, P_meas, plan.mean[0], plan.cov[0]) if estimate else None
         for k in range(N):
             j = k + delay_out  # where this node's re-plan takes effect
             if k > 0 and k % every == 0 and N - j >= ctrl.min_intervals and k - delay_in >= 0:
@@ -318,7 +325,11 @@ def closed_loop(ctrl: ShrinkingHorizon, plan: Plan, trials: int, every: int = 2,
                 y = pr[s, km] + (L @ meas[s, k] if L is not None else 0.0)
                 t0 = time.perf_counter()
                 P0 = None
-                if delayed:  # predicted to node j through the commands of [km, j)
+                if kf is not None:  # filtered at node km, then predicted to node j
+                    kf.advance(known[kf.k:km])
+                    kf.update(y)
+                    y, P0 = kf.predicted(known[km:j])
+                elif delayed:  # predicted to node j through the commands of [km, j)
                     P0 = P_meas
                     for ui in known[km:j]:
                         y, P0 = ctrl.predict(y, ui, P0)
@@ -783,7 +794,7 @@ def paired_std_difference(x: np.ndarray, y: np.ndarray, resamples: int = 2000, s
 def run_delay_study(out, task_file: str = "", delays: Sequence[float] = (0.0, 0.03, 0.06, 0.09, 0.12, 0.15),
                     measurement_stds: Sequence[float] = (0.0, 0.01), trials: int = 60, every: int = 2,
                     seed: int = 0, delay_out: float = 0.0, give_up: Optional[float] = None,
-                    progress: bool = True) -> dict:
+                    progress: bool = True, filtered: bool = False) -> dict:
     """`sooc replan --delays`: the paper's case for open-loop impedance against re-planning under
     feedback delay and measurement noise. For each measurement std and each sensory delay (s,
     rounded to whole intervals; the commands take effect ``delay_out`` s after the re-plan), the
@@ -793,7 +804,10 @@ def run_delay_study(out, task_file: str = "", delays: Sequence[float] = (0.0, 0.
     standard errors, and (b) - (a), (c) - (a) with paired-bootstrap standard errors
     (paired_std_difference) into report.json, and delay.png. give_up None: no wall-clock limit on
     a re-plan (it converges or fails on its own), so the figures do not depend on the machine's
-    load; a limit makes re-plans the loaded machine could not finish in time fail."""
+    load; a limit makes re-plans the loaded machine could not finish in time fail. filtered: also
+    (d) and (e), (b) and (c) re-planning from a Kalman filter's estimate and error covariance
+    (closed_loop's estimate) instead of the raw measurement. Every re-planned variant reports its
+    failed re-plans (replans_failed: the trial kept its commands)."""
     from pathlib import Path
 
     from .analysis import figures as F
@@ -810,6 +824,11 @@ def run_delay_study(out, task_file: str = "", delays: Sequence[float] = (0.0, 0.
               "variants": {"open_loop_sooc": "(a) the task's open-loop plan (variance cost kept)",
                            "replan_no_variance_cost": "(b) re-planning from delayed, noisy states, q_var = 0",
                            "replan_sooc": f"(c) re-planning with the SOOC cost, q_var = {qv_sooc:g}"}}
+    if filtered:
+        report["variants"].update({
+            "replan_filter_no_variance_cost": "(d) as (b), from a Kalman filter's estimate and covariance",
+            "replan_filter_sooc": "(e) as (c), from a Kalman filter's estimate and covariance"})
+    replanned = [k for k in report["variants"] if k != "open_loop_sooc"]
     n_runs = len(measurement_stds) * len(delays)
     run_i = 0
     for sm in measurement_stds:
@@ -830,9 +849,14 @@ def run_delay_study(out, task_file: str = "", delays: Sequence[float] = (0.0, 0.
             d_in, d_out = int(round(float(d) / ctrl.h)), int(round(float(delay_out) / ctrl.h))
             row = {"measurement_std": float(sm), "delay_s": d_in * ctrl.h, "delay_out_s": d_out * ctrl.h}
             ends_of = {}
-            for name, (spec, ctrl, plan) in ctrls.items():
+            runs = [(name, name, False) for name in ctrls]
+            if filtered:
+                runs += [("replan_filter_no_variance_cost", "replan_no_variance_cost", True),
+                         ("replan_filter_sooc", "replan_sooc", True)]
+            for name, which, est in runs:
+                spec, ctrl, plan = ctrls[which]
                 res = closed_loop(ctrl, plan, trials, every, seed=seed, delay_in=d_in, delay_out=d_out,
-                                  measurement_noise=ctrl.measurement_cov if sm > 0 else None)
+                                  measurement_noise=ctrl.measurement_cov if sm > 0 else None, estimate=est)
                 h = ctrl.h
                 loops = [(name, res.x_replan, res.u_replan)]
                 if name == "replan_sooc":
@@ -846,21 +870,26 @@ def run_delay_study(out, task_file: str = "", delays: Sequence[float] = (0.0, 0.
                                 "endpoint_std_se": float(np.sqrt(2 * np.sum(var ** 2) / (trials - 1)) / (2 * std))
                                 if std > 0 else 0.0,
                                 "effort": float(eff.mean()), "effort_se": float(eff.std(ddof=1) / np.sqrt(trials)),
-                                "replans": int(res.replan_s.size) if key != "open_loop_sooc" else 0}
+                                "replans": int(res.replan_s.size) if key != "open_loop_sooc" else 0,
+                                "replans_failed": int(res.failures) if key != "open_loop_sooc" else 0}
             row["paired"] = {f"{x}_minus_open_loop": paired_std_difference(ends_of[x], ends_of["open_loop_sooc"],
                                                                          seed=seed)
-                             for x in ("replan_no_variance_cost", "replan_sooc")}
+                             for x in replanned}
             report["rows"].append(row)
             if progress:
-                a, b, c = (row[k]["endpoint_std"] for k in ("open_loop_sooc", "replan_no_variance_cost", "replan_sooc"))
+                parts = ", ".join(f"{report['variants'][k][:3]} {row[k]['endpoint_std'] * 1e3:.2f}"
+                                  + (f" ({row[k]['replans_failed']} failed)" if row[k]["replans_failed"] else "")
+                                  for k in report["variants"])
                 print(f"[{run_i}/{n_runs}] measurement std {sm:g}, delay {row['delay_s'] * 1e3:.0f} ms: "
-                      f"end-point std (a) {a * 1e3:.2f}, (b) {b * 1e3:.2f}, (c) {c * 1e3:.2f} mm", flush=True)
+                      f"end-point std {parts} mm", flush=True)
     report["unit"] = base.model_def.endpoint_unit or "model units"
     plt = F.pyplot()
     cols = len(measurement_stds)
     fig, axes = plt.subplots(3, cols, figsize=(6 * cols, 11), squeeze=False)
     styles = {"open_loop_sooc": ("tab:red", "o"), "replan_no_variance_cost": ("tab:blue", "s"),
-              "replan_sooc": ("tab:green", "^")}
+              "replan_sooc": ("tab:green", "^"), "replan_filter_no_variance_cost": ("tab:purple", "D"),
+              "replan_filter_sooc": ("tab:olive", "v")}
+    styles = {k: v for k, v in styles.items() if k in report["variants"]}
     scale = 1e3 if report["unit"] == "m" else 1.0
     unit = "mm" if report["unit"] == "m" else report["unit"]
     for c, sm in enumerate(measurement_stds):
@@ -875,7 +904,7 @@ def run_delay_study(out, task_file: str = "", delays: Sequence[float] = (0.0, 0.
         axes[0, c].set(xlabel="sensory delay (ms)", ylabel=f"end-point std √(σx² + σy²) ({unit})",
                        title=f"measurement noise std {sm:g} (state units): precision, ±2 s.e.")
         axes[1, c].set(xlabel="sensory delay (ms)", ylabel="effort ∫ uᵀu dt", title="effort, ±2 s.e.")
-        for key in ("replan_no_variance_cost", "replan_sooc"):
+        for key in replanned:
             colour, mark = styles[key]
             pd = [r["paired"][f"{key}_minus_open_loop"] for r in rows]
             axes[2, c].errorbar(xs, [p["difference"] * scale for p in pd], yerr=[2 * p["se"] * scale for p in pd],

@@ -27,11 +27,14 @@ def _replan(args: argparse.Namespace) -> int:
         if args.qvar:
             raise ValueError("--qvar does not apply with --delays (it compares q_var 0 with the task's)")
         rep = run_delay_study(args.out, args.task or "", args.delays, stds if args.measurement_std is not None
-                              else (0.0, 0.01), args.trials, args.every, args.seed, args.delay_out)
+                              else (0.0, 0.01), args.trials, args.every, args.seed, args.delay_out,
+                              filtered=args.filter)
         print(f"report: {args.out}/report.json, figure: {rep['figure']}")
         return 0
     if len(stds) != 1:
         raise ValueError("--measurement-std takes one value unless --delays is given")
+    if args.filter:
+        raise ValueError("--filter applies with --delays (the delay study's variants (d) and (e))")
     rep = run_comparison(args.out, args.task or "", args.qvar, args.trials, args.every, args.seed,
                          stds[0])
     print(f"report: {args.out}/report.json, figure: {rep['figure']}")
@@ -94,6 +97,8 @@ def register(sub) -> None:
                         "noisy state with and without the variance cost, per delay (report.json, delay.png)")
     p.add_argument("--delay-out", type=float, default=0.0, help="with --delays: s from a re-plan to its "
                                                                  "commands taking effect")
+    p.add_argument("--filter", action="store_true", help="with --delays: also re-plan from a Kalman "
+                                                          "filter's estimate and covariance (variants (d), (e))")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=_replan)
 
