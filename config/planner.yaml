@@ -34,6 +34,7 @@
     gains: false                     # true: LQG feedback gains and the closed loop's covariance in the typed plan
     replan: false                    # re-planning mode: measured states of simulated trials -> replanned_commands
     replan_measurement_covariance: [0.0]   # n x n row-major, or v for v I
+    replan_filter: false             # re-plan from a Kalman filter's estimate and covariance, not the raw state
     replan_time_limit: 0.0           # s; a re-plan's deadline (0: every re-plan converges; see README)
     replan_lookahead: 1              # plan intervals; re-plan from the state predicted this far on (0: the measured one)
     replan_spin: 0.03                # s the re-plan worker polls (a busy core) before it sleeps (0: sleep at once)

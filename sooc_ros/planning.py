@@ -139,6 +139,10 @@ class PlannerConfig:
         description="re-planning mode: P0 of each re-plan, the measurement's covariance: n x n "
                     "row-major, or one number v for v times the identity", lo=-1e6, hi=1e6,
         factory=lambda: [0.0])
+    replan_filter: bool = setting(False, "re-planning mode: each trial's measured states go through a "
+                                  "Kalman filter (the model's moment dynamics, replan_measurement_covariance "
+                                  "as the measurement's) and each re-plan starts from its estimate, with its "
+                                  "error covariance as P0, instead of from the raw state")
     replan_time_limit: float = setting(0.0, "re-planning mode: a re-plan's deadline (s): Newton, "
                                        "then the warm-started interior-point method until then; an "
                                        "iterate close to a solution is published at the deadline (a "
@@ -184,6 +188,7 @@ class PlannerConfig:
     SOLVER = ("transcription", "max_iter", "tol", "max_solve_time", "codegen", "threads",
               "nlp_scaling", "barrier_tol_factor")
     PER_REQUEST = ("warm_start", "grid_error", "gains", "tiered_compile", "replan", "replan_measurement_covariance",
+                   "replan_filter",
                    "replan_time_limit", "replan_lookahead", "replan_spin", "replan_give_up",
                    "replan_predict", "replan_priority")
 

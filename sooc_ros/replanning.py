@@ -405,7 +405,8 @@ def trial_replanner(ctrl: ShrinkingHorizon, cfg, previous: Optional["TrialReplan
     settings), every remaining horizon's NLP built now; where the previous one's loop measured
     first carries over to the next plans."""
     ctrl.prebuild(1)
-    new = TrialReplanner(ctrl, lookahead=int(cfg.replan_lookahead), predict=bool(cfg.replan_predict))
+    new = TrialReplanner(ctrl, lookahead=int(cfg.replan_lookahead), predict=bool(cfg.replan_predict),
+                         estimate=bool(getattr(cfg, "replan_filter", False)))
     if previous is not None:
         new.first_node = previous.first_node
     return new
@@ -545,10 +546,16 @@ class TrialReplanner:
     MAX_TRIALS = 1024
 
     def __init__(self, ctrl: ShrinkingHorizon, keep: int = 16, lookahead: int = 0,
-                 predict: bool = False, alone: bool = True, max_trials: int = MAX_TRIALS) -> None:
+                 predict: bool = False, alone: bool = True, max_trials: int = MAX_TRIALS,
+                 estimate: bool = False) -> None:
         from collections import OrderedDict
 
         self.ctrl = ctrl
+        # estimate: each trial's measured states go through a Kalman filter (core.estimation,
+        # from the published plan's N(m0, P0)) and each re-plan starts from its estimate and error
+        # covariance instead of the raw state and the measurement's covariance
+        self.estimate = bool(estimate)
+        self._filters: dict = {}  # (plan stamp, trial) -> its KalmanFilter
         self.keep = int(keep)
         self.max_trials = int(max_trials)
         self.lookahead = int(lookahead)
@@ -590,7 +597,8 @@ class TrialReplanner:
             self._wanted.append((int(stamp_ns), self.first_node))
         while len(self._plans) > self.keep:
             old, _ = self._plans.popitem(last=False)
-            for table in (self._trials, self._references, self._last_k, self._steps, self._applied):
+            for table in (self._trials, self._references, self._last_k, self._steps, self._applied,
+                          self._filters):
                 for key in [key for key in table if key[0] == old]:
                     del table[key]
 
@@ -611,12 +619,13 @@ class TrialReplanner:
                 return S, k
         raise ValueError("measured state's stamp is not within a published plan's [stamp, stamp + T]")
 
-    def _start(self, x, applied: np.ndarray, k: int) -> tuple:
+    def _start(self, x, applied: np.ndarray, k: int, P=None) -> tuple:
         """(L, the bridge controls, predicted mean and covariance at node k + L) of a re-plan
-        from the state x measured at node k of a trial applying the controls `applied` (N, m)."""
+        from the state x (covariance P, default the measurement's) at node k of a trial applying
+        the controls `applied` (N, m)."""
         L = self.lookahead if k + self.lookahead <= applied.shape[0] - self.ctrl.min_intervals else 0
         bridge = applied[k:k + L]
-        m, P = np.asarray(x, float), self.ctrl.measurement_cov
+        m, P = np.asarray(x, float), self.ctrl.measurement_cov if P is None else P
         for u in bridge:
             m, P = self.ctrl.predict(m, u, P)
         return L, bridge, m, P
@@ -635,8 +644,18 @@ class TrialReplanner:
         if k < self._last_k.get(key, -1):  # a trial that starts again (the same frame re-used)
             prev, start = published, 0
             self._applied.pop(key, None)
+            self._filters.pop(key, None)
         applied = self._applied.setdefault(key, published.u.copy())
-        L, bridge, m, P = self._start(x, applied, k)
+        P_x = None
+        if self.estimate:  # filtered at node k through the controls the trial applied since
+            kf = self._filters.get(key)
+            if kf is None or kf.k > k:
+                kf = self._filters[key] = KalmanFilter(self.ctrl.predict, self.ctrl.measurement_cov,
+                                                       published.mean[0], published.cov[0])
+            kf.advance(applied[kf.k:k])
+            kf.update(x)
+            x, P_x = kf.x, kf.P
+        L, bridge, m, P = self._start(x, applied, k, P_x)
         warm, elapsed, kind = prev, k + L - start, "trial" if start else "published"
         predicted, self._next = self._next, None
         if start == 0:
@@ -677,6 +696,7 @@ class TrialReplanner:
             self._trials.pop(old, None)
             self._steps.pop(old, None)
             self._applied.pop(old, None)
+            self._filters.pop(old, None)
 
     def trials_held(self) -> int:
         """Distinct (plan, trial) pairs whose state is kept (at most max_trials)."""

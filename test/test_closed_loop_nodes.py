@@ -6,6 +6,7 @@ below the open-loop plan's (the same noise in both, seeded), and every re-plan i
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import yaml
 from diagnostic_msgs.msg import DiagnosticStatus
 from rosutil import Client, start_executable, stop
@@ -98,19 +99,22 @@ def test_replanning_in_real_time_counts_delays_and_misses(tmp_path):
     assert np.all(closed < 0.5 * open_), (closed, open_)  # commands take effect after they arrive
 
 
-def test_delayed_noisy_replanning_over_dds_is_the_ros_free_loop(tmp_path):
+@pytest.mark.parametrize("filtered", [False, True])
+def test_delayed_noisy_replanning_over_dds_is_the_ros_free_loop(tmp_path, filtered):
     """The simulator measures each state 50 ms late with noise (std 0.01 per state entry), and its
     replies take effect 20 ms after they come (real_time_factor 0); the planner re-plans with the
     measurement's covariance as P0 from the state it predicts 7 intervals on (the two delays).
     The batch's re-planned end-point spread and effort are those of the ROS-free
     closed_loop(delay_in=5, delay_out=2) for the same seed and plan (neither gives a re-plan a
-    wall-clock limit, so a loaded machine changes neither)."""
+    wall-clock limit, so a loaded machine changes neither). filtered: the planner's replan_filter
+    and closed_loop(estimate=True), each trial's states through the same Kalman filter."""
     from sooc_ros.models.tasks import load_task
     from sooc_ros.replanning import ShrinkingHorizon, closed_loop, compare
 
     trials, v = 8, 1e-4
-    vals, _ = _run(tmp_path, "/cldelay", trials, 0.0, 0.0,
+    vals, _ = _run(tmp_path, "/cldelay_kf" if filtered else "/cldelay", trials, 0.0, 0.0,
                    planner={"replan_lookahead": 7, "replan_measurement_covariance": [v],
+                            "replan_filter": filtered,
                             "replan_give_up": 0.0},  # no wall-clock limit, as the ROS-free loop's
                    simulator={"sensory_delay": 0.05, "command_delay": 0.02, "measurement_covariance": [v]})
     assert vals["sensory_delay_s"] == 0.05 and vals["command_delay_s"] == 0.02
@@ -121,7 +125,8 @@ def test_delayed_noisy_replanning_over_dds_is_the_ros_free_loop(tmp_path):
     ctrl = ShrinkingHorizon.of_spec(spec, measurement_cov=v * np.eye(4))
     m0 = np.concatenate([ARM.inverse_kinematics([0, 0.2]), [0.0, 0.0]])
     plan = ctrl.plan(m0, P0=spec.problem.P0)
-    res = closed_loop(ctrl, plan, trials, every=2, seed=4, measurement_noise=v * np.eye(4), delay_in=5, delay_out=2)
+    res = closed_loop(ctrl, plan, trials, every=2, seed=4, measurement_noise=v * np.eye(4), delay_in=5, delay_out=2,
+                      estimate=filtered)
     ref = compare(ctrl, plan, res)
     # the planner's plan (its predicted end-point spread), simulated with the same noise
     np.testing.assert_allclose(vals["endpoint_std_pred_m"], ref["open_loop"]["endpoint_std_pred_m"], rtol=1e-6)
