@@ -155,15 +155,35 @@ class ShrinkingHorizon:
     def predict(self, x: np.ndarray, u: np.ndarray, P0: Optional[np.ndarray] = None) -> tuple:
         """(mean, covariance) one interval after the state x (covariance P0, default the
         measurement's) under the control u: the model's moment dynamics, as the plans use them."""
-        from .core.covariance import unvech
+        call, ins, out, iu = self._stage_call()
+        P = self.measurement_cov if P0 is None else np.asarray(P0, float)
+        n = P.shape[0]
+        ins[0][:n] = np.asarray(x, float).reshape(-1)
+        ins[0][n:] = P[iu]
+        ins[1][:] = np.asarray(u, float).reshape(-1)
+        call()
+        Pn = np.zeros((n, n))
+        Pn[iu] = out[n:]
+        Pn.T[iu] = out[n:]
+        return out[:n].copy(), Pn
 
-        s = self.solver(self.task.N)
-        P = self.measurement_cov if P0 is None else P0
-        pvec = s.parameter_vector(m0=x, P0=P, params=self.params)
-        nz, n = s.nlp.nz, s.nlp.n
-        z1 = np.asarray(s.nlp.kernels["stage"](pvec[:nz], np.asarray(u, float), 0.0, pvec[nz],
-                                                pvec[nz + 1:])[0], float).reshape(-1)
-        return z1[:n], unvech(z1[n:], n)
+    def _stage_call(self):
+        """One interval of the moment dynamics on fixed buffers (core.fastcall: the compiled stage
+        kernel called without conversions): (call, inputs z, u, t, h, p, output z_next, the
+        upper triangle's indices). The parameters are the plan's (self.params)."""
+        if getattr(self, "_stage", None) is None:
+            from .core.fastcall import bind
+
+            s = self.solver(self.task.N)
+            nz, n = s.nlp.nz, s.nlp.n
+            pvec = s.parameter_vector(params=self.params)
+            ins = [np.zeros(nz), np.zeros(self.system.m), np.zeros(1), np.array([pvec[nz]]),
+                   np.array(pvec[nz + 1:], float)]
+            out = np.zeros(nz)
+            fn = s.nlp.kernels["stage"]
+            call = bind(fn, ins, [out] + [None] * (fn.n_out() - 1))
+            self._stage = (call, ins, out, np.triu_indices(n))
+        return self._stage
 
     def replan(self, x: np.ndarray, previous: Plan, elapsed: int, P0: Optional[np.ndarray] = None,
                give_up: Optional[float] = None) -> Plan:

@@ -40,6 +40,8 @@ def test_bench_tiny_writes_the_documented_keys(tmp_path):
         g = res["gains"][name]["law_s"]
         assert 0 < g["min"] <= g["median"] <= g["max"] and res["gains"][name]["first_law_s"] > 0
     assert res["gains"]["planar2"]["clip_risk"] == 0.0 < res["gains"]["arm"]["clip_risk"]
+    f = res["gains"]["filter_step_s"]
+    assert 0 < f["min"] <= f["median"] <= f["max"]
     assert res["arm_plan"]["runtime_change_new_cache_files"] == 0  # N, T, weights: no compile
     assert res["arm_plan"]["threads_chosen"] in (1, 2) and res["arm_plan_scaling"]["t240_over_t60"] > 0
     assert res["sweep"]["local_points_per_s"] > 0 and res["sweep"]["local_1worker_points_per_s"] > 0

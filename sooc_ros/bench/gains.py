@@ -1,5 +1,6 @@
 """Section gains: the feedback law of a plan (core.feedback) per plan, for the paper's arm and the
-planar two-link arm at N = 60."""
+planar two-link arm at N = 60, and one step (predict and update) of re-planning's Kalman filter
+(core.estimation) on the arm."""
 from __future__ import annotations
 
 import time
@@ -29,4 +30,26 @@ def section_gains(args) -> dict:
             times.append(time.perf_counter() - t0)
         out[name] = {"N": plan.N, "first_law_s": first, "law_s": stat(times), "clip_risk": law.clip_risk(),
                      "compiled": designer.compiled}
+    out["filter_step_s"] = _filter_step(args)
     return out
+
+
+def _filter_step(args) -> dict:
+    import numpy as np
+
+    from ..core.estimation import KalmanFilter
+    from ..models.tasks import load_task
+    from ..replanning import ShrinkingHorizon
+
+    spec = load_task("arm_reaching.yaml", {"N": args.N})
+    ctrl = ShrinkingHorizon.of_spec(spec, measurement_cov=1e-4 * np.eye(spec.problem.system.n))
+    plan = ctrl.plan(spec.problem.m0, P0=spec.problem.P0)
+    times = []
+    for _ in range(max(2, args.repeats)):
+        kf = KalmanFilter(ctrl.predict, ctrl.measurement_cov, plan.mean[0], plan.cov[0])
+        for k in range(plan.N):
+            t0 = time.perf_counter()
+            kf.predict(plan.u[k])
+            kf.update(plan.mean[k + 1])
+            times.append(time.perf_counter() - t0)
+    return stat(times)

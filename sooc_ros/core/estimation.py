@@ -52,7 +52,10 @@ class KalmanFilter:
         y = np.asarray(y, float).reshape(-1)
         S = self.P + self.M
         nu = y - self.x
-        K = np.linalg.lstsq(S.T, self.P.T, rcond=None)[0].T  # P S^-1 (S may be singular: M = P = 0)
+        try:  # P S^-1 = (S^-1 P)' (both symmetric)
+            K = np.linalg.solve(S, self.P).T
+        except np.linalg.LinAlgError:  # S singular (M = P = 0: an exact measurement of a known state)
+            K = np.linalg.lstsq(S, self.P, rcond=None)[0].T
         I_K = np.eye(self.x.shape[0]) - K
         self.x = self.x + K @ nu
         P = I_K @ self.P @ I_K.T + K @ self.M @ K.T
