@@ -312,3 +312,26 @@ def test_sooc_models_lists_every_model_with_its_task_file():
     for name in BUILTIN:
         assert load_yaml(resolve_config(rows[name]["task_file"]))["model"] == name
     assert rows[DEFAULT]["outputs"] == ["stiffness", "hand_stiffness"]
+
+
+def test_the_activation_cap_bounds_the_hand_stiffness_the_docs_quote():
+    """docs/reproducing.md's stiffness figures: at the target posture the hand stiffness is
+    21/42 N/m at rest and 63/125 N/m with every muscle at u = 1 (the most the cap allows); the
+    capped plan (q_var 1e4, N 60) reaches about 160 N/m along the reach, the uncapped one
+    (u_max 1000: the cross-check's u >= 0 row, cost 8.712) 216 N/m."""
+    from sooc_ros.core import Solver
+    from sooc_ros.models.tasks import load_arm, load_task
+
+    arm = load_arm("arm6.yaml")
+    q_T = arm.inverse_kinematics(load_task("arm_reaching.yaml").task.target_hand)  # (0, 0.4) m
+    for u, expected in ((0.0, (21, 42)), (1.0, (63, 125))):
+        np.testing.assert_allclose(np.linalg.eigvalsh(arm.hand_stiffness(q_T, np.full(6, u))), expected, atol=1.0)
+    peaks = {}
+    for u_max in (1.0, 1000.0):
+        s = load_task("arm_reaching.yaml", {"N": 60, "q_var": 1e4, "u_max": u_max})
+        plan = Solver(s.problem, **s.solver).solve()
+        assert plan.success, plan.status
+        peaks[u_max] = (plan.cost, max(np.linalg.eigvalsh(arm.hand_stiffness(plan.mean[k, :2], plan.u[min(k, plan.N - 1)])).max()
+                                       for k in range(plan.N + 1)))
+    assert abs(peaks[1.0][0] - 10.911) < 1e-3 and 150 < peaks[1.0][1] < 165
+    assert abs(peaks[1000.0][0] - 8.712) < 1e-3 and abs(peaks[1000.0][1] - 216) < 2
