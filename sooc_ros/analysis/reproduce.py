@@ -58,6 +58,9 @@ def _final_stats(g: float, side: str, p, mc, samples: int) -> dict:
             "bimodality_coefficient": bc, "unimodal": [b <= BIMODAL for b in bc]}
 
 
+PHI_FLOOR = 1e-2  # the spider landscape's colour scale starts here (φ -> 0 off the bridge)
+
+
 def fig1(out: Path, gs: Sequence[float], samples: int, seed: int, bar) -> dict:
     """Drunken spider: optimal paths to both targets and cost per target against g; predicted
     against Monte Carlo mean and std of the final state for every g and target."""
@@ -83,6 +86,8 @@ def fig1(out: Path, gs: Sequence[float], samples: int, seed: int, bar) -> dict:
             bar.update(1)
     chosen = ["right" if r < l else "left" for r, l in zip(costs["right"], costs["left"])]
     plt = F.pyplot()
+    from matplotlib.colors import LogNorm
+
     shown = [gs[0], gs[-1]]
     colours = {"left": "tab:orange", "right": "tab:blue"}
     fig, axes = plt.subplots(3, 5, figsize=(24, 13))
@@ -93,8 +98,10 @@ def fig1(out: Path, gs: Sequence[float], samples: int, seed: int, bar) -> dict:
             ax = axes[row, col]
             X, Y = np.meshgrid(np.linspace(-2.3, 1.3, 300), np.linspace(-0.6, 0.6, 200))
             phi = np.where(X <= 0, task.c, np.exp(-Y ** 2 / (2 * task.sigma ** 2)) / (task.sigma * np.sqrt(2 * np.pi)))
-            mesh = ax.pcolormesh(X, Y, np.minimum(phi, 3 * task.c), cmap="Blues", shading="auto")
-            fig.colorbar(mesh, ax=ax, label=f"speed factor φ(x, y) (clipped at {3 * task.c:g})")
+            peak = 1.0 / (task.sigma * np.sqrt(2 * np.pi))  # the bridge's midline (eq. 18 read as a density)
+            mesh = ax.pcolormesh(X, Y, np.maximum(phi, PHI_FLOOR), cmap="Blues", shading="auto",
+                                 norm=LogNorm(vmin=PHI_FLOOR, vmax=peak))
+            fig.colorbar(mesh, ax=ax, label=f"speed factor φ (log scale)\n{task.c:g} for x ≤ 0, bridge peak {peak:.1f}")
             mc = mcs_all[(g, side)]
             mcs[side] = (p, mc)
             for x in mc.paths[:3]:
@@ -108,7 +115,7 @@ def fig1(out: Path, gs: Sequence[float], samples: int, seed: int, bar) -> dict:
             err_s = f"± {err:.1g}" if err >= 1e-9 else "± <1e-9"
             ax.set_title(f"g = {g:g}, target {side} {tgt}{bold}\ncost {p.cost:.3f} {err_s} (grid: N vs 2N)",
                          fontsize=9)
-            ax.set(xlabel="x", ylabel="y", xlim=(-2.3, 1.3), ylim=(-0.6, 0.6))
+            ax.set(xlabel="x (dimensionless)", ylabel="y (dimensionless)", xlim=(-2.3, 1.3), ylim=(-0.6, 0.6))
             ax.legend(fontsize=7, loc="upper left")
             bar.update(1)
         for col, (i, name) in zip((2, 3), enumerate(("x", "y"))):
@@ -125,7 +132,7 @@ def fig1(out: Path, gs: Sequence[float], samples: int, seed: int, bar) -> dict:
                 se = 2 * sd_mc / np.sqrt(samples)  # the Monte Carlo mean's ±2 standard errors
                 ax.fill_between(mc.t, mc.mean[:, i] - se, mc.mean[:, i] + se, color=c, alpha=0.5, lw=0,
                                 label=f"{side}: Monte Carlo mean ±2 s.e.")
-            ax.set(xlabel="t", ylabel=name, title=f"{name}(t), g = {g:g} (Monte Carlo std ± "
+            ax.set(xlabel="t (dimensionless)", ylabel=f"{name} (dimensionless)", title=f"{name}(t), g = {g:g} (Monte Carlo std ± "
                                                   f"{100 / np.sqrt(2 * (samples - 1)):.1f} % s.e.)")
             ax.legend(fontsize=7)
         ax = axes[row, 4]
@@ -133,12 +140,12 @@ def fig1(out: Path, gs: Sequence[float], samples: int, seed: int, bar) -> dict:
             c = colours[side]
             ax.step(p.t, np.append(p.u[:, 0], p.u[-1, 0]), where="post", color=c, label=f"{side}: u (x speed)")
             ax.step(p.t, np.append(p.u[:, 1], p.u[-1, 1]), where="post", color=c, ls="--", label=f"{side}: v (y speed)")
-        ax.set(xlabel="t", ylabel="control", title=f"controls, g = {g:g}")
+        ax.set(xlabel="t (dimensionless)", ylabel="control (dimensionless)", title=f"controls, g = {g:g}")
         ax.legend(fontsize=7)
     ax = axes[2, 0]
     ax.plot(gs, costs["right"], "o-", color=colours["right"], label="right (close, over the bridge)")
     ax.plot(gs, costs["left"], "s-", color=colours["left"], label="left (far, around)")
-    ax.set(xlabel="noise g", ylabel="optimal cost", title="cost per target", yscale="log")
+    ax.set(xlabel="noise g (dimensionless)", ylabel="optimal cost (dimensionless)", title="cost per target", yscale="log")
     ax.legend(fontsize=8)
     ax = axes[2, 1]
     for side in ("left", "right"):
@@ -147,7 +154,7 @@ def fig1(out: Path, gs: Sequence[float], samples: int, seed: int, bar) -> dict:
         ax.plot(gg, [r["pred_std_final"][0] for r in rows], "o-", color=colours[side], label=f"{side}: predicted")
         ax.errorbar(gg, [r["mc_std_final"][0] for r in rows], yerr=[2 * r["mc_std_final_se"][0] for r in rows],
                     fmt="s--", color=colours[side], capsize=3, label=f"{side}: Monte Carlo ±2 s.e.")
-    ax.set(xlabel="noise g", ylabel="std of x(T)", yscale="log",
+    ax.set(xlabel="noise g (dimensionless)", ylabel="std of x(T) (dimensionless)", yscale="log",
            title="final spread of x: one Gaussian against the trials")
     ax.legend(fontsize=7)
     for ax, g in zip(axes[2, 2:4], shown):  # the distributions behind those numbers
@@ -157,13 +164,15 @@ def fig1(out: Path, gs: Sequence[float], samples: int, seed: int, bar) -> dict:
             _, p = plans[(g, side)]
             end = mcs_all[(g, side)].paths[:, -1, 0]
             row = next(r for r in spread if r["target"] == side and r["g"] == float(g))
+            bc = row["bimodality_coefficient"][0]
             ax.hist(end, bins=80, range=(lo, hi), density=True, color=colours[side], alpha=0.45,
-                    label=f"{side}: Monte Carlo (bimodality {row['bimodality_coefficient'][0]:.2f}; > 5/9: two modes)")
+                    label=f"{side}: Monte Carlo (bimodality coefficient {bc:.2f}: "
+                          + ("two modes, > 5/9)" if bc > BIMODAL else "one mode, ≤ 5/9)"))
             mu, sd = p.mean[-1, 0], max(float(np.sqrt(max(p.cov[-1, 0, 0], 0.0))), 1e-6)
             xs = np.linspace(mu - 4 * sd, mu + 4 * sd, 200)
             ax.plot(xs, np.exp(-(xs - mu) ** 2 / (2 * sd ** 2)) / (sd * np.sqrt(2 * np.pi)), color=colours[side],
                     lw=1.5, label=f"{side}: predicted N({mu:.2f}, {sd:.3f}²)")
-        ax.set(xlabel="x(T)", ylabel="density (log)", yscale="log", ylim=(1e-2, None),
+        ax.set(xlabel="x(T) (dimensionless)", ylabel="density (log scale)", yscale="log", ylim=(1e-2, None),
                title=f"x(T), g = {g:g}: trials and the predicted Gaussian")
         ax.legend(fontsize=7)
     ax = axes[2, 4]
@@ -173,12 +182,13 @@ def fig1(out: Path, gs: Sequence[float], samples: int, seed: int, bar) -> dict:
             ax.plot([r["g"] for r in rows], [r["mean_error_in_se"][i] for r in rows], marker=mark, ls=ls,
                     color=colours[side], label=f"{side}: {name}(T)")
     ax.axhline(3, color="k", lw=0.8, ls="--", label="3 standard errors")
-    ax.set(xlabel="noise g", ylabel="|Monte Carlo mean − predicted| / s.e.", yscale="symlog",
+    ax.set(xlabel="noise g (dimensionless)", ylabel="|Monte Carlo mean − predicted| / s.e.", yscale="symlog",
            title="final mean: Monte Carlo against predicted")
     ax.legend(fontsize=7)
-    fig.suptitle(f"Fig. 1: drunken spider (c = 4, sigma = 0.01, T = 1, N = {FIG1_N}); the plans' Gaussian "
-                 f"expectations and the Monte Carlo ({samples} samples) both take the whole landscape, phi "
-                 "switching at x = 0")
+    fig.suptitle(f"Fig. 1: drunken spider (c = 4, σ = 0.01, T = 1, N = {FIG1_N}; every quantity dimensionless, "
+                 f"as in the paper); the plans' Gaussian expectations and the Monte Carlo ({samples} samples) "
+                 "both take the whole landscape, φ switching at x = 0\n(for x > 0, φ = exp(−y²/2σ²)/(σ√2π): "
+                 "eq. 18's printed σ/√2π read as the Gaussian density)")
     fig.tight_layout()
     fig.savefig(out / "fig1.png", dpi=90)
     plt.close(fig)
@@ -251,26 +261,30 @@ def fig2(out: Path, bar, samples: int = 1000, seed: int = 0) -> dict:
             sd = np.sqrt(stiffness1d.closed_loop_variance(t, k, np.sqrt(g2)))
             xs = _lqg_monte_carlo(t, k, float(np.sqrt(g2)), samples, seed)
             sd_mc = xs.std(0, ddof=1)
-            ax_k.plot(t, k, color=c, label=f"q=q_f={q:g}, g²={g2:g}")
+            if label == "q" or c == colors[0]:  # (the g² sweep's gains are one curve: eq. 22 has no g)
+                ax_k.plot(t, k, color=c, label=f"q=q_f={q:g}, g²={g2:g}" if label == "q" else
+                          f"q=q_f={q:g}, every g² ({', '.join(f'{v:g}' for _, v in lqg_cases)})")
             ax_lx.plot(t, sd, color=c, label=f"q=q_f={q:g}, g²={g2:g}: eq. 22")
             every = max(1, t.size // 12)
             ax_lx.errorbar(t[::every], sd_mc[::every], yerr=2 * sd_mc[::every] / np.sqrt(2 * (samples - 1)),
                            fmt="o", ms=3, color=c, capsize=2,
                            label="Monte Carlo ±2 s.e." if c == colors[0] else None)
         if label == "q":
-            ax_u.set(title=f"SOOC open-loop u, q sweep (g² = {FIG2_G2_FOR_Q_SWEEP:g})", xlabel="t", ylabel="u")
-            ax_k.set(title=f"LQG gain k, q sweep (g² = {FIG2_G2_FOR_Q_SWEEP:g})", xlabel="t", ylabel="k")
+            ax_u.set(title=f"SOOC open-loop u\nq sweep (g² = {FIG2_G2_FOR_Q_SWEEP:g})", xlabel="t (s)", ylabel="u (1/s)")
+            ax_k.set(title=f"LQG gain k\nq sweep (g² = {FIG2_G2_FOR_Q_SWEEP:g})", xlabel="t (s)", ylabel="k (1/s)")
         else:
-            ax_u.set(title=f"SOOC open-loop u, g² sweep (q = q_f = {FIG2_Q_FOR_G_SWEEP:g})", xlabel="t", ylabel="u")
-            ax_k.set(title="LQG gain k, g² sweep (q = q_f = 1): the same for every g", xlabel="t", ylabel="k")
-        ax_x.set(title=f"SOOC: std of x ({samples} trials)", xlabel="t", ylabel="std of x")
-        ax_lx.set(title=f"LQG: std of x ({samples} trials)", xlabel="t", ylabel="std of x")
+            ax_u.set(title=f"SOOC open-loop u\ng² sweep (q = q_f = {FIG2_Q_FOR_G_SWEEP:g})", xlabel="t (s)", ylabel="u (1/s)")
+            ax_k.set(title="LQG gain k\ng² sweep (q = q_f = 1; eq. 22 has no g)", xlabel="t (s)",
+                     ylabel="k (1/s)")
+        ax_x.set(title=f"SOOC: std of x ({samples} trials)", xlabel="t (s)", ylabel="std of x (dimensionless)")
+        ax_lx.set(title=f"LQG: std of x ({samples} trials)", xlabel="t (s)", ylabel="std of x (dimensionless)")
         ax_u.legend(fontsize=7)
         ax_k.legend(fontsize=7)
         ax_x.legend(fontsize=7)
         ax_lx.legend(fontsize=7)
-    fig.suptitle("Fig. 2: SOOC (cost 27) vs LQG, P(0) = 0, m(0) = 0, T = 20, N = 200; dx = u x dt + g dW "
-                 "(a dimensionless toy problem; with m0 = P0 = 0 the plan depends on q g² and q_f g² only)")
+    fig.suptitle("Fig. 2: SOOC (cost 27) vs LQG, P(0) = 0, m(0) = 0, T = 20 s (the paper's), N = 200; "
+                 "dx = u x dt + g dW, x dimensionless, u and k in 1/s, g² in 1/s\n(with m0 = P0 = 0 the plan "
+                 "depends on q g² and q_f g² only)")
     fig.tight_layout()
     fig.savefig(out / "fig2.png", dpi=100)
     plt.close(fig)
