@@ -1,6 +1,6 @@
 """Closed-loop re-planning from measured states (ROS-free): a stochastic receding-horizon
 controller built from the open-loop planner, and the Monte Carlo comparison against the open-loop
-plan.
+plan (the studies that run it and draw figures are in studies/).
 
 :class:`ShrinkingHorizon` re-plans a model's problem at grid node k from a measured state: the
 remaining horizon [t_k, T] with the same interval length (N - k intervals, the same terminal
@@ -19,10 +19,9 @@ simulator node).
 """
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, Optional, Sequence
+from typing import Any, Callable, Optional
 
 import numpy as np
 
@@ -438,103 +437,6 @@ def horizon_options(cfg, cores: int) -> dict:
                 time_limit=float(cfg.replan_time_limit) or None, give_up=float(cfg.replan_give_up) or None)
 
 
-def run_comparison(out, task_file: str = "", qvars: Optional[Sequence[float]] = None, trials: int = 30,
-                   every: int = 2, seed: int = 0, measurement_std: float = 0.0,
-                   give_up: Optional[float] = 0.05, overrides: Optional[dict] = None,
-                   progress: bool = True) -> dict:
-    """`sooc replan`: a model's open-loop plan against re-planning from the measured state every
-    ``every`` intervals (the same noise; the first alternative of its problems), once per q_var
-    of ``qvars`` (None: the task's own); report.json (one row of :func:`compare` per run) and a
-    figure per run: the end points' paths in their plane (a model with a 2-D end point: the
-    arm's hand) with the hit radius, else the first position over time."""
-    from pathlib import Path
-
-    from .analysis import figures as F
-    from .models.tasks import load_task
-
-    task_file = task_file or get_model(DEFAULT).task_file
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    radius = 0.01
-    report = {"task_file": task_file, "trials": trials, "every_intervals": every, "seed": seed,
-              "measurement_std": measurement_std, "runs": []}
-    cols, cache = [], KernelCache()
-    for qv in (qvars if qvars else [None]):
-        spec = load_task(task_file, {**(overrides or {}), **({} if qv is None else {"q_var": float(qv)})})
-        radius = float(spec.montecarlo.get("hit_radius", radius))
-        noise = (measurement_std ** 2) * np.eye(spec.problem.system.n)
-        ctrl = ShrinkingHorizon.of_spec(spec, measurement_cov=noise, cache=cache, give_up=give_up)
-        _check_every(ctrl, every)
-        plan = ctrl.plan(spec.problem.m0, P0=spec.problem.P0)
-        if not plan.success:
-            raise SolveError(f"the open-loop plan of {spec.model}{'' if qv is None else f' q_var={qv:g}'} "
-                             f"failed: {plan.status}")
-        build = ctrl.prebuild(every)
-        period = every * ctrl.h
-        res = closed_loop(ctrl, plan, trials, every, seed=seed, period=period,
-                          measurement_noise=noise if measurement_std > 0 else None)
-        row = {**({} if qv is None else {"q_var": float(qv)}), "prebuild_s": build,
-               **compare(ctrl, plan, res, radius)}
-        report["model"] = spec.model
-        report["runs"].append(row)
-        cols.append((spec, ctrl, plan, res, row))
-        if progress:
-            o, r, rp = row["open_loop"], row["replanned"], row["replan"]
-            std = E.key(spec.model_def, "endpoint_std_mc")
-            print(f"{spec.model}{'' if qv is None else f' q_var {qv:g}'}: end-point std open loop "
-                  f"{np.round(o[std], 5).tolist()} (predicted {np.round(o[E.key(spec.model_def, 'endpoint_std_pred')], 5).tolist()}), "
-                  f"re-planned {np.round(r[std], 5).tolist()} {spec.model_def.endpoint_unit}; hit rate "
-                  f"{o['hit_rate']:.2f} -> {r['hit_rate']:.2f}; {rp['replans']} re-plans, median "
-                  f"{(rp['replan_s'] or {}).get('median', float('nan')) * 1e3:.1f} ms, {rp['deadline_misses']} "
-                  f"over the {period * 1e3:.0f} ms period, {rp['failures']} kept the previous commands", flush=True)
-    plt = F.pyplot()
-    fig, axes = plt.subplots(1, len(cols), figsize=(6 * len(cols), 5.5), squeeze=False)
-    for ax, (spec, ctrl, plan, res, row) in zip(axes[0], cols):
-        _comparison_axes(ax, spec, ctrl, plan, res, row, radius, every)
-    fig.suptitle(f"{report['model']}: open-loop plan against re-planning from the measured state (same noise)")
-    return _write(plt, fig, out, "replan.png", report)
-
-
-def _write(plt, fig, out, name: str, report: dict) -> dict:
-    """The study's figure as out/name and its report (with the figure's path) as out/report.json."""
-    fig.tight_layout()
-    fig.savefig(out / name, dpi=100)
-    plt.close(fig)
-    report["figure"] = str(out / name)
-    (out / "report.json").write_text(json.dumps(report, indent=1, default=float))
-    return report
-
-
-def _comparison_axes(ax, spec, ctrl, plan, res, row, radius: float, every: int) -> None:
-    """One run of run_comparison: both loops' trials, the Monte Carlo std with its standard error."""
-    model = spec.model_def
-    trials = res.paths_open.shape[0]
-    se = 1.0 / np.sqrt(2 * (trials - 1))  # a std's relative standard error
-    o, r = row["open_loop"], row["replanned"]
-    target = E.endpoints(model, spec.task, spec.context, plan.mean[-1])
-    planar = model.endpoint is not None and target.shape[-1] == 2
-    for paths, colour, label in ((res.paths_open, "tab:red", "open loop"), (res.paths_replan, "tab:blue", "re-planned")):
-        for j, x in enumerate(paths):
-            pts = E.endpoints(model, spec.task, spec.context, x) if planar else None
-            xs, ys = (pts[:, 0], pts[:, 1]) if planar else (plan.t, x[:, 0])
-            ax.plot(xs, ys, color=colour, lw=0.6, alpha=0.5, label=f"{label} ({len(paths)} trials)" if j == 0 else None)
-    qv = f"q_var = {row['q_var']:g}: " if "q_var" in row else ""
-    if planar:
-        unit = model.endpoint_unit or "model units"
-        th = np.linspace(0, 2 * np.pi, 60)
-        ax.plot(target[0] + radius * np.cos(th), target[1] + radius * np.sin(th), "k", lw=1,
-                label=f"hit radius {radius:g} {unit}")
-        so, sr = (np.hypot(*o[E.key(model, "endpoint_std_mc")]), np.hypot(*r[E.key(model, "endpoint_std_mc")]))
-        ax.set(xlabel=f"end point x ({unit})", ylabel=f"end point y ({unit})")
-        ax.axis("equal")
-    else:
-        so, sr = o["final_std_mc"][0], r["final_std_mc"][0]
-        ax.set(xlabel="t (s)", ylabel=f"{row['states'][0]} (model units)")
-    ax.set_title(f"{qv}end-point std {so:.3g} ± {so * se:.2g} open loop -> {sr:.3g} ± {sr * se:.2g} "
-                 f"re-planned\nevery {every * ctrl.h * 1e3:.0f} ms, {trials} trials", fontsize=9)
-    ax.legend(fontsize=7, loc="best")
-
-
 class TrialReplanner:
     """The planner node's re-planning mode, ROS-free: the trials of published plans re-planned
     from their measured states.
@@ -814,146 +716,3 @@ class TrialReplanner:
         # a prediction that did not converge took more steps than it had: predict the next one too
         self._steps[key] = pred.iterations if pred is not None and pred.success else self.PREDICT_ABOVE + 1
         return True
-
-
-def paired_std_difference(x: np.ndarray, y: np.ndarray, resamples: int = 2000, seed: int = 0) -> dict:
-    """std(x) - std(y) of two end-point samples (S, d) of the same trials (the same noise drove
-    both; std: the square root of the summed variances) and its standard error by the paired
-    bootstrap: the trials resampled together, so the noise they share cancels from the spread of
-    the difference (the independent standard errors' root sum of squares overstates it)."""
-    x, y = np.asarray(x, float).reshape(len(x), -1), np.asarray(y, float).reshape(len(y), -1)
-    if x.shape != y.shape or x.shape[0] < 2:
-        raise ValueError(f"paired samples must have the same shape with >= 2 trials, got {x.shape} and {y.shape}")
-    spread = lambda z: np.sqrt(np.sum(z.var(axis=-2, ddof=1), axis=-1))  # noqa: E731
-    idx = np.random.default_rng(seed).integers(0, x.shape[0], (int(resamples), x.shape[0]))
-    boot = spread(x[idx]) - spread(y[idx])
-    d = float(spread(x) - spread(y))
-    return {"difference": d, "se": float(boot.std(ddof=1)), "resamples": int(resamples)}
-
-
-def run_delay_study(out, task_file: str = "", delays: Sequence[float] = (0.0, 0.03, 0.06, 0.09, 0.12, 0.15),
-                    measurement_stds: Sequence[float] = (0.0, 0.01), trials: int = 60, every: int = 2,
-                    seed: int = 0, delay_out: float = 0.0, give_up: Optional[float] = None,
-                    progress: bool = True, filtered: bool = False) -> dict:
-    """`sooc replan --delays`: the paper's case for open-loop impedance against re-planning under
-    feedback delay and measurement noise. For each measurement std and each sensory delay (s,
-    rounded to whole intervals; the commands take effect ``delay_out`` s after the re-plan), the
-    same noise drives (a) the task's open-loop SOOC plan (its variance cost: co-contraction),
-    (b) re-planning from the delayed, noisy state without the variance cost (q_var = 0) and (c)
-    re-planning with the SOOC cost kept. End-point std and effort of each, with Monte Carlo
-    standard errors, and (b) - (a), (c) - (a) with paired-bootstrap standard errors
-    (paired_std_difference) into report.json, and delay.png. give_up None: no wall-clock limit on
-    a re-plan (it converges or fails on its own), so the figures do not depend on the machine's
-    load; a limit makes re-plans the loaded machine could not finish in time fail. filtered: also
-    (d) and (e), (b) and (c) re-planning from a Kalman filter's estimate and error covariance
-    (closed_loop's estimate) instead of the raw measurement. Every re-planned variant reports its
-    failed re-plans (replans_failed: the trial kept its commands)."""
-    from pathlib import Path
-
-    from .analysis import figures as F
-    from .models.tasks import load_task
-
-    task_file = task_file or get_model(DEFAULT).task_file
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    cache = KernelCache()
-    base = load_task(task_file)
-    qv_sooc = float(getattr(base.task, "q_var", 0.0))
-    report = {"task_file": task_file, "trials": trials, "every_intervals": every, "seed": seed,
-              "q_var_sooc": qv_sooc, "delay_out_s": delay_out, "rows": [],
-              "variants": {"open_loop_sooc": "(a) the task's open-loop plan (variance cost kept)",
-                           "replan_no_variance_cost": "(b) re-planning from delayed, noisy states, q_var = 0",
-                           "replan_sooc": f"(c) re-planning with the SOOC cost, q_var = {qv_sooc:g}"}}
-    if filtered:
-        report["variants"].update({
-            "replan_filter_no_variance_cost": "(d) as (b), from a Kalman filter's estimate and covariance",
-            "replan_filter_sooc": "(e) as (c), from a Kalman filter's estimate and covariance"})
-    replanned = [k for k in report["variants"] if k != "open_loop_sooc"]
-    n_runs = len(measurement_stds) * len(delays)
-    run_i = 0
-    for sm in measurement_stds:
-        ctrls = {}
-        for name, qv in (("replan_no_variance_cost", 0.0), ("replan_sooc", qv_sooc)):
-            spec = load_task(task_file, {"q_var": qv})
-            noise = (float(sm) ** 2) * np.eye(spec.problem.system.n)
-            ctrl = ShrinkingHorizon.of_spec(spec, measurement_cov=noise, cache=cache, give_up=give_up)
-            _check_every(ctrl, every)
-            plan = ctrl.plan(spec.problem.m0, P0=spec.problem.P0)
-            if not plan.success:
-                raise SolveError(f"the open-loop plan of {spec.model} q_var={qv:g} failed: {plan.status}")
-            ctrl.prebuild(every)
-            ctrls[name] = (spec, ctrl, plan)
-        for d in delays:
-            run_i += 1
-            spec, ctrl, _ = ctrls["replan_sooc"]
-            d_in, d_out = int(round(float(d) / ctrl.h)), int(round(float(delay_out) / ctrl.h))
-            row = {"measurement_std": float(sm), "delay_s": d_in * ctrl.h, "delay_out_s": d_out * ctrl.h}
-            ends_of = {}
-            runs = [(name, name, False) for name in ctrls]
-            if filtered:
-                runs += [("replan_filter_no_variance_cost", "replan_no_variance_cost", True),
-                         ("replan_filter_sooc", "replan_sooc", True)]
-            for name, which, est in runs:
-                spec, ctrl, plan = ctrls[which]
-                res = closed_loop(ctrl, plan, trials, every, seed=seed, delay_in=d_in, delay_out=d_out,
-                                  measurement_noise=ctrl.measurement_cov if sm > 0 else None, estimate=est)
-                h = ctrl.h
-                loops = [(name, res.x_replan, res.u_replan)]
-                if name == "replan_sooc":
-                    loops.append(("open_loop_sooc", res.x_open, np.broadcast_to(plan.u, res.u_replan.shape)))
-                for key, xT, U in loops:
-                    ends = ends_of[key] = E.endpoints(spec.model_def, spec.task, spec.context, xT)
-                    var = ends.reshape(trials, -1).var(0, ddof=1)
-                    std = float(np.sqrt(np.sum(var)))  # its s.e.: the delta method, Gaussian end points
-                    eff = np.array([E.effort(u, h) for u in U])
-                    row[key] = {"endpoint_std": std,
-                                "endpoint_std_se": float(np.sqrt(2 * np.sum(var ** 2) / (trials - 1)) / (2 * std))
-                                if std > 0 else 0.0,
-                                "effort": float(eff.mean()), "effort_se": float(eff.std(ddof=1) / np.sqrt(trials)),
-                                "replans": int(res.replan_s.size) if key != "open_loop_sooc" else 0,
-                                "replans_failed": int(res.failures) if key != "open_loop_sooc" else 0}
-            row["paired"] = {f"{x}_minus_open_loop": paired_std_difference(ends_of[x], ends_of["open_loop_sooc"],
-                                                                         seed=seed)
-                             for x in replanned}
-            report["rows"].append(row)
-            if progress:
-                parts = ", ".join(f"{report['variants'][k][:3]} {row[k]['endpoint_std'] * 1e3:.2f}"
-                                  + (f" ({row[k]['replans_failed']} failed)" if row[k]["replans_failed"] else "")
-                                  for k in report["variants"])
-                print(f"[{run_i}/{n_runs}] measurement std {sm:g}, delay {row['delay_s'] * 1e3:.0f} ms: "
-                      f"end-point std {parts} mm", flush=True)
-    report["unit"] = base.model_def.endpoint_unit or "model units"
-    plt = F.pyplot()
-    cols = len(measurement_stds)
-    fig, axes = plt.subplots(3, cols, figsize=(6 * cols, 11), squeeze=False)
-    styles = {"open_loop_sooc": ("tab:red", "o"), "replan_no_variance_cost": ("tab:blue", "s"),
-              "replan_sooc": ("tab:green", "^"), "replan_filter_no_variance_cost": ("tab:purple", "D"),
-              "replan_filter_sooc": ("tab:olive", "v")}
-    styles = {k: v for k, v in styles.items() if k in report["variants"]}
-    scale = 1e3 if report["unit"] == "m" else 1.0
-    unit = "mm" if report["unit"] == "m" else report["unit"]
-    for c, sm in enumerate(measurement_stds):
-        rows = [r for r in report["rows"] if r["measurement_std"] == float(sm)]
-        xs = [r["delay_s"] * 1e3 for r in rows]
-        for key, (colour, mark) in styles.items():
-            axes[0, c].errorbar(xs, [r[key]["endpoint_std"] * scale for r in rows],
-                                yerr=[2 * r[key]["endpoint_std_se"] * scale for r in rows], color=colour,
-                                marker=mark, capsize=3, label=report["variants"][key])
-            axes[1, c].errorbar(xs, [r[key]["effort"] for r in rows], yerr=[2 * r[key]["effort_se"] for r in rows],
-                                color=colour, marker=mark, capsize=3, label=report["variants"][key])
-        axes[0, c].set(xlabel="sensory delay (ms)", ylabel=f"end-point std √(σx² + σy²) ({unit})",
-                       title=f"measurement noise std {sm:g} (state units): precision, ±2 s.e.")
-        axes[1, c].set(xlabel="sensory delay (ms)", ylabel="effort ∫ uᵀu dt", title="effort, ±2 s.e.")
-        for key in replanned:
-            colour, mark = styles[key]
-            pd = [r["paired"][f"{key}_minus_open_loop"] for r in rows]
-            axes[2, c].errorbar(xs, [p["difference"] * scale for p in pd], yerr=[2 * p["se"] * scale for p in pd],
-                                color=colour, marker=mark, capsize=3, label=f"{report['variants'][key][:3]} − (a)")
-        axes[2, c].axhline(0.0, color="tab:red", lw=1)
-        axes[2, c].set(xlabel="sensory delay (ms)", ylabel=f"end-point std difference ({unit})",
-                       title="minus (a), ±2 paired-bootstrap s.e. (> 0: (a) more precise)")
-        for ax in axes[:, c]:
-            ax.legend(fontsize=7)
-    fig.suptitle(f"{base.model}: open-loop impedance against re-planning under feedback delay "
-                 f"({trials} trials each, the same noise; re-plans every {every * ctrls['replan_sooc'][1].h * 1e3:.0f} ms)")
-    return _write(plt, fig, out, "delay.png", report)

@@ -732,19 +732,18 @@ class SweepStopped(BaseException):
 
 
 def run(sweep: Sweep, out: Path, backend: str = "local", workers: int = 2,
-        address: Optional[str] = None, resume: bool = False, progress: bool = True,
-        figures: bool = True) -> dict:
+        address: Optional[str] = None, resume: bool = False, progress: bool = True) -> dict:
     if backend not in ("local", "ray"):
         raise SweepError(f"--backend must be local or ray, got {backend!r}")
     out.mkdir(parents=True, exist_ok=True)
     lock = OutputLock(out)  # one sweep at a time into a folder
     try:
-        return _run_locked(sweep, out, backend, workers, address, resume, progress, figures)
+        return _run_locked(sweep, out, backend, workers, address, resume, progress)
     finally:
         lock.release()
 
 
-def _run_locked(sweep, out, backend, workers, address, resume, progress, figures) -> dict:
+def _run_locked(sweep, out, backend, workers, address, resume, progress) -> dict:
     manifest = out / "sweep.json"
     job = sweep.to_dict()
     if manifest.is_file():
@@ -802,15 +801,8 @@ def _run_locked(sweep, out, backend, workers, address, resume, progress, figures
     wall = time.perf_counter() - t0
     rows = table(out)
     parquet = write_parquet(rows, out / RESULTS_PARQUET)
-    if figures:
-        from .analysis.sweep_figures import draw_figures
-
-        figs = draw_figures(rows, sweep, out)
-    else:
-        figs = []
     return {"points": sweep.size, "ran": len(ran), "resumed_from": len(done), "wall_s": wall,
             "points_per_s": len(ran) / wall if wall > 0 and ran else None,
             "failed": sum(1 for r in rows if not r.get("success")),
             "csv": str(out / RESULTS_CSV), "parquet": str(parquet) if parquet else None,
-            "repaired": writer.repaired,
-            "figures": [str(f) for f in figs]}
+            "repaired": writer.repaired}

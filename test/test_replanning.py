@@ -428,7 +428,7 @@ def test_under_feedback_delay_co_contraction_returns_and_replanning_loses_its_ed
     by more than 3 standard errors; at 150 ms its spread has grown by more than 3 standard errors
     and is no smaller than (a)'s; re-planning with the SOOC cost (c) spends more effort at 150 ms
     than at 0 (co-contraction comes back) by more than 3 standard errors."""
-    from sooc_ros.replanning import run_delay_study
+    from sooc_ros.studies.replan import run_delay_study
 
     rep = run_delay_study(tmp_path, delays=(0.0, 0.15), measurement_stds=(0.0,), trials=40, progress=False)
     r0, r1 = rep["rows"]
@@ -453,7 +453,7 @@ def test_the_paired_bootstrap_of_a_std_difference():
     spreads' (the delta method: sqrt(2 sum sigma_j^4 / (S - 1)) / (2 spread) each, root sum of
     squares) to the bootstrap's 10 %; for a sample and the same sample plus small noise it is far
     below that."""
-    from sooc_ros.replanning import paired_std_difference
+    from sooc_ros.studies.replan import paired_std_difference
 
     rng = np.random.default_rng(11)
     S = 400

@@ -150,3 +150,12 @@ def test_one_exception_family():
         else:
             os.environ["CC"] = old
     assert exc.value.kind == "compile"
+
+
+def test_the_services_draw_no_figures():
+    """The ROS-free services (planning, simulation, replanning, sweep) import nothing of analysis/
+    (figures, reports): the studies that draw figures are in studies/ (issue 41 item 7)."""
+    modules = _modules()
+    for name in ("sooc_ros.planning", "sooc_ros.simulation", "sooc_ros.replanning", "sooc_ros.sweep"):
+        got = _imports(name, modules[name], modules)
+        assert not [m for m in got if m.startswith("sooc_ros.analysis") or m.startswith("sooc_ros.studies")], (name, got)

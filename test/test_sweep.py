@@ -31,8 +31,8 @@ GRID = "  N: [20]\n  q_var: [0.0, 100.0, 1.0e4]\n  T: [0.5, 0.6]\n"
 def test_rows_are_direct_solves_and_do_not_depend_on_workers(tmp_path):
     sweep = Sweep.load(_sweep_file(tmp_path, GRID))
     assert sweep.size == 6 and sweep.point(4) == {"N": 20, "q_var": 1e4, "T": 0.5}
-    one = run(sweep, tmp_path / "one", workers=1, progress=False, figures=False)
-    two = run(sweep, tmp_path / "two", workers=2, progress=False, figures=False)
+    one = run(sweep, tmp_path / "one", workers=1, progress=False)
+    two = run(sweep, tmp_path / "two", workers=2, progress=False)
     assert one["failed"] == two["failed"] == 0 and one["ran"] == two["ran"] == 6
     rows1, rows2 = table(tmp_path / "one"), table(tmp_path / "two")
     skip = {"build_s", "solve_time_s", "finished_s"}  # wall times
@@ -58,14 +58,14 @@ def test_rows_are_direct_solves_and_do_not_depend_on_workers(tmp_path):
 def test_a_stopped_sweep_resumes_where_it_stopped(tmp_path):
     sweep = Sweep.load(_sweep_file(tmp_path, "  N: [16]\n  q_var: [0.0, 10.0, 100.0, 1000.0]\n", 20))
     out = tmp_path / "out"
-    full = run(sweep, out, workers=1, progress=False, figures=False)
+    full = run(sweep, out, workers=1, progress=False)
     ref = table(out)
     csv_path = out / "results.csv"
     lines = csv_path.read_text().splitlines()
     csv_path.write_text("\n".join(lines[:3]) + "\n")  # header + 2 rows survive: "stopped"
     with pytest.raises(SweepError, match="--resume"):
-        run(sweep, out, workers=1, progress=False, figures=False)
-    resumed = run(sweep, out, workers=1, progress=False, figures=False, resume=True)
+        run(sweep, out, workers=1, progress=False)
+    resumed = run(sweep, out, workers=1, progress=False, resume=True)
     assert full["ran"] == 4 and resumed["resumed_from"] == 2 and resumed["ran"] == 2
     again = table(out)
     skip = {"build_s", "solve_time_s", "finished_s"}
@@ -73,7 +73,7 @@ def test_a_stopped_sweep_resumes_where_it_stopped(tmp_path):
         [{k: v for k, v in r.items() if k not in skip} for r in ref]
     other = Sweep.load(_sweep_file(tmp_path, "  N: [16]\n  q_var: [5.0]\n", 20))
     with pytest.raises(SweepError, match="another sweep"):
-        run(other, out, workers=1, progress=False, figures=False, resume=True)
+        run(other, out, workers=1, progress=False, resume=True)
 
 
 def test_failed_points_are_rows_and_bad_files_one_line(tmp_path):
@@ -109,7 +109,9 @@ def test_spider_sweep_finds_the_switch(tmp_path):
     f = tmp_path / "sp.yaml"
     f.write_text("task: spider.yaml\ngrid:\n  N: [20]\n  g: [0.0, 1.0]\nmontecarlo: {samples: 0}\n")
     out = tmp_path / "sp"
-    res = run(Sweep.load(f), out, workers=1, progress=False)
+    from sooc_ros.studies.sweep import run_sweep
+
+    res = run_sweep(Sweep.load(f), out, workers=1, progress=False)  # the study: its figures too
     rows = table(out)
     chosen = {r["g"]: r["label"] for r in rows if r["chosen"]}
     assert chosen == {0.0: "right", 1.0: "left"} and res["failed"] == 0
@@ -123,8 +125,8 @@ def test_ray_backend_gives_the_local_table(tmp_path):
     grid = "  N: [20]\n  q_var: [0.0, 10.0, 100.0, 1000.0, 1.0e4, 1.0e5]\n  T: [0.5, 0.6]\n"
     sweep = Sweep.load(_sweep_file(tmp_path, grid, 40))
     assert sweep.size == 12
-    local = run(sweep, tmp_path / "local", workers=2, progress=False, figures=False)
-    ray_ = run(sweep, tmp_path / "ray", backend="ray", workers=2, progress=False, figures=False)
+    local = run(sweep, tmp_path / "local", workers=2, progress=False)
+    ray_ = run(sweep, tmp_path / "ray", backend="ray", workers=2, progress=False)
     assert local["failed"] == ray_["failed"] == 0 and ray_["ran"] == 12
     skip = {"build_s", "solve_time_s", "finished_s"}
     strip = lambda rows: [{k: v for k, v in r.items() if k not in skip} for r in rows]  # noqa: E731
@@ -139,8 +141,8 @@ def test_warm_started_sweep_reaches_the_same_optima(tmp_path):
     f = tmp_path / "w.yaml"
     f.write_text(_sweep_file(tmp_path, grid, 0).read_text() + "warm_start: true\n")
     warm = Sweep.load(f)
-    run(cold, tmp_path / "c", workers=1, progress=False, figures=False)
-    run(warm, tmp_path / "w", workers=1, progress=False, figures=False)
+    run(cold, tmp_path / "c", workers=1, progress=False)
+    run(warm, tmp_path / "w", workers=1, progress=False)
     rc, rw = table(tmp_path / "c"), table(tmp_path / "w")
     assert [r["method"] for r in rw][1:] != ["riccati_ipm"] * 3  # warm points did not start cold
     for a, b in zip(rc, rw):

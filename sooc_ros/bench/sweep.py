@@ -26,7 +26,7 @@ def section_sweep(args) -> dict:
         import csv
 
         d = tmp / f"{backend}{workers}"
-        res = run(sweep, d, backend=backend, workers=workers, progress=False, figures=False)
+        res = run(sweep, d, backend=backend, workers=workers, progress=False)
         if res["failed"]:
             raise RuntimeError(f"sweep bench: {res['failed']} points failed")
         with (d / "results.csv").open() as fh:

@@ -12,7 +12,7 @@ MAX_DELAY_S = 10.0    # s, sensory and command delays of `sooc replan --delays`
 
 
 def _replan(args: argparse.Namespace) -> int:
-    from ..replanning import run_comparison, run_delay_study
+    from ..studies.replan import run_comparison, run_delay_study
 
     import math
 
@@ -42,12 +42,13 @@ def _replan(args: argparse.Namespace) -> int:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    from ..sweep import Sweep, SweepStopped, run
+    from ..studies.sweep import run_sweep
+    from ..sweep import Sweep, SweepStopped
 
     if args.workers < 1:
         raise ValueError(f"--workers must be >= 1, got {args.workers}")
     try:
-        summary = run(Sweep.load(args.sweep), Path(args.out), backend=args.backend, workers=args.workers,
+        summary = run_sweep(Sweep.load(args.sweep), Path(args.out), backend=args.backend, workers=args.workers,
                       address=args.address, resume=args.resume, progress=not args.quiet,
                       figures=not args.no_figures)
     except SweepStopped as stop:  # SIGINT / SIGTERM: one line, the shell's 128 + signal
