@@ -73,3 +73,34 @@ def test_planner_reports_the_grid_error_when_asked():
     svc.configure(PlannerConfig(task={"N": 20}, codegen=False))
     assert "grid_error_cost_abs" not in svc.plan(PlanRequest(
         names=arm6.JOINTS, position=q0, velocity=[0.0, 0.0], covariance=None, target=(0.0, 0.4))).values
+
+
+def test_richardson_covers_the_fine_grid_where_n_against_2n_does_not():
+    """The spider's right target at g = 1 (its plan starts on the step of phi, convergence of order
+    ~0.5): at N = 100, N vs 2N (0.024) does not cover the N = 800 cost; the three-grid estimate
+    (observed order from N, 2N, 4N) does, and its extrapolated cost is nearer N = 800's than the
+    N = 100 cost is."""
+    from sooc_ros.core import Solver
+    from sooc_ros.models import spider
+
+    s = Solver(spider.problem(spider.SpiderTask(g=1.0, N=100), "right"))
+    plan = s.solve()
+    fine = Solver(spider.problem(spider.SpiderTask(g=1.0, N=800), "right")).solve().cost
+    e = s.grid_error(plan, richardson=True)
+    assert e["cost_abs_2N"] < abs(plan.cost - fine) <= e["cost_abs"]
+    assert 0.3 < e["order"] < 1.0
+    assert abs(e["cost_extrapolated"] - fine) < abs(plan.cost - fine)
+
+
+def test_richardson_on_a_smooth_problem_sees_its_order():
+    """On the arm (smooth), the observed order from N = 20, 40, 80 is near the method's (RK4 and
+    piecewise-constant controls: the cost converges at order 2 in h, the controls' grid), and the
+    extrapolated error is of the size of N vs 2N's."""
+    from sooc_ros.core import Solver
+    from sooc_ros.models.tasks import load_task
+
+    spec = load_task("arm_reaching.yaml", {"N": 20, "q_var": 0.0})
+    s = Solver(spec.problem, **spec.solver)
+    e = s.grid_error(s.solve(), richardson=True)
+    assert 1.5 < e["order"] < 3.0, e
+    assert e["cost_abs_extrapolated"] < 2 * e["cost_abs_2N"]

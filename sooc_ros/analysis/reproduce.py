@@ -76,7 +76,9 @@ def fig1(out: Path, gs: Sequence[float], samples: int, seed: int, bar) -> dict:
             p = solver.solve()
             if not p.success:
                 raise RuntimeError(f"spider g={g} {side}: {p.status}")
-            grid[side].append(solver.grid_error(p)["cost_abs"])  # N vs 2N
+            # N, 2N and 4N: the observed order's extrapolation (N vs 2N alone understates the
+            # right target's error, whose plan starts on the step of phi at x = 0)
+            grid[side].append(solver.grid_error(p, richardson=True)["cost_abs"])
             costs[side].append(p.cost)
             plans[(g, side)] = (task, p)
             # the simulated SDE is the whole landscape of eq. 18 (phi switches at x = 0), the one
@@ -113,7 +115,7 @@ def fig1(out: Path, gs: Sequence[float], samples: int, seed: int, bar) -> dict:
             bold = "  (chosen)" if chosen[list(gs).index(g)] == side else ""
             err = grid[side][list(gs).index(g)]
             err_s = f"± {err:.1g}" if err >= 1e-9 else "± <1e-9"
-            ax.set_title(f"g = {g:g}, target {side} {tgt}{bold}\ncost {p.cost:.3f} {err_s} (grid: N vs 2N)",
+            ax.set_title(f"g = {g:g}, target {side} {tgt}{bold}\ncost {p.cost:.3f} {err_s} (grid: N, 2N, 4N)",
                          fontsize=9)
             ax.set(xlabel="x (dimensionless)", ylabel="y (dimensionless)", xlim=(-2.3, 1.3), ylim=(-0.6, 0.6))
             ax.legend(fontsize=7, loc="upper left")

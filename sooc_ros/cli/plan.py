@@ -37,7 +37,8 @@ def _plan(args: argparse.Namespace) -> int:
         cache.warnings.clear()
         plan = solver.solve()
         if plan.success and not args.no_grid_error:
-            solver.grid_error(plan)  # plan.meta["grid_error"]: N vs 2N and a 8x finer integration
+            # plan.meta["grid_error"]: N vs 2N (and 4N with --richardson) and a 8x finer integration
+            solver.grid_error(plan, richardson=args.richardson)
         summary = {"label": label, "build_s": round(build, 3), **plan.summary()}  # meta: grid_error
         derived = spec.report(plan)  # the model's derived values (the arm: hand, std, ...)
         summary.update(derived)
@@ -76,7 +77,8 @@ def _plan(args: argparse.Namespace) -> int:
                 continue
             print(f"[{spec.model}/{label}] {s['status']} in {s['iterations']} iterations, "
                   f"solve {s['solve_time_s']:.3f} s (build {s['build_s']:.2f} s), cost {s['cost']:.4f}"
-                  + (f" ± {s['grid_error']['cost_abs']:.2g} (grid: N vs 2N)" if "grid_error" in s else ""))
+                  + (f" ± {s['grid_error']['cost_abs']:.2g} (grid: "
+                     + ("N, 2N, 4N)" if "cost_4N" in s["grid_error"] else "N vs 2N)") if "grid_error" in s else ""))
             print("  cost terms: " + ", ".join(f"{k} {v:.4f}" for k, v in s["cost_terms"].items()))
             std = E.key(spec.model_def, "endpoint_std_mc")
             for key in report_keys + [k for k in (std, "hit_rate", "mc_mean_error",
@@ -146,6 +148,9 @@ def register(sub) -> None:
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--no-codegen", action="store_true",
                    help="interpreted kernels (no C compiler; slower solves)")
+    p.add_argument("--richardson", action="store_true",
+                   help="the grid error from N, 2N and 4N intervals with the observed order (covers slow "
+                        "convergence, which N vs 2N understates; a 4N solve more)")
     p.add_argument("--no-grid-error", action="store_true",
                    help="skip the discretisation-error estimate (a second solve on 2N intervals)")
     p.set_defaults(func=_plan)

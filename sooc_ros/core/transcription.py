@@ -129,14 +129,21 @@ class Solver:
     def parameter_vector(self, m0=None, P0=None, params: Optional[Mapping] = None) -> np.ndarray:
         return self.nlp.parameter_vector(m0, P0, params)
 
-    def grid_error(self, plan: Plan, refine: int = 8, double: bool = True) -> dict:
+    def grid_error(self, plan: Plan, refine: int = 8, double: bool = True, richardson: bool = False) -> dict:
         """Discretisation-error estimates of a plan this solver made, also stored in
         ``plan.meta["grid_error"]``: the plan's controls re-integrated ``refine`` times finer
         (core.nlp.NLP.grid_error: the integration error of its numbers), and with ``double`` the
         same problem solved on 2N intervals (``cost_2N``, ``cost_abs_2N``, ``final_cov_rel_2N``:
         the error of the optimum from the grid, which re-integration cannot see; a cold solve
         around the same kernels, no compile). ``cost_abs`` is the larger of the two cost
-        differences: "cost 1.014 ± 0.018 (grid)"."""
+        differences: "cost 1.014 ± 0.018 (grid)".
+
+        richardson: also on 4N intervals, and the cost extrapolated from the three grids with
+        their observed order p = log2(|c_N - c_2N| / |c_2N - c_4N|) (``order``, ``cost_4N``,
+        ``cost_extrapolated``); ``cost_abs`` is then at least |c_N - c_extrapolated|, which N vs 2N
+        understates where the grid converges slowly (p < 1: the spider's plan on the step of φ).
+        Where the three costs do not converge monotonically (no order is observed), cost_abs is
+        at least twice the largest difference plus |c_N - c_4N|."""
         pvec = getattr(plan, "_pvec", None)
         pvec = self.parameter_vector() if pvec is None else pvec
         est = self.nlp.grid_error(plan, pvec, refine)
@@ -154,11 +161,21 @@ class Solver:
                 kw["codegen"] = False
             plan2 = Solver(fine, **kw).solve(m0=pvec[:self.n], P0=plan.cov[0],
                                              params=self.nlp.parameter_values(pvec))
+            plan4 = None
+            if richardson and plan2.success:
+                guess4 = None if pb.u_guess is None else np.repeat(np.asarray(pb.u_guess), 4, axis=0)
+                plan4 = Solver(dataclasses.replace(pb, N=4 * pb.N, u_guess=guess4), **kw).solve(
+                    m0=pvec[:self.n], P0=plan.cov[0], params=self.nlp.parameter_values(pvec))
             if plan2.success:
                 P2, P = plan2.cov[-1], plan.cov[-1]
                 est.update(cost_2N=plan2.cost, cost_abs_2N=abs(plan2.cost - plan.cost),
                            final_cov_rel_2N=float(np.linalg.norm(P2 - P) / max(np.linalg.norm(P2), 1e-300)))
                 est["cost_abs"] = max(est["cost_abs"], est["cost_abs_2N"])
+                if plan4 is not None and plan4.success:
+                    est.update(_richardson(plan.cost, plan2.cost, plan4.cost))
+                    est["cost_abs"] = max(est["cost_abs"], est["cost_abs_extrapolated"])
+                elif plan4 is not None:
+                    est["cost_4N"], est["status_4N"] = None, plan4.status
                 est["cost_rel"] = est["cost_abs"] / max(abs(plan2.cost), 1e-300)
             else:
                 est["cost_2N"] = None
@@ -226,6 +243,21 @@ class Solver:
         if tried:
             raise SolveError(f"every method that takes a {kind} start gave up: {'; '.join(tried)}")
         raise InvalidProblem(f"no method of {[m.name for m in self.methods]} takes a {kind} start")
+
+
+def _richardson(c1: float, c2: float, c4: float) -> dict:
+    """The cost on N, 2N and 4N intervals -> the observed order, the extrapolated cost and the N
+    grid's error from it (see Solver.grid_error)."""
+    d1, d2 = abs(c1 - c2), abs(c2 - c4)
+    out = {"cost_4N": c4, "order": None, "cost_extrapolated": None}
+    same_sign = (c1 - c2) * (c2 - c4) > 0
+    if same_sign and d2 > 0 and d1 / d2 > 1.05:
+        p = min(float(np.log2(d1 / d2)), 8.0)
+        c_inf = c4 + (c4 - c2) / (2.0 ** p - 1.0)
+        out.update(order=p, cost_extrapolated=c_inf, cost_abs_extrapolated=abs(c1 - c_inf))
+    else:  # no asymptotic convergence seen on these grids
+        out["cost_abs_extrapolated"] = 2.0 * max(d1, d2) + abs(c1 - c4)
+    return out
 
 
 def fastest_threads(problem: Problem, kernels: StageKernels, candidates=(1, 2), repeats: int = 2,
