@@ -59,6 +59,9 @@ class SimulatorConfig:
                                            "initial_state / initial_covariance)")
     hit_radius: float = setting(0.01, "end-point hit radius (the end point's units: the arm's "
                                 "hand, m; else the positions')", 1e-12, 1e12)
+    dt_bias: bool = setting(True, "also run each batch's trials on half the step, on the same Brownian "
+                            "paths (about 3x the work), and report the step's bias of the final mean "
+                            "(dt_bias_final_mean, and dt_bias_in_se: in the batch's own standard errors)")
     feedback: bool = setting(False, "apply the feedback gains a typed plan carries (the planner's "
                              "gains parameter): u = u_k + K_k (x(t_k) - mean_k) on each interval, "
                              "clipped to the control bounds; the summary compares the trials with "
@@ -317,8 +320,11 @@ class PlantSimulator:
         mc = monte_carlo(self.system, plan, samples=cfg.trials, dt=cfg.dt, seed=seed, fine=fine,
                          progress=progress, stepper=self.stepper, cancelled=cancelled,
                          feedback=None if law is None else law.controls,
-                         predicted_cov=None if law is None else law.cov)
+                         predicted_cov=None if law is None else law.cov,
+                         measure_dt_bias=cfg.dt_bias and not fine)
         summary = self.summarize(plan, mc, seed)
+        if mc.dt_bias is not None:
+            summary.update(dt_bias_final_mean=mc.dt_bias["mean"], dt_bias_in_se=mc.dt_bias["max_mean_in_se"])
         if cfg.feedback:
             summary.update(self._feedback_values(plan, mc, law))
         return BatchResult(stamp, plan, mc, summary, self.scene(mc.paths))

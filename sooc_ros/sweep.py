@@ -117,6 +117,7 @@ class Sweep:
     dt: Optional[float] = None
     warm_start: bool = False
     source: Optional[Path] = None
+    dt_bias: bool = False  # montecarlo.dt_bias: each point's Monte Carlo also on dt / 2 (its step's bias)
 
     @classmethod
     def load(cls, path) -> "Sweep":
@@ -146,11 +147,15 @@ class Sweep:
             raise SweepError(f"montecarlo.samples must be an integer >= 0, got {samples!r}")
         if not isinstance(seed, int) or seed < 0:
             raise SweepError(f"montecarlo.seed must be an integer >= 0, got {seed!r}")
+        dt_bias = mc.get("dt_bias", False)
+        if not isinstance(dt_bias, bool):
+            raise SweepError(f"montecarlo.dt_bias must be true or false, got {dt_bias!r}")
         warm = cfg.get("warm_start", False)
         if not isinstance(warm, bool):
             raise SweepError(f"warm_start must be true or false, got {warm!r}")
         sweep = cls(task=task, axes=axes, samples=samples, seed=seed,
-                    dt=float(mc["dt"]) if "dt" in mc else None, warm_start=warm, source=path)
+                    dt=float(mc["dt"]) if "dt" in mc else None, warm_start=warm, source=path,
+                    dt_bias=dt_bias)
         load_task(task, sweep.point(0))  # the first point's fields must be valid task fields
         return sweep
 
@@ -169,8 +174,11 @@ class Sweep:
             yield i, dict(zip(self.axes, values))
 
     def to_dict(self) -> dict:
-        return {"task": str(self.task), "axes": self.axes, "samples": self.samples,
-                "seed": self.seed, "dt": self.dt, "warm_start": self.warm_start}
+        out = {"task": str(self.task), "axes": self.axes, "samples": self.samples,
+               "seed": self.seed, "dt": self.dt, "warm_start": self.warm_start}
+        if self.dt_bias:  # (only when on: a folder of an earlier sweep still resumes)
+            out["dt_bias"] = True
+        return out
 
 
 # ---------------------------------------------------------------- one point
@@ -258,8 +266,11 @@ class Worker:
                     system = problem.system
                     stepper = self.stepper(system)
                     mc = monte_carlo(stepper.system, plan, samples=sweep_dict["samples"], dt=dt,
-                                     seed=sweep_dict["seed"] + index, stepper=stepper)
+                                     seed=sweep_dict["seed"] + index, stepper=stepper,
+                                     measure_dt_bias=bool(sweep_dict.get("dt_bias", False)))
                     row.update(mc_mean_error=mc.mean_error, mc_final_cov_rel_error=mc.final_cov_rel_error)
+                    if mc.dt_bias is not None:  # the step's bias of the final mean, in the run's SE
+                        row["mc_dt_bias_in_se"] = mc.dt_bias["max_mean_in_se"]
                     stats = E.endpoint_stats(model, task, ctx, mc.paths[:, -1], E.endpoints(model, task, ctx, plan.mean[-1]),
                                              float(spec.montecarlo.get("hit_radius", 0.01)))
                     row.update({E.key(model, f"endpoint_std_mc_{a}"): v

@@ -104,3 +104,27 @@ def test_richardson_on_a_smooth_problem_sees_its_order():
     e = s.grid_error(s.solve(), richardson=True)
     assert 1.5 < e["order"] < 3.0, e
     assert e["cost_abs_extrapolated"] < 2 * e["cost_abs_2N"]
+
+
+def test_monte_carlos_dt_bias_is_first_order_and_leaves_the_paths_alone():
+    """monte_carlo(measure_dt_bias): the paths are the run's without it (same seed); the bias of
+    the arm's final mean it measures (the same samples on half the step, paired) shrinks 4x from
+    dt = 1e-3 to 2.5e-4, as Euler-Maruyama's weak order 1 says (within 15 %, on every state whose
+    bias is 5 of its standard errors or more), and at 1e-3 it is more than 1 SE of a 4,000-trial
+    mean on some state: the default step does not resolve that sample size (issue 41 item 1)."""
+    import numpy as np
+
+    from sooc_ros.core import Solver, monte_carlo
+    from sooc_ros.models.tasks import load_task
+
+    spec = load_task("arm_reaching.yaml", {"N": 60})
+    plan = Solver(spec.problem, **spec.solver).solve()
+    sys_ = spec.problem.system
+    a = monte_carlo(sys_, plan, samples=4000, dt=1e-3, seed=3, measure_dt_bias=True)
+    np.testing.assert_array_equal(a.paths, monte_carlo(sys_, plan, samples=4000, dt=1e-3, seed=3).paths)
+    b = monte_carlo(sys_, plan, samples=4000, dt=2.5e-4, seed=3, measure_dt_bias=True)
+    ba, bb = np.array(a.dt_bias["mean"]), np.array(b.dt_bias["mean"])
+    sig = np.abs(ba) > 5 * np.array(a.dt_bias["mean_se"])
+    assert sig.sum() >= 2
+    np.testing.assert_allclose(ba[sig] / bb[sig], 4.0, rtol=0.15)
+    assert a.dt_bias["max_mean_in_se"] > 1.0

@@ -206,3 +206,22 @@ def test_std_vs_T_draws_one_line_per_value_of_the_other_axes(tmp_path, monkeypat
     bars, labels = seen["std_vs_T.png"]
     assert len(bars) == 2
     assert {"noise_level = acceleration: predicted", "noise_level = activation: predicted"} <= set(labels)
+
+
+def test_a_sweep_reports_the_monte_carlo_steps_bias_when_asked(tmp_path):
+    """montecarlo.dt_bias: each row carries mc_dt_bias_in_se, and the other numbers are the rows
+    of the same sweep without it (the paths are the same); without it the manifest is the one an
+    older sweep wrote (resumable)."""
+    f = tmp_path / "b.yaml"
+    f.write_text("task: arm_reaching.yaml\ngrid:\n  N: [20]\n  q_var: [0.0, 1.0e4]\n"
+                 "montecarlo: {samples: 100, seed: 2, dt_bias: true}\n")
+    g = tmp_path / "p.yaml"
+    g.write_text(f.read_text().replace(", dt_bias: true", ""))
+    with_bias = run(Sweep.load(f), tmp_path / "b", workers=1, progress=False)
+    plain = run(Sweep.load(g), tmp_path / "p", workers=1, progress=False)
+    assert with_bias["failed"] == plain["failed"] == 0
+    rb, rp = table(tmp_path / "b"), table(tmp_path / "p")
+    assert all(r["mc_dt_bias_in_se"] >= 0 for r in rb) and all("mc_dt_bias_in_se" not in r for r in rp)
+    for a, b in zip(rb, rp):
+        assert a["endpoint_std_mc_x_m"] == b["endpoint_std_mc_x_m"] and a["cost"] == b["cost"]
+    assert "dt_bias" not in Sweep.load(g).to_dict()

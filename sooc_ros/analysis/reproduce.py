@@ -313,7 +313,7 @@ def fig3(out: Path, qvars: Sequence[float], samples: int, seed: int, bar) -> dic
             raise RuntimeError(f"arm q_var={qv}: {plan.status}")
         grid = solver.grid_error(plan)
         mc = monte_carlo(spec.problem.system, plan, samples=samples, dt=float(spec.montecarlo.get("dt", 1e-3)),
-                         seed=seed)
+                         seed=seed, measure_dt_bias=True)  # the step's bias beside the standard errors
         bar.update(1)
         model, arm, target = spec.model_def, spec.context, np.asarray(spec.task.target_hand, float)
         radius = float(spec.montecarlo.get("hit_radius", 0.01))
@@ -326,6 +326,7 @@ def fig3(out: Path, qvars: Sequence[float], samples: int, seed: int, bar) -> dic
             **E.endpoint_stats(model, spec.task, arm, mc.paths[:, -1], target, radius),
             "samples": samples, "solve_time_s": plan.solve_time,
             "grid_error_cost_abs": grid["cost_abs"], "grid_error_final_cov_rel": grid.get("final_cov_rel_2N"),
+            "mc_dt_bias_final_mean": mc.dt_bias["mean"], "mc_dt_bias_in_se": mc.dt_bias["max_mean_in_se"],
             **_speed_and_variance(arm, plan, mc, seed),
             **E.controls_values(model, spec.task, arm, plan.mean, plan.u),  # co-contraction, hand stiffness
         })

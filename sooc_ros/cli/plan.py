@@ -50,10 +50,19 @@ def _plan(args: argparse.Namespace) -> int:
             if check["propagation_warning"]:
                 print(f"warning: [{label}] {check['propagation_warning']}", file=sys.stderr)
         if args.samples:
-            mc = monte_carlo(problem.system, plan, samples=args.samples,
-                             dt=float(spec.montecarlo.get("dt", 1e-3)), seed=args.seed)
+            dt = float(spec.montecarlo.get("dt", 1e-3))
+            mc = monte_carlo(problem.system, plan, samples=args.samples, dt=dt, seed=args.seed,
+                             measure_dt_bias=True)
             summary["mc_mean_error"] = mc.mean_error
             summary["mc_final_cov_rel_error"] = mc.final_cov_rel_error
+            # the step's bias of the final mean (same samples on dt / 2), in the run's own SE
+            summary["mc_dt_bias_final_mean"] = mc.dt_bias["mean"]
+            summary["mc_dt_bias_in_se"] = mc.dt_bias["max_mean_in_se"]
+            if mc.dt_bias["max_mean_in_se"] > 1.0:
+                print(f"warning: [{label}] Monte Carlo's time step biases its final mean by "
+                      f"{mc.dt_bias['max_mean_in_se']:.1f} standard errors of {args.samples} trials at dt = "
+                      f"{dt:g} s; a comparison with the prediction is off by that (lower montecarlo.dt in the "
+                      "task file)", file=sys.stderr)
             m = spec.model_def  # the model's end point (the arm's hand; else its positions)
             summary.update(E.endpoint_stats(m, spec.task, spec.context, mc.paths[:, -1],
                                             E.endpoints(m, spec.task, spec.context, plan.mean[-1]),
@@ -81,8 +90,8 @@ def _plan(args: argparse.Namespace) -> int:
                      + ("N, 2N, 4N)" if "cost_4N" in s["grid_error"] else "N vs 2N)") if "grid_error" in s else ""))
             print("  cost terms: " + ", ".join(f"{k} {v:.4f}" for k, v in s["cost_terms"].items()))
             std = E.key(spec.model_def, "endpoint_std_mc")
-            for key in report_keys + [k for k in (std, "hit_rate", "mc_mean_error",
-                                                  "mc_final_cov_rel_error", "plan_file") if k not in report_keys]:
+            for key in report_keys + [k for k in (std, "hit_rate", "mc_mean_error", "mc_final_cov_rel_error",
+                                                  "mc_dt_bias_in_se", "plan_file") if k not in report_keys]:
                 if key in s:
                     v = s[key]
                     v = [round(x, 5) for x in v] if isinstance(v, list) else v

@@ -34,6 +34,7 @@ class MonteCarloResult:
     seed: Optional[int]
     fine_t: Optional[np.ndarray] = None
     fine_paths: Optional[np.ndarray] = None
+    dt_bias: Optional[dict] = None  # measure_dt_bias: the run's time-step bias at T (dt_bias)
 
 
 class Cancelled(Exception):
@@ -183,8 +184,15 @@ def simulate(system: StochasticSystem, t_grid: np.ndarray, u: np.ndarray, x0: np
              progress: Optional[Callable[[int, int], None]] = None,
              stepper: Optional[EulerMaruyama] = None, fine: bool = False,
              cancelled: Optional[Callable[[], bool]] = None,
-             feedback: Optional[Callable[[int, np.ndarray], np.ndarray]] = None):
+             feedback: Optional[Callable[[int, np.ndarray], np.ndarray]] = None,
+             halved: Optional[list] = None):
     """Integrate S samples from x0 (S, n) with piecewise-constant u (N, m) held on each interval.
+
+    halved: a list that receives the same samples integrated with half the step on the same
+    Brownian paths (states on t_grid, (S, N+1, n)): each step's normal ξ is split into the two
+    half-steps' (ξ + η)/√2 and (ξ − η)/√2, η from a generator of its own, so the paths returned
+    are the ones without ``halved`` for the same rng, and the difference of the two runs measures
+    the step's bias with a small variance (see dt_bias).
 
     feedback(k, X (S, n)) -> the samples' controls (S, m) on interval k from their states at
     t_k (a feedback law, e.g. core.feedback.FeedbackLaw.controls); None: u for every sample.
@@ -203,27 +211,64 @@ def simulate(system: StochasticSystem, t_grid: np.ndarray, u: np.ndarray, x0: np
     out = np.empty((S, N + 1, n))
     out[:, 0] = x0
     fine_t, fine_x = [np.array([float(t_grid[0])])], [X[:, None, :].copy()]
+    if halved is not None:
+        if fine:
+            raise InvalidProblem("simulate: halved and fine are exclusive")
+        eta_rng = np.random.default_rng(rng.bit_generator.seed_seq.spawn(1)[0])
+        Xh = X.copy()
+        out_h = np.empty((S, N + 1, n))
+        out_h[:, 0] = x0
     for kk in range(N):
         h = t_grid[kk + 1] - t_grid[kk]
         steps = steps_per_interval(h, dt)
         d = h / steps
         uk = u[kk] if feedback is None else np.asarray(feedback(kk, X), float).reshape(S, system.m)
+        if halved is not None:
+            uh = u[kk] if feedback is None else np.asarray(feedback(kk, Xh), float).reshape(S, system.m)
         for j0 in range(0, steps, NOISE_CHUNK):
             c = min(NOISE_CHUNK, steps - j0)
             Xi = rng.standard_normal((S, c, system.k))
             X, X_all = stepper.interval(X, uk, float(t_grid[kk]) + j0 * d, d, Xi, fine, cancelled)
+            if halved is not None:
+                eta = eta_rng.standard_normal(Xi.shape)
+                Xi_h = np.empty((S, 2 * c, system.k))
+                Xi_h[:, 0::2], Xi_h[:, 1::2] = (Xi + eta) / np.sqrt(2.0), (Xi - eta) / np.sqrt(2.0)
+                Xh, _ = stepper.interval(Xh, uh, float(t_grid[kk]) + j0 * d, d / 2, Xi_h, False, cancelled)
             if fine:
                 fine_x.append(X_all)
+        if halved is not None:
+            out_h[:, kk + 1] = Xh
         if fine:
             fine_t.append(t_grid[kk] + d * np.arange(1, steps + 1))
         out[:, kk + 1] = X
         if progress is not None:
             progress(kk + 1, N)
+    if halved is not None:
+        halved.append(out_h)
     if fine:
         ft = np.concatenate(fine_t)
         ft[-1] = float(t_grid[-1])
         return out, ft, np.concatenate(fine_x, axis=1)
     return out
+
+
+def dt_bias(paths: np.ndarray, halved: np.ndarray) -> dict:
+    """The time step's bias of a Monte Carlo run at T, from the same samples on half the step
+    (simulate's halved): Euler-Maruyama's weak error is first order, so the run's bias is about
+    twice the difference of the two (Richardson). mean (n,), its standard error mean_se (the
+    paired samples'), std (n,) (the std's bias), and mean_in_se: |mean bias| over the run's own
+    standard error of the mean, per state (Monte Carlo converged to its SE when below 1)."""
+    a, b = paths[:, -1], halved[:, -1]
+    S = a.shape[0]
+    diff = 2.0 * (a - b)
+    bias = diff.mean(axis=0)
+    se = diff.std(axis=0, ddof=1) / np.sqrt(S)
+    own = a.std(axis=0, ddof=1) / np.sqrt(S)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        in_se = np.where(own > 0, np.abs(bias) / own, 0.0)
+    return {"mean": bias.tolist(), "mean_se": se.tolist(),
+            "std": (2.0 * (a.std(axis=0, ddof=1) - b.std(axis=0, ddof=1))).tolist(),
+            "mean_in_se": in_se.tolist(), "max_mean_in_se": float(np.max(in_se)) if in_se.size else 0.0}
 
 
 def sample_statistics(paths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -251,13 +296,15 @@ def monte_carlo(system: StochasticSystem, plan: Plan, samples: int = 1000, dt: f
                 fine: bool = False, stepper: Optional[EulerMaruyama] = None,
                 cancelled: Optional[Callable[[], bool]] = None,
                 feedback: Optional[Callable[[int, np.ndarray], np.ndarray]] = None,
-                predicted_cov: Optional[np.ndarray] = None) -> MonteCarloResult:
+                predicted_cov: Optional[np.ndarray] = None, measure_dt_bias: bool = False) -> MonteCarloResult:
     """Run the SDE under plan.u from x0 ~ N(plan.mean[0], plan.cov[0]) (or the given x0 (S, n)).
 
     ``fine`` keeps the states at every Euler-Maruyama step too (fine_t, fine_paths); a
     ``stepper`` built for the system is reused (its compiled kernels); see simulate for
     ``cancelled`` and ``feedback`` (a feedback law instead of plan.u); the errors are against
-    ``predicted_cov`` where given (a closed loop's), else plan.cov."""
+    ``predicted_cov`` where given (a closed loop's), else plan.cov. measure_dt_bias: the same
+    samples also on half the step (the same Brownian paths; about 3x the work), and the run's
+    dt bias at T in ``dt_bias`` (see dt_bias); the paths are those of dt either way."""
     if samples < 2:
         raise InvalidProblem(f"samples must be >= 2, got {samples}")
     if not (dt > 0 and np.isfinite(dt)):
@@ -266,7 +313,10 @@ def monte_carlo(system: StochasticSystem, plan: Plan, samples: int = 1000, dt: f
     if x0 is None:
         x0 = draw_initial_states(plan.mean[0], plan.cov[0], samples, rng)
     fine_t = fine_paths = None
-    kw = dict(stepper=stepper, cancelled=cancelled, feedback=feedback)
+    halved = [] if measure_dt_bias else None
+    kw = dict(stepper=stepper, cancelled=cancelled, feedback=feedback, halved=halved)
+    if fine and measure_dt_bias:
+        raise InvalidProblem("monte_carlo: fine and measure_dt_bias are exclusive")
     if fine:
         paths, fine_t, fine_paths = simulate(system, plan.t, plan.u, x0, dt, rng, progress, fine=True, **kw)
     else:
@@ -275,7 +325,8 @@ def monte_carlo(system: StochasticSystem, plan: Plan, samples: int = 1000, dt: f
     me, rel, final = compare(plan.mean, plan.cov if predicted_cov is None else predicted_cov, mean, cov)
     return MonteCarloResult(t=plan.t, paths=paths, mean=mean, cov=cov, mean_error=me,
                             cov_rel_error=rel, final_cov_rel_error=final, samples=samples,
-                            dt=dt, seed=seed, fine_t=fine_t, fine_paths=fine_paths)
+                            dt=dt, seed=seed, fine_t=fine_t, fine_paths=fine_paths,
+                            dt_bias=dt_bias(paths, halved[0]) if halved else None)
 
 
 def draw_initial_states(m0: np.ndarray, P0: np.ndarray, samples: int,
