@@ -335,3 +335,26 @@ def test_the_activation_cap_bounds_the_hand_stiffness_the_docs_quote():
                                        for k in range(plan.N + 1)))
     assert abs(peaks[1.0][0] - 10.911) < 1e-3 and 150 < peaks[1.0][1] < 165
     assert abs(peaks[1000.0][0] - 8.712) < 1e-3 and abs(peaks[1000.0][1] - 216) < 2
+
+
+def test_the_spiders_gaussian_is_exact_where_its_trials_never_reach_the_step():
+    """The spider from m0 = (-0.5, 0), P0 = 1e-4 I, to the left target at g = 0.05: every trial
+    stays where phi = c (x <= 0: the step at x = 0 is 10 standard deviations away), the dynamics
+    are linear and one Gaussian is their exact law. 4,000 trials: the final mean within 3 SE and
+    every entry of the final covariance within 3 SE of the plan's (docs/reproducing.md: the
+    spider's mismatch elsewhere is the step's, not the planner's)."""
+    import dataclasses
+
+    from sooc_ros.core import Solver, monte_carlo
+    from sooc_ros.models import spider
+
+    task = spider.SpiderTask(g=0.05, N=50)
+    pb = dataclasses.replace(spider.problem(task, "left"), m0=[-0.5, 0.0], P0=1e-4 * np.eye(2))
+    plan = Solver(pb).solve()
+    assert plan.success, plan.status
+    mc = monte_carlo(pb.system, plan, samples=4000, seed=5)
+    assert mc.paths[:, :, 0].max() < 0.0  # never on the bridge's side
+    P, S = plan.cov[-1], 4000
+    assert np.all(np.abs(mc.mean[-1] - plan.mean[-1]) < 3 * np.sqrt(np.diag(P) / S))
+    se = np.sqrt((np.outer(np.diag(P), np.diag(P)) + P ** 2) / (S - 1))
+    assert np.all(np.abs(mc.cov[-1] - P) < 3 * se), (mc.cov[-1], P)
