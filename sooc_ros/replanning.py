@@ -292,7 +292,8 @@ class ClosedLoopResult:
 def closed_loop(ctrl: ShrinkingHorizon, plan: Plan, trials: int, every: int = 2, dt: float = 1e-3,
                 seed: int = 0, measurement_noise: Optional[np.ndarray] = None,
                 period: Optional[float] = None, x0: Optional[np.ndarray] = None,
-                delay_in: int = 0, delay_out: int = 0, estimate: bool = False) -> ClosedLoopResult:
+                delay_in: int = 0, delay_out: int = 0, estimate: bool = False,
+                law=None) -> ClosedLoopResult:
     """Trials of the SDE under the open-loop plan and, with the same noise, re-planned from the
     measured state every ``every`` intervals (see the module docstring).
 
@@ -306,7 +307,12 @@ def closed_loop(ctrl: ShrinkingHorizon, plan: Plan, trials: int, every: int = 2,
     estimate: each trial's measurements go through a Kalman filter (core.estimation, from the
     plan's N(m0, P0), the measurement covariance ctrl.measurement_cov) and each re-plan starts
     from the filter's estimate and error covariance, predicted to node k + delay_out, instead of
-    from the raw measurement with the measurement's covariance."""
+    from the raw measurement with the measurement's covariance.
+
+    law (core.feedback.FeedbackLaw of ``plan``): no re-plans; the trial applies the plan with that
+    feedback, u_k = law.controls(k, x̂_k), x̂_k the Kalman filter's estimate predicted to node k
+    from the measurements (every ``every`` intervals from node 0, each delay_in intervals old)
+    that had arrived when node k's command was computed, delay_out intervals before it."""
     delay_in, delay_out = int(delay_in), int(delay_out)
     if delay_in < 0 or delay_out < 0:
         raise ValueError(f"delays must be >= 0 intervals, got delay_in={delay_in}, delay_out={delay_out}")
@@ -332,6 +338,9 @@ def closed_loop(ctrl: ShrinkingHorizon, plan: Plan, trials: int, every: int = 2,
     u_applied = np.empty((trials, N, plan.u.shape[1]))
     delayed = delay_in + delay_out > 0
     P_meas = ctrl.measurement_cov
+    if law is not None:
+        return _closed_loop_law(ctrl, plan, law, trials, every, X0, po, pr, noise, meas, L, stepper,
+                                h, d, delay_in, delay_out, period)
     for s in range(trials):
         x = X0[s:s + 1].copy()
         known = plan.u.copy()  # the controls the trial applies: each re-plan's from its node j on
@@ -369,6 +378,32 @@ def closed_loop(ctrl: ShrinkingHorizon, plan: Plan, trials: int, every: int = 2,
             pr[s, k + 1] = x[0]
     return ClosedLoopResult(po[:, -1], pr[:, -1], u_applied, po, pr, np.asarray(times), methods,
                             failures, misses, period, early)
+
+
+def _closed_loop_law(ctrl, plan, law, trials, every, X0, po, pr, noise, meas, L, stepper, h, d,
+                     delay_in, delay_out, period) -> ClosedLoopResult:
+    """closed_loop's trials under the plan and its feedback law, from the filter's estimates."""
+    N = plan.N
+    u_applied = np.empty((trials, N, plan.u.shape[1]))
+    taken = list(range(0, N, every))  # measured nodes
+    for s in range(trials):
+        x = X0[s:s + 1].copy()
+        known = plan.u.copy()
+        kf = KalmanFilter(ctrl.predict, ctrl.measurement_cov, plan.mean[0], plan.cov[0])
+        nxt = 0
+        for k in range(N):
+            # the measurements that had arrived when node k's command was computed
+            while nxt < len(taken) and taken[nxt] + delay_in <= k - delay_out and taken[nxt] >= kf.k:
+                m = taken[nxt]
+                kf.advance(known[kf.k:m])
+                kf.update(pr[s, m] + (L @ meas[s, m] if L is not None else 0.0))
+                nxt += 1
+            est, _ = kf.predicted(known[kf.k:k])
+            known[k] = law.controls(k, est[None])[0]
+            u_applied[s, k] = known[k]
+            x, _ = stepper.interval(x, known[k], k * h, d, noise[s:s + 1, k])
+            pr[s, k + 1] = x[0]
+    return ClosedLoopResult(po[:, -1], pr[:, -1], u_applied, po, pr, np.zeros(0), {}, 0, 0, period, 0)
 
 
 def _replan_summary(ctrl: ShrinkingHorizon, res: ClosedLoopResult) -> dict:

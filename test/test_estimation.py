@@ -84,3 +84,23 @@ def test_replanning_from_the_filter_beats_replanning_from_raw_measurements():
     (raw, raw_failed), (filt, filt_failed) = out[False], out[True]
     assert np.all(filt < 0.5 * raw), (filt, raw)
     assert filt_failed < raw_failed, (filt_failed, raw_failed)
+
+
+def test_the_plans_lqg_gains_on_the_filters_estimate_close_the_loop():
+    """closed_loop(law=...): the planar arm's plan with its LQG gains applied to the Kalman
+    filter's estimate (measured every 2 intervals, std 0.01, no re-plans): the hand's end-point
+    spread a fifth of the open loop's or less (30 trials, the same noise)."""
+    from sooc_ros.core.feedback import FeedbackDesigner
+    from sooc_ros.replanning import compare, closed_loop
+
+    spec = load_task("planar2.yaml")
+    n = spec.problem.system.n
+    ctrl = ShrinkingHorizon.of_spec(spec, measurement_cov=M * np.eye(n))
+    plan = ctrl.plan(spec.problem.m0, P0=spec.problem.P0)
+    law = FeedbackDesigner(ctrl.problem_of(ctrl.task)).law(plan)
+    res = closed_loop(ctrl, plan, 30, every=2, seed=4, measurement_noise=M * np.eye(n), law=law)
+    out = compare(ctrl, plan, res)
+    key = next(k for k in out["replanned"] if k.startswith("endpoint_std_mc"))
+    closed, open_ = np.array(out["replanned"][key][:2]), np.array(out["open_loop"][key][:2])
+    assert np.all(closed < 0.2 * open_), (closed, open_)
+    assert out["replan"]["replans"] == 0

@@ -99,7 +99,8 @@ def register(sub) -> None:
     p.add_argument("--delay-out", type=float, default=0.0, help="with --delays: s from a re-plan to its "
                                                                  "commands taking effect")
     p.add_argument("--filter", action="store_true", help="with --delays: also re-plan from a Kalman "
-                                                          "filter's estimate and covariance (variants (d), (e))")
+                                                          "filter's estimate and covariance (variants (d), (e)), "
+                                                          "and apply the plan's LQG gains to it (f)")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=_replan)
 

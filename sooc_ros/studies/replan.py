@@ -11,6 +11,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from ..core.errors import SolveError
+from ..core.feedback import FeedbackDesigner
 from ..core.transcription import KernelCache
 from ..models import endpoints as E
 from ..models.base import DEFAULT, get_model
@@ -146,7 +147,8 @@ def run_delay_study(out, task_file: str = "", delays: Sequence[float] = (0.0, 0.
     a re-plan (it converges or fails on its own), so the figures do not depend on the machine's
     load; a limit makes re-plans the loaded machine could not finish in time fail. filtered: also
     (d) and (e), (b) and (c) re-planning from a Kalman filter's estimate and error covariance
-    (closed_loop's estimate) instead of the raw measurement. Every re-planned variant reports its
+    (closed_loop's estimate) instead of the raw measurement, and (f) (a)'s plan with its LQG gains
+    (core.feedback) applied to the filter's estimate (closed_loop's law). Every re-planned variant reports its
     failed re-plans (replans_failed: the trial kept its commands)."""
     from pathlib import Path
 
@@ -167,12 +169,13 @@ def run_delay_study(out, task_file: str = "", delays: Sequence[float] = (0.0, 0.
     if filtered:
         report["variants"].update({
             "replan_filter_no_variance_cost": "(d) as (b), from a Kalman filter's estimate and covariance",
-            "replan_filter_sooc": "(e) as (c), from a Kalman filter's estimate and covariance"})
+            "replan_filter_sooc": "(e) as (c), from a Kalman filter's estimate and covariance",
+            "lqg_filter_sooc": "(f) (a)'s plan with its LQG gains, on the Kalman filter's estimate"})
     replanned = [k for k in report["variants"] if k != "open_loop_sooc"]
     n_runs = len(measurement_stds) * len(delays)
     run_i = 0
     for sm in measurement_stds:
-        ctrls = {}
+        ctrls, laws = {}, {}  # laws: the feedback law of a variant's plan (variant (f))
         for name, qv in (("replan_no_variance_cost", 0.0), ("replan_sooc", qv_sooc)):
             spec = load_task(task_file, {"q_var": qv})
             noise = (float(sm) ** 2) * np.eye(spec.problem.system.n)
@@ -192,11 +195,15 @@ def run_delay_study(out, task_file: str = "", delays: Sequence[float] = (0.0, 0.
             runs = [(name, name, False) for name in ctrls]
             if filtered:
                 runs += [("replan_filter_no_variance_cost", "replan_no_variance_cost", True),
-                         ("replan_filter_sooc", "replan_sooc", True)]
+                         ("replan_filter_sooc", "replan_sooc", True), ("lqg_filter_sooc", "replan_sooc", "law")]
             for name, which, est in runs:
                 spec, ctrl, plan = ctrls[which]
+                if est == "law" and which not in laws:
+                    laws[which] = FeedbackDesigner(ctrl.problem_of(ctrl.task)).law(plan)
+                law = laws.get(which) if est == "law" else None
                 res = closed_loop(ctrl, plan, trials, every, seed=seed, delay_in=d_in, delay_out=d_out,
-                                  measurement_noise=ctrl.measurement_cov if sm > 0 else None, estimate=est)
+                                  measurement_noise=ctrl.measurement_cov if sm > 0 else None,
+                                  estimate=est is True, law=law)
                 h = ctrl.h
                 loops = [(name, res.x_replan, res.u_replan)]
                 if name == "replan_sooc":
@@ -228,7 +235,7 @@ def run_delay_study(out, task_file: str = "", delays: Sequence[float] = (0.0, 0.
     fig, axes = plt.subplots(3, cols, figsize=(6 * cols, 11), squeeze=False)
     styles = {"open_loop_sooc": ("tab:red", "o"), "replan_no_variance_cost": ("tab:blue", "s"),
               "replan_sooc": ("tab:green", "^"), "replan_filter_no_variance_cost": ("tab:purple", "D"),
-              "replan_filter_sooc": ("tab:olive", "v")}
+              "replan_filter_sooc": ("tab:olive", "v"), "lqg_filter_sooc": ("tab:brown", "P")}
     styles = {k: v for k, v in styles.items() if k in report["variants"]}
     scale = 1e3 if report["unit"] == "m" else 1.0
     unit = "mm" if report["unit"] == "m" else report["unit"]
