@@ -32,7 +32,7 @@
     publish_stream: false        # simulated/joint_states + simulated/hand at every step
     use_plan_initial_state: true # x0 ~ N(plan mean, plan covariance at t = 0)
     hit_radius: 0.01             # m (the arm's hand)
-    dt_bias: true                # also on dt / 2 (same noise): the step's bias of the final mean in the summary
+    dt_bias: false               # true: also on dt / 2 (same noise): the step's bias of the final mean in the summary
     feedback: false              # apply a typed plan's gains (planner with gains: true), u clipped to the bounds
     closed_loop: false           # re-plan from measured states (planner with replan: true)
     replan_period: 0.02          # s between measured states (whole plan intervals)

@@ -59,7 +59,7 @@ class SimulatorConfig:
                                            "initial_state / initial_covariance)")
     hit_radius: float = setting(0.01, "end-point hit radius (the end point's units: the arm's "
                                 "hand, m; else the positions')", 1e-12, 1e12)
-    dt_bias: bool = setting(True, "also run each batch's trials on half the step, on the same Brownian "
+    dt_bias: bool = setting(False, "also run each batch's trials on half the step, on the same Brownian "
                             "paths (about 3x the work), and report the step's bias of the final mean "
                             "(dt_bias_final_mean, and dt_bias_in_se: in the batch's own standard errors)")
     feedback: bool = setting(False, "apply the feedback gains a typed plan carries (the planner's "

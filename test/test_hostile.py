@@ -225,18 +225,18 @@ def test_a_full_disk_leaves_whole_rows_and_resume_repairs_a_torn_tail(tmp_path, 
     # end to end: the torn tail the old writer left, then --resume
     f = _sweep_file(tmp_path, "RAISES", "  q_var: [1.0, 2.0, 3.0, 4.0]\n")
     out = tmp_path / "out"
-    S.run(S.Sweep.load(f), out, workers=1, progress=False, figures=False)
+    S.run(S.Sweep.load(f), out, workers=1, progress=False)
     csv_path = out / "results.csv"
     full = csv_path.read_bytes()
     lines = full.splitlines(keepends=True)
     csv_path.write_bytes(b"".join(lines[:3]) + lines[3][: len(lines[3]) // 2])  # half of point 2's row
-    res = S.run(S.Sweep.load(f), out, workers=1, progress=False, figures=False, resume=True)
+    res = S.run(S.Sweep.load(f), out, workers=1, progress=False, resume=True)
     assert res["repaired"] and res["resumed_from"] == 2 and res["ran"] == 2 and res["failed"] == 0
     rows = S.table(out)
     assert [r["point"] for r in rows] == [0, 1, 2, 3] and all(isinstance(r["cost"], float) for r in rows)
     pq = pytest.importorskip("pyarrow.parquet")
     assert pq.read_table(out / "results.parquet").num_rows == 4
-    again = S.run(S.Sweep.load(f), out, workers=1, progress=False, figures=False, resume=True)
+    again = S.run(S.Sweep.load(f), out, workers=1, progress=False, resume=True)
     assert again["ran"] == 0 and not again["repaired"] and len(S.table(out)) == 4
 
 
@@ -271,7 +271,7 @@ def test_two_resumes_at_once_run_the_rest_once(tmp_path, hostile_path):
     # 1 s a point: the two processes start together, well within the 4 s the first holds the folder
     f = _sweep_file(tmp_path, "SLOW", "  q_var: [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]\n  sleep_s: [1.0]\n")
     out = tmp_path / "out"
-    S.run(S.Sweep.load(f), out, workers=2, progress=False, figures=False)
+    S.run(S.Sweep.load(f), out, workers=2, progress=False)
     csv_path = out / "results.csv"
     lines = csv_path.read_bytes().splitlines(keepends=True)
     csv_path.write_bytes(b"".join(lines[:3]))  # points 0 and 1 done, as a stopped sweep leaves it

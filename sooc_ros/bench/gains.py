@@ -38,11 +38,13 @@ def _filter_step(args) -> dict:
     import numpy as np
 
     from ..core.estimation import KalmanFilter
+    from ..core.transcription import KernelCache
     from ..models.tasks import load_task
     from ..replanning import ShrinkingHorizon
 
     spec = load_task("arm_reaching.yaml", {"N": args.N})
-    ctrl = ShrinkingHorizon.of_spec(spec, measurement_cov=1e-4 * np.eye(spec.problem.system.n))
+    ctrl = ShrinkingHorizon.of_spec(spec, measurement_cov=1e-4 * np.eye(spec.problem.system.n),
+                                    cache=KernelCache(codegen=not args.no_codegen))
     plan = ctrl.plan(spec.problem.m0, P0=spec.problem.P0)
     times = []
     for _ in range(max(2, args.repeats)):
