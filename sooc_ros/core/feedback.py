@@ -37,7 +37,7 @@ from .params import call_with_params, layout, split
 from .plan import Plan
 from .problem import Problem
 
-__all__ = ["FeedbackDesigner", "FeedbackLaw", "lqg_gains", "linearise", "closed_loop_covariance", "riccati_gains"]
+__all__ = ["FeedbackDesigner", "FeedbackLaw", "closed_loop_covariance", "riccati_gains"]
 
 SUBSTEPS = 4  # RK4 steps per interval of the linearisation (the plan's own may be 1)
 BOUND_TOL = 1e-6  # a planned control within this (relative to its range, or absolute) of a bound: on it
@@ -85,7 +85,7 @@ class _Mapped:
     on fixed buffers (core.fastcall) where asked, else CasADi's virtual machine."""
 
     def __init__(self, fn: ca.Function, compiled: bool) -> None:
-        self.fn, self.N = fn, None
+        self.fn = fn
         self._call = None
         self.shapes = [fn.sparsity_out(i).shape for i in range(fn.n_out())]
         self.N = fn.size2_in(0)  # the map's count (input 0 is a vector per interval)
@@ -378,13 +378,3 @@ class FeedbackDesigner:
             P_open = closed_loop_covariance(Phi, Gam, W, np.zeros_like(K), plan.cov[0])
         return FeedbackLaw(gains=K, mean=np.array(plan.mean), u=np.array(plan.u), u_min=self.u_min.copy(),
                            u_max=self.u_max.copy(), cov=P, open_loop_cov=P_open)
-
-
-def linearise(problem: Problem, plan: Plan, params: Optional[Mapping] = None):
-    """FeedbackDesigner(problem).linearise(plan, params)."""
-    return FeedbackDesigner(problem).linearise(plan, params)
-
-
-def lqg_gains(problem: Problem, plan: Plan, params: Optional[Mapping] = None) -> FeedbackLaw:
-    """FeedbackDesigner(problem).law(plan, params): build once and reuse it for many plans."""
-    return FeedbackDesigner(problem).law(plan, params)
