@@ -25,7 +25,8 @@
                          0.0, 0.0, 0.0, 0.0,
                          0.0, 0.0, 0.0, 0.0,
                          0.0, 0.0, 0.0, 0.0]
-    dt: 0.001                    # s, Euler-Maruyama step (upper bound; u held over each plan interval)
+    dt: 0.001                    # s, integration step (upper bound; u held over each plan interval)
+    scheme: heun                 # heun (weak order 2 for noise on velocities or constant noise) or euler
     trials: 100                  # trials per plan
     seed: 0                      # every batch uses this seed (common random numbers); -1 = random
     real_time_factor: 0.0        # 1.0 paces the stream to wall-clock time, 0 = as fast as possible

@@ -29,7 +29,7 @@ from .core import Plan, Problem, Solver
 from .core.errors import SolveError
 from .core.estimation import KalmanFilter
 from .core.transcription import KernelCache
-from .core.montecarlo import EulerMaruyama, draw_initial_states, steps_per_interval
+from .core.montecarlo import Stepper, draw_initial_states, steps_per_interval
 from .models import endpoints as E
 from .models.base import DEFAULT, Model, call_hook, get_model
 
@@ -317,7 +317,7 @@ def closed_loop(ctrl: ShrinkingHorizon, plan: Plan, trials: int, every: int = 2,
     if delay_in < 0 or delay_out < 0:
         raise ValueError(f"delays must be >= 0 intervals, got delay_in={delay_in}, delay_out={delay_out}")
     system = ctrl.system
-    stepper = EulerMaruyama(system)
+    stepper = Stepper(system)
     rng = np.random.default_rng(seed)
     N, n = plan.N, plan.mean.shape[1]
     h = plan.t[1] - plan.t[0]

@@ -18,7 +18,7 @@ import numpy as np
 from .core import Plan, monte_carlo
 from .core import validation as V
 from .core.feedback import FeedbackLaw
-from .core.montecarlo import EulerMaruyama, MonteCarloResult, steps_per_interval
+from .core.montecarlo import SCHEMES, Stepper, MonteCarloResult, steps_per_interval
 from .models import endpoints as E
 from .models.base import DEFAULT, Model, call_hook, get_model
 from .models.io import StateIO
@@ -49,7 +49,10 @@ class SimulatorConfig:
     initial_covariance: Optional[tuple] = None
     measurement_covariance: tuple = (0.0,)
     # the settings (sooc_ros.settings) are the simulator node's parameters
-    dt: float = setting(1e-3, "Euler-Maruyama step upper bound (s)", 1e-6, 0.1)
+    dt: float = setting(1e-3, "integration step upper bound (s)", 1e-6, 0.1)
+    scheme: str = setting("heun", "the SDE integrator: heun (stochastic Heun on the Ito SDE's "
+                          "Stratonovich form: weak order 2 where the noise does not feed back on "
+                          "itself) or euler (Euler-Maruyama, weak order 1)", choices=tuple(SCHEMES))
     trials: int = setting(100, "trials per plan", 2, 100000)
     seed: int = setting(0, "noise seed of every batch (< 0: random)", -1, 2**31 - 1)
     real_time_factor: float = setting(0.0, "1 paces the stream to wall-clock, 0 = as fast as "
@@ -86,6 +89,8 @@ class SimulatorConfig:
         if self.closed_loop and self.publish_stream:
             raise ValueError("closed_loop and publish_stream are exclusive: in closed loop "
                              "simulated/joint_states carries the measured states")
+        if self.scheme not in SCHEMES:
+            raise ValueError(f"scheme must be one of {tuple(SCHEMES)}, got {self.scheme!r}")
         V.positive(self.dt, "dt")
         if self.dt > 0.1:
             raise ValueError(f"dt must be <= 0.1 s, got {self.dt}")
@@ -187,7 +192,7 @@ class PlantSimulator:
                              f"row-major), got {M.size}")
         self.measurement_cov = V.as_covariance(M[0] * np.eye(n) if M.size == 1 else M.reshape(n, n), n,
                                                "measurement_covariance")
-        self.stepper = EulerMaruyama(self.system)  # its compiled kernels serve every batch
+        self.stepper = Stepper(self.system, scheme=config.scheme)  # its compiled kernels serve every batch
         self.stepper.set_parameters(self.system_parameter_vector(config.system))
 
     @property

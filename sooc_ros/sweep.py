@@ -215,12 +215,12 @@ class Worker:
         self.kernels = self.kernels or KernelCache()
 
     def stepper(self, system):
-        from .core.montecarlo import EulerMaruyama
+        from .core.montecarlo import Stepper
 
         key = (system.name, system.n, system.m, system.k, system.f_p.serialize(),
                system.G_p.serialize())
         if key not in self.steppers:
-            self.steppers[key] = EulerMaruyama(system)
+            self.steppers[key] = Stepper(system)
         st = self.steppers[key]
         st.set_parameters(system.default_parameter_vector())
         return st

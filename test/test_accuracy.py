@@ -106,12 +106,14 @@ def test_richardson_on_a_smooth_problem_sees_its_order():
     assert e["cost_abs_extrapolated"] < 2 * e["cost_abs_2N"]
 
 
-def test_monte_carlos_dt_bias_is_first_order_and_leaves_the_paths_alone():
-    """monte_carlo(measure_dt_bias): the paths are the run's without it (same seed); the bias of
-    the arm's final mean it measures (the same samples on half the step, paired) shrinks 4x from
-    dt = 1e-3 to 2.5e-4, as Euler-Maruyama's weak order 1 says (within 15 %, on every state whose
-    bias is 5 of its standard errors or more), and at 1e-3 it is more than 1 SE of a 4,000-trial
-    mean on some state: the default step does not resolve that sample size (issue 41 item 1)."""
+def test_monte_carlos_dt_bias_leaves_the_paths_alone_euler_is_first_order_and_heun_resolves_it():
+    """monte_carlo(measure_dt_bias): the paths are the run's without it (same seed). With
+    Euler-Maruyama the bias of the arm's final mean it measures (the same samples on half the step,
+    paired) shrinks 4x from dt = 1e-3 to 2.5e-4, as its weak order 1 says (within 15 %, on every
+    state whose bias is 5 of its standard errors or more), and at 1e-3 it is more than 1 SE of a
+    4,000-trial mean on some state: that step does not resolve that sample size (issue 41 item 1).
+    Stochastic Heun, the default (weak order 2: the arm's noise is on its velocities), at 1e-3:
+    below 0.2 SE on every state, and at least 20x below Euler's on those states."""
     import numpy as np
 
     from sooc_ros.core import Solver, monte_carlo
@@ -120,11 +122,15 @@ def test_monte_carlos_dt_bias_is_first_order_and_leaves_the_paths_alone():
     spec = load_task("arm_reaching.yaml", {"N": 60})
     plan = Solver(spec.problem, **spec.solver).solve()
     sys_ = spec.problem.system
-    a = monte_carlo(sys_, plan, samples=4000, dt=1e-3, seed=3, measure_dt_bias=True)
-    np.testing.assert_array_equal(a.paths, monte_carlo(sys_, plan, samples=4000, dt=1e-3, seed=3).paths)
-    b = monte_carlo(sys_, plan, samples=4000, dt=2.5e-4, seed=3, measure_dt_bias=True)
+    a = monte_carlo(sys_, plan, samples=4000, dt=1e-3, seed=3, measure_dt_bias=True, scheme="euler")
+    np.testing.assert_array_equal(a.paths, monte_carlo(sys_, plan, samples=4000, dt=1e-3, seed=3,
+                                                       scheme="euler").paths)
+    b = monte_carlo(sys_, plan, samples=4000, dt=2.5e-4, seed=3, measure_dt_bias=True, scheme="euler")
     ba, bb = np.array(a.dt_bias["mean"]), np.array(b.dt_bias["mean"])
     sig = np.abs(ba) > 5 * np.array(a.dt_bias["mean_se"])
     assert sig.sum() >= 2
     np.testing.assert_allclose(ba[sig] / bb[sig], 4.0, rtol=0.15)
     assert a.dt_bias["max_mean_in_se"] > 1.0
+    h = monte_carlo(sys_, plan, samples=4000, dt=1e-3, seed=3, measure_dt_bias=True)
+    assert h.dt_bias["max_mean_in_se"] < 0.2, h.dt_bias
+    assert np.all(np.abs(np.array(h.dt_bias["mean"]))[sig] < np.abs(ba[sig]) / 20), (h.dt_bias, ba)

@@ -21,9 +21,9 @@ def filtered():
     plan = ctrl.plan(spec.problem.m0, P0=spec.problem.P0 + 1e-4 * np.eye(4))
     rng = np.random.default_rng(8)
     x0 = draw_initial_states(plan.mean[0], plan.cov[0], S, rng)
-    # dt 2.5e-4: at 1e-3 Euler-Maruyama's own bias of the joint angles' mean (weak order 1) is
-    # 4-6 SE of this filter's error; a quarter of the step leaves 0.5-1.3 SE
-    paths = simulate(ctrl.system, plan.t, plan.u, x0, 2.5e-4, rng)
+    # at dt 1e-3 Euler-Maruyama's own bias of the joint angles' mean (weak order 1) was 4-6 SE of
+    # this filter's error; stochastic Heun's (weak order 2 here) is far below it
+    paths = simulate(ctrl.system, plan.t, plan.u, x0, 1e-3, rng)
     nodes = list(range(EVERY, plan.N, EVERY))
     y = paths[:, nodes] + np.sqrt(M) * rng.standard_normal((S, len(nodes), 4))
     errors, covs, innov = [], [], []

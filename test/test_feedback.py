@@ -97,7 +97,7 @@ def test_the_closed_loop_covariance_holds_in_monte_carlo_and_is_far_below_the_op
     """4,000 trials of the planar arm under u = ū_k + K_k (x(t_k) − m̄_k) (seeded, dt 1e-3, no
     control reaches a bound): every entry of the final covariance within 3 standard errors of the
     predicted closed loop's (SE of a sample covariance entry: √((P_ii P_jj + P_ij²)/(S−1))), the
-    mean (extrapolated to dt -> 0) within 3 SE of the plan's, and the hand's positional variance below a hundredth of the
+    mean within 3 SE of the plan's, and the hand's positional variance below a hundredth of the
     open loop's."""
     problem, plan, designer = planar2
     law = designer.law(plan)
@@ -114,15 +114,10 @@ def test_the_closed_loop_covariance_holds_in_monte_carlo_and_is_far_below_the_op
     se = np.sqrt((np.outer(np.diag(P), np.diag(P)) + P ** 2) / (S - 1))
     z = (cov[-1] - P) / se
     assert np.all(np.abs(z) < 3.0), np.round(z, 2)
-    # the mean: Euler-Maruyama's own bias (weak order 1: linear in dt) is ~19 SE of this tight
-    # closed loop at dt 1e-3 (the noise-free closed loop tracks the plan's mean to 1e-7), so the
-    # mean is judged extrapolated to dt -> 0 from dt and dt / 4: (4 m(dt/4) - m(dt)) / 3, whose SE
-    # is sqrt(17) / 3 times a single run's
-    rng = np.random.default_rng(12)
-    fine = simulate(problem.system, plan.t, plan.u, draw_initial_states(plan.mean[0], plan.cov[0], S, rng),
-                    2.5e-4, rng, feedback=law.controls)
-    extrapolated = (4 * fine[:, -1].mean(axis=0) - mean[-1]) / 3
-    z_mean = (extrapolated - plan.mean[-1]) / (np.sqrt(17) / 3 * np.sqrt(np.diag(P) / S))
+    # the mean, on the same run: stochastic Heun's bias is far below this tight closed loop's SE
+    # (Euler-Maruyama's, weak order 1, was ~19 SE at dt 1e-3: the noise-free closed loop tracks the
+    # plan's mean to 1e-7)
+    z_mean = (mean[-1] - plan.mean[-1]) / np.sqrt(np.diag(P) / S)
     assert np.all(np.abs(z_mean) < 3.0), z_mean
     assert np.all(np.diag(P)[:2] < 0.01 * np.diag(plan.cov[-1])[:2])
 

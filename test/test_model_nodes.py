@@ -27,7 +27,7 @@ from sooc_ros.models.tasks import load_task
 from sooc_ros.nodes import conversions as C
 from sooc_ros.nodes.qos import qos_latched, qos_reliable
 
-# model: (simulator trials, Euler-Maruyama dt, whether the predicted moments are exact)
+# model: (simulator trials, integration dt, whether the predicted moments are exact)
 CASES = {"spider": (200, 1e-3, False), "stiffness1d": (1000, 1e-3, True), "antagonist": (1000, 1e-4, True)}
 
 

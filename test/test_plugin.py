@@ -39,11 +39,12 @@ def test_plan_matches_monte_carlo():
     plan = Solver(spec.problem).solve()
     assert plan.success and spec.problem.propagation == "linear"
     n = 4000
-    mc = monte_carlo(spec.problem.system, plan, samples=n, dt=1e-4, seed=1)  # stiff: EM bias 0.5 mrad (6.6 at 5e-4)
+    # stiff: Euler-Maruyama's bias of the mean was 5 SE at dt 5e-4; stochastic Heun's is 0.01 SE
+    mc = monte_carlo(spec.problem.system, plan, samples=n, dt=5e-4, seed=1)
     var_pred, var_mc = plan.cov[-1][0, 0], mc.cov[-1][0, 0]
     se = var_pred * np.sqrt(2.0 / (n - 1))  # standard error of a sample variance
-    assert abs(var_mc - var_pred) < 4 * se + 0.02 * var_pred  # + Euler-Maruyama's O(dt) bias
-    assert abs(mc.mean[-1][0] - 0.5) < 4 * np.sqrt(var_pred / n) + 1e-3  # + the EM bias
+    assert abs(var_mc - var_pred) < 4 * se
+    assert abs(mc.mean[-1][0] - 0.5) < 4 * np.sqrt(var_pred / n)
 
 
 def test_sooc_plan_and_sweep_run_the_plugin(tmp_path):

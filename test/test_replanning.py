@@ -108,7 +108,7 @@ def test_lookahead_replans_from_the_predicted_state():
     re-plan from the state predicted one interval on; the prediction's mean is the noise-free
     plant's (Euler-Maruyama with zero noise, an independent integration) and, from the plan's
     own state and covariance, the plan's next node (Bellman: the re-plan is the rest of the plan)."""
-    from sooc_ros.core.montecarlo import EulerMaruyama
+    from sooc_ros.core.montecarlo import Stepper
     from sooc_ros.replanning import TrialReplanner
 
     ctrl, m0 = _ctrl(q_var=0.0)
@@ -116,7 +116,7 @@ def test_lookahead_replans_from_the_predicted_state():
     k = 10
     # the moment dynamics' mean from a point state is the deterministic plant's (to the step error)
     m1, P1 = ctrl.predict(plan.mean[k], plan.u[k], np.zeros((4, 4)))
-    em = EulerMaruyama(ctrl.system)
+    em = Stepper(ctrl.system)
     steps = 2000
     x, _ = em.interval(plan.mean[k][None, :], plan.u[k], k * ctrl.h, ctrl.h / steps,
                        np.zeros((1, steps, ctrl.system.k)))

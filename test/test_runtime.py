@@ -145,7 +145,7 @@ def test_simulator_noise_change_compiles_nothing(no_compiler):
     sigma starts no compiler, and simulates that sigma (the same paths as CasADi's interpreter
     with the noise written in)."""
     from sooc_ros.core import monte_carlo
-    from sooc_ros.core.montecarlo import EulerMaruyama
+    from sooc_ros.core.montecarlo import Stepper
     from sooc_ros.simulation import PlantSimulator, SimulatorConfig
 
     PlantSimulator(SimulatorConfig(task={"sigma": (0.5, 0.5)})).stepper.prepare()
@@ -156,7 +156,7 @@ def test_simulator_noise_change_compiles_nothing(no_compiler):
     assert sorted(codegen.cache_dir().glob("*.so")) == cache
     plan = Solver(_problem({"N": 12})).solve()
     a = monte_carlo(sim.system, plan, samples=20, dt=5e-3, seed=4, stepper=sim.stepper)
-    interp = EulerMaruyama(load_arm("arm6.yaml", sigma=(0.2, 0.9)).system(), compiled=False)
+    interp = Stepper(load_arm("arm6.yaml", sigma=(0.2, 0.9)).system(), compiled=False)
     b = monte_carlo(interp.system, plan, samples=20, dt=5e-3, seed=4, stepper=interp)
     assert np.allclose(a.paths, b.paths, rtol=1e-10, atol=1e-12)
 

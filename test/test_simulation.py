@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from sooc_ros.core import Plan
-from sooc_ros.core.montecarlo import Cancelled, EulerMaruyama, monte_carlo, simulate
+from sooc_ros.core.montecarlo import Cancelled, Stepper, monte_carlo, simulate
 from sooc_ros.simulation import PlantSimulator, SimulatorConfig
 
 
@@ -43,9 +43,11 @@ def test_any_T_N_dt_and_trials_run_without_a_compile(tmp_path, monkeypatch):
         assert sorted(p.name for p in (tmp_path / "cache").iterdir()) == cached, (T, N, dt, trials)
 
 
-def test_block_loop_equals_one_step_at_a_time():
-    """The blocked kernels (8 and 1 steps; 256 and 16 samples, padded) give the same paths as
-    plain Euler-Maruyama written out in numpy for a linear SDE, for odd step and sample counts."""
+@pytest.mark.parametrize("scheme", ["heun", "euler"])
+def test_block_loop_equals_one_step_at_a_time(scheme):
+    """The blocked kernels (8 and 1 steps; 256 and 16 samples, padded) give the same paths as the
+    scheme written out in numpy (stochastic Heun, or Euler-Maruyama) for a linear SDE, for odd step
+    and sample counts."""
     from sooc_ros.models.stiffness1d import system as stiffness_system
 
     sysm = stiffness_system(0.5)
@@ -54,18 +56,54 @@ def test_block_loop_equals_one_step_at_a_time():
     X0 = rng.normal(size=(S, sysm.n))
     u = np.full(sysm.m, 0.3)
     Xi = rng.standard_normal((S, steps, sysm.k))
-    end, allx = EulerMaruyama(sysm).interval(X0, u, 0.0, d, Xi, fine=True)
+    end, allx = Stepper(sysm, scheme=scheme).interval(X0, u, 0.0, d, Xi, fine=True)
     import casadi as ca
 
     xs, us, ts = ca.SX.sym("x", sysm.n), ca.SX.sym("u", sysm.m), ca.SX.sym("t")
     fG = ca.Function("fG", [xs, us, ts], [sysm.f(xs, us, ts), sysm.G(xs, us, ts)])
+
+    def fg(x, t):
+        return (np.asarray(v) for v in fG(x, u, t))
+
     X = X0.copy()
     for j in range(steps):
         for s in range(S):
-            f, G = (np.asarray(v) for v in fG(X[s], u, j * d))
-            X[s] = X[s] + f.ravel() * d + (G @ Xi[s, j]) * np.sqrt(d)
+            dW = Xi[s, j] * np.sqrt(d)
+            f, G = fg(X[s], j * d)
+            if scheme == "euler":
+                X[s] = X[s] + f.ravel() * d + G @ dW
+            else:  # additive noise: no Stratonovich correction
+                xp = X[s] + f.ravel() * d + G @ dW
+                f2, G2 = fg(xp, (j + 1) * d)
+                X[s] = X[s] + (f + f2).ravel() * d / 2 + (G + G2) @ dW / 2
         np.testing.assert_allclose(allx[:, j], X, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(end, X, rtol=1e-12, atol=1e-12)
+
+
+def test_heun_converges_to_the_ito_solution_of_multiplicative_noise():
+    """Geometric Brownian motion dx = a x dt + b x dW (Ito): E[x_T] = x0 exp(a T) and
+    E[x_T^2] = x0^2 exp((2 a + b^2) T). Heun on the Stratonovich form (drift a x - b^2 x / 2)
+    matches both within 4 standard errors; without the correction its mean would be
+    x0 exp((a + b^2 / 2) T), 30 standard errors away."""
+    import casadi as ca
+
+    from sooc_ros.core import StochasticSystem
+    from sooc_ros.core.montecarlo import stratonovich_drift
+
+    a, b, T, x0, S = 0.3, 0.6, 1.0, 1.0, 20000
+    sysm = StochasticSystem(n=1, m=1, k=1, drift=lambda x, u, t: a * x + 0 * u,
+                            dispersion=lambda x, u, t: b * x)
+    xs, us, ts = ca.SX.sym("x"), ca.SX.sym("u"), ca.SX.sym("t")
+    fs = ca.Function("fs", [xs], [stratonovich_drift(sysm, xs, us, ts, ca.SX.sym("p", 0))])
+    assert abs(float(fs(2.0)) - (a - b ** 2 / 2) * 2.0) < 1e-12
+    paths = simulate(sysm, np.array([0.0, T]), np.zeros((1, 1)), np.full((S, 1), x0), 1e-2,
+                     np.random.default_rng(5))
+    xT = paths[:, -1, 0]
+    m1, m2 = x0 * np.exp(a * T), x0 ** 2 * np.exp((2 * a + b ** 2) * T)
+    se1, se2 = xT.std(ddof=1) / np.sqrt(S), (xT ** 2).std(ddof=1) / np.sqrt(S)
+    assert abs(xT.mean() - m1) < 4 * se1, (xT.mean(), m1, se1)
+    assert abs((xT ** 2).mean() - m2) < 4 * se2, ((xT ** 2).mean(), m2, se2)
+    assert abs(x0 * np.exp((a + b ** 2 / 2) * T) - m1) > 30 * se1
 
 
 def test_linear_sde_moments_with_many_steps_per_interval():

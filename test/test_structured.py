@@ -162,7 +162,7 @@ def test_code_generation_never_changes_the_working_directory(tmp_path, monkeypat
     build and solve as before."""
     import sooc_ros.core.codegen as cg
     from sooc_ros.core.fastcall import CompiledFunction
-    from sooc_ros.core.montecarlo import EulerMaruyama
+    from sooc_ros.core.montecarlo import Stepper
 
     monkeypatch.setenv("SOOC_CACHE_DIR", str(tmp_path))
     pb = stiffness1d.problem(stiffness1d.StiffnessTask(N=12, m0=1.0, P0=0.05))
@@ -182,7 +182,7 @@ def test_code_generation_never_changes_the_working_directory(tmp_path, monkeypat
     out = np.zeros(3)
     f([np.array([1.0, 2.0, 3.0])], [out])
     assert out.tolist() == [1.0, 4.0, 9.0]
-    EulerMaruyama(pb.system).prepare()
+    Stepper(pb.system).prepare()
     assert any(p.name.startswith("sooc_nlp") for p in tmp_path.iterdir())  # collocation's whole NLP
 
 

@@ -8,13 +8,13 @@ from .common import stat, peak_mb
 
 def section_montecarlo(args) -> dict:
     from ..core import Solver, monte_carlo
-    from ..core.montecarlo import EulerMaruyama
+    from ..core.montecarlo import Stepper
     from ..models.tasks import load_task
 
     spec = load_task("arm_reaching.yaml", {"N": 60})
     plan = Solver(spec.problem).solve()
     S = args.samples
-    stepper = EulerMaruyama(spec.problem.system)  # compiled kernels kept, as the simulator does
+    stepper = Stepper(spec.problem.system)  # compiled kernels kept, as the simulator does
     monte_carlo(spec.problem.system, plan, samples=S, dt=1e-3, seed=0, stepper=stepper)  # compile / warm up
     rates, times = [], []
     for r in range(args.repeats):

@@ -1,4 +1,6 @@
-"""Monte Carlo of the original SDE under a plan's open-loop controls (Euler-Maruyama)."""
+"""Monte Carlo of the original (Ito) SDE under a plan's open-loop controls: stochastic Heun (weak
+order 2 where the noise does not feed back on itself, (dG/dx) G = 0, as in every model with noise on
+the velocities or constant noise) or Euler-Maruyama (weak order 1)."""
 from __future__ import annotations
 
 import os
@@ -41,23 +43,49 @@ class Cancelled(Exception):
     """Raised by simulate / monte_carlo when their ``cancelled()`` callable returns True."""
 
 
-class EulerMaruyama:
-    """Vectorised Euler-Maruyama, compiled once per system whatever the step count or samples.
+# the schemes of Stepper and their weak orders (the bias of a mean falls as dt**order): dt_bias's
+# Richardson factor
+SCHEMES = {"heun": 2, "euler": 1}
 
-    x_{j+1} = x_j + f(x_j, u, t_j) d + G(x_j, u, t_j) sqrt(d) xi_j, u held. The kernels are the
-    system's own CasADi expressions for STEP_BLOCKS consecutive steps (8, and 1 for the rest),
-    mapped over SAMPLE_BLOCKS samples (256, and 16 for the rest, padded); an interval of any
-    length is a loop of kernel calls, so the compiled code does not grow with h / dt (before, one
-    interval was unrolled: 1,000 steps took a 27.9 s compile and 1.25 GB of compiler memory).
-    Kernels are compiled to C when a compiler is there (cached on disk, called through ctypes on
-    numpy memory), else evaluated by CasADi's virtual machine.
+
+def stratonovich_drift(system: StochasticSystem, x, u, t, p):
+    """The drift of the Ito SDE written in Stratonovich form, f - 1/2 sum_j (dG_j/dx) G_j (G_j: G's
+    columns), as an SX expression; f itself where the correction is structurally zero."""
+    f = system.f_p(x, u, t, p)
+    G = system.G_p(x, u, t, p)
+    corr = ca.SX.zeros(system.n, 1)
+    for j in range(system.k):
+        corr += ca.mtimes(ca.jacobian(G[:, j], x), G[:, j])
+    return f - 0.5 * corr if any(not corr[i].is_zero() for i in range(system.n)) else f
+
+
+class Stepper:
+    """A vectorised SDE integrator, compiled once per system whatever the step count or samples.
+
+    ``heun`` (the default): stochastic Heun on the Stratonovich form of the Ito SDE (drift
+    f~ = stratonovich_drift), u held:
+    x~ = x + f~(x) d + G(x) dW,  x+ = x + (f~(x) + f~(x~)) d / 2 + (G(x) + G(x~)) dW / 2,
+    dW = sqrt(d) xi. It converges to the Ito solution; its weak order is 2 for additive noise and
+    where (dG/dx) G = 0 (noise on the velocities of a mechanical system, G depending on positions
+    and controls), else 1. ``euler``: Euler-Maruyama, x+ = x + f(x) d + G(x) dW (weak order 1).
+    The kernels are the system's own CasADi expressions for STEP_BLOCKS consecutive steps (8, and
+    1 for the rest), mapped over SAMPLE_BLOCKS samples (256, and 16 for the rest, padded); an
+    interval of any length is a loop of kernel calls, so the compiled code does not grow with
+    h / dt (before, one interval was unrolled: 1,000 steps took a 27.9 s compile and 1.25 GB of
+    compiler memory). Kernels are compiled to C when a compiler is there (cached on disk, called
+    through ctypes on numpy memory), else evaluated by CasADi's virtual machine.
     """
 
     STEP_BLOCKS = (8, 1)
     SAMPLE_BLOCKS = (256, 16)
 
-    def __init__(self, system: StochasticSystem, compiled: Optional[bool] = None) -> None:
+    def __init__(self, system: StochasticSystem, compiled: Optional[bool] = None,
+                 scheme: str = "heun") -> None:
+        if scheme not in SCHEMES:
+            raise InvalidProblem(f"scheme must be one of {tuple(SCHEMES)}, got {scheme!r}")
         self.system = system
+        self.scheme = scheme
+        self.order = SCHEMES[scheme]
         if compiled is None:
             from .codegen import compiler
 
@@ -94,13 +122,22 @@ class EulerMaruyama:
         pv = self._p
         p = ca.SX.sym("p", pv.size)  # the system's parameters (noise magnitudes): an input, so a
         x, xs = x0, []               # new value compiles nothing
+        if self.scheme == "heun":
+            xa, ua, ta = ca.SX.sym("x", sysm.n), ca.SX.sym("u", sysm.m), ca.SX.sym("t")
+            fs = ca.Function("fs", [xa, ua, ta, p], [stratonovich_drift(sysm, xa, ua, ta, p)])
         for j in range(K):
             t = t0 + j * d
-            x = x + sysm.f_p(x, u, t, p) * d \
-                + sysm.G_p(x, u, t, p) @ xi[j * sysm.k:(j + 1) * sysm.k] * ca.sqrt(d)
+            dW = xi[j * sysm.k:(j + 1) * sysm.k] * ca.sqrt(d)
+            if self.scheme == "heun":
+                f1, G1 = fs(x, u, t, p), sysm.G_p(x, u, t, p)
+                xp = x + f1 * d + G1 @ dW
+                x = x + (f1 + fs(xp, u, t + d, p)) * (d / 2) + (G1 + sysm.G_p(xp, u, t + d, p)) @ dW / 2
+            else:
+                x = x + sysm.f_p(x, u, t, p) * d + sysm.G_p(x, u, t, p) @ dW
             xs.append(x)
-        one = ca.Function(f"em_{sysm.name}_k{K}", [x0, u, t0, d, xi, p], [x, ca.vertcat(*xs)])
-        mapped = one.map(f"em_{sysm.name}_k{K}_b{B}" + ("_fb" if per_sample else ""), "serial", B,
+        tag = f"{self.scheme}_{sysm.name}_k{K}"
+        one = ca.Function(tag, [x0, u, t0, d, xi, p], [x, ca.vertcat(*xs)])
+        mapped = one.map(f"{tag}_b{B}" + ("_fb" if per_sample else ""), "serial", B,
                          [2, 3, 5] if per_sample else [1, 2, 3, 5], [])
         n, k = sysm.n, sysm.k
         buf = {"x": np.zeros((B, n)), "u": np.zeros((B, sysm.m) if per_sample else sysm.m),
@@ -175,14 +212,14 @@ NOISE_CHUNK = 1024  # steps of noise drawn at once: memory stays bounded for any
 
 
 def steps_per_interval(h: float, dt: float) -> int:
-    """Euler-Maruyama steps on an interval of length h with step bound dt: ceil(h / dt), >= 1."""
+    """Steps on an interval of length h with step bound dt: ceil(h / dt), >= 1."""
     return max(1, int(np.ceil(h / dt - 1e-9)))
 
 
 def simulate(system: StochasticSystem, t_grid: np.ndarray, u: np.ndarray, x0: np.ndarray,
              dt: float = 1e-3, rng: Optional[np.random.Generator] = None,
              progress: Optional[Callable[[int, int], None]] = None,
-             stepper: Optional[EulerMaruyama] = None, fine: bool = False,
+             stepper: Optional[Stepper] = None, fine: bool = False,
              cancelled: Optional[Callable[[], bool]] = None,
              feedback: Optional[Callable[[int, np.ndarray], np.ndarray]] = None,
              halved: Optional[list] = None):
@@ -197,16 +234,16 @@ def simulate(system: StochasticSystem, t_grid: np.ndarray, u: np.ndarray, x0: np
     feedback(k, X (S, n)) -> the samples' controls (S, m) on interval k from their states at
     t_k (a feedback law, e.g. core.feedback.FeedbackLaw.controls); None: u for every sample.
 
-    Each interval [t_k, t_k+1) is split into ceil(h/dt) equal EM steps, so dt is an upper bound
+    Each interval [t_k, t_k+1) is split into ceil(h/dt) equal steps of the stepper's scheme (Stepper, heun by default), so dt is an upper bound
     and the grid nodes are hit exactly; the noise of an interval is drawn NOISE_CHUNK steps at a
     time (S, chunk, k). Returns states on t_grid, shape (S, N+1, n); with ``fine`` also (t_fine
-    (K,), states at every EM step (S, K, n)). ``cancelled()`` is asked before every block of
+    (K,), states at every step (S, K, n)). ``cancelled()`` is asked before every block of
     samples of every chunk; when it returns True, Cancelled is raised.
     """
     rng = rng if rng is not None else np.random.default_rng()
     S, n = x0.shape
     N = u.shape[0]
-    stepper = stepper if stepper is not None and stepper.system is system else EulerMaruyama(system)
+    stepper = stepper if stepper is not None and stepper.system is system else Stepper(system)
     X = np.array(x0, dtype=float)
     out = np.empty((S, N + 1, n))
     out[:, 0] = x0
@@ -252,22 +289,23 @@ def simulate(system: StochasticSystem, t_grid: np.ndarray, u: np.ndarray, x0: np
     return out
 
 
-def dt_bias(paths: np.ndarray, halved: np.ndarray) -> dict:
+def dt_bias(paths: np.ndarray, halved: np.ndarray, order: int = 1) -> dict:
     """The time step's bias of a Monte Carlo run at T, from the same samples on half the step
-    (simulate's halved): Euler-Maruyama's weak error is first order, so the run's bias is about
-    twice the difference of the two (Richardson). mean (n,), its standard error mean_se (the
+    (simulate's halved): for a scheme of weak order p the run's bias is about 1 / (1 - 2**-p) times
+    the difference of the two (Richardson: twice it for Euler-Maruyama, 4/3 for Heun). mean (n,), its standard error mean_se (the
     paired samples'), std (n,) (the std's bias), and mean_in_se: |mean bias| over the run's own
     standard error of the mean, per state (Monte Carlo converged to its SE when below 1)."""
     a, b = paths[:, -1], halved[:, -1]
     S = a.shape[0]
-    diff = 2.0 * (a - b)
+    factor = 1.0 / (1.0 - 2.0 ** -order)
+    diff = factor * (a - b)
     bias = diff.mean(axis=0)
     se = diff.std(axis=0, ddof=1) / np.sqrt(S)
     own = a.std(axis=0, ddof=1) / np.sqrt(S)
     with np.errstate(divide="ignore", invalid="ignore"):
         in_se = np.where(own > 0, np.abs(bias) / own, 0.0)
     return {"mean": bias.tolist(), "mean_se": se.tolist(),
-            "std": (2.0 * (a.std(axis=0, ddof=1) - b.std(axis=0, ddof=1))).tolist(),
+            "std": (factor * (a.std(axis=0, ddof=1) - b.std(axis=0, ddof=1))).tolist(),
             "mean_in_se": in_se.tolist(), "max_mean_in_se": float(np.max(in_se)) if in_se.size else 0.0}
 
 
@@ -293,23 +331,27 @@ def compare(plan_mean: np.ndarray, plan_cov: np.ndarray, mean: np.ndarray, cov: 
 def monte_carlo(system: StochasticSystem, plan: Plan, samples: int = 1000, dt: float = 1e-3,
                 seed: Optional[int] = None, x0: Optional[np.ndarray] = None,
                 progress: Optional[Callable[[int, int], None]] = None,
-                fine: bool = False, stepper: Optional[EulerMaruyama] = None,
+                fine: bool = False, stepper: Optional[Stepper] = None,
                 cancelled: Optional[Callable[[], bool]] = None,
                 feedback: Optional[Callable[[int, np.ndarray], np.ndarray]] = None,
-                predicted_cov: Optional[np.ndarray] = None, measure_dt_bias: bool = False) -> MonteCarloResult:
+                predicted_cov: Optional[np.ndarray] = None, measure_dt_bias: bool = False,
+                scheme: str = "heun") -> MonteCarloResult:
     """Run the SDE under plan.u from x0 ~ N(plan.mean[0], plan.cov[0]) (or the given x0 (S, n)).
 
-    ``fine`` keeps the states at every Euler-Maruyama step too (fine_t, fine_paths); a
+    ``fine`` keeps the states at every step too (fine_t, fine_paths); a
     ``stepper`` built for the system is reused (its compiled kernels); see simulate for
     ``cancelled`` and ``feedback`` (a feedback law instead of plan.u); the errors are against
     ``predicted_cov`` where given (a closed loop's), else plan.cov. measure_dt_bias: the same
     samples also on half the step (the same Brownian paths; about 3x the work), and the run's
-    dt bias at T in ``dt_bias`` (see dt_bias); the paths are those of dt either way."""
+    dt bias at T in ``dt_bias`` (see dt_bias); the paths are those of dt either way. scheme: the
+    integrator's (Stepper) where no ``stepper`` is given, else the stepper's own."""
     if samples < 2:
         raise InvalidProblem(f"samples must be >= 2, got {samples}")
     if not (dt > 0 and np.isfinite(dt)):
         raise InvalidProblem(f"dt must be finite and > 0, got {dt}")
     rng = np.random.default_rng(seed)
+    if stepper is None or stepper.system is not system:
+        stepper = Stepper(system, scheme=scheme)
     if x0 is None:
         x0 = draw_initial_states(plan.mean[0], plan.cov[0], samples, rng)
     fine_t = fine_paths = None
@@ -326,7 +368,7 @@ def monte_carlo(system: StochasticSystem, plan: Plan, samples: int = 1000, dt: f
     return MonteCarloResult(t=plan.t, paths=paths, mean=mean, cov=cov, mean_error=me,
                             cov_rel_error=rel, final_cov_rel_error=final, samples=samples,
                             dt=dt, seed=seed, fine_t=fine_t, fine_paths=fine_paths,
-                            dt_bias=dt_bias(paths, halved[0]) if halved else None)
+                            dt_bias=dt_bias(paths, halved[0], stepper.order) if halved else None)
 
 
 def draw_initial_states(m0: np.ndarray, P0: np.ndarray, samples: int,
