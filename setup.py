@@ -13,7 +13,7 @@ setup(
     name=package_name,
     version="0.1.0",
     packages=find_packages(exclude=["test", "test.*"]),
-    package_data={"sooc_ros.core": ["stagemap.c", "riccati_dense.c"]},  # the stage-loop driver, compiled on first use
+    package_data={"sooc_ros.core": ["stagemap.c", "riccati_dense.c", "psd.c"]},  # C drivers, compiled on first use
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),

@@ -104,3 +104,36 @@ def test_the_plans_lqg_gains_on_the_filters_estimate_close_the_loop():
     closed, open_ = np.array(out["replanned"][key][:2]), np.array(out["open_loop"][key][:2])
     assert np.all(closed < 0.2 * open_), (closed, open_)
     assert out["replan"]["replans"] == 0
+
+
+def test_the_compiled_update_is_numpys():
+    """The measurement update as compiled C equals the numpy one (Joseph form) to 1e-12 along a
+    filtered run of the arm; an exact measurement makes the estimate the measurement, and of a
+    known state (P + M singular) both keep the state."""
+    spec = load_task("arm_reaching.yaml", {"N": 20})
+    ctrl = ShrinkingHorizon.of_spec(spec, measurement_cov=M * np.eye(4))
+    plan = ctrl.plan(spec.problem.m0, P0=spec.problem.P0 + 1e-4 * np.eye(4))
+    rng = np.random.default_rng(4)
+    a = KalmanFilter(ctrl.predict, M * np.eye(4), plan.mean[0], plan.cov[0], compiled=True)
+    b = KalmanFilter(ctrl.predict, M * np.eye(4), plan.mean[0], plan.cov[0], compiled=False)
+    assert a._update is not None and b._update is None
+    for k in range(plan.N):
+        y = plan.mean[k] + 0.01 * rng.standard_normal(4)
+        a.update(y)
+        b.update(y)
+        np.testing.assert_allclose(a.x, b.x, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(a.P, b.P, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(a.innovations[-1][2], b.innovations[-1][2], rtol=0, atol=1e-15)
+        a.predict(plan.u[k])
+        b.predict(plan.u[k])
+    # an exact measurement (M = 0) of an uncertain state: the estimate is the measurement, P = 0
+    exact = KalmanFilter(ctrl.predict, np.zeros((4, 4)), plan.mean[0], 1e-2 * np.eye(4), compiled=True)
+    exact.update(plan.mean[0] + 0.1)
+    np.testing.assert_allclose(exact.x, plan.mean[0] + 0.1, atol=1e-12)
+    np.testing.assert_allclose(exact.P, 0.0, atol=1e-15)
+    # and of a known state (P = M = 0: P + M singular): both updates keep the state
+    for compiled in (True, False):
+        known = KalmanFilter(ctrl.predict, np.zeros((4, 4)), plan.mean[0], np.zeros((4, 4)), compiled=compiled)
+        known.update(plan.mean[0] + 0.1)
+        np.testing.assert_allclose(known.x, plan.mean[0], atol=1e-12)
+        assert np.all(known.P == 0.0)

@@ -4,7 +4,7 @@ closed loop's predicted covariance against Monte Carlo under the feedback law.""
 import numpy as np
 import pytest
 
-from sooc_ros.core import Solver
+from sooc_ros.core import InvalidProblem, Solver
 from sooc_ros.core.feedback import FeedbackDesigner, closed_loop_covariance, riccati_gains
 from sooc_ros.core.montecarlo import draw_initial_states, sample_statistics, simulate
 from sooc_ros.models.tasks import load_task
@@ -32,7 +32,7 @@ def arm():
 def test_without_feedback_the_recursion_is_the_plans_own_covariance(which, request):
     """K = 0: P_{k+1} = Φ_k P_k Φ_kᵀ + W_k from the plan's P_0 reproduces the planned covariance
     (the arm's plan integrates the Lyapunov equation by RK4, planar2's by the congruent step on one
-    RK4 step per interval; the linearisation takes four): relative error below 1e-3 at every node."""
+    RK4 step per interval; the linearisation takes two): relative error below 1e-3 at every node."""
     problem, plan, designer = request.getfixturevalue(which)
     law = designer.law(plan)
     num = np.linalg.norm(law.open_loop_cov - plan.cov, axis=(1, 2))
@@ -212,3 +212,40 @@ def test_the_compiled_recursions_are_numpys(which, request):
     a, b = FeedbackDesigner(problem, compiled=False).law(plan), designer.law(plan)
     for x, y in ((a.gains, b.gains), (a.cov, b.cov), (a.open_loop_cov, b.open_loop_cov)):
         assert np.abs(x - y).max() <= 1e-6 * np.abs(x).max()
+
+
+def test_the_compiled_psd_projection_is_numpys_eigen_clipping():
+    """psd.c (Householder and implicit QL) against numpy's eigh with the negative eigenvalues set
+    to zero, for indefinite, semidefinite (rank-deficient: returned as given) and 1 x 1 matrices:
+    equal to 1e-12 of their scale, and positive semidefinite to rounding."""
+    from sooc_ros.core.feedback import _psd_driver, psd_project
+
+    if _psd_driver() is None:
+        pytest.skip("no C compiler")
+    rng = np.random.default_rng(7)
+    for d in (1, 2, 10, 16):
+        A = rng.standard_normal((40, d, d)) * np.logspace(-3, 3, 40)[:, None, None]
+        J = A + A.transpose(0, 2, 1)
+        B = rng.standard_normal((40, d, max(1, d // 2)))
+        for M in (J, B @ B.transpose(0, 2, 1)):
+            a, b = psd_project(M, compiled=True), psd_project(M, compiled=False)
+            scale = np.abs(M).max(axis=(1, 2))[:, None, None]
+            assert np.all(np.abs(a - b) <= 1e-12 * scale), np.max(np.abs(a - b) / scale)
+            assert np.all(np.linalg.eigvalsh(a) >= -1e-13 * scale[:, :, 0])
+        P = B @ B.transpose(0, 2, 1)
+        assert np.all(np.abs(psd_project(P) - P) <= 1e-12 * np.abs(P).max(axis=(1, 2))[:, None, None])
+
+
+@pytest.mark.parametrize("which", ["planar2", "arm"])
+def test_the_linearisations_substeps_are_converged(which, request):
+    """The default linearisation (core.feedback.SUBSTEPS RK4 steps per interval) against 8: the
+    gains and the closed-loop covariance agree to 1e-4 of their scale, far inside any Monte Carlo
+    standard error the covariance is judged by."""
+    from sooc_ros.core.feedback import FeedbackDesigner
+
+    problem, plan, designer = request.getfixturevalue(which)
+    a, b = designer.law(plan), FeedbackDesigner(problem, substeps=8).law(plan)
+    for x, y in ((a.gains, b.gains), (a.cov, b.cov), (a.open_loop_cov, b.open_loop_cov)):
+        assert np.max(np.abs(x - y)) < 1e-4 * np.max(np.abs(y))
+    with pytest.raises(InvalidProblem, match="substeps"):
+        FeedbackDesigner(problem, substeps=0)

@@ -39,7 +39,8 @@ from .problem import Problem
 
 __all__ = ["FeedbackDesigner", "FeedbackLaw", "closed_loop_covariance", "riccati_gains"]
 
-SUBSTEPS = 4  # RK4 steps per interval of the linearisation (the plan's own may be 1)
+SUBSTEPS = 2  # RK4 steps per interval of the linearisation (the plan's own may be 1; test_feedback holds
+# the closed-loop covariance against 8 substeps')
 BOUND_TOL = 1e-6  # a planned control within this (relative to its range, or absolute) of a bound: on it
 
 
@@ -111,7 +112,7 @@ class _Mapped:
         return [np.asarray(v).reshape(r, self.N, c).transpose(1, 0, 2) for v, (r, c) in zip(res, self._outs)]
 
 
-def _interval_function(problem: Problem) -> ca.Function:
+def _interval_function(problem: Problem, substeps: int = 2) -> ca.Function:
     """(m, u, t, h, p_system) -> (m_next, Φ, Γ, W): the mean's RK4 step and its linearisation."""
     s = problem.system
     n, m = s.n, s.m
@@ -122,7 +123,7 @@ def _interval_function(problem: Problem) -> ca.Function:
     G = s.G_p(xs, us, ts, ps)
     terms = ca.Function("terms", [xs, us, ts, ps], [f, ca.jacobian(f, xs), G @ G.T])
     mn, Pn, _ = rk4_congruent(lambda mm, PP, tt: terms(mm, u, tt, ps), None, x, ca.SX.zeros(n, n),
-                              t, h, SUBSTEPS)
+                              t, h, substeps)
     Phi = ca.jacobian(mn, x)
     Gam = ca.jacobian(mn, u)
     return ca.Function("feedback_interval", [x, u, t, h, ps], [ca.densify(e) for e in (mn, Phi, Gam, Pn)])
@@ -180,15 +181,53 @@ def closed_loop_covariance(Phi, Gam, W, gains, P0) -> np.ndarray:
     return P
 
 
-def _psd(Q, R, S):
+_PSD_DRIVER: list = []  # psd.c's sooc_psd_project, compiled on first use (or the CompileError)
+
+
+def _psd_driver():
+    """psd.c's sooc_psd_project (compiled once per machine, cached on disk), or None without a
+    compiler."""
+    if not _PSD_DRIVER:
+        import ctypes
+        from pathlib import Path
+
+        from .codegen import compile_c
+
+        try:
+            lib, _, _ = compile_c(Path(__file__).with_name("psd.c"), ("-O3", "-march=native", "-fPIC", "-shared"), tag="sooc_psd")
+            f = ctypes.CDLL(str(lib)).sooc_psd_project
+            f.restype = ctypes.c_longlong
+            f.argtypes = [ctypes.c_longlong, ctypes.c_longlong, ctypes.c_void_p, ctypes.c_void_p]
+            _PSD_DRIVER.append(f)
+        except (CompileError, OSError):
+            _PSD_DRIVER.append(None)
+    return _PSD_DRIVER[0]
+
+
+def psd_project(J: np.ndarray, compiled: bool = True) -> np.ndarray:
+    """The nearest positive semidefinite matrices (Frobenius) of the symmetric parts of J (K, d, d):
+    negative eigenvalues set to zero. compiled: by psd.c's Jacobi rotations where a compiler is
+    there, else numpy's eigh (the same matrices to rounding)."""
+    J = np.array(J, float, order="C")
+    f = _psd_driver() if compiled else None
+    if f is not None and J.size:
+        K, d = J.shape[0], J.shape[1]
+        work = np.empty(2 * d * d)
+        if f(K, d, J.ctypes.data, work.ctypes.data) >= 0:
+            return J
+        J = np.array(J, float)  # no convergence (not seen): numpy below
+    J = 0.5 * (J + J.transpose(0, 2, 1))
+    w, U = np.linalg.eigh(J)
+    return (U * np.clip(w, 0.0, None)[:, None, :]) @ U.transpose(0, 2, 1)
+
+
+def _psd(Q, R, S, compiled: bool = True):
     """Each stage's joint weight [[Q, S], [Sᵀ, R]] with its negative eigenvalues set to zero:
     a cost curved downwards in some direction (the arm's hand-acceleration term is not convex in
     the activations) would make the gains exploit it; iLQR regularises its weights the same way."""
     n = Q.shape[1]
     J = np.concatenate([np.concatenate([Q, S], axis=2), np.concatenate([S.transpose(0, 2, 1), R], axis=2)], axis=1)
-    J = 0.5 * (J + J.transpose(0, 2, 1))
-    w, U = np.linalg.eigh(J)
-    J = np.einsum("kij,kj,klj->kil", U, np.clip(w, 0.0, None), U)
+    J = psd_project(J, compiled)
     return J[:, :n, :n], J[:, n:, n:], J[:, :n, n:]
 
 
@@ -298,9 +337,10 @@ class FeedbackDesigner:
     """The feedback law of any plan of one problem: its linearisation and weight functions are
     built once (``law`` then costs a mapped evaluation and an N-step recursion)."""
 
-    def __init__(self, problem: Problem, compiled: Optional[bool] = None) -> None:
+    def __init__(self, problem: Problem, compiled: Optional[bool] = None, substeps: int = SUBSTEPS) -> None:
         """compiled: evaluate the linearisation as compiled C (None: where a compiler is there and
-        SOOC_NO_CODEGEN is unset; cached on disk by content), else by CasADi's virtual machine."""
+        SOOC_NO_CODEGEN is unset; cached on disk by content), else by CasADi's virtual machine.
+        substeps: RK4 steps per interval of the linearisation."""
         import os
 
         from .codegen import compiler
@@ -310,7 +350,9 @@ class FeedbackDesigner:
                          if compiled is None else bool(compiled))
         s = problem.system
         self.n, self.m = s.n, s.m
-        self._interval = _interval_function(problem)
+        if isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1:
+            raise InvalidProblem(f"substeps must be an integer >= 1, got {substeps!r}")
+        self._interval = _interval_function(problem, substeps)
         self._running, self._terminal = _weight_functions(problem)
         self._maps: dict = {}
         m = self.m
@@ -320,11 +362,13 @@ class FeedbackDesigner:
         self._tol = BOUND_TOL * np.maximum(span, 1.0)
 
     def _mapped(self, N: int):
-        """(interval, weights) over N intervals: each a call(inputs) -> outputs on arrays whose
-        first axis is the interval (per interval: inputs as vectors, outputs as matrices)."""
+        """(interval, weights) over N intervals and the terminal weight: each a call(inputs) ->
+        outputs on arrays whose first axis is the interval (per interval: inputs as vectors,
+        outputs as matrices)."""
         if N not in self._maps:
             self._maps[N] = (_Mapped(self._interval.map(N), self.compiled),
-                             _Mapped(self._running.map(N), self.compiled))
+                             _Mapped(self._running.map(N), self.compiled),
+                             _Mapped(self._terminal.map(1), self.compiled))
         return self._maps[N]
 
     def _compiled_recursions(self, N: int):
@@ -341,9 +385,11 @@ class FeedbackDesigner:
 
     def linearise(self, plan: Plan, params: Optional[Mapping] = None):
         """(Φ (N, n, n), Γ (N, n, m), W (N, n, n)) along the plan (see the module docstring)."""
-        _, sysv = _parameter_vectors(self.problem, params)
+        return self._linearise(plan, _parameter_vectors(self.problem, params)[1])
+
+    def _linearise(self, plan: Plan, sysv: np.ndarray):
         N = plan.N
-        F, _ = self._mapped(N)
+        F, _, _ = self._mapped(N)
         t = np.asarray(plan.t, float)
         _, Phi, Gam, W = F(plan.mean[:-1], plan.u, t[:-1, None], np.diff(t)[:, None], np.tile(sysv, (N, 1)))
         return Phi, Gam, 0.5 * (W + W.transpose(0, 2, 1))
@@ -353,9 +399,9 @@ class FeedbackDesigner:
         n, m, N = self.n, self.m, plan.N
         if plan.u.shape != (N, m) or plan.mean.shape != (N + 1, n) or plan.cov.shape != (N + 1, n, n):
             raise InvalidProblem(f"plan shapes do not fit the problem (n = {n}, m = {m})")
-        full, _ = _parameter_vectors(self.problem, params)
-        Phi, Gam, W = self.linearise(plan, params)
-        _, running = self._mapped(N)
+        full, sysv = _parameter_vectors(self.problem, params)
+        Phi, Gam, W = self._linearise(plan, sysv)
+        _, running, terminal = self._mapped(N)
         t = np.asarray(plan.t, float)
         h = np.diff(t)
         Wr, Rr, Sr = running(plan.mean[:-1], plan.cov[:-1].transpose(0, 2, 1).reshape(N, n * n), plan.u,
@@ -363,9 +409,13 @@ class FeedbackDesigner:
         Q = Wr * h[:, None, None] * 2.0
         R = Rr * h[:, None, None]
         S = Sr * h[:, None, None]
-        Q, R, S = _psd(Q, R, S)
-        V = _psd(2.0 * np.asarray(self._terminal(plan.mean[-1], plan.cov[-1].T.reshape(-1), full))[None],
-                 np.zeros((1, 0, 0)), np.zeros((1, n, 0)))[0][0]
+        # the terminal weight as one more stage, [[2 dPhi_T/dP, 0], [0, 0]] (its projection is the
+        # block's: the zero block stays zero)
+        (VT,) = terminal(plan.mean[-1:], plan.cov[-1].T.reshape(1, -1), full[None])
+        zm = np.zeros((1, m, m))
+        Q, R, S = _psd(np.concatenate([Q, 2.0 * VT]), np.concatenate([R, zm]),
+                       np.concatenate([S, np.zeros((1, n, m))]), self.compiled)
+        V, Q, R, S = Q[N], Q[:N], R[:N], S[:N]
         free = (plan.u > self.u_min + self._tol) & (plan.u < self.u_max - self._tol)
         rec = self._compiled_recursions(N)
         if rec is not None:
