@@ -448,6 +448,32 @@ def test_under_feedback_delay_co_contraction_returns_and_replanning_loses_its_ed
     assert (tmp_path / "delay.png").stat().st_size > 10_000
 
 
+def test_the_delay_study_pools_seeds_and_keeps_each_seeds_verdict(tmp_path):
+    """run_delay_study(seeds=...): each seed's paired differences are those of a study of that
+    seed alone (the same trials, the same bootstrap), the pooled row counts every seed's re-plans
+    and failures, and seed_dependent is true exactly where the seeds' verdicts (beyond 2 paired
+    s.e. either way, or within) differ."""
+    from sooc_ros.studies.replan import run_delay_study
+
+    kw = dict(delays=(0.15,), measurement_stds=(0.01,), trials=6, progress=False)
+    both = run_delay_study(tmp_path / "both", seeds=(3, 4), **kw)
+    one = run_delay_study(tmp_path / "one", seed=4, **kw)
+    assert both["seeds"] == [3, 4] and both["trials_total"] == 12 and "paired_per_seed" not in one["rows"][0]
+    rb, ro = both["rows"][0], one["rows"][0]
+    assert rb["paired_per_seed"]["4"] == ro["paired"]
+    for key in ("replan_sooc", "replan_no_variance_cost"):
+        assert rb[key]["replans"] == 2 * ro[key]["replans"]
+        assert rb[key]["replans_failed"] >= ro[key]["replans_failed"]
+
+    def verdict(p):
+        return 0 if abs(p["difference"]) <= 2 * p["se"] else np.sign(p["difference"])
+
+    for x, dep in rb["seed_dependent"].items():
+        assert dep == (len({verdict(rb["paired_per_seed"][sd][f"{x}_minus_open_loop"]) for sd in ("3", "4")}) > 1)
+    with pytest.raises(ValueError, match="distinct"):
+        run_delay_study(tmp_path / "dup", seeds=(3, 3), **kw)
+
+
 def test_the_paired_bootstrap_of_a_std_difference():
     """paired_std_difference: for independent Gaussian samples its standard error is the two
     spreads' (the delta method: sqrt(2 sum sigma_j^4 / (S - 1)) / (2 spread) each, root sum of

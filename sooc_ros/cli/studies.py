@@ -26,15 +26,19 @@ def _replan(args: argparse.Namespace) -> int:
             raise ValueError(f"--delays and --delay-out must be finite and in [0, {MAX_DELAY_S:g}] s")
         if args.qvar:
             raise ValueError("--qvar does not apply with --delays (it compares q_var 0 with the task's)")
+        if args.seeds is not None and len(set(args.seeds)) != len(args.seeds):
+            raise ValueError(f"--seeds must be distinct, got {args.seeds}")
         rep = run_delay_study(args.out, args.task or "", args.delays, stds if args.measurement_std is not None
                               else (0.0, 0.01), args.trials, args.every, args.seed, args.delay_out,
-                              filtered=args.filter)
+                              filtered=args.filter, seeds=args.seeds)
         print(f"report: {args.out}/report.json, figure: {rep['figure']}")
         return 0
     if len(stds) != 1:
         raise ValueError("--measurement-std takes one value unless --delays is given")
     if args.filter:
         raise ValueError("--filter applies with --delays (the delay study's variants (d) and (e))")
+    if args.seeds is not None:
+        raise ValueError("--seeds applies with --delays (use --seed)")
     rep = run_comparison(args.out, args.task or "", args.qvar, args.trials, args.every, args.seed,
                          stds[0])
     print(f"report: {args.out}/report.json, figure: {rep['figure']}")
@@ -102,6 +106,9 @@ def register(sub) -> None:
                                                           "filter's estimate and covariance (variants (d), (e)), "
                                                           "and apply the plan's LQG gains to it (f)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seeds", type=int, nargs="+", help="with --delays: --trials trials for each seed, "
+                                                         "pooled, with each seed's paired differences and "
+                                                         "whether the seeds' conclusions disagree")
     p.set_defaults(func=_replan)
 
     p = sub.add_parser("sweep", help="plan + Monte Carlo over a grid of task settings (local pool or Ray)")

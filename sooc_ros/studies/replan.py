@@ -135,7 +135,7 @@ def paired_std_difference(x: np.ndarray, y: np.ndarray, resamples: int = 2000, s
 def run_delay_study(out, task_file: str = "", delays: Sequence[float] = (0.0, 0.03, 0.06, 0.09, 0.12, 0.15),
                     measurement_stds: Sequence[float] = (0.0, 0.01), trials: int = 60, every: int = 2,
                     seed: int = 0, delay_out: float = 0.0, give_up: Optional[float] = None,
-                    progress: bool = True, filtered: bool = False) -> dict:
+                    progress: bool = True, filtered: bool = False, seeds: Optional[Sequence[int]] = None) -> dict:
     """`sooc replan --delays`: the paper's case for open-loop impedance against re-planning under
     feedback delay and measurement noise. For each measurement std and each sensory delay (s,
     rounded to whole intervals; the commands take effect ``delay_out`` s after the re-plan), the
@@ -149,7 +149,10 @@ def run_delay_study(out, task_file: str = "", delays: Sequence[float] = (0.0, 0.
     (d) and (e), (b) and (c) re-planning from a Kalman filter's estimate and error covariance
     (closed_loop's estimate) instead of the raw measurement, and (f) (a)'s plan with its LQG gains
     (core.feedback) applied to the filter's estimate (closed_loop's law). Every re-planned variant reports its
-    failed re-plans (replans_failed: the trial kept its commands)."""
+    failed re-plans (replans_failed: the trial kept its commands). seeds: ``trials`` trials for
+    each seed (default: ``seed`` alone); each row's figures pool them, ``paired_per_seed`` holds
+    each seed's paired differences and ``seed_dependent`` says, per variant, whether the seeds'
+    conclusions (the difference beyond 2 paired s.e. either way, or within) disagree."""
     from pathlib import Path
 
     from ..analysis import figures as F
@@ -161,7 +164,11 @@ def run_delay_study(out, task_file: str = "", delays: Sequence[float] = (0.0, 0.
     cache = KernelCache()
     base = load_task(task_file)
     qv_sooc = float(getattr(base.task, "q_var", 0.0))
-    report = {"task_file": task_file, "trials": trials, "every_intervals": every, "seed": seed,
+    seeds = [int(v) for v in (seeds if seeds else [seed])]
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds must be distinct, got {seeds}")
+    report = {"task_file": task_file, "trials": trials, "every_intervals": every, "seed": seeds[0],
+              "seeds": seeds, "trials_total": trials * len(seeds),
               "q_var_sooc": qv_sooc, "delay_out_s": delay_out, "rows": [],
               "variants": {"open_loop_sooc": "(a) the task's open-loop plan (variance cost kept)",
                            "replan_no_variance_cost": "(b) re-planning from delayed, noisy states, q_var = 0",
@@ -191,7 +198,7 @@ def run_delay_study(out, task_file: str = "", delays: Sequence[float] = (0.0, 0.
             spec, ctrl, _ = ctrls["replan_sooc"]
             d_in, d_out = int(round(float(d) / ctrl.h)), int(round(float(delay_out) / ctrl.h))
             row = {"measurement_std": float(sm), "delay_s": d_in * ctrl.h, "delay_out_s": d_out * ctrl.h}
-            ends_of = {}
+            ends_of, eff_of, count_of = {}, {}, {}  # per variant: per seed's end points, efforts, (re-plans, failed)
             runs = [(name, name, False) for name in ctrls]
             if filtered:
                 runs += [("replan_filter_no_variance_cost", "replan_no_variance_cost", True),
@@ -201,27 +208,48 @@ def run_delay_study(out, task_file: str = "", delays: Sequence[float] = (0.0, 0.
                 if est == "law" and which not in laws:
                     laws[which] = FeedbackDesigner(ctrl.problem_of(ctrl.task)).law(plan)
                 law = laws.get(which) if est == "law" else None
-                res = closed_loop(ctrl, plan, trials, every, seed=seed, delay_in=d_in, delay_out=d_out,
-                                  measurement_noise=ctrl.measurement_cov if sm > 0 else None,
-                                  estimate=est is True, law=law)
                 h = ctrl.h
-                loops = [(name, res.x_replan, res.u_replan)]
-                if name == "replan_sooc":
-                    loops.append(("open_loop_sooc", res.x_open, np.broadcast_to(plan.u, res.u_replan.shape)))
-                for key, xT, U in loops:
-                    ends = ends_of[key] = E.endpoints(spec.model_def, spec.task, spec.context, xT)
-                    var = ends.reshape(trials, -1).var(0, ddof=1)
-                    std = float(np.sqrt(np.sum(var)))  # its s.e.: the delta method, Gaussian end points
-                    eff = np.array([E.effort(u, h) for u in U])
-                    row[key] = {"endpoint_std": std,
-                                "endpoint_std_se": float(np.sqrt(2 * np.sum(var ** 2) / (trials - 1)) / (2 * std))
-                                if std > 0 else 0.0,
-                                "effort": float(eff.mean()), "effort_se": float(eff.std(ddof=1) / np.sqrt(trials)),
-                                "replans": int(res.replan_s.size) if key != "open_loop_sooc" else 0,
-                                "replans_failed": int(res.failures) if key != "open_loop_sooc" else 0}
-            row["paired"] = {f"{x}_minus_open_loop": paired_std_difference(ends_of[x], ends_of["open_loop_sooc"],
-                                                                         seed=seed)
+                for sd in seeds:
+                    res = closed_loop(ctrl, plan, trials, every, seed=sd, delay_in=d_in, delay_out=d_out,
+                                      measurement_noise=ctrl.measurement_cov if sm > 0 else None,
+                                      estimate=est is True, law=law)
+                    loops = [(name, res.x_replan, res.u_replan)]
+                    if name == "replan_sooc":
+                        loops.append(("open_loop_sooc", res.x_open, np.broadcast_to(plan.u, res.u_replan.shape)))
+                    for key, xT, U in loops:
+                        ends_of.setdefault(key, {})[sd] = E.endpoints(spec.model_def, spec.task, spec.context, xT)
+                        eff_of.setdefault(key, {})[sd] = np.array([E.effort(u, h) for u in U])
+                        c = count_of.setdefault(key, [0, 0])
+                        if key != "open_loop_sooc":
+                            c[0] += int(res.replan_s.size)
+                            c[1] += int(res.failures)
+            S = trials * len(seeds)
+            for key in ends_of:
+                ends = np.concatenate([ends_of[key][sd].reshape(trials, -1) for sd in seeds])
+                eff = np.concatenate([eff_of[key][sd] for sd in seeds])
+                var = ends.var(0, ddof=1)
+                std = float(np.sqrt(np.sum(var)))  # its s.e.: the delta method, Gaussian end points
+                row[key] = {"endpoint_std": std,
+                            "endpoint_std_se": float(np.sqrt(2 * np.sum(var ** 2) / (S - 1)) / (2 * std))
+                            if std > 0 else 0.0,
+                            "effort": float(eff.mean()), "effort_se": float(eff.std(ddof=1) / np.sqrt(S)),
+                            "replans": count_of[key][0], "replans_failed": count_of[key][1]}
+
+            def pooled(key):
+                return np.concatenate([ends_of[key][sd].reshape(trials, -1) for sd in seeds])
+
+            row["paired"] = {f"{x}_minus_open_loop": paired_std_difference(pooled(x), pooled("open_loop_sooc"),
+                                                                         seed=seeds[0])
                              for x in replanned}
+            if len(seeds) > 1:
+                row["paired_per_seed"] = {str(sd): {f"{x}_minus_open_loop": paired_std_difference(
+                    ends_of[x][sd], ends_of["open_loop_sooc"][sd], seed=sd) for x in replanned} for sd in seeds}
+
+                def verdict(p):  # -1: re-planning more precise, +1: (a), 0: within 2 paired s.e.
+                    return 0 if abs(p["difference"]) <= 2 * p["se"] else int(np.sign(p["difference"]))
+
+                row["seed_dependent"] = {x: len({verdict(row["paired_per_seed"][str(sd)][f"{x}_minus_open_loop"])
+                                                 for sd in seeds}) > 1 for x in replanned}
             report["rows"].append(row)
             if progress:
                 parts = ", ".join(f"{report['variants'][k][:3]} {row[k]['endpoint_std'] * 1e3:.2f}"
@@ -256,11 +284,20 @@ def run_delay_study(out, task_file: str = "", delays: Sequence[float] = (0.0, 0.
             pd = [r["paired"][f"{key}_minus_open_loop"] for r in rows]
             axes[2, c].errorbar(xs, [p["difference"] * scale for p in pd], yerr=[2 * p["se"] * scale for p in pd],
                                 color=colour, marker=mark, capsize=3, label=f"{report['variants'][key][:3]} − (a)")
+            if len(seeds) > 1:  # each seed's own, faint and offset: where the pooled verdict rests on one
+                for j, sd in enumerate(seeds):
+                    ps = [r["paired_per_seed"][str(sd)][f"{key}_minus_open_loop"] for r in rows]
+                    off = (j - (len(seeds) - 1) / 2) * 1.5
+                    axes[2, c].errorbar([x + off for x in xs], [p["difference"] * scale for p in ps],
+                                        yerr=[2 * p["se"] * scale for p in ps], color=colour, marker=mark,
+                                        alpha=0.3, ms=3, lw=0.8, ls="none")
         axes[2, c].axhline(0.0, color="tab:red", lw=1)
         axes[2, c].set(xlabel="sensory delay (ms)", ylabel=f"end-point std difference ({unit})",
-                       title="minus (a), ±2 paired-bootstrap s.e. (> 0: (a) more precise)")
+                       title="minus (a), ±2 paired-bootstrap s.e. (> 0: (a) more precise)"
+                       + ("; faint: each seed" if len(seeds) > 1 else ""))
         for ax in axes[:, c]:
             ax.legend(fontsize=7)
     fig.suptitle(f"{base.model}: open-loop impedance against re-planning under feedback delay "
-                 f"({trials} trials each, the same noise; re-plans every {every * ctrls['replan_sooc'][1].h * 1e3:.0f} ms)")
+                 f"({trials} trials each" + (f" for each of seeds {', '.join(map(str, seeds))}" if len(seeds) > 1 else "")
+                 + f", the same noise; re-plans every {every * ctrls['replan_sooc'][1].h * 1e3:.0f} ms)")
     return _write(plt, fig, out, "delay.png", report)
