@@ -12,6 +12,7 @@ filter, for a measurement of the lagged state alone).
 from __future__ import annotations
 
 import os
+import threading
 from typing import Callable, Optional
 
 import casadi as ca
@@ -38,17 +39,19 @@ def _update_function(n: int) -> ca.Function:
 
 
 _LIBRARIES: dict = {}  # n -> (the update function, its compiled library): each filter its own work area
+_LIBRARIES_LOCK = threading.Lock()
 
 
 def _compiled_update(n: int):
     from .codegen import generate_and_compile
     from .fastcall import CompiledFunction
 
-    if n not in _LIBRARIES:
-        fn = _update_function(n)
-        lib, _, _ = generate_and_compile([fn], fn.name(), ("-O2", "-fPIC", "-shared"))
-        _LIBRARIES[n] = (fn, lib)
-    fn, lib = _LIBRARIES[n]
+    with _LIBRARIES_LOCK:
+        if n not in _LIBRARIES:
+            fn = _update_function(n)
+            lib, _, _ = generate_and_compile([fn], fn.name(), ("-O2", "-fPIC", "-shared"))
+            _LIBRARIES[n] = (fn, lib)
+        fn, lib = _LIBRARIES[n]
     return CompiledFunction(fn, lib=lib)
 
 
@@ -56,7 +59,8 @@ class KalmanFilter:
     """x, P: the estimate and its error covariance at node ``k``; innovations: (node, y - x_pred,
     its covariance P_pred + M) of every update. compiled: the update as compiled C on fixed
     buffers (core.fastcall; None: where a compiler is there and SOOC_NO_CODEGEN is unset), else
-    numpy; a singular P + M (an exact measurement of a known state) takes numpy's least squares."""
+    numpy; where the compiled update is not finite (a singular P + M: an exact measurement of a
+    known state) numpy's, with its least squares, serves."""
 
     def __init__(self, predict: Predict, measurement_cov, x0, P0, k: int = 0,
                  compiled: Optional[bool] = None) -> None:
