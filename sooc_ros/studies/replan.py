@@ -17,7 +17,7 @@ from ..models import endpoints as E
 from ..models.base import DEFAULT, get_model
 from ..replanning import ShrinkingHorizon, _check_every, closed_loop, compare
 
-__all__ = ["run_comparison", "run_delay_study", "paired_std_difference"]
+__all__ = ["run_comparison", "run_delay_study", "delay_figure", "paired_std_difference"]
 
 
 def run_comparison(out, task_file: str = "", qvars: Optional[Sequence[float]] = None, trials: int = 30,
@@ -258,9 +258,23 @@ def run_delay_study(out, task_file: str = "", delays: Sequence[float] = (0.0, 0.
                 print(f"[{run_i}/{n_runs}] measurement std {sm:g}, delay {row['delay_s'] * 1e3:.0f} ms: "
                       f"end-point std {parts} mm", flush=True)
     report["unit"] = base.model_def.endpoint_unit or "model units"
+    report["model"] = base.model
+    report["interval_s"] = ctrls["replan_sooc"][1].h
     plt = F.pyplot()
+    fig = delay_figure(plt, report)
+    return _write(plt, fig, out, "delay.png", report)
+
+
+def delay_figure(plt, report: dict):
+    """The delay study's figure from its report (run_delay_study's, or several of the same study
+    with their rows joined: one column per measurement std): end-point std, effort, and each
+    re-planned variant minus (a) with ±2 paired s.e. (each seed's faint where there are several)."""
+    seeds = report.get("seeds", [report.get("seed", 0)])
+    trials, every = report["trials"], report["every_intervals"]
+    replanned = [k for k in report["variants"] if k != "open_loop_sooc"]
+    measurement_stds = sorted({r["measurement_std"] for r in report["rows"]})
     cols = len(measurement_stds)
-    fig, axes = plt.subplots(3, cols, figsize=(6 * cols, 11), squeeze=False)
+    fig, axes = plt.subplots(3, cols, figsize=(7.5 * cols, 12), squeeze=False)
     styles = {"open_loop_sooc": ("tab:red", "o"), "replan_no_variance_cost": ("tab:blue", "s"),
               "replan_sooc": ("tab:green", "^"), "replan_filter_no_variance_cost": ("tab:purple", "D"),
               "replan_filter_sooc": ("tab:olive", "v"), "lqg_filter_sooc": ("tab:brown", "P")}
@@ -277,7 +291,7 @@ def run_delay_study(out, task_file: str = "", delays: Sequence[float] = (0.0, 0.
             axes[1, c].errorbar(xs, [r[key]["effort"] for r in rows], yerr=[2 * r[key]["effort_se"] for r in rows],
                                 color=colour, marker=mark, capsize=3, label=report["variants"][key])
         axes[0, c].set(xlabel="sensory delay (ms)", ylabel=f"end-point std √(σx² + σy²) ({unit})",
-                       title=f"measurement noise std {sm:g} (state units): precision, ±2 s.e.")
+                       title=f"measurement noise std {sm:g} (state units)\nprecision, ±2 s.e.")
         axes[1, c].set(xlabel="sensory delay (ms)", ylabel="effort ∫ uᵀu dt", title="effort, ±2 s.e.")
         for key in replanned:
             colour, mark = styles[key]
@@ -293,11 +307,12 @@ def run_delay_study(out, task_file: str = "", delays: Sequence[float] = (0.0, 0.
                                         alpha=0.3, ms=3, lw=0.8, ls="none")
         axes[2, c].axhline(0.0, color="tab:red", lw=1)
         axes[2, c].set(xlabel="sensory delay (ms)", ylabel=f"end-point std difference ({unit})",
-                       title="minus (a), ±2 paired-bootstrap s.e. (> 0: (a) more precise)"
-                       + ("; faint: each seed" if len(seeds) > 1 else ""))
+                       title="minus (a), ±2 paired-bootstrap s.e.\n(> 0: (a) more precise"
+                       + ("; faint: each seed)" if len(seeds) > 1 else ")"))
         for ax in axes[:, c]:
             ax.legend(fontsize=7)
-    fig.suptitle(f"{base.model}: open-loop impedance against re-planning under feedback delay "
+    fig.suptitle(f"{report.get('model', '')}: open-loop impedance against re-planning under feedback delay\n"
                  f"({trials} trials each" + (f" for each of seeds {', '.join(map(str, seeds))}" if len(seeds) > 1 else "")
-                 + f", the same noise; re-plans every {every * ctrls['replan_sooc'][1].h * 1e3:.0f} ms)")
-    return _write(plt, fig, out, "delay.png", report)
+                 + f", the same noise; re-plans every {every * report['interval_s'] * 1e3:.0f} ms)")
+    return fig
+
