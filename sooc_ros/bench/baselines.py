@@ -30,6 +30,8 @@ SOLVERS = ("ipopt", "fatrop")
 MAX_ITER = 1000  # fatrop's iteration limit
 BASELINE_TIMEOUT = 300.0  # s a baseline's solve may take in section baselines before it is stopped
 BASELINE_TIMEOUT_TINY = 30.0
+SETTLE_S = 0.3  # s of idle before each side's timed solves in a round (see _point)
+OURS_PER_ROUND = 3  # our cold plans and warm re-plans per round, back to back
 
 
 @dataclass
@@ -205,12 +207,18 @@ def _point(name, opts, pb, dm, repeats: int, timeout: float) -> dict:
                         "status": first.status if first else f"no answer within {timeout:g} s",
                         "success": bool(first and first.success), "cost": first.cost if first else None}
     cold, warm, plan = [], [], None
-    for r in range(max(1, repeats)):  # interleaved: every side sees the same machine
-        plan = ours.solve()
-        cold.append(plan.solve_time)
-        w = ours.solve(m0=plan.mean[0] + (dm if r % 2 == 0 else -dm), warm_start=plan)
-        warm.append(w.solve_time)
+    for r in range(max(1, repeats)):  # interleaved rounds: every side sees the same machine
+        # each side's steady state: a short settle after the other side's solves (a child that
+        # has just answered may still be freeing its memory on the other core), then our solves
+        # back to back, as the baseline's re-solves run back to back in its process
+        time.sleep(SETTLE_S)
+        for i in range(OURS_PER_ROUND):
+            plan = ours.solve()
+            cold.append(plan.solve_time)
+            w = ours.solve(m0=plan.mean[0] + (dm if (r + i) % 2 == 0 else -dm), warm_start=plan)
+            warm.append(w.solve_time)
         for solver in SOLVERS:
+            time.sleep(SETTLE_S)
             got = base[solver]["obj"].solve()
             if got is not None:
                 base[solver]["steady"].append(got.seconds)
