@@ -29,7 +29,7 @@ __all__ = ["OptiBaseline", "SOLVERS", "section_baselines"]
 SOLVERS = ("ipopt", "fatrop")
 MAX_ITER = 1000  # fatrop's iteration limit
 BASELINE_TIMEOUT = 300.0  # s a baseline's solve may take in section baselines before it is stopped
-BASELINE_TIMEOUT_TINY = 30.0
+BASELINE_TIMEOUT_TINY = 8.0  # --tiny: fatrop on the arm does not finish at N = 8 (the test checks its status)
 SETTLE_S = 0.3  # s of idle before each side's timed solves in a round (see _point)
 OURS_PER_ROUND = 3  # our cold plans and warm re-plans per round, back to back
 
