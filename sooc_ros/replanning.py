@@ -287,6 +287,8 @@ class ClosedLoopResult:
     deadline_misses: int
     period: Optional[float]
     deadline_iterates: int = 0  # re-plans applied as the iterate at their deadline (unconverged)
+    # intervals left (N - the node it would take effect at) of every failed re-plan
+    failed_left: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
 
 
 def closed_loop(ctrl: ShrinkingHorizon, plan: Plan, trials: int, every: int = 2, dt: float = 1e-3,
@@ -335,6 +337,7 @@ def closed_loop(ctrl: ShrinkingHorizon, plan: Plan, trials: int, every: int = 2,
         X, _ = stepper.interval(X, plan.u[k], k * h, d, noise[:, k])
         po[:, k + 1] = X
     times, methods, failures, misses, early = [], {}, 0, 0, 0
+    failed_left = []
     u_applied = np.empty((trials, N, plan.u.shape[1]))
     delayed = delay_in + delay_out > 0
     P_meas = ctrl.measurement_cov
@@ -373,11 +376,12 @@ def closed_loop(ctrl: ShrinkingHorizon, plan: Plan, trials: int, every: int = 2,
                         base, base_start = new, j
                 else:
                     failures += 1  # keep applying the previous plan
+                    failed_left.append(N - j)
             u_applied[s, k] = known[k]
             x, _ = stepper.interval(x, known[k], k * h, d, noise[s:s + 1, k])
             pr[s, k + 1] = x[0]
     return ClosedLoopResult(po[:, -1], pr[:, -1], u_applied, po, pr, np.asarray(times), methods,
-                            failures, misses, period, early)
+                            failures, misses, period, early, np.asarray(failed_left, int))
 
 
 def _closed_loop_law(ctrl, plan, law, trials, every, X0, po, pr, noise, meas, L, stepper, h, d,

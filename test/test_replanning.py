@@ -452,7 +452,7 @@ def test_the_delay_study_pools_seeds_and_keeps_each_seeds_verdict(tmp_path):
     """run_delay_study(seeds=...): each seed's paired differences are those of a study of that
     seed alone (the same trials, the same bootstrap), the pooled row counts every seed's re-plans
     and failures, and seed_dependent is true exactly where the seeds' verdicts (beyond 2 paired
-    s.e. either way, or within) differ."""
+    s.e. either way, or within) differ; the failed re-plans are counted by the intervals left."""
     from sooc_ros.studies.replan import run_delay_study
 
     kw = dict(delays=(0.15,), measurement_stds=(0.01,), trials=6, progress=False)
@@ -464,6 +464,11 @@ def test_the_delay_study_pools_seeds_and_keeps_each_seeds_verdict(tmp_path):
     for key in ("replan_sooc", "replan_no_variance_cost"):
         assert rb[key]["replans"] == 2 * ro[key]["replans"]
         assert rb[key]["replans_failed"] >= ro[key]["replans_failed"]
+        # where they failed: every failure counted once, at a re-plan node (every 2 intervals,
+        # at least the planner's 2 intervals before the end)
+        left = rb[key]["replans_failed_by_intervals_left"]
+        assert sum(left.values()) == rb[key]["replans_failed"]
+        assert all(int(v) >= 2 and int(v) % 2 == 0 for v in left)
 
     def verdict(p):
         return 0 if abs(p["difference"]) <= 2 * p["se"] else np.sign(p["difference"])

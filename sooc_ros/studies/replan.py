@@ -149,7 +149,8 @@ def run_delay_study(out, task_file: str = "", delays: Sequence[float] = (0.0, 0.
     (d) and (e), (b) and (c) re-planning from a Kalman filter's estimate and error covariance
     (closed_loop's estimate) instead of the raw measurement, and (f) (a)'s plan with its LQG gains
     (core.feedback) applied to the filter's estimate (closed_loop's law). Every re-planned variant reports its
-    failed re-plans (replans_failed: the trial kept its commands). seeds: ``trials`` trials for
+    failed re-plans (replans_failed: the trial kept its commands; replans_failed_by_intervals_left: where,
+    as the intervals left after the node the re-plan would take effect at). seeds: ``trials`` trials for
     each seed (default: ``seed`` alone); each row's figures pool them, ``paired_per_seed`` holds
     each seed's paired differences and ``seed_dependent`` says, per variant, whether the seeds'
     conclusions (the difference beyond 2 paired s.e. either way, or within) disagree."""
@@ -219,10 +220,11 @@ def run_delay_study(out, task_file: str = "", delays: Sequence[float] = (0.0, 0.
                     for key, xT, U in loops:
                         ends_of.setdefault(key, {})[sd] = E.endpoints(spec.model_def, spec.task, spec.context, xT)
                         eff_of.setdefault(key, {})[sd] = np.array([E.effort(u, h) for u in U])
-                        c = count_of.setdefault(key, [0, 0])
+                        c = count_of.setdefault(key, [0, 0, []])
                         if key != "open_loop_sooc":
                             c[0] += int(res.replan_s.size)
                             c[1] += int(res.failures)
+                            c[2].extend(int(v) for v in res.failed_left)
             S = trials * len(seeds)
             for key in ends_of:
                 ends = np.concatenate([ends_of[key][sd].reshape(trials, -1) for sd in seeds])
@@ -233,7 +235,10 @@ def run_delay_study(out, task_file: str = "", delays: Sequence[float] = (0.0, 0.
                             "endpoint_std_se": float(np.sqrt(2 * np.sum(var ** 2) / (S - 1)) / (2 * std))
                             if std > 0 else 0.0,
                             "effort": float(eff.mean()), "effort_se": float(eff.std(ddof=1) / np.sqrt(S)),
-                            "replans": count_of[key][0], "replans_failed": count_of[key][1]}
+                            "replans": count_of[key][0], "replans_failed": count_of[key][1],
+                            # where they failed: intervals left -> failed re-plans
+                            "replans_failed_by_intervals_left": {
+                                str(v): int(n) for v, n in zip(*np.unique(count_of[key][2], return_counts=True))}}
 
             def pooled(key):
                 return np.concatenate([ends_of[key][sd].reshape(trials, -1) for sd in seeds])
