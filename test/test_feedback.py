@@ -244,7 +244,8 @@ def test_the_linearisations_substeps_are_converged(which, request):
     from sooc_ros.core.feedback import FeedbackDesigner
 
     problem, plan, designer = request.getfixturevalue(which)
-    a, b = designer.law(plan), FeedbackDesigner(problem, substeps=8).law(plan)
+    # the reference uncompiled (CasADi's virtual machine and numpy's recursions: no compile)
+    a, b = designer.law(plan), FeedbackDesigner(problem, substeps=8, compiled=False).law(plan)
     for x, y in ((a.gains, b.gains), (a.cov, b.cov), (a.open_loop_cov, b.open_loop_cov)):
         assert np.max(np.abs(x - y)) < 1e-4 * np.max(np.abs(y))
     with pytest.raises(InvalidProblem, match="substeps"):
