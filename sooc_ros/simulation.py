@@ -194,6 +194,11 @@ class PlantSimulator:
                                                "measurement_covariance")
         self.stepper = Stepper(self.system, scheme=config.scheme)  # its compiled kernels serve every batch
         self.stepper.set_parameters(self.system_parameter_vector(config.system))
+        # built now (compiled, or loaded from the cache), not in the first batch: a simulator
+        # compiling while plans stream in lets a depth-1 writer replace a sample it has not taken
+        self.stepper.prepare()
+        if config.feedback:
+            self.stepper.prepare(per_sample=True)
 
     @property
     def frame(self) -> str:
