@@ -380,7 +380,9 @@ def test_simulator_every_plan_every_20ms_gets_one_summary(tmp_path, arm_plan):
                 while time.perf_counter() < t0 + (i + 1) * 0.02:
                     time.sleep(0.001)
             rig.c.wait_for(lambda: all(rig.got(k) for k in keys), 30)
-        assert rig.c.wait_for(lambda: all(rig.got(k) for k in keys), 30), \
+        # no summary may be lost; a simulator slowed by the load may take longer to give them
+        # (this asserts the loss, not the latency: 30 s left some behind on a loaded 2-core run)
+        assert rig.c.wait_for(lambda: all(rig.got(k) for k in keys), 90), \
             f"{sum(not rig.got(k) for k in keys)} of 250 plans without a summary"
         time.sleep(1.0)
         counts = [len(rig.got(k)) for k in keys]
