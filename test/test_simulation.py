@@ -196,3 +196,16 @@ def test_closed_loop_reports_the_simulators_own_stalls():
     out = fast.run_closed_loop((1, 0), plan, lambda i, k, y: None,
                                lambda i, k, t: plan.u[k:], lambda i: {}).summary
     assert "simulator_stalls" not in out and "deadline_misses_in_stalls" not in out
+
+
+def test_heuns_weak_order_follows_the_noise():
+    """Stepper.order (dt_bias's Richardson factor): 2 for Heun where the noise does not feed back
+    on itself (the arm: noise on the velocities), 1 where it does (geometric Brownian motion), 1
+    for Euler."""
+    from sooc_ros.core import StochasticSystem
+    from sooc_ros.models.stiffness1d import system as stiffness_system
+
+    gbm = StochasticSystem(n=1, m=1, k=1, drift=lambda x, u, t: 0.3 * x + 0 * u,
+                           dispersion=lambda x, u, t: 0.6 * x)
+    assert Stepper(stiffness_system(0.5)).order == 2 and Stepper(gbm).order == 1
+    assert Stepper(stiffness_system(0.5), scheme="euler").order == 1

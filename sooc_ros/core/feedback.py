@@ -212,10 +212,10 @@ def psd_project(J: np.ndarray, compiled: bool = True) -> np.ndarray:
     f = _psd_driver() if compiled else None
     if f is not None and J.size:
         K, d = J.shape[0], J.shape[1]
-        work = np.empty(2 * d * d)
-        if f(K, d, J.ctypes.data, work.ctypes.data) >= 0:
-            return J
-        J = np.array(J, float)  # no convergence (not seen): numpy below
+        out, work = J.copy(), np.empty(d * d + 2 * d)  # psd.c's work: d^2 + 2 d doubles
+        if f(K, d, out.ctypes.data, work.ctypes.data) >= 0:
+            return out
+        # no convergence (not seen): numpy below, on the matrices as given
     J = 0.5 * (J + J.transpose(0, 2, 1))
     w, U = np.linalg.eigh(J)
     return (U * np.clip(w, 0.0, None)[:, None, :]) @ U.transpose(0, 2, 1)

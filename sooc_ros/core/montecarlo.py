@@ -43,8 +43,8 @@ class Cancelled(Exception):
     """Raised by simulate / monte_carlo when their ``cancelled()`` callable returns True."""
 
 
-# the schemes of Stepper and their weak orders (the bias of a mean falls as dt**order): dt_bias's
-# Richardson factor
+# the schemes of Stepper and their weak orders (the bias of a mean falls as dt**order; Heun's is 1
+# where (dG/dx) G != 0, Stepper.order): dt_bias's Richardson factor
 SCHEMES = {"heun": 2, "euler": 1}
 
 
@@ -53,10 +53,17 @@ def stratonovich_drift(system: StochasticSystem, x, u, t, p):
     columns), as an SX expression; f itself where the correction is structurally zero."""
     f = system.f_p(x, u, t, p)
     G = system.G_p(x, u, t, p)
+    corr = _ito_correction(G, x, system)
+    return f - 0.5 * corr if corr is not None else f
+
+
+def _ito_correction(G, x, system: StochasticSystem):
+    """sum_j (dG_j/dx) G_j as SX, or None where it is structurally zero (the noise does not feed
+    back on itself: Heun's weak order is then 2, else 1)."""
     corr = ca.SX.zeros(system.n, 1)
     for j in range(system.k):
         corr += ca.mtimes(ca.jacobian(G[:, j], x), G[:, j])
-    return f - 0.5 * corr if any(not corr[i].is_zero() for i in range(system.n)) else f
+    return corr if any(not corr[i].is_zero() for i in range(system.n)) else None
 
 
 class Stepper:
@@ -85,7 +92,12 @@ class Stepper:
             raise InvalidProblem(f"scheme must be one of {tuple(SCHEMES)}, got {scheme!r}")
         self.system = system
         self.scheme = scheme
+        # the weak order dt_bias extrapolates with: Heun's is 1 where the noise feeds back on itself
         self.order = SCHEMES[scheme]
+        if scheme == "heun":
+            x = ca.SX.sym("x", system.n)
+            G = system.G_p(x, ca.SX.sym("u", system.m), ca.SX.sym("t"), ca.SX.sym("p", int(system.default_parameter_vector().size)))
+            self.order = 2 if _ito_correction(G, x, system) is None else 1
         if compiled is None:
             from .codegen import compiler
 
