@@ -164,6 +164,14 @@ class PlannerConfig:
                                     "and the next measured state is served; 0: no limit (a re-plan "
                                     "that cannot converge runs every fallback, hundreds of ms)",
                                     0.0, 10.0)
+    replan_soft_terminal: int = setting(4, "re-planning mode: a re-plan with at most this many "
+                                        "intervals left plans with the task's terminal equality "
+                                        "constraints as a penalty (replan_terminal_penalty times the "
+                                        "squared residuals): a state that cannot reach the target in "
+                                        "so few intervals gets the nearest plan, not a failed re-plan; "
+                                        "0: every re-plan keeps the hard constraints", 0, 1000)
+    replan_terminal_penalty: float = setting(1e8, "re-planning mode: the weight of that penalty, "
+                                             "per squared unit of the constraints' residuals", 1e-6, 1e15)
     replan_predict: bool = setting(True, "re-planning mode: between re-plans the worker predicts "
                                    "the trial's next re-plan (from its newest re-plan's own mean at "
                                    "the next measured node), from which that state's re-plan then "
@@ -190,6 +198,7 @@ class PlannerConfig:
     PER_REQUEST = ("warm_start", "grid_error", "gains", "tiered_compile", "replan", "replan_measurement_covariance",
                    "replan_filter",
                    "replan_time_limit", "replan_lookahead", "replan_spin", "replan_give_up",
+                   "replan_soft_terminal", "replan_terminal_penalty",
                    "replan_predict", "replan_priority")
 
     def key(self, names: tuple) -> tuple:

@@ -25,7 +25,7 @@ from typing import Any, Callable, Optional
 
 import numpy as np
 
-from .core import Plan, Problem, Solver
+from .core import Plan, Problem, Solver, soften_terminal
 from .core.errors import SolveError
 from .core.estimation import KalmanFilter
 from .core.transcription import KernelCache
@@ -77,6 +77,12 @@ class ShrinkingHorizon:
     threads: int = 1
     cache: Optional[KernelCache] = None
     min_intervals: int = 2
+    # re-plans with at most this many intervals left plan with the terminal equality constraints
+    # as a penalty of weight terminal_penalty (core.problem.soften_terminal): from a state that
+    # cannot reach the target in so few intervals, the nearest plan instead of an infeasible NLP;
+    # 0: every re-plan keeps the hard constraints
+    soft_terminal: int = 4
+    terminal_penalty: float = 1e8
     # a re-plan's deadline (s): Newton, then the warm-started interior-point method until then;
     # an iterate close to a solution applies at the deadline (a real-time iteration), else the
     # re-plan goes on to a converged plan, late; None: every re-plan converges
@@ -92,6 +98,10 @@ class ShrinkingHorizon:
 
     def __post_init__(self) -> None:
         self.cache = self.cache or KernelCache()
+        if int(self.soft_terminal) != self.soft_terminal or self.soft_terminal < 0:
+            raise ValueError(f"soft_terminal must be a whole number of intervals >= 0, got {self.soft_terminal}")
+        if not (np.isfinite(self.terminal_penalty) and self.terminal_penalty > 0):
+            raise ValueError(f"terminal_penalty must be finite and > 0, got {self.terminal_penalty}")
         self.options = {**self.options, "threads": int(self.threads)}
         self.h = self.task.T / self.task.N
         self._solvers: dict = {}
@@ -128,7 +138,10 @@ class ShrinkingHorizon:
             import dataclasses
 
             task = dataclasses.replace(self.task, N=int(n_intervals), T=n_intervals * self.h)
-            self._solvers[n_intervals] = self.cache.solver(self.problem_of(task), **self.options)
+            problem = self.problem_of(task)
+            if n_intervals <= self.soft_terminal and n_intervals < self.task.N:
+                problem = soften_terminal(problem, self.terminal_penalty)
+            self._solvers[n_intervals] = self.cache.solver(problem, **self.options)
         return self._solvers[n_intervals]
 
     @property
@@ -473,7 +486,8 @@ def trial_replanner(ctrl: ShrinkingHorizon, cfg, previous: Optional["TrialReplan
 def horizon_options(cfg, cores: int) -> dict:
     """ShrinkingHorizon's keyword arguments from a planner configuration's settings."""
     return dict(cache=KernelCache(codegen=cfg.codegen), threads=int(cfg.threads) or min(2, cores),
-                time_limit=float(cfg.replan_time_limit) or None, give_up=float(cfg.replan_give_up) or None)
+                time_limit=float(cfg.replan_time_limit) or None, give_up=float(cfg.replan_give_up) or None,
+                soft_terminal=int(cfg.replan_soft_terminal), terminal_penalty=float(cfg.replan_terminal_penalty))
 
 
 class TrialReplanner:

@@ -239,3 +239,77 @@ def test_ipopt_reports_every_iteration_and_stops_at_the_one_after_a_cancel():
     assert len(asked) == 4  # asked before the method, then at iterations 0, 1 and 2 (True: stopped there)
     again = s.solve()
     assert again.success and again.cost == pytest.approx(plan.cost, rel=1e-12)
+
+
+def _softened_pair(weight, **kw):
+    """A linear problem with a terminal equality on the mean (x0(T) = 0.2) and one on mean and
+    covariance (x1(T) + P11(T) = 0.01, a TerminalConstraint), and the same softened with weight."""
+    from sooc_ros.core import TerminalConstraint, soften_terminal
+
+    system, *_ = _linear_system()
+    args = dict(T=1.0, N=20, m0=[1.0, 0.0], P0=np.diag([0.02, 0.01]), propagation="linear",
+                running_cost=lambda m, P, u, t: u[0] ** 2 + ca.sumsqr(m),
+                terminal_mean=[0.2, np.nan], u_min=-3, u_max=3,
+                terminal_constraints=[TerminalConstraint(lambda m, P: m[1] + P[1, 1], [0.01], [0.01], "x1"),
+                                      TerminalConstraint(lambda m, P: m[1], [-5.0], [5.0], "v_box")])
+    args.update(kw)
+    hard = Problem(system, **args)
+    return hard, soften_terminal(hard, weight)
+
+
+def test_a_softened_terminal_constraint_tends_to_the_hard_one_with_its_multipliers():
+    """soften_terminal: the equalities become weight * (sum of squared residuals) and leave g;
+    the inequality (v_box) stays. The penalty's stationarity says 2 w r(w) = lambda(w), so as w
+    grows the residual times 2w tends to the hard problem's multiplier (KKT of the hard plan, an
+    independent quantity) with an error O(1/w), and the controls tend to the hard plan's."""
+    from sooc_ros.core.problem import PENALTY
+
+    hard, _ = _softened_pair(1.0)
+    s_hard = Solver(hard)
+    ph = s_hard.solve()
+    assert ph.success
+    nz, N = 5, hard.N
+    lam = ph.lam_g[nz + nz * N:nz + nz * N + 2]  # terminal_mean x0, then x1 (g order)
+    assert np.all(np.abs(lam) > 1e-3)
+    errs = []
+    for w in (1e3, 1e5):
+        _, soft = _softened_pair(w)
+        assert soft.terminal_mean is None and [c.name for c in soft.terminal_constraints] == ["v_box"]
+        assert PENALTY in soft.cost_terms("terminal") and float(soft.parameters[PENALTY][0]) == w
+        ps = Solver(soft).solve()
+        assert ps.success
+        r = np.array([ps.mean[-1, 0] - 0.2, ps.mean[-1, 1] + ps.cov[-1, 1, 1] - 0.01])
+        errs.append(np.max(np.abs(2 * w * r - lam)) / np.max(np.abs(lam)))
+        assert ps.cost_terms[PENALTY] == pytest.approx(w * np.sum(r ** 2), rel=1e-6)
+        if w == 1e5:
+            np.testing.assert_allclose(ps.u, ph.u, atol=1e-3 * np.max(np.abs(ph.u)))
+    assert errs[1] < 0.05 and errs[1] < errs[0] / 20  # O(1/w): 100x the weight, ~100x closer
+
+
+def test_softening_makes_an_unreachable_target_a_plan_at_the_bounds():
+    """Two intervals of |u| <= 0.1 cannot bring x1 from 1 to -5: the hard NLP fails, the softened
+    one plans the nearest end, the control at its bound throughout (the penalty's gradient
+    pushes it one way only)."""
+    from sooc_ros.core import SolveError
+
+    hard, soft = _softened_pair(1e6, N=2, T=0.1, u_min=-0.1, u_max=0.1, terminal_mean=[-5.0, np.nan],
+                                terminal_constraints=[])
+    try:
+        ph = Solver(hard, methods=("ipopt",)).solve()
+        assert not ph.success
+    except SolveError:
+        pass
+    ps = Solver(soft).solve()
+    assert ps.success
+    np.testing.assert_allclose(ps.u, -0.1, atol=1e-6)
+
+
+def test_softening_checks_its_weight_and_is_done_once():
+    from sooc_ros.core import soften_terminal
+
+    hard, soft = _softened_pair(10.0)
+    for bad in (0.0, -1.0, np.inf, np.nan):
+        with pytest.raises(ValueError, match="terminal penalty weight"):
+            soften_terminal(hard, bad)
+    with pytest.raises(ValueError, match="softened once"):
+        soften_terminal(soft, 1.0)

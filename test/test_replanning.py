@@ -92,6 +92,7 @@ def test_a_replan_that_cannot_converge_gives_up():
 
     ctrl, m0 = _ctrl(q_var=0.0)
     ctrl.give_up = 0.05
+    ctrl.soft_terminal = 0  # the hard terminal constraint in every re-plan
     plan = ctrl.plan(m0)
     N = plan.N
     ctrl.solver(2)  # the 2-interval NLP assembled before the clock runs
@@ -101,6 +102,45 @@ def test_a_replan_that_cannot_converge_gives_up():
     assert new.meta["gave_up_s"] <= ctrl.give_up + 0.1
     ok = ctrl.replan(plan.mean[10], plan, 10)
     assert ok.success and np.allclose(ok.u, plan.u[10:], atol=1e-6)
+
+
+def test_the_last_replans_soften_the_terminal_constraint_and_none_fails():
+    """soft_terminal (default 4): re-plans with that few intervals left plan with the target as a
+    penalty. From the start posture with two intervals left (unreachable: the hard re-plan fails,
+    above) the re-plan converges, and its plan's residual (hand - target, joint velocities, by
+    the planner's own moment dynamics: ctrl.predict) is smaller than that of the commands the
+    trial would keep. In a loop from noisy
+    measurements (the delay study's failures) no re-plan fails, where the hard ones do."""
+    from sooc_ros.core.problem import PENALTY
+
+    ctrl, m0 = _ctrl(q_var=0.0)
+    plan = ctrl.plan(m0)
+    N = plan.N
+    assert PENALTY in ctrl.solver(2).problem.cost_terms("terminal")
+    assert PENALTY not in ctrl.solver(5).problem.cost_terms("terminal")
+    new = ctrl.replan(m0, plan, N - 2)
+    assert new.success and applicable(new)
+
+    def residual(u):  # the target constraint's: hand - target, joint velocities
+        x, P = m0, np.zeros((4, 4))
+        for uk in u:
+            x, P = ctrl.predict(x, uk, P)
+        return np.concatenate([np.array(ARM.hand(x[:2])).ravel() - ctrl.task.target_hand, x[2:4]])
+    assert np.allclose(new.mean[0], m0)
+    np.testing.assert_allclose(residual(new.u)[:2], np.array(ARM.hand(new.mean[-1, :2])).ravel() - ctrl.task.target_hand,
+                               rtol=1e-6)
+    # the penalty's optimum beats the commands the trial would keep (1e8 times the residual
+    # against an effort of at most 6 muscles x 2 intervals)
+    assert np.linalg.norm(residual(new.u)) < np.linalg.norm(residual(plan.u[N - 2:])) - 1e-3
+
+    noise = 0.01 ** 2 * np.eye(4)
+    counts = []
+    for soft in (0, 4):
+        c = ShrinkingHorizon.for_model(arm6.MODEL, ctrl.task, ARM, measurement_cov=noise, give_up=0.05,
+                                       soft_terminal=soft)
+        res = closed_loop(c, plan, trials=6, every=2, seed=5, measurement_noise=noise)
+        counts.append(res.failures)
+    assert counts[0] > 0 and counts[1] == 0
 
 
 def test_lookahead_replans_from_the_predicted_state():
@@ -362,6 +402,32 @@ def test_any_model_replans_stiffness1d_from_the_cli(tmp_path):
     assert abs(rr - o) < 1e-3 * o
 
 
+def test_sooc_replan_filter_without_delays_replans_from_the_estimate(tmp_path):
+    """`sooc replan --filter --measurement-std 0.01` (no --delays): the same trials and noise as
+    without --filter, each re-plan from the Kalman filter's estimate. With measurement noise as
+    large as the process noise the filtered loop ends more precisely than the raw one (the delay
+    study's 0 ms row: about a third of the raw spread), and every re-plan applies."""
+    import json
+    import subprocess
+    import sys
+
+    runs = {}
+    for name, extra in (("raw", []), ("filtered", ["--filter"])):
+        out = tmp_path / name
+        r = subprocess.run([sys.executable, "-m", "sooc_ros.cli", "replan", "--trials", "12", "--seed", "4",
+                            "--measurement-std", "0.01", "--out", str(out), *extra], capture_output=True,
+                           text=True, timeout=600)
+        assert r.returncode == 0, r.stderr[-2000:]
+        runs[name] = json.loads((out / "report.json").read_text())
+    assert runs["filtered"]["filtered"] is True and runs["raw"]["filtered"] is False
+    (raw,), (filt,) = runs["raw"]["runs"], runs["filtered"]["runs"]
+    assert filt["replan"]["failures"] == 0 and filt["replan"]["replans"] == raw["replan"]["replans"]
+    # the open loops saw the same noise
+    assert filt["open_loop"]["endpoint_std_mc_m"] == raw["open_loop"]["endpoint_std_mc_m"]
+    std = {k: np.linalg.norm(v["replanned"]["endpoint_std_mc_m"]) for k, v in (("raw", raw), ("filtered", filt))}
+    assert std["filtered"] < 0.6 * std["raw"], std
+
+
 def test_reply_controls_and_deadline_of():
     """What the planner node publishes for a re-plan comes from the re-planner: the lookahead's
     bridge controls, then the re-plan's, the last repeated; and the limit a deadline iterate
@@ -426,8 +492,9 @@ def test_under_feedback_delay_co_contraction_returns_and_replanning_loses_its_ed
     """The delay study (sooc replan --delays), 40 trials, no measurement noise: at zero delay
     re-planning without the variance cost (b) ends more precisely than the open-loop SOOC plan (a)
     by more than 3 standard errors; at 150 ms its spread has grown by more than 3 standard errors
-    and is no smaller than (a)'s; re-planning with the SOOC cost (c) spends more effort at 150 ms
-    than at 0 (co-contraction comes back) by more than 3 standard errors."""
+    and it is no longer more precise than (a) beyond 2 paired s.e., while re-planning with the
+    SOOC cost (c) still is; (c) spends more effort at 150 ms than at 0 (co-contraction comes back)
+    by more than 3 standard errors. No re-plan fails (the last ones plan with a soft target)."""
     from sooc_ros.studies.replan import run_delay_study
 
     rep = run_delay_study(tmp_path, delays=(0.0, 0.15), measurement_stds=(0.0,), trials=40, progress=False)
@@ -439,10 +506,12 @@ def test_under_feedback_delay_co_contraction_returns_and_replanning_loses_its_ed
         return (x[key] - y[key]) / se
 
     assert gap(r0[a], r0[b], "endpoint_std") > 3
-    assert gap(r1[b], r0[b], "endpoint_std") > 3 and r1[b]["endpoint_std"] >= r1[a]["endpoint_std"]
+    pb, pc = (r1["paired"][f"{x}_minus_open_loop"] for x in (b, c))
+    assert gap(r1[b], r0[b], "endpoint_std") > 3 and pb["difference"] > -2 * pb["se"]
+    assert pc["difference"] < -2 * pc["se"]
     assert gap(r1[c], r0[c], "effort") > 3
+    assert all(r[x]["replans_failed"] == 0 for r in (r0, r1) for x in (b, c))
     # the paired differences: the same trials' std, their bootstrap s.e. below the independent one
-    pb = r1["paired"]["replan_no_variance_cost_minus_open_loop"]
     assert np.isclose(pb["difference"], r1[b]["endpoint_std"] - r1[a]["endpoint_std"], rtol=1e-12, atol=0)
     assert 0 < pb["se"] < np.hypot(r1[a]["endpoint_std_se"], r1[b]["endpoint_std_se"])
     assert (tmp_path / "delay.png").stat().st_size > 10_000

@@ -35,12 +35,10 @@ def _replan(args: argparse.Namespace) -> int:
         return 0
     if len(stds) != 1:
         raise ValueError("--measurement-std takes one value unless --delays is given")
-    if args.filter:
-        raise ValueError("--filter applies with --delays (the delay study's variants (d) and (e))")
     if args.seeds is not None:
         raise ValueError("--seeds applies with --delays (use --seed)")
     rep = run_comparison(args.out, args.task or "", args.qvar, args.trials, args.every, args.seed,
-                         stds[0])
+                         stds[0], filtered=args.filter)
     print(f"report: {args.out}/report.json, figure: {rep['figure']}")
     return 0
 
@@ -102,9 +100,10 @@ def register(sub) -> None:
                         "noisy state with and without the variance cost, per delay (report.json, delay.png)")
     p.add_argument("--delay-out", type=float, default=0.0, help="with --delays: s from a re-plan to its "
                                                                  "commands taking effect")
-    p.add_argument("--filter", action="store_true", help="with --delays: also re-plan from a Kalman "
-                                                          "filter's estimate and covariance (variants (d), (e)), "
-                                                          "and apply the plan's LQG gains to it (f)")
+    p.add_argument("--filter", action="store_true", help="re-plan from a Kalman filter's estimate and "
+                                                          "covariance instead of the raw measurement; with "
+                                                          "--delays: also (variants (d), (e)), and apply the "
+                                                          "plan's LQG gains to it (f)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--seeds", type=int, nargs="+", help="with --delays: --trials trials for each seed, "
                                                          "pooled, with each seed's paired differences and "

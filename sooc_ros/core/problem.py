@@ -155,3 +155,47 @@ class Problem:
         if callable(c):
             return {kind: c}
         return dict(c)
+
+
+PENALTY = "terminal_penalty"  # the run-time parameter (and cost term) soften_terminal adds
+
+
+def soften_terminal(problem: Problem, weight: float) -> Problem:
+    """The problem with its terminal equality constraints turned into a quadratic penalty.
+
+    Every equality on m(T) or P(T) becomes part of one terminal cost term, ``terminal_penalty``.
+    That covers ``terminal_mean`` and each TerminalConstraint whose lb equals its ub, finite, in
+    every entry. The term is weight times the sum of squared residuals, in the constraints' own
+    units. Inequalities stay hard; so does a constraint that mixes equality and inequality
+    entries.
+
+    The softened problem is feasible wherever the control bounds and the remaining inequalities
+    are. A shrinking horizon's last re-plans use it: a state that cannot reach the target in the
+    intervals left then gets the plan nearest it, instead of an infeasible NLP. ``weight`` is a
+    run-time parameter of the same name (a built solver takes a new value without a rebuild).
+    """
+    import dataclasses
+
+    weight = float(weight)
+    if not (np.isfinite(weight) and weight > 0):
+        raise InvalidProblem(f"terminal penalty weight must be finite and > 0, got {weight}")
+    if PENALTY in problem.all_parameters:
+        raise InvalidProblem(f"parameter {PENALTY!r} is already declared; the problem is softened once")
+    soft, hard = [], []
+    for c in problem.terminal_constraints:
+        lb, ub = np.atleast_1d(np.asarray(c.lb, float)), np.atleast_1d(np.asarray(c.ub, float))
+        (soft if lb.shape == ub.shape and np.all(lb == ub) and np.all(np.isfinite(lb)) else hard).append((c, lb))
+    tm = problem.terminal_mean
+    fixed = [] if tm is None else [i for i in range(problem.system.n) if not np.isnan(tm[i])]
+    if not soft and not fixed:
+        return problem
+
+    def penalty(m, P, p):
+        r = [m[i] - float(tm[i]) for i in fixed]
+        r += [ca.vec(call_with_params(c.fn, (m, P), p)) - ca.DM(lb.reshape(-1, 1)) for c, lb in soft]
+        return p[PENALTY] * ca.sumsqr(ca.vertcat(*r))
+
+    terms = {**problem.cost_terms("terminal"), PENALTY: penalty}
+    return dataclasses.replace(problem, terminal_cost=terms, terminal_mean=None,
+                               terminal_constraints=[c for c, _ in hard],
+                               parameters={**problem.parameters, PENALTY: weight})

@@ -23,12 +23,14 @@ __all__ = ["run_comparison", "run_delay_study", "delay_figure", "paired_std_diff
 def run_comparison(out, task_file: str = "", qvars: Optional[Sequence[float]] = None, trials: int = 30,
                    every: int = 2, seed: int = 0, measurement_std: float = 0.0,
                    give_up: Optional[float] = 0.05, overrides: Optional[dict] = None,
-                   progress: bool = True) -> dict:
+                   progress: bool = True, filtered: bool = False) -> dict:
     """`sooc replan`: a model's open-loop plan against re-planning from the measured state every
     ``every`` intervals (the same noise; the first alternative of its problems), once per q_var
     of ``qvars`` (None: the task's own); report.json (one row of :func:`compare` per run) and a
     figure per run: the end points' paths in their plane (a model with a 2-D end point: the
-    arm's hand) with the hit radius, else the first position over time."""
+    arm's hand) with the hit radius, else the first position over time. filtered: each re-plan
+    starts from a Kalman filter's estimate and error covariance (closed_loop's ``estimate``),
+    not from the raw measurement."""
     from pathlib import Path
 
     from ..analysis import figures as F
@@ -39,7 +41,7 @@ def run_comparison(out, task_file: str = "", qvars: Optional[Sequence[float]] = 
     out.mkdir(parents=True, exist_ok=True)
     radius = 0.01
     report = {"task_file": task_file, "trials": trials, "every_intervals": every, "seed": seed,
-              "measurement_std": measurement_std, "runs": []}
+              "measurement_std": measurement_std, "filtered": bool(filtered), "runs": []}
     cols, cache = [], KernelCache()
     for qv in (qvars if qvars else [None]):
         spec = load_task(task_file, {**(overrides or {}), **({} if qv is None else {"q_var": float(qv)})})
@@ -54,7 +56,7 @@ def run_comparison(out, task_file: str = "", qvars: Optional[Sequence[float]] = 
         build = ctrl.prebuild(every)
         period = every * ctrl.h
         res = closed_loop(ctrl, plan, trials, every, seed=seed, period=period,
-                          measurement_noise=noise if measurement_std > 0 else None)
+                          measurement_noise=noise if measurement_std > 0 else None, estimate=filtered)
         row = {**({} if qv is None else {"q_var": float(qv)}), "prebuild_s": build,
                **compare(ctrl, plan, res, radius)}
         report["model"] = spec.model
@@ -65,7 +67,8 @@ def run_comparison(out, task_file: str = "", qvars: Optional[Sequence[float]] = 
             std = E.key(spec.model_def, "endpoint_std_mc")
             print(f"{spec.model}{'' if qv is None else f' q_var {qv:g}'}: end-point std open loop "
                   f"{np.round(o[std], 5).tolist()} (predicted {np.round(o[E.key(spec.model_def, 'endpoint_std_pred')], 5).tolist()}), "
-                  f"re-planned {np.round(r[std], 5).tolist()} {spec.model_def.endpoint_unit}; hit rate "
+                  f"re-planned{' from the filter' if filtered else ''} {np.round(r[std], 5).tolist()} "
+                  f"{spec.model_def.endpoint_unit}; hit rate "
                   f"{o['hit_rate']:.2f} -> {r['hit_rate']:.2f}; {rp['replans']} re-plans, median "
                   f"{(rp['replan_s'] or {}).get('median', float('nan')) * 1e3:.1f} ms, {rp['deadline_misses']} "
                   f"over the {period * 1e3:.0f} ms period, {rp['failures']} kept the previous commands", flush=True)
