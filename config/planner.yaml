@@ -40,6 +40,6 @@
     replan_spin: 0.03                # s the re-plan worker polls (a busy core) before it sleeps (0: sleep at once)
     replan_give_up: 0.05             # s; a re-plan not converged (nor close) by then gives up (0: never)
     replan_soft_terminal: 4          # re-plans with at most this many intervals left: terminal equalities as a penalty (0: hard)
-    replan_terminal_penalty: 1.0e8   # that penalty's weight, per squared unit of the residuals
+    replan_terminal_penalty: 1.0e+8  # that penalty's weight, per squared unit of the residuals
     replan_predict: true             # between re-plans, predict the trial's next re-plan as its warm start (false: none)
     replan_priority: 0               # SCHED_FIFO priority (1-99) of the re-plan worker while it re-plans, where permitted (0: normal scheduling)
