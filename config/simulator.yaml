@@ -35,6 +35,7 @@
     hit_radius: 0.01             # m (the arm's hand)
     dt_bias: false               # true: also on dt / 2 (same noise): the step's bias of the final mean in the summary
     feedback: false              # apply a typed plan's gains (planner with gains: true), u clipped to the bounds
+    feedback_filter: false       # with feedback: the gains act on a Kalman filter's estimate (measured every replan_period)
     closed_loop: false           # re-plan from measured states (planner with replan: true)
     replan_period: 0.02          # s between measured states (whole plan intervals)
     replan_timeout: 5.0          # s; real_time_factor 0: how long a trial waits for each re-plan

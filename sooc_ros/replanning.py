@@ -308,7 +308,7 @@ def closed_loop(ctrl: ShrinkingHorizon, plan: Plan, trials: int, every: int = 2,
                 seed: int = 0, measurement_noise: Optional[np.ndarray] = None,
                 period: Optional[float] = None, x0: Optional[np.ndarray] = None,
                 delay_in: int = 0, delay_out: int = 0, estimate: bool = False,
-                law=None) -> ClosedLoopResult:
+                law=None, stepper: Optional[Stepper] = None) -> ClosedLoopResult:
     """Trials of the SDE under the open-loop plan and, with the same noise, re-planned from the
     measured state every ``every`` intervals (see the module docstring).
 
@@ -327,12 +327,15 @@ def closed_loop(ctrl: ShrinkingHorizon, plan: Plan, trials: int, every: int = 2,
     law (core.feedback.FeedbackLaw of ``plan``): no re-plans; the trial applies the plan with that
     feedback, u_k = law.controls(k, x̂_k), x̂_k the Kalman filter's estimate predicted to node k
     from the measurements (every ``every`` intervals from node 0, each delay_in intervals old)
-    that had arrived when node k's command was computed, delay_out intervals before it."""
+    that had arrived when node k's command was computed, delay_out intervals before it.
+
+    stepper: the plant's integrator (default: the model's system with its own parameters, Heun);
+    a simulator of a mismatched plant passes its own."""
     delay_in, delay_out = int(delay_in), int(delay_out)
     if delay_in < 0 or delay_out < 0:
         raise ValueError(f"delays must be >= 0 intervals, got delay_in={delay_in}, delay_out={delay_out}")
     system = ctrl.system
-    stepper = Stepper(system)
+    stepper = Stepper(system) if stepper is None else stepper
     rng = np.random.default_rng(seed)
     N, n = plan.N, plan.mean.shape[1]
     h = plan.t[1] - plan.t[0]

@@ -69,6 +69,13 @@ class SimulatorConfig:
                              "gains parameter): u = u_k + K_k (x(t_k) - mean_k) on each interval, "
                              "clipped to the control bounds; the summary compares the trials with "
                              "the closed loop's predicted covariance")
+    feedback_filter: bool = setting(False, "with feedback: the gains act on a Kalman filter's estimate "
+                                    "instead of the true state; the filter runs on the model's moment "
+                                    "dynamics (the planner's, not a mismatched plant's) and measures the "
+                                    "state every replan_period with measurement_covariance, sensory_delay "
+                                    "and command_delay as in closed loop (the trials of "
+                                    "replanning.closed_loop with the plan's law, for the seed); "
+                                    "endpoint_std_pred_closed_loop stays the exact-state law's prediction")
     closed_loop: bool = setting(False, "run each trial in closed loop with a re-planning planner: "
                                 "publish the measured state every replan_period, apply the newest "
                                 "replanned_commands")
@@ -86,6 +93,11 @@ class SimulatorConfig:
         if self.closed_loop and self.feedback:
             raise ValueError("closed_loop and feedback are exclusive: in closed loop the re-planner's "
                              "commands are applied")
+        if self.feedback_filter and not self.feedback:
+            raise ValueError("feedback_filter needs feedback: true (the filter feeds the plan's gains)")
+        if self.feedback_filter and self.publish_stream:
+            raise ValueError("feedback_filter and publish_stream are exclusive: the filtered trials "
+                             "are integrated on the plan's grid, not streamed")
         if self.closed_loop and self.publish_stream:
             raise ValueError("closed_loop and publish_stream are exclusive: in closed loop "
                              "simulated/joint_states carries the measured states")
@@ -178,6 +190,8 @@ class PlantSimulator:
         cfg, path = model_task_file(model, config.task_file)
         spec = task_spec(model, {**cfg, **config.files}, path, config.task)
         pb, self.task, self.context = spec.problem, spec.task, spec.context
+        self.spec = spec
+        self._estimators: dict = {}  # (N, T) -> replanning.ShrinkingHorizon: the filter's moment dynamics
         self.system, self.u_lo, self.u_hi = pb.system, pb.u_min, pb.u_max
         self.io = StateIO.of(model, self.system)
         n = self.system.n
@@ -199,6 +213,26 @@ class PlantSimulator:
         self.stepper.prepare()
         if config.feedback:
             self.stepper.prepare(per_sample=True)
+        if config.feedback_filter:  # the filter's kernels too (a compile on an empty cache)
+            self.estimator(self.task.N, self.task.T)
+
+    def estimator(self, N: int, T: float):
+        """The moment dynamics the feedback filter predicts with, for plans of N intervals over T
+        s (replanning.ShrinkingHorizon of the simulator's task: its predict, on the model's own
+        parameters), built once per (N, T)."""
+        import dataclasses
+
+        from .replanning import ShrinkingHorizon
+
+        key = (int(N), round(float(T), 12))
+        if key not in self._estimators:
+            spec = self.spec
+            task = spec.task if (spec.task.N, spec.task.T) == key else dataclasses.replace(spec.task, N=key[0], T=key[1])
+            est = ShrinkingHorizon.for_model(spec.model_def, task, spec.context, spec.problem.propagation,
+                                             measurement_cov=self.measurement_cov, options=dict(spec.solver))
+            est.predict(self.m0, np.zeros(self.system.m) + np.clip(0.0, self.u_lo, self.u_hi))  # built now
+            self._estimators[key] = est
+        return self._estimators[key]
 
     @property
     def frame(self) -> str:
@@ -327,17 +361,49 @@ class PlantSimulator:
         if cfg.feedback and plan.gains is not None:
             law = FeedbackLaw(gains=plan.gains, mean=plan.mean, u=plan.u, u_min=np.asarray(self.u_lo, float),
                               u_max=np.asarray(self.u_hi, float), cov=plan.closed_loop_cov, open_loop_cov=plan.cov)
-        mc = monte_carlo(self.system, plan, samples=cfg.trials, dt=cfg.dt, seed=seed, fine=fine,
-                         progress=progress, stepper=self.stepper, cancelled=cancelled,
-                         feedback=None if law is None else law.controls,
-                         predicted_cov=None if law is None else law.cov,
-                         measure_dt_bias=cfg.dt_bias and not fine)
+        if law is not None and cfg.feedback_filter:
+            mc, open_loop = self._filtered_feedback(plan, law, seed)
+        else:
+            mc = monte_carlo(self.system, plan, samples=cfg.trials, dt=cfg.dt, seed=seed, fine=fine,
+                             progress=progress, stepper=self.stepper, cancelled=cancelled,
+                             feedback=None if law is None else law.controls,
+                             predicted_cov=None if law is None else law.cov,
+                             measure_dt_bias=cfg.dt_bias and not fine)
+            open_loop = None
         summary = self.summarize(plan, mc, seed)
         if mc.dt_bias is not None:
             summary.update(dt_bias_final_mean=mc.dt_bias["mean"], dt_bias_in_se=mc.dt_bias["max_mean_in_se"])
         if cfg.feedback:
             summary.update(self._feedback_values(plan, mc, law))
-        return BatchResult(stamp, plan, mc, summary, self.scene(mc.paths))
+        if open_loop is not None:
+            model, task, ctx = self.model, self.task, self.context
+            ol = E.endpoint_stats(model, task, ctx, open_loop[:, -1], E.endpoints(model, task, ctx, plan.mean[-1]),
+                                  cfg.hit_radius)
+            summary.update({"feedback": "applied on the Kalman filter's estimate",
+                            E.key(model, "endpoint_std_mc_open_loop"): ol[E.key(model, "endpoint_std_mc")],
+                            "hit_rate_open_loop": ol["hit_rate"]})
+        return BatchResult(stamp, plan, mc, summary, self.scene(mc.paths), open_loop_paths=open_loop)
+
+    def _filtered_feedback(self, plan: Plan, law, seed) -> tuple:
+        """(MonteCarloResult of the trials under the law on the filter's estimate, the open-loop
+        paths under the same noise): replanning.closed_loop with the law, on this plant."""
+        from .core.montecarlo import compare, sample_statistics
+        from .replanning import closed_loop
+
+        cfg = self.config
+        h = float(plan.t[1] - plan.t[0])
+        est = self.estimator(plan.N, plan.N * h)
+        every = max(1, int(round(cfg.replan_period / h)))
+        D, D_out = int(round(cfg.sensory_delay / h)), int(round(cfg.command_delay / h))
+        res = closed_loop(est, plan, cfg.trials, every, dt=cfg.dt, seed=seed,  # from the plan's N(m0, P0)
+                          measurement_noise=self.measurement_cov if np.any(self.measurement_cov) else None,
+                          delay_in=D, delay_out=D_out, law=law, stepper=self.stepper)
+        paths = res.paths_replan
+        mean, cov = sample_statistics(paths)
+        me, rel, final = compare(plan.mean, law.cov, mean, cov)
+        mc = MonteCarloResult(t=plan.t, paths=paths, mean=mean, cov=cov, mean_error=me, cov_rel_error=rel,
+                              final_cov_rel_error=final, samples=paths.shape[0], dt=cfg.dt, seed=seed)
+        return mc, res.paths_open
 
     def _feedback_values(self, plan: Plan, mc: MonteCarloResult, law) -> dict:
         """What a feedback batch reports: whether the gains applied, the predicted end-point std

@@ -200,6 +200,51 @@ def test_the_planning_service_publishes_the_gains_and_the_simulator_applies_them
     assert s2["feedback"].startswith("none")
 
 
+def test_the_simulators_feedback_on_the_filter_is_the_ros_free_loop(planar2):
+    """SimulatorConfig(feedback_filter=True): the plan's gains act on a Kalman filter's estimate.
+    With a sensory delay and a measurement every other interval its trials are the ROS-free
+    closed_loop(law=...) for the same seed (the same measurements, delays and noise), and the
+    open-loop trials beside them saw the same noise. Measured at every node without delay, with
+    noise far below the process noise, the filtered loop holds the exact-state law's predicted
+    spread (within 25 %, 200 trials); with noise far above it, the spread grows beyond that
+    prediction but stays below the open loop's."""
+    import dataclasses
+
+    from sooc_ros.replanning import ShrinkingHorizon, closed_loop
+    from sooc_ros.simulation import PlantSimulator, SimulatorConfig
+
+    problem, plan, designer = planar2
+    law = designer.law(plan)
+    plan = dataclasses.replace(plan, gains=law.gains, closed_loop_cov=law.cov)
+    spec = load_task("planar2.yaml")
+    h = plan.t[1] - plan.t[0]
+
+    def run(var, every, delay, trials=200):
+        sim = PlantSimulator(SimulatorConfig(model="urdf", task_file="planar2.yaml", trials=trials, seed=4,
+                                             feedback=True, feedback_filter=True, replan_period=every * h,
+                                             sensory_delay=delay * h, measurement_covariance=(var,)))
+        res = sim.run((1, 0), plan)
+        assert res.summary["feedback"] == "applied on the Kalman filter's estimate"
+        return sim, res
+
+    sim, res = run(1e-4, 2, 1, trials=40)
+    ctrl = ShrinkingHorizon.of_spec(spec, measurement_cov=1e-4 * np.eye(4))
+    ref = closed_loop(ctrl, plan, 40, 2, dt=sim.config.dt, seed=4, measurement_noise=1e-4 * np.eye(4),
+                      delay_in=1, law=law)
+    np.testing.assert_allclose(res.mc.paths, ref.paths_replan, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(res.open_loop_paths, ref.paths_open, rtol=0, atol=1e-12)
+    for var in (1e-10, 1e-3):
+        s = run(var, 1, 0)[1].summary
+        std = np.array(s["endpoint_std_mc_m"])[:2]
+        closed, open_ = np.array(s["endpoint_std_pred_closed_loop_m"])[:2], np.array(s["endpoint_std_pred_m"])[:2]
+        if var < 1e-6:
+            np.testing.assert_allclose(std, closed, rtol=0.25)
+        else:
+            assert np.all(std > 1.25 * closed) and np.all(std < open_), (std, closed, open_)
+    with pytest.raises(ValueError, match="feedback_filter needs feedback"):
+        PlantSimulator(SimulatorConfig(model="urdf", task_file="planar2.yaml", feedback_filter=True))
+
+
 @pytest.mark.parametrize("which", ["planar2", "arm"])
 def test_the_compiled_recursions_are_numpys(which, request):
     """The gains and covariances from the compiled recursions (one generated function over the N

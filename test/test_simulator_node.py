@@ -289,21 +289,25 @@ def test_a_stream_longer_than_the_writers_depth_arrives_whole(tmp_path, plan):
         assert "Traceback" not in stop(proc)
 
 
-def test_a_planner_with_gains_and_a_simulator_with_feedback_close_the_loop(tmp_path):
+@pytest.mark.parametrize("filtered", [False, True])
+def test_a_planner_with_gains_and_a_simulator_with_feedback_close_the_loop(tmp_path, filtered):
     """planner gains:=true publishes the typed plan with its LQG gains and closed-loop covariance
     (N x m x n and (N + 1) x n x n values); simulator feedback:=true waits for that typed plan and
     applies the gains: its summary says so, no control was clipped on the planar arm (torques
     within 5 N m), and the hand's spread is a fraction of the open loop's prediction and within
-    25 % of the closed loop's (200 trials: the sample std's SE is 5 %; the rest is Euler-Maruyama's
-    dt bias and the linearisation)."""
+    25 % of the closed loop's (200 trials: the sample std's SE is 5 %; the rest is the
+    linearisation). filtered (feedback_filter:=true): the gains act on a Kalman filter's estimate
+    of states measured at every node with a noise far below the process noise, which holds the
+    same prediction; the open-loop trials' spread under the same noise is reported beside."""
     from sooc_interfaces.msg import Plan as PlanMsg
 
     common = {"model": "urdf", "task_file": "planar2.yaml"}
     pp, sp = tmp_path / "p.yaml", tmp_path / "s.yaml"
     pp.write_text(yaml.safe_dump({"/**/sooc_planner": {"ros__parameters": {"gains": True}}}))
     sp.write_text(yaml.safe_dump({"/**/sooc_plant_simulator": {"ros__parameters": {
-        "trials": 200, "seed": 3, "feedback": True}}}))
-    ns = "/gains"
+        "trials": 200, "seed": 3, "feedback": True, "feedback_filter": filtered, "replan_period": 0.01,
+        "measurement_covariance": [1e-10]}}}))
+    ns = "/gains_filtered" if filtered else "/gains"
     extra = [a for k, v in common.items() for a in ("-p", f"{k}:={v}")]
     planner = start_executable("planner_node", pp, ros_args=["-r", f"__ns:={ns}", *extra])
     sim = start_executable("plant_simulator_node", sp, ros_args=["-r", f"__ns:={ns}", *extra])
@@ -322,11 +326,14 @@ def test_a_planner_with_gains_and_a_simulator_with_feedback_close_the_loop(tmp_p
         N, n, m = len(typed.t) - 1, len(typed.state_names), len(typed.control_names)
         assert len(typed.gains) == N * m * n and len(typed.closed_loop_covariance) == (N + 1) * n * n
         vals = {k: yaml.safe_load(v) for k, v in C.diagnostic_values(st).items()}
-        assert vals["feedback"] == "applied" and vals["feedback_clipped_fraction"] == 0.0
+        assert vals["feedback"] == ("applied on the Kalman filter's estimate" if filtered else "applied")
+        assert vals["feedback_clipped_fraction"] == 0.0
         mc = np.array(vals["endpoint_std_mc_m"])[:2]
         open_, closed = np.array(vals["endpoint_std_pred_m"])[:2], np.array(vals["endpoint_std_pred_closed_loop_m"])[:2]
         assert np.all(mc < 0.2 * open_), (mc, open_)
         np.testing.assert_allclose(mc, closed, rtol=0.25)
+        if filtered:
+            assert np.all(np.array(vals["endpoint_std_mc_open_loop_m"])[:2] > 0.5 * open_)
     finally:
         c.close()
         assert "Traceback" not in stop(planner)
