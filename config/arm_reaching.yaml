@@ -15,6 +15,8 @@ task:
   activation_sigma: 0.0  # N/sqrt(Hz) per unit activation (noise_level activation only)
   u_min: 0.0
   u_max: 1.0
+  hold: 0.0              # s: post-movement hold, the last part of T (hand mean at the target at rest, variance cost averaged over it)
+  hand_var_max: 0.0      # m^2: bound on tr of the hand's covariance at T (0: none)
 propagation: taylor1
 solver:
   transcription: multiple_shooting

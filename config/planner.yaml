@@ -17,6 +17,8 @@
       u_min: 0.0
       u_max: 1.0
       target_hand: [0.0, 0.4]        # m, default target until a target message arrives
+      hold: 0.0                      # s, post-movement hold at the target (the last part of T; 0: none)
+      hand_var_max: 0.0              # m^2, bound on the hand's final variance (0: none)
       P0: [0.0]                      # initial covariance until initial_covariance arrives: v (v I) or 4x4 row-major
     propagation: taylor1             # linear | taylor1 | taylor2
     solver:

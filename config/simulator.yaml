@@ -10,6 +10,8 @@
       T: 0.6
       N: 60
       target_hand: [0.0, 0.4]
+      hold: 0.0
+      hand_var_max: 0.0
       P0: [0.0]
       q_var: 10000.0
       q_var_diag: [1.0, 1.0, 0.001, 0.001]

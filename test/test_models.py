@@ -196,6 +196,88 @@ def test_arm_activation_noise_is_signal_dependent_and_the_monte_carlo_agrees():
     assert np.all(np.abs(ends - pred) <= 3 * ends / np.sqrt(2 * 999)), (pred, ends)
 
 
+@pytest.fixture(scope="module")
+def hold_plans():
+    """The paper's reach with a 0.2 s hold (T = 0.8 s, N = 80), q_var = 1e4, under additive and
+    signal-dependent noise (config/sweeps/hold.yaml's points)."""
+    out = {}
+    for noise in ("acceleration", "activation"):
+        spec = load_task("arm_reaching.yaml", {"T": 0.8, "N": 80, "hold": 0.2, "noise_level": noise,
+                                               "activation_sigma": 2.4})
+        plan = solve(spec.problem)
+        assert plan.success, plan.status
+        out[noise] = (spec, plan)
+    return out
+
+
+def test_a_hold_keeps_the_hand_at_the_target_and_averages_the_variance_over_it(hold_plans):
+    """task.hold: at every node of the last 0.2 s the hand's mean is at the target at rest, and
+    the variance cost is q_var times the time-average of tr(Qbar P) over the hold (Simpson's rule
+    on the plan's nodes, an independent quadrature of the plan's covariances, within 1 %)."""
+    spec, plan = hold_plans["acceleration"]
+    arm, task = spec.context, spec.task
+    k = int(round((task.T - task.hold) / (task.T / task.N)))  # the hold's first node
+    hand = np.array([arm.hand_np(q) for q in plan.mean[k:, :2]])
+    np.testing.assert_allclose(hand, np.tile(task.target_hand, (plan.N + 1 - k, 1)), atol=1e-7)
+    np.testing.assert_allclose(plan.mean[k:, 2:4], 0.0, atol=1e-7)
+    assert np.linalg.norm(arm.hand_np(plan.mean[k - 5, :2]) - task.target_hand) > 1e-3  # still moving before
+    w = task.q_var * np.asarray(task.q_var_diag)
+    v = np.array([np.dot(w, np.diag(P)) for P in plan.cov[k:]])
+    h = task.T / task.N
+    simpson = h / 3 * (v[0] + v[-1] + 4 * v[1:-1:2].sum() + 2 * v[2:-1:2].sum())  # 20 intervals: even
+    assert plan.cost_terms["variance"] == pytest.approx(simpson / task.hold, rel=1e-2)
+    rep = spec.model_def.report(task, plan, spec.context)
+    assert {"cocontraction_index_movement", "cocontraction_index_hold", "hand_std_hold_rms_m"} <= set(rep)
+    with pytest.raises(ValueError, match="task.hold"):
+        load_task("arm_reaching.yaml", {"hold": 0.6})
+
+
+def test_co_contraction_over_a_hold_under_both_noise_models(hold_plans):
+    """docs/sweeps.md: with the variance penalised over a post-movement hold, additive noise makes
+    the optimum co-contract, most during the hold (index > 1 there, against 0.85 moving);
+    signal-dependent noise keeps it below 0.1 in both phases. Both plans' end-point stds hold
+    against 1,000 Monte Carlo trials (within 3 standard errors)."""
+    from sooc_ros.models import endpoints as E
+
+    rep = {k: s.model_def.report(s.task, p, s.context) for k, (s, p) in hold_plans.items()}
+    add, sdn = rep["acceleration"], rep["activation"]
+    assert add["cocontraction_index_hold"] > 1.0 and add["cocontraction_index_hold"] > add["cocontraction_index_movement"] > 0.5
+    assert sdn["cocontraction_index_hold"] < 0.1 and sdn["cocontraction_index_movement"] < 0.1
+    for spec, plan in hold_plans.values():
+        mc = monte_carlo(spec.problem.system, plan, samples=1000, seed=5)
+        pred = E.predicted_std(spec.model_def, spec.task, spec.context, plan.mean[-1], plan.cov[-1])
+        ends = E.endpoints(spec.model_def, spec.task, spec.context, mc.paths[:, -1]).std(0, ddof=1)
+        assert np.all(np.abs(ends - pred) <= 3 * ends / np.sqrt(2 * 999)), (pred, ends)
+
+
+def test_a_bound_on_the_hand_variance_is_met_by_co_contraction_only_under_additive_noise():
+    """task.hand_var_max, no variance cost (q_var 0): the plan's final hand variance tr(J P_q J^T)
+    meets the bound (active: equal to it within Ipopt's bound relaxation), 1,000 Monte Carlo trials' total
+    hand variance within 3 standard errors of it; under additive noise the plan co-contracts
+    (index > 0.8) to meet it, under signal-dependent noise it does not (< 0.1), at a fraction of
+    the effort."""
+    out = {}
+    for noise in ("acceleration", "activation"):
+        spec = load_task("arm_reaching.yaml", {"q_var": 0.0, "hand_var_max": 4e-5, "noise_level": noise,
+                                               "activation_sigma": 2.4})
+        plan = solve(spec.problem)
+        assert plan.success, plan.status
+        arm = spec.context
+        J = arm.jacobian_np(plan.mean[-1, :2])
+        var = np.trace(J @ plan.cov[-1][:2, :2] @ J.T)
+        assert var == pytest.approx(4e-5, abs=2e-8)  # Ipopt relaxes a bound by 1e-8
+        mc = monte_carlo(spec.problem.system, plan, samples=1000, seed=6)
+        ends = np.array([arm.hand_np(q) for q in mc.paths[:, -1, :2]])
+        C = np.cov(ends.T)
+        se = np.sqrt(2 * np.sum(C ** 2) / 999)  # the s.e. of a Gaussian sample's trace of covariance
+        assert abs(np.trace(C) - var) < 3 * se, (np.trace(C), var, se)
+        out[noise] = (arm6.cocontraction_index(plan.u), arm6.effort(plan.u, spec.task.T / spec.task.N))
+    assert out["acceleration"][0] > 0.8 and out["activation"][0] < 0.1
+    assert out["activation"][1] < 0.25 * out["acceleration"][1]
+    with pytest.raises(ValueError, match="hand_var_max"):
+        load_task("arm_reaching.yaml", {"hand_var_max": -1.0})
+
+
 def test_spider_taylor_misses_the_noise():
     # with taylor1 the bridge looks as wide at g = 1 as at g = 0: the right target stays cheap
     task = spider.SpiderTask(g=1.0)

@@ -98,9 +98,10 @@ def test_failed_points_are_rows_and_bad_files_one_line(tmp_path):
 def test_shipped_sweep_files_load():
     sizes = {name: Sweep.load(f"sweeps/{name}.yaml").size
              for name in ("qvar", "movement_time", "movement_time_noise", "spider_noise", "activation_sigma",
-                          "rest_posture")}
+                          "rest_posture", "hold", "variance_bound")}
     assert sizes == {"qvar": 12, "movement_time": 15, "movement_time_noise": 32, "spider_noise": 21,
-                     "activation_sigma": 10, "rest_posture": 12}  # the sizes docs/sweeps.md gives
+                     "activation_sigma": 10, "rest_posture": 12, "hold": 4,
+                     "variance_bound": 14}  # the sizes docs/sweeps.md gives
     q = Sweep.load("sweeps/qvar.yaml").axes["q_var"]
     assert q[0] == 0.0 and np.isclose(q[1], 1.0) and np.isclose(q[-1], 1e5)
 

@@ -15,7 +15,7 @@ from .base import Model
 from .fields import from_mapping
 from .files import load_yaml, resolve_config
 from .urdf import Robot
-from ..core import Problem, StochasticSystem, TerminalConstraint
+from ..core import PathConstraint, Problem, StochasticSystem, TerminalConstraint
 from ..core import validation as V
 from ..scene import BatchScene, PlanScene, circle_points, ellipses_points
 from ..settings import setting
@@ -337,6 +337,14 @@ class ReachingTask:
                                       "of each muscle (N/sqrt(Hz))", 0.0, 1e4)
     u_min: float = setting(0.0, "lower activation bound", 0.0, 100.0)
     u_max: float = setting(1.0, "upper activation bound (inf = none)", 0.0, float("inf"))
+    hold: float = setting(0.0, "post-movement hold (s), the last part of T: from T - hold on, the "
+                          "hand's mean stays at the target at rest (an equality at every node) and "
+                          "the variance cost is q_var times the time-average of tr(Qbar P) over the "
+                          "hold instead of its value at T (Harris & Wolpert 1998); 0: no hold",
+                          0.0, 10.0)
+    hand_var_max: float = setting(0.0, "bound on the hand's final variance tr(J P_q J^T) at T "
+                                  "(m^2; a terminal inequality, the variance as a constraint "
+                                  "rather than a cost); 0: none", 0.0, 1.0)
 
     @classmethod
     def from_dict(cls, d: dict) -> "ReachingTask":
@@ -385,12 +393,33 @@ def reaching_problem(arm: Arm6, task: ReachingTask, propagation: str = "taylor1"
 
     running = {"effort": lambda m, P, u, t: ca.sumsqr(u), "smoothness": acc2}
     terminal = {"variance": variance}
-    target = TerminalConstraint(
-        fn=lambda m, P, p: ca.vertcat(arm.hand(m[:2]) - p["target"], m[2:4]),
-        lb=np.zeros(4), ub=np.zeros(4), name="target")
+    at_rest = lambda m, p: ca.vertcat(arm.hand(m[:2]) - p["target"], m[2:4])  # noqa: E731
+    target = TerminalConstraint(fn=lambda m, P, p: at_rest(m, p), lb=np.zeros(4), ub=np.zeros(4), name="target")
+    constraints, paths = [target], []
+    hold, h = float(task.hold), task.T / task.N
+    if not (np.isfinite(hold) and 0.0 <= hold <= task.T - 2 * h):
+        raise ValueError(f"task.hold must be in [0, T - 2 T/N] = [0, {task.T - 2 * h:g}] s, got {task.hold}")
+    if hold > 0:
+        start = task.T - hold - h / 4  # nodes t_k >= T - hold (h/4: below the first, above the one before)
+
+        def in_hold(t):
+            return ca.if_else(t >= start, 1.0, 0.0)
+
+        terminal = {}
+        running["variance"] = lambda m, P, u, t, p: in_hold(t) * variance(m, P, p) / hold
+        paths.append(PathConstraint(lambda m, u, t, p: in_hold(t) * at_rest(m, p), np.zeros(4), np.zeros(4),
+                                    "hold"))
+    bound = float(task.hand_var_max)
+    if not (np.isfinite(bound) and bound >= 0):
+        raise ValueError(f"task.hand_var_max must be finite and >= 0, got {task.hand_var_max}")
+    if bound > 0:
+        def hand_var(m, P):
+            J = arm.jacobian(m[:2])
+            return ca.trace(J @ P[:2, :2] @ J.T)
+        constraints.append(TerminalConstraint(hand_var, [-np.inf], [bound], "hand_var_max"))
     return Problem(system, T=task.T, N=task.N, m0=m0, P0=P0, running_cost=running,
                    terminal_cost=terminal, propagation=propagation, u_min=task.u_min,
-                   u_max=task.u_max, terminal_constraints=[target],
+                   u_max=task.u_max, terminal_constraints=constraints, path_constraints=paths,
                    parameters={"target": np.asarray(task.target_hand, float),
                                "q_var": float(task.q_var), "q_var_diag": q_diag,
                                "alpha": float(task.alpha)})
@@ -414,7 +443,20 @@ def _report(task: ReachingTask, plan, arm: Arm6) -> dict:
     hand = arm.hand_np(plan.mean[-1, :2]).tolist()
     return {"endpoint_hand_m": hand, "endpoint_mean_m": hand, "target_m": [float(x) for x in target],
             "endpoint_std_pred_m": endpoint_std_pred(arm, plan.mean[-1], plan.cov[-1]).tolist(),
-            "cocontraction_index": cocontraction_index(plan.u)}
+            "cocontraction_index": cocontraction_index(plan.u), **_hold_report(task, plan, arm)}
+
+
+def _hold_report(task: ReachingTask, plan, arm: Arm6) -> dict:
+    """With a hold: co-contraction during the movement and during the hold, and the hand's
+    predicted std over the hold (the root mean square of each node's, per axis)."""
+    if not task.hold > 0:
+        return {}
+    h = plan.t[1] - plan.t[0]
+    k = int(np.argmax(plan.t >= plan.t[-1] - task.hold - h / 4))  # the hold's first node
+    std = np.array([endpoint_std_pred(arm, plan.mean[i], plan.cov[i]) for i in range(k, plan.N + 1)])
+    return {"cocontraction_index_movement": cocontraction_index(plan.u[:k]),
+            "cocontraction_index_hold": cocontraction_index(plan.u[k:]),
+            "hand_std_hold_rms_m": np.sqrt(np.mean(std ** 2, axis=0)).tolist()}
 
 
 def _check(task: ReachingTask, arm: Arm6, field: str, value) -> None:
