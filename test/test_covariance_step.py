@@ -1,7 +1,7 @@
-"""The congruent covariance step (core.integrate.rk4_congruent, issue 38 item 4): positive
-semidefinite by construction where RK4 on the Lyapunov equation is not, converging to the exact
-covariance of a linear SDE (Van Loan's matrix exponential), and a robot task whose RK4 variance
-cost was unbounded below planned to a positive cost."""
+"""The congruent and midpoint covariance steps (core.integrate.rk4_congruent, rk4_midpoint, issue
+38 items 2 and 4): positive semidefinite by construction where RK4 on the Lyapunov equation is
+not, converging to the exact covariance of a linear SDE (Van Loan's matrix exponential), and a
+robot task whose RK4 variance cost was unbounded below planned to a positive cost."""
 from __future__ import annotations
 
 import dataclasses
@@ -13,7 +13,9 @@ import scipy.linalg as sl
 
 from sooc_ros.core import InvalidProblem, Solver
 from sooc_ros.core.covariance import unvech, vech
-from sooc_ros.core.integrate import rk4, rk4_congruent
+from sooc_ros.core.integrate import rk4, rk4_congruent, rk4_midpoint
+
+STEPS = {"congruent": rk4_congruent, "midpoint": rk4_midpoint}
 
 A = np.array([[0.0, 1.0], [-400.0, -4.0]])  # a stiff joint: 20 rad/s, lightly damped
 HH = np.diag([0.0, 1.0])
@@ -29,11 +31,11 @@ def _exact(T_: float) -> np.ndarray:
     return Phi @ P0 @ Phi.T + Phi @ E[:n, n:]
 
 
-def _steps():
-    """(congruent step, RK4 step) as functions of (P, h)."""
+def _steps(which="congruent"):
+    """(the congruent or midpoint step, RK4 step) as functions of (P, h)."""
     n = A.shape[0]
     m, P, h = ca.SX.sym("m", n), ca.SX.sym("P", n, n), ca.SX.sym("h")
-    _, Pn, _ = rk4_congruent(lambda mm, PP, tt: (ca.DM(A) @ mm, ca.DM(A), ca.DM(HH)), None, m, P, 0.0, h, 1)
+    _, Pn, _ = STEPS[which](lambda mm, PP, tt: (ca.DM(A) @ mm, ca.DM(A), ca.DM(HH)), None, m, P, 0.0, h, 1)
     congruent = ca.Function("c", [P, h], [Pn])
     z = ca.SX.sym("z", n + 3)
 
@@ -53,32 +55,36 @@ def _run(step, N):
     return P
 
 
-def test_the_congruent_step_converges_to_the_exact_covariance():
-    """Relative error against Van Loan's exact P(T) falls at order >= 2.5 (measured 2.6-3.4 for
-    N = 20..320) and is within 3e-4 at N = 40, where RK4's is 3e-4 too."""
-    congruent, _ = _steps()
+@pytest.mark.parametrize("which,order,at40", [("congruent", 2.5, 3e-4), ("midpoint", 1.8, 3e-3)])
+def test_the_covariance_step_converges_to_the_exact_covariance(which, order, at40):
+    """Relative error against Van Loan's exact P(T) falls at the step's order: congruent >= 2.5
+    (measured 2.6-3.4 for N = 20..320; within 3e-4 at N = 40, where RK4's is 3e-4 too), midpoint
+    >= 1.8 (its noise integral is the midpoint rule's: second order globally)."""
+    congruent, _ = _steps(which)
     Pe = _exact(T)
     err = [np.linalg.norm(_run(congruent, N) - Pe) / np.linalg.norm(Pe) for N in (40, 80, 160)]
-    assert err[0] < 3e-4
-    assert err[0] / err[1] > 2 ** 2.5 and err[1] / err[2] > 2 ** 2.5
+    assert err[0] < at40
+    assert err[0] / err[1] > 2 ** order and err[1] / err[2] > 2 ** order
 
 
+@pytest.mark.parametrize("which", list(STEPS))
 @pytest.mark.parametrize("N", [3, 4, 5])
-def test_the_congruent_step_stays_psd_where_rk4_does_not(N):
+def test_the_congruent_step_stays_psd_where_rk4_does_not(N, which):
     """h |A| = 2 .. 3.3: RK4's covariance is indefinite (the failure the step exists for), the
-    congruent one positive definite."""
-    congruent, rk4_step = _steps()
+    congruent and midpoint ones positive definite."""
+    congruent, rk4_step = _steps(which)
     assert np.linalg.eigvalsh(_run(rk4_step, N)).min() < 0
     assert np.linalg.eigvalsh(_run(congruent, N)).min() > 0
 
 
-def test_the_congruent_step_keeps_any_psd_covariance_psd():
+@pytest.mark.parametrize("which", list(STEPS))
+def test_the_congruent_step_keeps_any_psd_covariance_psd(which):
     """Random A (any eigenvalues), a random rank-deficient PSD diffusion and covariance, long
     steps: P+ is PSD to rounding."""
     n = 4
     m, P, h = ca.SX.sym("m", n), ca.SX.sym("P", n, n), ca.SX.sym("h")
     Asym, Hsym = ca.SX.sym("A", n, n), ca.SX.sym("H", n, n)
-    _, Pn, _ = rk4_congruent(lambda mm, PP, tt: (Asym @ mm, Asym, Hsym), None, m, P, 0.0, h, 2)
+    _, Pn, _ = STEPS[which](lambda mm, PP, tt: (Asym @ mm, Asym, Hsym), None, m, P, 0.0, h, 2)
     f = ca.Function("f", [P, Asym, Hsym, h], [Pn])
     rng = np.random.default_rng(3)
     for _ in range(50):

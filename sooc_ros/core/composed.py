@@ -32,7 +32,7 @@ import casadi as ca
 import numpy as np
 
 from .errors import InvalidProblem
-from .integrate import rk4, rk4_congruent
+from .integrate import rk4, rk4_congruent, rk4_midpoint
 from .covariance import _triu_indices, n_vech, unvech
 from .params import call_with_params, layout, split
 from .problem import Problem
@@ -116,8 +116,9 @@ def composed_kernels(problem: Problem, substeps: int, path_fn: ca.Function) -> t
     U, T, H, Pv = ca.MX.sym("u", m), ca.MX.sym("t"), ca.MX.sym("h"), ca.MX.sym("p", npar)
     PS = Pv[n_user:]
 
-    if pb.covariance_step == "congruent":
-        mn, Pn, q = rk4_congruent(lambda mm, PP, tt: fAG(mm, U, tt, PS),
+    if pb.covariance_step in ("congruent", "midpoint"):
+        step = rk4_congruent if pb.covariance_step == "congruent" else rk4_midpoint
+        mn, Pn, q = step(lambda mm, PP, tt: fAG(mm, U, tt, PS),
                                   (lambda mm, PP, tt: integrand(ca.vertcat(mm, ca.vec(PP)[half]), U, tt, Pv))
                                   if nl else None, Zm, ca.reshape(ZP[full], n, n), T, H, substeps)
         zn = ca.vertcat(mn, ca.vec(Pn)[half])

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 from typing import Callable
 
-__all__ = ["rk4", "rk4_congruent", "COVARIANCE_STEPS"]
+__all__ = ["rk4", "rk4_congruent", "rk4_midpoint", "COVARIANCE_STEPS"]
 
-# how an interval integrates the covariance: RK4 on the Lyapunov equation, or the congruent step
-# of rk4_congruent (positive semidefinite by construction)
-COVARIANCE_STEPS = ("rk4", "congruent")
+# how an interval integrates the covariance: RK4 on the Lyapunov equation, the congruent step of
+# rk4_congruent (positive semidefinite by construction), or rk4_midpoint's (also PSD, with the
+# covariance's Jacobian and diffusion evaluated once per step instead of four times)
+COVARIANCE_STEPS = ("rk4", "congruent", "midpoint")
 
 
 def rk4(ode: Callable, y, t, h, substeps: int, nz: int):
@@ -72,4 +73,46 @@ def rk4_congruent(terms: Callable, quad: Callable | None, m, P, t, h, substeps: 
             q = qi if q is None else q + qi
         m = m + hh / 6 * (b1 + 2 * b2 + 2 * b3 + b4)
         P = ca.mtimes([Phi, P, Phi.T]) + noise
+    return m, P, q
+
+
+def _expm_taylor(X, eye):
+    """exp(X) to fourth order (X = h A, small), by Horner's rule."""
+    import casadi as ca
+
+    return eye + ca.mtimes(X, eye + ca.mtimes(X, eye + ca.mtimes(X, eye + X / 4) / 3) / 2)
+
+
+def rk4_midpoint(terms: Callable, quad: Callable | None, m, P, t, h, substeps: int):
+    """As rk4_congruent, with the covariance's Jacobian A and diffusion HH evaluated once per
+    step, at RK4's second stage (the midpoint m + h/2 b, P + h/2 dP): P+ = Phi P Phi' + Q with
+    Phi = exp(h A) and Q = h Phi(h, h/2) HH Phi(h, h/2)' (the midpoint rule for the noise
+    integral; exp to fourth order), positive semidefinite by construction. The mean and the
+    quadratures are RK4's. Errors: mean and quadratures O(h^4); the covariance O(h^3), as
+    rk4_congruent's where A varies. The derivatives of one interval (the NLP's stage Jacobian
+    and Hessian) then differentiate A and HH at one point instead of four: the dynamics' third
+    derivatives, most of a rigid-body robot's stage Hessian, once per step."""
+    import casadi as ca
+
+    hh = h / substeps
+    n = m.shape[0]
+    eye = ca.DM.eye(n)
+    q = None
+    for i in range(substeps):
+        tt = t + i * hh
+        b1, A1, Q1 = terms(m, P, tt)
+        AP = ca.mtimes(A1, P)
+        m2, P2 = m + hh / 2 * b1, P + hh / 2 * (AP + AP.T + Q1)
+        b2, A2, Q2 = terms(m2, P2, tt + hh / 2)
+        b3 = terms(m + hh / 2 * b2, P2, tt + hh / 2)[0]  # the mean's stages: the state's
+        b4 = terms(m + hh * b3, P2, tt + hh)[0]          # own drift (P2: where b depends on P)
+        Phi = _expm_taylor(hh * A2, eye)
+        Half = _expm_taylor(hh / 2 * A2, eye)
+        if quad is not None:
+            m3, m4 = m + hh / 2 * b2, m + hh * b3
+            qi = hh / 6 * (quad(m, P, tt) + 2 * quad(m2, P2, tt + hh / 2) + 2 * quad(m3, P2, tt + hh / 2)
+                           + quad(m4, P2, tt + hh))
+            q = qi if q is None else q + qi
+        m = m + hh / 6 * (b1 + 2 * b2 + 2 * b3 + b4)
+        P = ca.mtimes([Phi, P, Phi.T]) + hh * ca.mtimes([Half, Q2, Half.T])
     return m, P, q

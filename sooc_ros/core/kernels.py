@@ -39,7 +39,7 @@ from . import validation as V
 from .codegen import usable
 from .covariance import n_vech, unvech, vech
 from .composed import composable, composed_kernels, model_function
-from .integrate import rk4, rk4_congruent
+from .integrate import rk4, rk4_congruent, rk4_midpoint
 from .moments import moment_rhs, moment_terms
 from .params import call_with_params, layout, split
 from .problem import Problem
@@ -200,9 +200,10 @@ def interval_rk4(problem: Problem, substeps: int) -> ca.Function:
         terms = [ca.SX(call_with_params(fn, (mm, PP, u, tt), pd)) for fn in running.values()]
         return ca.vertcat(*terms) if terms else ca.SX(0, 1)
 
-    if pb.covariance_step == "congruent":
+    if pb.covariance_step in ("congruent", "midpoint"):
         mt = moment_terms(s, pb.propagation)
-        mn, Pn, q = rk4_congruent(lambda mm, PP, tt: mt(mm, PP, u, tt, ps),
+        step = rk4_congruent if pb.covariance_step == "congruent" else rk4_midpoint
+        mn, Pn, q = step(lambda mm, PP, tt: mt(mm, PP, u, tt, ps),
                                   integrands_mP if nl else None, z[:n], unvech(z[n:], n), t, h, substeps)
         return ca.Function("interval", [z, u, t, h, p], [ca.vertcat(mn, vech(Pn)), q if nl else ca.SX(0, 1)])
     rhs = moment_rhs(s, pb.propagation)
