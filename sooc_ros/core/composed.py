@@ -55,6 +55,14 @@ def model_function(problem: Problem) -> ca.Function:
     return ca.Function("fAG", [x, u, t, ps], [f, ca.jacobian(f, x), G @ G.T], ONE_DIRECTION)
 
 
+def drift_function(problem: Problem) -> ca.Function:
+    """f(x, u, t, p_system) -> f alone (the midpoint step's mean stages)."""
+    s = problem.system
+    x, u, t = ca.SX.sym("x", s.n), ca.SX.sym("u", s.m), ca.SX.sym("t")
+    ps = ca.SX.sym("p", int(s.default_parameter_vector().size))
+    return ca.Function("f", [x, u, t, ps], [s.f_p(x, u, t, ps)], ONE_DIRECTION)
+
+
 def composable(problem: Problem) -> Optional[str]:
     """None when the composed kernels serve ``problem``, else why not: the propagation must keep
     the mean independent of P and the covariance ODE linear in P, and no running-cost term may be
@@ -117,10 +125,14 @@ def composed_kernels(problem: Problem, substeps: int, path_fn: ca.Function) -> t
     PS = Pv[n_user:]
 
     if pb.covariance_step in ("congruent", "midpoint"):
+        extra = {}
+        if pb.covariance_step == "midpoint":
+            f_only = drift_function(pb)
+            extra["drift"] = lambda mm, PP, tt: f_only(mm, U, tt, PS)
         step = rk4_congruent if pb.covariance_step == "congruent" else rk4_midpoint
         mn, Pn, q = step(lambda mm, PP, tt: fAG(mm, U, tt, PS),
-                                  (lambda mm, PP, tt: integrand(ca.vertcat(mm, ca.vec(PP)[half]), U, tt, Pv))
-                                  if nl else None, Zm, ca.reshape(ZP[full], n, n), T, H, substeps)
+                         (lambda mm, PP, tt: integrand(ca.vertcat(mm, ca.vec(PP)[half]), U, tt, Pv))
+                         if nl else None, Zm, ca.reshape(ZP[full], n, n), T, H, substeps, **extra)
         zn = ca.vertcat(mn, ca.vec(Pn)[half])
         l = ca.sum1(q) if nl else ca.MX(0)
     else:

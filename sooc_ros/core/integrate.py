@@ -83,7 +83,8 @@ def _expm_taylor(X, eye):
     return eye + ca.mtimes(X, eye + ca.mtimes(X, eye + ca.mtimes(X, eye + X / 4) / 3) / 2)
 
 
-def rk4_midpoint(terms: Callable, quad: Callable | None, m, P, t, h, substeps: int):
+def rk4_midpoint(terms: Callable, quad: Callable | None, m, P, t, h, substeps: int,
+                 drift: Callable | None = None):
     """As rk4_congruent, with the covariance's Jacobian A and diffusion HH evaluated once per
     step, at RK4's second stage (the midpoint m + h/2 b, P + h/2 dP): P+ = Phi P Phi' + Q with
     Phi = exp(h A) and Q = h Phi(h, h/2) HH Phi(h, h/2)' (the midpoint rule for the noise
@@ -91,21 +92,25 @@ def rk4_midpoint(terms: Callable, quad: Callable | None, m, P, t, h, substeps: i
     quadratures are RK4's. Errors: mean and quadratures O(h^4); the covariance O(h^3), as
     rk4_congruent's where A varies. The derivatives of one interval (the NLP's stage Jacobian
     and Hessian) then differentiate A and HH at one point instead of four: the dynamics' third
-    derivatives, most of a rigid-body robot's stage Hessian, once per step."""
+    derivatives, most of a rigid-body robot's stage Hessian, once per step. drift(m, P, t) -> b:
+    the mean's derivative alone, for the stages that need nothing else (default: terms' first
+    output; an MX call of a function with all three outputs would differentiate all three)."""
     import casadi as ca
 
     hh = h / substeps
     n = m.shape[0]
     eye = ca.DM.eye(n)
     q = None
+    drift = drift or (lambda mm, PP, tt: terms(mm, PP, tt)[0])
     for i in range(substeps):
         tt = t + i * hh
-        b1, A1, Q1 = terms(m, P, tt)
+        b1 = drift(m, P, tt)
+        _, A1, Q1 = terms(m, P, tt)  # for P2 only (unused, and not evaluated, where A ignores P)
         AP = ca.mtimes(A1, P)
         m2, P2 = m + hh / 2 * b1, P + hh / 2 * (AP + AP.T + Q1)
         b2, A2, Q2 = terms(m2, P2, tt + hh / 2)
-        b3 = terms(m + hh / 2 * b2, P2, tt + hh / 2)[0]  # the mean's stages: the state's
-        b4 = terms(m + hh * b3, P2, tt + hh)[0]          # own drift (P2: where b depends on P)
+        b3 = drift(m + hh / 2 * b2, P2, tt + hh / 2)  # the mean's stages: the state's
+        b4 = drift(m + hh * b3, P2, tt + hh)          # own drift (P2: where b depends on P)
         Phi = _expm_taylor(hh * A2, eye)
         Half = _expm_taylor(hh / 2 * A2, eye)
         if quad is not None:
