@@ -29,11 +29,11 @@ def _point(K, pb, seed: int):
 
 
 @pytest.mark.parametrize("fields,substeps", [({}, 1), ({"joint_limits": True, "noise": "signal"}, 2),
-                                             ({"covariance_step": "rk4"}, 1)])
+                                             ({"covariance_step": "rk4"}, 1), ({"covariance_step": "midpoint"}, 1)])
 def test_composed_kernels_equal_the_expanded_ones_and_finite_differences(fields, substeps):
     """On the planar arm (dense M(q), torque noise through M^-1; with joint-limit path constraints
     and signal-dependent noise, two RK4 substeps; with the congruent covariance step, the urdf
-    model's default, and with RK4's), at 5 random points: the composed step, its
+    model's default, with the midpoint one and with RK4's), at 5 random points: the composed step, its
     Jacobian and its Lagrangian's Hessian equal the expanded kernels' to 1e-10 relative, and the
     Jacobian equals central differences of the step to 1e-6."""
     spec = load_task(config_dir() / "planar2.yaml", {"N": 20, **fields})

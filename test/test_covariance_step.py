@@ -100,7 +100,8 @@ def test_a_robot_task_rk4_made_unbounded_plans_to_a_positive_cost(tmp_path, monk
     """The planar arm at sigma = 0.051 N m/sqrt(s), q_var = 619, +-2 N m, T = 1.16 s, N = 30 (found
     by a random search of tasks): with RK4's covariance step the solver drives the final
     covariance indefinite and the cost to about -2e6 (Ipopt 'succeeds'); with the congruent step,
-    the urdf model's default, the Riccati IPM converges to a positive cost and a PSD covariance."""
+    the urdf model's default, and with the midpoint one, the Riccati IPM converges to a positive
+    cost and a PSD covariance."""
     pytest.importorskip("adam")
     from sooc_ros.models.files import config_dir
     from sooc_ros.models.tasks import load_task
@@ -109,10 +110,11 @@ def test_a_robot_task_rk4_made_unbounded_plans_to_a_positive_cost(tmp_path, monk
     spec = load_task(config_dir() / "planar2.yaml", {"N": 30, "q_var": 618.55, "sigma": 0.05138,
                                                      "tau_max": 2.0, "T": 1.1589})
     assert spec.problem.covariance_step == "congruent"
-    plan = Solver(spec.problem, **spec.solver, codegen=True).solve()
-    assert plan.success and plan.meta["method"] == "riccati_ipm", plan.status
-    assert plan.cost > 0 and plan.cost_terms["variance"] > 0
-    assert min(np.linalg.eigvalsh(P).min() for P in plan.cov) >= -1e-12
+    for step in ("congruent", "midpoint"):
+        plan = Solver(dataclasses.replace(spec.problem, covariance_step=step), **spec.solver, codegen=True).solve()
+        assert plan.success and plan.meta["method"] == "riccati_ipm", (step, plan.status)
+        assert plan.cost > 0 and plan.cost_terms["variance"] > 0
+        assert min(np.linalg.eigvalsh(P).min() for P in plan.cov) >= -1e-12
     old = Solver(dataclasses.replace(spec.problem, covariance_step="rk4"), **spec.solver,
                  codegen=True).solve()
     assert old.cost < 0 and min(np.linalg.eigvalsh(P).min() for P in old.cov) < 0
