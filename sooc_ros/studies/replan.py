@@ -293,6 +293,8 @@ def delay_figure(plt, report: dict):
         rows = [r for r in report["rows"] if r["measurement_std"] == float(sm)]
         xs = [r["delay_s"] * 1e3 for r in rows]
         for key, (colour, mark) in styles.items():
+            if not all(key in r for r in rows):  # a joined report's column without this variant
+                continue
             axes[0, c].errorbar(xs, [r[key]["endpoint_std"] * scale for r in rows],
                                 yerr=[2 * r[key]["endpoint_std_se"] * scale for r in rows], color=colour,
                                 marker=mark, capsize=3, label=report["variants"][key])
@@ -302,6 +304,8 @@ def delay_figure(plt, report: dict):
                        title=f"measurement noise std {sm:g} (state units)\nprecision, ±2 s.e.")
         axes[1, c].set(xlabel="sensory delay (ms)", ylabel="effort ∫ uᵀu dt", title="effort, ±2 s.e.")
         for key in replanned:
+            if not all(key in r for r in rows):
+                continue
             colour, mark = styles[key]
             pd = [r["paired"][f"{key}_minus_open_loop"] for r in rows]
             axes[2, c].errorbar(xs, [p["difference"] * scale for p in pd], yerr=[2 * p["se"] * scale for p in pd],
