@@ -71,19 +71,25 @@ def test_replanning_from_the_filter_beats_replanning_from_raw_measurements():
     """The ROS-free closed loop (replanning.closed_loop) under 0.01 measurement noise, no delay,
     re-planning every 2 intervals, q_var 0, the same noise in both: from the filter's estimate and
     covariance the hand's end-point spread is below half of what re-planning from each raw
-    measurement gives (16 trials: each spread's SE is ~18 %), and fewer re-plans fail."""
+    measurement gives (16 trials: each spread's SE is ~18 %). With the hard terminal constraint in
+    every re-plan (soft_terminal 0) fewer re-plans fail from the filter; with the soft last
+    re-plans (the default) none fails either way."""
     from sooc_ros.replanning import compare, closed_loop
 
     spec = load_task("arm_reaching.yaml", {"N": 60, "q_var": 0.0})
-    ctrl = ShrinkingHorizon.of_spec(spec, measurement_cov=M * np.eye(4))
-    plan = ctrl.plan(spec.problem.m0, P0=spec.problem.P0)
-    out = {}
-    for est in (False, True):
-        res = closed_loop(ctrl, plan, 16, every=2, seed=4, measurement_noise=M * np.eye(4), estimate=est)
-        out[est] = (np.array(compare(ctrl, plan, res)["replanned"]["endpoint_std_mc_m"]), res.failures)
-    (raw, raw_failed), (filt, filt_failed) = out[False], out[True]
-    assert np.all(filt < 0.5 * raw), (filt, raw)
-    assert filt_failed < raw_failed, (filt_failed, raw_failed)
+    for soft in (4, 0):
+        ctrl = ShrinkingHorizon.of_spec(spec, measurement_cov=M * np.eye(4), soft_terminal=soft)
+        plan = ctrl.plan(spec.problem.m0, P0=spec.problem.P0)
+        out = {}
+        for est in (False, True):
+            res = closed_loop(ctrl, plan, 16, every=2, seed=4, measurement_noise=M * np.eye(4), estimate=est)
+            out[est] = (np.array(compare(ctrl, plan, res)["replanned"]["endpoint_std_mc_m"]), res.failures)
+        (raw, raw_failed), (filt, filt_failed) = out[False], out[True]
+        assert np.all(filt < 0.5 * raw), (soft, filt, raw)
+        if soft:
+            assert raw_failed == filt_failed == 0
+        else:
+            assert filt_failed < raw_failed, (filt_failed, raw_failed)
 
 
 def test_the_plans_lqg_gains_on_the_filters_estimate_close_the_loop():
