@@ -68,6 +68,10 @@ TRIAL_QUEUE = 1000  # what our readers of the simulated streams keep (READ_DEPTH
 # states). A window must stay well under ~100 KB: trials of N = 60 are ~4 KB each
 BURST_DEPTH = 100  # joint states and hand points (~100 bytes)
 TRIAL_BURST_DEPTH = 10  # simulated/trial
+# simulated/summary: one per plan, "superseded" ones in bursts when plans come faster than the
+# batches; a reliable KEEP_LAST writer drops a sample not yet acknowledged once its depth is
+# full, and a loaded reader acknowledges late, so the writer keeps this many
+SUMMARY_DEPTH = 1000
 
 # name -> (message type, QoS) as published
 TOPICS = {
@@ -89,7 +93,7 @@ TOPICS = {
     SIM_JOINT_STATES: ("sensor_msgs/msg/JointState", stream(BURST_DEPTH)),
     SIM_HAND: ("geometry_msgs/msg/PointStamped", stream(BURST_DEPTH)),
     SIM_TRIAL: ("trajectory_msgs/msg/JointTrajectory", stream(TRIAL_BURST_DEPTH)),
-    SIM_SUMMARY: ("diagnostic_msgs/msg/DiagnosticStatus", latched(10)),
+    SIM_SUMMARY: ("diagnostic_msgs/msg/DiagnosticStatus", latched(SUMMARY_DEPTH)),
     SIM_MARKERS: ("visualization_msgs/msg/MarkerArray", latched(1)),
     RECORDER_STATUS: ("diagnostic_msgs/msg/DiagnosticStatus", latched(10)),
 }

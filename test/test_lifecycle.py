@@ -34,8 +34,16 @@ def _call(client, srv, request, timeout=180.0):
 
 
 def _state(client, name) -> str:
+    """The node's lifecycle state. GetState is asked again if no answer came in 10 s (three
+    tries): a service found by wait_for_service may not have matched the client's response
+    reader yet, and a response sent before that match is lost (Fast DDS; a clean CI run lost
+    one under load); asking again changes nothing."""
     srv = client.lifecycle[name][1]
-    return _call(client, srv, GetState.Request(), 30).current_state.label
+    for _ in range(2):
+        fut = srv.call_async(GetState.Request())
+        if client.wait_for(fut.done, 10):
+            return fut.result().current_state.label
+    return _call(client, srv, GetState.Request(), 10).current_state.label
 
 
 def _transition(client, name, label) -> bool:

@@ -314,7 +314,7 @@ def arm_plan():
 class _SimulatorRig:
     """A plant simulator process and a client publishing plans to it, collecting summaries."""
 
-    def __init__(self, tmp_path, ns: str, trials: int, **params) -> None:
+    def __init__(self, tmp_path, ns: str, trials: int, depth: int = 1, **params) -> None:
         from diagnostic_msgs.msg import DiagnosticStatus
         from std_msgs.msg import Float64MultiArray
         from trajectory_msgs.msg import JointTrajectory
@@ -332,9 +332,9 @@ class _SimulatorRig:
                 self.summaries.setdefault(C.diagnostic_values(m)["plan_stamp"], []).append(m)
 
         self.c.node.create_subscription(DiagnosticStatus, f"{ns}/simulated/summary", on_summary, qos_reliable(10000))
-        self.pu = self.c.node.create_publisher(JointTrajectory, f"{ns}/muscle_commands", qos_latched(1))
-        self.pm = self.c.node.create_publisher(JointTrajectory, f"{ns}/predicted_mean", qos_latched(1))
-        self.pc = self.c.node.create_publisher(Float64MultiArray, f"{ns}/predicted_covariance", qos_latched(1))
+        self.pu = self.c.node.create_publisher(JointTrajectory, f"{ns}/muscle_commands", qos_latched(depth))
+        self.pm = self.c.node.create_publisher(JointTrajectory, f"{ns}/predicted_mean", qos_latched(depth))
+        self.pc = self.c.node.create_publisher(Float64MultiArray, f"{ns}/predicted_covariance", qos_latched(depth))
         assert self.c.wait_for(lambda: all(p.get_subscription_count() >= 1 for p in (self.pu, self.pm, self.pc)), 30)
 
     def publish(self, plan, stamp, scale: float = 1.0) -> str:
@@ -364,11 +364,12 @@ def test_simulator_every_plan_every_20ms_gets_one_summary(tmp_path, arm_plan):
     callback, or left waiting for a partner that never came)."""
     from diagnostic_msgs.msg import DiagnosticStatus
 
-    # scheme euler: the per-batch work this message-rate test was sized with. With stochastic Heun
-    # (1.4x the work a batch) a clean CI run left 37 of 250 plans without a summary under
-    # cpu_load(3): a throughput limit of the simulator under load that superseding should remove
-    # (issue notes), not what this test is about
-    rig = _SimulatorRig(tmp_path, "/sim20", trials=20, scheme="euler")
+    # scheme euler: the per-batch work this message-rate test was sized with (Heun: 1.4x). The
+    # plan writers keep 300 samples: a reliable KEEP_LAST writer of depth 1 (the planner's) drops
+    # a plan its reader has not acknowledged yet when the next is written, and under cpu_load(3)
+    # whole plans then never reached the simulator (10-37 of 250 in clean CI runs); what this test
+    # checks is what the simulator does with every plan it receives
+    rig = _SimulatorRig(tmp_path, "/sim20", trials=20, scheme="euler", depth=300)
     try:
         warm = rig.publish(arm_plan, (99, 0))  # both sides matched: nothing below is sent unseen
         assert rig.c.wait_for(lambda: rig.got(warm), 60)
