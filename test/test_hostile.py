@@ -83,8 +83,11 @@ def test_planner_refuses_a_parameter_its_plugin_raises_on_and_stays_up(monkeypat
         pc = AsyncParameterClient(client.node, f"{ns}/sooc_planner")
         assert pc.wait_for_services(60.0)
         for value in (666.0, 5.0):
-            fut = pc.set_parameters([Parameter("task.q_var", value=value)])
-            assert client.wait_for(fut.done, 10), "the set-parameters call was never answered"
+            for _ in range(3):  # a response sent before the client's reader matched is lost: ask again
+                fut = pc.set_parameters([Parameter("task.q_var", value=value)])
+                if client.wait_for(fut.done, 10):
+                    break
+            assert fut.done(), "the set-parameters call was never answered"
             res = fut.result().results[0]
             if value == 666.0:
                 assert not res.successful and "RuntimeError" in res.reason and "own bug" in res.reason, res.reason
