@@ -376,18 +376,30 @@ class PlantSimulator:
         if cfg.feedback:
             summary.update(self._feedback_values(plan, mc, law))
         if open_loop is not None:
-            model, task, ctx = self.model, self.task, self.context
-            ol = E.endpoint_stats(model, task, ctx, open_loop[:, -1], E.endpoints(model, task, ctx, plan.mean[-1]),
-                                  cfg.hit_radius)
-            summary.update({"feedback": "applied on the Kalman filter's estimate",
-                            E.key(model, "endpoint_std_mc_open_loop"): ol[E.key(model, "endpoint_std_mc")],
-                            "hit_rate_open_loop": ol["hit_rate"]})
+            summary.update(feedback="applied on the Kalman filter's estimate", **self._open_loop_values(plan, open_loop))
         return BatchResult(stamp, plan, mc, summary, self.scene(mc.paths), open_loop_paths=open_loop)
+
+    def _trials_result(self, plan: Plan, paths: np.ndarray, predicted_cov: np.ndarray, seed) -> MonteCarloResult:
+        """The MonteCarloResult of trials run outside monte_carlo (closed loops), their moments
+        compared with the plan's mean and predicted_cov."""
+        from .core.montecarlo import compare, sample_statistics
+
+        mean, cov = sample_statistics(paths)
+        me, rel, final = compare(plan.mean, predicted_cov, mean, cov)
+        return MonteCarloResult(t=plan.t, paths=paths, mean=mean, cov=cov, mean_error=me, cov_rel_error=rel,
+                                final_cov_rel_error=final, samples=paths.shape[0], dt=self.config.dt, seed=seed)
+
+    def _open_loop_values(self, plan: Plan, open_loop: np.ndarray) -> dict:
+        """The open-loop trials' end-point std and hit rate (the same noise as a closed loop's)."""
+        model, task, ctx = self.model, self.task, self.context
+        ol = E.endpoint_stats(model, task, ctx, open_loop[:, -1], E.endpoints(model, task, ctx, plan.mean[-1]),
+                              self.config.hit_radius)
+        return {E.key(model, "endpoint_std_mc_open_loop"): ol[E.key(model, "endpoint_std_mc")],
+                "hit_rate_open_loop": ol["hit_rate"]}
 
     def _filtered_feedback(self, plan: Plan, law, seed) -> tuple:
         """(MonteCarloResult of the trials under the law on the filter's estimate, the open-loop
         paths under the same noise): replanning.closed_loop with the law, on this plant."""
-        from .core.montecarlo import compare, sample_statistics
         from .replanning import closed_loop
 
         cfg = self.config
@@ -398,12 +410,7 @@ class PlantSimulator:
         res = closed_loop(est, plan, cfg.trials, every, dt=cfg.dt, seed=seed,  # from the plan's N(m0, P0)
                           measurement_noise=self.measurement_cov if np.any(self.measurement_cov) else None,
                           delay_in=D, delay_out=D_out, law=law, stepper=self.stepper)
-        paths = res.paths_replan
-        mean, cov = sample_statistics(paths)
-        me, rel, final = compare(plan.mean, law.cov, mean, cov)
-        mc = MonteCarloResult(t=plan.t, paths=paths, mean=mean, cov=cov, mean_error=me, cov_rel_error=rel,
-                              final_cov_rel_error=final, samples=paths.shape[0], dt=cfg.dt, seed=seed)
-        return mc, res.paths_open
+        return self._trials_result(plan, res.paths_replan, law.cov, seed), res.paths_open
 
     def _feedback_values(self, plan: Plan, mc: MonteCarloResult, law) -> dict:
         """What a feedback batch reports: whether the gains applied, the predicted end-point std
@@ -432,26 +439,18 @@ class PlantSimulator:
     def run_closed_loop(self, stamp: tuple, plan: Plan, send, wait, replies, cancelled=None) -> BatchResult:
         """One closed-loop batch (ClosedLoop); its summary compares the re-planned trials with the
         open-loop plan's prediction and with the open-loop trials under the same noise."""
-        from .core.montecarlo import compare, sample_statistics
-
         cfg = self.config
         seed = None if cfg.seed < 0 else int(cfg.seed)
         pr, po, U, stats = ClosedLoop(self).run(plan, send, wait, replies, np.random.default_rng(seed),
                                                 cancelled=cancelled)
-        mean, cov = sample_statistics(pr)
-        me, rel, final = compare(plan.mean, plan.cov, mean, cov)
-        mc = MonteCarloResult(t=plan.t, paths=pr, mean=mean, cov=cov, mean_error=me, cov_rel_error=rel,
-                              final_cov_rel_error=final, samples=pr.shape[0], dt=cfg.dt, seed=seed)
+        mc = self._trials_result(plan, pr, plan.cov, seed)
         summary = self.summarize(plan, mc, seed)
         h = float(plan.t[1] - plan.t[0])
         summary.update(closed_loop=True, **stats.summary(max(1, round(cfg.replan_period / h)) * h))
         model, task, ctx = self.model, self.task, self.context
-        target = E.endpoints(model, task, ctx, plan.mean[-1])
-        ol = E.endpoint_stats(model, task, ctx, po[:, -1], target, cfg.hit_radius)
         summary.update({"effort_open_loop": E.effort(plan.u, h),
                         "effort_replanned": float(np.mean([E.effort(u, h) for u in U])),
-                        E.key(model, "endpoint_std_mc_open_loop"): ol[E.key(model, "endpoint_std_mc")],
-                        "hit_rate_open_loop": ol["hit_rate"]})
+                        **self._open_loop_values(plan, po)})
         summary.update({f"{k}_open_loop": v for k, v in E.controls_values(model, task, ctx, plan.mean, plan.u).items()})
         summary.update({f"{k}_replanned": v for k, v in E.mean_values(
             [E.controls_values(model, task, ctx, x, u) for x, u in zip(pr, U)]).items()})
