@@ -40,12 +40,17 @@ def test_dynamics_equal_pinocchios_at_random_states(robot, joints, ee):
     """M(q), the bias forces h(q, q'), the drift's forward dynamics, the end effector's position
     and its Jacobian equal Pinocchio's (CRBA, nonLinearEffects, ABA, frame placement and
     Jacobian) to 1e-9 at 20 random states; the dispersion is M^-1 sigma (additive) or
-    M^-1 sigma diag(|tau|) (signal-dependent)."""
+    M^-1 sigma diag(|tau|) (signal-dependent). The inverse dynamics equal Pinocchio's RNEA, and the
+    drift's closed-form Jacobian (what the kernels differentiate) Pinocchio's analytical ABA
+    derivatives, with the antagonistic pair's springs too."""
     dyn = RobotDynamics(find_urdf(str(_config("planar2.urdf")) if robot == "planar2" else robot), joints, ee)
     model, data = _pinocchio(dyn)
     sys_ = system(dyn, RobotTask(urdf=robot, sigma=0.3))
     signal = system(dyn, RobotTask(urdf=robot, sigma=0.3, noise="signal"))
     n = dyn.nq
+    pair_task = RobotTask(urdf=robot, actuation="antagonistic", tau_max=4.0, k0=2.0, k_activation=7.0,
+                          q_rest=list(np.linspace(-0.5, 0.5, n)))
+    pair = system(dyn, pair_task)
     frame = model.getFrameId(ee)
     rng = np.random.default_rng(7)
     lo = np.where(np.isfinite(dyn.lower), dyn.lower, -np.pi)
@@ -59,6 +64,23 @@ def test_dynamics_equal_pinocchios_at_random_states(robot, joints, ee):
         f = np.array(sys_.f(np.r_[q, v], tau, 0.0)).ravel()
         np.testing.assert_allclose(f[:n], v, atol=0)
         np.testing.assert_allclose(f[n:], pin.aba(model, data, q, v, tau), atol=1e-9)
+        a = rng.uniform(-3, 3, n)
+        np.testing.assert_allclose(np.array(dyn.ID(q, v, a)).ravel(), pin.rnea(model, data, q, v, a), atol=1e-9)
+        pin.computeABADerivatives(model, data, q, v, tau)
+        A = np.array(sys_.jacobian_x()(np.r_[q, v], tau, 0.0, sys_.default_parameter_vector()))
+        np.testing.assert_allclose(A[:n], np.hstack([np.zeros((n, n)), np.eye(n)]), atol=0)
+        np.testing.assert_allclose(A[n:, :n], data.ddq_dq, atol=1e-8)
+        np.testing.assert_allclose(A[n:, n:], data.ddq_dv, atol=1e-8)
+        # antagonistic: tau = tau_max (u+ - u-) - (k0 + k_act (u+ + u-)) (q - q_rest)
+        up, um = rng.uniform(0, 1, n), rng.uniform(0, 1, n)
+        u2 = np.ravel(np.column_stack([up, um]))
+        tm = pair_task.tau_max * np.ones(n)
+        stiff = pair_task.k0 + pair_task.k_activation * (up + um)
+        tq = tm * (up - um) - stiff * (q - np.asarray(pair_task.q_rest, float))
+        pin.computeABADerivatives(model, data, q, v, tq)
+        Ap = np.array(pair.jacobian_x()(np.r_[q, v], u2, 0.0, pair.default_parameter_vector()))
+        np.testing.assert_allclose(Ap[n:, :n], data.ddq_dq - data.Minv @ np.diag(stiff), atol=1e-8)
+        np.testing.assert_allclose(Ap[n:, n:], data.ddq_dv, atol=1e-8)
         G = np.array(sys_.G(np.r_[q, v], tau, 0.0))
         np.testing.assert_allclose(G[n:], 0.3 * np.linalg.inv(M), atol=1e-9)
         np.testing.assert_allclose(G[:n], 0.0, atol=0)

@@ -52,7 +52,7 @@ def model_function(problem: Problem) -> ca.Function:
     ps = ca.SX.sym("p", int(s.default_parameter_vector().size))
     f = s.f_p(x, u, t, ps)
     G = s.G_p(x, u, t, ps)
-    return ca.Function("fAG", [x, u, t, ps], [f, ca.jacobian(f, x), G @ G.T], ONE_DIRECTION)
+    return ca.Function("fAG", [x, u, t, ps], [f, s.jacobian_x()(x, u, t, ps), G @ G.T], ONE_DIRECTION)
 
 
 def drift_function(problem: Problem) -> ca.Function:

@@ -121,7 +121,7 @@ def _interval_function(problem: Problem, substeps: int = 2) -> ca.Function:
     xs, us, ts = ca.SX.sym("xs", n), ca.SX.sym("us", m), ca.SX.sym("ts")
     f = s.f_p(xs, us, ts, ps)
     G = s.G_p(xs, us, ts, ps)
-    terms = ca.Function("terms", [xs, us, ts, ps], [f, ca.jacobian(f, xs), G @ G.T])
+    terms = ca.Function("terms", [xs, us, ts, ps], [f, s.jacobian_x()(xs, us, ts, ps), G @ G.T])
     mn, Pn, _ = rk4_congruent(lambda mm, PP, tt: terms(mm, u, tt, ps), None, x, ca.SX.zeros(n, n),
                               t, h, substeps)
     Phi = ca.jacobian(mn, x)

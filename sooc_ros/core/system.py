@@ -33,6 +33,12 @@ class StochasticSystem:
     Gaussian expectations of eq. 11-12 in closed form: b = E[f] (n,), A = E[df/dx] (n, n),
     HH = E[G G^T] (n, n), all under N(m, P); it is needed by the ``gaussian`` propagation.
 
+    ``drift_jacobian(x, u, t) -> df/dx``, shape (n, n), optionally gives the drift's Jacobian in
+    a form cheaper than differentiating ``drift`` (a robot's -M^-1 dID/dx at the forward dynamics'
+    acceleration instead of AD through a symbolic solve): the moment propagation, the composed
+    kernels and the feedback law use it, and every derivative of it they take. It must equal
+    ca.jacobian of the drift (tests check a model's against that and an independent oracle).
+
     ``parameters`` declares run-time numbers of the system (name -> default), typically noise
     magnitudes: drift, dispersion and gaussian_moments that ask for it (a last argument ``p``, see
     core.params) get a dict of them, and the planner's compiled code takes them as inputs, so a new
@@ -46,6 +52,7 @@ class StochasticSystem:
     drift: DriftFn
     dispersion: DriftFn
     gaussian_moments: Optional[GaussianMomentsFn] = None
+    drift_jacobian: Optional[DriftFn] = None
     state_names: Sequence[str] = ()
     control_names: Sequence[str] = ()
     name: str = "system"
@@ -76,6 +83,8 @@ class StochasticSystem:
         self.G = ca.Function("G", [x, u, t], [self.G_p(x, u, t, p0)], ["x", "u", "t"], ["G"])
         self._x, self._u, self._t, self._p = x, u, t, ps
         self._fx, self._Gx = f, G
+        self._Ax = (_column(call_with_params(self.drift_jacobian, (x, u, t), pd), self.n, self.n,
+                            "drift_jacobian(x, u, t)") if self.drift_jacobian is not None else None)
         if not self.state_names:
             self.state_names = tuple(f"x{i}" for i in range(self.n))
         if not self.control_names:
@@ -93,19 +102,20 @@ class StochasticSystem:
 
     # Symbolic pieces used by moment propagation; evaluated at (x, u, t, p) symbols of the caller.
     def jacobian_x(self) -> ca.Function:
-        """df/dx as a Function of (x, u, t, p), shape (n, n)."""
-        J = ca.jacobian(self._fx, self._x)
+        """df/dx as a Function of (x, u, t, p), shape (n, n): drift_jacobian's where given."""
+        J = self._Ax if self._Ax is not None else ca.jacobian(self._fx, self._x)
         return ca.Function("dfdx", [self._x, self._u, self._t, self._p], [J])
 
     def hessians_x(self) -> list[ca.Function]:
         """[d^2 f_i / dx^2 for each i], each a Function of (x, u, t, p), shape (n, n)."""
         out = []
         for i in range(self.n):
-            H, _ = ca.hessian(self._fx[i], self._x)
+            H = (ca.jacobian(self._Ax[i, :], self._x) if self._Ax is not None
+                 else ca.hessian(self._fx[i], self._x)[0])
             out.append(ca.Function(f"d2f{i}dx2", [self._x, self._u, self._t, self._p], [H]))
         return out
 
     def is_affine_in_x(self) -> bool:
         """True when f is affine in x and G does not depend on x (the linear SDE of eq. 4)."""
-        J = ca.jacobian(self._fx, self._x)
+        J = self._Ax if self._Ax is not None else ca.jacobian(self._fx, self._x)
         return not ca.depends_on(J, self._x) and not ca.depends_on(self._Gx, self._x)

@@ -141,6 +141,45 @@ def reduced_urdf(text: str, joints: list) -> str:
     return ET.tostring(root, encoding="unicode")
 
 
+def inverse_dynamics(rbd, q, dq, ddq, g) -> ca.SX:
+    """tau = M(q) ddq + h(q, dq) by the recursive Newton-Euler algorithm on adam's kinematic tree
+    (adam's own ``rnea`` has no joint accelerations): the fixed base at rest, gravity as adam's
+    (a base acceleration of -g), spatial vectors in adam's order (linear, angular)."""
+    math = rbd.math
+    q, dq, ddq = rbd._convert_to_arraylike(q, dq, ddq)
+    zero = math.zeros_like(q[..., 0])
+    a0 = -math.asarray(ca.DM(np.asarray(g, float)))
+    v, a, f, X = {}, {}, {}, {}
+    root = rbd._root_index
+    for idx in rbd._node_indices:
+        if idx == root:
+            X[idx] = rbd._root_spatial_transform
+            v[idx] = math.zeros_like(a0)
+            a[idx] = math.mxv(X[idx], a0)
+            continue
+        j = rbd._joint_indices_per_node[idx]
+        parent = rbd._parent_indices[idx]
+        X[idx] = rbd._joints_per_node[idx].spatial_transform(q=q[..., j] if j is not None else zero)
+        phi = rbd._motion_subspaces[idx]
+        phi_qd = math.vxs(phi, dq[..., j] if j is not None else zero)
+        v[idx] = math.mxv(X[idx], v[parent]) + phi_qd
+        a[idx] = (math.mxv(X[idx], a[parent]) + math.vxs(phi, ddq[..., j] if j is not None else zero)
+                  + math.mxv(math.spatial_skew(v[idx]), phi_qd))
+        inertia = rbd._spatial_inertias[idx]
+        f[idx] = math.mxv(inertia, a[idx]) + math.mxv(math.spatial_skew_star(v[idx]), math.mxv(inertia, v[idx]))
+    tau = [None] * rbd.NDoF
+    for idx in rbd._rev_node_indices:
+        if idx == root:
+            continue
+        j = rbd._joint_indices_per_node[idx]
+        if j is not None:
+            tau[j] = math.mxv(math.swapaxes(rbd._motion_subspaces[idx], -2, -1), f[idx])
+        parent = rbd._parent_indices[idx]
+        if parent != root:
+            f[parent] = f[parent] + math.mxv(math.swapaxes(X[idx], -2, -1), f[idx])
+    return ca.vertcat(*[t.array for t in tau])
+
+
 class RobotDynamics:
     """A URDF's actuated joints, limits, end effector and adam's CasADi dynamics of them."""
 
@@ -180,13 +219,23 @@ class RobotDynamics:
             raise ValueError(f"the urdf model needs adam-robotics with CasADi ({exc}): "
                              "pip install \"sooc_ros[robots]\" (or \"adam-robotics[casadi]\")") from None
 
+        gravity = np.array([0.0, 0.0, -GRAVITY, 0.0, 0.0, 0.0])
         with silenced(2):  # urdf_parser_py prints each attribute it does not know (the Panda's friction)
-            self.kd = adam_casadi.KinDynComputations(self.text, self.joints, None,
-                                                     np.array([0.0, 0.0, -GRAVITY, 0.0, 0.0, 0.0]))
+            self.kd = adam_casadi.KinDynComputations(self.text, self.joints, None, gravity)
         q, dq = ca.SX.sym("q", self.nq), ca.SX.sym("dq", self.nq)
         H, v0 = ca.SX.eye(4), ca.SX.zeros(6)
         self.M = ca.Function("M", [q], [self.kd.mass_matrix(H, q)[6:, 6:]], {"cse": True})
         self.h = ca.Function("h", [q, dq], [self.kd.bias_force(H, q, v0, dq)[6:]], {"cse": True})
+        # the forward dynamics' Jacobian: q'' solves ID(q, q', q'') = tau, so dq''/d(q, q') =
+        # M^-1 (dtau/d(q, q') - dID/d(q, q')) at that q'' (a few times ID's cost, where AD through
+        # the solve of M(q) q'' = tau - h differentiates the factorisation of M once per direction)
+        ddq = ca.SX.sym("ddq", self.nq)
+        rnea = inverse_dynamics(self.kd.rbdalgos, q, dq, ddq, gravity)
+        self.ID = ca.Function("ID", [q, dq, ddq], [rnea], {"cse": True})
+        # its Jacobian in reverse mode: one sweep per joint (fewer operations than 2 nq forward)
+        back = self.ID.reverse(self.nq)
+        dqdd = back(q, dq, ddq, rnea, ca.SX.eye(self.nq))
+        self.dID = ca.Function("dID", [q, dq, ddq], [ca.vertcat(dqdd[0], dqdd[1]).T], {"cse": True})
         fk = self.kd.forward_kinematics(self.end_effector, H, q)[:3, 3]
         self.fk = ca.Function("fk", [q], [fk], {"cse": True})
         # the end effector's coordinates the joints move (a planar arm's z is constant): only these
@@ -294,6 +343,15 @@ def system(dyn: RobotDynamics, task: RobotTask) -> StochasticSystem:
         q, dq = x[:nq], x[nq:]
         return ca.vertcat(dq, ca.solve(dyn.M(q), torque(x, u, p) - dyn.h(q, dq)))
 
+    def drift_jacobian(x, u, t, p):
+        q, dq = x[:nq], x[nq:]
+        M = dyn.M(q)
+        ddq = ca.solve(M, torque(x, u, p) - dyn.h(q, dq))
+        rhs = -dyn.dID(q, dq, ddq)
+        if pair:  # the springs' torque -(k0 + k_activation (u+ + u-)) (q - q_rest)
+            rhs[:, :nq] -= ca.diag(p["k0"] + p["k_activation"] * (u[0::2] + u[1::2]))
+        return ca.vertcat(ca.horzcat(ca.SX.zeros(nq, nq), ca.SX.eye(nq)), ca.solve(M, rhs))
+
     def dispersion(x, u, t, p):
         if task.noise == "additive":
             B = p["sigma"] * ca.SX.eye(nq)
@@ -313,7 +371,7 @@ def system(dyn: RobotDynamics, task: RobotTask) -> StochasticSystem:
     if pair:
         params.update(k0=float(task.k0), k_activation=float(task.k_activation))
     return StochasticSystem(n=2 * nq, m=len(controls), k=2 * nq if pair and task.noise == "signal" else nq,
-                            drift=drift, dispersion=dispersion,
+                            drift=drift, dispersion=dispersion, drift_jacobian=drift_jacobian,
                             name=f"urdf_{dyn.name}_{nq}{'_pair' if pair else ''}", state_names=names,
                             control_names=controls, parameters=params)
 
