@@ -57,6 +57,10 @@ def test_bench_tiny_writes_the_documented_keys(tmp_path):
     assert rb["planar2_nz"] == 14 and rb["planar2_first_plan_s"] >= rb["planar2_first_build_s"] > 0
     assert rb["planar2_cost_gap"] < 1e-6 and rb["planar2_ipopt_over_cold"] > 0 and rb["planar2_libraries_mb"] > 0
     assert rb["planar2_method"] == "riccati_ipm" and rb["planar2_own_method_targets"].endswith("/10")
+    # fatrop on the problem written in Opti (its RK4 on the full P, not our congruent step: the
+    # optimum differs by the discretisation, 2e-5 relative at N = 60)
+    assert rb["planar2_fatrop_status"] == "0" and rb["planar2_fatrop_cost_gap"] < 1e-3
+    assert rb["planar2_fatrop_over_cold"] > 0
     pf = res["platform"]  # the machine's own stalls (a spinning process per core)
     assert pf["cores_watched"] >= 1 and pf["stalls"] >= 0 and "sched_rt_runtime_us" in pf
     assert 0 <= pf["stalled_fraction"] < 1 and (pf["stall_ms"] is None or pf["stall_ms"]["min"] > 5)

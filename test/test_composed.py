@@ -151,3 +151,34 @@ def test_a_six_joint_robot_gets_composed_kernels_that_match_finite_differences()
         np.testing.assert_allclose(J[:, j], (step(zu + d) - step(zu - d)) / 2e-6, atol=1e-6, rtol=1e-6)
         if j < n or j >= nz:
             np.testing.assert_allclose(H[:, j], (grad(zu + d) - grad(zu - d)) / 2e-6, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("derivatives", ["expanded", "composed"])
+def test_the_closed_form_drift_jacobian_gives_the_kernels_of_ad_through_the_drift(derivatives):
+    """The urdf model hands the kernels df/dx = M^-1 (dtau/dx - dID/dx) (StochasticSystem's
+    drift_jacobian) instead of CasADi's AD through the solve of M q'' = tau - h: on the planar arm
+    with the antagonistic pair (springs in q), the step, its Jacobian and its Lagrangian's Hessian
+    equal those of the same system without the hook to 1e-10 relative at 3 random points; a
+    drift_jacobian of the wrong shape is refused, naming it."""
+    import dataclasses
+
+    from sooc_ros.core import StochasticSystem
+
+    pb = load_task(config_dir() / "planar2.yaml", {"N": 10, "actuation": "antagonistic", "k0": 1.5}).problem
+    assert pb.system.drift_jacobian is not None
+    plain = dataclasses.replace(pb, system=dataclasses.replace(pb.system, drift_jacobian=None))
+    H = build_kernels(pb, derivatives=derivatives)
+    A = build_kernels(plain, derivatives=derivatives)
+    for seed in range(3):
+        args, rng = _point(H, pb, seed)
+        args[1] = rng.uniform(0, 1, H.m)
+        lam, mu = rng.normal(size=H.nz), rng.normal(size=H.nh)
+        for name, extra in (("stage", []), ("stage_jac", []), ("stage_hess", [lam, mu, 0.7])):
+            h, a = H[name](*args, *extra), A[name](*args, *extra)
+            h, a = (h, a) if isinstance(h, (list, tuple)) else ([h], [a])
+            for x, y in zip(a, h):
+                x, y = _dense(x), _dense(y)
+                np.testing.assert_allclose(y, x, rtol=0, atol=1e-10 * max(1.0, np.abs(x).max(initial=0.0)), err_msg=name)
+    with pytest.raises(InvalidProblem, match=r"drift_jacobian\(x, u, t\) must have shape \(2, 2\)"):
+        StochasticSystem(n=2, m=1, k=1, drift=lambda x, u, t: ca.vertcat(x[1], u), dispersion=lambda x, u, t: ca.vertcat(0, 1),
+                         drift_jacobian=lambda x, u, t: ca.SX.zeros(2, 1))

@@ -4,7 +4,8 @@ Each robot's task file runs in two processes on an empty compile cache of its ow
 first plan: symbolic build, code generation and compile included; the compiler's peak memory;
 the compiled libraries' size) and 'warm' (cold plans by the default methods and by Ipopt alone on
 the same NLP, a warm re-plan 1 degree away, and ten random reachable targets: how many the
-default method solves without falling back to Ipopt). ROBOTS always; LARGE with --robots-all,
+default method solves without falling back to Ipopt; for ROBOTS also fatrop's steady re-solve of the
+problem written in CasADi Opti (bench.baselines, the same tolerance 1e-8), against our cold plan). ROBOTS always; LARGE with --robots-all,
 each stopped after --robot-timeout s (reported as not finished).
 """
 from __future__ import annotations
@@ -20,10 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
+from .baselines import RemoteBaseline
 from .common import peak_mb, stat
 
 ROBOTS = ("planar2.yaml",)
 LARGE = ("ur5.yaml", "panda.yaml")
+FATROP_TIMEOUT = 300.0  # s a fatrop solve of a ROBOTS task may take before it is stopped
 
 
 def _robot_point(args) -> dict:
@@ -66,6 +69,19 @@ def _robot_point(args) -> dict:
         q = pb.m0[:nq] + rng.uniform(-0.3, 0.3, nq)
         p = solver.solve(params={"target": dyn.hand(q)})
         own += int(p.success and p.meta.get("method") in ("riccati_ipm", "riccati_ipm_warm", "newton"))
+    if args.robot in ROBOTS:  # fatrop on the problem written in Opti (its expanded SX is too large for LARGE)
+        fat = RemoteBaseline(pb, "fatrop", FATROP_TIMEOUT)
+        first, steady = fat.solve(), []
+        for _ in range(max(1, args.repeats)):
+            again = fat.solve()
+            if again is not None:
+                steady.append(again.seconds)
+        fat.close()
+        out.update(fatrop_status=first.status if first else f"no answer within {FATROP_TIMEOUT:g} s",
+                   fatrop_iterations=first.iterations if first else None,
+                   fatrop_cost_gap=abs(first.cost - plan.cost) / abs(plan.cost) if first else None,
+                   fatrop_s=stat(steady) if steady else None,
+                   fatrop_over_cold=float(np.median(steady) / np.median(cold)) if steady else None)
     out.update(cold_solve_s=stat(cold), method=plan.meta.get("method"), iterations=plan.iterations,
                ipopt_cold_s=stat(ipt), ipopt_iterations=ref.iterations,
                ipopt_over_cold=float(np.median(ipt) / np.median(cold)),
