@@ -15,6 +15,7 @@ task:
   sigma: 0.005           # N m / sqrt(s)
   noise: additive
   tau_max: 0.0           # the URDF's effort limits (87 / 12 N m)
+  covariance_step: midpoint   # df/dx once per step: cheaper kernels, the same prediction against Monte Carlo (docs/models.md)
 propagation: taylor1
 solver: {ipopt: {nlp_scaling_method: none}, threads: 2}   # the per-interval derivatives on two threads
 montecarlo: {samples: 2000, dt: 0.001}

@@ -28,6 +28,18 @@ def _point(K, pb, seed: int):
     return [z, rng.normal(size=K.m), 0.05, pb.T / pb.N, pv], rng
 
 
+def _same_kernels(ref, other, args, rng) -> None:
+    """other's step, its Jacobian and its Lagrangian's Hessian (random multipliers) equal ref's at
+    args to 1e-10 relative."""
+    lam, mu = rng.normal(size=ref.nz), rng.normal(size=ref.nh)
+    for name, extra in (("stage", []), ("stage_jac", []), ("stage_hess", [lam, mu, 0.7])):
+        e, c = ref[name](*args, *extra), other[name](*args, *extra)
+        e, c = (e, c) if isinstance(e, (list, tuple)) else ([e], [c])
+        for a, b in zip(e, c):
+            a, b = _dense(a), _dense(b)
+            np.testing.assert_allclose(b, a, rtol=0, atol=1e-10 * max(1.0, np.abs(a).max(initial=0.0)), err_msg=name)
+
+
 @pytest.mark.parametrize("fields,substeps", [({}, 1), ({"joint_limits": True, "noise": "signal"}, 2),
                                              ({"covariance_step": "rk4"}, 1), ({"covariance_step": "midpoint"}, 1)])
 def test_composed_kernels_equal_the_expanded_ones_and_finite_differences(fields, substeps):
@@ -43,13 +55,7 @@ def test_composed_kernels_equal_the_expanded_ones_and_finite_differences(fields,
     assert (E.derivatives, C.derivatives) == ("expanded", "composed")
     for seed in range(5):
         args, rng = _point(E, pb, seed)
-        lam, mu = rng.normal(size=E.nz), rng.normal(size=E.nh)
-        for name, extra in (("stage", []), ("stage_jac", []), ("stage_hess", [lam, mu, 0.7])):
-            e, c = E[name](*args, *extra), C[name](*args, *extra)
-            e, c = (e, c) if isinstance(e, (list, tuple)) else ([e], [c])
-            for a, b in zip(e, c):
-                a, b = _dense(a), _dense(b)
-                np.testing.assert_allclose(b, a, rtol=0, atol=1e-10 * max(1.0, np.abs(a).max(initial=0.0)), err_msg=name)
+        _same_kernels(E, C, args, rng)
         J = _dense(C["stage_jac"](*args)[0])
         zu, eps = np.concatenate([args[0], args[1]]), 1e-6
         for j in range(zu.size):
@@ -122,11 +128,13 @@ def test_a_long_generated_function_is_spilled_into_pieces_that_compute_the_same(
         np.testing.assert_array_equal(_dense(g(v)), _dense(f(v)))
 
 
-def test_a_six_joint_robot_gets_composed_kernels_that_match_finite_differences():
-    """The UR5 (example-robot-data, 12 states): auto composes its derivatives; uncompiled, at one
-    point, the Jacobian's columns equal central differences of the step (1e-6) and the Hessian's
-    mean and control columns central differences of the Lagrangian's gradient (1e-5)."""
-    pb = load_task(config_dir() / "ur5.yaml", {"N": 20}).problem
+@pytest.mark.parametrize("step", ["congruent", "midpoint"])
+def test_a_six_joint_robot_gets_composed_kernels_that_match_finite_differences(step):
+    """The UR5 (example-robot-data, 12 states; its task file's midpoint covariance step and the
+    model's default congruent one): auto composes its derivatives; uncompiled, at one point, the
+    Jacobian's columns equal central differences of the step (1e-6) and the Hessian's mean and
+    control columns central differences of the Lagrangian's gradient (1e-5)."""
+    pb = load_task(config_dir() / "ur5.yaml", {"N": 20, "covariance_step": step}).problem
     assert derivative_choice(pb) == "composed"
     K = build_kernels(pb, derivatives="composed")
     args, rng = _point(K, pb, 3)
@@ -172,13 +180,7 @@ def test_the_closed_form_drift_jacobian_gives_the_kernels_of_ad_through_the_drif
     for seed in range(3):
         args, rng = _point(H, pb, seed)
         args[1] = rng.uniform(0, 1, H.m)
-        lam, mu = rng.normal(size=H.nz), rng.normal(size=H.nh)
-        for name, extra in (("stage", []), ("stage_jac", []), ("stage_hess", [lam, mu, 0.7])):
-            h, a = H[name](*args, *extra), A[name](*args, *extra)
-            h, a = (h, a) if isinstance(h, (list, tuple)) else ([h], [a])
-            for x, y in zip(a, h):
-                x, y = _dense(x), _dense(y)
-                np.testing.assert_allclose(y, x, rtol=0, atol=1e-10 * max(1.0, np.abs(x).max(initial=0.0)), err_msg=name)
+        _same_kernels(A, H, args, rng)
     with pytest.raises(InvalidProblem, match=r"drift_jacobian\(x, u, t\) must have shape \(2, 2\)"):
         StochasticSystem(n=2, m=1, k=1, drift=lambda x, u, t: ca.vertcat(x[1], u), dispersion=lambda x, u, t: ca.vertcat(0, 1),
                          drift_jacobian=lambda x, u, t: ca.SX.zeros(2, 1))
