@@ -50,7 +50,8 @@ setup(
                  "pin>=3,<5"],  # Pinocchio: the urdf model's oracle
         "sweep": ["pyarrow>=14", "ray>=2"],
         # the urdf model: adam's rigid-body dynamics in CasADi, example-robot-data's robots by name
-        "robots": ["adam-robotics[casadi]>=0.5,<1", "example-robot-data>=6,<7"],
+        # (models.robot.inverse_dynamics walks adam 0.5's kinematic tree: a minor release may move it)
+        "robots": ["adam-robotics[casadi]>=0.5,<0.6", "example-robot-data>=6,<7"],
     },
     python_requires=">=3.10",
     zip_safe=True,
