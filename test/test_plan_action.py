@@ -64,8 +64,13 @@ def _goal(PlanMotion, sec: int, q=Q0):
 
 
 def _send(client, goal, feedback: list):
-    fut = client.action.send_goal_async(goal, feedback_callback=lambda m: feedback.append((time.monotonic(), m.feedback)))
-    assert client.wait_for(fut.done, 30)
+    # asked again once after 30 s without an answer: Fast DDS loses a goal response sent before the
+    # client's response reader matched (a clean CI run's one failure; test_lifecycle does the same)
+    for _ in range(2):
+        fut = client.action.send_goal_async(goal, feedback_callback=lambda m: feedback.append((time.monotonic(), m.feedback)))
+        if client.wait_for(fut.done, 30):
+            break
+    assert fut.done(), "no answer to the goal in 2 x 30 s"
     handle = fut.result()
     assert handle.accepted
     return handle, handle.get_result_async()
