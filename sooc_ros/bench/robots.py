@@ -4,9 +4,10 @@ Each robot's task file runs in two processes on an empty compile cache of its ow
 first plan: symbolic build, code generation and compile included; the compiler's peak memory;
 the compiled libraries' size) and 'warm' (cold plans by the default methods and by Ipopt alone on
 the same NLP, a warm re-plan 1 degree away, and ten random reachable targets: how many the
-default method solves without falling back to Ipopt; for ROBOTS also fatrop's steady re-solve of the
-problem written in CasADi Opti (bench.baselines, the same tolerance 1e-8), against our cold plan). ROBOTS always; LARGE with --robots-all,
-each stopped after --robot-timeout s (reported as not finished).
+default method solves without falling back to Ipopt; for ROBOTS also fatrop's steady re-solve of
+the problem written in CasADi Opti, bench.baselines, at the same tolerance, against our cold plan).
+ROBOTS always; LARGE with --robots-all, each stopped after --robot-timeout s (reported as not
+finished).
 """
 from __future__ import annotations
 

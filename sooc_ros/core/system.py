@@ -100,11 +100,14 @@ class StochasticSystem:
         """gaussian_moments(m, P, u, t[, p]) with the system's parameter dict p."""
         return call_with_params(self.gaussian_moments, (m, P, u, t), p)
 
+    def _dfdx(self) -> ca.SX:
+        """df/dx in the system's own symbols: drift_jacobian's where given, else AD's."""
+        return self._Ax if self._Ax is not None else ca.jacobian(self._fx, self._x)
+
     # Symbolic pieces used by moment propagation; evaluated at (x, u, t, p) symbols of the caller.
     def jacobian_x(self) -> ca.Function:
         """df/dx as a Function of (x, u, t, p), shape (n, n): drift_jacobian's where given."""
-        J = self._Ax if self._Ax is not None else ca.jacobian(self._fx, self._x)
-        return ca.Function("dfdx", [self._x, self._u, self._t, self._p], [J])
+        return ca.Function("dfdx", [self._x, self._u, self._t, self._p], [self._dfdx()])
 
     def hessians_x(self) -> list[ca.Function]:
         """[d^2 f_i / dx^2 for each i], each a Function of (x, u, t, p), shape (n, n)."""
@@ -117,5 +120,4 @@ class StochasticSystem:
 
     def is_affine_in_x(self) -> bool:
         """True when f is affine in x and G does not depend on x (the linear SDE of eq. 4)."""
-        J = self._Ax if self._Ax is not None else ca.jacobian(self._fx, self._x)
-        return not ca.depends_on(J, self._x) and not ca.depends_on(self._Gx, self._x)
+        return not ca.depends_on(self._dfdx(), self._x) and not ca.depends_on(self._Gx, self._x)

@@ -332,24 +332,27 @@ def system(dyn: RobotDynamics, task: RobotTask) -> StochasticSystem:
     tau_max = ca.DM(dyn.torque_bound(task.tau_max)) if pair else None
     q_rest = ca.DM(dyn.joint_vector(task.q_rest, "urdf task.q_rest", _q0(dyn, task))) if pair else None
 
+    def stiffness(u, p):  # the pair's, per joint
+        return p["k0"] + p["k_activation"] * (u[0::2] + u[1::2])
+
     def torque(x, u, p):
         if not pair:
             return u
-        up, um = u[0::2], u[1::2]
-        stiffness = p["k0"] + p["k_activation"] * (up + um)
-        return tau_max * (up - um) - stiffness * (x[:nq] - q_rest)
+        return tau_max * (u[0::2] - u[1::2]) - stiffness(u, p) * (x[:nq] - q_rest)
 
-    def drift(x, u, t, p):
-        q, dq = x[:nq], x[nq:]
-        return ca.vertcat(dq, ca.solve(dyn.M(q), torque(x, u, p) - dyn.h(q, dq)))
-
-    def drift_jacobian(x, u, t, p):
+    def forward(x, u, p):  # (M(q), q'')
         q, dq = x[:nq], x[nq:]
         M = dyn.M(q)
-        ddq = ca.solve(M, torque(x, u, p) - dyn.h(q, dq))
-        rhs = -dyn.dID(q, dq, ddq)
-        if pair:  # the springs' torque -(k0 + k_activation (u+ + u-)) (q - q_rest)
-            rhs[:, :nq] -= ca.diag(p["k0"] + p["k_activation"] * (u[0::2] + u[1::2]))
+        return M, ca.solve(M, torque(x, u, p) - dyn.h(q, dq))
+
+    def drift(x, u, t, p):
+        return ca.vertcat(x[nq:], forward(x, u, p)[1])
+
+    def drift_jacobian(x, u, t, p):
+        M, ddq = forward(x, u, p)
+        rhs = -dyn.dID(x[:nq], x[nq:], ddq)
+        if pair:  # the springs' torque -stiffness (q - q_rest)
+            rhs[:, :nq] -= ca.diag(stiffness(u, p))
         return ca.vertcat(ca.horzcat(ca.SX.zeros(nq, nq), ca.SX.eye(nq)), ca.solve(M, rhs))
 
     def dispersion(x, u, t, p):
