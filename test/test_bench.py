@@ -66,3 +66,26 @@ def test_bench_tiny_writes_the_documented_keys(tmp_path):
     assert 0 <= pf["stalled_fraction"] < 1 and (pf["stall_ms"] is None or pf["stall_ms"]["min"] > 5)
     assert "fifo_refused" in pf or 0 <= pf["fifo_stalled_fraction"] < 1
     assert "arm_plan:" in r.stdout and "written:" in r.stdout  # the table
+
+
+def test_the_opti_baseline_with_the_upper_triangle_of_p_solves_the_full_ones_problem():
+    """bench.baselines' Opti transcription with P's upper triangle as variables (storage 'vech')
+    has n (n + 1) / 2 covariance variables a stage instead of n^2, and Ipopt reaches the same
+    optimum with it as with the full P and as our own solver (the arm, N = 8)."""
+    import pytest
+
+    from sooc_ros.bench.baselines import OptiBaseline
+    from sooc_ros.core import Solver
+    from sooc_ros.models.tasks import load_task
+
+    spec = load_task("arm_reaching.yaml", {"N": 8, "q_var": 1e4})
+    pb, n, m = spec.problem, spec.problem.system.n, spec.problem.system.m
+    ours = Solver(pb, **{**spec.solver, "codegen": False}).solve()
+    assert ours.success
+    for storage, per_stage in (("full", n + n * n), ("vech", n + n * (n + 1) // 2)):
+        b = OptiBaseline(pb, "ipopt", ipopt_options=spec.solver.get("ipopt", {}), storage=storage)
+        assert b.opti.nx == (pb.N + 1) * per_stage + pb.N * m
+        got = b.solve()
+        assert got.success and abs(got.cost - ours.cost) <= 1e-6 * abs(ours.cost), (storage, got)
+    with pytest.raises(ValueError, match="storage must be one of"):
+        OptiBaseline(pb, "ipopt", storage="lower")

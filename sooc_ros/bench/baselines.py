@@ -1,7 +1,8 @@
 """The naive baselines: a problem transcribed by hand as a CasADi ``Opti`` user would write it, RK4
 multiple shooting on (m, full n x n P), expanded SX, exact Hessian, solved by Ipopt or by fatrop
-(casadi's structure-exploiting interior-point OCP solver). Variables are declared in stage order
-(x0, u0, x1, u1, ..., xN with x = [m; vec P]) and each interval's constraints follow its dynamics
+(casadi's structure-exploiting interior-point OCP solver); ``storage="vech"`` keeps only P's upper
+triangle as variables (n (n + 1) / 2 of them, as our NLP does), the rest of the transcription the
+same. Variables are declared in stage order (x0, u0, x1, u1, ..., xN with x = [m; vec P]) and each interval's constraints follow its dynamics
 (x0 = m0, P0 after the first block), terminal constraints last: fatrop's structure detection needs
 that order; Ipopt does not mind it.
 
@@ -12,6 +13,7 @@ guess), so that a speedup can be quoted against the steady re-solve.
 """
 from __future__ import annotations
 
+import sys
 import tempfile
 import time
 from dataclasses import dataclass
@@ -24,9 +26,10 @@ from ..core.kernels import terminal_constraints
 from ..core.params import call_with_params
 from .common import stat
 
-__all__ = ["OptiBaseline", "SOLVERS", "section_baselines"]
+__all__ = ["OptiBaseline", "RemoteBaseline", "SOLVERS", "STORAGES", "section_baselines"]
 
 SOLVERS = ("ipopt", "fatrop")
+STORAGES = ("full", "vech")  # the covariance variables: all n x n entries, or the upper triangle
 MAX_ITER = 1000  # fatrop's iteration limit
 BASELINE_TIMEOUT = 300.0  # s a baseline's solve may take in section baselines before it is stopped
 BASELINE_TIMEOUT_TINY = 8.0  # --tiny: fatrop on the arm does not finish at N = 8 (the test checks its status)
@@ -45,12 +48,16 @@ class Solved:
 
 class OptiBaseline:
     """problem (core.Problem) as an Opti NLP for ``solver`` (ipopt or fatrop), at tolerance tol
-    (ipopt_options: the task file's Ipopt options, given to Ipopt as to our solver). construction_s:
-    the time to make it; solve() solves from the initial guess (the task's start held, u = 0)."""
+    (ipopt_options: the task file's Ipopt options, given to Ipopt as to our solver), the covariance
+    stored as ``storage`` (STORAGES). construction_s: the time to make it; solve() solves from the
+    initial guess (the task's start held, u = 0)."""
 
-    def __init__(self, problem, solver: str = "ipopt", tol: float = 1e-8, ipopt_options=None) -> None:
+    def __init__(self, problem, solver: str = "ipopt", tol: float = 1e-8, ipopt_options=None,
+                 storage: str = "full") -> None:
         if solver not in SOLVERS:
             raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+        if storage not in STORAGES:
+            raise ValueError(f"storage must be one of {STORAGES}, got {storage!r}")
         t0 = time.perf_counter()
         pb, s = problem, problem.system
         n, nu, N, h = s.n, s.m, pb.N, pb.dt
@@ -65,14 +72,30 @@ class OptiBaseline:
         running = pb.cost_terms("running")
         l = sum((call_with_params(fn, (m, P, u, t), pvals) for fn in running.values()), ca.MX(0))
         rhs = ca.Function("rhs", [m, P, u, t], [f, A @ P + P @ A.T + G @ G.T, l])
+        upper = [(i, j) for j in range(n) for i in range(j + 1)]  # vech order, as the kernels'
+        tri = [i + n * j for i, j in upper]  # their places in vec(P)
+        if storage == "full":
+            def store(M):
+                return ca.vec(M)  # all n x n entries, column-major
+
+            def unstore(v):
+                return ca.reshape(v, n, n)
+        else:  # one index node each way: the upper triangle of vec(M), and P's entries from it
+            full = [upper.index((min(i, j), max(i, j))) for j in range(n) for i in range(n)]
+
+            def store(M):
+                return ca.vec(M)[tri]
+
+            def unstore(v):
+                return ca.reshape(v[full], n, n)
         X, U = [], []
         for k in range(N + 1):  # stage order: x0, u0, x1, u1, ..., xN
-            X.append(opti.variable(n + n * n))
+            X.append(opti.variable(n + (n * n if storage == "full" else len(upper))))
             if k < N:
                 U.append(opti.variable(nu))
         J = 0
         for k in range(N):
-            mk, Pk = X[k][:n], ca.reshape(X[k][n:], n, n)
+            mk, Pk = X[k][:n], unstore(X[k][n:])
             tk = k * h
             k1 = rhs(mk, Pk, U[k], tk)
             k2 = rhs(mk + h / 2 * k1[0], Pk + h / 2 * k1[1], U[k], tk + h / 2)
@@ -80,16 +103,16 @@ class OptiBaseline:
             k4 = rhs(mk + h * k3[0], Pk + h * k3[1], U[k], tk + h)
             mn = mk + h / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
             Pn = Pk + h / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
-            opti.subject_to(X[k + 1] == ca.vertcat(mn, ca.vec(Pn)))
+            opti.subject_to(X[k + 1] == ca.vertcat(mn, store(Pn)))
             if k == 0:
-                opti.subject_to(X[0] == ca.vertcat(ca.DM(pb.m0), ca.vec(ca.DM(pb.P0))))
+                opti.subject_to(X[0] == ca.vertcat(ca.DM(pb.m0), store(ca.DM(np.asarray(pb.P0, float)))))
             J += h / 6 * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2])
             lo, hi = np.asarray(pb.u_min, float), np.asarray(pb.u_max, float)
             if np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)):
                 opti.subject_to(opti.bounded(lo, U[k], hi))
-        mN, PN = X[N][:n], ca.reshape(X[N][n:], n, n)
+        mN, PN = X[N][:n], unstore(X[N][n:])
         J += sum((call_with_params(fn, (mN, PN), pvals) for fn in pb.cost_terms("terminal").values()), 0)
-        zN = ca.vertcat(mN, ca.vcat([PN[i, j] for j in range(n) for i in range(j + 1)]))  # vech, as the kernels'
+        zN = ca.vertcat(mN, ca.vec(PN)[tri])  # vech, as the kernels'
         for expr, lb, ub, _ in terminal_constraints(pb, zN, pvals):
             lb, ub = np.asarray(lb, float).reshape(-1), np.asarray(ub, float).reshape(-1)
             if np.array_equal(lb, ub):
@@ -97,7 +120,8 @@ class OptiBaseline:
             else:
                 opti.subject_to(opti.bounded(lb, ca.vec(expr), ub))
         opti.minimize(J)
-        x0 = np.concatenate([pb.m0, np.asarray(pb.P0, float).reshape(-1, order="F")])
+        P0 = np.asarray(pb.P0, float)
+        x0 = np.concatenate([pb.m0, np.asarray(store(ca.DM(P0))).reshape(-1)])
         self._guess = [(x, x0) for x in X] + [(v, np.zeros(nu)) for v in U]
         if solver == "ipopt":
             opti.solver("ipopt", {"expand": True, "print_time": False},
@@ -172,7 +196,9 @@ class RemoteBaseline:
 
 # ------------------------------------------------------------------ section baselines
 def _problems(args):
-    """(name, task solver options, problem, warm-start perturbation of m0) of the section."""
+    """(name, task solver options, problem, warm-start perturbation of m0) of the section: the arm,
+    the chain of k = 3 and 5 masses (k = 2 with --tiny) and, without --tiny, the urdf model's planar
+    arm (its task file; the UR5's and the Panda's expanded SX Opti problems are too large)."""
     from ..models import chain
     from ..models.tasks import load_task
 
@@ -184,13 +210,25 @@ def _problems(args):
         dm = np.zeros(pb.system.n)
         dm[0] = 1e-3
         out.append((f"chain_k{k}", {"ipopt": {"nlp_scaling_method": "none"}}, pb, dm))
+    if not args.tiny:
+        robot = load_task("planar2.yaml")
+        dm = np.zeros(robot.problem.system.n)
+        dm[0] = np.deg2rad(1.0)
+        out.append(("planar2", robot.solver, robot.problem, dm))
     return out
 
 
-def _point(name, opts, pb, dm, repeats: int, timeout: float) -> dict:
-    """One problem: ours (build from a warm cache, cold solve, warm re-plan) and the two Opti
-    baselines (construction, first solve, steady re-solve; a baseline's solve that takes more than
-    timeout s is stopped and reported), the timed solves interleaved."""
+def _variants(tiny: bool) -> list[tuple[str, str, str]]:
+    """(key, solver, storage) of the baselines at each problem: Ipopt and fatrop on the full P and,
+    without --tiny, on its upper triangle (keys ipopt_vech, fatrop_vech)."""
+    storages = STORAGES[:1] if tiny else STORAGES
+    return [(solver if st == "full" else f"{solver}_{st}", solver, st) for st in storages for solver in SOLVERS]
+
+
+def _point(name, opts, pb, dm, repeats: int, timeout: float, variants) -> dict:
+    """One problem: ours (build from a warm cache, cold solve, warm re-plan) and the Opti
+    baselines of variants (construction, first solve, steady re-solve; a baseline's solve that
+    takes more than timeout s is stopped and reported), the timed solves interleaved."""
     from ..core import Solver
 
     Solver(pb, **{**opts, "codegen": True})  # compiles into the cache: not timed
@@ -198,10 +236,10 @@ def _point(name, opts, pb, dm, repeats: int, timeout: float) -> dict:
     ours = Solver(pb, **{**opts, "codegen": True})
     build = time.perf_counter() - t0
     base = {}
-    for solver in SOLVERS:
-        b = RemoteBaseline(pb, solver, timeout, ipopt_options=opts.get("ipopt", {}))
+    for key, solver, storage in variants:
+        b = RemoteBaseline(pb, solver, timeout, ipopt_options=opts.get("ipopt", {}), storage=storage)
         first = b.solve()
-        base[solver] = {"obj": b, "construction_s": b.construction_s, "steady": [],
+        base[key] = {"obj": b, "construction_s": b.construction_s, "steady": [],
                         "first_solve_s": first.seconds if first else None,
                         "iterations": first.iterations if first else None,
                         "status": first.status if first else f"no answer within {timeout:g} s",
@@ -217,21 +255,21 @@ def _point(name, opts, pb, dm, repeats: int, timeout: float) -> dict:
             cold.append(plan.solve_time)
             w = ours.solve(m0=plan.mean[0] + (dm if (r + i) % 2 == 0 else -dm), warm_start=plan)
             warm.append(w.solve_time)
-        for solver in SOLVERS:
+        for key in base:
             time.sleep(SETTLE_S)
-            got = base[solver]["obj"].solve()
+            got = base[key]["obj"].solve()
             if got is not None:
-                base[solver]["steady"].append(got.seconds)
+                base[key]["steady"].append(got.seconds)
     out = {"n": pb.system.n, "ours_build_from_cache_s": build, "ours_cold_solve_s": stat(cold),
            "ours_warm_replan_s": stat(warm), "ours_method": plan.meta.get("method"),
            "ours_iterations": plan.iterations, "ours_cost": plan.cost}
-    for solver, b in base.items():
+    for key, b in base.items():
         b["obj"].close()
         if not b["steady"] or b["first_solve_s"] is None:
-            out[solver] = {"construction_s": b["construction_s"], "status": b["status"], "success": False}
+            out[key] = {"construction_s": b["construction_s"], "status": b["status"], "success": False}
             continue
         steady = stat(b["steady"])
-        out[solver] = {"construction_s": b["construction_s"], "first_solve_s": b["first_solve_s"],
+        out[key] = {"construction_s": b["construction_s"], "first_solve_s": b["first_solve_s"],
                        "steady_resolve_s": steady, "iterations": b["iterations"], "status": b["status"],
                        "success": b["success"], "cost_gap": abs(b["cost"] - plan.cost) / abs(plan.cost),
                        "cold_speedup": steady["median"] / out["ours_cold_solve_s"]["median"],
@@ -243,10 +281,11 @@ def _point(name, opts, pb, dm, repeats: int, timeout: float) -> dict:
 
 
 def section_baselines(args) -> dict:
-    """The arm and the chain of k = 3 and 5 masses (N = 60): our cold plan and warm re-plan
-    against the steady re-solve of the same problem written as an Opti user would, solved by
-    Ipopt (same options as ours) and by fatrop (same tolerance, 1e-8), and our build from a warm
-    cache plus cold plan against the baseline's construction plus first solve."""
+    """The arm, the chain of k = 3 and 5 masses and the planar robot arm (N = 60): our cold plan
+    and warm re-plan against the steady re-solve of the same problem written as an Opti user
+    would, solved by Ipopt (same options as ours) and by fatrop (same tolerance, 1e-8), with the
+    full covariance and with its upper triangle as variables, and our build from a warm cache plus
+    cold plan against the baseline's construction plus first solve."""
     import os
 
     if args.no_baseline:
@@ -255,8 +294,14 @@ def section_baselines(args) -> dict:
     old = os.environ.get("SOOC_CACHE_DIR")
     os.environ["SOOC_CACHE_DIR"] = cache
     try:
-        return {name: _point(name, opts, pb, dm, args.repeats, BASELINE_TIMEOUT_TINY if args.tiny else BASELINE_TIMEOUT)
-                for name, opts, pb, dm in _problems(args)}
+        out = {}
+        for name, opts, pb, dm in _problems(args):
+            out[name] = _point(name, opts, pb, dm, args.repeats,
+                               BASELINE_TIMEOUT_TINY if args.tiny else BASELINE_TIMEOUT, _variants(args.tiny))
+            print(f"[bench] baselines {name}: " + ", ".join(
+                f"{k} {v['cold_speedup']:.1f}x" for k, v in out[name].items()
+                if isinstance(v, dict) and "cold_speedup" in v), file=sys.stderr, flush=True)
+        return out
     finally:
         if old is None:
             os.environ.pop("SOOC_CACHE_DIR")

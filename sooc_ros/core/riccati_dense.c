@@ -11,8 +11,8 @@
      K, k, E = -X, P_k = Qzz + (D Quz)' K (symmetrised), p_k = qz + (D Quz)' k, G_k = Gz + (D Quz)' E
 
    with the smallest pivot, the number of negative pivots and the smallest |pivot| of the LDL'
-   (their signs are the inertia of Quu_m). Cost: nnz(J) (2 nz + m + 1 + nT) multiply-adds for the
-   products plus m^2 (nz + nT) for the rest, with no generated code: the same values as the
+   (their signs are the inertia of Quu_m). Cost: about nnz(J) (nz + nzu / 2 + 1 + nT) multiply-adds
+   for the products (the upper triangle of J' P J only) plus m^2 (nz + nT) for the rest, with no generated code: the same values as the
    generated riccati_bwd kernel (core.riccati._stage_sx) to rounding. Buffers as core.stagewise's
    _bind_step lays them out: P (N+1) x nz*nz, pv (N+1) x nz, G (N+1) x sG column-major nz x nT,
    Kb N x m*nz column-major m x nz, kv N x m, E N x sE column-major m x nT. work: at least
@@ -81,11 +81,15 @@ int sooc_riccati_dense(cint N, cint nz, cint m, cint nT, cint sG, cint sE,
         }
         for (cint c = 0; c < W; ++c)
             for (cint r = 0; r < nz; ++r) R[r * W + c] = RT[c * nz + r];
-        /* M = J' R: row c = sum over column c's non-zeros v R[row, :] */
+        /* M = J' R: row c = sum over column c's non-zeros v R[row, :], from column c on: J' P J is
+           symmetric, so its part left of the diagonal is the mirror of the part computed */
         memset(M, 0, sizeof(double) * nzu * W);
-        for (cint c = 0; c < nzu; ++c) gather_axpy(M + c * W, W, Jv, jrow, jcol[c], jcol[c + 1], R, W);
-        /* Q = M[:, :nzu] + H (full from its upper triangle) + delta I (+ sig on the controls) */
-        for (cint a = 0; a < nzu; ++a) memcpy(Q + a * nzu, M + a * W, sizeof(double) * nzu);
+        for (cint c = 0; c < nzu; ++c) gather_axpy(M + c * W + c, W - c, Jv, jrow, jcol[c], jcol[c + 1], R + c, W);
+        /* Q = J' P J (mirrored) + H (full from its upper triangle) + delta I (+ sig on the controls) */
+        for (cint a = 0; a < nzu; ++a) {
+            for (cint b = 0; b < a; ++b) Q[a * nzu + b] = M[b * W + a];
+            memcpy(Q + a * nzu + a, M + a * W + a, sizeof(double) * (nzu - a));
+        }
         for (cint c = 0; c < nzu; ++c)
             for (cint i = hcol[c]; i < hcol[c + 1]; ++i) {
                 const cint r = hrow[i];
