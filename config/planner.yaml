@@ -30,7 +30,7 @@
       threads: 0                     # per-interval derivative threads; 0: the faster of 1 and 2, measured at each build
       nlp_scaling: none              # Ipopt nlp_scaling_method: none | gradient-based
       barrier_tol_factor: 100.0      # Ipopt's (default 10): 25 instead of 28 cold iterations on the arm
-    max_solve_time: 10.0             # s; a longer solve ends with a TIMEOUT status
+    max_solve_time: 10.0             # s; a longer solve ends with a TIMEOUT status (default: the task file's solver.max_solve_time, else 10)
     warm_start: true
     grid_error: false                # true: also solve on 2N intervals, grid_error_cost_abs in plan_status
     gains: false                     # true: LQG feedback gains and the closed loop's covariance in the typed plan

@@ -87,14 +87,17 @@ def refused_as(error: str):
         raise RequestError(error, str(exc)) from exc
 
 
+DEFAULT_MAX_SOLVE_TIME = 10.0  # s: the planner's limit of one solve where the task file sets none
+
+
 @dataclass
 class PlannerConfig:
     """The planner's settings (see the module docstring and config/planner.yaml for meanings and
     units). model, task_file: set at start; task: task-field values over the task file's
     (parameter task.<field>); files: the model's task-file keys over the file's (the arm's
     model_parameters). Each field made with setting() is a planner node parameter; the defaults
-    of propagation, nlp_scaling and barrier_tol_factor are the task file's where it sets them
-    (planner_settings)."""
+    of propagation, nlp_scaling, barrier_tol_factor and max_solve_time are the task file's where
+    it sets them (planner_settings)."""
 
     model: str = DEFAULT
     task_file: str = ""
@@ -106,7 +109,8 @@ class PlannerConfig:
                                  name="solver.transcription", choices=TRANSCRIPTIONS)
     max_iter: int = setting(500, "Ipopt iteration limit", 1, 100000, name="solver.max_iter")
     tol: float = setting(1e-8, "Ipopt tolerance", 1e-14, 1.0, name="solver.tol")
-    max_solve_time: float = setting(10.0, "wall-time limit of one solve (s)", 0.001, 3600.0)
+    max_solve_time: float = setting(0.0, "wall-time limit of one solve (s); 0: the task file's "
+                                    f"solver.max_solve_time, else {DEFAULT_MAX_SOLVE_TIME:g} s", 0.0, 3600.0)
     warm_start: bool = setting(True, "warm-start each plan from the previous one")
     # also solve on 2N intervals: the cost's grid error in plan_status
     grid_error: bool = setting(False, "also solve each request on 2N intervals and report the "
@@ -229,13 +233,14 @@ def planner_settings(model: Model, task_file: str = "") -> list:
     """The planner's settings for a model (sooc_ros.settings.Setting): task.<field> for each
     setting of its task dataclass (defaults: the task file's), each of its task-file keys (a
     string: the file's value), then the solver settings, whose propagation, nlp_scaling and
-    barrier_tol_factor defaults are the task file's where it sets them."""
+    barrier_tol_factor and max_solve_time defaults are the task file's where it sets them."""
     cfg, _ = model_task_file(model, task_file)
     ipopt = dict((cfg.get("solver") or {}).get("ipopt") or {})
     defaults = PlannerConfig(
         model=model.name, propagation=str(cfg.get("propagation") or model.default_propagation),
         nlp_scaling=str(ipopt.get("nlp_scaling_method", "gradient-based")),
-        barrier_tol_factor=float(ipopt.get("barrier_tol_factor", 10.0)))
+        barrier_tol_factor=float(ipopt.get("barrier_tol_factor", 10.0)),
+        max_solve_time=task_max_solve_time(cfg))
     out = task_settings(model, cfg)
     for s in settings(defaults):
         if s.name == "propagation":
@@ -244,6 +249,13 @@ def planner_settings(model: Model, task_file: str = "") -> list:
             s = dataclasses.replace(s, default=s.default or "gradient-based", choices=s.choices[1:])
         out.append(s)
     return out
+
+
+def task_max_solve_time(cfg: dict) -> float:
+    """A task file's solver.max_solve_time (s), else DEFAULT_MAX_SOLVE_TIME: the planner's limit of
+    one solve where its own max_solve_time is 0. A value that is not a number > 0 is named."""
+    return V.positive((cfg.get("solver") or {}).get("max_solve_time", DEFAULT_MAX_SOLVE_TIME),
+                      "solver.max_solve_time")
 
 
 def config_from_values(values: dict, model: Optional[Model] = None) -> PlannerConfig:
@@ -320,6 +332,7 @@ class PlanningService:
             cfg, path = model_task_file(model, config.task_file)
             cfg = {**cfg, **config.files}
             spec = task_spec(model, cfg, path, config.task, config.propagation or None)
+            task_max_solve_time({"solver": spec.solver})  # a bad one fails here, named
             io = StateIO.of(model, spec.problem.system)
         for label, pb in spec.problems.items():
             if (tuple(pb.system.state_names), tuple(pb.system.control_names)) != (io.state_names, io.control_names):
@@ -361,7 +374,8 @@ class PlanningService:
             ipopt["nlp_scaling_method"] = cfg.nlp_scaling
         if cfg.barrier_tol_factor:
             ipopt["barrier_tol_factor"] = float(cfg.barrier_tol_factor)
-        kw.update(transcription=cfg.transcription, max_solve_time=float(cfg.max_solve_time),
+        kw.update(transcription=cfg.transcription,
+                  max_solve_time=float(cfg.max_solve_time) or task_max_solve_time({"solver": spec.solver}),
                   ipopt=ipopt, codegen=cfg.codegen)
         return kw
 

@@ -134,3 +134,30 @@ def test_simulator_takes_the_models_system_parameters():
                                        initial_covariance=()))
     with pytest.raises(ValueError, match=r"initial_state must have shape \(1,\)"):
         PlantSimulator(SimulatorConfig(model="stiffness1d", initial_state=(1.0, 2.0), initial_covariance=()))
+
+
+def test_the_planner_limits_a_solve_by_the_task_files_max_solve_time(tmp_path):
+    """max_solve_time 0 (the planner's default) takes the task file's solver.max_solve_time, else
+    10 s; a value of the planner's own wins; a bad one in the file is refused by name."""
+    import yaml
+
+    from sooc_ros.models.files import resolve_config
+    from sooc_ros.planning import DEFAULT_MAX_SOLVE_TIME, planner_settings
+
+    cfg = yaml.safe_load(resolve_config("arm_reaching.yaml").read_text())
+    assert "max_solve_time" not in (cfg.get("solver") or {})
+    path = tmp_path / "slow.yaml"
+    path.write_text(yaml.safe_dump({**cfg, "solver": {**(cfg.get("solver") or {}), "max_solve_time": 42}}))
+
+    def limit(**kw):
+        svc = PlanningService(PlannerConfig(model="arm6", codegen=False, **kw))
+        return svc._solver_options(svc.config, svc.spec)["max_solve_time"]
+
+    assert limit() == DEFAULT_MAX_SOLVE_TIME == 10.0
+    assert limit(task_file=str(path)) == 42.0
+    assert limit(task_file=str(path), max_solve_time=5.0) == 5.0
+    defaults = {s.name: s.default for s in planner_settings(get_model("arm6"), str(path))}
+    assert defaults["max_solve_time"] == 42.0  # the node parameter's default
+    path.write_text(yaml.safe_dump({**cfg, "solver": {"max_solve_time": -1}}))
+    with pytest.raises(ValueError, match=r"solver\.max_solve_time must be finite and > 0"):
+        PlanningService(PlannerConfig(model="arm6", codegen=False, task_file=str(path)))

@@ -249,3 +249,21 @@ def test_a_stopping_process_starts_no_background_compile(tmp_path):
     assert r.returncode == 0 and r.stdout.strip() == "0", r.stdout + r.stderr
     cache = tmp_path / "cache"
     assert not cache.exists() or not any(cache.iterdir())  # no library, no lock
+
+
+def test_the_background_compile_runs_at_the_lowest_priority(tmp_path, monkeypatch):
+    """A tiered build's detached optimised compile (and its compilers) runs at niceness 19, so the
+    plans made meanwhile with the -O0 kernels keep the cores; it still compiles its library."""
+    import os
+
+    cc = tmp_path / "cc"  # a compiler that writes down its niceness, then compiles
+    cc.write_text(f'#!/bin/sh\nnice > "{tmp_path}/niceness"\nexec gcc "$@"\n')
+    cc.chmod(0o755)
+    src = tmp_path / "probe.c"
+    src.write_text("double probe(double x) { return 2 * x; }\n")
+    monkeypatch.setenv("CC", str(cc))
+    monkeypatch.setenv("SOOC_CACHE_DIR", str(tmp_path / "cache"))
+    codegen.Background.start([(src, "probe")], codegen.DEFAULT_FLAGS)
+    assert codegen.Background.wait(120)
+    assert int((tmp_path / "niceness").read_text()) == min(19, os.nice(0) + codegen.BACKGROUND_NICE)
+    assert codegen.usable(codegen._cached_name(src, codegen.DEFAULT_FLAGS, "probe"))

@@ -544,10 +544,19 @@ class Background:
         return not cls._procs
 
 
+BACKGROUND_NICE = 19  # the background compile's niceness: the plans made meanwhile keep the cores
+
+
 def _optimise(folder: Path, flags: Sequence[str]) -> int:
-    """The detached background compile (Background): compile, unlock, remove the sources."""
+    """The detached background compile (Background): compile, unlock, remove the sources. It runs
+    at the lowest priority (its compilers inherit it): on a machine of few cores the first plans,
+    made with the -O0 kernels meanwhile, must not wait for it."""
     import json
 
+    try:
+        os.nice(BACKGROUND_NICE)
+    except OSError:  # not allowed here: compile at the priority given
+        pass
     manifest = json.loads((folder / "manifest.json").read_text())
     try:
         compile_many([(folder / m["source"], m["tag"], m.get("library")) for m in manifest], tuple(flags))
