@@ -17,5 +17,5 @@ task:
   tau_max: 0.0           # the URDF's effort limits (87 / 12 N m)
   covariance_step: midpoint   # df/dx once per step: cheaper kernels, the same prediction against Monte Carlo (docs/models.md)
 propagation: taylor1
-solver: {ipopt: {nlp_scaling_method: none}, threads: 2}   # the per-interval derivatives on two threads
+solver: {ipopt: {nlp_scaling_method: none}, threads: 2, max_solve_time: 300}   # two derivative threads; the planner's limit of one solve (s): a cold plan on -O0 kernels, or Ipopt's fallback, takes minutes
 montecarlo: {samples: 2000, dt: 0.001}

@@ -57,6 +57,10 @@ def test_bench_tiny_writes_the_documented_keys(tmp_path):
     assert rb["planar2_nz"] == 14 and rb["planar2_first_plan_s"] >= rb["planar2_first_build_s"] > 0
     assert rb["planar2_cost_gap"] < 1e-6 and rb["planar2_ipopt_over_cold"] > 0 and rb["planar2_libraries_mb"] > 0
     assert rb["planar2_method"] == "riccati_ipm" and rb["planar2_own_method_targets"].endswith("/10")
+    # the planner's first plan on an empty cache (tiered: -O0 kernels; --tiny compiles no optimised ones)
+    assert rb["planar2_tiered_first_plan_s"] >= rb["planar2_tiered_build_s"] > 0
+    assert rb["planar2_tiered_success"] is True and rb["planar2_tiered_method"] == "riccati_ipm"
+    assert "planar2_optimised_ready_s" not in rb
     # fatrop on the problem written in Opti (its RK4 on the full P, not our congruent step: the
     # optimum differs by the discretisation, 2e-5 relative at N = 60)
     assert rb["planar2_fatrop_status"] == "0" and rb["planar2_fatrop_cost_gap"] < 1e-3

@@ -252,12 +252,15 @@ def test_a_stopping_process_starts_no_background_compile(tmp_path):
 
 
 def test_the_background_compile_runs_at_the_lowest_priority(tmp_path, monkeypatch):
-    """A tiered build's detached optimised compile (and its compilers) runs at niceness 19, so the
-    plans made meanwhile with the -O0 kernels keep the cores; it still compiles its library."""
+    """A tiered build's detached optimised compile (and its compilers) runs at niceness 19, and
+    each compiler's session group too where the kernel groups by session (autogroup: a niceness
+    alone does not act across sessions), so the plans made meanwhile with the -O0 kernels keep the
+    cores; it still compiles its library."""
     import os
 
     cc = tmp_path / "cc"  # a compiler that writes down its niceness, then compiles
-    cc.write_text(f'#!/bin/sh\nnice > "{tmp_path}/niceness"\nexec gcc "$@"\n')
+    cc.write_text(f'#!/bin/sh\nnice > "{tmp_path}/niceness"\ncat /proc/self/autogroup > "{tmp_path}/group" 2>/dev/null\n'
+                  'exec gcc "$@"\n')
     cc.chmod(0o755)
     src = tmp_path / "probe.c"
     src.write_text("double probe(double x) { return 2 * x; }\n")
@@ -265,5 +268,10 @@ def test_the_background_compile_runs_at_the_lowest_priority(tmp_path, monkeypatc
     monkeypatch.setenv("SOOC_CACHE_DIR", str(tmp_path / "cache"))
     codegen.Background.start([(src, "probe")], codegen.DEFAULT_FLAGS)
     assert codegen.Background.wait(120)
-    assert int((tmp_path / "niceness").read_text()) == min(19, os.nice(0) + codegen.BACKGROUND_NICE)
+    nice = min(19, os.nice(0) + codegen.BACKGROUND_NICE)
+    assert int((tmp_path / "niceness").read_text()) == nice
+    group = tmp_path / "group"  # with autogroup scheduling, the compiler's session group is niced too
+    if Path("/proc/sys/kernel/sched_autogroup_enabled").is_file() and \
+            Path("/proc/sys/kernel/sched_autogroup_enabled").read_text().strip() == "1":
+        assert group.read_text().split()[-1] == str(nice), group.read_text()
     assert codegen.usable(codegen._cached_name(src, codegen.DEFAULT_FLAGS, "probe"))

@@ -129,7 +129,7 @@ def main() -> int:
     p.add_argument("--chain-k", type=int, default=1)
     p.add_argument("--chain-phase", choices=("first", "warm"), default="warm")
     p.add_argument("--robot", default="planar2.yaml")
-    p.add_argument("--robot-phase", choices=("first", "warm"), default="warm")
+    p.add_argument("--robot-phase", choices=("first", "tiered", "warm"), default="warm")
     args = p.parse_args()
     if args.section:
         res = {**SECTIONS, **_INTERNAL}[args.section](args)

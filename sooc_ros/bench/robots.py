@@ -1,8 +1,12 @@
 """Section robots: robots of the urdf model (models.robot) from their URDF.
 
-Each robot's task file runs in two processes on an empty compile cache of its own: 'first' (the
-first plan: symbolic build, code generation and compile included; the compiler's peak memory;
-the compiled libraries' size) and 'warm' (cold plans by the default methods and by Ipopt alone on
+Each robot's task file runs in three processes: 'first' on an empty compile cache (the first plan
+as `sooc plan` makes it, the kernels compiled optimised at once: symbolic build, code generation
+and compile included; the compiler's peak memory; the compiled libraries' size), 'tiered' on
+another empty cache (the planner's first plan, PlanningService with its default tiered compile:
+the kernels at -O0 first, the optimised ones in a background process, whose wall time from the
+start is optimised_ready_s; not waited for with --tiny, which starts no background compile) and
+'warm' on the first one's cache (cold plans by the default methods and by Ipopt alone on
 the same NLP, a warm re-plan 1 degree away, and ten random reachable targets: how many the
 default method solves without falling back to Ipopt; for ROBOTS also fatrop's steady re-solve of
 the problem written in CasADi Opti, bench.baselines, at the same tolerance, against our cold plan).
@@ -30,12 +34,39 @@ LARGE = ("ur5.yaml", "panda.yaml")
 FATROP_TIMEOUT = 300.0  # s a fatrop solve of a ROBOTS task may take before it is stopped
 
 
+def _tiered_point(args) -> dict:
+    """The planner's first plan for the task file args.robot on this process's (empty) cache, from
+    the process's start of planning: PlannerConfig, PlanningService, build, plan of the task's
+    start posture at rest."""
+    from ..core.codegen import Background
+    from ..planning import PlannerConfig, PlanningService, PlanRequest
+
+    if args.tiny:
+        Background.refuse()  # no optimised compile in the background: --tiny does not wait for it
+    t0 = time.perf_counter()
+    svc = PlanningService(PlannerConfig(model="urdf", task_file=args.robot))
+    q0 = svc.spec.problem.m0[list(svc.io.positions)]
+    svc.ensure_built()
+    build = time.perf_counter() - t0
+    plan = svc.plan(PlanRequest(names=svc.io.position_names, position=q0, velocity=[], covariance=None,
+                                target=None)).plan
+    out = {"tiered_build_s": build, "tiered_first_plan_s": time.perf_counter() - t0,
+           "tiered_first_solve_s": plan.solve_time, "tiered_status": plan.status, "tiered_success": bool(plan.success),
+           "tiered_method": plan.meta.get("method")}
+    if not args.tiny:
+        Background.wait()
+        out["optimised_ready_s"] = time.perf_counter() - t0
+    return out
+
+
 def _robot_point(args) -> dict:
     from ..core import Solver
     from ..core.codegen import cache_dir
     from ..core.covariance import n_vech
     from ..models.tasks import load_task
 
+    if args.robot_phase == "tiered":
+        return _tiered_point(args)
     t0 = time.perf_counter()
     spec = load_task(args.robot)
     pb = spec.problem
@@ -99,13 +130,14 @@ def section_robots(args) -> dict:
     out = {}
     for robot in robots:
         key = Path(robot).stem
-        with tempfile.TemporaryDirectory(prefix="sooc_bench_robot_") as cache:
+        with tempfile.TemporaryDirectory(prefix="sooc_bench_robot_") as cache, \
+                tempfile.TemporaryDirectory(prefix="sooc_bench_robot_tiered_") as cache_tiered:
             point = {}
-            for phase in ("first", "warm"):
+            for phase in ("first", "tiered", "warm"):
                 cmd = [sys.executable, "-m", "sooc_ros.bench", "--section", "_robot_point", "--robot", robot,
-                       "--robot-phase", phase, "--repeats", str(args.repeats)]
+                       "--robot-phase", phase, "--repeats", str(args.repeats)] + (["--tiny"] if args.tiny else [])
                 proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                        env=dict(os.environ, SOOC_CACHE_DIR=cache))
+                                        env=dict(os.environ, SOOC_CACHE_DIR=cache_tiered if phase == "tiered" else cache))
                 try:
                     stdout, stderr = proc.communicate(timeout=timeout)
                 except subprocess.TimeoutExpired:
@@ -116,6 +148,8 @@ def section_robots(args) -> dict:
                         proc.kill()
                         proc.communicate()
                     point[f"{phase}_not_finished_after_s"] = timeout
+                    if phase == "tiered":
+                        continue  # the warm phase needs only the first one's cache
                     break
                 if proc.returncode != 0:
                     raise RuntimeError(f"robot {robot} {phase}: {stderr[-2000:]}")
@@ -124,6 +158,8 @@ def section_robots(args) -> dict:
                     point.update({k: res[k] for k in ("n", "nz", "derivatives", "first_plan_s", "build_s",
                                                       "generated_c_mb", "compiler_peak_mb", "libraries_mb", "peak_mb", "status")})
                     point["first_build_s"] = point.pop("build_s")
+                elif phase == "tiered":
+                    point.update(res)
                 else:
                     point.update({k: v for k, v in res.items() if k not in ("robot", "n", "nz", "build_s")})
         out.update({f"{key}_{k}": v for k, v in point.items()})

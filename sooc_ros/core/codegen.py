@@ -49,6 +49,12 @@ import ctypes, os, signal, subprocess, sys
 ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 if os.getppid() != int(sys.argv[1]):  # the parent died before that was set
     sys.exit(1)
+if os.nice(0) > 0:  # a background compile's: its session's scheduling group too (autogroup)
+    try:
+        with open("/proc/self/autogroup", "w") as f:
+            f.write(str(os.nice(0)))
+    except OSError:
+        pass
 try:
     child = subprocess.Popen(sys.argv[2:])
 except OSError as exc:
@@ -549,8 +555,10 @@ BACKGROUND_NICE = 19  # the background compile's niceness: the plans made meanwh
 
 def _optimise(folder: Path, flags: Sequence[str]) -> int:
     """The detached background compile (Background): compile, unlock, remove the sources. It runs
-    at the lowest priority (its compilers inherit it): on a machine of few cores the first plans,
-    made with the -O0 kernels meanwhile, must not wait for it."""
+    at the lowest priority: on a machine of few cores the first plans, made with the -O0 kernels
+    meanwhile, must not wait for it. Its compilers inherit the niceness, and each one's session
+    (_GUARD) gives it to its scheduling group: with Linux's autogroup a niceness acts only within
+    a session, and each compiler has one of its own."""
     import json
 
     try:
