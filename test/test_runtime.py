@@ -275,3 +275,24 @@ def test_the_background_compile_runs_at_the_lowest_priority(tmp_path, monkeypatc
             Path("/proc/sys/kernel/sched_autogroup_enabled").read_text().strip() == "1":
         assert group.read_text().split()[-1] == str(nice), group.read_text()
     assert codegen.usable(codegen._cached_name(src, codegen.DEFAULT_FLAGS, "probe"))
+
+
+def test_a_tiered_build_of_large_kernels_compiles_them_optimised_at_once(tmp_path, monkeypatch):
+    """compile_functions(tiered=True) serves -O0 libraries and compiles the optimised ones in the
+    background, but not above TIERED_MAX_SOURCE bytes of C (-O0 code of large kernels runs many
+    times slower): then the optimised libraries are compiled at once and nothing is pending."""
+    import casadi as ca
+
+    monkeypatch.setenv("SOOC_CACHE_DIR", str(tmp_path / "cache"))
+    x = ca.SX.sym("x", 3)
+    f = ca.Function("probe", [x], [ca.sin(x) * ca.dot(x, x)])
+    monkeypatch.setattr(codegen, "TIERED_MAX_SOURCE", 10 ** 9)
+    _, now, _, pending, size = codegen.compile_functions([f], "small", tiered=True)
+    assert now and pending is not None and size > 0  # -O0 served, the optimised one pending
+    assert codegen.Background.wait(120) and all(codegen.usable(Path(p)) for p in pending)
+    monkeypatch.setattr(codegen, "TIERED_MAX_SOURCE", size - 1)
+    ext, now, _, pending, _ = codegen.compile_functions([f], "large", tiered=True)
+    assert now and pending is None and not codegen.Background._procs
+    assert not codegen.compile_functions([f], "large")[1]  # the optimised library is the one cached
+    np.testing.assert_allclose(np.asarray(ext[0]([1.0, 2.0, 3.0])).ravel(),
+                               np.sin([1.0, 2.0, 3.0]) * 14.0, rtol=1e-12)

@@ -38,6 +38,10 @@ LARGE_SOURCE = 600_000
 # tiered compiles: a library at FAST_FLAGS first (the arm's kernels: 1.7 s instead of 10.7 s on 2
 # cores; their Hessian runs 1.6x slower), the DEFAULT_FLAGS one in the background
 FAST_FLAGS = ("-O0", "-fPIC", "-shared")
+# above this much generated C a tiered build compiles optimised at once: -O0 straight-line code
+# runs many times slower on large kernels (the Panda's 24 MB: 2 interior-point iterations in 13 s
+# against 0.5 s an iteration optimised), so its first plan came later than without the tier
+TIERED_MAX_SOURCE = 8_000_000
 
 
 # The compiler runs under this guard, the leader of its own process group: told by the kernel
@@ -438,7 +442,8 @@ def compile_functions(functions: Sequence[ca.Function], tag: str, flags=DEFAULT_
     cached under it (:func:`cached_libraries` finds them without the functions).
 
     tiered: when a library is not cached at ``flags``, compile all of them at FAST_FLAGS now and
-    at ``flags`` in the background (:class:`Background`); the fast ones are returned.
+    at ``flags`` in the background (:class:`Background`); the fast ones are returned. Not above
+    TIERED_MAX_SOURCE bytes of C: those compile at ``flags`` at once.
     Returns (external functions in the same order, compiled now?, compile seconds, the paths the
     optimised libraries will have when the returned ones are the fast ones, else None, the bytes of
     C generated: 0 when every library was cached); each
@@ -457,7 +462,7 @@ def compile_functions(functions: Sequence[ca.Function], tag: str, flags=DEFAULT_
         srcs = [(_generate(tmp, f"{tag}_{f.name()}", [f]), f"{tag}_{f.name()}") for f in functions]
         source_bytes = sum(src.stat().st_size for src, _ in srcs)
         final = [lib or _cached_name(src, flags, t) for (src, t), lib in zip(srcs, named(flags))]
-        if tiered and not all(usable(lib) for lib in final):
+        if tiered and source_bytes <= TIERED_MAX_SOURCE and not all(usable(lib) for lib in final):
             libs, now, dt = compile_many([(src, t, lib) for (src, t), lib in zip(srcs, named(FAST_FLAGS))],
                                          FAST_FLAGS)
             Background.start([(src, t, lib) for (src, t), lib in zip(srcs, final)], flags)
