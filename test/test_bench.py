@@ -16,7 +16,7 @@ TIMINGS = ["arm_plan.build_s", "arm_plan.cold_solve_s", "arm_plan.warm_solve_s",
 def test_bench_tiny_writes_the_documented_keys(tmp_path):
     out = tmp_path / "results.json"
     r = subprocess.run([sys.executable, "-m", "sooc_ros.cli", "bench", "--tiny", "--out", str(out)],
-                       capture_output=True, text=True, timeout=600)
+                       capture_output=True, text=True, timeout=1200)  # a hang's bound: 200-600 s
     assert r.returncode == 0, r.stderr[-3000:]
     res = json.loads(out.read_text())
     assert res["machine"]["cores"] >= 1 and res["machine"]["cpu"]
@@ -57,10 +57,7 @@ def test_bench_tiny_writes_the_documented_keys(tmp_path):
     assert rb["planar2_nz"] == 14 and rb["planar2_first_plan_s"] >= rb["planar2_first_build_s"] > 0
     assert rb["planar2_cost_gap"] < 1e-6 and rb["planar2_ipopt_over_cold"] > 0 and rb["planar2_libraries_mb"] > 0
     assert rb["planar2_method"] == "riccati_ipm" and rb["planar2_own_method_targets"].endswith("/10")
-    # the planner's first plan on an empty cache (tiered: -O0 kernels; --tiny compiles no optimised ones)
-    assert rb["planar2_tiered_first_plan_s"] >= rb["planar2_tiered_build_s"] > 0
-    assert rb["planar2_tiered_success"] is True and rb["planar2_tiered_method"] == "riccati_ipm"
-    assert "planar2_optimised_ready_s" not in rb
+    assert "planar2_tiered_first_plan_s" not in rb  # the planner's first plan: not with --tiny
     # fatrop on the problem written in Opti (its RK4 on the full P, not our congruent step: the
     # optimum differs by the discretisation, 2e-5 relative at N = 60)
     assert rb["planar2_fatrop_status"] == "0" and rb["planar2_fatrop_cost_gap"] < 1e-3

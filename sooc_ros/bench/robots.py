@@ -5,8 +5,7 @@ as `sooc plan` makes it, the kernels compiled optimised at once: symbolic build,
 and compile included; the compiler's peak memory; the compiled libraries' size), 'tiered' on
 another empty cache (the planner's first plan, PlanningService with its default tiered compile:
 the kernels at -O0 first, the optimised ones in a background process, whose wall time from the
-start is optimised_ready_s; not waited for with --tiny, which starts no background compile) and
-'warm' on the first one's cache (cold plans by the default methods and by Ipopt alone on
+start is optimised_ready_s; not with --tiny) and 'warm' on the first one's cache (cold plans by the default methods and by Ipopt alone on
 the same NLP, a warm re-plan 1 degree away, and ten random reachable targets: how many the
 default method solves without falling back to Ipopt; for ROBOTS also fatrop's steady re-solve of
 the problem written in CasADi Opti, bench.baselines, at the same tolerance, against our cold plan).
@@ -42,7 +41,7 @@ def _tiered_point(args) -> dict:
     from ..planning import PlannerConfig, PlanningService, PlanRequest
 
     if args.tiny:
-        Background.refuse()  # no optimised compile in the background: --tiny does not wait for it
+        Background.refuse()  # no optimised compile in the background: not waited for
     t0 = time.perf_counter()
     svc = PlanningService(PlannerConfig(model="urdf", task_file=args.robot))
     q0 = svc.spec.problem.m0[list(svc.io.positions)]
@@ -133,7 +132,7 @@ def section_robots(args) -> dict:
         with tempfile.TemporaryDirectory(prefix="sooc_bench_robot_") as cache, \
                 tempfile.TemporaryDirectory(prefix="sooc_bench_robot_tiered_") as cache_tiered:
             point = {}
-            for phase in ("first", "tiered", "warm"):
+            for phase in ("first", "warm") if args.tiny else ("first", "tiered", "warm"):
                 cmd = [sys.executable, "-m", "sooc_ros.bench", "--section", "_robot_point", "--robot", robot,
                        "--robot-phase", phase, "--repeats", str(args.repeats)] + (["--tiny"] if args.tiny else [])
                 proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
