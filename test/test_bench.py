@@ -47,8 +47,9 @@ def test_bench_tiny_writes_the_documented_keys(tmp_path):
     assert res["sweep"]["local_points_per_s"] > 0 and res["sweep"]["local_1worker_points_per_s"] > 0
     assert res["replan"]["replans"] > 0 and res["replan"]["deadline_misses"] >= 0
     assert 0 < res["replan"]["replan_s"]["min"] <= res["replan"]["replan_s"]["median"]
-    rp = res["replan"]  # the planner's default (every re-plan converges), then a 15 ms deadline
-    assert rp["replans_deadline"] == rp["replans"] and rp["stopped_at_deadline"] == 0
+    rp = res["replan"]  # the planner's default, then a 15 ms deadline; how many stop at it is a
+    # timing (a slow VM stopped 2 of 87 at the default's limit): counted, not asserted
+    assert rp["replans_deadline"] == rp["replans"] and 0 <= rp["stopped_at_deadline"] <= rp["replans"]
     assert 0 <= rp["stopped_at_deadline_deadline"] <= rp["replans"] and rp["time_limit_deadline_s"] == 0.015
     ss = res["state_scaling"]  # the chain, k = 1 and 2 with --tiny: sizes, first plan, compile
     assert (ss["k1_nz"], ss["k2_nz"]) == (5, 14) and ss["k2_first_plan_s"] >= ss["k2_first_build_s"] > 0
