@@ -40,8 +40,6 @@ def _tiered_point(args) -> dict:
     from ..core.codegen import Background
     from ..planning import PlannerConfig, PlanningService, PlanRequest
 
-    if args.tiny:
-        Background.refuse()  # no optimised compile in the background: not waited for
     t0 = time.perf_counter()
     svc = PlanningService(PlannerConfig(model="urdf", task_file=args.robot))
     q0 = svc.spec.problem.m0[list(svc.io.positions)]
@@ -52,9 +50,8 @@ def _tiered_point(args) -> dict:
     out = {"tiered_build_s": build, "tiered_first_plan_s": time.perf_counter() - t0,
            "tiered_first_solve_s": plan.solve_time, "tiered_status": plan.status, "tiered_success": bool(plan.success),
            "tiered_method": plan.meta.get("method")}
-    if not args.tiny:
-        Background.wait()
-        out["optimised_ready_s"] = time.perf_counter() - t0
+    Background.wait()
+    out["optimised_ready_s"] = time.perf_counter() - t0
     return out
 
 
@@ -134,7 +131,7 @@ def section_robots(args) -> dict:
             point = {}
             for phase in ("first", "warm") if args.tiny else ("first", "tiered", "warm"):
                 cmd = [sys.executable, "-m", "sooc_ros.bench", "--section", "_robot_point", "--robot", robot,
-                       "--robot-phase", phase, "--repeats", str(args.repeats)] + (["--tiny"] if args.tiny else [])
+                       "--robot-phase", phase, "--repeats", str(args.repeats)]
                 proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                         env=dict(os.environ, SOOC_CACHE_DIR=cache_tiered if phase == "tiered" else cache))
                 try:

@@ -39,8 +39,7 @@ LARGE_SOURCE = 600_000
 # cores; their Hessian runs 1.6x slower), the DEFAULT_FLAGS one in the background
 FAST_FLAGS = ("-O0", "-fPIC", "-shared")
 # above this much generated C a tiered build compiles optimised at once: -O0 straight-line code
-# runs many times slower on large kernels (the Panda's 24 MB: 2 interior-point iterations in 13 s
-# against 0.5 s an iteration optimised), so its first plan came later than without the tier
+# of large kernels runs so much slower that the first plan comes later than without the tier
 TIERED_MAX_SOURCE = 8_000_000
 
 
