@@ -433,6 +433,7 @@ def _replan_summary(ctrl: ShrinkingHorizon, res: ClosedLoopResult) -> dict:
             "methods": res.methods, "failures": res.failures,
             "deadline_misses": res.deadline_misses, "period_s": res.period,
             "deadline_iterates": res.deadline_iterates, "time_limit_s": ctrl.time_limit,
+            "give_up_s": ctrl.give_up,
             "trials": int(res.x_open.shape[0])}
 
 

@@ -620,6 +620,7 @@ def test_task_file_mistakes_are_refused_naming_the_key(tmp_path, text, words):
     (["--delays", "0.05", "--delay-out", "inf"], "--delays and --delay-out must be finite"),
     (["--trials", "3000000"], "--trials must be in [2, 100000]"),
     (["--measurement-std", "nan"], "--measurement-std must be finite"),
+    (["--give-up", "-1"], "--give-up must be finite and in [0, 10] s"),
     (["--task", "FAILING"], "failed"),
 ])
 def test_sooc_replan_refuses_at_once_in_one_line(tmp_path, args, words):

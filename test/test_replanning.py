@@ -406,7 +406,8 @@ def test_sooc_replan_filter_without_delays_replans_from_the_estimate(tmp_path):
     """`sooc replan --filter --measurement-std 0.01` (no --delays): the same trials and noise as
     without --filter, each re-plan from the Kalman filter's estimate. With measurement noise as
     large as the process noise the filtered loop ends more precisely than the raw one (the delay
-    study's 0 ms row: about a third of the raw spread), and every re-plan applies."""
+    study's 0 ms row: about a third of the raw spread), and every re-plan applies (--give-up 0:
+    a re-plan is not cut off at the planner's wall-clock limit, which a loaded machine misses)."""
     import json
     import subprocess
     import sys
@@ -415,12 +416,14 @@ def test_sooc_replan_filter_without_delays_replans_from_the_estimate(tmp_path):
     for name, extra in (("raw", []), ("filtered", ["--filter"])):
         out = tmp_path / name
         r = subprocess.run([sys.executable, "-m", "sooc_ros.cli", "replan", "--trials", "12", "--seed", "4",
-                            "--measurement-std", "0.01", "--out", str(out), *extra], capture_output=True,
+                            "--measurement-std", "0.01", "--give-up", "0", "--out", str(out), *extra],
+                           capture_output=True,
                            text=True, timeout=600)
         assert r.returncode == 0, r.stderr[-2000:]
         runs[name] = json.loads((out / "report.json").read_text())
     assert runs["filtered"]["filtered"] is True and runs["raw"]["filtered"] is False
     (raw,), (filt,) = runs["raw"]["runs"], runs["filtered"]["runs"]
+    assert filt["replan"]["give_up_s"] is None and raw["replan"]["give_up_s"] is None
     assert filt["replan"]["failures"] == 0 and filt["replan"]["replans"] == raw["replan"]["replans"]
     # the open loops saw the same noise
     assert filt["open_loop"]["endpoint_std_mc_m"] == raw["open_loop"]["endpoint_std_mc_m"]

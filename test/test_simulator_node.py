@@ -211,10 +211,13 @@ def test_with_planner_trials_and_std_agree_with_prediction(tmp_path):
 def test_stream_counts_stamps_and_real_time_pacing(tmp_path, plan, rtf):
     from geometry_msgs.msg import PointStamped
 
-    trials = 2
+    # dt 10 ms (3 steps an interval): unpaced, the stream's wall time is its publishing cost, about
+    # 1 ms a step on a loaded 2-core CI machine, so at 2 ms steps it came within 0.5 x the
+    # simulated time (0.76 s for 0.96 s); at 10 ms steps it is 5x further from the paced stream
+    dt, trials = 0.01, 2
     sp = tmp_path / "s.yaml"
     sp.write_text(yaml.safe_dump({"/**/sooc_plant_simulator": {"ros__parameters": {
-        "trials": trials, "seed": 1, "dt": 0.002, "publish_stream": True, "real_time_factor": rtf}}}))
+        "trials": trials, "seed": 1, "dt": dt, "publish_stream": True, "real_time_factor": rtf}}}))
     ns = f"/stream{int(rtf)}"
     proc = start_executable("plant_simulator_node", sp, ros_args=["-r", f"__ns:={ns}"])
     c = _client(ns, f"stream_client_{int(rtf)}")
@@ -229,12 +232,12 @@ def test_stream_counts_stamps_and_real_time_pacing(tmp_path, plan, rtf):
         time.sleep(0.5)
         stamp, _ = publish_plan(c, plan)
         assert summary_for(c, ns, stamp, timeout=60).level == DiagnosticStatus.OK
-        steps = int(round(plan.T / 0.002)) + 1  # per trial, t = 0 included
+        steps = int(round(plan.T / dt)) + 1  # per trial, t = 0 included
         assert c.wait_for(lambda: len(js) == trials * steps and len(hand) == trials * steps, 10), (len(js), len(hand))
         t_sim = np.array([C.stamp_to_seconds(C.stamp_tuple(m.header.stamp)) for _, m in js]) - stamp[0]
         assert np.all(np.diff(t_sim) > 0)  # simulated time, trial after trial
         assert js[0][1].header.frame_id == "trial_0" and js[-1][1].header.frame_id == f"trial_{trials - 1}"
-        np.testing.assert_allclose(t_sim[steps], plan.T + 0.002, atol=1e-6)  # trial 1 starts at T + dt
+        np.testing.assert_allclose(t_sim[steps], plan.T + dt, atol=1e-6)  # trial 1 starts at T + dt
         # the pace from the middle 80 % of the stream: its arrival times against its simulated
         # times (first to last arrival counted a late first sample, a DDS repair, as a fast pace:
         # 0.97 s for 1.2 s once in a CI run)

@@ -17,6 +17,9 @@ def _replan(args: argparse.Namespace) -> int:
     import math
 
     stds = args.measurement_std if args.measurement_std is not None else [0.0]
+    if args.give_up is not None and not (math.isfinite(args.give_up) and 0 <= args.give_up <= MAX_DELAY_S):
+        raise ValueError(f"--give-up must be finite and in [0, {MAX_DELAY_S:g}] s (0: no limit), got {args.give_up}")
+    give_up = {} if args.give_up is None else {"give_up": float(args.give_up) or None}
     if not 2 <= args.trials <= MAX_TRIALS or args.every < 1:
         raise ValueError(f"--trials must be in [2, {MAX_TRIALS}] and --every >= 1")
     if not all(math.isfinite(v) and 0 <= v <= 1e3 for v in stds):
@@ -30,7 +33,7 @@ def _replan(args: argparse.Namespace) -> int:
             raise ValueError(f"--seeds must be distinct, got {args.seeds}")
         rep = run_delay_study(args.out, args.task or "", args.delays, stds if args.measurement_std is not None
                               else (0.0, 0.01), args.trials, args.every, args.seed, args.delay_out,
-                              filtered=args.filter, seeds=args.seeds)
+                              filtered=args.filter, seeds=args.seeds, **give_up)
         print(f"report: {args.out}/report.json, figure: {rep['figure']}")
         return 0
     if len(stds) != 1:
@@ -38,7 +41,7 @@ def _replan(args: argparse.Namespace) -> int:
     if args.seeds is not None:
         raise ValueError("--seeds applies with --delays (use --seed)")
     rep = run_comparison(args.out, args.task or "", args.qvar, args.trials, args.every, args.seed,
-                         stds[0], filtered=args.filter)
+                         stds[0], filtered=args.filter, **give_up)
     print(f"report: {args.out}/report.json, figure: {rep['figure']}")
     return 0
 
@@ -104,6 +107,10 @@ def register(sub) -> None:
                                                           "covariance instead of the raw measurement; with "
                                                           "--delays: also (variants (d), (e)), and apply the "
                                                           "plan's LQG gains to it (f)")
+    p.add_argument("--give-up", type=float, metavar="S",
+                   help="a re-plan that has not converged after S s of wall time fails (the trial keeps its "
+                        "commands); 0: no limit, the results then do not depend on the machine's load "
+                        "(default: the planner's replan_give_up default without --delays, no limit with --delays)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--seeds", type=int, nargs="+", help="with --delays: --trials trials for each seed, "
                                                          "pooled, with each seed's paired differences and "

@@ -15,6 +15,7 @@ from ..core.feedback import FeedbackDesigner
 from ..core.transcription import KernelCache
 from ..models import endpoints as E
 from ..models.base import DEFAULT, get_model
+from ..planning import PlannerConfig
 from ..replanning import ShrinkingHorizon, _check_every, closed_loop, compare
 
 __all__ = ["run_comparison", "run_delay_study", "delay_figure", "paired_std_difference"]
@@ -22,7 +23,7 @@ __all__ = ["run_comparison", "run_delay_study", "delay_figure", "paired_std_diff
 
 def run_comparison(out, task_file: str = "", qvars: Optional[Sequence[float]] = None, trials: int = 30,
                    every: int = 2, seed: int = 0, measurement_std: float = 0.0,
-                   give_up: Optional[float] = 0.05, overrides: Optional[dict] = None,
+                   give_up: Optional[float] = PlannerConfig().replan_give_up or None, overrides: Optional[dict] = None,
                    progress: bool = True, filtered: bool = False) -> dict:
     """`sooc replan`: a model's open-loop plan against re-planning from the measured state every
     ``every`` intervals (the same noise; the first alternative of its problems), once per q_var
@@ -30,7 +31,9 @@ def run_comparison(out, task_file: str = "", qvars: Optional[Sequence[float]] = 
     figure per run: the end points' paths in their plane (a model with a 2-D end point: the
     arm's hand) with the hit radius, else the first position over time. filtered: each re-plan
     starts from a Kalman filter's estimate and error covariance (closed_loop's ``estimate``),
-    not from the raw measurement."""
+    not from the raw measurement. give_up (s): a re-plan not converged after this much wall time
+    fails (default: the planner node's); None: no limit, so the results do not depend on the
+    machine's load."""
     from pathlib import Path
 
     from ..analysis import figures as F
