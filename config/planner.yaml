@@ -27,7 +27,7 @@
       tol: 1.0e-8
       codegen: true                  # compile the NLP to C once, cached in ~/.cache/sooc_ros
       tiered_compile: true           # a new structure: -O0 kernels at once, -O1 in the background
-      threads: 0                     # per-interval derivative threads; 0: the faster of 1 and 2, measured at each build
+      threads: 0                     # per-interval derivative threads; 0: the faster of 1 and 2, measured at each build (2 where a cold solve is longer than 5 s)
       nlp_scaling: none              # Ipopt nlp_scaling_method: none | gradient-based
       barrier_tol_factor: 100.0      # Ipopt's (default 10): 25 instead of 28 cold iterations on the arm
     max_solve_time: 10.0             # s; a longer solve ends with a TIMEOUT status (default: the task file's solver.max_solve_time, else 10)

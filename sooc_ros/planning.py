@@ -126,8 +126,9 @@ class PlannerConfig:
                                    "compile in the background; the next request after they are "
                                    "ready uses them", name="solver.tiered_compile")
     threads: int = setting(0, "threads evaluating the per-interval derivatives (0: the faster of 1 "
-                           "and 2, measured at each build; 1: strictly serial; at most the core "
-                           "count)", 0, CORES, name="solver.threads")
+                           "and 2, measured at each build, or 2 where one cold solve takes longer "
+                           "than core.transcription.FASTEST_THREADS_BUDGET; 1: strictly serial; at "
+                           "most the core count)", 0, CORES, name="solver.threads")
     nlp_scaling: str = setting("", "Ipopt nlp_scaling_method (the Riccati methods follow both): none "
                                "(tol applies to the problem as written) or gradient-based (tol to "
                                "the problem scaled at the start); empty: the task file's, else "

@@ -161,3 +161,22 @@ def test_the_planner_limits_a_solve_by_the_task_files_max_solve_time(tmp_path):
     path.write_text(yaml.safe_dump({**cfg, "solver": {"max_solve_time": -1}}))
     with pytest.raises(ValueError, match=r"solver\.max_solve_time must be finite and > 0"):
         PlanningService(PlannerConfig(model="arm6", codegen=False, task_file=str(path)))
+
+
+def test_fastest_threads_times_each_count_unless_one_solve_outlasts_its_budget():
+    """core.transcription.fastest_threads: every candidate count's cold solves are timed and the
+    fastest solver returned; a first solve with the most threads longer than the budget ends the
+    measurement there with that count (the planner's first plan on a robot waited for four cold
+    solves of tens of seconds each). The solvers plan what a plain Solver plans."""
+    from sooc_ros.core.transcription import KernelCache, fastest_threads
+
+    spec = load_task("stiffness1d.yaml", {"N": 12})
+    kernels = KernelCache(codegen=False).kernels(spec.problem, 1, False)
+    ref = Solver(spec.problem, kernels=kernels).solve()
+    solver, timings = fastest_threads(spec.problem, kernels, (1, 2), repeats=2, budget=1e9)
+    assert set(timings) == {1, 2} and all(0 < t < 1e9 for t in timings.values())
+    assert solver.threads == min(timings, key=timings.get)
+    solver, timings = fastest_threads(spec.problem, kernels, (1, 2), repeats=2, budget=0.0)
+    assert list(timings) == [2] and solver.threads == 2
+    plan = solver.solve()
+    assert plan.success and plan.cost == pytest.approx(ref.cost, rel=1e-9)

@@ -260,20 +260,30 @@ def _richardson(c1: float, c2: float, c4: float) -> dict:
     return out
 
 
+# s: a cold solve with the most threads longer than this ends fastest_threads' measurement
+FASTEST_THREADS_BUDGET = 5.0
+
+
 def fastest_threads(problem: Problem, kernels: StageKernels, candidates=(1, 2), repeats: int = 2,
-                    **options) -> tuple["Solver", dict]:
+                    budget: float = FASTEST_THREADS_BUDGET, **options) -> tuple["Solver", dict]:
     """Build the NLP with each thread count and time cold solves from the default guess here and
-    now (candidates alternating, the fastest of ``repeats`` each): which count is faster depends
-    on the CPU and on what else runs (a 2-core Xeon was faster with 1 thread in one session, with
-    2 in another; timing the derivative evaluations alone picked the slower one). Returns (the
-    fastest Solver, {threads: seconds of its fastest cold solve})."""
-    solvers = {int(c): Solver(problem, kernels=kernels, threads=int(c), **options) for c in candidates}
-    timings = {c: float("inf") for c in solvers}
-    for _ in range(max(1, int(repeats))):
-        for c, s in solvers.items():
+    now (candidates alternating, the most threads first, the fastest of ``repeats`` each): which
+    count is faster depends on the CPU and on what else runs (a 2-core Xeon was faster with 1
+    thread in one session, with 2 in another; timing the derivative evaluations alone picked the
+    slower one). A first cold solve with the most threads that takes longer than ``budget`` s
+    ends the measurement with that count: so long a solve is the per-interval derivatives, which
+    the threads share, and timing the other counts would cost the planner's first plan several
+    such solves. Returns (the fastest Solver, {threads: seconds of its fastest cold solve})."""
+    order = sorted({int(c) for c in candidates}, reverse=True)
+    solvers = {c: Solver(problem, kernels=kernels, threads=c, **options) for c in order}
+    timings = {c: float("inf") for c in order}
+    for r in range(max(1, int(repeats))):
+        for c in order:
             t0 = time.perf_counter()
-            s.solve()
+            solvers[c].solve()
             timings[c] = min(timings[c], time.perf_counter() - t0)
+            if r == 0 and c == order[0] and timings[c] > budget:
+                return solvers[c], {c: timings[c]}
     best = min(timings, key=timings.get)
     return solvers[best], timings
 
