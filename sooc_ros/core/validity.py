@@ -19,7 +19,7 @@ from .system import StochasticSystem
 __all__ = ["cubature_moments", "MISMATCH_WARN"]
 
 # relative distance of the plan's end-point covariance from the cubature rule's beyond which a
-# plan's report warns that its first-order prediction does not hold
+# plan's report warns that its first-order prediction may not hold
 MISMATCH_WARN = 0.2
 
 

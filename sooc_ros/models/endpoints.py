@@ -79,7 +79,7 @@ def propagation_check(model: Model, task: Any, context: Any, system, plan) -> di
     if mismatch > MISMATCH_WARN:
         warning.append(f"the end point's predicted covariance is {mismatch:.0%} from a sigma-point "
                        f"propagation of the same controls (bound {MISMATCH_WARN:.0%}): the first-order "
-                       "prediction does not hold at this spread")
+                       "prediction may not hold at this spread (Monte Carlo trials check it)")
     return {key(model, "endpoint_std_cubature"): np.sqrt(np.clip(np.diag(C_cub), 0, None)).tolist(),
             "propagation_mismatch": mismatch, "min_cov_eigenvalue_path": min_eig,
             "propagation_warning": "; ".join(warning)}
