@@ -19,6 +19,9 @@ pin = pytest.importorskip("pinocchio")
 
 PANDA_JOINTS = ",".join(f"panda_joint{i}" for i in range(1, 8))
 ROBOTS = [("planar2", "", "hand"), ("panda", PANDA_JOINTS, "panda_hand_tcp"), ("ur5", "", "tool0")]
+# robots the model was not written against, by their URDF file's name: the Kinova arm's joints
+# are continuous (Pinocchio's configuration is cos, sin per joint), the xArm's revolute
+UNSEEN = [("kinova", "", "j2s6s200_end_effector"), ("xarm7", "", "link_eef")]
 
 
 def _config(name: str) -> Path:
@@ -35,7 +38,15 @@ def _pinocchio(dyn: RobotDynamics):
     return model, model.createData()
 
 
-@pytest.mark.parametrize("robot,joints,ee", ROBOTS)
+def _pin_q(model, q):
+    """Pinocchio's configuration of joint angles q: (cos, sin) for a continuous joint."""
+    out = []
+    for joint, angle in zip(model.joints[1:], q):
+        out += [np.cos(angle), np.sin(angle)] if joint.nq == 2 else [angle]
+    return np.array(out)
+
+
+@pytest.mark.parametrize("robot,joints,ee", ROBOTS + UNSEEN)
 def test_dynamics_equal_pinocchios_at_random_states(robot, joints, ee):
     """M(q), the bias forces h(q, q'), the drift's forward dynamics, the end effector's position
     and its Jacobian equal Pinocchio's (CRBA, nonLinearEffects, ABA, frame placement and
@@ -56,18 +67,19 @@ def test_dynamics_equal_pinocchios_at_random_states(robot, joints, ee):
     lo = np.where(np.isfinite(dyn.lower), dyn.lower, -np.pi)
     hi = np.where(np.isfinite(dyn.upper), dyn.upper, np.pi)
     for _ in range(20):
-        q, v, tau = rng.uniform(lo, hi), rng.uniform(-2, 2, n), rng.uniform(-5, 5, n)
+        qa, v, tau = rng.uniform(lo, hi), rng.uniform(-2, 2, n), rng.uniform(-5, 5, n)
+        q = _pin_q(model, qa)  # Pinocchio's; the model's states are the angles qa
         M = pin.crba(model, data, q)
         M = np.triu(M) + np.triu(M, 1).T
-        np.testing.assert_allclose(np.array(dyn.M(q)), M, atol=1e-9)
-        np.testing.assert_allclose(np.array(dyn.h(q, v)).ravel(), pin.nonLinearEffects(model, data, q, v), atol=1e-9)
-        f = np.array(sys_.f(np.r_[q, v], tau, 0.0)).ravel()
+        np.testing.assert_allclose(np.array(dyn.M(qa)), M, atol=1e-9)
+        np.testing.assert_allclose(np.array(dyn.h(qa, v)).ravel(), pin.nonLinearEffects(model, data, q, v), atol=1e-9)
+        f = np.array(sys_.f(np.r_[qa, v], tau, 0.0)).ravel()
         np.testing.assert_allclose(f[:n], v, atol=0)
         np.testing.assert_allclose(f[n:], pin.aba(model, data, q, v, tau), atol=1e-9)
         a = rng.uniform(-3, 3, n)
-        np.testing.assert_allclose(np.array(dyn.ID(q, v, a)).ravel(), pin.rnea(model, data, q, v, a), atol=1e-9)
+        np.testing.assert_allclose(np.array(dyn.ID(qa, v, a)).ravel(), pin.rnea(model, data, q, v, a), atol=1e-9)
         pin.computeABADerivatives(model, data, q, v, tau)
-        A = np.array(sys_.jacobian_x()(np.r_[q, v], tau, 0.0, sys_.default_parameter_vector()))
+        A = np.array(sys_.jacobian_x()(np.r_[qa, v], tau, 0.0, sys_.default_parameter_vector()))
         np.testing.assert_allclose(A[:n], np.hstack([np.zeros((n, n)), np.eye(n)]), atol=0)
         np.testing.assert_allclose(A[n:, :n], data.ddq_dq, atol=1e-8)
         np.testing.assert_allclose(A[n:, n:], data.ddq_dv, atol=1e-8)
@@ -76,24 +88,24 @@ def test_dynamics_equal_pinocchios_at_random_states(robot, joints, ee):
         u2 = np.ravel(np.column_stack([up, um]))
         tm = pair_task.tau_max * np.ones(n)
         stiff = pair_task.k0 + pair_task.k_activation * (up + um)
-        tq = tm * (up - um) - stiff * (q - np.asarray(pair_task.q_rest, float))
+        tq = tm * (up - um) - stiff * (qa - np.asarray(pair_task.q_rest, float))
         pin.computeABADerivatives(model, data, q, v, tq)
-        Ap = np.array(pair.jacobian_x()(np.r_[q, v], u2, 0.0, pair.default_parameter_vector()))
+        Ap = np.array(pair.jacobian_x()(np.r_[qa, v], u2, 0.0, pair.default_parameter_vector()))
         np.testing.assert_allclose(Ap[n:, :n], data.ddq_dq - data.Minv @ np.diag(stiff), atol=1e-8)
         np.testing.assert_allclose(Ap[n:, n:], data.ddq_dv, atol=1e-8)
-        G = np.array(sys_.G(np.r_[q, v], tau, 0.0))
+        G = np.array(sys_.G(np.r_[qa, v], tau, 0.0))
         np.testing.assert_allclose(G[n:], 0.3 * np.linalg.inv(M), atol=1e-9)
         np.testing.assert_allclose(G[:n], 0.0, atol=0)
-        Gs = np.array(signal.G(np.r_[q, v], tau, 0.0))  # noise: signal, std sigma |tau|
+        Gs = np.array(signal.G(np.r_[qa, v], tau, 0.0))  # noise: signal, std sigma |tau|
         np.testing.assert_allclose(Gs[n:], 0.3 * np.linalg.inv(M) @ np.diag(np.abs(tau)), atol=1e-9)
         pin.forwardKinematics(model, data, q)
         pin.updateFramePlacements(model, data)
-        np.testing.assert_allclose(dyn.hand(q), data.oMf[frame].translation, atol=1e-9)
+        np.testing.assert_allclose(dyn.hand(qa), data.oMf[frame].translation, atol=1e-9)
         Jp = pin.computeFrameJacobian(model, data, q, frame, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)[:3]
-        np.testing.assert_allclose(np.array(dyn.J(q)), Jp, atol=1e-9)
+        np.testing.assert_allclose(np.array(dyn.J(qa)), Jp, atol=1e-9)
 
 
-@pytest.mark.parametrize("robot,joints,ee", ROBOTS)
+@pytest.mark.parametrize("robot,joints,ee", ROBOTS + UNSEEN)
 def test_the_reach_bound_holds_at_pinocchios_placements(robot, joints, ee):
     """Targets beyond the reach are refused before any solve (an unreachable target otherwise
     costs a solve that cannot succeed): the bound must hold at every posture (Pinocchio's frame
@@ -109,7 +121,7 @@ def test_the_reach_bound_holds_at_pinocchios_placements(robot, joints, ee):
     hi = np.where(np.isfinite(dyn.upper), dyn.upper, np.pi)
     far = 0.0
     for q in rng.uniform(lo, hi, (3000, dyn.nq)):
-        pin.forwardKinematics(model, data, q)
+        pin.forwardKinematics(model, data, _pin_q(model, q))
         pin.updateFramePlacements(model, data)
         np.testing.assert_allclose(data.oMi[1].translation, centre, atol=1e-12)
         far = max(far, float(np.linalg.norm(data.oMf[frame].translation - centre)))
@@ -186,6 +198,7 @@ def test_riccati_ipm_converges_on_the_planar_arm_to_ipopts_optimum():
 
 @pytest.mark.parametrize("fields,words", [
     ({"urdf": "no_such_robot"}, "neither a file nor an example-robot-data robot"),
+    ({"urdf": "anymal"}, "'anymal' names 2 example-robot-data URDFs (anymal_b_simple_description/robots/anymal.urdf"),
     ({"joints": ["shoulder", "wrist"]}, "must be distinct movable joints of planar2.urdf"),
     ({"end_effector": "nowhere"}, "end_effector must be a link"),
     ({"q0": [0.1]}, "q0 must have 2 entries"),

@@ -121,10 +121,18 @@ def find_urdf(name: str, folder: Optional[Path] = None) -> Path:
     except PackageNotFoundError:
         root = None
     if root is not None and root.is_dir() and "/" not in name and name:
-        for rel in (KNOWN.get(name), f"{name}_description/urdf/{name}.urdf"):
+        for rel in (KNOWN.get(name), f"{name}_description/urdf/{name}.urdf",
+                    f"{name}_description/robots/{name}.urdf"):
             if rel and (root / rel).is_file():
                 return root / rel
-    known = sorted(KNOWN) if root is not None else "(example-robot-data is not installed)"
+        found = sorted(root.glob(f"*/*/{name}.urdf"))  # a URDF of the package by its file name
+        if len(found) == 1:
+            return found[0]
+        if found:
+            raise ValueError(f"urdf task.urdf: {name!r} names {len(found)} example-robot-data URDFs "
+                             f"({', '.join(str(f.relative_to(root)) for f in found)}): give its path")
+    known = (f"{sorted(KNOWN)} or a URDF file name of the package (e.g. xarm7, kinova)" if root is not None
+             else "(example-robot-data is not installed)")
     raise ValueError(f"urdf task.urdf: {name!r} is neither a file nor an example-robot-data robot {known}")
 
 
