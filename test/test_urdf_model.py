@@ -172,6 +172,8 @@ def test_planar_arm_plan_holds_against_monte_carlo():
     mean_err = np.abs(np.array(out["endpoint_mean_m"][:2]) - np.array(out["hand_mean_pred_m"][:2]))
     assert np.all(mean_err <= 5 * mc / np.sqrt(S) + 5e-4), mean_err
     assert out["min_cov_eigenvalue"] >= 0 and out["joint_limit_margin"] > 0
+    # a horizontal arm without springs: deviations grow with the Coriolis terms, far from tenfold
+    assert 0 <= out["open_loop_growth"] < np.log(10)
 
 
 def test_riccati_ipm_converges_on_the_planar_arm_to_ipopts_optimum():
@@ -258,6 +260,22 @@ def test_cubature_moments_are_the_exact_moments_of_a_linear_sde():
     np.testing.assert_allclose(covs, plan.cov, rtol=1e-3, atol=1e-9)
 
 
+def test_the_open_loop_growth_is_the_transition_matrixs_spectral_radius():
+    """core.validity.open_loop_growth on linear SDEs, where it is exact: an inverted pendulum
+    (x'' = w^2 x + u) grows by w T e-folds over T, a damped oscillator (x'' = -k x - c x' + u)
+    decays by c T / 2; only the first is beyond GROWTH_WARN."""
+    from sooc_ros.core import Problem, Solver, StochasticSystem
+    from sooc_ros.core.validity import GROWTH_WARN, open_loop_growth
+
+    for drift, growth in ((lambda x, u, t: ca_vertcat(x[1], 49.0 * x[0] + u[0]), 7.0),
+                          (lambda x, u, t: ca_vertcat(x[1], -4.0 * x[0] - 0.6 * x[1] + u[0]), -0.3)):
+        s = StochasticSystem(n=2, m=1, k=1, drift=drift, dispersion=lambda x, u, t: ca_vertcat(0.0, 0.01))
+        pb = Problem(s, T=1.0, N=20, m0=[0.0, 0.0], P0=np.eye(2) * 1e-6,
+                     running_cost=lambda m, P, u, t: u[0] ** 2, terminal_mean=[0.1, 0.0], propagation="linear")
+        assert open_loop_growth(s, Solver(pb).solve()) == pytest.approx(growth, rel=1e-9, abs=1e-9)
+    assert 7.0 > GROWTH_WARN > 0
+
+
 def ca_vertcat(*args):
     import casadi as ca
 
@@ -279,7 +297,7 @@ def test_a_plan_beyond_its_linearisation_is_warned_of(tmp_path):
                            capture_output=True, text=True, timeout=600)
         assert r.returncode == 0, r.stderr[-2000:]
         out = json.loads(r.stdout)["reach"]
-        assert ("first-order prediction does not hold" in r.stderr) == warned, (task, r.stderr)
+        assert ("first-order prediction may not hold" in r.stderr) == warned, (task, r.stderr)
         assert (out["propagation_mismatch"] > 0.2) == warned and bool(out["propagation_warning"]) == warned
 
 

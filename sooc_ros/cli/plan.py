@@ -13,6 +13,7 @@ def _plan(args: argparse.Namespace) -> int:
     import time
 
     from ..core import monte_carlo
+    from ..core.validity import GROWTH_WARN, open_loop_growth
     from ..core.transcription import KernelCache
     from ..models import endpoints as E
     from ..models.tasks import load_task
@@ -43,6 +44,15 @@ def _plan(args: argparse.Namespace) -> int:
         derived = spec.report(plan)  # the model's derived values (the arm: hand, std, ...)
         summary.update(derived)
         report_keys.extend(k for k in derived if k not in report_keys)
+        growth = open_loop_growth(problem.system, plan)
+        summary["open_loop_growth"] = growth
+        if "open_loop_growth" not in report_keys:
+            report_keys.append("open_loop_growth")
+        if growth > GROWTH_WARN:
+            print(f"warning: [{label}] the plant is unstable in open loop along the plan: a deviation grows "
+                  f"about e^{growth:.3g}-fold over T = {plan.T:g} s{'' if plan.success else ' (along the iterate the solver stopped at)'}; "
+                  "an open-loop plan cannot hold its spread without a stabilising actuation (stiffness, "
+                  "co-contraction) or a shorter T", file=sys.stderr)
         if plan.success:
             check = E.propagation_check(spec.model_def, spec.task, spec.context, problem.system, plan)
             summary.update(check)

@@ -16,11 +16,38 @@ import numpy as np
 from .plan import Plan
 from .system import StochasticSystem
 
-__all__ = ["cubature_moments", "MISMATCH_WARN"]
+__all__ = ["cubature_moments", "open_loop_growth", "MISMATCH_WARN", "GROWTH_WARN"]
 
 # relative distance of the plan's end-point covariance from the cubature rule's beyond which a
 # plan's report warns that its first-order prediction may not hold
 MISMATCH_WARN = 0.2
+# open-loop growth (e-folds of a deviation over the plan) beyond which a plan's report warns that
+# the plant is unstable in open loop along it: e^4.6, a hundredfold growth over the movement
+GROWTH_WARN = 4.6
+
+
+def open_loop_growth(system: StochasticSystem, plan: Plan, pvec=None) -> float:
+    """How many e-folds a deviation from the plan's mean grows by under its open-loop controls:
+    ln of the spectral radius of the transition matrix Phi(T, 0) = prod_k exp(h A_k), A_k the
+    drift's Jacobian at node k (invariant to the states' units; exact for a linear drift). Where
+    it is large the covariance grows by about e^(2 growth) and an open-loop plan cannot hold its
+    spread (an inverted pendulum without stiffness). A failed plan's last iterate is what is
+    measured there; NaN where the drift's Jacobian is not finite."""
+    from scipy.linalg import expm
+
+    p = system.default_parameter_vector() if pvec is None else np.asarray(pvec, float)
+    A = system.jacobian_x()
+    t, u, m = np.asarray(plan.t, float), np.asarray(plan.u, float), np.asarray(plan.mean, float)
+    Phi = np.eye(system.n)
+    for k in range(u.shape[0]):
+        Ak = np.array(A(m[k], u[k], t[k], p), dtype=float)
+        if not np.all(np.isfinite(Ak)):
+            return float("nan")
+        Phi = expm((t[k + 1] - t[k]) * Ak) @ Phi
+        scale = np.abs(Phi).max()
+        if not np.isfinite(scale) or scale == 0:
+            return float("nan")
+    return float(np.log(max(np.abs(np.linalg.eigvals(Phi)).max(), 1e-300)))
 
 
 def _factor(P: np.ndarray) -> np.ndarray:
