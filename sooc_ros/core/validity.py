@@ -33,8 +33,6 @@ def open_loop_growth(system: StochasticSystem, plan: Plan, pvec=None) -> float:
     it is large the covariance grows by about e^(2 growth) and an open-loop plan cannot hold its
     spread (an inverted pendulum without stiffness). A failed plan's last iterate is what is
     measured there; NaN where the drift's Jacobian is not finite."""
-    from scipy.linalg import expm
-
     p = system.default_parameter_vector() if pvec is None else np.asarray(pvec, float)
     A = system.jacobian_x()
     t, u, m = np.asarray(plan.t, float), np.asarray(plan.u, float), np.asarray(plan.mean, float)
@@ -43,11 +41,25 @@ def open_loop_growth(system: StochasticSystem, plan: Plan, pvec=None) -> float:
         Ak = np.array(A(m[k], u[k], t[k], p), dtype=float)
         if not np.all(np.isfinite(Ak)):
             return float("nan")
-        Phi = expm((t[k + 1] - t[k]) * Ak) @ Phi
+        Phi = _expm((t[k + 1] - t[k]) * Ak) @ Phi
         scale = np.abs(Phi).max()
         if not np.isfinite(scale) or scale == 0:
             return float("nan")
     return float(np.log(max(np.abs(np.linalg.eigvals(Phi)).max(), 1e-300)))
+
+
+def _expm(X: np.ndarray) -> np.ndarray:
+    """exp(X) by scaling and squaring: the Taylor series to order 18 of X / 2^s, ||X / 2^s|| <= 1/2."""
+    norm = float(np.abs(X).sum(axis=0).max())
+    s = max(0, int(np.ceil(np.log2(norm / 0.5)))) if norm > 0.5 else 0
+    Y = X / 2.0 ** s
+    E, term = np.eye(X.shape[0]), np.eye(X.shape[0])
+    for j in range(1, 19):
+        term = term @ Y / j
+        E = E + term
+    for _ in range(s):
+        E = E @ E
+    return E
 
 
 def _factor(P: np.ndarray) -> np.ndarray:
