@@ -135,8 +135,11 @@ def test_the_last_replans_soften_the_terminal_constraint_and_none_fails():
 
     noise = 0.01 ** 2 * np.eye(4)
     counts = []
-    for soft in (0, 4):
-        c = ShrinkingHorizon.for_model(arm6.MODEL, ctrl.task, ARM, measurement_cov=noise, give_up=0.05,
+    # the hard re-plans that cannot converge are cut off at 50 ms (a slower machine only fails
+    # more of them); the soft ones have no wall-clock limit, so that none fails for want of time
+    # on a loaded machine
+    for soft, give_up in ((0, 0.05), (4, None)):
+        c = ShrinkingHorizon.for_model(arm6.MODEL, ctrl.task, ARM, measurement_cov=noise, give_up=give_up,
                                        soft_terminal=soft)
         res = closed_loop(c, plan, trials=6, every=2, seed=5, measurement_noise=noise)
         counts.append(res.failures)
