@@ -33,7 +33,7 @@ import numpy as np
 
 from .errors import InvalidProblem
 from .integrate import rk4, rk4_congruent, rk4_midpoint
-from .covariance import _triu_indices, n_vech, unvech
+from .covariance import _triu_indices, mean_diagonal, n_vech, unvech
 from .params import call_with_params, layout, split
 from .problem import Problem
 
@@ -153,7 +153,7 @@ def composed_kernels(problem: Problem, substeps: int, path_fn: ca.Function) -> t
     lag = sig * l - ca.dot(lam, zn) + (ca.dot(mu, hp) if nh else 0)
     grad = ca.gradient(lag, zu)
     sparsity = {"Jz": ca.jacobian_sparsity(zn, zu), "Jh": ca.jacobian_sparsity(hp, zu),
-                "Hs": ca.triu(ca.jacobian_sparsity(grad, zu))}
+                "Hs": ca.triu(ca.jacobian_sparsity(grad, zu)) + mean_diagonal(n, nz + m)}
     r, c = sparsity["Hs"].get_triplet()
     r, c = np.asarray(r, int), np.asarray(c, int)
     if np.any((r >= n) & (r < nz) & (c >= n) & (c < nz)):

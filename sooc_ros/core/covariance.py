@@ -39,3 +39,10 @@ def unvech(v, n: int):
     for i in range(n):
         rows.append(ca.horzcat(*[v[pos[(min(i, j), max(i, j))]] for j in range(n)]))
     return ca.vertcat(*rows)
+
+
+def mean_diagonal(n: int, size: int) -> ca.Sparsity:
+    """The diagonal entries of the mean's n states in a size x size Hessian (z = (m, vech P) first):
+    every stage and terminal Hessian holds them, zero where the Lagrangian is not curved there, so
+    that a barrier on a bounded mean state (Problem.mean_lb, mean_ub) has a place on the diagonal."""
+    return ca.Sparsity.triplet(size, size, list(range(n)), list(range(n)))

@@ -58,16 +58,27 @@ RESTO_ARMIJO, RESTO_MIN_STEP = 1e-4, 1e-10  # the restoration's sufficient decre
 
 
 
+def bounded_start(lbx: np.ndarray, ubx: np.ndarray, nZ: int) -> int:
+    """Where the entries of x that may have bounds begin: nZ (the controls) unless a state is
+    bounded, then 0 (every entry; those without a bound get no barrier term)."""
+    states = np.any(np.isfinite(lbx[:nZ])) or np.any(np.isfinite(ubx[:nZ]))
+    return 0 if states else nZ
+
+
 def helper_functions(lbx: np.ndarray, ubx: np.ndarray, lbg: np.ndarray, nZ: int, m: int, N: int,
                      jac_sparsity: ca.Sparsity) -> dict:
     """The vector algebra of one interior-point iteration as compiled functions, so that the
     Python loop only passes buffers and scalars between compiled calls (numpy <-> DM conversions
     of the 1,200-vectors cost ~0.1 ms each, a tenth of an iteration). MX, not SX: MX vector
     operations become loops in C, SX ones straight-line code that took gcc 60 s to compile.
-    Bounds are constants; an infinite bound has mask 0 and slack 1 (no barrier term)."""
+    Bounds are constants; an infinite bound has mask 0 and slack 1 (no barrier term). The bounded
+    entries are x[start:] (bounded_start): the controls, or every entry where a state is bounded;
+    the barrier Hessian of the controls goes to the step as sigma, that of the states (sigma_z)
+    onto the Hessian's diagonal (RiccatiIPM)."""
     nw, ng = lbx.size, lbg.size
-    nU = nw - nZ
-    lb, ub = np.asarray(lbx[nZ:], float), np.asarray(ubx[nZ:], float)
+    start = bounded_start(lbx, ubx, nZ)
+    nU = nw - start
+    lb, ub = np.asarray(lbx[start:], float), np.asarray(ubx[start:], float)
     mLn, mUn = np.isfinite(lb).astype(float), np.isfinite(ub).astype(float)
     mL, mU = ca.DM(mLn), ca.DM(mUn)
     lbf, ubf = ca.DM(np.where(mLn > 0, lb, 0.0)), ca.DM(np.where(mUn > 0, ub, 0.0))
@@ -80,7 +91,7 @@ def helper_functions(lbx: np.ndarray, ubx: np.ndarray, lbg: np.ndarray, nZ: int,
     f, mu, tau, a_z = (ca.MX.sym(k) for k in ("f", "mu", "tau", "a_z"))
 
     def slacks(xx):
-        u = xx[nZ:]
+        u = xx[start:]
         return mL * (u - lbf) + (1 - mL), mU * (ubf - u) + (1 - mU)
 
     def barrier(ff, sL, sU, mu_):
@@ -99,7 +110,7 @@ def helper_functions(lbx: np.ndarray, ubx: np.ndarray, lbg: np.ndarray, nZ: int,
     sL, sU = slacks(x)
     c = g - lbg_c
     cs = dcs * c  # the constraints as Ipopt's scaled problem has them (dcs: its row scaling)
-    lam_x = ca.densify(ca.vertcat(ca.MX(nZ, 1), zU - zL))  # nlpsol's sign: + on an active upper bound
+    lam_x = ca.densify(ca.vertcat(ca.MX(start, 1), zU - zL))  # nlpsol's sign: + on an active upper bound
     dual = grad + ca.mtimes(J.T, lam) + lam_x
     cL, cU = mL * sL * zL, mU * sU * zU
     comp = ca.vertcat(cL, cU)
@@ -110,11 +121,13 @@ def helper_functions(lbx: np.ndarray, ubx: np.ndarray, lbg: np.ndarray, nZ: int,
         ca.mmax(ca.fabs(c)), c, lam_x], ["x", "grad", "J", "g", "lam", "zL", "zU", "dcs"],
         ["primal_inf", "dual_inf", "theta", "comp_min", "comp_max", "sum_lam", "sum_z", "comp_sum",
          "primal_inf_unscaled", "c", "lam_x"])
-    gb = grad + ca.vertcat(ca.MX(nZ, 1), -mL * mu / sL + mU * mu / sU)  # barrier gradient
-    sigma = ca.reshape(mL * zL / sL + mU * zU / sU, m, N)               # eq. 13: z / s
-    rhs = ca.Function("ipm_rhs", [x, f, grad, zL, zU, mu], [gb, sigma, barrier(f, sL, sU, mu)],
-                      ["x", "f", "grad", "zL", "zU", "mu"], ["gb", "sigma", "phi"])
-    du = dx[nZ:]
+    gb = grad + ca.vertcat(ca.MX(start, 1), -mL * mu / sL + mU * mu / sU)  # barrier gradient
+    sig_all = mL * zL / sL + mU * zU / sU                                  # eq. 13: z / s
+    sigma = ca.reshape(sig_all[nZ - start:], m, N)
+    rhs = ca.Function("ipm_rhs", [x, f, grad, zL, zU, mu], [gb, sigma, barrier(f, sL, sU, mu),
+                                                             sig_all[:nZ - start]],
+                      ["x", "f", "grad", "zL", "zU", "mu"], ["gb", "sigma", "phi", "sigma_z"])
+    du = dx[start:]
     dzL_e = mL * (mu / sL - zL - zL / sL * du)
     dzU_e = mU * (mu / sU - zU + zU / sU * du)
     dirs = ca.Function("ipm_dirs", [x, dx, zL, zU, mu, tau, grad], [
@@ -198,21 +211,24 @@ class RiccatiIPM:
         self.tol, self.max_iter, self.max_wall_time, self.mu_init = tol, max_iter, max_wall_time, mu_init
         self.kappa_eps, self.kappa_mu = barrier_tol_factor, mu_linear_decrease_factor
         self.theta_mu = mu_superlinear_decrease_power
-        self.lb, self.ub = np.asarray(lbx[nZ:], float), np.asarray(ubx[nZ:], float)
+        # the bounded entries x[b0:] (bounded_start): the controls, or all where states are bounded
+        self.b0 = b0 = bounded_start(np.asarray(lbx, float), np.asarray(ubx, float), nZ)
+        self.lb, self.ub = np.asarray(lbx[b0:], float), np.asarray(ubx[b0:], float)
         self.fl, self.fu = np.isfinite(self.lb), np.isfinite(self.ub)
         self.ncomp = int(self.fl.sum() + self.fu.sum())
         nlp = fns["nlp"]
         nw, ng, npar = nlp.nnz_in(0), nlp.nnz_out(1), nlp.nnz_in(1)
-        nU = nw - nZ
+        nB, nU = nw - b0, nw - nZ
         self.ng = ng
         z = np.zeros
         b = self.buf = {k: z(n) for k, n in dict(
             x=nw, xt=nw, p=npar, f=1, g=ng, ft=1, gt=ng, J=fns["jac_g"].nnz_out(1), grad=nw,
-            H=fns["hess_lag"].nnz_out(0), one=1, lam=ng, zL=nU, zU=nU, zL2=nU, zU2=nU, lam_x=nw,
+            H=fns["hess_lag"].nnz_out(0), one=1, lam=ng, zL=nB, zU=nB, zL2=nB, zU2=nB, lam_x=nw,
             c=ng, mu=1, gb=nw, sigma=nU, phi=1, ones=nU, delta=1, dx=nw, lam_new=ng,
-            tau=1, dzL=nU, dzU=nU, a_max=1, a_z=1, dphi=1, rel=1, theta_t=1, phi_t=1, smin=1,
+            tau=1, dzL=nB, dzU=nB, a_max=1, a_z=1, dphi=1, rel=1, theta_t=1, phi_t=1, smin=1,
             a_z_in=1, nneg=1, minabs=1, S=fns["step"].nnz_out(6), H0=fns["hess_lag"].nnz_out(0), c0=ng, sigma0=nU, one_d=1, gls=nw,
-            delta_c=1, zero=1, c_soc=ng, dx_soc=nw, lam_soc=ng, dzL_s=nU, dzU_s=nU, a_max_s=1,
+            delta_c=1, zero=1, c_soc=ng, dx_soc=nw, lam_soc=ng, dzL_s=nB, dzU_s=nB, a_max_s=1,
+            sigma_z=nZ - b0, Hb=fns["hess_lag"].nnz_out(0), H0b=fns["hess_lag"].nnz_out(0),
             a_z_s=1, dphi_s=1, rel_s=1, dcs=ng).items()}
         self.lbg = None if lbg is None else np.asarray(lbg, float).reshape(-1)
         self.max_soc = int(max_soc) if self.lbg is not None else 0
@@ -236,8 +252,19 @@ class RiccatiIPM:
         self._hess = B("hess_lag", ["x", "p", "one", "lam"], ["H"])
         self._kkt = bind(fns["ipm_kkt"], [b[k] for k in ("x", "grad", "J", "g", "lam", "zL", "zU", "dcs")],
                          self._kkt_out + [b["c"], b["lam_x"]])
-        self._rhs = B("ipm_rhs", ["x", "f", "grad", "zL", "zU", "mu"], ["gb", "sigma", "phi"])
-        self._step = B("step", ["J", "H", "gb", "c", "ones", "sigma", "delta", "delta_c"],
+        self._rhs = B("ipm_rhs", ["x", "f", "grad", "zL", "zU", "mu"], ["gb", "sigma", "phi", "sigma_z"])
+        # bounded mean states: their barrier Hessian sigma_z on the Hessian's diagonal (Hb = H +
+        # diag sigma_z at those entries; H0b likewise in the restoration); the step reads Hb, H0b
+        zb = np.flatnonzero(np.isfinite(self.lb[:nZ - b0]) | np.isfinite(self.ub[:nZ - b0])) if b0 == 0 \
+            else np.zeros(0, int)
+        hr, hc = (np.asarray(v, int) for v in fns["hess_lag"].sparsity_out(0).get_triplet())
+        at = {int(r): k for k, (r, c) in enumerate(zip(hr, hc)) if r == c}
+        missing = [int(j) for j in zb if int(j) not in at]
+        if missing:
+            raise ValueError(f"the Hessian has no diagonal entry for the bounded state x[{missing[0]}]")
+        self._zb, self._hdiag = zb, np.array([at[int(j)] for j in zb], dtype=np.intp)
+        hb, h0b = ("Hb", "H0b") if zb.size else ("H", "H0")
+        self._step = B("step", ["J", hb, "gb", "c", "ones", "sigma", "delta", "delta_c"],
                        ["dx", "lam_new", None, None, "nneg", "minabs", "S"])
         self.nT = fns["step"].size1_out(6)
         self._dirs = B("ipm_dirs", ["x", "dx", "zL", "zU", "mu", "tau", "grad"],
@@ -248,13 +275,13 @@ class RiccatiIPM:
         self._ls = B("step", ["J", "H0", "gls", "c0", "ones", "sigma0", "one_d", "zero"],
                      [None, "lam_new", None, None, None, None, None])
         # second-order corrections: the same KKT matrix, the constraint residual corrected
-        self._step_soc = B("step", ["J", "H", "gb", "c_soc", "ones", "sigma", "delta", "delta_c"],
+        self._step_soc = B("step", ["J", hb, "gb", "c_soc", "ones", "sigma", "delta", "delta_c"],
                            ["dx_soc", "lam_soc", None, None, None, None, None])
         self._dirs_soc = B("ipm_dirs", ["x", "dx_soc", "zL", "zU", "mu", "tau", "grad"],
                            ["dzL_s", "dzU_s", "a_max_s", "a_z_s", "dphi_s", "rel_s"])
         # feasibility restoration: the step of min zeta/2 |x + dx - x_R|^2 - mu sum log(s) subject
         # to the linearised constraints (the Hessian's buffer H0 stays zero)
-        self._step_r = B("step", ["J", "H0", "gb_r", "c_r", "ones", "sigma_r", "delta_r", "delta_c_r"],
+        self._step_r = B("step", ["J", h0b, "gb_r", "c_r", "ones", "sigma_r", "delta_r", "delta_c_r"],
                          ["dx_r", None, None, None, None, None, "S_r"])
         self._accept = B("ipm_accept", ["x", "zL", "zU", "dzL", "dzU", "a_z_in", "mu"], ["zL2", "zU2"])
         # set to a list to record per iteration (it, mu, theta, phi, dual_inf, alpha, alpha_max,
@@ -391,7 +418,7 @@ class RiccatiIPM:
         with the reason (no decrease: a point of locally minimal infeasibility; the iteration
         limit; the deadline)."""
         b = self.buf
-        x, xt, nZ = b["x"], b["xt"], self.nZ
+        x, xt, b0, nz_b = b["x"], b["xt"], self.b0, self.nZ - self.b0
         lb, ub, fl, fu = self.lb, self.ub, self.fl, self.fu
         xR = x.copy()
         self._nlp_x()
@@ -418,13 +445,16 @@ class RiccatiIPM:
             zeta = float(np.sqrt(mu))
             tau = max(TAU_MIN, 1.0 - mu)
             b["delta_r"][0] = zeta
-            u = x[nZ:]
+            u = x[b0:]
             sL, sU = np.where(fl, u - lb, 1.0), np.where(fu, ub - u, 1.0)
             gb = b["gb_r"]
             np.subtract(x, xR, out=gb)
             gb *= zeta
-            gb[nZ:] += np.where(fl, -mu / sL, 0.0) + np.where(fu, mu / sU, 0.0)
-            b["sigma_r"][:] = np.where(fl, mu / sL ** 2, 0.0) + np.where(fu, mu / sU ** 2, 0.0)
+            gb[b0:] += np.where(fl, -mu / sL, 0.0) + np.where(fu, mu / sU, 0.0)
+            sig = np.where(fl, mu / sL ** 2, 0.0) + np.where(fu, mu / sU ** 2, 0.0)
+            b["sigma_r"][:] = sig[nz_b:]
+            if self._zb.size:
+                b["H0b"][self._hdiag] = sig[self._zb]
             b["delta_c_r"][0] = 0.0
             self._step_r()
             if self.nT and not self._schur_negative(b["S_r"]):  # dependent constraints: Ipopt's delta_c
@@ -433,7 +463,7 @@ class RiccatiIPM:
             dx = b["dx_r"]
             if not np.all(np.isfinite(dx)):
                 raise _RestorationFailed(f"the restoration step is not finite at iteration {it}")
-            du = dx[nZ:]
+            du = dx[b0:]
             with np.errstate(divide="ignore", invalid="ignore"):
                 lim = np.concatenate([np.where(fl & (du < 0), -tau * sL / du, np.inf),
                                       np.where(fu & (du > 0), tau * sU / du, np.inf)])
@@ -462,7 +492,7 @@ class RiccatiIPM:
             it += 1
             if theta_t <= KAPPA_RESTO * theta_R and theta_t <= theta_max \
                     and not any(theta_t >= th and phi_t >= ph for th, ph in filt):
-                u = x[nZ:]
+                u = x[b0:]
                 b["zL"][:] = np.where(fl, mu_main / np.where(fl, u - lb, 1.0), 0.0)
                 b["zU"][:] = np.where(fu, mu_main / np.where(fu, ub - u, 1.0), 0.0)
                 return it
@@ -500,12 +530,13 @@ class RiccatiIPM:
         b["p"][:] = p
         self._scale()  # at the starting point, as Ipopt
         df, dcs = self.df, b["dcs"]
-        x[nZ:] = self._push(x[nZ:], bound_push)
+        b0 = self.b0
+        x[b0:] = self._push(x[b0:], bound_push)
         if lam_x is None:
             zL[:] = self.fl  # bound_mult_init_val = 1
             zU[:] = self.fu
         else:
-            lu = df * np.asarray(lam_x, float)[nZ:]
+            lu = df * np.asarray(lam_x, float)[b0:]
             zL[:] = np.where(self.fl, np.maximum(-lu, mu), 0.0)
             zU[:] = np.where(self.fu, np.maximum(lu, mu), 0.0)
         lam[:] = 0.0 if lam_g is None else df * np.asarray(lam_g, float)
@@ -526,7 +557,7 @@ class RiccatiIPM:
                 lam[:] = 0.0
                 gls = b["gls"]
                 gls[:] = b["grad"]
-                gls[nZ:] += zU - zL
+                gls[b0:] += zU - zL
                 self._ls()
                 if np.all(np.isfinite(lam_new)) and \
                         np.max(np.abs(lam_new / dcs), initial=0.0) <= CONSTR_MULT_INIT_MAX:
@@ -566,6 +597,9 @@ class RiccatiIPM:
             b["tau"][0] = tau
             self._hess()
             self._rhs()
+            if self._zb.size:
+                np.copyto(b["Hb"], b["H"])
+                b["Hb"][self._hdiag] += b["sigma_z"][self._zb]
             phi = float(b["phi"][0])
             # inertia correction (Ipopt's delta_w schedule) until every reduced H_uu is PD; singular
             # terminal constraints first get Ipopt's delta_c = 1e-8 mu^0.25 (jacobian_regularization)

@@ -37,7 +37,7 @@ import numpy as np
 from .errors import InvalidProblem
 from . import validation as V
 from .codegen import usable
-from .covariance import n_vech, unvech, vech
+from .covariance import mean_diagonal, n_vech, unvech, vech
 from .composed import composable, composed_kernels, model_function
 from .integrate import rk4, rk4_congruent, rk4_midpoint
 from .moments import moment_rhs, moment_terms
@@ -372,6 +372,7 @@ def build_kernels(problem: Problem, substeps: int = 1, codegen: bool = False,
         lam, mu, sig = ca.SX.sym("lam", nz), ca.SX.sym("mu", nh), ca.SX.sym("sigma")
         lag = sig * l_s - ca.dot(lam, zn) + (ca.dot(mu, h_s) if nh else 0)
         Hs = ca.triu(ca.hessian(lag, zu)[0])  # z_k precedes u_k in w: triu stays triu
+        Hs = ca.project(Hs, Hs.sparsity() + mean_diagonal(n, nz + m))
         F["stage_hess"] = ca.Function("stage_hess", ins + [lam, mu, sig], [Hs], cse)
         sp = {"Jz": Jz.sparsity(), "Jh": Jh.sparsity(), "Hs": Hs.sparsity()}
 
@@ -391,6 +392,7 @@ def build_kernels(problem: Problem, substeps: int = 1, codegen: bool = False,
     F["term_jac"] = ca.Function("term_jac", [zN, p], [ca.gradient(phi, zN), JcT], cse)
     lamT, sigT = ca.SX.sym("lamT", nT), ca.SX.sym("sigma")
     HT = ca.triu(ca.hessian(sigT * phi + (ca.dot(lamT, cT) if nT else 0), zN)[0])
+    HT = ca.project(HT, HT.sparsity() + mean_diagonal(n, nz))
     F["term_hess"] = ca.Function("term_hess", [zN, p, lamT, sigT], [HT], cse)
     sp.update(JcT=JcT.sparsity(), HT=HT.sparsity())
     F.update(stage_kernels(nz, m, nT, sp["Jz"], sp["Hs"], numeric=how == "numeric"))

@@ -136,7 +136,11 @@ class NewtonMethod(Method):
 
     @staticmethod
     def refusal(nlp: NLP, options: Mapping) -> Optional[str]:
-        return nlp.riccati_refusal and f"Newton re-planning needs Riccati steps, and {nlp.riccati_refusal}"
+        if nlp.riccati_refusal:
+            return f"Newton re-planning needs Riccati steps, and {nlp.riccati_refusal}"
+        if nlp.bounds_states:
+            return "Newton re-planning keeps bounds on the controls only, and this NLP bounds mean states"
+        return None
 
     def __init__(self, nlp: NLP, options: Mapping) -> None:
         super().__init__(nlp, options)

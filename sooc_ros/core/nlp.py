@@ -280,7 +280,12 @@ class NLP:
         ubw = np.full(self._nw, np.inf)
         lbw[self._nZ:self._nZ + self._nU] = np.tile(pb.u_min, N)
         ubw[self._nZ:self._nZ + self._nU] = np.tile(pb.u_max, N)
+        for bound, out in ((pb.mean_lb, lbw), (pb.mean_ub, ubw)):  # m(t_k), k = 1..N (Z column-major)
+            if bound is not None:
+                out[:self._nZ].reshape(N + 1, nz)[1:, :n] = bound
         self.lbw, self.ubw = lbw, ubw
+        # whether any mean state is bounded: the Riccati IPM keeps such bounds, Newton re-planning not
+        self.bounds_states = bool(np.any(np.isfinite(lbw[:self._nZ])) or np.any(np.isfinite(ubw[:self._nZ])))
         common = {"print_time": False, "error_on_fail": False}
         self.term_names = list(self._running) + list(self._terminal)
         if structured:
@@ -320,13 +325,11 @@ class NLP:
         self._terms_fn = ca.Function("terms", [w, P_], [st.terms])
         fns = st.functions()
         pb = self.problem
-        # Riccati steps need: no path constraints, equality g, bounds on the controls only
+        # Riccati steps need: no path constraints, equality g (bounds on controls and mean states)
         if pb.path_constraints:
             self.riccati_refusal = "it has path constraints"
         elif not np.all(self.lbg == self.ubg):
             self.riccati_refusal = "it has inequality terminal constraints"
-        elif np.any(np.isfinite(self.lbw[:self._nZ])) or np.any(np.isfinite(self.ubw[:self._nZ])):
-            self.riccati_refusal = "it bounds states"
         else:
             self.riccati_refusal = None
         self._structured = st

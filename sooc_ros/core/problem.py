@@ -52,7 +52,10 @@ class Problem:
     """Horizon T (s) split into N intervals, initial state N(m0, P0), costs and constraints.
 
     Costs may be one callable or a dict {term name: callable}; ``Plan.cost_terms`` reports each.
-    ``terminal_mean`` fixes entries of m(T) (NaN = free). ``terminal_cov_trace`` is a list of
+    ``terminal_mean`` fixes entries of m(T) (NaN = free). ``mean_lb`` / ``mean_ub`` bound the
+    mean state at every node after the first, m(t_k) for k = 1..N (+-inf: a free entry; m(t_0) is
+    m0): bounds on the NLP's variables, which the Riccati IPM keeps by its barrier as it keeps
+    the control bounds (joint limits, for instance). ``terminal_cov_trace`` is a list of
     (W, c) meaning tr(W P(T)) <= c; ``terminal_cov_bounds`` a list of (i, j, lb, ub) on P(T)[i, j].
     ``parameters`` declares named values (name -> default array) that callables receive as a dict
     ``p`` of symbols in their last argument (when they ask for it, see core.params); a built solver
@@ -78,6 +81,8 @@ class Problem:
     terminal_mean: Optional[Sequence[float]] = None
     terminal_mean_lb: Optional[Sequence[float]] = None
     terminal_mean_ub: Optional[Sequence[float]] = None
+    mean_lb: Optional[Sequence[float]] = None
+    mean_ub: Optional[Sequence[float]] = None
     terminal_constraints: list = field(default_factory=list)
     terminal_cov_trace: list = field(default_factory=list)
     terminal_cov_bounds: list = field(default_factory=list)
@@ -119,6 +124,15 @@ class Problem:
                 if name != "terminal_mean" and np.any(np.isnan(arr)):
                     raise InvalidProblem(f"{name} contains NaN (use +-inf for a free entry)")
                 setattr(self, name, arr)
+        for name in ("mean_lb", "mean_ub"):
+            v = getattr(self, name)
+            if v is not None:
+                setattr(self, name, V.as_bounds(v, s.n, name, -np.inf if name == "mean_lb" else np.inf))
+        if self.mean_lb is not None and self.mean_ub is not None:
+            bad = np.flatnonzero(self.mean_lb > self.mean_ub)
+            if bad.size:
+                i = int(bad[0])
+                raise InvalidProblem(f"mean_lb[{i}] = {self.mean_lb[i]} exceeds mean_ub[{i}] = {self.mean_ub[i]}")
         for W, c in self.terminal_cov_trace:
             if np.asarray(W).shape != (s.n, s.n):
                 raise InvalidProblem(f"terminal_cov_trace W must have shape ({s.n}, {s.n})")

@@ -33,7 +33,7 @@ import numpy as np
 
 from .base import Model
 from .fields import from_mapping
-from ..core import COVARIANCE_STEPS, PathConstraint, Problem, StochasticSystem, TerminalConstraint
+from ..core import COVARIANCE_STEPS, Problem, StochasticSystem, TerminalConstraint
 from ..core.quiet import silenced
 
 __all__ = ["RobotTask", "RobotDynamics", "find_urdf", "reduced_urdf", "MODEL"]
@@ -407,9 +407,9 @@ def problem(dyn: RobotDynamics, task: RobotTask, propagation: str = "taylor1") -
     # the initial guess holds the start posture: the torques that balance gravity there (the
     # uncontrolled arm falls, and a fall is a poor first iterate), within the bounds
     hold = None if pair else np.clip(np.array(dyn.h(_q0(dyn, task), np.zeros(nq))).ravel(), -bound, bound)
-    paths = []
-    if task.joint_limits and np.any(np.isfinite(dyn.lower) | np.isfinite(dyn.upper)):
-        paths.append(PathConstraint(lambda m, u, t: m[:nq], dyn.lower, dyn.upper, "joint_limits"))
+    # joint limits: bounds on the mean joint positions at every node after the start
+    limits = task.joint_limits and bool(np.any(np.isfinite(dyn.lower) | np.isfinite(dyn.upper)))
+    free = np.full(nq, np.inf)
     return Problem(system(dyn, task), T=task.T, N=task.N,
                    m0=np.concatenate([_q0(dyn, task), np.zeros(nq)]),
                    P0=np.diag([task.P0] * nq + [0.0] * nq),
@@ -419,7 +419,8 @@ def problem(dyn: RobotDynamics, task: RobotTask, propagation: str = "taylor1") -
                    terminal_constraints=[TerminalConstraint(
                        lambda m, P, p: ca.vertcat((dyn.fk(m[:nq]) - p["target"])[rows], m[nq:]),
                        [0.0] * (len(rows) + nq), [0.0] * (len(rows) + nq), "target")],
-                   path_constraints=paths, u_min=0.0 if pair else -bound, u_max=1.0 if pair else bound,
+                   mean_lb=np.concatenate([dyn.lower, -free]) if limits else None,
+                   mean_ub=np.concatenate([dyn.upper, free]) if limits else None, u_min=0.0 if pair else -bound, u_max=1.0 if pair else bound,
                    propagation=propagation, covariance_step=task.covariance_step, u_guess=hold,
                    parameters={"target": np.asarray(task.target, float), "q_var": float(task.q_var),
                                "r": float(task.r)})
