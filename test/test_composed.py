@@ -3,11 +3,13 @@ model's small functions. Checked against the expanded SX derivatives (CasADi's A
 graph), central finite differences of the step, and the plans both give."""
 from __future__ import annotations
 
+import dataclasses
+
 import casadi as ca
 import numpy as np
 import pytest
 
-from sooc_ros.core import InvalidProblem, Solver
+from sooc_ros.core import InvalidProblem, PathConstraint, Solver
 from sooc_ros.core.composed import composable
 from sooc_ros.core.kernels import build_kernels, derivative_choice
 from sooc_ros.models.files import config_dir
@@ -40,16 +42,20 @@ def _same_kernels(ref, other, args, rng) -> None:
             np.testing.assert_allclose(b, a, rtol=0, atol=1e-10 * max(1.0, np.abs(a).max(initial=0.0)), err_msg=name)
 
 
-@pytest.mark.parametrize("fields,substeps", [({}, 1), ({"joint_limits": True, "noise": "signal"}, 2),
+@pytest.mark.parametrize("fields,substeps", [({}, 1), ({"noise": "signal"}, 2),
                                              ({"covariance_step": "rk4"}, 1), ({"covariance_step": "midpoint"}, 1)])
 def test_composed_kernels_equal_the_expanded_ones_and_finite_differences(fields, substeps):
-    """On the planar arm (dense M(q), torque noise through M^-1; with joint-limit path constraints
-    and signal-dependent noise, two RK4 substeps; with the congruent covariance step, the urdf
-    model's default, with the midpoint one and with RK4's), at 5 random points: the composed step, its
-    Jacobian and its Lagrangian's Hessian equal the expanded kernels' to 1e-10 relative, and the
-    Jacobian equals central differences of the step to 1e-6."""
+    """On the planar arm (dense M(q), torque noise through M^-1; with path constraints on the
+    joint angles and their speeds and signal-dependent noise, two RK4 substeps; with the
+    congruent covariance step, the urdf model's default, with the midpoint one and with RK4's), at
+    5 random points: the composed step, its Jacobian and its Lagrangian's Hessian equal the
+    expanded kernels' to 1e-10 relative, and the Jacobian equals central differences of the step
+    to 1e-6."""
     spec = load_task(config_dir() / "planar2.yaml", {"N": 20, **fields})
     pb = spec.problem
+    if substeps == 2:  # a path constraint curved in the state (the kernels' Jh and the Hessian's mu)
+        pb = dataclasses.replace(pb, path_constraints=[PathConstraint(
+            lambda m, u, t: ca.vertcat(m[0] * m[1], ca.sin(m[1]) + m[3] ** 2), [-9.0, -9.0], [9.0, 9.0], "curved")])
     E = build_kernels(pb, substeps, derivatives="expanded")
     C = build_kernels(pb, substeps, derivatives="composed")
     assert (E.derivatives, C.derivatives) == ("expanded", "composed")
@@ -65,8 +71,8 @@ def test_composed_kernels_equal_the_expanded_ones_and_finite_differences(fields,
             lo = _dense(C["stage"](zu[:E.nz] - d[:E.nz], zu[E.nz:] - d[E.nz:], *args[2:])[0])
             np.testing.assert_allclose(J[:, j], ((hi - lo) / (2 * eps)).ravel(), atol=1e-6)
     assert pb.covariance_step == fields.get("covariance_step", "congruent")
-    if "joint_limits" in fields:
-        assert C.nh > 0  # the joint limits' path constraints are in the composed Hessian
+    if substeps == 2:
+        assert C.nh == 2  # the path constraints are in the composed Hessian
 
 
 def test_composed_kernels_plan_what_the_expanded_ones_plan():

@@ -1,5 +1,7 @@
 """The Riccati interior-point method (core.ipm) against Ipopt and the KKT conditions of an
 independently built (CasADi AD) NLP."""
+import dataclasses
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -261,3 +263,69 @@ def test_ipm_gives_up_at_once_with_the_reason_on_an_unreachable_target(planar2):
         ours.solve(params={"target": np.array([0.9, 0.0, 0.0])})
     msg = str(err.value)
     assert "feasibility restoration stalled" in msg and "locally least infeasibility" in msg, msg
+
+
+def _bounded_plans(pb, solver_options, lb, ub):
+    """The Riccati IPM's plan (no Ipopt) and Ipopt's of pb with the mean bounded by lb, ub. Ipopt
+    with bound_relax_factor 0: by default it relaxes every bound by 1e-8, which moves the chain's
+    optimum by 5e-7 of its cost (the IPM keeps bounds unrelaxed)."""
+    bounded = dataclasses.replace(pb, mean_lb=lb, mean_ub=ub)
+    ours = Solver(bounded, **solver_options, methods=["riccati_ipm"])
+    exact = {**solver_options, "ipopt": {**solver_options.get("ipopt", {}), "bound_relax_factor": 0.0}}
+    ipopt = Solver(bounded, **exact, methods=["ipopt"], kernels=ours.kernels)
+    return bounded, ours, ours.solve(), ipopt.solve()
+
+
+def _same_bounded_optimum(plan, ref, lb, ub, active):
+    assert plan.meta["method"] == "riccati_ipm" and plan.status == "IPM_Converged"
+    assert ref.status == "Solve_Succeeded"
+    assert abs(plan.cost - ref.cost) <= 1e-9 * abs(ref.cost), (plan.cost, ref.cost)
+    np.testing.assert_allclose(plan.u, ref.u, atol=1e-6)
+    np.testing.assert_allclose(plan.mean, ref.mean, atol=1e-6)
+    m = plan.mean[1:]  # m(t_1) .. m(t_N): the bounded nodes
+    assert np.all(m >= np.asarray(lb) - 1e-9) and np.all(m <= np.asarray(ub) + 1e-9)
+    for i, side in active:  # the bound binds: the unbounded plan crossed it
+        reach = m[:, i].max() if side == "ub" else m[:, i].min()
+        assert abs(reach - (ub if side == "ub" else lb)[i]) < 1e-6, (i, side, reach)
+
+
+def test_ipm_keeps_bounds_on_the_mean_states_and_reaches_ipopts_optimum(planar2):
+    """Joint limits on the planar arm's shoulder (above) and elbow (both sides), inside the range
+    its unbounded plan sweeps (shoulder to 0.98 rad, elbow 0.51 to 1.46 rad; with the elbow's
+    limits alone the shoulder reaches 0.925): the Riccati IPM keeps them by its barrier, without
+    Ipopt, and ends at Ipopt's optimum on the bounds."""
+    spec, ours, _ = planar2
+    free = ours.solve()
+    inf = np.inf
+    lb, ub = np.array([-inf, 0.7, -inf, -inf]), np.array([0.915, 1.3, inf, inf])
+    assert free.mean[:, 0].max() > ub[0] + 0.05 and free.mean[:, 1].max() > ub[1] + 0.1 \
+        and free.mean[:, 1].min() < lb[1] - 0.1
+    bounded, solver, plan, ref = _bounded_plans(spec.problem, {**spec.solver, "codegen": True}, lb, ub)
+    _same_bounded_optimum(plan, ref, lb, ub, [(0, "ub"), (1, "ub"), (1, "lb")])
+    assert plan.cost > free.cost
+    # Newton re-planning keeps control bounds only: a re-plan from this plan is the warm IPM's
+    from sooc_ros.core.methods import NewtonMethod
+
+    assert "bounds mean states" in NewtonMethod.refusal(solver.nlp, {})
+    replan = Solver(bounded, **spec.solver, kernels=solver.kernels)
+    warm = replan.solve(m0=plan.mean[0] + np.array([0.02, -0.02, 0, 0]), warm_start=plan)
+    assert warm.success and warm.meta["method"] in ("riccati_ipm_warm", "ipopt_warm"), warm.meta
+    assert np.all(warm.mean[1:] >= lb - 1e-9) and np.all(warm.mean[1:] <= ub + 1e-9)
+
+
+def test_ipm_keeps_a_bound_on_a_state_the_lagrangian_is_not_curved_in():
+    """The chain of masses (linear dynamics): its Hessian has no curvature in the positions, yet
+    the barrier of a bound on the first mass's position needs a place on the diagonal (every
+    stage Hessian holds the mean's diagonal, zero here). The bound cuts the first mass's overshoot
+    by half; the IPM keeps it and ends at Ipopt's optimum."""
+    from sooc_ros.models import chain
+
+    pb = chain.problem(chain.ChainTask(k=2, N=30))
+    options = {"ipopt": UNSCALED, "codegen": True}
+    free = Solver(pb, **options).solve()
+    top = free.mean[:, 0].max()
+    ub = np.full(pb.system.n, np.inf)
+    ub[0] = 0.5 * top
+    lb = np.full(pb.system.n, -np.inf)
+    _, _, plan, ref = _bounded_plans(pb, options, lb, ub)
+    _same_bounded_optimum(plan, ref, lb, ub, [(0, "ub")])
