@@ -135,8 +135,10 @@ class StructuredNLP:
         lam_cont = ca.reshape(lam_g[nz:nz + nz * N], nz, N)
         lam_T = lam_g[rT0:rT0 + nT]
         mu = ca.reshape(lam_g[rH0:rH0 + nh * N], nh, N) if nh else ca.MX(0, N)
-        HSm = hS(Z[:, :-1], U, tk, h, pu, lam_cont, mu, lam_f)
-        HTv = hT(Z[:, -1], pu, lam_T, lam_f)
+        # on their declared sparsity: a kernel whose output is constant (a zero diagonal entry of
+        # the mean, core.covariance.mean_diagonal) is folded by the MX call into fewer non-zeros
+        HSm = ca.project(hS(Z[:, :-1], U, tk, h, pu, lam_cont, mu, lam_f), hS.sparsity_out(0))
+        HTv = ca.project(hT(Z[:, -1], pu, lam_T, lam_f), HT_sp)
         rs, cs = _triplets(Hs)
         rt, ct = _triplets(HT_sp)
         hrows, hcols, hvals = [], [], []
