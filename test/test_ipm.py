@@ -303,14 +303,23 @@ def test_ipm_keeps_bounds_on_the_mean_states_and_reaches_ipopts_optimum(planar2)
     bounded, solver, plan, ref = _bounded_plans(spec.problem, {**spec.solver, "codegen": True}, lb, ub)
     _same_bounded_optimum(plan, ref, lb, ub, [(0, "ub"), (1, "ub"), (1, "lb")])
     assert plan.cost > free.cost
-    # Newton re-planning keeps control bounds only: a re-plan from this plan is the warm IPM's
-    from sooc_ros.core.methods import NewtonMethod
-
-    assert "bounds mean states" in NewtonMethod.refusal(solver.nlp, {})
+    # Newton's steps keep the control bounds only: from this plan (its state bounds active) its
+    # re-plan crosses them and the warm IPM re-plans; with bounds the plan never reaches,
+    # Newton's re-plan stands (a KKT point of the bounded problem, every state bound inactive)
     replan = Solver(bounded, **spec.solver, kernels=solver.kernels)
-    warm = replan.solve(m0=plan.mean[0] + np.array([0.02, -0.02, 0, 0]), warm_start=plan)
-    assert warm.success and warm.meta["method"] in ("riccati_ipm_warm", "ipopt_warm"), warm.meta
+    m0 = plan.mean[0] + np.array([0.02, -0.02, 0, 0])
+    warm = replan.solve(m0=m0, warm_start=plan)
+    assert warm.success and warm.meta["method"] == "riccati_ipm_warm", warm.meta
+    assert any(g.startswith("newton: the re-plan crosses the bound on the mean state") for g in warm.meta["gave_up"])
     assert np.all(warm.mean[1:] >= lb - 1e-9) and np.all(warm.mean[1:] <= ub + 1e-9)
+    cold = Solver(bounded, **spec.solver, kernels=solver.kernels, methods=["riccati_ipm"]).solve(m0=m0)
+    assert abs(warm.cost - cold.cost) <= 1e-7 * cold.cost
+    wide = dataclasses.replace(spec.problem, mean_lb=[-3.0, 0.05, -inf, -inf], mean_ub=[3.0, 3.0, inf, inf])
+    wide_solver = Solver(wide, **spec.solver, kernels=solver.kernels)
+    near = wide_solver.solve()
+    assert near.meta["method"] == "riccati_ipm" and abs(near.cost - free.cost) <= 1e-6 * free.cost
+    again = wide_solver.solve(m0=near.mean[0] + np.array([0.01, -0.01, 0, 0]), warm_start=near)
+    assert again.meta["method"] == "newton" and "gave_up" not in again.meta, again.meta
 
 
 def test_ipm_keeps_a_bound_on_a_state_the_lagrangian_is_not_curved_in():

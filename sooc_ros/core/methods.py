@@ -43,6 +43,9 @@ WARM_MU_INIT = 1e-3
 # an interior-point iterate stopped by a deadline is returned only once its constraint violation
 # (max |c|: the shooting gaps, the terminal constraints) is this small
 DEADLINE_PRIMAL = 1e-4
+# how far past a mean-state bound a Newton re-plan may end and still stand (Newton's steps keep
+# the control bounds only; rounding)
+STATE_BOUND_TOL = 1e-9
 # Ipopt options the Riccati IPM follows (the other ones it takes are tol, max_iter, max_wall_time)
 IPM_IPOPT_OPTIONS = ("mu_init", "barrier_tol_factor", "mu_linear_decrease_factor",
                      "mu_superlinear_decrease_power", "nlp_scaling_max_gradient",
@@ -136,11 +139,7 @@ class NewtonMethod(Method):
 
     @staticmethod
     def refusal(nlp: NLP, options: Mapping) -> Optional[str]:
-        if nlp.riccati_refusal:
-            return f"Newton re-planning needs Riccati steps, and {nlp.riccati_refusal}"
-        if nlp.bounds_states:
-            return "Newton re-planning keeps bounds on the controls only, and this NLP bounds mean states"
-        return None
+        return nlp.riccati_refusal and f"Newton re-planning needs Riccati steps, and {nlp.riccati_refusal}"
 
     def __init__(self, nlp: NLP, options: Mapping) -> None:
         super().__init__(nlp, options)
@@ -159,6 +158,24 @@ class NewtonMethod(Method):
     def accepts(self, start: Start) -> bool:
         return start.has_multipliers
 
+    def _crossed_state_bound(self, x: np.ndarray) -> str:
+        """Why the re-plan x cannot stand where the NLP bounds mean states (Problem.mean_lb,
+        mean_ub), which Newton's steps ignore: the first bound it crosses; "" where x keeps them
+        all (x is then a KKT point of the bounded problem too, every state bound inactive)."""
+        nlp = self.nlp
+        if not nlp.bounds_states:
+            return ""
+        nZ, nz = nlp.layout.nZ, nlp.layout.nz
+        z, lb, ub = x[:nZ], nlp.lbw[:nZ], nlp.ubw[:nZ]
+        out = np.flatnonzero((z < lb - STATE_BOUND_TOL) | (z > ub + STATE_BOUND_TOL))
+        if not out.size:
+            return ""
+        j = int(out[0])
+        k, i = divmod(j, nz)
+        name = nlp.problem.system.state_names[i]
+        return (f"the re-plan crosses the bound on the mean state {name} at node {k} ({z[j]:.6g} outside "
+                f"[{lb[j]:.6g}, {ub[j]:.6g}]), which Newton re-planning does not keep")
+
     def solve(self, start: Start) -> Optional[Plan]:
         t0 = time.perf_counter()
         p = start.plan
@@ -171,6 +188,10 @@ class NewtonMethod(Method):
             res, self.replanner.last_reason = None, f"evaluation error: {exc}"
         if res is None:
             self.reason = self.replanner.last_reason
+            return None
+        crossed = self._crossed_state_bound(res.x)
+        if crossed:  # Newton keeps control bounds only: a point inside the state bounds is the answer
+            self.reason = crossed
             return None
         sol = {"x": res.x, "lam_x": res.lam_x, "lam_g": res.lam_g}
         status = ("Maximum_WallTime_Exceeded" if not res.converged else
