@@ -338,3 +338,16 @@ def test_ipm_keeps_a_bound_on_a_state_the_lagrangian_is_not_curved_in():
     lb = np.full(pb.system.n, -np.inf)
     _, _, plan, ref = _bounded_plans(pb, options, lb, ub)
     _same_bounded_optimum(plan, ref, lb, ub, [(0, "ub")])
+
+
+@pytest.mark.parametrize("fields,message", [
+    ({"mean_lb": [np.nan]}, "mean_lb contains NaN"),
+    ({"mean_ub": [1.0, 2.0]}, r"mean_ub must be a scalar or have shape \(1,\)"),
+    ({"mean_lb": 1.0, "mean_ub": 0.5}, r"mean_lb\[0\] = 1.0 exceeds mean_ub\[0\] = 0.5"),
+])
+def test_bad_mean_bounds_are_refused_by_name(fields, message):
+    from sooc_ros.core import InvalidProblem
+
+    pb = stiffness1d.problem(stiffness1d.StiffnessTask(N=10))
+    with pytest.raises(InvalidProblem, match=message):
+        dataclasses.replace(pb, **fields)

@@ -69,8 +69,8 @@ class RobotTask:
     k_activation: float = 20.0  # N m/rad per unit of summed activation (antagonistic)
     q_rest: tuple = ()       # rad, the pair's rest posture (() q0)
     P0: float = 0.0          # initial variance of each joint position, rad^2
-    # keep the mean joint positions within the URDF's limits (path constraints: solved by Ipopt,
-    # the Riccati methods take control bounds only); the report says whether the plan keeps them
+    # keep the mean joint positions within the URDF's limits at every node after the start (bounds
+    # on the mean states, which the Riccati IPM keeps); the report says how near the plan comes
     joint_limits: bool = False
     # how each interval integrates the covariance (core.integrate): congruent keeps it positive
     # semidefinite for any step (a robot's fast joints made RK4's indefinite, the variance cost
