@@ -42,7 +42,7 @@ __all__ = ["CORES", "PlannerConfig", "PlanRequest", "PlanOutcome", "PlanningServ
 
 CORES = max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
 SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level", "Newton_Converged", "Newton_Acceptable",
-                    "IPM_Converged")
+                    "IPM_Converged", "IPM_Acceptable")
 COV_LIMIT = 1e6  # |initial_covariance entry| accepted where the model's check sets no bound
 
 

@@ -351,3 +351,51 @@ def test_bad_mean_bounds_are_refused_by_name(fields, message):
     pb = stiffness1d.problem(stiffness1d.StiffnessTask(N=10))
     with pytest.raises(InvalidProblem, match=message):
         dataclasses.replace(pb, **fields)
+
+
+def test_the_ipm_stops_at_ipopts_acceptable_point_where_tol_is_out_of_reach(planar2):
+    """tol 1e-14, below the rounding of the planar arm's dual infeasibility: no iterate meets it,
+    and after acceptable_iter (15) iterations within acceptable_tol (1e-6) the IPM stops there,
+    as Ipopt does (Solved_To_Acceptable_Level), at the optimum of tol 1e-8."""
+    spec, ours, _ = planar2
+    ref = ours.solve()
+    tight = Solver(spec.problem, **{**spec.solver, "ipopt": {**spec.solver["ipopt"], "tol": 1e-14}},
+                   methods=["riccati_ipm"], kernels=ours.kernels)
+    plan = tight.solve()
+    assert plan.status == "IPM_Acceptable" and plan.success and plan.meta["method"] == "riccati_ipm"
+    assert plan.iterations >= ref.iterations + 15 - 1
+    assert abs(plan.cost - ref.cost) <= 1e-8 * abs(ref.cost)
+    from sooc_ros.planning import SUCCESS_STATUSES
+
+    assert "IPM_Acceptable" in SUCCESS_STATUSES
+
+
+def test_the_step_residual_is_the_kkt_systems_and_refinement_reduces_it(planar2):
+    """Where mean states are bounded the IPM refines its steps: its KKT residual (r1, r2) equals
+    the dense KKT matrix's (H + Sigma + delta I, J) times the step plus the right-hand side, and a
+    refinement from a perturbed step brings it back below REFINE_FRACTION * tol."""
+    from sooc_ros.core import ipm as IPM
+
+    spec, ours, _ = planar2
+    inf = np.inf
+    bounded = dataclasses.replace(spec.problem, mean_lb=[-inf, 0.7, -inf, -inf], mean_ub=[0.915, 1.3, inf, inf])
+    solver = Solver(bounded, **spec.solver, methods=["riccati_ipm"], kernels=ours.kernels)
+    assert solver.solve().success
+    ipm = solver.methods[0].ipm
+    b = ipm.buf
+    nlp = solver.nlp
+    J = np.array(ca.DM(nlp.functions["jac_g"].sparsity_out(1), b["J"]).full())
+    H = np.array(ca.DM(nlp.functions["hess_lag"].sparsity_out(0), b["Hb"]).full())
+    H = H + H.T - np.diag(np.diag(H))
+    nZ = nlp.layout.nZ
+    H[nZ:, nZ:] += np.diag(b["sigma"])
+    H += b["delta"][0] * np.eye(H.shape[0])
+    b["dx"] += 1e-6 * np.sin(np.arange(b["dx"].size))  # a step with a residual to refine
+    res = ipm._kkt_residual()
+    r1 = H @ b["dx"] + J.T @ b["lam_new"] + b["gb"]
+    r2 = J @ b["dx"] + b["c"]
+    np.testing.assert_allclose(b["r1"], r1, atol=1e-12 * max(1.0, np.abs(r1).max()))
+    np.testing.assert_allclose(b["r2"], r2, atol=1e-12)
+    assert res > IPM.REFINE_FRACTION * ipm.tol
+    ipm._refine()
+    assert ipm._kkt_residual() <= IPM.REFINE_FRACTION * ipm.tol

@@ -55,6 +55,17 @@ DELTA_C, KAPPA_C = 1e-8, 0.25  # jacobian_regularization_value, _exponent
 MAX_SOC, KAPPA_SOC = 4, 0.99   # max_soc, kappa_soc
 KAPPA_RESTO = 0.9  # kappa_resto: restoration ends once the violation is below this fraction of its start
 RESTO_ARMIJO, RESTO_MIN_STEP = 1e-4, 1e-10  # the restoration's sufficient decrease of theta, shortest step
+# Ipopt's acceptable point: the scaled optimality error within acceptable_tol and the unscaled
+# residuals within their acceptable_* bounds, acceptable_iter iterations running or where the line
+# search and the restoration find no step (acceptable_tol, _iter, _dual_inf_tol,
+# _constr_viol_tol, _compl_inf_tol)
+ACCEPTABLE_TOL, ACCEPTABLE_ITER = 1e-6, 15
+# iterative refinement of the Newton step where mean states are bounded (their barrier Hessian,
+# up to mu / s^2, enters the recursion's value matrices and costs it digits near a bound): while
+# the step's KKT residual exceeds REFINE_FRACTION * tol, at most REFINE_STEPS corrections, each
+# the same recursion with the residual as its right-hand side (Ipopt refines its LDL' likewise)
+REFINE_FRACTION, REFINE_STEPS = 0.1, 2
+ACCEPTABLE_DUAL_INF, ACCEPTABLE_CONSTR_VIOL, ACCEPTABLE_COMPL_INF = 1e10, 1e-2, 1e-2
 
 
 
@@ -160,7 +171,7 @@ class IPMResult(KKTPoint):
 
     compl_inf: float
     mu: float
-    status: str
+    status: str  # 'converged', 'acceptable' (Ipopt's acceptable point) or 'timeout'
     regularisations: int
     restorations: int = 0  # how many times feasibility was restored
 
@@ -185,7 +196,11 @@ class RiccatiIPM:
                  nlp_scaling_max_gradient: float = SCALING_MAX_GRADIENT,
                  nlp_scaling_min_value: float = SCALING_MIN_VALUE, obj_scaling_factor: float = 1.0,
                  constr_viol_tol: float = CONSTR_VIOL_TOL, dual_inf_tol: float = DUAL_INF_TOL,
-                 compl_inf_tol: float = COMPL_INF_TOL, theta_max_fact: float = THETA_MAX_FACT) -> None:
+                 compl_inf_tol: float = COMPL_INF_TOL, theta_max_fact: float = THETA_MAX_FACT,
+                 acceptable_tol: float = ACCEPTABLE_TOL, acceptable_iter: float = ACCEPTABLE_ITER,
+                 acceptable_dual_inf_tol: float = ACCEPTABLE_DUAL_INF,
+                 acceptable_constr_viol_tol: float = ACCEPTABLE_CONSTR_VIOL,
+                 acceptable_compl_inf_tol: float = ACCEPTABLE_COMPL_INF) -> None:
         """The barrier, scaling and termination options are Ipopt's of the same names (and
         defaults). lbg: the constraints' bounds (all equalities), for the second-order corrections
         (max_soc of them; none without lbg).
@@ -207,6 +222,10 @@ class RiccatiIPM:
         self.obj_factor = float(obj_scaling_factor)
         self.theta_max_fact = float(theta_max_fact)
         self.abs_tols = (float(constr_viol_tol), float(dual_inf_tol), float(compl_inf_tol))
+        # Ipopt's acceptable point (acceptable_iter 0: none): tol, then the unscaled residuals
+        self.acceptable = (float(acceptable_tol), float(acceptable_constr_viol_tol),
+                           float(acceptable_dual_inf_tol), float(acceptable_compl_inf_tol))
+        self.acceptable_iter = int(acceptable_iter)
         self.nZ, self.m, self.N = nZ, m, N
         self.tol, self.max_iter, self.max_wall_time, self.mu_init = tol, max_iter, max_wall_time, mu_init
         self.kappa_eps, self.kappa_mu = barrier_tol_factor, mu_linear_decrease_factor
@@ -264,6 +283,13 @@ class RiccatiIPM:
             raise ValueError(f"the Hessian has no diagonal entry for the bounded state x[{missing[0]}]")
         self._zb, self._hdiag = zb, np.array([at[int(j)] for j in zb], dtype=np.intp)
         hb, h0b = ("Hb", "H0b") if zb.size else ("H", "H0")
+        if zb.size:  # the KKT residual of a step, for its iterative refinement (_refine)
+            jr, jc = (np.asarray(v, dtype=np.intp) for v in fns["jac_g"].sparsity_out(1).get_triplet())
+            self._kkt_index = (hr.astype(np.intp), hc.astype(np.intp), hr != hc, jr, jc)
+            for k, n in (("r1", nw), ("r2", ng), ("dx_ref", nw), ("lam_ref", ng)):
+                b[k] = z(n)
+            self._step_ref = B("step", ["J", hb, "r1", "r2", "ones", "sigma", "delta", "delta_c"],
+                               ["dx_ref", "lam_ref", None, None, None, None, None])
         self._step = B("step", ["J", hb, "gb", "c", "ones", "sigma", "delta", "delta_c"],
                        ["dx", "lam_new", None, None, "nneg", "minabs", "S"])
         self.nT = fns["step"].size1_out(6)
@@ -288,6 +314,44 @@ class RiccatiIPM:
         # alpha_z, delta_w, f-type step, max |alpha dx|)
         self.trace: Optional[list] = None
         self.failure = ""  # why the last solve returned None (one sentence), "" after a result
+
+    def _kkt_residual(self) -> float:
+        """The Newton step's KKT residual into r1, r2 (r1 = (H + Sigma + delta I) dx + J' lam +
+        gb, r2 = J dx + c - delta_c lam on the terminal rows): its largest entry."""
+        b = self.buf
+        hr, hc, off, jr, jc = self._kkt_index
+        H, J, dx, lam = b["Hb"], b["J"], b["dx"], b["lam_new"]
+        nw, ng, nZ = dx.size, lam.size, self.nZ
+        r1, r2 = b["r1"], b["r2"]
+        r1[:] = np.bincount(hr, H * dx[hc], minlength=nw)
+        r1 += np.bincount(hc[off], H[off] * dx[hr[off]], minlength=nw)
+        r1[nZ:] += b["sigma"] * dx[nZ:]
+        r1 += b["delta"][0] * dx
+        r1 += np.bincount(jc, J * lam[jr], minlength=nw)
+        r1 += b["gb"]
+        r2[:] = np.bincount(jr, J * dx[jc], minlength=ng)
+        r2 += b["c"]
+        if self.nT and b["delta_c"][0]:
+            r2[ng - self.nT:] -= b["delta_c"][0] * lam[ng - self.nT:]
+        return max(float(np.max(np.abs(r1), initial=0.0)), float(np.max(np.abs(r2), initial=0.0)))
+
+    def _refine(self) -> None:
+        """Iterative refinement of the step in dx, lam_new (REFINE_STEPS at most): each
+        correction solves the same KKT system for minus its residual, kept while it shrinks."""
+        b = self.buf
+        res = self._kkt_residual()
+        for _ in range(REFINE_STEPS):
+            if not (res > REFINE_FRACTION * self.tol):
+                return
+            dx0, lam0 = b["dx"].copy(), b["lam_new"].copy()
+            self._step_ref()
+            b["dx"] += b["dx_ref"]
+            b["lam_new"] += b["lam_ref"]
+            new = self._kkt_residual()
+            if not new < res:  # no better: the step as it was
+                b["dx"][:], b["lam_new"][:] = dx0, lam0
+                return
+            res = new
 
     def _inertia_ok(self) -> bool:
         """Whether the step's KKT matrix has Ipopt's wanted inertia (n positive, m negative
@@ -546,7 +610,7 @@ class RiccatiIPM:
         theta0 = float(b["theta_t"][0])
         theta_max, theta_min = self.theta_max_fact * max(1.0, theta0), 1e-4 * max(1.0, theta0)
         filt: list[tuple[float, float]] = []
-        delta_last, n_reg, it, n_resto, reset_lam = 0.0, 0, 0, 0, False
+        delta_last, n_reg, it, n_resto, reset_lam, n_acc = 0.0, 0, 0, 0, False, 0
         ko = self._kkt_out
         tol_p, tol_d, tol_c = self.abs_tols
         while True:
@@ -577,14 +641,23 @@ class RiccatiIPM:
             if progress is not None:
                 progress(it, primal_u, dual_u)
             done = e0 <= self.tol and primal_u <= tol_p and dual_u <= tol_d and compl_u <= tol_c
+            a_tol, a_p, a_d, a_c = self.acceptable
+            acceptable = e0 <= a_tol and primal_u <= a_p and dual_u <= a_d and compl_u <= a_c
+            n_acc = n_acc + 1 if acceptable else 0
+
+            def result(status: str) -> IPMResult:
+                self.failure = ""
+                return IPMResult(x.copy(), lam / df, b["lam_x"] / df, it, primal_u, dual_u, compl_u,
+                                 mu, status, n_reg, n_resto)
+
+            if not done and self.acceptable_iter > 0 and n_acc >= self.acceptable_iter:
+                return result("acceptable")  # acceptable for acceptable_iter iterations running
             if done or it >= self.max_iter or time.perf_counter() > t_end:
                 if not done and it >= self.max_iter:
                     self.failure = (f"iteration limit {self.max_iter} (constraint violation {primal_u:.2e}, "
                                     f"dual infeasibility {dual_u:.2e})")
                     return None
-                self.failure = ""
-                return IPMResult(x.copy(), lam / df, b["lam_x"] / df, it, primal_u, dual_u, compl_u,
-                                 mu, "converged" if done else "timeout", n_reg, n_resto)
+                return result("converged" if done else "timeout")
             # monotone barrier update (eq. 7): possibly several times at one iterate
             mu_changed = False
             while err(mu)[0] <= self.kappa_eps * mu and mu > self.tol / 10:
@@ -625,6 +698,8 @@ class RiccatiIPM:
                     return None
             if delta > 0:
                 delta_last = delta
+            if self._zb.size:
+                self._refine()
             self._dirs()
             a_max, a_z, dphi, rel = (float(b[k][0]) for k in ("a_max", "a_z", "dphi", "rel"))
             if not (np.isfinite(dphi) and np.isfinite(rel)):
@@ -674,6 +749,8 @@ class RiccatiIPM:
                 try:
                     it = self._restore(it, mu, filt, theta_max, t_end, progress)
                 except _RestorationFailed as exc:
+                    if acceptable:  # as Ipopt: no step from an acceptable point, which then stands
+                        return result("acceptable")
                     self.failure = (f"line search: no acceptable step longer than {a_min:.1e} at iteration "
                                     f"{it} (constraint violation {primal_u:.2e}, dual infeasibility "
                                     f"{dual_u:.2e}), and {exc}")

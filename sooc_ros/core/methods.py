@@ -50,7 +50,8 @@ STATE_BOUND_TOL = 1e-9
 IPM_IPOPT_OPTIONS = ("mu_init", "barrier_tol_factor", "mu_linear_decrease_factor",
                      "mu_superlinear_decrease_power", "nlp_scaling_max_gradient",
                      "nlp_scaling_min_value", "obj_scaling_factor", "constr_viol_tol", "dual_inf_tol",
-                     "compl_inf_tol", "theta_max_fact")
+                     "compl_inf_tol", "theta_max_fact", "acceptable_tol", "acceptable_iter",
+                     "acceptable_dual_inf_tol", "acceptable_constr_viol_tol", "acceptable_compl_inf_tol")
 IPM_SCALINGS = ("gradient-based", "none")  # the nlp_scaling_method values it follows
 
 DEFAULT_WARM_IPOPT = {
@@ -259,14 +260,15 @@ class RiccatiIPMMethod(Method):
             self.reason = (self.ipm.failure or "gave up") if res is None else ""
         if res is None:
             return None
-        converged = res.status == "converged"
+        converged = res.status in ("converged", "acceptable")
         if not converged and deadline and not (res.iterations > 0 and res.primal_inf <= DEADLINE_PRIMAL):
             self.reason = (f"deadline after {res.iterations} iterations, the iterate not yet feasible "
                            f"(primal {res.primal_inf:.1e} > {DEADLINE_PRIMAL:g})")
             return None
         sol = {"x": res.x, "lam_x": res.lam_x, "lam_g": res.lam_g}
         stats = {"success": converged, "iter_count": res.iterations,
-                 "return_status": "IPM_Converged" if converged else "Maximum_WallTime_Exceeded"}
+                 "return_status": {"converged": "IPM_Converged", "acceptable": "IPM_Acceptable"}.get(
+                     res.status, "Maximum_WallTime_Exceeded")}
         plan = self.nlp.plan(sol, stats, start.pvec, time.perf_counter() - t0, self.name)
         plan.meta["ipm"] = {"primal_inf": res.primal_inf, "dual_inf": res.dual_inf,
                             "compl_inf": res.compl_inf, "regularisations": res.regularisations,
