@@ -310,7 +310,7 @@ def test_ipm_keeps_bounds_on_the_mean_states_and_reaches_ipopts_optimum(planar2)
     m0 = plan.mean[0] + np.array([0.02, -0.02, 0, 0])
     warm = replan.solve(m0=m0, warm_start=plan)
     assert warm.success and warm.meta["method"] == "riccati_ipm_warm", warm.meta
-    assert any(g.startswith("newton: the re-plan crosses the bound on the mean state") for g in warm.meta["gave_up"])
+    assert any(g.startswith("newton: the plan it starts from holds the mean state") for g in warm.meta["gave_up"])
     assert np.all(warm.mean[1:] >= lb - 1e-9) and np.all(warm.mean[1:] <= ub + 1e-9)
     cold = Solver(bounded, **spec.solver, kernels=solver.kernels, methods=["riccati_ipm"]).solve(m0=m0)
     assert abs(warm.cost - cold.cost) <= 1e-7 * cold.cost
@@ -320,6 +320,17 @@ def test_ipm_keeps_bounds_on_the_mean_states_and_reaches_ipopts_optimum(planar2)
     assert near.meta["method"] == "riccati_ipm" and abs(near.cost - free.cost) <= 1e-6 * free.cost
     again = wide_solver.solve(m0=near.mean[0] + np.array([0.01, -0.01, 0, 0]), warm_start=near)
     assert again.meta["method"] == "newton" and "gave_up" not in again.meta, again.meta
+    # a bound just below the plan's lowest elbow angle: Newton's re-plan from a lower start
+    # crosses it, and the warm IPM's keeps it
+    low = free.mean[1:, 1].min() - 5e-4
+    edge = dataclasses.replace(spec.problem, mean_lb=[-inf, low, -inf, -inf], mean_ub=[inf] * 4)
+    edge_solver = Solver(edge, **spec.solver, kernels=solver.kernels)
+    start = edge_solver.solve()
+    assert start.meta["method"] == "riccati_ipm" and abs(start.cost - free.cost) <= 1e-6 * free.cost
+    down = edge_solver.solve(m0=start.mean[0] + np.array([0.0, -0.05, 0, 0]), warm_start=start)
+    assert any(g.startswith("newton: the re-plan crosses the bound on the mean state elbow")
+               for g in down.meta.get("gave_up", [])), down.meta
+    assert down.success and down.mean[1:, 1].min() >= low - 1e-9
 
 
 def test_ipm_keeps_a_bound_on_a_state_the_lagrangian_is_not_curved_in():

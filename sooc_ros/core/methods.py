@@ -46,6 +46,9 @@ DEADLINE_PRIMAL = 1e-4
 # how far past a mean-state bound a Newton re-plan may end and still stand (Newton's steps keep
 # the control bounds only; rounding)
 STATE_BOUND_TOL = 1e-9
+# a plan whose mean state is this near its bound (relative to max(1, |bound|)) holds it there:
+# Newton re-planning, which keeps control bounds only, leaves such a plan to the next method
+STATE_BOUND_GAP = 1e-6
 # Ipopt options the Riccati IPM follows (the other ones it takes are tol, max_iter, max_wall_time)
 IPM_IPOPT_OPTIONS = ("mu_init", "barrier_tol_factor", "mu_linear_decrease_factor",
                      "mu_superlinear_decrease_power", "nlp_scaling_max_gradient",
@@ -177,9 +180,31 @@ class NewtonMethod(Method):
         return (f"the re-plan crosses the bound on the mean state {name} at node {k} ({z[j]:.6g} outside "
                 f"[{lb[j]:.6g}, {ub[j]:.6g}]), which Newton re-planning does not keep")
 
+    def _active_state_bound(self, plan: Plan) -> str:
+        """Why Newton cannot re-plan from ``plan`` where it holds a mean state on its bound
+        (within STATE_BOUND_GAP): its steps keep control bounds only, so they would leave the
+        bound (and end outside it, or not converge); "" otherwise."""
+        nlp = self.nlp
+        if not nlp.bounds_states or plan.w is None:
+            return ""
+        nZ = nlp.layout.nZ
+        z, lb, ub = np.asarray(plan.w, float)[:nZ], nlp.lbw[:nZ], nlp.ubw[:nZ]
+        with np.errstate(invalid="ignore"):
+            gap = np.minimum(z - lb, ub - z) / np.maximum(1.0, np.minimum(np.abs(lb), np.abs(ub)))
+        held = np.flatnonzero(gap <= STATE_BOUND_GAP)
+        if not held.size:
+            return ""
+        k, i = divmod(int(held[0]), nlp.layout.nz)
+        return (f"the plan it starts from holds the mean state {nlp.problem.system.state_names[i]} on its "
+                f"bound at node {k}, which Newton re-planning does not keep")
+
     def solve(self, start: Start) -> Optional[Plan]:
         t0 = time.perf_counter()
         p = start.plan
+        held = self._active_state_bound(p)
+        if held:
+            self.reason = held
+            return None
         deadline = start.t_end < float("inf") or start.interrupt is not None
         try:
             res = self.replanner.solve(p.w, start.pvec, p.lam_g, p.lam_x, t_end=start.t_end,
