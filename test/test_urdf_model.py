@@ -409,3 +409,24 @@ def test_the_robot_replans_and_sweeps(tmp_path):
     assert [float(x["q_var"]) for x in rows] == [0.0, 1e3] and all(x["success"] == "True" for x in rows)
     assert float(rows[1]["endpoint_std_pred_x_m"]) < float(rows[0]["endpoint_std_pred_x_m"])
     assert all(float(x["endpoint_std_mc_x_m"]) > 0 for x in rows)
+
+
+def test_joint_limits_are_kept_by_the_fast_method_through_sooc_plan(tmp_path):
+    """`sooc plan` with `joint_limits: true` on the planar arm whose URDF limits the elbow to
+    [0.7, 1.3] rad (its plan without limits sweeps it from 0.51 to 1.46 rad): the Riccati IPM,
+    not Ipopt, makes the plan, the elbow reaches both limits and never leaves them
+    (joint_limit_margin 0 within the IPM's tolerance), and the plan costs more than the free one."""
+    import yaml
+
+    urdf = _config("planar2.urdf").read_text()
+    assert urdf.count('<limit lower="0.05" upper="3.0"') == 1  # the elbow's
+    (tmp_path / "tight.urdf").write_text(urdf.replace('<limit lower="0.05" upper="3.0"', '<limit lower="0.7" upper="1.3"'))
+    cfg = yaml.safe_load(_config("planar2.yaml").read_text())
+    cfg["task"].update(urdf="tight.urdf", joint_limits=True)
+    f = tmp_path / "limited.yaml"
+    f.write_text(yaml.safe_dump(cfg))
+    free = _plan_cli(_config("planar2.yaml"), "--no-grid-error")
+    out = _plan_cli(f, "--no-grid-error")
+    assert out["success"] and out["method"] == "riccati_ipm", (out["method"], out["status"])
+    assert -1e-9 <= out["joint_limit_margin"] < 1e-6
+    assert free["joint_limit_margin"] > 0.04 and out["cost"] > free["cost"]
