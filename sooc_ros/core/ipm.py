@@ -268,6 +268,9 @@ class RiccatiIPM:
         self._nlp_t = B("nlp", ["xt", "p"], ["ft", "gt"])
         self._jac = B("jac_g", ["x", "p"], ["g", "J"])
         self._grad = B("grad_f", ["x", "p"], ["f", "grad"])
+        # the same without f and g, which the line search has just evaluated at the accepted point
+        self._jac_only = B("jac_g", ["x", "p"], [None, "J"])
+        self._grad_only = B("grad_f", ["x", "p"], [None, "grad"])
         self._hess = B("hess_lag", ["x", "p", "one", "lam"], ["H"])
         self._kkt = bind(fns["ipm_kkt"], [b[k] for k in ("x", "grad", "J", "g", "lam", "zL", "zU", "dcs")],
                          self._kkt_out + [b["c"], b["lam_x"]])
@@ -456,6 +459,17 @@ class RiccatiIPM:
             self.buf["f"] *= self.df
             self.buf["grad"] *= self.df
 
+    def _derivatives_at_trial(self) -> None:
+        """At x = the accepted trial point: f and g from the trial's evaluation, then J and the
+        gradient (scaled) alone."""
+        b = self.buf
+        b["f"][:] = b["ft"]
+        b["g"][:] = b["gt"]
+        self._jac_only()
+        self._grad_only()
+        if self.df != 1.0:
+            b["grad"] *= self.df
+
     def _push(self, u: np.ndarray, push: float = BOUND_PUSH) -> np.ndarray:
         """Ipopt's initial point: strictly inside the bounds (bound_push, bound_frac)."""
         lb, ub = np.where(self.fl, self.lb, -np.inf), np.where(self.fu, self.ub, np.inf)
@@ -613,9 +627,14 @@ class RiccatiIPM:
         delta_last, n_reg, it, n_resto, reset_lam, n_acc = 0.0, 0, 0, 0, False, 0
         ko = self._kkt_out
         tol_p, tol_d, tol_c = self.abs_tols
+        at_trial = False  # x is the line search's accepted trial point, f and g evaluated there
         while True:
-            self._jac()
-            self._eval_grad()
+            if at_trial:
+                self._derivatives_at_trial()
+            else:
+                self._jac()
+                self._eval_grad()
+            at_trial = False
             if (it == 0 and lam_g is None) or reset_lam:  # Ipopt's initial multipliers (constr_mult_init_max = 1000)
                 reset_lam = False
                 lam[:] = 0.0
@@ -768,4 +787,5 @@ class RiccatiIPM:
             b["a_z_in"][0] = a_z
             self._accept()
             zL[:], zU[:] = b["zL2"], b["zU2"]
+            at_trial = True
             it += 1

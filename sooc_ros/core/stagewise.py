@@ -290,7 +290,10 @@ class StagewiseNLP:
         nT = tnz.size
 
         def call() -> None:
-            fill(None, outs[0])  # g (and tk)
+            if outs[0] is not None:
+                fill(None, outs[0])  # g (and tk)
+            else:
+                np.multiply(self.ar, p[nz], out=tk)
             if J is None:
                 return
             jac()
