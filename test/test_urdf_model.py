@@ -411,22 +411,72 @@ def test_the_robot_replans_and_sweeps(tmp_path):
     assert all(float(x["endpoint_std_mc_x_m"]) > 0 for x in rows)
 
 
+TIGHT_ELBOW = (0.7, 1.3)  # rad: the planar arm's plan without limits sweeps it from 0.51 to 1.46
+
+
+def _tight_elbow_task(tmp_path) -> Path:
+    """The planar arm's task file with `joint_limits: true` and its URDF's elbow limited to
+    TIGHT_ELBOW."""
+    import yaml
+
+    urdf = _config("planar2.urdf").read_text()
+    assert urdf.count('<limit lower="0.05" upper="3.0"') == 1  # the elbow's
+    lo, hi = TIGHT_ELBOW
+    (tmp_path / "tight.urdf").write_text(urdf.replace('<limit lower="0.05" upper="3.0"',
+                                                      f'<limit lower="{lo}" upper="{hi}"'))
+    cfg = yaml.safe_load(_config("planar2.yaml").read_text())
+    cfg["task"].update(urdf="tight.urdf", joint_limits=True)
+    f = tmp_path / "limited.yaml"
+    f.write_text(yaml.safe_dump(cfg))
+    return f
+
+
 def test_joint_limits_are_kept_by_the_fast_method_through_sooc_plan(tmp_path):
     """`sooc plan` with `joint_limits: true` on the planar arm whose URDF limits the elbow to
     [0.7, 1.3] rad (its plan without limits sweeps it from 0.51 to 1.46 rad): the Riccati IPM,
     not Ipopt, makes the plan, the elbow reaches both limits and never leaves them
     (joint_limit_margin 0 within the IPM's tolerance), and the plan costs more than the free one."""
-    import yaml
-
-    urdf = _config("planar2.urdf").read_text()
-    assert urdf.count('<limit lower="0.05" upper="3.0"') == 1  # the elbow's
-    (tmp_path / "tight.urdf").write_text(urdf.replace('<limit lower="0.05" upper="3.0"', '<limit lower="0.7" upper="1.3"'))
-    cfg = yaml.safe_load(_config("planar2.yaml").read_text())
-    cfg["task"].update(urdf="tight.urdf", joint_limits=True)
-    f = tmp_path / "limited.yaml"
-    f.write_text(yaml.safe_dump(cfg))
+    f = _tight_elbow_task(tmp_path)
     free = _plan_cli(_config("planar2.yaml"), "--no-grid-error")
     out = _plan_cli(f, "--no-grid-error")
     assert out["success"] and out["method"] == "riccati_ipm", (out["method"], out["status"])
     assert -1e-9 <= out["joint_limit_margin"] < 1e-6
     assert free["joint_limit_margin"] > 0.04 and out["cost"] > free["cost"]
+
+
+def test_replanning_keeps_the_joint_limits(tmp_path):
+    """Shrinking-horizon re-plans (sooc_ros.replanning, what `sooc replan` and the planner's
+    trial re-plans run) of the planar arm with the elbow limited to [0.7, 1.3] rad, from states
+    off the plan (seeded): every re-plan converges without Ipopt and its mean keeps the elbow
+    within the limits (to the IPM's tolerance), reaching them (the limits are active); from the
+    plan's own state where it first holds the elbow on a limit, the plan it warm-starts from
+    holds it there later on, so Newton gives way at once, saying so."""
+    from sooc_ros.replanning import ShrinkingHorizon
+
+    spec = load_task(_tight_elbow_task(tmp_path))
+    ctrl = ShrinkingHorizon.of_spec(spec)
+    plan = ctrl.plan(spec.problem.m0)
+    elbow = 1  # the mean's second entry: the elbow's angle
+    lo, hi = TIGHT_ELBOW
+
+    def margin(p):  # the elbow's least distance to its limits over m(t_1) .. m(t_N)
+        q = p.mean[1:, elbow]
+        return min(q.min() - lo, hi - q.max())
+
+    assert plan.success and plan.meta["method"] == "riccati_ipm" and -1e-9 <= margin(plan) < 1e-6
+    rng = np.random.default_rng(7)
+    margins = []
+    for k in (6, 18, 30, 42):
+        x = plan.mean[k] + np.concatenate([rng.normal(0, 0.01, 2), rng.normal(0, 0.05, 2)])
+        x[elbow] = np.clip(x[elbow], lo + 1e-3, hi - 1e-3)
+        re = ctrl.replan(x, plan, k)
+        assert re.success and re.meta["method"] != "ipopt", (k, re.status, re.meta.get("method"))
+        assert margin(re) >= -1e-9, (k, margin(re))
+        margins.append(margin(re))
+    assert min(margins) < 1e-6, margins  # some re-plans hold the elbow on a limit
+    held = np.flatnonzero(np.minimum(plan.mean[:, elbow] - lo, hi - plan.mean[:, elbow]) < 1e-6)
+    k = int(held[0])
+    assert held[-1] > k + 1  # the plan holds a limit again after k
+    re = ctrl.replan(plan.mean[k], plan, k)
+    assert re.success and re.meta["method"] not in ("newton", "ipopt") and margin(re) >= -1e-9
+    assert any(r.startswith("newton:") and "elbow on its bound" in r for r in re.meta["gave_up"]), re.meta
