@@ -480,3 +480,24 @@ def test_replanning_keeps_the_joint_limits(tmp_path):
     re = ctrl.replan(plan.mean[k], plan, k)
     assert re.success and re.meta["method"] not in ("newton", "ipopt") and margin(re) >= -1e-9
     assert any(r.startswith("newton:") and "elbow on its bound" in r for r in re.meta["gave_up"]), re.meta
+
+
+def test_the_planning_service_keeps_the_joint_limits(tmp_path):
+    """The planner's service (sooc_ros.planning, what both nodes and the action serve) on the
+    planar arm with the elbow limited to [0.7, 1.3] rad: a plan and then a warm-started one from
+    a start 1 degree away both come from the Riccati methods, keep the elbow within the limits
+    (to the IPM's tolerance) and hold it on one, and the report's joint_limit_margin says so."""
+    from sooc_ros.planning import PlannerConfig, PlanningService, PlanRequest
+
+    svc = PlanningService(PlannerConfig(model="urdf", task_file=str(_tight_elbow_task(tmp_path))))
+    q0 = np.asarray(svc.spec.problem.m0[list(svc.io.positions)], float)
+    lo, hi = TIGHT_ELBOW
+    for dq in (0.0, np.deg2rad(1.0)):
+        req = PlanRequest(names=svc.io.position_names, position=(q0 + dq).tolist(), velocity=[],
+                          covariance=None, target=None)
+        out = svc.plan(req)
+        assert out.level == "OK" and out.plan is not None, out.message
+        assert out.plan.meta["method"] != "ipopt", (dq, out.plan.meta)
+        q = out.plan.mean[1:, 1]  # the elbow
+        assert q.min() >= lo - 1e-9 and q.max() <= hi + 1e-9, (dq, q.min(), q.max())
+        assert -1e-9 <= out.values["joint_limit_margin"] < 1e-6, out.values["joint_limit_margin"]
