@@ -279,7 +279,7 @@ class StagewiseNLP:
         x, p = ins
         nz, N, st = self.nz, self.N, self.st
         tk = np.zeros(N)
-        fill = self._fg(x, p, tk)
+        fill = self._fg(x, p, tk) if outs[0] is not None else None
         JZ = np.zeros(N * self.nnzJ)
         JcT = np.zeros(max(st.jac_terminal_nz.size, 1))
         jac = StageMap(self.k["stage_jac"], N, self._stage_parts(x, p, tk), [(JZ, 0, self.nnzJ), None],
@@ -290,7 +290,7 @@ class StagewiseNLP:
         nT = tnz.size
 
         def call() -> None:
-            if outs[0] is not None:
+            if fill is not None:
                 fill(None, outs[0])  # g (and tk)
             else:
                 np.multiply(self.ar, p[nz], out=tk)
