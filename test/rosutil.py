@@ -51,6 +51,7 @@ class Client:
             rclpy.init()
         self.node = Node(name)
         self.inbox: dict[str, list] = {}
+        self.subscriptions: dict[str, object] = {}
         self._lock = threading.Lock()
         self.executor = SingleThreadedExecutor()
         self.executor.add_node(self.node)
@@ -64,7 +65,8 @@ class Client:
             with self._lock:
                 self.inbox[topic].append(msg)
 
-        return self.node.create_subscription(msg_type, topic, cb, qos)
+        sub = self.subscriptions[topic] = self.node.create_subscription(msg_type, topic, cb, qos)
+        return sub
 
     def messages(self, topic: str) -> list:
         with self._lock:
@@ -80,6 +82,14 @@ class Client:
 
     def wait_for_subscriber(self, pub, timeout: float = 30.0) -> bool:
         return self.wait_for(lambda: pub.get_subscription_count() > 0, timeout)
+
+    def wait_for_publisher(self, sub, timeout: float = 30.0) -> bool:
+        """Until our reader (a subscription, or the topic of one made by subscribe) has matched a
+        writer. The graph (node.count_publishers) may list a writer before our reader has
+        matched it, and a volatile writer's samples before that match are lost to us: a
+        writer's match is not the reader's."""
+        sub = self.subscriptions[sub] if isinstance(sub, str) else sub
+        return self.wait_for(lambda: sub.get_publisher_count() > 0, timeout)
 
     def close(self) -> None:
         self.executor.shutdown(timeout_sec=1.0)

@@ -181,7 +181,7 @@ def test_replay_at_rate_1000_delivers_every_message(tmp_path):
     w.close()
     client = Client("fast_replay")
     got = []
-    client.node.create_subscription(JointState, topic, lambda m: got.append(m.position[0]), qos_reliable(10))
+    reader = client.node.create_subscription(JointState, topic, lambda m: got.append(m.position[0]), qos_reliable(10))
     from std_srvs.srv import Trigger
 
     proc = subprocess.Popen([sooc_exe(), "replay", str(bag), "--rate", "1000",
@@ -190,7 +190,7 @@ def test_replay_at_rate_1000_delivers_every_message(tmp_path):
     try:
         resume = client.node.create_client(Trigger, "/sooc_replay/resume")
         assert resume.wait_for_service(timeout_sec=30)
-        assert client.wait_for(lambda: client.node.count_publishers(topic) >= 1, 30)
+        assert client.wait_for_publisher(reader)
         time.sleep(1.0)  # both sides matched before the load starts
         with cpu_load(2):  # a busy machine: the subscriber does not always take at once
             fut = resume.call_async(Trigger.Request())

@@ -61,7 +61,7 @@ class Rig:
         self.pub = c.node.create_publisher(JointState, f"{self.ns}/initial_state", qos_reliable(10))
         self.pub_target = c.node.create_publisher(PointStamped, f"{self.ns}/target", qos_latched(1))
         assert c.wait_for_subscriber(self.pub), self.close()
-        assert c.wait_for(lambda: c.node.count_publishers(f"{self.ns}/simulated/trial") >= 1, 30), self.close()
+        assert c.wait_for_publisher(f"{self.ns}/simulated/trial", 60), self.close()
 
     def msgs(self, topic: str) -> list:
         return self.client.messages(f"{self.ns}/{topic}")

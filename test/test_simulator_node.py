@@ -51,7 +51,7 @@ def simulator(tmp_path_factory):
     _plan_publishers(c, "/simtest")
     assert c.wait_for_subscriber(c.pub_u), stop(proc)
     # trials are volatile: our subscription must be matched before any plan goes out
-    assert c.wait_for(lambda: c.node.count_publishers("/simtest/simulated/trial") >= 1, 30)
+    assert c.wait_for_publisher("/simtest/simulated/trial"), stop(proc)
     yield c, proc
     c.close()
     out = stop(proc)
@@ -91,7 +91,8 @@ def test_batch_equals_core_monte_carlo_for_same_seed(simulator, plan):
 
     c, _ = simulator
     hands = []
-    c.node.create_subscription(PointStamped, "/simtest/simulated/hand", hands.append, qos_reliable(1000))
+    reader = c.node.create_subscription(PointStamped, "/simtest/simulated/hand", hands.append, qos_reliable(1000))
+    assert c.wait_for_publisher(reader)
     time.sleep(0.5)
     stamp, msg = publish_plan(c, plan)
     st = summary_for(c, "/simtest", stamp)
@@ -170,7 +171,7 @@ def test_with_planner_trials_and_std_agree_with_prediction(tmp_path):
     pub = c.node.create_publisher(JointState, f"{ns}/initial_state", qos_reliable(10))
     try:
         assert c.wait_for_subscriber(pub)
-        assert c.wait_for(lambda: c.node.count_publishers(f"{ns}/simulated/trial") >= 1, 30)
+        assert c.wait_for_publisher(f"{ns}/simulated/trial", 60)
         msg = JointState(name=["shoulder", "elbow"], position=ARM.inverse_kinematics([0, 0.2]).tolist(),
                          velocity=[0.0, 0.0])
         # trials are volatile, and seeing the simulator's writer here does not mean it has matched
@@ -222,13 +223,13 @@ def test_stream_counts_stamps_and_real_time_pacing(tmp_path, plan, rtf):
     proc = start_executable("plant_simulator_node", sp, ros_args=["-r", f"__ns:={ns}"])
     c = _client(ns, f"stream_client_{int(rtf)}")
     js, hand = [], []
-    c.node.create_subscription(JointState, f"{ns}/simulated/joint_states",
-                               lambda m: js.append((time.monotonic(), m)), qos_reliable(1000))
-    c.node.create_subscription(PointStamped, f"{ns}/simulated/hand", hand.append, qos_reliable(1000))
+    readers = [c.node.create_subscription(JointState, f"{ns}/simulated/joint_states",
+                                          lambda m: js.append((time.monotonic(), m)), qos_reliable(1000)),
+               c.node.create_subscription(PointStamped, f"{ns}/simulated/hand", hand.append, qos_reliable(1000))]
     _plan_publishers(c, ns)
     try:
         assert c.wait_for_subscriber(c.pub_u)
-        assert c.wait_for(lambda: c.node.count_publishers(f"{ns}/simulated/joint_states") >= 1, 10)
+        assert all(c.wait_for_publisher(r, 60) for r in readers)
         time.sleep(0.5)
         stamp, _ = publish_plan(c, plan)
         assert summary_for(c, ns, stamp, timeout=60).level == DiagnosticStatus.OK
@@ -273,13 +274,13 @@ def test_a_stream_longer_than_the_writers_depth_arrives_whole(tmp_path, plan):
     c = _client(ns, "burst_client")
     js, hand = [], []
     keep_all = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
-    c.node.create_subscription(JointState, f"{ns}/simulated/joint_states", js.append, keep_all)
-    c.node.create_subscription(PointStamped, f"{ns}/simulated/hand", hand.append, keep_all)
+    readers = [c.node.create_subscription(JointState, f"{ns}/simulated/joint_states", js.append, keep_all),
+               c.node.create_subscription(PointStamped, f"{ns}/simulated/hand", hand.append, keep_all)]
     _plan_publishers(c, ns)
     try:
         assert c.wait_for_subscriber(c.pub_u)
-        assert c.wait_for(lambda: c.node.count_publishers(f"{ns}/simulated/joint_states") >= 1, 10)
-        time.sleep(1.0)  # volatile: let the simulator's writers match our readers
+        assert all(c.wait_for_publisher(r, 60) for r in readers)
+        time.sleep(1.0)  # volatile: our readers have matched; let the simulator's writers match them
         stamp, _ = publish_plan(c, plan)
         st = summary_for(c, ns, stamp, timeout=60)
         assert st.level == DiagnosticStatus.OK, st.message
