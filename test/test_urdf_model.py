@@ -64,6 +64,10 @@ def test_dynamics_equal_pinocchios_at_random_states(robot, joints, ee):
     pair = system(dyn, pair_task)
     frame = model.getFrameId(ee)
     rng = np.random.default_rng(7)
+    armature = rng.uniform(0.01, 0.1, n)  # reflected rotor inertias, kg m^2: Pinocchio's model.armature
+    geared = system(dyn, RobotTask(urdf=robot, sigma=0.3, armature=tuple(armature)))
+    model_a, data_a = _pinocchio(dyn)
+    model_a.armature = armature
     lo = np.where(np.isfinite(dyn.lower), dyn.lower, -np.pi)
     hi = np.where(np.isfinite(dyn.upper), dyn.upper, np.pi)
     for _ in range(20):
@@ -93,6 +97,15 @@ def test_dynamics_equal_pinocchios_at_random_states(robot, joints, ee):
         Ap = np.array(pair.jacobian_x()(np.r_[qa, v], u2, 0.0, pair.default_parameter_vector()))
         np.testing.assert_allclose(Ap[n:, :n], data.ddq_dq - data.Minv @ np.diag(stiff), atol=1e-8)
         np.testing.assert_allclose(Ap[n:, n:], data.ddq_dv, atol=1e-8)
+        # armature: M(q) + diag(armature) in the drift, its Jacobian and the dispersion
+        fa = np.array(geared.f(np.r_[qa, v], tau, 0.0)).ravel()
+        np.testing.assert_allclose(fa[n:], pin.aba(model_a, data_a, q, v, tau), atol=1e-9)
+        pin.computeABADerivatives(model_a, data_a, q, v, tau)
+        Aa = np.array(geared.jacobian_x()(np.r_[qa, v], tau, 0.0, geared.default_parameter_vector()))
+        np.testing.assert_allclose(Aa[n:, :n], data_a.ddq_dq, atol=1e-8)
+        np.testing.assert_allclose(Aa[n:, n:], data_a.ddq_dv, atol=1e-8)
+        Ga = np.array(geared.G(np.r_[qa, v], tau, 0.0))
+        np.testing.assert_allclose(Ga[n:], 0.3 * np.linalg.inv(M + np.diag(armature)), atol=1e-9)
         G = np.array(sys_.G(np.r_[qa, v], tau, 0.0))
         np.testing.assert_allclose(G[n:], 0.3 * np.linalg.inv(M), atol=1e-9)
         np.testing.assert_allclose(G[:n], 0.0, atol=0)
@@ -209,6 +222,8 @@ def test_riccati_ipm_converges_on_the_planar_arm_to_ipopts_optimum():
     ({"target": [0.9, 0.0, 0.0]}, "must be within the arm's reach: (0.9, 0, 0) m is 0.9 m from shoulder"),
     ({"noise": "pink"}, "noise must be one of"),
     ({"sigma": -1.0}, "sigma must be finite and >= 0"),
+    ({"armature": [0.01, -0.02]}, "armature must be finite and >= 0 (kg m^2), got [0.01, -0.02]"),
+    ({"armature": [0.01, 0.02, 0.03]}, "armature must be one number or 2 (joints ['shoulder', 'elbow']), got 3"),
 ])
 def test_bad_robot_tasks_are_refused_naming_the_field(tmp_path, fields, words):
     import yaml

@@ -10,6 +10,9 @@ and RNEA from the URDF, fixed base, gravity -9.80665 m/s^2 along the root's z):
     q'' = M(q)^-1 (tau - h(q, q')),   dq'' = M(q)^-1 diag(sigma) dW           (additive)
                                       dq'' = M(q)^-1 diag(sigma |tau|) dW      (noise: signal)
 
+with M(q) the URDF's mass matrix plus ``armature`` on its diagonal: each joint's reflected rotor
+inertia, kg m^2 (URDFs give none; a motor's rotor inertia times its gear ratio squared).
+
 State (q, q'), controls the joint torques tau (N m) within +-tau_max (default the URDF's effort
 limits), or with ``actuation: antagonistic`` a variable-stiffness pair per joint (the paper's
 co-contraction on a robot): activations u+, u- in [0, 1], torque tau_max (u+ - u-) minus the
@@ -69,6 +72,9 @@ class RobotTask:
     k_activation: float = 20.0  # N m/rad per unit of summed activation (antagonistic)
     q_rest: tuple = ()       # rad, the pair's rest posture (() q0)
     P0: float = 0.0          # initial variance of each joint position, rad^2
+    # reflected rotor inertia added to M(q)'s diagonal, kg m^2 (or kg for a prismatic joint): one
+    # number for every joint or one per joint; () none, as the URDF has it
+    armature: tuple = ()
     # keep the mean joint positions within the URDF's limits at every node after the start (bounds
     # on the mean states, which the Riccati IPM keeps); the report says how near the plan comes
     joint_limits: bool = False
@@ -101,6 +107,8 @@ class RobotTask:
                 raise ValueError(f"urdf task.{name} must be finite and {'> 0' if name == 'T' else '>= 0'}, got {v}")
         if task.N < 1:
             raise ValueError(f"urdf task.N must be >= 1, got {task.N}")
+        if not all(np.isfinite(a) and a >= 0 for a in task.armature):
+            raise ValueError(f"urdf task.armature must be finite and >= 0 (kg m^2), got {list(task.armature)}")
         if task.target and len(task.target) != 3:
             raise ValueError(f"urdf task.target must be 3 numbers (x, y, z in m), got {len(task.target)}")
         return task
@@ -323,6 +331,17 @@ class RobotDynamics:
         J = np.array(self.J(np.asarray(q, float)))
         return J @ np.asarray(Pqq, float) @ J.T
 
+    def armature(self, value: tuple) -> np.ndarray:
+        """Each joint's armature (kg m^2) from RobotTask.armature: () none, one number for every
+        joint, or one per joint."""
+        a = np.asarray(value, float).reshape(-1)
+        if a.size in (0, 1):
+            return np.full(self.nq, float(a[0]) if a.size else 0.0)
+        if a.size != self.nq:
+            raise ValueError(f"urdf task.armature must be one number or {self.nq} (joints {self.joints}), "
+                             f"got {a.size}")
+        return a
+
     def torque_bound(self, tau_max: float) -> np.ndarray:
         b = np.full(self.nq, float(tau_max)) if tau_max > 0 else self.effort
         if not np.all(np.isfinite(b)) or np.any(b <= 0):
@@ -348,9 +367,12 @@ def system(dyn: RobotDynamics, task: RobotTask) -> StochasticSystem:
             return u
         return tau_max * (u[0::2] - u[1::2]) - stiffness(u, p) * (x[:nq] - q_rest)
 
+    def inertia(q, p):  # M(q) with the armature on its diagonal
+        return dyn.M(q) + ca.diag(p["armature"])
+
     def forward(x, u, p):  # (M(q), q'')
         q, dq = x[:nq], x[nq:]
-        M = dyn.M(q)
+        M = inertia(q, p)
         return M, ca.solve(M, torque(x, u, p) - dyn.h(q, dq))
 
     def drift(x, u, t, p):
@@ -373,12 +395,12 @@ def system(dyn: RobotDynamics, task: RobotTask) -> StochasticSystem:
             for j in range(nq):
                 B[j, 2 * j] = p["sigma"] * tau_max[j] * u[2 * j]
                 B[j, 2 * j + 1] = -p["sigma"] * tau_max[j] * u[2 * j + 1]
-        return ca.vertcat(ca.SX.zeros(nq, B.shape[1]), ca.solve(dyn.M(x[:nq]), B))
+        return ca.vertcat(ca.SX.zeros(nq, B.shape[1]), ca.solve(inertia(x[:nq], p), B))
 
     names = tuple(dyn.joints) + tuple(f"{j}_velocity" for j in dyn.joints)
     controls = (tuple(f"{j}_{side}" for j in dyn.joints for side in ("plus", "minus")) if pair
                 else tuple(f"{j}_torque" for j in dyn.joints))
-    params = {"sigma": float(task.sigma)}
+    params = {"sigma": float(task.sigma), "armature": dyn.armature(task.armature)}
     if pair:
         params.update(k0=float(task.k0), k_activation=float(task.k_activation))
     return StochasticSystem(n=2 * nq, m=len(controls), k=2 * nq if pair and task.noise == "signal" else nq,
