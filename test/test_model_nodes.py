@@ -110,10 +110,24 @@ def rig(request):
 def test_plan_is_sized_by_the_model_and_equals_sooc_plan(rig):
     io, spec = rig.io, rig.spec
     m0 = spec.problem.m0
-    rig.request(11, io.position_names, m0[list(io.positions)],
-                m0[list(io.velocities)] if io.velocities else ())
-    st = rig.status(11)
-    assert st.level == DiagnosticStatus.OK, st.message
+
+    def batch(sec):
+        return [m for m in rig.msgs("simulated/trial") if C.stamp_tuple(m.header.stamp) == (sec, 0)]
+
+    # trials are volatile: our reader has matched the simulator's writer (Rig), but the writer may
+    # match our reader later (a writer's match is not the reader's) and a batch before that is not
+    # ours; so requests from stamp 11 on are the handshake, until one batch arrives whole
+    for sec in (11, 12, 13):
+        rig.request(sec, io.position_names, m0[list(io.positions)],
+                    m0[list(io.velocities)] if io.velocities else ())
+        st = rig.status(sec)
+        assert st.level == DiagnosticStatus.OK, st.message
+        sm = rig.summary(sec)
+        assert sm.level == DiagnosticStatus.OK, sm.message
+        if rig.client.wait_for(lambda: len(batch(sec)) == rig.trials, 30):
+            break
+    else:
+        raise AssertionError(f"no batch arrived whole: {len(batch(sec))} of {rig.trials} trials")
     assert st.hardware_id == io.model
     vals = _values(st)
     # the task file solved ROS-free (as `sooc plan` does): the cheapest alternative, same cost
@@ -121,7 +135,7 @@ def test_plan_is_sized_by_the_model_and_equals_sooc_plan(rig):
     best = min(direct, key=lambda k: direct[k].cost)
     assert vals["problem"] == best
     np.testing.assert_allclose(vals["cost"], direct[best].cost, rtol=1e-6)
-    key = C.stamp_str((11, 0))
+    key = C.stamp_str((sec, 0))
     u = next(m for m in rig.msgs("muscle_commands") if C.stamp_str(C.stamp_tuple(m.header.stamp)) == key)
     mean = next(m for m in rig.msgs("predicted_mean") if C.stamp_str(C.stamp_tuple(m.header.stamp)) == key)
     N = direct[best].u.shape[0]
@@ -131,16 +145,11 @@ def test_plan_is_sized_by_the_model_and_equals_sooc_plan(rig):
     t, U, _ = C.trajectory_arrays(u)
     np.testing.assert_allclose(U[:-1], direct[best].u, atol=1e-5 * max(1.0, np.abs(direct[best].u).max()))
     cov = [C.covariance_series_arrays(m) for m in rig.msgs("predicted_covariance")]
-    P = next(c for c, s in cov if s == (11, 0))
+    P = next(c for c, s in cov if s == (sec, 0))
     assert P.shape == (N + 1, io.n, io.n)
 
-    # the simulator runs it: every trial named by the model, the summary against the prediction
-    sm = rig.summary(11)
-    assert sm.level == DiagnosticStatus.OK, sm.message
-    trials = [m for m in rig.msgs("simulated/trial") if C.stamp_tuple(m.header.stamp) == (11, 0)]
-    assert rig.client.wait_for(lambda: len([m for m in rig.msgs("simulated/trial")
-                                            if C.stamp_tuple(m.header.stamp) == (11, 0)]) == rig.trials, 30)
-    trials = [m for m in rig.msgs("simulated/trial") if C.stamp_tuple(m.header.stamp) == (11, 0)]
+    # the simulator ran it: every trial named by the model, the summary against the prediction
+    trials = batch(sec)
     assert all(list(m.joint_names) == list(io.position_names) for m in trials)
     sv = _values(sm)
     assert sv["trials"] == rig.trials and sv["positions"] == list(io.position_names)
