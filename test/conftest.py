@@ -24,19 +24,6 @@ os.environ.setdefault("ROS_DOMAIN_ID", str(20 + os.getpid() % 80))
 EXECUTABLES = ("planner_node", "plant_simulator_node", "recorder_node")
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_dds_participant_per_module():
-    """The test clients (rosutil.Client) of one module share rclpy's default context, one DDS
-    participant; at the module's end it is shut down, and the next module's first client makes a
-    new one, so that no module inherits the discovery state (every endpoint of the earlier tests'
-    nodes, killed ones among them) of those before it. With one participant for the whole
-    session, two of four clean full-suite runs failed DDS tests late in the suite (summaries
-    never received, trials never acknowledged) that pass when their module runs alone."""
-    yield
-    rclpy = sys.modules.get("rclpy")
-    if rclpy is not None and rclpy.ok():
-        rclpy.shutdown()
-
 
 @pytest.fixture(scope="session")
 def executables():

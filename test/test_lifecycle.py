@@ -98,6 +98,9 @@ def _logged(client, *words):
 
 def _own_topics(client):
     node = client.node
+    # the graph lists a node once its discovery data arrives, which may be after its services
+    # answer: until then the by-node queries raise NodeNameNonExistentError
+    assert client.wait_for(lambda: ("sooc_planner", NS) in node.get_node_names_and_namespaces(), 30)
     return {t for t, _ in node.get_publisher_names_and_types_by_node("sooc_planner", NS)} | \
         {t for t, _ in node.get_subscriber_names_and_types_by_node("sooc_planner", NS)}
 
