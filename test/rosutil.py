@@ -47,13 +47,16 @@ class Client:
     """An rclpy test node spinning in a background thread; collects messages per topic."""
 
     def __init__(self, name: str = "sooc_test_client") -> None:
-        if not rclpy.ok():
-            rclpy.init()
-        self.node = Node(name)
+        # a context of its own, so a DDS participant of its own: with one participant shared by
+        # every client of the session, the suite's later DDS tests failed in some clean runs
+        # while a fresh participant on the same domain was served at once by the same nodes
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context)
+        self.node = Node(name, context=self.context)
         self.inbox: dict[str, list] = {}
         self.subscriptions: dict[str, object] = {}
         self._lock = threading.Lock()
-        self.executor = SingleThreadedExecutor()
+        self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self._thread = threading.Thread(target=self.executor.spin, daemon=True)
         self._thread.start()
@@ -95,6 +98,7 @@ class Client:
         self.executor.shutdown(timeout_sec=1.0)
         self._thread.join(timeout=2.0)
         self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
 
 
 def recorder_fails_cleanly(tmp_path: Path, output: str, ns: str, expect: str) -> None:
