@@ -24,7 +24,6 @@ os.environ.setdefault("ROS_DOMAIN_ID", str(20 + os.getpid() % 80))
 EXECUTABLES = ("planner_node", "plant_simulator_node", "recorder_node")
 
 
-
 @pytest.fixture(scope="session")
 def executables():
     return EXECUTABLES

@@ -47,9 +47,8 @@ class Client:
     """An rclpy test node spinning in a background thread; collects messages per topic."""
 
     def __init__(self, name: str = "sooc_test_client") -> None:
-        # a context of its own, so a DDS participant of its own: with one participant shared by
-        # every client of the session, the suite's later DDS tests failed in some clean runs
-        # while a fresh participant on the same domain was served at once by the same nodes
+        # a context of its own, so a DDS participant of its own: a participant that stops
+        # delivering then fails one test, not every DDS test after it
         self.context = rclpy.Context()
         rclpy.init(context=self.context)
         self.node = Node(name, context=self.context)

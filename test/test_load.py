@@ -41,9 +41,8 @@ def test_recorder_topic_churn_under_a_full_rate_writer(tmp_path):
     params.write_text(yaml.safe_dump({"/**/sooc_recorder": {"ros__parameters": {
         "output": str(bag), "topics": topics, "discovery_period": 0.01, "chunk_size": 1024}}}))
     client = Client("churn_client")
-    # a keep-last writer drops what its reader has not acknowledged once its history is full: 1000
-    # (0.15 s at this rate) lost 559 of 18,500 in a loaded clean CI run, the recorder's fault or
-    # not; 20000 holds the whole run, so a gap is the recorder's
+    # a keep-last writer drops what its reader has not acknowledged once its history is full; a
+    # depth of 20000 holds the whole run, so a gap in the file is the recorder's own
     fast = client.node.create_publisher(JointState, f"{ns}/fast", qos_reliable(20000))
     proc = start_executable("recorder_node", params, ros_args=["-r", f"__ns:={ns}"])
     sent = [0]

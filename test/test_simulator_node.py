@@ -282,9 +282,8 @@ def test_a_stream_longer_than_the_writers_depth_arrives_whole(tmp_path, plan):
         assert all(c.wait_for_publisher(r, 60) for r in readers)
         time.sleep(1.0)  # volatile: our readers have matched; let the simulator's writers match them
         stamp, _ = publish_plan(c, plan)
-        # 256 paced windows: on an idle machine each is acknowledged in milliseconds, but a loaded
-        # CI machine left some to the 3 s heartbeat (the test took 20 s in one clean run, over 60 s
-        # in another); the bound is for a hang, the assertions are that every message came
+        # 256 paced windows: each is acknowledged in milliseconds, or on a loaded machine at the
+        # 3 s heartbeat; the bound is for a hang, the assertions are that every message came
         st = summary_for(c, ns, stamp, timeout=240)
         assert st.level == DiagnosticStatus.OK, st.message
         assert "undelivered_messages" not in C.diagnostic_values(st)
